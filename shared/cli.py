@@ -1,0 +1,2 @@
+def main():
+    raise SystemExit("cabbage: CLI not built yet")
