@@ -1,0 +1,94 @@
+"""The one table of Zenoh key expressions.
+
+Every key the stack uses is built here; no other module spells a key by hand. A key names the robot
+first so that one router can carry several robots and a farm server can subscribe to
+``cabbage/*/fusion/**``.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "cabbage"
+
+_SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class KeyError_(ValueError):
+    """A key segment would make an invalid or ambiguous key expression."""
+
+
+def _seg(name: str, value: str) -> str:
+    value = str(value)
+    if not _SEGMENT.match(value):
+        raise KeyError_(f"{name}={value!r}: key segments may hold only letters, digits, '_', '-' and '.'")
+    return value
+
+
+def image(robot: str, cam: str) -> str:
+    """Camera images (`Image`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/camera/{_seg('cam', cam)}/image"
+
+
+def cloud(robot: str, lidar: str) -> str:
+    """LiDAR point-cloud frames on host time (`PointCloud`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/lidar/{_seg('lidar', lidar)}/cloud"
+
+
+def clock(robot: str, lidar: str) -> str:
+    """LiDAR clock-conversion state (`ClockState`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/lidar/{_seg('lidar', lidar)}/clock"
+
+
+def frame(robot: str, cam: str) -> str:
+    """Synchronised image + cloud (`SyncedFrame`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/sync/{_seg('cam', cam)}/frame"
+
+
+def detections(robot: str, cam: str) -> str:
+    """2D detections of a synced frame (`Detections`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/detector/{_seg('cam', cam)}/detections"
+
+
+def objects(robot: str, cam: str) -> str:
+    """3D objects from fusion (`Objects`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/fusion/{_seg('cam', cam)}/objects"
+
+
+def alive(robot: str, service: str, instance: str) -> str:
+    """Liveliness token of one service instance."""
+    return f"{ROOT}/{_seg('robot', robot)}/alive/{_seg('service', service)}/{_seg('instance', instance)}"
+
+
+def status(robot: str, service: str, instance: str) -> str:
+    """Status queryable of one service instance (`Status`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/{_seg('service', service)}/{_seg('instance', instance)}/status"
+
+
+def sim_truth(robot: str) -> str:
+    """Simulator ground truth (`SimTruth`)."""
+    return f"{ROOT}/{_seg('robot', robot)}/sim/truth"
+
+
+# Wildcards used by tools that look at the whole fleet.
+def all_alive(robot: str = "*") -> str:
+    """Every liveliness token (of one robot, or of all with ``*``)."""
+    return f"{ROOT}/{robot}/alive/**"
+
+
+def all_status(robot: str = "*") -> str:
+    """Every status queryable (of one robot, or of all with ``*``)."""
+    return f"{ROOT}/{robot}/*/*/status"
+
+
+def all_objects(robot: str = "*") -> str:
+    """What a farm server subscribes to: every fusion output."""
+    return f"{ROOT}/{robot}/fusion/**"
+
+
+def parse_alive(key: str) -> tuple[str, str, str]:
+    """Split a liveliness key into (robot, service, instance)."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "alive":
+        raise KeyError_(f"{key!r} is not a liveliness key")
+    return parts[1], parts[3], parts[4]

@@ -1,0 +1,304 @@
+"""Message schemas: pydantic v2 models carried as msgpack (see :mod:`shared.codec`).
+
+Arrays are numpy arrays on the Python side and travel as dtype + shape + raw little-endian bytes.
+Each model names its schema and version (``SCHEMA``, ``VERSION``) so the Zenoh encoding can say
+``application/msgpack;cabbage.Detections.v1`` and a receiver can refuse what it does not know.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, model_validator
+
+
+def _as_array(value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, (list, tuple)):
+        return np.asarray(value)
+    raise ValueError(f"expected a numpy array, got {type(value).__name__}")
+
+
+NDArray = Annotated[np.ndarray, PlainValidator(_as_array)]
+"""A numpy array field; validated for dtype and shape by the model that holds it."""
+
+
+def _check(name: str, arr: np.ndarray, dtype: str, shape: tuple[int | None, ...]) -> None:
+    if arr.dtype != np.dtype(dtype):
+        raise ValueError(f"{name}: dtype {arr.dtype} where {np.dtype(dtype)} is expected")
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        raise ValueError(f"{name}: shape {arr.shape} where {shape} is expected (None = any)")
+
+
+class Message(BaseModel):
+    """Base of every bus message: a schema name, a version, and numpy-aware validation."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False)
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+
+    @classmethod
+    def schema_id(cls) -> str:
+        """``cabbage.<Name>.v<version>``: what the Zenoh encoding carries after the MIME type."""
+        return f"cabbage.{cls.SCHEMA}.v{cls.VERSION}"
+
+
+class Header(BaseModel):
+    """Stamp (host clock, ns), sensor frame, sequence number, and the synced frame id if any."""
+
+    model_config = ConfigDict(extra="forbid")
+    stamp_ns: int
+    frame_id: str
+    seq: int = 0
+    sync_id: int | None = None
+
+
+class Image(Message):
+    """A camera image, JPEG-compressed or raw (``bgr8`` / ``mono8``, row-major, no padding)."""
+
+    SCHEMA: ClassVar[str] = "Image"
+    header: Header
+    encoding: Literal["jpeg", "bgr8", "mono8"]
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    data: bytes
+    device_stamp_ns: int | None = None
+
+    @model_validator(mode="after")
+    def _size(self) -> Image:
+        if self.encoding != "jpeg":
+            ch = 3 if self.encoding == "bgr8" else 1
+            if len(self.data) != self.width * self.height * ch:
+                raise ValueError(
+                    f"{self.encoding} data is {len(self.data)} bytes, {self.width}x{self.height}x{ch} expected"
+                )
+        return self
+
+    @classmethod
+    def from_bgr(cls, bgr: np.ndarray, header: Header, encoding: str = "jpeg", quality: int = 90) -> Image:
+        """Wrap a BGR (or grey) uint8 frame, JPEG-encoding it when asked."""
+        import cv2
+
+        if bgr.dtype != np.uint8 or bgr.ndim not in (2, 3):
+            raise ValueError(f"frame must be uint8 HxW or HxWx3, got {bgr.dtype} {bgr.shape}")
+        h, w = bgr.shape[:2]
+        if encoding == "jpeg":
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+            if not ok:
+                raise ValueError("JPEG encoding failed")
+            data = buf.tobytes()
+        else:
+            want = 3 if encoding == "bgr8" else 2
+            if (bgr.ndim == 3) != (want == 3):
+                raise ValueError(f"{encoding} needs a {'HxWx3' if want == 3 else 'HxW'} frame, got {bgr.shape}")
+            data = np.ascontiguousarray(bgr).tobytes()
+        return cls(header=header, encoding=encoding, width=w, height=h, data=data)
+
+    def to_bgr(self) -> np.ndarray:
+        """Decode to an HxWx3 (or HxW for mono8) uint8 array. Raises ImageDecodeError."""
+        import cv2
+
+        if self.encoding == "jpeg":
+            arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+            if arr is None:
+                raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG data does not decode")
+            if arr.shape[:2] != (self.height, self.width):
+                raise ImageDecodeError(
+                    f"frame seq={self.header.seq}: JPEG is {arr.shape[1]}x{arr.shape[0]}, "
+                    f"header says {self.width}x{self.height}"
+                )
+            return arr
+        shape = (self.height, self.width, 3) if self.encoding == "bgr8" else (self.height, self.width)
+        return np.frombuffer(self.data, np.uint8).reshape(shape)
+
+
+class ImageDecodeError(ValueError):
+    """An Image message whose pixel data cannot be decoded."""
+
+
+class PointCloud(Message):
+    """One LiDAR frame on host time.
+
+    ``header.stamp_ns`` is the host time of the frame's first point; point *i* was measured at
+    ``header.stamp_ns + t_offset_ns[i]``. ``device_stamp_ns`` is the same instant on the sensor clock.
+    """
+
+    SCHEMA: ClassVar[str] = "PointCloud"
+    header: Header
+    device_stamp_ns: int
+    time_mode: Literal["boot", "ptp", "gps", "pps", "host", "sim"] = "boot"
+    period_ns: int = 100_000_000
+    xyz: NDArray  # (N, 3) float32 metres, LiDAR frame
+    reflectivity: NDArray  # (N,) uint8
+    tag: NDArray  # (N,) uint8
+    t_offset_ns: NDArray  # (N,) uint32, from header.stamp_ns
+    packets: int = 0
+    packets_lost: int = 0
+
+    @model_validator(mode="after")
+    def _arrays(self) -> PointCloud:
+        _check("xyz", self.xyz, "<f4", (None, 3))
+        n = self.xyz.shape[0]
+        _check("reflectivity", self.reflectivity, "u1", (n,))
+        _check("tag", self.tag, "u1", (n,))
+        _check("t_offset_ns", self.t_offset_ns, "<u4", (n,))
+        return self
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    def point_times_ns(self) -> np.ndarray:
+        """Absolute host time of every point (int64 ns)."""
+        return self.header.stamp_ns + self.t_offset_ns.astype(np.int64)
+
+    @classmethod
+    def empty(cls, header: Header, device_stamp_ns: int = 0, **kw: Any) -> PointCloud:
+        """A frame with no points (what a sensor that saw nothing sends)."""
+        return cls(
+            header=header,
+            device_stamp_ns=device_stamp_ns,
+            xyz=np.zeros((0, 3), np.float32),
+            reflectivity=np.zeros(0, np.uint8),
+            tag=np.zeros(0, np.uint8),
+            t_offset_ns=np.zeros(0, np.uint32),
+            **kw,
+        )
+
+
+class SyncedFrame(Message):
+    """An image and the LiDAR points of the same instant, under one frame id (``header.sync_id``)."""
+
+    SCHEMA: ClassVar[str] = "SyncedFrame"
+    header: Header
+    image: Image
+    cloud: PointCloud
+    interval_ns: int  # image stamp - cloud stamp
+    mode: Literal["nearest", "window"] = "nearest"
+
+
+class Detections(Message):
+    """2D detections of one frame; boxes are xyxy in original image pixels."""
+
+    SCHEMA: ClassVar[str] = "Detections"
+    header: Header
+    image_stamp_ns: int
+    width: int
+    height: int
+    boxes: NDArray  # (N, 4) float32 xyxy
+    scores: NDArray  # (N,) float32
+    class_ids: NDArray  # (N,) int32
+    class_names: list[str]  # indexed by class id
+    model_id: str
+    inference_ms: float = 0.0
+    instance: str = ""
+
+    @model_validator(mode="after")
+    def _arrays(self) -> Detections:
+        _check("boxes", self.boxes, "<f4", (None, 4))
+        n = self.boxes.shape[0]
+        _check("scores", self.scores, "<f4", (n,))
+        _check("class_ids", self.class_ids, "<i4", (n,))
+        if n and (self.class_ids.min() < 0 or self.class_ids.max() >= len(self.class_names)):
+            raise ValueError(f"class id out of range 0..{len(self.class_names) - 1}")
+        return self
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(N, 2) box centres (u, v) in pixels."""
+        return np.stack([(self.boxes[:, 0] + self.boxes[:, 2]) / 2, (self.boxes[:, 1] + self.boxes[:, 3]) / 2], 1)
+
+
+Vec3 = tuple[float, float, float]
+
+
+class Object3D(BaseModel):
+    """One detected plant located in 3D."""
+
+    model_config = ConfigDict(extra="forbid")
+    detection: int  # index into the frame's Detections
+    class_id: int
+    class_name: str
+    score: float
+    box: tuple[float, float, float, float]
+    position_lidar: Vec3
+    position_cam: Vec3
+    range_m: float
+    sigma_m: float
+    n_points: int
+    head_size_m: float | None = None
+    method: str = "robust"
+
+
+class Objects(Message):
+    """Fusion output for one synced frame."""
+
+    SCHEMA: ClassVar[str] = "Objects"
+    header: Header
+    detections_stamp_ns: int
+    n_detections: int
+    objects: list[Object3D]
+    unlocated: int = 0  # detections without enough points
+
+
+class ClockState(Message):
+    """State of the device-to-host clock estimator of one LiDAR."""
+
+    SCHEMA: ClassVar[str] = "ClockState"
+    header: Header
+    mode: str  # boot / ptp / gps / pps
+    offset_ns: int  # host = device + offset + skew * (device - ref)
+    skew_ppm: float
+    ref_device_ns: int = 0
+    residual_ns: float = 0.0
+    samples: int = 0
+    resets: int = 0
+    synced: bool = False
+
+
+class Status(Message):
+    """What a service's status queryable answers."""
+
+    SCHEMA: ClassVar[str] = "Status"
+    service: str
+    instance: str
+    robot: str
+    pid: int
+    uptime_s: float
+    counters: dict[str, int] = {}
+    rates: dict[str, float] = {}
+    latency_ms: dict[str, dict[str, float]] = {}
+    info: dict[str, Any] = {}
+
+
+class PlantTruth(BaseModel):
+    """Simulator ground truth for one plant (or ranging target) at one instant."""
+
+    model_config = ConfigDict(extra="forbid")
+    id: int
+    kind: str = "cabbage"
+    stage: float = 0.0  # 0 seedling .. 1 harvest
+    position_field: Vec3
+    top_lidar: Vec3
+    head_lidar: Vec3
+    top_cam: Vec3
+    head_cam: Vec3
+    box: tuple[float, float, float, float] | None = None  # xyxy px, None when out of view
+    occluded: float = 0.0
+
+
+class SimTruth(Message):
+    """Everything the simulator knows at one instant (``header.stamp_ns``)."""
+
+    SCHEMA: ClassVar[str] = "SimTruth"
+    header: Header
+    plants: list[PlantTruth]
+    info: dict[str, Any] = {}
+
+
+ALL: tuple[type[Message], ...] = (Image, PointCloud, SyncedFrame, Detections, Objects, ClockState, Status, SimTruth)
+REGISTRY: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in ALL}

@@ -1,0 +1,218 @@
+"""The service runner: one way for every stage to start, report and stop.
+
+A service is a function ``main(svc: Service)`` that declares its publishers and subscriptions on
+``svc`` and returns (the runner then waits for a stop), or loops until ``svc.stopping``. The runner
+gives it a liveliness token, a status queryable (counters, rates, latency percentiles), a one-line
+rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: workers joined, declarations
+undeclared, session closed, process exited, within a second.
+
+``python -m services.x`` is :func:`run_main`; tests call :func:`serve` with a :class:`FakeBus` or a
+:class:`ZenohBus` of their own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from pydantic import ValidationError
+
+from shared import keys
+from shared.bus import BusError, ZenohBus
+from shared.schemas import Message, Status
+from shared.settings import ConfigFileError, ServiceSettings, describe, load
+from shared.stats import Stats
+
+S = TypeVar("S", bound=ServiceSettings)
+M = TypeVar("M", bound=Message)
+
+
+class Service:
+    """What a service's ``main`` works with: settings, bus, stats, logger and the stop signal."""
+
+    def __init__(self, name: str, settings: ServiceSettings, bus: Any, stats: Stats | None = None):
+        self.name = name
+        self.settings = settings
+        self.bus = bus
+        self.stats = stats or getattr(bus, "stats", None) or Stats()
+        self.log = logging.getLogger(f"cabbage.{name}")
+        self.stop_event = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._info: list[Callable[[], dict[str, Any]]] = []
+        self._closers: list[Callable[[], Any]] = []
+        self._rates_cache: dict[str, float] = {}
+
+    # --- wiring -----------------------------------------------------------------------------------
+    def publisher(self, key: str, schema: type[M], **kw: Any):
+        return self.bus.publisher(key, schema, **kw)
+
+    def subscribe(self, key: str, schema: type[M], handler: Callable[[M], Any], **kw: Any):
+        return self.bus.subscribe(key, schema, handler, **kw)
+
+    def thread(self, target: Callable[[], Any], name: str) -> threading.Thread:
+        """Start a worker thread; it should return soon after ``stopping`` turns true."""
+
+        def guarded() -> None:
+            try:
+                target()
+            except Exception:
+                self.stats.inc("thread_errors")
+                self.log.exception("worker %s died", name)
+
+        t = threading.Thread(target=guarded, name=name, daemon=True)
+        self._threads.append(t)
+        t.start()
+        return t
+
+    def add_info(self, fn: Callable[[], dict[str, Any]]) -> None:
+        """Add a provider of extra status fields (sensor state, model id, ...)."""
+        self._info.append(fn)
+
+    def on_stop(self, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` at stop, before the bus closes (close sockets, files)."""
+        self._closers.append(fn)
+
+    # --- state ------------------------------------------------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Sleep up to ``timeout``; True when the service is stopping."""
+        return self.stop_event.wait(timeout)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def status(self) -> Status:
+        info: dict[str, Any] = {}
+        for fn in self._info:
+            try:
+                info.update(fn())
+            except Exception as exc:  # a broken provider must not break the status query
+                info.setdefault("info_errors", []).append(str(exc))
+        return Status(service=self.name, instance=self.settings.instance, robot=self.settings.robot,
+                      pid=os.getpid(), uptime_s=self.stats.uptime(), counters=self.stats.counters(),
+                      rates=self._rates_cache, latency_ms=self.stats.latencies(), info=info)
+
+    def rate_line(self) -> str:
+        """One line: counter rates since the previous line, then latency p50/p99."""
+        rates = self.stats.rates()
+        self._rates_cache = rates
+        counters = self.stats.counters()
+        parts = []
+        for k in sorted(counters):
+            if k.endswith(".bytes"):
+                continue
+            r = rates.get(k, 0.0)
+            parts.append(f"{k}={counters[k]}" + (f" ({r:.1f}/s)" if r else ""))
+        for k, v in sorted(self.stats.latencies().items()):
+            parts.append(f"{k} p50={v['p50']:.2f}ms p99={v['p99']:.2f}ms")
+        return f"{self.name}/{self.settings.instance}: " + (", ".join(parts) or "idle")
+
+    def _shutdown(self) -> None:
+        self.stop_event.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+            if t.is_alive():
+                self.log.warning("worker %s did not stop within 1 s", t.name)
+        for fn in reversed(self._closers):
+            try:
+                fn()
+            except Exception:
+                self.log.exception("error at stop")
+
+
+def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], bus: Any = None,
+          ready: Callable[[Service], Any] | None = None, stop_event: threading.Event | None = None) -> int:
+    """Run ``main`` as service ``name`` until stopped; returns an exit code.
+
+    With ``bus=None`` a Zenoh session is opened from ``settings`` and closed at the end.
+    """
+    own = bus is None
+    if own:
+        bus = ZenohBus.open(settings)
+    svc = Service(name, settings, bus)
+    if stop_event is not None:
+        svc.stop_event = stop_event
+    try:
+        bus.token(keys.alive(settings.robot, name, settings.instance))
+        bus.queryable(keys.status(settings.robot, name, settings.instance), svc.status)
+
+        def rate_log() -> None:
+            while not svc.wait(settings.status_period_s):
+                svc.log.info(svc.rate_line())
+
+        svc.thread(rate_log, "rate-log")
+        svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())
+        main(svc)
+        if ready is not None:
+            ready(svc)
+        while not svc.wait(0.2):
+            pass
+        return 0
+    finally:
+        svc._shutdown()
+        if own:
+            bus.close()
+        svc.log.info("%s/%s stopped", name, settings.instance)
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", force=True)
+
+
+def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], argv: list[str] | None = None,
+             description: str = "") -> int:
+    """The body of a service's ``__main__``: parse ``--config``, load settings, handle signals, serve."""
+    parser = argparse.ArgumentParser(
+        prog=f"python -m services.{name}", description=description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="settings (environment variables, or keys of the --config YAML file):\n" + describe(settings_cls))
+    parser.add_argument("--config", help="YAML settings file (also CABBAGE_CONFIG)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one setting (repeatable)")
+    args = parser.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--set {item!r}: expected FIELD=VALUE")
+        overrides[field] = value
+    try:
+        settings = load(settings_cls, args.config, **overrides)
+    except (ConfigFileError, ValidationError) as exc:
+        print(f"{name}: bad settings: {exc}", file=sys.stderr)
+        return 2
+    setup_logging(settings.log_level)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        logging.getLogger(f"cabbage.{name}").info("%s received, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        return serve(name, settings, main, stop_event=stop)
+    except BusError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 3
+
+
+def wait_for(pred: Callable[[], bool], timeout: float, step: float = 0.02) -> bool:
+    """Poll ``pred`` until true or ``timeout`` seconds pass (for tests and start-up checks)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()

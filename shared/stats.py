@@ -1,0 +1,72 @@
+"""Counters, rates and latency percentiles for a service's status and its rate log."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+
+
+class Stats:
+    """Thread-safe named counters and latency windows.
+
+    ``inc("frames")`` counts; ``observe("infer", ms)`` records a latency into a window of the last
+    ``window`` samples; ``snapshot()`` gives counters, rates since the previous snapshot and
+    latency percentiles (p50/p90/p99/max, ms).
+    """
+
+    def __init__(self, window: int = 1024):
+        self._lock = threading.Lock()
+        self._counters: dict[str, int] = defaultdict(int)
+        self._lat: dict[str, np.ndarray] = {}
+        self._lat_n: dict[str, int] = defaultdict(int)
+        self._window = window
+        self._last_counts: dict[str, int] = {}
+        self._last_t = time.monotonic()
+        self.started = time.monotonic()
+
+    def inc(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] += n
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._counters.get(name, 0)
+
+    def observe(self, name: str, ms: float) -> None:
+        with self._lock:
+            buf = self._lat.get(name)
+            if buf is None:
+                buf = self._lat[name] = np.full(self._window, np.nan)
+            buf[self._lat_n[name] % self._window] = ms
+            self._lat_n[name] += 1
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
+
+    def latencies(self) -> dict[str, dict[str, float]]:
+        with self._lock:
+            out = {}
+            for name, buf in self._lat.items():
+                vals = buf[~np.isnan(buf)]
+                if vals.size:
+                    p50, p90, p99 = np.percentile(vals, [50, 90, 99])
+                    out[name] = {"p50": float(p50), "p90": float(p90), "p99": float(p99),
+                                 "max": float(vals.max()), "n": float(self._lat_n[name])}
+            return out
+
+    def rates(self) -> dict[str, float]:
+        """Per-second rate of each counter since the previous call."""
+        with self._lock:
+            now = time.monotonic()
+            dt = max(now - self._last_t, 1e-9)
+            rates = {k: (v - self._last_counts.get(k, 0)) / dt for k, v in self._counters.items()}
+            self._last_counts = dict(self._counters)
+            self._last_t = now
+            return rates
+
+    def uptime(self) -> float:
+        return time.monotonic() - self.started

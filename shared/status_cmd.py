@@ -1,0 +1,50 @@
+"""``cabbage status``: find live services by liveliness and print their status."""
+
+from __future__ import annotations
+
+import json
+
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import Status
+from shared.settings import BusSettings
+
+
+def collect(bus, robot: str = "*", timeout: float = 2.0) -> list[tuple[str, str, str, Status | None]]:
+    """(robot, service, instance, status or None) for every live service."""
+    alive = bus.alive(keys.all_alive(robot), timeout=timeout)
+    statuses = {(s.robot, s.service, s.instance): s for _, s in bus.get(keys.all_status(robot), Status, timeout)}
+    rows = []
+    for key in alive:
+        r, svc, inst = keys.parse_alive(key)
+        rows.append((r, svc, inst, statuses.get((r, svc, inst))))
+    return rows
+
+
+def run_status(args) -> int:
+    settings = BusSettings()
+    with ZenohBus.open(settings) as bus:
+        rows = collect(bus, args.robot, args.timeout)
+    if args.json:
+        print(json.dumps([{"robot": r, "service": s, "instance": i,
+                           "status": st.model_dump() if st else None} for r, s, i, st in rows], indent=2))
+        return 0 if rows else 1
+    if not rows:
+        print(f"no live service found (robot {args.robot!r}, connect {settings.zenoh_connect or 'none'}); "
+              "set CABBAGE_ZENOH_CONNECT to the robot's router or a peer")
+        return 1
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="cabbage services")
+    for col in ("robot", "service", "instance", "pid", "up (s)", "counters", "latency p50/p99 ms"):
+        table.add_column(col)
+    for r, s, i, st in rows:
+        if st is None:
+            table.add_row(r, s, i, "?", "?", "(alive, no status answer)", "")
+            continue
+        counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes"))
+        lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items()))
+        table.add_row(r, s, i, str(st.pid), f"{st.uptime_s:.0f}", counters, lat)
+    Console().print(table)
+    return 0

@@ -1,0 +1,46 @@
+"""Helpers for tests that use real Zenoh sessions and real processes on 127.0.0.1."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from shared.settings import ServiceSettings
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port that is free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peer_env(listen_port: int | None = None, connect_ports: tuple[int, ...] = (), **extra: str) -> dict[str, str]:
+    """Environment for a service process: peer mode on loopback, scouting off, explicit endpoints."""
+    env = dict(os.environ)
+    env["CABBAGE_ZENOH_MODE"] = "peer"
+    env["CABBAGE_ZENOH_MULTICAST"] = "false"
+    env["CABBAGE_ZENOH_LISTEN"] = f"tcp/127.0.0.1:{listen_port}" if listen_port else "tcp/127.0.0.1:0"
+    env["CABBAGE_ZENOH_CONNECT"] = ",".join(f"tcp/127.0.0.1:{p}" for p in connect_ports)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(extra)
+    return env
+
+
+def peer_settings(listen_port: int | None = None, connect_ports: tuple[int, ...] = (),
+                  cls: type[ServiceSettings] = ServiceSettings, **kw) -> ServiceSettings:
+    """Settings for an in-process session: peer mode on loopback, scouting off."""
+    return cls(zenoh_mode="peer", zenoh_multicast=False,
+               zenoh_listen=[f"tcp/127.0.0.1:{listen_port}"] if listen_port else ["tcp/127.0.0.1:0"],
+               zenoh_connect=[f"tcp/127.0.0.1:{p}" for p in connect_ports], **kw)
+
+
+def spawn(args: list[str], env: dict[str, str], log_path: Path | None = None) -> subprocess.Popen:
+    """Start ``python <args>`` in the repo with ``env``; output to ``log_path`` or a pipe."""
+    out = open(log_path, "wb") if log_path else subprocess.PIPE
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
