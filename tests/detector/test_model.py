@@ -1,0 +1,170 @@
+"""Model structure: exact YOLOv8n counts, SCEW budget, shapes, weight mapping, SCEW blocks by hand."""
+
+import math
+
+import pytest
+import torch
+
+from services.detector.flops import count_flops
+from services.detector.model.blocks import EMA, GRN, ConvNeXtV2Block, SPDConv, space_to_depth
+from services.detector.model.yolo import (
+    WeightMappingError, _ULTRA_INDEX, ablation_config, build_model, count_params,
+    map_ultralytics_state_dict, scew_config, yolov8n_config)
+
+
+def test_yolov8n_parameter_counts_match_ultralytics():
+    assert count_params(build_model(yolov8n_config(1))) == 3_011_043
+    assert count_params(build_model(yolov8n_config(80))) == 3_157_200
+
+
+def test_yolov8n_flops_at_640():
+    # Ultralytics reports 8.7 GFLOPs for the 80-class model; one class has a thinner class branch.
+    assert count_flops(build_model(yolov8n_config(80))) / 1e9 == pytest.approx(8.74, abs=0.01)
+    assert count_flops(build_model(yolov8n_config(1))) / 1e9 == pytest.approx(8.08, abs=0.01)
+
+
+def test_scew_lands_within_five_percent_of_paper():
+    m = build_model(scew_config(1))
+    assert abs(count_params(m) / 3.8e6 - 1) < 0.05
+    assert abs(count_flops(m) / 8.5e9 - 1) < 0.05
+
+
+def test_every_ablation_group_builds_and_differs():
+    seen = set()
+    for g in range(1, 17):
+        cfg = ablation_config(g)
+        seen.add((cfg.spd, cfg.cx, cfg.ema, cfg.box_loss))
+    assert len(seen) == 16
+    with pytest.raises(ValueError):
+        ablation_config(17)
+
+
+@pytest.mark.parametrize("cfg", [yolov8n_config(2), scew_config(2)], ids=["yolov8n", "scew"])
+def test_output_shapes(cfg):
+    m = build_model(cfg)
+    x = torch.rand(2, 3, 256, 320)
+    m.train()
+    outs = m(x)
+    assert [tuple(o.shape) for o in outs] == [(2, 66, 32, 40), (2, 66, 16, 20), (2, 66, 8, 10)]
+    m.eval()
+    with torch.no_grad():
+        y = m(x)
+    assert y.shape == (2, 6, 32 * 40 + 16 * 20 + 8 * 10)
+    assert ((y[:, 4:] >= 0) & (y[:, 4:] <= 1)).all()
+
+
+def test_detect_bias_init():
+    m = build_model(yolov8n_config(1))
+    for a, b, s in zip(m.head.cv2, m.head.cv3, (8, 16, 32)):
+        assert torch.all(a[-1].bias == 1.0)
+        assert b[-1].bias.item() == pytest.approx(math.log(5 / 1 / (640 / s) ** 2))
+
+
+def _ultralytics_state_dict_from_shapes(model):
+    """Build a state dict named the Ultralytics way, from layer shapes only, with distinct values."""
+    inv = {v: k for k, v in _ULTRA_INDEX.items()}
+    g = torch.Generator().manual_seed(0)
+    sd = {}
+    for name, t in model.state_dict().items():
+        top, _, rest = name.partition(".")
+        sd[f"model.{inv[top]}.{rest}"] = (torch.randn(t.shape, generator=g) if t.is_floating_point()
+                                          else torch.zeros_like(t))
+    return sd
+
+
+def test_ultralytics_state_dict_maps_onto_ours():
+    model = build_model(yolov8n_config(80))
+    sd = _ultralytics_state_dict_from_shapes(model)
+    assert "model.22.dfl.conv.weight" in sd and "model.2.m.0.cv1.conv.weight" in sd
+    assert "model.21.cv2.bn.running_var" in sd
+    mapped = map_ultralytics_state_dict(sd, model)
+    model.load_state_dict(mapped)
+    assert torch.equal(model.c2f2.m[1].cv2.conv.weight, sd["model.4.m.1.cv2.conv.weight"])
+    assert torch.equal(model.head.cv3[2][2].bias, sd["model.22.cv3.2.2.bias"])
+
+
+def test_foreign_state_dict_errors_name_the_key():
+    model = build_model(yolov8n_config(1))
+    sd = _ultralytics_state_dict_from_shapes(build_model(yolov8n_config(80)))
+    with pytest.raises(WeightMappingError, match=r"model\.22\.cv3\.0\.0\.conv\.weight: shape \(80"):
+        map_ultralytics_state_dict(sd, model)
+    sd = _ultralytics_state_dict_from_shapes(model)
+    sd["model.30.conv.weight"] = torch.zeros(1)
+    with pytest.raises(WeightMappingError, match="model.30"):
+        map_ultralytics_state_dict(sd, model)
+
+
+def test_space_to_depth_by_hand():
+    x = torch.arange(16.0).view(1, 1, 4, 4)
+    y = space_to_depth(x)
+    assert y.shape == (1, 4, 2, 2)
+    assert y[0, 0].tolist() == [[0, 2], [8, 10]]  # rows 0::2, cols 0::2
+    assert y[0, 1].tolist() == [[4, 6], [12, 14]]  # rows 1::2, cols 0::2
+    assert y[0, 2].tolist() == [[1, 3], [9, 11]]  # rows 0::2, cols 1::2
+    assert y[0, 3].tolist() == [[5, 7], [13, 15]]
+    with pytest.raises(ValueError, match="divisible"):
+        space_to_depth(torch.zeros(1, 1, 3, 4))
+
+
+def test_spdconv_is_space_to_depth_then_unstrided_conv():
+    m = SPDConv(1, 1, k=1).eval()
+    with torch.no_grad():
+        m.conv.conv.weight[:] = torch.tensor([1.0, 10.0, 100.0, 1000.0]).view(1, 4, 1, 1)
+        m.conv.bn.weight.fill_(1.0), m.conv.bn.bias.zero_()
+        m.conv.bn.running_mean.zero_(), m.conv.bn.running_var.fill_(1.0 - 1e-3)
+    x = torch.arange(16.0).view(1, 1, 4, 4)
+    pre = 0 * 1 + 4 * 10 + 1 * 100 + 5 * 1000  # top-left 2x2 cell: x00, x10, x01, x11
+    y = m(x)
+    assert y.shape == (1, 1, 2, 2)
+    assert y[0, 0, 0, 0].item() == pytest.approx(pre * torch.sigmoid(torch.tensor(float(pre))).item())
+
+
+def test_grn_by_hand():
+    g = GRN(2)
+    with torch.no_grad():
+        g.gamma[:] = torch.tensor([1.0, 2.0]).view(1, 1, 1, 2)
+        g.beta[:] = torch.tensor([0.5, -0.5]).view(1, 1, 1, 2)
+    # (B=1, H=1, W=2, C=2): channel 0 values (3, 4) -> norm 5; channel 1 values (0, 1) -> norm 1.
+    x = torch.tensor([[[[3.0, 0.0], [4.0, 1.0]]]])
+    nx = torch.tensor([5.0, 1.0]) / (3.0 + 1e-6)  # mean norm is 3
+    want = torch.tensor([1.0, 2.0]) * x * nx + torch.tensor([0.5, -0.5]) + x
+    assert torch.allclose(g(x), want)
+    assert torch.equal(GRN(2)(x), x)  # zero-initialised GRN is the identity
+
+
+def test_convnextv2_block_shape_and_identity_at_zero_projection():
+    b = ConvNeXtV2Block(8)
+    x = torch.randn(2, 8, 5, 6)
+    assert b(x).shape == x.shape
+    with torch.no_grad():
+        b.pwconv2.weight.zero_(), b.pwconv2.bias.zero_()
+    assert torch.equal(b(x), x)
+
+
+def test_ema_by_hand_one_group():
+    """EMA with identity-like convs on a 1-channel 2x2 map, computed step by step."""
+    m = EMA(2, groups=2)
+    with torch.no_grad():
+        m.conv1x1.weight.fill_(1.0), m.conv1x1.bias.zero_()
+        m.conv3x3.weight.zero_(), m.conv3x3.bias.fill_(0.0)
+        m.conv3x3.weight[0, 0, 1, 1] = 1.0  # 3x3 branch = identity
+    x = torch.tensor([[[[1.0, 2.0], [3.0, 4.0]], [[0.0, 0.0], [0.0, 0.0]]]])
+    y = m(x)
+    # group 0: row means (1.5, 3.5), column means (2, 3); sigmoid gates; GroupNorm over 1 channel.
+    g = x[0, 0]
+    gated = g * torch.sigmoid(torch.tensor([[1.5], [3.5]])) * torch.sigmoid(torch.tensor([[2.0, 3.0]]))
+    x1 = (gated - gated.mean()) / torch.sqrt(gated.var(unbiased=False) + 1e-5)
+    x2 = g
+    # one channel per group: softmax over one channel is 1, so weights = x2 + x1
+    want0 = g * torch.sigmoid(x1 + x2)
+    assert torch.allclose(y[0, 0], want0, atol=1e-5)
+    # group 1 is all zero: output zero
+    assert torch.allclose(y[0, 1], torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="divisible"):
+        EMA(6, groups=4)
+
+
+def test_ema_keeps_shape_with_several_channels_per_group():
+    m = EMA(4, groups=1)
+    x = torch.randn(3, 4, 6, 5)
+    assert m(x).shape == x.shape
