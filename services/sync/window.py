@@ -1,0 +1,163 @@
+"""``window`` sync mode: the LiDAR points measured within +-W of an image's instant.
+
+A Mid-40 frame spans 100 ms; on a moving robot, the nearest whole frame mixes points from up to
+100 ms away from the exposure. Instead, this keeps the last few clouds and, for each image stamp
+``t``, cuts out the points whose per-point host time lies in ``[t - W, t + W]``, across cloud
+boundaries. Pure: no bus, no clock; everything is driven by the stamps it is given.
+
+An image is answered once the clouds seen so far cover ``t + W`` (a cloud covers
+``[stamp, stamp + period)``), so a late image is answered at once and an early one waits for the
+cloud that completes its window. Images waiting longer than ``max_pending`` are given up on and
+counted.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from shared.schemas import Header, PointCloud
+
+
+class WindowInputError(ValueError):
+    """A cloud or image the window cannot use; names which and why."""
+
+    def __init__(self, what: str, stamp_ns: Any, reason: str):
+        self.what, self.stamp_ns, self.reason = what, stamp_ns, reason
+        super().__init__(f"window sync: {what} stamp_ns={stamp_ns!r} rejected: {reason}")
+
+
+class WindowMatch(NamedTuple):
+    """An image and the points cut out for it."""
+
+    image_stamp_ns: int  # the (offset-corrected) stamp the window is centred on
+    image: Any
+    cloud: PointCloud  # header.stamp_ns = window start; t_offset_ns from it
+    n_clouds: int  # how many input clouds contributed points
+    complete: bool  # True when the buffered clouds reach back to t - W (no data missing)
+
+
+@dataclass
+class _Held:
+    start_ns: int
+    end_ns: int
+    times: np.ndarray  # int64 absolute host time of every point
+    cloud: PointCloud
+
+
+def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0) -> tuple[PointCloud, int]:
+    """Points of ``clouds`` whose host time lies in ``[center - W, center + W]``, merged in one cloud.
+
+    The result's ``header.stamp_ns`` is ``center - W`` and its ``t_offset_ns`` count from there, so
+    every kept point keeps its exact host time. Returns the cloud and how many inputs contributed.
+    """
+    lo, hi = center_ns - half_width_ns, center_ns + half_width_ns
+    parts = []
+    for c in clouds:
+        t = c.point_times_ns()
+        keep = (t >= lo) & (t <= hi)
+        if keep.any():
+            parts.append((c, t, keep))
+    frame_id = clouds[0].header.frame_id if clouds else "lidar"
+    header = Header(stamp_ns=lo, frame_id=frame_id, seq=seq)
+    if not parts:
+        return PointCloud.empty(header, time_mode=clouds[0].time_mode if clouds else "host"), 0
+    first = parts[0][0]
+    times = np.concatenate([t[k] for _, t, k in parts])
+    cloud = PointCloud(
+        header=header,
+        # Same host-to-device offset as the first contributing frame.
+        device_stamp_ns=first.device_stamp_ns + (lo - first.header.stamp_ns),
+        time_mode=first.time_mode,
+        period_ns=hi - lo,
+        xyz=np.concatenate([c.xyz[k] for c, _, k in parts]),
+        reflectivity=np.concatenate([c.reflectivity[k] for c, _, k in parts]),
+        tag=np.concatenate([c.tag[k] for c, _, k in parts]),
+        t_offset_ns=(times - lo).astype(np.uint32),
+        packets=sum(c.packets for c, _, _ in parts),
+        packets_lost=sum(c.packets_lost for c, _, _ in parts),
+    )
+    return cloud, len(parts)
+
+
+@dataclass
+class WindowSync:
+    """Buffers clouds and pending images; emits ``WindowMatch`` when a window is covered.
+
+    Args:
+        half_width_ns: W; the window is ``[t - W, t + W]``.
+        max_clouds: clouds kept (bounded memory); older ones fall out.
+        max_pending: images waiting for their window; beyond, the oldest is given up (counted).
+    """
+
+    half_width_ns: int
+    max_clouds: int = 8
+    max_pending: int = 8
+    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
+        ("images", "clouds", "matched", "incomplete", "unmatched_empty", "unmatched_overflow",
+         "unmatched_stale", "clouds_out_of_order"), 0))
+
+    def __post_init__(self) -> None:
+        if self.half_width_ns < 0 or self.half_width_ns >= 2**32 // 2:
+            raise WindowInputError("config", None, f"half_width_ns={self.half_width_ns} out of [0, 2.1 s)")
+        self._clouds: deque[_Held] = deque(maxlen=self.max_clouds)
+        self._pending: deque[tuple[int, Any]] = deque()
+        self._seq = 0
+
+    def add_cloud(self, cloud: PointCloud) -> list[WindowMatch]:
+        """Offer a LiDAR frame; return the images whose windows it completes."""
+        start = cloud.header.stamp_ns
+        if self._clouds and start < self._clouds[-1].start_ns:
+            # A frame older than the newest one would break the coverage reasoning: refuse it.
+            self.counters["clouds_out_of_order"] += 1
+            raise WindowInputError("cloud", start, f"older than the newest held cloud ({self._clouds[-1].start_ns})")
+        self.counters["clouds"] += 1
+        times = cloud.point_times_ns()
+        end = start + cloud.period_ns
+        if len(times):
+            end = max(end, int(times.max()) + 1)
+        self._clouds.append(_Held(start, end, times, cloud))
+        return self._drain()
+
+    def add_image(self, stamp_ns: int, image: Any = None) -> list[WindowMatch]:
+        """Offer an image stamp (already offset-corrected); return what can be answered now."""
+        if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
+            raise WindowInputError("image", stamp_ns, "stamp_ns must be an int (nanoseconds)")
+        self.counters["images"] += 1
+        if self._clouds and stamp_ns + self.half_width_ns < self._clouds[0].start_ns:
+            # Its window ended before the oldest frame we still hold: those points are gone.
+            self.counters["unmatched_stale"] += 1
+            return []
+        self._pending.append((stamp_ns, image))
+        out = self._drain()
+        while len(self._pending) > self.max_pending:
+            self._pending.popleft()
+            self.counters["unmatched_overflow"] += 1
+        return out
+
+    def pending(self) -> int:
+        """Images waiting for their window to be covered."""
+        return len(self._pending)
+
+    def _drain(self) -> list[WindowMatch]:
+        out: list[WindowMatch] = []
+        if not self._clouds:
+            return out
+        covered_to = self._clouds[-1].end_ns
+        w = self.half_width_ns
+        while self._pending and self._pending[0][0] + w < covered_to:
+            stamp, image = self._pending.popleft()
+            held = [h for h in self._clouds if h.end_ns > stamp - w and h.start_ns <= stamp + w]
+            self._seq += 1
+            cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq)
+            if n == 0:
+                self.counters["unmatched_empty"] += 1
+                continue
+            complete = self._clouds[0].start_ns <= stamp - w
+            self.counters["matched"] += 1
+            self.counters["incomplete"] += not complete
+            out.append(WindowMatch(stamp, image, cloud, n, complete))
+        return out
