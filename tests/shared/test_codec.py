@@ -1,0 +1,175 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from shared import codec
+from shared.codec import DecodeError, decode, encode, encoding_of
+from shared.schemas import (ClockState, Detections, Header, Image, Object3D, Objects, PlantTruth, PointCloud,
+                            SimTruth, Status, SyncedFrame)
+
+
+def cloud(n: int, seed: int = 0) -> PointCloud:
+    rng = np.random.default_rng(seed)
+    return PointCloud(header=Header(stamp_ns=1_700_000_000_000_000_000, frame_id="livox", seq=3),
+                      device_stamp_ns=123_456_789, xyz=rng.normal(size=(n, 3)).astype(np.float32),
+                      reflectivity=rng.integers(0, 256, n).astype(np.uint8),
+                      tag=rng.integers(0, 4, n).astype(np.uint8),
+                      t_offset_ns=np.arange(n, dtype=np.uint32) * 10_000, packets=n // 100)
+
+
+def image(w=64, h=48) -> Image:
+    rng = np.random.default_rng(1)
+    bgr = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+    return Image.from_bgr(bgr, Header(stamp_ns=5, frame_id="cam"), encoding="bgr8")
+
+
+def detections(n=3) -> Detections:
+    return Detections(header=Header(stamp_ns=7, frame_id="cam", sync_id=11), image_stamp_ns=6, width=64,
+                      height=48, boxes=np.arange(4 * n, dtype=np.float32).reshape(n, 4),
+                      scores=np.linspace(0.2, 0.9, n).astype(np.float32), class_ids=np.zeros(n, np.int32),
+                      class_names=["cabbage"], model_id="scew@abc")
+
+
+def all_messages():
+    im = image()
+    pc = cloud(100)
+    obj = Object3D(detection=0, class_id=0, class_name="cabbage", score=0.9, box=(1, 2, 3, 4),
+                   position_lidar=(1.0, 0.1, -0.2), position_cam=(0.1, 0.2, 1.0), range_m=1.02, sigma_m=0.003,
+                   n_points=40, head_size_m=0.2)
+    return [
+        im, pc, detections(),
+        SyncedFrame(header=Header(stamp_ns=9, frame_id="cam", sync_id=11), image=im, cloud=pc, interval_ns=-3),
+        Objects(header=Header(stamp_ns=9, frame_id="livox", sync_id=11), detections_stamp_ns=8, n_detections=1,
+                objects=[obj]),
+        ClockState(header=Header(stamp_ns=1, frame_id="livox"), mode="boot", offset_ns=10, skew_ppm=12.5),
+        Status(service="x", instance="0", robot="r", pid=1, uptime_s=2.5, counters={"a": 1},
+               latency_ms={"t": {"p50": 1.0}}, info={"temp": "ok"}),
+        SimTruth(header=Header(stamp_ns=1, frame_id="field"),
+                 plants=[PlantTruth(id=1, position_field=(1, 2, 0), top_lidar=(1, 0, 0), head_lidar=(1, 0, -.1),
+                                    top_cam=(0, 0, 1), head_cam=(0, .1, 1), box=(1, 2, 3, 4))]),
+    ]
+
+
+@pytest.mark.parametrize("msg", all_messages(), ids=lambda m: m.SCHEMA)
+def test_round_trip_every_schema(msg):
+    out = decode(encode(msg), "k", encoding_of(msg), type(msg))
+    assert type(out) is type(msg)
+    a, b = msg.model_dump(), out.model_dump()
+
+    def same(x, y):
+        if isinstance(x, np.ndarray):
+            return x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+        if isinstance(x, dict):
+            return x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+        if isinstance(x, (list, tuple)):
+            return len(x) == len(y) and all(same(i, j) for i, j in zip(x, y))
+        return x == y
+
+    assert same(a, b)
+
+
+def test_arrays_decode_without_copy():
+    payload = encode(cloud(1000))
+    out = decode(payload, "k")
+    # a read-only view over the unpacked bytes, not a fresh copy
+    assert not out.xyz.flags.writeable and not out.xyz.flags.owndata
+
+
+def test_encoding_names_schema_and_version():
+    assert encoding_of(PointCloud) == "application/msgpack;cabbage.PointCloud.v1"
+
+
+_DTYPES = ["<f4", "<f8", "u1", "<u2", "<u4", "<i4", "<i8", "|b1", "<f2", "i1"]
+
+
+@settings(max_examples=60, deadline=None)
+@given(arr=hnp.arrays(dtype=st.sampled_from(_DTYPES).map(np.dtype),
+                      shape=hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=6)))
+def test_array_codec_any_shape_and_dtype(arr):
+    packed = codec.msgpack.packb({"a": arr}, default=codec._default, use_bin_type=True)
+    back = codec.msgpack.unpackb(packed, raw=False, object_hook=codec._hook)["a"]
+    assert back.dtype == arr.dtype and back.shape == arr.shape
+    assert np.array_equal(back, arr, equal_nan=arr.dtype.kind == "f")
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(0, 3000), seed=st.integers(0, 2**32 - 1))
+def test_point_cloud_round_trip_property(n, seed):
+    pc = cloud(n, seed)
+    out = decode(encode(pc), "k", expect=PointCloud)
+    assert np.array_equal(out.xyz, pc.xyz) and np.array_equal(out.t_offset_ns, pc.t_offset_ns)
+
+
+def test_big_endian_arrays_travel_as_little_endian():
+    arr = np.arange(6, dtype=">f4")
+    packed = codec.msgpack.packb({"a": arr}, default=codec._default, use_bin_type=True)
+    back = codec.msgpack.unpackb(packed, raw=False, object_hook=codec._hook)["a"]
+    assert back.dtype == np.dtype("<f4") and np.array_equal(back, arr)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_give_decode_error(data):
+    with pytest.raises(DecodeError) as exc:
+        decode(data, "cabbage/r/lidar/l/cloud")
+    assert exc.value.key == "cabbage/r/lidar/l/cloud" and exc.value.reason
+
+
+def test_truncated_payloads_give_decode_error():
+    payload = encode(cloud(500))
+    for cut in (1, 10, 100, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(DecodeError):
+            decode(payload[:cut], "k")
+
+
+def test_truncated_array_data_is_caught():
+    import msgpack
+
+    doc = msgpack.unpackb(encode(cloud(10)), raw=False)
+    doc["xyz"]["__nd__"][2] = doc["xyz"]["__nd__"][2][:-4]
+    with pytest.raises(DecodeError, match="needs 120 bytes"):
+        decode(msgpack.packb(doc, use_bin_type=True), "k")
+
+
+def test_wrong_shape_is_caught():
+    import msgpack
+
+    doc = msgpack.unpackb(encode(cloud(10)), raw=False)
+    doc["xyz"]["__nd__"][1] = [15, 2]
+    with pytest.raises(DecodeError, match="xyz"):
+        decode(msgpack.packb(doc, use_bin_type=True), "k")
+
+
+def test_wrong_schema_and_version_are_refused():
+    payload = encode(cloud(10))
+    with pytest.raises(DecodeError, match="where 'cabbage.Image.v1' is expected"):
+        decode(payload, "k", expect=Image)
+    with pytest.raises(DecodeError, match="where 'cabbage.Image.v1' is expected"):
+        decode(payload, "k", encoding_of(PointCloud), expect=Image)
+    with pytest.raises(DecodeError, match="version v2 is not supported"):
+        decode(payload.replace(b"cabbage.PointCloud.v1", b"cabbage.PointCloud.v2"), "k")
+    with pytest.raises(DecodeError, match="unknown schema"):
+        decode(payload.replace(b"cabbage.PointCloud.v1", b"cabbage.PointClaud.v1"), "k")
+    with pytest.raises(DecodeError, match="is not application/msgpack"):
+        decode(payload, "k", "application/json")
+
+
+def test_image_helpers_and_corrupt_jpeg():
+    from shared.schemas import ImageDecodeError
+
+    bgr = np.full((40, 60, 3), 128, np.uint8)
+    im = Image.from_bgr(bgr, Header(stamp_ns=1, frame_id="cam"), "jpeg", 95)
+    assert im.to_bgr().shape == (40, 60, 3)
+    bad = im.model_copy(update={"data": b"\xff\xd8garbage"})
+    with pytest.raises(ImageDecodeError):
+        bad.to_bgr()
+    with pytest.raises(ValueError):
+        Image(header=Header(stamp_ns=1, frame_id="c"), encoding="bgr8", width=4, height=4, data=b"123")
+
+
+def test_detections_validate_class_ids():
+    d = detections()
+    with pytest.raises(ValueError, match="class id out of range"):
+        Detections(**{**d.model_dump(), "class_ids": np.array([0, 1, 0], np.int32)})
+    assert np.allclose(d.centers[0], [1, 2])
