@@ -1,0 +1,272 @@
+"""Device-to-host clock conversion from one-way timestamps (pure, no I/O).
+
+Each point packet gives a pair (device stamp d, host receive time h). With a device clock that
+runs at rate (1 + skew) against the host and a transport delay that is never negative,
+
+    h = d + offset + skew * (d - ref) + delay,      delay >= 0,
+
+so every pair lies on or above the true line in the (d, h - d) plane. The minimum-delay
+estimator (Olson 2010, "A passive solution to the sensor synchronization problem"; the
+convex-hull translator of ethz-asl/cuckoo_time_translator) takes the line that lies under all
+pairs and is highest where the data are: the lower convex hull of the pairs, and on it the edge
+above the mean device time (that edge maximises the line's height at the mean, which is the
+linear program "minimise the summed delays subject to non-negative delays").
+
+Delay spikes sit above the line and never touch it: no gate is needed for them. To keep the
+per-packet cost at a few hundred nanoseconds the pairs are reduced to the minimum of each
+``bucket_s`` interval as they arrive; the hull over the last ``window_s`` of those minima is
+rebuilt once per ``refit_s`` (every bucket while warming up).
+
+Reboots (the device clock jumps back) and forward jumps (the residual exceeds ``jump_ns`` for
+``jump_count`` packets in a row) reset the estimator. PTP and GPS stamps are already absolute:
+they pass through unchanged once the estimator has *verified* them against the host clock
+(their minimum delay lies within ``verify_tolerance_ns``); if they fail the check, the
+estimate is used and the mismatch is reported.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+from .protocol import ABSOLUTE_TIMESTAMP_TYPES, TimestampType
+
+MODE_NAMES = {
+    TimestampType.NO_SYNC: "boot",
+    TimestampType.PTP: "ptp",
+    TimestampType.GPS: "gps",
+    TimestampType.PPS: "pps",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class ClockEstimate:
+    """Snapshot of the estimator: ``host = device + offset_ns + skew * (device - ref_device_ns)``."""
+
+    mode: str
+    offset_ns: int
+    skew_ppm: float
+    ref_device_ns: int
+    residual_ns: float  # running mean of (host receive - converted): the delay seen above the line
+    samples: int
+    resets: int
+    hull_points: int
+    synced: bool  # estimate converged (or absolute time verified)
+    verified: bool | None  # absolute modes only: device time agrees with the host clock
+
+
+def lower_hull(xs: list[float], ys: list[float]) -> list[int]:
+    """Indices of the lower convex hull of points sorted by x (Andrew's monotone chain)."""
+    hull: list[int] = []
+    for i in range(len(xs)):
+        xi, yi = xs[i], ys[i]
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            # drop b when it lies on or above the segment a -> i
+            if (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a]) <= 0:
+                hull.pop()
+            else:
+                break
+        if hull and xs[hull[-1]] == xi:
+            if yi < ys[hull[-1]]:
+                hull[-1] = i
+            continue
+        hull.append(i)
+    return hull
+
+
+def fit_min_delay_line(xs: list[float], ys: list[float]) -> tuple[float, float, int]:
+    """Line ``y = a + b x`` under all points, highest at the mean x. Returns (a, b, hull size)."""
+    hull = lower_hull(xs, ys)
+    if len(hull) == 1:
+        return ys[hull[0]], 0.0, 1
+    xm = sum(xs) / len(xs)
+    for j in range(len(hull) - 1):
+        i0, i1 = hull[j], hull[j + 1]
+        if xs[i1] >= xm or j == len(hull) - 2:
+            b = (ys[i1] - ys[i0]) / (xs[i1] - xs[i0])
+            return ys[i0] - b * xs[i0], b, len(hull)
+    raise AssertionError("unreachable")
+
+
+class MinDelayClock:
+    """Convex-hull (minimum one-way delay) device-to-host clock estimator.
+
+    Call :meth:`convert` once per packet with its device stamp and host receive time: it learns
+    from the pair and returns the packet's host-clock stamp. ``min_latency_ns`` is a known fixed
+    part of the delay (for a Livox packet, the time from its first point to its sending, i.e. the
+    packet's own duration) removed before estimation, so converted stamps are not late by it.
+    """
+
+    def __init__(
+        self,
+        *,
+        window_s: float = 30.0,
+        bucket_s: float = 0.1,
+        refit_s: float = 1.0,
+        min_latency_ns: int = 0,
+        jump_ns: int = 1_000_000_000,
+        jump_count: int = 3,
+        backstep_ns: int = 100_000_000,
+        warmup_s: float = 2.0,
+        verify_tolerance_ns: int = 5_000_000,
+    ) -> None:
+        self.bucket_ns = int(bucket_s * 1e9)
+        self.refit_ns = int(refit_s * 1e9)
+        self.warmup_ns = int(warmup_s * 1e9)
+        self.min_latency_ns = int(min_latency_ns)
+        self.jump_ns = jump_ns
+        self.jump_count = jump_count
+        self.backstep_ns = backstep_ns
+        self.verify_tolerance_ns = verify_tolerance_ns
+        self._n_buckets = max(2, int(round(window_s / bucket_s)))
+        self.resets = 0
+        self.samples = 0
+        self.mode = TimestampType.NO_SYNC
+        self._pps_base = 0
+        self._pps_last = -1
+        self._clear()
+
+    # ------------------------------------------------------------------ state
+
+    def _clear(self) -> None:
+        self._ref_d: int | None = None
+        self._ref_y = 0
+        self._buckets: deque[tuple[float, float]] = deque(maxlen=self._n_buckets)
+        self._cur_bucket = -1
+        self._cur_x = 0.0
+        self._cur_y = 0.0
+        self._a = 0.0  # line, relative to (ref_d, ref_y)
+        self._b = 0.0
+        self._hull = 0
+        self._fitted = False
+        self._last_fit_x = 0.0
+        self._last_d = 0
+        self._first_d = 0
+        self._jumps = 0
+        self._residual = 0.0
+        self._n_since_reset = 0
+
+    def reset(self) -> None:
+        """Forget everything learnt (the device rebooted or its clock jumped)."""
+        self.resets += 1
+        self._clear()
+
+    # ------------------------------------------------------------------ hot path
+
+    def convert(self, device_ns: int, host_ns: int, timestamp_type: int = TimestampType.NO_SYNC) -> int:
+        """Learn from one (device stamp, host receive time) pair; return its host-clock stamp."""
+        if timestamp_type != self.mode:
+            if self._ref_d is not None:
+                self.reset()
+            self.mode = timestamp_type
+        if timestamp_type == TimestampType.PPS:
+            device_ns = self._unwrap_pps(device_ns)
+        self.samples += 1
+        y_int = host_ns - self.min_latency_ns - device_ns
+        if self._ref_d is None:
+            self._start(device_ns, y_int)
+        elif device_ns < self._last_d - self.backstep_ns:
+            self.reset()  # reboot: the boot clock started again
+            self._start(device_ns, y_int)
+        x = float(device_ns - self._ref_d)
+        y = float(y_int - self._ref_y)
+        line = self._a + self._b * x
+        resid = y - line
+        if resid > self.jump_ns or resid < -self.jump_ns:
+            self._jumps += 1
+            if self._jumps >= self.jump_count:
+                self.reset()
+                self._start(device_ns, y_int)
+                x, y, line, resid = 0.0, 0.0, 0.0, 0.0
+        else:
+            self._jumps = 0
+        if device_ns > self._last_d:
+            self._last_d = device_ns
+        self._n_since_reset += 1
+        # learn: per-bucket minimum
+        bucket = int(x) // self.bucket_ns
+        if bucket == self._cur_bucket:
+            if y < self._cur_y:
+                self._cur_x, self._cur_y = x, y
+                if not self._fitted:
+                    self._a, self._b = y, 0.0
+        else:
+            if self._cur_bucket >= 0:
+                self._buckets.append((self._cur_x, self._cur_y))
+            self._cur_bucket, self._cur_x, self._cur_y = bucket, x, y
+            if not self._fitted and not self._buckets:
+                self._a, self._b = y, 0.0
+            elif x - self._last_fit_x >= (self.bucket_ns if x < self.warmup_ns else self.refit_ns):
+                self._refit(x)
+        line = self._a + self._b * x
+        if y < line:
+            line = y  # causality: a packet cannot arrive before it was sent
+        self._residual += ((y - line) - self._residual) * 0.01
+        est = device_ns + self._ref_y + int(line)
+        if timestamp_type in ABSOLUTE_TIMESTAMP_TYPES and self.verified:
+            return device_ns
+        return est
+
+    def _start(self, device_ns: int, y_int: int) -> None:
+        self._ref_d = device_ns
+        self._ref_y = y_int
+        self._last_d = device_ns
+        self._first_d = device_ns
+        self._a, self._b = 0.0, 0.0
+
+    def _unwrap_pps(self, device_ns: int) -> int:
+        # PPS-only stamps restart from zero at every pulse: unwrap them into one monotonic count
+        if self._pps_last >= 0 and device_ns < self._pps_last - 500_000_000:
+            self._pps_base += 1_000_000_000
+        self._pps_last = device_ns
+        return self._pps_base + device_ns
+
+    def _refit(self, x_now: float) -> None:
+        pts = list(self._buckets)
+        pts.append((self._cur_x, self._cur_y))
+        xs = [p[0] for p in pts]
+        ys = [p[1] for p in pts]
+        self._a, self._b, self._hull = fit_min_delay_line(xs, ys)
+        self._fitted = len(pts) >= 2
+        self._last_fit_x = x_now
+
+    # ------------------------------------------------------------------ queries
+
+    def to_host(self, device_ns: int) -> int:
+        """Host-clock time of a device stamp under the current estimate (no learning)."""
+        if self._ref_d is None:
+            raise ValueError("clock estimator has no data yet")
+        if self.mode in ABSOLUTE_TIMESTAMP_TYPES and self.verified:
+            return device_ns
+        return device_ns + self._ref_y + int(self._a + self._b * (device_ns - self._ref_d))
+
+    @property
+    def synced(self) -> bool:
+        return self._fitted and (self._last_d - self._first_d) >= self.warmup_ns
+
+    @property
+    def verified(self) -> bool | None:
+        """Absolute modes: does the device clock match the host clock (minimum delay near zero)?"""
+        if self.mode not in ABSOLUTE_TIMESTAMP_TYPES:
+            return None
+        if not self.synced:
+            return False
+        offset_now = self._ref_y + self._a + self._b * (self._last_d - (self._ref_d or 0))
+        return abs(offset_now) <= self.verify_tolerance_ns
+
+    def estimate(self) -> ClockEstimate:
+        """The current estimate in the terms of ``shared.schemas.ClockState``."""
+        ref = self._ref_d or 0
+        return ClockEstimate(
+            mode=MODE_NAMES.get(self.mode, str(self.mode)),
+            offset_ns=int(self._ref_y + self._a),
+            skew_ppm=self._b * 1e6,
+            ref_device_ns=ref,
+            residual_ns=self._residual,
+            samples=self.samples,
+            resets=self.resets,
+            hull_points=self._hull,
+            synced=self.synced,
+            verified=self.verified,
+        )

@@ -1,0 +1,114 @@
+"""Clock conversion against simulated device clocks (skew, exponential delays, spikes, losses)."""
+
+import numpy as np
+import pytest
+
+from services.lidar.clock import MinDelayClock, fit_min_delay_line, lower_hull
+from services.lidar.protocol import TimestampType
+
+
+def simulate(seed, *, skew_ppm, seconds=20.0, rate_hz=1000, mean_delay_ms=0.5, spike_p=0.02,
+             loss_p=0.05, device_offset_ns=3_600_000_000_000, host0_ns=1_765_000_000_000_000_000):
+    """True send instants on the host clock, the device stamps of them and their receive times."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate_hz)
+    t = host0_ns + (np.arange(n) * (1e9 / rate_hz)).astype(np.int64)
+    d = device_offset_ns + ((t - host0_ns) * (1 + skew_ppm * 1e-6)).astype(np.int64)
+    delay = rng.exponential(mean_delay_ms * 1e6, n)
+    spikes = rng.random(n) < spike_p
+    delay[spikes] += rng.uniform(20e6, 50e6, spikes.sum())
+    h = t + delay.astype(np.int64)
+    keep = rng.random(n) >= loss_p
+    return t[keep], d[keep], h[keep]
+
+
+def run(clock, d, h, ts_type=TimestampType.NO_SYNC):
+    return np.array([clock.convert(int(a), int(b), ts_type) for a, b in zip(d, h)], dtype=np.int64)
+
+
+@pytest.mark.parametrize(("seed", "skew_ppm"), [(1, 100.0), (2, -100.0), (3, 37.5), (4, 0.0)])
+def test_p99_within_0_2_ms_after_10_s(seed, skew_ppm):
+    t, d, h = simulate(seed, skew_ppm=skew_ppm)
+    clock = MinDelayClock()
+    conv = run(clock, d, h)
+    after = (t - t[0]) >= 10_000_000_000
+    err = np.abs(conv[after] - t[after])
+    receipt = np.abs(h[after] - t[after])
+    assert np.percentile(err, 99) <= 200_000, np.percentile(err, 99)
+    # stamping on receipt is off by the delay, spikes included
+    assert np.percentile(receipt, 99) > 5 * np.percentile(err, 99)
+    est = clock.estimate()
+    # a device clock fast by s ppm needs a host skew of -s ppm
+    assert est.synced and abs(est.skew_ppm + skew_ppm) < 2.0
+    assert est.resets == 0
+
+
+def test_reboot_resets_and_reconverges():
+    t1, d1, h1 = simulate(5, skew_ppm=50.0, seconds=6.0, device_offset_ns=500_000_000_000)
+    t2, d2, h2 = simulate(6, skew_ppm=50.0, seconds=8.0, device_offset_ns=1_000_000, host0_ns=int(t1[-1]) + 10**9)
+    clock = MinDelayClock()
+    run(clock, d1, h1)
+    conv = run(clock, d2, h2)
+    assert clock.resets == 1
+    late = (t2 - t2[0]) >= 4_000_000_000
+    assert np.percentile(np.abs(conv[late] - t2[late]), 99) <= 200_000
+
+
+def test_forward_jump_resets():
+    t, d, h = simulate(7, skew_ppm=10.0, seconds=8.0)
+    d = d.copy()
+    d[len(d) // 2:] += 3_000_000_000  # the device clock jumps 3 s forward
+    clock = MinDelayClock()
+    conv = run(clock, d, h)
+    assert clock.resets == 1
+    assert abs(int(conv[-1]) - int(t[-1])) < 1_000_000
+
+
+def test_absolute_time_verified_passes_through():
+    t, _, h = simulate(8, skew_ppm=0.0, seconds=4.0)
+    clock = MinDelayClock()
+    conv = run(clock, t, h, TimestampType.PTP)
+    assert clock.verified is True
+    assert clock.estimate().mode == "ptp"
+    np.testing.assert_array_equal(conv[-100:], t[-100:])  # once verified, device time is used as is
+
+
+def test_absolute_time_that_disagrees_is_not_trusted():
+    t, _, h = simulate(9, skew_ppm=0.0, seconds=4.0)
+    wrong = t + 250_000_000  # a PTP grandmaster 250 ms away from the host clock
+    clock = MinDelayClock()
+    conv = run(clock, wrong, h, TimestampType.GPS)
+    assert clock.verified is False
+    late = (t - t[0]) >= 3_000_000_000
+    assert np.percentile(np.abs(conv[late] - t[late]), 99) <= 200_000  # estimated instead
+
+
+def test_pps_sawtooth_is_unwrapped():
+    t, d, h = simulate(10, skew_ppm=-20.0, seconds=12.0, device_offset_ns=0)
+    clock = MinDelayClock()
+    conv = run(clock, d % 1_000_000_000, h, TimestampType.PPS)
+    assert clock.resets == 0
+    after = (t - t[0]) >= 10_000_000_000
+    assert np.percentile(np.abs(conv[after] - t[after]), 99) <= 200_000
+
+
+def test_min_latency_is_removed():
+    t, d, h = simulate(11, skew_ppm=0.0, seconds=5.0)
+    clock = MinDelayClock(min_latency_ns=990_000)
+    conv = run(clock, d, h + 990_000)
+    late = (t - t[0]) >= 3_000_000_000
+    assert np.percentile(np.abs(conv[late] - t[late]), 99) <= 200_000
+
+
+def test_lower_hull_and_line():
+    xs = [0.0, 1.0, 2.0, 3.0, 4.0]
+    ys = [0.0, -1.0, 5.0, 0.5, 2.0]
+    assert lower_hull(xs, ys) == [0, 1, 3, 4]
+    a, b, n = fit_min_delay_line(xs, ys)
+    # mean x = 2 lies on the edge (1,-1)-(3,0.5)
+    assert (a, b, n) == (-1.75, 0.75, 4)
+    rng = np.random.default_rng(0)
+    x = np.sort(rng.uniform(0, 100, 200))
+    y = 3 + 0.5 * x + rng.exponential(1, 200)
+    a, b, _ = fit_min_delay_line(list(x), list(y))
+    assert np.all(y - (a + b * x) >= -1e-9)
