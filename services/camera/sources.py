@@ -1,0 +1,338 @@
+"""Frame sources behind one URL-like setting.
+
+``open_source(url)`` picks the source from the URL:
+
+==================================  ==========================================================
+``0``, ``device:0``, ``/dev/video0``  OpenCV capture device (V4L2 / whatever OpenCV finds)
+``rtsp://...``, ``http(s)://...``     network stream through OpenCV (FFmpeg backend)
+``gst:<pipeline>`` or ``... ! ...``   GStreamer pipeline (needs OpenCV built with GStreamer)
+``file:<path>`` or ``<path>.mp4``     video file, paced at its own frame rate (``?fps=`` overrides)
+``folder:<dir>`` or ``<dir>``         sorted image files at ``?fps=`` (default 10), ``&loop=1``
+``sim://<name>``                      the field simulator (``services.sim.camera``)
+==================================  ==========================================================
+
+A source returns ``Frame(bgr, stamp_ns, index)`` from ``read()``: the host time of capture, taken
+right after the grab. Finite sources return ``None`` at their end. ``ReopeningSource`` wraps any
+opener so that a device that disappears is reopened with exponential backoff.
+
+Every source satisfies the small :class:`FrameSource` protocol, which is also what the simulator's
+camera source provides.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+log = logging.getLogger("cabbage.camera.sources")
+
+VIDEO_EXT = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mpg", ".mpeg"}
+IMAGE_EXT = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
+
+
+class SourceError(RuntimeError):
+    """Base of camera source errors; carries the source URL and the reason."""
+
+    def __init__(self, url: str, reason: str):
+        self.url, self.reason = url, reason
+        super().__init__(f"camera source {url!r}: {reason}")
+
+
+class SourceURLError(SourceError):
+    """The URL names no source we know, or has bad parameters."""
+
+
+class SourceOpenError(SourceError):
+    """The source exists in principle but could not be opened (device absent, file unreadable)."""
+
+
+class SourceReadError(SourceError):
+    """A live source stopped delivering frames (unplugged device, broken stream)."""
+
+
+class Frame(NamedTuple):
+    """One captured frame: HxWx3 uint8 BGR, host capture time (ns), index in the source."""
+
+    bgr: np.ndarray
+    stamp_ns: int
+    index: int
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """What the camera service reads from. ``read()`` returns ``None`` when a finite source ends."""
+
+    url: str
+    live: bool  # True: a device/stream that is reopened on failure; False: file, folder, replay
+
+    def read(self) -> Frame | None: ...
+
+    def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------------------------------- pacing
+@dataclass
+class Pacer:
+    """Releases frames on a fixed schedule (replay sources); counts frames it could not keep up with.
+
+    ``wait()`` sleeps until the next slot and returns the host time of that slot. A slot missed by
+    more than one period is counted in ``late`` and the schedule restarts from now (no burst).
+    """
+
+    fps: float
+    clock: Callable[[], int] = time.time_ns
+    sleep: Callable[[float], None] = time.sleep
+    late: int = 0
+    _next: int | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        if not self.fps > 0:
+            raise ValueError(f"fps must be > 0, got {self.fps}")
+        self.period_ns = int(round(1e9 / self.fps))
+
+    def wait(self) -> int:
+        now = self.clock()
+        if self._next is None:
+            self._next = now
+        elif now > self._next + self.period_ns:
+            self.late += 1
+            self._next = now
+        elif now < self._next:
+            self.sleep((self._next - now) / 1e9)
+        slot = self._next
+        self._next += self.period_ns
+        return slot
+
+
+# ------------------------------------------------------------------------------------- sources
+class OpenCVSource:
+    """Any ``cv2.VideoCapture`` target: device index, stream URL, GStreamer pipeline, video file.
+
+    Live sources stamp a frame right after ``grab()``; replayed files are paced at ``fps`` and
+    stamped with their release time.
+    """
+
+    def __init__(self, url: str, target: Any, *, live: bool, api: int | None = None,
+                 fps: float | None = None, loop: bool = False, width: int | None = None,
+                 height: int | None = None):
+        import cv2
+
+        self.url, self.live, self.loop = url, live, loop
+        self._target, self._api = target, api
+        self._cap = cv2.VideoCapture(target, api) if api is not None else cv2.VideoCapture(target)
+        if not self._cap.isOpened():
+            self._cap.release()
+            raise SourceOpenError(url, "OpenCV could not open it")
+        if width:
+            self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+        if height:
+            self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        self.fps = fps or self._cap.get(cv2.CAP_PROP_FPS) or 0.0
+        self._pacer = Pacer(self.fps) if (not live and self.fps > 0) else None
+        self._index = 0
+
+    @property
+    def late(self) -> int:
+        return self._pacer.late if self._pacer else 0
+
+    def read(self) -> Frame | None:
+        import cv2
+
+        stamp = self._pacer.wait() if self._pacer else None
+        ok = self._cap.grab()
+        if not ok and not self.live and self.loop and self._index > 0:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok = self._cap.grab()
+        if not ok:
+            if self.live:
+                raise SourceReadError(self.url, f"no frame after {self._index} frames (device gone?)")
+            return None
+        if stamp is None:
+            stamp = time.time_ns()
+        ok, bgr = self._cap.retrieve()
+        if not ok or bgr is None:
+            raise SourceReadError(self.url, f"frame {self._index} grabbed but could not be decoded")
+        if bgr.ndim == 2:
+            bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+        self._index += 1
+        return Frame(bgr, stamp, self._index - 1)
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+class ImageFolderSource:
+    """Sorted image files of a folder, released at ``fps``; ``loop`` starts over at the end.
+
+    A file that does not decode is skipped and counted in ``unreadable`` (never stops the replay).
+    """
+
+    live = False
+
+    def __init__(self, url: str, folder: str | os.PathLike, fps: float = 10.0, loop: bool = False):
+        self.url, self.loop = url, loop
+        d = Path(folder)
+        if not d.is_dir():
+            raise SourceOpenError(url, f"{d} is not a folder")
+        self.files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXT)
+        if not self.files:
+            raise SourceOpenError(url, f"{d} holds no image files ({', '.join(sorted(IMAGE_EXT))})")
+        self._pacer = Pacer(fps)
+        self._pos = 0
+        self._index = 0
+        self.unreadable = 0
+
+    @property
+    def late(self) -> int:
+        return self._pacer.late
+
+    def read(self) -> Frame | None:
+        import cv2
+
+        for _ in range(len(self.files)):  # at most one pass of undecodable files
+            if self._pos >= len(self.files):
+                if not self.loop:
+                    return None
+                self._pos = 0
+            path = self.files[self._pos]
+            self._pos += 1
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                self.unreadable += 1
+                log.warning("%s: %s does not decode as an image, skipped", self.url, path.name)
+                continue
+            stamp = self._pacer.wait()
+            self._index += 1
+            return Frame(bgr, stamp, self._index - 1)
+        raise SourceReadError(self.url, "no file in the folder decodes as an image")
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class ReopeningSource:
+    """Wraps an opener; on open or read failure, closes and reopens with exponential backoff.
+
+    ``read()`` blocks while the device is away (sleeping ``backoff_s``, doubling up to
+    ``max_backoff_s``) and returns ``None`` only if ``should_stop()`` turns true or the underlying
+    source ends normally. Counters: ``opens``, ``failures``.
+    """
+
+    opener: Callable[[], FrameSource]
+    url: str
+    backoff_s: float = 0.5
+    max_backoff_s: float = 10.0
+    should_stop: Callable[[], bool] = lambda: False
+    sleep: Callable[[float], Any] = time.sleep
+    opens: int = 0
+    failures: int = 0
+    last_error: str = ""
+    _src: FrameSource | None = field(default=None, init=False)
+
+    live = True
+
+    @property
+    def inner(self) -> FrameSource | None:
+        return self._src
+
+    def read(self) -> Frame | None:
+        delay = self.backoff_s
+        while not self.should_stop():
+            try:
+                if self._src is None:
+                    self._src = self.opener()
+                    self.opens += 1
+                    if self.opens > 1:
+                        log.info("%s reopened", self.url)
+                return self._src.read()
+            except SourceError as exc:
+                self.failures += 1
+                self.last_error = exc.reason
+                log.warning("%s; retrying in %.1f s", exc, delay)
+                self.close()
+                self.sleep(delay)
+                delay = min(delay * 2, self.max_backoff_s)
+        return None
+
+    def close(self) -> None:
+        if self._src is not None:
+            try:
+                self._src.close()
+            finally:
+                self._src = None
+
+
+# ---------------------------------------------------------------------------------------- factory
+def _flag(q: dict[str, list[str]], name: str, default: bool = False) -> bool:
+    v = q.get(name, [None])[-1]
+    return default if v is None else v.lower() in ("1", "true", "yes", "on")
+
+
+def _num(url: str, q: dict[str, list[str]], name: str, default: float | None) -> float | None:
+    v = q.get(name, [None])[-1]
+    if v is None:
+        return default
+    try:
+        return float(v)
+    except ValueError:
+        raise SourceURLError(url, f"parameter {name}={v!r} is not a number") from None
+
+
+def _split_query(url: str) -> tuple[str, dict[str, list[str]]]:
+    base, sep, query = url.partition("?")
+    return base, (parse_qs(query) if sep else {})
+
+
+def open_source(url: str, *, fps: float | None = None, loop: bool | None = None) -> FrameSource:
+    """Open the frame source a URL names (table in the module docstring).
+
+    ``fps`` and ``loop`` are defaults for replay sources; ``?fps=`` / ``&loop=`` in the URL win.
+    Raises ``SourceURLError`` for an unknown URL, ``SourceOpenError`` when it cannot be opened.
+    """
+    import cv2
+
+    url = str(url).strip()
+    if not url:
+        raise SourceURLError(url, "empty source URL")
+    scheme = urlsplit(url).scheme.lower() if "://" in url or url.split(":", 1)[0] in (
+        "device", "file", "folder", "gst") else ""
+
+    if scheme == "sim":
+        try:
+            from services.sim.camera import open_camera_source  # lazy: the simulator is optional
+        except ImportError as exc:
+            raise SourceOpenError(url, f"the simulator's camera source is not available ({exc})") from exc
+        return open_camera_source(url)
+    if scheme in ("rtsp", "rtsps", "http", "https", "udp", "rtmp"):
+        return OpenCVSource(url, url, live=True, api=cv2.CAP_FFMPEG)
+    if scheme == "gst" or " ! " in url:
+        pipeline = url[4:] if scheme == "gst" else url
+        return OpenCVSource(url, pipeline, live=True, api=cv2.CAP_GSTREAMER)
+    if scheme == "device" or url.isdigit() or url.startswith("/dev/video"):
+        base, q = _split_query(url.split(":", 1)[1] if scheme == "device" else url)
+        target: Any = int(base) if base.isdigit() else base
+        w, h = _num(url, q, "width", None), _num(url, q, "height", None)
+        return OpenCVSource(url, target, live=True, width=int(w) if w else None, height=int(h) if h else None)
+
+    base, q = _split_query(url.split(":", 1)[1] if scheme in ("file", "folder") else url)
+    if base.startswith("//"):  # file:///abs/path
+        base = base[2:]
+    path = Path(base).expanduser()
+    want_fps = _num(url, q, "fps", fps)
+    want_loop = _flag(q, "loop", bool(loop))
+    if scheme == "folder" or (scheme == "" and path.is_dir()):
+        return ImageFolderSource(url, path, fps=want_fps or 10.0, loop=want_loop)
+    if scheme == "file" or path.suffix.lower() in VIDEO_EXT:
+        if not path.is_file():
+            raise SourceOpenError(url, f"{path} is not a file")
+        return OpenCVSource(url, str(path), live=False, fps=want_fps, loop=want_loop)
+    raise SourceURLError(url, "not a device index, stream URL, GStreamer pipeline, video file, image "
+                              "folder or sim:// URL")

@@ -1,0 +1,180 @@
+"""Camera sources on real files: a video written with cv2.VideoWriter and a folder of images."""
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from services.camera.sources import (
+    Frame, FrameSource, ImageFolderSource, OpenCVSource, Pacer, ReopeningSource, SourceOpenError,
+    SourceReadError, SourceURLError, open_source,
+)
+
+W, H = 160, 120
+
+
+def pattern(i):
+    """A frame whose mean brightness encodes its index (survives MJPG compression)."""
+    img = np.full((H, W, 3), 20 + 10 * i, np.uint8)
+    cv2.putText(img, str(i), (10, 80), cv2.FONT_HERSHEY_SIMPLEX, 2, (255, 255, 255), 3)
+    return img
+
+
+@pytest.fixture
+def video(tmp_path):
+    path = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 50.0, (W, H))
+    assert vw.isOpened()
+    for i in range(8):
+        vw.write(pattern(i))
+    vw.release()
+    return path
+
+
+@pytest.fixture
+def folder(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(d / f"f{i:03d}.png"), pattern(i))
+    (d / "notes.txt").write_text("not an image")
+    return d
+
+
+def test_video_file_reads_every_frame_in_order_paced(video):
+    src = open_source(str(video))
+    assert isinstance(src, OpenCVSource) and isinstance(src, FrameSource) and not src.live
+    assert src.fps == pytest.approx(50.0)
+    frames = []
+    while (f := src.read()) is not None:
+        frames.append(f)
+    src.close()
+    assert [f.index for f in frames] == list(range(8))
+    assert all(f.bgr.shape == (H, W, 3) and f.bgr.dtype == np.uint8 for f in frames)
+    # Brightness order proves the frames are the written ones, in order.
+    means = [float(np.median(f.bgr)) for f in frames]
+    assert means == sorted(means) and abs(means[0] - 20) < 6 and abs(means[-1] - 90) < 6
+    gaps = np.diff([f.stamp_ns for f in frames]) / 1e6
+    assert np.all(gaps > 15)  # paced at 50 fps (20 ms slots), not as fast as decoding
+
+
+def test_video_file_url_params_and_loop(video):
+    src = open_source(f"file:{video}?fps=1000&loop=1")
+    got = [src.read() for _ in range(12)]
+    src.close()
+    assert all(f is not None for f in got)
+    assert [f.index for f in got] == list(range(12))
+    assert float(np.median(got[8].bgr)) < float(np.median(got[7].bgr))  # started over
+
+
+def test_folder_source_sorted_at_rate_skips_non_images(folder):
+    src = open_source(f"folder:{folder}?fps=100")
+    assert isinstance(src, ImageFolderSource) and len(src.files) == 4
+    frames = [src.read() for _ in range(4)]
+    assert src.read() is None
+    means = [float(np.median(f.bgr)) for f in frames]
+    np.testing.assert_allclose(means, [20, 30, 40, 50], atol=1)  # PNG is lossless
+    gaps = np.diff([f.stamp_ns for f in frames]) / 1e6
+    assert np.all(gaps > 8)
+
+
+def test_folder_unreadable_file_is_counted_not_fatal(folder):
+    (folder / "f001.png").write_bytes(b"\x89PNG broken")
+    src = open_source(str(folder) + "?fps=200&loop=1")
+    frames = [src.read() for _ in range(6)]
+    assert src.unreadable >= 1
+    assert [round(float(np.median(f.bgr))) for f in frames[:3]] == [20, 40, 50]
+
+
+def test_bad_urls_are_named():
+    with pytest.raises(SourceURLError, match="not a number"):
+        open_source("folder:/tmp?fps=fast")
+    with pytest.raises(SourceURLError, match="not a device index"):
+        open_source("/no/such/thing.xyz")
+    with pytest.raises(SourceOpenError, match="is not a file"):
+        open_source("/no/such/clip.mp4")
+    with pytest.raises(SourceOpenError, match="could not open"):
+        open_source("/dev/video97")
+    with pytest.raises(SourceURLError):
+        open_source("  ")
+
+
+def test_reopening_source_backs_off_until_the_file_appears(tmp_path, video):
+    target = tmp_path / "later.avi"
+    sleeps = []
+
+    def sleep(s):  # the third retry finds the file in place
+        sleeps.append(s)
+        if len(sleeps) == 3:
+            target.write_bytes(video.read_bytes())
+
+    src = ReopeningSource(lambda: open_source(f"{target}?fps=1000"), str(target), backoff_s=0.1,
+                          max_backoff_s=0.3, sleep=sleep)
+    f = src.read()
+    assert f is not None and f.index == 0
+    assert sleeps == [0.1, 0.2, 0.3]
+    assert src.failures == 3 and src.opens == 1 and "is not a file" in src.last_error
+    src.close()
+
+
+class _Unplugged:
+    """A live source that fails after ``n`` frames: the device being pulled out."""
+
+    live = True
+
+    def __init__(self, url, n):
+        self.url, self.n, self.i = url, n, 0
+
+    def read(self):
+        if self.i >= self.n:
+            raise SourceReadError(self.url, "device gone")
+        self.i += 1
+        return Frame(np.zeros((2, 2, 3), np.uint8), time.time_ns(), self.i - 1)
+
+    def close(self):
+        pass
+
+
+def test_reopening_source_recovers_after_read_failure():
+    opened = []
+
+    def opener():
+        opened.append(1)
+        return _Unplugged("dev", 2)
+
+    src = ReopeningSource(opener, "dev", backoff_s=0.01, sleep=lambda s: None)
+    idx = [src.read().index for _ in range(5)]
+    assert idx == [0, 1, 0, 1, 0] and len(opened) == 3 and src.failures == 2
+
+
+def test_reopening_source_stops_when_asked():
+    stop = []
+    src = ReopeningSource(lambda: open_source("/dev/video97"), "/dev/video97", backoff_s=0.01,
+                          sleep=lambda s: stop.append(s), should_stop=lambda: len(stop) >= 2)
+    assert src.read() is None and src.failures == 2
+
+
+def test_pacer_counts_late_and_does_not_burst():
+    now = [0]
+    p = Pacer(10.0, clock=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + int(s * 1e9)))
+    slots = [p.wait() for _ in range(3)]
+    assert slots == [0, 100_000_000, 200_000_000]
+    now[0] += 500_000_000  # the consumer stalled for half a second
+    s = p.wait()
+    assert p.late == 1 and s == now[0]
+    assert p.wait() == s + 100_000_000
+
+
+def test_sim_url_is_wired_lazily():
+    try:
+        import services.sim.camera  # noqa: F401
+    except ImportError:
+        with pytest.raises(SourceOpenError, match="simulator"):
+            open_source("sim://field")
+    else:
+        src = open_source("sim://field")
+        assert isinstance(src, FrameSource)
+        f = src.read()
+        assert f.bgr.ndim == 3 and f.bgr.dtype == np.uint8
+        src.close()
