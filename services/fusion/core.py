@@ -1,0 +1,602 @@
+"""Pure fusion core: 2D detection boxes + a LiDAR cloud -> 3D positions. No bus, no sockets.
+
+Two methods, both vectorised over points and boxes (no Python loop over either):
+
+``paper``
+    The reference system's ``camera_lidar_fusion`` node, step for step (../shared/DESIGN.md):
+    the box centre back-projected with the intrinsics (no undistortion), rotated into the LiDAR
+    frame with the extrinsic rotation only, normalised to ``r``; points within 1 degree of ``r``
+    (seen from the LiDAR origin); ranges outside mean +- 1 sigma dropped; fewer than 5 points left
+    means no position; otherwise ``mean range * r``.
+
+``robust`` (default)
+    * the true viewing ray: box centre undistorted, a ray from the camera centre in the camera
+      frame, so the camera-LiDAR translation is not lost;
+    * the cloud moved into the camera frame and projected (with distortion) once per frame; per
+      box the points inside the shrunk box and within ``ray_radius_m`` of the ray are kept;
+    * soil/background rejection: the kept points sorted by depth along the ray, split wherever the
+      depth gap exceeds ``cluster_gap_m``, and the nearest cluster with at least
+      ``min_cluster_points`` taken (the rule of Autoware's roi_pointcloud_fusion
+      ``closest_cluster``);
+    * a robust depth along the ray: the cluster's median, a trimmed mean, or a local quadric
+      surface fit evaluated on the ray (removes the bias of a curved or tilted surface);
+    * sigma (standard error of the depth) and point count per object, the position in both
+      frames, the range from the LiDAR origin and the head size (box extent at the fused depth).
+
+Accumulation over frames is :class:`CloudAccumulator`: the fusers take whatever cloud it returns.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from .calib_io import CalibrationError, CameraInfo, Extrinsic
+
+__all__ = [
+    "FusionConfig",
+    "FusionResult",
+    "FrameStats",
+    "Fuser",
+    "CloudAccumulator",
+    "FusionInputError",
+    "fuse_paper",
+    "fuse_robust",
+    "project_points",
+    "STATUS_OK",
+    "STATUS_NO_RANGE",
+    "STATUS_OUTSIDE",
+    "STATUS_BAD_BOX",
+]
+
+STATUS_OK = "ok"
+STATUS_NO_RANGE = "no-range"  # box is fine, too few LiDAR points on the target
+STATUS_OUTSIDE = "outside-image"  # box lies wholly outside the image
+STATUS_BAD_BOX = "bad-box"  # NaN/inf coordinates or x1 < x0
+
+Method = Literal["paper", "robust"]
+Estimator = Literal["median", "trimmed_mean", "quadric"]
+
+
+class FusionInputError(ValueError):
+    """Input arrays of the wrong shape or type. Carries which input and why."""
+
+    def __init__(self, what: str, reason: str):
+        self.what = what
+        self.reason = reason
+        super().__init__(f"{what}: {reason}")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Parameters of both methods. Defaults: the paper's numbers, and ours tuned on the bench."""
+
+    method: Method = "robust"
+    # paper
+    cone_deg: float = 1.0
+    min_points: int = 5
+    # robust
+    box_shrink: float = 0.5  # keep the central fraction of the box's width and height
+    ray_radius_m: float = 0.04  # lateral distance from the ray
+    cluster_gap_m: float = 0.05  # depth gap that separates two clusters
+    min_cluster_points: int = 5
+    estimator: Estimator = "quadric"
+    trim: float = 0.2  # fraction dropped at each end by the trimmed mean
+    min_depth_m: float = 0.1  # points closer to the camera than this are not projected
+    quadric_min_points: int = 12  # fewer: the quadric falls back to the median
+
+    def __post_init__(self):
+        if self.method not in ("paper", "robust"):
+            raise ValueError(f"method must be 'paper' or 'robust', got {self.method!r}")
+        if self.estimator not in ("median", "trimmed_mean", "quadric"):
+            raise ValueError(f"estimator must be median, trimmed_mean or quadric, got {self.estimator!r}")
+        if not 0 < self.box_shrink <= 1:
+            raise ValueError(f"box_shrink must be in (0, 1], got {self.box_shrink}")
+        if not 0 <= self.trim < 0.5:
+            raise ValueError(f"trim must be in [0, 0.5), got {self.trim}")
+        if self.min_points < 1 or self.min_cluster_points < 1:
+            raise ValueError("min_points and min_cluster_points must be >= 1")
+
+
+@dataclass
+class FrameStats:
+    """What one fusion call saw: points in, points dropped as non-finite, boxes by status."""
+
+    points_in: int = 0
+    points_nonfinite: int = 0
+    points_projected: int = 0
+    boxes_in: int = 0
+    boxes_ok: int = 0
+    boxes_no_range: int = 0
+    boxes_outside: int = 0
+    boxes_bad: int = 0
+
+
+@dataclass
+class FusionResult:
+    """Per-box results as arrays (B = number of boxes). Positions are NaN where status != ok."""
+
+    status: list[str]
+    position_lidar: np.ndarray  # (B, 3) metres, LiDAR frame
+    position_cam: np.ndarray  # (B, 3) metres, camera optical frame
+    range_m: np.ndarray  # (B,) distance from the LiDAR origin
+    sigma_m: np.ndarray  # (B,) standard error of the range estimate
+    spread_m: np.ndarray  # (B,) scatter of the used points (robust std)
+    n_points: np.ndarray  # (B,) points used
+    head_size_m: np.ndarray  # (B,) box extent at the fused depth (mean of width and height)
+    method: str
+    stats: FrameStats = field(default_factory=FrameStats)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return np.array([s == STATUS_OK for s in self.status], dtype=bool)
+
+    @classmethod
+    def empty(cls, n: int, method: str) -> FusionResult:
+        nan3 = np.full((n, 3), np.nan)
+        return cls(
+            status=[STATUS_NO_RANGE] * n,
+            position_lidar=nan3,
+            position_cam=nan3.copy(),
+            range_m=np.full(n, np.nan),
+            sigma_m=np.full(n, np.nan),
+            spread_m=np.full(n, np.nan),
+            n_points=np.zeros(n, np.int64),
+            head_size_m=np.full(n, np.nan),
+            method=method,
+        )
+
+
+# --- input checks ------------------------------------------------------------------------------
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise FusionInputError("points", f"expected (N, 3), got shape {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.floating):
+        raise FusionInputError("points", f"expected a float array, got {pts.dtype}")
+    return pts[:, :3]
+
+
+def _as_boxes(boxes: np.ndarray) -> np.ndarray:
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.ndim == 1 and b.size == 0:
+        b = b.reshape(0, 4)
+    if b.ndim != 2 or b.shape[1] != 4:
+        raise FusionInputError("boxes", f"expected (B, 4) xyxy, got shape {b.shape}")
+    return b
+
+
+def _finite_points(pts: np.ndarray, stats: FrameStats) -> np.ndarray:
+    stats.points_in = len(pts)
+    good = np.isfinite(pts).all(axis=1)
+    n_bad = int(len(pts) - np.count_nonzero(good))
+    stats.points_nonfinite = n_bad
+    return pts[good] if n_bad else pts
+
+
+def _box_status(boxes: np.ndarray, width: int, height: int) -> tuple[list[str], np.ndarray]:
+    """Status per box before any point is looked at, and the boxes clipped to the image."""
+    finite = np.isfinite(boxes).all(axis=1)
+    ordered = finite & (boxes[:, 2] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 1])
+    clipped = boxes.copy()
+    clipped[~finite] = 0.0
+    clipped[:, [0, 2]] = np.clip(clipped[:, [0, 2]], 0, width)
+    clipped[:, [1, 3]] = np.clip(clipped[:, [1, 3]], 0, height)
+    inside = (clipped[:, 2] > clipped[:, 0]) & (clipped[:, 3] > clipped[:, 1])
+    status = [
+        STATUS_BAD_BOX if not o else (STATUS_OUTSIDE if not i else STATUS_OK)
+        for o, i in zip(ordered.tolist(), inside.tolist())
+    ]
+    return status, clipped
+
+
+def _finish_stats(res: FusionResult) -> FusionResult:
+    s = res.stats
+    s.boxes_in = len(res.status)
+    s.boxes_ok = res.status.count(STATUS_OK)
+    s.boxes_no_range = res.status.count(STATUS_NO_RANGE)
+    s.boxes_outside = res.status.count(STATUS_OUTSIDE)
+    s.boxes_bad = res.status.count(STATUS_BAD_BOX)
+    return res
+
+
+# --- projection --------------------------------------------------------------------------------
+
+
+def project_points(p_cam: np.ndarray, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of camera-frame points (Z > 0 assumed), plumb_bob distortion applied."""
+    z = p_cam[:, 2]
+    x = p_cam[:, 0] / z
+    y = p_cam[:, 1] / z
+    d = camera.plumb_bob()
+    if np.any(d):
+        k1, k2, p1, p2, k3 = d
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xy2 = 2.0 * x * y
+        xd = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + p2 * xy2
+        x, y = xd, yd
+    K = camera.K
+    return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
+
+
+def _undistorted_rays(centres: np.ndarray, camera: CameraInfo) -> np.ndarray:
+    """Unit viewing rays (camera frame) through pixel centres, undistorted."""
+    if len(centres) == 0:
+        return np.zeros((0, 3))
+    d = camera.plumb_bob()
+    if np.any(d):
+        norm = cv2.undistortPoints(centres.reshape(-1, 1, 2).astype(np.float64), camera.K, d).reshape(-1, 2)
+    else:
+        K = camera.K
+        ny = (centres[:, 1] - K[1, 2]) / K[1, 1]
+        nx = (centres[:, 0] - K[0, 2] - K[0, 1] * ny) / K[0, 0]
+        norm = np.stack([nx, ny], axis=1)
+    rays = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+# --- the paper's method ------------------------------------------------------------------------
+
+
+def fuse_paper(
+    points: np.ndarray,
+    boxes: np.ndarray,
+    camera: CameraInfo,
+    extrinsic: Extrinsic,
+    config: FusionConfig = FusionConfig(method="paper"),
+) -> FusionResult:
+    """The paper's six steps for every box at once. ``points`` (N, 3) LiDAR frame, ``boxes`` (B, 4) xyxy."""
+    pts = _as_points(points)
+    boxes = _as_boxes(boxes)
+    res = FusionResult.empty(len(boxes), "paper")
+    pts = _finite_points(pts, res.stats)
+    status, clipped = _box_status(boxes, camera.width, camera.height)
+    res.status = status
+    live = np.flatnonzero(np.array([s == STATUS_OK for s in status], dtype=bool))
+    if live.size == 0:
+        return _finish_stats(res)
+    b = boxes[live]
+    # 1. box centre back-projected with the intrinsics (the paper does not undistort)
+    u = (b[:, 0] + b[:, 2]) / 2
+    v = (b[:, 1] + b[:, 3]) / 2
+    ray_cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], 1)
+    # 2. rotation only into the LiDAR frame (the row-vector form of R^T @ ray), normalised
+    r = ray_cam @ extrinsic.R
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    # 3. points within the cone: cos(angle) = p.r / |p| >= cos(cone)
+    p = pts.astype(np.float64, copy=False)
+    rng = np.linalg.norm(p, axis=1)
+    valid = rng > 0
+    cosang = (p @ r.T) / np.where(valid, rng, 1.0)[:, None]  # (N, B)
+    in_cone = (cosang >= np.cos(np.radians(config.cone_deg))) & valid[:, None]
+    res.stats.points_projected = int(valid.sum())
+    # 4. mean +- 1 sigma of the kept ranges (population sigma, as numpy's default)
+    w = in_cone.astype(np.float64)
+    n1 = w.sum(axis=0)
+    s1 = rng @ w
+    s2 = (rng * rng) @ w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean1 = s1 / n1
+        std1 = np.sqrt(np.maximum(s2 / n1 - mean1 * mean1, 0.0))
+    keep = in_cone & (np.abs(rng[:, None] - mean1[None, :]) <= std1[None, :] + 1e-12)
+    w2 = keep.astype(np.float64)
+    n2 = w2.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = (rng @ w2) / n2
+        var2 = np.maximum(((rng * rng) @ w2) / n2 - d * d, 0.0)
+    # 5. fewer than min_points: no position
+    good = n2 >= config.min_points
+    # 6. position = mean range times the direction
+    pos = d[:, None] * r
+    idx = live[good]
+    res.position_lidar[idx] = pos[good]
+    res.position_cam[idx] = pos[good] @ extrinsic.R.T + extrinsic.t
+    res.range_m[idx] = d[good]
+    spread = np.sqrt(var2[good])
+    res.spread_m[idx] = spread
+    res.sigma_m[idx] = spread / np.sqrt(n2[good])
+    res.n_points[live] = n2.astype(np.int64)
+    width_px = (clipped[idx, 2] - clipped[idx, 0]) / camera.fx
+    height_px = (clipped[idx, 3] - clipped[idx, 1]) / camera.fy
+    res.head_size_m[idx] = 0.5 * (width_px + height_px) * res.position_cam[idx, 2]
+    for i, g in zip(live.tolist(), good.tolist()):
+        res.status[i] = STATUS_OK if g else STATUS_NO_RANGE
+    return _finish_stats(res)
+
+
+# --- our method --------------------------------------------------------------------------------
+
+
+def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, sb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point index, box index) for every projected point inside every shrunk box.
+
+    Points are sorted by u once; each box then scans only its own u-strip, so the cost is
+    O(N log N + sum of strip sizes) rather than O(N * B).
+    """
+    order = np.argsort(u, kind="stable")
+    us = u[order]
+    lo = np.searchsorted(us, sb[:, 0], side="left")
+    hi = np.searchsorted(us, sb[:, 2], side="right")
+    counts = np.maximum(hi - lo, 0)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    box_of = np.repeat(np.arange(len(sb)), counts)
+    # position inside each strip: a global arange minus the strip's start offset
+    starts = np.cumsum(counts) - counts
+    within = np.arange(total) - np.repeat(starts, counts)
+    pi = order[np.repeat(lo, counts) + within]
+    vv = v[pi]
+    keep = (vv >= sb[box_of, 1]) & (vv <= sb[box_of, 3])
+    return pi[keep], box_of[keep]
+
+
+def _orthonormal_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to each unit ray in d (B, 3) and to each other."""
+    helper = np.where(np.abs(d[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    e1 = np.cross(d, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(d, e1)
+    return e1, e2
+
+
+def fuse_robust(
+    points: np.ndarray,
+    boxes: np.ndarray,
+    camera: CameraInfo,
+    extrinsic: Extrinsic,
+    config: FusionConfig = FusionConfig(),
+) -> FusionResult:
+    """Our method for every box at once. ``points`` (N, 3) LiDAR frame, ``boxes`` (B, 4) xyxy pixels."""
+    pts = _as_points(points)
+    boxes = _as_boxes(boxes)
+    res = FusionResult.empty(len(boxes), "robust")
+    pts = _finite_points(pts, res.stats)
+    status, clipped = _box_status(boxes, camera.width, camera.height)
+    res.status = status
+    live = np.flatnonzero(np.array([s == STATUS_OK for s in status], dtype=bool))
+    if live.size == 0:
+        return _finish_stats(res)
+    nb = live.size
+    b = clipped[live]
+    # the true ray: undistorted box centre, from the camera centre (camera frame)
+    centres = np.stack([(boxes[live, 0] + boxes[live, 2]) / 2, (boxes[live, 1] + boxes[live, 3]) / 2], 1)
+    rays = _undistorted_rays(centres, camera)  # (nb, 3)
+    # the cloud in the camera frame, projected once for all boxes
+    pc = pts.astype(np.float64, copy=False) @ extrinsic.R.T + extrinsic.t
+    front = np.flatnonzero(pc[:, 2] > config.min_depth_m)
+    pc = pc[front]
+    res.stats.points_projected = int(len(pc))
+    u, v = project_points(pc, camera)
+    half = 0.5 * config.box_shrink
+    cxb, cyb = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+    wb, hb = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+    shrunk = np.stack([cxb - half * wb, cyb - half * hb, cxb + half * wb, cyb + half * hb], 1)
+    pi, bi = _pairs_in_boxes(u, v, shrunk)
+    # near the ray: depth s along the ray, lateral distance from it
+    q = pc[pi]
+    s = np.einsum("ij,ij->i", q, rays[bi])
+    lat2 = np.einsum("ij,ij->i", q, q) - s * s
+    near = (lat2 <= config.ray_radius_m**2) & (s > 0)
+    pi, bi, s, q = pi[near], bi[near], s[near], q[near]
+    if s.size == 0:
+        return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
+    # nearest dense cluster along the ray: sort by (box, depth), split at depth gaps
+    order = np.lexsort((s, bi))
+    bi, s, q = bi[order], s[order], q[order]
+    new_seg = np.ones(s.size, bool)
+    new_seg[1:] = (bi[1:] != bi[:-1]) | ((s[1:] - s[:-1]) > config.cluster_gap_m)
+    seg_start = np.flatnonzero(new_seg)
+    seg_size = np.diff(np.append(seg_start, s.size))
+    seg_box = bi[seg_start]
+    dense = np.flatnonzero(seg_size >= config.min_cluster_points)
+    # segments are in (box, depth) order, so the first dense segment of a box is its nearest
+    boxes_with, first = np.unique(seg_box[dense], return_index=True)
+    chosen = dense[first]
+    start = np.zeros(nb, np.int64)
+    size = np.zeros(nb, np.int64)
+    start[boxes_with] = seg_start[chosen]
+    size[boxes_with] = seg_size[chosen]
+    enough = size >= max(config.min_points, 1)
+    est = _estimate_depth(s, q, bi, start, size, enough, rays, config)
+    return _finish(res, live, enough, est, rays, b, camera, extrinsic)
+
+
+def _sorted_quantile(s: np.ndarray, start: np.ndarray, size: np.ndarray, qf: float) -> np.ndarray:
+    """Quantile qf of each sorted segment s[start:start+size] (linear interpolation)."""
+    pos = start + qf * (size - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, start + size - 1)
+    frac = pos - lo
+    return s[lo] * (1 - frac) + s[hi] * frac
+
+
+def _estimate_depth(s, q, bi, start, size, enough, rays, config):
+    """Depth along the ray, its standard error and the point scatter for each box with enough points."""
+    idx = np.flatnonzero(enough)
+    st, sz = start[idx], size[idx]
+    median = _sorted_quantile(s, st, sz, 0.5)
+    iqr = _sorted_quantile(s, st, sz, 0.75) - _sorted_quantile(s, st, sz, 0.25)
+    spread = iqr / 1.349  # the std of a normal with that IQR; robust to the tails
+    depth = median
+    sigma = 1.2533 * spread / np.sqrt(sz)  # asymptotic standard error of a median
+    n_used = sz.copy()
+    if config.estimator == "trimmed_mean":
+        k = np.floor(config.trim * sz).astype(np.int64)
+        cs = np.concatenate([[0.0], np.cumsum(s)])
+        lo, hi = st + k, st + sz - k
+        depth = (cs[hi] - cs[lo]) / (hi - lo)
+        sigma = spread / np.sqrt(sz) * (1.0 + config.trim)  # close to the trimmed mean's efficiency
+    elif config.estimator == "quadric":
+        depth, sigma, n_used = _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma, config)
+    return idx, depth, sigma, spread, n_used
+
+
+def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, config):
+    """Fit depth = c0 + c1 a + c2 b + c3 (a^2 + b^2) around each ray; c0 is the depth on the ray.
+
+    (a, b) are the lateral coordinates of a point in a plane perpendicular to the ray. The linear
+    terms absorb a tilted surface, the radial term a curved one (a cabbage head), both of which
+    bias a plain median because the points are spread around the ray, not on it. One refit after
+    dropping points further than 3 scatter widths from the first fit keeps it robust. Boxes with
+    too few points or a degenerate spread keep the median.
+    """
+    depth, sigma, n_used = median.copy(), sigma_med.copy(), sz.copy()
+    use = sz >= config.quadric_min_points
+    if not np.any(use):
+        return depth, sigma, n_used
+    # gather the chosen segments' points into one flat array with a segment label
+    st_u, sz_u = st[use], sz[use]
+    seg = np.repeat(np.arange(use.sum()), sz_u)
+    seg_start = np.cumsum(sz_u) - sz_u
+    flat = np.repeat(st_u - np.cumsum(sz_u) + sz_u, sz_u) + np.arange(sz_u.sum())
+    box = bi[flat]
+    e1, e2 = _orthonormal_basis(rays)
+    # lateral coordinates scaled to ~[-1, 1] so the normal equations stay well conditioned
+    scale = 1.0 / config.ray_radius_m
+    a = np.einsum("ij,ij->i", q[flat], e1[box]) * scale
+    bb = np.einsum("ij,ij->i", q[flat], e2[box]) * scale
+    y = s[flat]
+    X = np.stack([np.ones_like(a), a, bb, a * a + bb * bb], axis=1)  # (M, 4)
+    nseg = int(use.sum())
+    w = np.ones(len(y))
+    coef = None
+    for _ in range(2):
+        # segments are contiguous in the flat arrays, so sums per segment are one reduceat each
+        XtX = np.add.reduceat((X[:, :, None] * X[:, None, :]) * w[:, None, None], seg_start, axis=0)
+        Xty = np.add.reduceat(X * (y * w)[:, None], seg_start, axis=0)
+        cond_ok = np.linalg.cond(XtX) < 1e10
+        XtX[~cond_ok] = np.eye(X.shape[1])
+        coef = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # (nseg, 4)
+        resid = y - np.einsum("ij,ij->i", X, coef[seg])
+        thr = 3.0 * np.maximum(spread[use], 1e-4)
+        w = (np.abs(resid) <= thr[seg]).astype(np.float64)
+    n_fit = np.bincount(seg, weights=w, minlength=nseg)
+    dof = np.maximum(n_fit - X.shape[1], 1)
+    rss = np.bincount(seg, weights=w * resid * resid, minlength=nseg)
+    var0 = np.linalg.inv(XtX)[:, 0, 0] * rss / dof
+    good = cond_ok & (n_fit >= config.quadric_min_points)
+    sel = np.flatnonzero(use)[good]
+    depth[sel] = coef[good, 0]
+    sigma[sel] = np.sqrt(var0[good])
+    n_used[sel] = n_fit[good].astype(np.int64)
+    return depth, sigma, n_used
+
+
+def _finish(res, live, enough, est, rays, b, camera, extrinsic):
+    """Write positions for the boxes that got a depth, status no-range for the rest."""
+    for j, i in enumerate(live.tolist()):
+        res.status[i] = STATUS_OK if enough[j] else STATUS_NO_RANGE
+    if est is None or len(est[0]) == 0:
+        return _finish_stats(res)
+    idx, depth, sigma, spread, n_used = est
+    out = live[idx]
+    p_cam = depth[:, None] * rays[idx]
+    p_lidar = (p_cam - extrinsic.t) @ extrinsic.R  # R^T (p_cam - t), row-vector form
+    res.position_cam[out] = p_cam
+    res.position_lidar[out] = p_lidar
+    res.range_m[out] = np.linalg.norm(p_lidar, axis=1)
+    res.sigma_m[out] = sigma
+    res.spread_m[out] = spread
+    res.n_points[out] = n_used
+    size_norm = 0.5 * ((b[idx, 2] - b[idx, 0]) / camera.fx + (b[idx, 3] - b[idx, 1]) / camera.fy)
+    res.head_size_m[out] = size_norm * p_cam[:, 2]
+    return _finish_stats(res)
+
+
+# --- accumulation ------------------------------------------------------------------------------
+
+
+class CloudAccumulator:
+    """The last ``max_frames`` clouds, merged into the newest frame's LiDAR coordinates.
+
+    ``add(points, stamp_ns, pose=None, still=True)``: ``pose`` is ``T_world_lidar`` (4x4) from
+    odometry for this frame. With poses, older clouds are moved into the current frame by
+    ``inv(T_now) @ T_then``. Without a pose the platform must be still to accumulate; a frame
+    with ``still=False`` and no pose clears the history (points from before the motion would be
+    in the wrong place). Frames older than ``max_age_ns`` are dropped.
+    """
+
+    def __init__(self, max_frames: int = 10, max_age_ns: int = 1_100_000_000):
+        if max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+        self.max_frames = max_frames
+        self.max_age_ns = max_age_ns
+        self._frames: deque[tuple[np.ndarray, int, np.ndarray | None]] = deque(maxlen=max_frames)
+        self.resets = 0
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def clear(self) -> None:
+        self._frames.clear()
+
+    def add(self, points: np.ndarray, stamp_ns: int, pose: np.ndarray | None = None, still: bool = True) -> np.ndarray:
+        """Add one frame; return the merged cloud (N, 3) in this frame's LiDAR coordinates."""
+        pts = _as_points(points)
+        if pose is not None:
+            pose = np.asarray(pose, dtype=np.float64)
+            if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+                raise FusionInputError("pose", f"expected a finite 4x4 transform, got shape {pose.shape}")
+            try:
+                from .calib_io import validate_rotation
+
+                validate_rotation(pose[:3, :3], "pose")
+            except CalibrationError as exc:
+                raise FusionInputError("pose", exc.reason) from exc
+        if self._frames:
+            last_pose = self._frames[-1][2]
+            mixed = (pose is None) != (last_pose is None)
+            if mixed or (pose is None and not still) or stamp_ns < self._frames[-1][1]:
+                self._frames.clear()
+                self.resets += 1
+        self._frames.append((pts, int(stamp_ns), pose))
+        while self._frames and stamp_ns - self._frames[0][1] > self.max_age_ns:
+            self._frames.popleft()
+        if len(self._frames) == 1:
+            return pts
+        if pose is None:
+            return np.concatenate([f[0] for f in self._frames], axis=0)
+        inv_now = np.linalg.inv(pose)
+        parts = []
+        for p, _, T in self._frames:  # at most max_frames iterations, each vectorised
+            M = inv_now @ T
+            parts.append(p.astype(np.float64, copy=False) @ M[:3, :3].T + M[:3, 3])
+        return np.concatenate(parts, axis=0)
+
+
+# --- the stateful front --------------------------------------------------------------------------
+
+
+class Fuser:
+    """Calibration + config + accumulation: ``fuse(points, boxes, stamp_ns)`` -> FusionResult.
+
+    The service holds one per camera. ``accumulate_frames`` > 1 merges that many recent clouds
+    (platform still, or moved by the odometry pose passed with each frame).
+    """
+
+    def __init__(self, camera: CameraInfo, extrinsic: Extrinsic, config: FusionConfig = FusionConfig(),
+                 accumulate_frames: int = 1, max_age_ns: int = 1_100_000_000):
+        self.camera = camera
+        self.extrinsic = extrinsic
+        self.config = config
+        self.accumulator = CloudAccumulator(accumulate_frames, max_age_ns)
+
+    def add_cloud(self, points: np.ndarray, stamp_ns: int, pose: np.ndarray | None = None,
+                  still: bool = True) -> np.ndarray:
+        """Feed one cloud to the accumulator; returns the merged cloud to fuse with."""
+        return self.accumulator.add(points, stamp_ns, pose, still)
+
+    def fuse(self, points: np.ndarray, boxes: np.ndarray, method: Method | None = None) -> FusionResult:
+        """Fuse boxes with an (already accumulated) cloud by the configured or the given method."""
+        m = method or self.config.method
+        fn = fuse_paper if m == "paper" else fuse_robust
+        return fn(points, boxes, self.camera, self.extrinsic, self.config)
