@@ -225,11 +225,12 @@ class Object3D(BaseModel):
     class_name: str
     score: float
     box: tuple[float, float, float, float]
-    position_lidar: Vec3
-    position_cam: Vec3
-    range_m: float
-    sigma_m: float
-    n_points: int
+    status: Literal["ok", "no-range"] = "ok"  # no-range: too few LiDAR points to place it
+    position_lidar: Vec3 | None = None
+    position_cam: Vec3 | None = None
+    range_m: float | None = None
+    sigma_m: float | None = None
+    n_points: int = 0
     head_size_m: float | None = None
     method: str = "robust"
 
