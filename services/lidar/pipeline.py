@@ -1,0 +1,68 @@
+"""The LiDAR core: datagram + receive time -> decoded packet -> host stamp -> frames (pure).
+
+Every source (live UDP, .lvx replay, an in-memory list) feeds :meth:`LidarPipeline.process`
+with the raw datagram and its host receive time; the service only moves the frames it returns
+onto the bus.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from .clock import MinDelayClock
+from .frames import Frame, FrameAssembler
+from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, CountingDecoder, StatusCode
+
+
+class LidarPipeline:
+    """Decode, convert the clock and assemble frames; bad datagrams are counted, never raised.
+
+    ``min_latency_ns=None`` assumes a packet leaves the sensor when its last point is measured,
+    i.e. removes one packet duration from the delay before clock estimation.
+    """
+
+    def __init__(
+        self,
+        period_ns: int = 100_000_000,
+        point_interval_ns: int = MID40_POINT_INTERVAL_NS,
+        min_latency_ns: int | None = None,
+        keep_no_returns: bool = False,
+        clock: MinDelayClock | None = None,
+    ) -> None:
+        if min_latency_ns is None:
+            min_latency_ns = (POINTS_PER_PACKET[0] - 1) * point_interval_ns
+        self.decoder = CountingDecoder()
+        self.clock = clock if clock is not None else MinDelayClock(min_latency_ns=min_latency_ns)
+        self.assembler = FrameAssembler(period_ns, point_interval_ns, keep_no_returns)
+        self.status = StatusCode(0)
+        self.status_changes = 0
+        self.sources: Counter[str] = Counter()
+
+    def process(self, datagram: bytes, host_ns: int) -> list[Frame]:
+        """One datagram from the data port and its receive time; returns completed frames."""
+        pkt = self.decoder.decode(datagram)
+        if pkt is None:
+            return []
+        if pkt.status.raw != self.status.raw:
+            self.status = pkt.status
+            self.status_changes += 1
+        stamp = self.clock.convert(pkt.timestamp_ns, host_ns, pkt.timestamp_type)
+        return self.assembler.push(pkt, stamp)
+
+    def flush(self) -> list[Frame]:
+        return self.assembler.flush()
+
+    def counters(self) -> dict[str, int]:
+        """Everything counted so far, flat, for the status queryable."""
+        s = self.assembler.stats
+        out = {
+            "packets": self.decoder.packets,
+            "frames": s.frames,
+            "packets_lost": s.packets_lost,
+            "reordered": s.reordered,
+            "late_points": s.late_points,
+            "no_returns": s.no_returns,
+            "clock_resets": self.clock.resets,
+        }
+        out.update({f"bad_packet.{k}": v for k, v in self.decoder.errors.items()})
+        return out
