@@ -148,10 +148,12 @@ def test_fake_bus_runs_service_logic_with_the_real_codec():
     stop = threading.Event()
     from shared.settings import ServiceSettings
 
-    t = threading.Thread(target=serve, args=("echo", ServiceSettings(robot="r"), main, bus), kwargs={"stop_event": stop})
+    ready = threading.Event()
+    t = threading.Thread(target=serve, args=("echo", ServiceSettings(robot="r"), main, bus),
+                         kwargs={"stop_event": stop, "ready": lambda svc: ready.set()})
     t.start()
     try:
-        assert wait_for(lambda: bus.alive(keys.all_alive("r")), 2)
+        assert ready.wait(2) and bus.alive(keys.all_alive("r"))
         bus.put(keys.cloud("r", "in"), PointCloud.empty(Header(stamp_ns=1, frame_id="l", seq=5)))
         bus.inject(keys.cloud("r", "in"), b"\x93garbage")
         assert [m.header.seq for m in bus.published[out_key]] == [5]
