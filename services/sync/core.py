@@ -1,0 +1,113 @@
+"""Image + cloud -> SyncedFrame, in both modes, without a bus (the service wires this to Zenoh).
+
+``nearest``: the approximate-time policy (:mod:`services.sync.policy`) on two topics, image (0)
+and cloud (1), pairs each image with one whole LiDAR frame; a pair whose stamps differ by more than
+``max_interval`` is never made. ``window``: :mod:`services.sync.window` cuts the points measured
+within +-W of the image instant out of consecutive frames.
+
+Time bases: an image's matching stamp is its header stamp plus ``camera_offset_ns`` (a fixed
+camera-to-LiDAR offset, measured once, e.g. with a flash on a board). A cloud's matching stamp is
+its first point's host time plus ``period/2`` by default (``cloud_stamp="middle"``): a 100 ms
+Mid-40 frame is best represented by its centre, not its start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from services.sync.policy import ApproximateTimeSync, SyncInputError
+from services.sync.window import WindowInputError, WindowSync
+from shared.schemas import Header, Image, PointCloud, SyncedFrame
+
+IMAGE, CLOUD = 0, 1
+
+
+class SyncFrameError(ValueError):
+    """A message the sync core refuses (wrong stamp type, out-of-order cloud); names it and why."""
+
+
+@dataclass
+class SyncParams:
+    """Parameters of :class:`FrameSync` (all times in ns)."""
+
+    mode: Literal["nearest", "window"] = "nearest"
+    max_interval_ns: int = 50_000_000
+    camera_offset_ns: int = 0
+    queue_size: int = 10
+    age_penalty: float = 0.1
+    image_lower_bound_ns: int = 0
+    cloud_lower_bound_ns: int = 0
+    cloud_stamp: Literal["start", "middle"] = "middle"
+    window_ns: int = 20_000_000
+    max_clouds: int = 8
+
+
+class FrameSync:
+    """Feed images and clouds in arrival order; get ``SyncedFrame`` messages back.
+
+    The synced frame's ``header.sync_id`` is the image's own header stamp: unique per camera and
+    stable across restarts of this service, so detections and objects can name their frame by it.
+    """
+
+    def __init__(self, params: SyncParams):
+        self.p = params
+        self.policy = ApproximateTimeSync(
+            2, params.queue_size, age_penalty=params.age_penalty, max_interval_ns=params.max_interval_ns,
+            inter_message_lower_bounds_ns=[params.image_lower_bound_ns, params.cloud_lower_bound_ns])
+        self.window = WindowSync(params.window_ns, max_clouds=params.max_clouds,
+                                 max_pending=max(params.queue_size, 1))
+        self.seq = 0
+
+    def image_stamp(self, img: Image) -> int:
+        return img.header.stamp_ns + self.p.camera_offset_ns
+
+    def cloud_stamp(self, cloud: PointCloud) -> int:
+        s = cloud.header.stamp_ns
+        return s + cloud.period_ns // 2 if self.p.cloud_stamp == "middle" else s
+
+    def add_image(self, img: Image) -> list[SyncedFrame]:
+        """Offer an image; returns the frames this completes (maybe none)."""
+        try:
+            if self.p.mode == "window":
+                return [self._window_frame(m.image, m.cloud) for m in self.window.add_image(self.image_stamp(img), img)]
+            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
+                    self.policy.add(IMAGE, self.image_stamp(img), img)]
+        except (SyncInputError, WindowInputError) as exc:
+            raise SyncFrameError(f"image seq={img.header.seq}: {exc}") from exc
+
+    def add_cloud(self, cloud: PointCloud) -> list[SyncedFrame]:
+        """Offer a LiDAR frame; returns the frames this completes (maybe none)."""
+        try:
+            if self.p.mode == "window":
+                return [self._window_frame(m.image, m.cloud) for m in self.window.add_cloud(cloud)]
+            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
+                    self.policy.add(CLOUD, self.cloud_stamp(cloud), cloud)]
+        except (SyncInputError, WindowInputError) as exc:
+            raise SyncFrameError(f"cloud seq={cloud.header.seq}: {exc}") from exc
+
+    def counters(self) -> dict[str, int]:
+        """Flat counters for the status queryable and the rate log."""
+        if self.p.mode == "window":
+            return {f"window.{k}": v for k, v in self.window.counters.items()} | {"frames": self.seq}
+        c = self.policy.counters
+        return {"frames": self.seq, "unmatched.image": c.unmatched[IMAGE], "unmatched.cloud": c.unmatched[CLOUD],
+                "overflow.image": c.overflow[IMAGE], "overflow.cloud": c.overflow[CLOUD],
+                "too_far.image": c.too_far[IMAGE], "too_far.cloud": c.too_far[CLOUD],
+                "out_of_order.image": c.out_of_order[IMAGE], "out_of_order.cloud": c.out_of_order[CLOUD]}
+
+    def _header(self, img: Image) -> Header:
+        self.seq += 1
+        return Header(stamp_ns=img.header.stamp_ns, frame_id=img.header.frame_id, seq=self.seq,
+                      sync_id=img.header.stamp_ns)
+
+    def _pair(self, img: Image, cloud: PointCloud) -> SyncedFrame:
+        return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="nearest",
+                           interval_ns=self.image_stamp(img) - self.cloud_stamp(cloud))
+
+    def _window_frame(self, img: Image, cloud: PointCloud) -> SyncedFrame:
+        # The window is centred on the image instant: interval = image - window centre = 0 by
+        # construction; the cut cloud's header.stamp_ns is the window start.
+        centre = cloud.header.stamp_ns + self.p.window_ns
+        return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="window",
+                           interval_ns=self.image_stamp(img) - centre)

@@ -1,0 +1,88 @@
+"""The sync service: image + cloud from the bus -> ``SyncedFrame`` on the sync key.
+
+Both inputs are FIFO subscriptions (the pairing needs every message, not only the newest); their
+worker threads feed one :class:`FrameSync` under a lock. Counters (status and rate log): ``frames``,
+``unmatched.image``/``unmatched.cloud`` and why (``overflow``, ``too_far``), ``rejected``; the
+``interval`` latency window holds |image - cloud| in ms.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Literal
+
+from pydantic import Field
+
+from services.sync.core import FrameSync, SyncFrameError, SyncParams
+from shared import keys
+from shared.schemas import Image, PointCloud, SyncedFrame
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+MS = 1_000_000
+
+
+class SyncSettings(ServiceSettings):
+    """Settings of ``python -m services.sync`` (environment ``CABBAGE_<FIELD>``)."""
+
+    cam: str = Field("cam0", description="camera name (image key and sync key)")
+    lidar: str = Field("lidar0", description="LiDAR name (cloud key)")
+    mode: Literal["nearest", "window"] = Field("nearest", description="nearest whole frame, or points within +-window_ms")
+    max_interval_ms: float = Field(50.0, ge=0, description="largest |image - cloud| of a pair (nearest mode)")
+    camera_offset_ms: float = Field(0.0, description="added to image stamps to put them on the LiDAR's time base")
+    queue_size: int = Field(10, ge=1, description="messages held per input while pairing")
+    age_penalty: float = Field(0.1, ge=0, description="preference for newer pairs (message_filters default)")
+    image_period_min_ms: float = Field(0.0, ge=0, description="lower bound on the image period (lets pairs out sooner)")
+    cloud_period_min_ms: float = Field(0.0, ge=0, description="lower bound on the cloud period")
+    cloud_stamp: Literal["start", "middle"] = Field("middle", description="which instant of a LiDAR frame is matched")
+    window_ms: float = Field(20.0, ge=0, lt=2000, description="W of window mode: points within +-W of the image")
+    max_clouds: int = Field(8, ge=1, description="clouds kept for window mode")
+
+
+def params_from(st: SyncSettings) -> SyncParams:
+    """Settings in ms -> the core's parameters in ns."""
+    return SyncParams(
+        mode=st.mode, max_interval_ns=int(st.max_interval_ms * MS), camera_offset_ns=int(st.camera_offset_ms * MS),
+        queue_size=st.queue_size, age_penalty=st.age_penalty, image_lower_bound_ns=int(st.image_period_min_ms * MS),
+        cloud_lower_bound_ns=int(st.cloud_period_min_ms * MS), cloud_stamp=st.cloud_stamp,
+        window_ns=int(st.window_ms * MS), max_clouds=st.max_clouds)
+
+
+def main(svc: Service) -> None:
+    """Subscribe to image and cloud, publish synced frames."""
+    st: SyncSettings = svc.settings  # type: ignore[assignment]
+    core = FrameSync(params_from(st))
+    lock = threading.Lock()
+    pub = svc.publisher(keys.frame(st.robot, st.cam), SyncedFrame, qos="drop", name="frame")
+    published: dict[str, int] = {}
+
+    def emit(frames: list[SyncedFrame]) -> None:
+        for f in frames:
+            pub.put(f)
+            svc.stats.observe("interval", abs(f.interval_ns) / MS)
+        # Mirror the core's counters into the service stats so rate log and status show them.
+        for k, v in core.counters().items():
+            if v != published.get(k, 0):
+                svc.stats.inc(k, v - published.get(k, 0))
+                published[k] = v
+
+    def on(kind: str, fn):
+        def handler(msg) -> None:
+            # One lock for pairing and publishing: frames leave in the order they were made and the
+            # counter mirror is not raced by the other input's worker.
+            with lock:
+                try:
+                    frames = fn(msg)
+                except SyncFrameError as exc:
+                    svc.stats.inc(f"rejected.{kind}")
+                    svc.log.warning("%s", exc)
+                    return
+                emit(frames)
+        return handler
+
+    svc.subscribe(keys.image(st.robot, st.cam), Image, on("image", core.add_image), mode="fifo", depth=32,
+                  name="image")
+    svc.subscribe(keys.cloud(st.robot, st.lidar), PointCloud, on("cloud", core.add_cloud), mode="fifo", depth=16,
+                  name="cloud")
+    svc.add_info(lambda: {"mode": st.mode, "max_interval_ms": st.max_interval_ms, "held": core.policy.held(),
+                          "window_pending": core.window.pending()})
