@@ -1,0 +1,139 @@
+""".lvx v1 write / read back, header golden bytes, bad files, replay sources."""
+
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from services.lidar import protocol as p
+from services.lidar.lvx import LvxDevice, LvxFormatError, LvxReader, LvxSource, LvxWriter, MemorySource
+from services.lidar.pipeline import LidarPipeline
+
+
+def packets(n, t0=2_000_000_000, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        pts = p.cartesian_points(rng.integers(-9000, 9000, (100, 3)), rng.integers(0, 256, 100))
+        out.append(p.encode_packet(pts, t0 + i * 1_000_000, status=i % 3))
+    return out
+
+
+def test_write_and_read_back(tmp_path):
+    path = tmp_path / "a.lvx"
+    pk = packets(230)
+    dev = LvxDevice("3GGDJ6K00100411", index=0, extrinsic_enable=1, roll=1.5, pitch=-2.0, yaw=90.0, x=0.1, y=-0.2, z=1.2)
+    with LvxWriter(path, [dev]) as w:
+        for raw in pk:
+            w.write(raw)
+    assert w.frames == 5  # 50 ms frames of 1 ms packets: 50, 50, 50, 50, 30
+    r = LvxReader(path)
+    assert r.version == (1, 1, 0, 0) and r.frame_duration_ms == 50
+    d = r.devices[0]
+    assert d.lidar_code == "3GGDJ6K00100411" and d.extrinsic_enable == 1
+    assert d.yaw == pytest.approx(90.0) and d.z == pytest.approx(1.2)
+    frames = list(r.frames())
+    assert [i for i, _ in frames] == [0, 1, 2, 3, 4]
+    assert [len(f) for _, f in frames] == [50, 50, 50, 50, 30]
+    back = [raw for _, raw in r.packets()]
+    assert back == pk and not r.errors
+
+
+def test_header_bytes_by_hand(tmp_path):
+    path = tmp_path / "h.lvx"
+    with LvxWriter(path, [LvxDevice("ABC", index=0)]) as w:
+        w.write(packets(1)[0])
+    raw = path.read_bytes()
+    assert raw[:16] == b"livox_tech" + b"\0" * 6
+    assert raw[16:20] == bytes([1, 1, 0, 0])
+    assert raw[20:24] == bytes([0x67, 0xA7, 0x0E, 0xAC])
+    assert struct.unpack_from("<IB", raw, 24) == (50, 1)
+    dev = raw[29:88]
+    assert dev[:3] == b"ABC" and dev[32:35] == bytes([0, 1, 0])
+    cur, nxt, idx = struct.unpack_from("<QQQ", raw, 88)
+    assert (cur, idx) == (88, 0) and nxt == 88 + 24 + 1 + 1318 == len(raw)
+    assert raw[112] == 0 and raw[113] == 5  # device index, then the packet's version byte
+
+
+@pytest.mark.parametrize(
+    ("patch", "reason"),
+    [
+        (lambda b: b"LIVOX_TECH" + b[10:], "signature"),
+        (lambda b: b[:20] + b"\0\0\0\0" + b[24:], "magic"),
+        (lambda b: b[:17] + b"\x00" + b[18:], "version"),
+        (lambda b: b[:40], "truncated device info"),
+        (lambda b: b[:96] + struct.pack("<Q", 10**9) + b[104:], "do not fit"),
+    ],
+)
+def test_bad_files_named(tmp_path, patch, reason):
+    good = tmp_path / "g.lvx"
+    with LvxWriter(good, [LvxDevice("X")]) as w:
+        w.write(packets(1)[0])
+    bad = tmp_path / "b.lvx"
+    bad.write_bytes(patch(good.read_bytes()))
+    with pytest.raises(LvxFormatError, match=reason) as info:
+        list(LvxReader(bad).packets())
+    assert str(bad) in str(info.value)
+
+
+def test_unknown_data_type_package_is_counted_and_skipped(tmp_path):
+    path = tmp_path / "u.lvx"
+    pk = packets(120)
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in pk:
+            w.write(raw)
+    data = bytearray(path.read_bytes())
+    # corrupt the data type of the 3rd package of the first frame
+    first_pkg = 88 + 24
+    data[first_pkg + 2 * 1319 + 1 + 9] = 0x33
+    path.write_bytes(bytes(data))
+    r = LvxReader(path)
+    back = list(r.packets())
+    assert r.errors["unknown_data_type"] == 1
+    assert len(back) == 120 - 48  # the rest of that frame is skipped, later frames survive
+
+
+def test_fast_replay_feeds_pipeline(tmp_path):
+    path = tmp_path / "r.lvx"
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in packets(500):
+            w.write(raw)
+    pipe = LidarPipeline()
+    frames = []
+    for raw, host in LvxSource(path, realtime=False).packets():
+        frames += pipe.process(raw, host)
+    frames += pipe.flush()
+    assert sum(len(f) for f in frames) + pipe.counters()["no_returns"] == 500 * 100
+    assert pipe.counters()["packets_lost"] == 0
+
+
+def test_realtime_replay_is_paced(tmp_path):
+    path = tmp_path / "rt.lvx"
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in packets(200):
+            w.write(raw)
+    t0 = time.monotonic()
+    n = sum(1 for _ in LvxSource(path, realtime=True).packets())
+    elapsed = time.monotonic() - t0
+    assert n == 200 and 0.18 <= elapsed < 1.0  # 200 packets of 1 ms
+
+
+def test_loop_keeps_device_time_increasing(tmp_path):
+    path = tmp_path / "l.lvx"
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in packets(60):
+            w.write(raw)
+    src = LvxSource(path, realtime=False, loop=True)
+    stamps = []
+    for raw, _ in src.packets():
+        stamps.append(p.decode_packet(raw).timestamp_ns)
+        if len(stamps) == 150:
+            src.stop()
+    assert np.all(np.diff(stamps) == 1_000_000)
+
+
+def test_memory_source():
+    pk = packets(3)
+    assert [h for _, h in MemorySource(pk, host0_ns=10).packets()] == [10, 1_000_010, 2_000_010]
+    assert list(MemorySource([(pk[0], 5)]).packets()) == [(pk[0], 5)]
