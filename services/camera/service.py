@@ -1,0 +1,171 @@
+"""The camera service: frames from a source onto the camera key as ``Image`` messages.
+
+Two threads. The capture thread reads the source as fast as it delivers (a device must be drained
+or its driver queue fills up with stale frames), applies the frame-rate limit, and hands the newest
+frame to a latest-only slot; a frame overwritten there before it was encoded is counted as dropped.
+The publish thread JPEG-encodes (or wraps raw BGR) and publishes. Counters: ``frames.captured``,
+``frames.dropped``, ``frames.rate_limited``, ``frames.late`` (capture-to-publish over ``late_ms``,
+or a replay slot missed), ``source.reopens``, ``source.failures``; latencies ``encode`` and
+``capture_to_publish`` (ms).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+from pydantic import Field
+
+from services.camera.sources import Frame, FrameSource, ReopeningSource, SourceError, open_source
+from shared import keys
+from shared.bus import BoundedQueue
+from shared.schemas import Header, Image
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+
+class CameraSettings(ServiceSettings):
+    """Settings of ``python -m services.camera`` (environment ``CABBAGE_<FIELD>``)."""
+
+    cam: str = Field("cam0", description="camera name, part of the image key")
+    source: str = Field("sim://field", description="frame source URL (device index, rtsp://, gst:, file, folder, sim://)")
+    frame_id: str = Field("camera", description="header.frame_id of published images")
+    encoding: Literal["jpeg", "bgr8"] = Field("jpeg", description="jpeg or raw bgr8")
+    jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality")
+    max_fps: float = Field(0.0, ge=0, description="publish at most this many frames/s (0: no limit)")
+    replay_fps: float | None = Field(None, gt=0, description="pace for files/folders (default: the file's own rate; folders 10)")
+    loop: bool = Field(False, description="start files and folders over at their end")
+    stamp_offset_ms: float = Field(0.0, description="subtracted from the host capture time (exposure + transfer delay)")
+    late_ms: float = Field(100.0, gt=0, description="capture-to-publish time beyond which a frame counts as late")
+    backoff_s: float = Field(0.5, gt=0, description="first reopen delay of a live source that failed")
+    max_backoff_s: float = Field(10.0, gt=0, description="largest reopen delay")
+    stop_at_end: bool = Field(True, description="stop the service when a finite source ends")
+
+
+class RateLimiter:
+    """Lets a frame through when at least ``1/max_fps`` has passed since the last one let through."""
+
+    def __init__(self, max_fps: float):
+        # 2 % slack so that a 30 fps device under a 30 fps limit is not thinned by jitter.
+        self.min_gap_ns = int(0.98e9 / max_fps) if max_fps > 0 else 0
+        self._last: int | None = None
+
+    def allow(self, stamp_ns: int) -> bool:
+        if self.min_gap_ns and self._last is not None and stamp_ns - self._last < self.min_gap_ns:
+            return False
+        self._last = stamp_ns
+        return True
+
+
+def make_image(frame: Frame, seq: int, settings: CameraSettings) -> Image:
+    """The ``Image`` message of one frame: stamp corrected by the exposure/transfer offset."""
+    stamp = frame.stamp_ns - int(round(settings.stamp_offset_ms * 1e6))
+    header = Header(stamp_ns=stamp, frame_id=settings.frame_id, seq=seq)
+    return Image.from_bgr(frame.bgr, header, encoding=settings.encoding, quality=settings.jpeg_quality)
+
+
+def open_configured_source(settings: CameraSettings, should_stop) -> FrameSource:
+    """Open ``settings.source``; live sources come wrapped in a reopen-with-backoff loop."""
+    url = settings.source
+
+    def opener() -> FrameSource:
+        return open_source(url, fps=settings.replay_fps, loop=settings.loop)
+
+    first = opener()  # a bad URL or missing file fails here, at start, with its reason
+    if not first.live:
+        return first
+    wrapped = ReopeningSource(opener, url, backoff_s=settings.backoff_s, max_backoff_s=settings.max_backoff_s,
+                              should_stop=should_stop)
+    wrapped._src, wrapped.opens = first, 1
+    return wrapped
+
+
+def main(svc: Service, source: FrameSource | None = None) -> None:
+    """Wire a source to the camera key. ``source`` overrides ``settings.source`` (tests, sim)."""
+    st: CameraSettings = svc.settings  # type: ignore[assignment]
+    stats = svc.stats
+    pub = svc.publisher(keys.image(st.robot, st.cam), Image, qos="drop", name="image")
+    src = source or open_configured_source(st, lambda: svc.stopping)
+    svc.on_stop(src.close)
+    slot = BoundedQueue(1)
+    limiter = RateLimiter(st.max_fps)
+    late_ns = int(st.late_ms * 1e6)
+    seen_late = {"replay": 0}
+
+    def info() -> dict:
+        d = {"source": st.source, "encoding": st.encoding, "cam": st.cam}
+        if isinstance(src, ReopeningSource):
+            d.update(reopens=max(src.opens - 1, 0), failures=src.failures, last_error=src.last_error)
+        return d
+
+    svc.add_info(info)
+
+    def capture() -> None:
+        try:
+            while not svc.stopping:
+                try:
+                    frame = src.read()
+                except SourceError as exc:  # a finite source that breaks mid-way
+                    stats.inc("source.failures")
+                    svc.log.error("%s", exc)
+                    break
+                if isinstance(src, ReopeningSource):
+                    _sync_counter(stats, "source.reopens", max(src.opens - 1, 0))
+                    _sync_counter(stats, "source.failures", src.failures)
+                replay_late = getattr(getattr(src, "inner", src), "late", 0) or 0
+                if replay_late > seen_late["replay"]:
+                    stats.inc("frames.late", replay_late - seen_late["replay"])
+                    seen_late["replay"] = replay_late
+                if frame is None:
+                    svc.log.info("source %s ended", st.source)
+                    if st.stop_at_end:
+                        slot_drained(slot)
+                        svc.stop()
+                    break
+                stats.inc("frames.captured")
+                if not limiter.allow(frame.stamp_ns):
+                    stats.inc("frames.rate_limited")
+                    continue
+                if not slot.put(frame):
+                    stats.inc("frames.dropped")
+        finally:
+            slot.close()
+
+    def publish() -> None:
+        seq = 0
+        while True:
+            frame = slot.get(timeout=0.2)
+            if frame is None:
+                if slot.closed and not len(slot):
+                    return
+                continue
+            t0 = time.perf_counter()
+            try:
+                msg = make_image(frame, seq, st)
+            except ValueError as exc:  # e.g. a frame of a shape the encoder refuses
+                stats.inc("frames.bad")
+                svc.log.warning("frame %d from %s not published: %s", frame.index, st.source, exc)
+                continue
+            stats.observe("encode", (time.perf_counter() - t0) * 1e3)
+            pub.put(msg)
+            lat = time.time_ns() - frame.stamp_ns
+            stats.observe("capture_to_publish", lat / 1e6)
+            if lat > late_ns:
+                stats.inc("frames.late")
+            seq += 1
+
+    svc.thread(capture, "camera-capture")
+    svc.thread(publish, "camera-publish")
+
+
+def slot_drained(slot: BoundedQueue, timeout_s: float = 2.0) -> None:
+    """Give the publisher time to send the last frame of a finite source before stopping."""
+    end = time.monotonic() + timeout_s
+    while len(slot) and time.monotonic() < end:
+        time.sleep(0.005)
+
+
+def _sync_counter(stats, name: str, value: int) -> None:
+    have = stats.get(name)
+    if value > have:
+        stats.inc(name, value - have)
