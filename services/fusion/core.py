@@ -174,7 +174,8 @@ def _as_boxes(boxes: np.ndarray) -> np.ndarray:
 
 def _finite_points(pts: np.ndarray, stats: FrameStats) -> np.ndarray:
     stats.points_in = len(pts)
-    good = np.isfinite(pts).all(axis=1)
+    # NaN and inf survive a sum (inf - inf is NaN), and one 1-D test is much faster than all(axis=1)
+    good = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
     n_bad = int(len(pts) - np.count_nonzero(good))
     stats.points_nonfinite = n_bad
     return pts[good] if n_bad else pts
@@ -210,10 +211,13 @@ def _finish_stats(res: FusionResult) -> FusionResult:
 
 
 def project_points(p_cam: np.ndarray, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (u, v) of camera-frame points (Z > 0 assumed), plumb_bob distortion applied."""
-    z = p_cam[:, 2]
-    x = p_cam[:, 0] / z
-    y = p_cam[:, 1] / z
+    """Pixel coordinates (u, v) of camera-frame points (N, 3) with Z > 0, plumb_bob distortion applied."""
+    return _project_columns(p_cam[:, 0], p_cam[:, 1], p_cam[:, 2], camera)
+
+
+def _project_columns(X, Y, Z, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+    x = X / Z
+    y = Y / Z
     d = camera.plumb_bob()
     if np.any(d):
         k1, k2, p1, p2, k3 = d
@@ -318,33 +322,39 @@ def fuse_paper(
 def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, sb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) for every projected point inside every shrunk box.
 
-    Points are sorted by u once; each box then scans only its own u-strip, so the cost is
-    O(N log N + sum of strip sizes) rather than O(N * B).
+    Points are bucketed by integer pixel column with a stable int16 argsort (a radix sort in
+    numpy, O(N)); each box then scans only its own column strip, so the cost is
+    O(N + sum of strip sizes) rather than O(N * B). ``u`` must lie in [0, 32767).
     """
-    order = np.argsort(u, kind="stable")
-    us = u[order]
-    lo = np.searchsorted(us, sb[:, 0], side="left")
-    hi = np.searchsorted(us, sb[:, 2], side="right")
+    col = u.astype(np.int16)  # truncation == floor for u >= 0
+    order = np.argsort(col, kind="stable")
+    cs = col[order]
+    lo = np.searchsorted(cs, np.floor(sb[:, 0]).astype(np.int16), side="left")
+    hi = np.searchsorted(cs, np.floor(sb[:, 2]).astype(np.int16), side="right")
     counts = np.maximum(hi - lo, 0)
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     box_of = np.repeat(np.arange(len(sb)), counts)
-    # position inside each strip: a global arange minus the strip's start offset
-    starts = np.cumsum(counts) - counts
-    within = np.arange(total) - np.repeat(starts, counts)
-    pi = order[np.repeat(lo, counts) + within]
-    vv = v[pi]
-    keep = (vv >= sb[box_of, 1]) & (vv <= sb[box_of, 3])
+    # index into the sorted order: a global arange shifted per strip to that strip's start
+    shift = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+    pi = order[np.arange(total) + shift]
+    uu, vv = u[pi], v[pi]
+    keep = ((uu >= np.repeat(sb[:, 0], counts)) & (uu <= np.repeat(sb[:, 2], counts))
+            & (vv >= np.repeat(sb[:, 1], counts)) & (vv <= np.repeat(sb[:, 3], counts)))
     return pi[keep], box_of[keep]
 
 
 def _orthonormal_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors perpendicular to each unit ray in d (B, 3) and to each other."""
-    helper = np.where(np.abs(d[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    e1 = np.cross(d, helper)
+    """Two unit vectors perpendicular to each unit ray in d (B, 3) and to each other.
+
+    Camera rays have d_z > 0 (they point into the image), so e1 = normalise(y_axis x d) is never
+    degenerate; e2 = d x e1.
+    """
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    e1 = np.stack([dz, np.zeros_like(dz), -dx], axis=1)  # (0, 1, 0) x d
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(d, e1)
+    e2 = np.stack([dy * e1[:, 2] - dz * e1[:, 1], dz * e1[:, 0] - dx * e1[:, 2], dx * e1[:, 1] - dy * e1[:, 0]], axis=1)
     return e1, e2
 
 
@@ -371,18 +381,26 @@ def fuse_robust(
     centres = np.stack([(boxes[live, 0] + boxes[live, 2]) / 2, (boxes[live, 1] + boxes[live, 3]) / 2], 1)
     rays = _undistorted_rays(centres, camera)  # (nb, 3)
     # the cloud in the camera frame, projected once for all boxes
-    pc = pts.astype(np.float64, copy=False) @ extrinsic.R.T + extrinsic.t
-    front = np.flatnonzero(pc[:, 2] > config.min_depth_m)
-    pc = pc[front]
-    res.stats.points_projected = int(len(pc))
-    u, v = project_points(pc, camera)
+    # the cloud in the camera frame, projected once for all boxes; column arrays because
+    # (N, 3) @ (3, 3) and (N, 3) fancy indexing are several times slower than 1-D arithmetic
+    R, t = extrinsic.R, extrinsic.t
+    px, py, pz = pts[:, 0], pts[:, 1], pts[:, 2]
+    X = px * R[0, 0] + py * R[0, 1] + pz * R[0, 2] + t[0]
+    Y = px * R[1, 0] + py * R[1, 1] + pz * R[1, 2] + t[1]
+    Z = px * R[2, 0] + py * R[2, 1] + pz * R[2, 2] + t[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = _project_columns(X, Y, Z, camera)
+    # in front of the camera and inside the image: only those can be in a (clipped) box
+    keep = np.flatnonzero((Z > config.min_depth_m) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height))
+    res.stats.points_projected = int(keep.size)
+    X, Y, Z, u, v = X[keep], Y[keep], Z[keep], u[keep], v[keep]
     half = 0.5 * config.box_shrink
     cxb, cyb = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
     wb, hb = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
     shrunk = np.stack([cxb - half * wb, cyb - half * hb, cxb + half * wb, cyb + half * hb], 1)
     pi, bi = _pairs_in_boxes(u, v, shrunk)
     # near the ray: depth s along the ray, lateral distance from it
-    q = pc[pi]
+    q = np.stack([X[pi], Y[pi], Z[pi]], axis=1).astype(np.float64)
     s = np.einsum("ij,ij->i", q, rays[bi])
     lat2 = np.einsum("ij,ij->i", q, q) - s * s
     near = (lat2 <= config.ray_radius_m**2) & (s > 0)
@@ -467,22 +485,31 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
     y = s[flat]
     X = np.stack([np.ones_like(a), a, bb, a * a + bb * bb], axis=1)  # (M, 4)
     nseg = int(use.sum())
-    w = np.ones(len(y))
-    coef = None
-    for _ in range(2):
+    outer = X[:, :, None] * X[:, None, :]  # (M, 4, 4)
+
+    def fit(w):
         # segments are contiguous in the flat arrays, so sums per segment are one reduceat each
-        XtX = np.add.reduceat((X[:, :, None] * X[:, None, :]) * w[:, None, None], seg_start, axis=0)
+        XtX = np.add.reduceat(outer * w[:, None, None], seg_start, axis=0)
         Xty = np.add.reduceat(X * (y * w)[:, None], seg_start, axis=0)
-        cond_ok = np.linalg.cond(XtX) < 1e10
-        XtX[~cond_ok] = np.eye(X.shape[1])
-        coef = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # (nseg, 4)
+        # lateral coordinates are scaled to ~[-1, 1], so a healthy spread gives det(XtX / n) of
+        # order 1e-3; points on one line or at one spot give ~0 and keep the median
+        n = np.maximum(XtX[:, 0, 0], 1.0)
+        ok = np.linalg.det(XtX / n[:, None, None]) > 1e-9
+        XtX[~ok] = np.eye(4)
+        inv = np.linalg.inv(XtX)  # needed for the variance too, so no separate solve
+        coef = np.einsum("sij,sj->si", inv, Xty)  # (nseg, 4)
         resid = y - np.einsum("ij,ij->i", X, coef[seg])
-        thr = 3.0 * np.maximum(spread[use], 1e-4)
-        w = (np.abs(resid) <= thr[seg]).astype(np.float64)
+        return inv, coef, resid, ok
+
+    # fit, drop points beyond 3 RMS of their segment's residuals (leaves, stray returns), refit
+    _, _, resid, _ = fit(np.ones(len(y)))
+    rms = np.sqrt(np.bincount(seg, weights=resid * resid, minlength=nseg) / sz_u)
+    w = (np.abs(resid) <= 3.0 * np.maximum(rms, 1e-4)[seg]).astype(np.float64)
+    inv, coef, resid, cond_ok = fit(w)
     n_fit = np.bincount(seg, weights=w, minlength=nseg)
-    dof = np.maximum(n_fit - X.shape[1], 1)
+    dof = np.maximum(n_fit - 4, 1)
     rss = np.bincount(seg, weights=w * resid * resid, minlength=nseg)
-    var0 = np.linalg.inv(XtX)[:, 0, 0] * rss / dof
+    var0 = inv[:, 0, 0] * rss / dof
     good = cond_ok & (n_fit >= config.quadric_min_points)
     sel = np.flatnonzero(use)[good]
     depth[sel] = coef[good, 0]
