@@ -1,0 +1,218 @@
+"""Vectorised ray casting against the scene geometry: a ground height field and ellipsoids.
+
+Pure numpy/scipy; no loop over rays. Ellipsoids are grouped by owner (one plant, one weed); a ray is
+tested against an owner's ellipsoids only when it crosses the owner's bounding sphere, which keeps
+the work near (rays x ellipsoids actually nearby) instead of (rays x every ellipsoid in the field).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+from services.sim.errors import RayInputError
+
+NO_HIT = -2
+GROUND = -1
+
+
+@dataclass
+class HeightField:
+    """Soil height z(x, y) on a regular grid; bilinear between nodes, clamped outside."""
+
+    z: np.ndarray  # (ny, nx) float32, row = y index, column = x index
+    x0: float
+    y0: float
+    res: float
+
+    def __post_init__(self) -> None:
+        self.zmin = float(self.z.min())
+        self.zmax = float(self.z.max())
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height at world (x, y); any shape."""
+        coords = np.stack([(np.ravel(y) - self.y0) / self.res, (np.ravel(x) - self.x0) / self.res])
+        h = map_coordinates(self.z, coords, order=1, mode="nearest", prefilter=False)
+        return h.reshape(np.shape(x))
+
+    def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Upward unit normal from central differences; shape (..., 3)."""
+        e = self.res
+        dzdx = (self.height(x + e, y) - self.height(x - e, y)) / (2 * e)
+        dzdy = (self.height(x, y + e) - self.height(x, y - e)) / (2 * e)
+        n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+@dataclass
+class EllipsoidSet:
+    """Ellipsoids ``X = centre + A u, |u| = 1``, grouped by owner.
+
+    ``owner_ell`` lists each owner's ellipsoid indices, padded with -1, so the caster can gather an
+    owner's parts for every ray that reaches it in one fancy-index.
+    """
+
+    centre: np.ndarray  # (M, 3)
+    A: np.ndarray  # (M, 3, 3): columns are the scaled semi-axes
+    owner: np.ndarray  # (M,) int
+    n_owners: int
+
+    def __post_init__(self) -> None:
+        m = len(self.centre)
+        self.A_inv = np.linalg.inv(self.A) if m else np.zeros((0, 3, 3))
+        self.radius = np.linalg.norm(self.A, axis=1).max(axis=1) if m else np.zeros(0)
+        counts = np.bincount(self.owner, minlength=self.n_owners) if m else np.zeros(self.n_owners, int)
+        width = int(counts.max()) if self.n_owners and m else 1
+        self.owner_ell = np.full((self.n_owners, width), -1, dtype=np.int64)
+        order = np.argsort(self.owner, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        slot = np.arange(m) - np.repeat(starts, counts)
+        self.owner_ell[self.owner[order], slot] = order
+        # Bounding sphere of each owner: centre of its parts' centres, radius covering every part.
+        self.owner_centre = np.zeros((self.n_owners, 3))
+        self.owner_radius = np.zeros(self.n_owners)
+        if m:
+            for k in range(3):
+                self.owner_centre[:, k] = np.bincount(self.owner, self.centre[:, k], self.n_owners)
+            self.owner_centre /= np.maximum(counts, 1)[:, None]
+            reach = np.linalg.norm(self.centre - self.owner_centre[self.owner], axis=1) + self.radius
+            np.maximum.at(self.owner_radius, self.owner, reach)
+
+    @property
+    def top(self) -> np.ndarray:
+        """Highest point of each ellipsoid, (M, 3): maximise z = c_z + a3 . u over |u| = 1."""
+        a3 = self.A[:, 2, :]
+        u = a3 / np.linalg.norm(a3, axis=1, keepdims=True)
+        return self.centre + np.einsum("mij,mj->mi", self.A, u)
+
+
+def check_rays(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and broadcast ray input; raise `RayInputError` naming what is wrong."""
+    d = np.asarray(dirs, dtype=float)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise RayInputError("dirs", f"shape {d.shape}, want (N, 3)")
+    o = np.broadcast_to(np.asarray(origins, dtype=float), d.shape)
+    if not np.isfinite(d).all():
+        raise RayInputError("dirs", f"{int((~np.isfinite(d)).any(axis=1).sum())} rays hold NaN or inf")
+    if not np.isfinite(o).all():
+        raise RayInputError("origins", "NaN or inf")
+    n = np.linalg.norm(d, axis=1)
+    if len(n) and n.min() < 1e-9:
+        raise RayInputError("dirs", f"{int((n < 1e-9).sum())} zero-length directions")
+    return o, d / n[:, None]
+
+
+def intersect_heightfield(
+    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.015, max_steps: int = 48, refine: int = 7
+) -> np.ndarray:
+    """Distance along each unit ray to its first crossing of the soil; NaN where it never meets it.
+
+    The ray is sampled between the heights zmax and zmin of the field (the only span where it can
+    cross), then the first sign change is refined by bisection.
+    """
+    o = np.broadcast_to(o, d.shape)
+    n = len(d)
+    t = np.full(n, np.nan)
+    down = d[:, 2] < -1e-9
+    above = o[:, 2] >= hf.height(o[:, 0], o[:, 1])
+    idx = np.nonzero(down & above)[0]
+    if not len(idx):
+        return t
+    oo, dd = o[idx], d[idx]
+    t0 = np.maximum((oo[:, 2] - hf.zmax) / -dd[:, 2], 0.0)
+    t1 = (oo[:, 2] - hf.zmin) / -dd[:, 2]
+    span = float((t1 - t0).max())
+    steps = int(np.clip(np.ceil(span / step_m), 1, max_steps))
+    s = np.linspace(0.0, 1.0, steps + 1)
+    ts = t0[:, None] + (t1 - t0)[:, None] * s[None, :]  # (n, steps+1)
+    px = oo[:, 0:1] + ts * dd[:, 0:1]
+    py = oo[:, 1:2] + ts * dd[:, 1:2]
+    f = oo[:, 2:3] + ts * dd[:, 2:3] - hf.height(px, py)
+    below = f <= 0.0
+    k = np.argmax(below, axis=1)  # first sample at or under the soil; t1 always is
+    rows = np.arange(len(idx))
+    hi = ts[rows, k]
+    lo = ts[rows, np.maximum(k - 1, 0)]
+    for _ in range(refine):
+        mid = 0.5 * (lo + hi)
+        p = oo + mid[:, None] * dd
+        under = p[:, 2] - hf.height(p[:, 0], p[:, 1]) <= 0.0
+        hi = np.where(under, mid, hi)
+        lo = np.where(under, lo, mid)
+    # Secant step inside the last bracket: exact for a plane, sub-0.1 mm elsewhere.
+    pl, ph = oo + lo[:, None] * dd, oo + hi[:, None] * dd
+    fl = pl[:, 2] - hf.height(pl[:, 0], pl[:, 1])
+    fh = ph[:, 2] - hf.height(ph[:, 0], ph[:, 1])
+    denom = fl - fh
+    frac = np.where(np.abs(denom) > 1e-15, fl / np.where(denom == 0, 1, denom), 0.0)
+    t[idx] = lo + np.clip(frac, 0.0, 1.0) * (hi - lo)
+    return t
+
+
+def intersect_ellipsoids(
+    es: EllipsoidSet, o: np.ndarray, d: np.ndarray, t_max: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """First hit of each unit ray with any ellipsoid: (distance or NaN, ellipsoid index or -1)."""
+    o = np.broadcast_to(o, d.shape)
+    n = len(d)
+    t_best = np.full(n, np.inf) if t_max is None else np.where(np.isnan(t_max), np.inf, t_max).astype(float)
+    hit = np.full(n, -1, dtype=np.int64)
+    if not len(es.centre) or not n:
+        return np.where(hit >= 0, t_best, np.nan), hit
+    # 1) owner bounding spheres. With origins o_i = o0 + delta_i the products separate, so the
+    #    (rays x owners) tests are two small matrix products.
+    o0 = o.mean(axis=0)
+    delta = o - o0
+    oc0 = es.owner_centre - o0  # (C, 3)
+    tca = d @ oc0.T - np.sum(d * delta, axis=1)[:, None]
+    dist2 = (oc0 * oc0).sum(1)[None, :] - 2.0 * (delta @ oc0.T) + (delta * delta).sum(1)[:, None]
+    perp2 = dist2 - tca * tca
+    r2 = es.owner_radius[None, :] ** 2
+    near = (perp2 <= r2) & (tca + es.owner_radius[None, :] > 0.0)
+    ri, ci = np.nonzero(near)
+    if not len(ri):
+        return np.full(n, np.nan), hit
+    # 2) every part of those owners.
+    parts = es.owner_ell[ci]  # (P, W)
+    ri = np.repeat(ri, parts.shape[1])
+    ei = parts.ravel()
+    keep = ei >= 0
+    ri, ei = ri[keep], ei[keep]
+    # 3) exact quadric in each ellipsoid's unit-sphere space.
+    Ainv = es.A_inv[ei]
+    op = np.einsum("pij,pj->pi", Ainv, o[ri] - es.centre[ei])
+    dp = np.einsum("pij,pj->pi", Ainv, d[ri])
+    a = (dp * dp).sum(1)
+    b = (op * dp).sum(1)
+    c = (op * op).sum(1) - 1.0
+    disc = b * b - a * c
+    ok = disc >= 0.0
+    sq = np.sqrt(np.where(ok, disc, 0.0))
+    t_near = (-b - sq) / a
+    t_far = (-b + sq) / a
+    # A ray starting inside an ellipsoid (c < 0) leaves it at t_far; that still is a surface hit.
+    t_hit = np.where(t_near > 1e-9, t_near, t_far)
+    ok &= t_hit > 1e-9
+    ri, ei, t_hit = ri[ok], ei[ok], t_hit[ok]
+    if not len(ri):
+        return np.where(hit >= 0, t_best, np.nan), hit
+    # 4) nearest per ray: sort by (ray, t) and keep the first of each ray.
+    order = np.lexsort((t_hit, ri))
+    ri, ei, t_hit = ri[order], ei[order], t_hit[order]
+    first = np.ones(len(ri), dtype=bool)
+    first[1:] = ri[1:] != ri[:-1]
+    ri, ei, t_hit = ri[first], ei[first], t_hit[first]
+    better = t_hit < t_best[ri]
+    t_best[ri[better]] = t_hit[better]
+    hit[ri[better]] = ei[better]
+    return np.where(hit >= 0, t_best, np.nan), hit
+
+
+def ellipsoid_normals(es: EllipsoidSet, idx: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Outward unit normals of ellipsoids ``idx`` at surface ``points``: n = A^-T A^-1 (p - c)."""
+    Ainv = es.A_inv[idx]
+    u = np.einsum("pij,pj->pi", Ainv, points - es.centre[idx])
+    n = np.einsum("pji,pj->pi", Ainv, u)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)

@@ -1,0 +1,288 @@
+"""Camera renderer: draws the scene as the rig's camera sees it at scene time t, with truth boxes.
+
+The soil is textured by tracing a coarse grid of pixel rays into the height field (the one the LiDAR
+hits) and interpolating the texture lookup in between; plants and weeds are the exact perspective
+outlines of their ellipsoids, painted far to near. Alongside the colour image an id buffer records
+which plant or weed owns each pixel; it gives each box its visible pixel count and occluded fraction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.sim.config import CameraEffects, CameraIntrinsics
+from services.sim.geometry import Pose, pixel_rays
+from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _orthonormal_pair
+
+SKY_BGR = (235, 215, 200)
+_K = 24  # outline points per ellipsoid
+_GRID = 8  # soil rays every _GRID pixels
+_NOISE_SIGMA0 = 8.0
+
+
+@dataclass
+class BoxTruth:
+    """Ground-truth box of one cabbage in one image (pixels, x right, y down)."""
+
+    plant: int  # index into Scene.plants
+    xyxy: tuple[float, float, float, float]  # amodal box clipped to the image
+    visible_px: int
+    amodal_px: int  # pixels the plant would cover in this image if nothing were in front of it
+    occluded: float  # 1 - visible / amodal
+    truncated: float  # share of the unclipped box outside the image
+
+
+@dataclass
+class Frame:
+    """One rendered image and what was in it."""
+
+    bgr: np.ndarray
+    ids: np.ndarray  # uint16 owner id + 1 per pixel, 0 = soil
+    t_s: float
+    pose: Pose
+    boxes: list[BoxTruth]
+
+
+def silhouettes(centre: np.ndarray, A: np.ndarray, A_inv: np.ndarray, eye: np.ndarray, k: int = _K
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """World points (M, k, 3) on each ellipsoid's outline as seen from ``eye``, and a validity mask.
+
+    In the ellipsoid's unit-sphere space the eye sits at o'; the tangent points form the circle
+    u . o' = 1 on the sphere. Mapping that circle back gives the exact outline under perspective.
+    """
+    op = np.einsum("mij,mj->mi", A_inv, eye - centre)
+    l2 = (op * op).sum(1)
+    ok = l2 > 1.0 + 1e-6  # the eye is outside the ellipsoid
+    l2s = np.where(ok, l2, 2.0)
+    cc = op / l2s[:, None]
+    rho = np.sqrt(1.0 - 1.0 / l2s)
+    e1, e2 = _orthonormal_pair(op)
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    u = cc[:, None] + rho[:, None, None] * (np.cos(th)[None, :, None] * e1[:, None] + np.sin(th)[None, :, None] * e2[:, None])
+    return centre[:, None] + np.einsum("mij,mkj->mki", A, u), ok
+
+
+def ground_points(scene: Scene, origin: np.ndarray, d: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """Where unit rays from ``origin`` meet the soil, by fixed-point iteration on the height field.
+
+    Used for texturing only: it starts from the plane z = 0 and converges in a few steps on the
+    gentle relief (the LiDAR uses the exact march in `intersect_heightfield`). NaN where a ray
+    points at or above the horizon.
+    """
+    down = d[:, 2] < -1e-6
+    dz = np.where(down, d[:, 2], -1.0)
+    t = origin[2] / -dz
+    X = origin + t[:, None] * d
+    for _ in range(iterations):
+        h = scene.hf.height(X[:, 0], X[:, 1])
+        t = (origin[2] - h) / -dz
+        X = origin + t[:, None] * d
+    X[~down | (t <= 0)] = np.nan
+    return X
+
+
+class CameraRenderer:
+    """Renders frames of one scene for one camera; keeps the per-camera precomputation."""
+
+    def __init__(self, scene: Scene, intrinsics: CameraIntrinsics | None = None,
+                 effects: CameraEffects | None = None) -> None:
+        self.scene = scene
+        self.K = intrinsics or scene.config.rig.intrinsics
+        self.effects = effects or scene.config.camera
+        W, H = self.K.width, self.K.height
+        self.gw, self.gh = math.ceil(W / _GRID), math.ceil(H / _GRID)
+        # Coarse samples at the pixel positions cv2.resize maps grid cells to, so the upsampled
+        # lookup is exact at the samples.
+        gu = (np.arange(self.gw) + 0.5) * W / self.gw - 0.5
+        gv = (np.arange(self.gh) + 0.5) * H / self.gh - 0.5
+        uu, vv = np.meshgrid(gu, gv)
+        self._grid_rays = pixel_rays(uu, vv, self.K).reshape(-1, 3)
+        nrng = np.random.default_rng(np.random.SeedSequence([scene.config.seed, 7]))
+        self._noise = np.clip(128 + _NOISE_SIGMA0 * nrng.standard_normal((H + 32, W + 32, 3)), 0, 255).astype(np.uint8)
+
+    # -- soil ---------------------------------------------------------------------------------
+    def _soil(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        sc = self.scene
+        d = self._grid_rays @ pose.R.T
+        X = ground_points(sc, pose.origin, d)
+        mx = ((X[:, 0] - sc.tex_x0) / sc.tex_res - 0.5).reshape(self.gh, self.gw)
+        my = ((X[:, 1] - sc.tex_y0) / sc.tex_res - 0.5).reshape(self.gh, self.gw)
+        sky = ~np.isfinite(mx)
+        mx[sky] = -1e5
+        my[sky] = -1e5
+        size = (self.K.width, self.K.height)
+        mapx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+        mapy = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+        m1, m2 = cv2.convertMaps(mapx, mapy, cv2.CV_16SC2)  # fixed-point maps remap twice as fast
+        img = cv2.remap(sc.texture, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=SKY_BGR)
+        centre = X[(self.gh // 2) * self.gw + self.gw // 2]
+        return img, centre
+
+    # -- plants -------------------------------------------------------------------------------
+    def _visible_owners(self, pose: Pose) -> np.ndarray:
+        es = self.scene.ell
+        pc = (es.owner_centre - pose.origin) @ pose.R
+        r = es.owner_radius
+        tx = (self.K.width / 2 + 8) / self.K.fx
+        ty = (self.K.height / 2 + 8) / self.K.fy
+        z = pc[:, 2]
+        keep = (z + r > 0.05) & (np.abs(pc[:, 0]) <= np.maximum(z, 0) * tx + 1.5 * r)
+        keep &= np.abs(pc[:, 1]) <= np.maximum(z, 0) * ty + 1.5 * r
+        return np.nonzero(keep)[0]
+
+    def render(self, t_s: float, effects: CameraEffects | None = None, with_truth: bool = True) -> Frame:
+        """Render the frame at scene time ``t_s`` (the middle of the exposure)."""
+        sc, K = self.scene, self.K
+        fx = effects or self.effects
+        pose = sc.kin.camera_pose(t_s)
+        img, ground_centre = self._soil(pose)
+        ids = np.zeros((K.height, K.width), np.uint16)
+        owners = self._visible_owners(pose)
+        es = sc.ell
+        sel = es.owner_ell[owners].ravel()
+        sel = sel[sel >= 0]
+        boxes: list[BoxTruth] = []
+        if len(sel):
+            X, ok = silhouettes(es.centre[sel], es.A[sel], es.A_inv[sel], pose.origin)
+            P = (X - pose.origin) @ pose.R  # camera frame
+            ok &= (P[..., 2] > 0.02).all(axis=1)
+            uv = np.stack([K.fx * P[..., 0] / P[..., 2] + K.cx, K.fy * P[..., 1] / P[..., 2] + K.cy], -1)
+            sel, uv = sel[ok], uv[ok]
+            depth = np.linalg.norm(es.centre[sel] - pose.origin, axis=1)
+            order = np.argsort(-depth, kind="stable")
+            sel, uv = sel[order], uv[order]
+            self._paint(img, ids, sel, uv, pose)
+            if with_truth:
+                boxes = self._boxes(ids, sel, uv)
+        img = self._camera_effects(img, fx, pose, ground_centre, t_s)
+        return Frame(bgr=img, ids=ids, t_s=t_s, pose=pose, boxes=boxes)
+
+    def _paint(self, img: np.ndarray, ids: np.ndarray, sel: np.ndarray, uv: np.ndarray, pose: Pose) -> None:
+        sc, K = self.scene, self.K
+        es = sc.ell
+        pts = np.round(uv * 4).astype(np.int32)  # 2 fractional bits for anti-aliased edges
+        ctr = uv.mean(axis=1, keepdims=True)
+        inner = np.round((ctr + 0.55 * (uv - ctr)) * 4).astype(np.int32)
+        extent = (uv.max(axis=1) - uv.min(axis=1)).max(axis=1)
+        col = sc.lit[sel]
+        part = sc.part[sel]
+        owner = es.owner[sel] + 1
+        # Veins: midrib base -> tip and three pairs of side veins, projected in one go.
+        a1, a2 = es.A[sel][:, :, 0], es.A[sel][:, :, 1]
+        c = es.centre[sel]
+        s = np.array([-1.0, -0.4, 0.1, 0.55])
+        rib = c[:, None] + s[None, :, None] * a1[:, None]  # (m, 4, 3)
+        side_a = rib[:, 1:]
+        side_b = c[:, None] + (s[1:, None] + 0.35) * a1[:, None]
+        lateral = np.concatenate([side_b[:, :, None] + 0.8 * a2[:, None, None], side_b[:, :, None] - 0.8 * a2[:, None, None]], 2)
+        tip = c + a1
+        vp = np.concatenate([rib, tip[:, None], side_a, lateral.reshape(len(sel), -1, 3)], 1)
+        vq = (vp - pose.origin) @ pose.R
+        vuv = np.stack([K.fx * vq[..., 0] / vq[..., 2] + K.cx, K.fy * vq[..., 1] / vq[..., 2] + K.cy], -1)
+        vuv = np.round(vuv * 4).astype(np.int32)
+        side = vuv[:, [5, 5, 6, 6, 7, 7]]
+        ends = vuv[:, [8, 11, 9, 12, 10, 13]]
+        segs_all = np.stack([side, ends], axis=2)  # (m, 6, 2, 2): six side veins as 2-point lines
+        for j in range(len(sel)):
+            cj = col[j]
+            colour = (float(cj[0]), float(cj[1]), float(cj[2]))
+            cv2.fillPoly(img, [pts[j]], colour, cv2.LINE_AA, 2)
+            cv2.fillPoly(ids, [pts[j] >> 2], int(owner[j]))
+            if extent[j] < 10:
+                continue
+            cv2.fillPoly(img, [inner[j]], tuple(min(255.0, v * 1.07) for v in colour), cv2.LINE_AA, 2)
+            if part[j] == PART_HEAD:
+                arc = inner[j][j % 7: j % 7 + 14]
+                cv2.polylines(img, [arc], False, tuple(v * 0.86 for v in colour), 1, cv2.LINE_AA, 2)
+                continue
+            if part[j] in (PART_LEAF, PART_WEED) and extent[j] > 25:
+                v = vuv[j]
+                thick = 2 if extent[j] > 160 else 1
+                vein = tuple(min(255.0, x * 1.22 + 18) for x in colour)
+                segs = [v[0:5], *segs_all[j]]
+                cv2.polylines(img, segs, False, vein, thick, cv2.LINE_AA, 2)
+            cv2.polylines(img, [pts[j]], True, tuple(x * 0.78 for x in colour), 1, cv2.LINE_AA, 2)
+
+    def _boxes(self, ids: np.ndarray, sel: np.ndarray, uv: np.ndarray) -> list[BoxTruth]:
+        sc, K = self.scene, self.K
+        es = sc.ell
+        own = es.owner[sel]
+        cab = sc.owner_kind[own] == KIND_CABBAGE
+        if not cab.any():
+            return []
+        own_c, uv_c = own[cab], uv[cab]
+        lo = uv_c.min(axis=1)
+        hi = uv_c.max(axis=1)
+        out = []
+        for o in np.unique(own_c):
+            m = own_c == o
+            x0, y0 = lo[m].min(axis=0)
+            x1, y1 = hi[m].max(axis=0)
+            cx0, cy0 = max(x0, 0.0), max(y0, 0.0)
+            cx1, cy1 = min(x1, K.width - 1.0), min(y1, K.height - 1.0)
+            if cx1 <= cx0 or cy1 <= cy0:
+                continue
+            # Pixels the plant alone would cover inside the image: its outlines on a crop.
+            ix0, iy0 = int(math.floor(cx0)), int(math.floor(cy0))
+            crop = np.zeros((int(math.ceil(cy1)) - iy0 + 1, int(math.ceil(cx1)) - ix0 + 1), np.uint8)
+            polys = [(np.round(p * 4).astype(np.int32) >> 2) - [ix0, iy0] for p in uv_c[m]]
+            cv2.fillPoly(crop, polys, 1)
+            amodal = int(crop.sum())
+            ids_crop = ids[iy0:iy0 + crop.shape[0], ix0:ix0 + crop.shape[1]]
+            vis = int(np.count_nonzero(ids_crop == o + 1))
+            if vis == 0 or amodal == 0:
+                continue
+            full = (x1 - x0) * (y1 - y0)
+            out.append(BoxTruth(
+                plant=int(sc.owner_plant[o]), xyxy=(float(cx0), float(cy0), float(cx1), float(cy1)),
+                visible_px=vis, amodal_px=amodal, occluded=float(np.clip(1 - vis / amodal, 0, 1)),
+                truncated=float(np.clip(1 - (cx1 - cx0) * (cy1 - cy0) / max(full, 1e-9), 0, 1)),
+            ))
+        return out
+
+    # -- photometry ---------------------------------------------------------------------------
+    def _camera_effects(self, img: np.ndarray, fx: CameraEffects, pose: Pose, ground_centre: np.ndarray,
+                        t_s: float) -> np.ndarray:
+        K = self.K
+        if fx.defocus_px > 0.3:
+            img = cv2.GaussianBlur(img, (0, 0), fx.defocus_px)
+        blur = self.motion_blur_px(pose, ground_centre, fx.exposure_ms)
+        if np.hypot(*blur) >= 1.5:
+            n = int(math.ceil(np.hypot(*blur))) | 1
+            ker = np.zeros((n, n), np.float32)
+            c = n // 2
+            dx, dy = blur / 2
+            cv2.line(ker, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1, cv2.LINE_AA)
+            img = cv2.filter2D(img, -1, ker / ker.sum())
+        lut = self._tone_lut(fx)
+        img = cv2.LUT(img, lut)
+        if fx.noise_sigma > 0:
+            rng = np.random.default_rng([self.scene.config.seed, int(round(t_s * 1e6)) & 0xFFFFFFFF])
+            oy, ox = rng.integers(0, 32, 2)
+            win = self._noise[oy:oy + K.height, ox:ox + K.width]
+            k = fx.noise_sigma / _NOISE_SIGMA0
+            img = cv2.addWeighted(img, 1.0, win, k, -128.0 * k)
+        return img
+
+    def motion_blur_px(self, pose: Pose, point: np.ndarray, exposure_ms: float) -> np.ndarray:
+        """Image motion (du, dv) in pixels of a world point during one exposure."""
+        if not np.isfinite(point).all():
+            return np.zeros(2)
+        v = self.scene.kin.velocity()
+        dt = exposure_ms / 1000
+        a = (point - pose.origin) @ pose.R
+        b = (point - (pose.origin + v * dt)) @ pose.R
+        K = self.K
+        return np.array([K.fx * (b[0] / b[2] - a[0] / a[2]), K.fy * (b[1] / b[2] - a[1] / a[2])])
+
+    @staticmethod
+    def _tone_lut(fx: CameraEffects) -> np.ndarray:
+        x = np.arange(256, dtype=np.float64) / 255.0
+        lin = x**2.2
+        out = np.stack([np.clip(lin * fx.gain * wb, 0, 1) ** fx.gamma for wb in fx.white_balance], -1)
+        return np.round(out * 255).astype(np.uint8).reshape(256, 1, 3)
