@@ -1,4 +1,4 @@
-import gc
+import json
 import os
 import signal
 import subprocess
@@ -93,11 +93,16 @@ def test_cabbage_status_lists_a_running_service(tmp_path):
         deadline = time.monotonic() + 20
         while True:
             out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot",
-                                  "--timeout", "1"], cwd=REPO, env=env, capture_output=True, text=True)
+                                  "--timeout", "1", "--json"], cwd=REPO, env=env, capture_output=True, text=True)
             if out.returncode == 0 or time.monotonic() > deadline:
                 break
         assert out.returncode == 0, out.stdout + out.stderr
-        assert "probebot" in out.stdout and "probe" in out.stdout and "ticks=" in out.stdout
+        rows = json.loads(out.stdout)
+        assert [(r["robot"], r["service"], r["instance"]) for r in rows] == [("probebot", "probe", "0")]
+        assert rows[0]["status"]["counters"]["ticks"] > 0
+        table = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot"], cwd=REPO,
+                               env=dict(env, COLUMNS="200"), capture_output=True, text=True)
+        assert table.returncode == 0 and "probebot" in table.stdout and "ticks=" in table.stdout, table.stdout
     finally:
         proc.terminate()
         proc.wait(timeout=5)
