@@ -59,7 +59,7 @@ class RateLimiter:
 
 def make_image(frame: Frame, seq: int, settings: CameraSettings) -> Image:
     """The ``Image`` message of one frame: stamp corrected by the exposure/transfer offset."""
-    stamp = frame.stamp_ns - int(round(settings.stamp_offset_ms * 1e6))
+    stamp = frame.stamp_ns - round(settings.stamp_offset_ms * 1e6)
     header = Header(stamp_ns=stamp, frame_id=settings.frame_id, seq=seq)
     return Image.from_bgr(frame.bgr, header, encoding=settings.encoding, quality=settings.jpeg_quality)
 

@@ -24,9 +24,10 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -95,7 +96,7 @@ class Pacer:
     def __post_init__(self) -> None:
         if not self.fps > 0:
             raise ValueError(f"fps must be > 0, got {self.fps}")
-        self.period_ns = int(round(1e9 / self.fps))
+        self.period_ns = round(1e9 / self.fps)
 
     def wait(self) -> int:
         now = self.clock()
@@ -323,8 +324,7 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
         return OpenCVSource(url, target, live=True, width=int(w) if w else None, height=int(h) if h else None)
 
     base, q = _split_query(url.split(":", 1)[1] if scheme in ("file", "folder") else url)
-    if base.startswith("//"):  # file:///abs/path
-        base = base[2:]
+    base = base.removeprefix("//")  # file:///abs/path
     path = Path(base).expanduser()
     want_fps = _num(url, q, "fps", fps)
     want_loop = _flag(q, "loop", bool(loop))

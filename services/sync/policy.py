@@ -26,8 +26,9 @@ the exact product lies within one part in 2**64 of an integer.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
 # rclcpp's default max interval: Duration(INT32_MAX s, 999999999 ns), i.e. "no limit".
 NO_MAX_INTERVAL_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
@@ -81,7 +82,7 @@ class SyncCounters:
     sets: int = 0
 
     @classmethod
-    def zeros(cls, n: int) -> "SyncCounters":
+    def zeros(cls, n: int) -> SyncCounters:
         return cls(*([0] * n for _ in range(7)))
 
     def as_dict(self) -> dict[str, Any]:
@@ -300,9 +301,9 @@ class ApproximateTimeSync:
                     self._cand_start, self._cand_end = start_t, end_t
                     self._move_front_to_past(start_i)
             age_check = scale_duration_ns(end_t - self._cand_end, scale)
-            if start_i == self._pivot:
-                self._publish_candidate()
-            elif age_check >= self._pivot_time - self._cand_start:
+            # Publish when every candidate for this pivot has been tried, or when any later one
+            # would have to contain [pivot_time, end_t], already too long to be better.
+            if start_i == self._pivot or age_check >= self._pivot_time - self._cand_start:
                 self._publish_candidate()
             elif self._non_empty < n:
                 self._virtual_search()

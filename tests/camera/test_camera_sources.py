@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 
 from services.camera.sources import (
-    Frame, FrameSource, ImageFolderSource, OpenCVSource, Pacer, ReopeningSource, SourceOpenError,
-    SourceReadError, SourceURLError, open_source,
+    Frame,
+    FrameSource,
+    ImageFolderSource,
+    OpenCVSource,
+    Pacer,
+    ReopeningSource,
+    SourceOpenError,
+    SourceReadError,
+    SourceURLError,
+    open_source,
 )
 
 W, H = 160, 120

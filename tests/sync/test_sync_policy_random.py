@@ -158,7 +158,7 @@ def run_ref(n, queue, order, **kw):
 def test_deep_queue_output_independent_of_interleaving(seed, n):
     rng = np.random.default_rng(seed)
     streams = make_streams(rng, n, quantum_ms=20 if seed % 4 == 3 else 0)
-    kw = dict(max_interval_ns=int(rng.uniform(40, 100) * MS)) if seed % 2 else {}
+    kw = {"max_interval_ns": int(rng.uniform(40, 100) * MS)} if seed % 2 else {}
     # What is still undecided when input stops depends on which topic spoke last; a closing message
     # per topic, far later, settles it so that whole outputs can be compared.
     last = max(st[-1] for st in streams)
@@ -172,8 +172,8 @@ def test_deep_queue_output_independent_of_interleaving(seed, n):
 
 
 def _ref_kwargs(kw):
-    return dict(age_penalty=kw.get("age_penalty", 0.1), max_interval=kw.get("max_interval_ns"),
-                bounds=kw.get("inter_message_lower_bounds_ns"))
+    return {"age_penalty": kw.get("age_penalty", 0.1), "max_interval": kw.get("max_interval_ns"),
+            "bounds": kw.get("inter_message_lower_bounds_ns")}
 
 
 def _shallow_case(seed, n):
@@ -217,8 +217,8 @@ def test_deep_queue_with_bounds_matches_reference(seed):
     rng = np.random.default_rng(2000 + seed)
     n = 2 + seed % 3
     streams = make_streams(rng, n)
-    kw = dict(inter_message_lower_bounds_ns=[int(rng.uniform(0, 25) * MS) for _ in range(n)],
-              max_interval_ns=int(rng.uniform(15, 60) * MS))
+    kw = {"inter_message_lower_bounds_ns": [int(rng.uniform(0, 25) * MS) for _ in range(n)],
+          "max_interval_ns": int(rng.uniform(15, 60) * MS)}
     order = interleave(rng, streams, max_lag_ms=200)
     assert run_ours(n, 100, order, **kw) == run_ref(n, 100, order, **_ref_kwargs(kw))
 

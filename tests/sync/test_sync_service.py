@@ -105,7 +105,7 @@ def test_max_interval_refuses_far_pairs_and_counts_them():
 
 
 def test_window_mode_cuts_points_around_the_image():
-    bus, svc = fake_service(mode="window", window_ms=10)
+    bus, _ = fake_service(mode="window", window_ms=10)
     feed_30hz_camera_10hz_lidar(bus)
     frames = bus.published[keys.frame("r1", "c0")]
     assert len(frames) >= 25

@@ -30,7 +30,7 @@ def make_cloud(k, n=1000, period_ms=100, seed=0, shuffle=False):
     )
 
 
-def expected_indices(center, w, n=1000, period_ms=100, frames=range(0, 10)):
+def expected_indices(center, w, n=1000, period_ms=100, frames=range(10)):
     t = np.concatenate([T0 + k * period_ms * MS + (np.arange(n) * period_ms * MS) // n for k in frames])
     idx = np.concatenate([k * n + np.arange(n) for k in frames])
     return idx[(t >= center - w) & (t <= center + w)]
