@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.camera.service import CameraSettings, RateLimiter, main, make_image
-from services.camera.sources import Frame, SourceOpenError
+from services.camera.sources import Frame, ReopeningSource, SourceOpenError, SourceReadError
 from shared import keys
 from shared.bus import ZenohBus
 from shared.fakebus import FakeBus
@@ -134,3 +134,37 @@ def test_camera_process_over_real_zenoh(tmp_path):
     assert all((m.width, m.height, m.encoding) == (320, 240, "jpeg") for m in got)
     gaps = np.diff([m.header.stamp_ns for m in got]) / 1e6
     assert np.median(gaps) == pytest.approx(40, abs=8)  # the file's own 25 fps
+
+
+class _Pluggable:
+    """A live source that fails after two frames, except the last one opened, which just ends."""
+
+    live = True
+
+    def __init__(self, url, final):
+        self.url, self.final, self.i = url, final, 0
+
+    def read(self):
+        if self.i >= 2:
+            if self.final:
+                return None
+            raise SourceReadError(self.url, "device unplugged")
+        self.i += 1
+        return Frame(np.full((8, 8, 3), self.i, np.uint8), time.time_ns(), self.i - 1)
+
+    def close(self):
+        pass
+
+
+def test_device_that_disappears_is_reopened_and_counted():
+    opened = []
+
+    def opener():
+        opened.append(1)
+        return _Pluggable("dev:0", final=len(opened) == 3)
+
+    src = ReopeningSource(opener, "dev:0", backoff_s=0.01, max_backoff_s=0.02)
+    imgs, c, _ = run_camera(source=src, encoding="bgr8")
+    assert len(opened) == 3
+    assert c["source.reopens"] == 2 and c["source.failures"] == 2
+    assert c["frames.captured"] == 6 and len(imgs) + c.get("frames.dropped", 0) == 6
