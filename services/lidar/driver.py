@@ -1,0 +1,326 @@
+"""Host side of the Livox SDK 1 protocol: discovery, handshake, heartbeat, sampling, reconnect.
+
+The control thread runs a small state machine over the command socket:
+
+    discover -> handshake -> start sampling -> connected (heartbeat every ~800 ms)
+        ^                                            |
+        +---- backoff (0.5 s doubling to 8 s) <- lost: no heartbeat ack, or no data, for 3 s
+
+The data socket is read by whoever iterates :meth:`LivoxDriver.packets` (the live source), so
+datagrams go straight to the pipeline with their receive time. Everything unexpected (bad CRCs,
+broadcasts from other devices, acks from unknown addresses, data from a foreign source) is
+counted by reason and logged, never raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from . import protocol as p
+
+log = logging.getLogger("cabbage.lidar.driver")
+
+
+@dataclass
+class DriverConfig:
+    """Where the sensor is and how to talk to it. Ports 0 pick free ones."""
+
+    broadcast_code: str | None = None  # connect to this device only (None: the first one heard)
+    device_ip: str | None = None  # skip discovery and handshake with this address directly
+    device_cmd_port: int = p.DEVICE_CMD_PORT
+    discovery_port: int = p.DISCOVERY_PORT
+    bind_ip: str = "0.0.0.0"
+    host_ip: str | None = None  # the address the sensor sends to (None: the route to the sensor)
+    host_cmd_port: int = 0
+    host_data_port: int = 0
+    heartbeat_s: float = 0.8
+    loss_timeout_s: float = 3.0
+    ack_timeout_s: float = 0.5
+    backoff_initial_s: float = 0.5
+    backoff_max_s: float = 8.0
+    spherical: bool = False
+
+
+class LivoxDriver:
+    """Connects to one Livox SDK 1 device and keeps the connection alive.
+
+    ``with LivoxDriver(cfg) as drv: for datagram, host_ns in drv.packets(): ...``
+    """
+
+    def __init__(self, config: DriverConfig | None = None):
+        self.cfg = config or DriverConfig()
+        self.counters: Counter[str] = Counter()
+        self.state = "discovering"
+        self.device: tuple[str, int] | None = None  # device command address
+        self.device_code: str | None = None
+        self.status = p.StatusCode(0)
+        self.lidar_state: int | None = None
+        self.connected_event = threading.Event()
+        self._stop = threading.Event()
+        self._seq = 0
+        self._last_ack = 0.0
+        self._last_data = 0.0
+        self._backoff = self.cfg.backoff_initial_s
+        self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
+        self._thread: threading.Thread | None = None
+
+        self._disc = None
+        if self.cfg.device_ip is None:
+            self._disc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._disc.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._disc.bind((self.cfg.bind_ip, self.cfg.discovery_port))
+        self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._cmd.bind((self.cfg.bind_ip, self.cfg.host_cmd_port))
+        self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._data.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        self._data.bind((self.cfg.bind_ip, self.cfg.host_data_port))
+        self._data.settimeout(0.1)
+        self.cmd_port = self._cmd.getsockname()[1]
+        self.data_port = self._data.getsockname()[1]
+
+    # ------------------------------------------------------------------ life cycle
+
+    def start(self) -> LivoxDriver:
+        self._thread = threading.Thread(target=self._control_loop, name="livox-control", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop sampling and disconnect (best effort), then close the sockets."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self.device is not None and self.state == "connected":
+            for cmd_id, payload in ((p.GeneralCmd.SAMPLING, p.SamplingRequest(False)), (p.GeneralCmd.DISCONNECT, None)):
+                self._send(p.CmdSet.GENERAL, cmd_id, payload)
+        for s in (self._disc, self._cmd, self._data):
+            if s is not None:
+                s.close()
+
+    def __enter__(self) -> LivoxDriver:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ data
+
+    def packets(self, stop: threading.Event | None = None) -> Iterator[tuple[bytes, int]]:
+        """Yield ``(datagram, host receive ns)`` from the data port until stopped."""
+        while not self._stop.is_set() and not (stop is not None and stop.is_set()):
+            try:
+                raw, addr = self._data.recvfrom(2048)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                raise
+            host_ns = time.time_ns()
+            if self.device is not None and addr[0] != self.device[0]:
+                self.counters["foreign_data"] += 1
+                continue
+            self._last_data = time.monotonic()
+            yield raw, host_ns
+
+    # ------------------------------------------------------------------ control
+
+    def _send(self, cmd_set: int, cmd_id: int, payload=None) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        raw = p.command(self._seq, cmd_set, cmd_id, payload)
+        try:
+            self._cmd.sendto(raw, self.device)
+        except OSError as exc:
+            self.counters["send_errors"] += 1
+            log.warning("send to %s failed: %s", self.device, exc)
+        self._pending[(cmd_set, cmd_id, self._seq)] = time.monotonic()
+        return self._seq
+
+    def _host_ip(self) -> str:
+        if self.cfg.host_ip:
+            return self.cfg.host_ip
+        assert self.device is not None
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(self.device)  # no packet is sent: this only asks the routing table
+            return s.getsockname()[0]
+
+    def _set_state(self, state: str) -> None:
+        if state != self.state:
+            log.info("livox %s: %s -> %s", self.device_code or self.device, self.state, state)
+            self.state = state
+        if state == "connected":
+            self.connected_event.set()
+        else:
+            self.connected_event.clear()
+
+    def _control_loop(self) -> None:
+        next_heartbeat = 0.0
+        handshake_at = 0.0
+        retry_at = 0.0
+        if self.cfg.device_ip is not None:
+            self.device = (self.cfg.device_ip, self.cfg.device_cmd_port)
+        while not self._stop.is_set():
+            socks = [s for s in (self._disc, self._cmd) if s is not None]
+            ready, _, _ = select.select(socks, [], [], 0.05)
+            for s in ready:
+                try:
+                    raw, addr = s.recvfrom(2048)
+                except OSError:
+                    continue
+                if s is self._disc:
+                    self._on_discovery(raw, addr)
+                else:
+                    self._on_command(raw, addr)
+            now = time.monotonic()
+            if self.state == "discovering":
+                if self.device is not None and now >= retry_at:
+                    self._set_state("handshaking")
+                    self._send(p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE,
+                               p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port))
+                    handshake_at = now
+            elif self.state in ("handshaking", "starting"):
+                if now - handshake_at > max(self.cfg.ack_timeout_s * 4, 1.0):
+                    self.counters["handshake_timeouts"] += 1
+                    self._lose(now, "no answer to the handshake", forget=True)
+                    retry_at = now + self._backoff
+                    self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
+            elif self.state == "connected":
+                if now >= next_heartbeat:
+                    self._send(p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT)
+                    next_heartbeat = now + self.cfg.heartbeat_s
+                silent_for = now - self._last_ack
+                no_data_for = now - max(self._last_data, self._connected_at)
+                if silent_for > self.cfg.loss_timeout_s or no_data_for > self.cfg.loss_timeout_s:
+                    why = "no heartbeat answer" if silent_for > self.cfg.loss_timeout_s else "no data"
+                    self.counters["device_lost"] += 1
+                    self._lose(now, f"{why} for {self.cfg.loss_timeout_s:.1f} s")
+                    retry_at = now + self._backoff
+                    self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
+            # forget acks that never came
+            for k, t in list(self._pending.items()):
+                if now - t > self.cfg.ack_timeout_s:
+                    del self._pending[k]
+                    self.counters["ack_timeouts"] += 1
+
+    def _lose(self, now: float, why: str, forget: bool = False) -> None:
+        # After a lost connection the handshake is first retried at the known address (the sensor
+        # may still think it is connected and not broadcast); if that goes unanswered too, the
+        # address is forgotten and discovery waits for a broadcast (the sensor may have a new IP).
+        log.warning("livox %s lost: %s; reconnecting in %.1f s", self.device_code or self.device, why, self._backoff)
+        self._set_state("discovering")
+        self._pending.clear()
+        if forget and self.cfg.device_ip is None:
+            self.device = None
+        self.counters["reconnects"] += 1
+
+    def _on_discovery(self, raw: bytes, addr: tuple[str, int]) -> None:
+        try:
+            frame, payload = p.parse(raw)
+        except p.MalformedFrame as exc:
+            self.counters[f"bad_discovery.{exc.reason}"] += 1
+            return
+        if not isinstance(payload, p.Broadcast):
+            self.counters["unexpected_discovery"] += 1
+            return
+        if self.cfg.broadcast_code and payload.broadcast_code != self.cfg.broadcast_code:
+            self.counters["other_device"] += 1
+            return
+        if self.device is None and self.state == "discovering":
+            self.device = addr
+            self.device_code = payload.broadcast_code
+            log.info("found Livox %s (type %d) at %s:%d", payload.broadcast_code, payload.dev_type, *addr)
+        elif self.device is not None and addr != self.device:
+            self.counters["other_device"] += 1
+
+    def _on_command(self, raw: bytes, addr: tuple[str, int]) -> None:
+        try:
+            frame, payload = p.parse(raw)
+        except p.MalformedFrame as exc:
+            self.counters[f"bad_command.{exc.reason}"] += 1
+            log.debug("bad command frame from %s: %s", addr, exc)
+            return
+        if self.device is None or addr != self.device:
+            self.counters["foreign_ack"] += 1
+            return
+        if frame.cmd_type == p.CmdType.MSG:
+            if isinstance(payload, p.AbnormalStatus):
+                self._update_status(payload.status)
+            return
+        if frame.cmd_type != p.CmdType.ACK:
+            self.counters["unexpected_command"] += 1
+            return
+        if self._pending.pop((frame.cmd_set, frame.cmd_id, frame.seq), None) is None:
+            self.counters["unmatched_ack"] += 1
+            return
+        self._last_ack = time.monotonic()
+        key = (frame.cmd_set, frame.cmd_id)
+        ok = getattr(payload, "ret_code", 0) == 0
+        if key == (p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE):
+            if not ok:
+                self.counters["handshake_refused"] += 1
+                self._lose(time.monotonic(), "handshake refused")
+                return
+            self._set_state("starting")
+            if self.cfg.spherical:
+                self._send(p.CmdSet.GENERAL, p.GeneralCmd.COORDINATE_SYSTEM, p.CoordinateRequest(True))
+            self._send(p.CmdSet.GENERAL, p.GeneralCmd.SAMPLING, p.SamplingRequest(True))
+        elif key == (p.CmdSet.GENERAL, p.GeneralCmd.SAMPLING) and self.state == "starting":
+            if not ok:
+                self.counters["sampling_refused"] += 1
+                return
+            self._connected_at = time.monotonic()
+            self._backoff = self.cfg.backoff_initial_s
+            self.counters["connects"] += 1
+            self._set_state("connected")
+        elif key == (p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT) and isinstance(payload, p.HeartbeatAck):
+            self.lidar_state = payload.state
+            self._update_status(payload.status)
+
+    _connected_at = 0.0
+
+    def _update_status(self, status: p.StatusCode) -> None:
+        if status.raw != self.status.raw:
+            problems = status.problems()
+            (log.warning if problems else log.info)("livox %s status: %s", self.device_code or self.device,
+                                                    ", ".join(problems) or "normal")
+            self.status = status
+            self.counters["status_changes"] += 1
+
+    def info(self) -> dict:
+        """What the status queryable shows: connection, device, status bits and counters."""
+        return {
+            "state": self.state,
+            "device": f"{self.device[0]}:{self.device[1]}" if self.device else None,
+            "broadcast_code": self.device_code,
+            "lidar_state": self.lidar_state,
+            "status_raw": self.status.raw,
+            "status": self.status.as_dict(),
+            "problems": self.status.problems(),
+            "host_ports": {"cmd": self.cmd_port, "data": self.data_port},
+            "counters": dict(self.counters),
+        }
+
+
+class LiveSource:
+    """The live UDP source: a :class:`LivoxDriver` behind the ``PacketSource`` interface."""
+
+    def __init__(self, config: DriverConfig | None = None):
+        self.driver = LivoxDriver(config)
+        self._stop = threading.Event()
+
+    def packets(self) -> Iterator[tuple[bytes, int]]:
+        self.driver.start()
+        try:
+            yield from self.driver.packets(self._stop)
+        finally:
+            self.driver.stop()
+
+    def stop(self) -> None:
+        self._stop.set()

@@ -1,0 +1,201 @@
+"""Full cycle over real UDP on 127.0.0.1: the driver against the virtual Mid-40."""
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.lidar import protocol as p
+from services.lidar.driver import DriverConfig, LivoxDriver
+from services.lidar.pipeline import LidarPipeline
+from services.lidar.virtual import GroundAndBoxes, VirtualConfig, VirtualMid40, rosette_directions
+from shared.service import wait_for
+from shared.testing import free_port
+
+
+class Receiver:
+    """Driver + pipeline on a thread, collecting frames (what the service does, minus the bus)."""
+
+    def __init__(self, driver: LivoxDriver, period_ns=100_000_000):
+        self.driver = driver
+        self.pipe = LidarPipeline(period_ns=period_ns)
+        self.frames = []
+        self.datagrams = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        for raw, host_ns in self.driver.packets(self._stop):
+            self.datagrams += 1
+            self.frames += self.pipe.process(raw, host_ns)
+
+    def __enter__(self):
+        self.driver.start()
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join(2)
+        self.driver.stop()
+
+
+def pair(**vkw):
+    port = free_port(socket.SOCK_DGRAM)
+    vcfg = VirtualConfig(discovery_addr=("127.0.0.1", port), broadcast_interval_s=0.2, **vkw)
+    dcfg = DriverConfig(discovery_port=port, bind_ip="127.0.0.1", loss_timeout_s=1.0, heartbeat_s=0.3,
+                        backoff_initial_s=0.2)
+    return vcfg, dcfg
+
+
+def test_rosette_fills_the_circular_fov():
+    t = np.arange(100_000) * 1e-5  # one second at 100 kHz
+    d = rosette_directions(t)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    off_axis = np.degrees(np.arccos(d[:, 0]))
+    assert off_axis.max() <= 19.2 + 1e-9 and off_axis.max() > 19.0
+    # coverage: the FoV disc in 1-degree cells is mostly visited within one second
+    dy, dz = np.degrees(np.arctan2(d[:, 1], d[:, 0])), np.degrees(np.arctan2(d[:, 2], d[:, 0]))
+    cells = {(int(np.floor(a)), int(np.floor(b))) for a, b in zip(dy, dz)}
+    assert len(cells) > 0.8 * np.pi * 19.2**2
+    # non-repetitive: the next second does not retrace the first
+    d2 = rosette_directions(t + 1.0)
+    assert np.median(np.linalg.norm(d2 - d, axis=1)) > 1e-3
+
+
+def test_default_scene_ground_and_boxes():
+    scene = GroundAndBoxes(noise_m=0.0)
+    dirs = rosette_directions(np.arange(20_000) * 1e-5)
+    r, refl = scene.cast(dirs, np.zeros(len(dirs), np.int64))
+    pts = dirs * r[:, None]
+    world_z = pts @ scene._R.T[:, 2] + scene.height_m
+    ground = refl == scene.ground_reflectivity
+    np.testing.assert_allclose(world_z[ground], 0.0, atol=1e-9)
+    assert (refl == scene.box_reflectivity).sum() > 100  # the boxes are in view
+
+
+def test_discovery_handshake_stream_and_clock():
+    vcfg, dcfg = pair(clock_skew_ppm=80.0, clock_offset_ns=777_000_000_000)
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: rx.driver.state == "connected", 3.0), rx.driver.counters
+        assert rx.driver.device_code == vcfg.broadcast_code
+        assert wait_for(lambda: len(rx.frames) >= 15, 4.0)
+    c = rx.pipe.counters()
+    assert c["packets_lost"] == 0 and not any(k.startswith("bad_packet") for k in c)
+    f = rx.frames[-1]
+    assert 9_000 <= f.packets * 100 and f.packets in (99, 100, 101)
+    assert len(f) > 5_000 and f.xyz.dtype == np.float32
+    # converted stamps against the virtual device's ground truth
+    errs = [abs(fr.stamp_ns - dev.true_host_ns(fr.device_stamp_ns)) for fr in rx.frames[-5:]]
+    assert max(errs) < 3_000_000, errs
+    assert dev.counters["packets_sent"] >= 1000
+
+
+def test_device_stops_streaming_when_heartbeats_stop():
+    port = free_port(socket.SOCK_DGRAM)
+    vcfg = VirtualConfig(discovery_addr=("127.0.0.1", port), heartbeat_timeout_s=0.6, broadcast_interval_s=0.1)
+    with VirtualMid40(vcfg) as dev, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as cmd, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as data, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as disc:
+        disc.bind(("127.0.0.1", port))
+        disc.settimeout(1.0)
+        raw, addr = disc.recvfrom(2048)
+        frame, bc = p.parse(raw)
+        assert frame.cmd_type == p.CmdType.MSG and bc.broadcast_code == vcfg.broadcast_code
+        cmd.bind(("127.0.0.1", 0))
+        data.bind(("127.0.0.1", 0))
+        cmd.settimeout(1.0)
+        data.settimeout(0.3)
+        hs = p.HandshakeRequest("127.0.0.1", data.getsockname()[1], cmd.getsockname()[1])
+        cmd.sendto(p.command(10, 0, 1, hs), addr)
+        ack, _ = cmd.recvfrom(2048)
+        f, rc = p.parse(ack)
+        assert (f.cmd_type, f.seq, f.cmd_set, f.cmd_id, rc.ret_code) == (1, 10, 0, 1, 0)
+        cmd.sendto(p.command(11, 0, 3), addr)
+        f, hb = p.parse(cmd.recvfrom(2048)[0])
+        assert isinstance(hb, p.HeartbeatAck) and f.seq == 11 and hb.state == p.LidarState.NORMAL
+        cmd.sendto(p.command(12, 0, 4, p.SamplingRequest(True)), addr)
+        assert p.parse(cmd.recvfrom(2048)[0])[1] == p.ReturnCode(0)
+        pkt = p.decode_packet(data.recvfrom(2048)[0])
+        assert pkt.data_type == 0 and pkt.timestamp_type == 0
+        # a command with a bad CRC is ignored and counted, not answered
+        bad = bytearray(p.command(13, 0, 3))
+        bad[-1] ^= 0xFF
+        cmd.sendto(bytes(bad), addr)
+        # no more heartbeats: within 0.6 s the device stops and broadcasts again
+        time.sleep(1.0)
+        while True:
+            try:
+                data.recvfrom(2048)
+            except TimeoutError:
+                break
+        assert not dev.streaming and dev.counters["heartbeat_timeouts"] == 1
+        assert dev.counters["bad_command.bad_frame_crc"] == 1
+        disc.settimeout(1.0)
+        assert isinstance(p.parse(disc.recvfrom(2048)[0])[1], p.Broadcast)
+
+
+def test_loss_detection_and_reconnection():
+    vcfg, dcfg = pair(heartbeat_timeout_s=1.0)
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: rx.driver.state == "connected", 3.0)
+        dev.silent = True  # unplugged
+        assert wait_for(lambda: rx.driver.counters["device_lost"] >= 1, 3.0)
+        assert rx.driver.state != "connected"
+        time.sleep(0.6)
+        dev.silent = False
+        assert wait_for(lambda: rx.driver.state == "connected", 5.0), rx.driver.counters
+        n = rx.datagrams
+        assert wait_for(lambda: rx.datagrams > n + 200, 2.0)
+        assert rx.driver.counters["connects"] >= 2
+
+
+def test_reboot_resets_clock_and_reconnects():
+    vcfg, dcfg = pair()
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: len(rx.frames) >= 5, 3.0)
+        dev.reboot(device_ns_after=2_000_000_000)
+        assert wait_for(lambda: rx.driver.counters["connects"] >= 2, 6.0), rx.driver.counters
+        n = len(rx.frames)
+        assert wait_for(lambda: len(rx.frames) >= n + 5, 3.0)
+        assert rx.pipe.clock.resets == 1
+        fr = rx.frames[-1]
+        assert abs(fr.stamp_ns - dev.true_host_ns(fr.device_stamp_ns)) < 3_000_000
+
+
+def test_bad_input_is_counted_and_good_packets_survive():
+    vcfg, dcfg = pair(status_code=p.StatusCode.build(dirty_warn=1, system_status=1).raw)
+    other_port = free_port(socket.SOCK_DGRAM)
+    other = VirtualConfig(broadcast_code="1XXXXXXXX000001", discovery_addr=vcfg.discovery_addr,
+                          broadcast_interval_s=0.1)
+    dcfg.broadcast_code = vcfg.broadcast_code
+    rng = np.random.default_rng(3)
+    with VirtualMid40(other), VirtualMid40(vcfg), Receiver(LivoxDriver(dcfg)) as rx, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as junk:
+        assert wait_for(lambda: rx.driver.state == "connected", 3.0)
+        assert rx.driver.device_code == vcfg.broadcast_code
+        for i in range(300):  # bursts of random datagrams on the data port
+            junk.sendto(rng.bytes(int(rng.integers(1, 1400))), ("127.0.0.1", rx.driver.data_port))
+            if i % 50 == 0:
+                time.sleep(0.01)
+        good = p.encode_packet(p.cartesian_points(np.ones((100, 3), int), np.ones(100, int)), 1)
+        junk.sendto(good[:-7], ("127.0.0.1", rx.driver.data_port))  # truncated
+        junk.sendto(b"\x04" + good[1:], ("127.0.0.1", rx.driver.data_port))  # wrong version
+        # garbage and a bad-CRC frame on the driver's command port
+        junk.sendto(b"\xaa" + rng.bytes(30), ("127.0.0.1", rx.driver.cmd_port))
+        bad = bytearray(p.command(1, 0, 3))
+        bad[-2] ^= 1
+        junk.sendto(bytes(bad), ("127.0.0.1", rx.driver.cmd_port))
+        assert wait_for(lambda: len(rx.frames) >= 10, 3.0)
+        assert wait_for(lambda: rx.driver.status.field("dirty_warn") == 1, 2.0)
+    c = rx.pipe.counters()
+    bad_total = sum(v for k, v in c.items() if k.startswith("bad_packet."))
+    # every junk datagram came from 127.0.0.1 like the device, so the decoder saw all of them
+    assert bad_total >= 300 and c["bad_packet.truncated"] >= 1 and c["bad_packet.bad_version"] >= 1
+    assert c["packets_lost"] == 0  # the valid packets around them were all decoded
+    assert rx.driver.counters["other_device"] >= 1
+    assert sum(v for k, v in rx.driver.counters.items() if k.startswith("bad_command.")) >= 1
+    info = rx.driver.info()
+    assert "dirty_warn=1" in info["problems"] and info["status"]["system_status"] == 1
