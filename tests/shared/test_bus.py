@@ -94,7 +94,7 @@ def test_cabbage_status_lists_a_running_service(tmp_path):
         while True:
             out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot",
                                   "--timeout", "1", "--json"], cwd=REPO, env=env, capture_output=True, text=True)
-            if out.returncode == 0 or time.monotonic() > deadline:
+            if (out.returncode == 0 and "ticks" in out.stdout) or time.monotonic() > deadline:
                 break
         assert out.returncode == 0, out.stdout + out.stderr
         rows = json.loads(out.stdout)
