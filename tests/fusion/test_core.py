@@ -1,0 +1,331 @@
+"""Fusion core: each step of both methods on constructed clouds with known answers."""
+
+import cv2
+import numpy as np
+import pytest
+
+from services.fusion import synthetic as sy
+from services.fusion.calib_io import LIDAR_TO_OPTICAL, CalibrationError, CameraInfo, Extrinsic
+from services.fusion.core import (
+    STATUS_BAD_BOX,
+    STATUS_NO_RANGE,
+    STATUS_OK,
+    STATUS_OUTSIDE,
+    FusionConfig,
+    FusionInputError,
+    fuse_paper,
+    fuse_robust,
+    project_points,
+)
+
+CAM = sy.paper_camera()
+PAPER = FusionConfig(method="paper")
+
+
+def box_around(u, v, half=40.0):
+    return np.array([[u - half, v - half, u + half, v + half]])
+
+
+def lidar_dir_of_pixel(u, v, ext=sy.rig_extrinsic(0.0)):
+    """The paper's direction for a pixel: K^-1 (u, v, 1), rotated only, normalised."""
+    ray = np.array([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, 1.0])
+    r = ext.R.T @ ray
+    return r / np.linalg.norm(r)
+
+
+def cone_points(r, angles_deg, ranges, rng):
+    """Points at the given angles from the unit direction r (random azimuths) and ranges."""
+    helper = np.array([0.0, 0.0, 1.0])
+    e1 = np.cross(r, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(r, e1)
+    phi = rng.uniform(0, 2 * np.pi, len(angles_deg))
+    th = np.radians(angles_deg)
+    dirs = np.cos(th)[:, None] * r + np.sin(th)[:, None] * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    return (dirs * np.asarray(ranges)[:, None]).astype(np.float32)
+
+
+# --- the paper's method, step by step --------------------------------------------------------------
+
+
+def test_paper_cone_sigma_filter_and_mean():
+    rng = np.random.default_rng(0)
+    u, v = 900.0, 560.0
+    r = lidar_dir_of_pixel(u, v)
+    inside = rng.uniform(0, 0.95, 12)
+    ranges = np.array([1.50, 1.51, 1.49, 1.50, 1.52, 1.48, 1.50, 1.50, 1.70, 1.30, 1.505, 1.495])
+    # far points just outside the cone must be ignored entirely
+    outside = cone_points(r, rng.uniform(1.05, 3.0, 50), np.full(50, 3.0), rng)
+    pts = np.concatenate([cone_points(r, inside, ranges, rng), outside])
+    res = fuse_paper(pts, box_around(u, v), CAM, sy.rig_extrinsic(0.0), PAPER)
+    rngs = np.linalg.norm(pts[:12].astype(np.float64), axis=1)
+    m, s = rngs.mean(), rngs.std()
+    kept = rngs[np.abs(rngs - m) <= s]
+    assert res.status == [STATUS_OK]
+    assert res.n_points[0] == len(kept) == 10  # 1.70 and 1.30 dropped by the 1-sigma step
+    np.testing.assert_allclose(res.range_m[0], kept.mean(), atol=1e-6)
+    np.testing.assert_allclose(res.position_lidar[0], kept.mean() * r, atol=1e-6)
+
+
+def test_paper_needs_five_points_after_filtering():
+    rng = np.random.default_rng(1)
+    u, v = 700.0, 700.0
+    r = lidar_dir_of_pixel(u, v)
+    # six points in the cone; the 1-sigma step keeps the four middle ones: too few
+    ranges = [1.20, 1.21, 1.19, 1.205, 1.30, 1.10]
+    pts = cone_points(r, rng.uniform(0, 0.9, 6), ranges, rng)
+    res = fuse_paper(pts, box_around(u, v), CAM, sy.rig_extrinsic(0.0), PAPER)
+    assert res.status == [STATUS_NO_RANGE] and res.n_points[0] == 4
+    assert np.isnan(res.position_lidar[0]).all()
+    # two more near the mean make it six after filtering: a position
+    more = np.concatenate([pts, cone_points(r, rng.uniform(0, 0.9, 2), [1.201, 1.199], rng)])
+    res = fuse_paper(more, box_around(u, v), CAM, sy.rig_extrinsic(0.0), PAPER)
+    assert res.status == [STATUS_OK] and res.n_points[0] == 6
+
+
+def test_paper_uses_rotation_only():
+    """With a baseline the paper still looks along K^-1 (u, v, 1) rotated, from the LiDAR origin."""
+    rng = np.random.default_rng(2)
+    ext = sy.rig_extrinsic(0.08)
+    u, v = 812.0, 620.0
+    r = lidar_dir_of_pixel(u, v, ext)
+    pts = cone_points(r, rng.uniform(0, 0.5, 20), np.full(20, 1.4), rng)
+    res = fuse_paper(pts, box_around(u, v), CAM, ext, PAPER)
+    np.testing.assert_allclose(res.position_lidar[0], 1.4 * r, atol=1e-5)
+
+
+# --- the baseline effect -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("baseline", [0.05, 0.10])
+@pytest.mark.parametrize("distance", [1.0, 2.0])
+def test_rotation_only_ray_misses_its_cone_with_a_baseline(baseline, distance):
+    """The paper's direction differs from the true LiDAR-to-target direction by more than 1 degree."""
+    ext = sy.rig_extrinsic(baseline)
+    truth = np.array([distance, 0.03, -0.02])
+    tg = sy.ranging_target(truth, 0.05, CAM, ext)
+    u, v = (tg.box[0] + tg.box[2]) / 2, (tg.box[1] + tg.box[3]) / 2
+    r = lidar_dir_of_pixel(u, v, ext)
+    err_deg = np.degrees(np.arccos(r @ truth / np.linalg.norm(truth)))
+    assert err_deg > 1.0  # atan(0.05 / 2) = 1.43 degrees is the smallest case
+
+
+def test_baseline_costs_the_paper_and_not_ours():
+    """8 cm baseline, small targets at 1-2 m: the paper's cone passes beside the target."""
+    rng = np.random.default_rng(4)
+    ext = sy.rig_extrinsic(0.08)
+    err_paper, err_ours = [], []
+    for d in (1.0, 1.5, 2.0):
+        tg = sy.ranging_target([d, 0.05, 0.02], 0.05, CAM, ext)
+        scene = sy.Scene([tg.sphere], [sy.Plane(np.array([2.6, 0, 0]), np.array([1.0, 0, 0]))])
+        pts = np.concatenate([sy.scan(scene, rng) for _ in range(5)])
+        p = fuse_paper(pts, tg.box[None], CAM, ext, PAPER)
+        o = fuse_robust(pts, tg.box[None], CAM, ext)
+        err_paper.append(np.linalg.norm(p.position_lidar[0] - tg.truth_lidar))
+        err_ours.append(np.linalg.norm(o.position_lidar[0] - tg.truth_lidar))
+    assert min(err_paper) > 0.05  # it ranges the wall behind (or nothing): tens of centimetres
+    assert max(err_ours) < 0.015
+
+
+def test_zero_baseline_both_methods_agree_with_truth():
+    rng = np.random.default_rng(5)
+    ext = sy.rig_extrinsic(0.0)
+    tg = sy.ranging_target([1.3, -0.04, 0.06], 0.1, CAM, ext)
+    pts = np.concatenate([sy.scan(sy.Scene([tg.sphere]), rng) for _ in range(5)])
+    for res in (fuse_paper(pts, tg.box[None], CAM, ext, PAPER), fuse_robust(pts, tg.box[None], CAM, ext)):
+        assert np.linalg.norm(res.position_lidar[0] - tg.truth_lidar) < 0.008, res.method
+
+
+# --- our method, step by step --------------------------------------------------------------------
+
+
+def test_projection_matches_opencv_with_distortion():
+    rng = np.random.default_rng(6)
+    cam = CameraInfo(1624, 1240, CAM.K, [-0.12, 0.08, 0.001, -0.0005, -0.01])
+    p = rng.uniform([-0.5, -0.4, 1.0], [0.5, 0.4, 2.5], (200, 3))
+    u, v = project_points(p, cam)
+    ref, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), cam.K, cam.D)
+    np.testing.assert_allclose(np.stack([u, v], 1), ref.reshape(-1, 2), atol=1e-6)
+
+
+def test_plane_depth_with_distortion_and_tilt():
+    """A tilted plane seen through a distorted lens: the depth on the true ray is recovered."""
+    rng = np.random.default_rng(7)
+    cam = CameraInfo(1624, 1240, CAM.K, [-0.12, 0.08, 0.001, -0.0005, -0.01])
+    ext = sy.rig_extrinsic(0.07, direction=(0.0, 1.0, 0.3))
+    normal = np.array([1.0, 0.3, 0.2])
+    plane = sy.Plane(np.array([1.6, 0.0, 0.0]), normal)
+    pts = np.concatenate([sy.scan(sy.Scene(planes=[plane]), rng) for _ in range(3)])
+    box = np.array([[1000.0, 450.0, 1100.0, 560.0]])
+    res = fuse_robust(pts, box, cam, ext)
+    # truth: the undistorted centre pixel's ray from the camera centre, intersected with the plane
+    c = np.array([[[1050.0, 505.0]]])
+    xn, yn = cv2.undistortPoints(c, cam.K, cam.D).reshape(2)
+    d_lidar = ext.R.T @ np.array([xn, yn, 1.0])
+    o = ext.camera_centre_lidar
+    t = ((plane.point - o) @ normal) / (d_lidar @ normal)
+    truth = o + t * d_lidar
+    assert res.status == [STATUS_OK]
+    assert np.linalg.norm(res.position_lidar[0] - truth) < 3 * res.sigma_m[0] + 1e-3
+    np.testing.assert_allclose(res.position_cam[0], ext.R @ res.position_lidar[0] + ext.t, atol=1e-9)
+    np.testing.assert_allclose(res.range_m[0], np.linalg.norm(res.position_lidar[0]))
+
+
+def test_soil_behind_the_target_is_rejected():
+    """A small head at 1.2 m with soil 25 cm behind filling half the box: nearest cluster wins."""
+    rng = np.random.default_rng(8)
+    ext = sy.rig_extrinsic(0.06)
+    tg = sy.ranging_target([1.2, 0.0, 0.0], 0.04, CAM, ext)
+    soil = sy.Plane(np.array([1.45, 0, 0]), np.array([1.0, 0, 0.0]))
+    pts = np.concatenate([sy.scan(sy.Scene([tg.sphere], [soil]), rng) for _ in range(10)])
+    # a box twice the head's size, as a loose detector box would be, and a few stray returns in front
+    cx, cy = (tg.box[0] + tg.box[2]) / 2, (tg.box[1] + tg.box[3]) / 2
+    w = tg.box[2] - tg.box[0]
+    box = np.array([[cx - w, cy - w, cx + w, cy + w]])
+    stray = (tg.truth_lidar * np.array([[0.7], [0.75], [0.8]])).astype(np.float32)
+    pts = np.concatenate([pts, stray])
+    res = fuse_robust(pts, box, CAM, ext)
+    assert res.status == [STATUS_OK]
+    # a loose box reaches the head's rim, where a quadric no longer fits a 4 cm sphere: a few mm
+    assert np.linalg.norm(res.position_lidar[0] - tg.truth_lidar) < 0.008
+    # the same selection without the depth split is dragged towards the soil
+    no_split = FusionConfig(cluster_gap_m=10.0, min_cluster_points=1)
+    bad = fuse_robust(pts, box, CAM, ext, no_split)
+    assert np.linalg.norm(bad.position_lidar[0] - tg.truth_lidar) > 0.02
+
+
+def test_quadric_removes_the_curvature_bias_of_the_median():
+    """Noise-free sphere: the median of a disc of points sits behind the surface point on the ray."""
+    rng = np.random.default_rng(9)
+    ext = sy.rig_extrinsic(0.0)
+    tg = sy.ranging_target([1.5, 0.02, -0.03], 0.1, CAM, ext)
+    pts = np.concatenate([sy.scan(sy.Scene([tg.sphere]), rng, sigma_m=0.0) for _ in range(20)])
+    base = dict(box_shrink=0.9, ray_radius_m=0.04)
+    med = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="median", **base))
+    quad = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="quadric", **base))
+    err = lambda r: np.linalg.norm(r.position_lidar[0] - tg.truth_lidar)  # noqa: E731
+    assert err(med) > 0.003 and err(quad) < 0.0005
+
+
+def test_estimators_and_sigma_on_a_noisy_plane():
+    """All three estimators are unbiased on a perpendicular plane; sigma predicts the scatter."""
+    ext = sy.rig_extrinsic(0.05)
+    plane = sy.Scene(planes=[sy.Plane(np.array([1.5, 0, 0]), np.array([1.0, 0, 0]))])
+    box = box_around(812.0, 620.0, 80.0)
+    # truth: the camera ray through the centre pixel meets x = 1.5
+    d = ext.R.T @ np.array([0.0, 0.0, 1.0])
+    o = ext.camera_centre_lidar
+    truth = o + (1.5 - o[0]) / d[0] * d
+    for est in ("median", "trimmed_mean", "quadric"):
+        rng = np.random.default_rng(10)
+        z = []
+        for _ in range(30):
+            r = fuse_robust(sy.scan(plane, rng), box, CAM, ext, FusionConfig(estimator=est))
+            z.append((r.position_lidar[0, 0] - truth[0]) / r.sigma_m[0])
+        z = np.array(z)
+        assert abs(z.mean()) < 0.8, est  # unbiased: the mean of 30 unit normals is within ~4/sqrt(30)
+        assert 0.5 < z.std() < 1.6, est  # sigma is the right size
+
+
+def brute_force_selection(pts, box, ext, cfg):
+    """Per-box reference of the robust selection: a plain loop over points, no vectorisation."""
+    out = []
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    hw, hh = cfg.box_shrink * (box[2] - box[0]) / 2, cfg.box_shrink * (box[3] - box[1]) / 2
+    ray = np.array([(cx - CAM.cx) / CAM.fx, (cy - CAM.cy) / CAM.fy, 1.0])
+    ray /= np.linalg.norm(ray)
+    for p in pts.astype(np.float64):
+        q = ext.R @ p + ext.t
+        if q[2] <= cfg.min_depth_m:
+            continue
+        u, v = CAM.fx * q[0] / q[2] + CAM.cx, CAM.fy * q[1] / q[2] + CAM.cy
+        if not (cx - hw <= u <= cx + hw and cy - hh <= v <= cy + hh):
+            continue
+        s = q @ ray
+        if q @ q - s * s <= cfg.ray_radius_m**2:
+            out.append(s)
+    s = np.sort(out)
+    start = 0
+    for i in range(1, len(s) + 1):
+        if i == len(s) or s[i] - s[i - 1] > cfg.cluster_gap_m:
+            if i - start >= cfg.min_cluster_points:
+                return s[start:i]
+            start = i
+    return np.array([])
+
+
+def test_vectorised_selection_matches_a_plain_loop():
+    rng = np.random.default_rng(11)
+    ext = sy.rig_extrinsic(0.08)
+    targets = [sy.ranging_target([1.0 + 0.2 * i, -0.2 + 0.1 * i, 0.1 - 0.05 * i], 0.05, CAM, ext) for i in range(5)]
+    scene = sy.Scene([t.sphere for t in targets], [sy.Plane(np.array([0, 0, -0.25]), np.array([0, 0, 1.0]))])
+    pts = sy.scan(scene, rng, n=5000)
+    boxes = np.array([t.box for t in targets] + [[100.0, 900.0, 400.0, 1200.0]])  # last: soil only
+    cfg = FusionConfig(estimator="median")
+    res = fuse_robust(pts, boxes, CAM, ext, cfg)
+    for j, box in enumerate(boxes):
+        ref = brute_force_selection(pts, box, ext, cfg)
+        assert res.n_points[j] == len(ref)
+        if len(ref) >= cfg.min_points:
+            depth = np.linalg.norm(res.position_cam[j])
+            assert abs(depth - np.median(ref)) < 1e-9
+
+
+# --- bad input -----------------------------------------------------------------------------------
+
+
+def test_nonfinite_points_are_dropped_and_counted():
+    rng = np.random.default_rng(12)
+    ext = sy.rig_extrinsic(0.05)
+    tg = sy.ranging_target([1.4, 0.0, 0.0], 0.08, CAM, ext)
+    pts = sy.scan(sy.Scene([tg.sphere]), rng)
+    clean = fuse_robust(pts, tg.box[None], CAM, ext)
+    dirty = pts.copy()
+    dirty[::50, 0] = np.nan
+    dirty[1::50, 2] = np.inf
+    dirty[2::50, 1] = -np.inf
+    dirty = np.concatenate([dirty, pts[::50], pts[1::50], pts[2::50]])  # same good points, shuffled
+    for fn in (fuse_paper, fuse_robust):
+        res = fn(dirty, tg.box[None], CAM, ext, PAPER if fn is fuse_paper else FusionConfig())
+        assert res.stats.points_nonfinite == 3 * len(pts[::50])
+        assert res.status == [STATUS_OK]
+    np.testing.assert_allclose(fuse_robust(dirty, tg.box[None], CAM, ext).position_lidar, clean.position_lidar)
+
+
+def test_boxes_outside_bad_and_empty_clouds():
+    ext = sy.rig_extrinsic(0.05)
+    boxes = np.array([
+        [-300.0, -300.0, -10.0, -10.0],  # wholly outside
+        [np.nan, 0, 10, 10],  # NaN
+        [50.0, 50.0, 10.0, 10.0],  # x1 < x0
+        [1500.0, 1100.0, 1700.0, 1300.0],  # partly outside: clipped, kept
+    ])
+    for fn in (fuse_paper, fuse_robust):
+        res = fn(np.zeros((0, 3), np.float32), boxes, CAM, ext, PAPER if fn is fuse_paper else FusionConfig())
+        assert res.status == [STATUS_OUTSIDE, STATUS_BAD_BOX, STATUS_BAD_BOX, STATUS_NO_RANGE]
+        assert (res.stats.boxes_outside, res.stats.boxes_bad, res.stats.boxes_no_range) == (1, 2, 1)
+        assert fn(np.zeros((5, 3), np.float32), np.zeros((0, 4)), CAM, ext).status == []
+
+
+def test_too_few_points_is_no_range_with_the_count():
+    rng = np.random.default_rng(13)
+    ext = sy.rig_extrinsic(0.05)
+    tg = sy.ranging_target([1.8, 0.0, 0.0], 0.08, CAM, ext)
+    pts = sy.scan(sy.Scene([tg.sphere]), rng, n=200)  # a sparse frame: a handful of hits at most
+    res = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(min_points=50, min_cluster_points=5))
+    assert res.status == [STATUS_NO_RANGE]
+    assert 0 < res.n_points[0] < 50 or res.n_points[0] == 0
+
+
+@pytest.mark.parametrize("points, what", [(np.zeros((5, 2)), "points"), (np.zeros((5, 3), np.int32), "points")])
+def test_wrong_shapes_are_named(points, what):
+    with pytest.raises(FusionInputError) as err:
+        fuse_robust(points, np.zeros((1, 4)), CAM, sy.rig_extrinsic(0.05))
+    assert err.value.what == what
+    with pytest.raises(FusionInputError, match="boxes"):
+        fuse_paper(np.zeros((5, 3)), np.zeros((2, 3)), CAM, sy.rig_extrinsic(0.05))
+
+
+def test_an_extrinsic_that_is_not_a_rotation_is_refused():
+    with pytest.raises(CalibrationError, match="not orthonormal"):
+        Extrinsic(LIDAR_TO_OPTICAL * 1.1, [0, 0, 0])
