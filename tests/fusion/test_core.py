@@ -188,10 +188,16 @@ def test_soil_behind_the_target_is_rejected():
     assert res.status == [STATUS_OK]
     # a loose box reaches the head's rim, where a quadric no longer fits a 4 cm sphere: a few mm
     assert np.linalg.norm(res.position_lidar[0] - tg.truth_lidar) < 0.008
-    # the same selection without the depth split is dragged towards the soil
-    no_split = FusionConfig(cluster_gap_m=10.0, min_cluster_points=1)
-    bad = fuse_robust(pts, box, CAM, ext, no_split)
-    assert np.linalg.norm(bad.position_lidar[0] - tg.truth_lidar) > 0.02
+    # what the split does, seen through the plain median (the quadric's residual trimming would
+    # hide it), over the whole loose box where most points are soil: with the split the median
+    # stays on the head (off by its curvature only), without it it lands on the soil
+    wide = dict(estimator="median", box_shrink=1.0, ray_radius_m=0.2)
+    split = fuse_robust(pts, box, CAM, ext, FusionConfig(**wide))
+    no_split = fuse_robust(pts, box, CAM, ext, FusionConfig(cluster_gap_m=10.0, **wide))
+    assert split.n_points[0] < no_split.n_points[0] / 2
+    err_split = np.linalg.norm(split.position_lidar[0] - tg.truth_lidar)
+    err_no_split = np.linalg.norm(no_split.position_lidar[0] - tg.truth_lidar)
+    assert err_split < 0.02 and err_no_split > 0.2, (err_split, err_no_split)
 
 
 def test_quadric_removes_the_curvature_bias_of_the_median():
