@@ -8,15 +8,15 @@
 ``gst:<pipeline>`` or ``... ! ...``   GStreamer pipeline (needs OpenCV built with GStreamer)
 ``file:<path>`` or ``<path>.mp4``     video file, paced at its own frame rate (``?fps=`` overrides)
 ``folder:<dir>`` or ``<dir>``         sorted image files at ``?fps=`` (default 10), ``&loop=1``
-``sim://<name>``                      the field simulator (``services.sim.camera``)
+``sim://<name>?fps=5&scale=1``        the field simulator's camera (``sim_source``)
 ==================================  ==========================================================
 
 A source returns ``Frame(bgr, stamp_ns, index)`` from ``read()``: the host time of capture, taken
 right after the grab. Finite sources return ``None`` at their end. ``ReopeningSource`` wraps any
 opener so that a device that disappears is reopened with exponential backoff.
 
-Every source satisfies the small :class:`FrameSource` protocol, which is also what the simulator's
-camera source provides.
+Every source, the simulator's included (:mod:`services.camera.sim_source`), satisfies the small
+:class:`FrameSource` protocol.
 """
 
 from __future__ import annotations
@@ -307,11 +307,9 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
         "device", "file", "folder", "gst") else ""
 
     if scheme == "sim":
-        try:
-            from services.sim.camera import open_camera_source  # lazy: the simulator is optional
-        except ImportError as exc:
-            raise SourceOpenError(url, f"the simulator's camera source is not available ({exc})") from exc
-        return open_camera_source(url)
+        from services.camera.sim_source import open_sim_source  # lazy: pulls in the simulator
+
+        return open_sim_source(url, fps=fps)
     if scheme in ("rtsp", "rtsps", "http", "https", "udp", "rtmp"):
         return OpenCVSource(url, url, live=True, api=cv2.CAP_FFMPEG)
     if scheme == "gst" or " ! " in url:
