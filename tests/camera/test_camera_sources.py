@@ -204,6 +204,7 @@ def test_sim_frames_depend_only_on_host_time(sim_yaml):
     from services.camera.sim_source import SimCameraSource
 
     now = [1_765_000_000_000_000_000]
+
     def clock():
         return now[0]
 
