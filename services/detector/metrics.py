@@ -1,0 +1,140 @@
+"""Detection metrics: precision, recall, mAP@0.5 and mAP@0.5:0.95 with COCO 101-point interpolation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+IOU_THRESHOLDS = np.linspace(0.5, 0.95, 10)
+
+
+def box_iou_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix (N, M) of xyxy boxes."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.clip(rb - lt, 0, None).prod(-1)
+    aa = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(-1)
+    ab = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(-1)
+    return inter / (aa[:, None] + ab[None, :] - inter + 1e-9)
+
+
+def match_detections(det: np.ndarray, gt: np.ndarray, thresholds: np.ndarray = IOU_THRESHOLDS) -> np.ndarray:
+    """True-positive flags (N, T) for detections (N, 6: xyxy, score, cls) of one image against gt
+    (M, 5: cls, xyxy). A gt matches at most one detection, same class only, highest score first
+    (COCO's greedy matching), at each IoU threshold independently.
+    """
+    tp = np.zeros((len(det), len(thresholds)), dtype=bool)
+    if len(det) == 0 or len(gt) == 0:
+        return tp
+    order = np.argsort(-det[:, 4], kind="stable")
+    iou = box_iou_np(det[order, :4], gt[:, 1:5])
+    iou[det[order, 5][:, None] != gt[:, 0][None, :]] = 0.0
+    for ti, t in enumerate(thresholds):  # 10 thresholds; the matching itself is greedy per detection
+        taken = np.zeros(len(gt), dtype=bool)
+        cand = iou >= t
+        for di in np.flatnonzero(cand.any(1)):
+            c = np.where(cand[di] & ~taken, iou[di], -1.0)
+            j = int(c.argmax())
+            if c[j] >= 0:
+                taken[j] = True
+                tp[order[di], ti] = True
+    return tp
+
+
+def coco_ap(recall: np.ndarray, precision: np.ndarray) -> float:
+    """Area under a PR curve (recall increasing), COCO style: precision made monotone, sampled at
+    101 recall points 0, 0.01, ..., 1 (0 where the recall is never reached), averaged."""
+    mpre = np.concatenate(([0.0], precision, [0.0]))
+    mrec = np.concatenate(([0.0], recall, [1.0 + 1e-9]))
+    mpre = np.flip(np.maximum.accumulate(np.flip(mpre)))
+    rs = np.linspace(0, 1, 101)
+    idx = np.searchsorted(recall, rs, side="left")
+    q = np.zeros(101)
+    ok = idx < len(recall)
+    q[ok] = mpre[1:-1][idx[ok]]
+    return float(q.mean())
+
+
+@dataclass
+class DetectionMetrics:
+    """Per-class and mean metrics; P and R at the confidence that maximises mean F1 (as YOLOv8)."""
+
+    names: tuple[str, ...]
+    precision: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    recall: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ap50: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ap: np.ndarray = field(default_factory=lambda: np.zeros(0))  # 0.5:0.95
+    n_gt: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    conf: float = 0.0
+
+    @property
+    def mp(self) -> float:
+        return float(self.precision.mean()) if self.precision.size else 0.0
+
+    @property
+    def mr(self) -> float:
+        return float(self.recall.mean()) if self.recall.size else 0.0
+
+    @property
+    def map50(self) -> float:
+        return float(self.ap50.mean()) if self.ap50.size else 0.0
+
+    @property
+    def map(self) -> float:
+        return float(self.ap.mean()) if self.ap.size else 0.0
+
+    def summary(self) -> dict[str, float]:
+        return {"precision": self.mp, "recall": self.mr, "mAP50": self.map50, "mAP50-95": self.map}
+
+
+class MetricAccumulator:
+    """Collect per-image detections and ground truth, then compute ``DetectionMetrics``."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = tuple(names)
+        self._tp: list[np.ndarray] = []
+        self._conf: list[np.ndarray] = []
+        self._cls: list[np.ndarray] = []
+        self._gt_cls: list[np.ndarray] = []
+
+    def add(self, det: np.ndarray, gt: np.ndarray) -> None:
+        """det (N, 6) [x1, y1, x2, y2, score, cls]; gt (M, 5) [cls, x1, y1, x2, y2], same pixels."""
+        det = np.asarray(det, dtype=np.float64).reshape(-1, 6)
+        gt = np.asarray(gt, dtype=np.float64).reshape(-1, 5)
+        self._tp.append(match_detections(det, gt))
+        self._conf.append(det[:, 4])
+        self._cls.append(det[:, 5].astype(int))
+        self._gt_cls.append(gt[:, 0].astype(int))
+
+    def compute(self) -> DetectionMetrics:
+        nc = len(self.names)
+        tp = np.concatenate(self._tp) if self._tp else np.zeros((0, 10), bool)
+        conf = np.concatenate(self._conf) if self._conf else np.zeros(0)
+        cls = np.concatenate(self._cls) if self._cls else np.zeros(0, int)
+        gt_cls = np.concatenate(self._gt_cls) if self._gt_cls else np.zeros(0, int)
+        order = np.argsort(-conf, kind="stable")
+        tp, conf, cls = tp[order], conf[order], cls[order]
+        px = np.linspace(0, 1, 1000)
+        ap = np.zeros((nc, tp.shape[1]))
+        p_curve = np.zeros((nc, len(px)))
+        r_curve = np.zeros((nc, len(px)))
+        n_gt = np.bincount(gt_cls, minlength=nc)[:nc]
+        for c in range(nc):  # loop over classes
+            sel = cls == c
+            n_p, n_l = int(sel.sum()), int(n_gt[c])
+            if n_p == 0 or n_l == 0:
+                continue
+            tpc = np.cumsum(tp[sel], 0)
+            fpc = np.cumsum(~tp[sel], 0)
+            rec = tpc / n_l
+            prec = tpc / (tpc + fpc)
+            # Curves against confidence (decreasing), for the F1-optimal operating point.
+            r_curve[c] = np.interp(-px, -conf[sel], rec[:, 0], left=0)
+            p_curve[c] = np.interp(-px, -conf[sel], prec[:, 0], left=1)
+            for t in range(tp.shape[1]):
+                ap[c, t] = coco_ap(rec[:, t], prec[:, t])
+        f1 = 2 * p_curve * r_curve / (p_curve + r_curve + 1e-16)
+        i = int(f1.mean(0).argmax()) if nc else 0
+        return DetectionMetrics(names=self.names, precision=p_curve[:, i], recall=r_curve[:, i],
+                                ap50=ap[:, 0], ap=ap.mean(1), n_gt=n_gt, conf=float(px[i]))

@@ -1,0 +1,88 @@
+"""NMS against a plain greedy reference; mAP on hand-made sets with known answers."""
+
+import numpy as np
+import pytest
+import torch
+
+from services.detector.loss import pairwise_iou
+from services.detector.metrics import MetricAccumulator, coco_ap
+from services.detector.nms import batched_nms, nms, postprocess
+
+
+def _greedy_reference(boxes, scores, thr):
+    order = scores.argsort(descending=True).tolist()
+    keep = []
+    iou = pairwise_iou(boxes, boxes)
+    for i in order:
+        if all(iou[i, j] <= thr for j in keep):
+            keep.append(i)
+    return keep
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_nms_equals_greedy_reference(seed):
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(200, 2, generator=g) * 100
+    wh = torch.rand(200, 2, generator=g) * 30 + 2
+    boxes = torch.cat((xy, xy + wh), 1)
+    scores = torch.rand(200, generator=g)
+    assert nms(boxes, scores, 0.5).tolist() == _greedy_reference(boxes, scores, 0.5)
+
+
+def test_nms_chain_case_by_hand():
+    # A suppresses B, B would suppress C, but B is gone so C survives (exact greedy, not Fast-NMS).
+    boxes = torch.tensor([[0.0, 0, 10, 10], [3.0, 0, 13, 10], [6.0, 0, 16, 10]])
+    scores = torch.tensor([0.9, 0.8, 0.7])
+    assert nms(boxes, scores, 0.4).tolist() == [0, 2]
+    assert nms(torch.zeros(0, 4), torch.zeros(0), 0.5).numel() == 0
+
+
+def test_batched_nms_keeps_overlapping_boxes_of_other_classes():
+    boxes = torch.tensor([[0.0, 0, 10, 10], [0.0, 0, 10, 10]])
+    assert sorted(batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), 0.5).tolist()) == [0, 1]
+    assert batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]), 0.5).tolist() == [0]
+
+
+def test_postprocess_converts_xywh_and_filters():
+    pred = torch.zeros(1, 6, 3)  # 2 classes, 3 anchors
+    pred[0, :4, 0] = torch.tensor([10.0, 10, 4, 4])
+    pred[0, 5, 0] = 0.9
+    pred[0, :4, 1] = torch.tensor([10.0, 10, 4, 4])
+    pred[0, 4, 1] = 0.1  # below conf
+    out = postprocess(pred, conf_thres=0.25)[0]
+    assert out.tolist() == [pytest.approx([8.0, 8.0, 12.0, 12.0, 0.9, 1.0])]
+
+
+def test_coco_ap_by_hand():
+    # TP, FP, TP over 3 gts: recall 1/3, 1/3, 2/3; precision 1, 1/2, 2/3.
+    rec = np.array([1 / 3, 1 / 3, 2 / 3])
+    prec = np.array([1.0, 0.5, 2 / 3])
+    # recall points 0..0.33 (34) sample 1.0; 0.34..0.66 (33) sample 2/3; 0.67..1 (34) sample 0.
+    assert coco_ap(rec, prec) == pytest.approx((34 * 1.0 + 33 * 2 / 3) / 101)
+
+
+def test_map_on_hand_made_set():
+    acc = MetricAccumulator(("cabbage",))
+    gt1 = np.array([[0, 0, 0, 10, 10], [0, 50, 50, 60, 60]], float)
+    det1 = np.array([[0, 0, 10, 10, 0.9, 0], [100, 100, 110, 110, 0.8, 0]], float)
+    gt2 = np.array([[0, 20, 20, 30, 30]], float)
+    det2 = np.array([[20, 20, 30, 30, 0.7, 0]], float)
+    acc.add(det1, gt1)
+    acc.add(det2, gt2)
+    m = acc.compute()
+    want = (34 * 1.0 + 33 * 2 / 3) / 101
+    assert m.map50 == pytest.approx(want) and m.map == pytest.approx(want)
+    assert m.n_gt.tolist() == [3]
+
+
+def test_map50_95_counts_iou_thresholds_and_classes():
+    acc = MetricAccumulator(("a", "b"))
+    # IoU 0.62: a true positive at 0.50, 0.55, 0.60 only -> class a AP50 = 1, AP50:95 = 0.3.
+    acc.add(np.array([[0, 0, 10, 6.2, 0.9, 0]]), np.array([[0, 0, 0, 10, 10]]))
+    # A lower-scored class-a box on a class-b object: a false positive for a, nothing for b.
+    acc.add(np.array([[0, 0, 10, 10, 0.5, 0]]), np.array([[1, 0, 0, 10, 10]]))
+    m = acc.compute()
+    assert m.ap50.tolist() == pytest.approx([1.0, 0.0])
+    assert m.ap.tolist() == pytest.approx([0.3, 0.0])
+    assert m.map50 == pytest.approx(0.5) and m.map == pytest.approx(0.15)
+    assert m.n_gt.tolist() == [1, 1]
