@@ -119,7 +119,7 @@ class MinDelayClock:
         self.jump_count = jump_count
         self.backstep_ns = backstep_ns
         self.verify_tolerance_ns = verify_tolerance_ns
-        self._n_buckets = max(2, int(round(window_s / bucket_s)))
+        self._n_buckets = max(2, round(window_s / bucket_s))
         self.resets = 0
         self.samples = 0
         self.mode = TimestampType.NO_SYNC
@@ -181,8 +181,7 @@ class MinDelayClock:
                 x, y, line, resid = 0.0, 0.0, 0.0, 0.0
         else:
             self._jumps = 0
-        if device_ns > self._last_d:
-            self._last_d = device_ns
+        self._last_d = max(self._last_d, device_ns)
         self._n_since_reset += 1
         # learn: per-bucket minimum
         bucket = int(x) // self.bucket_ns
@@ -200,8 +199,7 @@ class MinDelayClock:
             elif x - self._last_fit_x >= (self.bucket_ns if x < self.warmup_ns else self.refit_ns):
                 self._refit(x)
         line = self._a + self._b * x
-        if y < line:
-            line = y  # causality: a packet cannot arrive before it was sent
+        line = min(line, y)  # causality: a packet cannot arrive before it was sent
         self._residual += ((y - line) - self._residual) * 0.01
         est = device_ns + self._ref_y + int(line)
         if timestamp_type in ABSOLUTE_TIMESTAMP_TYPES and self.verified:

@@ -22,6 +22,7 @@ import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Self
 
 from . import protocol as p
 
@@ -104,7 +105,7 @@ class LivoxDriver:
             if s is not None:
                 s.close()
 
-    def __enter__(self) -> LivoxDriver:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -222,7 +223,7 @@ class LivoxDriver:
 
     def _on_discovery(self, raw: bytes, addr: tuple[str, int]) -> None:
         try:
-            frame, payload = p.parse(raw)
+            _, payload = p.parse(raw)
         except p.MalformedFrame as exc:
             self.counters[f"bad_discovery.{exc.reason}"] += 1
             return
@@ -311,9 +312,9 @@ class LivoxDriver:
 class LiveSource:
     """The live UDP source: a :class:`LivoxDriver` behind the ``PacketSource`` interface."""
 
-    def __init__(self, config: DriverConfig | None = None):
+    def __init__(self, config: DriverConfig | None = None, stop_event: threading.Event | None = None):
         self.driver = LivoxDriver(config)
-        self._stop = threading.Event()
+        self._stop = stop_event if stop_event is not None else threading.Event()
 
     def packets(self) -> Iterator[tuple[bytes, int]]:
         self.driver.start()

@@ -25,7 +25,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import BinaryIO, Protocol, Self
 
 from .protocol import (
     MID40_POINT_INTERVAL_NS,
@@ -100,7 +100,7 @@ class LvxWriter:
         if not 1 <= len(self.devices) <= 255:
             raise ValueError("an .lvx file holds 1 to 255 devices")
         self.frame_ns = int(frame_duration_ms) * 1_000_000
-        self._f: BinaryIO = open(self.path, "wb")
+        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - held open across write() calls, closed by close()
         self._f.write(PUBLIC_HEADER.pack(SIGNATURE, *VERSION, MAGIC))
         self._f.write(PRIVATE_HEADER.pack(int(frame_duration_ms), len(self.devices)))
         for d in self.devices:
@@ -138,7 +138,7 @@ class LvxWriter:
             self._write_frame()
             self._f.close()
 
-    def __enter__(self) -> LvxWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -243,12 +243,13 @@ class LvxSource:
     demos); device stamps keep increasing across loops so the stream looks continuous.
     """
 
-    def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, device_index: int | None = None):
+    def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, device_index: int | None = None,
+                 stop_event: threading.Event | None = None):
         self.reader = LvxReader(path)
         self.realtime = realtime
         self.loop = loop
         self.device_index = device_index
-        self._stop = threading.Event()
+        self._stop = stop_event if stop_event is not None else threading.Event()
 
     def stop(self) -> None:
         self._stop.set()

@@ -20,7 +20,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, Self
 
 import numpy as np
 
@@ -189,7 +189,7 @@ class VirtualMid40:
         self._cmd.close()
         self._data.close()
 
-    def __enter__(self) -> VirtualMid40:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -5,7 +5,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from services.lidar import protocol as p
 from services.lidar.driver import DriverConfig, LivoxDriver
@@ -167,7 +166,6 @@ def test_reboot_resets_clock_and_reconnects():
 
 def test_bad_input_is_counted_and_good_packets_survive():
     vcfg, dcfg = pair(status_code=p.StatusCode.build(dirty_warn=1, system_status=1).raw)
-    other_port = free_port(socket.SOCK_DGRAM)
     other = VirtualConfig(broadcast_code="1XXXXXXXX000001", discovery_addr=vcfg.discovery_addr,
                           broadcast_interval_s=0.1)
     dcfg.broadcast_code = vcfg.broadcast_code

@@ -1,0 +1,173 @@
+"""The LiDAR service: a packet source through the pure pipeline onto the bus.
+
+Publishes ``PointCloud`` frames on ``keys.cloud(robot, lidar)`` and the clock estimator's state
+(``ClockState``) on ``keys.clock(robot, lidar)``. The source is the live sensor over UDP
+(:class:`~services.lidar.driver.LiveSource`) or an ``.lvx`` file replay.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from typing import Literal
+
+from pydantic import Field
+
+from shared import keys
+from shared.bus import BoundedQueue
+from shared.schemas import ClockState, Header, PointCloud
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+from .clock import MODE_NAMES
+from .driver import DriverConfig, LiveSource
+from .frames import Frame
+from .lvx import LvxSource
+from .pipeline import LidarPipeline
+from .protocol import DISCOVERY_PORT
+
+
+class LidarSettings(ServiceSettings):
+    """Settings of ``python -m services.lidar`` (``CABBAGE_<FIELD>`` or the YAML file)."""
+
+    lidar: str = Field("lidar0", description="LiDAR name in the keys")
+    frame_id: str = Field("livox_frame", description="frame_id of the published clouds")
+    source: Literal["udp", "lvx"] = Field("udp", description="udp: a live sensor; lvx: replay lvx_path")
+    lvx_path: str | None = Field(None, description=".lvx file to replay (source=lvx)")
+    lvx_realtime: bool = Field(True, description="replay at the recorded rate (false: as fast as possible)")
+    lvx_loop: bool = Field(False, description="restart the replay at the end of the file")
+    exit_at_end: bool = Field(False, description="stop the service when an .lvx replay ends")
+    broadcast_code: str | None = Field(None, description="connect only to the sensor with this broadcast code")
+    device_ip: str | None = Field(None, description="skip discovery: handshake with this sensor address")
+    device_cmd_port: int = Field(65000, description="the sensor's command port (with device_ip)")
+    discovery_port: int = Field(DISCOVERY_PORT, description="UDP port the sensors broadcast to")
+    bind_ip: str = Field("0.0.0.0", description="host address to bind the UDP sockets to")
+    host_ip: str | None = Field(None, description="host address given to the sensor (default: route to it)")
+    host_cmd_port: int = Field(0, description="host command port (0: any free port)")
+    host_data_port: int = Field(0, description="host data port (0: any free port)")
+    heartbeat_s: float = Field(0.8, gt=0, description="heartbeat period")
+    loss_timeout_s: float = Field(3.0, gt=0, description="no ack or data for this long = sensor lost")
+    frame_period_ms: float = Field(100.0, gt=0, description="frame length on host time")
+    clock_publish_s: float = Field(1.0, gt=0, description="period of the ClockState messages")
+    publish_queue: int = Field(8, ge=1, description="frames buffered between assembly and publishing")
+
+
+def frame_to_cloud(frame: Frame, frame_id: str, seq: int, period_ns: int) -> PointCloud:
+    """The bus message of an assembled frame (both clocks kept)."""
+    return PointCloud(
+        header=Header(stamp_ns=frame.stamp_ns, frame_id=frame_id, seq=seq),
+        device_stamp_ns=frame.device_stamp_ns,
+        time_mode=MODE_NAMES.get(frame.timestamp_type, "boot"),
+        period_ns=period_ns,
+        xyz=frame.xyz,
+        reflectivity=frame.reflectivity,
+        tag=frame.tag,
+        t_offset_ns=frame.t_offset_ns,
+        packets=frame.packets,
+        packets_lost=frame.packets_lost,
+    )
+
+
+def clock_message(pipe: LidarPipeline, frame_id: str, seq: int) -> ClockState:
+    est = pipe.clock.estimate()
+    return ClockState(
+        header=Header(stamp_ns=time.time_ns(), frame_id=frame_id, seq=seq),
+        mode=est.mode,
+        offset_ns=est.offset_ns,
+        skew_ppm=est.skew_ppm,
+        ref_device_ns=est.ref_device_ns,
+        residual_ns=est.residual_ns,
+        samples=est.samples,
+        resets=est.resets,
+        synced=est.synced if est.verified is None else bool(est.verified),
+    )
+
+
+def make_source(s: LidarSettings, stop_event: threading.Event | None = None):
+    """The packet source the settings name; ``stop_event`` ends its iteration."""
+    if s.source == "lvx":
+        if not s.lvx_path:
+            raise ValueError("source=lvx needs lvx_path")
+        return LvxSource(s.lvx_path, realtime=s.lvx_realtime, loop=s.lvx_loop, stop_event=stop_event)
+    return LiveSource(DriverConfig(
+        broadcast_code=s.broadcast_code, device_ip=s.device_ip, device_cmd_port=s.device_cmd_port,
+        discovery_port=s.discovery_port, bind_ip=s.bind_ip, host_ip=s.host_ip, host_cmd_port=s.host_cmd_port,
+        host_data_port=s.host_data_port, heartbeat_s=s.heartbeat_s, loss_timeout_s=s.loss_timeout_s,
+    ), stop_event=stop_event)
+
+
+def main(svc: Service) -> None:
+    """Wire a source and the pipeline to the bus; returns once the worker threads run."""
+    s: LidarSettings = svc.settings  # type: ignore[assignment]
+    period_ns = int(s.frame_period_ms * 1e6)
+    pipe = LidarPipeline(period_ns=period_ns)
+    source = make_source(s, svc.stop_event)
+    cloud_pub = svc.publisher(keys.cloud(s.robot, s.lidar), PointCloud, qos="drop")
+    clock_pub = svc.publisher(keys.clock(s.robot, s.lidar), ClockState, qos="block")
+    queue = BoundedQueue(s.publish_queue)
+    lock = threading.Lock()  # the pipeline is read by the status queryable and the clock publisher
+    clock_seq = itertools.count()
+
+    def receive() -> None:
+        stats = svc.stats
+        for raw, host_ns in source.packets():
+            stats.inc("datagrams")
+            with lock:
+                frames = pipe.process(raw, host_ns)
+            for f in frames:
+                if not queue.put(f):
+                    stats.inc("frames_dropped")
+        with lock:
+            for f in pipe.flush():
+                queue.put(f)
+            final = clock_message(pipe, s.frame_id, next(clock_seq)) if pipe.clock.samples else None
+        if final is not None:
+            clock_pub.put(final)  # a replay can end before the first periodic clock message
+        svc.log.info("source ended")
+        if s.exit_at_end:
+            # let the publisher drain the last frames first
+            deadline = time.monotonic() + 2.0
+            while len(queue) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            svc.stop()
+
+    def publish() -> None:
+        seq = 0
+        while not svc.stopping:
+            f = queue.get(timeout=0.1)
+            if f is None:
+                continue
+            cloud_pub.put(frame_to_cloud(f, s.frame_id, seq, period_ns))
+            seq += 1
+            svc.stats.inc("frames")
+            svc.stats.inc("points", len(f))
+            if f.packets_lost:
+                svc.stats.inc("packets_lost", f.packets_lost)
+            # latency from the end of the frame's interval (its last possible point) to publication
+            svc.stats.observe("frame_publish", (time.time_ns() - f.end_ns) / 1e6)
+
+    def publish_clock() -> None:
+        while not svc.wait(s.clock_publish_s):
+            with lock:
+                if pipe.clock.samples == 0:
+                    continue
+                msg = clock_message(pipe, s.frame_id, next(clock_seq))
+            clock_pub.put(msg)
+
+    def info() -> dict:
+        with lock:
+            out = {"pipeline": pipe.counters(), "source": s.source}
+            est = pipe.clock.estimate()
+            out["clock"] = {"mode": est.mode, "offset_ns": est.offset_ns, "skew_ppm": est.skew_ppm,
+                            "residual_ns": est.residual_ns, "synced": est.synced, "verified": est.verified,
+                            "resets": est.resets}
+            out["sensor_status"] = pipe.status.as_dict()
+        if isinstance(source, LiveSource):
+            out["driver"] = source.driver.info()
+        return out
+
+    svc.add_info(info)
+    svc.thread(receive, "lidar-receive")
+    svc.thread(publish, "lidar-publish")
+    svc.thread(publish_clock, "lidar-clock")

@@ -1,0 +1,117 @@
+"""The LiDAR service: .lvx replay on the fake bus, and the real process over Zenoh + UDP."""
+
+import signal
+import socket
+import subprocess
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from services.lidar import protocol as p
+from services.lidar.lvx import LvxDevice, LvxWriter
+from services.lidar.service import LidarSettings, main
+from services.lidar.virtual import VirtualConfig, VirtualMid40
+from shared import keys
+from shared.codec import decode
+from shared.fakebus import FakeBus
+from shared.schemas import ClockState, PointCloud, Status
+from shared.service import serve, wait_for
+from shared.testing import free_port, peer_env
+
+
+def write_lvx(path, n=1500):
+    rng = np.random.default_rng(0)
+    with LvxWriter(path, [LvxDevice("0TFDFCE00502151")]) as w:
+        for i in range(n):
+            xyz = rng.integers(500, 5000, (100, 3))
+            xyz[::10] = 0  # some no-returns
+            w.write(p.encode_packet(p.cartesian_points(xyz, rng.integers(0, 255, 100)), 3_000_000_000 + i * 1_000_000))
+
+
+def test_lvx_replay_on_fake_bus(tmp_path):
+    path = tmp_path / "run.lvx"
+    write_lvx(path)
+    settings = LidarSettings(source="lvx", lvx_path=str(path), lvx_realtime=False, exit_at_end=True,
+                             robot="r1", lidar="front", clock_publish_s=0.05)
+    bus = FakeBus()
+    done = threading.Event()
+    t = threading.Thread(target=lambda: (serve("lidar", settings, main, bus=bus), done.set()), daemon=True)
+    t.start()
+    assert done.wait(10.0)
+    clouds = bus.published[keys.cloud("r1", "front")]
+    assert len(clouds) == 16  # 1.5 s of packets; replay starts at an arbitrary host time, off the 100 ms grid
+    assert all(isinstance(c, PointCloud) for c in clouds)
+    assert [c.header.seq for c in clouds] == list(range(16))
+    assert sum(len(c) for c in clouds) == 1500 * 90
+    c = clouds[3]
+    assert c.header.frame_id == "livox_frame" and c.time_mode == "boot" and c.packets == 100
+    assert c.xyz.dtype == np.float32 and c.t_offset_ns.dtype == np.uint32
+    # both clocks kept: host stamps advance with device stamps
+    d = np.diff([x.header.stamp_ns for x in clouds[1:]]), np.diff([x.device_stamp_ns for x in clouds[1:]])
+    np.testing.assert_allclose(d[0], d[1], atol=20_000)
+    ((_, st),) = bus.get(keys.status("r1", "lidar", "0"), Status)
+    assert st.info["pipeline"]["packets"] == 1500 and st.info["pipeline"]["no_returns"] == 15_000
+    assert bus.published[keys.clock("r1", "front")], "no ClockState published"
+
+
+def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
+    disc = free_port(socket.SOCK_DGRAM)
+    zport = free_port()
+    env = peer_env(zport, CABBAGE_ROBOT="r9", CABBAGE_LIDAR="mid40", CABBAGE_DISCOVERY_PORT=str(disc),
+                   CABBAGE_BIND_IP="127.0.0.1", CABBAGE_STATUS_PERIOD_S="1", CABBAGE_CLOCK_PUBLISH_S="0.3")
+    vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.2, clock_skew_ppm=-60.0)
+    got: list[PointCloud] = []
+    clocks: list[ClockState] = []
+    proc = subprocess.Popen([".venv/bin/python", "-m", "services.lidar"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    try:
+        with VirtualMid40(vcfg) as dev, zenoh.open(_client_conf(zport)) as session:
+            def on_cloud(sample):
+                got.append(decode(sample.payload.to_bytes(), str(sample.key_expr), str(sample.encoding), PointCloud))
+
+            def on_clock(sample):
+                clocks.append(decode(sample.payload.to_bytes(), str(sample.key_expr), str(sample.encoding), ClockState))
+
+            s1 = session.declare_subscriber(keys.cloud("r9", "mid40"), on_cloud)
+            s2 = session.declare_subscriber(keys.clock("r9", "mid40"), on_clock)
+            assert wait_for(lambda: len(got) >= 12, 20.0), _out(proc)
+            replies = list(session.get(keys.status("r9", "lidar", "0"), timeout=2.0))
+            s1.undeclare()
+            s2.undeclare()
+            truth = [abs(c.header.stamp_ns - dev.true_host_ns(c.device_stamp_ns)) for c in got[-5:]]
+        assert max(truth) < 3_000_000, truth
+        assert all(c.packets_lost == 0 for c in got[2:])
+        assert len(got[-1]) > 5000
+        assert clocks and clocks[-1].mode == "boot" and clocks[-1].samples > 1000
+        # skew accuracy needs more than the ~1.5 s this test runs (see test_clock and `cabbage bench lidar`)
+        assert clocks[-1].offset_ns != 0 and clocks[-1].ref_device_ns > 0
+        ok = [r.ok for r in replies if r.ok is not None]
+        assert ok, "status queryable did not answer"
+        st = decode(ok[0].payload.to_bytes(), str(ok[0].key_expr), str(ok[0].encoding), Status)
+        assert st.info["driver"]["state"] == "connected" and st.counters["datagrams"] > 1000
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(5.0) == 0
+        assert time.monotonic() - t0 < 2.5
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _client_conf(port):
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+def _out(proc):
+    if proc.poll() is None:
+        return "process still running"
+    return proc.stdout.read().decode(errors="replace")[-3000:]
