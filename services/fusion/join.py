@@ -1,0 +1,114 @@
+"""Joining detections with the frames they were computed on, by frame id. Pure: no bus, no clock.
+
+Detections may come from several detector instances, out of order, before or after their frame
+(frames and detections travel on different keys). :class:`FrameJoiner` keeps the last
+``max_frames`` frames and holds detections whose frame has not arrived for at most ``max_wait_ns``.
+Everything that cannot be joined is counted by reason, never silently lost:
+
+``late``        detections for a frame already evicted (older than every frame held)
+``expired``     detections whose frame did not arrive within ``max_wait_ns``
+``duplicate``   a second detections message for the same frame from the same detector instance
+``overflow``    detections pushed out of a full pending list (``max_pending``)
+``frames_unused`` frames evicted without any detections joined to them
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+F = TypeVar("F")
+D = TypeVar("D")
+
+
+@dataclass
+class _Held(Generic[F]):
+    frame: F
+    joined: int = 0
+    instances: set[str] = field(default_factory=set)
+
+
+class FrameJoiner(Generic[F, D]):
+    """Pairs (frame, detections) by frame id; ``now_ns`` is passed in so tests control time."""
+
+    def __init__(self, max_frames: int = 16, max_wait_ns: int = 500_000_000, max_pending: int = 64):
+        if max_frames < 1 or max_pending < 1 or max_wait_ns < 0:
+            raise ValueError("max_frames and max_pending must be >= 1, max_wait_ns >= 0")
+        self.max_frames = max_frames
+        self.max_wait_ns = max_wait_ns
+        self.max_pending = max_pending
+        self._frames: OrderedDict[int, _Held[F]] = OrderedDict()  # insertion = arrival order
+        self._pending: OrderedDict[tuple[int, str, int], tuple[D, int]] = OrderedDict()
+        self._newest_id: int | None = None
+        self._evicted_below: int | None = None  # every id <= this has been evicted
+        self._n = 0
+        self.counts: dict[str, int] = {k: 0 for k in
+                                       ("joined", "late", "expired", "duplicate", "overflow", "frames_unused")}
+
+    def held_frames(self) -> int:
+        return len(self._frames)
+
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def add_frame(self, frame_id: int, frame: F, now_ns: int) -> list[tuple[F, D]]:
+        """Store a frame; return the pairs it completes with detections that were waiting for it."""
+        out: list[tuple[F, D]] = []
+        self.expire(now_ns)
+        if frame_id in self._frames:
+            return out  # the same frame twice (a re-publish): the first copy stands
+        self._frames[frame_id] = _Held(frame)
+        self._newest_id = frame_id if self._newest_id is None else max(self._newest_id, frame_id)
+        while len(self._frames) > self.max_frames:
+            old_id, held = self._frames.popitem(last=False)
+            if held.joined == 0:
+                self.counts["frames_unused"] += 1
+            self._evicted_below = old_id if self._evicted_below is None else max(self._evicted_below, old_id)
+        for key in [k for k in self._pending if k[0] == frame_id]:
+            dets, _ = self._pending.pop(key)
+            pair = self._join(frame_id, key[1], dets)
+            if pair is not None:
+                out.append(pair)
+        return out
+
+    def add_detections(self, frame_id: int, instance: str, dets: D, now_ns: int) -> list[tuple[F, D]]:
+        """Join detections to their frame now, hold them for a bounded wait, or count them late."""
+        self.expire(now_ns)
+        if frame_id in self._frames:
+            pair = self._join(frame_id, instance, dets)
+            return [] if pair is None else [pair]
+        if self._evicted_below is not None and frame_id <= self._evicted_below:
+            self.counts["late"] += 1
+            return []
+        self._n += 1
+        self._pending[(frame_id, instance, self._n)] = (dets, now_ns)
+        while len(self._pending) > self.max_pending:
+            self._pending.popitem(last=False)
+            self.counts["overflow"] += 1
+        return []
+
+    def expire(self, now_ns: int) -> int:
+        """Drop detections that waited longer than ``max_wait_ns``; returns how many."""
+        n = 0
+        while self._pending:
+            key, (_, t) = next(iter(self._pending.items()))
+            if now_ns - t <= self.max_wait_ns:
+                break
+            self._pending.popitem(last=False)
+            n += 1
+        self.counts["expired"] += n
+        return n
+
+    def _join(self, frame_id: int, instance: str, dets: D) -> tuple[F, D] | None:
+        held = self._frames[frame_id]
+        if instance in held.instances:
+            self.counts["duplicate"] += 1
+            return None
+        held.instances.add(instance)
+        held.joined += 1
+        self.counts["joined"] += 1
+        return held.frame, dets
+
+    def info(self) -> dict[str, Any]:
+        return {"held_frames": len(self._frames), "pending_detections": len(self._pending)}

@@ -1,0 +1,178 @@
+"""The fusion service: SyncedFrame + Detections from the bus -> ``Objects`` on the fusion key.
+
+Two FIFO subscriptions (frames, detections) feed one :class:`FrameJoiner` under a lock; each
+joined pair is fused on the detections worker with the :class:`Fuser` and published. Frames go
+through the cloud accumulator as they arrive, so a frame's stored cloud is already merged with
+the frames before it (``accumulate_frames``; the platform is assumed still, there is no odometry
+key yet). Calibration is read once at start: a bad file stops the service with its name and reason.
+
+Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
+overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
+``rejected.detections`` (size differs from the calibration's). Latencies: ``fuse`` (the core) and
+``end_to_end`` (cloud stamp to publish).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Literal
+
+from pydantic import Field
+
+from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
+from services.fusion.core import STATUS_OK, FusionConfig, FusionInputError, FusionResult, Fuser
+from services.fusion.join import FrameJoiner
+from shared import keys
+from shared.schemas import Detections, Header, Object3D, Objects, SyncedFrame
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+MS = 1_000_000
+
+
+class FusionSettings(ServiceSettings):
+    """Settings of ``python -m services.fusion`` (environment ``CABBAGE_<FIELD>``)."""
+
+    cam: str = Field("cam0", description="camera name (sync, detector and fusion keys)")
+    camera_info: str = Field(..., description="ROS camera_info YAML of the camera (intrinsics)")
+    extrinsic: str = Field(..., description="extrinsic YAML, T_cam_lidar (p_cam = R p_lidar + t)")
+    method: Literal["paper", "robust"] = Field("robust", description="fusion method")
+    estimator: Literal["median", "trimmed_mean", "quadric"] = Field("quadric", description="robust depth estimator")
+    box_shrink: float = Field(0.5, gt=0, le=1, description="central fraction of a box used for points (robust)")
+    ray_radius_m: float = Field(0.04, gt=0, description="largest lateral distance of a point from the ray (robust)")
+    cluster_gap_m: float = Field(0.05, gt=0, description="depth gap that splits clusters (robust)")
+    min_points: int = Field(5, ge=1, description="fewer points: status no-range")
+    cone_deg: float = Field(1.0, gt=0, description="cone half-angle of the paper's method")
+    accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still)")
+    max_frames: int = Field(16, ge=1, description="frames held while waiting for their detections")
+    max_wait_ms: float = Field(500.0, ge=0, description="how long detections wait for their frame")
+
+
+def fuser_from(st: FusionSettings) -> Fuser:
+    """Read the calibration files and build the fuser; raises CalibrationError naming the file."""
+    camera = read_camera_info(st.camera_info)
+    extrinsic = read_extrinsic(st.extrinsic)
+    cfg = FusionConfig(method=st.method, estimator=st.estimator, box_shrink=st.box_shrink,
+                       ray_radius_m=st.ray_radius_m, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
+                       cone_deg=st.cone_deg)
+    return Fuser(camera, extrinsic, cfg, accumulate_frames=st.accumulate_frames)
+
+
+def _vec(a) -> tuple[float, float, float] | None:
+    return None if not all(map(math.isfinite, a)) else (float(a[0]), float(a[1]), float(a[2]))
+
+
+def _num(x) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def objects_message(frame: SyncedFrame, dets: Detections, res: FusionResult, seq: int) -> Objects:
+    """Build the Objects message of one fused (frame, detections) pair; every detection is in it."""
+    objs = []
+    for i in range(len(dets)):
+        ok = res.status[i] == STATUS_OK
+        cid = int(dets.class_ids[i])
+        objs.append(Object3D(
+            detection=i, class_id=cid, class_name=dets.class_names[cid], score=float(dets.scores[i]),
+            box=tuple(float(x) for x in dets.boxes[i]), status="ok" if ok else "no-range",
+            position_lidar=_vec(res.position_lidar[i]) if ok else None,
+            position_cam=_vec(res.position_cam[i]) if ok else None,
+            range_m=_num(res.range_m[i]) if ok else None, sigma_m=_num(res.sigma_m[i]) if ok else None,
+            n_points=int(res.n_points[i]), head_size_m=_num(res.head_size_m[i]) if ok else None,
+            method=res.method))
+    header = Header(stamp_ns=frame.header.stamp_ns, frame_id=frame.cloud.header.frame_id, seq=seq,
+                    sync_id=frame.header.sync_id)
+    return Objects(header=header, detections_stamp_ns=dets.header.stamp_ns, n_detections=len(dets),
+                   objects=objs, unlocated=sum(o.status != "ok" for o in objs))
+
+
+def main(svc: Service) -> None:
+    """Subscribe to frames and detections, publish objects."""
+    st: FusionSettings = svc.settings  # type: ignore[assignment]
+    try:
+        fuser = fuser_from(st)
+    except CalibrationError as exc:
+        raise SystemExit(f"fusion: bad calibration: {exc}") from exc
+    cam = fuser.camera
+    joiner: FrameJoiner[tuple[SyncedFrame, object], Detections] = FrameJoiner(
+        max_frames=st.max_frames, max_wait_ns=int(st.max_wait_ms * MS))
+    lock = threading.Lock()
+    pub = svc.publisher(keys.objects(st.robot, st.cam), Objects, qos="block", express=True, name="objects")
+    mirrored: dict[str, int] = {}
+    seq = [0]
+
+    def mirror_join_counts() -> None:
+        for k, v in joiner.counts.items():
+            if v != mirrored.get(k, 0):
+                svc.stats.inc(f"join.{k}", v - mirrored.get(k, 0))
+                mirrored[k] = v
+
+    def fuse_and_publish(pairs) -> None:
+        for (frame, cloud), dets in pairs:
+            t0 = time.perf_counter()
+            try:
+                res = fuser.fuse(cloud, dets.boxes)
+            except FusionInputError as exc:
+                svc.stats.inc("rejected.frames")
+                svc.log.warning("frame %s: %s", frame.header.sync_id, exc)
+                continue
+            svc.stats.observe("fuse", (time.perf_counter() - t0) * 1e3)
+            s = res.stats
+            for name, n in (("points_nonfinite", s.points_nonfinite), ("boxes_outside", s.boxes_outside),
+                            ("boxes_bad", s.boxes_bad), ("located", s.boxes_ok),
+                            ("no_range", s.boxes_in - s.boxes_ok)):
+                if n:
+                    svc.stats.inc(name, n)
+            seq[0] += 1
+            pub.put(objects_message(frame, dets, res, seq[0]))
+            svc.stats.inc("objects")
+            svc.stats.observe("end_to_end", (time.time_ns() - frame.cloud.header.stamp_ns) / MS)
+
+    def on_frame(frame: SyncedFrame) -> None:
+        fid = frame.header.sync_id
+        if fid is None:
+            svc.stats.inc("rejected.frames")
+            svc.log.warning("SyncedFrame seq %d has no sync_id; cannot be joined", frame.header.seq)
+            return
+        xyz = frame.cloud.xyz
+        if len(xyz) == 0:
+            svc.stats.inc("frames_empty")
+        try:
+            cloud = fuser.add_cloud(xyz, frame.cloud.header.stamp_ns)
+        except FusionInputError as exc:
+            svc.stats.inc("rejected.frames")
+            svc.log.warning("frame %s: %s", fid, exc)
+            return
+        with lock:
+            pairs = joiner.add_frame(fid, (frame, cloud), time.monotonic_ns())
+            mirror_join_counts()
+            fuse_and_publish(pairs)
+
+    def on_detections(dets: Detections) -> None:
+        fid = dets.header.sync_id
+        if fid is None or (dets.width, dets.height) != (cam.width, cam.height):
+            svc.stats.inc("rejected.detections")
+            svc.log.warning("detections seq %d: %s", dets.header.seq,
+                            "no sync_id" if fid is None else
+                            f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}")
+            return
+        with lock:
+            pairs = joiner.add_detections(fid, dets.instance, dets, time.monotonic_ns())
+            mirror_join_counts()
+            fuse_and_publish(pairs)
+
+    def expire_loop() -> None:
+        # expiry also happens on every arrival; this covers a quiet bus
+        while not svc.wait(0.1):
+            with lock:
+                joiner.expire(time.monotonic_ns())
+                mirror_join_counts()
+
+    svc.subscribe(keys.frame(st.robot, st.cam), SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")
+    svc.subscribe(keys.detections(st.robot, st.cam), Detections, on_detections, mode="fifo", depth=64,
+                  name="detections")
+    svc.thread(expire_loop, "join-expiry")
+    svc.add_info(lambda: {"method": st.method, "estimator": st.estimator, "camera": cam.camera_name,
+                          "accumulate_frames": st.accumulate_frames, **joiner.info()})
