@@ -287,6 +287,14 @@ def _num(url: str, q: dict[str, list[str]], name: str, default: float | None) ->
         raise SourceURLError(url, f"parameter {name}={v!r} is not a number") from None
 
 
+def _has_gstreamer() -> bool:
+    import cv2
+
+    info = cv2.getBuildInformation()
+    line = next((ln for ln in info.splitlines() if ln.strip().startswith("GStreamer:")), "")
+    return "YES" in line
+
+
 def _split_query(url: str) -> tuple[str, dict[str, list[str]]]:
     base, sep, query = url.partition("?")
     return base, (parse_qs(query) if sep else {})
@@ -314,6 +322,8 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
         return OpenCVSource(url, url, live=True, api=cv2.CAP_FFMPEG)
     if scheme == "gst" or " ! " in url:
         pipeline = url[4:] if scheme == "gst" else url
+        if not _has_gstreamer():
+            raise SourceOpenError(url, "this OpenCV build has no GStreamer support (cv2.getBuildInformation)")
         return OpenCVSource(url, pipeline, live=True, api=cv2.CAP_GSTREAMER)
     if scheme == "device" or url.isdigit() or url.startswith("/dev/video"):
         base, q = _split_query(url.split(":", 1)[1] if scheme == "device" else url)

@@ -224,3 +224,46 @@ def test_sim_url_errors_are_named(sim_yaml):
         open_source("sim://field?config=/no/such.yaml")
     with pytest.raises(SourceURLError, match="scale"):
         open_source(f"sim://field?scale=3&config={sim_yaml}")
+
+
+@pytest.fixture
+def http_video(video):
+    """The test clip served over HTTP on 127.0.0.1, as a network camera would stream it."""
+    import functools
+    import http.server
+    import socketserver
+    import threading
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    srv = socketserver.TCPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(video.parent)))
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    yield f"http://127.0.0.1:{srv.server_address[1]}/{video.name}"
+    srv.shutdown()
+    srv.server_close()
+
+
+def test_http_stream_is_live_and_reopened_when_it_breaks(http_video):
+    src = open_source(http_video)
+    assert isinstance(src, OpenCVSource) and src.live
+    frames = [src.read() for _ in range(8)]
+    assert [f.index for f in frames] == list(range(8))
+    with pytest.raises(SourceReadError, match="no frame after 8"):
+        src.read()  # the stream ended: for a live source that is a failure, not an end
+    src.close()
+    wrapped = ReopeningSource(lambda: open_source(http_video), http_video, backoff_s=0.01, sleep=lambda s: None)
+    idx = [wrapped.read().index for _ in range(10)]
+    wrapped.close()
+    assert idx == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1] and wrapped.failures == 1 and wrapped.opens == 2
+
+
+def test_gstreamer_pipeline_needs_gstreamer_support():
+    from services.camera.sources import _has_gstreamer
+
+    if _has_gstreamer():
+        pytest.skip("this OpenCV has GStreamer; the failure path is not reachable")
+    with pytest.raises(SourceOpenError, match="no GStreamer support"):
+        open_source("gst:videotestsrc ! videoconvert ! appsink")
