@@ -99,6 +99,7 @@ def latency_run(folder: Path, encoding: str, seconds: float, fps: float) -> dict
         "encode_p50_ms": st.latency_ms.get("encode", {}).get("p50", float("nan")) if st else float("nan"),
         "dropped": st.counters.get("frames.dropped", 0) if st else -1,
         "late": st.counters.get("frames.late", 0) if st else -1,
+        "behind": st.counters.get("frames.behind_schedule", 0) if st else -1,
     }
 
 
@@ -121,8 +122,8 @@ def run_bench(args) -> int:
         runs = [latency_run(Path(tmp), enc, args.seconds, args.fps) for enc in ("jpeg", "bgr8")]
     print(f"\nreal process over Zenoh, {args.fps:g} fps for {args.seconds:g} s each "
           "(capture stamp -> received here; service's own capture->publish and encode)")
-    print(f"{'encoding':<9}{'frames':>7}{'recv p50':>10}{'recv p99':>10}{'c2p p50':>9}{'enc p50':>9}{'drop':>6}{'late':>6}")
+    print(f"{'encoding':<9}{'frames':>7}{'recv p50':>10}{'recv p99':>10}{'c2p p50':>9}{'enc p50':>9}{'drop':>6}{'late':>6}{'behind':>8}")
     for r in runs:
         print(f"{r['encoding']:<9}{r['received']:>7}{r['recv_p50_ms']:>10.2f}{r['recv_p99_ms']:>10.2f}"
-              f"{r['c2p_p50_ms']:>9.2f}{r['encode_p50_ms']:>9.2f}{r['dropped']:>6}{r['late']:>6}")
+              f"{r['c2p_p50_ms']:>9.2f}{r['encode_p50_ms']:>9.2f}{r['dropped']:>6}{r['late']:>6}{r['behind']:>8}")
     return 0

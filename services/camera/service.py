@@ -4,9 +4,9 @@ Two threads. The capture thread reads the source as fast as it delivers (a devic
 or its driver queue fills up with stale frames), applies the frame-rate limit, and hands the newest
 frame to a latest-only slot; a frame overwritten there before it was encoded is counted as dropped.
 The publish thread JPEG-encodes (or wraps raw BGR) and publishes. Counters: ``frames.captured``,
-``frames.dropped``, ``frames.rate_limited``, ``frames.late`` (capture-to-publish over ``late_ms``,
-or a replay slot missed), ``source.reopens``, ``source.failures``; latencies ``encode`` and
-``capture_to_publish`` (ms).
+``frames.dropped``, ``frames.rate_limited``, ``frames.late`` (capture-to-publish over ``late_ms``),
+``frames.behind_schedule`` (a replay or simulator slot missed: the source could not keep its rate),
+``source.reopens``, ``source.failures``; latencies ``encode`` and ``capture_to_publish`` (ms).
 """
 
 from __future__ import annotations
@@ -74,10 +74,8 @@ def open_configured_source(settings: CameraSettings, should_stop) -> FrameSource
     first = opener()  # a bad URL or missing file fails here, at start, with its reason
     if not first.live:
         return first
-    wrapped = ReopeningSource(opener, url, backoff_s=settings.backoff_s, max_backoff_s=settings.max_backoff_s,
-                              should_stop=should_stop)
-    wrapped._src, wrapped.opens = first, 1
-    return wrapped
+    return ReopeningSource(opener, url, backoff_s=settings.backoff_s, max_backoff_s=settings.max_backoff_s,
+                           should_stop=should_stop, initial=first)
 
 
 def main(svc: Service, source: FrameSource | None = None) -> None:
@@ -90,7 +88,7 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     slot = BoundedQueue(1)
     limiter = RateLimiter(st.max_fps)
     late_ns = int(st.late_ms * 1e6)
-    seen_late = {"replay": 0}
+    seen_behind = {"n": 0}
 
     def info() -> dict:
         d = {"source": st.source, "encoding": st.encoding, "cam": st.cam}
@@ -112,10 +110,10 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
                 if isinstance(src, ReopeningSource):
                     _sync_counter(stats, "source.reopens", max(src.opens - 1, 0))
                     _sync_counter(stats, "source.failures", src.failures)
-                replay_late = getattr(getattr(src, "inner", src), "late", 0) or 0
-                if replay_late > seen_late["replay"]:
-                    stats.inc("frames.late", replay_late - seen_late["replay"])
-                    seen_late["replay"] = replay_late
+                behind = getattr(getattr(src, "inner", src), "late", 0) or 0
+                if behind > seen_behind["n"]:
+                    stats.inc("frames.behind_schedule", behind - seen_behind["n"])
+                    seen_behind["n"] = behind
                 if frame is None:
                     svc.log.info("source %s ended", st.source)
                     if st.stop_at_end:

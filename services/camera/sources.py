@@ -2,14 +2,14 @@
 
 ``open_source(url)`` picks the source from the URL:
 
-==================================  ==========================================================
+====================================  ==============================================================
 ``0``, ``device:0``, ``/dev/video0``  OpenCV capture device (V4L2 / whatever OpenCV finds)
 ``rtsp://...``, ``http(s)://...``     network stream through OpenCV (FFmpeg backend)
 ``gst:<pipeline>`` or ``... ! ...``   GStreamer pipeline (needs OpenCV built with GStreamer)
 ``file:<path>`` or ``<path>.mp4``     video file, paced at its own frame rate (``?fps=`` overrides)
 ``folder:<dir>`` or ``<dir>``         sorted image files at ``?fps=`` (default 10), ``&loop=1``
 ``sim://<name>?fps=5&scale=1``        the field simulator's camera (``sim_source``)
-==================================  ==========================================================
+====================================  ==============================================================
 
 A source returns ``Frame(bgr, stamp_ns, index)`` from ``read()``: the host time of capture, taken
 right after the grab. Finite sources return ``None`` at their end. ``ReopeningSource`` wraps any
@@ -224,7 +224,8 @@ class ReopeningSource:
 
     ``read()`` blocks while the device is away (sleeping ``backoff_s``, doubling up to
     ``max_backoff_s``) and returns ``None`` only if ``should_stop()`` turns true or the underlying
-    source ends normally. Counters: ``opens``, ``failures``.
+    source ends normally. ``initial`` is an already opened source to start with. Counters:
+    ``opens``, ``failures``.
     """
 
     opener: Callable[[], FrameSource]
@@ -236,9 +237,14 @@ class ReopeningSource:
     opens: int = 0
     failures: int = 0
     last_error: str = ""
+    initial: FrameSource | None = None
     _src: FrameSource | None = field(default=None, init=False)
 
     live = True
+
+    def __post_init__(self) -> None:
+        if self.initial is not None:
+            self._src, self.opens, self.initial = self.initial, 1, None
 
     @property
     def inner(self) -> FrameSource | None:
