@@ -58,8 +58,7 @@ def test_long_queue():
 
 
 def test_double_publish():
-    # The C++ test names the second output "b B" but its second emitted pair is (3, 3): the arrival
-    # of b completes both sets at once, and they come out in this order.
+    # The arrival of b completes both sets at once: (a, A), then (b, B), from the same add call.
     inputs = [(0, 0), (1, 1), (3, 1), (3, 0)]
     sync = ApproximateTimeSync(2, 10)
     emitted = [sync.add(t, sec * S) for sec, t in inputs]
