@@ -1,0 +1,64 @@
+"""The real chain: virtual Mid-40 over UDP -> lidar service -> sync <- camera (simulator), over Zenoh.
+
+Four parties, three of them processes: this test hosts the virtual sensor and subscribes to the
+synced frames. The clouds' host stamps come from the lidar service's clock conversion, the images'
+from the camera's host clock: the pairs must be within the 50 ms max interval of each other.
+"""
+
+import socket
+
+import numpy as np
+import yaml
+
+from services.lidar.virtual import VirtualConfig, VirtualMid40
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import SyncedFrame
+from shared.service import wait_for
+from shared.testing import free_port, peer_env, peer_settings, spawn
+
+MS = 1_000_000
+
+
+def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path):
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(yaml.safe_dump({"field": {"rows": 1, "length_m": 4.0, "weeds_per_m2": 1.0, "clods_per_m2": 2.0}}))
+    disc = free_port(socket.SOCK_DGRAM)
+    lidar_port, cam_port, sync_port = free_port(), free_port(), free_port()
+    common = {"CABBAGE_ROBOT": "chain", "CABBAGE_CAM": "c0", "CABBAGE_LIDAR": "mid40", "CABBAGE_STATUS_PERIOD_S": "1"}
+    logs = {name: tmp_path / f"{name}.log" for name in ("lidar", "camera", "sync")}
+    procs = [
+        spawn(["-m", "services.lidar"], peer_env(lidar_port, CABBAGE_DISCOVERY_PORT=str(disc),
+                                                 CABBAGE_BIND_IP="127.0.0.1", **common), logs["lidar"]),
+        spawn(["-m", "services.camera"], peer_env(
+            cam_port, CABBAGE_SOURCE=f"sim://field?fps=10&scale=0.2&config={cfg}", **common), logs["camera"]),
+        spawn(["-m", "services.sync"], peer_env(sync_port, connect_ports=(lidar_port, cam_port), **common),
+              logs["sync"]),
+    ]
+
+    def out():
+        return "\n".join(f"--- {k}\n{v.read_text()}" for k, v in logs.items())
+
+    got: list[SyncedFrame] = []
+    vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.2, clock_offset_ns=42_000_000_000)
+    try:
+        with VirtualMid40(vcfg), ZenohBus.open(peer_settings(connect_ports=(sync_port,))) as bus:
+            bus.subscribe(keys.frame("chain", "c0"), SyncedFrame, got.append, mode="fifo", depth=64)
+            assert wait_for(lambda: len(got) >= 10, 40), out()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=10)
+    assert all(p.returncode == 0 for p in procs), out()
+    late = got[3:]  # the first clouds come while the clock estimate is still settling
+    for f in late:
+        assert len(f.cloud) > 5000 and f.cloud.time_mode == "boot"
+        assert abs(f.interval_ns) <= 50 * MS
+        # the device clock started at 42 s; the cloud carries both clocks, the host one near the image
+        assert f.cloud.device_stamp_ns < 100 * 1_000_000_000 < f.cloud.header.stamp_ns
+    # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
+    # interval stays at that phase give or take stamp jitter.
+    intervals = np.array([f.interval_ns for f in late])
+    assert np.ptp(intervals) < 10 * MS, intervals
+    assert len({f.header.sync_id for f in got}) == len(got)
