@@ -55,6 +55,8 @@ def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path):
     for f in late:
         assert len(f.cloud) > 5000 and f.cloud.time_mode == "boot"
         assert abs(f.interval_ns) <= 50 * MS
+        assert f.interval_ns == f.image.header.stamp_ns - (f.cloud.header.stamp_ns + f.cloud.period_ns // 2)
+        assert f.header.sync_id == f.image.header.stamp_ns and f.image.width == 325
         # the device clock started at 42 s; the cloud carries both clocks, the host one near the image
         assert f.cloud.device_stamp_ns < 100 * 1_000_000_000 < f.cloud.header.stamp_ns
     # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
