@@ -8,6 +8,7 @@ from the camera's host clock: the pairs must be within the 50 ms max interval of
 import socket
 
 import numpy as np
+import pytest
 import yaml
 
 from services.lidar.virtual import VirtualConfig, VirtualMid40
@@ -20,12 +21,14 @@ from shared.testing import free_port, peer_env, peer_settings, spawn
 MS = 1_000_000
 
 
-def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path):
+@pytest.mark.parametrize("mode", ["nearest", "window"])
+def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path, mode):
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(yaml.safe_dump({"field": {"rows": 1, "length_m": 4.0, "weeds_per_m2": 1.0, "clods_per_m2": 2.0}}))
     disc = free_port(socket.SOCK_DGRAM)
     lidar_port, cam_port, sync_port = free_port(), free_port(), free_port()
-    common = {"CABBAGE_ROBOT": "chain", "CABBAGE_CAM": "c0", "CABBAGE_LIDAR": "mid40", "CABBAGE_STATUS_PERIOD_S": "1"}
+    common = {"CABBAGE_ROBOT": "chain", "CABBAGE_CAM": "c0", "CABBAGE_LIDAR": "mid40", "CABBAGE_STATUS_PERIOD_S": "1",
+              "CABBAGE_MODE": mode, "CABBAGE_WINDOW_MS": "15"}
     logs = {name: tmp_path / f"{name}.log" for name in ("lidar", "camera", "sync")}
     procs = [
         spawn(["-m", "services.lidar"], peer_env(lidar_port, CABBAGE_DISCOVERY_PORT=str(disc),
@@ -53,14 +56,23 @@ def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path):
     assert all(p.returncode == 0 for p in procs), out()
     late = got[3:]  # the first clouds come while the clock estimate is still settling
     for f in late:
-        assert len(f.cloud) > 5000 and f.cloud.time_mode == "boot"
-        assert abs(f.interval_ns) <= 50 * MS
-        assert f.interval_ns == f.image.header.stamp_ns - (f.cloud.header.stamp_ns + f.cloud.period_ns // 2)
+        assert f.mode == mode and f.cloud.time_mode == "boot"
         assert f.header.sync_id == f.image.header.stamp_ns and f.image.width == 325
         # the device clock started at 42 s; the cloud carries both clocks, the host one near the image
         assert f.cloud.device_stamp_ns < 100 * 1_000_000_000 < f.cloud.header.stamp_ns
-    # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
-    # interval stays at that phase give or take stamp jitter.
-    intervals = np.array([f.interval_ns for f in late])
-    assert np.ptp(intervals) < 10 * MS, intervals
     assert len({f.header.sync_id for f in got}) == len(got)
+    if mode == "nearest":
+        for f in late:
+            assert len(f.cloud) > 5000 and abs(f.interval_ns) <= 50 * MS
+            assert f.interval_ns == f.image.header.stamp_ns - (f.cloud.header.stamp_ns + f.cloud.period_ns // 2)
+        # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
+        # interval stays at that phase give or take stamp jitter.
+        intervals = np.array([f.interval_ns for f in late])
+        assert np.ptp(intervals) < 10 * MS, intervals
+    else:
+        for f in late:
+            t = f.cloud.point_times_ns()
+            stamp = f.image.header.stamp_ns
+            # 30 ms of a 100,000 points/s sensor (minus no-returns)
+            assert len(t) > 1000 and t.min() >= stamp - 15 * MS and t.max() <= stamp + 15 * MS
+            assert f.interval_ns == 0
