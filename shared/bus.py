@@ -180,17 +180,33 @@ def zenoh_config(settings: BusSettings):
     return conf
 
 
-def open_session(settings: BusSettings):
-    """Open a Zenoh session from settings. Call it after any fork (use the spawn start method)."""
+def open_session(settings: BusSettings, stop: threading.Event | None = None):
+    """Open a Zenoh session from settings. Call it after any fork (use the spawn start method).
+
+    A client cannot open without a router; it retries with back-off for ``zenoh_open_timeout_s``
+    (or until ``stop`` is set), so services may start before their router.
+    """
     import zenoh
 
-    try:
-        return zenoh.open(zenoh_config(settings))
-    except BusError:
-        raise
-    except Exception as exc:
-        raise BusError(f"cannot open Zenoh session (mode {settings.zenoh_mode}, connect "
-                       f"{settings.zenoh_connect}, listen {settings.zenoh_listen}): {exc}") from exc
+    conf = zenoh_config(settings)
+    deadline = time.monotonic() + settings.zenoh_open_timeout_s
+    delay = 0.1
+    while True:
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:
+            retry = (settings.zenoh_mode == "client" and "Unable to connect" in str(exc)
+                     and time.monotonic() + delay < deadline and not (stop is not None and stop.is_set()))
+            if not retry:
+                raise BusError(f"cannot open Zenoh session (mode {settings.zenoh_mode}, connect "
+                               f"{settings.zenoh_connect}, listen {settings.zenoh_listen}): {exc}") from exc
+            log.info("no router at %s yet; retrying in %.1f s", settings.zenoh_connect, delay)
+            if stop is not None:
+                stop.wait(delay)
+            else:
+                time.sleep(delay)
+            delay = min(delay * 2, 2.0)
+            conf = zenoh_config(settings)  # a Config is consumed by open
 
 
 class Publisher(Generic[M]):
@@ -230,8 +246,8 @@ class ZenohBus:
         self._lock = threading.Lock()
 
     @classmethod
-    def open(cls, settings: BusSettings, stats: Stats | None = None) -> ZenohBus:
-        return cls(open_session(settings), stats)
+    def open(cls, settings: BusSettings, stats: Stats | None = None, stop: threading.Event | None = None) -> ZenohBus:
+        return cls(open_session(settings, stop), stats)
 
     def _keep(self, obj: Any) -> Any:
         with self._lock:

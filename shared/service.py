@@ -138,7 +138,7 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
     """
     own = bus is None
     if own:
-        bus = ZenohBus.open(settings)
+        bus = ZenohBus.open(settings, stop=stop_event)
     svc = Service(name, settings, bus)
     if stop_event is not None:
         svc.stop_event = stop_event

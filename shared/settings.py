@@ -60,6 +60,7 @@ class BusSettings(BaseSettings):
     zenoh_config: str | None = Field(None, description="a Zenoh JSON5 config file; replaces the fields above")
     zenoh_multicast: bool = Field(False, description="multicast scouting (off unless asked)")
     zenoh_shm: bool = Field(True, description="Zenoh shared memory for large payloads")
+    zenoh_open_timeout_s: float = Field(60.0, ge=0, description="client mode: keep trying to reach a router this long at start")
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")
     @classmethod

@@ -40,6 +40,16 @@ def peer_settings(listen_port: int | None = None, connect_ports: tuple[int, ...]
                zenoh_connect=[f"tcp/127.0.0.1:{p}" for p in connect_ports], **kw)
 
 
+def client_settings(router_port: int, cls: type[ServiceSettings] = ServiceSettings, **kw) -> ServiceSettings:
+    """Settings for a client of a router on loopback.
+
+    Behind a router, sessions must be clients: with gossip scouting off, a router does not relay
+    between two *peers* attached to it (measured with eclipse-zenoh 1.10.2).
+    """
+    return cls(zenoh_mode="client", zenoh_multicast=False, zenoh_listen=[],
+               zenoh_connect=[f"tcp/127.0.0.1:{router_port}"], **kw)
+
+
 def spawn(args: list[str], env: dict[str, str], log_path: Path | None = None) -> subprocess.Popen:
     """Start ``python <args>`` in the repo with ``env``; output to ``log_path`` or a pipe."""
     out = open(log_path, "wb") if log_path else subprocess.PIPE

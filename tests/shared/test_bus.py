@@ -69,6 +69,8 @@ def test_sigterm_stops_a_service_within_one_second(tmp_path):
         with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
             assert wait_for(lambda: bus.alive(keys.all_alive("probebot"), 0.5), 15), \
                 (tmp_path / "probe.log").read_text()
+            # let the one-line rate log run once
+            assert wait_for(lambda: "ticks=" in (tmp_path / "probe.log").read_text(), 10)
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
             rc = proc.wait(timeout=5)

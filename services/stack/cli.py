@@ -1,0 +1,66 @@
+"""``cabbage up``, ``cabbage demo`` and ``cabbage bench stack``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from services.stack.launcher import REPO
+
+DEFAULT_COMPOSE = REPO / "docker-compose.yml"
+
+
+def _up_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--compose", type=Path, default=DEFAULT_COMPOSE, help="compose file (default: the repo's)")
+    p.add_argument("--profile", action="append", default=[], help="compose profile to enable (repeatable)")
+    p.add_argument("--only", help="comma-separated services to run (default: all of the active profiles)")
+    p.add_argument("--free-ports", action="store_true",
+                   help="move every endpoint port to a free one (run beside another stack)")
+    p.add_argument("--logs", type=Path, help="also write each service's log to DIR/<service>.log")
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from services.stack.run import run_up
+
+    return run_up(args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from services.stack.demo import run_demo
+
+    return run_demo(args)
+
+
+def _cmd_bench_stack(args: argparse.Namespace) -> int:
+    from services.stack.demo import run_bench_stack
+
+    return run_bench_stack(args)
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("up", help="run the robot stack (docker-compose.yml) as local processes, no Docker",
+                       description="Runs the services of docker-compose.yml as local processes with the same "
+                                   "commands and settings, logs prefixed per service; Ctrl-C stops them all.")
+    _up_args(p)
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--no-restart", action="store_true", help="do not restart a service that exits")
+    p.set_defaults(func=_cmd_up)
+
+    d = sub.add_parser("demo", help="the whole stack on the simulator; prints positions against ground truth",
+                       description="Runs `cabbage up --profile sim` for a set time while listening to the "
+                                   "results, then prints each plant's position against the simulator's ground "
+                                   "truth, detection counts, rates and latencies.")
+    _up_args(d)
+    d.add_argument("--duration", type=float, default=30.0, help="seconds of stack run time (default 30)")
+    d.add_argument("--warmup", type=float, default=5.0, help="seconds ignored at the start (default 5)")
+    d.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
+    d.set_defaults(func=_cmd_demo, demo=True)
+
+
+def register_bench(bench_sub) -> None:
+    b = bench_sub.add_parser("stack", help="end-to-end latency histogram and CPU per service at 10 Hz (simulator)")
+    _up_args(b)
+    b.add_argument("--duration", type=float, default=30.0, help="measured seconds (default 30)")
+    b.add_argument("--warmup", type=float, default=8.0, help="seconds ignored at the start (default 8)")
+    b.add_argument("--quiet", action="store_true", default=True, help=argparse.SUPPRESS)
+    b.set_defaults(func=_cmd_bench_stack)

@@ -1,0 +1,173 @@
+"""The service graph, read from ``docker-compose.yml``: the one definition for Docker and for
+``cabbage up``.
+
+Compose semantics kept: services without ``profiles`` always run, the others only when one of their
+profiles is active; ``depends_on`` orders the start; ``environment`` (map or list) and ``env_file``
+(relative to the compose file) give the settings, with ``${VAR}`` / ``${VAR:-default}`` interpolation
+from the caller's environment. For local processes, endpoints that name a compose service
+(``tcp/router:7447``) are rewritten to 127.0.0.1, optionally onto other ports so that several stacks
+can run on one machine.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class GraphError(ValueError):
+    """The compose file cannot be turned into a runnable graph; names the file and the reason."""
+
+
+_INTERP = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/([A-Za-z0-9_.\-]+):(\d+)")
+
+
+def interpolate(text: str, env: dict[str, str]) -> str:
+    """Compose-style ``${VAR}`` and ``${VAR:-default}``."""
+    return _INTERP.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), text)
+
+
+@dataclass
+class Node:
+    """One service of the graph, as a local process."""
+
+    name: str
+    command: list[str]
+    env: dict[str, str]
+    depends_on: list[str] = field(default_factory=list)
+    profiles: list[str] = field(default_factory=list)
+
+
+def _env_list(value: Any, where: str) -> dict[str, str]:
+    if value is None:
+        return {}
+    if isinstance(value, dict):
+        return {str(k): "" if v is None else str(v) for k, v in value.items()}
+    if isinstance(value, list):
+        out = {}
+        for item in value:
+            k, sep, v = str(item).partition("=")
+            out[k] = v if sep else os.environ.get(k, "")
+        return out
+    raise GraphError(f"{where}: environment must be a map or a list")
+
+
+def _read_env_file(path: Path) -> dict[str, str]:
+    out = {}
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise GraphError(f"{path}: cannot read env file ({exc.strerror})") from exc
+    for line in lines:
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        k, sep, v = line.partition("=")
+        if not sep:
+            raise GraphError(f"{path}: line {line!r} is not KEY=VALUE")
+        out[k.strip()] = v.strip().strip('"').strip("'")
+    return out
+
+
+def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), only: list[str] | None = None,
+               env: dict[str, str] | None = None) -> list[Node]:
+    """The services that ``docker compose --profile ... up`` would start, in dependency order."""
+    compose = Path(compose)
+    env = dict(os.environ if env is None else env)
+    try:
+        doc = yaml.safe_load(interpolate(compose.read_text(), env))
+    except OSError as exc:
+        raise GraphError(f"{compose}: cannot read ({exc.strerror})") from exc
+    except yaml.YAMLError as exc:
+        raise GraphError(f"{compose}: not valid YAML ({exc})") from exc
+    services = (doc or {}).get("services")
+    if not isinstance(services, dict) or not services:
+        raise GraphError(f"{compose}: no services")
+    nodes: dict[str, Node] = {}
+    for name, spec in services.items():
+        spec = spec or {}
+        prof = list(spec.get("profiles") or [])
+        if prof and not set(prof) & set(profiles):
+            continue
+        if only is not None and name not in only:
+            continue
+        cmd = spec.get("command")
+        if isinstance(cmd, str):
+            cmd = cmd.split()
+        if not cmd:
+            raise GraphError(f"{compose}: service {name!r} has no command (cabbage up needs one)")
+        merged: dict[str, str] = {}
+        files = spec.get("env_file") or []
+        for f in [files] if isinstance(files, (str, dict)) else files:
+            p = f["path"] if isinstance(f, dict) else f
+            required = f.get("required", True) if isinstance(f, dict) else True
+            path = (compose.parent / p)
+            if path.exists() or required:
+                merged.update(_read_env_file(path))
+        merged.update(_env_list(spec.get("environment"), f"{compose}: service {name!r}"))
+        deps = spec.get("depends_on") or []
+        deps = list(deps) if isinstance(deps, (list, dict)) else []
+        nodes[name] = Node(name, [str(c) for c in cmd], merged, deps, prof)
+    for n in nodes.values():
+        n.depends_on = [d for d in n.depends_on if d in nodes]
+    return _toposort(nodes, compose)
+
+
+def _toposort(nodes: dict[str, Node], compose: Path) -> list[Node]:
+    order: list[Node] = []
+    state: dict[str, int] = {}
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            raise GraphError(f"{compose}: dependency cycle {' -> '.join(path + (name,))}")
+        state[name] = 1
+        for d in nodes[name].depends_on:
+            visit(d, path + (name,))
+        state[name] = 2
+        order.append(nodes[name])
+
+    for name in nodes:
+        visit(name, ())
+    return order
+
+
+def localise(nodes: list[Node], hosts: set[str], port_map: dict[int, int] | None = None) -> list[Node]:
+    """Rewrite endpoints naming compose services to 127.0.0.1 (and mapped ports); python -> this python."""
+    port_map = port_map or {}
+
+    def fix(value: str) -> str:
+        def sub(m: re.Match) -> str:
+            proto, host, port = m.group(1), m.group(2), int(m.group(3))
+            if host in hosts or host in ("0.0.0.0", "localhost", "[::]"):
+                host = "127.0.0.1"
+            return f"{proto}/{host}:{port_map.get(port, port)}"
+        return _ENDPOINT.sub(sub, value)
+
+    out = []
+    for n in nodes:
+        cmd = [sys.executable if i == 0 and c in ("python", "python3") else fix(c) for i, c in enumerate(n.command)]
+        out.append(Node(n.name, cmd, {k: fix(v) for k, v in n.env.items()}, n.depends_on, n.profiles))
+    return out
+
+
+def compose_hosts(compose: str | Path) -> set[str]:
+    doc = yaml.safe_load(Path(compose).read_text()) or {}
+    return set((doc.get("services") or {}).keys())
+
+
+def compose_ports(nodes: list[Node]) -> set[int]:
+    """Every port named in an endpoint of the graph (what a local run may need to move)."""
+    ports = set()
+    for n in nodes:
+        for text in [*n.command, *n.env.values()]:
+            ports.update(int(m.group(3)) for m in _ENDPOINT.finditer(text))
+    return ports

@@ -1,0 +1,151 @@
+"""``cabbage up``: run the compose graph as local processes, logs prefixed per service.
+
+Each node is started with its compose environment over ours (``CABBAGE_*`` settings, endpoints
+rewritten to 127.0.0.1). Ctrl-C or SIGTERM stops them in reverse start order: SIGTERM first, SIGKILL
+after a grace period. A node that exits on its own is reported and, with ``restart=True``, started
+again after a back-off, as compose's ``restart: unless-stopped`` would.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from services.stack.graph import Node
+
+log = logging.getLogger("cabbage.up")
+
+_COLOURS = ["36", "33", "35", "32", "34", "31", "96", "93", "95", "92"]
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class Proc:
+    node: Node
+    popen: subprocess.Popen | None = None
+    starts: int = 0
+    exits: list[int] = field(default_factory=list)
+    handled: int = 0  # start count whose exit has been reported
+
+
+class Launcher:
+    """Start, watch and stop the processes of a graph."""
+
+    def __init__(self, nodes: list[Node], out: IO[str] | None = None, restart: bool = True,
+                 log_dir: Path | None = None, base_env: dict[str, str] | None = None):
+        self.nodes = nodes
+        self.out = out or sys.stdout
+        self.restart = restart
+        self.log_dir = log_dir
+        self.base_env = dict(os.environ if base_env is None else base_env)
+        self.procs: dict[str, Proc] = {n.name: Proc(n) for n in nodes}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._width = max((len(n.name) for n in nodes), default=4)
+        self._colour = {n.name: _COLOURS[i % len(_COLOURS)] for i, n in enumerate(nodes)}
+        self._tty = hasattr(self.out, "isatty") and self.out.isatty()
+        self._watcher: threading.Thread | None = None
+
+    def _emit(self, name: str, line: str) -> None:
+        prefix = f"{name:<{self._width}} | "
+        if self._tty:
+            prefix = f"\x1b[{self._colour[name]}m{prefix}\x1b[0m"
+        with self._lock:
+            self.out.write(prefix + line.rstrip("\n") + "\n")
+            self.out.flush()
+
+    def _pump(self, name: str, stream: IO[bytes], sink: IO[bytes] | None) -> None:
+        for raw in iter(stream.readline, b""):
+            if sink is not None:
+                sink.write(raw)
+                sink.flush()
+            self._emit(name, raw.decode(errors="replace"))
+        stream.close()
+
+    def start_node(self, name: str) -> None:
+        p = self.procs[name]
+        env = dict(self.base_env)
+        env.update(p.node.env)
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        p.popen = subprocess.Popen(p.node.command, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, start_new_session=True)
+        p.starts += 1
+        sink = open(self.log_dir / f"{name}.log", "ab") if self.log_dir else None
+        threading.Thread(target=self._pump, args=(name, p.popen.stdout, sink), daemon=True,
+                         name=f"log-{name}").start()
+        log.info("started %s (pid %d): %s", name, p.popen.pid, " ".join(p.node.command))
+
+    def start(self) -> None:
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        for n in self.nodes:
+            self.start_node(n.name)
+        self._watcher = threading.Thread(target=self._watch, daemon=True, name="watch")
+        self._watcher.start()
+
+    def _watch(self) -> None:
+        backoff: dict[str, float] = {}
+        while not self._stop.wait(0.2):
+            for name, p in self.procs.items():
+                if p.popen is None or p.popen.poll() is None:
+                    continue
+                if p.handled == p.starts:
+                    continue
+                p.handled = p.starts
+                rc = p.popen.returncode
+                p.exits.append(rc)
+                self._emit(name, f"exited with code {rc}")
+                if self.restart and not self._stop.is_set():
+                    delay = min(backoff.get(name, 0.5) * 2, 10.0)
+                    backoff[name] = delay
+                    self._emit(name, f"restarting in {delay:.1f} s")
+                    if self._stop.wait(delay):
+                        return
+                    self.start_node(name)
+
+    def alive(self) -> dict[str, bool]:
+        return {n: p.popen is not None and p.popen.poll() is None for n, p in self.procs.items()}
+
+    def pid(self, name: str) -> int:
+        p = self.procs[name].popen
+        if p is None:
+            raise KeyError(f"{name} is not running")
+        return p.pid
+
+    def stop(self, grace: float = 5.0) -> dict[str, int | None]:
+        """Stop every process (reverse start order); returns their exit codes."""
+        self._stop.set()
+        order = [self.procs[n.name] for n in reversed(self.nodes)]
+        for p in order:
+            if p.popen is not None and p.popen.poll() is None:
+                p.popen.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        codes: dict[str, int | None] = {}
+        for p in order:
+            if p.popen is None:
+                continue
+            try:
+                codes[p.node.name] = p.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._emit(p.node.name, f"did not stop within {grace:.0f} s: killed")
+                p.popen.kill()
+                codes[p.node.name] = p.popen.wait()
+        if self._watcher is not None:
+            self._watcher.join(1.0)
+        return codes
+
+    def __enter__(self) -> Launcher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,52 @@
+"""Glue between the CLI and the launcher: build the local graph, run it, stop it cleanly."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+
+from services.stack.graph import GraphError, compose_hosts, compose_ports, load_graph, localise
+from services.stack.launcher import Launcher
+
+log = logging.getLogger("cabbage.up")
+
+
+def local_graph(args, profiles: list[str]):
+    """The compose graph as local nodes; with ``--free-ports`` every endpoint port is moved."""
+    from shared.testing import free_port
+
+    only = [s.strip() for s in args.only.split(",")] if getattr(args, "only", None) else None
+    nodes = load_graph(args.compose, profiles, only)
+    port_map = {p: free_port() for p in compose_ports(nodes)} if getattr(args, "free_ports", False) else {}
+    return localise(nodes, compose_hosts(args.compose), port_map), port_map
+
+
+def run_up(args) -> int:
+    try:
+        nodes, port_map = local_graph(args, args.profile)
+    except GraphError as exc:
+        log.error("%s", exc)
+        return 2
+    if not nodes:
+        log.error("no service to run with profiles %s", args.profile or "(none)")
+        return 2
+    if port_map:
+        log.info("ports moved: %s", ", ".join(f"{a}->{b}" for a, b in sorted(port_map.items())))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs)
+    launcher.start()
+    t0 = time.monotonic()
+    try:
+        while not stop.wait(0.2):
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+    finally:
+        codes = launcher.stop()
+    bad = {n: c for n, c in codes.items() if c not in (0, -15, None)}
+    for n, c in bad.items():
+        log.warning("%s exited with %s", n, c)
+    return 0
