@@ -1,0 +1,211 @@
+"""The farm server: subscribes to every robot's fusion results through a robot router, over mTLS,
+files them in SQLite (:mod:`services.farm.store`) and shows a live summary.
+
+Thin shell: a Zenoh callback copies each sample into a bounded FIFO; one worker decodes and stores.
+A payload that does not decode, or arrives on a key that is not an objects key, is counted and
+logged with its key, and dropped; what was stored stays stored.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.farm.store import ObjectStore, StoreError
+from shared import keys
+from shared.bus import BoundedQueue, BusError, Raw, ZenohBus
+from shared.codec import DecodeError, decode
+from shared.schemas import Objects
+from shared.stats import Stats
+
+log = logging.getLogger("cabbage.farm")
+
+
+class FarmConfigError(ValueError):
+    """The farm's Zenoh connection settings cannot be used; names the setting and the reason."""
+
+
+@dataclass
+class FarmOptions:
+    """How the farm reaches robots and where it keeps what it receives."""
+
+    connect: list[str] = field(default_factory=list)  # e.g. tls/robot1.local:7448
+    config: str | None = None  # a Zenoh JSON5 file (deploy/zenoh/farm.json5); the fields below override it
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+    db: str = "farm.sqlite"
+    queue: int = 1024  # received messages waiting for the database
+
+
+def zenoh_config(opts: FarmOptions):
+    """The farm's ``zenoh.Config``: client mode, scouting off, TLS client certificate for mTLS."""
+    import zenoh
+
+    if opts.config:
+        if not Path(opts.config).is_file():
+            raise FarmConfigError(f"--config {opts.config}: no such file")
+        try:
+            conf = zenoh.Config.from_file(opts.config)
+        except Exception as exc:  # zenoh raises one exception type for parse and schema errors
+            raise FarmConfigError(f"--config {opts.config}: not a valid Zenoh config ({exc})") from exc
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("mode", '"client"')
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    tls: dict[str, Any] = {}
+    for name, flag, value in (("root_ca_certificate", "--ca", opts.ca), ("connect_certificate", "--cert", opts.cert),
+                              ("connect_private_key", "--key", opts.key)):
+        if value:
+            if not Path(value).is_file():
+                raise FarmConfigError(f"{flag} {value}: no such file")
+            tls[name] = str(Path(value).resolve())
+    if tls:
+        tls["enable_mtls"] = True
+        for k, v in tls.items():
+            conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    endpoints = json.loads(conf.get_json("connect/endpoints") or "[]")
+    if not endpoints:
+        raise FarmConfigError("no endpoint to connect to: give --connect tls/HOST:PORT or --config")
+    if any(str(e).startswith("tls/") for e in endpoints):
+        have = json.loads(conf.get_json("transport/link/tls"))
+        for need, flag in (("root_ca_certificate", "--ca"), ("connect_certificate", "--cert"),
+                           ("connect_private_key", "--key")):
+            if not have.get(need):
+                raise FarmConfigError(f"a tls/ endpoint needs the farm's {flag} (transport/link/tls/{need})")
+    return conf
+
+
+class Farm:
+    """The farm's subscription and store. ``start()`` subscribes; ``close()`` stops and flushes."""
+
+    def __init__(self, bus: ZenohBus, store: ObjectStore, queue: int = 1024, stats: Stats | None = None):
+        self.bus = bus
+        self.store = store
+        self.stats = stats or Stats()
+        self.queue = BoundedQueue(queue)
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._run, name="farm-store", daemon=True)
+        self._sub = None
+
+    def start(self, selector: str | None = None) -> None:
+        selector = selector or keys.all_objects()
+
+        def on_sample(sample) -> None:  # Zenoh thread: copy and queue, nothing else
+            self.stats.inc("received")
+            raw = Raw(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns())
+            if not self.queue.put(raw):
+                self.stats.inc("dropped")
+
+        self._worker.start()
+        self._sub = self.bus.session.declare_subscriber(selector, on_sample)
+        log.info("farm subscribed to %s", selector)
+
+    def handle(self, raw: Raw) -> None:
+        """Decode and store one payload; never raises."""
+        try:
+            msg = decode(raw.payload, raw.key, raw.encoding, Objects)
+        except DecodeError as exc:
+            self.stats.inc("malformed")
+            log.warning("dropped malformed payload on %s: %s", exc.key, exc.reason)
+            return
+        try:
+            n = self.store.add(raw.key, msg, raw.recv_ns)
+        except StoreError as exc:
+            self.stats.inc("bad_key")
+            log.warning("dropped message on %s: %s", exc.key, exc.reason)
+            return
+        self.stats.inc("frames")
+        self.stats.inc("objects", n)
+        self.stats.observe("robot_to_farm", (raw.recv_ns - msg.header.stamp_ns) / 1e6)
+
+    def _run(self) -> None:
+        while not self._stop.is_set() or len(self.queue):
+            raw = self.queue.get(timeout=0.1)
+            if raw is not None:
+                self.handle(raw)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        self._stop.set()
+        self.queue.close()
+        if self._worker.is_alive():
+            self._worker.join(timeout=5.0)
+
+
+def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm"):
+    """A rich Table of what is stored, per robot camera, with the receive counters in the caption."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("robot", "cam", "frames", "objects", "located", "rate Hz", "mean score", "mean σ mm", "last (UTC)"):
+        t.add_column(col, justify="left" if col in ("robot", "cam") else "right")
+    for s in store.summary():
+        last = time.strftime("%H:%M:%S", time.gmtime(s.last_ns / 1e9))
+        sigma = "-" if s.mean_sigma_mm is None else f"{s.mean_sigma_mm:.1f}"
+        t.add_row(s.robot, s.cam, str(s.frames), str(s.objects), str(s.located), f"{s.rate_hz:.1f}",
+                  f"{s.mean_score:.2f}", sigma, last)
+    c = stats.counters()
+    lat = stats.latencies().get("robot_to_farm")
+    parts = [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "dropped") if k in c]
+    if lat:
+        parts.append(f"robot→farm p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms")
+    classes = store.class_counts()
+    if classes:
+        parts.append("classes: " + ", ".join(f"{k} {v}" for k, v in classes.items()))
+    t.caption = "; ".join(parts) or "nothing received yet"
+    return t
+
+
+def run(opts: FarmOptions, duration: float | None = None, live: bool = True, refresh_s: float = 1.0) -> int:
+    """Run the farm until SIGINT/SIGTERM (or ``duration`` seconds); returns an exit code."""
+    import zenoh
+    from rich.console import Console
+    from rich.live import Live
+
+    try:
+        conf = zenoh_config(opts)
+    except FarmConfigError as exc:
+        print(f"farm: {exc}")
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:  # zenoh raises one type for refused, unreachable and TLS failures
+        err = BusError(f"cannot reach {json.loads(conf.get_json('connect/endpoints'))}: {exc}")
+        print(f"farm: {err}")
+        return 3
+    console = Console()
+    stats = Stats()
+    with ZenohBus(session, stats) as bus, ObjectStore(opts.db) as store:
+        farm = Farm(bus, store, opts.queue, stats)
+        farm.start()
+        end = None if duration is None else time.monotonic() + duration
+        try:
+            if live and console.is_terminal:
+                with Live(summary_table(store, stats), console=console, refresh_per_second=4) as view:
+                    while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
+                        view.update(summary_table(store, stats))
+            else:
+                while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
+                    f, o = store.counts()
+                    log.info("farm: %d frames, %d objects stored (%s)", f, o,
+                             ", ".join(f"{k}={v}" for k, v in sorted(stats.counters().items())))
+        finally:
+            farm.close()
+        console.print(summary_table(store, stats, title=f"cabbage farm: {opts.db}"))
+    return 0

@@ -1,0 +1,182 @@
+"""The farm's object store: every located (or unlocated) plant of every robot, in one SQLite file.
+
+Pure: takes decoded :class:`shared.schemas.Objects` messages with the key they came on, knows
+nothing of Zenoh. One row per object in ``objects`` and one per received message in ``frames``
+(so a frame that saw nothing still counts), written in one transaction per message.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from shared import keys
+from shared.schemas import Objects
+
+SCHEMA_VERSION = 1
+
+_DDL = """
+CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS frames (
+    id INTEGER PRIMARY KEY,
+    robot TEXT NOT NULL, cam TEXT NOT NULL,
+    stamp_ns INTEGER NOT NULL,          -- header.stamp_ns: host time of the frame on the robot
+    recv_ns INTEGER NOT NULL,           -- when the farm received it (farm clock)
+    frame_id TEXT NOT NULL, seq INTEGER NOT NULL, sync_id INTEGER,
+    n_detections INTEGER NOT NULL, unlocated INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS objects (
+    id INTEGER PRIMARY KEY,
+    frame INTEGER NOT NULL REFERENCES frames(id),
+    robot TEXT NOT NULL, cam TEXT NOT NULL,
+    stamp_ns INTEGER NOT NULL, frame_id TEXT NOT NULL, sync_id INTEGER,
+    detection INTEGER NOT NULL,
+    class_id INTEGER NOT NULL, class_name TEXT NOT NULL, score REAL NOT NULL,
+    status TEXT NOT NULL,               -- ok | no-range
+    x REAL, y REAL, z REAL,             -- position in the LiDAR frame, metres (NULL: no-range)
+    cam_x REAL, cam_y REAL, cam_z REAL, -- position in the camera frame, metres
+    range_m REAL,
+    sigma_m REAL,                       -- uncertainty: std-dev of the ranges used, metres
+    n_points INTEGER NOT NULL,
+    head_size_m REAL,
+    method TEXT NOT NULL,
+    u0 REAL, v0 REAL, u1 REAL, v1 REAL  -- detection box, pixels
+);
+CREATE INDEX IF NOT EXISTS objects_robot_time ON objects (robot, stamp_ns);
+CREATE INDEX IF NOT EXISTS frames_robot_time ON frames (robot, cam, stamp_ns);
+"""
+
+
+class StoreError(ValueError):
+    """A message the store cannot file (wrong key); names the key and the reason."""
+
+    def __init__(self, key: str, reason: str):
+        super().__init__(f"{key}: {reason}")
+        self.key = key
+        self.reason = reason
+
+
+def parse_objects_key(key: str) -> tuple[str, str]:
+    """``cabbage/<robot>/fusion/<cam>/objects`` -> (robot, cam). Raises :class:`StoreError`."""
+    parts = str(key).split("/")
+    if len(parts) != 5:
+        raise StoreError(key, "not an objects key (cabbage/<robot>/fusion/<cam>/objects)")
+    robot, cam = parts[1], parts[3]
+    try:
+        canonical = keys.objects(robot, cam)
+    except keys.KeyError_ as exc:
+        raise StoreError(key, str(exc)) from exc
+    if canonical != key:
+        raise StoreError(key, f"not an objects key (expected {canonical})")
+    return robot, cam
+
+
+@dataclass(frozen=True)
+class StreamSummary:
+    """What the farm holds for one robot camera."""
+
+    robot: str
+    cam: str
+    frames: int
+    objects: int
+    located: int
+    first_ns: int
+    last_ns: int
+    mean_score: float
+    mean_sigma_mm: float | None
+
+    @property
+    def rate_hz(self) -> float:
+        """Frames per second over the stored span (robot clock)."""
+        span = (self.last_ns - self.first_ns) / 1e9
+        return (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
+
+
+class ObjectStore:
+    """SQLite store of fusion results. ``with ObjectStore(path) as st: st.add(key, msg)``."""
+
+    def __init__(self, path: str | Path = ":memory:"):
+        self.path = str(path)
+        # The farm writes from its subscription worker and reads from the display thread.
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        if self.path != ":memory:":
+            self._db.execute("PRAGMA journal_mode=WAL")  # readers (sqlite3 CLI, dashboards) never block it
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_DDL)
+        row = self._db.execute("SELECT value FROM meta WHERE name='schema_version'").fetchone()
+        if row is None:
+            self._db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) != SCHEMA_VERSION:
+            raise StoreError(self.path, f"database schema v{row[0]}, this farm writes v{SCHEMA_VERSION}")
+
+    def add(self, key: str, msg: Objects, recv_ns: int | None = None) -> int:
+        """File one Objects message received on ``key``; returns the number of object rows written."""
+        robot, cam = parse_objects_key(key)
+        h = msg.header
+        recv_ns = time.time_ns() if recv_ns is None else recv_ns
+        rows = []
+        for o in msg.objects:
+            p = o.position_lidar or (None, None, None)
+            c = o.position_cam or (None, None, None)
+            rows.append((robot, cam, h.stamp_ns, h.frame_id, h.sync_id, o.detection, o.class_id, o.class_name,
+                         o.score, o.status, *p, *c, o.range_m, o.sigma_m, o.n_points, o.head_size_m, o.method,
+                         *o.box))
+        with self._db:  # one transaction: a frame and its objects land together or not at all
+            self._db.execute("BEGIN")
+            cur = self._db.execute(
+                "INSERT INTO frames (robot, cam, stamp_ns, recv_ns, frame_id, seq, sync_id, n_detections, unlocated)"
+                " VALUES (?,?,?,?,?,?,?,?,?)",
+                (robot, cam, h.stamp_ns, recv_ns, h.frame_id, h.seq, h.sync_id, msg.n_detections, msg.unlocated))
+            frame = cur.lastrowid
+            self._db.executemany(
+                "INSERT INTO objects (frame, robot, cam, stamp_ns, frame_id, sync_id, detection, class_id, class_name,"
+                " score, status, x, y, z, cam_x, cam_y, cam_z, range_m, sigma_m, n_points, head_size_m, method,"
+                " u0, v0, u1, v1) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                [(frame, *r) for r in rows])
+        return len(rows)
+
+    def summary(self) -> list[StreamSummary]:
+        """One line per robot camera, ordered by robot and camera."""
+        q = """
+            SELECT f.robot, f.cam, COUNT(*), MIN(f.stamp_ns), MAX(f.stamp_ns),
+                   COALESCE(SUM(o.n), 0), COALESCE(SUM(o.located), 0), o2.mean_score, o2.mean_sigma
+            FROM frames f
+            LEFT JOIN (SELECT frame, COUNT(*) n, SUM(status = 'ok') located FROM objects GROUP BY frame) o
+                   ON o.frame = f.id
+            LEFT JOIN (SELECT robot, cam, AVG(score) mean_score, AVG(sigma_m) mean_sigma FROM objects
+                       GROUP BY robot, cam) o2 ON o2.robot = f.robot AND o2.cam = f.cam
+            GROUP BY f.robot, f.cam ORDER BY f.robot, f.cam
+        """
+        return [StreamSummary(robot=r, cam=c, frames=n, first_ns=t0, last_ns=t1, objects=no, located=nl,
+                              mean_score=float(ms or 0.0), mean_sigma_mm=None if sg is None else sg * 1000.0)
+                for r, c, n, t0, t1, no, nl, ms, sg in self._db.execute(q)]
+
+    def class_counts(self) -> dict[str, int]:
+        """Objects per class name over everything stored."""
+        return dict(self._db.execute("SELECT class_name, COUNT(*) FROM objects GROUP BY class_name ORDER BY 1"))
+
+    def objects(self, robot: str | None = None, limit: int | None = None) -> list[dict]:
+        """Stored object rows as dicts (newest last), optionally of one robot."""
+        sql = "SELECT * FROM objects" + (" WHERE robot = ?" if robot else "") + " ORDER BY id"
+        if limit is not None:
+            sql += f" LIMIT {int(limit)}"
+        cur = self._db.execute(sql, (robot,) if robot else ())
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, row)) for row in cur]
+
+    def counts(self) -> tuple[int, int]:
+        """(frames, objects) stored."""
+        f = self._db.execute("SELECT COUNT(*) FROM frames").fetchone()[0]
+        o = self._db.execute("SELECT COUNT(*) FROM objects").fetchone()[0]
+        return int(f), int(o)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> ObjectStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,101 @@
+"""The farm's SQLite store on its own: what goes in comes out, bad keys are named, files persist."""
+
+import numpy as np
+import pytest
+
+from services.farm.store import ObjectStore, StoreError, parse_objects_key
+from shared import keys
+from shared.bus import Raw
+from shared.codec import encode, encoding_of
+from shared.schemas import Header, Object3D, Objects
+
+
+def random_objects(rng, seq: int, n: int, stamp_ns: int) -> Objects:
+    objs = []
+    for i in range(n):
+        located = bool(rng.random() < 0.8)
+        pos = tuple(float(v) for v in rng.normal(0, 2, 3)) if located else None
+        objs.append(Object3D(detection=i, class_id=int(rng.integers(0, 2)), class_name=["cabbage", "weed"][i % 2],
+                             score=float(rng.random()), box=tuple(float(v) for v in rng.uniform(0, 1600, 4)),
+                             status="ok" if located else "no-range", position_lidar=pos,
+                             position_cam=pos, range_m=float(np.linalg.norm(pos)) if pos else None,
+                             sigma_m=float(rng.uniform(0.001, 0.02)) if located else None,
+                             n_points=int(rng.integers(5, 200)) if located else int(rng.integers(0, 5))))
+    return Objects(header=Header(stamp_ns=stamp_ns, frame_id="camera", seq=seq, sync_id=seq),
+                   detections_stamp_ns=stamp_ns, n_detections=n, objects=objs,
+                   unlocated=sum(o.status != "ok" for o in objs))
+
+
+def test_every_object_is_stored_with_its_fields():
+    rng = np.random.default_rng(7)
+    msgs = [random_objects(rng, seq, int(rng.integers(0, 12)), 1_000_000_000 + seq * 100_000_000) for seq in range(50)]
+    with ObjectStore() as st:
+        written = sum(st.add(keys.objects("r2", "cam1"), m, recv_ns=5) for m in msgs)
+        rows = st.objects()
+        assert st.counts() == (50, written) and len(rows) == written
+        want = [(m.header.seq, o) for m in msgs for o in m.objects]
+        for row, (seq, o) in zip(rows, want):
+            assert (row["robot"], row["cam"], row["sync_id"], row["detection"]) == ("r2", "cam1", seq, o.detection)
+            assert row["class_name"] == o.class_name and row["score"] == o.score and row["status"] == o.status
+            assert (row["x"], row["y"], row["z"]) == (o.position_lidar or (None, None, None))
+            assert row["sigma_m"] == o.sigma_m and row["n_points"] == o.n_points
+            assert (row["u0"], row["v0"], row["u1"], row["v1"]) == o.box
+        [s] = st.summary()
+        assert (s.robot, s.cam, s.frames, s.objects) == ("r2", "cam1", 50, written)
+        assert s.located == sum(o.status == "ok" for _, o in want)
+        assert s.rate_hz == pytest.approx(10.0)
+        sig = [o.sigma_m for _, o in want if o.sigma_m is not None]
+        assert s.mean_sigma_mm == pytest.approx(1000 * np.mean(sig))
+
+
+def test_empty_frames_count_and_robots_are_kept_apart():
+    with ObjectStore() as st:
+        empty = Objects(header=Header(stamp_ns=1, frame_id="camera"), detections_stamp_ns=1, n_detections=0,
+                        objects=[])
+        assert st.add(keys.objects("a", "cam0"), empty) == 0
+        st.add(keys.objects("b", "cam0"), random_objects(np.random.default_rng(1), 0, 3, 2))
+        summ = {s.robot: s for s in st.summary()}
+        assert summ["a"].frames == 1 and summ["a"].objects == 0 and summ["b"].objects == 3
+        assert len(st.objects(robot="b")) == 3 and st.objects(robot="a") == []
+
+
+@pytest.mark.parametrize("key", ["cabbage/r1/detector/cam0/detections", "cabbage/r1/fusion/cam0",
+                                 "elsewhere/r1/fusion/cam0/objects", "cabbage/r 1/fusion/cam0/objects"])
+def test_a_key_that_is_not_an_objects_key_is_refused_by_name(key):
+    with ObjectStore() as st:
+        with pytest.raises(StoreError) as err:
+            st.add(key, random_objects(np.random.default_rng(0), 0, 2, 1))
+        assert err.value.key == key
+        assert st.counts() == (0, 0)  # nothing half-written
+
+
+def test_parse_objects_key_round_trips_the_key_table():
+    assert parse_objects_key(keys.objects("robot-7", "cam.left")) == ("robot-7", "cam.left")
+
+
+def test_the_file_persists_and_appends(tmp_path):
+    db = tmp_path / "farm.sqlite"
+    rng = np.random.default_rng(3)
+    with ObjectStore(db) as st:
+        n1 = st.add(keys.objects("r1", "cam0"), random_objects(rng, 0, 4, 10))
+    with ObjectStore(db) as st:
+        n2 = st.add(keys.objects("r1", "cam0"), random_objects(rng, 1, 5, 20))
+        assert st.counts() == (2, n1 + n2)
+
+
+def test_farm_worker_counts_bad_payloads_and_keeps_what_it_stored():
+    from services.farm.service import Farm
+
+    class NoBus:  # Farm.handle needs neither a session nor a thread
+        session = None
+
+    with ObjectStore() as st:
+        farm = Farm(NoBus(), st)
+        good = random_objects(np.random.default_rng(5), 0, 3, 1)
+        k = keys.objects("r1", "cam0")
+        farm.handle(Raw(k, encode(good), encoding_of(good), 2))
+        farm.handle(Raw(k, b"\x93not-msgpack-objects", encoding_of(good), 3))
+        farm.handle(Raw("cabbage/r1/fusion/cam0/other", encode(good), encoding_of(good), 4))
+        c = farm.stats.counters()
+        assert (c["frames"], c["objects"], c["malformed"], c["bad_key"]) == (1, 3, 1, 1)
+        assert st.counts() == (1, 3)

@@ -1,0 +1,92 @@
+"""The deployed Zenoh configs: the router checks its file, and the ACL names the keys of shared/keys.py."""
+
+import json
+
+import pytest
+import zenoh
+
+from services.router.service import RouterConfigError, check_router_config
+from shared import keys
+from tests.router.helpers import DEPLOY, make_certs, render
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    return make_certs(tmp_path_factory.mktemp("certs"))
+
+
+def _acl():
+    conf = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router.json5"))
+    return json.loads(conf.get_json("access_control"))
+
+
+def test_farm_rules_are_the_key_table_wildcards():
+    acl = _acl()
+    farm_policy = next(p for p in acl["policies"] if "farm" in p["subjects"])
+    rules = {r["id"]: r for r in acl["rules"]}
+    granted = {(m, f, k) for rid in farm_policy["rules"] for r in [rules[rid]]
+               for m in r["messages"] for f in r["flows"] for k in r["key_exprs"]}
+    assert granted == {
+        ("declare_subscriber", "ingress", keys.all_objects()), ("put", "egress", keys.all_objects()),
+        ("query", "ingress", keys.all_status()), ("reply", "egress", keys.all_status()),
+        ("liveliness_query", "ingress", keys.all_alive()),
+        ("declare_liveliness_subscriber", "ingress", keys.all_alive()),
+        ("liveliness_token", "egress", keys.all_alive()),
+    }
+    assert acl["default_permission"] == "deny"
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["farm"]["cert_common_names"] == ["cabbage-farm"]
+    assert subjects["robot-services"]["link_protocols"] == ["tcp"]
+
+
+def test_the_deployed_router_config_passes_its_checks(certs, tmp_path):
+    check_router_config(render("router", tmp_path / "r.json5", certs))
+
+
+@pytest.mark.parametrize("change, reason", [
+    (('mode: "router"', 'mode: "peer"'), "mode is 'peer'"),
+    (("enable_mtls: true", "enable_mtls: false"), "without transport/link/tls/enable_mtls"),
+    (('default_permission: "deny"', 'default_permission: "allow"'), 'default_permission must be "deny"'),
+    (("enabled: true,\n    default_permission", "enabled: false,\n    default_permission"), "access_control is not enabled"),
+    (('listen_certificate: "X/router.pem"', 'listen_certificate: "/nonexistent/router.pem"'), "does not exist"),
+    (('endpoints: ["tcp/0.0.0.0:7447", "tls/0.0.0.0:7448"]', "endpoints: []"), "listen/endpoints is empty"),
+    (("mode:", "mode: : :"), "not a valid Zenoh config"),
+])
+def test_a_bad_router_config_is_refused_with_the_reason(certs, tmp_path, change, reason):
+    old, new = change
+    path = render("router", tmp_path / "r.json5", certs)
+    text = path.read_text().replace(old.replace("X/", str(certs) + "/"), new)
+    assert text != path.read_text(), f"{old!r} not found"
+    path.write_text(text)
+    with pytest.raises(RouterConfigError) as err:
+        check_router_config(path)
+    assert reason in str(err.value) and str(path) in str(err.value)
+
+
+def test_router_refuses_to_start_on_a_bad_config(tmp_path):
+    import subprocess
+    import sys
+
+    from shared.testing import REPO
+
+    out = subprocess.run([sys.executable, "-m", "services.router", "--config", str(tmp_path / "missing.json5")],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "missing.json5: no such file" in out.stderr
+
+
+def test_client_config_falls_back_to_the_loopback_endpoint(tmp_path):
+    """From the host network, "router" does not resolve: the client must reach 127.0.0.1 instead."""
+    from shared.testing import free_port
+
+    port = free_port()
+    rconf = zenoh.Config()
+    rconf.insert_json5("mode", '"router"')
+    rconf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    rconf.insert_json5("scouting/multicast/enabled", "false")
+    text = (DEPLOY / "zenoh" / "client.json5").read_text()
+    assert '"tcp/router:7447"' in text
+    path = tmp_path / "client.json5"
+    path.write_text(text.replace('"tcp/router:7447"', '"tcp/router.invalid:7447"')
+                    .replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{port}"'))
+    with zenoh.open(rconf) as router, zenoh.open(zenoh.Config.from_file(str(path))) as client:
+        assert str(router.zid()) in [str(z) for z in client.info.routers_zid()]

@@ -1,0 +1,156 @@
+"""The robot router over real processes: the farm's mTLS link, who is refused, what the farm may do."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from shared import keys
+from shared.codec import decode
+from shared.schemas import Header, Image, Object3D, Objects, Status
+from shared.service import wait_for
+from shared.testing import REPO
+from tests.router.helpers import make_certs, render, tls_client
+
+ROBOT = "r1"
+
+
+def objects_msg(seq: int) -> Objects:
+    obj = Object3D(detection=0, class_id=0, class_name="cabbage", score=0.875, box=(10.0, 20.0, 110.0, 140.0),
+                   position_lidar=(2.5, 0.125 * seq, -0.75), position_cam=(0.1, 0.2, 2.6), range_m=2.61,
+                   sigma_m=0.004, n_points=37, head_size_m=0.21)
+    miss = Object3D(detection=1, class_id=0, class_name="cabbage", score=0.5, box=(0.0, 0.0, 5.0, 5.0),
+                    status="no-range")
+    return Objects(header=Header(stamp_ns=time.time_ns(), frame_id="camera", seq=seq, sync_id=1000 + seq),
+                   detections_stamp_ns=time.time_ns(), n_detections=2, objects=[obj, miss], unlocated=1)
+
+
+def _rows(db) -> list[tuple]:
+    if not db.exists():
+        return []
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+            return con.execute("SELECT robot, cam, sync_id, class_name, score, status, x, y, z, sigma_m, n_points"
+                               " FROM objects ORDER BY id").fetchall()
+    except sqlite3.OperationalError:  # the farm has not created its tables yet
+        return []
+
+
+def test_farm_over_tls_stores_what_a_robot_service_publishes(router, robot, certs, tmp_path):
+    db = tmp_path / "farm.sqlite"
+    farm = subprocess.Popen(
+        [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{router.tls_port}",
+         "--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key"),
+         "--db", str(db), "--no-live", "--refresh", "0.2"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        pub = robot.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
+        seq = 0
+
+        def published_and_stored() -> bool:
+            nonlocal seq
+            pub.put(objects_msg(seq))
+            seq += 1
+            return len(_rows(db)) >= 10
+
+        assert wait_for(published_and_stored, 20, step=0.05), "the farm stored nothing: " + router.text()
+    finally:
+        farm.send_signal(signal.SIGTERM)
+        out = farm.communicate(timeout=10)[0].decode(errors="replace")
+    assert farm.returncode == 0, out
+    rows = _rows(db)
+    ok = [r for r in rows if r[5] == "ok"]
+    miss = [r for r in rows if r[5] == "no-range"]
+    assert len(ok) == len(miss) >= 5
+    r = ok[-1]
+    assert r[:2] == (ROBOT, "cam0") and r[3] == "cabbage" and r[4] == 0.875
+    n = r[2] - 1000
+    assert (r[6], r[7], r[8]) == (2.5, 0.125 * n, -0.75) and r[9] == 0.004 and r[10] == 37
+    assert miss[-1][6:9] == (None, None, None)
+    assert "cabbage farm" in out and ROBOT in out  # the summary table was printed at the end
+
+
+def test_a_client_without_the_farm_certificate_is_refused(router, certs, tmp_path):
+    with pytest.raises(Exception, match="Unable to connect"):
+        tls_client(router, certs, None)  # trusts our CA but presents no certificate
+    other = make_certs(tmp_path / "other-ca")  # a certificate from another CA, same common name
+    with pytest.raises(Exception, match="Unable to connect"):
+        tls_client(router, certs, other)
+    assert "robot router still up", router.proc.poll() is None
+
+
+def test_farm_cli_exits_with_a_clear_error_when_refused(router, tmp_path):
+    other = make_certs(tmp_path / "other-ca")
+    out = subprocess.run(
+        [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{router.tls_port}",
+         "--ca", str(other / "ca.pem"), "--cert", str(other / "farm.pem"), "--key", str(other / "farm.key"),
+         "--db", str(tmp_path / "x.sqlite"), "--duration", "1", "--no-live"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 3, out.stdout + out.stderr
+    assert f"cannot reach ['tls/127.0.0.1:{router.tls_port}']" in out.stdout
+
+
+def test_the_farm_identity_cannot_publish_on_robot_keys(router, robot, certs):
+    heard: list[tuple[str, bytes]] = []
+    zsub = robot.session.declare_subscriber("cabbage/**", lambda s: heard.append((str(s.key_expr),
+                                                                                  s.payload.to_bytes())))
+    try:
+        with tls_client(router, certs, certs) as farm:
+            got: list[Objects] = []
+            farm.subscribe(keys.all_objects(), Objects, got.append, mode="fifo")
+            farm_pub = farm.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
+            img_pub = farm.publisher(keys.image(ROBOT, "cam0"), Image, qos="block")
+            farm.token(keys.alive(ROBOT, "detector", "evil"))
+            farm.queryable(keys.status(ROBOT, "detector", "evil"),
+                           lambda: Status(service="detector", instance="evil", robot=ROBOT, pid=0, uptime_s=0))
+            # The link works: what the robot publishes on a result key reaches the farm ...
+            robot_pub = robot.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
+            assert wait_for(lambda: robot_pub.put(objects_msg(-1)) and got, 10)
+            # ... but nothing the farm sends reaches the robot: no put on any key,
+            fake = objects_msg(666)
+            for _ in range(20):
+                farm_pub.put(fake)
+                img_pub.put(Image(header=Header(stamp_ns=1, frame_id="camera"), encoding="mono8", width=1,
+                                  height=1, data=b"\0"))
+                time.sleep(0.02)
+            time.sleep(0.5)
+            # no liveliness token, no queryable.
+            assert robot.alive(keys.alive(ROBOT, "detector", "evil"), 1.0) == []
+            assert robot.get(keys.status(ROBOT, "detector", "evil"), Status, 1.0) == []
+    finally:
+        zsub.undeclare()
+    assert heard, "the robot-side subscriber heard nothing at all: the test proves nothing"
+    assert [k for k, _ in heard if k != keys.objects(ROBOT, "cam0")] == [], "farm images reached the robot"
+    seqs = {decode(p, k, None, Objects).header.seq for k, p in heard}
+    assert seqs == {-1}, f"farm puts reached the robot (seqs {sorted(seqs)})"
+
+
+def test_another_identity_signed_by_our_ca_gets_nothing(router, robot, certs, tmp_path):
+    intruder = make_certs(tmp_path / "intruder", reuse_ca_from=certs, FARM_CN="someone-else")
+    robot_pub = robot.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
+    with tls_client(router, certs, intruder) as other:  # the TLS handshake passes: same CA
+        got: list[Objects] = []
+        other.subscribe(keys.all_objects(), Objects, got.append, mode="fifo")
+        for i in range(20):
+            robot_pub.put(objects_msg(i))
+            time.sleep(0.05)
+        assert other.alive(keys.all_alive(), 1.0) == []
+        assert other.get(keys.all_status(), Status, 1.0) == []
+    assert got == [], "access control let an unknown common name subscribe"
+
+
+def test_cabbage_status_over_tls_with_the_farm_config(router, certs, tmp_path):
+    conf = render("farm", tmp_path / "farm.json5", certs,
+                  {'"tls/robot1.local:7448"': f'"tls/127.0.0.1:{router.tls_port}"'})
+    env = {**os.environ, "PYTHONPATH": str(REPO), "CABBAGE_ZENOH_CONFIG": str(conf)}
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", ROBOT, "--json",
+                          "--timeout", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    rows = json.loads(out.stdout)
+    router_row = [r for r in rows if r["service"] == "router"]
+    assert router_row and router_row[0]["status"]["info"]["listen"][1] == f"tls/127.0.0.1:{router.tls_port}"
