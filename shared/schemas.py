@@ -239,11 +239,12 @@ class Objects(Message):
     """Fusion output for one synced frame."""
 
     SCHEMA: ClassVar[str] = "Objects"
-    header: Header
+    header: Header  # stamp_ns: the synced frame's stamp; sync_id: its frame id
     detections_stamp_ns: int
     n_detections: int
     objects: list[Object3D]
     unlocated: int = 0  # detections without enough points
+    cloud_end_ns: int = 0  # host time of the last point of the frame's cloud: end-to-end latency starts here
 
 
 class ClockState(Message):
