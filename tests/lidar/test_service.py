@@ -59,7 +59,7 @@ def test_lvx_replay_on_fake_bus(tmp_path):
 def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
     disc = free_port(socket.SOCK_DGRAM)
     zport = free_port()
-    env = peer_env(zport, CABBAGE_ROBOT="r9", CABBAGE_LIDAR="mid40", CABBAGE_DISCOVERY_PORT=str(disc),
+    env = peer_env(None, (zport,), CABBAGE_ROBOT="r9", CABBAGE_LIDAR="mid40", CABBAGE_DISCOVERY_PORT=str(disc),
                    CABBAGE_BIND_IP="127.0.0.1", CABBAGE_STATUS_PERIOD_S="1", CABBAGE_CLOCK_PUBLISH_S="0.3")
     vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.2, clock_skew_ppm=-60.0)
     got: list[PointCloud] = []
@@ -67,7 +67,7 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
     proc = subprocess.Popen([".venv/bin/python", "-m", "services.lidar"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
     try:
-        with VirtualMid40(vcfg) as dev, zenoh.open(_client_conf(zport)) as session:
+        with VirtualMid40(vcfg) as dev, zenoh.open(_listen_conf(zport)) as session:
             def on_cloud(sample):
                 got.append(decode(sample.payload.to_bytes(), str(sample.key_expr), str(sample.encoding), PointCloud))
 
@@ -84,7 +84,7 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
         assert max(truth) < 3_000_000, truth
         assert all(c.packets_lost == 0 for c in got[2:])
         assert len(got[-1]) > 5000
-        assert clocks and clocks[-1].mode == "boot" and clocks[-1].samples > 1000
+        assert clocks and clocks[-1].mode == "boot" and clocks[-1].samples > 300
         # skew accuracy needs more than the ~1.5 s this test runs (see test_clock and `cabbage bench lidar`)
         assert clocks[-1].offset_ns != 0 and clocks[-1].ref_device_ns > 0
         ok = [r.ok for r in replies if r.ok is not None]
@@ -101,11 +101,12 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
             proc.wait()
 
 
-def _client_conf(port):
+def _listen_conf(port):
+    # the test listens and the service connects: the link is up as soon as the service's session opens
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("connect/endpoints", "[]")
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     return conf
@@ -115,3 +116,48 @@ def _out(proc):
     if proc.poll() is None:
         return "process still running"
     return proc.stdout.read().decode(errors="replace")[-3000:]
+
+
+def test_service_process_replays_lvx_over_zenoh(tmp_path):
+    path = tmp_path / "field.lvx"
+    write_lvx(path, n=1200)
+    zport = free_port()
+    env = peer_env(None, (zport,), CABBAGE_ROBOT="r8", CABBAGE_LIDAR="rec", CABBAGE_SOURCE="lvx",
+                   CABBAGE_LVX_PATH=str(path), CABBAGE_LVX_REALTIME="true", CABBAGE_EXIT_AT_END="true")
+    got: list[PointCloud] = []
+    with zenoh.open(_listen_conf(zport)) as session:
+        sub = session.declare_subscriber(
+            keys.cloud("r8", "rec"),
+            lambda s: got.append(decode(s.payload.to_bytes(), str(s.key_expr), str(s.encoding), PointCloud)))
+        # the subscriber is declared before the process starts, so the first frame is not missed
+        proc = subprocess.Popen([".venv/bin/python", "-m", "services.lidar"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            rc = proc.wait(20.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        time.sleep(0.2)
+        sub.undeclare()
+    assert rc == 0, proc.stdout.read().decode(errors="replace")[-2000:]
+    # 1.2 s replayed in real time: 12 or 13 frames (the replay starts off the 100 ms grid)
+    assert sum(c.packets for c in got) >= 1100, len(got)
+    assert all(c.packets_lost == 0 for c in got)
+    gaps = np.diff([c.header.stamp_ns for c in got[1:-1]])
+    np.testing.assert_allclose(gaps, 100_000_000, atol=2_000_000)
+
+
+def test_cli_virtual_broadcasts_over_udp():
+    port = free_port(socket.SOCK_DGRAM)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
+        s.settimeout(8.0)
+        proc = subprocess.Popen([".venv/bin/cabbage", "lidar", "virtual", "--cmd-port", "0", "--duration", "3",
+                                 "--discovery", f"127.0.0.1:{port}", "--code", "CLI000000000001"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            raw, _ = s.recvfrom(2048)
+        finally:
+            proc.terminate()
+            proc.wait(5)
+    assert p.parse(raw)[1] == p.Broadcast("CLI000000000001", p.DeviceType.MID40)

@@ -1,0 +1,115 @@
+"""``cabbage lidar ...`` and ``cabbage bench lidar`` (imports stay inside the commands)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _addr(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def _cmd_virtual(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+    import time
+
+    from .protocol import StatusCode
+    from .virtual import VirtualConfig, VirtualMid40
+
+    status = 0
+    if args.status:
+        fields = dict(kv.split("=", 1) for kv in args.status.split(","))
+        status = StatusCode.build(**{k: int(v) for k, v in fields.items()}).raw
+    cfg = VirtualConfig(broadcast_code=args.code, ip=args.ip, cmd_port=args.cmd_port, discovery_addr=args.discovery,
+                        clock_offset_ns=int(args.offset_s * 1e9), clock_skew_ppm=args.skew_ppm,
+                        data_type=args.data_type, status_code=status)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with VirtualMid40(cfg) as dev:
+        print(f"virtual Mid-40 {cfg.broadcast_code} on {cfg.ip}:{dev.cmd_port}, broadcasting to "
+              f"{cfg.discovery_addr[0]}:{cfg.discovery_addr[1]}", flush=True)
+        t_end = time.monotonic() + args.duration if args.duration > 0 else None
+        last = time.monotonic()
+        while not stop.wait(1.0):
+            if args.verbose_counts and time.monotonic() - last >= 5:
+                print(dict(dev.counters), flush=True)
+                last = time.monotonic()
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+        print(dict(dev.counters), flush=True)
+    return 0
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    import time
+
+    from .driver import DriverConfig, LivoxDriver
+    from .lvx import LvxDevice, LvxWriter
+
+    cfg = DriverConfig(broadcast_code=args.code, device_ip=args.device_ip, discovery_port=args.discovery_port,
+                       bind_ip=args.bind_ip)
+    with LivoxDriver(cfg) as drv:
+        if not drv.connected_event.wait(args.connect_timeout):
+            print(f"no Livox sensor connected within {args.connect_timeout} s ({drv.state})")
+            return 1
+        with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
+            t_end = time.monotonic() + args.seconds
+            for raw, _ in drv.packets():
+                try:
+                    w.write(raw)
+                except ValueError:
+                    continue  # not a point packet (the pipeline would count it); not recorded
+                if time.monotonic() >= t_end:
+                    break
+    print(f"{args.out}: {w.packets} packets in {w.frames} frames")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run
+
+    return run(args)
+
+
+def register_cli(sub) -> None:
+    """``cabbage lidar virtual`` and ``cabbage lidar record``."""
+    lidar = sub.add_parser("lidar", help="Livox tools: the virtual Mid-40, .lvx recording")
+    lsub = lidar.add_subparsers(dest="lidar_cmd", metavar="WHAT")
+    v = lsub.add_parser("virtual", help="run a virtual Livox Mid-40 over real UDP")
+    v.add_argument("--code", default="0TFDFCE00502151", help="broadcast code")
+    v.add_argument("--ip", default="127.0.0.1", help="address to bind the sensor to")
+    v.add_argument("--cmd-port", type=int, default=65000, help="sensor command port (0: any)")
+    v.add_argument("--discovery", type=_addr, default=("127.0.0.1", 55000),
+                   help="where to send broadcasts, HOST:PORT (255.255.255.255:55000 on a real network)")
+    v.add_argument("--offset-s", type=float, default=12.345, help="device clock at start, seconds")
+    v.add_argument("--skew-ppm", type=float, default=0.0, help="device clock rate error")
+    v.add_argument("--data-type", type=int, choices=(0, 1), default=0, help="0 Cartesian, 1 spherical")
+    v.add_argument("--status", default="", help="status bits, e.g. dirty_warn=1,system_status=1")
+    v.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until stopped)")
+    v.add_argument("--verbose-counts", action="store_true", help="print counters every 5 s")
+    v.set_defaults(func=_cmd_virtual)
+    r = lsub.add_parser("record", help="record a live sensor into an .lvx file")
+    r.add_argument("out", help="output .lvx path")
+    r.add_argument("--seconds", type=float, default=10.0)
+    r.add_argument("--code", default=None, help="broadcast code of the sensor")
+    r.add_argument("--device-ip", default=None, help="sensor address (skips discovery)")
+    r.add_argument("--discovery-port", type=int, default=55000)
+    r.add_argument("--bind-ip", default="0.0.0.0")
+    r.add_argument("--connect-timeout", type=float, default=10.0)
+    r.set_defaults(func=_cmd_record)
+    lidar.set_defaults(func=lambda a: (lidar.print_help(), 2)[1])
+
+
+def register_bench(bench_sub) -> None:
+    """``cabbage bench lidar``."""
+    b = bench_sub.add_parser("lidar", help="decode+assembly points/s, clock accuracy, a sustained live stream")
+    b.add_argument("--packets", type=int, default=10_000, help="packets in the throughput run")
+    b.add_argument("--repeats", type=int, default=5, help="repeats (the median is reported)")
+    b.add_argument("--seconds", type=float, default=15.0, help="length of the sustained stream")
+    b.add_argument("--no-stream", action="store_true", help="skip the sustained-stream part")
+    b.set_defaults(func=_cmd_bench)
