@@ -1,0 +1,162 @@
+"""``cabbage demo`` and ``cabbage bench stack``: the simulated stack, observed from outside."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from services.stack.graph import GraphError
+from services.stack.launcher import Launcher
+from services.stack.observe import Observer
+from services.stack.run import local_graph
+
+log = logging.getLogger("cabbage.demo")
+
+
+class _Null:
+    def write(self, _s: str) -> int:
+        return 0
+
+    def flush(self) -> None:
+        pass
+
+
+def _router_port(nodes) -> int:
+    """The port of the graph's router (the node running services.router), as rewritten locally."""
+    for n in nodes:
+        if "services.router" in " ".join(n.command):
+            for v in n.env.values():
+                if v.startswith("tcp/127.0.0.1:"):
+                    return int(v.rsplit(":", 1)[1].split(",")[0])
+            cfg = n.env.get("CABBAGE_ROUTER_PORT")
+            if cfg:
+                return int(cfg)
+    raise GraphError("the graph has no router node with a tcp/127.0.0.1:PORT listen endpoint")
+
+
+def _cpu_seconds(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return float("nan")
+
+
+def run_stack_and_observe(args, robot: str = "robot1"):
+    """Start the sim stack, observe it for ``args.duration`` s after ``args.warmup``; returns results."""
+    from shared.bus import ZenohBus
+    from shared.status_cmd import collect
+    from shared.testing import client_settings
+
+    profiles = list(args.profile) or ["sim"]
+    nodes, _ = local_graph(args, profiles)
+    robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)
+    port = _router_port(nodes)
+    stop = threading.Event()
+    old = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    launcher = Launcher(nodes, out=_Null() if args.quiet else sys.stdout, restart=True, log_dir=args.logs)
+    launcher.start()
+    cpu0: dict[str, float] = {}
+    try:
+        with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
+            obs = Observer(bus, robot, warmup_s=args.warmup)
+            if stop.wait(args.warmup):
+                return None
+            cpu0 = {name: _cpu_seconds(launcher.pid(name)) for name in launcher.procs}
+            t0 = time.monotonic()
+            end = t0 + args.duration
+            while not stop.wait(1.0) and time.monotonic() < end:
+                obs.score()
+            measured_s = time.monotonic() - t0
+            cpu = {name: (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s for name in launcher.procs}
+            obs.score()
+            statuses = collect(bus, robot, 2.0)
+            return obs, statuses, cpu, launcher
+    finally:
+        launcher.stop()
+        signal.signal(signal.SIGINT, old)
+
+
+def _print_report(obs: Observer, statuses, cpu, con) -> None:
+    from rich.table import Table
+
+    t = Table(title="plants: measured position (LiDAR frame) against simulator truth (plant top), mm")
+    for col in ("plant", "stage", "n", "truth x", "truth y", "truth z", "err x", "err y", "err z", "|err| mean",
+                "|err| max"):
+        t.add_column(col, justify="right")
+    all_err = []
+    for pid in sorted(obs.plants):
+        sc = obs.plants[pid]
+        e = sc.errors_mm()
+        all_err.append(e)
+        tr = np.array(sc.truth_top).mean(0) * 1000
+        n = np.linalg.norm(e, axis=1)
+        t.add_row(str(pid), f"{sc.stage:.2f}", str(len(e)), *(f"{v:.0f}" for v in tr),
+                  *(f"{v:+.1f}" for v in e.mean(0)), f"{n.mean():.1f}", f"{n.max():.1f}")
+    con.print(t)
+    if all_err:
+        e = np.concatenate(all_err)
+        mae = np.abs(e).mean(0)
+        con.print(f"positions: {len(e)} located observations of {len(obs.plants)} plants; MAE x/y/z = "
+                  f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(np.linalg.norm(e, axis=1)):.1f} mm")
+    con.print(f"objects: {obs.n_objects} ({obs.n_no_range} without range, {obs.unmatched} not matched to a plant); "
+              f"frames with objects: {obs.frames} at {obs.rate_hz():.1f} Hz")
+    if obs.latency_ms:
+        lat = np.array(obs.latency_ms)
+        con.print(f"end-to-end latency (cloud frame end -> objects received): p50 {np.percentile(lat, 50):.0f} ms, "
+                  f"p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
+    s = Table(title="services")
+    for col in ("service", "instance", "CPU %", "counters", "latency p50/p99 ms"):
+        s.add_column(col)
+    for _r, svc, inst, st in statuses:
+        counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")) if st else "?"
+        lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items())) if st else ""
+        s.add_row(svc, inst, f"{100 * cpu.get(svc, float('nan')):.0f}", counters, lat)
+    con.print(s)
+
+
+def run_demo(args) -> int:
+    from rich.console import Console
+
+    con = Console()
+    try:
+        res = run_stack_and_observe(args)
+    except GraphError as exc:
+        log.error("%s", exc)
+        return 2
+    if res is None:
+        return 130
+    obs, statuses, cpu, _ = res
+    _print_report(obs, statuses, cpu, con)
+    return 0 if obs.plants else 1
+
+
+def run_bench_stack(args) -> int:
+    from rich.console import Console
+
+    con = Console()
+    res = run_stack_and_observe(args)
+    if res is None:
+        return 130
+    obs, statuses, cpu, _ = res
+    lat = np.array(obs.latency_ms)
+    if not lat.size:
+        con.print("no objects received: nothing to measure")
+        return 1
+    edges = [0, 20, 40, 60, 80, 100, 150, 200, 300, 500, 1e9]
+    hist, _ = np.histogram(lat, edges)
+    con.print(f"end-to-end latency over {args.duration:.0f} s, {lat.size} frames, {obs.rate_hz():.1f} Hz")
+    for lo, hi, n in zip(edges[:-1], edges[1:], hist):
+        label = f"{lo:>4.0f}-{hi:<4.0f} ms" if hi < 1e9 else f">{lo:.0f} ms     "
+        con.print(f"  {label} {n:6d} {'#' * int(60 * n / max(hist.max(), 1))}")
+    con.print(f"  p50 {np.percentile(lat, 50):.1f} ms, p90 {np.percentile(lat, 90):.1f} ms, "
+              f"p99 {np.percentile(lat, 99):.1f} ms")
+    con.print("CPU per service (% of one core): " + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(cpu.items())))
+    return 0
