@@ -12,11 +12,20 @@ The publish thread JPEG-encodes (or wraps raw BGR) and publishes. Counters: ``fr
 from __future__ import annotations
 
 import time
-from typing import Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 from pydantic import Field
 
-from services.camera.sources import Frame, FrameSource, ReopeningSource, SourceError, open_source
+from services.camera.sources import (
+    LIVE_KINDS,
+    Frame,
+    FrameSource,
+    ReopeningSource,
+    SourceError,
+    open_source,
+    source_kind,
+)
 from shared import keys
 from shared.bus import BoundedQueue
 from shared.schemas import Header, Image
@@ -64,18 +73,23 @@ def make_image(frame: Frame, seq: int, settings: CameraSettings) -> Image:
     return Image.from_bgr(frame.bgr, header, encoding=settings.encoding, quality=settings.jpeg_quality)
 
 
-def open_configured_source(settings: CameraSettings, should_stop) -> FrameSource:
-    """Open ``settings.source``; live sources come wrapped in a reopen-with-backoff loop."""
+def open_configured_source(settings: CameraSettings, should_stop: Callable[[], bool] = lambda: False,
+                           sleep: Callable[[float], Any] = time.sleep,
+                           notify: Callable[[str], Any] | None = None) -> FrameSource:
+    """Open ``settings.source``. A bad URL, a missing file or folder fails here, at start.
+
+    Live sources (device, stream, GStreamer) come wrapped in a reopen-with-backoff loop and are not
+    opened here: a camera that is not plugged in yet is waited for, with its failures counted.
+    """
     url = settings.source
 
     def opener() -> FrameSource:
         return open_source(url, fps=settings.replay_fps, loop=settings.loop)
 
-    first = opener()  # a bad URL or missing file fails here, at start, with its reason
-    if not first.live:
-        return first
+    if source_kind(url) not in LIVE_KINDS:
+        return opener()
     return ReopeningSource(opener, url, backoff_s=settings.backoff_s, max_backoff_s=settings.max_backoff_s,
-                           should_stop=should_stop, initial=first)
+                           should_stop=should_stop, sleep=sleep, notify=notify)
 
 
 def main(svc: Service, source: FrameSource | None = None) -> None:
@@ -83,7 +97,9 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     st: CameraSettings = svc.settings  # type: ignore[assignment]
     stats = svc.stats
     pub = svc.publisher(keys.image(st.robot, st.cam), Image, qos="drop", name="image")
-    src = source or open_configured_source(st, lambda: svc.stopping)
+    src = source or open_configured_source(st, lambda: svc.stopping, svc.wait)
+    if isinstance(src, ReopeningSource) and src.notify is None:
+        src.notify = lambda name: stats.inc(f"source.{name}")
     svc.on_stop(src.close)
     slot = BoundedQueue(1)
     limiter = RateLimiter(st.max_fps)
@@ -107,13 +123,12 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
                     stats.inc("source.failures")
                     svc.log.error("%s", exc)
                     break
-                if isinstance(src, ReopeningSource):
-                    _sync_counter(stats, "source.reopens", max(src.opens - 1, 0))
-                    _sync_counter(stats, "source.failures", src.failures)
                 behind = getattr(getattr(src, "inner", src), "late", 0) or 0
                 if behind > seen_behind["n"]:
                     stats.inc("frames.behind_schedule", behind - seen_behind["n"])
                     seen_behind["n"] = behind
+                if frame is None and svc.stopping:
+                    break  # a live source gives up its retries when the service stops
                 if frame is None:
                     svc.log.info("source %s ended", st.source)
                     if st.stop_at_end:
@@ -162,8 +177,3 @@ def slot_drained(slot: BoundedQueue, timeout_s: float = 2.0) -> None:
     while len(slot) and time.monotonic() < end:
         time.sleep(0.005)
 
-
-def _sync_counter(stats, name: str, value: int) -> None:
-    have = stats.get(name)
-    if value > have:
-        stats.inc(name, value - have)

@@ -225,7 +225,9 @@ class ReopeningSource:
     ``read()`` blocks while the device is away (sleeping ``backoff_s``, doubling up to
     ``max_backoff_s``) and returns ``None`` only if ``should_stop()`` turns true or the underlying
     source ends normally. ``initial`` is an already opened source to start with. Counters:
-    ``opens``, ``failures``.
+    ``opens``, ``failures``; ``notify("failures")`` / ``notify("reopens")`` is called as they
+    happen (a service counts them while ``read`` is still blocked). Pass an interruptible
+    ``sleep`` (e.g. ``Event.wait``) so that a stop is not held up by a long backoff.
     """
 
     opener: Callable[[], FrameSource]
@@ -238,6 +240,7 @@ class ReopeningSource:
     failures: int = 0
     last_error: str = ""
     initial: FrameSource | None = None
+    notify: Callable[[str], Any] | None = None
     _src: FrameSource | None = field(default=None, init=False)
 
     live = True
@@ -259,10 +262,14 @@ class ReopeningSource:
                     self.opens += 1
                     if self.opens > 1:
                         log.info("%s reopened", self.url)
+                        if self.notify:
+                            self.notify("reopens")
                 return self._src.read()
-            except SourceError as exc:
+            except (SourceOpenError, SourceReadError) as exc:  # a bad URL (SourceURLError) is not retried
                 self.failures += 1
                 self.last_error = exc.reason
+                if self.notify:
+                    self.notify("failures")
                 log.warning("%s; retrying in %.1f s", exc, delay)
                 self.close()
                 self.sleep(delay)
@@ -306,6 +313,48 @@ def _split_query(url: str) -> tuple[str, dict[str, list[str]]]:
     return base, (parse_qs(query) if sep else {})
 
 
+LIVE_KINDS = frozenset({"device", "stream", "gst"})
+_STREAM_SCHEMES = ("rtsp", "rtsps", "http", "https", "udp", "rtmp")
+
+
+def _scheme(url: str) -> str:
+    if "://" in url or url.split(":", 1)[0] in ("device", "file", "folder", "gst"):
+        return urlsplit(url).scheme.lower()
+    return ""
+
+
+def _local_path(url: str, scheme: str) -> tuple[Path, dict[str, list[str]]]:
+    base, q = _split_query(url.split(":", 1)[1] if scheme in ("file", "folder") else url)
+    return Path(base.removeprefix("//")).expanduser(), q  # file:///abs/path
+
+
+def source_kind(url: str) -> str:
+    """What a URL names: ``device``, ``stream``, ``gst``, ``file``, ``folder`` or ``sim``.
+
+    Raises ``SourceURLError`` for a URL that names none of them. ``device``, ``stream`` and ``gst``
+    are live (:data:`LIVE_KINDS`): absent or failing, they are retried, not given up.
+    """
+    url = str(url).strip()
+    if not url:
+        raise SourceURLError(url, "empty source URL")
+    scheme = _scheme(url)
+    if scheme == "sim":
+        return "sim"
+    if scheme in _STREAM_SCHEMES:
+        return "stream"
+    if scheme == "gst" or " ! " in url:
+        return "gst"
+    if scheme == "device" or url.isdigit() or url.startswith("/dev/video"):
+        return "device"
+    path, _ = _local_path(url, scheme)
+    if scheme == "folder" or (scheme == "" and path.is_dir()):
+        return "folder"
+    if scheme == "file" or path.suffix.lower() in VIDEO_EXT:
+        return "file"
+    raise SourceURLError(url, "not a device index, stream URL, GStreamer pipeline, video file, image "
+                              "folder or sim:// URL")
+
+
 def open_source(url: str, *, fps: float | None = None, loop: bool | None = None) -> FrameSource:
     """Open the frame source a URL names (table in the module docstring).
 
@@ -315,38 +364,29 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
     import cv2
 
     url = str(url).strip()
-    if not url:
-        raise SourceURLError(url, "empty source URL")
-    scheme = urlsplit(url).scheme.lower() if "://" in url or url.split(":", 1)[0] in (
-        "device", "file", "folder", "gst") else ""
-
-    if scheme == "sim":
+    kind = source_kind(url)
+    scheme = _scheme(url)
+    if kind == "sim":
         from services.camera.sim_source import open_sim_source  # lazy: pulls in the simulator
 
         return open_sim_source(url, fps=fps)
-    if scheme in ("rtsp", "rtsps", "http", "https", "udp", "rtmp"):
+    if kind == "stream":
         return OpenCVSource(url, url, live=True, api=cv2.CAP_FFMPEG)
-    if scheme == "gst" or " ! " in url:
+    if kind == "gst":
         pipeline = url[4:] if scheme == "gst" else url
         if not _has_gstreamer():
             raise SourceOpenError(url, "this OpenCV build has no GStreamer support (cv2.getBuildInformation)")
         return OpenCVSource(url, pipeline, live=True, api=cv2.CAP_GSTREAMER)
-    if scheme == "device" or url.isdigit() or url.startswith("/dev/video"):
+    if kind == "device":
         base, q = _split_query(url.split(":", 1)[1] if scheme == "device" else url)
         target: Any = int(base) if base.isdigit() else base
         w, h = _num(url, q, "width", None), _num(url, q, "height", None)
         return OpenCVSource(url, target, live=True, width=int(w) if w else None, height=int(h) if h else None)
-
-    base, q = _split_query(url.split(":", 1)[1] if scheme in ("file", "folder") else url)
-    base = base.removeprefix("//")  # file:///abs/path
-    path = Path(base).expanduser()
+    path, q = _local_path(url, scheme)
     want_fps = _num(url, q, "fps", fps)
     want_loop = _flag(q, "loop", bool(loop))
-    if scheme == "folder" or (scheme == "" and path.is_dir()):
+    if kind == "folder":
         return ImageFolderSource(url, path, fps=want_fps or 10.0, loop=want_loop)
-    if scheme == "file" or path.suffix.lower() in VIDEO_EXT:
-        if not path.is_file():
-            raise SourceOpenError(url, f"{path} is not a file")
-        return OpenCVSource(url, str(path), live=False, fps=want_fps, loop=want_loop)
-    raise SourceURLError(url, "not a device index, stream URL, GStreamer pipeline, video file, image "
-                              "folder or sim:// URL")
+    if not path.is_file():
+        raise SourceOpenError(url, f"{path} is not a file")
+    return OpenCVSource(url, str(path), live=False, fps=want_fps, loop=want_loop)

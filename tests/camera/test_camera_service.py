@@ -168,3 +168,18 @@ def test_device_that_disappears_is_reopened_and_counted():
     assert len(opened) == 3
     assert c["source.reopens"] == 2 and c["source.failures"] == 2
     assert c["frames.captured"] == 6 and len(imgs) + c.get("frames.dropped", 0) == 6
+
+
+def test_absent_device_is_waited_for_and_stop_is_not_held_up_by_backoff():
+    st = CameraSettings(robot="r1", cam="c0", source="/dev/video97", backoff_s=0.05, max_backoff_s=5.0)
+    bus = FakeBus()
+    svc = Service("camera", st, bus)
+    main(svc)  # a live source that is not there yet does not fail the start
+    assert wait_for(lambda: svc.stats.get("source.failures") >= 3, 10)
+    assert svc.status().info["failures"] >= 3 and "could not open" in svc.status().info["last_error"]
+    time.sleep(0.3)  # now inside a backoff of >= 0.4 s
+    t0 = time.monotonic()
+    svc.stop()
+    svc._shutdown()
+    assert time.monotonic() - t0 < 1.0
+    assert not bus.published[keys.image("r1", "c0")]
