@@ -119,9 +119,11 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
             while not svc.stopping:
                 try:
                     frame = src.read()
-                except SourceError as exc:  # a finite source that breaks mid-way
+                except SourceError as exc:  # a file or folder that breaks mid-way
                     stats.inc("source.failures")
                     svc.log.error("%s", exc)
+                    if st.stop_at_end:
+                        svc.stop()
                     break
                 behind = getattr(getattr(src, "inner", src), "late", 0) or 0
                 if behind > seen_behind["n"]:
