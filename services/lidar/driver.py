@@ -46,7 +46,8 @@ class DriverConfig:
     ack_timeout_s: float = 0.5
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 8.0
-    spherical: bool = False
+    spherical: bool = False  # ask for spherical (data type 1) instead of Cartesian points
+    utc_sync: bool = False  # set the sensor's clock to host UTC (lidar 0x0A); stamps become type 3
 
 
 class LivoxDriver:
@@ -278,6 +279,8 @@ class LivoxDriver:
                 return
             self._connected_at = time.monotonic()
             self._backoff = self.cfg.backoff_initial_s
+            if self.cfg.utc_sync:
+                self._send(p.CmdSet.LIDAR, p.LidarCmd.SET_UTC_SYNC, p.UtcSyncRequest.from_ns(time.time_ns()))
             self.counters["connects"] += 1
             self._set_state("connected")
         elif key == (p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT) and isinstance(payload, p.HeartbeatAck):

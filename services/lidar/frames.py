@@ -55,6 +55,7 @@ class AssemblerStats:
     packets: int = 0
     packets_lost: int = 0
     reordered: int = 0
+    clock_jumps: int = 0
     late_points: int = 0
     no_returns: int = 0
     frames: int = 0
@@ -74,6 +75,7 @@ class FrameAssembler:
         point_interval_ns: int = MID40_POINT_INTERVAL_NS,
         keep_no_returns: bool = False,
         reboot_ns: int = 1_000_000_000,
+        jump_ns: int = 10_000_000_000,
     ) -> None:
         if period_ns <= 0:
             raise ValueError(f"frame period must be positive, got {period_ns} ns")
@@ -81,6 +83,7 @@ class FrameAssembler:
         self.interval_ns = int(point_interval_ns)
         self.keep_no_returns = keep_no_returns
         self.reboot_ns = reboot_ns
+        self.jump_ns = jump_ns
         self.stats = AssemblerStats()
         self._pending: list[_Pending] = []
         self._start: int | None = None
@@ -95,6 +98,10 @@ class FrameAssembler:
         dur = n_fire * self.interval_ns
         d = pkt.timestamp_ns
         last = self._last_device
+        if last is not None and (pkt.timestamp_type != self._ts_type or d - last > self.jump_ns):
+            # the device clock changed base (time sync acquired, mode switch): not packet loss
+            self.stats.clock_jumps += 1
+            last = None
         if last is not None:
             delta = d - last
             if delta <= 0:

@@ -60,6 +60,7 @@ class LidarPipeline:
             "frames": s.frames,
             "packets_lost": s.packets_lost,
             "reordered": s.reordered,
+            "clock_jumps": s.clock_jumps,
             "late_points": s.late_points,
             "no_returns": s.no_returns,
             "clock_resets": self.clock.resets,

@@ -46,6 +46,8 @@ class LidarSettings(ServiceSettings):
     host_ip: str | None = Field(None, description="host address given to the sensor (default: route to it)")
     host_cmd_port: int = Field(0, description="host command port (0: any free port)")
     host_data_port: int = Field(0, description="host data port (0: any free port)")
+    spherical: bool = Field(False, description="ask the sensor for spherical points (data type 1)")
+    utc_sync: bool = Field(False, description="set the sensor clock to host UTC (GPS-type stamps, verified)")
     heartbeat_s: float = Field(0.8, gt=0, description="heartbeat period")
     loss_timeout_s: float = Field(3.0, gt=0, description="no ack or data for this long = sensor lost")
     frame_period_ms: float = Field(100.0, gt=0, description="frame length on host time")
@@ -94,6 +96,7 @@ def make_source(s: LidarSettings, stop_event: threading.Event | None = None):
         broadcast_code=s.broadcast_code, device_ip=s.device_ip, device_cmd_port=s.device_cmd_port,
         discovery_port=s.discovery_port, bind_ip=s.bind_ip, host_ip=s.host_ip, host_cmd_port=s.host_cmd_port,
         host_data_port=s.host_data_port, heartbeat_s=s.heartbeat_s, loss_timeout_s=s.loss_timeout_s,
+        spherical=s.spherical, utc_sync=s.utc_sync,
     ), stop_event=stop_event)
 
 

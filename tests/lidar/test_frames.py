@@ -88,12 +88,19 @@ def test_gap_in_stream_starts_fresh_frame():
     frames = feed(asm, 150)
     more = []
     for i in range(150):
-        d = 20_000_000_000 + i * 1_000_000
+        d = 9_000_000_000 + i * 1_000_000
         more += asm.push(p.decode_packet(packet(d, i)), d)
     assert len(frames) == 1
     assert more[0].start_ns == 5_100_000_000 and len(more[0]) == 5_000  # the half frame before the gap
-    assert more[1].start_ns == 20_000_000_000 and len(more[1]) == 10_000
-    assert asm.stats.packets_lost == 14_850  # the gap counts as lost packets on the device cadence
+    assert more[1].start_ns == 9_000_000_000 and len(more[1]) == 10_000
+    assert asm.stats.packets_lost == 3_850  # the gap counts as lost packets on the device cadence
+
+
+def test_device_clock_jump_is_not_loss():
+    asm = FrameAssembler(period_ns=100_000_000)
+    feed(asm, 50)
+    feed(asm, 50, first_device=1_797_000_000_000_000_000)  # e.g. the sensor switched to UTC stamps
+    assert asm.stats.packets_lost == 0 and asm.stats.clock_jumps == 1
 
 
 def test_pipeline_counts_bad_datagrams_and_keeps_good_ones():

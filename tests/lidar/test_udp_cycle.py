@@ -197,3 +197,45 @@ def test_bad_input_is_counted_and_good_packets_survive():
     assert sum(v for k, v in rx.driver.counters.items() if k.startswith("bad_command.")) >= 1
     info = rx.driver.info()
     assert "dirty_warn=1" in info["problems"] and info["status"]["system_status"] == 1
+
+
+def test_spherical_stream_matches_cartesian_geometry():
+    vcfg, dcfg = pair()
+    dcfg.spherical = True
+    with VirtualMid40(vcfg, GroundAndBoxes(noise_m=0.0)) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: len(rx.frames) >= 4, 4.0)
+    assert dev.spherical
+    f = rx.frames[-1]
+    # every point lies on the ground plane or on a box top/side: never below the ground
+    scene = GroundAndBoxes()
+    world_z = f.xyz.astype(np.float64) @ scene._R.T[:, 2] + scene.height_m
+    assert len(f) > 5000 and world_z.min() > -0.01  # 0.01 deg angles and 1 mm depth quantisation
+    assert rx.pipe.counters()["packets_lost"] == 0
+
+
+def test_utc_sync_gives_gps_stamps_that_are_verified():
+    vcfg, dcfg = pair(clock_skew_ppm=0.0)
+    dcfg.utc_sync = True
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: rx.pipe.clock.mode == p.TimestampType.GPS and rx.pipe.clock.verified, 6.0), \
+            rx.pipe.clock.estimate()
+        n = len(rx.frames)
+        assert wait_for(lambda: len(rx.frames) >= n + 3, 2.0)
+    f = rx.frames[-1]
+    assert rx.pipe.counters()["packets_lost"] == 0 and rx.pipe.counters()["clock_jumps"] <= 1
+    assert dev.timestamp_type == p.TimestampType.GPS and f.timestamp_type == p.TimestampType.GPS
+    # verified absolute time passes through unchanged (GPS stamps carry whole microseconds)
+    assert f.stamp_ns == f.device_stamp_ns
+    assert abs(f.stamp_ns - dev.true_host_ns(f.device_stamp_ns)) < 3_000_000
+
+
+def test_acks_from_a_second_device_are_counted():
+    vcfg, dcfg = pair()
+    with VirtualMid40(vcfg), Receiver(LivoxDriver(dcfg)) as rx, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as intruder:
+        assert wait_for(lambda: rx.driver.state == "connected", 3.0)
+        fake_ack = p.ack(p.CommandFrame(0, 1, 0, 3), p.HeartbeatAck(0, 4, 0, p.StatusCode.build(system_status=2)))
+        for _ in range(5):
+            intruder.sendto(fake_ack, ("127.0.0.1", rx.driver.cmd_port))
+        assert wait_for(lambda: rx.driver.counters["foreign_ack"] >= 5, 2.0)
+        assert rx.driver.state == "connected" and rx.driver.status.ok  # the intruder changed nothing
