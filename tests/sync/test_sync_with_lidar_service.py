@@ -66,9 +66,10 @@ def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path, mode):
             assert len(f.cloud) > 5000 and abs(f.interval_ns) <= 50 * MS
             assert f.interval_ns == f.image.header.stamp_ns - (f.cloud.header.stamp_ns + f.cloud.period_ns // 2)
         # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
-        # interval stays at that phase give or take stamp jitter.
+        # interval stays at that phase give or take stamp jitter (a camera slot missed under load
+        # restarts its schedule and may move the phase once: hence "most", not "all").
         intervals = np.array([f.interval_ns for f in late])
-        assert np.ptp(intervals) < 10 * MS, intervals
+        assert np.mean(np.abs(intervals - np.median(intervals)) < 5 * MS) >= 0.7, intervals
     else:
         for f in late:
             t = f.cloud.point_times_ns()
