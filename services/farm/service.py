@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import sqlite3
 import threading
 import time
 from dataclasses import dataclass, field
@@ -53,16 +54,19 @@ def zenoh_config(opts: FarmOptions):
             raise FarmConfigError(f"--config {opts.config}: no such file")
         try:
             conf = zenoh.Config.from_file(opts.config)
-        except Exception as exc:  # zenoh raises one exception type for parse and schema errors
+        except zenoh.ZError as exc:  # JSON5 syntax and schema errors
             raise FarmConfigError(f"--config {opts.config}: not a valid Zenoh config ({exc})") from exc
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("mode", '"client"')
-    if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    try:
+        conf.insert_json5("mode", '"client"')
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    except zenoh.ZError as exc:
+        raise FarmConfigError(f"--connect {opts.connect}: not usable endpoints ({exc})") from exc
     tls: dict[str, Any] = {}
     for name, flag, value in (("root_ca_certificate", "--ca", opts.ca), ("connect_certificate", "--cert", opts.cert),
                               ("connect_private_key", "--key", opts.key)):
@@ -185,13 +189,19 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
         signal.signal(sig, lambda *_: stop.set())
     try:
         session = zenoh.open(conf)
-    except Exception as exc:  # zenoh raises one type for refused, unreachable and TLS failures
+    except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
         err = BusError(f"cannot reach {json.loads(conf.get_json('connect/endpoints'))}: {exc}")
         print(f"farm: {err}")
         return 3
     console = Console()
     stats = Stats()
-    with ZenohBus(session, stats) as bus, ObjectStore(opts.db) as store:
+    try:
+        store = ObjectStore(opts.db)
+    except (sqlite3.Error, StoreError) as exc:
+        session.close()
+        print(f"farm: --db {opts.db}: cannot use it ({exc})")
+        return 2
+    with ZenohBus(session, stats) as bus, store:
         farm = Farm(bus, store, opts.queue, stats)
         farm.start()
         end = None if duration is None else time.monotonic() + duration

@@ -11,6 +11,7 @@ import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 from shared import keys
 from shared.schemas import Objects
@@ -175,7 +176,7 @@ class ObjectStore:
     def close(self) -> None:
         self._db.close()
 
-    def __enter__(self) -> ObjectStore:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

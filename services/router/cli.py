@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 
 
 def _parser(prog: str) -> argparse.ArgumentParser:
@@ -18,32 +19,48 @@ def _parser(prog: str) -> argparse.ArgumentParser:
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="Zenoh JSON5 config of the router (default: CABBAGE_ZENOH_CONFIG, "
-                                    "else deploy/zenoh/router.json5)")
+    p.add_argument("--config", help="Zenoh JSON5 config of the router (default: CABBAGE_ROUTER_CONFIG, "
+                                    "else deploy/zenoh/router.json5); CABBAGE_ZENOH_LISTEN and "
+                                    "CABBAGE_TLS_DIR override its endpoints and certificate paths")
     p.add_argument("--settings", help="YAML settings file of the runner (robot, instance, log level)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override one setting")
 
 
 def _run_args(args: argparse.Namespace) -> int:
-    from services.router.service import DEFAULT_CONFIG, RouterConfigError, RouterSettings, check_router_config, main
-    from shared.service import run_main
+    import zenoh
+    from pydantic import ValidationError
 
-    config = args.config or os.environ.get("CABBAGE_ZENOH_CONFIG") or DEFAULT_CONFIG
+    from services.router.service import RouterConfigError, RouterSettings, load_router_config, main
+    from shared.service import run_main
+    from shared.settings import ConfigFileError, load
+
+    overrides = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            print(f"router: --set {item!r}: expected FIELD=VALUE", file=sys.stderr)
+            return 2
+        overrides[field] = value
+    if args.config:
+        overrides["router_config"] = args.config
     try:
-        check_router_config(config)
-    except RouterConfigError as exc:
+        settings = load(RouterSettings, args.settings, **overrides)
+        conf = load_router_config(settings.router_config, settings.zenoh_listen, settings.tls_dir)
+    except (ConfigFileError, ValidationError, RouterConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
-    argv = ["--set", f"zenoh_config={config}"]
-    if args.settings:
-        argv += ["--config", args.settings]
-    for item in args.set:
-        argv += ["--set", item]
-    import zenoh
-
-    # Zenoh's own log (links opened, TLS handshakes refused, ACL denials) goes to stderr at warn.
-    zenoh.init_log_from_env_or("warn")
-    return run_main("router", RouterSettings, main, argv=argv, description=__doc__)
+    # The runner opens its session from a file: hand it the checked config with the overrides in.
+    # It holds paths and rules, no secret.
+    with tempfile.TemporaryDirectory(prefix="cabbage-router-") as tmp:
+        effective = os.path.join(tmp, "router.json")
+        with open(effective, "w") as f:
+            f.write(str(conf))
+        argv = [*(["--config", args.settings] if args.settings else []),
+                *(a for k, v in overrides.items() for a in ("--set", f"{k}={v}")),
+                "--set", f"zenoh_config={effective}"]
+        # Zenoh's own log (links, refused TLS handshakes, ACL denials) goes to stderr at warn.
+        zenoh.init_log_from_env_or("warn")
+        return run_main("router", RouterSettings, main, argv=argv, description=__doc__)
 
 
 def run(argv: list[str] | None = None) -> int:

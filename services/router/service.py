@@ -33,26 +33,34 @@ class RouterConfigError(ValueError):
 
 
 class RouterSettings(ServiceSettings):
-    """Settings of the router. ``zenoh_config`` (``--config``) is the Zenoh JSON5 file it runs."""
+    """Settings of the router: its Zenoh JSON5 file, and the two things a deployment changes in it."""
 
     instance: str = Field("0", description="instance name (one router per robot: 0)")
-    zenoh_config: str | None = Field(DEFAULT_CONFIG, description="the router's Zenoh JSON5 config file")
+    router_config: str = Field(DEFAULT_CONFIG, description="the router's Zenoh JSON5 config file (--config)")
+    tls_dir: str | None = Field(None, description="directory with ca.pem, router.pem, router.key "
+                                                   "(replaces the certificate paths of the file)")
+    # zenoh_listen (CABBAGE_ZENOH_LISTEN), when set, replaces the file's listen endpoints.
 
 
 def _get(conf, key: str) -> Any:
     """A config value as Python data, or None when the key is unset."""
+    import zenoh
+
     try:
         return json.loads(conf.get_json(key))
-    except Exception:  # zenoh raises its own error type for an unset key
+    except zenoh.ZError:  # an unset key
         return None
 
 
-def check_router_config(path: str | os.PathLike):
-    """Load and check a router config; returns the ``zenoh.Config``.
+def load_router_config(path: str | os.PathLike, listen: list[str] | None = None, tls_dir: str | None = None):
+    """Load a router config, apply the deployment's overrides, check it; returns the ``zenoh.Config``.
 
-    Checks: the file parses, ``mode`` is ``router``, it listens somewhere, every certificate and key
-    it names exists, and where it listens on TLS (the farm's door): mutual authentication is on,
-    access control is on and denies by default. Raises :class:`RouterConfigError`.
+    ``listen`` replaces ``listen/endpoints``; ``tls_dir`` replaces the CA, certificate and key paths
+    with ``ca.pem``, ``router.pem`` and ``router.key`` in that directory.
+
+    Checks: the file parses, ``mode`` is ``router``, it listens somewhere, and where it listens on TLS
+    (the farm's door): the certificate files exist, mutual authentication is on, and access control
+    is on and denies by default. Raises :class:`RouterConfigError` naming the file and the reason.
     """
     import zenoh
 
@@ -61,34 +69,38 @@ def check_router_config(path: str | os.PathLike):
         raise RouterConfigError(p, "no such file")
     try:
         conf = zenoh.Config.from_file(str(p))
-    except Exception as exc:  # zenoh reports JSON5 and schema errors as one exception type
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if tls_dir:
+            d = Path(tls_dir).resolve()
+            for field, name in (("root_ca_certificate", "ca.pem"), ("listen_certificate", "router.pem"),
+                                ("listen_private_key", "router.key")):
+                conf.insert_json5(f"transport/link/tls/{field}", json.dumps(str(d / name)))
+    except (zenoh.ZError, OSError) as exc:  # JSON5 syntax and schema errors are ZError
         raise RouterConfigError(p, f"not a valid Zenoh config ({exc})") from exc
     mode = _get(conf, "mode")
     if mode != "router":
         raise RouterConfigError(p, f"mode is {mode!r}, a router config needs mode: \"router\"")
-    listen = _get(conf, "listen/endpoints") or []
-    if isinstance(listen, dict):  # per-mode form {router: [...], peer: [...]}
-        listen = listen.get("router") or []
-    if not listen:
+    eps = _get(conf, "listen/endpoints") or []
+    if isinstance(eps, dict):  # per-mode form {router: [...], peer: [...]}
+        eps = eps.get("router") or []
+    if not eps:
         raise RouterConfigError(p, "listen/endpoints is empty: nothing could reach the router")
-    tls = _get(conf, "transport/link/tls") or {}
-    for field in ("root_ca_certificate", "listen_private_key", "listen_certificate",
-                  "connect_private_key", "connect_certificate"):
-        f = tls.get(field)
-        if f and not Path(f).is_file():
-            raise RouterConfigError(p, f"transport/link/tls/{field}: {f} does not exist "
-                                       "(make the certificates with deploy/make-certs.sh)")
-    tls_eps = [e for e in listen if str(e).startswith("tls/")]
+    tls_eps = [e for e in eps if str(e).startswith("tls/")]
     if tls_eps:
         # A TLS endpoint is the door for machines off the robot: it must authenticate them, and
         # access control must decide what an authenticated identity may do.
+        tls = _get(conf, "transport/link/tls") or {}
+        for field in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+            f = tls.get(field)
+            if not f:
+                raise RouterConfigError(p, f"TLS endpoint {tls_eps[0]} without transport/link/tls/{field}")
+            if not Path(f).is_file():
+                raise RouterConfigError(p, f"transport/link/tls/{field}: {f} does not exist "
+                                           "(make the certificates with deploy/make-certs.sh)")
         if not tls.get("enable_mtls"):
             raise RouterConfigError(p, "listens on TLS without transport/link/tls/enable_mtls: "
                                        "any client could connect")
-        missing = [f for f in ("root_ca_certificate", "listen_private_key", "listen_certificate")
-                   if not tls.get(f)]
-        if missing:
-            raise RouterConfigError(p, f"TLS endpoint {tls_eps[0]} without transport/link/tls/{missing[0]}")
         acl = _get(conf, "access_control") or {}
         if not acl.get("enabled"):
             raise RouterConfigError(p, "TLS endpoint for the farm but access_control is not enabled")
@@ -100,13 +112,11 @@ def check_router_config(path: str | os.PathLike):
 
 def main(svc: Service) -> None:
     """Service body: the session is the router; report what it listens on and who is connected."""
-    session = svc.bus.session
-    conf_path = svc.settings.zenoh_config
-    listen: list[str] = []
-    if conf_path:
-        import zenoh
+    import zenoh
 
-        listen = _get(zenoh.Config.from_file(conf_path), "listen/endpoints") or []
+    session = svc.bus.session
+    conf_path = svc.settings.router_config
+    listen = _get(zenoh.Config.from_file(svc.settings.zenoh_config), "listen/endpoints") or []
 
     def info() -> dict[str, Any]:
         return {"zid": str(session.zid()), "config": conf_path, "listen": listen,

@@ -1,7 +1,6 @@
 import pytest
 
 from shared import keys
-from shared.bus import ZenohBus
 from shared.service import wait_for
 from tests.router.helpers import RouterProc, make_certs
 

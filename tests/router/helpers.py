@@ -43,14 +43,13 @@ class RouterProc:
     """The robot router (``python -m services.router``) on free loopback ports."""
 
     def __init__(self, tmp: Path, certs: Path, robot: str = "r1"):
+        # The deployed file as it is, with the two overrides a deployment uses (as compose does).
         self.tcp_port, self.tls_port = free_port(), free_port()
-        self.config = render("router", tmp / "router.json5", certs, {
-            '"tcp/0.0.0.0:7447"': f'"tcp/127.0.0.1:{self.tcp_port}"',
-            '"tls/0.0.0.0:7448"': f'"tls/127.0.0.1:{self.tls_port}"',
-        })
         self.log = tmp / "router.log"
-        env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5")
-        self.proc = spawn(["-m", "services.router", "--config", str(self.config)], env, self.log)
+        env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5", CABBAGE_TLS_DIR=str(certs),
+                       CABBAGE_ZENOH_LISTEN=f"tcp/127.0.0.1:{self.tcp_port},tls/127.0.0.1:{self.tls_port}")
+        self.proc = spawn(["-m", "services.router", "--config", str(DEPLOY / "zenoh" / "router.json5")],
+                          env, self.log)
 
     def wait_listening(self, timeout: float = 20.0) -> bool:
         """True once both doors accept TCP connections (the router process is up)."""

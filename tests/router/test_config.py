@@ -5,7 +5,7 @@ import json
 import pytest
 import zenoh
 
-from services.router.service import RouterConfigError, check_router_config
+from services.router.service import RouterConfigError, load_router_config
 from shared import keys
 from tests.router.helpers import DEPLOY, make_certs, render
 
@@ -40,7 +40,20 @@ def test_farm_rules_are_the_key_table_wildcards():
 
 
 def test_the_deployed_router_config_passes_its_checks(certs, tmp_path):
-    check_router_config(render("router", tmp_path / "r.json5", certs))
+    conf = load_router_config(DEPLOY / "zenoh" / "router.json5", ["tls/127.0.0.1:0"], str(certs))
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["listen_certificate"] == str(certs / "router.pem") and tls["enable_mtls"] is True
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tls/127.0.0.1:0"]
+
+
+def test_without_a_tls_endpoint_no_certificate_is_needed(tmp_path):
+    """What a local run without certificates (CABBAGE_ZENOH_LISTEN=tcp/...) relies on."""
+    load_router_config(DEPLOY / "zenoh" / "router.json5", ["tcp/127.0.0.1:0"], str(tmp_path / "none"))
+
+
+def test_missing_certificates_are_named(tmp_path):
+    with pytest.raises(RouterConfigError, match="ca.pem does not exist .*make-certs.sh"):
+        load_router_config(DEPLOY / "zenoh" / "router.json5", None, str(tmp_path))
 
 
 @pytest.mark.parametrize("change, reason", [
@@ -48,18 +61,17 @@ def test_the_deployed_router_config_passes_its_checks(certs, tmp_path):
     (("enable_mtls: true", "enable_mtls: false"), "without transport/link/tls/enable_mtls"),
     (('default_permission: "deny"', 'default_permission: "allow"'), 'default_permission must be "deny"'),
     (("enabled: true,\n    default_permission", "enabled: false,\n    default_permission"), "access_control is not enabled"),
-    (('listen_certificate: "X/router.pem"', 'listen_certificate: "/nonexistent/router.pem"'), "does not exist"),
     (('endpoints: ["tcp/0.0.0.0:7447", "tls/0.0.0.0:7448"]', "endpoints: []"), "listen/endpoints is empty"),
     (("mode:", "mode: : :"), "not a valid Zenoh config"),
 ])
 def test_a_bad_router_config_is_refused_with_the_reason(certs, tmp_path, change, reason):
     old, new = change
     path = render("router", tmp_path / "r.json5", certs)
-    text = path.read_text().replace(old.replace("X/", str(certs) + "/"), new)
+    text = path.read_text().replace(old, new)
     assert text != path.read_text(), f"{old!r} not found"
     path.write_text(text)
     with pytest.raises(RouterConfigError) as err:
-        check_router_config(path)
+        load_router_config(path)
     assert reason in str(err.value) and str(path) in str(err.value)
 
 
@@ -70,7 +82,7 @@ def test_router_refuses_to_start_on_a_bad_config(tmp_path):
     from shared.testing import REPO
 
     out = subprocess.run([sys.executable, "-m", "services.router", "--config", str(tmp_path / "missing.json5")],
-                         cwd=REPO, capture_output=True, text=True, timeout=60)
+                         cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2 and "missing.json5: no such file" in out.stderr
 
 

@@ -81,7 +81,7 @@ def test_a_client_without_the_farm_certificate_is_refused(router, certs, tmp_pat
     other = make_certs(tmp_path / "other-ca")  # a certificate from another CA, same common name
     with pytest.raises(Exception, match="Unable to connect"):
         tls_client(router, certs, other)
-    assert "robot router still up", router.proc.poll() is None
+    assert router.proc.poll() is None, "the router died of a refused handshake"
 
 
 def test_farm_cli_exits_with_a_clear_error_when_refused(router, tmp_path):
@@ -90,7 +90,7 @@ def test_farm_cli_exits_with_a_clear_error_when_refused(router, tmp_path):
         [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{router.tls_port}",
          "--ca", str(other / "ca.pem"), "--cert", str(other / "farm.pem"), "--key", str(other / "farm.key"),
          "--db", str(tmp_path / "x.sqlite"), "--duration", "1", "--no-live"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60)
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 3, out.stdout + out.stderr
     assert f"cannot reach ['tls/127.0.0.1:{router.tls_port}']" in out.stdout
 
@@ -149,7 +149,7 @@ def test_cabbage_status_over_tls_with_the_farm_config(router, certs, tmp_path):
                   {'"tls/robot1.local:7448"': f'"tls/127.0.0.1:{router.tls_port}"'})
     env = {**os.environ, "PYTHONPATH": str(REPO), "CABBAGE_ZENOH_CONFIG": str(conf)}
     out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", ROBOT, "--json",
-                          "--timeout", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+                          "--timeout", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
     rows = json.loads(out.stdout)
     router_row = [r for r in rows if r["service"] == "router"]
