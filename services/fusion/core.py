@@ -59,7 +59,7 @@ STATUS_OUTSIDE = "outside-image"  # box lies wholly outside the image
 STATUS_BAD_BOX = "bad-box"  # NaN/inf coordinates or x1 < x0
 
 Method = Literal["paper", "robust"]
-Estimator = Literal["median", "trimmed_mean", "quadric"]
+Estimator = Literal["median", "trimmed_mean", "quadric", "quartic"]
 
 
 class FusionInputError(ValueError):
@@ -80,8 +80,8 @@ class FusionConfig:
     cone_deg: float = 1.0
     min_points: int = 5
     # robust
-    box_shrink: float = 0.5  # keep the central fraction of the box's width and height
-    ray_radius_m: float = 0.04  # lateral distance from the ray
+    box_shrink: float = 0.7  # keep the central fraction of the box's width and height
+    ray_radius_m: float = 0.05  # lateral distance from the ray
     cluster_gap_m: float = 0.05  # depth gap that separates two clusters
     min_cluster_points: int = 5
     estimator: Estimator = "quadric"
@@ -92,8 +92,8 @@ class FusionConfig:
     def __post_init__(self):
         if self.method not in ("paper", "robust"):
             raise ValueError(f"method must be 'paper' or 'robust', got {self.method!r}")
-        if self.estimator not in ("median", "trimmed_mean", "quadric"):
-            raise ValueError(f"estimator must be median, trimmed_mean or quadric, got {self.estimator!r}")
+        if self.estimator not in ("median", "trimmed_mean", "quadric", "quartic"):
+            raise ValueError(f"estimator must be median, trimmed_mean, quadric or quartic, got {self.estimator!r}")
         if not 0 < self.box_shrink <= 1:
             raise ValueError(f"box_shrink must be in (0, 1], got {self.box_shrink}")
         if not 0 <= self.trim < 0.5:
@@ -453,19 +453,20 @@ def _estimate_depth(s, q, bi, start, size, enough, rays, config):
         lo, hi = st + k, st + sz - k
         depth = (cs[hi] - cs[lo]) / (hi - lo)
         sigma = spread / np.sqrt(sz) * (1.0 + config.trim)  # close to the trimmed mean's efficiency
-    elif config.estimator == "quadric":
+    elif config.estimator in ("quadric", "quartic"):
         depth, sigma, n_used = _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma, config)
     return idx, depth, sigma, spread, n_used
 
 
 def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, config):
-    """Fit depth = c0 + c1 a + c2 b + c3 (a^2 + b^2) around each ray; c0 is the depth on the ray.
+    """Fit depth = c0 + c1 a + c2 b + c3 (a^2 + b^2) [+ c4 (a^2 + b^2)^2] around each ray; c0 is the depth on the ray.
 
     (a, b) are the lateral coordinates of a point in a plane perpendicular to the ray. The linear
     terms absorb a tilted surface, the radial term a curved one (a cabbage head), both of which
     bias a plain median because the points are spread around the ray, not on it. One refit after
     dropping points further than 3 scatter widths from the first fit keeps it robust. Boxes with
-    too few points or a degenerate spread keep the median.
+    too few points or a degenerate spread keep the median. ``quartic`` adds the fourth-order
+    radial term: it follows a sphere further from the ray, so a wider window can be used.
     """
     depth, sigma, n_used = median.copy(), sigma_med.copy(), sz.copy()
     use = sz >= config.quadric_min_points
@@ -483,7 +484,10 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
     a = np.einsum("ij,ij->i", q[flat], e1[box]) * scale
     bb = np.einsum("ij,ij->i", q[flat], e2[box]) * scale
     y = s[flat]
-    X = np.stack([np.ones_like(a), a, bb, a * a + bb * bb], axis=1)  # (M, 4)
+    r2 = a * a + bb * bb
+    cols = [np.ones_like(a), a, bb, r2] + ([r2 * r2] if config.estimator == "quartic" else [])
+    X = np.stack(cols, axis=1)  # (M, k)
+    k = X.shape[1]
     nseg = int(use.sum())
     outer = X[:, :, None] * X[:, None, :]  # (M, 4, 4)
 
@@ -495,9 +499,9 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
         # order 1e-3; points on one line or at one spot give ~0 and keep the median
         n = np.maximum(XtX[:, 0, 0], 1.0)
         ok = np.linalg.det(XtX / n[:, None, None]) > 1e-9
-        XtX[~ok] = np.eye(4)
+        XtX[~ok] = np.eye(k)
         inv = np.linalg.inv(XtX)  # needed for the variance too, so no separate solve
-        coef = np.einsum("sij,sj->si", inv, Xty)  # (nseg, 4)
+        coef = np.einsum("sij,sj->si", inv, Xty)  # (nseg, k)
         resid = y - np.einsum("ij,ij->i", X, coef[seg])
         return inv, coef, resid, ok
 
@@ -507,7 +511,7 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
     w = (np.abs(resid) <= 3.0 * np.maximum(rms, 1e-4)[seg]).astype(np.float64)
     inv, coef, resid, cond_ok = fit(w)
     n_fit = np.bincount(seg, weights=w, minlength=nseg)
-    dof = np.maximum(n_fit - 4, 1)
+    dof = np.maximum(n_fit - k, 1)
     rss = np.bincount(seg, weights=w * resid * resid, minlength=nseg)
     var0 = inv[:, 0, 0] * rss / dof
     good = cond_ok & (n_fit >= config.quadric_min_points)

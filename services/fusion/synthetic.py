@@ -88,10 +88,22 @@ def raycast(scene: Scene, dirs: np.ndarray, origin=np.zeros(3)) -> np.ndarray:
     return t_best
 
 
+def rosette_frame_directions(frame_index: int, n: int = MID40_POINTS_PER_FRAME, period_s: float = 0.1) -> np.ndarray:
+    """The Mid-40 rosette's directions during frame ``frame_index`` (the LiDAR service's pattern)."""
+    from services.lidar.virtual import rosette_directions  # a pure function; no socket is opened
+
+    t = frame_index * period_s + np.arange(n) * (period_s / n)
+    return rosette_directions(t)
+
+
 def scan(scene: Scene, rng: np.random.Generator, n: int = MID40_POINTS_PER_FRAME,
-         sigma_m: float = 0.02, max_range_m: float = 50.0) -> np.ndarray:
-    """One LiDAR frame of the scene: (M, 3) float32 points (M <= n, misses dropped)."""
-    dirs = scan_directions(n, rng)
+         sigma_m: float = 0.02, max_range_m: float = 50.0, dirs: np.ndarray | None = None) -> np.ndarray:
+    """One LiDAR frame of the scene: (M, 3) float32 points (M <= n, misses dropped).
+
+    ``dirs`` gives the scan directions (e.g. :func:`rosette_frame_directions`); by default n
+    directions uniform over the field of view.
+    """
+    dirs = scan_directions(n, rng) if dirs is None else dirs
     t = raycast(scene, dirs)
     hit = t < max_range_m
     t = t[hit] + rng.normal(0.0, sigma_m, int(hit.sum()))

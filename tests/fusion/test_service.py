@@ -75,7 +75,8 @@ def calib(tmp_path):
 
 def make_scene(seed=0):
     rng = np.random.default_rng(seed)
-    targets = [sy.ranging_target([1.2 + 0.2 * i, -0.15 + 0.1 * i, 0.05], 0.07, CAM, EXT, i) for i in range(3)]
+    # far enough apart in the image that no head hides part of another
+    targets = [sy.ranging_target([1.2 + 0.2 * i, -0.3 + 0.3 * i, 0.05], 0.07, CAM, EXT, i) for i in range(3)]
     scene = sy.Scene([t.sphere for t in targets], [sy.Plane(np.array([0, 0, -0.3]), np.array([0, 0, 1.0]))])
     return rng, targets, scene
 

@@ -1,0 +1,219 @@
+"""``cabbage bench fusion``: accuracy on the paper's 20 ranging targets, and speed, both methods side by side.
+
+Accuracy
+    Targets at the 20 coordinates of the paper's table (``fusion_20_targets.csv``, LiDAR frame),
+    one at a time in front of a back wall, seen by the paper's rig (1624 x 1240 px, fx ~ 1778 px)
+    with a camera-LiDAR baseline (default 8 cm, and 0 cm: the case the paper's rotation-only ray
+    assumes). Each target is scanned for 1 frame (0.1 s) and for 10 frames (1 s, platform still,
+    clouds accumulated). Per method and case: per-axis MAE, largest error, fraction positioned.
+    The truth of a target is the point where the camera ray through its true image centre first
+    meets its surface (the simulator's convention); boxes come from ground truth.
+
+    The scene comes from a :class:`RangingScene`. ``synthetic`` (built in, see
+    :mod:`services.fusion.synthetic`) uses sphere targets, the Mid-40 rosette of the LiDAR service
+    and 2 cm range noise. The simulator's ranging scene plugs in with ``--scene sim`` once
+    ``services.sim.ranging.ranging_scene(baseline_m, seed)`` exists and returns an object with the
+    same three members (``camera``, ``extrinsic``, ``targets()``, ``frames(target, n)``).
+
+Speed
+    10,000 points x 20 boxes through ``fuse_paper`` and ``fuse_robust`` alternately in one run;
+    medians and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from . import synthetic as sy
+from .calib_io import CameraInfo, Extrinsic
+from .core import FusionConfig, fuse_paper, fuse_robust
+
+REFERENCE_CSV = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "fusion_20_targets.csv"
+
+
+class BenchError(RuntimeError):
+    """The bench cannot run as asked (missing reference data, scene not available)."""
+
+
+@dataclass
+class TargetTruth:
+    id: int
+    truth_lidar: np.ndarray  # (3,) metres
+    box: np.ndarray  # (4,) xyxy pixels
+
+
+class RangingScene(Protocol):
+    camera: CameraInfo
+    extrinsic: Extrinsic
+
+    def targets(self) -> list[TargetTruth]: ...
+
+    def frames(self, target: TargetTruth, n: int) -> list[np.ndarray]: ...
+
+
+def paper_targets(path: Path = REFERENCE_CSV) -> tuple[np.ndarray, np.ndarray]:
+    """(20, 3) true and (20, 3) measured target coordinates in metres from the paper's table."""
+    try:
+        rows = list(csv.DictReader(path.open()))
+    except OSError as exc:
+        raise BenchError(f"{path}: cannot read the paper's target table ({exc.strerror})") from exc
+    true = np.array([[float(r[f"true_{a}_mm"]) for a in "xyz"] for r in rows]) / 1000
+    meas = np.array([[float(r[f"meas_{a}_mm"]) for a in "xyz"] for r in rows]) / 1000
+    return true, meas
+
+
+class SyntheticRanging:
+    """Sphere targets (radius ``radius_m``) at the paper's coordinates, one per scene, wall behind."""
+
+    def __init__(self, baseline_m: float = 0.08, radius_m: float = 0.075, seed: int = 0,
+                 wall_x_m: float = 2.6, sigma_m: float = 0.02, truths: np.ndarray | None = None):
+        self.camera = sy.paper_camera()
+        self.extrinsic = sy.rig_extrinsic(baseline_m)
+        self.radius_m = radius_m
+        self.sigma_m = sigma_m
+        self.wall = sy.Plane(np.array([wall_x_m, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+        self._truths = paper_targets()[0] if truths is None else truths
+        self._seed = seed
+        self._spheres: dict[int, sy.Sphere] = {}
+
+    def targets(self) -> list[TargetTruth]:
+        out = []
+        for i, T in enumerate(self._truths, start=1):
+            tg = sy.ranging_target(T, self.radius_m, self.camera, self.extrinsic, i)
+            self._spheres[i] = tg.sphere
+            out.append(TargetTruth(i, tg.truth_lidar, tg.box))
+        return out
+
+    def frames(self, target: TargetTruth, n: int) -> list[np.ndarray]:
+        rng = np.random.default_rng([self._seed, target.id])
+        scene = sy.Scene([self._spheres[target.id]], [self.wall])
+        # consecutive rosette frames: the pattern fills in over time as the real one does
+        return [sy.scan(scene, rng, sigma_m=self.sigma_m, dirs=sy.rosette_frame_directions(k)) for k in range(n)]
+
+
+def open_scene(kind: str, baseline_m: float, seed: int) -> RangingScene:
+    if kind == "synthetic":
+        return SyntheticRanging(baseline_m=baseline_m, seed=seed)
+    if kind == "sim":
+        try:
+            from services.sim.ranging import ranging_scene  # type: ignore[import-not-found]
+        except ImportError as exc:
+            raise BenchError("the simulator's ranging scene (services.sim.ranging.ranging_scene) is not "
+                             f"available yet: {exc}") from exc
+        return ranging_scene(baseline_m=baseline_m, seed=seed)
+    raise BenchError(f"unknown scene {kind!r}")
+
+
+@dataclass
+class Row:
+    method: str
+    baseline_m: float
+    frames: int
+    mae_mm: np.ndarray  # (3,)
+    max_mm: float
+    positioned: float
+    n_targets: int
+
+
+def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig = FusionConfig(),
+             baseline_m: float = float("nan")) -> list[Row]:
+    """Fuse every target with both methods for each accumulation length; one Row per (method, frames)."""
+    targets = scene.targets()
+    nmax = max(frames)
+    errs = {(m, f): [] for m in ("paper", "robust") for f in frames}
+    for tg in targets:
+        clouds = scene.frames(tg, nmax)
+        for f in frames:
+            pts = np.concatenate(clouds[:f])
+            for m, fn, cfg in (("paper", fuse_paper, FusionConfig(method="paper")), ("robust", fuse_robust, config)):
+                res = fn(pts, tg.box[None], scene.camera, scene.extrinsic, cfg)
+                errs[(m, f)].append(res.position_lidar[0] - tg.truth_lidar)
+    rows = []
+    for (m, f), e in errs.items():
+        e = np.abs(np.array(e)) * 1000
+        ok = np.isfinite(e).all(axis=1)
+        mae = e[ok].mean(axis=0) if ok.any() else np.full(3, np.nan)
+        rows.append(Row(m, baseline_m, f, mae, float(e[ok].max()) if ok.any() else float("nan"),
+                        float(ok.mean()), len(targets)))
+    return rows
+
+
+def format_rows(rows: list[Row], paper_meas: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+    head = f"{'method':<8} {'baseline':>8} {'frames':>6} {'MAE x':>7} {'MAE y':>7} {'MAE z':>7} {'max':>8} {'positioned':>10}"
+    lines = [head, "-" * len(head)]
+    if paper_meas is not None:
+        true, meas = paper_meas
+        e = np.abs(meas - true) * 1000
+        mae = e.mean(axis=0)
+        lines.append(f"{'table':<8} {'(paper)':>8} {'':>6} {mae[0]:7.2f} {mae[1]:7.2f} {mae[2]:7.2f} "
+                     f"{e.max():8.2f} {'20/20':>10}")
+    for r in rows:
+        lines.append(f"{r.method:<8} {r.baseline_m * 100:6.1f}cm {r.frames:6d} {r.mae_mm[0]:7.2f} {r.mae_mm[1]:7.2f} "
+                     f"{r.mae_mm[2]:7.2f} {r.max_mm:8.2f} {round(r.positioned * r.n_targets):>5d}/{r.n_targets:<4d}")
+    return "\n".join(lines) + "\n(mm; MAE and max over positioned targets)"
+
+
+def speed_scene(n_points: int = 10_000, n_boxes: int = 20, seed: int = 0):
+    """A frame of ``n_points`` with ``n_boxes`` heads in view (a 5 x 4 grid at 1.2-1.8 m) and soil behind."""
+    cam, ext = sy.paper_camera(), sy.rig_extrinsic(0.08)
+    rng = np.random.default_rng(seed)
+    tg = [sy.ranging_target([1.2 + 0.6 * i / max(n_boxes - 1, 1), -0.25 + 0.125 * (i % 5), -0.15 + 0.1 * (i // 5 % 4)],
+                            0.04, cam, ext, i) for i in range(n_boxes)]
+    scene = sy.Scene([t.sphere for t in tg], [sy.Plane(np.array([2.5, 0, 0]), np.array([1.0, 0, 0]))])
+    pts = sy.scan(scene, rng, n=n_points * 2)[:n_points]
+    return pts, np.array([t.box for t in tg]), cam, ext
+
+
+def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict[str, float]:
+    """Median ms per frame of both methods, interleaved in one run, and robust / paper."""
+    pts, boxes, cam, ext = speed_scene(n_points, n_boxes)
+    cfg_p, cfg_r = FusionConfig(method="paper"), FusionConfig()
+    tp, tr, cp, cr = [], [], [], []
+    for _ in range(10):  # warm caches and numpy's dispatch
+        fuse_paper(pts, boxes, cam, ext, cfg_p)
+        fuse_robust(pts, boxes, cam, ext, cfg_r)
+    # wall time and this thread's CPU time: on a shared machine the CPU time is the steadier one
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fuse_paper(pts, boxes, cam, ext, cfg_p)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        fuse_robust(pts, boxes, cam, ext, cfg_r)
+        t2, c2 = time.perf_counter(), time.thread_time()
+        tp.append(t1 - t0)
+        tr.append(t2 - t1)
+        cp.append(c1 - c0)
+        cr.append(c2 - c1)
+    med = lambda v: float(np.median(v)) * 1e3  # noqa: E731
+    return {"points": len(pts), "boxes": len(boxes), "paper_ms": med(tp), "robust_ms": med(tr),
+            "ratio": med(tr) / med(tp), "paper_cpu_ms": med(cp), "robust_cpu_ms": med(cr),
+            "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3}
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    """Entry of ``cabbage bench fusion``."""
+    try:
+        if not args.speed_only:
+            rows = []
+            for b in args.baselines:
+                scene = open_scene(args.scene, b, args.seed)
+                rows += accuracy(scene, tuple(args.frames), baseline_m=b)
+            print(f"fusion accuracy, {args.scene} ranging scene (20 targets of the paper, boxes from truth)")
+            print(format_rows(rows, paper_targets()))
+        if not args.accuracy_only:
+            s = speed(args.points, args.boxes, args.repeats)
+            print(f"\nfusion speed, {s['points']} points x {s['boxes']} boxes, median of {args.repeats}, one run:")
+            print(f"  wall  paper {s['paper_ms']:.3f} ms  robust {s['robust_ms']:.3f} ms (p90 {s['robust_p90_ms']:.3f})"
+                  f"  robust/paper {s['ratio']:.2f}")
+            print(f"  cpu   paper {s['paper_cpu_ms']:.3f} ms  robust {s['robust_cpu_ms']:.3f} ms"
+                  f"  robust/paper {s['cpu_ratio']:.2f}")
+    except BenchError as exc:
+        print(f"cabbage bench fusion: {exc}")
+        return 2
+    return 0

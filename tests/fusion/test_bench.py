@@ -1,0 +1,39 @@
+"""The accuracy bench harness on a few targets (fast), and the speed benchmark (``-m bench``)."""
+
+import numpy as np
+import pytest
+
+from services.fusion.bench import REFERENCE_CSV, SyntheticRanging, accuracy, format_rows, speed
+from shared.cli import build_parser
+
+TRUTHS = np.array([[1.0, -0.045, 0.075], [1.5, -0.07, 0.18], [2.0, 0.085, -0.11]])
+
+
+def test_bench_rows_side_by_side_and_the_baseline_cost():
+    rows = accuracy(SyntheticRanging(baseline_m=0.08, truths=TRUTHS), frames=(1, 3), baseline_m=0.08)
+    assert [(r.method, r.frames) for r in rows] == [("paper", 1), ("paper", 3), ("robust", 1), ("robust", 3)]
+    by = {(r.method, r.frames): r for r in rows}
+    assert by[("robust", 3)].positioned == 1.0 and by[("robust", 3)].n_targets == 3
+    assert np.all(by[("robust", 3)].mae_mm < 10)
+    assert by[("paper", 3)].mae_mm[0] > 100  # the rotation-only ray ranges the wall behind
+    text = format_rows(rows)
+    assert "robust" in text and "paper" in text
+
+
+def test_cli_registers_the_bench():
+    args = build_parser().parse_args(["bench", "fusion", "--speed-only", "--repeats", "3"])
+    assert args.func is not None and args.repeats == 3 and args.speed_only
+
+
+@pytest.mark.skipif(not REFERENCE_CSV.exists(), reason="../shared/reference not beside the repo")
+def test_reference_table_reads():
+    scene = SyntheticRanging(baseline_m=0.0)
+    assert len(scene.targets()) == 20
+
+
+@pytest.mark.bench
+def test_speed_robust_vs_paper():
+    s = speed(repeats=200)
+    print(s)
+    assert s["points"] == 10_000 and s["boxes"] == 20
+    assert s["cpu_ratio"] < 1.0  # ours is cheaper than the paper's cone test over all points
