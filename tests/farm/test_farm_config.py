@@ -34,13 +34,13 @@ def test_command_line_overrides_the_deployed_farm_file(identity):
 
 
 @pytest.mark.parametrize("opts, reason", [
-    (dict(connect=["tls/h:7448"]), "needs the farm's --ca"),
-    (dict(connect=["tls/h:7448"], ca="ID/ca.pem"), "needs the farm's --cert"),
-    (dict(connect=["tls/h:7448"], ca="ID/ca.pem", cert="ID/farm.pem"), "needs the farm's --key"),
-    (dict(connect=["tls/h:7448"], ca="ID/nope.pem"), "--ca ID/nope.pem: no such file"),
-    (dict(connect=["robot1:7448"]), "--connect ['robot1:7448']: not usable endpoints"),
-    (dict(), "no endpoint to connect to"),
-    (dict(config="ID/missing.json5"), "--config ID/missing.json5: no such file"),
+    ({"connect": ["tls/h:7448"]}, "needs the farm's --ca"),
+    ({"connect": ["tls/h:7448"], "ca": "ID/ca.pem"}, "needs the farm's --cert"),
+    ({"connect": ["tls/h:7448"], "ca": "ID/ca.pem", "cert": "ID/farm.pem"}, "needs the farm's --key"),
+    ({"connect": ["tls/h:7448"], "ca": "ID/nope.pem"}, "--ca ID/nope.pem: no such file"),
+    ({"connect": ["robot1:7448"]}, "--connect ['robot1:7448']: not usable endpoints"),
+    ({}, "no endpoint to connect to"),
+    ({"config": "ID/missing.json5"}, "--config ID/missing.json5: no such file"),
 ])
 def test_bad_settings_are_named(identity, opts, reason):
     def at(v):
