@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.lidar import protocol as p
 from services.lidar.frames import FrameAssembler
@@ -124,3 +126,25 @@ def test_pipeline_counts_bad_datagrams_and_keeps_good_ones():
     f = frames[-1]
     true_first = host0 + (f.device_stamp_ns - 1_000_000_000)
     assert abs(f.stamp_ns - true_first) <= 30_000
+
+
+_STAMPS = st.one_of(st.integers(0, 2**64 - 1), st.integers(0, 10**10))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0, 1, 2, 3, 4, 5, 6, 7]), st.sampled_from([0, 1, 2, 3, 4]), _STAMPS,
+                          st.integers(0, 2**63), st.booleans(), st.binary(max_size=40)), max_size=40))
+def test_fuzz_pipeline_never_raises(items):
+    """Arbitrary mixes of valid-looking and broken packets with wild stamps: counted, never raised."""
+    pipe = LidarPipeline(period_ns=10_000_000)
+    for data_type, ts_type, stamp, host, truncate, junk in items:
+        n = p.PACKET_LEN.get(data_type, 60) - p.PACKET_HEADER_LEN
+        head = bytes([5, 0, 1, 0, 0, 0, 0, 0, ts_type, data_type]) + stamp.to_bytes(8, "little")
+        raw = head + (junk * (n // max(1, len(junk)) + 1))[:n] if junk else head + bytes(n)
+        if truncate:
+            raw = raw[: len(raw) // 2]
+        for f in pipe.process(raw, host):
+            assert f.t_offset_ns.dtype == np.uint32 and len(f.xyz) == len(f.t_offset_ns)
+    pipe.flush()
+    c = pipe.counters()
+    assert c["packets"] + sum(v for k, v in c.items() if k.startswith("bad_packet.")) == len(items)
