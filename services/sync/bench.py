@@ -75,6 +75,32 @@ def run(messages: int = 20_000, repeat: int = 5) -> list[dict]:
     return rows
 
 
+def window_figures(points: int = 10_000, repeat: int = 200) -> dict[str, float]:
+    """Window mode: median us to cut +-20 ms around an image out of two 100 ms clouds of ``points``."""
+    from services.sync.window import WindowSync
+    from shared.schemas import Header, PointCloud
+
+    rng = np.random.default_rng(0)
+
+    def cloud(k: int) -> PointCloud:
+        return PointCloud(header=Header(stamp_ns=k * 100 * MS, frame_id="livox", seq=k), device_stamp_ns=0,
+                          xyz=rng.normal(size=(points, 3)).astype(np.float32),
+                          reflectivity=rng.integers(0, 255, points).astype(np.uint8), tag=np.zeros(points, np.uint8),
+                          t_offset_ns=np.sort(rng.integers(0, 100 * MS, points)).astype(np.uint32))
+
+    ws = WindowSync(20 * MS, max_clouds=3, max_pending=repeat + 1)
+    for k in range(3):
+        ws.add_cloud(cloud(k))
+    times = []
+    for i in range(repeat):
+        stamp = int(100 * MS + (i % 50) * MS)  # straddles the frame 0 / frame 1 boundary
+        t0 = time.perf_counter()
+        out = ws.add_image(stamp)
+        times.append((time.perf_counter() - t0) * 1e6)
+        assert len(out) == 1
+    return {"us_per_image": statistics.median(times), "points_kept": float(len(out[0].cloud))}
+
+
 def run_bench(args) -> int:
     """Entry point of ``cabbage bench sync``."""
     rows = run(args.messages, args.repeat)
@@ -85,4 +111,7 @@ def run_bench(args) -> int:
         ratio = r["us_per_msg"] / base[(r["workload"], r["topics"])]
         print(f"{r['workload']:<9}{r['topics']:>7}{r['queue']:>7}{r['us_per_msg']:>9.2f}{r['p99_us']:>9.1f}"
               f"{ratio:>7.2f}{r['us_per_msg'] / BUDGET_US:>9.3f}{int(r['sets']):>7}")
+    w = window_figures()
+    print(f"window mode: {w['us_per_image']:.0f} us per image to cut +-20 ms from 2 of 3 held 10k-point clouds "
+          f"({int(w['points_kept'])} points kept)")
     return 0

@@ -48,16 +48,18 @@ class _Held:
     cloud: PointCloud
 
 
-def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0) -> tuple[PointCloud, int]:
+def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0,
+               times: list[np.ndarray] | None = None) -> tuple[PointCloud, int]:
     """Points of ``clouds`` whose host time lies in ``[center - W, center + W]``, merged in one cloud.
 
     The result's ``header.stamp_ns`` is ``center - W`` and its ``t_offset_ns`` count from there, so
-    every kept point keeps its exact host time. Returns the cloud and how many inputs contributed.
+    every kept point keeps its exact host time. ``times`` may give each cloud's
+    ``point_times_ns()`` already computed. Returns the cloud and how many inputs contributed.
     """
     lo, hi = center_ns - half_width_ns, center_ns + half_width_ns
     parts = []
-    for c in clouds:
-        t = c.point_times_ns()
+    for j, c in enumerate(clouds):
+        t = times[j] if times is not None else c.point_times_ns()
         keep = (t >= lo) & (t <= hi)
         if keep.any():
             parts.append((c, t, keep))
@@ -152,7 +154,7 @@ class WindowSync:
             stamp, image = self._pending.popleft()
             held = [h for h in self._clouds if h.end_ns > stamp - w and h.start_ns <= stamp + w]
             self._seq += 1
-            cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq)
+            cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held])
             if n == 0:
                 self.counters["unmatched_empty"] += 1
                 continue
