@@ -13,6 +13,20 @@ from services.sim.config import CameraIntrinsics, RigConfig, RobotConfig
 R_OPTICAL_FROM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
+def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``v @ R.T`` for (..., 3) vectors: R applied to each row.
+
+    Written as an einsum on purpose: a BLAS matrix product of (N, 3) by (3, 3) may wake every
+    OpenBLAS thread, which on a busy 2-core robot costs 50x the arithmetic.
+    """
+    return np.einsum("...j,ij->...i", v, R)
+
+
+def unrotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``v @ R`` for (..., 3) vectors: R transposed applied to each row (see `rotate`)."""
+    return np.einsum("...j,ji->...i", v, R)
+
+
 def rot_x(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
@@ -42,11 +56,11 @@ class Extrinsic:
 
     def apply(self, p_lidar: np.ndarray) -> np.ndarray:
         """Map (..., 3) LiDAR-frame points into the camera frame."""
-        return p_lidar @ self.R.T + self.t
+        return rotate(p_lidar, self.R) + self.t
 
     def inverse_apply(self, p_cam: np.ndarray) -> np.ndarray:
         """Map (..., 3) camera-frame points into the LiDAR frame."""
-        return (p_cam - self.t) @ self.R
+        return unrotate(p_cam - self.t, self.R)
 
     def matrix(self) -> np.ndarray:
         """The 4x4 homogeneous transform."""
@@ -64,10 +78,10 @@ class Pose:
     origin: np.ndarray
 
     def to_sensor(self, p_world: np.ndarray) -> np.ndarray:
-        return (p_world - self.origin) @ self.R
+        return unrotate(p_world - self.origin, self.R)
 
     def to_world(self, p_sensor: np.ndarray) -> np.ndarray:
-        return p_sensor @ self.R.T + self.origin
+        return rotate(p_sensor, self.R) + self.origin
 
 
 def extrinsic_from_rig(rig: RigConfig) -> Extrinsic:

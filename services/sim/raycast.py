@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from services.sim.errors import RayInputError
 
@@ -30,12 +30,27 @@ class HeightField:
     def __post_init__(self) -> None:
         self.zmin = float(self.z.min())
         self.zmax = float(self.z.max())
+        self.z = np.ascontiguousarray(self.z, dtype=np.float32)
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear height at world (x, y); any shape."""
-        coords = np.stack([(np.ravel(y) - self.y0) / self.res, (np.ravel(x) - self.x0) / self.res])
-        h = map_coordinates(self.z, coords, order=1, mode="nearest", prefilter=False)
-        return h.reshape(np.shape(x))
+        """Bilinear height at world (x, y); any shape; clamped to the border outside the grid.
+
+        OpenCV's remap does the lookup (about 20x numpy's fancy indexing); it places samples on a
+        1/32-cell lattice, 0.16 mm at the default 5 mm grid.
+        """
+        shape = np.shape(x)
+        gx = ((np.ravel(x) - self.x0) / self.res).astype(np.float32)
+        gy = ((np.ravel(y) - self.y0) / self.res).astype(np.float32)
+        n = gx.size
+        cols = min(max(n, 1), 16384)
+        rows = -(-n // cols) if n else 1
+        pad = rows * cols - n
+        if pad:
+            gx = np.concatenate([gx, np.zeros(pad, np.float32)])
+            gy = np.concatenate([gy, np.zeros(pad, np.float32)])
+        h = cv2.remap(self.z, gx.reshape(rows, cols), gy.reshape(rows, cols), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        return h.ravel()[:n].astype(np.float64).reshape(shape)
 
     def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Upward unit normal from central differences; shape (..., 3)."""
@@ -105,7 +120,7 @@ def check_rays(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def intersect_heightfield(
-    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.015, max_steps: int = 48, refine: int = 7
+    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.025, max_steps: int = 48, refine: int = 5
 ) -> np.ndarray:
     """Distance along each unit ray to its first crossing of the soil; NaN where it never meets it.
 
@@ -161,32 +176,44 @@ def intersect_ellipsoids(
     hit = np.full(n, -1, dtype=np.int64)
     if not len(es.centre) or not n:
         return np.where(hit >= 0, t_best, np.nan), hit
-    # 1) owner bounding spheres. With origins o_i = o0 + delta_i the products separate, so the
-    #    (rays x owners) tests are two small matrix products.
+    # 1) owners (plants, weeds) whose bounding sphere a ray can reach.
     o0 = o.mean(axis=0)
     delta = o - o0
-    oc0 = es.owner_centre - o0  # (C, 3)
-    tca = d @ oc0.T - np.sum(d * delta, axis=1)[:, None]
-    dist2 = (oc0 * oc0).sum(1)[None, :] - 2.0 * (delta @ oc0.T) + (delta * delta).sum(1)[:, None]
-    perp2 = dist2 - tca * tca
-    r2 = es.owner_radius[None, :] ** 2
-    near = (perp2 <= r2) & (tca + es.owner_radius[None, :] > 0.0)
-    ri, ci = np.nonzero(near)
+    spread = float(np.sqrt((delta * delta).sum(1).max()))
+    cand = _owners_in_cone(es, o0, spread, d)
+    if not len(cand):
+        return np.where(hit >= 0, t_best, np.nan), hit
+    # A ray from o_i meets a sphere (c, r) only if the parallel ray from o0 passes within r + spread
+    # of c, i.e. within the angle asin((r + spread) / |c - o0|) of the direction to c. That is one
+    # (rays x owners) matrix product and a compare, in float32 with a small safety margin.
+    d32 = d.astype(np.float32)
+    u_own, cos_own = _angular_discs(es.owner_centre[cand], es.owner_radius[cand], o0, spread)
+    ri, ci = np.nonzero(np.einsum("nk,ck->nc", d32, u_own) >= cos_own[None, :])
     if not len(ri):
-        return np.full(n, np.nan), hit
-    # 2) every part of those owners.
-    parts = es.owner_ell[ci]  # (P, W)
-    ri = np.repeat(ri, parts.shape[1])
-    ei = parts.ravel()
-    keep = ei >= 0
-    ri, ei = ri[keep], ei[keep]
-    # 3) exact quadric in each ellipsoid's unit-sphere space.
-    Ainv = es.A_inv[ei]
-    op = np.einsum("pij,pj->pi", Ainv, o[ri] - es.centre[ei])
-    dp = np.einsum("pij,pj->pi", Ainv, d[ri])
-    a = (dp * dp).sum(1)
-    b = (op * dp).sum(1)
-    c = (op * op).sum(1) - 1.0
+        return np.where(hit >= 0, t_best, np.nan), hit
+    # 2) the same test for every part of those owners (variable count per owner, no padding).
+    parts = es.owner_ell[cand]  # (C, W), -1 padded
+    counts = (parts >= 0).sum(1)
+    part_idx = parts[parts >= 0]  # owner by owner, in order
+    first_part = np.cumsum(counts) - counts
+    per = counts[ci]
+    ri = np.repeat(ri, per)
+    local = np.arange(len(ri)) - np.repeat(np.cumsum(per) - per, per)
+    slot = np.repeat(first_part[ci], per) + local
+    u_part, cos_part = _angular_discs(es.centre[part_idx], es.radius[part_idx], o0, spread)
+    dots = d32[ri, 0] * u_part[slot, 0] + d32[ri, 1] * u_part[slot, 1] + d32[ri, 2] * u_part[slot, 2]
+    ok = dots >= cos_part[slot]
+    ri, ei = ri[ok], part_idx[slot[ok]]
+    # 3) exact quadric in each ellipsoid's unit-sphere space, written per component (tiny 3x3
+    #    products are several times faster this way than through einsum).
+    Ai = es.A_inv.reshape(-1, 9)[ei]
+    rel = o[ri] - es.centre[ei]
+    dr = d[ri]
+    op = [Ai[:, 3 * k] * rel[:, 0] + Ai[:, 3 * k + 1] * rel[:, 1] + Ai[:, 3 * k + 2] * rel[:, 2] for k in range(3)]
+    dp = [Ai[:, 3 * k] * dr[:, 0] + Ai[:, 3 * k + 1] * dr[:, 1] + Ai[:, 3 * k + 2] * dr[:, 2] for k in range(3)]
+    a = dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]
+    b = op[0] * dp[0] + op[1] * dp[1] + op[2] * dp[2]
+    c = op[0] * op[0] + op[1] * op[1] + op[2] * op[2] - 1.0
     disc = b * b - a * c
     ok = disc >= 0.0
     sq = np.sqrt(np.where(ok, disc, 0.0))
@@ -208,6 +235,42 @@ def intersect_ellipsoids(
     t_best[ri[better]] = t_hit[better]
     hit[ri[better]] = ei[better]
     return np.where(hit >= 0, t_best, np.nan), hit
+
+
+def _angular_discs(centre: np.ndarray, radius: np.ndarray, o0: np.ndarray, spread: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit direction (float32) from o0 to each sphere and the cosine of its inflated angular radius.
+
+    Spheres that contain o0 (after inflation) get cosine -1: every ray is a candidate.
+    """
+    v = centre - o0
+    dist = np.linalg.norm(v, axis=1)
+    reach = radius + spread
+    u = v / np.maximum(dist, 1e-12)[:, None]
+    sin = np.clip(reach / np.maximum(dist, 1e-12), 0.0, 1.0)
+    cos = np.sqrt(1.0 - sin * sin) - 1e-4  # margin covers float32 rounding of the dot products
+    cos[dist <= reach] = -1.0
+    return u.astype(np.float32), cos.astype(np.float32)
+
+
+def _owners_in_cone(es: EllipsoidSet, o0: np.ndarray, spread: float, d: np.ndarray) -> np.ndarray:
+    """Owners whose bounding sphere can meet any ray of the bundle (origins within ``spread`` of o0).
+
+    The bundle is bounded by the cone around its mean direction that holds every ray; a sphere
+    (inflated by the origin spread) is kept when its angular extent reaches into that cone.
+    """
+    m = d.mean(axis=0)
+    norm = np.linalg.norm(m)
+    v = es.owner_centre - o0
+    dist = np.linalg.norm(v, axis=1)
+    reach = es.owner_radius + spread
+    if norm < 0.5:  # rays all around: no useful cone
+        return np.arange(es.n_owners)
+    m = m / norm
+    cone = float(np.arccos(np.clip(np.einsum("nk,k->n", d, m).min(), -1.0, 1.0)))
+    ang = np.arccos(np.clip((v @ m) / np.maximum(dist, 1e-12), -1.0, 1.0))
+    half = np.arcsin(np.clip(reach / np.maximum(dist, 1e-12), 0.0, 1.0))
+    return np.nonzero((dist <= reach) | (ang - half <= cone))[0]
 
 
 def ellipsoid_normals(es: EllipsoidSet, idx: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from services.sim.config import CameraEffects, CameraIntrinsics
-from services.sim.geometry import Pose, pixel_rays
+from services.sim.geometry import Pose, pixel_rays, rotate, unrotate
 from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _orthonormal_pair
 
 SKY_BGR = (235, 215, 200)
@@ -107,7 +107,7 @@ class CameraRenderer:
     # -- soil ---------------------------------------------------------------------------------
     def _soil(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         sc = self.scene
-        d = self._grid_rays @ pose.R.T
+        d = rotate(self._grid_rays, pose.R)
         X = ground_points(sc, pose.origin, d)
         mx = ((X[:, 0] - sc.tex_x0) / sc.tex_res - 0.5).reshape(self.gh, self.gw)
         my = ((X[:, 1] - sc.tex_y0) / sc.tex_res - 0.5).reshape(self.gh, self.gw)
@@ -126,7 +126,7 @@ class CameraRenderer:
     # -- plants -------------------------------------------------------------------------------
     def _visible_owners(self, pose: Pose) -> np.ndarray:
         es = self.scene.ell
-        pc = (es.owner_centre - pose.origin) @ pose.R
+        pc = unrotate(es.owner_centre - pose.origin, pose.R)
         r = es.owner_radius
         tx = (self.K.width / 2 + 8) / self.K.fx
         ty = (self.K.height / 2 + 8) / self.K.fy
@@ -149,7 +149,7 @@ class CameraRenderer:
         boxes: list[BoxTruth] = []
         if len(sel):
             X, ok = silhouettes(es.centre[sel], es.A[sel], es.A_inv[sel], pose.origin)
-            P = (X - pose.origin) @ pose.R  # camera frame
+            P = unrotate(X - pose.origin, pose.R)  # camera frame
             ok &= (P[..., 2] > 0.02).all(axis=1)
             uv = np.stack([K.fx * P[..., 0] / P[..., 2] + K.cx, K.fy * P[..., 1] / P[..., 2] + K.cy], -1)
             sel, uv = sel[ok], uv[ok]
@@ -182,7 +182,7 @@ class CameraRenderer:
         lateral = np.concatenate([side_b[:, :, None] + 0.8 * a2[:, None, None], side_b[:, :, None] - 0.8 * a2[:, None, None]], 2)
         tip = c + a1
         vp = np.concatenate([rib, tip[:, None], side_a, lateral.reshape(len(sel), -1, 3)], 1)
-        vq = (vp - pose.origin) @ pose.R
+        vq = unrotate(vp - pose.origin, pose.R)
         vuv = np.stack([K.fx * vq[..., 0] / vq[..., 2] + K.cx, K.fy * vq[..., 1] / vq[..., 2] + K.cy], -1)
         vuv = np.round(vuv * 4).astype(np.int32)
         side = vuv[:, [5, 5, 6, 6, 7, 7]]

@@ -1,0 +1,171 @@
+"""`FieldSim`: one scene, one clock, both sensors, and the ground truth at any instant.
+
+Time base: scene time ``t_s = (host_ns - start_ns) / 1e9``. Every process that builds a `FieldSim`
+from the same config and ``start_ns`` sees the robot at the same place at the same host time, so the
+camera source (in the camera service) and the point source (inside the virtual Mid-40) agree
+without talking to each other. ``start_ns`` defaults to 0, the Unix epoch, which any two processes
+share; the robot's drive wraps around at the end of the field, so any instant is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.sim.config import SimConfig
+from services.sim.errors import RayInputError
+from services.sim.raycast import GROUND, NO_HIT, check_rays, ellipsoid_normals, intersect_ellipsoids, intersect_heightfield
+from services.sim.geometry import rotate
+from services.sim.render import BoxTruth, CameraRenderer, Frame
+from services.sim.scene import Scene, build_scene
+
+LIVOX_REFLECTIVITY_PER_ALBEDO = 150.0  # Livox maps 0-100 % diffuse reflectance onto 0-150
+
+
+@dataclass
+class RayHits:
+    """What a batch of rays hit: distance (NaN = nothing), owner (-1 soil, -2 nothing), normal, NIR albedo."""
+
+    t: np.ndarray
+    owner: np.ndarray
+    normal: np.ndarray
+    albedo: np.ndarray
+
+
+def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
+    """Exact first hits of world-frame rays with the soil and every ellipsoid (no noise)."""
+    o, d = check_rays(origins, dirs)
+    t_g = intersect_heightfield(scene.hf, o, d)
+    t_e, ell = intersect_ellipsoids(scene.ell, o, d, t_max=t_g)
+    on_ell = ell >= 0
+    t = np.where(on_ell, t_e, t_g)
+    owner = np.where(on_ell, scene.ell.owner[np.maximum(ell, 0)], np.where(np.isfinite(t_g), GROUND, NO_HIT))
+    p = o + np.nan_to_num(t)[:, None] * d
+    normal = np.zeros_like(d)
+    g = owner == GROUND
+    if g.any():
+        normal[g] = scene.hf.normal(p[g, 0], p[g, 1])
+    if on_ell.any():
+        normal[on_ell] = ellipsoid_normals(scene.ell, ell[on_ell], p[on_ell])
+    albedo = np.where(on_ell, scene.nir[np.maximum(ell, 0)], np.where(g, scene.soil_nir, 0.0))
+    return RayHits(t=t, owner=owner, normal=normal, albedo=albedo.astype(np.float32))
+
+
+class FieldSim:
+    """The simulator as the services use it: build once, then ask for frames, rays and truth."""
+
+    def __init__(self, config: SimConfig | None = None, start_ns: int = 0, scene: Scene | None = None) -> None:
+        self.config = config or SimConfig()
+        self.scene = scene if scene is not None else build_scene(self.config)
+        self.start_ns = int(start_ns)
+        self.kin = self.scene.kin
+        self.extrinsic = self.kin.extrinsic
+        self._renderer: CameraRenderer | None = None
+
+    # -- time ---------------------------------------------------------------------------------
+    def scene_time(self, host_ns: int | np.ndarray) -> float | np.ndarray:
+        """Scene seconds at host time ``host_ns`` (scalar or array)."""
+        return (np.asarray(host_ns, dtype=np.int64) - self.start_ns) * 1e-9
+
+    # -- camera -------------------------------------------------------------------------------
+    @property
+    def renderer(self) -> CameraRenderer:
+        if self._renderer is None:
+            self._renderer = CameraRenderer(self.scene)
+        return self._renderer
+
+    def render(self, t_s: float, **kw) -> Frame:
+        """Camera frame at scene time ``t_s``; see `CameraRenderer.render`."""
+        return self.renderer.render(float(t_s), **kw)
+
+    # -- LiDAR --------------------------------------------------------------------------------
+    def cast_lidar(self, dirs: np.ndarray, t_s: float | np.ndarray) -> RayHits:
+        """Exact hits of LiDAR-frame unit rays fired at scene times ``t_s`` (scalar or (N,))."""
+        d = np.asarray(dirs, dtype=float)
+        if d.ndim != 2 or d.shape[1] != 3:
+            raise RayInputError("dirs", f"shape {d.shape}, want (N, 3)")
+        t = np.asarray(t_s, dtype=float)
+        if t.ndim not in (0, 1) or (t.ndim == 1 and len(t) != len(d)):
+            raise RayInputError("t", f"shape {t.shape} for {len(d)} rays; want a scalar or ({len(d)},)")
+        origins = self.kin.lidar_origin(t)
+        return cast_world(self.scene, origins, rotate(d, self.kin.R_world_lidar))
+
+    # -- truth --------------------------------------------------------------------------------
+    def truth(self, t_s: float, boxes: list[BoxTruth] | None = None) -> list[dict]:
+        """Ground truth of every cabbage at ``t_s``: field, LiDAR and camera coordinates.
+
+        ``boxes`` (from a rendered frame at the same instant) adds each plant's image box and
+        occluded fraction; plants without a box have ``box=None``. Dicts match the fields of
+        ``shared.schemas.PlantTruth``.
+        """
+        sc = self.scene
+        lp = self.kin.lidar_pose(t_s)
+        base = np.array([p.base for p in sc.plants]).reshape(-1, 3)
+        head = np.array([p.head_centre for p in sc.plants]).reshape(-1, 3)
+        top = np.array([p.top for p in sc.plants]).reshape(-1, 3)
+        head_l, top_l = lp.to_sensor(head), lp.to_sensor(top)
+        head_c, top_c = self.extrinsic.apply(head_l), self.extrinsic.apply(top_l)
+        by_plant = {b.plant: b for b in boxes or []}
+        out = []
+        for i, p in enumerate(sc.plants):
+            b = by_plant.get(i)
+            out.append({
+                "id": p.id, "kind": "cabbage", "stage": round(p.stage, 4),
+                "position_field": tuple(float(v) for v in base[i]),
+                "top_lidar": tuple(float(v) for v in top_l[i]), "head_lidar": tuple(float(v) for v in head_l[i]),
+                "top_cam": tuple(float(v) for v in top_c[i]), "head_cam": tuple(float(v) for v in head_c[i]),
+                "box": None if b is None else tuple(round(v, 2) for v in b.xyxy),
+                "occluded": 0.0 if b is None else round(b.occluded, 4),
+            })
+        return out
+
+    def info(self, t_s: float) -> dict:
+        """Scene facts that go with the truth: seed, robot pose, extrinsic, stage names by id."""
+        return {
+            "seed": self.config.seed,
+            "t_s": float(t_s),
+            "robot_xy": [float(v) for v in self.kin.robot_xy(t_s)],
+            "T_cam_lidar": self.extrinsic.matrix().round(9).tolist(),
+            "stage_names": {p.id: p.stage_name for p in self.scene.plants},
+            "has_head": {p.id: p.has_head for p in self.scene.plants},
+        }
+
+
+class ScenePointSource:
+    """The field as a ``services.lidar.virtual.PointSource``: ``cast(dirs, t_ns) -> (ranges, refl)``.
+
+    Ranges carry Gaussian noise of ``range_sigma_m`` (the Mid-40's 2 cm, 1 sigma); reflectivity is
+    the surface's 905 nm albedo on Livox's 0-150 diffuse scale, dimmed with the incidence angle.
+    Rays that meet nothing, or land nearer than ``min_range_m`` / beyond ``max_range_m``, return NaN
+    and reflectivity 0.
+    """
+
+    def __init__(self, sim: FieldSim, range_sigma_m: float = 0.02, min_range_m: float = 0.0,
+                 max_range_m: float = 260.0, seed: int | None = None) -> None:
+        self.sim = sim
+        self.range_sigma_m = range_sigma_m
+        self.min_range_m = min_range_m
+        self.max_range_m = max_range_m
+        self._rng = np.random.default_rng(np.random.SeedSequence([sim.config.seed if seed is None else seed, 11]))
+        self.rays_cast = 0
+
+    def cast(self, dirs: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ranges (N,) metres, NaN for no return, and reflectivity (N,) uint8 for LiDAR-frame rays."""
+        d = np.asarray(dirs, dtype=float)
+        hits = self.sim.cast_lidar(d, self.sim.scene_time(t_ns))
+        n = len(d)
+        r = hits.t + (self._rng.normal(0.0, self.range_sigma_m, n) if self.range_sigma_m > 0 else 0.0)
+        dw = rotate(d, self.sim.kin.R_world_lidar)
+        cos = np.abs((hits.normal * dw).sum(axis=1)) / np.linalg.norm(dw, axis=1)
+        refl = LIVOX_REFLECTIVITY_PER_ALBEDO * hits.albedo * np.sqrt(cos) + self._rng.normal(0, 1.5, n)
+        ok = np.isfinite(r) & (r >= self.min_range_m) & (r <= self.max_range_m) & (r > 0)
+        r = np.where(ok, r, np.nan)
+        refl = np.where(ok, np.clip(np.round(refl), 1, 255), 0).astype(np.uint8)
+        self.rays_cast += n
+        return r, refl
+
+
+def labelled_boxes(frame: Frame, min_visible_px: int = 150, max_occluded: float = 0.85) -> list[BoxTruth]:
+    """Boxes worth a label: enough of the plant in view, and not (almost) hidden by leaves in front."""
+    return [b for b in frame.boxes if b.visible_px >= min_visible_px and b.occluded <= max_occluded]
