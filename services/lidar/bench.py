@@ -189,6 +189,7 @@ def bench_stream(seconds: float = 15.0, skew_ppm: float = 50.0) -> dict:
             window = clouds[n0:]
             truth_err = [abs(s - dev.true_host_ns(d)) / 1e3 for s, d, *_ in window]
             warm = [e for (s, *_), e in zip(window, truth_err) if s - window[0][0] >= 10_000_000_000] or truth_err
+            late = np.array(dev.send_lateness_ns, dtype=np.float64) / 1e3
     finally:
         proc.terminate()
         try:
@@ -205,6 +206,10 @@ def bench_stream(seconds: float = 15.0, skew_ppm: float = 50.0) -> dict:
         "service_cpu_share_of_one_core": round((cpu1 - cpu0) / (wall1 - wall0), 3),
         "frame_stamp_err_us_p50_after_10s": round(float(np.percentile(warm, 50)), 1),
         "frame_stamp_err_us_p99_after_10s": round(float(np.percentile(warm, 99)), 1),
+        # the virtual sensor's send latency after a packet's last point (Python wake-up + sendto):
+        # its minimum is a constant offset no one-way estimator can see, so it shows up above
+        "virtual_send_lateness_us_min": round(float(late.min()), 1) if late.size else None,
+        "virtual_send_lateness_us_p50": round(float(np.percentile(late, 50)), 1) if late.size else None,
     }
 
 

@@ -18,7 +18,7 @@ import logging
 import socket
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Protocol, Self
 
@@ -156,6 +156,7 @@ class VirtualMid40:
         self._stream_epoch: int | None = None
         self._sent = 0
         self.status = p.StatusCode(self.cfg.status_code)
+        self.send_lateness_ns: deque[int] = deque(maxlen=100_000)
         self._reset_clock(self.cfg.clock_offset_ns)
 
     # ------------------------------------------------------------------ clock
@@ -353,12 +354,17 @@ class VirtualMid40:
                 self._sent = due
             while self._sent < due and not self._stop.is_set():
                 k = min(batch, due - self._sent)
-                for raw in self._make_packets(epoch, self._sent, k, period_ns):
+                for j, raw in enumerate(self._make_packets(epoch, self._sent, k, period_ns)):
                     try:
                         self._data.sendto(raw, (host[0], host[1]))
                         self.counters["packets_sent"] += 1
                     except OSError:
                         self.counters["send_errors"] += 1
+                        continue
+                    # how long after its last point a packet left: the sender's own latency, which a
+                    # one-way clock estimator cannot tell from a clock offset
+                    last_point = epoch + (self._sent + j) * period_ns + (n - 1) * interval
+                    self.send_lateness_ns.append(time.monotonic_ns() - last_point)
                 self._sent += k
             next_due = epoch + (self._sent * period_ns) + (n - 1) * interval
             self._stop.wait(max(0.0, (next_due - time.monotonic_ns()) / 1e9))
