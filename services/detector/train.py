@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import pickle
 import random
 import sys
 import time
@@ -115,7 +116,7 @@ def load_checkpoint(path: str | Path, expect: ModelConfig | None = None, map_loc
     path = Path(path)
     try:
         ck = torch.load(path, map_location=map_location, weights_only=False)
-    except (OSError, RuntimeError, EOFError, ValueError) as e:
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
         raise CheckpointError(path, f"cannot read ({e})") from e
     if not isinstance(ck, dict) or "model_config" not in ck or "state_dict" not in ck:
         raise CheckpointError(path, "not a cabbage detector checkpoint (no model_config/state_dict)")

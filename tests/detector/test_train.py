@@ -1,0 +1,60 @@
+"""Training loop on tiny images: loss falls, runs repeat, resume continues, checkpoints are checked."""
+
+import csv
+
+import pytest
+import torch
+
+from services.detector.model.yolo import build_model, scew_config, yolov8n_config
+from services.detector.train import CheckpointError, TrainConfig, load_checkpoint, save_checkpoint, train
+
+
+def _cfg(data, out, **kw):
+    base = dict(data=str(data), out=str(out), model="yolov8n", epochs=2, imgsz=128, batch=2, nbs=2,
+                optimizer="adamw", lr0=0.002, warmup_epochs=0, mosaic=0.0, translate=0.0, scale=0.0,
+                fliplr=0.0, hsv_h=0.0, hsv_s=0.0, hsv_v=0.0, close_mosaic=0, seed=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _rows(out):
+    return list(csv.DictReader((out / "results.csv").open()))
+
+
+def _total(r):
+    return float(r["box_loss"]) + float(r["cls_loss"]) + float(r["dfl_loss"])
+
+
+def test_two_epochs_lower_the_loss_and_write_outputs(tiny_data, tmp_path):
+    out = train(_cfg(tiny_data, tmp_path / "run"))
+    rows = _rows(out)
+    assert len(rows) == 2
+    assert _total(rows[1]) < _total(rows[0])
+    assert (out / "results.png").stat().st_size > 0
+    model, ck = load_checkpoint(out / "weights" / "best.pt")
+    assert ck["train_config"]["imgsz"] == 128 and model.cfg.names == ("green", "red")
+    assert set(ck["metrics"]) == {"precision", "recall", "mAP50", "mAP50-95"}
+
+
+def test_training_is_repeatable_and_resume_continues_identically(tiny_data, tmp_path):
+    aug = dict(mosaic=1.0, fliplr=0.5, hsv_s=0.5, translate=0.1, scale=0.3)
+    full = train(_cfg(tiny_data, tmp_path / "full", **aug))
+    # The same run, interrupted after epoch 1 and resumed from last.pt, must give the same losses.
+    train(_cfg(tiny_data, tmp_path / "res", **aug, epochs=1))
+    resumed = train(_cfg(tiny_data, tmp_path / "res", **aug), resume=True)
+    assert len(_rows(resumed)) == 2
+    assert [_total(r) for r in _rows(resumed)] == pytest.approx([_total(r) for r in _rows(full)], rel=1e-5)
+
+
+def test_checkpoint_of_another_architecture_is_refused_by_name(tmp_path):
+    p = tmp_path / "v8.pt"
+    save_checkpoint(p, build_model(yolov8n_config(2)))
+    with pytest.raises(CheckpointError, match=r"v8\.pt: architecture differs .*spd"):
+        load_checkpoint(p, expect=scew_config(2))
+    q = tmp_path / "junk.pt"
+    q.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt: cannot read"):
+        load_checkpoint(q)
+    torch.save({"model": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a cabbage detector checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
