@@ -20,6 +20,7 @@ SERVICE_CLI_MODULES = (
     "services.camera.cli",
     "services.sync.cli",
     "services.detector.cli",
+    "services.detector.service_cli",
     "services.fusion.cli",
     "services.calib.cli",
     "services.farm.cli",
