@@ -140,15 +140,17 @@ def test_loss_detection_and_reconnection():
     vcfg, dcfg = pair(heartbeat_timeout_s=1.0)
     with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
         assert wait_for(lambda: rx.driver.state == "connected", 3.0)
+        lost0, connects0 = rx.driver.counters["device_lost"], rx.driver.counters["connects"]
         dev.silent = True  # unplugged
-        assert wait_for(lambda: rx.driver.counters["device_lost"] >= 1, 3.0)
+        assert wait_for(lambda: rx.driver.counters["device_lost"] > lost0, 3.0)
+        time.sleep(0.3)
         assert rx.driver.state != "connected"
-        time.sleep(0.6)
+        time.sleep(0.3)
         dev.silent = False
         assert wait_for(lambda: rx.driver.state == "connected", 5.0), rx.driver.counters
         n = rx.datagrams
         assert wait_for(lambda: rx.datagrams > n + 200, 2.0)
-        assert rx.driver.counters["connects"] >= 2
+        assert rx.driver.counters["connects"] > connects0
 
 
 def test_reboot_resets_clock_and_reconnects():
