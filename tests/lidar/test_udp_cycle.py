@@ -241,3 +241,14 @@ def test_acks_from_a_second_device_are_counted():
             intruder.sendto(fake_ack, ("127.0.0.1", rx.driver.cmd_port))
         assert wait_for(lambda: rx.driver.counters["foreign_ack"] >= 5, 2.0)
         assert rx.driver.state == "connected" and rx.driver.status.ok  # the intruder changed nothing
+
+
+def test_configured_ip_skips_discovery():
+    vcfg, _ = pair()
+    with VirtualMid40(vcfg) as dev:
+        dcfg = DriverConfig(device_ip="127.0.0.1", device_cmd_port=dev.cmd_port, bind_ip="127.0.0.1",
+                            loss_timeout_s=1.0)
+        with Receiver(LivoxDriver(dcfg)) as rx:
+            assert rx.driver._disc is None  # no discovery socket at all
+            assert wait_for(lambda: len(rx.frames) >= 3, 3.0), rx.driver.counters
+        assert rx.driver.info()["device"] == f"127.0.0.1:{dev.cmd_port}"
