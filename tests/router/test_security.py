@@ -154,3 +154,19 @@ def test_cabbage_status_over_tls_with_the_farm_config(router, certs, tmp_path):
     rows = json.loads(out.stdout)
     router_row = [r for r in rows if r["service"] == "router"]
     assert router_row and router_row[0]["status"]["info"]["listen"][1] == f"tls/127.0.0.1:{router.tls_port}"
+
+
+def test_healthcheck_answers_for_a_live_service_and_not_for_an_absent_one(router):
+    env = {**os.environ, "PYTHONPATH": str(REPO), "CABBAGE_ROBOT": ROBOT,
+           "CABBAGE_ZENOH_CONNECT": "tcp/router:7447",  # overridden below, as in the router's container
+           "CABBAGE_ZENOH_LISTEN": f"tcp/127.0.0.1:{router.tcp_port}"}  # must not be listened on again
+    ep = f"tcp/127.0.0.1:{router.tcp_port}"
+
+    def health(*args):
+        return subprocess.run([sys.executable, "-m", "shared.healthcheck", *args, "--connect", ep, "--timeout", "1"],
+                              cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
+
+    up = health("router")
+    assert up.returncode == 0 and up.stdout.startswith("healthy: cabbage/r1/router/0/status"), up.stdout + up.stderr
+    down = health("detector")
+    assert down.returncode == 1 and "cabbage/r1/detector/0/status: no status answer" in down.stdout

@@ -1,0 +1,45 @@
+# One image for every service of the robot stack and for the farm server.
+#
+#   docker build -f deploy/Dockerfile -t cabbage-perception .     (from the repository root)
+#
+# torch is installed first, from the CPU wheel index, in its own layer: it is by far the largest
+# dependency and changes least, so edits to the project rebuild only the last layers. The GPU
+# detector (compose profile gpu) needs an image built with a CUDA torch wheel instead:
+#   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu126 ...
+FROM python:3.11-slim
+
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# OpenCV's headless wheel still links glib; openssl is what deploy/make-certs.sh needs.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libglib2.0-0 openssl \
+ && rm -rf /var/lib/apt/lists/*
+
+RUN pip install --index-url "${TORCH_INDEX}" "torch==${TORCH_VERSION}"
+
+WORKDIR /app
+
+# Dependencies before the code: this layer is rebuilt only when pyproject.toml changes.
+COPY pyproject.toml README.md ./
+RUN python - <<'PY'
+import subprocess, sys, tomllib
+project = tomllib.load(open("pyproject.toml", "rb"))["project"]
+deps = project["dependencies"] + project.get("optional-dependencies", {}).get("export", [])
+subprocess.check_call([sys.executable, "-m", "pip", "install", *deps])
+PY
+
+COPY shared/ shared/
+COPY services/ services/
+COPY deploy/ deploy/
+COPY docker-compose.yml ./
+RUN pip install --no-deps . \
+ && python -c "import shared.cli, zenoh, torch, cv2; print('torch', torch.__version__)"
+
+# Compose gives each service its command; the image alone shows what there is.
+CMD ["cabbage", "--help"]

@@ -1,0 +1,162 @@
+# The robot stack. One image for every service (deploy/Dockerfile); the graph is read by
+# `cabbage up` too, so each service's command is a plain list and its settings are CABBAGE_*
+# variables (deploy/env/*.env, then `environment:`).
+#
+#   deploy/make-certs.sh deploy/certs robot1.local       # once: CA, router and farm certificates
+#   docker compose --profile robot up -d                  # real camera + Livox Mid-40
+#   docker compose --profile sim up -d                    # simulated field: camera + virtual Mid-40
+#   docker compose --profile sim --profile gpu up -d --scale detector=0   # detector on the GPU
+#
+# Network: the services talk to the router over plain TCP on the compose network. lidar runs on
+# the host network (the Livox sensor broadcasts on UDP and is answered from the host's address)
+# and reaches the router through 127.0.0.1:7447, which is published on the loopback only. The farm
+# reaches the router on 7448, TLS with mutual authentication (deploy/zenoh/router.json5).
+# Shared memory: every container shares the router's IPC namespace, so Zenoh's shared-memory
+# transport works between them (payloads of >= 3 KB: images, clouds, frames).
+
+name: cabbage
+
+x-service: &service
+  image: ${CABBAGE_IMAGE:-cabbage-perception:latest}
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+  restart: unless-stopped
+  init: true
+  stop_signal: SIGTERM
+  stop_grace_period: 5s
+  ipc: "service:router"
+  env_file: [deploy/env/robot.env]
+  depends_on:
+    router:
+      condition: service_healthy
+  logging:
+    driver: json-file
+    options: { max-size: "10m", max-file: "3" }
+
+x-health: &health
+  interval: 15s
+  timeout: 5s
+  retries: 3
+  start_period: 20s
+
+services:
+  router:
+    <<: *service
+    command: ["python", "-m", "services.router", "--config", "deploy/zenoh/router.json5"]
+    ipc: shareable
+    shm_size: "512m"
+    depends_on: []
+    environment:
+      CABBAGE_ZENOH_LISTEN: ${CABBAGE_ROUTER_LISTEN:-tcp/0.0.0.0:7447,tls/0.0.0.0:7448}
+    ports:
+      - "127.0.0.1:7447:7447"   # robot services on the host network (lidar); never off the robot
+      - "7448:7448"             # the farm: mTLS, access control by certificate common name
+    volumes:
+      - ./deploy/certs:/app/deploy/certs:ro
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "router", "--connect", "tcp/127.0.0.1:7447"]
+      start_period: 10s
+
+  lidar:
+    <<: *service
+    profiles: [robot]
+    command: ["python", "-m", "services.lidar"]
+    network_mode: host
+    env_file: [deploy/env/robot.env, deploy/env/lidar.env]
+    environment:
+      CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447   # the router's published port, seen from the host
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "lidar"]
+
+  camera:
+    <<: *service
+    profiles: [robot]
+    command: ["python", "-m", "services.camera"]
+    env_file: [deploy/env/robot.env, deploy/env/camera.env]
+    devices:
+      - "${CABBAGE_CAMERA_DEVICE:-/dev/video0}:/dev/video0"
+    group_add: [video]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
+
+  lidar-sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "services.lidar"]
+    network_mode: host
+    env_file: [deploy/env/robot.env, deploy/env/lidar.env, deploy/env/sim.env]
+    environment:
+      CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447
+      CABBAGE_SOURCE: virtual   # the virtual Mid-40 in the same process, over real UDP on loopback
+      CABBAGE_DEVICE_IP: 127.0.0.1
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "lidar"]
+
+  camera-sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "services.camera"]
+    env_file: [deploy/env/robot.env, deploy/env/camera.env, deploy/env/sim.env]
+    environment:
+      CABBAGE_SOURCE: "sim://field?fps=10"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
+
+  sync:
+    <<: *service
+    command: ["python", "-m", "services.sync"]
+    env_file: [deploy/env/robot.env, deploy/env/sync.env]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]
+
+  detector:
+    <<: *service
+    command: ["python", "-m", "services.detector"]
+    env_file: [deploy/env/robot.env, deploy/env/detector.env]
+    volumes:
+      - ./runs:/app/runs:ro      # trained weights / exported models
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "detector"]
+      start_period: 60s           # model load
+
+  detector-gpu:
+    <<: *service
+    profiles: [gpu]
+    command: ["python", "-m", "services.detector"]
+    env_file: [deploy/env/robot.env, deploy/env/detector.env]
+    environment:
+      CABBAGE_DEVICE: cuda
+    volumes:
+      - ./runs:/app/runs:ro
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "detector"]
+      start_period: 60s
+
+  fusion:
+    <<: *service
+    command: ["python", "-m", "services.fusion"]
+    env_file: [deploy/env/robot.env, deploy/env/fusion.env]
+    environment:
+      CABBAGE_CAMERA_INFO: ${CABBAGE_CALIB:-deploy/calib}/camera_info.yaml
+      CABBAGE_EXTRINSIC: ${CABBAGE_CALIB:-deploy/calib}/extrinsic.yaml
+    volumes:
+      - ./${CABBAGE_CALIB:-deploy/calib}:/app/${CABBAGE_CALIB:-deploy/calib}:ro
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]

@@ -1,0 +1,60 @@
+"""``python -m shared.healthcheck SERVICE``: exit 0 when that service answers its status query.
+
+What the compose healthchecks run inside each container. It opens a short-lived *client* session
+(never listening, so it cannot collide with the service's own endpoints), asks
+``keys.status(robot, SERVICE, instance)`` and checks that a valid ``Status`` of that service comes
+back within ``--timeout``. Robot, instance and endpoints come from the container's ``CABBAGE_*``
+environment, like the service's own settings; ``--connect`` overrides the endpoint (the router's
+container has no router to connect to but itself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from shared import keys
+from shared.bus import BusError, ZenohBus
+from shared.schemas import Status
+from shared.settings import ServiceSettings
+
+
+def check(service: str, settings: ServiceSettings, timeout: float = 2.0) -> tuple[bool, str]:
+    """(healthy, one line saying why) for ``service`` of ``settings.robot``/``settings.instance``."""
+    key = keys.status(settings.robot, service, settings.instance)
+    try:
+        with ZenohBus.open(settings) as bus:
+            replies = bus.get(key, Status, timeout)
+    except BusError as exc:
+        return False, f"{key}: {exc}"
+    for _, st in replies:
+        if st.service == service and st.instance == settings.instance:
+            errors = st.counters.get("thread_errors", 0)
+            return True, f"{key}: up {st.uptime_s:.0f} s, pid {st.pid}, thread_errors={errors}"
+    return False, f"{key}: no status answer within {timeout} s"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m shared.healthcheck", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("service", help="service name, as in its keys (lidar, camera, sync, ...)")
+    p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0)")
+    p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONNECT)")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the answer")
+    args = p.parse_args(argv)
+    over = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None}
+    if args.instance:
+        over["instance"] = args.instance
+    if args.connect:
+        over["zenoh_connect"] = args.connect
+    settings = ServiceSettings(**over)
+    if not settings.zenoh_connect:
+        print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect", file=sys.stderr)
+        return 2
+    ok, line = check(args.service, settings, args.timeout)
+    print(("healthy: " if ok else "unhealthy: ") + line)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""docker-compose.yml: valid against the Compose Specification, and every setting it gives a service
+is one that service has, with a value it accepts."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import inspect
+import json
+import os
+import re
+
+import pytest
+import yaml
+from pydantic import ValidationError
+
+from shared.settings import ServiceSettings
+from shared.testing import REPO
+
+COMPOSE = REPO / "docker-compose.yml"
+SPEC = REPO.parent / "shared" / "reference" / "compose-spec" / "compose-spec.json"
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
+
+
+def _doc(env: dict[str, str] | None = None) -> dict:
+    """The compose file as compose reads it: ${VAR:-default} interpolated (defaults unless ``env``)."""
+    text = _VAR.sub(lambda m: (env or {}).get(m.group(1)) or m.group(2) or "", COMPOSE.read_text())
+    return yaml.safe_load(text)
+
+
+def _services() -> dict[str, dict]:
+    return _doc()["services"]
+
+
+def _env_of(spec: dict) -> dict[str, str]:
+    env: dict[str, str] = {}
+    for f in spec.get("env_file") or []:
+        for line in (REPO / f).read_text().splitlines():
+            line = line.strip()
+            if line and not line.startswith("#"):
+                k, sep, v = line.partition("=")
+                assert sep, f"{f}: {line!r} is not KEY=VALUE"
+                env[k] = v
+    env.update({k: str(v) for k, v in (spec.get("environment") or {}).items()})
+    return env
+
+
+def _module(spec: dict) -> str:
+    cmd = spec["command"]
+    assert isinstance(cmd, list) and cmd[:2] == ["python", "-m"], f"command {cmd} is not python -m <module>"
+    return cmd[2]
+
+
+def _settings_class(module: str) -> type[ServiceSettings]:
+    mod = importlib.import_module(f"{module}.service")
+    found = [c for _, c in inspect.getmembers(mod, inspect.isclass)
+             if issubclass(c, ServiceSettings) and c is not ServiceSettings and c.__module__ == mod.__name__]
+    assert len(found) == 1, f"{module}.service defines {len(found)} settings classes"
+    return found[0]
+
+
+def test_compose_file_validates_against_the_compose_specification():
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is not installed (dev extra)")
+    schema = json.loads(SPEC.read_text())
+    jsonschema.Draft7Validator.check_schema(schema)
+    errors = sorted(jsonschema.Draft7Validator(schema).iter_errors(_doc()), key=lambda e: list(e.path))
+    assert not errors, "\n".join(f"{'/'.join(map(str, e.path))}: {e.message}" for e in errors)
+
+
+def test_the_validator_rejects_a_broken_compose_file():
+    """The schema check above can fail: a misspelt key and a command of the wrong type are caught."""
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is not installed (dev extra)")
+    doc = _doc()
+    doc["services"]["sync"]["command"] = 42
+    doc["services"]["sync"]["helthcheck"] = {}
+    errors = list(jsonschema.Draft7Validator(json.loads(SPEC.read_text())).iter_errors(doc))
+    assert len(errors) >= 2
+
+
+def _lidar_has_virtual_source() -> bool:
+    from typing import get_args
+
+    from services.lidar.service import LidarSettings
+
+    return "virtual" in get_args(LidarSettings.model_fields["source"].annotation)
+
+
+def _settings_params():
+    # lidar-sim runs `python -m services.lidar` with the virtual Mid-40 as its source, which the lidar
+    # service does not offer yet; until it does, that case is an expected failure, and it turns into
+    # a plain check by itself once the source exists.
+    missing = not _lidar_has_virtual_source()
+    return [pytest.param(n, marks=pytest.mark.xfail(missing, strict=True, reason="services.lidar has no "
+                                                    "source=virtual yet (LidarSettings.source)"))
+            if n == "lidar-sim" else n for n in sorted(_services())]
+
+
+@pytest.mark.parametrize("name", _settings_params())
+def test_every_service_setting_is_a_real_field_with_a_valid_value(name, monkeypatch):
+    spec = _services()[name]
+    module = _module(spec)
+    if importlib.util.find_spec(f"{module}.__main__") is None:
+        pytest.skip(f"{module} has no __main__ yet: its settings cannot be checked")
+    cls = _settings_class(module)
+    env = _env_of(spec)
+    fields = {f"CABBAGE_{f.upper()}" for f in cls.model_fields}
+    unknown = sorted(k for k in env if k.startswith("CABBAGE_") and k not in fields)
+    assert not unknown, f"{name}: {unknown} are not settings of {cls.__name__}"
+    for k in list(os.environ):
+        if k.startswith("CABBAGE_"):
+            monkeypatch.delenv(k)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    try:
+        cls()
+    except ValidationError as exc:
+        pytest.fail(f"{name}: {cls.__name__} refuses the compose settings: {exc}")
+
+
+@pytest.mark.parametrize("name", sorted(_services()))
+def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_policy(name):
+    spec = _services()[name]
+    test = spec["healthcheck"]["test"]
+    service = _module(spec).rsplit(".", 1)[-1]
+    assert test[:4] == ["CMD", "python", "-m", "shared.healthcheck"] and test[4] == service
+    assert spec["restart"] == "unless-stopped"
+    if name != "router":
+        assert spec["depends_on"]["router"]["condition"] == "service_healthy"
+        assert spec["ipc"] == "service:router"  # one /dev/shm for Zenoh's shared memory
+
+
+def test_profiles_swap_the_sensors_and_leave_the_pipeline():
+    svc = _services()
+
+    def active(*profiles):
+        return sorted(n for n, s in svc.items() if not s.get("profiles") or set(s["profiles"]) & set(profiles))
+
+    assert active("robot") == ["camera", "detector", "fusion", "lidar", "router", "sync"]
+    assert active("sim") == ["camera-sim", "detector", "fusion", "lidar-sim", "router", "sync"]
+    assert "detector-gpu" in active("sim", "gpu")
+    gpu = svc["detector-gpu"]["deploy"]["resources"]["reservations"]["devices"][0]
+    assert gpu["capabilities"] == ["gpu"] and "gpu" in svc["detector-gpu"]["profiles"]
+
+
+def test_network_layout_keeps_plain_tcp_on_the_robot():
+    svc = _services()
+    assert svc["lidar"]["network_mode"] == "host" and svc["lidar-sim"]["network_mode"] == "host"
+    assert _env_of(svc["lidar"])["CABBAGE_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447"
+    ports = svc["router"]["ports"]
+    assert "127.0.0.1:7447:7447" in ports, "the plain-TCP door must be published on the loopback only"
+    assert [p for p in ports if p.endswith(":7447") and not p.startswith("127.0.0.1:")] == []
+    assert "7448:7448" in ports
+    assert svc["router"]["ipc"] == "shareable" and svc["router"]["shm_size"]
+    assert svc["camera"]["devices"] == ["/dev/video0:/dev/video0"]
+    for name, s in svc.items():
+        if name != "router" and s.get("network_mode") != "host":
+            assert _env_of(s)["CABBAGE_ZENOH_CONNECT"] == "tcp/router:7447", name
+
+
+def test_the_stack_launcher_reads_the_same_graph():
+    """`cabbage up` (services/stack) loads this file: every node keeps its command and settings."""
+    graph = pytest.importorskip("services.stack.graph", reason="services.stack is not there yet")
+    nodes = {n.name: n for n in graph.load_graph(COMPOSE, ["sim"], env={})}
+    assert sorted(nodes) == ["camera-sim", "detector", "fusion", "lidar-sim", "router", "sync"]
+    assert nodes["router"].command[:3] == ["python", "-m", "services.router"]
+    assert nodes["camera-sim"].env["CABBAGE_SOURCE"].startswith("sim://")
+    assert graph.load_graph(COMPOSE, ["sim"], env={})[0].name == "router"  # started first
