@@ -216,19 +216,22 @@ def project_points(p_cam: np.ndarray, camera: CameraInfo) -> tuple[np.ndarray, n
 
 
 def _project_columns(X, Y, Z, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+    # Python floats, not numpy float64 scalars: those would promote float32 arrays to float64
     x = X / Z
     y = Y / Z
     d = camera.plumb_bob()
     if np.any(d):
-        k1, k2, p1, p2, k3 = d
+        k1, k2, p1, p2, k3 = (float(c) for c in d)
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         xy2 = 2.0 * x * y
         xd = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + p2 * xy2
         x, y = xd, yd
-    K = camera.K
-    return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
+    fx, skew, cx = (float(c) for c in camera.K[0])
+    fy, cy = float(camera.K[1, 1]), float(camera.K[1, 2])
+    u = fx * x + cx if skew == 0.0 else fx * x + skew * y + cx
+    return u, fy * y + cy
 
 
 def _undistorted_rays(centres: np.ndarray, camera: CameraInfo) -> np.ndarray:
@@ -319,29 +322,50 @@ def fuse_paper(
 # --- our method --------------------------------------------------------------------------------
 
 
-def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, sb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+GRID_PX = 16  # bucket size of the pixel grid that finds the points inside each box
+
+
+def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, sb: np.ndarray, width: int, height: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) for every projected point inside every shrunk box.
 
-    Points are bucketed by integer pixel column with a stable int16 argsort (a radix sort in
-    numpy, O(N)); each box then scans only its own column strip, so the cost is
-    O(N + sum of strip sizes) rather than O(N * B). ``u`` must lie in [0, 32767).
+    Points are bucketed into a grid of GRID_PX cells with one stable int16 argsort (a radix sort
+    in numpy, O(N)) and a count per cell; each box then visits only the cells it covers, one
+    contiguous run of sorted points per grid row. Cost: O(N + points near the boxes), not O(N * B).
+    ``u`` must lie in [-1, width]; points at u < 0 or outside [0, height) in v are never in a box.
     """
-    col = u.astype(np.int16)  # truncation == floor for u >= 0
-    order = np.argsort(col, kind="stable")
-    cs = col[order]
-    lo = np.searchsorted(cs, np.floor(sb[:, 0]).astype(np.int16), side="left")
-    hi = np.searchsorted(cs, np.floor(sb[:, 2]).astype(np.int16), side="right")
-    counts = np.maximum(hi - lo, 0)
+    g = GRID_PX
+    while (width // g + 1) * (height // g + 1) + 1 > np.iinfo(np.int16).max:  # very large images
+        g *= 2
+    ncol = width // g + 1
+    nrow = height // g + 1
+    gu = (u * (1.0 / g)).astype(np.int16)  # u in [-1, width]: -1 < u < 0 lands in column 0
+    with np.errstate(invalid="ignore"):  # v is NaN for a point in the camera plane; it is outside anyway
+        gv = np.minimum(np.maximum(v * (1.0 / g), -1.0), nrow).astype(np.int16)
+    outside = (u < 0) | (gv < 0) | (gv >= nrow)
+    cell = np.where(outside, np.int16(ncol * nrow), gv * np.int16(ncol) + gu)  # sentinel cell last
+    order = np.argsort(cell, kind="stable")
+    start = np.zeros(ncol * nrow + 2, np.int64)
+    np.cumsum(np.bincount(cell, minlength=ncol * nrow + 1), out=start[1:])
+    # the cells each box covers, as (row, first column, last column) runs
+    # (np.clip has a high fixed cost on small arrays; one min/max pass over (B, 4) does all four)
+    cells = np.minimum(np.maximum((sb // g).astype(np.int64), 0), np.array([ncol - 1, nrow - 1] * 2))
+    c0, r0, c1, r1 = cells.T
+    nr = r1 - r0 + 1
+    run_box = np.repeat(np.arange(len(sb)), nr)
+    run_row = np.repeat(r0 - np.cumsum(nr) + nr, nr) + np.arange(nr.sum())
+    lo = start[run_row * ncol + c0[run_box]]
+    hi = start[run_row * ncol + c1[run_box] + 1]
+    counts = hi - lo
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    box_of = np.repeat(np.arange(len(sb)), counts)
-    # index into the sorted order: a global arange shifted per strip to that strip's start
-    shift = np.repeat(lo - (np.cumsum(counts) - counts), counts)
-    pi = order[np.arange(total) + shift]
+    box_of = np.repeat(run_box, counts)
+    # index into the sorted order: a global arange shifted per run to that run's start
+    pi = order[np.arange(total) + np.repeat(lo - (np.cumsum(counts) - counts), counts)]
+    bx = sb.T[:, box_of]  # (4, M) contiguous rows
     uu, vv = u[pi], v[pi]
-    keep = ((uu >= np.repeat(sb[:, 0], counts)) & (uu <= np.repeat(sb[:, 2], counts))
-            & (vv >= np.repeat(sb[:, 1], counts)) & (vv <= np.repeat(sb[:, 3], counts)))
+    keep = (uu >= bx[0]) & (uu <= bx[2]) & (vv >= bx[1]) & (vv <= bx[3])
     return pi[keep], box_of[keep]
 
 
@@ -380,27 +404,28 @@ def fuse_robust(
     # the true ray: undistorted box centre, from the camera centre (camera frame)
     centres = np.stack([(boxes[live, 0] + boxes[live, 2]) / 2, (boxes[live, 1] + boxes[live, 3]) / 2], 1)
     rays = _undistorted_rays(centres, camera)  # (nb, 3)
-    # the cloud in the camera frame, projected once for all boxes
-    # the cloud in the camera frame, projected once for all boxes; column arrays because
-    # (N, 3) @ (3, 3) and (N, 3) fancy indexing are several times slower than 1-D arithmetic
-    R, t = extrinsic.R, extrinsic.t
-    px, py, pz = pts[:, 0], pts[:, 1], pts[:, 2]
-    X = px * R[0, 0] + py * R[0, 1] + pz * R[0, 2] + t[0]
-    Y = px * R[1, 0] + py * R[1, 1] + pz * R[1, 2] + t[1]
-    Z = px * R[2, 0] + py * R[2, 1] + pz * R[2, 2] + t[2]
+    # the cloud in the camera frame, projected once for all boxes. Float32 rows (3, N): one BLAS
+    # call moves the cloud, where (N, 3) @ (3, 3) or per-column arithmetic is 5-10x slower;
+    # float32 costs < 1 um at 2 m, and the depth estimates below are computed in float64.
+    P = np.ascontiguousarray(pts.T, dtype=np.float32)
+    C = extrinsic.R.astype(np.float32) @ P
+    C += extrinsic.t.astype(np.float32)[:, None]
+    X, Y, Z = C
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = _project_columns(X, Y, Z, camera)
-    # in front of the camera and inside the image: only those can be in a (clipped) box
-    keep = np.flatnonzero((Z > config.min_depth_m) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height))
-    res.stats.points_projected = int(keep.size)
-    X, Y, Z, u, v = X[keep], Y[keep], Z[keep], u[keep], v[keep]
+    # Points behind the camera get u = -1 and u is clipped to [-1, width]: neither can fall in a
+    # (clipped) box, and the column bucketing below needs u in int16 range. Cheaper than masking
+    # and gathering every array: per-point work stays at a handful of passes over N.
+    front = Z > config.min_depth_m
+    res.stats.points_projected = int(np.count_nonzero(front))
+    u = np.clip(np.where(front, u, np.float32(-1.0)), -1.0, camera.width)
     half = 0.5 * config.box_shrink
     cxb, cyb = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
     wb, hb = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
     shrunk = np.stack([cxb - half * wb, cyb - half * hb, cxb + half * wb, cyb + half * hb], 1)
-    pi, bi = _pairs_in_boxes(u, v, shrunk)
+    pi, bi = _pairs_in_boxes(u, v, shrunk, camera.width, camera.height)
     # near the ray: depth s along the ray, lateral distance from it
-    q = np.stack([X[pi], Y[pi], Z[pi]], axis=1).astype(np.float64)
+    q = C[:, pi].T.astype(np.float64)
     s = np.einsum("ij,ij->i", q, rays[bi])
     lat2 = np.einsum("ij,ij->i", q, q) - s * s
     near = (lat2 <= config.ray_radius_m**2) & (s > 0)
