@@ -122,9 +122,10 @@ class Row:
     n_targets: int
 
 
-def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig = FusionConfig(),
+def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None,
              baseline_m: float = float("nan")) -> list[Row]:
     """Fuse every target with both methods for each accumulation length; one Row per (method, frames)."""
+    config = config or FusionConfig()
     targets = scene.targets()
     nmax = max(frames)
     errs = {(m, f): [] for m in ("paper", "robust") for f in frames}
@@ -190,7 +191,7 @@ def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict
         tr.append(t2 - t1)
         cp.append(c1 - c0)
         cr.append(c2 - c1)
-    med = lambda v: float(np.median(v)) * 1e3  # noqa: E731
+    med = lambda v: float(np.median(v)) * 1e3
     return {"points": len(pts), "boxes": len(boxes), "paper_ms": med(tp), "robust_ms": med(tr),
             "ratio": med(tr) / med(tp), "paper_cpu_ms": med(cp), "robust_cpu_ms": med(cr),
             "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3}

@@ -38,19 +38,19 @@ import numpy as np
 from .calib_io import CalibrationError, CameraInfo, Extrinsic
 
 __all__ = [
-    "FusionConfig",
-    "FusionResult",
+    "STATUS_BAD_BOX",
+    "STATUS_NO_RANGE",
+    "STATUS_OK",
+    "STATUS_OUTSIDE",
+    "CloudAccumulator",
     "FrameStats",
     "Fuser",
-    "CloudAccumulator",
+    "FusionConfig",
     "FusionInputError",
+    "FusionResult",
     "fuse_paper",
     "fuse_robust",
     "project_points",
-    "STATUS_OK",
-    "STATUS_NO_RANGE",
-    "STATUS_OUTSIDE",
-    "STATUS_BAD_BOX",
 ]
 
 STATUS_OK = "ok"

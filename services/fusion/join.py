@@ -92,7 +92,7 @@ class FrameJoiner(Generic[F, D]):
         """Drop detections that waited longer than ``max_wait_ns``; returns how many."""
         n = 0
         while self._pending:
-            key, (_, t) = next(iter(self._pending.items()))
+            _, t = next(iter(self._pending.values()))
             if now_ns - t <= self.max_wait_ns:
                 break
             self._pending.popitem(last=False)

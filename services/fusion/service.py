@@ -22,7 +22,7 @@ from typing import Literal
 from pydantic import Field
 
 from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
-from services.fusion.core import STATUS_OK, FusionConfig, FusionInputError, FusionResult, Fuser
+from services.fusion.core import STATUS_OK, Fuser, FusionConfig, FusionInputError, FusionResult
 from services.fusion.join import FrameJoiner
 from shared import keys
 from shared.schemas import Detections, Header, Object3D, Objects, SyncedFrame

@@ -65,9 +65,9 @@ def scan_directions(n: int, rng: np.random.Generator, half_fov_deg: float = MID4
     return np.stack([cz, sz * np.cos(phi), sz * np.sin(phi)], axis=1)
 
 
-def raycast(scene: Scene, dirs: np.ndarray, origin=np.zeros(3)) -> np.ndarray:
+def raycast(scene: Scene, dirs: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
     """Distance to the first hit along every ray (inf where nothing is hit)."""
-    o = np.asarray(origin, dtype=np.float64)
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     t_best = np.full(len(dirs), np.inf)
     for sp in scene.spheres:  # one vectorised pass per surface; a handful of surfaces
         oc = o - sp.centre

@@ -26,8 +26,9 @@ def box_around(u, v, half=40.0):
     return np.array([[u - half, v - half, u + half, v + half]])
 
 
-def lidar_dir_of_pixel(u, v, ext=sy.rig_extrinsic(0.0)):
+def lidar_dir_of_pixel(u, v, ext=None):
     """The paper's direction for a pixel: K^-1 (u, v, 1), rotated only, normalised."""
+    ext = ext or sy.rig_extrinsic(0.0)
     ray = np.array([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, 1.0])
     r = ext.R.T @ ray
     return r / np.linalg.norm(r)
@@ -191,7 +192,7 @@ def test_soil_behind_the_target_is_rejected():
     # what the split does, seen through the plain median (the quadric's residual trimming would
     # hide it), over the whole loose box where most points are soil: with the split the median
     # stays on the head (off by its curvature only), without it it lands on the soil
-    wide = dict(estimator="median", box_shrink=1.0, ray_radius_m=0.2)
+    wide = {"estimator": "median", "box_shrink": 1.0, "ray_radius_m": 0.2}
     split = fuse_robust(pts, box, CAM, ext, FusionConfig(**wide))
     no_split = fuse_robust(pts, box, CAM, ext, FusionConfig(cluster_gap_m=10.0, **wide))
     assert split.n_points[0] < no_split.n_points[0] / 2
@@ -206,10 +207,10 @@ def test_quadric_removes_the_curvature_bias_of_the_median():
     ext = sy.rig_extrinsic(0.0)
     tg = sy.ranging_target([1.5, 0.02, -0.03], 0.1, CAM, ext)
     pts = np.concatenate([sy.scan(sy.Scene([tg.sphere]), rng, sigma_m=0.0) for _ in range(20)])
-    base = dict(box_shrink=0.9, ray_radius_m=0.04)
+    base = {"box_shrink": 0.9, "ray_radius_m": 0.04}
     med = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="median", **base))
     quad = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="quadric", **base))
-    err = lambda r: np.linalg.norm(r.position_lidar[0] - tg.truth_lidar)  # noqa: E731
+    err = lambda r: np.linalg.norm(r.position_lidar[0] - tg.truth_lidar)
     assert err(med) > 0.003 and err(quad) < 0.0005
 
 
