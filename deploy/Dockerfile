@@ -27,12 +27,8 @@ WORKDIR /app
 
 # Dependencies before the code: this layer is rebuilt only when pyproject.toml changes.
 COPY pyproject.toml README.md ./
-RUN python - <<'PY'
-import subprocess, sys, tomllib
-project = tomllib.load(open("pyproject.toml", "rb"))["project"]
-deps = project["dependencies"] + project.get("optional-dependencies", {}).get("export", [])
-subprocess.check_call([sys.executable, "-m", "pip", "install", *deps])
-PY
+COPY deploy/install_deps.py deploy/
+RUN python deploy/install_deps.py
 
 COPY shared/ shared/
 COPY services/ services/

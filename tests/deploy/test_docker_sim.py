@@ -1,0 +1,121 @@
+"""Where a Docker engine answers: build the image with the docker SDK and run the sim profile.
+
+Skipped, saying why, where the docker SDK is not installed or no engine answers. The graph (commands,
+settings, order) is read with the same loader as `cabbage up` from docker-compose.yml; containers
+get the compose file's healthchecks. One deviation: lidar-sim joins the test network instead of the
+host's (its virtual Mid-40 talks UDP on the container's own loopback, so it needs no host network),
+which keeps the test off fixed host ports.
+"""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import tarfile
+import time
+import uuid
+
+import pytest
+
+from shared.testing import REPO
+
+docker = pytest.importorskip("docker", reason="the docker SDK is not installed (`pip install docker`)")
+
+COMPOSE = REPO / "docker-compose.yml"
+TAG = "cabbage-perception:test"
+
+COUNT_OBJECTS = """
+import sys, time
+from shared import keys
+from shared.bus import ZenohBus
+from shared.settings import ServiceSettings
+from shared.schemas import Objects
+got = []
+with ZenohBus.open(ServiceSettings(zenoh_mode="client", zenoh_listen=[])) as bus:
+    bus.subscribe(keys.all_objects(), Objects, got.append, mode="fifo")
+    time.sleep(float(sys.argv[1]))
+print(len(got), sum(len(m.objects) for m in got))
+"""
+
+
+@pytest.fixture(scope="module")
+def engine():
+    try:
+        client = docker.from_env(timeout=10)
+        client.ping()
+    except docker.errors.DockerException as exc:
+        pytest.skip(f"no Docker engine answers ({exc.__class__.__name__}: {exc})")
+    yield client
+    client.close()
+
+
+def _context() -> io.BytesIO:
+    """The build context deploy/Dockerfile.dockerignore describes: tracked sources only, no keys."""
+    files = subprocess.run(["git", "ls-files", "pyproject.toml", "README.md", "docker-compose.yml", "shared",
+                            "services", "deploy"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        for f in files:
+            if not f.endswith(".key"):
+                tar.add(REPO / f, arcname=f)
+    buf.seek(0)
+    return buf
+
+
+def _health(spec: dict) -> dict:
+    def ns(text: str) -> int:
+        return int(float(text.rstrip("s")) * 1e9)
+
+    h = spec["healthcheck"]
+    return {"test": h["test"], "interval": ns("2s"), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
+            "start_period": ns(h.get("start_period", "0s"))}
+
+
+@pytest.mark.timeout(3600)
+def test_image_builds_and_the_sim_profile_delivers_objects(engine):
+    import yaml
+
+    from services.stack.graph import load_graph
+
+    engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True)
+    specs = yaml.safe_load(COMPOSE.read_text())["services"]
+    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_ROUTER_LISTEN": "tcp/0.0.0.0:7447"})
+    net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
+    containers = []
+    try:
+        router_shm = None
+        for node in nodes:  # dependency order: the router first
+            env = dict(node.env)
+            if node.name.startswith("lidar"):
+                env["CABBAGE_ZENOH_CONNECT"] = "tcp/router:7447"
+            c = engine.containers.create(
+                TAG, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
+                healthcheck=_health(specs[node.name]), init=True,
+                ipc_mode="shareable" if node.name == "router" else f"container:{router_shm}",
+                shm_size="512m" if node.name == "router" else None)
+            net.connect(c, aliases=[node.name])
+            c.start()
+            containers.append(c)
+            if node.name == "router":
+                router_shm = c.id
+        deadline = time.monotonic() + 300
+        while True:
+            states = {}
+            for c in containers:
+                c.reload()
+                states[c.name] = c.attrs["State"].get("Health", {}).get("Status", c.status)
+            if all(s == "healthy" for s in states.values()):
+                break
+            assert time.monotonic() < deadline, f"not all healthy after 300 s: {states}"
+            assert all(c.status == "running" for c in containers), \
+                {c.name: c.logs(tail=20).decode(errors="replace") for c in containers if c.status != "running"}
+            time.sleep(2)
+        fusion = next(c for c in containers if c.name.endswith("-fusion"))
+        rc, out = fusion.exec_run(["python", "-c", COUNT_OBJECTS, "10"])
+        assert rc == 0, out.decode(errors="replace")
+        frames, objects = map(int, out.split())
+        assert frames >= 50 and objects > 0, f"{frames} Objects messages with {objects} objects in 10 s"
+    finally:
+        for c in reversed(containers):
+            c.remove(force=True)
+        net.remove()
