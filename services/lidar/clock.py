@@ -123,6 +123,7 @@ class MinDelayClock:
         self.resets = 0
         self.samples = 0
         self.mode = TimestampType.NO_SYNC
+        self._absolute = False
         self._pps_base = 0
         self._pps_last = -1
         self._clear()
@@ -132,20 +133,20 @@ class MinDelayClock:
     def _clear(self) -> None:
         self._ref_d: int | None = None
         self._ref_y = 0
-        self._buckets: deque[tuple[float, float]] = deque(maxlen=self._n_buckets)
-        self._cur_bucket = -1
-        self._cur_x = 0.0
-        self._cur_y = 0.0
+        self._buckets: deque[tuple[int, int]] = deque(maxlen=self._n_buckets)
+        self._cur_bucket: int | None = None
+        self._cur_x = 0
+        self._cur_y = 0
         self._a = 0.0  # line, relative to (ref_d, ref_y)
         self._b = 0.0
         self._hull = 0
         self._fitted = False
-        self._last_fit_x = 0.0
+        self._last_fit_x = 0
         self._last_d = 0
         self._first_d = 0
         self._jumps = 0
         self._residual = 0.0
-        self._n_since_reset = 0
+        self._verified = False
 
     def reset(self) -> None:
         """Forget everything learnt (the device rebooted or its clock jumped)."""
@@ -156,42 +157,45 @@ class MinDelayClock:
 
     def convert(self, device_ns: int, host_ns: int, timestamp_type: int = TimestampType.NO_SYNC) -> int:
         """Learn from one (device stamp, host receive time) pair; return its host-clock stamp."""
+        # hot path (1,000 calls/s per sensor): integers and attributes only, no allocation
         if timestamp_type != self.mode:
             if self._ref_d is not None:
                 self.reset()
             self.mode = timestamp_type
-        if timestamp_type == TimestampType.PPS:
+            self._absolute = timestamp_type in ABSOLUTE_TIMESTAMP_TYPES
+        if timestamp_type == 4:  # PPS
             device_ns = self._unwrap_pps(device_ns)
         self.samples += 1
         y_int = host_ns - self.min_latency_ns - device_ns
-        if self._ref_d is None:
+        ref_d = self._ref_d
+        if ref_d is None or device_ns < self._last_d - self.backstep_ns:
+            if ref_d is not None:
+                self.reset()  # reboot: the boot clock started again
             self._start(device_ns, y_int)
-        elif device_ns < self._last_d - self.backstep_ns:
-            self.reset()  # reboot: the boot clock started again
-            self._start(device_ns, y_int)
-        x = float(device_ns - self._ref_d)
-        y = float(y_int - self._ref_y)
+            ref_d = device_ns
+        x = device_ns - ref_d
+        y = y_int - self._ref_y
         line = self._a + self._b * x
-        resid = y - line
-        if resid > self.jump_ns or resid < -self.jump_ns:
+        if -self.jump_ns <= y - line <= self.jump_ns:
+            if self._jumps:
+                self._jumps = 0
+        else:
             self._jumps += 1
             if self._jumps >= self.jump_count:
                 self.reset()
                 self._start(device_ns, y_int)
-                x, y, line, resid = 0.0, 0.0, 0.0, 0.0
-        else:
-            self._jumps = 0
-        self._last_d = max(self._last_d, device_ns)
-        self._n_since_reset += 1
-        # learn: per-bucket minimum
-        bucket = int(x) // self.bucket_ns
+                x = y = 0
+        if device_ns > self._last_d:
+            self._last_d = device_ns
+        # learn: the minimum of each bucket
+        bucket = x // self.bucket_ns
         if bucket == self._cur_bucket:
             if y < self._cur_y:
                 self._cur_x, self._cur_y = x, y
                 if not self._fitted:
                     self._a, self._b = y, 0.0
         else:
-            if self._cur_bucket >= 0:
+            if self._cur_bucket is not None:
                 self._buckets.append((self._cur_x, self._cur_y))
             self._cur_bucket, self._cur_x, self._cur_y = bucket, x, y
             if not self._fitted and not self._buckets:
@@ -199,12 +203,12 @@ class MinDelayClock:
             elif x - self._last_fit_x >= (self.bucket_ns if x < self.warmup_ns else self.refit_ns):
                 self._refit(x)
         line = self._a + self._b * x
-        line = min(line, y)  # causality: a packet cannot arrive before it was sent
-        self._residual += ((y - line) - self._residual) * 0.01
-        est = device_ns + self._ref_y + int(line)
-        if timestamp_type in ABSOLUTE_TIMESTAMP_TYPES and self.verified:
+        if y < line:
+            line = y  # causality: a packet cannot arrive before it was sent
+        self._residual += (y - line - self._residual) * 0.01
+        if self._absolute and self._verified:
             return device_ns
-        return est
+        return device_ns + self._ref_y + int(line)
 
     def _start(self, device_ns: int, y_int: int) -> None:
         self._ref_d = device_ns
@@ -220,14 +224,15 @@ class MinDelayClock:
         self._pps_last = device_ns
         return self._pps_base + device_ns
 
-    def _refit(self, x_now: float) -> None:
+    def _refit(self, x_now: int) -> None:
         pts = list(self._buckets)
         pts.append((self._cur_x, self._cur_y))
-        xs = [p[0] for p in pts]
-        ys = [p[1] for p in pts]
+        xs = [float(p[0]) for p in pts]  # floats: the hull's cross products would overflow into big ints
+        ys = [float(p[1]) for p in pts]
         self._a, self._b, self._hull = fit_min_delay_line(xs, ys)
         self._fitted = len(pts) >= 2
         self._last_fit_x = x_now
+        self._verified = bool(self.verified)  # cached for the hot path
 
     # ------------------------------------------------------------------ queries
 
@@ -235,7 +240,7 @@ class MinDelayClock:
         """Host-clock time of a device stamp under the current estimate (no learning)."""
         if self._ref_d is None:
             raise ValueError("clock estimator has no data yet")
-        if self.mode in ABSOLUTE_TIMESTAMP_TYPES and self.verified:
+        if self._absolute and self._verified:
             return device_ns
         return device_ns + self._ref_y + int(self._a + self._b * (device_ns - self._ref_d))
 
