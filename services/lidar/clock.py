@@ -185,8 +185,7 @@ class MinDelayClock:
                 self.reset()
                 self._start(device_ns, y_int)
                 x = y = 0
-        if device_ns > self._last_d:
-            self._last_d = device_ns
+        self._last_d = max(self._last_d, device_ns)
         # learn: the minimum of each bucket
         bucket = x // self.bucket_ns
         if bucket == self._cur_bucket:
@@ -203,8 +202,7 @@ class MinDelayClock:
             elif x - self._last_fit_x >= (self.bucket_ns if x < self.warmup_ns else self.refit_ns):
                 self._refit(x)
         line = self._a + self._b * x
-        if y < line:
-            line = y  # causality: a packet cannot arrive before it was sent
+        line = min(line, y)  # causality: a packet cannot arrive before it was sent
         self._residual += (y - line - self._residual) * 0.01
         if self._absolute and self._verified:
             return device_ns
@@ -232,7 +230,7 @@ class MinDelayClock:
         self._a, self._b, self._hull = fit_min_delay_line(xs, ys)
         self._fitted = len(pts) >= 2
         self._last_fit_x = x_now
-        self._verified = bool(self.verified)  # cached for the hot path
+        self._verified = self._absolute and self._check_absolute()  # cached for the hot path
 
     # ------------------------------------------------------------------ queries
 
@@ -250,9 +248,14 @@ class MinDelayClock:
 
     @property
     def verified(self) -> bool | None:
-        """Absolute modes: does the device clock match the host clock (minimum delay near zero)?"""
+        """Absolute modes: does the device clock match the host clock (minimum delay near zero)?
+
+        Re-evaluated at every refit; ``None`` for boot-relative modes."""
         if self.mode not in ABSOLUTE_TIMESTAMP_TYPES:
             return None
+        return self._verified
+
+    def _check_absolute(self) -> bool:
         if not self.synced:
             return False
         offset_now = self._ref_y + self._a + self._b * (self._last_d - (self._ref_d or 0))
