@@ -28,3 +28,39 @@ def register_bench(bench_subparsers) -> None:
     g.add_argument("--accuracy-only", action="store_true", help="skip the speed run")
     g.add_argument("--speed-only", action="store_true", help="skip the accuracy run")
     p.set_defaults(func=_bench)
+
+
+def _sim_calib(args) -> int:
+    from pathlib import Path
+
+    import yaml
+
+    from services.fusion.calib_io import CameraInfo, Extrinsic, write_camera_info, write_extrinsic
+    from services.sim.config import SimConfig
+    from services.sim.geometry import extrinsic_from_rig
+
+    try:
+        doc = yaml.safe_load(Path(args.config).read_text()) if args.config else {}
+        cfg = SimConfig.model_validate(doc or {})
+    except (OSError, yaml.YAMLError, ValueError) as exc:
+        print(f"cabbage fusion sim-calib: {args.config}: {exc}")
+        return 2
+    k = cfg.rig.intrinsics
+    K = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]
+    ext = extrinsic_from_rig(cfg.rig)
+    out = Path(args.out)
+    write_camera_info(out / "camera_info.yaml", CameraInfo(k.width, k.height, K, [0.0] * 5, camera_name="sim"))
+    write_extrinsic(out / "extrinsic.yaml", Extrinsic(ext.R, ext.t, "camera", "lidar"))
+    print(f"wrote {out / 'camera_info.yaml'} and {out / 'extrinsic.yaml'} (the simulator's rig)")
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    """``cabbage fusion ...``: helpers of the fusion service."""
+    p = subparsers.add_parser("fusion", help="fusion helpers (calibration files for the simulated rig)")
+    sub = p.add_subparsers(dest="fusion_command", metavar="WHAT")
+    s = sub.add_parser("sim-calib", help="write camera_info.yaml + extrinsic.yaml of the simulator's rig")
+    s.add_argument("--out", required=True, help="folder to write into (e.g. deploy/calib)")
+    s.add_argument("--config", help="simulator config YAML (default: the simulator's defaults)")
+    s.set_defaults(func=_sim_calib)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])

@@ -37,3 +37,16 @@ def test_speed_robust_vs_paper():
     print(s)
     assert s["points"] == 10_000 and s["boxes"] == 20
     assert s["cpu_ratio"] < 1.0  # ours is cheaper than the paper's cone test over all points
+
+
+def test_sim_calib_writes_files_the_service_reads(tmp_path):
+    from services.fusion.calib_io import read_camera_info, read_extrinsic
+    from services.sim.config import SimConfig
+
+    args = build_parser().parse_args(["fusion", "sim-calib", "--out", str(tmp_path)])
+    assert args.func(args) == 0
+    cam = read_camera_info(tmp_path / "camera_info.yaml")
+    ext = read_extrinsic(tmp_path / "extrinsic.yaml")
+    rig = SimConfig().rig
+    assert (cam.width, cam.height, cam.fx) == (rig.intrinsics.width, rig.intrinsics.height, rig.intrinsics.fx)
+    np.testing.assert_allclose(ext.camera_centre_lidar, rig.camera_in_lidar_m, atol=1e-12)
