@@ -30,3 +30,10 @@ def register_cli(subparsers) -> None:
     from services.router.cli import register_cli as register_router
 
     register_router(subparsers)
+
+
+def register_bench(bench_subparsers) -> None:
+    """``cabbage bench router`` (lives with the router; added here for the same reason as above)."""
+    from services.router.cli import register_bench as register_router_bench
+
+    register_router_bench(bench_subparsers)

@@ -104,6 +104,10 @@ class ObjectStore:
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         if self.path != ":memory:":
             self._db.execute("PRAGMA journal_mode=WAL")  # readers (sqlite3 CLI, dashboards) never block it
+            # WAL + NORMAL: a crash of the farm loses nothing committed; a power cut may lose the last
+            # few messages, never the file. It took filing a 20-object message from 3.9 ms (FULL) to
+            # 0.12 ms on our 2-core machine (`cabbage bench router`).
+            self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)
         row = self._db.execute("SELECT value FROM meta WHERE name='schema_version'").fetchone()

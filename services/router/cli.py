@@ -75,3 +75,21 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("router", help="run the robot's Zenoh router (router mode, TLS + access control)")
     _add_args(p)
     p.set_defaults(func=_run_args)
+
+
+def _bench(args) -> int:
+    from services.router.bench import run_bench
+
+    return run_bench(args)
+
+
+def register_bench(bench_subparsers) -> None:
+    """``cabbage bench router``."""
+    if "router" in bench_subparsers.choices:
+        return
+    p = bench_subparsers.add_parser("router", help="latency through the router: plain tcp vs the farm's mTLS + ACL; "
+                                                   "farm store rate")
+    p.add_argument("--count", type=int, default=500, help="messages per run")
+    p.add_argument("--rate", type=float, default=50.0, help="messages per second")
+    p.add_argument("--store-repeat", type=int, default=300, help="messages filed in the store benchmark")
+    p.set_defaults(func=_bench)
