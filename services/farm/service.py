@@ -14,13 +14,14 @@ import signal
 import sqlite3
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from services.farm.store import ObjectStore, StoreError
 from shared import keys
-from shared.bus import BoundedQueue, BusError, Raw, ZenohBus
+from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
 from shared.schemas import Objects
 from shared.stats import Stats
@@ -43,6 +44,22 @@ class FarmOptions:
     key: str | None = None
     db: str = "farm.sqlite"
     queue: int = 1024  # received messages waiting for the database
+
+
+def zenoh_configs(opts: FarmOptions) -> list:
+    """One ``zenoh.Config`` per robot router: a Zenoh client keeps one router, so a farm watching
+    several robots holds one session per ``--connect`` endpoint (the file's endpoints, without any)."""
+    import zenoh
+
+    base = zenoh_config(opts)
+    if len(opts.connect) <= 1:
+        return [base]
+    out = []
+    for ep in opts.connect:
+        conf = zenoh.Config.from_json5(str(base))
+        conf.insert_json5("connect/endpoints", json.dumps([ep]))
+        out.append(conf)
+    return out
 
 
 def zenoh_config(opts: FarmOptions):
@@ -91,18 +108,20 @@ def zenoh_config(opts: FarmOptions):
 
 
 class Farm:
-    """The farm's subscription and store. ``start()`` subscribes; ``close()`` stops and flushes."""
+    """The farm's subscriptions and store: any number of sessions (one per robot router) feed one
+    bounded FIFO, and one worker files what arrives. ``attach()`` subscribes; ``close()`` stops and
+    files what is still queued."""
 
-    def __init__(self, bus: ZenohBus, store: ObjectStore, queue: int = 1024, stats: Stats | None = None):
-        self.bus = bus
+    def __init__(self, store: ObjectStore, queue: int = 1024, stats: Stats | None = None):
         self.store = store
         self.stats = stats or Stats()
         self.queue = BoundedQueue(queue)
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="farm-store", daemon=True)
-        self._sub = None
+        self._subs: list[Any] = []
 
-    def start(self, selector: str | None = None) -> None:
+    def attach(self, session, selector: str | None = None) -> None:
+        """Subscribe ``session`` to ``selector`` (default: every robot's objects)."""
         selector = selector or keys.all_objects()
 
         def on_sample(sample) -> None:  # Zenoh thread: copy and queue, nothing else
@@ -111,8 +130,9 @@ class Farm:
             if not self.queue.put(raw):
                 self.stats.inc("dropped")
 
-        self._worker.start()
-        self._sub = self.bus.session.declare_subscriber(selector, on_sample)
+        if not self._worker.is_alive():
+            self._worker.start()
+        self._subs.append(session.declare_subscriber(selector, on_sample))
         log.info("farm subscribed to %s", selector)
 
     def handle(self, raw: Raw) -> None:
@@ -140,9 +160,9 @@ class Farm:
                 self.handle(raw)
 
     def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
         self._stop.set()
         self.queue.close()
         if self._worker.is_alive():
@@ -180,7 +200,7 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     from rich.live import Live
 
     try:
-        conf = zenoh_config(opts)
+        confs = zenoh_configs(opts)
     except FarmConfigError as exc:
         print(f"farm: {exc}")
         return 2
@@ -188,34 +208,40 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
-        err = BusError(f"cannot reach {json.loads(conf.get_json('connect/endpoints'))}: {exc}")
-        print(f"farm: {err}")
-        return 3
-    console = Console()
-    stats = Stats()
-    try:
         store = ObjectStore(opts.db)
     except (sqlite3.Error, StoreError) as exc:
-        session.close()
         print(f"farm: --db {opts.db}: cannot use it ({exc})")
         return 2
-    with ZenohBus(session, stats) as bus, store:
-        farm = Farm(bus, store, opts.queue, stats)
-        farm.start()
+    console = Console()
+    stats = Stats()
+    with ExitStack() as stack:
+        stack.enter_context(store)
+        farm = Farm(store, opts.queue, stats)
+        sessions = []
+        for conf in confs:
+            endpoints = json.loads(conf.get_json("connect/endpoints"))
+            try:
+                sessions.append(zenoh.open(conf))
+            except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
+                for sess in sessions:
+                    sess.close()
+                print(f"farm: {BusError(f'cannot reach {endpoints}: {exc}')}")
+                return 3
+        for sess in sessions:
+            stack.callback(sess.close)
+        stack.callback(farm.close)  # first out: undeclare and file the rest while the sessions are open
+        for sess in sessions:
+            farm.attach(sess)
         end = None if duration is None else time.monotonic() + duration
-        try:
-            if live and console.is_terminal:
-                with Live(summary_table(store, stats), console=console, refresh_per_second=4) as view:
-                    while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
-                        view.update(summary_table(store, stats))
-            else:
+        if live and console.is_terminal:
+            with Live(summary_table(store, stats), console=console, refresh_per_second=4) as view:
                 while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
-                    f, o = store.counts()
-                    log.info("farm: %d frames, %d objects stored (%s)", f, o,
-                             ", ".join(f"{k}={v}" for k, v in sorted(stats.counters().items())))
-        finally:
-            farm.close()
+                    view.update(summary_table(store, stats))
+        else:
+            while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
+                f, o = store.counts()
+                log.info("farm: %d frames, %d objects stored (%s)", f, o,
+                         ", ".join(f"{k}={v}" for k, v in sorted(stats.counters().items())))
+        farm.close()
         console.print(summary_table(store, stats, title=f"cabbage farm: {opts.db}"))
     return 0

@@ -50,3 +50,13 @@ def test_bad_settings_are_named(identity, opts, reason):
     with pytest.raises(FarmConfigError) as err:
         zenoh_config(FarmOptions(**opts))
     assert reason.replace("ID", str(identity)) in str(err.value)
+
+
+def test_one_session_per_robot_router(identity):
+    """A Zenoh client keeps one router: two --connect endpoints make two configs, same identity."""
+    from services.farm.service import zenoh_configs
+
+    confs = zenoh_configs(FarmOptions(connect=["tls/robot1:7448", "tls/robot2:7448"], ca=str(identity / "ca.pem"),
+                                      cert=str(identity / "farm.pem"), key=str(identity / "farm.key")))
+    assert [json.loads(c.get_json("connect/endpoints")) for c in confs] == [["tls/robot1:7448"], ["tls/robot2:7448"]]
+    assert all(json.loads(c.get_json("transport/link/tls/enable_mtls")) is True for c in confs)

@@ -86,11 +86,8 @@ def test_the_file_persists_and_appends(tmp_path):
 def test_farm_worker_counts_bad_payloads_and_keeps_what_it_stored():
     from services.farm.service import Farm
 
-    class NoBus:  # Farm.handle needs neither a session nor a thread
-        session = None
-
     with ObjectStore() as st:
-        farm = Farm(NoBus(), st)
+        farm = Farm(st)  # handle() needs neither a session nor the worker
         good = random_objects(np.random.default_rng(5), 0, 3, 1)
         k = keys.objects("r1", "cam0")
         farm.handle(Raw(k, encode(good), encoding_of(good), 2))

@@ -170,3 +170,34 @@ def test_healthcheck_answers_for_a_live_service_and_not_for_an_absent_one(router
     assert up.returncode == 0 and up.stdout.startswith("healthy: cabbage/r1/router/0/status"), up.stdout + up.stderr
     down = health("detector")
     assert down.returncode == 1 and "cabbage/r1/detector/0/status: no status answer" in down.stdout
+
+
+def test_one_farm_stores_two_robots_through_their_own_routers(router, robot, certs, tmp_path):
+    from tests.router.helpers import RouterProc, robot_client
+
+    second = RouterProc(tmp_path, certs, robot="r2")
+    db = tmp_path / "fleet.sqlite"
+    farm = None
+    try:
+        assert second.wait_listening(), second.text()
+        farm = subprocess.Popen(
+            [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{router.tls_port}",
+             "--connect", f"tls/127.0.0.1:{second.tls_port}", "--ca", str(certs / "ca.pem"),
+             "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key"), "--db", str(db), "--no-live"],
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        with robot_client(second) as robot2:
+            pubs = [robot.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block"),
+                    robot2.publisher(keys.objects("r2", "cam0"), Objects, qos="block")]
+
+            def both_stored() -> bool:
+                for p in pubs:
+                    p.put(objects_msg(1))
+                return {r[0] for r in _rows(db)} == {ROBOT, "r2"}
+
+            assert wait_for(both_stored, 20, step=0.05), second.text()
+    finally:
+        if farm is not None:
+            farm.send_signal(signal.SIGTERM)
+            out = farm.communicate(timeout=10)[0].decode(errors="replace")
+            assert farm.returncode == 0, out
+        second.stop()
