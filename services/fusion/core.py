@@ -270,7 +270,7 @@ def fuse_paper(
     live = np.flatnonzero(np.array([s == STATUS_OK for s in status], dtype=bool))
     if live.size == 0:
         return _finish_stats(res)
-    b = boxes[live]
+    b = clipped[live]  # detector boxes lie in the image; a box that does not is cut to it first
     # 1. box centre back-projected with the intrinsics (the paper does not undistort)
     u = (b[:, 0] + b[:, 2]) / 2
     v = (b[:, 1] + b[:, 3]) / 2
@@ -402,7 +402,7 @@ def fuse_robust(
     nb = live.size
     b = clipped[live]
     # the true ray: undistorted box centre, from the camera centre (camera frame)
-    centres = np.stack([(boxes[live, 0] + boxes[live, 2]) / 2, (boxes[live, 1] + boxes[live, 3]) / 2], 1)
+    centres = np.stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2], 1)  # of the box cut to the image
     rays = _undistorted_rays(centres, camera)  # (nb, 3)
     # the cloud in the camera frame, projected once for all boxes. Float32 rows (3, N): one BLAS
     # call moves the cloud, where (N, 3) @ (3, 3) or per-column arithmetic is 5-10x slower;
@@ -453,11 +453,14 @@ def fuse_robust(
     return _finish(res, live, enough, est, rays, b, camera, extrinsic)
 
 
-def _sorted_quantile(s: np.ndarray, start: np.ndarray, size: np.ndarray, qf: float) -> np.ndarray:
-    """Quantile qf of each sorted segment s[start:start+size] (linear interpolation)."""
-    pos = start + qf * (size - 1)
-    lo = np.floor(pos).astype(np.int64)
-    hi = np.minimum(lo + 1, start + size - 1)
+_QUARTILES = np.array([0.25, 0.5, 0.75])
+
+
+def _sorted_quantiles(s: np.ndarray, start: np.ndarray, size: np.ndarray, qf: np.ndarray = _QUARTILES) -> np.ndarray:
+    """Quantiles qf (K,) of each sorted segment s[start:start+size], linear interpolation: (B, K)."""
+    pos = start[:, None] + qf[None, :] * (size - 1)[:, None]
+    lo = pos.astype(np.int64)  # floor: pos >= 0
+    hi = np.minimum(lo + 1, (start + size - 1)[:, None])
     frac = pos - lo
     return s[lo] * (1 - frac) + s[hi] * frac
 
@@ -466,9 +469,8 @@ def _estimate_depth(s, q, bi, start, size, enough, rays, config):
     """Depth along the ray, its standard error and the point scatter for each box with enough points."""
     idx = np.flatnonzero(enough)
     st, sz = start[idx], size[idx]
-    median = _sorted_quantile(s, st, sz, 0.5)
-    iqr = _sorted_quantile(s, st, sz, 0.75) - _sorted_quantile(s, st, sz, 0.25)
-    spread = iqr / 1.349  # the std of a normal with that IQR; robust to the tails
+    q1, median, q3 = _sorted_quantiles(s, st, sz).T
+    spread = (q3 - q1) / 1.349  # the std of a normal with that IQR; robust to the tails
     depth = median
     sigma = 1.2533 * spread / np.sqrt(sz)  # asymptotic standard error of a median
     n_used = sz.copy()
@@ -506,8 +508,8 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
     e1, e2 = _orthonormal_basis(rays)
     # lateral coordinates scaled to ~[-1, 1] so the normal equations stay well conditioned
     scale = 1.0 / config.ray_radius_m
-    a = np.einsum("ij,ij->i", q[flat], e1[box]) * scale
-    bb = np.einsum("ij,ij->i", q[flat], e2[box]) * scale
+    ab = np.einsum("mj,mkj->km", q[flat], np.stack([e1, e2], axis=1)[box]) * scale
+    a, bb = ab
     y = s[flat]
     r2 = a * a + bb * bb
     cols = [np.ones_like(a), a, bb, r2] + ([r2 * r2] if config.estimator == "quartic" else [])
