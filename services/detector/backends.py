@@ -1,0 +1,147 @@
+"""Inference backends behind one interface: ``predict(images) -> list[Prediction]`` in original pixels.
+
+``TorchBackend`` runs a checkpoint, ``OnnxBackend`` an exported file through ONNX Runtime. Both
+share the letterbox pre-processing and the decode / NMS / un-letterbox post-processing.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .data import PAD_VALUE
+from .model.yolo import ModelConfig, YOLO
+from .nms import postprocess
+
+
+class BackendError(ValueError):
+    """A model file or an input image is unusable; names it and why."""
+
+    def __init__(self, what: str, reason: str) -> None:
+        super().__init__(f"{what}: {reason}")
+        self.what, self.reason = what, reason
+
+
+@dataclass
+class Prediction:
+    """Detections of one image: xyxy boxes in the image's own pixels, scores, class ids."""
+
+    boxes: np.ndarray  # (N, 4) float32
+    scores: np.ndarray  # (N,) float32
+    classes: np.ndarray  # (N,) int64
+
+
+def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.ndarray]:
+    """BGR uint8 images -> (B, 3, imgsz, imgsz) float32 RGB in [0, 1], and per image (ratio, pad_w, pad_h).
+
+    One resize per image (OpenCV), then a single vectorised pad/transpose/scale for the batch.
+    """
+    batch = np.full((len(images), imgsz, imgsz, 3), PAD_VALUE, np.uint8)
+    meta = np.zeros((len(images), 3), np.float32)
+    for i, img in enumerate(images):
+        if not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0:
+            raise BackendError(f"image {i}", f"expected a non-empty HxW or HxWx3 uint8 array, got "
+                                             f"{getattr(img, 'shape', type(img).__name__)}")
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        h, w = img.shape[:2]
+        r = min(imgsz / h, imgsz / w)
+        nh, nw = round(h * r), round(w * r)
+        top, left = (imgsz - nh) // 2, (imgsz - nw) // 2
+        batch[i, top:top + nh, left:left + nw] = cv2.resize(img[..., :3], (nw, nh), interpolation=cv2.INTER_LINEAR)
+        meta[i] = (r, left, top)
+    x = np.ascontiguousarray(batch[..., ::-1].transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+    return x, meta
+
+
+def finish(pred: torch.Tensor, meta: np.ndarray, shapes: list[tuple[int, int]], conf: float, iou: float,
+           max_det: int) -> list[Prediction]:
+    """NMS, then undo the letterbox: boxes back to each image's pixels, clipped to it."""
+    out = []
+    for det, (r, pw, ph), (h, w) in zip(postprocess(pred, conf, iou, max_det), meta, shapes):
+        d = det.numpy()
+        boxes = (d[:, :4] - np.array([pw, ph, pw, ph], np.float32)) / r
+        boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
+        out.append(Prediction(boxes.astype(np.float32), d[:, 4].astype(np.float32), d[:, 5].astype(np.int64)))
+    return out
+
+
+class Backend:
+    """Shared ``predict``; subclasses implement ``_forward(x) -> (B, 4 + nc, A) tensor``."""
+
+    imgsz: int
+    names: tuple[str, ...]
+
+    def __init__(self, conf: float = 0.25, iou: float = 0.7, max_det: int = 300) -> None:
+        self.conf, self.iou, self.max_det = conf, iou, max_det
+
+    def _forward(self, x: np.ndarray) -> torch.Tensor:
+        raise NotImplementedError
+
+    def predict(self, images: list[np.ndarray]) -> list[Prediction]:
+        """Detect objects in BGR images of any size; boxes come back in each image's pixels."""
+        if not images:
+            return []
+        x, meta = preprocess(images, self.imgsz)
+        return finish(self._forward(x), meta, [im.shape[:2] for im in images], self.conf, self.iou, self.max_det)
+
+
+class TorchBackend(Backend):
+    """PyTorch eager inference of a ``YOLO`` model."""
+
+    def __init__(self, model: YOLO, imgsz: int = 640, device: str = "cpu", **kw) -> None:
+        super().__init__(**kw)
+        self.model = model.eval().to(device)
+        self.imgsz, self.device, self.names = imgsz, device, model.cfg.names
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, imgsz: int | None = None, **kw) -> "TorchBackend":
+        from .train import load_checkpoint
+
+        model, ck = load_checkpoint(path)
+        return cls(model, imgsz or ck.get("train_config", {}).get("imgsz", 640), **kw)
+
+    @torch.no_grad()
+    def _forward(self, x: np.ndarray) -> torch.Tensor:
+        return self.model(torch.from_numpy(x).to(self.device)).cpu()
+
+
+class OnnxBackend(Backend):
+    """ONNX Runtime inference of a file written by ``export_onnx``."""
+
+    def __init__(self, path: str | Path, threads: int = 0, **kw) -> None:
+        import onnxruntime as ort
+
+        super().__init__(**kw)
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = threads
+            so.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own untyped Fail/InvalidGraph exceptions
+            raise BackendError(str(path), f"ONNX Runtime cannot load it ({e})") from e
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if "cabbage_model_config" not in meta:
+            raise BackendError(str(path), "no cabbage_model_config metadata: not exported by cabbage export")
+        self.cfg = ModelConfig(**json.loads(meta["cabbage_model_config"]))
+        self.names = self.cfg.names
+        self.imgsz = int(meta.get("cabbage_imgsz", 640))
+
+    def _forward(self, x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.session.run(None, {"images": x})[0])
+
+
+def load_backend(path: str | Path, **kw) -> Backend:
+    """A checkpoint (.pt) gives a TorchBackend, an .onnx file an OnnxBackend."""
+    path = Path(path)
+    if not path.exists():
+        raise BackendError(str(path), "no such file")
+    if path.suffix == ".onnx":
+        return OnnxBackend(path, **{k: v for k, v in kw.items() if k != "device"})
+    return TorchBackend.from_checkpoint(path, **{k: v for k, v in kw.items() if k != "threads"})

@@ -1,0 +1,107 @@
+"""``cabbage bench detector``: YOLOv8n vs SCEW-YOLOv8 latency, torch eager and ONNX Runtime, side by side.
+
+All four (model, runtime) pairs are timed round-robin in one process, so a load change on the
+machine hits them alike; medians are reported with the SCEW / YOLOv8n ratio per runtime. Times
+are the network forward pass on one image (batch 1), decode included, NMS not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def torch_latency_ms(model: torch.nn.Module, imgsz: int = 640, repeats: int = 20, warmup: int = 3) -> float:
+    """Median latency (ms) of a batch-1 eager forward pass at ``imgsz`` with the current torch threads."""
+    model = model.eval()
+    x = torch.rand(1, 3, imgsz, imgsz)
+    with torch.no_grad():
+        for _ in range(warmup):
+            model(x)
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            model(x)
+            ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1000)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .flops import count_flops
+    from .model.yolo import build_model, count_params, scew_config, yolov8n_config
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    models = {"YOLOv8n": build_model(yolov8n_config(args.nc)).eval(),
+              "SCEW-YOLOv8": build_model(scew_config(args.nc)).eval()}
+    console = Console()
+    info = {n: (count_params(m), count_flops(m, args.imgsz)) for n, m in models.items()}
+    result: dict = {"imgsz": args.imgsz, "threads": args.threads, "nc": args.nc,
+                    "models": {n: {"params": p, "gflops": f / 1e9} for n, (p, f) in info.items()}}
+    if args.flops_only:
+        for n, (p, f) in info.items():
+            console.print(f"{n}: {p:,} parameters, {f / 1e9:.3f} GFLOPs at {args.imgsz}")
+        _dump(args, result)
+        return 0
+
+    runners = {}
+    x = torch.rand(1, 3, args.imgsz, args.imgsz)
+    for n, m in models.items():
+        runners[(n, "torch")] = lambda m=m: m(x)
+    tmp = tempfile.TemporaryDirectory()
+    if not args.no_onnx:
+        import onnxruntime as ort
+
+        from .export import export_onnx
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = args.threads
+        so.inter_op_num_threads = 1
+        xn = x.numpy()
+        for n, m in models.items():
+            path = export_onnx(m, Path(tmp.name) / f"{n}.onnx", args.imgsz)
+            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            runners[(n, "onnxruntime")] = lambda s=sess: s.run(None, {"images": xn})
+    times: dict = {k: [] for k in runners}
+    with torch.no_grad():
+        for _ in range(args.warmup):
+            for f in runners.values():
+                f()
+        for _ in range(args.repeats):  # round-robin: each pair sees the same machine load
+            for k, f in runners.items():
+                t = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t)
+    tmp.cleanup()
+    table = Table(title=f"detector latency, {args.imgsz}px, batch 1, {args.threads} threads, "
+                        f"median of {args.repeats} (round-robin)")
+    for col in ("model", "runtime", "params", "GFLOPs", "median ms", "p90 ms", "FPS"):
+        table.add_column(col)
+    result["latency_ms"] = {}
+    for (n, rt), ts in times.items():
+        ms = np.array(ts) * 1000
+        med, p90 = float(np.median(ms)), float(np.percentile(ms, 90))
+        result["latency_ms"][f"{n}/{rt}"] = {"median": med, "p90": p90}
+        table.add_row(n, rt, f"{info[n][0]:,}", f"{info[n][1] / 1e9:.2f}", f"{med:.1f}", f"{p90:.1f}", f"{1000 / med:.1f}")
+    console.print(table)
+    result["ratio_scew_over_yolov8n"] = {}
+    for rt in sorted({rt for _, rt in times}):
+        r = result["latency_ms"][f"SCEW-YOLOv8/{rt}"]["median"] / result["latency_ms"][f"YOLOv8n/{rt}"]["median"]
+        result["ratio_scew_over_yolov8n"][rt] = r
+        console.print(f"SCEW / YOLOv8n latency, {rt}: {r:.3f} (paper: 65.8 / 64.2 FPS = {65.8 / 64.2:.3f})")
+    _dump(args, result)
+    return 0
+
+
+def _dump(args: argparse.Namespace, result: dict) -> None:
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))

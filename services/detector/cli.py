@@ -1,0 +1,226 @@
+"""``cabbage train | val | compare | export | predict`` and ``cabbage bench detector``.
+
+Heavy imports (torch, cv2, onnxruntime) happen inside the command functions so ``cabbage --help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def _resolve_data(data: str, out: Path, val_fraction: float, seed: int) -> str:
+    """A data YAML is used as is; a VOC folder (annotation/ + image/) is imported into out/data first."""
+    p = Path(data)
+    if p.is_dir():
+        from .data import import_voc
+
+        for ann, img in (("annotation", "image"), ("Annotations", "JPEGImages")):
+            if (p / ann).is_dir() and (p / img).is_dir():
+                return str(import_voc(p / ann, p / img, out / "data", val_fraction=val_fraction, seed=seed))
+        raise SystemExit(f"{p}: a folder must hold annotation/ + image/ (or Annotations/ + JPEGImages/)")
+    return data
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    from .config import TrainConfig
+
+    p.add_argument("--data", required=True, help="data YAML, or a Pascal VOC folder (imported with a seeded split)")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="validation share when importing VOC")
+    for name, field in TrainConfig.model_fields.items():
+        if name in ("data", "model", "out"):
+            continue
+        flag = "--" + name.replace("_", "-")
+        ann = field.annotation
+        typ = ann if ann in (int, float, str) else str
+        p.add_argument(flag, type=typ, default=field.default, help=f"(default {field.default})")
+
+
+def _train_config(args: argparse.Namespace, model: str, out: Path):
+    from .config import TrainConfig
+
+    kw = {n: getattr(args, n) for n in TrainConfig.model_fields if n not in ("data", "model", "out")}
+    data = _resolve_data(args.data, out, args.val_fraction, args.seed)
+    return TrainConfig(data=data, model=model, out=str(out), **kw)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import train
+
+    out = Path(args.out or f"runs/{args.model}")
+    run = train(_train_config(args, args.model, out), resume=args.resume)
+    print(f"weights: {run / 'weights' / 'best.pt'}  metrics: {run / 'results.csv'}")
+    return 0
+
+
+def _eval_checkpoint(path: str, data: str, imgsz: int | None, batch: int, device: str):
+    from .data import YoloDataset, load_data_yaml
+    from .train import load_checkpoint, validate
+
+    model, ck = load_checkpoint(path)
+    spec = load_data_yaml(data)
+    if len(spec.names) != model.cfg.nc:
+        raise SystemExit(f"{path}: model has {model.cfg.nc} classes, {data} has {len(spec.names)}")
+    size = imgsz or ck.get("train_config", {}).get("imgsz", 640)
+    ds = YoloDataset(spec.val or spec.train, len(spec.names), size, None)
+    return model, validate(model.to(device), ds, spec.names, batch, 0.001, 0.7, device), size
+
+
+def _cmd_val(args: argparse.Namespace) -> int:
+    _, m, size = _eval_checkpoint(args.weights, args.data, args.imgsz, args.batch, args.device)
+    print(f"{args.weights} at {size}px: P {m.mp:.4f} R {m.mr:.4f} mAP50 {m.map50:.4f} mAP50-95 {m.map:.4f}")
+    for i, n in enumerate(m.names):
+        print(f"  {n:>12}: gt {m.n_gt[i]:4d} P {m.precision[i]:.4f} R {m.recall[i]:.4f} "
+              f"AP50 {m.ap50[i]:.4f} AP50-95 {m.ap[i]:.4f}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import torch
+
+    from .bench import torch_latency_ms
+    from .flops import count_flops
+    from .model.yolo import count_params
+    from .train import train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = []
+    for entry in args.models:
+        if Path(entry).is_file():
+            ckpt = entry
+        else:  # a model name: train it the same way as the others
+            out = Path(args.out) / entry
+            if args.reuse and (out / "weights" / "best.pt").exists():
+                ckpt = str(out / "weights" / "best.pt")
+            else:
+                ckpt = str(train(_train_config(args, entry, out)) / "weights" / "best.pt")
+        data = _resolve_data(args.data, Path(args.out) / "_data", args.val_fraction, args.seed)
+        model, m, size = _eval_checkpoint(ckpt, data, None, args.batch, args.device)
+        nc = model.cfg.nc
+        model = model.cpu()
+        lat = torch_latency_ms(model, 640, repeats=args.latency_repeats)
+        rows.append((model.cfg.name, count_params(model) / 1e6, count_flops(model, 640) / 1e9, m.mp, m.mr,
+                     m.map50, m.map, lat, size, ckpt, nc))
+    lines = ["| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | latency@640/ms | FPS |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, p, g, P, R, m50, m, lat, *_ in rows:
+        lines.append(f"| {name} | {p:.2f} | {g:.2f} | {100 * P:.1f} | {100 * R:.1f} | {100 * m50:.1f} | "
+                     f"{100 * m:.1f} | {lat:.1f} | {1000 / lat:.1f} |")
+    lines.append("")
+    lines.append(f"Metrics at the training image size ({', '.join(sorted({str(r[8]) for r in rows}))} px) on "
+                 f"{args.data}; latency: torch eager, CPU, {torch.get_num_threads()} threads, batch 1, median.")
+    text = "\n".join(lines)
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text(text + "\n")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import check_parity, export_onnx
+    from .train import load_checkpoint
+
+    model, ck = load_checkpoint(args.weights)
+    out = Path(args.output or Path(args.weights).with_suffix(".onnx"))
+    export_onnx(model, out, args.imgsz, args.opset)
+    diff = check_parity(model, out, args.imgsz)
+    print(f"{out}: opset {args.opset}, dynamic batch; parity vs torch: {diff}")
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .backends import load_backend
+    from .data import IMG_SUFFIXES, DatasetError, read_image
+
+    be = load_backend(args.weights, conf=args.conf, iou=args.iou, threads=args.threads)
+    files = []
+    for s in args.source:
+        p = Path(s)
+        files += sorted(x for x in p.rglob("*") if x.suffix.lower() in IMG_SUFFIXES) if p.is_dir() else [p]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bad = 0
+    for f in files:
+        try:
+            img = read_image(f)
+        except DatasetError as e:
+            bad += 1
+            log.warning("skipped %s", e)
+            continue
+        pred = be.predict([img])[0]
+        for (x1, y1, x2, y2), s, c in zip(pred.boxes.astype(int), pred.scores, pred.classes):
+            name = be.names[c] if c < len(be.names) else str(c)
+            cv2.rectangle(img, (x1, y1), (x2, y2), (0, 255, 0) if c == 0 else (0, 0, 255), 2)
+            cv2.putText(img, f"{name} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+        cv2.imwrite(str(out / f.name), img)
+        print(f"{f}: {len(pred.scores)} objects")
+    print(f"wrote {len(files) - bad} annotated images to {out}" + (f"; skipped {bad} unreadable" if bad else ""))
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench
+
+    return run_bench(args)
+
+
+def register_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train YOLOv8n / SCEW-YOLOv8 (or an ablation group) on a YOLO or VOC dataset")
+    p.add_argument("--model", default="scew", help="yolov8n | scew | ablation-<1..16>")
+    p.add_argument("--out", default=None, help="run folder (default runs/<model>)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/weights/last.pt")
+    _add_train_args(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("val", help="P, R, mAP@0.5, mAP@0.5:0.95 of a checkpoint, per class")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--data", required=True, help="data YAML")
+    p.add_argument("--imgsz", type=int, default=None, help="default: the checkpoint's training size")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_cmd_val)
+
+    p = sub.add_parser("compare", help="train or load models and write the paper's comparison table (Markdown)")
+    p.add_argument("--models", nargs="+", required=True, help="checkpoints and/or model names to train")
+    p.add_argument("--out", default="runs/compare")
+    p.add_argument("--markdown", default=None, help="also write the table to this file")
+    p.add_argument("--reuse", action="store_true", help="reuse <out>/<name>/weights/best.pt when present")
+    p.add_argument("--latency-repeats", type=int, default=20)
+    _add_train_args(p)
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("export", help="export a checkpoint to ONNX (opset >= 17, dynamic batch) and check parity")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--output", default=None)
+    p.add_argument("--imgsz", type=int, default=640)
+    p.add_argument("--opset", type=int, default=17)
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("predict", help="detect on image files/folders and write annotated images")
+    p.add_argument("--weights", required=True, help=".pt checkpoint or exported .onnx")
+    p.add_argument("source", nargs="+")
+    p.add_argument("--out", default="runs/predict")
+    p.add_argument("--conf", type=float, default=0.25)
+    p.add_argument("--iou", type=float, default=0.7)
+    p.add_argument("--threads", type=int, default=0)
+    p.set_defaults(func=_cmd_predict)
+
+
+def register_bench(bench_sub: argparse._SubParsersAction) -> None:
+    p = bench_sub.add_parser("detector", help="YOLOv8n vs SCEW-YOLOv8 latency at 640, torch and ONNX Runtime")
+    p.add_argument("--imgsz", type=int, default=640)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=30, help="timed runs per model and runtime (median)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--nc", type=int, default=1)
+    p.add_argument("--no-onnx", action="store_true")
+    p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
+    p.add_argument("--json", default=None, help="also write results as JSON here")
+    p.set_defaults(func=_cmd_bench)

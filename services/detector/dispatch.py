@@ -1,0 +1,260 @@
+"""Scale-out of the detector: which instance detects which frame (pure: no Zenoh, no clock).
+
+Mechanism: every instance receives every frame and decides on its own, deterministically, whether
+the frame is its to detect. The owner of frame ``fid`` with stamp ``s`` is
+
+    members(s) = instances with join_ns <= s and (leave_ns is None or s <= leave_ns)
+    owner      = the member m of members(s) with the highest weight(fid, m)   (rendezvous hashing)
+
+Rendezvous hashing rather than ``fid % n`` because a change of the member set then moves only the
+frames of the member that came or went: an instance that learns of a departure late still agrees
+with everyone on every other frame. The rule is a function of the frame (its id and its stamp,
+which every instance sees alike) and of a small table of (join_ns, leave_ns) per instance, so two
+instances that hold the same table never both detect a frame and never both leave it. The table travels through what the
+service runner already gives every instance: the liveliness token says who is alive, and the status
+queryable carries each instance's own ``join_ns`` / ``leave_ns`` (``Shard.announce``).
+
+Handover rules, all in frame-stamp time so they do not depend on when a message happens to arrive:
+
+* join: a new instance picks ``join_ns = stamp of the first frame it sees + join_grace_ns``. Until
+  then it only watches. The grace is much longer than the status poll period, so every peer knows
+  the newcomer's join stamp before any frame it would own arrives.
+* graceful leave: on stop an instance picks ``leave_ns = newest stamp seen + leave_grace_ns``,
+  announces it, keeps detecting its frames up to that stamp, then exits.
+* crash: when a token vanishes without a leave stamp, peers set ``leave_ns`` to the last frame that
+  instance was seen to publish (acks come from the detections key, the same for every peer).
+* takeover: each instance keeps the last few frames it did not own and watches the detections
+  key for them. Whenever the table changes, frames that were someone else's, are now its own and
+  carry no detections yet are taken over. That covers a peer that learned of a change late and a
+  peer that died with work in hand.
+
+Why not a dispatcher with queryables: a dispatcher is one more process that every frame crosses
+twice (a 300 KB JPEG hop), a single point of failure, and its own scale-out problem; here nothing
+is added to the data path and any instance may stop or start.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ShardInfoError(ValueError):
+    """A peer's announced shard state is unusable; names the peer and the reason."""
+
+    def __init__(self, peer: str, reason: str) -> None:
+        super().__init__(f"detector instance {peer!r}: {reason}")
+        self.peer, self.reason = peer, reason
+
+
+@dataclass
+class Member:
+    """What one instance knows about an instance (itself included)."""
+
+    join_ns: int | None = None
+    leave_ns: int | None = None
+    alive: bool = True
+
+    def covers(self, stamp_ns: int) -> bool:
+        return (self.join_ns is not None and self.join_ns <= stamp_ns
+                and (self.leave_ns is None or stamp_ns <= self.leave_ns))
+
+
+@dataclass
+class Held:
+    """A frame an instance saw but did not own: kept briefly in case it has to be taken over."""
+
+    fid: int
+    stamp_ns: int
+    payload: Any
+    owner: str | None
+
+
+@dataclass
+class Decision:
+    """What to do with one arriving frame."""
+
+    mine: bool
+    owner: str | None  # None: nobody covers the frame's stamp (no instance has joined yet)
+    reason: str = ""  # mine / other / joining / leaving / done
+
+
+@dataclass
+class Shard:
+    """One instance's view of the shard table, and its decisions.
+
+    ``me`` is this instance's name. All times are frame stamps in ns (host clock of the sync stage).
+    ``ring`` bounds the frames held for takeover.
+    """
+
+    me: str
+    join_grace_ns: int = 500_000_000
+    leave_grace_ns: int = 500_000_000
+    ring: int = 16
+    members: dict[str, Member] = field(default_factory=dict)
+    newest_ns: int | None = None
+    counts: dict[str, int] = field(default_factory=lambda: {"mine": 0, "other": 0, "joining": 0, "takeover": 0,
+                                                            "crashed_peers": 0, "bad_peer_info": 0})
+
+    def __post_init__(self) -> None:
+        self.members.setdefault(self.me, Member())
+        self._held: OrderedDict[int, Held] = OrderedDict()
+        self._acked: OrderedDict[int, None] = OrderedDict()
+        self._started: OrderedDict[int, None] = OrderedDict()
+        self._last_ack: dict[str, int] = {}  # per instance, the stamp of the newest frame it published
+
+    # --- the table --------------------------------------------------------------------------------
+    @property
+    def mine(self) -> Member:
+        return self.members[self.me]
+
+    def owner(self, fid: int, stamp_ns: int) -> str | None:
+        """The instance that owns frame ``fid`` stamped ``stamp_ns`` under the current table."""
+        names = [n for n, m in self.members.items() if m.covers(stamp_ns)]
+        if not names:
+            return None
+        return max(names, key=lambda n: (_weight(fid, n), n))
+
+    def announce(self) -> dict[str, int | None]:
+        """This instance's own part of the table, as the status queryable publishes it."""
+        return {"join_ns": self.mine.join_ns, "leave_ns": self.mine.leave_ns}
+
+    def update_peers(self, alive: set[str], infos: dict[str, dict[str, Any]]) -> list[Held]:
+        """Merge a poll of the peers: ``alive`` from liveliness, ``infos`` from their status queryables.
+
+        Returns the held frames this instance must now take over, oldest first. A peer whose token is
+        gone without a leave stamp (a crash) is closed at its last acknowledged frame; a name that
+        comes back with a join stamp after its close (a restart) starts over.
+        """
+        changed = False
+        for name in set(alive) | set(self.members):
+            if name == self.me:
+                continue
+            m = self.members.get(name)
+            info = infos.get(name)
+            if name in alive:
+                try:
+                    join, leave = (_stamp(name, info, "join_ns"), _stamp(name, info, "leave_ns")) if info else (None, None)
+                except ShardInfoError:
+                    self.counts["bad_peer_info"] += 1
+                    continue
+                if m is None:
+                    self.members[name] = Member(join, leave)
+                    changed = changed or join is not None
+                elif not m.alive:
+                    if join is not None and m.leave_ns is not None and join > m.leave_ns:
+                        self.members[name] = Member(join, leave)
+                        changed = True
+                elif info is not None and (m.join_ns, m.leave_ns) != (join, leave):
+                    m.join_ns, m.leave_ns = join, leave
+                    changed = True
+            elif m is not None and m.alive:
+                m.alive = False
+                changed = True
+                if m.leave_ns is None:
+                    self.counts["crashed_peers"] += 1
+                    # Nothing after its last acknowledged frame is its any more; with no ack at all it
+                    # never detected a frame, so it is closed before its own join stamp.
+                    last = self._last_ack.get(name)
+                    if last is not None:
+                        m.leave_ns = last
+                    else:
+                        m.join_ns, m.leave_ns = None, -1
+        return self._reassign() if changed else []
+
+    # --- frames -----------------------------------------------------------------------------------
+    def on_frame(self, fid: int, stamp_ns: int, payload: Any = None) -> Decision:
+        """Decide about an arriving frame; frames of others are held for a possible takeover."""
+        self.newest_ns = stamp_ns if self.newest_ns is None else max(self.newest_ns, stamp_ns)
+        me = self.mine
+        if me.join_ns is None and me.leave_ns is None:
+            me.join_ns = stamp_ns + self.join_grace_ns
+        if fid in self._acked:
+            return Decision(False, None, "done")
+        owner = self.owner(fid, stamp_ns)
+        if owner == self.me:
+            self._mark_started(fid)
+            self.counts["mine"] += 1
+            return Decision(True, owner, "mine")
+        self._hold(Held(fid, stamp_ns, payload, owner))
+        if me.join_ns is not None and stamp_ns < me.join_ns:
+            self.counts["joining"] += 1
+            return Decision(False, owner, "joining")
+        self.counts["other"] += 1
+        return Decision(False, owner, "leaving" if me.leave_ns is not None and stamp_ns > me.leave_ns else "other")
+
+    def on_ack(self, fid: int, stamp_ns: int, instance: str) -> None:
+        """Detections for ``fid`` were published by ``instance`` (seen on the detections key)."""
+        self._acked[fid] = None
+        while len(self._acked) > 4 * self.ring:
+            self._acked.popitem(last=False)
+        self._held.pop(fid, None)
+        if stamp_ns > self._last_ack.get(instance, -1):
+            self._last_ack[instance] = stamp_ns
+
+    def begin_leave(self) -> int:
+        """Start a graceful leave; returns the stamp after which this instance detects nothing."""
+        base = self.newest_ns if self.newest_ns is not None else 0
+        me = self.mine
+        if me.leave_ns is None:
+            me.leave_ns = base + self.leave_grace_ns
+            if me.join_ns is None or me.join_ns > me.leave_ns:
+                me.join_ns = me.leave_ns + 1  # never joined: covers nothing
+        return me.leave_ns
+
+    def done_leaving(self) -> bool:
+        """True once a frame past this instance's leave stamp has been seen."""
+        me = self.mine
+        return me.leave_ns is not None and self.newest_ns is not None and self.newest_ns > me.leave_ns
+
+    def held(self) -> int:
+        return len(self._held)
+
+    # --- internals ----------------------------------------------------------------------------------
+    def _hold(self, h: Held) -> None:
+        self._held[h.fid] = h
+        while len(self._held) > self.ring:
+            self._held.popitem(last=False)
+
+    def _mark_started(self, fid: int) -> None:
+        self._started[fid] = None
+        while len(self._started) > 4 * self.ring:
+            self._started.popitem(last=False)
+
+    def _reassign(self) -> list[Held]:
+        take = []
+        for fid, h in list(self._held.items()):
+            new = self.owner(fid, h.stamp_ns)
+            if new == self.me and h.owner != self.me and fid not in self._acked and fid not in self._started:
+                take.append(h)
+                del self._held[fid]
+                self._mark_started(fid)
+            else:
+                h.owner = new
+        take.sort(key=lambda h: h.stamp_ns)
+        self.counts["takeover"] += len(take)
+        return take
+
+
+def _stamp(peer: str, info: dict[str, Any], name: str) -> int | None:
+    v = info.get(name)
+    if v is None or (isinstance(v, int) and not isinstance(v, bool)):
+        return v
+    raise ShardInfoError(peer, f"{name} is {v!r}, not an integer stamp or null")
+
+
+_MASK = (1 << 64) - 1
+
+
+def _weight(fid: int, name: str) -> int:
+    """Rendezvous weight of instance ``name`` for frame ``fid``: splitmix64 of the pair.
+
+    The same in every process (Python's ``hash`` of a str is not), and well mixed, so each of n
+    instances wins about 1/n of any run of frame ids.
+    """
+    z = (fid * 0x9E3779B97F4A7C15 + zlib.crc32(name.encode())) & _MASK
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
+    return z ^ (z >> 31)

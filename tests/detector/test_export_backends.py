@@ -1,0 +1,86 @@
+"""ONNX export parity, dynamic batch, and the shared predict() interface of both backends."""
+
+import numpy as np
+import pytest
+import torch
+
+from services.detector.backends import BackendError, OnnxBackend, TorchBackend, finish, load_backend, preprocess
+from services.detector.export import ExportError, check_parity, export_onnx
+from services.detector.model.yolo import build_model, scew_config, yolov8n_config
+
+
+def _randomised(cfg):
+    """A model with non-trivial BatchNorm statistics and GRN gains, so parity means something."""
+    torch.manual_seed(0)
+    m = build_model(cfg).eval()
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.1, 0.1)
+            mod.running_var.uniform_(0.5, 1.5)
+    for n, p in m.named_parameters():
+        if n.endswith(("grn.gamma", "grn.beta")):
+            p.data.uniform_(-0.5, 0.5)
+    return m
+
+
+@pytest.mark.parametrize("cfg", [yolov8n_config(2), scew_config(2)], ids=["yolov8n", "scew"])
+def test_onnx_parity_and_dynamic_batch(cfg, tmp_path):
+    import onnx
+
+    m = _randomised(cfg)
+    path = export_onnx(m, tmp_path / "m.onnx", imgsz=128)
+    proto = onnx.load(str(path))
+    assert proto.opset_import[0].version >= 17
+    assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
+    diff = check_parity(m, path, imgsz=128, batch=3)
+    assert diff["scores"] <= 1e-4 and diff["boxes"] <= 1e-4
+
+
+def test_export_refuses_old_opset(tmp_path):
+    with pytest.raises(ExportError, match="opset 13"):
+        export_onnx(build_model(yolov8n_config(1)), tmp_path / "m.onnx", 64, opset=13)
+
+
+def test_preprocess_letterboxes_and_finish_maps_back_to_original_pixels():
+    img = np.zeros((50, 100, 3), np.uint8)
+    img[:, :, 2] = 255  # red in BGR
+    x, meta = preprocess([img], 64)
+    assert x.shape == (1, 3, 64, 64) and x.dtype == np.float32
+    assert meta[0].tolist() == pytest.approx([0.64, 0.0, 16.0])
+    assert x[0, 0, 32, 32] == pytest.approx(1.0) and x[0, 2, 32, 32] == 0.0  # RGB order
+    assert x[0, 0, 0, 0] == pytest.approx(114 / 255)
+    # One box at letterbox xywh (32, 32, 12.8, 6.4) = xyxy (25.6, 28.8)-(38.4, 35.2) -> original (40, 20)-(60, 30).
+    pred = torch.zeros(1, 5, 1)
+    pred[0, :, 0] = torch.tensor([32.0, 32.0, 12.8, 6.4, 0.9])
+    p = finish(pred, meta, [(50, 100)], conf=0.25, iou=0.7, max_det=300)[0]
+    assert p.boxes[0].tolist() == pytest.approx([40.0, 20.0, 60.0, 30.0], abs=1e-4)
+    assert p.classes.tolist() == [0] and p.scores[0] == pytest.approx(0.9)
+
+
+def test_torch_and_onnx_backends_agree(tmp_path):
+    m = _randomised(yolov8n_config(2))
+    with torch.no_grad():  # push some scores over the threshold so there is something to compare
+        for seq in m.head.cv3:
+            seq[-1].bias.fill_(0.0)
+    path = export_onnx(m, tmp_path / "m.onnx", imgsz=128)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (90, 120, 3), dtype=np.uint8), rng.integers(0, 255, (128, 64), dtype=np.uint8)]
+    tb, ob = TorchBackend(m, imgsz=128, conf=0.3), OnnxBackend(path, conf=0.3)
+    x, _ = preprocess(images, 128)
+    raw_t, raw_o = tb._forward(x), ob._forward(x)
+    assert (raw_t[:, 4:] - raw_o[:, 4:]).abs().max() <= 1e-4
+    assert (raw_t[:, :4] - raw_o[:, :4]).abs().max() / 128 <= 1e-4
+    a, b = tb.predict(images), ob.predict(images)
+    for pa, pb, (h, w) in zip(a, b, [(90, 120), (128, 64)]):
+        assert len(pa.scores) > 5 and len(pb.scores) > 5
+        # Both go through the same finish(); a random net has many near-tied boxes, so NMS may
+        # keep a different one of a tie: counts agree closely, not exactly.
+        assert abs(len(pa.scores) - len(pb.scores)) <= max(2, len(pa.scores) // 10)
+        assert (pa.boxes[:, [0, 2]] <= w).all() and (pa.boxes[:, [1, 3]] <= h).all()
+    with pytest.raises(BackendError, match="image 0"):
+        TorchBackend(m, imgsz=128).predict([np.zeros((0, 0, 3), np.uint8)])
+    with pytest.raises(BackendError, match="no such file"):
+        load_backend(tmp_path / "missing.onnx")
+    (tmp_path / "bad.onnx").write_bytes(b"garbage")
+    with pytest.raises(BackendError, match="bad.onnx: ONNX Runtime cannot load it"):
+        OnnxBackend(tmp_path / "bad.onnx")
