@@ -231,7 +231,8 @@ class CameraRenderer:
             ix0, iy0 = int(math.floor(cx0)), int(math.floor(cy0))
             crop = np.zeros((int(math.ceil(cy1)) - iy0 + 1, int(math.ceil(cx1)) - ix0 + 1), np.uint8)
             polys = [(np.round(p * 4).astype(np.int32) >> 2) - [ix0, iy0] for p in uv_c[m]]
-            cv2.fillPoly(crop, polys, 1)
+            for poly in polys:  # one call each: a single call fills overlaps even-odd, leaving holes
+                cv2.fillPoly(crop, [poly], 1)
             amodal = int(crop.sum())
             ids_crop = ids[iy0:iy0 + crop.shape[0], ix0:ix0 + crop.shape[1]]
             vis = int(np.count_nonzero(ids_crop == o + 1))

@@ -63,7 +63,7 @@ class PlantTruth:
 
 
 @dataclass
-class _Parts:
+class Parts:
     """Accumulates ellipsoids while the field is grown."""
 
     centre: list = field(default_factory=list)
@@ -302,7 +302,8 @@ def _soil_texture(cfg: SimConfig, rng: np.random.Generator, hf: HeightField, ell
         gz = hf.height(ell.centre[:, 0], ell.centre[:, 1])
         poly = _shadow_polygons(ell, sun, gz)
         px = np.round(((poly - [x0, y0]) / res) * 4).astype(np.int32)  # 2 fractional bits
-        cv2.fillPoly(mask, list(px), 255, lineType=cv2.LINE_AA, shift=2)
+        for poly in px:  # one call each: a single call fills overlaps even-odd, leaving holes
+            cv2.fillPoly(mask, [poly], 255, lineType=cv2.LINE_AA, shift=2)
         mask = cv2.GaussianBlur(mask, (0, 0), 0.004 / res)
     shade = 1 - (1 - cfg.sun.diffuse) * 0.8 * (mask.astype(np.float32) / 255) * min(1.0, sun[2] * 3)
     col *= shade[..., None]
@@ -344,7 +345,7 @@ def build_scene(cfg: SimConfig) -> Scene:
     rng_plants, rng_weeds, rng_ground, rng_soil = (np.random.default_rng(s) for s in ss.spawn(4))
     row_y = (np.arange(f.rows) - (f.rows - 1) / 2) * f.row_spacing_m
     hf = _height_field(cfg, rng_ground, row_y)
-    parts = _Parts()
+    parts = Parts()
     owner_kind: list[int] = []
     owner_plant: list[int] = []
     plants: list[PlantTruth] = []
@@ -393,21 +394,26 @@ def build_scene(cfg: SimConfig) -> Scene:
         parts.add(centre, A, len(owner_kind), PART_WEED, albedo, 0.45, 0.85)
         owner_kind.append(KIND_WEED)
         owner_plant.append(-1)
+    return assemble_scene(cfg, hf, parts, owner_kind, owner_plant, plants, rng_soil)
+
+
+def assemble_scene(cfg: SimConfig, hf: HeightField, parts: Parts, owner_kind: list[int],
+                   owner_plant: list[int], plants: list[PlantTruth], rng_soil: np.random.Generator) -> Scene:
+    """Light the parts (sun, self-shadow, ambient occlusion), bake the soil texture, make the Scene."""
     ell = EllipsoidSet(centre=parts.stack("centre").reshape(-1, 3), A=parts.stack("A").reshape(-1, 3, 3),
                        owner=parts.stack("owner").astype(np.int64), n_owners=len(owner_kind))
     sun = cfg.sun.direction()
-    normal = ell.A[:, :, 2] / np.linalg.norm(ell.A[:, :, 2], axis=1, keepdims=True)
+    normal = ell.A[:, :, 2] / np.linalg.norm(ell.A[:, :, 2], axis=1, keepdims=True) if len(ell.centre) else np.zeros((0, 3))
     normal *= np.sign(normal[:, 2:3] + 1e-12)  # the upper face is the lit one
     part = parts.stack("part").astype(np.int8)
-    heads = part == PART_HEAD
-    normal[heads] = np.array([0.0, 0.0, 1.0])  # a head's mean lit face points up
+    normal[part == PART_HEAD] = np.array([0.0, 0.0, 1.0])  # a head's mean lit face points up
     shadow = _self_shadow(ell, sun)
     light = _irradiance(normal, sun, cfg.sun.brightness, cfg.sun.diffuse, shadow, parts.stack("ao"))
     lit = (parts.stack("albedo").reshape(-1, 3) * light[:, None]).astype(np.float32)
     tex, tx0, ty0, tres = _soil_texture(cfg, rng_soil, hf, ell, sun)
     return Scene(
-        config=cfg, kin=RigKinematics(cfg.rig, cfg.robot, f.length_m), hf=hf, ell=ell, part=part, lit=lit,
-        nir=parts.stack("nir").astype(np.float32), owner_kind=np.array(owner_kind, np.int8),
+        config=cfg, kin=RigKinematics(cfg.rig, cfg.robot, cfg.field.length_m), hf=hf, ell=ell, part=part,
+        lit=lit.reshape(-1, 3), nir=parts.stack("nir").astype(np.float32), owner_kind=np.array(owner_kind, np.int8),
         owner_plant=np.array(owner_plant, np.int64), plants=plants, texture=tex, tex_x0=tx0,
-        tex_y0=ty0, tex_res=tres, soil_nir=0.28 - 0.14 * f.soil_wetness,
+        tex_y0=ty0, tex_res=tres, soil_nir=0.28 - 0.14 * cfg.field.soil_wetness,
     )

@@ -1,0 +1,152 @@
+"""Sources that plug the simulator into the stack: the camera service's ``sim://`` frames and the
+virtual Mid-40's point source, both on one scene and one time base.
+
+URL: ``sim://field?seed=0&stage=0.5&speed=0.5&fps=10&scale=1&start_ns=0&config=sim.yaml``
+
+=============  ==========================================================================
+``seed``       scene seed (default 0)
+``stage``      field growth stage 0-1 (default 0.5)
+``speed``      robot speed m/s (default 0.5)
+``weeds``      weeds per square metre
+``fps``        camera frame rate (default 10)
+``scale``      camera resolution factor (1 = 1624 x 1240)
+``start_ns``   host time (ns) of scene time 0; default 0 (the epoch), which every process shares
+``config``     a YAML file of `SimConfig` fields (nested: ``field: {stage: 0.8}``); the query wins
+=============  ==========================================================================
+
+``CABBAGE_SIM_CONFIG`` names the YAML file when the URL does not.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+import yaml
+
+from services.sim.config import CameraEffects, SimConfig
+from services.sim.errors import SimConfigError
+from services.sim.render import CameraRenderer
+from services.sim.sim import FieldSim, ScenePointSource
+
+_QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows"}
+
+
+def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
+    """Config and source options (fps, scale, start_ns) from a ``sim://`` URL; `SimConfigError` if bad."""
+    parts = urlsplit(url)
+    if parts.scheme != "sim":
+        raise SimConfigError("url", f"{url!r} is not a sim:// URL")
+    name = (parts.netloc or parts.path.strip("/")) or "field"
+    if name != "field":
+        raise SimConfigError("url", f"{url!r}: unknown scene {name!r} (have: field)")
+    q = {k: v[-1] for k, v in parse_qs(parts.query).items()}
+    unknown = set(q) - _QUERY
+    if unknown:
+        raise SimConfigError("url", f"{url!r}: unknown parameters {sorted(unknown)} (have {sorted(_QUERY)})")
+    doc: dict = {}
+    path = q.get("config") or os.environ.get("CABBAGE_SIM_CONFIG")
+    if path:
+        try:
+            doc = yaml.safe_load(Path(path).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise SimConfigError("config", f"{path}: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise SimConfigError("config", f"{path}: want a mapping of SimConfig fields")
+    try:
+        if "seed" in q:
+            doc["seed"] = int(q["seed"])
+        for key, (section, field) in {"stage": ("field", "stage"), "weeds": ("field", "weeds_per_m2"),
+                                      "rows": ("field", "rows"), "speed": ("robot", "speed_mps")}.items():
+            if key in q:
+                doc.setdefault(section, {})[field] = float(q[key]) if key != "rows" else int(q[key])
+        opts = {"fps": float(q.get("fps", 10.0)), "scale": float(q.get("scale", 1.0)),
+                "start_ns": int(q.get("start_ns", 0))}
+        cfg = SimConfig.model_validate(doc)
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise SimConfigError("url", f"{url!r}: {exc}") from exc
+    if not (0 < opts["fps"] <= 200) or not (0.05 <= opts["scale"] <= 2):
+        raise SimConfigError("url", f"{url!r}: fps must be in (0, 200] and scale in [0.05, 2]")
+    return cfg, opts
+
+
+_SIMS: dict[tuple[str, int], FieldSim] = {}
+_SIMS_LOCK = threading.Lock()
+
+
+def shared_sim(cfg: SimConfig, start_ns: int) -> FieldSim:
+    """One `FieldSim` per (config, start) in this process: the camera and the LiDAR side share it."""
+    key = (cfg.model_dump_json(), int(start_ns))
+    with _SIMS_LOCK:
+        if key not in _SIMS:
+            _SIMS[key] = FieldSim(cfg, start_ns=start_ns)
+        return _SIMS[key]
+
+
+class SimCameraSource:
+    """The simulated camera: ``read()`` returns the next frame on the ``fps`` grid of host time.
+
+    Frame k is the scene at host time ``start_ns + k / fps`` and is stamped with exactly that time
+    (the middle of its exposure), so it lines up with what the virtual Mid-40 saw at that instant.
+    ``read()`` sleeps until the frame's instant has passed, then renders; frames it is too slow for
+    are skipped and counted in ``skipped``, as a real camera drops frames nobody collected.
+    """
+
+    live = False
+
+    def __init__(self, sim: FieldSim, fps: float = 10.0, scale: float = 1.0, url: str = "sim://field",
+                 effects: CameraEffects | None = None, clock=time.time_ns, sleep=time.sleep) -> None:
+        self.url = url
+        self.sim = sim
+        self.period_ns = int(round(1e9 / fps))
+        K = sim.config.rig.intrinsics
+        self.renderer = CameraRenderer(sim.scene, K.scaled(scale) if scale != 1 else K, effects)
+        self._clock, self._sleep = clock, sleep
+        self._next: int | None = None
+        self.index = 0
+        self.skipped = 0
+        self.last_frame = None  # the sim Frame (ids, boxes, pose) behind the last read
+
+    def read(self):
+        """Next frame as ``services.camera.sources.Frame(bgr, stamp_ns, index)``."""
+        from services.camera.sources import Frame as CameraFrame
+
+        now = self._clock()
+        slot = (now - self.sim.start_ns) // self.period_ns  # the last instant that has passed
+        if self._next is not None and slot < self._next:
+            self._sleep((self.sim.start_ns + self._next * self.period_ns - now) / 1e9)
+            slot = self._next
+        elif self._next is not None and slot > self._next:
+            self.skipped += int(slot - self._next)
+        stamp = int(self.sim.start_ns + slot * self.period_ns)
+        f = self.renderer.render(float(self.sim.scene_time(stamp)))
+        self._next = slot + 1
+        self.last_frame = f
+        self.index += 1
+        return CameraFrame(f.bgr, stamp, self.index - 1)
+
+    def close(self) -> None:
+        self.last_frame = None
+
+
+def open_camera_source(url: str = "sim://field") -> SimCameraSource:
+    """The camera service's entry point for ``sim://`` URLs (see the module docstring)."""
+    from services.camera.sources import SourceURLError
+
+    try:
+        cfg, opts = parse_sim_url(url)
+    except SimConfigError as exc:
+        raise SourceURLError(url, exc.reason) from exc
+    return SimCameraSource(shared_sim(cfg, opts["start_ns"]), fps=opts["fps"], scale=opts["scale"], url=url)
+
+
+def open_point_source(url: str = "sim://field", range_sigma_m: float = 0.02) -> ScenePointSource:
+    """A ``services.lidar.virtual.PointSource`` on the scene a ``sim://`` URL names.
+
+    Give the virtual Mid-40 the same URL as the camera service and both see one field at one time.
+    """
+    cfg, opts = parse_sim_url(url)
+    return ScenePointSource(shared_sim(cfg, opts["start_ns"]), range_sigma_m=range_sigma_m)
