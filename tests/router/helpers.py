@@ -45,11 +45,20 @@ class RouterProc:
     def __init__(self, tmp: Path, certs: Path, robot: str = "r1"):
         # The deployed file as it is, with the two overrides a deployment uses (as compose does).
         self.tcp_port, self.tls_port = free_port(), free_port()
-        self.log = tmp / "router.log"
-        env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5", CABBAGE_TLS_DIR=str(certs),
-                       CABBAGE_ZENOH_LISTEN=f"tcp/127.0.0.1:{self.tcp_port},tls/127.0.0.1:{self.tls_port}")
-        self.proc = spawn(["-m", "services.router", "--config", str(DEPLOY / "zenoh" / "router.json5")],
-                          env, self.log)
+        self.log = tmp / f"router-{robot}.log"
+        self._env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5", CABBAGE_TLS_DIR=str(certs),
+                             CABBAGE_ZENOH_LISTEN=f"tcp/127.0.0.1:{self.tcp_port},tls/127.0.0.1:{self.tls_port}")
+        self.proc = self._spawn()
+
+    def _spawn(self):
+        return spawn(["-m", "services.router", "--config", str(DEPLOY / "zenoh" / "router.json5")],
+                     self._env, self.log)
+
+    def restart(self) -> int:
+        """Stop (SIGTERM) and start again on the same ports; returns the stop's exit code."""
+        rc = self.stop()
+        self.proc = self._spawn()
+        return rc
 
     def wait_listening(self, timeout: float = 20.0) -> bool:
         """True once both doors accept TCP connections (the router process is up)."""

@@ -201,3 +201,38 @@ def test_one_farm_stores_two_robots_through_their_own_routers(router, robot, cer
             out = farm.communicate(timeout=10)[0].decode(errors="replace")
             assert farm.returncode == 0, out
         second.stop()
+
+
+def test_the_farm_resumes_after_the_robot_router_restarts(certs, tmp_path):
+    """Clients reconnect by themselves after a gap (DESIGN: a few seconds); the farm keeps storing."""
+    from tests.router.helpers import RouterProc, robot_client
+
+    r = RouterProc(tmp_path, certs, robot="r3")
+    db = tmp_path / "farm.sqlite"
+    farm = None
+    try:
+        assert r.wait_listening(), r.text()
+        farm = subprocess.Popen(
+            [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{r.tls_port}",
+             "--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key"),
+             "--db", str(db), "--no-live"],
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+        def publish_until(n_rows: int, seq0: int) -> bool:
+            with robot_client(r) as bus:
+                pub = bus.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
+                seq = iter(range(seq0, seq0 + 100_000))
+                return wait_for(lambda: pub.put(objects_msg(next(seq))) and len(_rows(db)) >= n_rows, 30, step=0.05)
+
+        assert publish_until(2, 0), r.text()
+        before = len(_rows(db))
+        assert r.restart() == 0
+        assert r.wait_listening(), r.text()
+        assert publish_until(before + 2, 10_000), "the farm stored nothing after the router restart"
+        assert max(row[2] for row in _rows(db)) >= 11_000  # sync ids of messages sent after the restart
+    finally:
+        if farm is not None:
+            farm.send_signal(signal.SIGTERM)
+            out = farm.communicate(timeout=10)[0].decode(errors="replace")
+            assert farm.returncode == 0, out
+        r.stop()
