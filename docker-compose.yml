@@ -34,11 +34,15 @@ x-service: &service
     driver: json-file
     options: { max-size: "10m", max-file: "3" }
 
+# A check costs ~0.3 s of CPU (a Python process, the imports, one Zenoh session; measured on the
+# 2-core dev machine), so it runs every 30 s (six services: ~3 % of the machine), every 2 s while
+# a container starts.
 x-health: &health
-  interval: 15s
+  interval: 30s
   timeout: 5s
   retries: 3
   start_period: 20s
+  start_interval: 2s
 
 services:
   router:
