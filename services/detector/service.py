@@ -1,0 +1,302 @@
+"""The detector service: synced frames (or raw camera images) -> ``Detections`` on the detector key.
+
+Threads and queues:
+
+* the frame subscription (FIFO, its own worker) decodes every frame and asks the :class:`Shard`
+  whose it is. Frames of this instance go into a latest-only slot; what the slot overwrites is
+  counted as ``frames.skipped`` (the model never works through a backlog). Frames of other
+  instances are held briefly in case they have to be taken over (see ``dispatch.py``).
+* the inference worker takes the newest frame from the slot, decodes the JPEG, runs the backend
+  and publishes. A frame whose image does not decode is counted as ``frames.corrupt`` and skipped.
+* the detections subscription sees what every instance published (acknowledgements for the shard).
+* the peer poll asks the other detector instances of the same camera for their shard state every
+  ``poll_ms`` (liveliness + status queryable) and starts takeovers when the table changes.
+
+On stop the instance announces a leave stamp, keeps detecting its frames up to it (peers take
+the rest), then exits. The model is loaded once, before anything is subscribed; a missing or
+unusable weights file stops the service at start with its name and the reason (exit code 1).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from services.detector.dispatch import Held, Shard
+from shared import keys
+from shared.bus import BoundedQueue
+from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+MS = 1_000_000
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = {"torch": WEIGHTS_DIR / "scew-yolov8.pt", "onnx": WEIGHTS_DIR / "scew-yolov8.onnx"}
+
+
+class ModelLoadError(RuntimeError):
+    """The configured weights cannot serve: names the file and the reason."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path, self.reason = str(path), reason
+
+
+class DetectorSettings(ServiceSettings):
+    """Settings of ``python -m services.detector`` (environment ``CABBAGE_<FIELD>``)."""
+
+    cam: str = Field("cam0", description="camera name (frame/image key and detections key)")
+    source: Literal["frame", "image"] = Field("frame", description="synced frames, or raw camera images")
+    backend: Literal["onnx", "torch"] = Field("onnx", description="inference backend")
+    weights: str = Field("", description="checkpoint (.pt, torch) or export (.onnx); empty: the shipped SCEW-YOLOv8")
+    device: str = Field("cpu", description="torch device (cpu, cuda:0)")
+    threads: int = Field(1, ge=0, description="inference threads (0: the library's default)")
+    imgsz: int = Field(640, ge=32, description="model input size (square, a multiple of 32)")
+    conf: float = Field(0.25, ge=0, le=1, description="score threshold")
+    iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
+    max_det: int = Field(300, ge=1, description="most detections per frame")
+    join_grace_ms: float = Field(500.0, ge=0, description="scale-out: wait after the first frame before detecting")
+    leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
+    poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
+    hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
+
+
+@dataclass
+class Job:
+    """One frame to detect."""
+
+    fid: int
+    image: Image
+    sync_id: int | None
+    stamp_ns: int
+    takeover: bool = False
+
+
+def weights_path(st: DetectorSettings) -> Path:
+    """The file the settings name, or the shipped weights for the chosen backend."""
+    return Path(st.weights) if st.weights else DEFAULT_WEIGHTS[st.backend]
+
+
+def model_id(path: Path) -> str:
+    """``<file stem>@<first 12 hex of its SHA-256>``: which weights made a detection, exactly."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return f"{path.stem}@{h.hexdigest()[:12]}"
+
+
+def load_model(st: DetectorSettings):
+    """Load the backend the settings ask for, once. Raises ModelLoadError naming the file."""
+    path = weights_path(st)
+    want = ".onnx" if st.backend == "onnx" else ".pt"
+    if not path.is_file():
+        hint = " (the shipped weights are missing: train and export them, see services/detector/weights/README.md)" \
+            if not st.weights else ""
+        raise ModelLoadError(path, f"no such file{hint}")
+    if path.suffix != want:
+        raise ModelLoadError(path, f"backend {st.backend} needs a {want} file, not {path.suffix or 'no suffix'}")
+    if st.imgsz % 32:
+        raise ModelLoadError(path, f"imgsz {st.imgsz} is not a multiple of 32")
+    try:
+        import torch
+
+        from services.detector.backends import BackendError, load_backend
+        from services.detector.train import CheckpointError
+    except ImportError as exc:  # a broken install, not a bad file; still a clear start-up failure
+        raise ModelLoadError(path, f"the detector backends cannot be imported ({exc})") from exc
+    if st.backend == "torch" and st.threads:
+        torch.set_num_threads(st.threads)
+    try:
+        backend = load_backend(path, imgsz=st.imgsz, device=st.device, threads=st.threads, conf=st.conf,
+                               iou=st.iou, max_det=st.max_det)
+    except (BackendError, CheckpointError) as exc:
+        raise ModelLoadError(path, str(getattr(exc, "reason", exc))) from exc
+    except RuntimeError as exc:  # e.g. a CUDA device that is not there
+        raise ModelLoadError(path, f"cannot run on {st.device} ({exc})") from exc
+    if backend.imgsz != st.imgsz:
+        raise ModelLoadError(path, f"exported for input {backend.imgsz}, settings ask for {st.imgsz} "
+                                   f"(set imgsz={backend.imgsz} or export again)")
+    return backend
+
+
+def class_names(backend) -> list[str]:
+    """The model's class names; ``class<i>`` where a model was trained without names."""
+    names = list(getattr(backend, "names", ()) or ())
+    cfg = getattr(backend, "cfg", None) or getattr(getattr(backend, "model", None), "cfg", None)
+    nc = getattr(cfg, "nc", len(names))
+    return names + [f"class{i}" for i in range(len(names), nc)]
+
+
+def main(svc: Service, backend: Any = None) -> None:
+    """Load the model, subscribe to frames (or images), detect and publish. ``backend``: tests only."""
+    st: DetectorSettings = svc.settings  # type: ignore[assignment]
+    if backend is None:
+        try:
+            backend = load_model(st)
+        except ModelLoadError as exc:
+            raise SystemExit(f"detector: cannot load the model: {exc}") from exc
+        mid = model_id(weights_path(st))
+    else:
+        mid = getattr(backend, "model_id", type(backend).__name__)
+    names = class_names(backend)
+    from services.detector.backends import BackendError
+
+    backend_errors = (BackendError,)
+    svc.log.info("model %s (%s, %s, imgsz %d, %d classes: %s)", mid, st.backend, st.device, backend.imgsz,
+                 len(names), ",".join(names))
+
+    shard = Shard(st.instance, join_grace_ns=int(st.join_grace_ms * MS), leave_grace_ns=int(st.leave_grace_ms * MS),
+                  ring=st.hold_frames)
+    lock = threading.Lock()
+    slot = BoundedQueue(1)  # latest-only: the worker always gets the newest frame of this instance
+    pub = svc.publisher(keys.detections(st.robot, st.cam), Detections, qos="block", express=True, name="detections")
+    mirrored: dict[str, int] = {}
+
+    def mirror() -> None:  # call under lock: the shard's counters into the service stats
+        for k, v in shard.counts.items():
+            if v != mirrored.get(k, 0):
+                svc.stats.inc(f"shard.{k}", v - mirrored.get(k, 0))
+                mirrored[k] = v
+
+    def offer(job: Job) -> None:
+        if not slot.put(job):
+            svc.stats.inc("frames.skipped")
+
+    def arrive(fid: int, stamp_ns: int, image: Image, sync_id: int | None) -> None:
+        with lock:
+            d = shard.on_frame(fid, stamp_ns, (image, sync_id))
+            mirror()
+        if d.mine:
+            offer(Job(fid, image, sync_id, stamp_ns))
+
+    def on_frame(msg: SyncedFrame) -> None:
+        if msg.header.sync_id is None:
+            svc.stats.inc("frames.rejected")
+            svc.log.warning("SyncedFrame seq %d has no sync_id: cannot be detected for a frame id", msg.header.seq)
+            return
+        arrive(msg.header.sync_id, msg.header.stamp_ns, msg.image, msg.header.sync_id)
+
+    def on_image(msg: Image) -> None:
+        arrive(msg.header.seq, msg.header.stamp_ns, msg, msg.header.sync_id)
+
+    def on_detections(d: Detections) -> None:
+        fid = d.header.sync_id if st.source == "frame" else d.header.seq
+        if fid is None:
+            return
+        with lock:
+            shard.on_ack(fid, d.image_stamp_ns, d.instance)
+
+    def detect(job: Job) -> None:
+        img = job.image
+        try:
+            bgr = img.to_bgr()
+        except ImageDecodeError as exc:
+            svc.stats.inc("frames.corrupt")
+            svc.log.warning("frame %d on %s: %s; skipped", job.fid, in_key, exc)
+            return
+        t0 = time.perf_counter()
+        try:
+            (pred,) = backend.predict([bgr])
+        except backend_errors as exc:
+            svc.stats.inc("frames.corrupt")
+            svc.log.warning("frame %d on %s: the model refused the image (%s); skipped", job.fid, in_key, exc)
+            return
+        except RuntimeError as exc:  # torch / ONNX Runtime failing on one frame must not stop the worker
+            svc.stats.inc("frames.failed")
+            svc.log.error("frame %d on %s: inference failed (%s); skipped", job.fid, in_key, exc)
+            return
+        infer_ms = (time.perf_counter() - t0) * 1e3
+        n = len(pred.boxes)
+        msg = Detections(
+            header=Header(stamp_ns=time.time_ns(), frame_id=img.header.frame_id, seq=img.header.seq,
+                          sync_id=job.sync_id),
+            image_stamp_ns=img.header.stamp_ns, width=img.width, height=img.height,
+            boxes=np.ascontiguousarray(pred.boxes, np.float32).reshape(n, 4),
+            scores=np.ascontiguousarray(pred.scores, np.float32).reshape(n),
+            class_ids=np.ascontiguousarray(pred.classes, np.int32).reshape(n),
+            class_names=names, model_id=mid, inference_ms=infer_ms, instance=st.instance)
+        pub.put(msg)
+        with lock:
+            shard.on_ack(job.fid, job.stamp_ns, st.instance)
+        svc.stats.inc("frames.detected")
+        svc.stats.inc("boxes", n)
+        if job.takeover:
+            svc.stats.inc("frames.taken_over")
+        svc.stats.observe("infer", infer_ms)
+        svc.stats.observe("frame_to_detections", (time.time_ns() - job.stamp_ns) / MS)
+
+    def worker() -> None:
+        while not svc.stopping:
+            job = slot.get(timeout=0.1)
+            if job is not None:
+                detect(job)
+        # Graceful leave: announce a leave stamp (peers read it in their next poll) and keep
+        # detecting this instance's frames up to it; the runner waits 1 s for this thread.
+        with lock:
+            leave = shard.begin_leave()
+        svc.log.info("leaving: detecting own frames up to stamp %d", leave)
+        deadline = time.monotonic() + min(st.leave_grace_ms / 1e3 + 0.2, 0.9)
+        while time.monotonic() < deadline:
+            with lock:
+                done = shard.done_leaving()
+            if done and not len(slot):
+                break
+            job = slot.get(timeout=0.02)
+            if job is not None and job.stamp_ns <= leave:
+                detect(job)
+
+    def poll() -> None:
+        same_cam: set[str] = set()  # detector instances known to work on this camera and source
+        while not svc.wait(st.poll_ms / 1e3):
+            try:
+                tokens = svc.bus.alive(keys.alive(st.robot, "detector", "*"), timeout=1.0)
+                replies = svc.bus.get(keys.status(st.robot, "detector", "*"), Status, timeout=1.0)
+            except Exception as exc:  # a closing session or a transient Zenoh error: try again next period
+                svc.stats.inc("shard.poll_errors")
+                svc.log.debug("peer poll failed: %s", exc)
+                continue
+            infos = {}
+            for _key, s in replies:
+                if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
+                        s.info.get("shard"), dict):
+                    same_cam.add(s.instance)
+                    infos[s.instance] = s.info["shard"]
+            alive = {keys.parse_alive(k)[2] for k in tokens} & same_cam
+            with lock:
+                take = shard.update_peers(alive, infos)
+                mirror()
+            for h in take:
+                image, sync_id = h.payload
+                svc.log.info("taking over frame %d (its owner left)", h.fid)
+                offer(Job(h.fid, image, sync_id, h.stamp_ns, takeover=True))
+
+    def info() -> dict[str, Any]:
+        with lock:
+            members = {n: {"join_ns": m.join_ns, "leave_ns": m.leave_ns, "alive": m.alive}
+                       for n, m in shard.members.items()}
+            return {"cam": st.cam, "source": st.source, "shard": shard.announce(), "members": members,
+                    "held": shard.held(), "model_id": mid, "backend": st.backend, "device": st.device,
+                    "imgsz": backend.imgsz, "conf": st.conf, "iou": st.iou, "threads": st.threads}
+
+    svc.add_info(info)
+    if st.source == "frame":
+        in_key = keys.frame(st.robot, st.cam)
+        svc.subscribe(in_key, SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")
+    else:
+        in_key = keys.image(st.robot, st.cam)
+        svc.subscribe(in_key, Image, on_image, mode="fifo", depth=8, name="image")
+    svc.subscribe(keys.detections(st.robot, st.cam), Detections, on_detections, mode="fifo", depth=256,
+                  name="acks")
+    svc.thread(worker, "detector-infer")
+    svc.thread(poll, "detector-peers")
+
+
+__all__ = ["DetectorSettings", "Held", "Job", "ModelLoadError", "load_model", "main", "model_id", "weights_path"]

@@ -1,0 +1,172 @@
+"""The scale-out rule (services/detector/dispatch.py) without Zenoh: instances that join, leave,
+crash and learn of it late, over seeded streams; every frame past the cold start detected once."""
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from services.detector.dispatch import Shard
+
+MS = 1_000_000
+PERIOD = 100 * MS  # 10 Hz frames
+GRACE = 500 * MS
+
+
+class World:
+    """Instances seeing one frame stream; each polls its peers every ``poll_every`` frames.
+
+    ``work[name]`` is the frame an instance is detecting (published after ``latency`` frames);
+    ``done`` counts how often each frame id was published.
+    """
+
+    def __init__(self, latency=1, poll_every=1, seed=0):
+        self.shards: dict[str, Shard] = {}
+        self.alive: set[str] = set()
+        self.work: dict[str, list[tuple[int, int, int]]] = {}  # name -> [(due_fid, fid, stamp)]
+        self.done: Counter = Counter()
+        self.latency = latency
+        self.poll_every = poll_every
+        self.late: dict[str, int] = {}  # name -> extra frames before its next poll
+        self.rng = np.random.default_rng(seed)
+        self.fid = 0
+
+    def start(self, name):
+        self.shards[name] = Shard(name, join_grace_ns=GRACE, leave_grace_ns=GRACE, ring=16)
+        self.alive.add(name)
+        self.work[name] = []
+
+    def stop(self, name):
+        self.shards[name].begin_leave()
+
+    def crash(self, name):
+        self.alive.discard(name)
+        self.work[name] = []  # its frame in hand is lost with it
+        del self.shards[name]
+
+    def publish(self, name, fid, stamp):
+        self.done[fid] += 1
+        for s in self.shards.values():
+            s.on_ack(fid, stamp, name)
+
+    def poll(self, name):
+        s = self.shards[name]
+        infos = {n: o.announce() for n, o in self.shards.items() if n in self.alive}
+        for h in s.update_peers(set(self.alive), infos):
+            self.work[name].append((self.fid + self.latency, h.fid, h.stamp_ns))
+
+    def step(self):
+        fid, stamp = self.fid, self.fid * PERIOD
+        order = list(self.shards)
+        self.rng.shuffle(order)  # arrival order at the instances differs from frame to frame
+        for name in order:
+            s = self.shards[name]
+            if s.on_frame(fid, stamp).mine:
+                self.work[name].append((fid + self.latency, fid, stamp))
+        for name in order:
+            for item in [w for w in self.work[name] if w[0] <= fid]:
+                self.work[name].remove(item)
+                self.publish(name, item[1], item[2])
+        for name in list(order):
+            s = self.shards[name]
+            if s.done_leaving() and not self.work[name]:
+                self.alive.discard(name)  # a graceful exit: its token goes after its last publish
+                del self.shards[name]
+        for name in list(self.shards):
+            if self.late.get(name, 0) > 0:
+                self.late[name] -= 1
+            elif fid % self.poll_every == 0:
+                self.poll(name)
+        self.fid += 1
+
+    def run(self, n):
+        for _ in range(n):
+            self.step()
+
+
+def test_same_table_owns_each_frame_once_and_splits_it_evenly():
+    shards = [Shard(n, join_grace_ns=0) for n in ("a", "b", "c")]
+    for s in shards:
+        s.on_frame(0, 0)
+    infos = {s.me: s.announce() for s in shards}
+    for s in shards:
+        s.update_peers({"a", "b", "c"}, infos)
+    owners = Counter()
+    for fid in range(1, 3001):
+        mine = [s.me for s in shards if s.on_frame(fid, fid * PERIOD).mine]
+        assert len(mine) == 1
+        owners[mine[0]] += 1
+    assert all(900 < v < 1100 for v in owners.values()), owners
+
+
+def test_cold_start_waits_the_grace_then_one_instance_takes_everything():
+    w = World()
+    w.start("a")
+    w.run(30)
+    first = GRACE // PERIOD  # frames before the join stamp belong to nobody
+    assert set(w.done) == set(range(first, 30 - w.latency)) and max(w.done.values()) == 1
+    assert w.shards["a"].counts["joining"] == first
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_join_leave_crash_restart_every_frame_once(seed):
+    w = World(latency=2, seed=seed)
+    w.start("a")
+    w.run(20)
+    w.start("b")  # joins a running instance
+    w.run(40)
+    w.start("c")
+    w.run(30)
+    w.stop("a")  # graceful leave
+    w.run(30)
+    w.crash("b")  # dies with a frame in hand
+    w.run(30)
+    w.start("b")  # restarted under the same name
+    w.run(40)
+    first = GRACE // PERIOD
+    last = w.fid - 1 - w.latency
+    assert [f for f in range(first, last) if w.done[f] == 0] == []
+    assert [f for f, n in w.done.items() if n > 1] == []
+    assert w.shards["c"].counts["crashed_peers"] == 1
+
+
+def test_a_crash_is_covered_by_takeover_of_the_frames_in_hand():
+    w = World(latency=3, seed=1)
+    w.start("a")
+    w.start("b")
+    w.run(40)
+    in_hand = [fid for _, fid, _ in w.work["b"]]
+    assert in_hand  # b is working on something when it dies
+    w.crash("b")
+    w.run(10)
+    assert all(w.done[f] == 1 for f in in_hand)
+    assert w.shards["a"].counts["takeover"] >= len(in_hand)
+
+
+def test_a_peer_that_learns_of_a_leave_late_still_agrees():
+    # With rendezvous hashing only the leaver's frames move, so a late learner takes them over
+    # from its hold ring and disagrees with nobody about any other frame.
+    w = World(latency=1, seed=2)
+    for n in ("a", "b", "c"):
+        w.start(n)
+    w.run(30)
+    w.late["c"] = 18  # c does not poll for 1.8 s, far longer than the leave grace
+    w.stop("a")
+    w.run(40)
+    first = GRACE // PERIOD
+    assert [f for f in range(first, w.fid - 2) if w.done[f] != 1] == []
+    assert w.shards["c"].counts["takeover"] > 0
+
+
+def test_bad_peer_info_is_counted_and_ignored():
+    s = Shard("a", join_grace_ns=0)
+    s.on_frame(0, 0)
+    s.update_peers({"b"}, {"b": {"join_ns": "soon", "leave_ns": None}})
+    assert s.counts["bad_peer_info"] == 1 and "b" not in s.members
+    assert all(s.on_frame(f, f * PERIOD).mine for f in range(1, 20))
+
+
+def test_leave_before_any_frame_covers_nothing():
+    s = Shard("a")
+    assert s.begin_leave() == GRACE
+    assert not s.on_frame(3, 100).mine and s.owner(3, 100) is None
