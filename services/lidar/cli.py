@@ -27,10 +27,16 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     cfg = VirtualConfig(broadcast_code=args.code, ip=args.ip, cmd_port=args.cmd_port, discovery_addr=args.discovery,
                         clock_offset_ns=int(args.offset_s * 1e9), clock_skew_ppm=args.skew_ppm,
                         data_type=args.data_type, status_code=status)
+    source = None
+    if args.scene:
+        # the field simulator's scene (another service's module, imported only when asked for)
+        from services.sim.camera import open_point_source
+
+        source = open_point_source(args.scene)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with VirtualMid40(cfg) as dev:
+    with VirtualMid40(cfg, source) as dev:
         print(f"virtual Mid-40 {cfg.broadcast_code} on {cfg.ip}:{dev.cmd_port}, broadcasting to "
               f"{cfg.discovery_addr[0]}:{cfg.discovery_addr[1]}", flush=True)
         t_end = time.monotonic() + args.duration if args.duration > 0 else None
@@ -90,6 +96,8 @@ def register_cli(sub) -> None:
     v.add_argument("--skew-ppm", type=float, default=0.0, help="device clock rate error")
     v.add_argument("--data-type", type=int, choices=(0, 1), default=0, help="0 Cartesian, 1 spherical")
     v.add_argument("--status", default="", help="status bits, e.g. dirty_warn=1,system_status=1")
+    v.add_argument("--scene", default=None,
+                   help="what the rays hit: a sim:// URL of the field simulator (default: ground + boxes)")
     v.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until stopped)")
     v.add_argument("--verbose-counts", action="store_true", help="print counters every 5 s")
     v.set_defaults(func=_cmd_virtual)

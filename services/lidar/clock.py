@@ -17,8 +17,10 @@ per-packet cost at a few hundred nanoseconds the pairs are reduced to the minimu
 ``bucket_s`` interval as they arrive; the hull over the last ``window_s`` of those minima is
 rebuilt once per ``refit_s`` (every bucket while warming up).
 
-Reboots (the device clock jumps back) and forward jumps (the residual exceeds ``jump_ns`` for
-``jump_count`` packets in a row) reset the estimator. PTP and GPS stamps are already absolute:
+Reboots (the device clock jumps back), forward jumps (pairs fall more than ``jump_ns`` *below*
+the line for ``jump_count`` packets in a row) and a host clock stepped forward (every pair more
+than ``jump_ns`` above the line for ``stale_s``) reset the estimator. A burst of very late packets
+alone, e.g. from a stalled sender, is only delay and resets nothing. PTP and GPS stamps are already absolute:
 they pass through unchanged once the estimator has *verified* them against the host clock
 (their minimum delay lies within ``verify_tolerance_ns``); if they fail the check, the
 estimate is used and the mismatch is reported.
@@ -107,6 +109,7 @@ class MinDelayClock:
         min_latency_ns: int = 0,
         jump_ns: int = 1_000_000_000,
         jump_count: int = 3,
+        stale_s: float = 5.0,
         backstep_ns: int = 100_000_000,
         warmup_s: float = 2.0,
         verify_tolerance_ns: int = 5_000_000,
@@ -117,6 +120,7 @@ class MinDelayClock:
         self.min_latency_ns = int(min_latency_ns)
         self.jump_ns = jump_ns
         self.jump_count = jump_count
+        self.stale_ns = int(stale_s * 1e9)
         self.backstep_ns = backstep_ns
         self.verify_tolerance_ns = verify_tolerance_ns
         self._n_buckets = max(2, round(window_s / bucket_s))
@@ -145,6 +149,7 @@ class MinDelayClock:
         self._last_d = 0
         self._first_d = 0
         self._jumps = 0
+        self._late_since: int | None = None
         self._residual = 0.0
         self._verified = False
 
@@ -176,15 +181,25 @@ class MinDelayClock:
         x = device_ns - ref_d
         y = y_int - self._ref_y
         line = self._a + self._b * x
-        if -self.jump_ns <= y - line <= self.jump_ns:
-            if self._jumps:
+        resid = y - line
+        if -self.jump_ns <= resid <= self.jump_ns:
+            if self._jumps or self._late_since is not None:
                 self._jumps = 0
+                self._late_since = None
         else:
-            self._jumps += 1
-            if self._jumps >= self.jump_count:
-                self.reset()
-                self._start(device_ns, y_int)
-                x = y = 0
+            # beyond the gate: not learnt from (one such pair would bend the hull) until confirmed
+            if resid < 0:
+                self._jumps += 1
+                confirmed = self._jumps >= self.jump_count
+            else:
+                if self._late_since is None:
+                    self._late_since = device_ns
+                confirmed = device_ns - self._late_since > self.stale_ns
+            if not confirmed:
+                return device_ns if (self._absolute and self._verified) else device_ns + self._ref_y + int(line)
+            self.reset()
+            self._start(device_ns, y_int)
+            x = y = 0
         self._last_d = max(self._last_d, device_ns)
         # learn: the minimum of each bucket
         bucket = x // self.bucket_ns

@@ -177,6 +177,8 @@ class VirtualMid40:
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> VirtualMid40:
+        # one cast before going on air: a scene that builds itself lazily must not stall the stream
+        self.source.cast(rosette_directions(np.arange(100) * 1e-5), np.full(100, time.time_ns(), np.int64))
         for target, name in ((self._command_loop, "vmid40-cmd"), (self._stream_loop, "vmid40-data")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()

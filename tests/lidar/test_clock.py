@@ -64,6 +64,28 @@ def test_forward_jump_resets():
     assert abs(int(conv[-1]) - int(t[-1])) < 1_000_000
 
 
+def test_burst_of_very_late_packets_is_only_delay():
+    t, d, h = simulate(12, skew_ppm=30.0, seconds=12.0)
+    h = h.copy()
+    burst = (t - t[0] >= 6_000_000_000) & (t - t[0] < 7_500_000_000)
+    h[burst] = t[burst][-1] + 10_000_000  # a sender stalled 1.5 s, then flushed its backlog
+    clock = MinDelayClock()
+    conv = run(clock, d, h)
+    assert clock.resets == 0
+    assert np.percentile(np.abs(conv[~burst][-2000:] - t[~burst][-2000:]), 99) <= 200_000
+
+
+def test_host_clock_step_forward_resets_after_stale_period():
+    t, d, h = simulate(13, skew_ppm=0.0, seconds=16.0)
+    h = h.copy()
+    step = (t - t[0]) >= 6_000_000_000
+    h[step] += 2_000_000_000  # NTP stepped the host clock 2 s forward
+    clock = MinDelayClock(stale_s=5.0)
+    conv = run(clock, d, h)
+    assert clock.resets == 1
+    assert abs(int(conv[-1]) - (int(t[-1]) + 2_000_000_000)) < 1_000_000  # follows the new host clock
+
+
 def test_absolute_time_verified_passes_through():
     t, _, h = simulate(8, skew_ppm=0.0, seconds=4.0)
     clock = MinDelayClock()
