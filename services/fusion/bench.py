@@ -122,41 +122,53 @@ class Row:
     n_targets: int
 
 
-def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None,
-             baseline_m: float = float("nan")) -> list[Row]:
-    """Fuse every target with both methods for each accumulation length; one Row per (method, frames)."""
+def accuracy_errors(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None
+                    ) -> dict[tuple[str, int], np.ndarray]:
+    """Signed errors (targets, 3) in metres per (method, frames); NaN rows for targets not positioned."""
     config = config or FusionConfig()
-    targets = scene.targets()
-    nmax = max(frames)
-    errs = {(m, f): [] for m in ("paper", "robust") for f in frames}
-    for tg in targets:
-        clouds = scene.frames(tg, nmax)
+    methods = (("paper", fuse_paper, FusionConfig(method="paper")),
+               ("paper+ray", fuse_paper, FusionConfig(method="paper", paper_true_ray=True)),
+               ("robust", fuse_robust, config))
+    errs: dict[tuple[str, int], list] = {(m, f): [] for m, _, _ in methods for f in frames}
+    for tg in scene.targets():
+        clouds = scene.frames(tg, max(frames))
         for f in frames:
             pts = np.concatenate(clouds[:f])
-            for m, fn, cfg in (("paper", fuse_paper, FusionConfig(method="paper")), ("robust", fuse_robust, config)):
+            for m, fn, cfg in methods:
                 res = fn(pts, tg.box[None], scene.camera, scene.extrinsic, cfg)
                 errs[(m, f)].append(res.position_lidar[0] - tg.truth_lidar)
+    return {k: np.array(v) for k, v in errs.items()}
+
+
+def summarise(errs: dict[tuple[str, int], np.ndarray], baseline_m: float) -> list[Row]:
+    """One Row per (method, frames): per-axis MAE and max in mm over positioned targets."""
     rows = []
     for (m, f), e in errs.items():
-        e = np.abs(np.array(e)) * 1000
+        e = np.abs(e) * 1000
         ok = np.isfinite(e).all(axis=1)
         mae = e[ok].mean(axis=0) if ok.any() else np.full(3, np.nan)
         rows.append(Row(m, baseline_m, f, mae, float(e[ok].max()) if ok.any() else float("nan"),
-                        float(ok.mean()), len(targets)))
+                        float(ok.mean()), len(e)))
     return rows
 
 
+def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None,
+             baseline_m: float = float("nan")) -> list[Row]:
+    """Fuse every target with each method for each accumulation length; one Row per (method, frames)."""
+    return summarise(accuracy_errors(scene, frames, config), baseline_m)
+
+
 def format_rows(rows: list[Row], paper_meas: tuple[np.ndarray, np.ndarray] | None = None) -> str:
-    head = f"{'method':<8} {'baseline':>8} {'frames':>6} {'MAE x':>7} {'MAE y':>7} {'MAE z':>7} {'max':>8} {'positioned':>10}"
+    head = f"{'method':<9} {'baseline':>8} {'frames':>6} {'MAE x':>7} {'MAE y':>7} {'MAE z':>7} {'max':>8} {'positioned':>10}"
     lines = [head, "-" * len(head)]
     if paper_meas is not None:
         true, meas = paper_meas
         e = np.abs(meas - true) * 1000
         mae = e.mean(axis=0)
-        lines.append(f"{'table':<8} {'(paper)':>8} {'':>6} {mae[0]:7.2f} {mae[1]:7.2f} {mae[2]:7.2f} "
+        lines.append(f"{'table':<9} {'(paper)':>8} {'':>6} {mae[0]:7.2f} {mae[1]:7.2f} {mae[2]:7.2f} "
                      f"{e.max():8.2f} {'20/20':>10}")
     for r in rows:
-        lines.append(f"{r.method:<8} {r.baseline_m * 100:6.1f}cm {r.frames:6d} {r.mae_mm[0]:7.2f} {r.mae_mm[1]:7.2f} "
+        lines.append(f"{r.method:<9} {r.baseline_m * 100:6.1f}cm {r.frames:6d} {r.mae_mm[0]:7.2f} {r.mae_mm[1]:7.2f} "
                      f"{r.mae_mm[2]:7.2f} {r.max_mm:8.2f} {round(r.positioned * r.n_targets):>5d}/{r.n_targets:<4d}")
     return "\n".join(lines) + "\n(mm; MAE and max over positioned targets)"
 
@@ -203,9 +215,13 @@ def run_bench(args: argparse.Namespace) -> int:
         if not args.speed_only:
             rows = []
             for b in args.baselines:
-                scene = open_scene(args.scene, b, args.seed)
-                rows += accuracy(scene, tuple(args.frames), baseline_m=b)
-            print(f"fusion accuracy, {args.scene} ranging scene (20 targets of the paper, boxes from truth)")
+                pooled: dict[tuple[str, int], list[np.ndarray]] = {}
+                for seed in args.seeds:  # the same 20 targets under fresh noise, errors pooled
+                    for k, e in accuracy_errors(open_scene(args.scene, b, seed), tuple(args.frames)).items():
+                        pooled.setdefault(k, []).append(e)
+                rows += summarise({k: np.concatenate(v) for k, v in pooled.items()}, b)
+            print(f"fusion accuracy, {args.scene} ranging scene: the paper's 20 targets x {len(args.seeds)} noise "
+                  f"seeds, boxes from truth")
             print(format_rows(rows, paper_targets()))
         if not args.accuracy_only:
             s = speed(args.points, args.boxes, args.repeats)

@@ -20,7 +20,7 @@ def register_bench(bench_subparsers) -> None:
     p.add_argument("--scene", choices=("synthetic", "sim"), default="synthetic", help="ranging scene source")
     p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")
     p.add_argument("--frames", type=int, nargs="+", default=[1, 10], help="frames accumulated (0.1 s each)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="noise seeds (errors pooled)")
     p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run")
     p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run")
     p.add_argument("--repeats", type=int, default=300, help="timed frames in the speed run")

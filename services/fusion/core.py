@@ -79,6 +79,9 @@ class FusionConfig:
     # paper
     cone_deg: float = 1.0
     min_points: int = 5
+    # The paper's steps with one change: the cone starts at the camera centre (the true ray), not at
+    # the LiDAR origin. Not the paper; it isolates what the missing translation costs.
+    paper_true_ray: bool = False
     # robust
     box_shrink: float = 0.7  # keep the central fraction of the box's width and height
     ray_radius_m: float = 0.05  # lateral distance from the ray
@@ -260,10 +263,14 @@ def fuse_paper(
     extrinsic: Extrinsic,
     config: FusionConfig = FusionConfig(method="paper"),
 ) -> FusionResult:
-    """The paper's six steps for every box at once. ``points`` (N, 3) LiDAR frame, ``boxes`` (B, 4) xyxy."""
+    """The paper's six steps for every box at once. ``points`` (N, 3) LiDAR frame, ``boxes`` (B, 4) xyxy.
+
+    With ``config.paper_true_ray`` the cone and the ranges are taken from the camera centre
+    instead of the LiDAR origin (method name ``paper+ray``); everything else is unchanged.
+    """
     pts = _as_points(points)
     boxes = _as_boxes(boxes)
-    res = FusionResult.empty(len(boxes), "paper")
+    res = FusionResult.empty(len(boxes), "paper+ray" if config.paper_true_ray else "paper")
     pts = _finite_points(pts, res.stats)
     status, clipped = _box_status(boxes, camera.width, camera.height)
     res.status = status
@@ -279,7 +286,8 @@ def fuse_paper(
     r = ray_cam @ extrinsic.R
     r /= np.linalg.norm(r, axis=1, keepdims=True)
     # 3. points within the cone: cos(angle) = p.r / |p| >= cos(cone)
-    p = pts.astype(np.float64, copy=False)
+    origin = extrinsic.camera_centre_lidar if config.paper_true_ray else np.zeros(3)
+    p = pts.astype(np.float64, copy=False) - origin
     rng = np.linalg.norm(p, axis=1)
     valid = rng > 0
     cosang = (p @ r.T) / np.where(valid, rng, 1.0)[:, None]  # (N, B)
@@ -302,11 +310,11 @@ def fuse_paper(
     # 5. fewer than min_points: no position
     good = n2 >= config.min_points
     # 6. position = mean range times the direction
-    pos = d[:, None] * r
+    pos = origin + d[:, None] * r
     idx = live[good]
     res.position_lidar[idx] = pos[good]
     res.position_cam[idx] = pos[good] @ extrinsic.R.T + extrinsic.t
-    res.range_m[idx] = d[good]
+    res.range_m[idx] = np.linalg.norm(pos[good], axis=1)  # from the LiDAR origin (= d unless true ray)
     spread = np.sqrt(var2[good])
     res.spread_m[idx] = spread
     res.sigma_m[idx] = spread / np.sqrt(n2[good])

@@ -11,7 +11,8 @@ TRUTHS = np.array([[1.0, -0.045, 0.075], [1.5, -0.07, 0.18], [2.0, 0.085, -0.11]
 
 def test_bench_rows_side_by_side_and_the_baseline_cost():
     rows = accuracy(SyntheticRanging(baseline_m=0.08, truths=TRUTHS), frames=(1, 3), baseline_m=0.08)
-    assert [(r.method, r.frames) for r in rows] == [("paper", 1), ("paper", 3), ("robust", 1), ("robust", 3)]
+    assert [(r.method, r.frames) for r in rows] == [("paper", 1), ("paper", 3), ("paper+ray", 1), ("paper+ray", 3),
+                                                   ("robust", 1), ("robust", 3)]
     by = {(r.method, r.frames): r for r in rows}
     assert by[("robust", 3)].positioned == 1.0 and by[("robust", 3)].n_targets == 3
     assert np.all(by[("robust", 3)].mae_mm < 10)
