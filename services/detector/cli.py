@@ -103,10 +103,11 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         model, m, size = _eval_checkpoint(ckpt, data, None, args.batch, args.device)
         nc = model.cfg.nc
         model = model.cpu()
-        lat = torch_latency_ms(model, 640, repeats=args.latency_repeats)
+        lat = torch_latency_ms(model, args.latency_imgsz, repeats=args.latency_repeats)
         rows.append((model.cfg.name, count_params(model) / 1e6, count_flops(model, 640) / 1e9, m.mp, m.mr,
                      m.map50, m.map, lat, size, ckpt, nc))
-    lines = ["| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | latency@640/ms | FPS |",
+    lines = ["| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | "
+             f"latency@{args.latency_imgsz}/ms | FPS |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, p, g, P, R, m50, m, lat, *_ in rows:
         lines.append(f"| {name} | {p:.2f} | {g:.2f} | {100 * P:.1f} | {100 * R:.1f} | {100 * m50:.1f} | "
@@ -193,6 +194,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", default=None, help="also write the table to this file")
     p.add_argument("--reuse", action="store_true", help="reuse <out>/<name>/weights/best.pt when present")
     p.add_argument("--latency-repeats", type=int, default=20)
+    p.add_argument("--latency-imgsz", type=int, default=640)
     _add_train_args(p)
     p.set_defaults(func=_cmd_compare)
 

@@ -254,12 +254,14 @@ def main(svc: Service, backend: Any = None) -> None:
                 detect(job)
 
     def poll() -> None:
+        from zenoh import ZError
+
         same_cam: set[str] = set()  # detector instances known to work on this camera and source
         while not svc.wait(st.poll_ms / 1e3):
             try:
                 tokens = svc.bus.alive(keys.alive(st.robot, "detector", "*"), timeout=1.0)
                 replies = svc.bus.get(keys.status(st.robot, "detector", "*"), Status, timeout=1.0)
-            except Exception as exc:  # a closing session or a transient Zenoh error: try again next period
+            except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
                 svc.stats.inc("shard.poll_errors")
                 svc.log.debug("peer poll failed: %s", exc)
                 continue
