@@ -17,6 +17,7 @@ def test_bench_rows_side_by_side_and_the_baseline_cost():
     assert by[("robust", 3)].positioned == 1.0 and by[("robust", 3)].n_targets == 3
     assert np.all(by[("robust", 3)].mae_mm < 10)
     assert by[("paper", 3)].mae_mm[0] > 100  # the rotation-only ray ranges the wall behind
+    assert np.all(by[("paper+ray", 3)].mae_mm < 10)  # the same steps from the camera centre do not
     text = format_rows(rows)
     assert "robust" in text and "paper" in text
 
