@@ -87,6 +87,8 @@ services:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
 
+  # The simulated field: one scene URL for the camera, the virtual Mid-40 and the truth publisher,
+  # which build the same scene on the same host-time base and so agree without talking.
   lidar-sim:
     <<: *service
     profiles: [sim]
@@ -96,7 +98,7 @@ services:
     environment:
       CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447
       CABBAGE_SOURCE: virtual   # the virtual Mid-40 in the same process, over real UDP on loopback
-      CABBAGE_DEVICE_IP: 127.0.0.1
+      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "lidar"]
@@ -107,10 +109,22 @@ services:
     command: ["python", "-m", "services.camera"]
     env_file: [deploy/env/robot.env, deploy/env/camera.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SOURCE: "sim://field?fps=10"
+      CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
+
+  sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "services.sim"]
+    env_file: [deploy/env/robot.env, deploy/env/sim.env]
+    environment:
+      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
+      CABBAGE_TRUTH_FPS: "10"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "sim"]
 
   sync:
     <<: *service
@@ -137,7 +151,9 @@ services:
     command: ["python", "-m", "services.detector"]
     env_file: [deploy/env/robot.env, deploy/env/detector.env]
     environment:
-      CABBAGE_DEVICE: cuda
+      CABBAGE_INSTANCE: gpu
+      CABBAGE_BACKEND: torch
+      CABBAGE_DEVICE: "cuda:0"
     volumes:
       - ./runs:/app/runs:ro
     deploy:
@@ -154,6 +170,7 @@ services:
 
   fusion:
     <<: *service
+    profiles: [robot]
     command: ["python", "-m", "services.fusion"]
     env_file: [deploy/env/robot.env, deploy/env/fusion.env]
     environment:
@@ -161,6 +178,19 @@ services:
       CABBAGE_EXTRINSIC: ${CABBAGE_CALIB:-deploy/calib}/extrinsic.yaml
     volumes:
       - ./${CABBAGE_CALIB:-deploy/calib}:/app/${CABBAGE_CALIB:-deploy/calib}:ro
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]
+
+  # The same fusion with the simulator's rig (deploy/calib/sim: `cabbage fusion sim-calib`, in the image).
+  fusion-sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "services.fusion"]
+    env_file: [deploy/env/robot.env, deploy/env/fusion.env, deploy/env/sim.env]
+    environment:
+      CABBAGE_CAMERA_INFO: deploy/calib/sim/camera_info.yaml
+      CABBAGE_EXTRINSIC: deploy/calib/sim/extrinsic.yaml
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]

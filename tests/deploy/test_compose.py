@@ -136,7 +136,7 @@ def test_profiles_swap_the_sensors_and_leave_the_pipeline():
         return sorted(n for n, s in svc.items() if not s.get("profiles") or set(s["profiles"]) & set(profiles))
 
     assert active("robot") == ["camera", "detector", "fusion", "lidar", "router", "sync"]
-    assert active("sim") == ["camera-sim", "detector", "fusion", "lidar-sim", "router", "sync"]
+    assert active("sim") == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "router", "sim", "sync"]
     assert "detector-gpu" in active("sim", "gpu")
     gpu = svc["detector-gpu"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"] and "gpu" in svc["detector-gpu"]["profiles"]
@@ -161,7 +161,24 @@ def test_the_stack_launcher_reads_the_same_graph():
     """`cabbage up` (services/stack) loads this file: every node keeps its command and settings."""
     graph = pytest.importorskip("services.stack.graph", reason="services.stack is not there yet")
     nodes = {n.name: n for n in graph.load_graph(COMPOSE, ["sim"], env={})}
-    assert sorted(nodes) == ["camera-sim", "detector", "fusion", "lidar-sim", "router", "sync"]
+    assert sorted(nodes) == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "router", "sim", "sync"]
     assert nodes["router"].command[:3] == ["python", "-m", "services.router"]
-    assert nodes["camera-sim"].env["CABBAGE_SOURCE"].startswith("sim://")
+    scene = nodes["camera-sim"].env["CABBAGE_SOURCE"]
+    assert scene.startswith("sim://") and nodes["sim"].env["CABBAGE_SIM_URL"] == scene  # one field for all
     assert graph.load_graph(COMPOSE, ["sim"], env={})[0].name == "router"  # started first
+
+
+def test_sim_calibration_is_the_simulators_rig(tmp_path):
+    """deploy/calib/sim is what `cabbage fusion sim-calib` writes now: the sim's rig has not drifted."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "fusion", "sim-calib", "--out", str(tmp_path)],
+                         cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr
+    for name in ("camera_info.yaml", "extrinsic.yaml"):
+        committed = yaml.safe_load((REPO / "deploy" / "calib" / "sim" / name).read_text())
+        assert yaml.safe_load((tmp_path / name).read_text()) == committed, \
+            f"deploy/calib/sim/{name} is stale: run `cabbage fusion sim-calib --out deploy/calib/sim`"
+    env = _env_of(_services()["fusion-sim"])
+    assert env["CABBAGE_CAMERA_INFO"] == "deploy/calib/sim/camera_info.yaml"

@@ -110,7 +110,7 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine):
             assert all(c.status == "running" for c in containers), \
                 {c.name: c.logs(tail=20).decode(errors="replace") for c in containers if c.status != "running"}
             time.sleep(2)
-        fusion = next(c for c in containers if c.name.endswith("-fusion"))
+        fusion = next(c for c in containers if c.name.endswith("-fusion-sim"))
         rc, out = fusion.exec_run(["python", "-c", COUNT_OBJECTS, "10"])
         assert rc == 0, out.decode(errors="replace")
         frames, objects = map(int, out.split())
