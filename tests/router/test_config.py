@@ -102,3 +102,35 @@ def test_client_config_falls_back_to_the_loopback_endpoint(tmp_path):
                     .replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{port}"'))
     with zenoh.open(rconf) as router, zenoh.open(zenoh.Config.from_file(str(path))) as client:
         assert str(router.zid()) in [str(z) for z in client.info.routers_zid()]
+
+
+def test_make_certs_gives_what_the_router_and_the_farm_need(certs):
+    import stat
+    import subprocess
+
+    def text(name: str) -> str:
+        return subprocess.run(["openssl", "x509", "-in", str(certs / name), "-noout", "-subject", "-ext",
+                               "subjectAltName,extendedKeyUsage,basicConstraints"],
+                              capture_output=True, text=True, check=True).stdout
+
+    router, farm = text("router.pem"), text("farm.pem")
+    assert "CN=cabbage-router" in router.replace(" = ", "=") and "IP Address:127.0.0.1" in router
+    assert "TLS Web Server Authentication" in router and "CA:FALSE" in router
+    assert "CN=cabbage-farm" in farm.replace(" = ", "=") and "TLS Web Client Authentication" in farm
+    assert "TLS Web Server Authentication" not in farm
+    for key in ("ca.key", "router.key", "farm.key"):
+        assert stat.S_IMODE((certs / key).stat().st_mode) == 0o600, f"{key} is readable by others"
+        assert (certs / key).read_text().startswith("-----BEGIN PRIVATE KEY-----")  # PKCS#8, what rustls reads
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(certs / "ca.pem"), str(certs / "router.pem"),
+                             str(certs / "farm.pem")], capture_output=True, text=True, check=False)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_private_keys_are_ignored_by_git():
+    import subprocess
+
+    from shared.testing import REPO
+
+    for path in ("deploy/certs/farm.key", "deploy/certs/ca.pem", "deploy/zenoh/stray.key"):
+        out = subprocess.run(["git", "check-ignore", "-q", path], cwd=REPO, check=False)
+        assert out.returncode == 0, f"{path} is not ignored by git"
