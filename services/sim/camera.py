@@ -8,6 +8,8 @@ URL: ``sim://field?seed=0&stage=0.5&speed=0.5&fps=10&scale=1&start_ns=0&config=s
 ``stage``      field growth stage 0-1 (default 0.5)
 ``speed``      robot speed m/s (default 0.5)
 ``weeds``      weeds per square metre
+``rows``       number of crop rows (default 5)
+``length``     field length in metres (default 12; the robot starts over at its end)
 ``fps``        camera frame rate (default 10)
 ``scale``      camera resolution factor (1 = 1624 x 1240)
 ``start_ns``   host time (ns) of scene time 0; default 0 (the epoch), which every process shares
@@ -32,7 +34,7 @@ from services.sim.errors import SimConfigError
 from services.sim.render import CameraRenderer
 from services.sim.sim import FieldSim, ScenePointSource
 
-_QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows"}
+_QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows", "length"}
 
 
 def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
@@ -60,7 +62,8 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
         if "seed" in q:
             doc["seed"] = int(q["seed"])
         for key, (section, field) in {"stage": ("field", "stage"), "weeds": ("field", "weeds_per_m2"),
-                                      "rows": ("field", "rows"), "speed": ("robot", "speed_mps")}.items():
+                                      "rows": ("field", "rows"), "length": ("field", "length_m"),
+                                      "speed": ("robot", "speed_mps")}.items():
             if key in q:
                 doc.setdefault(section, {})[field] = float(q[key]) if key != "rows" else int(q[key])
         opts = {"fps": float(q.get("fps", 10.0)), "scale": float(q.get("scale", 1.0)),

@@ -135,32 +135,51 @@ class CameraRenderer:
         keep &= np.abs(pc[:, 1]) <= np.maximum(z, 0) * ty + 1.5 * r
         return np.nonzero(keep)[0]
 
-    def render(self, t_s: float, effects: CameraEffects | None = None, with_truth: bool = True) -> Frame:
-        """Render the frame at scene time ``t_s`` (the middle of the exposure)."""
-        sc, K = self.scene, self.K
-        fx = effects or self.effects
-        pose = sc.kin.camera_pose(t_s)
-        img, ground_centre = self._soil(pose)
-        ids = np.zeros((K.height, K.width), np.uint16)
+    def _outlines(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """Ellipsoids in view (far to near) and their outlines in pixels, (m,) and (m, _K, 2)."""
+        K, es = self.K, self.scene.ell
         owners = self._visible_owners(pose)
-        es = sc.ell
         sel = es.owner_ell[owners].ravel()
         sel = sel[sel >= 0]
+        if not len(sel):
+            return sel, np.zeros((0, _K, 2))
+        X, ok = silhouettes(es.centre[sel], es.A[sel], es.A_inv[sel], pose.origin)
+        P = unrotate(X - pose.origin, pose.R)  # camera frame
+        ok &= (P[..., 2] > 0.02).all(axis=1)
+        uv = np.stack([K.fx * P[..., 0] / P[..., 2] + K.cx, K.fy * P[..., 1] / P[..., 2] + K.cy], -1)
+        sel, uv = sel[ok], uv[ok]
+        depth = np.linalg.norm(es.centre[sel] - pose.origin, axis=1)
+        order = np.argsort(-depth, kind="stable")
+        return sel[order], uv[order]
+
+    def render(self, t_s: float, effects: CameraEffects | None = None, with_truth: bool = True) -> Frame:
+        """Render the frame at scene time ``t_s`` (the middle of the exposure)."""
+        K = self.K
+        fx = effects or self.effects
+        pose = self.scene.kin.camera_pose(t_s)
+        img, ground_centre = self._soil(pose)
+        ids = np.zeros((K.height, K.width), np.uint16)
+        sel, uv = self._outlines(pose)
         boxes: list[BoxTruth] = []
         if len(sel):
-            X, ok = silhouettes(es.centre[sel], es.A[sel], es.A_inv[sel], pose.origin)
-            P = unrotate(X - pose.origin, pose.R)  # camera frame
-            ok &= (P[..., 2] > 0.02).all(axis=1)
-            uv = np.stack([K.fx * P[..., 0] / P[..., 2] + K.cx, K.fy * P[..., 1] / P[..., 2] + K.cy], -1)
-            sel, uv = sel[ok], uv[ok]
-            depth = np.linalg.norm(es.centre[sel] - pose.origin, axis=1)
-            order = np.argsort(-depth, kind="stable")
-            sel, uv = sel[order], uv[order]
             self._paint(img, ids, sel, uv, pose)
             if with_truth:
                 boxes = self._boxes(ids, sel, uv)
         img = self._camera_effects(img, fx, pose, ground_centre, t_s)
         return Frame(bgr=img, ids=ids, t_s=t_s, pose=pose, boxes=boxes)
+
+    def truth_boxes(self, t_s: float) -> list[BoxTruth]:
+        """The boxes `render` would report at ``t_s``, without drawing the colour image (cheaper)."""
+        pose = self.scene.kin.camera_pose(t_s)
+        ids = np.zeros((self.K.height, self.K.width), np.uint16)
+        sel, uv = self._outlines(pose)
+        if not len(sel):
+            return []
+        owner = self.scene.ell.owner[sel] + 1
+        pts = np.round(uv * 4).astype(np.int32) >> 2
+        for j in range(len(sel)):
+            cv2.fillPoly(ids, [pts[j]], int(owner[j]))
+        return self._boxes(ids, sel, uv)
 
     def _paint(self, img: np.ndarray, ids: np.ndarray, sel: np.ndarray, uv: np.ndarray, pose: Pose) -> None:
         sc, K = self.scene, self.K

@@ -20,7 +20,7 @@ import numpy as np
 
 from services.sim.config import SimConfig
 from services.sim.geometry import RigKinematics
-from services.sim.raycast import EllipsoidSet, HeightField, intersect_ellipsoids
+from services.sim.raycast import EllipsoidSet, HeightField
 
 STAGES = ("seedling", "rosette", "heading", "harvest")
 STAGE_EDGES = (0.15, 0.45, 0.75)
@@ -325,17 +325,35 @@ def _soil_texture(cfg: SimConfig, rng: np.random.Generator, hf: HeightField, ell
 
 
 def _self_shadow(ell: EllipsoidSet, sun: np.ndarray) -> np.ndarray:
-    """Fraction (0-1) of each part in the shadow of other parts, from three probes per part."""
+    """Fraction (0-1) of each part in the shadow of the other parts of its own plant.
+
+    Three probes per part (centre and along the midrib) look towards the sun; only the plant's own
+    parts are tested, which keeps this (parts x parts-per-plant) instead of (parts x all parts).
+    Shadows that neighbours cast on the soil are in the soil texture; neighbours shading each
+    other's leaves are left out.
+    """
     m = len(ell.centre)
     if not m:
         return np.zeros(0)
     probes = ell.centre[:, None] + np.array([0.0, 0.6, -0.6])[None, :, None] * ell.A[:, :, 0][:, None, :]
-    o = probes.reshape(-1, 3) + 0.004 * sun
-    d = np.broadcast_to(sun, o.shape).copy()
-    _, hit = intersect_ellipsoids(ell, o, d)
-    own = np.repeat(np.arange(m), 3)
-    blocked = (hit >= 0) & (hit != own)
-    return blocked.reshape(m, 3).mean(axis=1)
+    o = probes.reshape(-1, 3) + 0.004 * sun  # (3m, 3)
+    probe_part = np.repeat(np.arange(m), 3)
+    others = ell.owner_ell[ell.owner[probe_part]]  # (3m, W) parts of the same plant
+    pi = np.repeat(np.arange(len(o)), others.shape[1])
+    ei = others.ravel()
+    keep = (ei >= 0) & (ei != probe_part[pi])
+    pi, ei = pi[keep], ei[keep]
+    op = np.einsum("pij,pj->pi", ell.A_inv[ei], o[pi] - ell.centre[ei])
+    dp = np.einsum("pij,j->pi", ell.A_inv[ei], sun)
+    a = (dp * dp).sum(1)
+    b = (op * dp).sum(1)
+    c = (op * op).sum(1) - 1.0
+    disc = b * b - a * c
+    far = (-b + np.sqrt(np.maximum(disc, 0.0))) / a
+    blocked = (disc >= 0) & (far > 0)  # the sunward ray crosses that part
+    hit = np.zeros(len(o), bool)
+    hit[pi[blocked]] = True
+    return hit.reshape(m, 3).mean(axis=1)
 
 
 def build_scene(cfg: SimConfig) -> Scene:

@@ -1,0 +1,76 @@
+"""``python -m services.sim``: publish the simulator's ground truth on the ``sim/truth`` key.
+
+The truth follows the same grid of host-time instants as the simulated camera (``start_ns + k /
+fps``), so each ``SimTruth`` carries the stamp of the image it describes; with the same ``sim_url``
+as the camera service and the virtual Mid-40, all three describe one field at one time. Boxes and
+occluded fractions come from the camera's view at that instant (the id buffer only, no colour
+image). Counters: ``truth.published``, ``truth.skipped`` (instants the worker was too slow for).
+"""
+
+from __future__ import annotations
+
+import time
+
+from pydantic import Field
+
+from services.sim.camera import parse_sim_url, shared_sim
+from services.sim.errors import SimError
+from services.sim.render import CameraRenderer
+from services.sim.sim import FieldSim
+from shared import keys
+from shared.schemas import Header, PlantTruth, SimTruth
+from shared.service import Service
+from shared.settings import ServiceSettings
+
+
+class SimSettings(ServiceSettings):
+    """Settings of ``python -m services.sim`` (environment ``CABBAGE_<FIELD>``)."""
+
+    sim_url: str = Field("sim://field", description="the scene (same URL as the camera source and the virtual Mid-40)")
+    truth_fps: float = Field(10.0, gt=0, le=100, description="truth messages per second (match the camera's fps)")
+    with_boxes: bool = Field(True, description="add image boxes and occlusion (costs an id-buffer render)")
+
+
+def truth_message(sim: FieldSim, renderer: CameraRenderer | None, stamp_ns: int, seq: int) -> SimTruth:
+    """The ``SimTruth`` of host instant ``stamp_ns``."""
+    t = float(sim.scene_time(stamp_ns))
+    boxes = renderer.truth_boxes(t) if renderer is not None else None
+    plants = [PlantTruth(**d) for d in sim.truth(t, boxes)]
+    info = sim.info(t)
+    info["stage_names"] = {str(k): v for k, v in info["stage_names"].items()}
+    info["has_head"] = {str(k): v for k, v in info["has_head"].items()}
+    return SimTruth(header=Header(stamp_ns=int(stamp_ns), frame_id="field", seq=seq), plants=plants, info=info)
+
+
+def main(svc: Service) -> None:
+    st: SimSettings = svc.settings  # type: ignore[assignment]
+    cfg, opts = parse_sim_url(st.sim_url)
+    sim = shared_sim(cfg, opts["start_ns"])
+    renderer = CameraRenderer(sim.scene) if st.with_boxes else None
+    pub = svc.publisher(keys.sim_truth(st.robot), SimTruth, qos="block", name="truth")
+    period = int(round(1e9 / st.truth_fps))
+    svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
+
+    def worker() -> None:
+        seq = 0
+        nxt = (time.time_ns() - sim.start_ns) // period + 1
+        while not svc.stopping:
+            due = sim.start_ns + nxt * period
+            wait = (due - time.time_ns()) / 1e9
+            if wait > 0 and svc.wait(wait):
+                break
+            try:
+                msg = truth_message(sim, renderer, due, seq)
+            except (SimError, ValueError) as exc:  # bad state for one instant: count it, go on
+                svc.stats.inc("truth.errors")
+                svc.log.error("truth at %d: %s", due, exc)
+            else:
+                pub.put(msg)
+                svc.stats.inc("truth.published")
+                seq += 1
+            now_slot = (time.time_ns() - sim.start_ns) // period
+            if now_slot > nxt:
+                svc.stats.inc("truth.skipped", int(now_slot - nxt))
+            nxt = max(nxt + 1, now_slot + 1)
+
+    svc.thread(worker, "truth")

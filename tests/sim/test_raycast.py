@@ -1,0 +1,141 @@
+"""Ray hits against analytic planes, spheres and a rotated ellipsoid; bad rays get named errors."""
+
+import numpy as np
+import pytest
+
+from services.sim.errors import RayInputError
+from services.sim.raycast import EllipsoidSet, HeightField, check_rays, intersect_ellipsoids, intersect_heightfield
+
+
+def _random_down_rays(rng, n):
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = -np.abs(d[:, 2]) - 0.2
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _grid(fn, res=0.005, x0=-3.0, y0=-3.0, n=1201):
+    x = x0 + np.arange(n) * res
+    y = y0 + np.arange(n) * res
+    X, Y = np.meshgrid(x, y)
+    return HeightField(z=fn(X, Y).astype(np.float32), x0=x0, y0=y0, res=res)
+
+
+def test_flat_plane_hits_are_exact():
+    rng = np.random.default_rng(1)
+    hf = _grid(lambda X, Y: np.full_like(X, 0.02))
+    o = np.column_stack([rng.uniform(-0.5, 0.5, 2000), rng.uniform(-0.5, 0.5, 2000), rng.uniform(0.3, 1.5, 2000)])
+    d = _random_down_rays(rng, 2000)
+    t = intersect_heightfield(hf, o, d)
+    expected = (o[:, 2] - 0.02) / -d[:, 2]
+    inside = np.all(np.abs((o + expected[:, None] * d)[:, :2]) < 2.9, axis=1)
+    assert inside.sum() > 1500
+    np.testing.assert_allclose(t[inside], expected[inside], atol=1e-9)
+
+
+def test_tilted_plane_hits_match_the_analytic_intersection():
+    rng = np.random.default_rng(2)
+    a, b, c = 0.08, -0.05, 0.01
+    hf = _grid(lambda X, Y: a * X + b * Y + c)
+    o = np.column_stack([rng.uniform(-0.5, 0.5, 2000), rng.uniform(-0.5, 0.5, 2000), rng.uniform(0.5, 1.5, 2000)])
+    d = _random_down_rays(rng, 2000)
+    # o_z + t d_z = a (o_x + t d_x) + b (o_y + t d_y) + c
+    expected = (a * o[:, 0] + b * o[:, 1] + c - o[:, 2]) / (d[:, 2] - a * d[:, 0] - b * d[:, 1])
+    hit = o + expected[:, None] * d
+    inside = np.all(np.abs(hit[:, :2]) < 2.9, axis=1)
+    t = intersect_heightfield(hf, o, d)
+    # The lookup sits on a 1/32-cell lattice (0.16 mm here): allow a quarter millimetre.
+    np.testing.assert_allclose(t[inside], expected[inside], atol=2.5e-4)
+
+
+def test_rays_that_never_come_down_miss_the_ground():
+    hf = _grid(lambda X, Y: np.zeros_like(X))
+    d = np.array([[1.0, 0, 0.0], [0, 0.6, 0.8]])
+    assert np.isnan(intersect_heightfield(hf, np.array([0, 0, 1.0]), d)).all()
+
+
+def _spheres(rng, n):
+    centre = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(0, 0.5, n)])
+    r = rng.uniform(0.02, 0.15, n)
+    A = r[:, None, None] * np.eye(3)[None]
+    owner = rng.integers(0, max(n // 4, 1), n)
+    return centre, r, EllipsoidSet(centre=centre, A=A, owner=owner, n_owners=int(owner.max()) + 1)
+
+
+def test_sphere_hits_match_the_closed_form_first_root():
+    rng = np.random.default_rng(3)
+    centre, r, es = _spheres(rng, 60)
+    n = 4000
+    o = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), np.full(n, 2.0)])
+    # Aim half the rays at a sphere so many hit; the rest go anywhere.
+    target = centre[rng.integers(0, len(centre), n)] + rng.normal(0, 0.08, (n, 3))
+    d = np.where(rng.random((n, 1)) < 0.5, target - o, _random_down_rays(rng, n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, idx = intersect_ellipsoids(es, o, d)
+    # Closed form per (ray, sphere): t = -b - sqrt(b^2 - c) with b = d.(o - c), c = |o - c|^2 - r^2.
+    oc = o[:, None, :] - centre[None]
+    bb = np.einsum("nk,nmk->nm", d, oc)
+    cc = np.einsum("nmk,nmk->nm", oc, oc) - r[None] ** 2
+    disc = bb * bb - cc
+    with np.errstate(invalid="ignore"):
+        tt = -bb - np.sqrt(disc)
+    tt = np.where((disc >= 0) & (tt > 0), tt, np.inf)
+    best = tt.min(axis=1)
+    hit = np.isfinite(best)
+    assert 0.3 < hit.mean() < 0.95
+    np.testing.assert_array_equal(np.isfinite(t), hit)
+    np.testing.assert_allclose(t[hit], best[hit], atol=1e-9)
+    np.testing.assert_array_equal(idx[hit], tt.argmin(axis=1)[hit])
+
+
+def test_rotated_ellipsoid_hit_lies_on_its_surface_and_matches_a_transformed_sphere():
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    A = q @ np.diag([0.3, 0.1, 0.02])
+    c = np.array([0.2, -0.1, 0.3])
+    es = EllipsoidSet(centre=c[None], A=A[None], owner=np.array([0]), n_owners=1)
+    o = np.array([0.0, 0.0, 2.0])
+    g = rng.normal(size=(500, 3))
+    inner = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.uniform(0, 0.9, (500, 1))
+    d = c + inner @ A.T - o  # every ray aims at a point inside the ellipsoid
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, idx = intersect_ellipsoids(es, o, d)
+    assert np.isfinite(t).all() and (idx == 0).all()
+    p = o + t[:, None] * d
+    u = np.linalg.solve(A, (p - c).T).T
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0, atol=1e-9)
+    # The first root: just before the hit the ray is still outside.
+    u_before = np.linalg.solve(A, (p - 1e-4 * d - c).T).T
+    assert (np.linalg.norm(u_before, axis=1) > 1.0).all()
+    # Aimed well outside it (|u| = 1.5 in every direction seen from o), rays pass by.
+    miss = c + 1.5 * (g / np.linalg.norm(g, axis=1, keepdims=True)) @ A.T - o
+    t2, _ = intersect_ellipsoids(es, o, miss / np.linalg.norm(miss, axis=1, keepdims=True))
+    u_far = np.linalg.solve(A, (o - c))
+    assert np.linalg.norm(u_far) > 1.5 and np.isnan(t2).mean() > 0.3
+
+
+def test_moving_origins_are_culled_conservatively():
+    """Origins spread along a line (a moving robot) still find every hit the brute force finds."""
+    rng = np.random.default_rng(5)
+    centre, r, es = _spheres(rng, 80)
+    n = 3000
+    o = np.column_stack([np.linspace(-0.3, 0.3, n), np.zeros(n), np.full(n, 1.8)])
+    d = _random_down_rays(rng, n)
+    t, _ = intersect_ellipsoids(es, o, d)
+    oc = o[:, None, :] - centre[None]
+    bb = np.einsum("nk,nmk->nm", d, oc)
+    cc = np.einsum("nmk,nmk->nm", oc, oc) - r[None] ** 2
+    disc = bb * bb - cc
+    with np.errstate(invalid="ignore"):
+        tt = np.where((disc >= 0) & (-bb - np.sqrt(disc) > 0), -bb - np.sqrt(np.maximum(disc, 0)), np.inf)
+    best = tt.min(axis=1)
+    np.testing.assert_array_equal(np.isfinite(t), np.isfinite(best))
+
+
+@pytest.mark.parametrize("dirs, what", [
+    (np.zeros((4, 2)), "shape"),
+    (np.array([[np.nan, 0.0, 1.0]]), "NaN"),
+    (np.array([[0.0, 0.0, 0.0]]), "zero-length"),
+])
+def test_bad_rays_raise_a_named_error(dirs, what):
+    with pytest.raises(RayInputError, match=what):
+        check_rays(np.zeros(3), dirs)
