@@ -39,6 +39,7 @@ class RouterSettings(ServiceSettings):
     router_config: str = Field(DEFAULT_CONFIG, description="the router's Zenoh JSON5 config file (--config)")
     tls_dir: str | None = Field(None, description="directory with ca.pem, router.pem, router.key "
                                                    "(replaces the certificate paths of the file)")
+    links_period_s: float = Field(2.0, gt=0, description="seconds between reads of who is connected")
     # zenoh_listen (CABBAGE_ZENOH_LISTEN), when set, replaces the file's listen endpoints.
 
 
@@ -110,18 +111,73 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
     return conf
 
 
+def summarise_links(entries: list[tuple[str, dict]]) -> list[dict[str, Any]]:
+    """Who is connected, from the router's admin space (``@/<zid>/session/transport/unicast/**``).
+
+    ``entries`` are (key, JSON value) pairs; transports give the remote's zid and kind, their links
+    the endpoint and, over mTLS, the certificate common name (``auth_identifier``). Returns one dict
+    per link: zid, whatami, protocol, remote endpoint, identity (None without a certificate).
+    """
+    kinds = {}
+    links = []
+    for key, value in entries:
+        parts = key.split("/")
+        if "unicast" not in parts:
+            continue
+        rest = parts[parts.index("unicast") + 1:]
+        if len(rest) == 1:
+            kinds[rest[0]] = value.get("whatami")
+        elif len(rest) == 3 and rest[1] == "link":
+            dst = str(value.get("dst") or "")
+            links.append({"zid": rest[0], "protocol": dst.split("/", 1)[0], "remote": dst,
+                          "identity": value.get("auth_identifier")})
+    for link in links:
+        link["whatami"] = kinds.get(link["zid"])
+    return sorted(links, key=lambda d: (d["protocol"], d["remote"]))
+
+
 def main(svc: Service) -> None:
-    """Service body: the session is the router; report what it listens on and who is connected."""
+    """Service body: the session is the router; report what it listens on and who is connected.
+
+    A worker reads the router's own admin space every ``links_period_s`` (never from the status
+    callback, which runs on a Zenoh thread) and logs every link that comes or goes, with the
+    certificate identity of TLS links: who of the farm is connected shows in the log and the status.
+    """
     import zenoh
 
     session = svc.bus.session
     conf_path = svc.settings.router_config
     listen = _get(zenoh.Config.from_file(svc.settings.zenoh_config), "listen/endpoints") or []
+    links: list[dict[str, Any]] = []
+    selector = f"@/{session.zid()}/session/transport/unicast/**"
+
+    def poll() -> None:
+        nonlocal links
+        known: dict[str, dict] = {}
+        while not svc.wait(svc.settings.links_period_s):
+            entries = []
+            for reply in session.get(selector, timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        entries.append((str(reply.ok.key_expr), json.loads(reply.ok.payload.to_string())))
+                    except ValueError:
+                        svc.stats.inc("admin.malformed")
+            now = {d["remote"]: d for d in summarise_links(entries)}
+            for remote in now.keys() - known.keys():
+                d = now[remote]
+                svc.log.info("link up: %s %s from %s%s", d["whatami"], d["zid"], remote,
+                             f" (certificate {d['identity']})" if d["identity"] else "")
+            for remote in known.keys() - now.keys():
+                svc.log.info("link down: %s from %s", known[remote]["zid"], remote)
+            known = now
+            links = list(now.values())
 
     def info() -> dict[str, Any]:
+        current = links
         return {"zid": str(session.zid()), "config": conf_path, "listen": listen,
                 "routers": [str(z) for z in session.info.routers_zid()],
-                "peers": [str(z) for z in session.info.peers_zid()]}
+                "links": current, "tls_identities": sorted({d["identity"] for d in current if d["identity"]})}
 
     svc.add_info(info)
+    svc.thread(poll, "router-links")
     svc.log.info("router %s listening on %s", session.zid(), ", ".join(listen) or "(nothing)")

@@ -134,3 +134,18 @@ def test_private_keys_are_ignored_by_git():
     for path in ("deploy/certs/farm.key", "deploy/certs/ca.pem", "deploy/zenoh/stray.key"):
         out = subprocess.run(["git", "check-ignore", "-q", path], cwd=REPO, check=False)
         assert out.returncode == 0, f"{path} is not ignored by git"
+
+
+def test_summarise_links_pairs_transports_and_links():
+    from services.router.service import summarise_links
+
+    z = "@/abc/session/transport/unicast"
+    entries = [(f"{z}/c1", {"zid": "c1", "whatami": "client"}),
+               (f"{z}/c1/link/1", {"src": "tls/0.0.0.0:7448", "dst": "tls/10.0.0.9:50000", "auth_identifier": "cabbage-farm"}),
+               (f"{z}/c2", {"zid": "c2", "whatami": "client"}),
+               (f"{z}/c2/link/7", {"src": "tcp/0.0.0.0:7447", "dst": "tcp/172.18.0.4:40000", "auth_identifier": None}),
+               ("@/abc/router/linkstate/routers", {})]
+    assert summarise_links(entries) == [
+        {"zid": "c2", "protocol": "tcp", "remote": "tcp/172.18.0.4:40000", "identity": None, "whatami": "client"},
+        {"zid": "c1", "protocol": "tls", "remote": "tls/10.0.0.9:50000", "identity": "cabbage-farm", "whatami": "client"},
+    ]

@@ -236,3 +236,17 @@ def test_the_farm_resumes_after_the_robot_router_restarts(certs, tmp_path):
             out = farm.communicate(timeout=10)[0].decode(errors="replace")
             assert farm.returncode == 0, out
         r.stop()
+
+
+def test_router_status_names_the_farm_certificate_of_a_live_link(router, robot, certs):
+    with tls_client(router, certs, certs):
+        def farm_listed() -> bool:
+            st = robot.get(keys.status(ROBOT, "router", "0"), Status, 1.0)
+            return bool(st) and st[0][1].info["tls_identities"] == ["cabbage-farm"]
+
+        assert wait_for(farm_listed, 10, step=0.2), router.text()
+        st = robot.get(keys.status(ROBOT, "router", "0"), Status, 1.0)[0][1]
+        kinds = {(d["protocol"], d["whatami"]) for d in st.info["links"]}
+        assert ("tls", "client") in kinds and ("tcp", "client") in kinds
+    assert wait_for(lambda: "link down" in router.text(), 10)
+    assert "(certificate cabbage-farm)" in router.text()
