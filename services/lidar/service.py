@@ -23,7 +23,7 @@ from shared.settings import ServiceSettings
 from .clock import MODE_NAMES
 from .driver import DriverConfig, LiveSource
 from .frames import Frame
-from .lvx import LvxSource
+from .lvx import LvxFormatError, LvxSource
 from .pipeline import LidarPipeline
 from .protocol import DISCOVERY_PORT
 
@@ -86,11 +86,24 @@ def clock_message(pipe: LidarPipeline, frame_id: str, seq: int) -> ClockState:
     )
 
 
+class LidarSourceError(RuntimeError):
+    """The configured source cannot be opened (a port in use, a missing or malformed .lvx file)."""
+
+
 def make_source(s: LidarSettings, stop_event: threading.Event | None = None):
     """The packet source the settings name; ``stop_event`` ends its iteration."""
+    try:
+        return _make_source(s, stop_event)
+    except (OSError, LvxFormatError) as exc:
+        what = f".lvx file {s.lvx_path}" if s.source == "lvx" else (
+            f"UDP ports (discovery {s.discovery_port}, command {s.host_cmd_port}, data {s.host_data_port} on {s.bind_ip})")
+        raise LidarSourceError(f"cannot open {what}: {exc}") from exc
+
+
+def _make_source(s: LidarSettings, stop_event: threading.Event | None):
     if s.source == "lvx":
         if not s.lvx_path:
-            raise ValueError("source=lvx needs lvx_path")
+            raise LidarSourceError("source=lvx needs lvx_path")
         return LvxSource(s.lvx_path, realtime=s.lvx_realtime, loop=s.lvx_loop, stop_event=stop_event)
     return LiveSource(DriverConfig(
         broadcast_code=s.broadcast_code, device_ip=s.device_ip, device_cmd_port=s.device_cmd_port,
