@@ -165,6 +165,7 @@ def test_cli_virtual_broadcasts_over_udp():
 
 def test_unopenable_source_is_a_clear_error(tmp_path):
     env = peer_env(None, (), CABBAGE_SOURCE="lvx", CABBAGE_LVX_PATH=str(tmp_path / "missing.lvx"))
-    out = subprocess.run([".venv/bin/python", "-m", "services.lidar"], env=env, capture_output=True, timeout=30)
+    out = subprocess.run([".venv/bin/python", "-m", "services.lidar"], env=env, capture_output=True, timeout=30,
+                         check=False)
     assert out.returncode == 2
     assert b"cannot open .lvx file" in out.stderr and b"missing.lvx" in out.stderr
