@@ -149,6 +149,10 @@ class Farm:
             self.stats.inc("bad_key")
             log.warning("dropped message on %s: %s", exc.key, exc.reason)
             return
+        except sqlite3.Error as exc:  # disk full, file removed, locked too long: count it, keep receiving
+            self.stats.inc("db_errors")
+            log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
+            return
         self.stats.inc("frames")
         self.stats.inc("objects", n)
         self.stats.observe("robot_to_farm", (raw.recv_ns - msg.header.stamp_ns) / 1e6)
@@ -183,7 +187,8 @@ def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm")
                   f"{s.mean_score:.2f}", sigma, last)
     c = stats.counters()
     lat = stats.latencies().get("robot_to_farm")
-    parts = [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "dropped") if k in c]
+    parts = [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "db_errors", "dropped")
+             if k in c]
     if lat:
         parts.append(f"robot→farm p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms")
     classes = store.class_counts()

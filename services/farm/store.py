@@ -8,6 +8,7 @@ nothing of Zenoh. One row per object in ``objects`` and one per received message
 from __future__ import annotations
 
 import sqlite3
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,11 +96,37 @@ class StreamSummary:
         return (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
 
 
+@dataclass
+class _Totals:
+    """Running totals of one robot camera (what the live summary shows, without a table scan)."""
+
+    frames: int = 0
+    objects: int = 0
+    located: int = 0
+    first_ns: int = 0
+    last_ns: int = 0
+    score_sum: float = 0.0
+    sigma_sum: float = 0.0
+    sigma_n: int = 0
+
+    def summary(self, robot: str, cam: str) -> StreamSummary:
+        return StreamSummary(robot=robot, cam=cam, frames=self.frames, objects=self.objects, located=self.located,
+                             first_ns=self.first_ns, last_ns=self.last_ns,
+                             mean_score=self.score_sum / self.objects if self.objects else 0.0,
+                             mean_sigma_mm=1000.0 * self.sigma_sum / self.sigma_n if self.sigma_n else None)
+
+
 class ObjectStore:
-    """SQLite store of fusion results. ``with ObjectStore(path) as st: st.add(key, msg)``."""
+    """SQLite store of fusion results. ``with ObjectStore(path) as st: st.add(key, msg)``.
+
+    Safe to share between the thread that files messages and one that shows the summary: calls are
+    serialised by a lock, and the summary comes from running totals (loaded from the file at open),
+    so a live view costs nothing however large the file grows.
+    """
 
     def __init__(self, path: str | Path = ":memory:"):
         self.path = str(path)
+        self._lock = threading.Lock()
         # The farm writes from its subscription worker and reads from the display thread.
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         if self.path != ":memory:":
@@ -115,6 +142,15 @@ class ObjectStore:
             self._db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         elif int(row[0]) != SCHEMA_VERSION:
             raise StoreError(self.path, f"database schema v{row[0]}, this farm writes v{SCHEMA_VERSION}")
+        self._totals: dict[tuple[str, str], _Totals] = {}
+        self._classes: dict[str, int] = {}
+        for st in self.summary_from_db():
+            t = self._totals[(st.robot, st.cam)] = _Totals(st.frames, st.objects, st.located, st.first_ns, st.last_ns)
+            t.score_sum = st.mean_score * st.objects
+            t.sigma_n = self._db.execute("SELECT COUNT(sigma_m) FROM objects WHERE robot=? AND cam=?",
+                                         (st.robot, st.cam)).fetchone()[0]
+            t.sigma_sum = (st.mean_sigma_mm or 0.0) / 1000.0 * t.sigma_n
+        self._classes = self._class_counts_from_db()
 
     def add(self, key: str, msg: Objects, recv_ns: int | None = None) -> int:
         """File one Objects message received on ``key``; returns the number of object rows written."""
@@ -128,22 +164,45 @@ class ObjectStore:
             rows.append((robot, cam, h.stamp_ns, h.frame_id, h.sync_id, o.detection, o.class_id, o.class_name,
                          o.score, o.status, *p, *c, o.range_m, o.sigma_m, o.n_points, o.head_size_m, o.method,
                          *o.box))
-        with self._db:  # one transaction: a frame and its objects land together or not at all
-            self._db.execute("BEGIN")
-            cur = self._db.execute(
-                "INSERT INTO frames (robot, cam, stamp_ns, recv_ns, frame_id, seq, sync_id, n_detections, unlocated)"
-                " VALUES (?,?,?,?,?,?,?,?,?)",
-                (robot, cam, h.stamp_ns, recv_ns, h.frame_id, h.seq, h.sync_id, msg.n_detections, msg.unlocated))
-            frame = cur.lastrowid
-            self._db.executemany(
-                "INSERT INTO objects (frame, robot, cam, stamp_ns, frame_id, sync_id, detection, class_id, class_name,"
-                " score, status, x, y, z, cam_x, cam_y, cam_z, range_m, sigma_m, n_points, head_size_m, method,"
-                " u0, v0, u1, v1) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                [(frame, *r) for r in rows])
+        with self._lock:
+            with self._db:  # one transaction: a frame and its objects land together or not at all
+                self._db.execute("BEGIN")
+                cur = self._db.execute(
+                    "INSERT INTO frames (robot, cam, stamp_ns, recv_ns, frame_id, seq, sync_id, n_detections, unlocated)"
+                    " VALUES (?,?,?,?,?,?,?,?,?)",
+                    (robot, cam, h.stamp_ns, recv_ns, h.frame_id, h.seq, h.sync_id, msg.n_detections, msg.unlocated))
+                frame = cur.lastrowid
+                self._db.executemany(
+                    "INSERT INTO objects (frame, robot, cam, stamp_ns, frame_id, sync_id, detection, class_id, class_name,"
+                    " score, status, x, y, z, cam_x, cam_y, cam_z, range_m, sigma_m, n_points, head_size_m, method,"
+                    " u0, v0, u1, v1) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    [(frame, *r) for r in rows])
+            self._count(robot, cam, msg)  # after the commit: totals count only what is filed
         return len(rows)
 
+    def _count(self, robot: str, cam: str, msg: Objects) -> None:
+        t = self._totals.get((robot, cam))
+        if t is None:
+            t = self._totals[(robot, cam)] = _Totals(first_ns=msg.header.stamp_ns, last_ns=msg.header.stamp_ns)
+        t.frames += 1
+        t.first_ns = min(t.first_ns, msg.header.stamp_ns)
+        t.last_ns = max(t.last_ns, msg.header.stamp_ns)
+        for o in msg.objects:
+            t.objects += 1
+            t.located += o.status == "ok"
+            t.score_sum += o.score
+            if o.sigma_m is not None:
+                t.sigma_sum += o.sigma_m
+                t.sigma_n += 1
+            self._classes[o.class_name] = self._classes.get(o.class_name, 0) + 1
+
     def summary(self) -> list[StreamSummary]:
-        """One line per robot camera, ordered by robot and camera."""
+        """One line per robot camera, ordered by robot and camera (from the running totals)."""
+        with self._lock:
+            return [t.summary(r, c) for (r, c), t in sorted(self._totals.items())]
+
+    def summary_from_db(self) -> list[StreamSummary]:
+        """:meth:`summary` computed from the file (a full scan: for checks and reports, not live views)."""
         q = """
             SELECT f.robot, f.cam, COUNT(*), MIN(f.stamp_ns), MAX(f.stamp_ns),
                    COALESCE(SUM(o.n), 0), COALESCE(SUM(o.located), 0), o2.mean_score, o2.mean_sigma
@@ -160,6 +219,10 @@ class ObjectStore:
 
     def class_counts(self) -> dict[str, int]:
         """Objects per class name over everything stored."""
+        with self._lock:
+            return dict(sorted(self._classes.items()))
+
+    def _class_counts_from_db(self) -> dict[str, int]:
         return dict(self._db.execute("SELECT class_name, COUNT(*) FROM objects GROUP BY class_name ORDER BY 1"))
 
     def objects(self, robot: str | None = None, limit: int | None = None) -> list[dict]:
@@ -167,18 +230,19 @@ class ObjectStore:
         sql = "SELECT * FROM objects" + (" WHERE robot = ?" if robot else "") + " ORDER BY id"
         if limit is not None:
             sql += f" LIMIT {int(limit)}"
-        cur = self._db.execute(sql, (robot,) if robot else ())
-        names = [d[0] for d in cur.description]
-        return [dict(zip(names, row)) for row in cur]
+        with self._lock:
+            cur = self._db.execute(sql, (robot,) if robot else ())
+            names = [d[0] for d in cur.description]
+            return [dict(zip(names, row)) for row in cur]
 
     def counts(self) -> tuple[int, int]:
         """(frames, objects) stored."""
-        f = self._db.execute("SELECT COUNT(*) FROM frames").fetchone()[0]
-        o = self._db.execute("SELECT COUNT(*) FROM objects").fetchone()[0]
-        return int(f), int(o)
+        with self._lock:
+            return (sum(t.frames for t in self._totals.values()), sum(t.objects for t in self._totals.values()))
 
     def close(self) -> None:
-        self._db.close()
+        with self._lock:
+            self._db.close()
 
     def __enter__(self) -> Self:
         return self

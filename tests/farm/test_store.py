@@ -83,6 +83,27 @@ def test_the_file_persists_and_appends(tmp_path):
         assert st.counts() == (2, n1 + n2)
 
 
+def _approx(summaries):
+    return [(s.robot, s.cam, s.frames, s.objects, s.located, s.first_ns, s.last_ns, pytest.approx(s.mean_score),
+             None if s.mean_sigma_mm is None else pytest.approx(s.mean_sigma_mm)) for s in summaries]
+
+
+def test_running_totals_agree_with_the_file_and_survive_a_reopen(tmp_path):
+    """The live summary is kept in memory; it must say what a full scan of the file says."""
+    db = tmp_path / "farm.sqlite"
+    rng = np.random.default_rng(11)
+    with ObjectStore(db) as st:
+        for seq in rng.permutation(40):  # out-of-order stamps: first/last must still be min/max
+            robot, cam = ["r1", "r2"][seq % 2], ["cam0", "cam1"][seq % 3 % 2]
+            st.add(keys.objects(robot, cam), random_objects(rng, int(seq), int(rng.integers(0, 8)), 10**9 + int(seq)))
+        live, classes = st.summary(), st.class_counts()
+        assert _approx(live) == _approx(st.summary_from_db()) and len(live) == 4
+    with ObjectStore(db) as st:
+        assert _approx(st.summary()) == _approx(live) and st.class_counts() == classes
+        st.add(keys.objects("r1", "cam0"), random_objects(rng, 99, 3, 5))
+        assert _approx(st.summary()) == _approx(st.summary_from_db())
+
+
 def test_farm_worker_counts_bad_payloads_and_keeps_what_it_stored():
     from services.farm.service import Farm
 
@@ -96,3 +117,22 @@ def test_farm_worker_counts_bad_payloads_and_keeps_what_it_stored():
         c = farm.stats.counters()
         assert (c["frames"], c["objects"], c["malformed"], c["bad_key"]) == (1, 3, 1, 1)
         assert st.counts() == (1, 3)
+
+
+def test_a_database_error_is_counted_and_the_worker_goes_on(tmp_path):
+    import sqlite3
+
+    from services.farm.service import Farm
+
+    st = ObjectStore(tmp_path / "farm.sqlite")
+    farm = Farm(st)
+    msg = random_objects(np.random.default_rng(2), 0, 2, 1)
+    k = keys.objects("r1", "cam0")
+    farm.handle(Raw(k, encode(msg), encoding_of(msg), 1))
+    st._db.close()  # what a vanished or broken file looks like to the writer
+    farm.handle(Raw(k, encode(msg), encoding_of(msg), 2))
+    assert farm.stats.get("db_errors") == 1 and farm.stats.get("frames") == 1
+    with pytest.raises(sqlite3.ProgrammingError):
+        st._db.execute("SELECT 1")
+    with ObjectStore(tmp_path / "farm.sqlite") as again:
+        assert again.counts() == (1, 2)  # what was filed before the error is still there
