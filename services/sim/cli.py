@@ -29,6 +29,7 @@ def register_cli(sub) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--stage", type=float, default=0.5)
     r.add_argument("--t", type=float, default=2.0, help="scene time (s)")
+    r.add_argument("--length", type=float, default=12.0, help="field length (m)")
     r.add_argument("--scale", type=float, default=1.0, help="resolution factor")
     r.add_argument("--no-boxes", action="store_true")
     r.add_argument("--cloud", type=float, default=0.0, help="project this many seconds of Mid-40 points")
@@ -88,7 +89,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from services.sim.render import CameraRenderer
     from services.sim.sim import FieldSim, labelled_boxes
 
-    sim = FieldSim(SimConfig.model_validate({"seed": args.seed, "field": {"stage": args.stage}}))
+    sim = FieldSim(SimConfig.model_validate({"seed": args.seed, "field": {"stage": args.stage, "length_m": args.length}}))
     K = sim.config.rig.intrinsics
     renderer = CameraRenderer(sim.scene, K.scaled(args.scale) if args.scale != 1 else K)
     fr = renderer.render(args.t)

@@ -49,7 +49,8 @@ class DatasetSummary:
                 "weeds_in_view": self.weeds_in_view}
 
 
-def random_scene_config(rng: np.random.Generator, seed: int, length_m: float = 6.0) -> SimConfig:
+def random_scene_config(rng: np.random.Generator, seed: int, length_m: float = 6.0, soil_texture_mm: float = 2.5
+                        ) -> SimConfig:
     """A field drawn from the ranges the dataset covers."""
     return SimConfig(
         seed=seed,
@@ -58,7 +59,7 @@ def random_scene_config(rng: np.random.Generator, seed: int, length_m: float = 6
             row_spacing_m=float(rng.uniform(0.5, 0.75)), in_row_spacing_m=float(rng.uniform(0.35, 0.55)),
             weeds_per_m2=float(rng.uniform(0, 16)), seedling_like_weed_fraction=float(rng.uniform(0.2, 0.7)),
             clods_per_m2=float(rng.uniform(5, 40)), soil_wetness=float(rng.uniform(0, 1)),
-            missing_fraction=float(rng.uniform(0, 0.1)),
+            missing_fraction=float(rng.uniform(0, 0.1)), soil_texture_mm=soil_texture_mm,
         ),
         rig=RigConfig(height_m=float(rng.uniform(0.75, 1.1)), pitch_deg=float(rng.uniform(28, 55))),
         sun=SunConfig(elevation_deg=float(rng.uniform(15, 75)), azimuth_deg=float(rng.uniform(0, 360)),
@@ -101,8 +102,11 @@ def generate_dataset(out: str | Path, n: int, seed: int = 0, imgsz: int | None =
     summary = DatasetSummary(out=out)
     done = 0
     scene_no = 0
+    full = max(SimConfig().rig.intrinsics.width, SimConfig().rig.intrinsics.height)
+    # Smaller frames need a coarser soil map only: about two texels per image pixel on near soil.
+    tex_mm = float(np.clip(2.5 * full / imgsz / 2, 2.5, 8.0)) if imgsz else 2.5
     while done < n:
-        cfg = random_scene_config(rng, seed=int(rng.integers(0, 2**31)))
+        cfg = random_scene_config(rng, seed=int(rng.integers(0, 2**31)), soil_texture_mm=tex_mm)
         which = SPLITS[int(np.searchsorted(np.cumsum(split), rng.uniform(0, 1), side="right").clip(0, 2))]
         sim = FieldSim(cfg, scene=build_scene(cfg))
         K = cfg.rig.intrinsics

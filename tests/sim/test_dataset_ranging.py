@@ -1,0 +1,98 @@
+"""Dataset writer (read back with the detector's loader), ranging-bench truth, the CLI."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.sim.dataset import generate_dataset
+from services.sim.errors import TargetFileError
+from services.sim.geometry import project
+from services.sim.ranging import DEFAULT_CSV, RangingBench, load_targets
+
+CSV = Path(__file__).resolve().parents[3] / "shared" / "reference" / "fusion_20_targets.csv"
+
+
+def test_dataset_is_yolo_and_matches_its_truth(tmp_path):
+    from services.detector.data import label_path_for, load_data_yaml, read_label_file
+
+    summary = generate_dataset(tmp_path, n=5, seed=1, imgsz=320, frames_per_scene=2, split=(0.6, 0.2, 0.2))
+    spec = load_data_yaml(tmp_path / "data.yaml")
+    assert spec.names == ("cabbage",)
+    images = sorted((tmp_path / "images").rglob("*.jpg"))
+    assert len(images) == 5 == sum(summary.images.values())
+    n_boxes = 0
+    for img in images:
+        lab = read_label_file(label_path_for(img), nc=1)
+        truth = json.loads((tmp_path / "truth" / img.parent.name / f"{img.stem}.json").read_text())
+        assert truth["width"] == 320
+        assert len(lab) == sum(p["labelled"] for p in truth["plants"])
+        n_boxes += len(lab)
+    assert n_boxes == sum(sum(c.values()) for c in summary.boxes.values())
+    assert json.loads((tmp_path / "summary.json").read_text())["images"] == dict(summary.images)
+
+
+def test_dataset_stage_classes(tmp_path):
+    from services.detector.data import load_data_yaml
+
+    generate_dataset(tmp_path, n=2, seed=2, imgsz=256, stage_classes=True, frames_per_scene=2)
+    assert load_data_yaml(tmp_path / "data.yaml").names == ("seedling", "rosette", "heading", "harvest")
+    for lab in (tmp_path / "labels").rglob("*.txt"):
+        for line in lab.read_text().split("\n"):
+            if line:
+                assert int(line.split()[0]) in range(4)
+
+
+def test_dataset_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="split"):
+        generate_dataset(tmp_path, n=1, split=(0.5, 0.5, 0.5))
+    with pytest.raises(ValueError, match="n=0"):
+        generate_dataset(tmp_path, n=0)
+
+
+def test_target_table_is_read_and_bad_files_are_named(tmp_path):
+    targets = load_targets(CSV)
+    assert len(targets) == 20 and targets[0].centre_lidar == pytest.approx([1.0, -0.045, 0.075])
+    bad = tmp_path / "t.csv"
+    bad.write_text("id,x\n1,2\n")
+    with pytest.raises(TargetFileError, match="t.csv"):
+        load_targets(bad)
+    with pytest.raises(TargetFileError, match="cannot read"):
+        load_targets(tmp_path / "missing.csv")
+    assert DEFAULT_CSV.name == CSV.name
+
+
+@pytest.mark.parametrize("i", [0, 19])
+def test_ranging_truth_is_on_the_target_and_on_the_box_centre_ray(i):
+    bench = RangingBench.from_csv(CSV)
+    tr = bench.truth(i)
+    sim = bench.sim(i)
+    es = sim.scene.ell
+    # The target sits at the table's coordinate.
+    centre_l = sim.kin.lidar_pose(0.0).to_sensor(es.centre[0])
+    np.testing.assert_allclose(centre_l, bench.targets[i].centre_lidar, atol=1e-9)
+    # The truth point is on the target's surface ...
+    p_w = sim.kin.lidar_pose(0.0).to_world(tr.point_lidar)
+    u = np.linalg.solve(es.A[0], p_w - es.centre[0])
+    assert np.linalg.norm(u) == pytest.approx(1.0, abs=1e-9)
+    # ... on the camera's side of it, and it projects onto the box centre.
+    assert np.linalg.norm(tr.point_cam) < np.linalg.norm(sim.extrinsic.apply(centre_l))
+    np.testing.assert_allclose(project(tr.point_cam, sim.renderer.K), tr.centre_uv, atol=1e-6)
+    # A tenth of a second of Mid-40 points holds returns from the target near the truth range.
+    xyz, refl = bench.cloud(i, 0.1)
+    d = tr.point_lidar / tr.range_m
+    near = (xyz @ d) / np.linalg.norm(xyz, axis=1) > np.cos(np.radians(1.0))
+    assert near.sum() >= 5
+    assert abs(np.linalg.norm(xyz[near], axis=1).mean() - tr.range_m) < 0.03
+
+
+def test_cli_render_writes_a_preview(tmp_path):
+    from shared.cli import main
+
+    out = tmp_path / "p.jpg"
+    assert main(["sim", "render", "--out", str(out), "--scale", "0.25", "--cloud", "0.02", "--length", "5", "--t", "0.5"]) == 0
+    import cv2
+
+    img = cv2.imread(str(out))
+    assert img.shape == (310, 406, 3)

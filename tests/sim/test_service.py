@@ -1,0 +1,45 @@
+"""The truth publisher as a real process on a real Zenoh session."""
+
+import time
+
+import numpy as np
+import pytest
+
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import SimTruth
+from shared.testing import free_port, peer_env, peer_settings, spawn
+
+URL = "sim://field?seed=2&rows=3&length=5&fps=5"
+
+
+def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path):
+    port = free_port()
+    env = peer_env(listen_port=port, CABBAGE_SIM_URL=URL, CABBAGE_TRUTH_FPS="5", CABBAGE_ROBOT="r7",
+                   CABBAGE_STATUS_PERIOD_S="1")
+    proc = spawn(["-m", "services.sim"], env, tmp_path / "sim.log")
+    got: list[SimTruth] = []
+    try:
+        with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
+            bus.subscribe(keys.sim_truth("r7"), SimTruth, got.append, mode="fifo")
+            end = time.monotonic() + 40
+            while len(got) < 3 and time.monotonic() < end and proc.poll() is None:
+                time.sleep(0.1)
+    finally:
+        proc.terminate()
+        rc = proc.wait(10)
+    log = (tmp_path / "sim.log").read_text()
+    assert len(got) >= 3, log
+    assert rc == 0, log
+    stamps = np.array([m.header.stamp_ns for m in got])
+    assert (stamps % 200_000_000 == 0).all()  # 5 fps grid from start_ns = 0
+    assert (np.diff(stamps) > 0).all()
+    m = got[-1]
+    assert len(m.plants) > 10 and m.info["seed"] == 2
+    boxed = [p for p in m.plants if p.box is not None]
+    assert boxed and all(0 <= p.occluded <= 1 for p in boxed)
+    # Two messages, one robot motion: LiDAR-frame heads move back by speed x dt (0.5 m/s default).
+    a, b = got[-2], got[-1]
+    dt = (b.header.stamp_ns - a.header.stamp_ns) * 1e-9
+    pa, pb = np.array(a.plants[0].head_lidar), np.array(b.plants[0].head_lidar)
+    assert np.linalg.norm(pb - pa) == pytest.approx(0.5 * dt, rel=1e-6)

@@ -1,0 +1,114 @@
+"""Scan pattern coverage, the point source the virtual Mid-40 uses, the sim:// camera source."""
+
+import numpy as np
+import pytest
+
+from services.lidar.virtual import FOV_DEG, rosette_directions
+from services.sim.bench import scan_coverage
+from services.sim.camera import SimCameraSource, open_camera_source, open_point_source, parse_sim_url
+from services.sim.errors import RayInputError, SimConfigError
+from services.sim.sim import ScenePointSource
+
+
+def test_scan_fills_the_circular_fov_and_nothing_outside():
+    t = np.arange(100_000) * 1e-5  # 1 s at 100,000 points/s
+    dirs = rosette_directions(t)
+    cov = {d: scan_coverage(dirs[: int(d * 100_000)], 0.5)[0] for d in (0.1, 0.5, 1.0)}
+    _, max_deg = scan_coverage(dirs)
+    assert max_deg <= FOV_DEG / 2 + 1e-9
+    assert cov[0.1] < cov[0.5] < cov[1.0]
+    assert cov[1.0] > 0.99  # every 0.5 deg cell of the circle holds a point within a second
+    # The coverage measure itself: a pattern confined to half the circle covers about half.
+    half = dirs[dirs[:, 1] > 0]
+    assert 0.45 < scan_coverage(half, 0.5)[0] < 0.55
+
+
+def test_point_source_returns_ranges_with_noise_and_reflectivity(small_sim):
+    t_ns = 500_000_000 + np.arange(10_000, dtype=np.int64) * 10_000
+    dirs = rosette_directions((t_ns - t_ns[0]) * 1e-9)
+    exact = small_sim.cast_lidar(dirs, small_sim.scene_time(t_ns))
+    src = ScenePointSource(small_sim, range_sigma_m=0.02)
+    r, refl = src.cast(dirs, t_ns)
+    ok = np.isfinite(r)
+    assert ok.mean() > 0.99  # looking down at a field, every ray returns
+    err = r[ok] - exact.t[ok]
+    assert abs(err.mean()) < 0.002 and 0.018 < err.std() < 0.022
+    assert refl.dtype == np.uint8 and (refl[ok] > 0).all()
+    # Leaves reflect more at 905 nm than soil.
+    assert np.median(refl[ok & (exact.owner >= 0)]) > np.median(refl[ok & (exact.owner == -1)]) + 10
+
+
+def test_point_source_sky_rays_have_no_return(small_sim):
+    src = ScenePointSource(small_sim)
+    up = np.array([[0.0, 0.0, 1.0], [0.2, 0.0, 1.0]])  # LiDAR frame: up and back-up at 35 deg pitch
+    r, refl = src.cast(up / np.linalg.norm(up, axis=1, keepdims=True), np.array([0, 0], np.int64))
+    assert np.isnan(r).all() and (refl == 0).all()
+
+
+def test_point_source_rejects_bad_input_by_name(small_sim):
+    src = ScenePointSource(small_sim)
+    with pytest.raises(RayInputError, match="dirs"):
+        src.cast(np.zeros((5, 2)), np.zeros(5, np.int64))
+    with pytest.raises(RayInputError, match="t"):
+        src.cast(np.ones((5, 3)), np.zeros(4, np.int64))
+
+
+def test_point_source_accounts_for_the_robot_moving_during_a_scan(small_sim):
+    """The same directions fired 0.1 s later meet the soil 5 cm further along (0.5 m/s)."""
+    d = rosette_directions(np.arange(400) * 1e-4)
+    a = small_sim.cast_lidar(d, 0.2)
+    b = small_sim.cast_lidar(d, 0.3)
+    dw = d @ small_sim.kin.R_world_lidar.T
+    pa = small_sim.kin.lidar_origin(0.2) + a.t[:, None] * dw
+    pb = small_sim.kin.lidar_origin(0.3) + b.t[:, None] * dw
+    soil = (a.owner == -1) & (b.owner == -1)
+    assert soil.sum() > 100
+    assert np.median(pb[soil, 0] - pa[soil, 0]) == pytest.approx(0.05, abs=0.003)
+
+
+def test_sim_url_parsing():
+    cfg, opts = parse_sim_url("sim://field?seed=4&stage=0.8&speed=0.3&fps=5&scale=0.5&start_ns=7&rows=3&length=6")
+    assert (cfg.seed, cfg.field.stage, cfg.robot.speed_mps, cfg.field.rows, cfg.field.length_m) == (4, 0.8, 0.3, 3, 6.0)
+    assert opts == {"fps": 5.0, "scale": 0.5, "start_ns": 7}
+    for bad in ("sim://forest", "sim://field?colour=red", "sim://field?stage=2", "sim://field?fps=0", "file:x"):
+        with pytest.raises(SimConfigError):
+            parse_sim_url(bad)
+
+
+class _Clock:
+    def __init__(self, now):
+        self.now = now
+        self.slept = []
+
+    def __call__(self):
+        return self.now
+
+    def sleep(self, s):
+        self.slept.append(s)
+        self.now += int(s * 1e9)
+
+
+def test_camera_source_stamps_frames_on_the_scene_time_grid(small_sim):
+    clock = _Clock(small_sim.start_ns + 1_234_000_000)
+    src = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep)
+    f0 = src.read()
+    assert f0.stamp_ns == small_sim.start_ns + 1_200_000_000  # the last instant that passed
+    f1 = src.read()  # waits for the next instant
+    assert f1.stamp_ns == f0.stamp_ns + 100_000_000 and clock.slept[-1] == pytest.approx(0.066, abs=1e-6)
+    clock.now += 350_000_000  # the consumer stalled
+    f2 = src.read()
+    assert f2.stamp_ns == f1.stamp_ns + 300_000_000 and src.skipped == 2  # 1.4 s and 1.5 s never shown
+    assert (f0.index, f1.index, f2.index) == (0, 1, 2)
+    # The frame shows the scene at its stamp: same boxes as a direct render at that scene time.
+    direct = src.renderer.render(float(small_sim.scene_time(f2.stamp_ns)))
+    np.testing.assert_array_equal(direct.bgr, f2.bgr)
+
+
+def test_camera_and_point_source_share_one_scene():
+    url = "sim://field?seed=9&rows=3&length=5&scale=0.2"
+    cam = open_camera_source(url)
+    pts = open_point_source(url)
+    assert cam.sim is pts.sim
+    f = cam.read()
+    assert f.bgr.shape == (248, 325, 3)
+    cam.close()
