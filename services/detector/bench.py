@@ -32,6 +32,21 @@ def torch_latency_ms(model: torch.nn.Module, imgsz: int = 640, repeats: int = 20
     return float(np.median(ts) * 1000)
 
 
+def site_deltas(nc: int = 1, imgsz: int = 640) -> dict[str, tuple[int, float]]:
+    """Parameters and FLOPs added by each SCEW module alone at each site it could take."""
+    from .flops import count_flops
+    from .model.yolo import C2FS, EMA_SITES, STRIDED, ModelConfig, build_model, count_params
+
+    base = build_model(ModelConfig(nc=nc))
+    p0, f0 = count_params(base), count_flops(base, imgsz)
+    out = {}
+    for field, sites in (("spd", STRIDED), ("cx", C2FS), ("ema", EMA_SITES)):
+        for site in sites:
+            m = build_model(ModelConfig(nc=nc, **{field: (site,)}))
+            out[f"{field}:{site}"] = (count_params(m) - p0, count_flops(m, imgsz) - f0)
+    return out
+
+
 def run_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
@@ -50,6 +65,11 @@ def run_bench(args: argparse.Namespace) -> int:
     if args.flops_only:
         for n, (p, f) in info.items():
             console.print(f"{n}: {p:,} parameters, {f / 1e9:.3f} GFLOPs at {args.imgsz}")
+        if args.sites:
+            result["sites"] = site_deltas(args.nc, args.imgsz)
+            console.print("change against YOLOv8n of each SCEW module at each possible site:")
+            for k, (dp, df) in result["sites"].items():
+                console.print(f"  {k:<16} {dp:+10,d} params {df / 1e9:+7.3f} GFLOPs")
         _dump(args, result)
         return 0
 

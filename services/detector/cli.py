@@ -224,5 +224,6 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nc", type=int, default=1)
     p.add_argument("--no-onnx", action="store_true")
     p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
+    p.add_argument("--sites", action="store_true", help="with --flops-only: cost of each module at each site")
     p.add_argument("--json", default=None, help="also write results as JSON here")
     p.set_defaults(func=_cmd_bench)

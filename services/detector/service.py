@@ -58,7 +58,7 @@ class DetectorSettings(ServiceSettings):
     weights: str = Field("", description="checkpoint (.pt, torch) or export (.onnx); empty: the shipped SCEW-YOLOv8")
     device: str = Field("cpu", description="torch device (cpu, cuda:0)")
     threads: int = Field(1, ge=0, description="inference threads (0: the library's default)")
-    imgsz: int = Field(640, ge=32, description="model input size (square, a multiple of 32)")
+    imgsz: int = Field(0, ge=0, description="model input size, square, a multiple of 32 (0: what the weights were trained/exported at)")
     conf: float = Field(0.25, ge=0, le=1, description="score threshold")
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
     max_det: int = Field(300, ge=1, description="most detections per frame")
@@ -103,7 +103,7 @@ def load_model(st: DetectorSettings):
         raise ModelLoadError(path, f"no such file{hint}")
     if path.suffix != want:
         raise ModelLoadError(path, f"backend {st.backend} needs a {want} file, not {path.suffix or 'no suffix'}")
-    if st.imgsz % 32:
+    if st.imgsz % 32:  # 0 (the model's own) passes
         raise ModelLoadError(path, f"imgsz {st.imgsz} is not a multiple of 32")
     try:
         import torch
@@ -115,13 +115,17 @@ def load_model(st: DetectorSettings):
     if st.backend == "torch" and st.threads:
         torch.set_num_threads(st.threads)
     try:
-        backend = load_backend(path, imgsz=st.imgsz, device=st.device, threads=st.threads, conf=st.conf,
-                               iou=st.iou, max_det=st.max_det)
+        kw: dict[str, Any] = dict(conf=st.conf, iou=st.iou, max_det=st.max_det)
+        if st.backend == "torch":  # an ONNX file has its input size fixed at export
+            kw.update(device=st.device, imgsz=st.imgsz or None)
+        else:
+            kw.update(threads=st.threads)
+        backend = load_backend(path, **kw)
     except (BackendError, CheckpointError) as exc:
         raise ModelLoadError(path, str(getattr(exc, "reason", exc))) from exc
     except RuntimeError as exc:  # e.g. a CUDA device that is not there
         raise ModelLoadError(path, f"cannot run on {st.device} ({exc})") from exc
-    if backend.imgsz != st.imgsz:
+    if st.imgsz and backend.imgsz != st.imgsz:
         raise ModelLoadError(path, f"exported for input {backend.imgsz}, settings ask for {st.imgsz} "
                                    f"(set imgsz={backend.imgsz} or export again)")
     return backend
@@ -258,6 +262,7 @@ def main(svc: Service, backend: Any = None) -> None:
 
         same_cam: set[str] = set()  # detector instances known to work on this camera and source
         while not svc.wait(st.poll_ms / 1e3):
+            t0 = time.perf_counter()
             try:
                 tokens = svc.bus.alive(keys.alive(st.robot, "detector", "*"), timeout=1.0)
                 replies = svc.bus.get(keys.status(st.robot, "detector", "*"), Status, timeout=1.0)
@@ -273,8 +278,13 @@ def main(svc: Service, backend: Any = None) -> None:
                     infos[s.instance] = s.info["shard"]
             alive = {keys.parse_alive(k)[2] for k in tokens} & same_cam
             with lock:
+                before = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
                 take = shard.update_peers(alive, infos)
+                after = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
                 mirror()
+            svc.stats.observe("peer_poll", (time.perf_counter() - t0) * 1e3)
+            if after != before:
+                svc.log.info("shard table (join_ns, leave_ns, alive): %s", after)
             for h in take:
                 image, sync_id = h.payload
                 svc.log.info("taking over frame %d (its owner left)", h.fid)

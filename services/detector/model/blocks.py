@@ -134,8 +134,8 @@ def space_to_depth(x: torch.Tensor, scale: int = 2) -> torch.Tensor:
     Order for s=2 is x[0::2, 0::2], x[1::2, 0::2], x[0::2, 1::2], x[1::2, 1::2] (row offset varies
     fastest), the order of the SPD-Conv reference code and of YOLOv5's Focus layer.
     """
-    b, c, h, w = x.shape
-    if h % scale or w % scale:
+    h, w = x.shape[-2:]
+    if not torch.jit.is_tracing() and (h % scale or w % scale):  # shapes are fixed when exporting
         raise ValueError(f"space_to_depth: spatial size {h}x{w} is not divisible by {scale}")
     return torch.cat([x[..., i::scale, j::scale] for j in range(scale) for i in range(scale)], 1)
 
