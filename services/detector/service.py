@@ -115,7 +115,7 @@ def load_model(st: DetectorSettings):
     if st.backend == "torch" and st.threads:
         torch.set_num_threads(st.threads)
     try:
-        kw: dict[str, Any] = dict(conf=st.conf, iou=st.iou, max_det=st.max_det)
+        kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}
         if st.backend == "torch":  # an ONNX file has its input size fixed at export
             kw.update(device=st.device, imgsz=st.imgsz or None)
         else:
@@ -264,19 +264,21 @@ def main(svc: Service, backend: Any = None) -> None:
         while not svc.wait(st.poll_ms / 1e3):
             t0 = time.perf_counter()
             try:
-                tokens = svc.bus.alive(keys.alive(st.robot, "detector", "*"), timeout=1.0)
-                replies = svc.bus.get(keys.status(st.robot, "detector", "*"), Status, timeout=1.0)
+                # The key table has no per-service wildcard: ask the robot's every token and status,
+                # keep the detectors'.
+                tokens = svc.bus.alive(keys.all_alive(st.robot), timeout=1.0)
+                replies = svc.bus.get(keys.all_status(st.robot), Status, timeout=1.0)
             except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
                 svc.stats.inc("shard.poll_errors")
                 svc.log.debug("peer poll failed: %s", exc)
                 continue
             infos = {}
             for _key, s in replies:
-                if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
+                if s.service == "detector" and s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
                         s.info.get("shard"), dict):
                     same_cam.add(s.instance)
                     infos[s.instance] = s.info["shard"]
-            alive = {keys.parse_alive(k)[2] for k in tokens} & same_cam
+            alive = {inst for _, service, inst in map(keys.parse_alive, tokens) if service == "detector"} & same_cam
             with lock:
                 before = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
                 take = shard.update_peers(alive, infos)

@@ -1,0 +1,128 @@
+"""Two real detector processes over real Zenoh split one stream of synced frames: one joins while the
+other runs, then the first stops; every frame after the cold start is detected exactly once, and a
+corrupt image in the stream is counted and skipped."""
+
+import signal
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import Detections, Header, Image, PointCloud, Status, SyncedFrame
+from shared.service import wait_for
+from shared.testing import free_port, peer_env, peer_settings, spawn
+
+MS = 1_000_000
+ROBOT, CAM = "zs", "c0"
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    import torch
+
+    from services.detector.model.yolo import build_model, yolov8n_config
+    from services.detector.train import save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
+    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
+    return path
+
+
+class Stream:
+    """Publishes SyncedFrames at ``hz`` from a thread; ``corrupt_next`` breaks the next frame's JPEG."""
+
+    def __init__(self, bus, hz=5.0):
+        self.pub = bus.publisher(keys.frame(ROBOT, CAM), SyncedFrame)
+        self.period = 1 / hz
+        self.fid = 0
+        self.corrupt_next = False
+        self.corrupt: list[int] = []
+        self.stop = threading.Event()
+        self.rng = np.random.default_rng(0)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _frame(self):
+        stamp = time.time_ns()
+        img = Image.from_bgr(self.rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                             Header(stamp_ns=stamp, frame_id="camera", seq=self.fid))
+        if self.corrupt_next:
+            img = Image(header=img.header, encoding="jpeg", width=64, height=48, data=img.data[: len(img.data) // 3])
+            self.corrupt.append(self.fid)
+            self.corrupt_next = False
+        return SyncedFrame(header=Header(stamp_ns=stamp, frame_id="camera", seq=self.fid, sync_id=self.fid),
+                           image=img, cloud=PointCloud.empty(Header(stamp_ns=stamp, frame_id="livox")),
+                           interval_ns=0)
+
+    def _run(self):
+        nxt = time.monotonic()
+        while not self.stop.is_set():
+            self.pub.put(self._frame())
+            self.fid += 1
+            nxt += self.period
+            self.stop.wait(max(0.0, nxt - time.monotonic()))
+
+
+def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp_path):
+    p0, pa, pb = free_port(), free_port(), free_port()
+    common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch", "CABBAGE_WEIGHTS": str(tiny_ckpt),
+                  "CABBAGE_IMGSZ": "64", "CABBAGE_CONF": "0.0005", "CABBAGE_MAX_DET": "3", "CABBAGE_POLL_MS": "100",
+                  "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_LEAVE_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
+    got: list[Detections] = []
+    lock = threading.Lock()
+
+    def on_det(d):
+        with lock:
+            got.append(d)
+
+    def by(inst):
+        with lock:
+            return [d.header.sync_id for d in got if d.instance == inst]
+
+    logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
+    procs = {}
+    with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
+        bus.subscribe(keys.detections(ROBOT, CAM), Detections, on_det, mode="fifo", depth=256)
+        stream = Stream(bus)
+        try:
+            procs["a"] = spawn(["-m", "services.detector"],
+                               peer_env(pa, (p0,), CABBAGE_INSTANCE="a", **common), logs["a"])
+            assert wait_for(lambda: bus.alive(keys.alive(ROBOT, "detector", "a"), 0.5), 40), logs["a"].read_text()
+            stream.thread.start()
+            assert wait_for(lambda: len(by("a")) >= 3, 30), logs["a"].read_text()
+            procs["b"] = spawn(["-m", "services.detector"],
+                               peer_env(pb, (p0, pa), CABBAGE_INSTANCE="b", **common), logs["b"])
+            assert wait_for(lambda: len(by("b")) >= 4, 40), logs["b"].read_text()
+            procs["a"].send_signal(signal.SIGTERM)
+            assert procs["a"].wait(10) == 0, logs["a"].read_text()
+            stop_fid = stream.fid
+            time.sleep(0.6)
+            stream.corrupt_next = True
+            assert wait_for(lambda: sum(f > stop_fid + 6 for f in by("b")) >= 4, 20), logs["b"].read_text()
+            stream.stop.set()
+            stream.thread.join(2)
+            last = stream.fid - 1
+            assert wait_for(lambda: max(by("b")) >= last - 1, 5)
+            time.sleep(0.5)
+            (_, st_b), = bus.get(keys.status(ROBOT, "detector", "b"), Status)
+        finally:
+            stream.stop.set()
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in procs.values():
+                p.wait(10)
+    a, b = by("a"), by("b")
+    first = min(a)
+    counts = Counter(a + b)
+    expected = [f for f in range(first, last) if f not in stream.corrupt]
+    assert [f for f in expected if counts[f] != 1] == [], (sorted(a), sorted(b))
+    assert all(counts[f] == 0 for f in stream.corrupt) and len(stream.corrupt) == 1
+    assert len(b) > 4 and any(f < stop_fid for f in b)  # b took part while both ran
+    assert any(f > min(b) for f in a)  # ... and so did a
+    assert st_b.counters["frames.corrupt"] == 1 and st_b.counters.get("frames.skipped", 0) == 0
+    assert st_b.info["members"]["a"]["leave_ns"] is not None  # a left gracefully, announced

@@ -1,0 +1,189 @@
+"""The detector service: its logic on the fake bus with a real (untrained) model, start-up refusals
+of the real process, and the real process over real Zenoh on a simulator frame with the shipped weights."""
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.detector.service import DEFAULT_WEIGHTS, DetectorSettings, load_model, main
+from shared import keys
+from shared.bus import ZenohBus
+from shared.fakebus import FakeBus
+from shared.schemas import Detections, Header, Image, PointCloud, Status, SyncedFrame
+from shared.service import Service, wait_for
+from shared.testing import free_port, peer_env, peer_settings, spawn
+
+MS = 1_000_000
+T0 = 1_765_000_000 * 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    """An untrained YOLOv8n checkpoint: real weights file, real inference, meaningless boxes."""
+    import torch
+
+    from services.detector.model.yolo import build_model, yolov8n_config
+    from services.detector.train import save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
+    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
+    return path
+
+
+def synced(fid, bgr=None, data=None, w=96, h=64):
+    """A SyncedFrame with a JPEG image (``data`` replaces its bytes) and an empty cloud."""
+    stamp = T0 + fid * 100 * MS
+    bgr = np.random.default_rng(fid).integers(0, 255, (h, w, 3), dtype=np.uint8) if bgr is None else bgr
+    img = Image.from_bgr(bgr, Header(stamp_ns=stamp, frame_id="camera", seq=fid))
+    if data is not None:
+        img = Image(header=img.header, encoding="jpeg", width=img.width, height=img.height, data=data)
+    return SyncedFrame(header=Header(stamp_ns=stamp, frame_id="camera", seq=fid, sync_id=fid), image=img,
+                       cloud=PointCloud.empty(Header(stamp_ns=stamp, frame_id="livox")), interval_ns=0)
+
+
+def fake_service(ckpt, **kw):
+    st = DetectorSettings(robot="r1", cam="c0", backend="torch", weights=str(ckpt), imgsz=64, join_grace_ms=0,
+                          poll_ms=20, **kw)
+    bus = FakeBus()
+    svc = Service("detector", st, bus)
+    main(svc)
+    return bus, svc
+
+
+def test_fake_bus_detections_for_the_frame_id_in_original_pixels_and_corrupt_images_counted(tiny_ckpt):
+    bus, svc = fake_service(tiny_ckpt, conf=0.0005, max_det=7)
+    key_f, key_d = keys.frame("r1", "c0"), keys.detections("r1", "c0")
+    try:
+        for fid in (1, 2, 3):
+            data = b"\xff\xd8 not really a jpeg" if fid == 2 else None
+            bus.put(key_f, synced(fid, w=200, h=100, data=data))
+            assert wait_for(lambda n=fid: svc.stats.get("frames.detected") + svc.stats.get("frames.corrupt") == n, 10)
+        out = bus.published[key_d]
+        assert [d.header.sync_id for d in out] == [1, 3]
+        for d in out:
+            assert isinstance(d, Detections) and (d.width, d.height) == (200, 100)
+            assert 0 < len(d) <= 7 and d.class_names == ["cabbage"] and d.instance == "0"
+            assert np.all(d.boxes[:, [0, 2]] <= 200) and np.all(d.boxes[:, [1, 3]] <= 100)
+            assert np.all(d.boxes[:, :2] <= d.boxes[:, 2:]) and np.all(d.boxes >= 0)
+            assert d.model_id.startswith("tiny@") and d.inference_ms > 0
+            assert d.image_stamp_ns == T0 + d.header.sync_id * 100 * MS
+        assert svc.stats.get("frames.corrupt") == 1
+        st = svc.status()
+        assert st.info["shard"]["join_ns"] == T0 + 100 * MS and st.info["imgsz"] == 64
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
+class Gated:
+    """A real backend that waits for a gate before its first prediction, so frames pile up behind it."""
+
+    def __init__(self, backend):
+        self.backend, self.gate = backend, threading.Event()
+        self.imgsz, self.names, self.model_id = backend.imgsz, backend.names, "gated"
+
+    def predict(self, images):
+        self.gate.wait(10)
+        return self.backend.predict(images)
+
+
+def test_newest_frame_only_and_what_is_skipped_is_counted(tiny_ckpt):
+    st = DetectorSettings(robot="r1", cam="c0", backend="torch", weights=str(tiny_ckpt), imgsz=64, join_grace_ms=0)
+    gated = Gated(load_model(st))
+    bus = FakeBus()
+    svc = Service("detector", st, bus)
+    main(svc, backend=gated)
+    key_d = keys.detections("r1", "c0")
+    try:
+        for fid in range(1, 9):
+            bus.put(keys.frame("r1", "c0"), synced(fid))
+        time.sleep(0.2)
+        gated.gate.set()
+        assert wait_for(lambda: any(d.header.sync_id == 8 for d in bus.published[key_d]), 10)
+        time.sleep(0.2)
+        done = [d.header.sync_id for d in bus.published[key_d]]
+        assert done[-1] == 8 and len(done) <= 2  # the one in hand (if any), then straight to the newest
+        assert svc.stats.get("frames.skipped") == 8 - len(done)
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
+def test_settings_refusals_name_the_file(tiny_ckpt, tmp_path):
+    bad = tmp_path / "garbage.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    cases = [
+        ({"backend": "torch", "weights": str(tmp_path / "missing.pt")}, "missing.pt: no such file"),
+        ({"backend": "torch", "weights": str(bad)}, "garbage.pt: cannot read"),
+        ({"backend": "onnx", "weights": str(tiny_ckpt)}, "backend onnx needs a .onnx file"),
+        ({"backend": "torch", "weights": str(tiny_ckpt), "imgsz": 100}, "not a multiple of 32"),
+    ]
+    from services.detector.service import ModelLoadError
+
+    for kw, msg in cases:
+        with pytest.raises(ModelLoadError, match=msg):
+            load_model(DetectorSettings(**kw))
+
+
+def test_process_refuses_to_start_without_usable_weights(tmp_path):
+    bad = tmp_path / "wrong.onnx"
+    bad.write_bytes(b"\x08\x07 not onnx")
+    procs = [spawn(["-m", "services.detector"], peer_env(CABBAGE_BACKEND="torch", CABBAGE_WEIGHTS=str(tmp_path / "nope.pt"))),
+             spawn(["-m", "services.detector"], peer_env(CABBAGE_BACKEND="onnx", CABBAGE_WEIGHTS=str(bad)))]
+    outs = [p.communicate(timeout=60)[0].decode() for p in procs]
+    assert procs[0].returncode != 0 and "nope.pt: no such file" in outs[0], outs[0]
+    assert procs[1].returncode != 0 and "wrong.onnx: ONNX Runtime cannot load it" in outs[1], outs[1]
+    assert "Traceback" not in outs[0] + outs[1]
+
+
+def box_iou(a, b):
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), 2)
+    area = lambda x: np.prod(x[:, 2:] - x[:, :2], 1)
+    return inter / (area(a)[:, None] + area(b)[None] - inter)
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS["onnx"].is_file(),
+                    reason=f"the shipped weights {DEFAULT_WEIGHTS['onnx'].name} are not in the repo yet "
+                           "(trained by `cabbage train` on `cabbage sim dataset`, see services/detector/weights/)")
+def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_path):
+    from services.sim.sim import FieldSim, labelled_boxes
+
+    sim = FieldSim()
+    frame, truth = None, []
+    for t in np.arange(0.0, 20.0, 0.7):  # a moment with a few well visible plants
+        f = sim.render(float(t))
+        truth = [b.xyxy for b in labelled_boxes(f, min_visible_px=2000, max_occluded=0.3)]
+        if len(truth) >= 2:
+            frame = f
+            break
+    assert frame is not None
+    h, w = frame.bgr.shape[:2]
+    port = free_port()
+    log = tmp_path / "detector.log"
+    proc = spawn(["-m", "services.detector"], peer_env(listen_port=port, CABBAGE_ROBOT="zd", CABBAGE_CAM="c0",
+                                                      CABBAGE_JOIN_GRACE_MS="0"), log)
+    got = []
+    try:
+        with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
+            assert wait_for(lambda: bus.alive(keys.alive("zd", "detector", "0"), 0.5), 30), log.read_text()
+            bus.subscribe(keys.detections("zd", "c0"), Detections, got.append, mode="fifo", depth=16)
+            pub = bus.publisher(keys.frame("zd", "c0"), SyncedFrame)
+            msg = synced(7, bgr=frame.bgr)
+            assert wait_for(lambda: (pub.put(msg), time.sleep(0.3), bool(got))[2], 30), log.read_text()
+            d = got[0]
+            assert d.header.sync_id == 7 and (d.width, d.height) == (w, h) and d.class_names == ["cabbage"]
+            iou = box_iou(np.asarray(truth, np.float32), d.boxes)
+            found = (iou.max(1) > 0.5).sum() if len(d) else 0
+            assert found >= len(truth) - 1 and found >= 1, (truth, d.boxes, d.scores)
+            (_, status), = bus.get(keys.status("zd", "detector", "0"), Status)
+            assert status.info["model_id"].startswith("scew-yolov8@")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    assert proc.returncode == 0, log.read_text()
