@@ -62,13 +62,18 @@ def _naive_frames(datagrams: list[bytes], hosts: list[int], period_ns: int) -> i
     return frames
 
 
-def _median_rate(fn, points: int, repeats: int) -> float:
-    times = []
+def _median_rate(fn, points: int, repeats: int) -> tuple[float, float]:
+    """(items per wall second, items per CPU second of this thread), medians of ``repeats``.
+
+    On a shared machine the wall figure includes time the scheduler gave to other processes;
+    the CPU figure is what one core does while it is ours."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return points / statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return points / statistics.median(wall), points / statistics.median(cpu)
 
 
 def bench_throughput(n_packets: int = 10_000, repeats: int = 5) -> dict:
@@ -82,22 +87,24 @@ def bench_throughput(n_packets: int = 10_000, repeats: int = 5) -> dict:
         pipe.flush()
 
     n_base = min(n_packets, 2_000)
-    ours_rate = _median_rate(ours, n_packets * 100, repeats)
-    base_rate = _median_rate(lambda: _naive_frames(datagrams[:n_base], hosts[:n_base], 100_000_000),
-                             n_base * 100, repeats)
+    ours_wall, ours_cpu = _median_rate(ours, n_packets * 100, repeats)
+    base_wall, base_cpu = _median_rate(lambda: _naive_frames(datagrams[:n_base], hosts[:n_base], 100_000_000),
+                                       n_base * 100, repeats)
 
     def decode_only():
         for raw in datagrams:
             p.decode_packet(raw)
 
-    dec_rate = _median_rate(decode_only, n_packets * 100, repeats)
+    _, dec_cpu = _median_rate(decode_only, n_packets * 100, repeats)
     return {
         "packets": n_packets,
-        "pipeline_points_per_s": round(ours_rate),
-        "decode_only_points_per_s": round(dec_rate),
-        "baseline_per_point_struct_points_per_s": round(base_rate),
-        "ratio_vs_baseline": round(ours_rate / base_rate, 1),
-        "pipeline_us_per_packet": round(1e8 / ours_rate, 2),
+        "pipeline_points_per_s_wall": round(ours_wall),
+        "pipeline_points_per_cpu_s": round(ours_cpu),
+        "decode_only_points_per_cpu_s": round(dec_cpu),
+        "baseline_per_point_struct_points_per_cpu_s": round(base_cpu),
+        "ratio_vs_baseline_cpu": round(ours_cpu / base_cpu, 1),
+        "ratio_vs_baseline_wall": round(ours_wall / base_wall, 1),
+        "pipeline_cpu_us_per_packet": round(1e8 / ours_cpu, 2),
     }
 
 
@@ -119,16 +126,21 @@ def bench_clock(seconds: float = 30.0) -> dict:
     out = {}
     for seed, skew in ((1, 100.0), (2, -100.0), (3, 0.0)):
         t, d, h = _simulate(seed, skew, seconds)
-        clock = MinDelayClock()
         dl, hl = d.tolist(), h.tolist()
-        t0 = time.perf_counter()
-        conv = np.array([clock.convert(a, b) for a, b in zip(dl, hl)], dtype=np.int64)
-        cost = (time.perf_counter() - t0) / len(dl)
+        costs = []
+        for _ in range(3):
+            clock = MinDelayClock()
+            convert = clock.convert
+            c0 = time.thread_time()
+            stamps = [convert(a, b) for a, b in zip(dl, hl)]
+            costs.append((time.thread_time() - c0) / len(dl))
+        conv = np.array(stamps, dtype=np.int64)
+        cost = statistics.median(costs)
         after = (t - t[0]) >= 10_000_000_000
         err = np.abs(conv[after] - t[after]) / 1e3
         rec = np.abs(h[after] - t[after]) / 1e3
         out[f"skew_{skew:+.0f}ppm"] = {
-            "us_per_packet": round(cost * 1e6, 2),
+            "cpu_us_per_packet": round(cost * 1e6, 2),
             "converted_err_us_p50": round(float(np.percentile(err, 50)), 2),
             "converted_err_us_p99": round(float(np.percentile(err, 99)), 2),
             "receipt_err_us_p50": round(float(np.percentile(rec, 50)), 1),
