@@ -46,7 +46,8 @@ class RouterProc:
         # The deployed file as it is, with the two overrides a deployment uses (as compose does).
         self.tcp_port, self.tls_port = free_port(), free_port()
         self.log = tmp / f"router-{robot}.log"
-        self._env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5", CABBAGE_TLS_DIR=str(certs),
+        self._env = peer_env(CABBAGE_ROBOT=robot, CABBAGE_STATUS_PERIOD_S="0.5", CABBAGE_LINKS_PERIOD_S="0.3",
+                             CABBAGE_TLS_DIR=str(certs),
                              CABBAGE_ZENOH_LISTEN=f"tcp/127.0.0.1:{self.tcp_port},tls/127.0.0.1:{self.tls_port}")
         self.proc = self._spawn()
 

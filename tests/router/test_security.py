@@ -250,3 +250,33 @@ def test_router_status_names_the_farm_certificate_of_a_live_link(router, robot, 
         assert ("tls", "client") in kinds and ("tcp", "client") in kinds
     assert wait_for(lambda: "link down" in router.text(), 10)
     assert "(certificate cabbage-farm)" in router.text()
+
+
+@pytest.mark.parametrize("mode", ["peer", "router"])
+def test_the_farm_identity_cannot_publish_as_a_peer_or_a_router_either(router, robot, certs, mode):
+    """Access control goes by certificate, not by what the remote says it is."""
+    import zenoh
+
+    heard: list[bytes] = []
+    zsub = robot.session.declare_subscriber("cabbage/**", lambda s: heard.append(s.payload.to_bytes()))
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{router.tls_port}"]))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tls", json.dumps({
+        "root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+        "connect_certificate": str(certs / "farm.pem"), "connect_private_key": str(certs / "farm.key")}))
+    try:
+        with zenoh.open(conf) as s:
+            assert wait_for(lambda: router.proc.poll() is None and any(
+                d["identity"] == "cabbage-farm" for _, st in robot.get(keys.status(ROBOT, "router", "0"), Status, 1.0)
+                for d in st.info["links"]), 10), "the farm-identity link never came up"
+            for _ in range(20):
+                s.put(keys.objects(ROBOT, "cam0"), b"from-the-farm")
+                s.put(keys.image(ROBOT, "cam0"), b"from-the-farm")
+                time.sleep(0.02)
+            time.sleep(0.5)
+    finally:
+        zsub.undeclare()
+    assert b"from-the-farm" not in heard
