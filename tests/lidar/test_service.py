@@ -3,6 +3,7 @@
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 
@@ -18,7 +19,7 @@ from shared.codec import decode
 from shared.fakebus import FakeBus
 from shared.schemas import ClockState, PointCloud, Status
 from shared.service import serve, wait_for
-from shared.testing import free_port, peer_env
+from shared.testing import REPO, free_port, peer_env
 
 
 def write_lvx(path, n=1500):
@@ -64,7 +65,7 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
     vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.2, clock_skew_ppm=-60.0)
     got: list[PointCloud] = []
     clocks: list[ClockState] = []
-    proc = subprocess.Popen([".venv/bin/python", "-m", "services.lidar"], env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
     try:
         with VirtualMid40(vcfg) as dev, zenoh.open(_listen_conf(zport)) as session:
@@ -130,7 +131,7 @@ def test_service_process_replays_lvx_over_zenoh(tmp_path):
             keys.cloud("r8", "rec"),
             lambda s: got.append(decode(s.payload.to_bytes(), str(s.key_expr), str(s.encoding), PointCloud)))
         # the subscriber is declared before the process starts, so the first frame is not missed
-        proc = subprocess.Popen([".venv/bin/python", "-m", "services.lidar"], env=env,
+        proc = subprocess.Popen([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
             rc = proc.wait(20.0)
@@ -152,9 +153,9 @@ def test_cli_virtual_broadcasts_over_udp():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))
         s.settimeout(8.0)
-        proc = subprocess.Popen([".venv/bin/cabbage", "lidar", "virtual", "--cmd-port", "0", "--duration", "3",
+        proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "lidar", "virtual", "--cmd-port", "0", "--duration", "3",
                                  "--discovery", f"127.0.0.1:{port}", "--code", "CLI000000000001"],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                                cwd=REPO, env=peer_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
             raw, _ = s.recvfrom(2048)
         finally:
@@ -165,7 +166,7 @@ def test_cli_virtual_broadcasts_over_udp():
 
 def test_unopenable_source_is_a_clear_error(tmp_path):
     env = peer_env(None, (), CABBAGE_SOURCE="lvx", CABBAGE_LVX_PATH=str(tmp_path / "missing.lvx"))
-    out = subprocess.run([".venv/bin/python", "-m", "services.lidar"], env=env, capture_output=True, timeout=30,
+    out = subprocess.run([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO, capture_output=True, timeout=30,
                          check=False)
     assert out.returncode == 2
     assert b"cannot open .lvx file" in out.stderr and b"missing.lvx" in out.stderr
