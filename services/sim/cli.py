@@ -32,6 +32,7 @@ def register_cli(sub) -> None:
     r.add_argument("--length", type=float, default=12.0, help="field length (m)")
     r.add_argument("--scale", type=float, default=1.0, help="resolution factor")
     r.add_argument("--no-boxes", action="store_true")
+    r.add_argument("--quality", type=int, default=90, help="JPEG quality")
     r.add_argument("--cloud", type=float, default=0.0, help="project this many seconds of Mid-40 points")
     r.set_defaults(func=_cmd_render)
 
@@ -98,7 +99,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         draw_boxes(img, sim, labelled_boxes(fr, min_visible_px=int(150 * args.scale**2)))
     if args.cloud > 0:
         draw_cloud(img, sim, renderer.K, args.t, args.cloud)
-    if not cv2.imwrite(args.out, img):
+    if not cv2.imwrite(args.out, img, [cv2.IMWRITE_JPEG_QUALITY, args.quality]):
         raise SystemExit(f"cannot write {args.out}")
     print(f"{args.out}: {len(fr.boxes)} plants in view")
     return 0

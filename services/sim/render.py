@@ -221,8 +221,8 @@ class CameraRenderer:
                 continue
             if part[j] in (PART_LEAF, PART_WEED) and extent[j] > 25:
                 v = vuv[j]
-                thick = 2 if extent[j] > 160 else 1
-                vein = tuple(min(255.0, x * 1.22 + 18) for x in colour)
+                thick = 2 if extent[j] > 260 else 1
+                vein = tuple(min(255.0, x * 1.14 + 10) for x in colour)
                 segs = [v[0:5], *segs_all[j]]
                 cv2.polylines(img, segs, False, vein, thick, cv2.LINE_AA, 2)
             cv2.polylines(img, [pts[j]], True, tuple(x * 0.78 for x in colour), 1, cv2.LINE_AA, 2)
