@@ -52,7 +52,7 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    import time
+    import threading
 
     from .driver import DriverConfig, LivoxDriver
     from .lvx import LvxDevice, LvxWriter
@@ -63,15 +63,16 @@ def _cmd_record(args: argparse.Namespace) -> int:
         if not drv.connected_event.wait(args.connect_timeout):
             print(f"no Livox sensor connected within {args.connect_timeout} s ({drv.state})")
             return 1
+        done = threading.Event()
+        timer = threading.Timer(args.seconds, done.set)
+        timer.start()
         with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
-            t_end = time.monotonic() + args.seconds
-            for raw, _ in drv.packets():
+            for raw, _ in drv.packets(done):
                 try:
                     w.write(raw)
                 except ValueError:
                     continue  # not a point packet (the pipeline would count it); not recorded
-                if time.monotonic() >= t_end:
-                    break
+        timer.cancel()
     print(f"{args.out}: {w.packets} packets in {w.frames} frames")
     return 0
 

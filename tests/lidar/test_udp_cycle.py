@@ -252,3 +252,21 @@ def test_configured_ip_skips_discovery():
             assert rx.driver._disc is None  # no discovery socket at all
             assert wait_for(lambda: len(rx.frames) >= 3, 3.0), rx.driver.counters
         assert rx.driver.info()["device"] == f"127.0.0.1:{dev.cmd_port}"
+
+
+def test_record_command_writes_a_replayable_lvx(tmp_path):
+    import argparse
+
+    from services.lidar.cli import _cmd_record
+    from services.lidar.lvx import LvxReader
+
+    vcfg, _ = pair()
+    out = tmp_path / "rec.lvx"
+    with VirtualMid40(vcfg):
+        args = argparse.Namespace(out=str(out), seconds=1.0, code=None, device_ip=None,
+                                  discovery_port=vcfg.discovery_addr[1], bind_ip="127.0.0.1", connect_timeout=3.0)
+        assert _cmd_record(args) == 0
+    r = LvxReader(out)
+    assert r.devices[0].lidar_code == vcfg.broadcast_code
+    stamps = [p.decode_packet(raw).timestamp_ns for _, raw in r.packets()]
+    assert len(stamps) >= 800 and np.all(np.diff(stamps) == 1_000_000)
