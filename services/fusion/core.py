@@ -219,7 +219,10 @@ def project_points(p_cam: np.ndarray, camera: CameraInfo) -> tuple[np.ndarray, n
 
 
 def _project_columns(X, Y, Z, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
-    # Python floats, not numpy float64 scalars: those would promote float32 arrays to float64
+    # Python floats, not numpy float64 scalars: those would promote float32 arrays to float64;
+    # in-place operations: these are the passes over every point
+    fx, skew, cx = (float(c) for c in camera.K[0])
+    fy, cy = float(camera.K[1, 1]), float(camera.K[1, 2])
     x = X / Z
     y = Y / Z
     d = camera.plumb_bob()
@@ -231,10 +234,13 @@ def _project_columns(X, Y, Z, camera: CameraInfo) -> tuple[np.ndarray, np.ndarra
         xd = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + p2 * xy2
         x, y = xd, yd
-    fx, skew, cx = (float(c) for c in camera.K[0])
-    fy, cy = float(camera.K[1, 1]), float(camera.K[1, 2])
-    u = fx * x + cx if skew == 0.0 else fx * x + skew * y + cx
-    return u, fy * y + cy
+    if skew != 0.0:
+        x += (skew / fx) * y
+    x *= fx
+    x += cx
+    y *= fy
+    y += cy
+    return x, y
 
 
 def _undistorted_rays(centres: np.ndarray, camera: CameraInfo) -> np.ndarray:
@@ -333,61 +339,61 @@ def fuse_paper(
 GRID_PX = 16  # bucket size of the pixel grid that finds the points inside each box
 
 
-def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, sb: np.ndarray, width: int, height: int
+def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, front: np.ndarray, sb: np.ndarray, width: int, height: int
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) for every projected point inside every shrunk box.
 
-    Points are bucketed into a grid of GRID_PX cells with one stable int16 argsort (a radix sort
-    in numpy, O(N)) and a count per cell; each box then visits only the cells it covers, one
-    contiguous run of sorted points per grid row. Cost: O(N + points near the boxes), not O(N * B).
-    ``u`` must lie in [-1, width]; points at u < 0 or outside [0, height) in v are never in a box.
+    The image is cut into GRID_PX cells. A table marks the cells any box covers; one lookup per
+    point keeps the few points in covered cells, and only those are sorted by cell. Each box then
+    takes one contiguous run of them per grid row it spans. Cost: a few passes over N plus work
+    on the points near the boxes, never N x B. Points not in ``front`` or projecting outside the
+    image (NaN and inf included) fall in no cell.
     """
     g = GRID_PX
-    while (width // g + 1) * (height // g + 1) + 1 > np.iinfo(np.int16).max:  # very large images
+    while (width // g + 1) * (height // g + 1) >= np.iinfo(np.int16).max:  # very large images
         g *= 2
     ncol = width // g + 1
     nrow = height // g + 1
-    gu = (u * (1.0 / g)).astype(np.int16)  # u in [-1, width]: -1 < u < 0 lands in column 0
-    with np.errstate(invalid="ignore"):  # v is NaN for a point in the camera plane; it is outside anyway
-        gv = np.minimum(np.maximum(v * (1.0 / g), -1.0), nrow).astype(np.int16)
-    outside = (u < 0) | (gv < 0) | (gv >= nrow)
-    cell = np.where(outside, np.int16(ncol * nrow), gv * np.int16(ncol) + gu)  # sentinel cell last
-    order = np.argsort(cell, kind="stable")
-    start = np.zeros(ncol * nrow + 2, np.int64)
-    np.cumsum(np.bincount(cell, minlength=ncol * nrow + 1), out=start[1:])
-    # the cells each box covers, as (row, first column, last column) runs
+    ncell = ncol * nrow
+    with np.errstate(invalid="ignore"):
+        # NaN, inf and huge values cast to INT_MIN (x86) or saturate (ARM): either way they fail
+        # the unsigned range test below, as do negatives; -g < u < 0 truncates to column 0 and is
+        # refused by the exact test at the end
+        gu = (u * (1.0 / g)).astype(np.int32)
+        gv = (v * (1.0 / g)).astype(np.int32)
+    inside = front & (gu.view(np.uint32) < ncol) & (gv.view(np.uint32) < nrow)
+    gv *= ncol
+    gv += gu
+    cell = np.where(inside, gv, ncell)  # cell ncell: nowhere
+    # the cells each box covers, as runs (row, first column .. last column)
     # (np.clip has a high fixed cost on small arrays; one min/max pass over (B, 4) does all four)
     cells = np.minimum(np.maximum((sb // g).astype(np.int64), 0), np.array([ncol - 1, nrow - 1] * 2))
     c0, r0, c1, r1 = cells.T
     nr = r1 - r0 + 1
     run_box = np.repeat(np.arange(len(sb)), nr)
     run_row = np.repeat(r0 - np.cumsum(nr) + nr, nr) + np.arange(nr.sum())
-    lo = start[run_row * ncol + c0[run_box]]
-    hi = start[run_row * ncol + c1[run_box] + 1]
+    run_lo = run_row * ncol + c0[run_box]
+    run_hi = run_row * ncol + c1[run_box]
+    ncov = run_hi - run_lo + 1
+    covered = np.zeros(ncell + 1, bool)
+    covered[np.repeat(run_lo - np.cumsum(ncov) + ncov, ncov) + np.arange(ncov.sum())] = True
+    cand = np.flatnonzero(covered[cell])
+    cc = cell[cand].astype(np.int16)  # a stable sort of int16 is a radix sort in numpy
+    o = np.argsort(cc, kind="stable")
+    cc, cand = cc[o], cand[o]
+    lo = np.searchsorted(cc, run_lo, side="left")
+    hi = np.searchsorted(cc, run_hi, side="right")
     counts = hi - lo
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     box_of = np.repeat(run_box, counts)
-    # index into the sorted order: a global arange shifted per run to that run's start
-    pi = order[np.arange(total) + np.repeat(lo - (np.cumsum(counts) - counts), counts)]
-    bx = sb.T[:, box_of]  # (4, M) contiguous rows
+    # index into the sorted candidates: a global arange shifted per run to that run's start
+    pi = cand[np.arange(total) + np.repeat(lo - (np.cumsum(counts) - counts), counts)]
+    bx = np.repeat(sb[run_box].T, counts, axis=1)  # (4, M): each run's box bounds
     uu, vv = u[pi], v[pi]
     keep = (uu >= bx[0]) & (uu <= bx[2]) & (vv >= bx[1]) & (vv <= bx[3])
     return pi[keep], box_of[keep]
-
-
-def _orthonormal_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors perpendicular to each unit ray in d (B, 3) and to each other.
-
-    Camera rays have d_z > 0 (they point into the image), so e1 = normalise(y_axis x d) is never
-    degenerate; e2 = d x e1.
-    """
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-    e1 = np.stack([dz, np.zeros_like(dz), -dx], axis=1)  # (0, 1, 0) x d
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.stack([dy * e1[:, 2] - dz * e1[:, 1], dz * e1[:, 0] - dx * e1[:, 2], dx * e1[:, 1] - dy * e1[:, 0]], axis=1)
-    return e1, e2
 
 
 def fuse_robust(
@@ -419,30 +425,32 @@ def fuse_robust(
     C = extrinsic.R.astype(np.float32) @ P
     C += extrinsic.t.astype(np.float32)[:, None]
     X, Y, Z = C
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = _project_columns(X, Y, Z, camera)
-    # Points behind the camera get u = -1 and u is clipped to [-1, width]: neither can fall in a
-    # (clipped) box, and the column bucketing below needs u in int16 range. Cheaper than masking
-    # and gathering every array: per-point work stays at a handful of passes over N.
+    # No masking and gathering of every array: points behind the camera or outside the image
+    # are only left out of the grid below, so per-point work stays at a few passes over N.
     front = Z > config.min_depth_m
     res.stats.points_projected = int(np.count_nonzero(front))
-    u = np.clip(np.where(front, u, np.float32(-1.0)), -1.0, camera.width)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = _project_columns(X, Y, Z, camera)
     half = 0.5 * config.box_shrink
     cxb, cyb = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
     wb, hb = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
     shrunk = np.stack([cxb - half * wb, cyb - half * hb, cxb + half * wb, cyb + half * hb], 1)
-    pi, bi = _pairs_in_boxes(u, v, shrunk, camera.width, camera.height)
-    # near the ray: depth s along the ray, lateral distance from it
-    q = C[:, pi].T.astype(np.float64)
-    s = np.einsum("ij,ij->i", q, rays[bi])
-    lat2 = np.einsum("ij,ij->i", q, q) - s * s
-    near = (lat2 <= config.ray_radius_m**2) & (s > 0)
-    pi, bi, s, q = pi[near], bi[near], s[near], q[near]
-    if s.size == 0:
+    pi, bi = _pairs_in_boxes(u, v, front, shrunk, camera.width, camera.height)
+    # near the ray: depth s along the ray, squared lateral distance lat2 from it (float64 from here)
+    q = C[:, pi].astype(np.float64)  # (3, M) camera-frame points of the pairs
+    d = rays[bi].T  # (3, M) their boxes' rays
+    s = np.einsum("im,im->m", q, d)
+    lat2 = np.einsum("im,im->m", q, q) - s * s
+    near = np.flatnonzero((lat2 <= config.ray_radius_m**2) & (s > 0))
+    if near.size == 0:
         return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
+    bi, s, lat2, q, d = bi[near], s[near], lat2[near], q[:, near], d[:, near]
+    # lateral offsets: x and y of q - s d, linear coordinates on the plane across the ray (d_z > 0)
+    lx = q[0] - s * d[0]
+    ly = q[1] - s * d[1]
     # nearest dense cluster along the ray: sort by (box, depth), split at depth gaps
     order = np.lexsort((s, bi))
-    bi, s, q = bi[order], s[order], q[order]
+    bi, s, lat2, lx, ly = bi[order], s[order], lat2[order], lx[order], ly[order]
     new_seg = np.ones(s.size, bool)
     new_seg[1:] = (bi[1:] != bi[:-1]) | ((s[1:] - s[:-1]) > config.cluster_gap_m)
     seg_start = np.flatnonzero(new_seg)
@@ -457,7 +465,7 @@ def fuse_robust(
     start[boxes_with] = seg_start[chosen]
     size[boxes_with] = seg_size[chosen]
     enough = size >= max(config.min_points, 1)
-    est = _estimate_depth(s, q, bi, start, size, enough, rays, config)
+    est = _estimate_depth(s, lx, ly, lat2, start, size, enough, config)
     return _finish(res, live, enough, est, rays, b, camera, extrinsic)
 
 
@@ -473,7 +481,7 @@ def _sorted_quantiles(s: np.ndarray, start: np.ndarray, size: np.ndarray, qf: np
     return s[lo] * (1 - frac) + s[hi] * frac
 
 
-def _estimate_depth(s, q, bi, start, size, enough, rays, config):
+def _estimate_depth(s, lx, ly, lat2, start, size, enough, config):
     """Depth along the ray, its standard error and the point scatter for each box with enough points."""
     idx = np.flatnonzero(enough)
     st, sz = start[idx], size[idx]
@@ -489,19 +497,30 @@ def _estimate_depth(s, q, bi, start, size, enough, rays, config):
         depth = (cs[hi] - cs[lo]) / (hi - lo)
         sigma = spread / np.sqrt(sz) * (1.0 + config.trim)  # close to the trimmed mean's efficiency
     elif config.estimator in ("quadric", "quartic"):
-        depth, sigma, n_used = _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma, config)
+        depth, sigma, n_used = _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma, config)
     return idx, depth, sigma, spread, n_used
 
 
-def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, config):
-    """Fit depth = c0 + c1 a + c2 b + c3 (a^2 + b^2) [+ c4 (a^2 + b^2)^2] around each ray; c0 is the depth on the ray.
+def _sym_index(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Upper-triangle index pairs of a k x k matrix, and the map from (i, j) to their position."""
+    iu, ju = np.triu_indices(k)
+    sym = np.zeros((k, k), np.int64)
+    sym[iu, ju] = sym[ju, iu] = np.arange(len(iu))
+    return iu, ju, sym
 
-    (a, b) are the lateral coordinates of a point in a plane perpendicular to the ray. The linear
-    terms absorb a tilted surface, the radial term a curved one (a cabbage head), both of which
-    bias a plain median because the points are spread around the ray, not on it. One refit after
-    dropping points further than 3 scatter widths from the first fit keeps it robust. Boxes with
-    too few points or a degenerate spread keep the median. ``quartic`` adds the fourth-order
-    radial term: it follows a sphere further from the ray, so a wider window can be used.
+
+_SYM = {k: _sym_index(k) for k in (4, 5)}
+
+
+def _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma_med, config):
+    """Fit depth = c0 + c1 a + c2 b + c3 r^2 [+ c4 r^4] around each ray; c0 is the depth on the ray.
+
+    (a, b) are linear coordinates of a point's offset across the ray and r its distance from the
+    ray. The linear terms absorb a tilted surface, the radial term a curved one (a cabbage head),
+    both of which bias a plain median because the points are spread around the ray, not on it.
+    One refit after dropping points beyond 3 RMS of the first fit keeps it robust. Boxes with too
+    few points or a degenerate spread keep the median. ``quartic`` adds the r^4 term: it follows
+    a sphere further from the ray, so a wider window can be used.
     """
     depth, sigma, n_used = median.copy(), sigma_med.copy(), sz.copy()
     use = sz >= config.quadric_min_points
@@ -509,45 +528,48 @@ def _quadric_depth(s, q, bi, st, sz, idx, rays, median, spread, sigma_med, confi
         return depth, sigma, n_used
     # gather the chosen segments' points into one flat array with a segment label
     st_u, sz_u = st[use], sz[use]
-    seg = np.repeat(np.arange(use.sum()), sz_u)
+    nseg = int(use.sum())
+    seg = np.repeat(np.arange(nseg), sz_u)
     seg_start = np.cumsum(sz_u) - sz_u
-    flat = np.repeat(st_u - np.cumsum(sz_u) + sz_u, sz_u) + np.arange(sz_u.sum())
-    box = bi[flat]
-    e1, e2 = _orthonormal_basis(rays)
+    flat = np.repeat(st_u - seg_start, sz_u) + np.arange(sz_u.sum())
     # lateral coordinates scaled to ~[-1, 1] so the normal equations stay well conditioned
-    scale = 1.0 / config.ray_radius_m
-    ab = np.einsum("mj,mkj->km", q[flat], np.stack([e1, e2], axis=1)[box]) * scale
-    a, bb = ab
+    inv_r = 1.0 / config.ray_radius_m
+    a, bb, r2 = lx[flat] * inv_r, ly[flat] * inv_r, lat2[flat] * (inv_r * inv_r)
     y = s[flat]
-    r2 = a * a + bb * bb
     cols = [np.ones_like(a), a, bb, r2] + ([r2 * r2] if config.estimator == "quartic" else [])
     X = np.stack(cols, axis=1)  # (M, k)
     k = X.shape[1]
-    nseg = int(use.sum())
-    outer = X[:, :, None] * X[:, None, :]  # (M, 4, 4)
+    # the normal matrix from its k(k+1)/2 distinct products, summed per segment in one reduceat
+    iu, ju, sym = _SYM[k]
+    prods = X[:, iu] * X[:, ju]  # (M, k(k+1)/2)
+
+    # per-segment sums as one small matrix product with the segment indicator: faster than
+    # reduceat or bincount at these sizes (tens of boxes, hundreds of points)
+    ind = np.zeros((nseg, len(y)))
+    ind[seg, np.arange(len(y))] = 1.0
+    ridge = 1e-9 * np.eye(k)  # keeps inv() defined for a degenerate segment; negligible otherwise
+    pick = (np.arange(len(y)), seg)
 
     def fit(w):
-        # segments are contiguous in the flat arrays, so sums per segment are one reduceat each
-        XtX = np.add.reduceat(outer * w[:, None, None], seg_start, axis=0)
-        Xty = np.add.reduceat(X * (y * w)[:, None], seg_start, axis=0)
-        # lateral coordinates are scaled to ~[-1, 1], so a healthy spread gives det(XtX / n) of
-        # order 1e-3; points on one line or at one spot give ~0 and keep the median
-        n = np.maximum(XtX[:, 0, 0], 1.0)
-        ok = np.linalg.det(XtX / n[:, None, None]) > 1e-9
-        XtX[~ok] = np.eye(k)
-        inv = np.linalg.inv(XtX)  # needed for the variance too, so no separate solve
+        iw = ind * w
+        XtX = (iw @ prods)[:, sym] + ridge  # (nseg, k, k)
+        Xty = iw @ (X * y[:, None])
+        inv = np.linalg.inv(XtX)
         coef = np.einsum("sij,sj->si", inv, Xty)  # (nseg, k)
-        resid = y - np.einsum("ij,ij->i", X, coef[seg])
+        resid = y - (X @ coef.T)[pick]
+        # lateral coordinates are scaled to ~[-1, 1]: a healthy spread of n points gives
+        # var(c0) ~ a few sigma^2 / n; points on one line or at one spot blow it up
+        ok = inv[:, 0, 0] * XtX[:, 0, 0] < 1e4
         return inv, coef, resid, ok
 
     # fit, drop points beyond 3 RMS of their segment's residuals (leaves, stray returns), refit
     _, _, resid, _ = fit(np.ones(len(y)))
-    rms = np.sqrt(np.bincount(seg, weights=resid * resid, minlength=nseg) / sz_u)
+    rms = np.sqrt((ind @ (resid * resid)) / sz_u)
     w = (np.abs(resid) <= 3.0 * np.maximum(rms, 1e-4)[seg]).astype(np.float64)
     inv, coef, resid, cond_ok = fit(w)
-    n_fit = np.bincount(seg, weights=w, minlength=nseg)
+    n_fit = ind @ w
     dof = np.maximum(n_fit - k, 1)
-    rss = np.bincount(seg, weights=w * resid * resid, minlength=nseg)
+    rss = ind @ (w * resid * resid)
     var0 = inv[:, 0, 0] * rss / dof
     good = cond_ok & (n_fit >= config.quadric_min_points)
     sel = np.flatnonzero(use)[good]
