@@ -204,6 +204,8 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
     try:
         return serve(name, settings, main, stop_event=stop)
     except BusError as exc:
+        if stop.is_set():
+            return 0  # asked to stop while still looking for the router
         print(f"{name}: {exc}", file=sys.stderr)
         return 3
 

@@ -14,11 +14,22 @@ log = logging.getLogger("cabbage.up")
 
 
 def local_graph(args, profiles: list[str]):
-    """The compose graph as local nodes; with ``--free-ports`` every endpoint port is moved."""
+    """The compose graph as local nodes; with ``--free-ports`` every endpoint port is moved.
+
+    Without the router's certificates (deploy/certs, made by deploy/make-certs.sh) the farm's TLS
+    door stays closed: the router listens on plain TCP for the robot's services only.
+    """
+    import os
+
     from shared.testing import free_port
 
     only = [s.strip() for s in args.only.split(",")] if getattr(args, "only", None) else None
-    nodes = load_graph(args.compose, profiles, only)
+    env = dict(os.environ)
+    certs = args.compose.parent / "deploy" / "certs" / "ca.pem"
+    if "CABBAGE_ROUTER_LISTEN" not in env and not certs.exists():
+        env["CABBAGE_ROUTER_LISTEN"] = "tcp/0.0.0.0:7447"
+        log.info("no %s: the router's TLS door for the farm stays closed (deploy/make-certs.sh makes them)", certs)
+    nodes = load_graph(args.compose, profiles, only, env=env)
     port_map = {p: free_port() for p in compose_ports(nodes)} if getattr(args, "free_ports", False) else {}
     return localise(nodes, compose_hosts(args.compose), port_map), port_map
 
