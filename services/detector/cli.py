@@ -124,8 +124,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from .export import check_parity, export_onnx
-    from .train import load_checkpoint
+    from .train import load_checkpoint, save_slim
 
+    if args.format == "pt16":
+        out = save_slim(args.weights, args.output or Path(args.weights).with_suffix(".fp16.pt"))
+        print(f"{out}: fp16 weights + configs, {out.stat().st_size / 1e6:.1f} MB")
+        return 0
     model, ck = load_checkpoint(args.weights)
     out = Path(args.output or Path(args.weights).with_suffix(".onnx"))
     export_onnx(model, out, args.imgsz, args.opset)
@@ -203,6 +207,8 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", default=None)
     p.add_argument("--imgsz", type=int, default=640)
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--format", choices=("onnx", "pt16"), default="onnx",
+                   help="onnx, or pt16: a slim fp16 checkpoint for committing")
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("predict", help="detect on image files/folders and write annotated images")

@@ -98,6 +98,17 @@ def load_checkpoint(path: str | Path, expect: ModelConfig | None = None, map_loc
     return model, ck
 
 
+def save_slim(src: str | Path, dst: str | Path) -> Path:
+    """Copy a checkpoint keeping only what inference needs, weights in fp16 (for committing)."""
+    model, ck = load_checkpoint(src)
+    sd = {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model_config": model.cfg.model_dump(), "state_dict": sd,
+                **{k: ck[k] for k in ("train_config", "epoch", "metrics") if k in ck}}, dst)
+    return dst
+
+
 @torch.no_grad()
 def validate(model: YOLO, dataset: YoloDataset, names: tuple[str, ...], batch: int = 8, conf: float = 0.001,
              iou: float = 0.7, device: str = "cpu") -> DetectionMetrics:

@@ -25,6 +25,10 @@ def test_val_export_predict_compare(tiny_data, ckpts, tmp_path, capsys):
     onnx_path = tmp_path / "m.onnx"
     assert main(["export", "--weights", str(ckpts[1]), "--output", str(onnx_path), "--imgsz", "64"]) == 0
     assert "parity" in capsys.readouterr().out
+    slim = tmp_path / "slim.pt"
+    assert main(["export", "--weights", str(ckpts[1]), "--format", "pt16", "--output", str(slim)]) == 0
+    assert slim.stat().st_size < ckpts[1].stat().st_size * 0.6
+    assert main(["val", "--weights", str(slim), "--data", str(tiny_data)]) == 0
     src = tmp_path / "imgs"
     src.mkdir()
     cv2.imwrite(str(src / "a.png"), np.zeros((40, 50, 3), np.uint8))
