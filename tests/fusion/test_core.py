@@ -3,6 +3,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.fusion import synthetic as sy
 from services.fusion.calib_io import LIDAR_TO_OPTICAL, CalibrationError, CameraInfo, Extrinsic
@@ -14,6 +16,7 @@ from services.fusion.core import (
     FusionConfig,
     FusionInputError,
     fuse_paper,
+    _pairs_in_boxes,
     fuse_robust,
     project_points,
 )
@@ -336,3 +339,27 @@ def test_wrong_shapes_are_named(points, what):
 def test_an_extrinsic_that_is_not_a_rotation_is_refused():
     with pytest.raises(CalibrationError, match="not orthonormal"):
         Extrinsic(LIDAR_TO_OPTICAL * 1.1, [0, 0, 0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 400), nb=st.integers(1, 12))
+def test_grid_bucketing_finds_exactly_the_points_in_each_box(seed, n, nb):
+    """The grid lookup against a plain per-box mask, with points off the image, NaN and behind."""
+    rng = np.random.default_rng(seed)
+    w, h = 640, 480
+    u = rng.uniform(-100, w + 100, n).astype(np.float32)
+    v = rng.uniform(-100, h + 100, n).astype(np.float32)
+    u[rng.random(n) < 0.05] = np.nan
+    v[rng.random(n) < 0.05] = np.inf
+    front = rng.random(n) > 0.1
+    x0, y0 = rng.uniform(-50, w, nb), rng.uniform(-50, h, nb)
+    sb = np.stack([x0, y0, x0 + rng.uniform(0, 200, nb), y0 + rng.uniform(0, 200, nb)], 1)
+    sb = np.clip(sb, 0, [w, h, w, h])
+    pi, bi = _pairs_in_boxes(u, v, front, sb, w, h)
+    got = set(zip(pi.tolist(), bi.tolist()))
+    want = set()
+    with np.errstate(invalid="ignore"):
+        for j, (a, b, c, d) in enumerate(sb):
+            m = front & (u >= a) & (u <= c) & (v >= b) & (v <= d) & (u < w) & (v < h)
+            want |= {(int(i), j) for i in np.flatnonzero(m)}
+    assert got == want
