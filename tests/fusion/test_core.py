@@ -15,8 +15,8 @@ from services.fusion.core import (
     STATUS_OUTSIDE,
     FusionConfig,
     FusionInputError,
-    fuse_paper,
     _pairs_in_boxes,
+    fuse_paper,
     fuse_robust,
     project_points,
 )
