@@ -8,18 +8,21 @@ certificates from deploy/make-certs.sh):
 
 both subscribed to the same stream of ``Objects`` (20 objects each, ~2 KB) at ``--rate`` messages/s;
 one-way latency is receive time minus the publisher's stamp, all on one host clock. Then the farm's
-SQLite store: median time to file one such message in a WAL file.
+SQLite store: median time to file one such message in a WAL file. And what one container
+healthcheck costs (``python -m shared.healthcheck``: a process, the imports, one session).
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +77,9 @@ def _pct(ms: list[float]) -> str:
     return f"p50 {p50:.3f} / p90 {p90:.3f} / p99 {p99:.3f} ms (n={len(ms)})"
 
 
-def bench_link(count: int, rate: float) -> dict[str, list[float]]:
-    """One-way latencies (ms) of the same Objects stream to a TCP robot client and to the TLS farm."""
-    from shared.codec import decode, encode, encoding_of
-
+@contextmanager
+def bench_router():
+    """A router process on deploy/zenoh/router.json5 with throwaway certificates: yields (tcp, tls, certs)."""
     with tempfile.TemporaryDirectory(prefix="cabbage-bench-router-") as tmp:
         certs = Path(tmp) / "certs"
         subprocess.run(["bash", str(REPO / "deploy" / "make-certs.sh"), str(certs)], check=True, capture_output=True)
@@ -87,48 +89,70 @@ def bench_link(count: int, rate: float) -> dict[str, list[float]]:
         router = subprocess.Popen([sys.executable, "-m", "services.router", "--config",
                                    str(REPO / "deploy" / "zenoh" / "router.json5")], cwd=REPO, env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        lat: dict[str, list[float]] = {"tcp": [], "tls": []}
-        lock = threading.Lock()
         try:
             _wait_port(tcp, router)
             _wait_port(tls, router)
-            farm_tls = {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
-                        "connect_certificate": str(certs / "farm.pem"), "connect_private_key": str(certs / "farm.key")}
-            with _client(f"tcp/127.0.0.1:{tcp}") as pub_s, _client(f"tcp/127.0.0.1:{tcp}") as tcp_s, \
-                    _client(f"tls/127.0.0.1:{tls}", farm_tls) as tls_s:
-                key = keys.objects("bench", "cam0")
-
-                def sink(name):
-                    def on(sample):
-                        now = time.time_ns()
-                        msg = decode(sample.payload.to_bytes(), str(sample.key_expr), None, Objects)
-                        if msg.header.seq >= 0:
-                            with lock:
-                                lat[name].append((now - msg.header.stamp_ns) / 1e6)
-                    return on
-
-                subs = [tcp_s.declare_subscriber(keys.all_objects(), sink("tcp")),
-                        tls_s.declare_subscriber(keys.all_objects(), sink("tls"))]
-                import zenoh
-
-                pub = pub_s.declare_publisher(key, encoding=zenoh.Encoding(encoding_of(_objects(0))),
-                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-                time.sleep(1.0)  # declarations propagate through the router
-                period = 1.0 / rate
-                t0 = time.perf_counter()
-                for seq in range(count):
-                    pub.put(encode(_objects(seq)))
-                    delay = t0 + (seq + 1) * period - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                time.sleep(0.5)
-                for s in subs:
-                    s.undeclare()
-                pub.undeclare()
+            yield tcp, tls, certs
         finally:
             router.terminate()
             router.wait(timeout=5)
+
+
+def bench_link(tcp: int, tls: int, certs: Path, count: int, rate: float) -> dict[str, list[float]]:
+    """One-way latencies (ms) of the same Objects stream to a TCP robot client and to the TLS farm."""
+    import zenoh
+
+    from shared.codec import decode, encode, encoding_of
+
+    lat: dict[str, list[float]] = {"tcp": [], "tls": []}
+    lock = threading.Lock()
+    farm_tls = {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+                "connect_certificate": str(certs / "farm.pem"), "connect_private_key": str(certs / "farm.key")}
+    with _client(f"tcp/127.0.0.1:{tcp}") as pub_s, _client(f"tcp/127.0.0.1:{tcp}") as tcp_s, \
+            _client(f"tls/127.0.0.1:{tls}", farm_tls) as tls_s:
+
+        def sink(name):
+            def on(sample):
+                now = time.time_ns()
+                msg = decode(sample.payload.to_bytes(), str(sample.key_expr), None, Objects)
+                with lock:
+                    lat[name].append((now - msg.header.stamp_ns) / 1e6)
+            return on
+
+        subs = [tcp_s.declare_subscriber(keys.all_objects(), sink("tcp")),
+                tls_s.declare_subscriber(keys.all_objects(), sink("tls"))]
+        pub = pub_s.declare_publisher(keys.objects("bench", "cam0"), encoding=zenoh.Encoding(encoding_of(_objects(0))),
+                                      congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        time.sleep(1.0)  # declarations propagate through the router
+        period = 1.0 / rate
+        t0 = time.perf_counter()
+        for seq in range(count):
+            pub.put(encode(_objects(seq)))
+            delay = t0 + (seq + 1) * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        time.sleep(0.5)
+        for s in subs:
+            s.undeclare()
+        pub.undeclare()
     return lat
+
+
+def bench_healthcheck(tcp: int, repeat: int) -> tuple[float, float]:
+    """Median (wall, CPU) seconds of one ``python -m shared.healthcheck router`` against the router."""
+    walls, cpus = [], []
+    env = {**os.environ, "PYTHONPATH": str(REPO), "CABBAGE_ROBOT": "bench"}
+    for _ in range(repeat):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        out = subprocess.run([sys.executable, "-m", "shared.healthcheck", "router", "--connect",
+                              f"tcp/127.0.0.1:{tcp}"], cwd=REPO, env=env, capture_output=True, text=True, check=False)
+        walls.append(time.perf_counter() - t)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+        if out.returncode != 0:
+            raise RuntimeError(f"healthcheck failed: {out.stdout}{out.stderr}")
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def bench_store(repeat: int) -> float:
@@ -150,7 +174,9 @@ def run_bench(args) -> int:
     from rich.console import Console
 
     con = Console()
-    lat = bench_link(args.count, args.rate)
+    with bench_router() as (tcp, tls, certs):
+        lat = bench_link(tcp, tls, certs, args.count, args.rate)
+        wall, cpu = bench_healthcheck(tcp, args.health_repeat)
     con.print(f"[bold]robot -> router -> client, {args.count} Objects (20 objects) at {args.rate:g}/s[/bold]")
     con.print(f"  tcp, robot service: {_pct(lat['tcp'])}")
     con.print(f"  mTLS + ACL, farm  : {_pct(lat['tls'])}")
@@ -158,6 +184,8 @@ def run_bench(args) -> int:
         ratio = np.median(lat["tls"]) / np.median(lat["tcp"])
         con.print(f"  median ratio tls/tcp: {ratio:.2f}; lost: tcp {args.count - len(lat['tcp'])}, "
                   f"tls {args.count - len(lat['tls'])}")
+    con.print(f"[bold]healthcheck[/bold] (python -m shared.healthcheck router, median of {args.health_repeat}):")
+    con.print(f"  wall {wall * 1e3:.0f} ms, CPU {cpu * 1e3:.0f} ms")
     ms = bench_store(args.store_repeat)
     con.print(f"[bold]farm store[/bold]: {ms:.3f} ms per 20-object message (median of {args.store_repeat})")
     con.print(f"  {1000 / ms:.0f} messages/s, {20000 / ms:.0f} objects/s")

@@ -92,4 +92,5 @@ def register_bench(bench_subparsers) -> None:
     p.add_argument("--count", type=int, default=500, help="messages per run")
     p.add_argument("--rate", type=float, default=50.0, help="messages per second")
     p.add_argument("--store-repeat", type=int, default=300, help="messages filed in the store benchmark")
+    p.add_argument("--health-repeat", type=int, default=7, help="healthchecks timed")
     p.set_defaults(func=_bench)
