@@ -94,11 +94,12 @@ def label_path_for(img: Path) -> Path:
 def read_label_file(path: Path, nc: int) -> np.ndarray:
     """Parse a YOLO label file into (N, 5) float32 [cls, cx, cy, w, h] (normalised).
 
-    A missing file means 'no objects' (YOLO convention). Raises ``LabelError`` naming the file and
-    line for a malformed row, a class id outside 0..nc-1, or coordinates outside [0, 1].
+    An empty file means 'no objects'. A missing file is an error rather than silently a background
+    image (a typo in a folder name would otherwise train on empty labels): ``LabelError`` names the
+    file, and the line for a malformed row, a class id outside 0..nc-1, or coordinates outside [0, 1].
     """
     if not path.exists():
-        return np.zeros((0, 5), np.float32)
+        raise LabelError(path, "missing label file (an empty file marks an image without objects)")
     rows = []
     for ln, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():

@@ -69,7 +69,10 @@ def test_bad_labels_named_errors(tmp_path):
     p.write_text("0 1.5 0.5 0.1 0.1\n")
     with pytest.raises(LabelError, match="not a normalised"):
         read_label_file(p, 2)
-    assert read_label_file(tmp_path / "missing.txt", 2).shape == (0, 5)
+    with pytest.raises(LabelError, match="missing.txt: missing label file"):
+        read_label_file(tmp_path / "missing.txt", 2)
+    (tmp_path / "empty.txt").write_text("")
+    assert read_label_file(tmp_path / "empty.txt", 2).shape == (0, 5)
 
 
 def test_scan_skips_and_counts_bad_files_or_raises_when_strict(tiny_data):
