@@ -49,8 +49,9 @@ def _run_args(args: argparse.Namespace) -> int:
     except (ConfigFileError, ValidationError, RouterConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
-    # The runner opens its session from a file: hand it the checked config with the overrides in.
-    # It holds paths and rules, no secret.
+    # The runner opens its session from a file: hand it the checked config with the overrides in,
+    # in a private temporary directory removed at exit (our config holds paths and rules; a
+    # password, were one configured, would be copied into it too).
     with tempfile.TemporaryDirectory(prefix="cabbage-router-") as tmp:
         effective = os.path.join(tmp, "router.json")
         with open(effective, "w") as f:

@@ -4,8 +4,9 @@ No ``zenohd`` binary is in the registries we reach, so the router is this proces
 session in ``mode: "router"`` from the file (listen endpoints, TLS, access control), and runs under
 the common service runner like every stage, so it has a liveliness token, a status queryable (the
 container healthcheck asks it) and a clean SIGTERM stop. Everything it routes is decided by the
-file; this module only checks the file before the session opens, so a broken deployment fails with
-the file's name and the reason instead of a Rust panic or, worse, an open robot.
+file. This module checks the file before the session opens, so a broken deployment fails with the
+file's name and the reason instead of a Rust panic or, worse, an open robot; and while it runs it
+reports who is connected (the certificate identity of every mTLS link) in its log and status.
 """
 
 from __future__ import annotations
