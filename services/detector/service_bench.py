@@ -28,7 +28,7 @@ import numpy as np
 
 from shared import keys
 from shared.bus import ZenohBus
-from shared.schemas import Detections, Header, Image, PointCloud, SyncedFrame
+from shared.schemas import Detections, Header, Image, PointCloud, Status, SyncedFrame
 from shared.service import wait_for
 from shared.testing import free_port, peer_env, peer_settings, spawn
 
@@ -118,8 +118,12 @@ def run_config(name: str, backend: str, weights: Path, instances: int, imgsz: in
             for i in range(instances):
                 env = peer_env(ports[i + 1], tuple(ports[: i + 1]), CABBAGE_INSTANCE=f"b{i}", **env_common)
                 procs.append(spawn(["-m", "services.detector"], env, log_dir / f"{name}-b{i}.log"))
+            def ready(i: int) -> bool:  # the status carries the model id once the model is loaded
+                return any("model_id" in st.info for _, st in bus.get(keys.status(ROBOT, "detector", f"b{i}"),
+                                                                       Status, timeout=0.5))
+
             for i in range(instances):
-                if not wait_for(lambda i=i: bus.alive(keys.alive(ROBOT, "detector", f"b{i}"), 0.5), 60):
+                if not wait_for(lambda i=i: ready(i), 90, step=0.2):
                     raise BenchSetupError(f"detector b{i} did not start: see {log_dir / f'{name}-b{i}.log'}")
             fid, t_start = 0, time.monotonic()
             t_measure, t_end = t_start + warmup, t_start + warmup + seconds
@@ -159,7 +163,7 @@ def run_bench(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = Console(width=150)
     configs = []
     for item in args.configs.split(","):
         backend, _, n = item.partition(":")
