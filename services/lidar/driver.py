@@ -69,6 +69,7 @@ class LivoxDriver:
         self._seq = 0
         self._last_ack = 0.0
         self._last_data = 0.0
+        self._connected_at = 0.0
         self._backoff = self.cfg.backoff_initial_s
         self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
         self._thread: threading.Thread | None = None
@@ -287,7 +288,6 @@ class LivoxDriver:
             self.lidar_state = payload.state
             self._update_status(payload.status)
 
-    _connected_at = 0.0
 
     def _update_status(self, status: p.StatusCode) -> None:
         if status.raw != self.status.raw:
