@@ -163,8 +163,23 @@ def main(svc: Service) -> None:
             # latency from the end of the frame's interval (its last possible point) to publication
             svc.stats.observe("frame_publish", (time.time_ns() - f.end_ns) / 1e6)
 
+    mirrored: dict[str, int] = {}
+
+    def mirror_counters() -> None:
+        # the core's and the driver's counters (bad input by reason, reconnects...) also go into
+        # the service stats, so the rate log line and `cabbage status` show them
+        with lock:
+            current = {f"pipeline.{k}": v for k, v in pipe.counters().items()}
+        if isinstance(source, LiveSource):
+            current.update({f"driver.{k}": v for k, v in dict(source.driver.counters).items()})
+        for k, v in current.items():
+            if v != mirrored.get(k, 0):
+                svc.stats.inc(k, v - mirrored.get(k, 0))
+                mirrored[k] = v
+
     def publish_clock() -> None:
         while not svc.wait(s.clock_publish_s):
+            mirror_counters()
             with lock:
                 if pipe.clock.samples == 0:
                     continue

@@ -170,3 +170,29 @@ def test_unopenable_source_is_a_clear_error(tmp_path):
                          check=False)
     assert out.returncode == 2
     assert b"cannot open .lvx file" in out.stderr and b"missing.lvx" in out.stderr
+
+
+def test_bad_datagrams_show_in_service_counters():
+    disc = free_port(socket.SOCK_DGRAM)
+    settings = LidarSettings(robot="r7", discovery_port=disc, bind_ip="127.0.0.1", clock_publish_s=0.1,
+                             loss_timeout_s=1.0)
+    bus = FakeBus()
+    stop = threading.Event()
+    vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.1)
+    with VirtualMid40(vcfg):
+        t = threading.Thread(target=serve, args=("lidar", settings, main), kwargs={"bus": bus, "stop_event": stop},
+                             daemon=True)
+        t.start()
+        try:
+            assert wait_for(lambda: bus.published.get(keys.cloud("r7", "lidar0")), 5.0)
+            ((_, st),) = bus.get(keys.status("r7", "lidar", "0"), Status)
+            port = st.info["driver"]["host_ports"]["data"]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as junk:
+                for _ in range(20):
+                    junk.sendto(b"\x05" * 40, ("127.0.0.1", port))
+            assert wait_for(lambda: bus.stats.get("pipeline.bad_packet.truncated") == 20, 3.0), bus.stats.counters()
+            assert bus.stats.get("driver.connects") >= 1
+        finally:
+            stop.set()
+            t.join(3.0)
+    assert not t.is_alive()
