@@ -17,19 +17,22 @@ import numpy as np
 import torch
 
 
-def torch_latency_ms(model: torch.nn.Module, imgsz: int = 640, repeats: int = 20, warmup: int = 3) -> float:
-    """Median latency (ms) of a batch-1 eager forward pass at ``imgsz`` with the current torch threads."""
-    model = model.eval()
+def latency_round_robin(models: list[torch.nn.Module], imgsz: int = 640, repeats: int = 20, warmup: int = 2
+                        ) -> list[float]:
+    """Median batch-1 eager latency (ms) of each model, timed in turns so load changes hit all alike."""
     x = torch.rand(1, 3, imgsz, imgsz)
+    ts: list[list[float]] = [[] for _ in models]
     with torch.no_grad():
-        for _ in range(warmup):
-            model(x)
-        ts = []
+        for m in models:
+            m.eval()
+            for _ in range(warmup):
+                m(x)
         for _ in range(repeats):
-            t = time.perf_counter()
-            model(x)
-            ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1000)
+            for i, m in enumerate(models):
+                t = time.perf_counter()
+                m(x)
+                ts[i].append(time.perf_counter() - t)
+    return [float(np.median(t) * 1000) for t in ts]
 
 
 def site_deltas(nc: int = 1, imgsz: int = 640) -> dict[str, tuple[int, float]]:

@@ -82,7 +82,7 @@ def _cmd_val(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     import torch
 
-    from .bench import torch_latency_ms
+    from .bench import latency_round_robin
     from .flops import count_flops
     from .model.yolo import count_params
     from .train import train
@@ -90,6 +90,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = []
+    data = _resolve_data(args.data, Path(args.out) / "_data", args.val_fraction, args.seed)
+    args.data = data  # models trained below use the same split
     for entry in args.models:
         if Path(entry).is_file():
             ckpt = entry
@@ -99,13 +101,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                 ckpt = str(out / "weights" / "best.pt")
             else:
                 ckpt = str(train(_train_config(args, entry, out)) / "weights" / "best.pt")
-        data = _resolve_data(args.data, Path(args.out) / "_data", args.val_fraction, args.seed)
         model, m, size = _eval_checkpoint(ckpt, data, None, args.batch, args.device)
-        nc = model.cfg.nc
-        model = model.cpu()
-        lat = torch_latency_ms(model, args.latency_imgsz, repeats=args.latency_repeats)
-        rows.append((model.cfg.name, count_params(model) / 1e6, count_flops(model, 640) / 1e9, m.mp, m.mr,
-                     m.map50, m.map, lat, size, ckpt, nc))
+        rows.append([model.cpu(), m, size])
+    # Latency round-robin over the models, so a change in machine load hits them alike.
+    lat = latency_round_robin([r[0] for r in rows], args.latency_imgsz, args.latency_repeats)
+    rows = [(mod.cfg.name, count_params(mod) / 1e6, count_flops(mod, 640) / 1e9, m.mp, m.mr, m.map50, m.map,
+             ms, size) for (mod, m, size), ms in zip(rows, lat)]
     lines = ["| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | "
              f"latency@{args.latency_imgsz}/ms | FPS |",
              "|---|---|---|---|---|---|---|---|---|"]
