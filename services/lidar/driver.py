@@ -135,9 +135,9 @@ class LivoxDriver:
 
     # ------------------------------------------------------------------ control
 
-    def _send(self, cmd_set: int, cmd_id: int, payload=None) -> int:
+    def _send(self, cmd_set: int, cmd_id: int, payload=None, cmd_type: int = p.CmdType.CMD) -> int:
         self._seq = (self._seq + 1) & 0xFFFF
-        raw = p.command(self._seq, cmd_set, cmd_id, payload)
+        raw = p.command(self._seq, cmd_set, cmd_id, payload, cmd_type)
         try:
             self._cmd.sendto(raw, self.device)
         except OSError as exc:
@@ -185,8 +185,9 @@ class LivoxDriver:
             if self.state == "discovering":
                 if self.device is not None and now >= retry_at:
                     self._set_state("handshaking")
+                    # typed as an ack, byte for byte what the Livox SDK sends
                     self._send(p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE,
-                               p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port))
+                               p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port), p.CmdType.ACK)
                     handshake_at = now
             elif self.state in ("handshaking", "starting"):
                 if now - handshake_at > max(self.cfg.ack_timeout_s * 4, 1.0):

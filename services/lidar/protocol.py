@@ -517,7 +517,13 @@ PAYLOADS: dict[tuple[int, int, int], type] = {
 
 
 def parse_payload(frame: CommandFrame):
-    """Typed payload of a parsed frame; raises :class:`MalformedFrame` for unknown or short data."""
+    """Typed payload of a parsed frame; raises :class:`MalformedFrame` for unknown or short data.
+
+    The Livox SDK sends its handshake request with the *ack* type (``device_discovery.cpp``:
+    ``packet_type = kCommandTypeAck``), so an ack-typed handshake long enough to be a request is one.
+    """
+    if frame.key == (CmdType.ACK, CmdSet.GENERAL, GeneralCmd.HANDSHAKE) and len(frame.data) >= HandshakeRequest.SIZE:
+        return HandshakeRequest.unpack(frame.data)
     cls = PAYLOADS.get(frame.key)
     if cls is None:
         raise MalformedFrame(
@@ -539,10 +545,10 @@ def parse(buf: bytes) -> tuple[CommandFrame, object]:
     return frame, parse_payload(frame)
 
 
-def command(seq: int, cmd_set: int, cmd_id: int, payload=None) -> bytes:
-    """Host -> device command frame bytes."""
+def command(seq: int, cmd_set: int, cmd_id: int, payload=None, cmd_type: int = CmdType.CMD) -> bytes:
+    """Host -> device command frame bytes (``cmd_type=ACK`` for an SDK-style handshake)."""
     data = payload.pack() if payload is not None else b""
-    return encode_frame(CommandFrame(CmdType.CMD, seq, cmd_set, cmd_id, data))
+    return encode_frame(CommandFrame(cmd_type, seq, cmd_set, cmd_id, data))
 
 
 def ack(request: CommandFrame, payload=None) -> bytes:

@@ -274,10 +274,11 @@ class VirtualMid40:
         except p.MalformedFrame as exc:
             self.counters[f"bad_command.{exc.reason}"] += 1
             return
-        if frame.cmd_type != p.CmdType.CMD:
+        key = (frame.cmd_set, frame.cmd_id)
+        # the protocol document types the handshake as a command, the SDK sends it as an ack: take both
+        if frame.cmd_type != p.CmdType.CMD and not isinstance(payload, p.HandshakeRequest):
             self.counters["unexpected_type"] += 1
             return
-        key = (frame.cmd_set, frame.cmd_id)
         self.counters[f"cmd.{frame.cmd_set}.{frame.cmd_id}"] += 1
         if key == (p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE):
             req: p.HandshakeRequest = payload  # type: ignore[assignment]

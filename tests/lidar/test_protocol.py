@@ -53,6 +53,11 @@ def test_handshake_golden():
     frame, req = p.parse(raw)
     assert frame.seq == 0x1234
     assert req == p.HandshakeRequest("192.168.1.50", 50074, 50073, None)
+    # the Livox SDK types its handshake request as an ack; it still parses as a request
+    sdk_style = _frame_by_hand(1, 0x1234, 0, 1, data)
+    assert p.command(0x1234, 0, 1, p.HandshakeRequest("192.168.1.50", 50074, 50073), p.CmdType.ACK) == sdk_style
+    assert p.parse(sdk_style)[1] == p.HandshakeRequest("192.168.1.50", 50074, 50073, None)
+    assert p.parse(_frame_by_hand(1, 0x1234, 0, 1, b"\x00"))[1] == p.ReturnCode(0)  # the device's answer
     # 10-byte firmware form with a sensor port
     req10 = p.parse(_frame_by_hand(0, 1, 0, 1, data + b"\x9b\xc3"))[1]
     assert req10.sensor_port == 50075
