@@ -154,7 +154,11 @@ def localise(nodes: list[Node], hosts: set[str], port_map: dict[int, int] | None
 
     out = []
     for n in nodes:
-        cmd = [sys.executable if i == 0 and c in ("python", "python3") else fix(c) for i, c in enumerate(n.command)]
+        cmd = [fix(c) for c in n.command]
+        if cmd and cmd[0] in ("python", "python3"):
+            cmd[0] = sys.executable
+        elif cmd and cmd[0] == "cabbage":
+            cmd[:1] = [sys.executable, "-m", "shared.cli"]
         out.append(Node(n.name, cmd, {k: fix(v) for k, v in n.env.items()}, n.depends_on, n.profiles))
     return out
 
