@@ -89,6 +89,17 @@ services:
 
   # The simulated field: one scene URL for the camera, the virtual Mid-40 and the truth publisher,
   # which build the same scene on the same host-time base and so agree without talking.
+  # mid40-sim is the sensor, not a bus service: a virtual Livox Mid-40 speaking the SDK 1 protocol
+  # over real UDP on the host's loopback, its rays cast into the scene. lidar-sim is the real lidar
+  # service connected to it (sensor address given, so no discovery broadcast is needed).
+  mid40-sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10}",
+              "--ip", "127.0.0.1", "--cmd-port", "65000", "--discovery", "127.0.0.1:55000"]
+    network_mode: host
+    depends_on: []
+
   lidar-sim:
     <<: *service
     profiles: [sim]
@@ -97,8 +108,13 @@ services:
     env_file: [deploy/env/robot.env, deploy/env/lidar.env, deploy/env/sim.env]
     environment:
       CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447
-      CABBAGE_SOURCE: virtual   # the virtual Mid-40 in the same process, over real UDP on loopback
-      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
+      CABBAGE_DEVICE_IP: 127.0.0.1
+      CABBAGE_DEVICE_CMD_PORT: "65000"
+    depends_on:
+      router:
+        condition: service_healthy
+      mid40-sim:
+        condition: service_started
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "lidar"]

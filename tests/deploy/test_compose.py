@@ -77,25 +77,7 @@ def test_the_validator_rejects_a_broken_compose_file():
     assert len(errors) >= 2
 
 
-def _lidar_has_virtual_source() -> bool:
-    from typing import get_args
-
-    from services.lidar.service import LidarSettings
-
-    return "virtual" in get_args(LidarSettings.model_fields["source"].annotation)
-
-
-def _settings_params():
-    # lidar-sim runs `python -m services.lidar` with the virtual Mid-40 as its source, which the lidar
-    # service does not offer yet; until it does, that case is an expected failure, and it turns into
-    # a plain check by itself once the source exists.
-    missing = not _lidar_has_virtual_source()
-    return [pytest.param(n, marks=pytest.mark.xfail(missing, strict=True, reason="services.lidar has no "
-                                                    "source=virtual yet (LidarSettings.source)"))
-            if n == "lidar-sim" else n for n in sorted(_services())]
-
-
-@pytest.mark.parametrize("name", _settings_params())
+@pytest.mark.parametrize("name", sorted(n for n in _services() if n != "mid40-sim"))
 def test_every_service_setting_is_a_real_field_with_a_valid_value(name, monkeypatch):
     spec = _services()[name]
     module = _module(spec)
@@ -117,7 +99,10 @@ def test_every_service_setting_is_a_real_field_with_a_valid_value(name, monkeypa
         pytest.fail(f"{name}: {cls.__name__} refuses the compose settings: {exc}")
 
 
-@pytest.mark.parametrize("name", sorted(_services()))
+BUS_SERVICES = sorted(n for n in _services() if n != "mid40-sim")  # mid40-sim is a simulated sensor
+
+
+@pytest.mark.parametrize("name", BUS_SERVICES)
 def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_policy(name):
     spec = _services()[name]
     test = spec["healthcheck"]["test"]
@@ -136,7 +121,7 @@ def test_profiles_swap_the_sensors_and_leave_the_pipeline():
         return sorted(n for n, s in svc.items() if not s.get("profiles") or set(s["profiles"]) & set(profiles))
 
     assert active("robot") == ["camera", "detector", "fusion", "lidar", "router", "sync"]
-    assert active("sim") == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "router", "sim", "sync"]
+    assert active("sim") == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim", "sync"]
     assert "detector-gpu" in active("sim", "gpu")
     gpu = svc["detector-gpu"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"] and "gpu" in svc["detector-gpu"]["profiles"]
@@ -161,10 +146,14 @@ def test_the_stack_launcher_reads_the_same_graph():
     """`cabbage up` (services/stack) loads this file: every node keeps its command and settings."""
     graph = pytest.importorskip("services.stack.graph", reason="services.stack is not there yet")
     nodes = {n.name: n for n in graph.load_graph(COMPOSE, ["sim"], env={})}
-    assert sorted(nodes) == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "router", "sim", "sync"]
+    assert sorted(nodes) == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim",
+                             "sync"]
     assert nodes["router"].command[:3] == ["python", "-m", "services.router"]
     scene = nodes["camera-sim"].env["CABBAGE_SOURCE"]
     assert scene.startswith("sim://") and nodes["sim"].env["CABBAGE_SIM_URL"] == scene  # one field for all
+    mid40 = nodes["mid40-sim"].command
+    assert mid40[mid40.index("--scene") + 1] == scene
+    assert "mid40-sim" in nodes["lidar-sim"].depends_on
     assert graph.load_graph(COMPOSE, ["sim"], env={})[0].name == "router"  # started first
 
 
@@ -182,3 +171,16 @@ def test_sim_calibration_is_the_simulators_rig(tmp_path):
             f"deploy/calib/sim/{name} is stale: run `cabbage fusion sim-calib --out deploy/calib/sim`"
     env = _env_of(_services()["fusion-sim"])
     assert env["CABBAGE_CAMERA_INFO"] == "deploy/calib/sim/camera_info.yaml"
+
+
+def test_the_virtual_mid40_is_where_lidar_sim_looks_for_it():
+    svc = _services()
+    cmd = svc["mid40-sim"]["command"]
+    env = _env_of(svc["lidar-sim"])
+    assert cmd[:5] == ["python", "-m", "shared.cli", "lidar", "virtual"]
+    assert cmd[cmd.index("--ip") + 1] == env["CABBAGE_DEVICE_IP"] == "127.0.0.1"
+    assert cmd[cmd.index("--cmd-port") + 1] == env["CABBAGE_DEVICE_CMD_PORT"]
+    assert svc["mid40-sim"]["network_mode"] == svc["lidar-sim"]["network_mode"] == "host"
+    from shared.cli import build_parser
+
+    build_parser().parse_args(cmd[3:])  # the command line is one `cabbage lidar virtual` accepts

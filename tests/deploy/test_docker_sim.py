@@ -2,9 +2,9 @@
 
 Skipped, saying why, where the docker SDK is not installed or no engine answers. The graph (commands,
 settings, order) is read with the same loader as `cabbage up` from docker-compose.yml; containers
-get the compose file's healthchecks. One deviation: lidar-sim joins the test network instead of the
-host's (its virtual Mid-40 talks UDP on the container's own loopback, so it needs no host network),
-which keeps the test off fixed host ports.
+get the compose file's healthchecks. One deviation: instead of the host's network, mid40-sim joins the
+test network and lidar-sim shares mid40-sim's network namespace, so the virtual sensor is still on
+lidar-sim's 127.0.0.1 as on the robot, and the test stays off fixed host ports.
 """
 
 from __future__ import annotations
@@ -62,11 +62,13 @@ def _context() -> io.BytesIO:
     return buf
 
 
-def _health(spec: dict) -> dict:
+def _health(spec: dict) -> dict | None:
     def ns(text: str) -> int:
         return int(float(text.rstrip("s")) * 1e9)
 
-    h = spec["healthcheck"]
+    h = spec.get("healthcheck")
+    if h is None:  # mid40-sim: a simulated sensor, no bus service to ask
+        return None
     return {"test": h["test"], "interval": ns("2s"), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
             "start_period": ns(h.get("start_period", "0s"))}
 
@@ -83,28 +85,30 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine):
     net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
     containers = []
     try:
-        router_shm = None
-        for node in nodes:  # dependency order: the router first
+        ids: dict[str, str] = {}
+        for node in nodes:  # dependency order: router first, mid40-sim before lidar-sim
             env = dict(node.env)
-            if node.name.startswith("lidar"):
+            if node.name == "lidar-sim":
                 env["CABBAGE_ZENOH_CONNECT"] = "tcp/router:7447"
             c = engine.containers.create(
                 TAG, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
                 healthcheck=_health(specs[node.name]), init=True,
-                ipc_mode="shareable" if node.name == "router" else f"container:{router_shm}",
-                shm_size="512m" if node.name == "router" else None)
-            net.connect(c, aliases=[node.name])
+                ipc_mode="shareable" if node.name == "router" else f"container:{ids['router']}",
+                shm_size="512m" if node.name == "router" else None,
+                network_mode=f"container:{ids['mid40-sim']}" if node.name == "lidar-sim" else None)
+            if node.name != "lidar-sim":
+                net.connect(c, aliases=[node.name])
             c.start()
             containers.append(c)
-            if node.name == "router":
-                router_shm = c.id
+            ids[node.name] = c.id
         deadline = time.monotonic() + 300
         while True:
             states = {}
             for c in containers:
                 c.reload()
                 states[c.name] = c.attrs["State"].get("Health", {}).get("Status", c.status)
-            if all(s == "healthy" for s in states.values()):
+            if all(s in ("healthy", "running") for s in states.values()) and \
+                    sum(s == "healthy" for s in states.values()) == len(states) - 1:  # all but mid40-sim
                 break
             assert time.monotonic() < deadline, f"not all healthy after 300 s: {states}"
             assert all(c.status == "running" for c in containers), \
