@@ -44,7 +44,7 @@ def _brute_ellipsoids(es, o, d, chunk: int = 200):
     idx = np.full(len(d), -1)
     for s in range(0, len(d), chunk):
         dd = d[s:s + chunk]
-        op = np.einsum("mij,j->mi", es.A_inv, o - es.centre)  # (M, 3), same origin for the chunk
+        op = np.einsum("mij,mj->mi", es.A_inv, o - es.centre)  # (M, 3), same origin for the chunk
         dp = np.einsum("mij,nj->nmi", es.A_inv, dd)  # (n, M, 3)
         a = (dp * dp).sum(-1)
         b = (dp * op[None]).sum(-1)

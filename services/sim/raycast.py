@@ -186,9 +186,10 @@ def intersect_ellipsoids(
     # A ray from o_i meets a sphere (c, r) only if the parallel ray from o0 passes within r + spread
     # of c, i.e. within the angle asin((r + spread) / |c - o0|) of the direction to c. That is one
     # (rays x owners) matrix product and a compare, in float32 with a small safety margin.
-    d32 = d.astype(np.float32)
+    dx, dy, dz = (np.ascontiguousarray(d[:, k], dtype=np.float32) for k in range(3))
     u_own, cos_own = _angular_discs(es.owner_centre[cand], es.owner_radius[cand], o0, spread)
-    ri, ci = np.nonzero(np.einsum("nk,ck->nc", d32, u_own) >= cos_own[None, :])
+    dots = dx[:, None] * u_own[:, 0] + dy[:, None] * u_own[:, 1] + dz[:, None] * u_own[:, 2]
+    ri, ci = np.nonzero(dots >= cos_own[None, :])
     if not len(ri):
         return np.where(hit >= 0, t_best, np.nan), hit
     # 2) the same test for every part of those owners (variable count per owner, no padding).
@@ -201,7 +202,8 @@ def intersect_ellipsoids(
     local = np.arange(len(ri)) - np.repeat(np.cumsum(per) - per, per)
     slot = np.repeat(first_part[ci], per) + local
     u_part, cos_part = _angular_discs(es.centre[part_idx], es.radius[part_idx], o0, spread)
-    dots = d32[ri, 0] * u_part[slot, 0] + d32[ri, 1] * u_part[slot, 1] + d32[ri, 2] * u_part[slot, 2]
+    ux, uy, uz = (np.ascontiguousarray(u_part[:, k]) for k in range(3))
+    dots = dx[ri] * ux[slot] + dy[ri] * uy[slot] + dz[ri] * uz[slot]
     ok = dots >= cos_part[slot]
     ri, ei = ri[ok], part_idx[slot[ok]]
     # 3) exact quadric in each ellipsoid's unit-sphere space, written per component (tiny 3x3
@@ -225,15 +227,11 @@ def intersect_ellipsoids(
     ri, ei, t_hit = ri[ok], ei[ok], t_hit[ok]
     if not len(ri):
         return np.where(hit >= 0, t_best, np.nan), hit
-    # 4) nearest per ray: sort by (ray, t) and keep the first of each ray.
-    order = np.lexsort((t_hit, ri))
-    ri, ei, t_hit = ri[order], ei[order], t_hit[order]
-    first = np.ones(len(ri), dtype=bool)
-    first[1:] = ri[1:] != ri[:-1]
-    ri, ei, t_hit = ri[first], ei[first], t_hit[first]
-    better = t_hit < t_best[ri]
-    t_best[ri[better]] = t_hit[better]
-    hit[ri[better]] = ei[better]
+    # 4) nearest per ray (unbuffered minimum per ray index, then the part that attained it).
+    before = t_best.copy()
+    np.minimum.at(t_best, ri, t_hit)
+    won = (t_hit == t_best[ri]) & (t_hit < before[ri])
+    hit[ri[won]] = ei[won]
     return np.where(hit >= 0, t_best, np.nan), hit
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from services.sim.config import CameraEffects, CameraIntrinsics
 from services.sim.geometry import Pose, pixel_rays, rotate, unrotate
-from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _orthonormal_pair
+from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _noise as _noise_field, _orthonormal_pair
 
 SKY_BGR = (235, 215, 200)
 _K = 24  # outline points per ellipsoid
@@ -103,6 +103,14 @@ class CameraRenderer:
         self._grid_rays = pixel_rays(uu, vv, self.K).reshape(-1, 3)
         nrng = np.random.default_rng(np.random.SeedSequence([scene.config.seed, 7]))
         self._noise = np.clip(128 + _NOISE_SIGMA0 * nrng.standard_normal((H + 32, W + 32, 3)), 0, 255).astype(np.uint8)
+        # Gain maps around 128 = 1.0: lens vignetting (cos^2 of the off-axis angle, a lens that
+        # half-corrects the natural cos^4) and slow patches of light (thin cloud), of which each
+        # frame takes its own window.
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        cos2 = 1.0 / (1.0 + ((xx - self.K.cx) / self.K.fx) ** 2 + ((yy - self.K.cy) / self.K.fy) ** 2)
+        self._vignette = cv2.merge([np.clip(cos2 * 128 / cos2.max(), 0, 255).astype(np.uint8)] * 3)
+        patches = 128 * (1.0 + 0.06 * _noise_field(nrng, (H + 256, W + 256), 400.0 * W / 1624))
+        self._patches = cv2.merge([np.clip(patches, 0, 255).astype(np.uint8)] * 3)
 
     # -- soil ---------------------------------------------------------------------------------
     def _soil(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +194,8 @@ class CameraRenderer:
         es = sc.ell
         pts = np.round(uv * 4).astype(np.int32)  # 2 fractional bits for anti-aliased edges
         ctr = uv.mean(axis=1, keepdims=True)
-        inner = np.round((ctr + 0.55 * (uv - ctr)) * 4).astype(np.int32)
+        mid = np.round((ctr + 0.78 * (uv - ctr)) * 4).astype(np.int32)
+        inner = np.round((ctr + 0.5 * (uv - ctr)) * 4).astype(np.int32)
         extent = (uv.max(axis=1) - uv.min(axis=1)).max(axis=1)
         col = sc.lit[sel]
         part = sc.part[sel]
@@ -214,7 +223,9 @@ class CameraRenderer:
             cv2.fillPoly(ids, [pts[j] >> 2], int(owner[j]))
             if extent[j] < 10:
                 continue
-            cv2.fillPoly(img, [inner[j]], tuple(min(255.0, v * 1.07) for v in colour), cv2.LINE_AA, 2)
+            # Three tones towards the middle: a leaf blade is lighter and flatter at its centre.
+            cv2.fillPoly(img, [mid[j]], tuple(min(255.0, v * 1.045) for v in colour), cv2.LINE_AA, 2)
+            cv2.fillPoly(img, [inner[j]], tuple(min(255.0, v * 1.09) for v in colour), cv2.LINE_AA, 2)
             if part[j] == PART_HEAD:
                 arc = inner[j][j % 7: j % 7 + 14]
                 cv2.polylines(img, [arc], False, tuple(v * 0.86 for v in colour), 1, cv2.LINE_AA, 2)
@@ -280,6 +291,9 @@ class CameraRenderer:
             cv2.line(ker, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1, cv2.LINE_AA)
             img = cv2.filter2D(img, -1, ker / ker.sum())
         lut = self._tone_lut(fx)
+        oy, ox = (int(v) for v in np.random.default_rng([self.scene.config.seed, 3, int(t_s * 1e3) & 0xFFFF]).integers(0, 256, 2))
+        img = cv2.multiply(img, self._patches[oy:oy + K.height, ox:ox + K.width], scale=1.0 / 128)
+        img = cv2.multiply(img, self._vignette, scale=1.0 / 128)
         img = cv2.LUT(img, lut)
         if fx.noise_sigma > 0:
             rng = np.random.default_rng([self.scene.config.seed, int(round(t_s * 1e6)) & 0xFFFFFFFF])
