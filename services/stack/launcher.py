@@ -105,7 +105,7 @@ class Launcher:
                 p.exits.append(rc)
                 self._emit(name, f"exited with code {rc}")
                 if self.restart and not self._stop.is_set():
-                    delay = min(backoff.get(name, 0.5) * 2, 10.0)
+                    delay = min(backoff.get(name, 0.1) * 2, 10.0)  # 0.2 s, 0.4 s, ... as compose restarts at once
                     backoff[name] = delay
                     self._emit(name, f"restarting in {delay:.1f} s")
                     if self._stop.wait(delay):

@@ -1,0 +1,69 @@
+"""The simulated stack as real processes, started once for the e2e tests of this folder."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from services.stack.demo import _router_port
+from services.stack.launcher import REPO, Launcher
+from services.stack.observe import Observer
+from services.stack.run import local_graph
+from shared.bus import ZenohBus
+from shared.testing import client_settings
+
+WEIGHTS = REPO / "services" / "detector" / "weights"
+
+
+class Stack:
+    """A running sim stack: its launcher, an observing client, and where its logs go."""
+
+    def __init__(self, tmp: Path):
+        args = argparse.Namespace(compose=REPO / "docker-compose.yml", only=None, free_ports=True)
+        os.environ.setdefault("CABBAGE_ROUTER_LISTEN", "tcp/0.0.0.0:7447")
+        self.nodes, self.port_map = local_graph(args, ["sim"])
+        self.port = _router_port(self.nodes)
+        self.log = open(tmp / "stack.log", "w")
+        self.launcher = Launcher(self.nodes, out=self.log, restart=True, log_dir=tmp / "logs")
+        self.launcher.start()
+        self.bus = ZenohBus.open(client_settings(self.port, zenoh_open_timeout_s=60))
+        self.robot = next(n.env["CABBAGE_ROBOT"] for n in self.nodes if "CABBAGE_ROBOT" in n.env)
+        self.observer = Observer(self.bus, self.robot)
+        self.tmp = tmp
+
+    def logs(self) -> str:
+        self.log.flush()
+        return Path(self.log.name).read_text()[-6000:]
+
+    def wait_objects(self, timeout: float, after: float | None = None) -> float | None:
+        """Seconds until an Objects message arrives (after monotonic time ``after``), or None."""
+        t0 = time.monotonic()
+        start = after if after is not None else t0
+        while time.monotonic() - t0 < timeout:
+            with self.observer._lock:
+                if self.observer.frame_times and self.observer.frame_times[-1] > start:
+                    return self.observer.frame_times[-1] - start
+            time.sleep(0.05)
+        return None
+
+    def close(self) -> None:
+        self.bus.close()
+        self.launcher.stop()
+        self.log.close()
+
+
+@pytest.fixture(scope="session")
+def stack(tmp_path_factory):
+    if not (WEIGHTS / "scew-yolov8.onnx").exists():
+        pytest.fail(f"the shipped detector weights are missing from {WEIGHTS}")
+    s = Stack(tmp_path_factory.mktemp("stack"))
+    try:
+        if s.wait_objects(90) is None:
+            pytest.fail("the stack delivered no objects within 90 s:\n" + s.logs())
+        yield s
+    finally:
+        s.close()

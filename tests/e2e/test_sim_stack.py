@@ -1,0 +1,73 @@
+"""The whole simulated stack as real processes: virtual Mid-40 over UDP, simulator camera, every
+service, one router; positions checked against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from shared import keys
+from shared.service import wait_for
+
+pytestmark = pytest.mark.e2e
+
+
+def _window(stack, seconds: float):
+    obs = stack.observer
+    obs.score()
+    with obs._lock:
+        n_lat, n_t = len(obs.latency_ms), len(obs.frame_times)
+    errs0 = {pid: len(sc.measured) for pid, sc in obs.plants.items()}
+    time.sleep(seconds)
+    obs.score()
+    with obs._lock:
+        lat = np.array(obs.latency_ms[n_lat:])
+        times = np.array(obs.frame_times[n_t:])
+    errs = [np.linalg.norm(sc.errors_mm()[errs0.get(pid, 0):], axis=1) for pid, sc in obs.plants.items()]
+    errs = np.concatenate([e for e in errs if e.size]) if errs else np.zeros(0)
+    rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
+    return rate, lat, errs
+
+
+def test_objects_at_10_hz_within_10_mm_and_200_ms(stack):
+    rate, lat, errs = _window(stack, 15.0)
+    report = (f"rate {rate:.1f} Hz, latency p50 {np.percentile(lat, 50) if lat.size else -1:.0f} ms "
+              f"p99 {np.percentile(lat, 99) if lat.size else -1:.0f} ms, {errs.size} located, |err| p50 "
+              f"{np.median(errs) if errs.size else -1:.1f} mm p95 {np.percentile(errs, 95) if errs.size else -1:.1f} mm")
+    print(report)
+    assert errs.size > 20, report + "\n" + stack.logs()
+    assert rate >= 9.0, report
+    assert np.percentile(lat, 99) <= 200.0, report
+    assert np.percentile(errs, 95) <= 10.0, report
+
+
+def test_detector_killed_resumes_within_5_s_and_nothing_else_restarts(stack):
+    before = {n: p.starts for n, p in stack.launcher.procs.items()}
+    os.kill(stack.launcher.pid("detector"), signal.SIGKILL)
+    t_kill = time.monotonic()
+    assert wait_for(lambda: stack.launcher.procs["detector"].starts == before["detector"] + 1, 5)
+    time.sleep(0.5)
+    resumed = stack.wait_objects(10, after=time.monotonic())
+    elapsed = (time.monotonic() - t_kill)
+    assert resumed is not None and elapsed <= 5.0 + 0.6, f"objects resumed {elapsed:.1f} s after the kill"
+    after = {n: p.starts for n, p in stack.launcher.procs.items()}
+    assert {n: after[n] - before[n] for n in after if n != "detector"} == {n: 0 for n in after if n != "detector"}
+
+
+def test_router_restart_every_service_reconnects(stack):
+    services = sorted({keys.parse_alive(k)[1] for k in stack.bus.alive(keys.all_alive(stack.robot), 2.0)})
+    os.kill(stack.launcher.pid("router"), signal.SIGKILL)
+    assert wait_for(lambda: stack.launcher.procs["router"].starts >= 2 and stack.launcher.alive()["router"], 10)
+    t0 = time.monotonic()
+    assert stack.wait_objects(30, after=t0) is not None, "no objects after the router restart\n" + stack.logs()
+
+    def all_back() -> bool:
+        now = {keys.parse_alive(k)[1] for k in stack.bus.alive(keys.all_alive(stack.robot), 1.0)}
+        return set(services) <= now
+
+    assert wait_for(all_back, 20, 0.5), services
+    assert all(p.starts == 1 for n, p in stack.launcher.procs.items() if n not in ("router", "detector"))
