@@ -124,7 +124,7 @@ class ObjectStore:
     so a live view costs nothing however large the file grows.
     """
 
-    def __init__(self, path: str | Path = ":memory:"):
+    def __init__(self, path: str | Path = ":memory:", synchronous: str = "NORMAL"):
         self.path = str(path)
         self._lock = threading.Lock()
         # The farm writes from its subscription worker and reads from the display thread.
@@ -132,9 +132,11 @@ class ObjectStore:
         if self.path != ":memory:":
             self._db.execute("PRAGMA journal_mode=WAL")  # readers (sqlite3 CLI, dashboards) never block it
             # WAL + NORMAL: a crash of the farm loses nothing committed; a power cut may lose the last
-            # few messages, never the file. It took filing a 20-object message from 3.9 ms (FULL) to
-            # 0.12 ms on our 2-core machine (`cabbage bench router`).
-            self._db.execute("PRAGMA synchronous=NORMAL")
+            # few messages, never the file. `cabbage bench router` times both side by side (FULL syncs
+            # the disk on every message: ~30x slower on our 2-core machine).
+            if synchronous.upper() not in ("OFF", "NORMAL", "FULL", "EXTRA"):
+                raise StoreError(self.path, f"synchronous={synchronous!r}: not an SQLite synchronous mode")
+            self._db.execute(f"PRAGMA synchronous={synchronous.upper()}")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)
         row = self._db.execute("SELECT value FROM meta WHERE name='schema_version'").fetchone()

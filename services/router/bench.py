@@ -155,12 +155,12 @@ def bench_healthcheck(tcp: int, repeat: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def bench_store(repeat: int) -> float:
+def bench_store(repeat: int, synchronous: str = "NORMAL") -> float:
     """Median milliseconds to file one 20-object message in a WAL SQLite file."""
     from services.farm.store import ObjectStore
 
     key = keys.objects("bench", "cam0")
-    with tempfile.TemporaryDirectory() as tmp, ObjectStore(Path(tmp) / "farm.sqlite") as st:
+    with tempfile.TemporaryDirectory() as tmp, ObjectStore(Path(tmp) / "farm.sqlite", synchronous) as st:
         times = []
         for seq in range(repeat):
             msg = _objects(seq)
@@ -187,6 +187,8 @@ def run_bench(args) -> int:
     con.print(f"[bold]healthcheck[/bold] (python -m shared.healthcheck router, median of {args.health_repeat}):")
     con.print(f"  wall {wall * 1e3:.0f} ms, CPU {cpu * 1e3:.0f} ms")
     ms = bench_store(args.store_repeat)
-    con.print(f"[bold]farm store[/bold]: {ms:.3f} ms per 20-object message (median of {args.store_repeat})")
-    con.print(f"  {1000 / ms:.0f} messages/s, {20000 / ms:.0f} objects/s")
+    full = bench_store(args.store_repeat, "FULL")
+    con.print(f"[bold]farm store[/bold], WAL, median of {args.store_repeat} 20-object messages:")
+    con.print(f"  synchronous=NORMAL (ours): {ms:.3f} ms per message ({1000 / ms:.0f} messages/s)")
+    con.print(f"  synchronous=FULL         : {full:.3f} ms per message (x{full / ms:.1f})")
     return 0

@@ -10,4 +10,4 @@ def test_bench_router_delivers_every_message_on_both_links_and_times_the_store(c
     out = capsys.readouterr().out
     assert "tcp, robot service: p50" in out and "(n=30)" in out and "mTLS + ACL, farm  : p50" in out
     assert "lost: tcp 0, tls 0" in out
-    assert "per 20-object message" in out and "healthcheck" in out
+    assert "synchronous=NORMAL (ours)" in out and "synchronous=FULL" in out and "healthcheck" in out
