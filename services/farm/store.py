@@ -126,6 +126,8 @@ class ObjectStore:
 
     def __init__(self, path: str | Path = ":memory:", synchronous: str = "NORMAL"):
         self.path = str(path)
+        if synchronous.upper() not in ("OFF", "NORMAL", "FULL", "EXTRA"):
+            raise StoreError(self.path, f"synchronous={synchronous!r}: not an SQLite synchronous mode")
         self._lock = threading.Lock()
         # The farm writes from its subscription worker and reads from the display thread.
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
@@ -134,8 +136,6 @@ class ObjectStore:
             # WAL + NORMAL: a crash of the farm loses nothing committed; a power cut may lose the last
             # few messages, never the file. `cabbage bench router` times both side by side (FULL syncs
             # the disk on every message: ~30x slower on our 2-core machine).
-            if synchronous.upper() not in ("OFF", "NORMAL", "FULL", "EXTRA"):
-                raise StoreError(self.path, f"synchronous={synchronous!r}: not an SQLite synchronous mode")
             self._db.execute(f"PRAGMA synchronous={synchronous.upper()}")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)

@@ -136,3 +136,9 @@ def test_a_database_error_is_counted_and_the_worker_goes_on(tmp_path):
         st._db.execute("SELECT 1")
     with ObjectStore(tmp_path / "farm.sqlite") as again:
         assert again.counts() == (1, 2)  # what was filed before the error is still there
+
+
+def test_an_unknown_synchronous_mode_is_refused_before_the_file_is_touched(tmp_path):
+    with pytest.raises(StoreError, match="synchronous='SOMETIMES'"):
+        ObjectStore(tmp_path / "farm.sqlite", synchronous="SOMETIMES")
+    assert not (tmp_path / "farm.sqlite").exists()
