@@ -190,7 +190,8 @@ def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm")
     parts = [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "db_errors", "dropped")
              if k in c]
     if lat:
-        parts.append(f"robot→farm p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms")
+        # robot stamp to farm receive: meaningful only where both clocks are synchronised (NTP/PTP)
+        parts.append(f"robot→farm p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms (clock-dependent)")
     classes = store.class_counts()
     if classes:
         parts.append("classes: " + ", ".join(f"{k} {v}" for k, v in classes.items()))

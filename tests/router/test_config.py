@@ -149,3 +149,8 @@ def test_summarise_links_pairs_transports_and_links():
         {"zid": "c2", "protocol": "tcp", "remote": "tcp/172.18.0.4:40000", "identity": None, "whatami": "client"},
         {"zid": "c1", "protocol": "tls", "remote": "tls/10.0.0.9:50000", "identity": "cabbage-farm", "whatami": "client"},
     ]
+
+
+def test_a_malformed_listen_override_is_named(tmp_path):
+    with pytest.raises(RouterConfigError, match="not a valid Zenoh config"):
+        load_router_config(DEPLOY / "zenoh" / "router.json5", ["router:7447"], None)
