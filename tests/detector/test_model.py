@@ -124,12 +124,28 @@ def test_grn_by_hand():
     with torch.no_grad():
         g.gamma[:] = torch.tensor([1.0, 2.0]).view(1, 1, 1, 2)
         g.beta[:] = torch.tensor([0.5, -0.5]).view(1, 1, 1, 2)
-    # (B=1, H=1, W=2, C=2): channel 0 values (3, 4) -> norm 5; channel 1 values (0, 1) -> norm 1.
-    x = torch.tensor([[[[3.0, 0.0], [4.0, 1.0]]]])
-    nx = torch.tensor([5.0, 1.0]) / (3.0 + 1e-6)  # mean norm is 3
-    want = torch.tensor([1.0, 2.0]) * x * nx + torch.tensor([0.5, -0.5]) + x
+    # (B=1, C=2, H=1, W=2): channel 0 values (3, 4) -> norm 5; channel 1 values (0, 1) -> norm 1.
+    x = torch.tensor([[[[3.0, 4.0]], [[0.0, 1.0]]]])
+    nx = torch.tensor([5.0, 1.0]).view(1, 2, 1, 1) / (3.0 + 1e-6)  # mean norm is 3
+    want = torch.tensor([1.0, 2.0]).view(1, 2, 1, 1) * x * nx + torch.tensor([0.5, -0.5]).view(1, 2, 1, 1) + x
     assert torch.allclose(g(x), want)
     assert torch.equal(GRN(2)(x), x)  # zero-initialised GRN is the identity
+
+
+def test_convnextv2_block_matches_channels_last_reference():
+    """Our channels-first forward equals the official permute -> LayerNorm -> Linear formulation."""
+    torch.manual_seed(0)
+    b = ConvNeXtV2Block(8)
+    with torch.no_grad():
+        for p in (b.grn.gamma, b.grn.beta, b.norm.weight, b.norm.bias):
+            p.uniform_(-0.5, 0.5)
+    x = torch.randn(2, 8, 5, 6)
+    y = b.dwconv(x).permute(0, 2, 3, 1)
+    y = b.act(b.pwconv1(b.norm(y)))
+    gx = torch.linalg.vector_norm(y, dim=(1, 2), keepdim=True)
+    y = b.grn.gamma * (y * gx / (gx.mean(-1, keepdim=True) + 1e-6)) + b.grn.beta + y
+    ref = x + b.pwconv2(y).permute(0, 3, 1, 2)
+    assert torch.allclose(b(x), ref, atol=1e-5)
 
 
 def test_convnextv2_block_shape_and_identity_at_zero_projection():
