@@ -91,12 +91,13 @@ services:
   # which build the same scene on the same host-time base and so agree without talking.
   # mid40-sim is the sensor, not a bus service: a virtual Livox Mid-40 speaking the SDK 1 protocol
   # over real UDP on the host's loopback, its rays cast into the scene. lidar-sim is the real lidar
-  # service connected to it (sensor address given, so no discovery broadcast is needed).
+  # service connected to it (sensor address given, so no discovery broadcast is needed). The one fixed
+  # port is the sensor's UDP command port, CABBAGE_MID40_PORT (default 65000, the Mid-40's own).
   mid40-sim:
     <<: *service
     profiles: [sim]
     command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10}",
-              "--ip", "127.0.0.1", "--cmd-port", "65000", "--discovery", "127.0.0.1:55000"]
+              "--ip", "127.0.0.1", "--cmd-port", "${CABBAGE_MID40_PORT:-65000}", "--discovery", "127.0.0.1:55000"]
     network_mode: host
     depends_on: []
 
@@ -109,7 +110,7 @@ services:
     environment:
       CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447
       CABBAGE_DEVICE_IP: 127.0.0.1
-      CABBAGE_DEVICE_CMD_PORT: "65000"
+      CABBAGE_DEVICE_CMD_PORT: "${CABBAGE_MID40_PORT:-65000}"   # another value lets two sim stacks share a host
     depends_on:
       router:
         condition: service_healthy
