@@ -154,3 +154,16 @@ def test_summarise_links_pairs_transports_and_links():
 def test_a_malformed_listen_override_is_named(tmp_path):
     with pytest.raises(RouterConfigError, match="not a valid Zenoh config"):
         load_router_config(DEPLOY / "zenoh" / "router.json5", ["router:7447"], None)
+
+
+def test_healthcheck_without_an_endpoint_says_so():
+    import os
+    import subprocess
+    import sys
+
+    from shared.testing import REPO
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CABBAGE_ZENOH")}
+    out = subprocess.run([sys.executable, "-m", "shared.healthcheck", "fusion"], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 2 and "no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect" in out.stderr
