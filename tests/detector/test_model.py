@@ -29,10 +29,21 @@ def test_scew_lands_within_five_percent_of_paper():
     assert abs(count_flops(m) / 8.5e9 - 1) < 0.05
 
 
-def test_every_ablation_group_builds_and_differs():
+def test_every_ablation_group_builds_runs_and_switches_independently():
+    base = count_params(build_model(ablation_config(1)))
+    single = {f: count_params(build_model(ablation_config(g))) - base for f, g in (("S", 2), ("C", 3), ("E", 4))}
+    groups = {1: "", 2: "S", 3: "C", 4: "E", 5: "W", 6: "SC", 7: "SE", 8: "SW", 9: "CE", 10: "CW", 11: "EW",
+              12: "SCE", 13: "SCW", 14: "SEW", 15: "CEW", 16: "SCEW"}
     seen = set()
-    for g in range(1, 17):
+    x = torch.rand(1, 3, 64, 64)
+    for g, flags in groups.items():
         cfg = ablation_config(g)
+        m = build_model(cfg).eval()
+        # Modules replace disjoint layers, so their parameter changes add up exactly.
+        assert count_params(m) - base == sum(single[f] for f in flags if f in single)
+        assert cfg.box_loss == ("wiou" if "W" in flags else "ciou")
+        with torch.no_grad():
+            assert m(x).shape == (1, 5, 84)
         seen.add((cfg.spd, cfg.cx, cfg.ema, cfg.box_loss))
     assert len(seen) == 16
     with pytest.raises(ValueError):
