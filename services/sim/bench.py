@@ -80,7 +80,7 @@ def run_bench(frames: int = 15, rays: int = 10_000, repeat: int = 15, seed: int 
     w = time.perf_counter()
     sim = FieldSim(cfg)
     out["scene_build_s"] = time.perf_counter() - w
-    out["scene_ellipsoids"] = int(len(sim.scene.ell.centre))
+    out["scene_ellipsoids"] = len(sim.scene.ell.centre)
     r = sim.renderer
     r.render(1.0)  # warm caches
     ts = iter(np.linspace(1.0, 4.0, frames * 2 + 2))
@@ -104,8 +104,8 @@ def run_bench(frames: int = 15, rays: int = 10_000, repeat: int = 15, seed: int 
     dw = np.einsum("nj,ij->ni", dirs[:nb], sim.kin.R_world_lidar)
     wf, _ = _median_times(lambda: intersect_ellipsoids(sim.scene.ell, o, dw), 5)
     wb, _ = _median_times(lambda: _brute_ellipsoids(sim.scene.ell, o, dw), 1)
-    tf, ef = intersect_ellipsoids(sim.scene.ell, o, dw)
-    tb, eb = _brute_ellipsoids(sim.scene.ell, o, dw)
+    tf, _ = intersect_ellipsoids(sim.scene.ell, o, dw)
+    tb, _ = _brute_ellipsoids(sim.scene.ell, o, dw)
     same = np.isclose(np.nan_to_num(tf, nan=-1), np.nan_to_num(tb, nan=-1), atol=1e-9)
     out["brute_vs_culled_speedup"] = wb / wf
     out["brute_vs_culled_agree"] = float(same.mean())

@@ -104,7 +104,7 @@ class SimCameraSource:
                  effects: CameraEffects | None = None, clock=time.time_ns, sleep=time.sleep) -> None:
         self.url = url
         self.sim = sim
-        self.period_ns = int(round(1e9 / fps))
+        self.period_ns = round(1e9 / fps)
         K = sim.config.rig.intrinsics
         self.renderer = CameraRenderer(sim.scene, K.scaled(scale) if scale != 1 else K, effects)
         self._clock, self._sleep = clock, sleep

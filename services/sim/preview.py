@@ -19,7 +19,7 @@ def draw_boxes(img: np.ndarray, sim: FieldSim, boxes: list[BoxTruth]) -> None:
     for b in boxes:
         st = sim.scene.plants[b.plant].stage_name
         c = _STAGE_BGR[st]
-        x0, y0, x1, y1 = (int(round(v)) for v in b.xyxy)
+        x0, y0, x1, y1 = (round(v) for v in b.xyxy)
         cv2.rectangle(img, (x0, y0), (x1, y1), c, max(1, round(3 * scale)), cv2.LINE_AA)
         cv2.putText(img, f"{st} occ {b.occluded:.2f}", (x0 + 4, y0 + int(26 * scale) + 4),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.8 * scale, c, max(1, round(2 * scale)), cv2.LINE_AA)

@@ -178,7 +178,7 @@ class RangingBench:
         from services.lidar.virtual import rosette_directions
 
         sim = self.sim(i)
-        n = int(round(duration_s * 100_000))
+        n = round(duration_s * 100_000)
         t = t0_s + np.arange(n) * 1e-5
         dirs = rosette_directions(t)
         src = ScenePointSource(sim, range_sigma_m=range_sigma_m, seed=self.config.seed + 1000 * self.targets[i].id)
@@ -190,5 +190,5 @@ class RangingBench:
 def _flat(cfg: SimConfig) -> HeightField:
     x0, x1, y0, y1 = -1.0, cfg.field.length_m + 1.0, -2.0, 2.0
     res = cfg.field.height_field_mm / 1000
-    nx, ny = int(math.ceil((x1 - x0) / res)) + 1, int(math.ceil((y1 - y0) / res)) + 1
+    nx, ny = math.ceil((x1 - x0) / res) + 1, math.ceil((y1 - y0) / res) + 1
     return HeightField(z=np.zeros((ny, nx), np.float32), x0=x0, y0=y0, res=res)

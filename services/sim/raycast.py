@@ -120,7 +120,7 @@ def check_rays(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def intersect_heightfield(
-    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.025, max_steps: int = 48, refine: int = 5
+    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.025, max_steps: int = 48, refine: int = 4
 ) -> np.ndarray:
     """Distance along each unit ray to its first crossing of the soil; NaN where it never meets it.
 
@@ -131,7 +131,10 @@ def intersect_heightfield(
     n = len(d)
     t = np.full(n, np.nan)
     down = d[:, 2] < -1e-9
-    above = o[:, 2] >= hf.height(o[:, 0], o[:, 1])
+    low = o[:, 2] < hf.zmax  # only origins below the highest soil can be under it
+    above = np.ones(n, bool)
+    if low.any():
+        above[low] = o[low, 2] >= hf.height(o[low, 0], o[low, 1])
     idx = np.nonzero(down & above)[0]
     if not len(idx):
         return t
@@ -144,24 +147,22 @@ def intersect_heightfield(
     ts = t0[:, None] + (t1 - t0)[:, None] * s[None, :]  # (n, steps+1)
     px = oo[:, 0:1] + ts * dd[:, 0:1]
     py = oo[:, 1:2] + ts * dd[:, 1:2]
-    f = oo[:, 2:3] + ts * dd[:, 2:3] - hf.height(px, py)
-    below = f <= 0.0
-    k = np.argmax(below, axis=1)  # first sample at or under the soil; t1 always is
+    f = oo[:, 2:3] + ts * dd[:, 2:3] - hf.height(px, py)  # ray height above the soil
+    k = np.argmax(f <= 0.0, axis=1)  # first sample at or under the soil; t1 always is
     rows = np.arange(len(idx))
-    hi = ts[rows, k]
-    lo = ts[rows, np.maximum(k - 1, 0)]
+    km = np.maximum(k - 1, 0)
+    hi, f_hi = ts[rows, k], f[rows, k]
+    lo, f_lo = ts[rows, km], f[rows, km]
     for _ in range(refine):
         mid = 0.5 * (lo + hi)
         p = oo + mid[:, None] * dd
-        under = p[:, 2] - hf.height(p[:, 0], p[:, 1]) <= 0.0
-        hi = np.where(under, mid, hi)
-        lo = np.where(under, lo, mid)
+        f_mid = p[:, 2] - hf.height(p[:, 0], p[:, 1])
+        under = f_mid <= 0.0
+        hi, f_hi = np.where(under, mid, hi), np.where(under, f_mid, f_hi)
+        lo, f_lo = np.where(under, lo, mid), np.where(under, f_lo, f_mid)
     # Secant step inside the last bracket: exact for a plane, sub-0.1 mm elsewhere.
-    pl, ph = oo + lo[:, None] * dd, oo + hi[:, None] * dd
-    fl = pl[:, 2] - hf.height(pl[:, 0], pl[:, 1])
-    fh = ph[:, 2] - hf.height(ph[:, 0], ph[:, 1])
-    denom = fl - fh
-    frac = np.where(np.abs(denom) > 1e-15, fl / np.where(denom == 0, 1, denom), 0.0)
+    denom = f_lo - f_hi
+    frac = np.where(np.abs(denom) > 1e-15, f_lo / np.where(denom == 0, 1, denom), 0.0)
     t[idx] = lo + np.clip(frac, 0.0, 1.0) * (hi - lo)
     return t
 

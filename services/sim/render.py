@@ -16,7 +16,8 @@ import numpy as np
 
 from services.sim.config import CameraEffects, CameraIntrinsics
 from services.sim.geometry import Pose, pixel_rays, rotate, unrotate
-from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _noise as _noise_field, _orthonormal_pair
+from services.sim.scene import KIND_CABBAGE, PART_HEAD, PART_LEAF, PART_WEED, Scene, _orthonormal_pair
+from services.sim.scene import _noise as _noise_field
 
 SKY_BGR = (235, 215, 200)
 _K = 24  # outline points per ellipsoid
@@ -258,8 +259,8 @@ class CameraRenderer:
             if cx1 <= cx0 or cy1 <= cy0:
                 continue
             # Pixels the plant alone would cover inside the image: its outlines on a crop.
-            ix0, iy0 = int(math.floor(cx0)), int(math.floor(cy0))
-            crop = np.zeros((int(math.ceil(cy1)) - iy0 + 1, int(math.ceil(cx1)) - ix0 + 1), np.uint8)
+            ix0, iy0 = math.floor(cx0), math.floor(cy0)
+            crop = np.zeros((math.ceil(cy1) - iy0 + 1, math.ceil(cx1) - ix0 + 1), np.uint8)
             polys = [(np.round(p * 4).astype(np.int32) >> 2) - [ix0, iy0] for p in uv_c[m]]
             for poly in polys:  # one call each: a single call fills overlaps even-odd, leaving holes
                 cv2.fillPoly(crop, [poly], 1)
@@ -284,7 +285,7 @@ class CameraRenderer:
             img = cv2.GaussianBlur(img, (0, 0), fx.defocus_px)
         blur = self.motion_blur_px(pose, ground_centre, fx.exposure_ms)
         if np.hypot(*blur) >= 1.5:
-            n = int(math.ceil(np.hypot(*blur))) | 1
+            n = math.ceil(np.hypot(*blur)) | 1
             ker = np.zeros((n, n), np.float32)
             c = n // 2
             dx, dy = blur / 2
@@ -296,7 +297,7 @@ class CameraRenderer:
         img = cv2.multiply(img, self._vignette, scale=1.0 / 128)
         img = cv2.LUT(img, lut)
         if fx.noise_sigma > 0:
-            rng = np.random.default_rng([self.scene.config.seed, int(round(t_s * 1e6)) & 0xFFFFFFFF])
+            rng = np.random.default_rng([self.scene.config.seed, round(t_s * 1e6) & 0xFFFFFFFF])
             oy, ox = rng.integers(0, 32, 2)
             win = self._noise[oy:oy + K.height, ox:ox + K.width]
             k = fx.noise_sigma / _NOISE_SIGMA0

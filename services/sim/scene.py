@@ -182,7 +182,7 @@ def _weed(rng: np.random.Generator, base: np.ndarray, seedling_like: bool) -> tu
 def _noise(rng: np.random.Generator, shape: tuple[int, int], scale_px: float) -> np.ndarray:
     """Smooth unit-variance noise with features about ``scale_px`` pixels across."""
     h, w = shape
-    lh, lw = max(2, int(math.ceil(h / scale_px)) + 2), max(2, int(math.ceil(w / scale_px)) + 2)
+    lh, lw = max(2, math.ceil(h / scale_px) + 2), max(2, math.ceil(w / scale_px) + 2)
     small = rng.standard_normal((lh, lw)).astype(np.float32)
     big = cv2.resize(small, (int(lw * scale_px), int(lh * scale_px)), interpolation=cv2.INTER_CUBIC)
     out = big[:h, :w]
@@ -233,7 +233,7 @@ def _height_field(cfg: SimConfig, rng: np.random.Generator, row_y: np.ndarray) -
     f = cfg.field
     x0, x1, y0, y1 = _field_extent(cfg)
     res = f.height_field_mm / 1000
-    nx, ny = int(math.ceil((x1 - x0) / res)) + 1, int(math.ceil((y1 - y0) / res)) + 1
+    nx, ny = math.ceil((x1 - x0) / res) + 1, math.ceil((y1 - y0) / res) + 1
     y = y0 + np.arange(ny) * res
     z = 0.008 * _noise(rng, (ny, nx), 0.8 / res) + 0.0015 * _noise(rng, (ny, nx), 0.02 / res)
     # Raised beds under the rows, furrows between them.
@@ -283,7 +283,7 @@ def _soil_texture(cfg: SimConfig, rng: np.random.Generator, hf: HeightField, ell
     f = cfg.field
     x0, x1, y0, y1 = _field_extent(cfg)
     res = f.soil_texture_mm / 1000
-    w, h = int(math.ceil((x1 - x0) / res)), int(math.ceil((y1 - y0) / res))
+    w, h = math.ceil((x1 - x0) / res), math.ceil((y1 - y0) / res)
     # Moisture patches, mottling and grain.
     wet = np.clip(f.soil_wetness + 0.22 * _noise(rng, (h, w), 0.6 / res), 0, 1)[..., None]
     base = (1 - wet) * _SOIL_DRY + wet * _SOIL_WET
@@ -401,7 +401,7 @@ def build_scene(cfg: SimConfig) -> Scene:
             ))
             owner_kind.append(KIND_CABBAGE)
             owner_plant.append(len(plants) - 1)
-    x0, x1, y0, y1 = _field_extent(cfg)
+    _, _, y0, y1 = _field_extent(cfg)
     n_weeds = rng_weeds.poisson(f.weeds_per_m2 * f.length_m * (y1 - y0))
     wx = rng_weeds.uniform(0.0, f.length_m, n_weeds)
     wy = rng_weeds.uniform(y0, y1, n_weeds)

@@ -48,7 +48,7 @@ def main(svc: Service) -> None:
     sim = shared_sim(cfg, opts["start_ns"])
     renderer = CameraRenderer(sim.scene) if st.with_boxes else None
     pub = svc.publisher(keys.sim_truth(st.robot), SimTruth, qos="block", name="truth")
-    period = int(round(1e9 / st.truth_fps))
+    period = round(1e9 / st.truth_fps)
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
 
     def worker() -> None:

@@ -15,8 +15,15 @@ import numpy as np
 
 from services.sim.config import SimConfig
 from services.sim.errors import RayInputError
-from services.sim.raycast import GROUND, NO_HIT, check_rays, ellipsoid_normals, intersect_ellipsoids, intersect_heightfield
 from services.sim.geometry import rotate
+from services.sim.raycast import (
+    GROUND,
+    NO_HIT,
+    check_rays,
+    ellipsoid_normals,
+    intersect_ellipsoids,
+    intersect_heightfield,
+)
 from services.sim.render import BoxTruth, CameraRenderer, Frame
 from services.sim.scene import Scene, build_scene
 

@@ -80,7 +80,7 @@ def test_ranging_truth_is_on_the_target_and_on_the_box_centre_ray(i):
     assert np.linalg.norm(tr.point_cam) < np.linalg.norm(sim.extrinsic.apply(centre_l))
     np.testing.assert_allclose(project(tr.point_cam, sim.renderer.K), tr.centre_uv, atol=1e-6)
     # A tenth of a second of Mid-40 points holds returns from the target near the truth range.
-    xyz, refl = bench.cloud(i, 0.1)
+    xyz, _ = bench.cloud(i, 0.1)
     d = tr.point_lidar / tr.range_m
     near = (xyz @ d) / np.linalg.norm(xyz, axis=1) > np.cos(np.radians(1.0))
     assert near.sum() >= 5

@@ -32,9 +32,9 @@ def test_virtual_mid40_streams_the_field_and_the_clouds_match_the_scene(tmp_path
     source = open_point_source(URL)
     sim = source.sim
     got: list[PointCloud] = []
-    log = open(tmp_path / "lidar.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO, stdout=log,
-                            stderr=subprocess.STDOUT)
+    with open(tmp_path / "lidar.log", "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO, stdout=log,
+                                stderr=subprocess.STDOUT)
     try:
         vcfg = VirtualConfig(discovery_addr=("127.0.0.1", disc), broadcast_interval_s=0.2)
         with VirtualMid40(vcfg, source), ZenohBus.open(peer_settings(connect_ports=(zport,))) as bus:

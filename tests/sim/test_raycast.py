@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from services.sim.errors import RayInputError
-from services.sim.raycast import EllipsoidSet, HeightField, check_rays, intersect_ellipsoids, intersect_heightfield
+from services.sim.raycast import (
+    EllipsoidSet,
+    HeightField,
+    check_rays,
+    intersect_ellipsoids,
+    intersect_heightfield,
+)
 
 
 def _random_down_rays(rng, n):

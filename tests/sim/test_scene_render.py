@@ -37,7 +37,8 @@ def test_stage_names_and_growth():
     assert [stage_name(s) for s in (0.0, 0.2, 0.5, 0.9)] == list(STAGES)
     young = build_scene(small_config(stage=0.05, stage_spread=0.0, length_m=3.0))
     old = build_scene(small_config(stage=0.95, stage_spread=0.0, length_m=3.0))
-    assert max(p.radius_m for p in young.plants) < 0.08 < 0.25 < min(p.radius_m for p in old.plants)
+    assert max(p.radius_m for p in young.plants) < 0.08
+    assert min(p.radius_m for p in old.plants) > 0.25
     assert not any(p.has_head for p in young.plants) and all(p.has_head for p in old.plants)
     # Harvest-size plants at 0.45 m spacing overlap their neighbours.
     assert 2 * min(p.radius_m for p in old.plants) > old.config.field.in_row_spacing_m
@@ -51,7 +52,6 @@ def test_boxes_cover_every_pixel_of_their_plant_and_are_tight(small_sim):
     seen_cabbages = set(np.unique(ids[ids >= 0])) & set(np.nonzero(sc.owner_kind == 0)[0])
     boxed = {int(np.nonzero(sc.owner_plant == b.plant)[0][0]) for b in f.boxes}
     assert seen_cabbages <= boxed, "a plant with pixels in the image has no box"
-    H, W = ids.shape
     for b in f.boxes:
         o = int(np.nonzero(sc.owner_plant == b.plant)[0][0])
         vv, uu = np.nonzero(ids == o)
