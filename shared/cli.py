@@ -24,6 +24,7 @@ SERVICE_CLI_MODULES = (
     "services.fusion.cli",
     "services.calib.cli",
     "services.farm.cli",
+    "services.router.cli",
     "services.stack.cli",
 )
 

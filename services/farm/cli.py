@@ -25,15 +25,3 @@ def register_cli(subparsers) -> None:
     p.add_argument("--no-live", action="store_true", help="log a line per refresh instead of the live table")
     p.add_argument("--refresh", type=float, default=1.0, help="seconds between summary refreshes")
     p.set_defaults(func=_farm)
-
-    # shared.cli does not list services.router.cli yet; until it does, `cabbage router` is added here.
-    from services.router.cli import register_cli as register_router
-
-    register_router(subparsers)
-
-
-def register_bench(bench_subparsers) -> None:
-    """``cabbage bench router`` (lives with the router; added here for the same reason as above)."""
-    from services.router.cli import register_bench as register_router_bench
-
-    register_router_bench(bench_subparsers)

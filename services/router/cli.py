@@ -71,8 +71,6 @@ def run(argv: list[str] | None = None) -> int:
 
 def register_cli(subparsers) -> None:
     """``cabbage router``."""
-    if "router" in subparsers.choices:  # already added (see services/farm/cli.py)
-        return
     p = subparsers.add_parser("router", help="run the robot's Zenoh router (router mode, TLS + access control)")
     _add_args(p)
     p.set_defaults(func=_run_args)
@@ -86,8 +84,6 @@ def _bench(args) -> int:
 
 def register_bench(bench_subparsers) -> None:
     """``cabbage bench router``."""
-    if "router" in bench_subparsers.choices:
-        return
     p = bench_subparsers.add_parser("router", help="latency through the router: plain tcp vs the farm's mTLS + ACL; "
                                                    "farm store rate")
     p.add_argument("--count", type=int, default=500, help="messages per run")

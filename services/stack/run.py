@@ -26,7 +26,7 @@ def local_graph(args, profiles: list[str]):
     only = [s.strip() for s in args.only.split(",")] if getattr(args, "only", None) else None
     env = dict(os.environ)
     certs = args.compose.parent / "deploy" / "certs" / "ca.pem"
-    if "CABBAGE_ROUTER_LISTEN" not in env and not certs.exists():
+    if "CABBAGE_ROUTER_LISTEN" not in env and "CABBAGE_TLS_DIR" not in env and not certs.exists():
         env["CABBAGE_ROUTER_LISTEN"] = "tcp/0.0.0.0:7447"
         log.info("no %s: the router's TLS door for the farm stays closed (deploy/make-certs.sh makes them)", certs)
     nodes = load_graph(args.compose, profiles, only, env=env)
