@@ -222,7 +222,7 @@ class CameraRenderer:
             colour = (float(cj[0]), float(cj[1]), float(cj[2]))
             cv2.fillPoly(img, [pts[j]], colour, cv2.LINE_AA, 2)
             cv2.fillPoly(ids, [pts[j] >> 2], int(owner[j]))
-            if extent[j] < 10:
+            if extent[j] < 16:
                 continue
             # Three tones towards the middle: a leaf blade is lighter and flatter at its centre.
             cv2.fillPoly(img, [mid[j]], tuple(min(255.0, v * 1.045) for v in colour), cv2.LINE_AA, 2)
@@ -231,7 +231,7 @@ class CameraRenderer:
                 arc = inner[j][j % 7: j % 7 + 14]
                 cv2.polylines(img, [arc], False, tuple(v * 0.86 for v in colour), 1, cv2.LINE_AA, 2)
                 continue
-            if part[j] in (PART_LEAF, PART_WEED) and extent[j] > 25:
+            if part[j] in (PART_LEAF, PART_WEED) and extent[j] > 40:
                 v = vuv[j]
                 thick = 2 if extent[j] > 260 else 1
                 vein = tuple(min(255.0, x * 1.14 + 10) for x in colour)

@@ -27,7 +27,8 @@ class SimSettings(ServiceSettings):
     """Settings of ``python -m services.sim`` (environment ``CABBAGE_<FIELD>``)."""
 
     sim_url: str = Field("sim://field", description="the scene (same URL as the camera source and the virtual Mid-40)")
-    truth_fps: float = Field(10.0, gt=0, le=100, description="truth messages per second (match the camera's fps)")
+    truth_fps: float | None = Field(None, gt=0, le=100,
+                                    description="truth messages per second (default: the sim URL's fps, as the camera)")
     with_boxes: bool = Field(True, description="add image boxes and occlusion (costs an id-buffer render)")
 
 
@@ -48,7 +49,7 @@ def main(svc: Service) -> None:
     sim = shared_sim(cfg, opts["start_ns"])
     renderer = CameraRenderer(sim.scene) if st.with_boxes else None
     pub = svc.publisher(keys.sim_truth(st.robot), SimTruth, qos="block", name="truth")
-    period = round(1e9 / st.truth_fps)
+    period = round(1e9 / (st.truth_fps or opts["fps"]))
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
 
     def worker() -> None:

@@ -52,10 +52,17 @@ def test_virtual_mid40_streams_the_field_and_the_clouds_match_the_scene(tmp_path
     resid = r - exact.t
     ok = np.isfinite(resid)
     assert ok.mean() > 0.99
-    print(f"points {len(r)}, residual median {np.median(resid[ok]) * 1000:.2f} mm, std {resid[ok].std() * 1000:.2f} mm")
+    res = resid[ok]
+    sigma = 1.4826 * np.median(np.abs(res - np.median(res)))
+    # Edge points: the protocol's 1 mm steps turn a ray that grazed a leaf edge into one that
+    # passes it (or the reverse), so a few residuals are the leaf-to-soil distance.
+    edge = np.abs(res) > 0.1
+    print(f"points {len(r)}, residual median {np.median(res) * 1000:.2f} mm, robust sigma {sigma * 1000:.2f} mm, "
+          f"std {res.std() * 1000:.2f} mm, beyond 10 cm {edge.mean() * 100:.2f} %")
     # Noise of 2 cm (1 sigma) and the protocol's 1 mm steps; nothing else.
-    assert abs(np.median(resid[ok])) < 0.003
-    assert 0.017 < resid[ok].std() < 0.024
+    assert abs(np.median(res)) < 0.003
+    assert 0.017 < sigma < 0.023
+    assert edge.mean() < 0.02
     # Leaves and soil both seen, leaves brighter at 905 nm.
     leaf = ok & (exact.owner >= 0)
     soil = ok & (exact.owner == -1)
