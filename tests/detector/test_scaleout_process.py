@@ -126,3 +126,62 @@ def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp
     assert any(f > min(b) for f in a)  # ... and so did a
     assert st_b.counters["frames.corrupt"] == 1 and st_b.counters.get("frames.skipped", 0) == 0
     assert st_b.info["members"]["a"]["leave_ns"] is not None  # a left gracefully, announced
+
+
+@pytest.mark.slow
+def test_a_killed_instance_loses_no_frame_of_the_other_and_its_own_are_taken_over_or_counted(tiny_ckpt, tmp_path):
+    p0, pa, pb = free_port(), free_port(), free_port()
+    common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch",
+              "CABBAGE_WEIGHTS": str(tiny_ckpt), "CABBAGE_IMGSZ": "64", "CABBAGE_POLL_MS": "100",
+              "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
+    got: list[Detections] = []
+    lock = threading.Lock()
+
+    def on_det(d):
+        with lock:
+            got.append(d)
+
+    def by(inst):
+        with lock:
+            return [d.header.sync_id for d in got if d.instance == inst]
+
+    logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
+    procs = {}
+    with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
+        bus.subscribe(keys.detections(ROBOT, CAM), Detections, on_det, mode="fifo", depth=256)
+        stream = Stream(bus)
+        try:
+            procs["a"] = spawn(["-m", "services.detector"], peer_env(pa, (p0,), CABBAGE_INSTANCE="a", **common),
+                               logs["a"])
+            procs["b"] = spawn(["-m", "services.detector"], peer_env(pb, (p0, pa), CABBAGE_INSTANCE="b", **common),
+                               logs["b"])
+            for n in "ab":
+                assert wait_for(lambda n=n: bus.alive(keys.alive(ROBOT, "detector", n), 0.5), 40), logs[n].read_text()
+            stream.thread.start()
+            assert wait_for(lambda: len(by("a")) >= 4 and len(by("b")) >= 4, 40), logs["b"].read_text()
+            procs["b"].kill()
+            procs["b"].wait(5)
+            kill_fid = stream.fid
+            assert wait_for(lambda: sum(f > kill_fid + 3 for f in by("a")) >= 6, 20), logs["a"].read_text()
+            stream.stop.set()
+            stream.thread.join(2)
+            last = stream.fid - 1
+            assert wait_for(lambda: max(by("a")) >= last - 1, 5)
+            (_, st_a), = bus.get(keys.status(ROBOT, "detector", "a"), Status)
+        finally:
+            stream.stop.set()
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in procs.values():
+                p.wait(10)
+    a, b = by("a"), by("b")
+    counts = Counter(a + b)
+    first = max(min(a), min(b))
+    missing = [f for f in range(first, last) if counts[f] == 0]
+    assert [f for f, c in counts.items() if c > 1] == []
+    assert st_a.counters["shard.crashed_peers"] == 1
+    # Frames b had in hand or that reached it before a noticed are either taken over by a or, where
+    # several waited at once, skipped by the newest-frame rule; both are counted.
+    assert len(missing) <= st_a.counters.get("frames.skipped", 0), (missing, st_a.counters)
+    assert all(counts[f] == 1 for f in range(kill_fid + 3, last))

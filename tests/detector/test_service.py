@@ -79,6 +79,22 @@ def test_fake_bus_detections_for_the_frame_id_in_original_pixels_and_corrupt_ima
         svc._shutdown()
 
 
+def test_raw_camera_images_by_setting(tiny_ckpt):
+    bus, svc = fake_service(tiny_ckpt, source="image", conf=0.0005, max_det=2)
+    try:
+        for seq in (4, 5):
+            img = Image.from_bgr(np.full((64, 96, 3), 90 * seq % 255, np.uint8),
+                                 Header(stamp_ns=T0 + seq * MS, frame_id="camera", seq=seq))
+            bus.put(keys.image("r1", "c0"), img)
+            assert wait_for(lambda n=seq: svc.stats.get("frames.detected") == n - 3, 10)
+        out = bus.published[keys.detections("r1", "c0")]
+        assert [(d.header.seq, d.header.sync_id) for d in out] == [(4, None), (5, None)]
+        assert out[0].centers.shape == (len(out[0]), 2)
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
 class Gated:
     """A real backend that waits for a gate before its first prediction, so frames pile up behind it."""
 
