@@ -20,6 +20,9 @@ unusable weights file stops the service at start with its name and the reason (e
 from __future__ import annotations
 
 import hashlib
+import os
+import re
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -27,7 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from services.detector.dispatch import Held, Shard
 from shared import keys
@@ -66,6 +69,16 @@ class DetectorSettings(ServiceSettings):
     leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
     poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
     hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
+
+    @field_validator("instance")
+    @classmethod
+    def _auto_instance(cls, v: str) -> str:
+        # Replicas started from one definition (docker compose --scale detector=N) share their
+        # environment; "auto" gives each its own name, which the scale-out needs.
+        if v != "auto":
+            return v
+        host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
+        return f"{host}-{os.getpid()}"
 
 
 @dataclass

@@ -203,3 +203,11 @@ def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_pa
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
     assert proc.returncode == 0, log.read_text()
+
+
+def test_instance_auto_gives_each_replica_its_own_valid_name():
+    import os
+
+    name = DetectorSettings(instance="auto").instance
+    assert name.endswith(f"-{os.getpid()}") and keys.alive("r", "detector", name)
+    assert DetectorSettings(instance="7").instance == "7"
