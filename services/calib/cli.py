@@ -1,0 +1,265 @@
+"""``cabbage calib ...``: intrinsics, extrinsics, the visual check, and a simulator data set.
+
+Heavy imports (OpenCV, scipy, the simulator, Zenoh) happen inside the command functions so that
+``cabbage --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def _fail(exc: Exception) -> int:
+    print(f"cabbage calib: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def _bus(args: argparse.Namespace):
+    from shared.bus import ZenohBus
+    from shared.settings import ServiceSettings, load
+
+    settings = load(ServiceSettings, config=args.config) if args.config else ServiceSettings()
+    robot = args.robot or settings.robot
+    return ZenohBus.open(settings), robot
+
+
+def _errors():
+    from services.fusion.calib_io import CalibrationError
+    from shared.bus import BusError
+    from shared.settings import ConfigFileError
+
+    return (CalibrationError, BusError, ConfigFileError)
+
+
+# ------------------------------------------------------------------------------------- intrinsics
+def cmd_intrinsics(args: argparse.Namespace) -> int:
+    from services.calib.errors import CalibInputError, NoUsableViews
+    from services.calib.intrinsics import Board, calibrate, detect_folder
+    from services.fusion.calib_io import write_camera_info
+
+    try:
+        board = Board.parse(args.board, args.square)
+        kw = {"max_edge_width_px": args.max_edge_width}
+        if args.border is not None:
+            kw["border_px"] = args.border
+        if args.from_key:
+            from services.calib.live import collect_views
+            from shared import keys
+
+            bus, robot = _bus(args)
+            with bus:
+                key = keys.image(robot, args.cam)
+                print(f"collecting up to {args.views} views from {key} for {args.timeout:.0f} s ...")
+                col = collect_views(bus, key, board, views=args.views, timeout_s=args.timeout, **kw)
+            print(f"{col.frames} frames: {len(col.views)} kept, {col.repeated} repeated a kept view, "
+                  f"rejected {col.rejected or 'none'}; coverage {col.coverage}")
+            result = calibrate(col.views, board, source=key)
+        else:
+            if not args.images:
+                raise CalibInputError("--images", "give a folder of images, or --from-key")
+            result = calibrate(detect_folder(args.images, board, pattern=args.glob, **kw), board,
+                               source=str(args.images))
+        print(result.summary())
+        write_camera_info(args.out, result.camera_info(args.camera_name))
+        print(f"wrote {args.out}")
+    except NoUsableViews as exc:
+        for name, why in exc.rejected.items():
+            print(f"  {name}: {why}", file=sys.stderr)
+        return _fail(exc)
+    except _errors() as exc:
+        return _fail(exc)
+    return 0
+
+
+# ------------------------------------------------------------------------------------- extrinsics
+def _read_image(path: str):
+    import cv2
+
+    from services.calib.errors import CalibInputError
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CalibInputError(str(path), "missing or not a readable image")
+    return img
+
+
+def cmd_extrinsics(args: argparse.Namespace) -> int:
+    import cv2
+
+    from services.calib.cloud import load_cloud
+    from services.calib.errors import CalibInputError
+    from services.calib.extrinsics import calibrate_extrinsic, cloud_edges, image_edges, rotation_angle_deg
+    from services.calib.overlay import render_overlay
+    from services.fusion.calib_io import read_camera_info, read_extrinsic, write_extrinsic
+
+    try:
+        camera = read_camera_info(args.camera)
+        init = read_extrinsic(args.init)
+        if args.from_key:
+            from services.calib.live import accumulate_cloud, latest_message
+            from shared import keys
+            from shared.schemas import Image
+
+            bus, robot = _bus(args)
+            with bus:
+                ckey = keys.cloud(robot, args.lidar)
+                print(f"accumulating {args.seconds:.0f} s of {ckey} (hold the robot still) ...")
+                acc = accumulate_cloud(bus, ckey, seconds=args.seconds)
+                xyz = acc.points()
+                image = _read_image(args.image) if args.image else \
+                    latest_message(bus, keys.image(robot, args.cam), Image).to_bgr()
+            print(f"{acc.frames} frames, {len(xyz)} points, dropped {dict(acc.dropped) or 'none'}")
+        else:
+            if not args.cloud or not args.image:
+                raise CalibInputError("--cloud/--image", "give a cloud file and an image, or --from-key")
+            xyz = load_cloud(args.cloud)
+            image = _read_image(args.image)
+        t0 = time.perf_counter()
+        edges = cloud_edges(xyz)
+        ie = image_edges(image)
+        result = calibrate_extrinsic(edges, ie, camera, init, source=str(args.init))
+        elapsed = time.perf_counter() - t0
+        print(f"{len(xyz)} points -> {edges.counts()} 3D edge points (cell {edges.res_deg:.3f} deg); "
+              f"{int(ie.mask.sum())} image edge pixels; {elapsed:.1f} s")
+        print(result.summary())
+        write_extrinsic(args.out, result.extrinsic)
+        print(f"wrote {args.out}")
+        if args.truth:
+            truth = read_extrinsic(args.truth)
+            rot = rotation_angle_deg(result.extrinsic.R @ truth.R.T)
+            dt = float(((result.extrinsic.t - truth.t) ** 2).sum() ** 0.5)
+            rot0 = rotation_angle_deg(init.R @ truth.R.T)
+            dt0 = float(((init.t - truth.t) ** 2).sum() ** 0.5)
+            print(f"against {args.truth}: initial guess {rot0:.3f} deg / {100 * dt0:.2f} cm off, "
+                  f"result {rot:.3f} deg / {100 * dt:.2f} cm off")
+        if args.check:
+            cv2.imwrite(str(args.check), render_overlay(image, xyz, camera, result.extrinsic))
+            print(f"wrote {args.check}")
+        if args.report:
+            with open(args.report, "w") as fh:
+                json.dump({"residual_px": result.residual_px, "rms_px": result.rms_px,
+                           "inlier_fraction": result.inlier_fraction, "contrast": result.contrast,
+                           "confidence": result.confidence, "sigma_rot_deg": result.sigma_rot_deg.tolist(),
+                           "sigma_t_m": result.sigma_t_m.tolist(), "n_edges": result.n_edges,
+                           "seconds": elapsed, "stages": result.stages}, fh, indent=1)
+    except _errors() as exc:
+        return _fail(exc)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ check
+def cmd_check(args: argparse.Namespace) -> int:
+    import cv2
+
+    from services.calib.cloud import load_cloud
+    from services.calib.errors import CalibInputError
+    from services.calib.overlay import render_overlay
+    from services.fusion.calib_io import read_camera_info, read_extrinsic
+
+    try:
+        camera = read_camera_info(args.camera)
+        ext = read_extrinsic(args.extrinsic)
+        if args.from_key:
+            from services.calib.live import latest_frame
+            from shared import keys
+
+            bus, robot = _bus(args)
+            with bus:
+                image, xyz = latest_frame(bus, keys.frame(robot, args.cam), timeout_s=args.timeout)
+        else:
+            if not args.cloud or not args.image:
+                raise CalibInputError("--cloud/--image", "give a cloud file and an image, or --from-key")
+            xyz = load_cloud(args.cloud)
+            image = _read_image(args.image)
+        out = render_overlay(image, xyz, camera, ext, radius=args.radius)
+        if args.scale != 1.0:
+            out = cv2.resize(out, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
+        params = [cv2.IMWRITE_JPEG_QUALITY, args.quality] if str(args.out).lower().endswith((".jpg", ".jpeg")) else []
+        if not cv2.imwrite(str(args.out), out, params):
+            raise CalibInputError(str(args.out), "could not write the image (unknown extension or bad path)")
+        print(f"wrote {args.out} ({len(xyz)} points)")
+    except _errors() as exc:
+        return _fail(exc)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- simdata
+def cmd_simdata(args: argparse.Namespace) -> int:
+    from services.calib.simdata import make_sim_data, write_sim_data
+
+    t0 = time.perf_counter()
+    data = make_sim_data(seconds=args.seconds, seed=args.seed, init_angle_deg=args.init_deg,
+                         init_offset_m=args.init_m, init_seed=args.init_seed)
+    paths = write_sim_data(data, args.out)
+    print(f"{len(data.xyz)} points, image {data.image.shape[1]}x{data.image.shape[0]}, "
+          f"{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def _bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--from-key", action="store_true", help="take the data from the live bus")
+    p.add_argument("--robot", default=None, help="robot name in the keys (default: CABBAGE_ROBOT or robot1)")
+    p.add_argument("--cam", default="cam0", help="camera name in the keys")
+    p.add_argument("--config", default=None, help="YAML settings file (bus endpoints, robot)")
+
+
+def register_cli(subparsers) -> None:
+    """Add ``cabbage calib intrinsics|extrinsics|check|simdata``."""
+    calib = subparsers.add_parser("calib", help="camera intrinsics, camera-LiDAR extrinsics, visual check")
+    sub = calib.add_subparsers(dest="calib_cmd", metavar="WHAT")
+
+    p = sub.add_parser("intrinsics", help="chessboard intrinsics (plumb_bob) -> ROS camera_info YAML")
+    p.add_argument("--images", help="folder of chessboard images")
+    p.add_argument("--glob", default="*", help="file name pattern inside --images (default: every image)")
+    p.add_argument("--board", default="8x6", help="inner corners COLSxROWS (default 8x6)")
+    p.add_argument("--square", type=float, default=0.030, help="square size in metres (default 0.030)")
+    p.add_argument("--out", default="camera.yaml", help="camera_info YAML to write")
+    p.add_argument("--camera-name", default="camera", help="camera_name in the YAML")
+    p.add_argument("--max-edge-width", type=float, default=5.0,
+                   help="reject views whose board edges are wider than this many px (blur)")
+    p.add_argument("--border", type=float, default=None, help="reject views with corners nearer the border (px)")
+    p.add_argument("--views", type=int, default=25, help="--from-key: views to collect")
+    p.add_argument("--timeout", type=float, default=120.0, help="--from-key: seconds to collect for")
+    _bus_args(p)
+    p.set_defaults(func=cmd_intrinsics)
+
+    p = sub.add_parser("extrinsics", help="targetless camera-LiDAR extrinsic by edge alignment")
+    p.add_argument("--cloud", help="still-scene cloud: .pcd (ASCII/binary), .lvx or .npy")
+    p.add_argument("--image", help="camera image of the same scene")
+    p.add_argument("--camera", required=True, help="camera_info YAML")
+    p.add_argument("--init", required=True, help="initial extrinsic YAML (T_cam_lidar)")
+    p.add_argument("--out", default="extrinsic.yaml", help="extrinsic YAML to write")
+    p.add_argument("--check", default=None, help="also write the overlay at the result (PNG/JPEG)")
+    p.add_argument("--truth", default=None, help="extrinsic YAML to compare the result with")
+    p.add_argument("--report", default=None, help="write the figures as JSON")
+    p.add_argument("--lidar", default="lidar0", help="--from-key: LiDAR name in the keys")
+    p.add_argument("--seconds", type=float, default=20.0, help="--from-key: seconds of cloud to accumulate")
+    _bus_args(p)
+    p.set_defaults(func=cmd_extrinsics)
+
+    p = sub.add_parser("check", help="cloud projected over the image, coloured by depth")
+    p.add_argument("--cloud", help="cloud file (.pcd, .lvx, .npy)")
+    p.add_argument("--image", help="camera image")
+    p.add_argument("--camera", required=True, help="camera_info YAML")
+    p.add_argument("--extrinsic", required=True, help="extrinsic YAML")
+    p.add_argument("--out", default="check.png", help="image to write (PNG or JPEG)")
+    p.add_argument("--radius", type=int, default=1, help="dot radius in px")
+    p.add_argument("--scale", type=float, default=1.0, help="resize the output by this factor")
+    p.add_argument("--quality", type=int, default=85, help="JPEG quality")
+    p.add_argument("--timeout", type=float, default=10.0, help="--from-key: seconds to wait for a synced frame")
+    _bus_args(p)
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("simdata", help="a still-scene data set from the field simulator, with the true extrinsic")
+    p.add_argument("--out", required=True, help="folder to write")
+    p.add_argument("--seconds", type=float, default=10.0, help="seconds of Mid-40 scanning (100k points/s)")
+    p.add_argument("--seed", type=int, default=3, help="scene seed")
+    p.add_argument("--init-deg", type=float, default=3.0, help="rotation error of init.yaml")
+    p.add_argument("--init-m", type=float, default=0.05, help="translation error of init.yaml")
+    p.add_argument("--init-seed", type=int, default=1, help="seed of the error directions")
+    p.set_defaults(func=cmd_simdata)
+
+    calib.set_defaults(func=lambda a: (calib.print_help(), 2)[1])
