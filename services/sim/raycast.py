@@ -8,6 +8,7 @@ the work near (rays x ellipsoids actually nearby) instead of (rays x every ellip
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -22,6 +23,9 @@ GROUND = -1
 class HeightField:
     """Soil height z(x, y) on a regular grid; bilinear between nodes, clamped outside."""
 
+    TILE_M: ClassVar[float] = 0.1
+    TILE_REACH: ClassVar[int] = 3
+
     z: np.ndarray  # (ny, nx) float32, row = y index, column = x index
     x0: float
     y0: float
@@ -31,6 +35,16 @@ class HeightField:
         self.zmin = float(self.z.min())
         self.zmax = float(self.z.max())
         self.z = np.ascontiguousarray(self.z, dtype=np.float32)
+        # Local height bounds: max/min per tile, spread over TILE_REACH tiles around it, so a ray
+        # segment that stays within that reach of its middle only needs marching between them.
+        k = max(1, round(self.TILE_M / self.res))
+        ny, nx = self.z.shape
+        ty, tx = -(-ny // k), -(-nx // k)
+        padded = np.pad(self.z, ((0, ty * k - ny), (0, tx * k - nx)), mode="edge").reshape(ty, k, tx, k)
+        ker = np.ones((2 * self.TILE_REACH + 1, 2 * self.TILE_REACH + 1), np.uint8)
+        self._tile = k * self.res
+        self._tmax = cv2.dilate(padded.max(axis=(1, 3)), ker, borderType=cv2.BORDER_REPLICATE)
+        self._tmin = cv2.erode(padded.min(axis=(1, 3)), ker, borderType=cv2.BORDER_REPLICATE)
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear height at world (x, y); any shape; clamped to the border outside the grid.
@@ -51,6 +65,13 @@ class HeightField:
         h = cv2.remap(self.z, gx.reshape(rows, cols), gy.reshape(rows, cols), cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_REPLICATE)
         return h.ravel()[:n].astype(np.float64).reshape(shape)
+
+    def local_bounds(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Lowest and highest soil within the tile reach of each (x, y), and that reach (m)."""
+        ty, tx = self._tmax.shape
+        j = np.clip(((np.asarray(x) - self.x0) / self._tile).astype(np.int64), 0, tx - 1)
+        i = np.clip(((np.asarray(y) - self.y0) / self._tile).astype(np.int64), 0, ty - 1)
+        return self._tmin[i, j].astype(np.float64), self._tmax[i, j].astype(np.float64), self.TILE_REACH * self._tile
 
     def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Upward unit normal from central differences; shape (..., 3)."""
@@ -141,6 +162,13 @@ def intersect_heightfield(
     oo, dd = o[idx], d[idx]
     t0 = np.maximum((oo[:, 2] - hf.zmax) / -dd[:, 2], 0.0)
     t1 = (oo[:, 2] - hf.zmin) / -dd[:, 2]
+    # Narrow each segment to the local soil bounds where the whole segment lies within their reach.
+    mid = oo + (0.5 * (t0 + t1))[:, None] * dd
+    zlo, zhi, reach = hf.local_bounds(mid[:, 0], mid[:, 1])
+    half = 0.5 * (t1 - t0) * np.hypot(dd[:, 0], dd[:, 1])
+    near = half < reach - hf._tile  # margin: the middle may sit anywhere in its tile
+    t0 = np.where(near, np.maximum((oo[:, 2] - zhi) / -dd[:, 2], t0), t0)
+    t1 = np.where(near, np.minimum((oo[:, 2] - zlo) / -dd[:, 2], t1), t1)
     span = float((t1 - t0).max())
     steps = int(np.clip(np.ceil(span / step_m), 1, max_steps))
     s = np.linspace(0.0, 1.0, steps + 1)
@@ -207,16 +235,13 @@ def intersect_ellipsoids(
     dots = dx[ri] * ux[slot] + dy[ri] * uy[slot] + dz[ri] * uz[slot]
     ok = dots >= cos_part[slot]
     ri, ei = ri[ok], part_idx[slot[ok]]
-    # 3) exact quadric in each ellipsoid's unit-sphere space, written per component (tiny 3x3
-    #    products are several times faster this way than through einsum).
-    Ai = es.A_inv.reshape(-1, 9)[ei]
-    rel = o[ri] - es.centre[ei]
-    dr = d[ri]
-    op = [Ai[:, 3 * k] * rel[:, 0] + Ai[:, 3 * k + 1] * rel[:, 1] + Ai[:, 3 * k + 2] * rel[:, 2] for k in range(3)]
-    dp = [Ai[:, 3 * k] * dr[:, 0] + Ai[:, 3 * k + 1] * dr[:, 1] + Ai[:, 3 * k + 2] * dr[:, 2] for k in range(3)]
-    a = dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]
-    b = op[0] * dp[0] + op[1] * dp[1] + op[2] * dp[2]
-    c = op[0] * op[0] + op[1] * op[1] + op[2] * op[2] - 1.0
+    # 3) exact quadric in each ellipsoid's unit-sphere space.
+    Ainv = es.A_inv[ei]
+    op = np.einsum("pij,pj->pi", Ainv, o[ri] - es.centre[ei])
+    dp = np.einsum("pij,pj->pi", Ainv, d[ri])
+    a = np.einsum("pi,pi->p", dp, dp)
+    b = np.einsum("pi,pi->p", op, dp)
+    c = np.einsum("pi,pi->p", op, op) - 1.0
     disc = b * b - a * c
     ok = disc >= 0.0
     sq = np.sqrt(np.where(ok, disc, 0.0))
