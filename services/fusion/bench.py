@@ -9,11 +9,10 @@ Accuracy
     The truth of a target is the point where the camera ray through its true image centre first
     meets its surface (the simulator's convention); boxes come from ground truth.
 
-    The scene comes from a :class:`RangingScene`. ``synthetic`` (built in, see
-    :mod:`services.fusion.synthetic`) uses sphere targets, the Mid-40 rosette of the LiDAR service
-    and 2 cm range noise. The simulator's ranging scene plugs in with ``--scene sim`` once
-    ``services.sim.ranging.ranging_scene(baseline_m, seed)`` exists and returns an object with the
-    same three members (``camera``, ``extrinsic``, ``targets()``, ``frames(target, n)``).
+    The scene comes from a :class:`RangingScene`: ``sim`` is the simulator's ranging bench
+    (:class:`SimRanging`, ellipsoidal heads over soil), ``synthetic`` the analytic stand-in of
+    :mod:`services.fusion.synthetic` (sphere targets in front of a wall). Both scan with the
+    Mid-40 rosette of the LiDAR service and 2 cm range noise.
 
 Speed
     10,000 points x 20 boxes through ``fuse_paper`` and ``fuse_robust`` alternately in one run;
@@ -98,16 +97,62 @@ class SyntheticRanging:
         return [sy.scan(scene, rng, sigma_m=self.sigma_m, dirs=sy.rosette_frame_directions(k)) for k in range(n)]
 
 
+class SimRanging:
+    """The simulator's ranging bench (``services.sim.ranging``) behind the same interface.
+
+    Ellipsoidal heads (6 cm radius) at the paper's coordinates, one per setup, over flat soil with
+    the rig level 0.6 m above it; truth and boxes from the simulator. The camera sits where the
+    simulator's rig puts it (with its small mounting rotation), its offset scaled to
+    ``baseline_m`` (0: co-located). Clouds: the Mid-40 rosette through the simulator's point
+    source (2 cm range noise), one call per setup so that frames never repeat their noise.
+    """
+
+    def __init__(self, baseline_m: float = 0.08, seed: int = 0, sigma_m: float = 0.02):
+        from services.sim.ranging import RangingBench, bench_config
+
+        cfg = bench_config(seed)
+        c = np.asarray(cfg.rig.camera_in_lidar_m, dtype=np.float64)
+        c = c / np.linalg.norm(c) * baseline_m if baseline_m else np.zeros(3)
+        cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"camera_in_lidar_m": tuple(c)})})
+        self._bench = RangingBench.from_csv(REFERENCE_CSV, config=cfg)
+        self._seed = seed
+        self.sigma_m = sigma_m
+        k = cfg.rig.intrinsics
+        self.camera = CameraInfo(k.width, k.height, k.matrix(), np.zeros(5), camera_name="sim")
+        ext = self._bench.sim(0).extrinsic
+        self.extrinsic = Extrinsic(ext.R, ext.t)
+
+    def targets(self) -> list[TargetTruth]:
+        out = []
+        for i in range(len(self._bench.targets)):
+            t = self._bench.truth(i)
+            out.append(TargetTruth(i, np.asarray(t.point_lidar, dtype=np.float64), np.asarray(t.box_xyxy, float)))
+        return out
+
+    def frames(self, target: TargetTruth, n: int) -> list[np.ndarray]:
+        from services.lidar.virtual import rosette_directions
+        from services.sim.sim import ScenePointSource
+
+        sim = self._bench.sim(target.id)
+        per = sy.MID40_POINTS_PER_FRAME
+        t = np.arange(n * per) * (0.1 / per)
+        dirs = rosette_directions(t)
+        src = ScenePointSource(sim, range_sigma_m=self.sigma_m, seed=self._seed * 7919 + 1000 * target.id)
+        r, _ = src.cast(dirs, (t * 1e9).astype(np.int64) + sim.start_ns)
+        ok = np.isfinite(r)
+        pts = (dirs * np.where(ok, r, 0.0)[:, None]).astype(np.float32)
+        frame = np.arange(n * per) // per
+        return [pts[ok & (frame == k)] for k in range(n)]
+
+
 def open_scene(kind: str, baseline_m: float, seed: int) -> RangingScene:
     if kind == "synthetic":
         return SyntheticRanging(baseline_m=baseline_m, seed=seed)
     if kind == "sim":
         try:
-            from services.sim.ranging import ranging_scene  # type: ignore[import-not-found]
+            return SimRanging(baseline_m=baseline_m, seed=seed)
         except ImportError as exc:
-            raise BenchError("the simulator's ranging scene (services.sim.ranging.ranging_scene) is not "
-                             f"available yet: {exc}") from exc
-        return ranging_scene(baseline_m=baseline_m, seed=seed)
+            raise BenchError(f"the simulator's ranging scene is not available: {exc}") from exc
     raise BenchError(f"unknown scene {kind!r}")
 
 

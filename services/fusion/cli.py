@@ -17,7 +17,8 @@ def register_bench(bench_subparsers) -> None:
     p = bench_subparsers.add_parser(
         "fusion", help="fusion accuracy on the paper's 20 ranging targets and speed (10k points x 20 boxes), "
                        "paper vs robust side by side")
-    p.add_argument("--scene", choices=("synthetic", "sim"), default="synthetic", help="ranging scene source")
+    p.add_argument("--scene", choices=("sim", "synthetic"), default="sim",
+                   help="ranging scene: the simulator's bench, or the analytic stand-in")
     p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")
     p.add_argument("--frames", type=int, nargs="+", default=[1, 10], help="frames accumulated (0.1 s each)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="noise seeds (errors pooled)")

@@ -13,7 +13,7 @@ Two methods, both vectorised over points and boxes (no Python loop over either):
     * the true viewing ray: box centre undistorted, a ray from the camera centre in the camera
       frame, so the camera-LiDAR translation is not lost;
     * the cloud moved into the camera frame and projected (with distortion) once per frame; per
-      box the points inside the shrunk box and within ``ray_radius_m`` of the ray are kept;
+      box the points inside the shrunk box and within ``ray_radius_deg`` of the ray are kept;
     * soil/background rejection: the kept points sorted by depth along the ray, split wherever the
       depth gap exceeds ``cluster_gap_m``, and the nearest cluster with at least
       ``min_cluster_points`` taken (the rule of Autoware's roi_pointcloud_fusion
@@ -83,8 +83,10 @@ class FusionConfig:
     # the LiDAR origin. Not the paper; it isolates what the missing translation costs.
     paper_true_ray: bool = False
     # robust
-    box_shrink: float = 0.7  # keep the central fraction of the box's width and height
-    ray_radius_m: float = 0.05  # lateral distance from the ray
+    box_shrink: float = 0.6  # keep the central fraction of the box's width and height
+    # Angle, not distance: a window in metres moves with each point's range noise (a point pushed
+    # back lands further from the ray) and would skew the selection towards nearer points.
+    ray_radius_deg: float = 3.0  # largest angle between a point and the ray, seen from the camera
     cluster_gap_m: float = 0.05  # depth gap that separates two clusters
     min_cluster_points: int = 5
     estimator: Estimator = "quadric"
@@ -441,7 +443,8 @@ def fuse_robust(
     d = rays[bi].T  # (3, M) their boxes' rays
     s = np.einsum("im,im->m", q, d)
     lat2 = np.einsum("im,im->m", q, q) - s * s
-    near = np.flatnonzero((lat2 <= config.ray_radius_m**2) & (s > 0))
+    tan2 = np.tan(np.radians(config.ray_radius_deg)) ** 2
+    near = np.flatnonzero((lat2 <= tan2 * s * s) & (s > 0))
     if near.size == 0:
         return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
     bi, s, lat2, q, d = bi[near], s[near], lat2[near], q[:, near], d[:, near]
@@ -515,8 +518,7 @@ _SYM = {k: _sym_index(k) for k in (4, 5)}
 def _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma_med, config):
     """Fit depth = c0 + c1 a + c2 b + c3 r^2 [+ c4 r^4] around each ray; c0 is the depth on the ray.
 
-    (a, b) are linear coordinates of a point's offset across the ray and r its distance from the
-    ray. The linear terms absorb a tilted surface, the radial term a curved one (a cabbage head),
+    (a, b) are linear coordinates of a point's direction off the ray and r its angle from it. The linear terms absorb a tilted surface, the radial term a curved one (a cabbage head),
     both of which bias a plain median because the points are spread around the ray, not on it.
     One refit after dropping points beyond 3 RMS of the first fit keeps it robust. Boxes with too
     few points or a degenerate spread keep the median. ``quartic`` adds the r^4 term: it follows
@@ -532,10 +534,14 @@ def _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma_med, config):
     seg = np.repeat(np.arange(nseg), sz_u)
     seg_start = np.cumsum(sz_u) - sz_u
     flat = np.repeat(st_u - seg_start, sz_u) + np.arange(sz_u.sum())
-    # lateral coordinates scaled to ~[-1, 1] so the normal equations stay well conditioned
-    inv_r = 1.0 / config.ray_radius_m
-    a, bb, r2 = lx[flat] * inv_r, ly[flat] * inv_r, lat2[flat] * (inv_r * inv_r)
+    # Regressors are directions (offsets over depth), not offsets in metres: range noise moves
+    # a point along its ray, which changes its metric offset in step with its depth and biases
+    # the fit (errors in variables: -1.6 mm at 2 cm noise on a 6 cm head), but leaves its direction
+    # alone. Scaled to ~[-1, 1] by the window's angle so the normal equations stay well conditioned.
     y = s[flat]
+    inv_t = 1.0 / (np.tan(np.radians(config.ray_radius_deg)) * y)
+    a, bb = lx[flat] * inv_t, ly[flat] * inv_t
+    r2 = lat2[flat] * (inv_t * inv_t)
     cols = [np.ones_like(a), a, bb, r2] + ([r2 * r2] if config.estimator == "quartic" else [])
     X = np.stack(cols, axis=1)  # (M, k)
     k = X.shape[1]

@@ -40,8 +40,8 @@ class FusionSettings(ServiceSettings):
     extrinsic: str = Field(..., description="extrinsic YAML, T_cam_lidar (p_cam = R p_lidar + t)")
     method: Literal["paper", "robust"] = Field("robust", description="fusion method")
     estimator: Literal["median", "trimmed_mean", "quadric"] = Field("quadric", description="robust depth estimator")
-    box_shrink: float = Field(0.7, gt=0, le=1, description="central fraction of a box used for points (robust)")
-    ray_radius_m: float = Field(0.05, gt=0, description="largest lateral distance of a point from the ray (robust)")
+    box_shrink: float = Field(0.6, gt=0, le=1, description="central fraction of a box used for points (robust)")
+    ray_radius_deg: float = Field(3.0, gt=0, lt=45, description="largest angle of a point from the ray (robust)")
     cluster_gap_m: float = Field(0.05, gt=0, description="depth gap that splits clusters (robust)")
     min_points: int = Field(5, ge=1, description="fewer points: status no-range")
     cone_deg: float = Field(1.0, gt=0, description="cone half-angle of the paper's method")
@@ -55,7 +55,7 @@ def fuser_from(st: FusionSettings) -> Fuser:
     camera = read_camera_info(st.camera_info)
     extrinsic = read_extrinsic(st.extrinsic)
     cfg = FusionConfig(method=st.method, estimator=st.estimator, box_shrink=st.box_shrink,
-                       ray_radius_m=st.ray_radius_m, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
+                       ray_radius_deg=st.ray_radius_deg, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
                        cone_deg=st.cone_deg)
     return Fuser(camera, extrinsic, cfg, accumulate_frames=st.accumulate_frames)
 

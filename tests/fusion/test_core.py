@@ -195,7 +195,7 @@ def test_soil_behind_the_target_is_rejected():
     # what the split does, seen through the plain median (the quadric's residual trimming would
     # hide it), over the whole loose box where most points are soil: with the split the median
     # stays on the head (off by its curvature only), without it it lands on the soil
-    wide = {"estimator": "median", "box_shrink": 1.0, "ray_radius_m": 0.2}
+    wide = {"estimator": "median", "box_shrink": 1.0, "ray_radius_deg": 10.0}
     split = fuse_robust(pts, box, CAM, ext, FusionConfig(**wide))
     no_split = fuse_robust(pts, box, CAM, ext, FusionConfig(cluster_gap_m=10.0, **wide))
     assert split.n_points[0] < no_split.n_points[0] / 2
@@ -210,7 +210,7 @@ def test_quadric_removes_the_curvature_bias_of_the_median():
     ext = sy.rig_extrinsic(0.0)
     tg = sy.ranging_target([1.5, 0.02, -0.03], 0.1, CAM, ext)
     pts = np.concatenate([sy.scan(sy.Scene([tg.sphere]), rng, sigma_m=0.0) for _ in range(20)])
-    base = {"box_shrink": 0.9, "ray_radius_m": 0.04}
+    base = {"box_shrink": 0.9, "ray_radius_deg": 1.5}
     med = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="median", **base))
     quad = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(estimator="quadric", **base))
     err = lambda r: np.linalg.norm(r.position_lidar[0] - tg.truth_lidar)
@@ -252,7 +252,7 @@ def brute_force_selection(pts, box, ext, cfg):
         if not (cx - hw <= u <= cx + hw and cy - hh <= v <= cy + hh):
             continue
         s = q @ ray
-        if q @ q - s * s <= cfg.ray_radius_m**2:
+        if q @ q - s * s <= np.tan(np.radians(cfg.ray_radius_deg)) ** 2 * s * s:
             out.append(s)
     s = np.sort(out)
     start = 0
