@@ -107,14 +107,14 @@ class SimRanging:
     source (2 cm range noise), one call per setup so that frames never repeat their noise.
     """
 
-    def __init__(self, baseline_m: float = 0.08, seed: int = 0, sigma_m: float = 0.02):
-        from services.sim.ranging import RangingBench, bench_config
+    def __init__(self, baseline_m: float = 0.08, seed: int = 0, sigma_m: float = 0.02, n_targets: int | None = None):
+        from services.sim.ranging import RangingBench, bench_config, load_targets
 
         cfg = bench_config(seed)
         c = np.asarray(cfg.rig.camera_in_lidar_m, dtype=np.float64)
         c = c / np.linalg.norm(c) * baseline_m if baseline_m else np.zeros(3)
         cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"camera_in_lidar_m": tuple(c)})})
-        self._bench = RangingBench.from_csv(REFERENCE_CSV, config=cfg)
+        self._bench = RangingBench(load_targets(REFERENCE_CSV)[:n_targets], config=cfg)
         self._seed = seed
         self.sigma_m = sigma_m
         k = cfg.rig.intrinsics

@@ -52,3 +52,14 @@ def test_sim_calib_writes_files_the_service_reads(tmp_path):
     rig = SimConfig().rig
     assert (cam.width, cam.height, cam.fx) == (rig.intrinsics.width, rig.intrinsics.height, rig.intrinsics.fx)
     np.testing.assert_allclose(ext.camera_centre_lidar, rig.camera_in_lidar_m, atol=1e-12)
+
+
+@pytest.mark.skipif(not REFERENCE_CSV.exists(), reason="../shared/reference not beside the repo")
+def test_simulator_ranging_scene_plugs_in():
+    from services.fusion.bench import SimRanging
+
+    rows = accuracy(SimRanging(baseline_m=0.08, n_targets=2), frames=(3,), baseline_m=0.08)
+    by = {r.method: r for r in rows}
+    assert by["robust"].positioned == 1.0 and np.all(by["robust"].mae_mm < 10)
+    # the rotation-only cone passes beside the 6 cm heads: nothing, or something far behind
+    assert by["paper"].positioned < 1.0 or by["paper"].mae_mm[0] > 100
