@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .data import PAD_VALUE
-from .model.yolo import ModelConfig, YOLO
+from .model.yolo import YOLO, ModelConfig
 from .nms import postprocess
 
 
@@ -100,7 +100,7 @@ class TorchBackend(Backend):
         self.imgsz, self.device, self.names = imgsz, device, model.cfg.names
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, imgsz: int | None = None, **kw) -> "TorchBackend":
+    def from_checkpoint(cls, path: str | Path, imgsz: int | None = None, **kw) -> TorchBackend:
         from .train import load_checkpoint
 
         model, ck = load_checkpoint(path)

@@ -107,8 +107,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     lat = latency_round_robin([r[0] for r in rows], args.latency_imgsz, args.latency_repeats)
     rows = [(mod.cfg.name, count_params(mod) / 1e6, count_flops(mod, 640) / 1e9, m.mp, m.mr, m.map50, m.map,
              ms, size) for (mod, m, size), ms in zip(rows, lat)]
-    lines = ["| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | "
-             f"latency@{args.latency_imgsz}/ms | FPS |",
+    lines = [("| Model | Params/M | GFLOPs@640 | P/% | R/% | mAP@0.5/% | mAP@0.5:0.95/% | "
+              f"latency@{args.latency_imgsz}/ms | FPS |"),
              "|---|---|---|---|---|---|---|---|---|"]
     for name, p, g, P, R, m50, m, lat, *_ in rows:
         lines.append(f"| {name} | {p:.2f} | {g:.2f} | {100 * P:.1f} | {100 * R:.1f} | {100 * m50:.1f} | "
@@ -131,7 +131,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         out = save_slim(args.weights, args.output or Path(args.weights).with_suffix(".fp16.pt"))
         print(f"{out}: fp16 weights + configs, {out.stat().st_size / 1e6:.1f} MB")
         return 0
-    model, ck = load_checkpoint(args.weights)
+    model, _ = load_checkpoint(args.weights)
     out = Path(args.output or Path(args.weights).with_suffix(".onnx"))
     export_onnx(model, out, args.imgsz, args.opset)
     diff = check_parity(model, out, args.imgsz)

@@ -251,7 +251,7 @@ def letterbox(img: np.ndarray, new: int | tuple[int, int] = 640, stride_pad: boo
     if (rh, rw) != (h, w):
         img = cv2.resize(img, (rw, rh), interpolation=cv2.INTER_LINEAR)
     dw, dh = (nw - rw) / 2, (nh - rh) / 2
-    top, left = int(round(dh - 0.1)), int(round(dw - 0.1))
+    top, left = round(dh - 0.1), round(dw - 0.1)
     out = cv2.copyMakeBorder(img, top, nh - rh - top, left, nw - rw - left, cv2.BORDER_CONSTANT,
                              value=(PAD_VALUE,) * 3)
     return out, r, (float(left), float(top))

@@ -46,7 +46,6 @@ def coco_ap(recall: np.ndarray, precision: np.ndarray) -> float:
     """Area under a PR curve (recall increasing), COCO style: precision made monotone, sampled at
     101 recall points 0, 0.01, ..., 1 (0 where the recall is never reached), averaged."""
     mpre = np.concatenate(([0.0], precision, [0.0]))
-    mrec = np.concatenate(([0.0], recall, [1.0 + 1e-9]))
     mpre = np.flip(np.maximum.accumulate(np.flip(mpre)))
     rs = np.linspace(0, 1, 101)
     idx = np.searchsorted(recall, rs, side="left")

@@ -296,8 +296,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         print(f"epoch {epoch + 1}/{cfg.epochs} box {row['box_loss']:.3f} cls {row['cls_loss']:.3f} "
               f"dfl {row['dfl_loss']:.3f} P {met.mp:.3f} R {met.mr:.3f} mAP50 {met.map50:.3f} "
               f"mAP50-95 {met.map:.3f} {row['seconds']}s", flush=True)
-        extra = dict(train_config=cfg.model_dump(), epoch=epoch, best_fitness=max(best_fit, fit),
-                     metrics=met.summary(), ema_updates=ema.updates)
+        extra = {"train_config": cfg.model_dump(), "epoch": epoch, "best_fitness": max(best_fit, fit),
+                 "metrics": met.summary(), "ema_updates": ema.updates}
         if fit > best_fit:
             best_fit = fit
             save_checkpoint(wdir / "best.pt", ema.ema, **extra)

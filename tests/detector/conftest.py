@@ -5,7 +5,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tests run single-threaded: on a shared 2-core machine, torch's worker threads waiting on
+    each other made the training tests 3.5x slower (measured: 38.6 s -> 11.2 s)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def make_yolo_dataset(root: Path, n_train: int = 8, n_val: int = 2, size: int = 64, seed: int = 0) -> Path:

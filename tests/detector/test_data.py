@@ -5,8 +5,21 @@ import numpy as np
 import pytest
 
 from services.detector.data import (
-    Augment, DatasetError, ImageError, LabelError, YoloDataset, collate, import_voc, label_path_for,
-    letterbox, load_data_yaml, random_affine, read_image, read_label_file, scan)
+    Augment,
+    DatasetError,
+    ImageError,
+    LabelError,
+    YoloDataset,
+    collate,
+    import_voc,
+    label_path_for,
+    letterbox,
+    load_data_yaml,
+    random_affine,
+    read_image,
+    read_label_file,
+    scan,
+)
 
 VOC = """<annotation><filename>{fn}</filename><size><width>100</width><height>50</height><depth>3</depth></size>
 <object><name>{name}</name><bndbox><xmin>10</xmin><ymin>5</ymin><xmax>30</xmax><ymax>25</ymax></bndbox></object>

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from services.detector.backends import BackendError, OnnxBackend, TorchBackend, finish, load_backend, preprocess
+from services.detector.backends import (
+    BackendError,
+    OnnxBackend,
+    TorchBackend,
+    finish,
+    load_backend,
+    preprocess,
+)
 from services.detector.export import ExportError, check_parity, export_onnx
 from services.detector.model.yolo import build_model, scew_config, yolov8n_config
 

@@ -6,7 +6,14 @@ import pytest
 import torch
 
 from services.detector.loss import (
-    DetectionLoss, TaskAlignedAssigner, WIoUv3, bbox2dist, ciou, dfl_loss, pairwise_iou)
+    DetectionLoss,
+    TaskAlignedAssigner,
+    WIoUv3,
+    bbox2dist,
+    ciou,
+    dfl_loss,
+    pairwise_iou,
+)
 
 
 def test_wiou_v3_by_hand_eval_mode():
@@ -33,7 +40,7 @@ def test_wiou_v3_running_mean_and_focusing():
     assert w.iou_mean.item() == pytest.approx(mean)
     assert out == pytest.approx(want, rel=1e-5)
     # Non-monotonic focusing: r peaks near beta = 1/ln(alpha) and gives outliers (large beta) less weight.
-    r = lambda b: b / (3.0 * 1.9 ** (b - 3.0))  # noqa: E731
+    r = lambda b: b / (3.0 * 1.9 ** (b - 3.0))
     assert r(1 / math.log(1.9)) > r(0.5) and r(1 / math.log(1.9)) > r(6.0)
     assert r(3.0) == pytest.approx(1.0)  # delta: beta = delta gives r = 1
 
@@ -89,7 +96,7 @@ def _toy():
 def test_task_aligned_assigner_toy_case():
     anc, gt, pd_boxes, scores = _toy()
     a = TaskAlignedAssigner(topk=2, num_classes=2, alpha=0.5, beta=6.0)
-    labels, tboxes, tscores, fg, gt_idx = a(scores, pd_boxes, anc, torch.zeros(1, 1, 1), gt, torch.ones(1, 1, 1))
+    _, tboxes, tscores, fg, _ = a(scores, pd_boxes, anc, torch.zeros(1, 1, 1), gt, torch.ones(1, 1, 1))
     u1 = ciou(pd_boxes[0, 1], gt[0, 0]).item()
     t0, t1, t3 = 0.9 ** 0.5 * 1.0, 0.8 ** 0.5 * u1 ** 6, 0.01 ** 0.5 * 1.0
     assert t1 > t3  # so top-2 are anchors 0 and 1
@@ -107,7 +114,7 @@ def test_assigner_anchor_claimed_by_two_gts_keeps_best_overlap():
     pd = torch.tensor([[[1.0, 1.0, 20.0, 20.0]]])  # overlaps gt 0 far better
     sc = torch.tensor([[[0.5, 0.5]]])
     a = TaskAlignedAssigner(topk=10, num_classes=2)
-    labels, tb, ts, fg, idx = a(sc, pd, anc, torch.tensor([[[0.0], [1.0]]]), gts, torch.ones(1, 2, 1))
+    labels, _, _, fg, idx = a(sc, pd, anc, torch.tensor([[[0.0], [1.0]]]), gts, torch.ones(1, 2, 1))
     assert fg.tolist() == [[True]] and idx.tolist() == [[0]] and labels.tolist() == [[0]]
 
 

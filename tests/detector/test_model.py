@@ -8,8 +8,15 @@ import torch
 from services.detector.flops import count_flops
 from services.detector.model.blocks import EMA, GRN, ConvNeXtV2Block, SPDConv, space_to_depth
 from services.detector.model.yolo import (
-    WeightMappingError, _ULTRA_INDEX, ablation_config, build_model, count_params,
-    map_ultralytics_state_dict, scew_config, yolov8n_config)
+    _ULTRA_INDEX,
+    WeightMappingError,
+    ablation_config,
+    build_model,
+    count_params,
+    map_ultralytics_state_dict,
+    scew_config,
+    yolov8n_config,
+)
 
 
 def test_yolov8n_parameter_counts_match_ultralytics():

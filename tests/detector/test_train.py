@@ -10,9 +10,10 @@ from services.detector.train import CheckpointError, TrainConfig, load_checkpoin
 
 
 def _cfg(data, out, **kw):
-    base = dict(data=str(data), out=str(out), model="yolov8n", epochs=2, imgsz=128, batch=2, nbs=2,
-                optimizer="adamw", lr0=0.002, warmup_epochs=0, mosaic=0.0, translate=0.0, scale=0.0,
-                fliplr=0.0, hsv_h=0.0, hsv_s=0.0, hsv_v=0.0, close_mosaic=0, seed=0)
+    base = {"data": str(data), "out": str(out), "model": "yolov8n", "epochs": 2, "imgsz": 128, "batch": 2,
+            "nbs": 2, "optimizer": "adamw", "lr0": 0.002, "warmup_epochs": 0, "mosaic": 0.0,
+            "translate": 0.0,
+            "scale": 0.0, "fliplr": 0.0, "hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0, "close_mosaic": 0, "seed": 0}
     base.update(kw)
     return TrainConfig(**base)
 
@@ -37,7 +38,7 @@ def test_two_epochs_lower_the_loss_and_write_outputs(tiny_data, tmp_path):
 
 
 def test_training_is_repeatable_and_resume_continues_identically(tiny_data, tmp_path):
-    aug = dict(mosaic=1.0, fliplr=0.5, hsv_s=0.5, translate=0.1, scale=0.3)
+    aug = {"mosaic": 1.0, "fliplr": 0.5, "hsv_s": 0.5, "translate": 0.1, "scale": 0.3}
     full = train(_cfg(tiny_data, tmp_path / "full", **aug))
     # The same run, interrupted after epoch 1 and resumed from last.pt, must give the same losses.
     train(_cfg(tiny_data, tmp_path / "res", **aug, epochs=1))

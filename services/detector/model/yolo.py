@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, field_validator
 from torch import nn
 
-from .blocks import C2f, EMA, SPPF, Conv, SPDConv
+from .blocks import EMA, SPPF, C2f, Conv, SPDConv
 from .head import Detect
 
 STRIDED = ("stem", "down1", "down2", "down3", "down4", "pan_down3", "pan_down4")
@@ -129,7 +129,7 @@ class YOLO(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        c = {k: _ch(v, cfg) for k, v in dict(c64=64, c128=128, c256=256, c512=512, c1024=1024).items()}
+        c = {k: _ch(v, cfg) for k, v in {"c64": 64, "c128": 128, "c256": 256, "c512": 512, "c1024": 1024}.items()}
 
         def down(name: str, c1: int, c2: int) -> nn.Module:
             return SPDConv(c1, c2, cfg.spd_kernel) if name in cfg.spd else Conv(c1, c2, 3, 2)
@@ -156,8 +156,8 @@ class YOLO(nn.Module):
         self.pan_p4 = c2f("pan_p4", c64 + c128, c128, 3, False)  # /16, out P4
         self.pan_down4 = down("pan_down4", c128, c128)
         self.pan_p5 = c2f("pan_p5", c128 + c256, c256, 3, False)  # /32, out P5
-        chans = dict(c2f1=c32, c2f2=c64, c2f3=c128, c2f4=c256, sppf=c256, td_p4=c128, td_p3=c64,
-                     pan_p4=c128, pan_p5=c256)
+        chans = {"c2f1": c32, "c2f2": c64, "c2f3": c128, "c2f4": c256, "sppf": c256, "td_p4": c128,
+                 "td_p3": c64, "pan_p4": c128, "pan_p5": c256}
         self.ema = nn.ModuleDict({k: EMA(chans[k], cfg.ema_groups) for k in cfg.ema})
         self.head = Detect(cfg.nc, (c64, c128, c256), (8, 16, 32), cfg.reg_max)
         self.head.bias_init(640)
@@ -217,7 +217,7 @@ def map_ultralytics_state_dict(sd: dict[str, torch.Tensor], model: YOLO) -> dict
     ours = model.state_dict()
     out: dict[str, torch.Tensor] = {}
     for key, value in sd.items():
-        k = key[len("model."):] if key.startswith("model.") else key
+        k = key.removeprefix("model.")
         idx, _, rest = k.partition(".")
         if not idx.isdigit() or int(idx) not in _ULTRA_INDEX:
             raise WeightMappingError(key, "not a YOLOv8 layer index we know")
