@@ -1,0 +1,93 @@
+"""`cabbage calib ...` end to end: files in, files out, exit 2 with a clear message on bad input."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from services.calib.pcd import write_pcd
+from services.fusion.calib_io import (
+    LIDAR_TO_OPTICAL,
+    CameraInfo,
+    Extrinsic,
+    read_camera_info,
+    read_extrinsic,
+    write_camera_info,
+    write_extrinsic,
+)
+from shared.cli import main
+from tests.calib.test_intrinsics import OPENCV_DATA, SAMPLES
+
+CAM = CameraInfo(200, 100, np.array([[100.0, 0, 99.5], [0, 100.0, 49.5], [0, 0, 1]]), np.zeros(5))
+
+
+def test_intrinsics_cli_on_opencv_samples(tmp_path, capsys):
+    if not all((OPENCV_DATA / n).exists() for n in SAMPLES):
+        pytest.skip("OpenCV sample images not installed: apt-get install -y opencv-doc")
+    for n in SAMPLES:
+        shutil.copyfile(OPENCV_DATA / n, tmp_path / n)
+    out = tmp_path / "left.yaml"
+    rc = main(["calib", "intrinsics", "--images", str(tmp_path), "--board", "9x6", "--square", "0.025",
+               "--out", str(out), "--camera-name", "left"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "13 of 13 views used" in text and "left02.jpg: RMS" in text
+    ci = read_camera_info(out)
+    assert abs(ci.fx - 535.9) < 1.0 and abs(ci.cx - 342.3) < 1.0 and abs(ci.cy - 235.6) < 1.0
+
+
+def test_intrinsics_cli_folder_without_views(tmp_path, capsys):
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((48, 64), 128, np.uint8))
+    rc = main(["calib", "intrinsics", "--images", str(tmp_path), "--out", str(tmp_path / "c.yaml")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(tmp_path) in err and "0 usable view" in err and "blank.png: board not found" in err
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_extrinsics_cli_missing_cloud_and_singular_guess(tmp_path, capsys):
+    write_camera_info(tmp_path / "camera.yaml", CAM)
+    write_extrinsic(tmp_path / "init.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3)))
+    cv2.imwrite(str(tmp_path / "image.png"), np.zeros((100, 200, 3), np.uint8))
+    base = ["calib", "extrinsics", "--image", str(tmp_path / "image.png"), "--camera", str(tmp_path / "camera.yaml"),
+            "--out", str(tmp_path / "out.yaml")]
+    assert main(base + ["--cloud", str(tmp_path / "nope.pcd"), "--init", str(tmp_path / "init.yaml")]) == 2
+    assert "nope.pcd: no such file" in capsys.readouterr().err
+    (tmp_path / "singular.yaml").write_text("rotation: [[1, 0, 0], [0, 1, 0], [0, 0, 0]]\ntranslation: [0, 0, 0]\n")
+    write_pcd(tmp_path / "c.pcd", np.ones((10, 3)))
+    assert main(base + ["--cloud", str(tmp_path / "c.pcd"), "--init", str(tmp_path / "singular.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "singular.yaml" in err and "not orthonormal" in err
+    assert not (tmp_path / "out.yaml").exists()
+
+
+def test_check_cli_from_files(tmp_path, capsys):
+    write_camera_info(tmp_path / "camera.yaml", CAM)
+    write_extrinsic(tmp_path / "ext.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3)))
+    cv2.imwrite(str(tmp_path / "image.png"), np.full((100, 200, 3), 40, np.uint8))
+    write_pcd(tmp_path / "c.pcd", np.array([[2.0, 0.0, 0.0], [3.0, 0.5, 0.2]]))
+    rc = main(["calib", "check", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
+               "--camera", str(tmp_path / "camera.yaml"), "--extrinsic", str(tmp_path / "ext.yaml"),
+               "--out", str(tmp_path / "check.png")])
+    assert rc == 0 and "wrote" in capsys.readouterr().out
+    img = cv2.imread(str(tmp_path / "check.png"))
+    assert img.shape == (100, 200, 3) and np.abs(img[50, 100].astype(int) - 40).max() > 30
+
+
+@pytest.mark.slow
+def test_extrinsics_cli_on_simulator_data(tmp_path, capsys):
+    assert main(["calib", "simdata", "--out", str(tmp_path), "--seconds", "10"]) == 0
+    rc = main(["calib", "extrinsics", "--cloud", str(tmp_path / "cloud.pcd"), "--image", str(tmp_path / "image.png"),
+               "--camera", str(tmp_path / "camera.yaml"), "--init", str(tmp_path / "init.yaml"),
+               "--truth", str(tmp_path / "truth.yaml"), "--out", str(tmp_path / "ext.yaml"),
+               "--check", str(tmp_path / "check.png")])
+    assert rc == 0, capsys.readouterr()
+    from services.calib.extrinsics import rotation_angle_deg
+
+    est, truth = read_extrinsic(tmp_path / "ext.yaml"), read_extrinsic(tmp_path / "truth.yaml")
+    assert rotation_angle_deg(est.R @ truth.R.T) < 0.2
+    assert np.linalg.norm(est.t - truth.t) < 0.02
+    assert (tmp_path / "check.png").exists()
