@@ -1,4 +1,5 @@
-"""``cabbage bench sim``: frame render time, ray-casting rate, scan coverage, scene build time.
+"""``cabbage bench sim``: frame render time, ray-casting rate, scan coverage, scene build time, and
+how far a colour-threshold detector gets on the frames (precision/recall against the truth boxes).
 
 Times are medians over repeats, wall clock and process CPU side by side (on a shared machine the
 wall time includes waiting for a core; the CPU time is what the work costs). The ray caster is also
@@ -60,6 +61,70 @@ def _brute_ellipsoids(es, o, d, chunk: int = 200):
     return t_out, idx
 
 
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix of xyxy boxes a (n, 4) and b (m, 4)."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
+    return inter / (area_a[:, None] + area_b[None, :] - inter + 1e-9)
+
+
+def green_blob_boxes(bgr: np.ndarray, min_area_px: int = 60) -> np.ndarray:
+    """A colour-threshold 'detector': excess green (2G - R - B) blobs as boxes, xyxy (n, 4).
+
+    The yardstick for how hard the frames are: if this found every cabbage, a learned detector would
+    have nothing to learn.
+    """
+    import cv2
+
+    b, g, r = (bgr[..., k].astype(np.int16) for k in range(3))
+    mask = ((2 * g - r - b) > 20).astype(np.uint8)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    keep = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
+    s = stats[1:][keep]
+    return np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(float)
+
+
+def naive_detector_score(frames: int = 12, seed: int = 0, imgsz: int = 640, iou: float = 0.5) -> dict:
+    """Precision and recall of `green_blob_boxes` against the labelled truth boxes on dataset-like frames."""
+    from services.sim.dataset import random_effects, random_scene_config
+    from services.sim.render import CameraRenderer
+    from services.sim.scene import build_scene
+    from services.sim.sim import labelled_boxes
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 77]))
+    tp = fp = fn = 0
+    for _ in range(frames):
+        cfg = random_scene_config(rng, seed=int(rng.integers(0, 2**31)), soil_texture_mm=5.0)
+        scene = build_scene(cfg)
+        K = cfg.rig.intrinsics
+        r = CameraRenderer(scene, K.scaled(imgsz / max(K.width, K.height)))
+        f = r.render(float(rng.uniform(0, 3)), effects=random_effects(rng))
+        scale2 = (imgsz / max(K.width, K.height)) ** 2
+        truth = np.array([b.xyxy for b in labelled_boxes(f, min_visible_px=max(1, int(150 * scale2)))]).reshape(-1, 4)
+        found = green_blob_boxes(f.bgr)
+        if len(truth) and len(found):
+            m = _iou(found, truth)
+            used = np.zeros(len(truth), bool)
+            for i in np.argsort(-m.max(axis=1)):  # greedy, best overlaps first
+                cand = np.where(used, -1.0, m[i])
+                j = int(cand.argmax())
+                if cand[j] >= iou:
+                    used[j] = True
+                    tp += 1
+                else:
+                    fp += 1
+            fn += int((~used).sum())
+        else:
+            fp += len(found)
+            fn += len(truth)
+    return {"naive_frames": frames, "naive_precision": tp / max(tp + fp, 1), "naive_recall": tp / max(tp + fn, 1),
+            "naive_truth_boxes": tp + fn}
+
+
 def _median_times(fn, repeat: int) -> tuple[float, float]:
     wall, cpu = [], []
     for _ in range(repeat):
@@ -109,6 +174,7 @@ def run_bench(frames: int = 15, rays: int = 10_000, repeat: int = 15, seed: int 
     same = np.isclose(np.nan_to_num(tf, nan=-1), np.nan_to_num(tb, nan=-1), atol=1e-9)
     out["brute_vs_culled_speedup"] = wb / wf
     out["brute_vs_culled_agree"] = float(same.mean())
+    out.update(naive_detector_score(frames=12, seed=seed))
     for dur in (0.1, 0.5, 1.0):
         t = np.arange(int(dur * 100_000)) * 1e-5
         cov, tmax = scan_coverage(rosette_directions(t))

@@ -47,7 +47,9 @@ def main(svc: Service) -> None:
     st: SimSettings = svc.settings  # type: ignore[assignment]
     cfg, opts = parse_sim_url(st.sim_url)
     sim = shared_sim(cfg, opts["start_ns"])
-    renderer = CameraRenderer(sim.scene) if st.with_boxes else None
+    K = cfg.rig.intrinsics
+    # Boxes in the pixels of the images the camera source makes from the same URL (its scale).
+    renderer = CameraRenderer(sim.scene, K.scaled(opts["scale"]) if opts["scale"] != 1 else K) if st.with_boxes else None
     pub = svc.publisher(keys.sim_truth(st.robot), SimTruth, qos="block", name="truth")
     period = round(1e9 / (st.truth_fps or opts["fps"]))
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})

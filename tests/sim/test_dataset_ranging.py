@@ -96,3 +96,20 @@ def test_cli_render_writes_a_preview(tmp_path):
 
     img = cv2.imread(str(out))
     assert img.shape == (310, 406, 3)
+
+
+def test_green_blob_yardstick_finds_an_isolated_plant_and_misses_merged_ones():
+    import cv2
+
+    from services.sim.bench import _iou, green_blob_boxes
+
+    img = np.full((200, 300, 3), (60, 90, 120), np.uint8)  # soil
+    cv2.circle(img, (60, 60), 25, (70, 160, 90), -1)  # a lone plant
+    cv2.circle(img, (180, 120), 30, (70, 160, 90), -1)  # two touching plants: one blob
+    cv2.circle(img, (235, 120), 30, (70, 160, 90), -1)
+    found = green_blob_boxes(img)
+    truth = np.array([[35, 35, 86, 86], [150, 90, 211, 151], [205, 90, 266, 151]], float)
+    m = _iou(found, truth)
+    assert len(found) == 2 and m[:, 0].max() > 0.9
+    merged = found[np.argmin(m[:, 0])]
+    assert merged[0] <= 151 and merged[2] >= 265  # one box over both touching plants
