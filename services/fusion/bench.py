@@ -129,6 +129,16 @@ class SimRanging:
             out.append(TargetTruth(i, np.asarray(t.point_lidar, dtype=np.float64), np.asarray(t.box_xyxy, float)))
         return out
 
+    def detector_targets(self, backend) -> list[TargetTruth]:
+        """The targets with their box from ``backend`` (its best-scoring box on the rendered
+        image of the setup; NaN when it finds nothing), truth unchanged."""
+        out = []
+        for t in self.targets():
+            pred = backend.predict([self._bench.frame(t.id).bgr])[0]
+            box = pred.boxes[int(np.argmax(pred.scores))].astype(np.float64) if len(pred.scores) else np.full(4, np.nan)
+            out.append(TargetTruth(t.id, t.truth_lidar, box))
+        return out
+
     def frames(self, target: TargetTruth, n: int) -> list[np.ndarray]:
         from services.lidar.virtual import rosette_directions
         from services.sim.sim import ScenePointSource
@@ -167,15 +177,18 @@ class Row:
     n_targets: int
 
 
-def accuracy_errors(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None
-                    ) -> dict[tuple[str, int], np.ndarray]:
-    """Signed errors (targets, 3) in metres per (method, frames); NaN rows for targets not positioned."""
+def accuracy_errors(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: FusionConfig | None = None,
+                    targets: list[TargetTruth] | None = None) -> dict[tuple[str, int], np.ndarray]:
+    """Signed errors (targets, 3) in metres per (method, frames); NaN rows for targets not positioned.
+
+    ``targets`` replaces the scene's own (e.g. the same truth with a detector's boxes).
+    """
     config = config or FusionConfig()
     methods = (("paper", fuse_paper, FusionConfig(method="paper")),
                ("paper+ray", fuse_paper, FusionConfig(method="paper", paper_true_ray=True)),
                ("robust", fuse_robust, config))
     errs: dict[tuple[str, int], list] = {(m, f): [] for m, _, _ in methods for f in frames}
-    for tg in scene.targets():
+    for tg in scene.targets() if targets is None else targets:
         clouds = scene.frames(tg, max(frames))
         for f in frames:
             pts = np.concatenate(clouds[:f])
@@ -254,19 +267,38 @@ def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict
             "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3}
 
 
+def _detector_backend(args: argparse.Namespace):
+    """The detector for the second row: the given weights, or the ones the detector service ships."""
+    if args.scene != "sim":
+        raise BenchError("detector boxes need rendered images: use --scene sim")
+    from services.detector.backends import BackendError, load_backend
+    from services.detector.service import DEFAULT_WEIGHTS
+
+    path = Path(args.weights) if args.weights else DEFAULT_WEIGHTS["torch"]
+    try:
+        return load_backend(path)
+    except (BackendError, OSError) as exc:
+        raise BenchError(f"detector weights {path}: {exc}") from exc
+
+
 def run_bench(args: argparse.Namespace) -> int:
     """Entry of ``cabbage bench fusion``."""
     try:
+        backend = None
+        if getattr(args, "boxes", "truth") == "detector":
+            backend = _detector_backend(args)
         if not args.speed_only:
             rows = []
             for b in args.baselines:
                 pooled: dict[tuple[str, int], list[np.ndarray]] = {}
                 for seed in args.seeds:  # the same 20 targets under fresh noise, errors pooled
-                    for k, e in accuracy_errors(open_scene(args.scene, b, seed), tuple(args.frames)).items():
+                    scene = open_scene(args.scene, b, seed)
+                    targets = None if backend is None else scene.detector_targets(backend)
+                    for k, e in accuracy_errors(scene, tuple(args.frames), targets=targets).items():
                         pooled.setdefault(k, []).append(e)
                 rows += summarise({k: np.concatenate(v) for k, v in pooled.items()}, b)
             print(f"fusion accuracy, {args.scene} ranging scene: the paper's 20 targets x {len(args.seeds)} noise "
-                  f"seeds, boxes from truth")
+                  f"seeds, boxes from {'truth' if backend is None else 'the detector ' + str(args.weights)}")
             print(format_rows(rows, paper_targets()))
         if not args.accuracy_only:
             s = speed(args.points, args.boxes, args.repeats)
