@@ -285,7 +285,7 @@ def run_bench(args: argparse.Namespace) -> int:
     """Entry of ``cabbage bench fusion``."""
     try:
         backend = None
-        if getattr(args, "boxes", "truth") == "detector":
+        if getattr(args, "box_source", "truth") == "detector":
             backend = _detector_backend(args)
         if not args.speed_only:
             rows = []

@@ -21,9 +21,9 @@ def register_bench(bench_subparsers) -> None:
                    help="ranging scene: the simulator's bench, or the analytic stand-in")
     p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")
     p.add_argument("--frames", type=int, nargs="+", default=[1, 10], help="frames accumulated (0.1 s each)")
-    p.add_argument("--boxes", choices=("truth", "detector"), default="truth",
+    p.add_argument("--box-source", choices=("truth", "detector"), default="truth",
                    help="boxes from ground truth, or from the detector on the rendered images (--scene sim)")
-    p.add_argument("--weights", default="", help="detector weights for --boxes detector (default: the shipped ones)")
+    p.add_argument("--weights", default="", help="detector weights for --box-source detector (default: the shipped ones)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="noise seeds (errors pooled)")
     p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run")
     p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run")
