@@ -68,3 +68,31 @@ def test_virtual_mid40_streams_the_field_and_the_clouds_match_the_scene(tmp_path
     soil = ok & (exact.owner == -1)
     assert leaf.mean() > 0.1 and soil.mean() > 0.1
     assert np.median(cloud.reflectivity[leaf]) > np.median(cloud.reflectivity[soil])
+
+
+@pytest.mark.slow
+def test_camera_service_frames_show_the_scene_at_their_stamps(tmp_path):
+    """The camera service (another process) renders sim:// frames; each published image equals a
+    local render of the same URL at the image's stamp, so the two processes share scene and time."""
+    from services.sim.camera import open_camera_source
+    from shared.schemas import Image
+
+    url = "sim://field?seed=4&fps=5&scale=0.25"  # parameters the camera's own sim:// parser knows
+    zport = free_port()
+    env = peer_env(zport, (), CABBAGE_ROBOT="r6", CABBAGE_CAM="cam0", CABBAGE_SOURCE=url, CABBAGE_ENCODING="bgr8",
+                   CABBAGE_STATUS_PERIOD_S="1")
+    got: list[Image] = []
+    with open(tmp_path / "camera.log", "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "services.camera"], env=env, cwd=REPO, stdout=log,
+                                stderr=subprocess.STDOUT)
+    try:
+        with ZenohBus.open(peer_settings(connect_ports=(zport,))) as bus:
+            bus.subscribe(keys.image("r6", "cam0"), Image, got.append, mode="fifo")
+            assert wait_for(lambda: len(got) >= 3, 40.0), (tmp_path / "camera.log").read_text()[-2000:]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    local = open_camera_source(url)
+    for img in got[-2:]:
+        mine = local.renderer.render(float(local.sim.scene_time(img.header.stamp_ns))).bgr
+        np.testing.assert_array_equal(img.to_bgr(), mine)
