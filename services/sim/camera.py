@@ -16,12 +16,12 @@ URL: ``sim://field?seed=0&stage=0.5&speed=0.5&fps=10&scale=1&start_ns=0&config=s
 ``config``     a YAML file of `SimConfig` fields (nested: ``field: {stage: 0.8}``); the query wins
 =============  ==========================================================================
 
-``CABBAGE_SIM_CONFIG`` names the YAML file when the URL does not.
+The URL alone names the scene (no environment fallback), so every process given the same URL builds
+the same field.
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from pathlib import Path
@@ -50,7 +50,7 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
     if unknown:
         raise SimConfigError("url", f"{url!r}: unknown parameters {sorted(unknown)} (have {sorted(_QUERY)})")
     doc: dict = {}
-    path = q.get("config") or os.environ.get("CABBAGE_SIM_CONFIG")
+    path = q.get("config")
     if path:
         try:
             doc = yaml.safe_load(Path(path).read_text()) or {}
