@@ -11,14 +11,16 @@ The idea of livox_camera_calib (Yuan et al., 2021), written anew for our stack:
 2. **Image edges** (:func:`image_edges`): Canny on the smoothed grey image, short fragments
    (texture) removed, then the distance transform: every pixel knows how far the nearest edge is.
 3. **Optimisation** (:func:`calibrate_extrinsic`): the extrinsic is perturbed in the camera frame,
-   ``p_cam = Exp(w) (R0 p + t0) + dt``. A coarse grid over ``w`` (translation fixed) finds the basin;
-   then scipy's least squares refines all six parameters on the truncated edge distances, with the
-   truncation shrinking from tens of pixels to a few, so far edges stop pulling once near ones match.
+   ``p_cam = Exp(w) (R0 p + t0) + dt``. A coarse grid over ``w`` (translation fixed) finds the
+   region; a walk along the valley where a translation error mimics a rotation (the two differ only
+   through the spread of depths) finds the basin; Levenberg-Marquardt then refines all six
+   parameters on truncated edge distances, the truncation shrinking from tens of pixels to two, so
+   wrong edges stop pulling once the right ones match.
 
 Reported: the residual (mean distance of inlier edge points to the nearest image edge, px), the
 inlier fraction, the contrast of the minimum against the coarse grid, their product as the
 confidence (0..1), and the formal 1-sigma uncertainty of rotation and translation from the
-Gauss-Newton covariance. Pure numpy/scipy/OpenCV: no bus, no sockets.
+Gauss-Newton covariance. Pure numpy and OpenCV: no bus, no sockets.
 """
 
 from __future__ import annotations
@@ -488,12 +490,19 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
                         coarse_range_deg: float = 5.0, n_starts: int = 8,
                         trans_range_m: float = 0.08, trans_step_m: float = 0.02, n_refine: int = 4,
                         valley_rounds: int = 2, coarse_step_deg: float = 1.0,
-                        taus_px: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0, 3.0), line_below_px: float = 3.0,
-                        final_taus_px: tuple[float, ...] = (10.0, 5.0, 3.0, 2.0),
+                        valley_tau_px: float = 20.0, candidate_taus_px: tuple[float, ...] = (20.0, 10.0, 5.0),
+                        final_taus_px: tuple[float, ...] = (10.0, 5.0, 3.0, 2.0), line_below_px: float = 3.0,
                         inlier_px: float = 3.0,
                         max_points: int = 20000, min_points: int = 100, seed: int = 0,
                         source: str = "initial guess") -> ExtrinsicResult:
     """Refine ``init`` (``T_cam_lidar``) so that projected 3D edges fall on image edges.
+
+    Stages: a rotation grid (``coarse_range_deg`` in ``coarse_step_deg`` steps about each camera
+    axis); from its ``n_starts`` best distinct rotations, a walk along the rotation-translation
+    valley (translations within ``trans_range_m``); the ``n_refine`` best candidates refined in 6-DoF
+    on ``candidate_taus_px`` and ranked by inlier share; the winner refined on every edge point over
+    ``final_taus_px``. Distances are truncated at each stage's tau; tau <= ``line_below_px`` uses the
+    point-to-line distance. Inliers are points within ``inlier_px`` of an image edge.
 
     Raises :class:`InitialGuessError` when fewer than ``min_points`` edge points project into the
     image under ``init`` (a singular or wildly wrong guess, or the wrong image), and
@@ -541,9 +550,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
 
     def refine(x: np.ndarray, tau: float, pts: np.ndarray, max_iter: int = 40):
         # Wide truncations use the distance map (a basin tens of pixels wide); narrow ones the
-        # point-to-line distance, which is smooth and sub-pixel. The step is solved for from the
-        # current x so that scipy's relative difference step (scaled by max(1, |param|)) stays a
-        # fraction of a pixel whatever the size of x.
+        # point-to-line distance, which is smooth and sub-pixel.
         line = tau <= line_below_px
 
         def resid(dx: np.ndarray) -> np.ndarray:
@@ -566,7 +573,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
             break
     ts = np.arange(-trans_range_m, trans_range_m + 1e-9, trans_step_m)
     tgrid = np.stack(np.meshgrid(ts, ts, ts, indexing="ij"), -1).reshape(-1, 3)
-    tau_v = taus_px[1]
+    tau_v = valley_tau_px
 
     def comp(dt: np.ndarray) -> np.ndarray:  # (..., 3) translations -> cancelling rotation vectors
         return np.stack([dt[..., 1] / z_med, -dt[..., 0] / z_med, np.zeros(dt.shape[:-1])], axis=-1)
@@ -598,7 +605,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     #    its inlier share (85 % against 50 % for a wrong one on the simulator's field).
     best_x, best_score = None, -1.0
     for _, x in cands[:n_refine]:
-        for tau in taus_px[1:-1]:
+        for tau in candidate_taus_px:
             x, _ = refine(x, tau, sub, max_iter=30)
         score = float((img.sample(project_points(transform(x, sub), camera), 2 * inlier_px) <= inlier_px).mean())
         stages.append({"stage": "candidate", "x_deg_m": np.r_[np.degrees(x[:3] * rot_unit), x[3:] * t_unit].round(4).tolist(),
@@ -606,7 +613,6 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
         if score > best_score:
             best_x, best_score = x, score
     x = best_x
-    best_cost = best_score
     stages.append({"stage": "valley", "starts": len(starts), "translations": len(tgrid), "inliers": best_score})
 
     # 4) refinement on all points, the truncation shrinking

@@ -135,3 +135,14 @@ def test_perturb_is_exact():
     base = Extrinsic(LIDAR_TO_OPTICAL, np.array([0.0, -0.02, -0.07]))
     p = perturb(base, 3.0, 0.05, seed=7)
     assert rotation_angle_deg(p.R @ base.R.T) == pytest.approx(3.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("init_seed", [2, 3, 4, 5, 6, 7])
+def test_sim_field_other_initial_guesses(sim_data, init_seed):
+    """The same field from guesses 3 degrees and 5 cm off in other directions."""
+    d = sim_data
+    init = perturb(d.truth, 3.0, 0.05, seed=init_seed)
+    res = calibrate_extrinsic(cloud_edges(d.xyz), image_edges(d.image), d.camera, init)
+    assert rotation_angle_deg(res.extrinsic.R @ d.truth.R.T) < 0.2, res.summary()
+    assert np.linalg.norm(res.extrinsic.t - d.truth.t) < 0.02, res.summary()
