@@ -135,4 +135,11 @@ class SimConfig(_Model):
     def _check(self) -> SimConfig:
         if self.robot.start_x_m >= self.field.length_m - 2.0:
             raise SimConfigError("robot.start_x_m", f"{self.robot.start_x_m} leaves under 2 m of field")
+        # OpenCV's remap, which both the soil texture and the height field go through, takes images
+        # under 32767 pixels a side.
+        f = self.field
+        for name, mm in (("soil_texture_mm", f.soil_texture_mm), ("height_field_mm", f.height_field_mm)):
+            if (f.length_m + 2.0) / (mm / 1000) >= 32000:
+                raise SimConfigError(f"field.{name}", f"{mm} mm over a {f.length_m} m field exceeds 32000 cells; "
+                                                      "use a coarser grid or a shorter field")
         return self

@@ -113,3 +113,25 @@ def test_green_blob_yardstick_finds_an_isolated_plant_and_misses_merged_ones():
     assert len(found) == 2 and m[:, 0].max() > 0.9
     merged = found[np.argmin(m[:, 0])]
     assert merged[0] <= 151 and merged[2] >= 265  # one box over both touching plants
+
+
+def test_same_seed_same_dataset(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate_dataset(a, n=2, seed=7, imgsz=200, frames_per_scene=2)
+    generate_dataset(b, n=2, seed=7, imgsz=200, frames_per_scene=2)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "data.yaml")
+    assert len(files) >= 7
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+def test_a_field_too_long_for_its_grid_is_a_named_config_error():
+    from services.sim.camera import parse_sim_url
+    from services.sim.config import SimConfig
+    from services.sim.errors import SimConfigError
+
+    # pydantic wraps the validator's error; through a URL it comes back as our own named error.
+    with pytest.raises(ValueError, match="soil_texture_mm"):
+        SimConfig.model_validate({"field": {"length_m": 150.0, "soil_texture_mm": 2.5}})
+    with pytest.raises(SimConfigError, match="soil_texture_mm"):
+        parse_sim_url("sim://field?length=150")
