@@ -110,7 +110,9 @@ class CameraRenderer:
         yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
         cos2 = 1.0 / (1.0 + ((xx - self.K.cx) / self.K.fx) ** 2 + ((yy - self.K.cy) / self.K.fy) ** 2)
         self._vignette = cv2.merge([np.clip(cos2 * 128 / cos2.max(), 0, 255).astype(np.uint8)] * 3)
-        patches = 128 * (1.0 + 0.06 * _noise_field(nrng, (H + 256, W + 256), 400.0 * W / 1624))
+        grain = cv2.GaussianBlur(nrng.standard_normal((H + 256, W + 256)).astype(np.float32), (0, 0), 1.0)
+        grain /= grain.std() + 1e-6  # fine texture on soil and leaves alike, a few pixels across
+        patches = 128 * (1.0 + 0.06 * _noise_field(nrng, (H + 256, W + 256), 400.0 * W / 1624) + 0.045 * grain)
         self._patches = cv2.merge([np.clip(patches, 0, 255).astype(np.uint8)] * 3)
 
     # -- soil ---------------------------------------------------------------------------------
@@ -207,8 +209,11 @@ class CameraRenderer:
         s = np.array([-1.0, -0.4, 0.1, 0.55])
         rib = c[:, None] + s[None, :, None] * a1[:, None]  # (m, 4, 3)
         side_a = rib[:, 1:]
-        side_b = c[:, None] + (s[1:, None] + 0.35) * a1[:, None]
-        lateral = np.concatenate([side_b[:, :, None] + 0.8 * a2[:, None, None], side_b[:, :, None] - 0.8 * a2[:, None, None]], 2)
+        along = s[1:] + 0.35
+        side_b = c[:, None] + along[None, :, None] * a1[:, None]
+        # Side veins end inside the blade: 80 % of the half-width the ellipse has at that point.
+        reach = (0.8 * np.sqrt(1.0 - along**2))[None, :, None, None] * a2[:, None, None]
+        lateral = np.concatenate([side_b[:, :, None] + reach, side_b[:, :, None] - reach], 2)
         tip = c + a1
         vp = np.concatenate([rib, tip[:, None], side_a, lateral.reshape(len(sel), -1, 3)], 1)
         vq = unrotate(vp - pose.origin, pose.R)
