@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from services.detector.dispatch import Held, Shard
 from shared import keys
@@ -69,6 +69,15 @@ class DetectorSettings(ServiceSettings):
     leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
     poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
     hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
+
+    @model_validator(mode="after")
+    def _poll_inside_graces(self) -> DetectorSettings:
+        # The handover is exact when every peer polls at least twice within a grace.
+        for name in ("join_grace_ms", "leave_grace_ms"):
+            grace = getattr(self, name)
+            if grace and self.poll_ms * 2 > grace:
+                raise ValueError(f"poll_ms={self.poll_ms:g} must be at most half of {name}={grace:g}")
+        return self
 
     @field_validator("instance")
     @classmethod

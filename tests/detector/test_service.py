@@ -211,3 +211,11 @@ def test_instance_auto_gives_each_replica_its_own_valid_name():
     name = DetectorSettings(instance="auto").instance
     assert name.endswith(f"-{os.getpid()}") and keys.alive("r", "detector", name)
     assert DetectorSettings(instance="7").instance == "7"
+
+
+def test_a_poll_slower_than_half_a_grace_is_refused():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="poll_ms=300 must be at most half of join_grace_ms=500"):
+        DetectorSettings(poll_ms=300)
+    assert DetectorSettings(poll_ms=300, join_grace_ms=0, leave_grace_ms=0).poll_ms == 300
