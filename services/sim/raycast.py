@@ -76,8 +76,11 @@ class HeightField:
     def normal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Upward unit normal from central differences; shape (..., 3)."""
         e = self.res
-        dzdx = (self.height(x + e, y) - self.height(x - e, y)) / (2 * e)
-        dzdy = (self.height(x, y + e) - self.height(x, y - e)) / (2 * e)
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        # The four neighbours in one lookup.
+        h = self.height(np.stack([x + e, x - e, x, x]), np.stack([y, y, y + e, y - e]))
+        dzdx = (h[0] - h[1]) / (2 * e)
+        dzdy = (h[2] - h[3]) / (2 * e)
         n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 

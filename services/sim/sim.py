@@ -38,6 +38,7 @@ class RayHits:
     owner: np.ndarray
     normal: np.ndarray
     albedo: np.ndarray
+    dirs: np.ndarray  # the unit world-frame directions that were cast
 
 
 def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
@@ -56,7 +57,7 @@ def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
     if on_ell.any():
         normal[on_ell] = ellipsoid_normals(scene.ell, ell[on_ell], p[on_ell])
     albedo = np.where(on_ell, scene.nir[np.maximum(ell, 0)], np.where(g, scene.soil_nir, 0.0))
-    return RayHits(t=t, owner=owner, normal=normal, albedo=albedo.astype(np.float32))
+    return RayHits(t=t, owner=owner, normal=normal, albedo=albedo.astype(np.float32), dirs=d)
 
 
 class FieldSim:
@@ -162,10 +163,10 @@ class ScenePointSource:
         d = np.asarray(dirs, dtype=float)
         hits = self.sim.cast_lidar(d, self.sim.scene_time(t_ns))
         n = len(d)
-        r = hits.t + (self._rng.normal(0.0, self.range_sigma_m, n) if self.range_sigma_m > 0 else 0.0)
-        dw = rotate(d, self.sim.kin.R_world_lidar)
-        cos = np.abs((hits.normal * dw).sum(axis=1)) / np.linalg.norm(dw, axis=1)
-        refl = LIVOX_REFLECTIVITY_PER_ALBEDO * hits.albedo * np.sqrt(cos) + self._rng.normal(0, 1.5, n)
+        noise = self._rng.standard_normal((2, n))
+        r = hits.t + self.range_sigma_m * noise[0]
+        cos = np.abs(np.einsum("nk,nk->n", hits.normal, hits.dirs))
+        refl = LIVOX_REFLECTIVITY_PER_ALBEDO * hits.albedo * np.sqrt(cos) + 1.5 * noise[1]
         ok = np.isfinite(r) & (r >= self.min_range_m) & (r <= self.max_range_m) & (r > 0)
         r = np.where(ok, r, np.nan)
         refl = np.where(ok, np.clip(np.round(refl), 1, 255), 0).astype(np.uint8)
