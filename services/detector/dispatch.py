@@ -18,7 +18,8 @@ Handover rules, all in frame-stamp time so they do not depend on when a message 
 
 * join: a new instance picks ``join_ns = stamp of the first frame it sees + join_grace_ns``. Until
   then it only watches. The grace is much longer than the status poll period, so every peer knows
-  the newcomer's join stamp before any frame it would own arrives.
+  the newcomer's join stamp before any frame it would own arrives. An instance that finds no other
+  detector at start (``alone``) joins at its first frame: whoever starts after it sees it.
 * graceful leave: on stop an instance picks ``leave_ns = newest stamp seen + leave_grace_ns``,
   announces it, keeps detecting its frames up to that stamp, then exits.
 * crash: when a token vanishes without a leave stamp, peers set ``leave_ns`` to the last frame that
@@ -95,6 +96,7 @@ class Shard:
     ring: int = 16
     members: dict[str, Member] = field(default_factory=dict)
     newest_ns: int | None = None
+    alone: bool = False  # no peer at start: join at the first frame, without the grace
     counts: dict[str, int] = field(default_factory=lambda: {"mine": 0, "other": 0, "joining": 0, "takeover": 0,
                                                             "crashed_peers": 0, "bad_peer_info": 0})
 
@@ -170,7 +172,7 @@ class Shard:
         self.newest_ns = stamp_ns if self.newest_ns is None else max(self.newest_ns, stamp_ns)
         me = self.mine
         if me.join_ns is None and me.leave_ns is None:
-            me.join_ns = stamp_ns + self.join_grace_ns
+            me.join_ns = stamp_ns + (0 if self.alone else self.join_grace_ns)
         if fid in self._acked:
             return Decision(False, None, "done")
         owner = self.owner(fid, stamp_ns)

@@ -279,40 +279,52 @@ def main(svc: Service, backend: Any = None) -> None:
             if job is not None and job.stamp_ns <= leave:
                 detect(job)
 
-    def poll() -> None:
-        from zenoh import ZError
+    from zenoh import ZError
 
-        same_cam: set[str] = set()  # detector instances known to work on this camera and source
-        while not svc.wait(st.poll_ms / 1e3):
-            t0 = time.perf_counter()
-            try:
-                # The key table has no per-service wildcard: ask the robot's every token and status,
-                # keep the detectors'.
-                tokens = svc.bus.alive(keys.all_alive(st.robot), timeout=1.0)
-                replies = svc.bus.get(keys.all_status(st.robot), Status, timeout=1.0)
-            except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
-                svc.stats.inc("shard.poll_errors")
-                svc.log.debug("peer poll failed: %s", exc)
+    same_cam: set[str] = set()  # detector instances known to work on this camera and source
+
+    def poll_once() -> bool | None:
+        """One poll of the peers; returns whether another detector may share this stream (None: failed)."""
+        t0 = time.perf_counter()
+        try:
+            # The key table has no per-service wildcard: ask the robot's every token and status,
+            # keep the detectors'.
+            tokens = svc.bus.alive(keys.all_alive(st.robot), timeout=1.0)
+            replies = svc.bus.get(keys.all_status(st.robot), Status, timeout=1.0)
+        except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
+            svc.stats.inc("shard.poll_errors")
+            svc.log.debug("peer poll failed: %s", exc)
+            return None
+        infos, elsewhere = {}, set()
+        for _key, s in replies:
+            if s.service != "detector" or s.instance == st.instance:
                 continue
-            infos = {}
-            for _key, s in replies:
-                if s.service == "detector" and s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
-                        s.info.get("shard"), dict):
-                    same_cam.add(s.instance)
-                    infos[s.instance] = s.info["shard"]
-            alive = {inst for _, service, inst in map(keys.parse_alive, tokens) if service == "detector"} & same_cam
-            with lock:
-                before = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
-                take = shard.update_peers(alive, infos)
-                after = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
-                mirror()
-            svc.stats.observe("peer_poll", (time.perf_counter() - t0) * 1e3)
-            if after != before:
-                svc.log.info("shard table (join_ns, leave_ns, alive): %s", after)
-            for h in take:
-                image, sync_id = h.payload
-                svc.log.info("taking over frame %d (its owner left)", h.fid)
-                offer(Job(h.fid, image, sync_id, h.stamp_ns, takeover=True))
+            if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
+                    s.info.get("shard"), dict):
+                same_cam.add(s.instance)
+                infos[s.instance] = s.info["shard"]
+            elif "cam" in s.info:
+                elsewhere.add(s.instance)
+        tokens_det = {inst for _, service, inst in map(keys.parse_alive, tokens) if service == "detector"}
+        alive = tokens_det & same_cam
+        with lock:
+            before = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
+            take = shard.update_peers(alive, infos)
+            after = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
+            mirror()
+        svc.stats.observe("peer_poll", (time.perf_counter() - t0) * 1e3)
+        if after != before:
+            svc.log.info("shard table (join_ns, leave_ns, alive): %s", after)
+        for h in take:
+            image, sync_id = h.payload
+            svc.log.info("taking over frame %d (its owner left)", h.fid)
+            offer(Job(h.fid, image, sync_id, h.stamp_ns, takeover=True))
+        # A token whose status has not said its camera yet (still loading its model) may be a peer.
+        return bool(tokens_det - {st.instance} - elsewhere)
+
+    def poll() -> None:
+        while not svc.wait(st.poll_ms / 1e3):
+            poll_once()
 
     def info() -> dict[str, Any]:
         with lock:
@@ -323,6 +335,12 @@ def main(svc: Service, backend: Any = None) -> None:
                     "imgsz": backend.imgsz, "conf": st.conf, "iou": st.iou, "threads": st.threads}
 
     svc.add_info(info)
+    # Alone on the stream: start at the first frame instead of after the join grace. Exact, because
+    # this poll runs after this instance's token was declared: any instance that started earlier is
+    # seen here, and any that starts later sees this one and takes the grace.
+    if poll_once() is False:
+        shard.alone = True
+        svc.log.info("no other detector on %s/%s: detecting from the first frame", st.cam, st.source)
     if st.source == "frame":
         in_key = keys.frame(st.robot, st.cam)
         svc.subscribe(in_key, SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")

@@ -170,3 +170,16 @@ def test_leave_before_any_frame_covers_nothing():
     s = Shard("a")
     assert s.begin_leave() == GRACE
     assert not s.on_frame(3, 100).mine and s.owner(3, 100) is None
+
+
+def test_an_instance_alone_at_start_detects_from_the_first_frame_and_a_newcomer_still_waits():
+    a = Shard("a", join_grace_ns=GRACE, alone=True)
+    assert a.on_frame(0, 0).mine
+    b = Shard("b", join_grace_ns=GRACE)  # started later: it saw a, so it is not alone
+    b.update_peers({"a"}, {"a": a.announce()})
+    for fid in range(1, 30):
+        stamp = fid * PERIOD
+        da, db = a.on_frame(fid, stamp), b.on_frame(fid, stamp)
+        a.update_peers({"b"}, {"b": b.announce()})
+        assert da.mine != db.mine
+        assert db.mine is False or stamp >= PERIOD + GRACE
