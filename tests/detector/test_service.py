@@ -170,22 +170,17 @@ def box_iou(a, b):
 def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_path):
     from services.sim.sim import FieldSim, labelled_boxes
 
-    sim = FieldSim()
-    frame, truth = None, []
-    for t in np.arange(0.0, 20.0, 0.7):  # a moment with a few well visible plants
-        f = sim.render(float(t))
-        truth = [b.xyxy for b in labelled_boxes(f, min_visible_px=2000, max_occluded=0.3)]
-        if len(truth) >= 2:
-            frame = f
-            break
-    assert frame is not None
-    h, w = frame.bgr.shape[:2]
     port = free_port()
     log = tmp_path / "detector.log"
-    proc = spawn(["-m", "services.detector"], peer_env(listen_port=port, CABBAGE_ROBOT="zd", CABBAGE_CAM="c0",
-                                                      CABBAGE_JOIN_GRACE_MS="0"), log)
+    proc = spawn(["-m", "services.detector"], peer_env(listen_port=port, CABBAGE_ROBOT="zd", CABBAGE_CAM="c0"), log)
     got = []
     try:
+        frame = FieldSim().render(0.0)  # the stack's default field, while the service loads its model
+        clear = np.asarray([b.xyxy for b in labelled_boxes(frame, min_visible_px=2000, max_occluded=0.3)],
+                           np.float32)
+        labelled = np.asarray([b.xyxy for b in labelled_boxes(frame)], np.float32)
+        assert len(clear) >= 3  # several plants in full view
+        h, w = frame.bgr.shape[:2]
         with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
             assert wait_for(lambda: bus.alive(keys.alive("zd", "detector", "0"), 0.5), 30), log.read_text()
             bus.subscribe(keys.detections("zd", "c0"), Detections, got.append, mode="fifo", depth=16)
@@ -194,9 +189,10 @@ def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_pa
             assert wait_for(lambda: (pub.put(msg), time.sleep(0.3), bool(got))[2], 30), log.read_text()
             d = got[0]
             assert d.header.sync_id == 7 and (d.width, d.height) == (w, h) and d.class_names == ["cabbage"]
-            iou = box_iou(np.asarray(truth, np.float32), d.boxes)
-            found = (iou.max(1) > 0.5).sum() if len(d) else 0
-            assert found >= len(truth) - 1 and found >= 1, (truth, d.boxes, d.scores)
+            assert len(d) > 0, "no detections"
+            recall = (box_iou(clear, d.boxes).max(1) > 0.5).mean()  # plants in full view that were found
+            precision = (box_iou(d.boxes, labelled).max(1) > 0.3).mean()  # detections that are cabbages
+            assert recall >= 0.6 and precision >= 0.6, (recall, precision, d.boxes, d.scores)
             (_, status), = bus.get(keys.status("zd", "detector", "0"), Status)
             assert status.info["model_id"].startswith("scew-yolov8@")
     finally:
