@@ -297,7 +297,9 @@ class CameraRenderer:
             cv2.line(ker, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1, cv2.LINE_AA)
             img = cv2.filter2D(img, -1, ker / ker.sum())
         lut = self._tone_lut(fx)
-        oy, ox = (int(v) for v in np.random.default_rng([self.scene.config.seed, 3, int(t_s * 1e3) & 0xFFFF]).integers(0, 256, 2))
+        # The light patches drift slowly across the view (wind-blown thin cloud), so consecutive
+        # frames of a stream change smoothly.
+        ox, oy = int(t_s * 40.0) % 256, int(t_s * 15.0) % 256
         img = cv2.multiply(img, self._patches[oy:oy + K.height, ox:ox + K.width], scale=1.0 / 128)
         img = cv2.multiply(img, self._vignette, scale=1.0 / 128)
         img = cv2.LUT(img, lut)
