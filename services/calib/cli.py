@@ -199,6 +199,23 @@ def cmd_simdata(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from services.calib.bench import run
+
+    return run(args)
+
+
+def register_bench(bench_subparsers) -> None:
+    """Add ``cabbage bench calib``."""
+    p = bench_subparsers.add_parser("calib", help="calibration accuracy: OpenCV samples, simulated field")
+    p.add_argument("--seconds", type=float, default=10.0, help="seconds of Mid-40 scanning to simulate")
+    p.add_argument("--scene-seed", type=int, default=3, help="simulated field seed")
+    p.add_argument("--guesses", type=int, default=7, help="initial-guess directions to try")
+    p.add_argument("--init-deg", type=float, default=3.0, help="rotation error of each guess")
+    p.add_argument("--init-m", type=float, default=0.05, help="translation error of each guess")
+    p.set_defaults(func=cmd_bench)
+
+
 def _bus_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from-key", action="store_true", help="take the data from the live bus")
     p.add_argument("--robot", default=None, help="robot name in the keys (default: CABBAGE_ROBOT or robot1)")

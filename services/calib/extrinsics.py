@@ -187,13 +187,14 @@ def _fit_plane(pts: np.ndarray) -> tuple[np.ndarray, float]:
 
 def plane_edges(xyz: np.ndarray, *, voxel_m: float = 0.5, min_points: int = 60, inlier_m: float = 0.03,
                 min_angle_deg: float = 30.0, max_planes: int = 3, step_m: float = 0.01,
-                support_m: float = 0.05, seed: int = 0) -> np.ndarray:
+                support_m: float = 0.05, max_voxel_points: int = 4000, seed: int = 0) -> np.ndarray:
     """Points sampled along the intersection lines of planes that meet inside a voxel, (M, 3).
 
     Per voxel, up to ``max_planes`` planes are found by RANSAC (64 hypotheses at once, inliers
     within ``inlier_m``, refitted by SVD). Two planes meeting at ``min_angle_deg`` or more give a
     line; it is kept where both planes have points within ``support_m`` of it, and sampled every
-    ``step_m``. The loop runs over voxels, not points.
+    ``step_m``. The loop runs over voxels, not points; a voxel with more than ``max_voxel_points``
+    is subsampled (a plane and its extent need a few thousand points).
     """
     xyz = clean_cloud(xyz)
     if len(xyz) < min_points:
@@ -211,6 +212,8 @@ def plane_edges(xyz: np.ndarray, *, voxel_m: float = 0.5, min_points: int = 60, 
     out: list[np.ndarray] = []
     for v in np.flatnonzero(cnt >= min_points):
         pts = xyz[order[bounds[v]:bounds[v + 1]]]
+        if len(pts) > max_voxel_points:  # a plane and its extent need a few thousand points, not all
+            pts = pts[rng.choice(len(pts), max_voxel_points, replace=False)]
         planes: list[tuple[np.ndarray, float, np.ndarray]] = []
         rest = pts
         for _ in range(max_planes):
@@ -322,6 +325,13 @@ class ImageEdges:
         val = cv2.remap(self.dist, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=float(cap)) if n else np.zeros((0, cols), np.float32)
         return np.minimum(val.reshape(-1)[:n].astype(np.float64), cap).reshape(shape)
+
+    def sample_maps(self, u: np.ndarray, v: np.ndarray, cap: float) -> np.ndarray:
+        """Capped bilinear distance at float32 pixel maps ``u``, ``v`` of shape (K, M), M < 32767."""
+        import cv2
+
+        val = cv2.remap(self.dist, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float(cap))
+        return np.minimum(val, np.float32(cap))
 
     def point_to_line(self, uv: np.ndarray, cap: float) -> np.ndarray:
         """Signed distance of pixels ``uv`` (N, 2) to the local line of their nearest edge.
@@ -480,10 +490,39 @@ def _levenberg_marquardt(resid, n: int, step: float, max_iter: int = 40) -> tupl
     return x, r, J
 
 
-def _rotate_many(Rk: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(K, M, 3): every point rotated by every one of K rotations, as a single matrix product."""
-    K = len(Rk)
-    return (pts @ Rk.reshape(K * 3, 3).T).reshape(len(pts), K, 3).transpose(1, 0, 2)
+def _grid_costs(Rs: np.ndarray, ts: np.ndarray | None, pts: np.ndarray, camera: CameraInfo, img: ImageEdges,
+                cap: float, chunk: int = 64) -> np.ndarray:
+    """Mean capped edge distance of ``pts`` (camera frame) moved by each candidate ``(R_k, t_k)``.
+
+    One matrix product per chunk of candidates, projected in float32 and sampled straight from the
+    resulting (candidates x points) pixel maps: this is the hot loop of the grid searches.
+    """
+    K = camera.K.astype(np.float32)
+    d = camera.plumb_bob() if camera.D.size else np.zeros(5)
+    distorted = bool(np.any(d != 0))
+    P0 = np.ascontiguousarray(pts.T, dtype=np.float32)  # (3, M)
+    out = np.empty(len(Rs))
+    for a in range(0, len(Rs), chunk):
+        R = Rs[a:a + chunk].astype(np.float32)
+        n = len(R)
+        P = (R.reshape(n * 3, 3) @ P0).reshape(n, 3, -1)
+        if ts is not None:
+            P += ts[a:a + chunk, :, None].astype(np.float32)
+        z = P[:, 2]
+        front = z > 0.01
+        zi = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0).astype(np.float32)
+        x, y = P[:, 0] * zi, P[:, 1] * zi
+        if distorted:
+            k1, k2, p1, p2, k3 = (np.float32(c) for c in d)
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                    y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+        u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+        v = K[1, 1] * y + K[1, 2]
+        u[~front] = -10.0  # off the image: remap's border value, the cap
+        out[a:a + n] = img.sample_maps(u, v, cap).mean(axis=1)
+    return out
 
 
 def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, init: Extrinsic, *,
@@ -539,11 +578,8 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     steps = np.arange(-coarse_range_deg, coarse_range_deg + 1e-9, coarse_step_deg)
     grid = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
     sub = pc0 if len(pc0) <= 3000 else pc0[rng.choice(len(pc0), 3000, replace=False)]
-    Rk = rotvec_to_matrix(np.radians(grid))
     tau_c = 1.5 * math.radians(coarse_step_deg) * f
-    costs = np.empty(len(grid))
-    for a in range(0, len(grid), 128):  # chunks bound the (K, M, 3) temporary
-        costs[a:a + 128] = img.sample(project_points(_rotate_many(Rk[a:a + 128], sub), camera), tau_c).mean(axis=1)
+    costs = _grid_costs(rotvec_to_matrix(np.radians(grid)), None, sub, camera, img, tau_c)
     best = int(np.argmin(costs))
     stages = [{"stage": "coarse", "candidates": len(grid), "best_deg": grid[best].tolist(),
                "cost_px": float(costs[best]), "median_cost_px": float(np.median(costs))}]
@@ -574,6 +610,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     ts = np.arange(-trans_range_m, trans_range_m + 1e-9, trans_step_m)
     tgrid = np.stack(np.meshgrid(ts, ts, ts, indexing="ij"), -1).reshape(-1, 3)
     tau_v = valley_tau_px
+    sub_v = sub[:1500]  # the valley grid has ~10^4 candidates per start: half the points suffice
 
     def comp(dt: np.ndarray) -> np.ndarray:  # (..., 3) translations -> cancelling rotation vectors
         return np.stack([dt[..., 1] / z_med, -dt[..., 0] / z_med, np.zeros(dt.shape[:-1])], axis=-1)
@@ -592,10 +629,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
             wv = wv + _levenberg_marquardt(rot_resid, 3, 0.5, max_iter=8)[0] * rot_unit
             tc = dt + tgrid
             Rv = rotvec_to_matrix(wv[None, :] + comp(tc))  # small angles: adding rotation vectors is enough
-            vc = np.empty(len(tc))
-            for a in range(0, len(tc), 128):
-                P = _rotate_many(Rv[a:a + 128], sub) + tc[a:a + 128, None, :]
-                vc[a:a + 128] = img.sample(project_points(P, camera), tau_v).mean(axis=1)
+            vc = _grid_costs(Rv, tc, sub_v, camera, img, tau_v)
             j = int(np.argmin(vc))
             dt = tc[j]
         cands.append((float(vc[j]), to_x(wv, dt)))
