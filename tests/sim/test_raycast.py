@@ -145,3 +145,26 @@ def test_moving_origins_are_culled_conservatively():
 def test_bad_rays_raise_a_named_error(dirs, what):
     with pytest.raises(RayInputError, match=what):
         check_rays(np.zeros(3), dirs)
+
+
+def test_outline_points_are_on_the_ellipsoid_and_the_view_rays_graze_it():
+    """The renderer's silhouettes: every outline point lies on the surface, its normal is
+    perpendicular to the line of sight (a tangent ray), for random ellipsoids and eyes."""
+    from services.sim.raycast import ellipsoid_normals
+    from services.sim.render import silhouettes
+
+    rng = np.random.default_rng(6)
+    m = 50
+    q = np.linalg.qr(rng.normal(size=(m, 3, 3)))[0]
+    A = q * rng.uniform(0.002, 0.3, (m, 1, 3))  # columns scaled: leaves as thin as 2 mm
+    centre = rng.normal(0, 0.5, (m, 3))
+    eye = np.array([0.3, -0.2, 2.5])
+    es = EllipsoidSet(centre=centre, A=A, owner=np.arange(m), n_owners=m)
+    X, ok = silhouettes(centre, A, es.A_inv, eye)
+    assert ok.all()
+    u = np.einsum("mij,mkj->mki", es.A_inv, X - centre[:, None])
+    np.testing.assert_allclose(np.linalg.norm(u, axis=2), 1.0, atol=1e-9)
+    n = ellipsoid_normals(es, np.repeat(np.arange(m), X.shape[1]), X.reshape(-1, 3))
+    sight = X.reshape(-1, 3) - eye
+    sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+    assert np.abs((n * sight).sum(1)).max() < 1e-9
