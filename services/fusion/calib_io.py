@@ -101,6 +101,8 @@ class CameraInfo:
             raise CalibrationError(
                 self.camera_name, f"distortion model {self.distortion_model!r} is not plumb_bob"
             )
+        if self.distortion_model == "rational_polynomial" and np.any(self.D[5:8]):
+            raise CalibrationError(self.camera_name, "rational_polynomial with k4..k6 is not supported")
         d = np.zeros(5)
         d[: min(5, self.D.size)] = self.D[:5]
         return d

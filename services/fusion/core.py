@@ -56,7 +56,7 @@ __all__ = [
 STATUS_OK = "ok"
 STATUS_NO_RANGE = "no-range"  # box is fine, too few LiDAR points on the target
 STATUS_OUTSIDE = "outside-image"  # box lies wholly outside the image
-STATUS_BAD_BOX = "bad-box"  # NaN/inf coordinates or x1 < x0
+STATUS_BAD_BOX = "bad-box"  # NaN/inf coordinates, or x1 <= x0 or y1 <= y0
 
 Method = Literal["paper", "robust"]
 Estimator = Literal["median", "trimmed_mean", "quadric", "quartic"]
@@ -91,7 +91,7 @@ class FusionConfig:
     min_cluster_points: int = 5
     estimator: Estimator = "quadric"
     trim: float = 0.2  # fraction dropped at each end by the trimmed mean
-    min_depth_m: float = 0.1  # points closer to the camera than this are not projected
+    min_depth_m: float = 0.1  # points nearer the camera plane than this are ignored
     quadric_min_points: int = 12  # fewer: the quadric falls back to the median
 
     def __post_init__(self):
@@ -189,7 +189,7 @@ def _finite_points(pts: np.ndarray, stats: FrameStats) -> np.ndarray:
 def _box_status(boxes: np.ndarray, width: int, height: int) -> tuple[list[str], np.ndarray]:
     """Status per box before any point is looked at, and the boxes clipped to the image."""
     finite = np.isfinite(boxes).all(axis=1)
-    ordered = finite & (boxes[:, 2] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 1])
+    ordered = finite & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])  # no area: a bad box
     clipped = boxes.copy()
     clipped[~finite] = 0.0
     clipped[:, [0, 2]] = np.clip(clipped[:, [0, 2]], 0, width)
@@ -448,6 +448,8 @@ def fuse_robust(
     if near.size == 0:
         return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
     bi, s, lat2, q, d = bi[near], s[near], lat2[near], q[:, near], d[:, near]
+    # what a box had near its ray, reported as n_points where it ends up without a range
+    res.n_points[live] = np.bincount(bi, minlength=nb)
     # lateral offsets: x and y of q - s d, linear coordinates on the plane across the ray (d_z > 0)
     lx = q[0] - s * d[0]
     ly = q[1] - s * d[1]

@@ -321,10 +321,13 @@ def test_too_few_points_is_no_range_with_the_count():
     rng = np.random.default_rng(13)
     ext = sy.rig_extrinsic(0.05)
     tg = sy.ranging_target([1.8, 0.0, 0.0], 0.08, CAM, ext)
-    pts = sy.scan(sy.Scene([tg.sphere]), rng, n=200)  # a sparse frame: a handful of hits at most
-    res = fuse_robust(pts, tg.box[None], CAM, ext, FusionConfig(min_points=50, min_cluster_points=5))
-    assert res.status == [STATUS_NO_RANGE]
-    assert 0 < res.n_points[0] < 50 or res.n_points[0] == 0
+    pts = sy.scan(sy.Scene([tg.sphere]), rng, n=3000)  # a sparse frame: a few dozen hits on the head
+    cfg = FusionConfig(min_points=500)
+    res = fuse_robust(pts, tg.box[None], CAM, ext, cfg)
+    # published without a position, with the number of points it had near its ray
+    near = brute_force_selection(pts, tg.box, ext, FusionConfig(cluster_gap_m=1e9, min_cluster_points=1))
+    assert res.status == [STATUS_NO_RANGE] and np.isnan(res.position_lidar[0]).all()
+    assert res.n_points[0] == len(near) > 10
 
 
 @pytest.mark.parametrize("points, what", [(np.zeros((5, 2)), "points"), (np.zeros((5, 3), np.int32), "points")])
