@@ -8,8 +8,14 @@ from __future__ import annotations
 
 from services.fusion.calib_io import CalibrationError
 
-__all__ = ["CalibrationError", "CalibInputError", "NoUsableViews", "PcdError", "InitialGuessError",
-           "EdgeExtractionError"]
+__all__ = [
+    "CalibInputError",
+    "CalibrationError",
+    "EdgeExtractionError",
+    "InitialGuessError",
+    "NoUsableViews",
+    "PcdError",
+]
 
 
 class CalibInputError(CalibrationError):

@@ -438,8 +438,8 @@ class ExtrinsicResult:
         dt = float(np.linalg.norm(e.t - self.initial.t))
         return "\n".join([
             f"edge points in view {self.n_edges}; moved {rot:.3f} deg and {100 * dt:.2f} cm from the initial guess",
-            f"residual {self.residual_px:.3f} px (RMS {self.rms_px:.3f}), inliers {100 * self.inlier_fraction:.1f} %, "
-            f"contrast {self.contrast:.3f}, confidence {self.confidence:.3f}",
+            (f"residual {self.residual_px:.3f} px (RMS {self.rms_px:.3f}), inliers {100 * self.inlier_fraction:.1f} %, "
+             f"contrast {self.contrast:.3f}, confidence {self.confidence:.3f}"),
             "formal sigma: rotation " + " ".join(f"{s:.4f}" for s in self.sigma_rot_deg) + " deg, translation "
             + " ".join(f"{100 * s:.3f}" for s in self.sigma_t_m) + " cm (camera x y z)",
         ])

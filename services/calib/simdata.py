@@ -56,7 +56,7 @@ def make_sim_data(*, seconds: float = 10.0, seed: int = 3, field_length_m: float
     sim = FieldSim(cfg)
     frame = sim.render(0.0, with_truth=False)
     src = ScenePointSource(sim)
-    n = int(round(seconds * MID40_POINTS_PER_S))
+    n = round(seconds * MID40_POINTS_PER_S)
     parts = []
     for a in range(0, n, chunk):  # chunks bound the caster's (rays x plants) temporaries
         k = np.arange(a, min(a + chunk, n))

@@ -20,7 +20,13 @@ from services.calib.extrinsics import (
     rotvec_to_matrix,
 )
 from services.calib.simdata import perturb
-from services.fusion.calib_io import LIDAR_TO_OPTICAL, CameraInfo, CalibrationError, Extrinsic, extrinsic_from_yaml
+from services.fusion.calib_io import (
+    LIDAR_TO_OPTICAL,
+    CalibrationError,
+    CameraInfo,
+    Extrinsic,
+    extrinsic_from_yaml,
+)
 
 
 def _rays(n: int, half_deg: float, seed: int = 0) -> np.ndarray:
@@ -146,3 +152,14 @@ def test_sim_field_other_initial_guesses(sim_data, init_seed):
     res = calibrate_extrinsic(cloud_edges(d.xyz), image_edges(d.image), d.camera, init)
     assert rotation_angle_deg(res.extrinsic.R @ d.truth.R.T) < 0.2, res.summary()
     assert np.linalg.norm(res.extrinsic.t - d.truth.t) < 0.02, res.summary()
+
+
+def test_result_yaml_round_trip(sim_data, tmp_path):
+    """What the tool writes for the extrinsic reads back to the same transform (and the init too)."""
+    from services.fusion.calib_io import read_extrinsic, write_extrinsic
+
+    for ext in (sim_data.truth, sim_data.init):
+        write_extrinsic(tmp_path / "e.yaml", ext)
+        back = read_extrinsic(tmp_path / "e.yaml")
+        np.testing.assert_array_equal(back.R, ext.R)
+        np.testing.assert_array_equal(back.t, ext.t)

@@ -15,7 +15,13 @@ import pytest
 from services.calib.errors import CalibInputError
 from services.calib.intrinsics import Board
 from services.calib.live import accumulate_cloud, collect_views, latest_frame
-from services.fusion.calib_io import LIDAR_TO_OPTICAL, CameraInfo, Extrinsic, write_camera_info, write_extrinsic
+from services.fusion.calib_io import (
+    LIDAR_TO_OPTICAL,
+    CameraInfo,
+    Extrinsic,
+    write_camera_info,
+    write_extrinsic,
+)
 from shared import keys
 from shared.fakebus import FakeBus
 from shared.schemas import Header, Image, PointCloud, SyncedFrame
@@ -79,9 +85,8 @@ def test_accumulate_cloud_counts_every_frame():
 
 
 def test_no_cloud_is_a_named_error():
-    with FakeBus(threaded=True) as bus:
-        with pytest.raises(CalibInputError, match="no point cloud within") as info:
-            accumulate_cloud(bus, keys.cloud("r1", "lidar0"), seconds=0.2, timeout_s=0.3)
+    with FakeBus(threaded=True) as bus, pytest.raises(CalibInputError, match="no point cloud within") as info:
+        accumulate_cloud(bus, keys.cloud("r1", "lidar0"), seconds=0.2, timeout_s=0.3)
     assert info.value.source == keys.cloud("r1", "lidar0")
 
 
@@ -124,7 +129,8 @@ def test_cli_check_from_live_sync_stream_over_zenoh(tmp_path):
                 [sys.executable, "-m", "shared.cli", "calib", "check", "--from-key", "--robot", "r7", "--cam", "cam0",
                  "--camera", str(tmp_path / "camera.yaml"), "--extrinsic", str(tmp_path / "ext.yaml"),
                  "--out", str(out), "--timeout", "20"],
-                cwd=REPO, env=peer_env(connect_ports=(port,)), capture_output=True, text=True, timeout=60)
+                cwd=REPO, env=peer_env(connect_ports=(port,)), capture_output=True, text=True, timeout=60,
+                check=False)
         finally:
             stop.set()
             th.join()
