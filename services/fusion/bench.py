@@ -264,7 +264,8 @@ def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict
     med = lambda v: float(np.median(v)) * 1e3
     return {"points": len(pts), "boxes": len(boxes), "paper_ms": med(tp), "robust_ms": med(tr),
             "ratio": med(tr) / med(tp), "paper_cpu_ms": med(cp), "robust_cpu_ms": med(cr),
-            "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3}
+            "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3,
+            "paper_min_ms": float(np.min(tp)) * 1e3, "robust_min_ms": float(np.min(tr)) * 1e3}
 
 
 def _detector_backend(args: argparse.Namespace):
@@ -307,6 +308,8 @@ def run_bench(args: argparse.Namespace) -> int:
                   f"  robust/paper {s['ratio']:.2f}")
             print(f"  cpu   paper {s['paper_cpu_ms']:.3f} ms  robust {s['robust_cpu_ms']:.3f} ms"
                   f"  robust/paper {s['cpu_ratio']:.2f}")
+            print(f"  best  paper {s['paper_min_ms']:.3f} ms  robust {s['robust_min_ms']:.3f} ms"
+                  "  (fastest frame: what an unloaded machine approaches)")
     except BenchError as exc:
         print(f"cabbage bench fusion: {exc}")
         return 2
