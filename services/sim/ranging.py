@@ -27,7 +27,7 @@ from services.sim.errors import TargetFileError
 from services.sim.geometry import RigKinematics, pixel_rays, rotate
 from services.sim.raycast import HeightField, intersect_ellipsoids
 from services.sim.render import Frame
-from services.sim.scene import KIND_TARGET, PART_TARGET, Parts, PlantTruth, _cabbage, assemble_scene
+from services.sim.scene import KIND_CABBAGE, PART_TARGET, Parts, PlantTruth, _cabbage, assemble_scene
 from services.sim.sim import FieldSim, ScenePointSource
 
 DEFAULT_CSV = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "fusion_20_targets.csv"
@@ -136,9 +136,8 @@ class RangingBench:
                            base=centre_w, head_centre=centre_w, top=centre_w + [0, 0, 0.9 * r], has_head=True,
                            radius_m=r)
         hf = _flat(cfg)
-        scene = assemble_scene(cfg, hf, parts, [KIND_TARGET], [0], [truth], np.random.default_rng(cfg.seed))
-        # The box code labels cabbages; a target is one, as far as the camera goes.
-        scene.owner_kind[:] = 0
+        # A target is a cabbage as far as the boxes go (they are drawn for cabbage owners).
+        scene = assemble_scene(cfg, hf, parts, [KIND_CABBAGE], [0], [truth], np.random.default_rng(cfg.seed))
         return FieldSim(cfg, scene=scene)
 
     def frame(self, i: int) -> Frame:

@@ -26,7 +26,7 @@ STAGES = ("seedling", "rosette", "heading", "harvest")
 STAGE_EDGES = (0.15, 0.45, 0.75)
 
 PART_LEAF, PART_HEAD, PART_WEED, PART_TARGET = 0, 1, 2, 3
-KIND_CABBAGE, KIND_WEED, KIND_TARGET = 0, 1, 2
+KIND_CABBAGE, KIND_WEED = 0, 1
 
 GOLDEN_ANGLE = math.radians(137.508)
 
@@ -217,10 +217,6 @@ class Scene:
     tex_y0: float
     tex_res: float
     soil_nir: float
-
-    @property
-    def plant_base(self) -> np.ndarray:
-        return np.array([p.base for p in self.plants]).reshape(-1, 3)
 
 
 def _field_extent(cfg: SimConfig) -> tuple[float, float, float, float]:

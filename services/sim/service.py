@@ -36,7 +36,7 @@ def truth_message(sim: FieldSim, renderer: CameraRenderer | None, stamp_ns: int,
     """The ``SimTruth`` of host instant ``stamp_ns``."""
     t = float(sim.scene_time(stamp_ns))
     boxes = renderer.truth_boxes(t) if renderer is not None else None
-    plants = [PlantTruth(**d) for d in sim.truth(t, boxes)]
+    plants = [PlantTruth(**d) for d in sim.truth(t, boxes, renderer.K if renderer is not None else None)]
     info = sim.info(t)
     info["stage_names"] = {str(k): v for k, v in info["stage_names"].items()}
     info["has_head"] = {str(k): v for k, v in info["has_head"].items()}

@@ -15,7 +15,7 @@ import numpy as np
 
 from services.sim.config import SimConfig
 from services.sim.errors import RayInputError
-from services.sim.geometry import rotate
+from services.sim.geometry import pixel_rays, rotate
 from services.sim.raycast import (
     GROUND,
     NO_HIT,
@@ -100,12 +100,28 @@ class FieldSim:
         return cast_world(self.scene, origins, rotate(d, self.kin.R_world_lidar))
 
     # -- truth --------------------------------------------------------------------------------
-    def truth(self, t_s: float, boxes: list[BoxTruth] | None = None) -> list[dict]:
+    def ray_hits(self, t_s: float, boxes: list[BoxTruth], K=None) -> dict[int, np.ndarray]:
+        """Per boxed plant index: the world point where the camera ray through its box centre first
+        meets that plant (absent when soil, a weed or a neighbour is hit first). ``K``: the
+        intrinsics the boxes are in (default the rig's)."""
+        if not boxes:
+            return {}
+        K = K or self.config.rig.intrinsics
+        xyxy = np.array([b.xyxy for b in boxes], dtype=float)
+        rays_c = pixel_rays((xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2, K)
+        cam = self.kin.camera_pose(t_s)
+        hits = cast_world(self.scene, np.broadcast_to(cam.origin, rays_c.shape), rotate(rays_c, cam.R))
+        owner = hits.owner
+        plant_of = np.where(owner >= 0, self.scene.owner_plant[np.maximum(owner, 0)], -1)
+        pts = cam.origin + np.nan_to_num(hits.t)[:, None] * hits.dirs
+        return {b.plant: pts[k] for k, b in enumerate(boxes) if plant_of[k] == b.plant}
+
+    def truth(self, t_s: float, boxes: list[BoxTruth] | None = None, K=None) -> list[dict]:
         """Ground truth of every cabbage at ``t_s``: field, LiDAR and camera coordinates.
 
-        ``boxes`` (from a rendered frame at the same instant) adds each plant's image box and
-        occluded fraction; plants without a box have ``box=None``. Dicts match the fields of
-        ``shared.schemas.PlantTruth``.
+        ``boxes`` (from a rendered frame at the same instant, in intrinsics ``K``) adds each plant's
+        image box, occluded fraction and the ray hit through its box centre (see `ray_hits`);
+        plants without a box have ``box=None``. Dicts match ``shared.schemas.PlantTruth``.
         """
         sc = self.scene
         lp = self.kin.lidar_pose(t_s)
@@ -115,9 +131,11 @@ class FieldSim:
         head_l, top_l = lp.to_sensor(head), lp.to_sensor(top)
         head_c, top_c = self.extrinsic.apply(head_l), self.extrinsic.apply(top_l)
         by_plant = {b.plant: b for b in boxes or []}
+        ray_hit = self.ray_hits(t_s, boxes or [], K)
         out = []
         for i, p in enumerate(sc.plants):
             b = by_plant.get(i)
+            hit_l = lp.to_sensor(ray_hit[i]) if i in ray_hit else None
             out.append({
                 "id": p.id, "kind": "cabbage", "stage": round(p.stage, 4),
                 "position_field": tuple(float(v) for v in base[i]),
@@ -125,6 +143,8 @@ class FieldSim:
                 "top_cam": tuple(float(v) for v in top_c[i]), "head_cam": tuple(float(v) for v in head_c[i]),
                 "box": None if b is None else tuple(round(v, 2) for v in b.xyxy),
                 "occluded": 0.0 if b is None else round(b.occluded, 4),
+                "ray_hit_lidar": None if hit_l is None else tuple(float(v) for v in hit_l),
+                "ray_hit_cam": None if hit_l is None else tuple(float(v) for v in self.extrinsic.apply(hit_l)),
             })
         return out
 
