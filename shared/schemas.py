@@ -291,6 +291,10 @@ class PlantTruth(BaseModel):
     head_cam: Vec3
     box: tuple[float, float, float, float] | None = None  # xyxy px, None when out of view
     occluded: float = 0.0
+    # Where the camera ray through the box centre first meets this plant (what a camera-LiDAR fuser
+    # measures for that box); None without a box or when something else is in front of the centre.
+    ray_hit_lidar: Vec3 | None = None
+    ray_hit_cam: Vec3 | None = None
 
 
 class SimTruth(Message):

@@ -17,6 +17,8 @@ def _up_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--free-ports", action="store_true",
                    help="move every endpoint port to a free one (run beside another stack)")
     p.add_argument("--logs", type=Path, help="also write each service's log to DIR/<service>.log")
+    p.add_argument("--env", action="append", default=[], metavar="[SERVICE:]KEY=VALUE",
+                   help="override a setting for one service (or all, without SERVICE:); repeatable")
 
 
 def _cmd_up(args: argparse.Namespace) -> int:

@@ -75,7 +75,11 @@ def run_stack_and_observe(args, robot: str = "robot1"):
             while not stop.wait(1.0) and time.monotonic() < end:
                 obs.score()
             measured_s = time.monotonic() - t0
-            cpu = {name: (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s for name in launcher.procs}
+            # per node, keyed by its pid too so that status rows (which know their pid) find theirs
+            cpu = {}
+            for name in launcher.procs:
+                frac = (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s
+                cpu[name] = cpu[launcher.pid(name)] = frac
             obs.score()
             statuses = collect(bus, robot, 2.0)
             return obs, statuses, cpu, launcher
@@ -87,7 +91,7 @@ def run_stack_and_observe(args, robot: str = "robot1"):
 def _print_report(obs: Observer, statuses, cpu, con) -> None:
     from rich.table import Table
 
-    t = Table(title="plants: measured position (LiDAR frame) against simulator truth (plant top), mm")
+    t = Table(title="plants: measured position (LiDAR frame) against simulator truth (ray hit through the true box centre), mm")
     for col in ("plant", "stage", "n", "truth x", "truth y", "truth z", "err x", "err y", "err z", "|err| mean",
                 "|err| max"):
         t.add_column(col, justify="right")
@@ -96,7 +100,7 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
         sc = obs.plants[pid]
         e = sc.errors_mm()
         all_err.append(e)
-        tr = np.array(sc.truth_top).mean(0) * 1000
+        tr = np.array(sc.truth).mean(0) * 1000
         n = np.linalg.norm(e, axis=1)
         t.add_row(str(pid), f"{sc.stage:.2f}", str(len(e)), *(f"{v:.0f}" for v in tr),
                   *(f"{v:+.1f}" for v in e.mean(0)), f"{n.mean():.1f}", f"{n.max():.1f}")
@@ -118,7 +122,7 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
     for _r, svc, inst, st in statuses:
         counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")) if st else "?"
         lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items())) if st else ""
-        s.add_row(svc, inst, f"{100 * cpu.get(svc, float('nan')):.0f}", counters, lat)
+        s.add_row(svc, inst, f"{100 * cpu.get(st.pid if st else -1, float('nan')):.0f}", counters, lat)
     con.print(s)
 
 
@@ -158,5 +162,6 @@ def run_bench_stack(args) -> int:
         con.print(f"  {label} {n:6d} {'#' * int(60 * n / max(hist.max(), 1))}")
     con.print(f"  p50 {np.percentile(lat, 50):.1f} ms, p90 {np.percentile(lat, 90):.1f} ms, "
               f"p99 {np.percentile(lat, 99):.1f} ms")
-    con.print("CPU per service (% of one core): " + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(cpu.items())))
+    con.print("CPU per service (% of one core): "
+              + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(cpu.items()) if isinstance(k, str)))
     return 0

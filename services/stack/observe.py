@@ -15,31 +15,32 @@ from shared.schemas import Objects, SimTruth
 
 @dataclass
 class PlantScore:
-    """Every located observation of one simulated plant."""
+    """Every located observation of one simulated plant (truth: the camera ray through its true box
+    centre meeting its surface, as the simulator reports it)."""
 
-    truth_top: list[np.ndarray] = field(default_factory=list)
+    truth: list[np.ndarray] = field(default_factory=list)
     measured: list[np.ndarray] = field(default_factory=list)
     stage: float = 0.0
 
     def errors_mm(self) -> np.ndarray:
-        return (np.array(self.measured) - np.array(self.truth_top)) * 1000.0
+        return (np.array(self.measured) - np.array(self.truth)) * 1000.0
 
 
 class Observer:
     """Collects Objects and SimTruth from the bus; matches each object to the nearest true plant.
 
-    Each object is matched to the truth message nearest in time (the simulator publishes truth per
-    camera frame) and, within it, to the plant whose top is nearest to the measured position (within
+    Truth is interpolated to each object's frame stamp between the simulator's truth messages; an
+    object is matched to the plant whose ray hit is nearest to its measured position (within
     ``gate_m``); objects with no plant within the gate are counted as unmatched.
     """
 
-    def __init__(self, bus, robot: str, gate_m: float = 0.15, warmup_s: float = 0.0):
+    def __init__(self, bus, robot: str, gate_m: float = 0.05, warmup_s: float = 0.0):
         self.robot = robot
         self.gate_m = gate_m
         self.t0 = time.monotonic()
         self.warmup_s = warmup_s
         self._lock = threading.Lock()
-        self.truth: dict[int, SimTruth] = {}
+        self.truth_msgs: dict[int, SimTruth] = {}
         self.frames = 0
         self.frame_times: list[float] = []
         self.latency_ms: list[float] = []
@@ -53,10 +54,10 @@ class Observer:
 
     def _on_truth(self, msg: SimTruth) -> None:
         with self._lock:
-            self.truth[msg.header.stamp_ns] = msg
-            if len(self.truth) > 600:
-                for k in sorted(self.truth)[:100]:
-                    del self.truth[k]
+            self.truth_msgs[msg.header.stamp_ns] = msg
+            if len(self.truth_msgs) > 600:
+                for k in sorted(self.truth_msgs)[:100]:
+                    del self.truth_msgs[k]
 
     def _on_objects(self, msg: Objects) -> None:
         now = time.time_ns()
@@ -69,38 +70,52 @@ class Observer:
                 self.latency_ms.append((now - msg.cloud_end_ns) / 1e6)
             self._pending.append((msg, now))
 
+    def _truth_at(self, stamps: np.ndarray, truths: dict[int, SimTruth], t_ns: int) -> dict[int, tuple]:
+        """Per plant id: (ray hit in the LiDAR frame, stage) at ``t_ns``, linearly interpolated
+        between the two truth messages around it (the robot moves between them)."""
+        i = int(np.searchsorted(stamps, t_ns))
+        if 0 < i < len(stamps):
+            t0, t1 = int(stamps[i - 1]), int(stamps[i])
+        elif len(stamps) and abs(int(stamps[min(i, len(stamps) - 1)]) - t_ns) < 5_000_000:
+            t0 = t1 = int(stamps[min(i, len(stamps) - 1)])
+        else:
+            return {}
+        a = 0.0 if t1 == t0 else (t_ns - t0) / (t1 - t0)
+        p0 = {p.id: p for p in truths[t0].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
+        p1 = {p.id: p for p in truths[t1].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
+        return {pid: ((1 - a) * np.array(p0[pid].ray_hit_lidar) + a * np.array(p1[pid].ray_hit_lidar), p0[pid].stage)
+                for pid in p0.keys() & p1.keys()}
+
     def score(self) -> None:
         """Match what arrived so far (truth may arrive after the objects it belongs to)."""
         with self._lock:
-            pending, self._pending = self._pending, []
-            stamps = np.array(sorted(self.truth), dtype=np.int64)
-            truths = dict(self.truth)
-        for msg, _ in pending:
+            stamps = np.array(sorted(self.truth_msgs), dtype=np.int64)
+            truths = dict(self.truth_msgs)
+            newest = int(stamps[-1]) if len(stamps) else 0
+            ready = [(m, t) for m, t in self._pending if m.header.stamp_ns <= newest]
+            self._pending = [(m, t) for m, t in self._pending if m.header.stamp_ns > newest]
+        for msg, _ in ready:
+            truth = self._truth_at(stamps, truths, msg.header.stamp_ns)
+            ids = list(truth)
+            hits = np.array([truth[i][0] for i in ids]).reshape(-1, 3)
             for obj in msg.objects:
                 self.n_objects += 1
                 if obj.status != "ok" or obj.position_lidar is None:
                     self.n_no_range += 1
                     continue
-                if not len(stamps):
-                    self.unmatched += 1
-                    continue
-                i = int(np.argmin(np.abs(stamps - msg.header.stamp_ns)))
-                truth = truths[int(stamps[i])]
-                plants = [p for p in truth.plants if p.kind == "cabbage"]
-                if not plants:
+                if not ids:
                     self.unmatched += 1
                     continue
                 pos = np.array(obj.position_lidar)
-                tops = np.array([p.top_lidar for p in plants])
-                d = np.linalg.norm(tops - pos, axis=1)
+                d = np.linalg.norm(hits - pos, axis=1)
                 j = int(np.argmin(d))
                 if d[j] > self.gate_m:
                     self.unmatched += 1
                     continue
-                sc = self.plants[plants[j].id]
-                sc.truth_top.append(tops[j])
+                sc = self.plants[ids[j]]
+                sc.truth.append(hits[j])
                 sc.measured.append(pos)
-                sc.stage = plants[j].stage
+                sc.stage = truth[ids[j]][1]
 
     def rate_hz(self) -> float:
         with self._lock:

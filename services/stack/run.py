@@ -30,6 +30,16 @@ def local_graph(args, profiles: list[str]):
         env["CABBAGE_ROUTER_LISTEN"] = "tcp/0.0.0.0:7447"
         log.info("no %s: the router's TLS door for the farm stays closed (deploy/make-certs.sh makes them)", certs)
     nodes = load_graph(args.compose, profiles, only, env=env)
+    for item in getattr(args, "env", None) or []:
+        head, sep, value = item.partition("=")
+        target, _, key = head.rpartition(":")
+        if not sep or not key:
+            raise GraphError(f"--env {item!r}: expected [SERVICE:]KEY=VALUE")
+        hit = [n for n in nodes if not target or n.name == target]
+        if not hit:
+            raise GraphError(f"--env {item!r}: no service {target!r} in the active profiles")
+        for n in hit:
+            n.env[key] = value
     port_map = {p: free_port() for p in compose_ports(nodes)} if getattr(args, "free_ports", False) else {}
     return localise(nodes, compose_hosts(args.compose), port_map), port_map
 
