@@ -53,10 +53,19 @@ def test_collect_views_keeps_new_views_and_skips_bad_frames():
              centred_pose(board, 0.5, -0.3, 0.3, (-0.04, 0.02))]
     frames = [render_board(board, *p, seed=i) for i, p in enumerate(poses)] + [np.full((480, 640), 90, np.uint8)]
     key = keys.image("r1", "cam0")
-    with FakeBus() as bus:  # synchronous delivery: no frame is skipped, so the counts are exact
+    subscribed = threading.Event()
+
+    class Bus(FakeBus):
+        def subscribe(self, *a, **kw):
+            sub = super().subscribe(*a, **kw)
+            subscribed.set()
+            return sub
+
+    with Bus() as bus:  # synchronous delivery: no frame is skipped, so the counts are exact
         stop = threading.Event()
 
         def pub(k):
+            subscribed.wait(10)  # frames before the subscription would be lost, as on a real bus
             if k == 2:
                 bus.inject(key, b"\x93garbage", "application/msgpack;cabbage.Image.v1")
             hdr = Header(stamp_ns=time.time_ns(), frame_id="cam0", seq=k)
