@@ -531,6 +531,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
                         valley_rounds: int = 2, coarse_step_deg: float = 1.0,
                         valley_tau_px: float = 20.0, candidate_taus_px: tuple[float, ...] = (20.0, 10.0, 5.0),
                         final_taus_px: tuple[float, ...] = (10.0, 5.0, 3.0, 2.0), line_below_px: float = 3.0,
+                        final_restart_m: float = 0.01,
                         inlier_px: float = 3.0,
                         max_points: int = 20000, min_points: int = 100, seed: int = 0,
                         source: str = "initial guess") -> ExtrinsicResult:
@@ -540,7 +541,8 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     axis); from its ``n_starts`` best distinct rotations, a walk along the rotation-translation
     valley (translations within ``trans_range_m``); the ``n_refine`` best candidates refined in 6-DoF
     on ``candidate_taus_px`` and ranked by inlier share; the winner refined on every edge point over
-    ``final_taus_px``. Distances are truncated at each stage's tau; tau <= ``line_below_px`` uses the
+    ``final_taus_px``, then restarted ``final_restart_m`` either way along each valley axis, keeping
+    the solution with the most inliers. Distances are truncated at each stage's tau; tau <= ``line_below_px`` uses the
     point-to-line distance. Inliers are points within ``inlier_px`` of an image edge.
 
     Raises :class:`InitialGuessError` when fewer than ``min_points`` edge points project into the
@@ -654,6 +656,26 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     for tau in final_taus_px:
         x, res = refine(x, tau, pc0, max_iter=50)
         stages.append({"stage": f"tau {tau:g}px", "cost_px": float(np.mean(np.abs(res[0])))})
+
+    # 5) The valley is shallow near the end too: neighbouring minima a few millimetres apart along
+    #    it differ by a fraction of a percent of inliers. Restart the narrow stages from +-1 cm
+    #    along each axis of the valley and keep the solution with the most inliers.
+    def inliers(xx: np.ndarray) -> float:
+        return float((img.sample(project_points(transform(xx, pc0), camera), 2 * inlier_px) <= inlier_px).mean())
+
+    best_share = inliers(x)
+    wv0 = x[:3] * rot_unit - comp(x[3:] * t_unit)
+    for k in range(3 * (final_restart_m > 0)):
+        for sign in (-1.0, 1.0):
+            dt = x[3:] * t_unit
+            dt = dt + sign * final_restart_m * np.eye(3)[k]
+            xr = to_x(wv0, dt)
+            for tau in final_taus_px[1:]:
+                xr, rr = refine(xr, tau, pc0, max_iter=50)
+            share = inliers(xr)
+            if share > best_share:
+                x, res, best_share = xr, rr, share
+    stages.append({"stage": "restarts", "inliers": best_share})
 
     d = img.sample(project_points(transform(x, pc0), camera), 10 * inlier_px)
     inl = d <= inlier_px
