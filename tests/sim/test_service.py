@@ -1,5 +1,6 @@
 """The truth publisher as a real process on a real Zenoh session."""
 
+import itertools
 import time
 
 import numpy as np
@@ -23,7 +24,7 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
         with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
             bus.subscribe(keys.sim_truth("r7"), SimTruth, got.append, mode="fifo")
             end = time.monotonic() + 40
-            while len(got) < 3 and time.monotonic() < end and proc.poll() is None:
+            while len(got) < 4 and time.monotonic() < end and proc.poll() is None:
                 time.sleep(0.1)
     finally:
         proc.terminate()
@@ -38,8 +39,14 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
     assert len(m.plants) > 10 and m.info["seed"] == 2
     boxed = [p for p in m.plants if p.box is not None]
     assert boxed and all(0 <= p.occluded <= 1 for p in boxed)
-    # Two messages, one robot motion: LiDAR-frame heads move back by speed x dt (0.5 m/s default).
-    a, b = got[-2], got[-1]
-    dt = (b.header.stamp_ns - a.header.stamp_ns) * 1e-9
-    pa, pb = np.array(a.plants[0].head_lidar), np.array(b.plants[0].head_lidar)
-    assert np.linalg.norm(pb - pa) == pytest.approx(0.5 * dt, rel=1e-6)
+    # Consecutive messages, one robot motion: LiDAR-frame heads move back by speed x dt (0.5 m/s
+    # default), except across the field's end, where the robot starts over (seen in robot_xy).
+    moved = 0
+    for a, b in itertools.pairwise(got):
+        dt = (b.header.stamp_ns - a.header.stamp_ns) * 1e-9
+        if b.info["robot_xy"][0] - a.info["robot_xy"][0] < 0:
+            continue  # wrapped around
+        pa, pb = np.array(a.plants[0].head_lidar), np.array(b.plants[0].head_lidar)
+        assert np.linalg.norm(pb - pa) == pytest.approx(0.5 * dt, rel=1e-6)
+        moved += 1
+    assert moved >= 1
