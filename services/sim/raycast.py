@@ -144,7 +144,7 @@ def check_rays(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def intersect_heightfield(
-    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.025, max_steps: int = 48, refine: int = 4
+    hf: HeightField, o: np.ndarray, d: np.ndarray, step_m: float = 0.03, max_steps: int = 48, refine: int = 3
 ) -> np.ndarray:
     """Distance along each unit ray to its first crossing of the soil; NaN where it never meets it.
 

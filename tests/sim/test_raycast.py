@@ -168,3 +168,18 @@ def test_outline_points_are_on_the_ellipsoid_and_the_view_rays_graze_it():
     sight = X.reshape(-1, 3) - eye
     sight /= np.linalg.norm(sight, axis=1, keepdims=True)
     assert np.abs((n * sight).sum(1)).max() < 1e-9
+
+
+def test_coarse_soil_march_agrees_with_a_fine_reference_on_clods(small_sim):
+    """The default march (3 cm steps, local bounds, bisection, secant) against 2 mm steps on a
+    field of clods: sub-millimetre except the rare ray that grazes a bump between two samples."""
+    from services.lidar.virtual import rosette_directions
+    from services.sim.geometry import rotate
+
+    hf = small_sim.scene.hf
+    d = rotate(rosette_directions(np.arange(20000) * 1e-5), small_sim.kin.R_world_lidar)
+    o = small_sim.kin.lidar_origin(0.5)
+    ref = intersect_heightfield(hf, o, d, step_m=0.002, max_steps=400, refine=12)
+    err = np.abs(intersect_heightfield(hf, o, d) - ref)
+    assert np.isfinite(err).all()
+    assert np.percentile(err, 99) < 5e-4 and (err > 0.005).mean() < 1e-3
