@@ -65,10 +65,14 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         raise SystemExit(f"--split {args.split!r}: want three numbers, e.g. 0.8,0.1,0.1")
     with Progress() as prog:
         task = prog.add_task("rendering", total=args.n)
-        summary = generate_dataset(args.out, args.n, seed=args.seed, imgsz=args.imgsz, stage_classes=args.stages,
-                                   frames_per_scene=args.frames_per_scene, split=split,
-                                   min_visible_px=args.min_visible_px, max_occluded=args.max_occluded,
-                                   progress=lambda k: prog.advance(task, k))
+        try:
+            summary = generate_dataset(args.out, args.n, seed=args.seed, imgsz=args.imgsz, stage_classes=args.stages,
+                                       frames_per_scene=args.frames_per_scene, split=split,
+                                       min_visible_px=args.min_visible_px, max_occluded=args.max_occluded,
+                                       progress=lambda k: prog.advance(task, k))
+        except ValueError as exc:  # bad arguments (named in the message)
+            print(f"cabbage sim dataset: {exc}")
+            return 2
     table = Table(title=f"boxes per stage ({args.out})")
     table.add_column("split")
     table.add_column("images", justify="right")

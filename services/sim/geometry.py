@@ -78,9 +78,11 @@ class Pose:
     origin: np.ndarray
 
     def to_sensor(self, p_world: np.ndarray) -> np.ndarray:
+        """World points (..., 3) into this sensor's frame."""
         return unrotate(p_world - self.origin, self.R)
 
     def to_world(self, p_sensor: np.ndarray) -> np.ndarray:
+        """Sensor-frame points (..., 3) into the world."""
         return rotate(p_sensor, self.R) + self.origin
 
 
@@ -128,9 +130,11 @@ class RigKinematics:
         return np.concatenate([xy, np.zeros(xy.shape[:-1] + (1,))], axis=-1) + self._mount
 
     def lidar_pose(self, t_s: float) -> Pose:
+        """LiDAR pose in the world at scene time ``t_s``."""
         return Pose(R=self._R_world_lidar, origin=self.lidar_origin(t_s))
 
     def camera_pose(self, t_s: float) -> Pose:
+        """Camera pose (optical axes) in the world at scene time ``t_s``."""
         return Pose(R=self._R_world_cam, origin=self.lidar_origin(t_s) + self._cam_offset_world)
 
     @property
