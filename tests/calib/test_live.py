@@ -147,3 +147,40 @@ def test_cli_check_from_live_sync_stream_over_zenoh(tmp_path):
     img = cv2.imread(str(out))
     assert img.shape == (100, 200, 3)
     assert (img[50, 100] != 60).any()  # the point on the optical axis was drawn
+
+
+def test_cli_intrinsics_from_live_camera_over_zenoh(tmp_path):
+    """`cabbage calib intrinsics --from-key` in its own process, views streamed as JPEG over Zenoh."""
+    from services.fusion.calib_io import read_camera_info
+    from shared.bus import ZenohBus
+    from shared.testing import REPO, free_port, peer_env, peer_settings
+    from tests.calib.boards import K_TRUE, view_set
+
+    board = Board(8, 6, 0.03)
+    frames = view_set(board)
+    port = free_port()
+    key = keys.image("r8", "cam0")
+    with ZenohBus.open(peer_settings(listen_port=port)) as bus:
+        pub = bus.publisher(key, Image)
+        stop = threading.Event()
+
+        def send(k):
+            hdr = Header(stamp_ns=time.time_ns(), frame_id="cam0", seq=k)
+            pub.put(Image.from_bgr(frames[k % len(frames)], hdr, encoding="jpeg", quality=95))
+
+        th = _publish_in_thread(send, 0.1, stop)
+        try:
+            out = tmp_path / "camera.yaml"
+            proc = subprocess.run(
+                [sys.executable, "-m", "shared.cli", "calib", "intrinsics", "--from-key", "--robot", "r8",
+                 "--cam", "cam0", "--board", "8x6", "--square", "0.03", "--views", "5", "--timeout", "40",
+                 "--out", str(out)],
+                cwd=REPO, env=peer_env(connect_ports=(port,)), capture_output=True, text=True, timeout=90,
+                check=False)
+        finally:
+            stop.set()
+            th.join()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "5 kept" in proc.stdout
+    ci = read_camera_info(out)
+    assert abs(ci.fx - K_TRUE[0, 0]) < 6 and abs(ci.cx - K_TRUE[0, 2]) < 6
