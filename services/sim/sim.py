@@ -44,9 +44,15 @@ class RayHits:
 def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
     """Exact first hits of world-frame rays with the soil and every ellipsoid (no noise)."""
     o, d = check_rays(origins, dirs)
-    t_g = intersect_heightfield(scene.hf, o, d)
-    t_e, ell = intersect_ellipsoids(scene.ell, o, d, t_max=t_g)
-    on_ell = ell >= 0
+    t_e, ell = intersect_ellipsoids(scene.ell, o, d)
+    # A ray that meets a part above the highest soil cannot have met the soil before it: march the
+    # soil only for the other rays (a third fewer in a crop at heading).
+    above = (ell >= 0) & (o[:, 2] + np.nan_to_num(t_e) * d[:, 2] > scene.hf.zmax)
+    t_g = np.full(len(d), np.nan)
+    rest = ~above
+    if rest.any():
+        t_g[rest] = intersect_heightfield(scene.hf, o[rest], d[rest])
+    on_ell = (ell >= 0) & ~(t_g < t_e)
     t = np.where(on_ell, t_e, t_g)
     owner = np.where(on_ell, scene.ell.owner[np.maximum(ell, 0)], np.where(np.isfinite(t_g), GROUND, NO_HIT))
     p = o + np.nan_to_num(t)[:, None] * d
