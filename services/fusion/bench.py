@@ -243,24 +243,24 @@ def speed_scene(n_points: int = 10_000, n_boxes: int = 20, seed: int = 0):
 
 
 def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict[str, float]:
-    """Median ms per frame of both methods, interleaved in one run, and robust / paper."""
+    """Median ms per frame of both methods, alternating in one run, and robust / paper."""
     pts, boxes, cam, ext = speed_scene(n_points, n_boxes)
     cfg_p, cfg_r = FusionConfig(method="paper"), FusionConfig()
     tp, tr, cp, cr = [], [], [], []
     for _ in range(10):  # warm caches and numpy's dispatch
         fuse_paper(pts, boxes, cam, ext, cfg_p)
         fuse_robust(pts, boxes, cam, ext, cfg_r)
-    # wall time and this thread's CPU time: on a shared machine the CPU time is the steadier one
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fuse_paper(pts, boxes, cam, ext, cfg_p)
-        t1, c1 = time.perf_counter(), time.thread_time()
-        fuse_robust(pts, boxes, cam, ext, cfg_r)
-        t2, c2 = time.perf_counter(), time.thread_time()
-        tp.append(t1 - t0)
-        tr.append(t2 - t1)
-        cp.append(c1 - c0)
-        cr.append(c2 - c1)
+    # Alternating blocks of 10 calls, so neither method runs with the other's arrays in the
+    # caches (the paper's (N, B) masks alone are megabytes); wall time and this thread's CPU time,
+    # the steadier of the two on a shared machine.
+    block = 10
+    for _ in range(max(1, repeats // block)):
+        for fn, cfg, wall, cpu in ((fuse_paper, cfg_p, tp, cp), (fuse_robust, cfg_r, tr, cr)):
+            for _ in range(block):
+                t0, c0 = time.perf_counter(), time.thread_time()
+                fn(pts, boxes, cam, ext, cfg)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
     med = lambda v: float(np.median(v)) * 1e3
     return {"points": len(pts), "boxes": len(boxes), "paper_ms": med(tp), "robust_ms": med(tr),
             "ratio": med(tr) / med(tp), "paper_cpu_ms": med(cp), "robust_cpu_ms": med(cr),

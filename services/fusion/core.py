@@ -447,15 +447,18 @@ def fuse_robust(
     near = np.flatnonzero((lat2 <= tan2 * s * s) & (s > 0))
     if near.size == 0:
         return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
-    bi, s, lat2, q, d = bi[near], s[near], lat2[near], q[:, near], d[:, near]
-    # what a box had near its ray, reported as n_points where it ends up without a range
-    res.n_points[live] = np.bincount(bi, minlength=nb)
     # lateral offsets: x and y of q - s d, linear coordinates on the plane across the ray (d_z > 0)
     lx = q[0] - s * d[0]
     ly = q[1] - s * d[1]
-    # nearest dense cluster along the ray: sort by (box, depth), split at depth gaps
-    order = np.lexsort((s, bi))
-    bi, s, lat2, lx, ly = bi[order], s[order], lat2[order], lx[order], ly[order]
+    # One (5, M) array so that each selection below is one gather, not five; sorting by
+    # box + depth / (largest depth + 1) orders the pairs by (box, depth) in one argsort.
+    F = np.stack([bi + s / (float(s.max()) + 1.0), s, lat2, lx, ly])[:, near]
+    F = F[:, np.argsort(F[0])]
+    bi = F[0].astype(np.int64)
+    s, lat2, lx, ly = F[1], F[2], F[3], F[4]
+    # what a box had near its ray, reported as n_points where it ends up without a range
+    res.n_points[live] = np.bincount(bi, minlength=nb)
+    # nearest dense cluster along the ray: split at depth gaps
     new_seg = np.ones(s.size, bool)
     new_seg[1:] = (bi[1:] != bi[:-1]) | ((s[1:] - s[:-1]) > config.cluster_gap_m)
     seg_start = np.flatnonzero(new_seg)
