@@ -105,8 +105,8 @@ class CameraRenderer:
         nrng = np.random.default_rng(np.random.SeedSequence([scene.config.seed, 7]))
         self._noise = np.clip(128 + _NOISE_SIGMA0 * nrng.standard_normal((H + 32, W + 32, 3)), 0, 255).astype(np.uint8)
         # Gain maps around 128 = 1.0: lens vignetting (cos^2 of the off-axis angle, a lens that
-        # half-corrects the natural cos^4) and slow patches of light (thin cloud), of which each
-        # frame takes its own window.
+        # half-corrects the natural cos^4), and slow patches of light (thin cloud) with a fine grain,
+        # a larger field of which each frame shows a window that drifts with scene time.
         yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
         cos2 = 1.0 / (1.0 + ((xx - self.K.cx) / self.K.fx) ** 2 + ((yy - self.K.cy) / self.K.fy) ** 2)
         self._vignette = cv2.merge([np.clip(cos2 * 128 / cos2.max(), 0, 255).astype(np.uint8)] * 3)
