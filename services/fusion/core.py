@@ -190,10 +190,8 @@ def _box_status(boxes: np.ndarray, width: int, height: int) -> tuple[list[str], 
     """Status per box before any point is looked at, and the boxes clipped to the image."""
     finite = np.isfinite(boxes).all(axis=1)
     ordered = finite & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])  # no area: a bad box
-    clipped = boxes.copy()
-    clipped[~finite] = 0.0
-    clipped[:, [0, 2]] = np.clip(clipped[:, [0, 2]], 0, width)
-    clipped[:, [1, 3]] = np.clip(clipped[:, [1, 3]], 0, height)
+    # min/max rather than np.clip, whose fixed cost dominates at a few dozen boxes
+    clipped = np.minimum(np.maximum(np.where(finite[:, None], boxes, 0.0), 0.0), [width, height, width, height])
     inside = (clipped[:, 2] > clipped[:, 0]) & (clipped[:, 3] > clipped[:, 1])
     status = [
         STATUS_BAD_BOX if not o else (STATUS_OUTSIDE if not i else STATUS_OK)
