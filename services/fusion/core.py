@@ -350,7 +350,7 @@ def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, front: np.ndarray, sb: np.ndar
     image (NaN and inf included) fall in no cell.
     """
     g = GRID_PX
-    while (width // g + 1) * (height // g + 1) >= np.iinfo(np.int16).max:  # very large images
+    while (width // g + 1) * (height // g + 1) >= 32767:  # cells must fit int16; very large images
         g *= 2
     ncol = width // g + 1
     nrow = height // g + 1
