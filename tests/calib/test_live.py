@@ -184,3 +184,44 @@ def test_cli_intrinsics_from_live_camera_over_zenoh(tmp_path):
     assert "5 kept" in proc.stdout
     ci = read_camera_info(out)
     assert abs(ci.fx - K_TRUE[0, 0]) < 6 and abs(ci.cx - K_TRUE[0, 2]) < 6
+
+
+@pytest.mark.slow
+def test_cli_extrinsics_from_live_keys_over_zenoh(tmp_path, sim_data):
+    """`cabbage calib extrinsics --from-key`: the simulator's cloud streamed as 0.1 s frames and its
+    camera frame, over Zenoh, into the command in another process; the result meets the spec."""
+    from services.calib.extrinsics import rotation_angle_deg
+    from services.fusion.calib_io import read_extrinsic
+    from shared.bus import ZenohBus
+    from shared.testing import REPO, free_port, peer_env, peer_settings
+
+    d = sim_data
+    write_camera_info(tmp_path / "camera.yaml", d.camera)
+    write_extrinsic(tmp_path / "init.yaml", d.init)
+    frames = np.array_split(d.xyz, 100)  # 10,000 points a frame, as the Mid-40 at 10 Hz
+    port = free_port()
+    with ZenohBus.open(peer_settings(listen_port=port)) as bus:
+        cpub = bus.publisher(keys.cloud("r9", "lidar0"), PointCloud)
+        ipub = bus.publisher(keys.image("r9", "cam0"), Image)
+        stop = threading.Event()
+
+        def send(k):
+            cpub.put(_cloud(frames[k % len(frames)], k))
+            if k % 10 == 0:
+                ipub.put(Image.from_bgr(d.image, Header(stamp_ns=time.time_ns(), frame_id="cam0", seq=k)))
+
+        th = _publish_in_thread(send, 0.01, stop)
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-m", "shared.cli", "calib", "extrinsics", "--from-key", "--robot", "r9",
+                 "--lidar", "lidar0", "--cam", "cam0", "--seconds", "3", "--camera", str(tmp_path / "camera.yaml"),
+                 "--init", str(tmp_path / "init.yaml"), "--out", str(tmp_path / "ext.yaml")],
+                cwd=REPO, env=peer_env(connect_ports=(port,)), capture_output=True, text=True, timeout=240,
+                check=False)
+        finally:
+            stop.set()
+            th.join()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    est = read_extrinsic(tmp_path / "ext.yaml")
+    assert rotation_angle_deg(est.R @ d.truth.R.T) < 0.2, proc.stdout
+    assert np.linalg.norm(est.t - d.truth.t) < 0.02, proc.stdout
