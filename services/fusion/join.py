@@ -7,7 +7,8 @@ Everything that cannot be joined is counted by reason, never silently lost:
 
 ``late``        detections for a frame already evicted (older than every frame held)
 ``expired``     detections whose frame did not arrive within ``max_wait_ns``
-``duplicate``   a second detections message for the same frame from the same detector instance
+``duplicate``   a second detections message for a frame (a detector replica that took the frame
+                over from a slow one, or a re-publish): the first one is fused, once
 ``overflow``    detections pushed out of a full pending list (``max_pending``)
 ``frames_unused`` frames evicted without any detections joined to them
 """
@@ -15,7 +16,7 @@ Everything that cannot be joined is counted by reason, never silently lost:
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 F = TypeVar("F")
@@ -26,7 +27,6 @@ D = TypeVar("D")
 class _Held(Generic[F]):
     frame: F
     joined: int = 0
-    instances: set[str] = field(default_factory=set)
 
 
 class FrameJoiner(Generic[F, D]):
@@ -67,7 +67,7 @@ class FrameJoiner(Generic[F, D]):
             self._evicted_below = old_id if self._evicted_below is None else max(self._evicted_below, old_id)
         for key in [k for k in self._pending if k[0] == frame_id]:
             dets, _ = self._pending.pop(key)
-            pair = self._join(frame_id, key[1], dets)
+            pair = self._join(frame_id, dets)
             if pair is not None:
                 out.append(pair)
         return out
@@ -76,7 +76,7 @@ class FrameJoiner(Generic[F, D]):
         """Join detections to their frame now, hold them for a bounded wait, or count them late."""
         self.expire(now_ns)
         if frame_id in self._frames:
-            pair = self._join(frame_id, instance, dets)
+            pair = self._join(frame_id, dets)
             return [] if pair is None else [pair]
         if self._evicted_below is not None and frame_id <= self._evicted_below:
             self.counts["late"] += 1
@@ -100,12 +100,11 @@ class FrameJoiner(Generic[F, D]):
         self.counts["expired"] += n
         return n
 
-    def _join(self, frame_id: int, instance: str, dets: D) -> tuple[F, D] | None:
+    def _join(self, frame_id: int, dets: D) -> tuple[F, D] | None:
         held = self._frames[frame_id]
-        if instance in held.instances:
+        if held.joined:  # one Objects message per frame, whoever detected it first
             self.counts["duplicate"] += 1
             return None
-        held.instances.add(instance)
         held.joined += 1
         self.counts["joined"] += 1
         return held.frame, dets

@@ -47,9 +47,9 @@ def test_joiner_bounded_wait_late_duplicate_and_unused_are_counted():
     j = FrameJoiner(max_frames=2, max_wait_ns=100, max_pending=2)
     assert j.add_detections(5, "a", "d5", now_ns=0) == []  # frame 5 not here yet: waits
     assert j.add_frame(5, "f5", now_ns=50) == [("f5", "d5")]  # arrives within the wait
-    assert j.add_detections(5, "a", "again", now_ns=60) == []  # same instance, same frame
-    assert j.counts["duplicate"] == 1
-    assert j.add_detections(5, "b", "d5b", now_ns=61) == [("f5", "d5b")]  # another instance: fused too
+    assert j.add_detections(5, "a", "again", now_ns=60) == []  # same frame again
+    assert j.add_detections(5, "b", "d5b", now_ns=61) == []  # another replica took it over: one result
+    assert j.counts["duplicate"] == 2
     j.add_detections(9, "a", "d9", now_ns=70)
     j.expire(now_ns=171)  # frame 9 never came
     assert j.counts["expired"] == 1
