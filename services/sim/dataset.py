@@ -130,7 +130,7 @@ def generate_dataset(out: str | Path, n: int, seed: int = 0, imgsz: int | None =
             (out / "labels" / which / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
             labelled = {b.plant for b in boxes}
             truth = [dict(t_, stage_name=sim.scene.plants[t_["id"]].stage_name, labelled=t_["id"] in labelled)
-                     for t_ in sim.truth(t, fr.boxes) if t_["box"] is not None]
+                     for t_ in sim.truth(t, fr.boxes, renderer.K) if t_["box"] is not None]
             weeds = int(len(np.unique(fr.ids[fr.ids > 0])) - len(fr.boxes))
             summary.weeds_in_view += max(weeds, 0)
             doc = {"image": f"images/{which}/{name}.jpg", "t_s": t, "width": W, "height": H,

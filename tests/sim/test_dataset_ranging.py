@@ -28,6 +28,15 @@ def test_dataset_is_yolo_and_matches_its_truth(tmp_path):
         truth = json.loads((tmp_path / "truth" / img.parent.name / f"{img.stem}.json").read_text())
         assert truth["width"] == 320
         assert len(lab) == sum(p["labelled"] for p in truth["plants"])
+        # Truth points are in this image's pixels: the box-centre ray hit projects to the box centre.
+        from services.sim.config import CameraIntrinsics
+
+        K = CameraIntrinsics(**truth["intrinsics"])
+        for p in truth["plants"]:
+            if p["ray_hit_cam"] is not None:
+                x0, y0, x1, y1 = p["box"]
+                np.testing.assert_allclose(project(np.array(p["ray_hit_cam"]), K), [(x0 + x1) / 2, (y0 + y1) / 2],
+                                           atol=0.02)
         n_boxes += len(lab)
     assert n_boxes == sum(sum(c.values()) for c in summary.boxes.values())
     assert json.loads((tmp_path / "summary.json").read_text())["images"] == dict(summary.images)
