@@ -65,7 +65,8 @@ def bench_extrinsics(seconds: float, scene_seed: int, init_seeds: list[int], ang
                      "rot_err_deg": rotation_angle_deg(res.extrinsic.R @ data.truth.R.T),
                      "trans_err_m": float(np.linalg.norm(res.extrinsic.t - data.truth.t)),
                      "residual_px": res.residual_px, "inliers": res.inlier_fraction,
-                     "confidence": res.confidence, "seconds": dt})
+                     "confidence": res.confidence, "spread_deg": res.spread_rot_deg,
+                     "spread_m": res.spread_t_m, "seconds": dt})
     return scene, rows
 
 
@@ -95,12 +96,12 @@ def run(args) -> int:
               f"image edges {scene['image_edges_s']:.2f} s")
     t = Table(title=f"extrinsics from guesses {args.init_deg:g} deg and {100 * args.init_m:g} cm off")
     for c in ("guess", "rotation err deg", "translation err cm", "residual px", "inliers %", "confidence",
-              "seconds"):
+              "spread deg / cm", "seconds"):
         t.add_column(c, justify="right")
     for r in rows:
         t.add_row(str(r["init_seed"]), f"{r['rot_err_deg']:.3f}", f"{100 * r['trans_err_m']:.2f}",
                   f"{r['residual_px']:.3f}", f"{100 * r['inliers']:.1f}", f"{r['confidence']:.3f}",
-                  f"{r['seconds']:.1f}")
+                  f"{r['spread_deg']:.3f} / {100 * r['spread_m']:.2f}", f"{r['seconds']:.1f}")
     con.print(t)
     con.print(f"worst: {max(r['rot_err_deg'] for r in rows):.3f} deg, "
               f"{100 * max(r['trans_err_m'] for r in rows):.2f} cm; median time "

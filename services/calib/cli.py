@@ -143,7 +143,8 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
                 json.dump({"residual_px": result.residual_px, "rms_px": result.rms_px,
                            "inlier_fraction": result.inlier_fraction, "contrast": result.contrast,
                            "confidence": result.confidence, "sigma_rot_deg": result.sigma_rot_deg.tolist(),
-                           "sigma_t_m": result.sigma_t_m.tolist(), "n_edges": result.n_edges,
+                           "sigma_t_m": result.sigma_t_m.tolist(), "spread_rot_deg": result.spread_rot_deg,
+                           "spread_t_m": result.spread_t_m, "n_edges": result.n_edges,
                            "seconds": elapsed, "stages": result.stages}, fh, indent=1)
     except _errors() as exc:
         return _fail(exc)

@@ -429,6 +429,8 @@ class ExtrinsicResult:
     sigma_t_m: np.ndarray  # formal 1-sigma of the translation along camera x, y, z
     n_edges: int  # 3D edge points in view at the start
     coarse_rotation_deg: float  # size of the rotation the coarse search applied
+    spread_rot_deg: float = 0.0  # largest rotation between the result and any restart within
+    spread_t_m: float = 0.0  # spread_share of its inlier share (and the same for translation)
     stages: list[dict] = field(default_factory=list)
 
     def summary(self) -> str:
@@ -442,6 +444,8 @@ class ExtrinsicResult:
              f"contrast {self.contrast:.3f}, confidence {self.confidence:.3f}"),
             "formal sigma: rotation " + " ".join(f"{s:.4f}" for s in self.sigma_rot_deg) + " deg, translation "
             + " ".join(f"{100 * s:.3f}" for s in self.sigma_t_m) + " cm (camera x y z)",
+            (f"restarts fitting almost as well lie within {self.spread_rot_deg:.3f} deg and "
+             f"{100 * self.spread_t_m:.2f} cm of the result"),
         ])
 
 
@@ -531,7 +535,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
                         valley_rounds: int = 2, coarse_step_deg: float = 1.0,
                         valley_tau_px: float = 20.0, candidate_taus_px: tuple[float, ...] = (20.0, 10.0, 5.0),
                         final_taus_px: tuple[float, ...] = (10.0, 5.0, 3.0, 2.0), line_below_px: float = 3.0,
-                        final_restart_m: float = 0.01,
+                        final_restart_m: float = 0.01, spread_share: float = 0.002,
                         inlier_px: float = 3.0,
                         max_points: int = 20000, min_points: int = 100, seed: int = 0,
                         source: str = "initial guess") -> ExtrinsicResult:
@@ -542,7 +546,8 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     valley (translations within ``trans_range_m``); the ``n_refine`` best candidates refined in 6-DoF
     on ``candidate_taus_px`` and ranked by inlier share; the winner refined on every edge point over
     ``final_taus_px``, then restarted ``final_restart_m`` either way along each valley axis, keeping
-    the solution with the most inliers. Distances are truncated at each stage's tau; tau <= ``line_below_px`` uses the
+    the solution with the most inliers; restarts within ``spread_share`` of its inlier share give
+    the reported spread. Distances are truncated at each stage's tau; tau <= ``line_below_px`` uses the
     point-to-line distance. Inliers are points within ``inlier_px`` of an image edge.
 
     Raises :class:`InitialGuessError` when fewer than ``min_points`` edge points project into the
@@ -664,6 +669,7 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
         return float((img.sample(project_points(transform(xx, pc0), camera), 2 * inlier_px) <= inlier_px).mean())
 
     best_share = inliers(x)
+    sols = [(best_share, x)]
     wv0 = x[:3] * rot_unit - comp(x[3:] * t_unit)
     for k in range(3 * (final_restart_m > 0)):
         for sign in (-1.0, 1.0):
@@ -673,9 +679,16 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
             for tau in final_taus_px[1:]:
                 xr, rr = refine(xr, tau, pc0, max_iter=50)
             share = inliers(xr)
+            sols.append((share, xr))
             if share > best_share:
                 x, res, best_share = xr, rr, share
-    stages.append({"stage": "restarts", "inliers": best_share})
+    # How far apart the solutions are that fit (almost) as well as the best: an honest measure of
+    # how flat the valley is here, where the formal sigma assumes independent edge errors.
+    near = [xs for share, xs in sols if share >= best_share - spread_share]
+    Rx = rotvec_to_matrix(x[:3] * rot_unit)
+    spread_rot = max(rotation_angle_deg(rotvec_to_matrix(xs[:3] * rot_unit) @ Rx.T) for xs in near)
+    spread_t = max(float(np.linalg.norm((xs[3:] - x[3:]) * t_unit)) for xs in near)
+    stages.append({"stage": "restarts", "inliers": best_share, "near_best": len(near)})
 
     d = img.sample(project_points(transform(x, pc0), camera), 10 * inlier_px)
     inl = d <= inlier_px
@@ -708,4 +721,4 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     est = Extrinsic(R, t, init.parent_frame, init.child_frame)
     return ExtrinsicResult(est, init, residual, rms, inlier_fraction, contrast, inlier_fraction * contrast,
                            np.asarray(sig_r), np.asarray(sig_t), n_vis,
-                           float(np.degrees(np.linalg.norm(np.radians(grid[best])))), stages)
+                           float(np.degrees(np.linalg.norm(np.radians(grid[best])))), spread_rot, spread_t, stages)

@@ -94,6 +94,8 @@ def test_sim_field_recovers_extrinsic_from_3deg_5cm(sim_data):
     assert dt < 0.02, res.summary()
     assert res.inlier_fraction > 0.6 and 0.3 < res.confidence <= 1.0
     assert res.residual_px < 2.0
+    # the spread of near-equal restarts bounds the error in practice: it must be reported and small
+    assert 0.0 <= res.spread_rot_deg < 0.2 and 0.0 <= res.spread_t_m < 0.02
 
 
 def test_guess_looking_away_is_refused(sim_data):
