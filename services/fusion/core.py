@@ -299,20 +299,21 @@ def fuse_paper(
     cosang = (p @ r.T) / np.where(valid, rng, 1.0)[:, None]  # (N, B)
     in_cone = (cosang >= np.cos(np.radians(config.cone_deg))) & valid[:, None]
     res.stats.points_projected = int(valid.sum())
-    # 4. mean +- 1 sigma of the kept ranges (population sigma, as numpy's default)
+    # 4. mean +- 1 sigma of the kept ranges (population sigma, as numpy's default). Two passes
+    # (deviations from the mean), not E[r^2] - E[r]^2, which cancels to 0 when the spread is tiny
+    # against the range and would then drop every point.
     w = in_cone.astype(np.float64)
     n1 = w.sum(axis=0)
-    s1 = rng @ w
-    s2 = (rng * rng) @ w
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean1 = s1 / n1
-        std1 = np.sqrt(np.maximum(s2 / n1 - mean1 * mean1, 0.0))
-    keep = in_cone & (np.abs(rng[:, None] - mean1[None, :]) <= std1[None, :] + 1e-12)
+        mean1 = (rng @ w) / n1
+        dev = np.abs(rng[:, None] - mean1[None, :])  # (N, B)
+        std1 = np.sqrt(((dev * dev) * w).sum(axis=0) / n1)
+    keep = in_cone & (dev <= std1[None, :])
     w2 = keep.astype(np.float64)
     n2 = w2.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         d = (rng @ w2) / n2
-        var2 = np.maximum(((rng * rng) @ w2) / n2 - d * d, 0.0)
+        var2 = (np.square(rng[:, None] - d[None, :]) * w2).sum(axis=0) / n2
     # 5. fewer than min_points: no position
     good = n2 >= config.min_points
     # 6. position = mean range times the direction

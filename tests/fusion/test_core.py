@@ -108,10 +108,16 @@ def test_rotation_only_ray_misses_its_cone_with_a_baseline(baseline, distance):
     ext = sy.rig_extrinsic(baseline)
     truth = np.array([distance, 0.03, -0.02])
     tg = sy.ranging_target(truth, 0.05, CAM, ext)
-    u, v = (tg.box[0] + tg.box[2]) / 2, (tg.box[1] + tg.box[3]) / 2
-    r = lidar_dir_of_pixel(u, v, ext)
-    err_deg = np.degrees(np.arccos(r @ truth / np.linalg.norm(truth)))
+    # a unit shell of points all around the LiDAR: the paper's answer is then its direction itself
+    shell = sy.scan_directions(200_000, np.random.default_rng(3)).astype(np.float32)
+    r = fuse_paper(shell, tg.box[None], CAM, ext, PAPER).position_lidar[0]
+    err_deg = np.degrees(np.arccos(r @ truth / (np.linalg.norm(r) * np.linalg.norm(truth))))
     assert err_deg > 1.0  # atan(0.05 / 2) = 1.43 degrees is the smallest case
+    # and from the camera centre the same steps point at the target
+    ray = fuse_paper(shell + ext.camera_centre_lidar.astype(np.float32), tg.box[None], CAM, ext,
+                     FusionConfig(method="paper", paper_true_ray=True)).position_lidar[0] - ext.camera_centre_lidar
+    to_target = truth - ext.camera_centre_lidar
+    assert np.degrees(np.arccos(ray @ to_target / (np.linalg.norm(ray) * np.linalg.norm(to_target)))) < 0.05
 
 
 def test_baseline_costs_the_paper_and_not_ours():
