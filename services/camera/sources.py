@@ -8,14 +8,14 @@
 ``gst:<pipeline>`` or ``... ! ...``   GStreamer pipeline (needs OpenCV built with GStreamer)
 ``file:<path>`` or ``<path>.mp4``     video file, paced at its own frame rate (``?fps=`` overrides)
 ``folder:<dir>`` or ``<dir>``         sorted image files at ``?fps=`` (default 10), ``&loop=1``
-``sim://<name>?fps=5&scale=1``        the field simulator's camera (``sim_source``)
+``sim://field?fps=10&scale=1``        the field simulator's camera (``services.sim.camera``)
 ====================================  ==============================================================
 
 A source returns ``Frame(bgr, stamp_ns, index)`` from ``read()``: the host time of capture, taken
 right after the grab. Finite sources return ``None`` at their end. ``ReopeningSource`` wraps any
 opener so that a device that disappears is reopened with exponential backoff.
 
-Every source, the simulator's included (:mod:`services.camera.sim_source`), satisfies the small
+Every source, the simulator's included (:mod:`services.sim.camera`), satisfies the small
 :class:`FrameSource` protocol.
 """
 
@@ -367,9 +367,9 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
     kind = source_kind(url)
     scheme = _scheme(url)
     if kind == "sim":
-        from services.camera.sim_source import open_sim_source  # lazy: pulls in the simulator
+        from services.sim.camera import open_camera_source  # lazy: pulls in the simulator
 
-        return open_sim_source(url, fps=fps)
+        return open_camera_source(url)
     if kind == "stream":
         return OpenCVSource(url, url, live=True, api=cv2.CAP_FFMPEG)
     if kind == "gst":

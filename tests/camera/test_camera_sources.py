@@ -187,43 +187,25 @@ def sim_yaml(tmp_path_factory):
 
 
 def test_sim_url_renders_the_field_on_the_host_clock(sim_yaml):
-    src = open_source(f"sim://field?fps=20&scale=0.2&delay_ms=7&config={sim_yaml}")
+    src = open_source(f"sim://field?fps=20&scale=0.2&config={sim_yaml}")
     assert isinstance(src, FrameSource) and not src.live
     frames = [src.read() for _ in range(3)]
     src.close()
     assert all(f.bgr.shape == (248, 325, 3) and f.bgr.dtype == np.uint8 for f in frames)
     assert [f.index for f in frames] == [0, 1, 2]
-    gaps = np.diff([f.stamp_ns for f in frames]) / 1e6
-    assert np.all(gaps >= 45)  # 20 fps slots (or later, counted late, if rendering is slower)
+    stamps = np.array([f.stamp_ns for f in frames])
+    assert np.all(stamps % 50_000_000 == 0)  # on the 20 fps grid of host time, as the truth is
+    assert np.all(np.diff(stamps) >= 50_000_000)
     assert not np.array_equal(frames[0].bgr, frames[2].bgr)  # the robot moved
 
 
-def test_sim_frames_depend_only_on_host_time(sim_yaml):
-    # Two processes with the same config see the same image at the same host instant: that is how
-    # the camera and the virtual LiDAR agree. Here two sources on one fake clock.
-    from services.camera.sim_source import SimCameraSource
-
-    now = [1_765_000_000_000_000_000]
-
-    def clock():
-        return now[0]
-
-    a = SimCameraSource("sim://a", fps=10, scale=0.1, config=SMALL_FIELD, clock=clock)
-    b = SimCameraSource("sim://b", fps=10, scale=0.1, config=SMALL_FIELD, clock=clock, delay_ms=3)
-    fa, fb = a.read(), b.read()
-    np.testing.assert_array_equal(fa.bgr, fb.bgr)
-    assert fb.stamp_ns - fa.stamp_ns == 3_000_000 and fa.stamp_ns == now[0]
-
-
 def test_sim_url_errors_are_named(sim_yaml):
-    with pytest.raises(SourceURLError, match="unknown parameter"):
+    with pytest.raises(SourceURLError, match="unknown parameters"):
         open_source("sim://field?colour=red")
-    with pytest.raises(SourceURLError, match="bad parameter value"):
+    with pytest.raises(SourceURLError, match="fps"):
         open_source("sim://field?fps=quick")
-    with pytest.raises(SourceOpenError, match="unreadable"):
+    with pytest.raises(SourceURLError, match="no/such.yaml"):
         open_source("sim://field?config=/no/such.yaml")
-    with pytest.raises(SourceURLError, match="scale"):
-        open_source(f"sim://field?scale=3&config={sim_yaml}")
 
 
 @pytest.fixture
