@@ -216,6 +216,12 @@ def accuracy(scene: RangingScene, frames: tuple[int, ...] = (1, 10), config: Fus
     return summarise(accuracy_errors(scene, frames, config), baseline_m)
 
 
+def jitter_boxes(targets: list[TargetTruth], sigma_px: float, seed: int) -> list[TargetTruth]:
+    """The same targets with every box edge moved by Gaussian noise: a stand-in for detector error."""
+    rng = np.random.default_rng([seed, 77])
+    return [TargetTruth(t.id, t.truth_lidar, t.box + rng.normal(0.0, sigma_px, 4)) for t in targets]
+
+
 def format_rows(rows: list[Row], paper_meas: tuple[np.ndarray, np.ndarray] | None = None) -> str:
     head = f"{'method':<9} {'baseline':>8} {'frames':>6} {'MAE x':>7} {'MAE y':>7} {'MAE z':>7} {'max':>8} {'positioned':>10}"
     lines = [head, "-" * len(head)]
@@ -294,12 +300,16 @@ def run_bench(args: argparse.Namespace) -> int:
                 pooled: dict[tuple[str, int], list[np.ndarray]] = {}
                 for seed in args.seeds:  # the same 20 targets under fresh noise, errors pooled
                     scene = open_scene(args.scene, b, seed)
-                    targets = None if backend is None else scene.detector_targets(backend)
+                    targets = scene.targets() if backend is None else scene.detector_targets(backend)
+                    if args.box_jitter_px > 0:
+                        targets = jitter_boxes(targets, args.box_jitter_px, seed)
                     for k, e in accuracy_errors(scene, tuple(args.frames), targets=targets).items():
                         pooled.setdefault(k, []).append(e)
                 rows += summarise({k: np.concatenate(v) for k, v in pooled.items()}, b)
+            source = "truth" if backend is None else f"the detector {args.weights or '(shipped weights)'}"
+            jitter = f", each edge moved by N(0, {args.box_jitter_px:g} px)" if args.box_jitter_px > 0 else ""
             print(f"fusion accuracy, {args.scene} ranging scene: the paper's 20 targets x {len(args.seeds)} noise "
-                  f"seeds, boxes from {'truth' if backend is None else 'the detector ' + str(args.weights)}")
+                  f"seeds, boxes from {source}{jitter}")
             print(format_rows(rows, paper_targets()))
         if not args.accuracy_only:
             s = speed(args.points, args.boxes, args.repeats)

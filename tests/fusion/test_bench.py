@@ -63,3 +63,12 @@ def test_simulator_ranging_scene_plugs_in():
     assert by["robust"].positioned == 1.0 and np.all(by["robust"].mae_mm < 10)
     # the rotation-only cone passes beside the 6 cm heads: nothing, or something far behind
     assert by["paper"].positioned < 1.0 or by["paper"].mae_mm[0] > 100
+
+
+def test_box_jitter_moves_boxes_not_truth():
+    from services.fusion.bench import jitter_boxes
+
+    targets = SyntheticRanging(baseline_m=0.08, truths=TRUTHS).targets()
+    moved = jitter_boxes(targets, 3.0, seed=0)
+    d = np.array([m.box - t.box for m, t in zip(moved, targets)])
+    assert 1.0 < d.std() < 6.0 and all(np.array_equal(m.truth_lidar, t.truth_lidar) for m, t in zip(moved, targets))
