@@ -1,14 +1,15 @@
 """The fusion service: SyncedFrame + Detections from the bus -> ``Objects`` on the fusion key.
 
 Two FIFO subscriptions (frames, detections) feed one :class:`FrameJoiner` under a lock; each
-joined pair is fused on the detections worker with the :class:`Fuser` and published. Frames go
+joined pair is fused on whichever worker completed it and published, one ``Objects`` per frame. Frames go
 through the cloud accumulator as they arrive, so a frame's stored cloud is already merged with
 the frames before it (``accumulate_frames``; the platform is assumed still, there is no odometry
 key yet). Calibration is read once at start: a bad file stops the service with its name and reason.
 
 Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
-``rejected.detections`` (size differs from the calibration's). Latencies: ``fuse`` (the core) and
+``rejected.detections`` (no frame id, or an image size other than the calibration's),
+``rejected.frames`` (no frame id, unusable points). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (cloud stamp to publish).
 """
 
