@@ -372,7 +372,13 @@ def image_edges(image: np.ndarray, *, sigma: float = 1.0, low_pct: float = 80.0,
         gx = cv2.Sobel(ch, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(ch, cv2.CV_32F, 0, 1, ksize=3)
         m = np.hypot(gx, gy)
-        scale = 1.0 / max(float(np.percentile(m, 99)), 1e-6)
+        # A clean synthetic image is flat almost everywhere: its 99th percentile may be 0, so fall
+        # back to the pixels that have a gradient at all; a channel with none is left out.
+        p99 = float(np.percentile(m, 99))
+        if p99 <= 1e-6:
+            live = m[m > 1e-3 * float(m.max())]
+            p99 = float(np.percentile(live, 99)) if live.size else 0.0
+        scale = 1.0 / p99 if p99 > 0 else 0.0
         gxs.append(gx * scale)
         gys.append(gy * scale)
         mags.append(m * scale)
@@ -380,9 +386,15 @@ def image_edges(image: np.ndarray, *, sigma: float = 1.0, low_pct: float = 80.0,
     gx = np.take_along_axis(np.stack(gxs), k, 0)[0]
     gy = np.take_along_axis(np.stack(gys), k, 0)[0]
     mag = np.take_along_axis(np.stack(mags), k, 0)[0]
-    lo, hi = (float(v) for v in np.percentile(mag, [low_pct, high_pct]))
-    if hi <= 1e-6:
+    if float(mag.max()) <= 1e-6:
         raise EdgeExtractionError("image", "no gradients (a featureless or empty image)")
+    lo, hi = (float(v) for v in np.percentile(mag, [low_pct, high_pct]))
+    if hi <= 1e-6:  # mostly flat: thresholds from the pixels that have a gradient
+        lo, hi = (float(v) for v in np.percentile(mag[mag > 1e-3 * float(mag.max())], [low_pct, high_pct]))
+    # A clean image's edges all have the same strength; the top percentile then equals it and
+    # nothing would pass. Half the strongest gradient always lets the strongest edges through.
+    hi = min(hi, 0.5 * float(mag.max()))
+    lo = min(lo, 0.8 * hi)
     s = 1000.0 / hi  # Canny takes int16 derivatives: keep three significant digits
     edges = cv2.Canny(np.round(gx * s).astype(np.int16), np.round(gy * s).astype(np.int16), lo * s, hi * s,
                       L2gradient=True) > 0

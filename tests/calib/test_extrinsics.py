@@ -165,3 +165,22 @@ def test_result_yaml_round_trip(sim_data, tmp_path):
         back = read_extrinsic(tmp_path / "e.yaml")
         np.testing.assert_array_equal(back.R, ext.R)
         np.testing.assert_array_equal(back.t, ext.t)
+
+
+@pytest.mark.parametrize("D", [np.zeros(5), np.array([-0.25, 0.08, 0.001, -0.0005, -0.01])])
+def test_grid_costs_agree_with_the_reference_projection(D):
+    """The float32 batched path of the grid searches against project_points + sample, with and
+    without distortion."""
+    from services.calib.extrinsics import _grid_costs
+
+    rng = np.random.default_rng(5)
+    img = np.zeros((240, 320), np.uint8)
+    img[60:180, 100:220] = 200
+    ie = image_edges(img, min_length_px=10)
+    cam = CameraInfo(320, 240, np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]]), D)
+    pts = np.column_stack([rng.uniform(-0.6, 0.6, (400, 2)), rng.uniform(1.0, 3.0, 400)])
+    Rs = rotvec_to_matrix(np.radians(rng.uniform(-3, 3, (20, 3))))
+    ts = rng.uniform(-0.05, 0.05, (20, 3))
+    got = _grid_costs(Rs, ts, pts, cam, ie, 15.0)
+    want = [ie.sample(project_points(pts @ R.T + t, cam), 15.0).mean() for R, t in zip(Rs, ts)]
+    np.testing.assert_allclose(got, want, atol=2e-3)
