@@ -40,7 +40,7 @@ class FusionSettings(ServiceSettings):
     camera_info: str = Field(..., description="ROS camera_info YAML of the camera (intrinsics)")
     extrinsic: str = Field(..., description="extrinsic YAML, T_cam_lidar (p_cam = R p_lidar + t)")
     method: Literal["paper", "robust"] = Field("robust", description="fusion method")
-    estimator: Literal["median", "trimmed_mean", "quadric"] = Field("quadric", description="robust depth estimator")
+    estimator: Literal["median", "trimmed_mean", "quadric", "quartic"] = Field("quadric", description="robust depth estimator")
     box_shrink: float = Field(0.6, gt=0, le=1, description="central fraction of a box used for points (robust)")
     ray_radius_deg: float = Field(3.0, gt=0, lt=45, description="largest angle of a point from the ray (robust)")
     cluster_gap_m: float = Field(0.05, gt=0, description="depth gap that splits clusters (robust)")
