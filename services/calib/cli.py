@@ -1,4 +1,4 @@
-"""``cabbage calib ...``: intrinsics, extrinsics, the visual check, and a simulator data set.
+"""``cabbage calib ...``: intrinsics, extrinsics, the visual check, an initial guess, a simulator data set.
 
 Heavy imports (OpenCV, scipy, the simulator, Zenoh) happen inside the command functions so that
 ``cabbage --help`` stays fast.
@@ -200,6 +200,25 @@ def cmd_simdata(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_init(args: argparse.Namespace) -> int:
+    import math
+
+    import numpy as np
+
+    from services.fusion.calib_io import LIDAR_TO_OPTICAL, Extrinsic, rotation_from_rpy, write_extrinsic
+
+    # Camera axes from LiDAR axes (the fixed swap), then the mounting angles measured on the rig.
+    R = rotation_from_rpy(*(math.radians(a) for a in args.rpy)) @ LIDAR_TO_OPTICAL
+    c = np.asarray(args.offset, dtype=float)  # camera centre in the LiDAR frame
+    try:
+        ext = Extrinsic(R, -R @ c)
+        write_extrinsic(args.out, ext)
+    except _errors() as exc:
+        return _fail(exc)
+    print(f"wrote {args.out}: camera at {c.tolist()} m in the LiDAR frame, turned {list(args.rpy)} deg")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from services.calib.bench import run
 
@@ -225,7 +244,7 @@ def _bus_args(p: argparse.ArgumentParser) -> None:
 
 
 def register_cli(subparsers) -> None:
-    """Add ``cabbage calib intrinsics|extrinsics|check|simdata``."""
+    """Add ``cabbage calib intrinsics|extrinsics|check|init|simdata``."""
     calib = subparsers.add_parser("calib", help="camera intrinsics, camera-LiDAR extrinsics, visual check")
     sub = calib.add_subparsers(dest="calib_cmd", metavar="WHAT")
 
@@ -270,6 +289,14 @@ def register_cli(subparsers) -> None:
     p.add_argument("--timeout", type=float, default=10.0, help="--from-key: seconds to wait for a synced frame")
     _bus_args(p)
     p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("init", help="initial extrinsic guess from a tape-measured camera position")
+    p.add_argument("--offset", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                   help="camera centre in the LiDAR frame (x forward, y left, z up), metres")
+    p.add_argument("--rpy", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("ROLL", "PITCH", "YAW"),
+                   help="extra camera rotation in degrees about the optical x, y, z axes (default none)")
+    p.add_argument("--out", default="init.yaml", help="extrinsic YAML to write")
+    p.set_defaults(func=cmd_init)
 
     p = sub.add_parser("simdata", help="a still-scene data set from the field simulator, with the true extrinsic")
     p.add_argument("--out", required=True, help="folder to write")

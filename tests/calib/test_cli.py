@@ -91,3 +91,19 @@ def test_extrinsics_cli_on_simulator_data(tmp_path, capsys):
     assert rotation_angle_deg(est.R @ truth.R.T) < 0.2
     assert np.linalg.norm(est.t - truth.t) < 0.02
     assert (tmp_path / "check.png").exists()
+
+
+def test_init_from_tape_measure_matches_the_simulated_rig(tmp_path, capsys):
+    """The rig the simulator builds from its mounting offsets and angles is what `calib init` writes."""
+    from services.sim.config import RigConfig
+    from services.sim.geometry import extrinsic_from_rig
+
+    rig = RigConfig()
+    out = tmp_path / "init.yaml"
+    rc = main(["calib", "init", "--offset", *map(str, rig.camera_in_lidar_m), "--rpy", *map(str, rig.camera_rpy_deg),
+               "--out", str(out)])
+    assert rc == 0
+    got, want = read_extrinsic(out), extrinsic_from_rig(rig)
+    np.testing.assert_allclose(got.R, want.R, atol=1e-12)
+    np.testing.assert_allclose(got.t, want.t, atol=1e-12)
+    np.testing.assert_allclose(got.camera_centre_lidar, rig.camera_in_lidar_m, atol=1e-12)
