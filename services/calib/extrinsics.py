@@ -152,6 +152,8 @@ def depth_edges(xyz: np.ndarray, *, res_deg: float | None = None, min_jump_m: fl
     toward = np.zeros((H, W, 2))
     core = (slice(1, H - 1), slice(1, W - 1))
     c = R[core]
+    flat = np.arange(H * W).reshape(H, W)[core]
+    pair_c, pair_n = [], []
     for di in (-1, 0, 1):
         for dj in (-1, 0, 1):
             if di == 0 and dj == 0:
@@ -161,19 +163,36 @@ def depth_edges(xyz: np.ndarray, *, res_deg: float | None = None, min_jump_m: fl
                 jump = np.isfinite(c) & np.isfinite(nb) & (nb - c > thr[core])
             toward[core][..., 0] += jump * di
             toward[core][..., 1] += jump * dj
+            pair_c.append(flat[jump])
+            pair_n.append(flat[jump] + di * W + dj)
     edge = np.abs(toward).sum(axis=2) > 0
     if not edge.any():
         return np.zeros((0, 3)), res
-    # The cell's median point lies half a cell inside the contour on average (1-2 px in a camera):
-    # take instead its foreground point that lies farthest towards the farther neighbours.
-    pe = edge.reshape(-1)[cid]
-    pe &= r <= R.reshape(-1)[cid] + 0.5 * thr.reshape(-1)[cid]
-    idx = np.flatnonzero(pe)
-    g = toward.reshape(-1, 2)[cid[idx]]
-    score = (fi[idx] - i[idx]) * g[:, 0] + (fj[idx] - j[idx]) * g[:, 1]  # position inside the cell
-    o = np.lexsort((-score, cid[idx]))
-    ci = cid[idx][o]
-    first = np.r_[True, ci[1:] != ci[:-1]]
+    # A cell's median point lies about half a cell inside the contour (1-2 px in a camera). Look
+    # instead at the cell's foreground points and at those that spill into its farther neighbours
+    # (same range band: the contour often runs through the neighbour), and keep the one farthest
+    # towards the farther neighbours.
+    Rf, thrf = R.reshape(-1), thr.reshape(-1)
+    own = np.flatnonzero(edge.reshape(-1)[cid])
+    own_cell = cid[own]
+    pc, pn = np.concatenate(pair_c), np.concatenate(pair_n)
+    cell_start = np.zeros(H * W, np.int64)
+    cell_count = np.zeros(H * W, np.int64)
+    cell_start[cs[starts]] = starts
+    cell_count[cs[starts]] = counts
+    ct = cell_count[pn]
+    seg = np.repeat(cell_start[pn] - np.r_[0, np.cumsum(ct)[:-1]], ct) + np.arange(int(ct.sum()))
+    spill = order[seg]
+    spill_cell = np.repeat(pc, ct)
+    idx = np.r_[own, spill]
+    owner = np.r_[own_cell, spill_cell]
+    keep = r[idx] <= Rf[owner] + 0.5 * thrf[owner]
+    idx, owner = idx[keep], owner[keep]
+    g = toward.reshape(-1, 2)[owner]
+    score = (fi[idx] - owner // W) * g[:, 0] + (fj[idx] - owner % W) * g[:, 1]  # position along g
+    o = np.lexsort((-score, owner))
+    ow = owner[o]
+    first = np.r_[True, ow[1:] != ow[:-1]]
     return xyz[idx[o][first]], res
 
 

@@ -53,8 +53,8 @@ def test_depth_edges_trace_the_outline_of_a_near_board():
     cell_m = 2.0 * math.radians(res)
     err = np.abs(rim - 0.2)
     # the foreground point nearest the jump lies a fraction of a cell inside the true rim
-    # (measured: median 0.6 cell, 99th percentile 1.4 cells)
-    assert np.median(err) < 0.75 * cell_m and err.max() < 2 * cell_m, (np.median(err), err.max(), cell_m)
+    # (measured: median 0.14 cell, 99th percentile 0.9 cell)
+    assert np.median(err) < 0.3 * cell_m and err.max() < 2 * cell_m, (np.median(err), err.max(), cell_m)
     # four sides all represented
     assert min((pts[:, 1] > 0.19).sum(), (pts[:, 1] < -0.19).sum(), (pts[:, 2] > 0.19).sum(),
                (pts[:, 2] < -0.19).sum()) > 5
