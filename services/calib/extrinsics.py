@@ -5,7 +5,8 @@ The idea of livox_camera_calib (Yuan et al., 2021), written anew for our stack:
 1. **3D edges** of a still scene's accumulated cloud (:func:`cloud_edges`):
    *depth discontinuities* (:func:`depth_edges`): the cloud is binned by direction from the sensor
    into a small-angle range image; a cell whose median range is clearly nearer than a neighbour's
-   is on an occluding contour, and its median point is an edge point. *Plane intersections*
+   is on an occluding contour, and its foreground point nearest that neighbour (looking into the
+   neighbour too, where the contour may run) is an edge point. *Plane intersections*
    (:func:`plane_edges`): planes fitted per voxel by RANSAC; where two planes of a voxel meet at a
    real angle, points are sampled along their intersection line, inside both planes' support.
 2. **Image edges** (:func:`image_edges`): Canny on the smoothed grey image, short fragments
@@ -123,7 +124,9 @@ def depth_edges(xyz: np.ndarray, *, res_deg: float | None = None, min_jump_m: fl
     The cloud (seen from the LiDAR origin) is binned by azimuth/elevation; each cell's median range
     stands for it. A cell is a foreground edge when one of its 8 neighbours lies farther by more than
     ``max(min_jump_m, rel_jump * range)`` (the threshold rises with range as the noise and the soil's
-    range gradient at grazing incidence do). Empty neighbours are not evidence either way.
+    range gradient at grazing incidence do). Empty neighbours are not evidence either way. Each
+    edge cell gives one point: of its foreground points and those in its farther neighbours within
+    the same range band, the one farthest towards those neighbours.
     """
     xyz = clean_cloud(xyz)
     if len(xyz) < 100:
