@@ -237,7 +237,8 @@ def register_bench(bench_subparsers) -> None:
 
 
 def _bus_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--from-key", action="store_true", help="take the data from the live bus")
+    p.add_argument("--from-key", action="store_true",
+                   help="take the data from the live bus (endpoints from CABBAGE_ZENOH_CONNECT or --config)")
     p.add_argument("--robot", default=None, help="robot name in the keys (default: CABBAGE_ROBOT or robot1)")
     p.add_argument("--cam", default="cam0", help="camera name in the keys")
     p.add_argument("--config", default=None, help="YAML settings file (bus endpoints, robot)")
