@@ -125,6 +125,11 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
         print(f"{len(xyz)} points -> {edges.counts()} 3D edge points (cell {edges.res_deg:.3f} deg); "
               f"{int(ie.mask.sum())} image edge pixels; {elapsed:.1f} s")
         print(result.summary())
+        if result.confidence < args.min_confidence:
+            print(f"cabbage calib: error: confidence {result.confidence:.3f} is below --min-confidence "
+                  f"{args.min_confidence:g}; {args.out} not written (check the initial guess, and that the "
+                  "scene shows outlines at several depths)", file=sys.stderr)
+            return 3
         write_extrinsic(args.out, result.extrinsic)
         print(f"wrote {args.out}")
         if args.truth:
@@ -273,6 +278,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--check", default=None, help="also write the overlay at the result (PNG/JPEG)")
     p.add_argument("--truth", default=None, help="extrinsic YAML to compare the result with")
     p.add_argument("--report", default=None, help="write the figures as JSON")
+    p.add_argument("--min-confidence", type=float, default=0.3,
+                   help="below this confidence nothing is written and the exit status is 3 (default 0.3; "
+                        "runs that missed the basin on the simulator scored 0.06-0.17, good ones 0.65-0.8)")
     p.add_argument("--lidar", default="lidar0", help="--from-key: LiDAR name in the keys")
     p.add_argument("--seconds", type=float, default=20.0, help="--from-key: seconds of cloud to accumulate")
     _bus_args(p)

@@ -107,3 +107,32 @@ def test_init_from_tape_measure_matches_the_simulated_rig(tmp_path, capsys):
     np.testing.assert_allclose(got.R, want.R, atol=1e-12)
     np.testing.assert_allclose(got.t, want.t, atol=1e-12)
     np.testing.assert_allclose(got.camera_centre_lidar, rig.camera_in_lidar_m, atol=1e-12)
+
+
+def _board_scene(tmp_path):
+    """A 0.4 m board 2 m ahead of a wall at 4 m, and the camera's image of it (a bright square)."""
+    rng = np.random.default_rng(0)
+    a = np.radians(rng.uniform(-12, 12, (100_000, 2)))
+    d = np.stack([np.ones(len(a)), np.tan(a[:, 0]), np.tan(a[:, 1])], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit = (2.0 / d[:, 0])[:, None] * d
+    on = (np.abs(hit[:, 1]) < 0.2) & (np.abs(hit[:, 2]) < 0.2)
+    write_pcd(tmp_path / "c.pcd", np.where(on[:, None], hit, (4.0 / d[:, 0])[:, None] * d))
+    img = np.full((240, 320), 60, np.uint8)
+    img[80:160, 120:200] = 200
+    cv2.imwrite(str(tmp_path / "image.png"), img)
+    write_camera_info(tmp_path / "camera.yaml",
+                      CameraInfo(320, 240, np.array([[400.0, 0, 159.5], [0, 400.0, 119.5], [0, 0, 1]]), np.zeros(5)))
+    write_extrinsic(tmp_path / "init.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3)))
+
+
+def test_extrinsics_cli_refuses_to_write_a_low_confidence_result(tmp_path, capsys):
+    _board_scene(tmp_path)
+    args = ["calib", "extrinsics", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
+            "--camera", str(tmp_path / "camera.yaml"), "--init", str(tmp_path / "init.yaml"),
+            "--out", str(tmp_path / "ext.yaml")]
+    assert main([*args, "--min-confidence", "0.999"]) == 3
+    assert "below --min-confidence" in capsys.readouterr().err
+    assert not (tmp_path / "ext.yaml").exists()
+    assert main(args) == 0  # the same run with the default threshold writes its result
+    assert (tmp_path / "ext.yaml").exists()
