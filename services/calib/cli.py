@@ -280,7 +280,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--report", default=None, help="write the figures as JSON")
     p.add_argument("--min-confidence", type=float, default=0.3,
                    help="below this confidence nothing is written and the exit status is 3 (default 0.3; "
-                        "runs that missed the basin on the simulator scored 0.06-0.17, good ones 0.65-0.8)")
+                        "runs that missed the basin on the simulator scored 0.06-0.17, good ones 0.70-0.82)")
     p.add_argument("--lidar", default="lidar0", help="--from-key: LiDAR name in the keys")
     p.add_argument("--seconds", type=float, default=20.0, help="--from-key: seconds of cloud to accumulate")
     _bus_args(p)
