@@ -106,20 +106,26 @@ class FieldSim:
         return cast_world(self.scene, origins, rotate(d, self.kin.R_world_lidar))
 
     # -- truth --------------------------------------------------------------------------------
-    def ray_hits(self, t_s: float, boxes: list[BoxTruth], K=None) -> dict[int, np.ndarray]:
-        """Per boxed plant index: the world point where the camera ray through its box centre first
-        meets that plant (absent when soil, a weed or a neighbour is hit first). ``K``: the
-        intrinsics the boxes are in (default the rig's)."""
-        if not boxes:
-            return {}
+    def pixel_hits(self, t_s: float, uv: np.ndarray, K=None) -> tuple[np.ndarray, np.ndarray]:
+        """Where the camera rays through pixels ``uv`` (N, 2) first meet the scene at ``t_s``: world
+        points (N, 3) (NaN where nothing is hit) and the index of the plant hit (-1: soil, weed, none).
+        ``K``: the intrinsics the pixels are in (default the rig's)."""
         K = K or self.config.rig.intrinsics
-        xyxy = np.array([b.xyxy for b in boxes], dtype=float)
-        rays_c = pixel_rays((xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2, K)
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        rays_c = pixel_rays(uv[:, 0], uv[:, 1], K)
         cam = self.kin.camera_pose(t_s)
         hits = cast_world(self.scene, np.broadcast_to(cam.origin, rays_c.shape), rotate(rays_c, cam.R))
         owner = hits.owner
         plant_of = np.where(owner >= 0, self.scene.owner_plant[np.maximum(owner, 0)], -1)
-        pts = cam.origin + np.nan_to_num(hits.t)[:, None] * hits.dirs
+        return cam.origin + hits.t[:, None] * hits.dirs, plant_of
+
+    def ray_hits(self, t_s: float, boxes: list[BoxTruth], K=None) -> dict[int, np.ndarray]:
+        """Per boxed plant index: the world point where the camera ray through its box centre first
+        meets that plant (absent when soil, a weed or a neighbour is hit first)."""
+        if not boxes:
+            return {}
+        xyxy = np.array([b.xyxy for b in boxes], dtype=float)
+        pts, plant_of = self.pixel_hits(t_s, np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1), K)
         return {b.plant: pts[k] for k, b in enumerate(boxes) if plant_of[k] == b.plant}
 
     def truth(self, t_s: float, boxes: list[BoxTruth] | None = None, K=None) -> list[dict]:

@@ -66,7 +66,8 @@ def run_stack_and_observe(args, robot: str = "robot1"):
     cpu0: dict[str, float] = {}
     try:
         with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
-            obs = Observer(bus, robot, warmup_s=args.warmup)
+            sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
+            obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
             if stop.wait(args.warmup):
                 return None
             cpu0 = {name: _cpu_seconds(launcher.pid(name)) for name in launcher.procs}
@@ -110,6 +111,12 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
         mae = np.abs(e).mean(0)
         con.print(f"positions: {len(e)} located observations of {len(obs.plants)} plants; MAE x/y/z = "
                   f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(np.linalg.norm(e, axis=1)):.1f} mm")
+    if obs.fusion_err_mm:
+        f = np.array(obs.fusion_err_mm)
+        mae = np.abs(f).mean(0)
+        con.print(f"fusion alone (against the ray through the detected box centre): MAE x/y/z = {mae[0]:.1f} / "
+                  f"{mae[1]:.1f} / {mae[2]:.1f} mm, mean x/y/z = {f[:, 0].mean():+.1f} / {f[:, 1].mean():+.1f} / "
+                  f"{f[:, 2].mean():+.1f} mm over {len(f)}")
     con.print(f"objects: {obs.n_objects} ({obs.n_no_range} without range, {obs.unmatched} not matched to a plant); "
               f"frames with objects: {obs.frames} at {obs.rate_hz():.1f} Hz")
     if obs.latency_ms:

@@ -34,8 +34,19 @@ class Observer:
     ``gate_m``); objects with no plant within the gate are counted as unmatched.
     """
 
-    def __init__(self, bus, robot: str, gate_m: float = 0.05, warmup_s: float = 0.0):
+    def __init__(self, bus, robot: str, gate_m: float = 0.05, warmup_s: float = 0.0, sim_url: str | None = None):
         self.robot = robot
+        # With the scene at hand, each position is also scored against the ray through the
+        # *detected* box centre: the fusion's own error, without the detector's box error.
+        self.sim = self.K = None
+        if sim_url:
+            from services.sim.camera import parse_sim_url, shared_sim
+
+            cfg, opts = parse_sim_url(sim_url)
+            self.sim = shared_sim(cfg, opts["start_ns"])
+            K = cfg.rig.intrinsics
+            self.K = K.scaled(opts["scale"]) if opts["scale"] != 1 else K
+        self.fusion_err_mm: list[np.ndarray] = []
         self.gate_m = gate_m
         self.t0 = time.monotonic()
         self.warmup_s = warmup_s
@@ -95,6 +106,7 @@ class Observer:
             ready = [(m, t) for m, t in self._pending if m.header.stamp_ns <= newest]
             self._pending = [(m, t) for m, t in self._pending if m.header.stamp_ns > newest]
         for msg, _ in ready:
+            self._score_fusion(msg)
             truth = self._truth_at(stamps, truths, msg.header.stamp_ns)
             ids = list(truth)
             hits = np.array([truth[i][0] for i in ids]).reshape(-1, 3)
@@ -116,6 +128,19 @@ class Observer:
                 sc.truth.append(hits[j])
                 sc.measured.append(pos)
                 sc.stage = truth[ids[j]][1]
+
+    def _score_fusion(self, msg: Objects) -> None:
+        ok = [o for o in msg.objects if o.status == "ok" and o.position_lidar is not None]
+        if self.sim is None or not ok:
+            return
+        t = float(self.sim.scene_time(msg.header.stamp_ns))
+        boxes = np.array([o.box for o in ok], dtype=float)
+        pts, plant = self.sim.pixel_hits(t, np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1),
+                                         self.K)
+        hit_l = self.sim.kin.lidar_pose(t).to_sensor(pts)
+        on_plant = plant >= 0
+        err = (np.array([o.position_lidar for o in ok]) - hit_l)[on_plant] * 1000.0
+        self.fusion_err_mm.extend(err[np.linalg.norm(err, axis=1) < 1000.0 * self.gate_m])
 
     def rate_hz(self) -> float:
         with self._lock:
