@@ -40,7 +40,7 @@ class ImageError(DatasetError):
 
 
 class LabelError(DatasetError):
-    """Missing-format, malformed or out-of-range label file."""
+    """Missing, malformed or out-of-range label file."""
 
 
 @dataclass

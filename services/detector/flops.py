@@ -2,7 +2,8 @@
 
 Convention (the one Ultralytics reports via thop): FLOPs = 2 x multiply-accumulates of Conv2d
 and Linear layers, biases, norms and activations not counted. EMA's two small batched matmuls
-are counted too, through a hook on the EMA module.
+are counted through a hook on the EMA module, and the ConvNeXt V2 block's pointwise layers (Linear
+parameters applied as 1x1 convs, so no Linear hook fires) through a hook on the block.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .model.blocks import EMA
+from .model.blocks import EMA, ConvNeXtV2Block
 
 
 def _conv_macs(m: nn.Conv2d, out: torch.Tensor) -> int:
@@ -37,6 +38,12 @@ def count_flops(model: nn.Module, imgsz: int | tuple[int, int] = 640, batch: int
         # two (1 x Cg) @ (Cg x HW) products per group
         total += 2 * 2 * b * c * hh * ww
 
+    def cx_hook(m: ConvNeXtV2Block, inp: tuple, out: torch.Tensor) -> None:
+        nonlocal total
+        positions = out.numel() // out.shape[1]  # B * H * W
+        for lin in (m.pwconv1, m.pwconv2):
+            total += 2 * positions * lin.in_features * lin.out_features
+
     handles = []
     for mod in model.modules():
         if isinstance(mod, nn.Conv2d):
@@ -45,6 +52,8 @@ def count_flops(model: nn.Module, imgsz: int | tuple[int, int] = 640, batch: int
             handles.append(mod.register_forward_hook(linear_hook))
         elif isinstance(mod, EMA):
             handles.append(mod.register_forward_hook(ema_hook))
+        elif isinstance(mod, ConvNeXtV2Block):
+            handles.append(mod.register_forward_hook(cx_hook))
     was_training = model.training
     model.eval()
     try:

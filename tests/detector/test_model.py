@@ -32,8 +32,28 @@ def test_yolov8n_flops_at_640():
 
 def test_scew_lands_within_five_percent_of_paper():
     m = build_model(scew_config(1))
+    assert count_params(m) == 3_818_755
+    assert count_flops(m) / 1e9 == pytest.approx(8.507, abs=0.001)
     assert abs(count_params(m) / 3.8e6 - 1) < 0.05
     assert abs(count_flops(m) / 8.5e9 - 1) < 0.05
+
+
+def test_flop_counter_by_hand():
+    """Counts every arithmetic layer of a ConvNeXt V2 block, whose Linears run as 1x1 convs."""
+    blk = ConvNeXtV2Block(8)
+    hw = 5 * 6
+    want = 2 * hw * (8 * 49) + 2 * hw * (8 * 32) * 2  # depthwise 7x7, then 8 -> 32 -> 8 pointwise
+
+    class Wrap(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.b = blk
+            self.stem = torch.nn.Conv2d(3, 8, 1, bias=False)  # 3 -> 8 at 5x6
+
+        def forward(self, img):
+            return self.b(self.stem(img[:, :, :5, :6]))
+
+    assert count_flops(Wrap(), imgsz=(5, 6)) == want + 2 * hw * 3 * 8
 
 
 def test_every_ablation_group_builds_runs_and_switches_independently():
