@@ -89,6 +89,9 @@ def run_bench(args: argparse.Namespace) -> int:
         so = ort.SessionOptions()
         so.intra_op_num_threads = args.threads
         so.inter_op_num_threads = 1
+        # ORT's pool threads spin after each run by default; round-robin with torch, that spinning
+        # steals the cores torch needs next (measured: torch 2-thread 315 ms alone, 3.2 s interleaved).
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         xn = x.numpy()
         for n, m in models.items():
             path = export_onnx(m, Path(tmp.name) / f"{n}.onnx", args.imgsz)
