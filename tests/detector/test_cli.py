@@ -56,3 +56,15 @@ def test_train_imports_voc_folder(tmp_path):
     assert main(["train", "--model", "yolov8n", "--data", str(tmp_path / "v"), "--out", str(out), "--epochs", "1",
                  "--imgsz", "64", "--batch", "2", "--nbs", "2", "--mosaic", "0"]) == 0
     assert (out / "weights" / "best.pt").exists() and (out / "data" / "data.yaml").exists()
+
+
+def test_compare_trains_named_models_the_same_way(tiny_data, tmp_path):
+    md = tmp_path / "t.md"
+    out = tmp_path / "cmp"
+    assert main(["compare", "--models", "yolov8n", "ablation-5", "--data", str(tiny_data), "--out", str(out),
+                 "--epochs", "1", "--imgsz", "64", "--batch", "2", "--nbs", "2", "--mosaic", "0",
+                 "--latency-imgsz", "64", "--latency-repeats", "1", "--markdown", str(md)]) == 0
+    table = md.read_text()
+    # group 5 is YOLOv8n + WIoU v3 only: same architecture, its own training run
+    assert "| yolov8n | 3.01 |" in table and "| yolov8n-W | 3.01 |" in table
+    assert (out / "ablation-5" / "weights" / "best.pt").exists()
