@@ -14,6 +14,9 @@ from .frames import Frame, FrameAssembler
 from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, CountingDecoder, StatusCode
 
 
+_MAX_STAMP_NS = 2**63 - 10**12  # room for a frame's point offsets in int64 nanoseconds
+
+
 class LidarPipeline:
     """Decode, convert the clock and assemble frames; bad datagrams are counted, never raised.
 
@@ -37,6 +40,7 @@ class LidarPipeline:
         self.status = StatusCode(0)
         self.status_changes = 0
         self.sources: Counter[str] = Counter()
+        self.stamps_out_of_range = 0
 
     def process(self, datagram: bytes, host_ns: int) -> list[Frame]:
         """One datagram from the data port and its receive time; returns completed frames."""
@@ -47,6 +51,11 @@ class LidarPipeline:
             self.status = pkt.status
             self.status_changes += 1
         stamp = self.clock.convert(pkt.timestamp_ns, host_ns, pkt.timestamp_type)
+        if not 0 <= stamp < _MAX_STAMP_NS:
+            # a device stamp of centuries (or a clock state it threw off): not representable as
+            # int64 host nanoseconds with its points' offsets: decoded, but dropped and counted
+            self.stamps_out_of_range += 1
+            return []
         return self.assembler.push(pkt, stamp)
 
     def flush(self) -> list[Frame]:
@@ -64,6 +73,7 @@ class LidarPipeline:
             "late_points": s.late_points,
             "no_returns": s.no_returns,
             "clock_resets": self.clock.resets,
+            "stamps_out_of_range": self.stamps_out_of_range,
         }
         out.update({f"bad_packet.{k}": v for k, v in self.decoder.errors.items()})
         return out
