@@ -96,7 +96,7 @@ services:
   mid40-sim:
     <<: *service
     profiles: [sim]
-    command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10}",
+    command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}",
               "--ip", "127.0.0.1", "--cmd-port", "${CABBAGE_MID40_PORT:-65000}", "--discovery", "127.0.0.1:55000"]
     network_mode: host
     depends_on: []
@@ -126,7 +126,7 @@ services:
     command: ["python", "-m", "services.camera"]
     env_file: [deploy/env/robot.env, deploy/env/camera.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
+      CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
@@ -137,7 +137,7 @@ services:
     command: ["python", "-m", "services.sim"]
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10}"
+      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"
       CABBAGE_TRUTH_FPS: "10"
     healthcheck:
       <<: *health

@@ -51,7 +51,10 @@ def _sim_calib(args) -> int:
     except (OSError, yaml.YAMLError, ValueError) as exc:
         print(f"cabbage fusion sim-calib: {args.config}: {exc}")
         return 2
-    k = cfg.rig.intrinsics
+    if not 0 < args.scale <= 1:
+        print(f"cabbage fusion sim-calib: --scale {args.scale} must be in (0, 1]")
+        return 2
+    k = cfg.rig.intrinsics if args.scale == 1 else cfg.rig.intrinsics.scaled(args.scale)
     K = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]
     ext = extrinsic_from_rig(cfg.rig)
     out = Path(args.out)
@@ -68,5 +71,7 @@ def register_cli(subparsers) -> None:
     s = sub.add_parser("sim-calib", help="write camera_info.yaml + extrinsic.yaml of the simulator's rig")
     s.add_argument("--out", required=True, help="folder to write into (e.g. deploy/calib)")
     s.add_argument("--config", help="simulator config YAML (default: the simulator's defaults)")
+    s.add_argument("--scale", type=float, default=1.0,
+                   help="image scale of the sim:// camera (its &scale=), so intrinsics match its frames")
     s.set_defaults(func=_sim_calib)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])

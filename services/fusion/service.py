@@ -10,7 +10,7 @@ Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expi
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
 ``rejected.detections`` (no frame id, or an image size other than the calibration's),
 ``rejected.frames`` (no frame id, unusable points). Latencies: ``fuse`` (the core) and
-``end_to_end`` (cloud stamp to publish).
+``end_to_end`` (the cloud's last point to publish).
 """
 
 from __future__ import annotations
@@ -86,7 +86,13 @@ def objects_message(frame: SyncedFrame, dets: Detections, res: FusionResult, seq
     header = Header(stamp_ns=frame.header.stamp_ns, frame_id=frame.cloud.header.frame_id, seq=seq,
                     sync_id=frame.header.sync_id)
     return Objects(header=header, detections_stamp_ns=dets.header.stamp_ns, n_detections=len(dets),
-                   objects=objs, unlocated=sum(o.status != "ok" for o in objs))
+                   objects=objs, unlocated=sum(o.status != "ok" for o in objs), cloud_end_ns=cloud_end_ns(frame))
+
+
+def cloud_end_ns(frame: SyncedFrame) -> int:
+    """Host time of the last point of the frame's cloud: where end-to-end latency starts."""
+    c = frame.cloud
+    return int(c.header.stamp_ns + (int(c.t_offset_ns.max()) if len(c) else 0))
 
 
 def main(svc: Service) -> None:
@@ -127,9 +133,10 @@ def main(svc: Service) -> None:
                 if n:
                     svc.stats.inc(name, n)
             seq[0] += 1
-            pub.put(objects_message(frame, dets, res, seq[0]))
+            msg = objects_message(frame, dets, res, seq[0])
+            pub.put(msg)
             svc.stats.inc("objects")
-            svc.stats.observe("end_to_end", (time.time_ns() - frame.cloud.header.stamp_ns) / MS)
+            svc.stats.observe("end_to_end", (time.time_ns() - msg.cloud_end_ns) / MS)
 
     def on_frame(frame: SyncedFrame) -> None:
         fid = frame.header.sync_id

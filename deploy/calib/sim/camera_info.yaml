@@ -1,10 +1,10 @@
-image_width: 1624
-image_height: 1240
+image_width: 812
+image_height: 620
 camera_name: sim
 camera_matrix:
   rows: 3
   cols: 3
-  data: [1778, 0, 811.5, 0, 1778, 619.5, 0, 0, 1]
+  data: [889, 0, 405.5, 0, 889, 309.5, 0, 0, 1]
 distortion_model: plumb_bob
 distortion_coefficients:
   rows: 1
@@ -17,4 +17,4 @@ rectification_matrix:
 projection_matrix:
   rows: 3
   cols: 4
-  data: [1778, 0, 811.5, 0, 0, 1778, 619.5, 0, 0, 0, 1, 0]
+  data: [889, 0, 405.5, 0, 0, 889, 309.5, 0, 0, 0, 1, 0]
