@@ -33,11 +33,34 @@ def _window(stack, seconds: float):
     return rate, lat, errs
 
 
+def _report(rate, lat, errs) -> str:
+    def pct(a, q):
+        return np.percentile(a, q) if a.size else float("nan")
+
+    return (f"rate {rate:.1f} Hz, latency p50 {pct(lat, 50):.0f} ms p99 {pct(lat, 99):.0f} ms, {errs.size} located, "
+            f"|err| p50 {pct(errs, 50):.1f} mm p95 {pct(errs, 95):.1f} mm")
+
+
+def test_objects_flow_and_land_on_the_plants(stack):
+    """Default run: the whole pipeline delivers located objects that match the simulator's plants.
+
+    The bounds catch wiring faults (a wrong frame, calibration, clock or scale puts objects 100 mm
+    and more off, or stops them); the issue's targets are checked by the slow test below.
+    """
+    rate, lat, errs = _window(stack, 10.0)
+    report = _report(rate, lat, errs)
+    print(report)
+    assert errs.size > 20, report + "\n" + stack.logs()
+    assert rate >= 3.0, report
+    assert np.median(errs) <= 30.0, report
+    assert lat.size and np.percentile(lat, 50) <= 1000.0, report
+
+
+@pytest.mark.slow
 def test_objects_at_10_hz_within_10_mm_and_200_ms(stack):
+    """The issue's targets: >= 9 Hz, positions within 10 mm of truth, end-to-end p99 <= 200 ms."""
     rate, lat, errs = _window(stack, 15.0)
-    report = (f"rate {rate:.1f} Hz, latency p50 {np.percentile(lat, 50) if lat.size else -1:.0f} ms "
-              f"p99 {np.percentile(lat, 99) if lat.size else -1:.0f} ms, {errs.size} located, |err| p50 "
-              f"{np.median(errs) if errs.size else -1:.1f} mm p95 {np.percentile(errs, 95) if errs.size else -1:.1f} mm")
+    report = _report(rate, lat, errs)
     print(report)
     assert errs.size > 20, report + "\n" + stack.logs()
     assert rate >= 9.0, report
