@@ -56,8 +56,9 @@ class Stack:
         self.log.close()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def stack(tmp_path_factory):
+    """Module-scoped: the stack (its UDP ports and CPU) is gone before the next test module runs."""
     if not (WEIGHTS / "scew-yolov8.onnx").exists():
         pytest.fail(f"the shipped detector weights are missing from {WEIGHTS}")
     s = Stack(tmp_path_factory.mktemp("stack"))
