@@ -170,5 +170,5 @@ def run_bench_stack(args) -> int:
     con.print(f"  p50 {np.percentile(lat, 50):.1f} ms, p90 {np.percentile(lat, 90):.1f} ms, "
               f"p99 {np.percentile(lat, 99):.1f} ms")
     con.print("CPU per service (% of one core): "
-              + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(cpu.items()) if isinstance(k, str)))
+              + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted((k, v) for k, v in cpu.items() if isinstance(k, str))))
     return 0
