@@ -81,6 +81,16 @@ def all_status(robot: str = "*") -> str:
     return f"{ROOT}/{robot}/*/*/status"
 
 
+def service_alive(robot: str, service: str) -> str:
+    """The liveliness tokens of every instance of one service."""
+    return f"{ROOT}/{_seg('robot', robot)}/alive/{_seg('service', service)}/*"
+
+
+def service_status(robot: str, service: str) -> str:
+    """The status queryables of every instance of one service."""
+    return f"{ROOT}/{_seg('robot', robot)}/{_seg('service', service)}/*/status"
+
+
 def all_objects(robot: str = "*") -> str:
     """What a farm server subscribes to: every fusion output."""
     return f"{ROOT}/{robot}/fusion/**"

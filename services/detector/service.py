@@ -287,10 +287,9 @@ def main(svc: Service, backend: Any = None) -> None:
         """One poll of the peers; returns whether another detector may share this stream (None: failed)."""
         t0 = time.perf_counter()
         try:
-            # The key table has no per-service wildcard: ask the robot's every token and status,
-            # keep the detectors'.
-            tokens = svc.bus.alive(keys.all_alive(st.robot), timeout=1.0)
-            replies = svc.bus.get(keys.all_status(st.robot), Status, timeout=1.0)
+            # only the detectors: a get waits for every queryable it matches
+            tokens = svc.bus.alive(keys.service_alive(st.robot, "detector"), timeout=1.0)
+            replies = svc.bus.get(keys.service_status(st.robot, "detector"), Status, timeout=1.0)
         except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
             svc.stats.inc("shard.poll_errors")
             svc.log.debug("peer poll failed: %s", exc)

@@ -14,6 +14,8 @@ def test_keys_follow_the_table():
     assert keys.alive("r1", "lidar", "0") == "cabbage/r1/alive/lidar/0"
     assert keys.status("r1", "lidar", "0") == "cabbage/r1/lidar/0/status"
     assert keys.parse_alive("cabbage/r1/alive/lidar/0") == ("r1", "lidar", "0")
+    assert keys.service_alive("r1", "detector") == "cabbage/r1/alive/detector/*"
+    assert keys.service_status("r1", "detector") == "cabbage/r1/detector/*/status"
 
 
 @pytest.mark.parametrize("bad", ["a/b", "*", "", "x y", "**"])
