@@ -50,7 +50,21 @@ def client_settings(router_port: int, cls: type[ServiceSettings] = ServiceSettin
                zenoh_connect=[f"tcp/127.0.0.1:{router_port}"], **kw)
 
 
+def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> tuple[int, float]:
+    """SIGTERM a service process and wait for it: (exit code, seconds it took to exit)."""
+    import signal
+    import time
+
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=timeout)
+    return rc, time.monotonic() - t0
+
+
 def spawn(args: list[str], env: dict[str, str], log_path: Path | None = None) -> subprocess.Popen:
     """Start ``python <args>`` in the repo with ``env``; output to ``log_path`` or a pipe."""
-    out = open(log_path, "wb") if log_path else subprocess.PIPE
-    return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
+    cmd = [sys.executable, *args]
+    if log_path is None:
+        return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    with open(log_path, "wb") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)

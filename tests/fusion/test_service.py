@@ -1,7 +1,6 @@
 """Joining by frame id, the service on the fake bus, and the real process over real Zenoh."""
 
 import random
-import signal
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ from shared.codec import encoding_of
 from shared.fakebus import FakeBus
 from shared.schemas import Detections, Header, Image, Objects, PointCloud, Status, SyncedFrame
 from shared.service import Service, wait_for
-from shared.testing import free_port, peer_env, peer_settings, spawn
+from shared.testing import free_port, peer_env, peer_settings, spawn, terminate
 
 MS = 1_000_000
 T0 = 1_765_000_000 * 1_000_000_000
@@ -210,10 +209,8 @@ def test_fusion_process_over_real_zenoh(calib, tmp_path):
             assert wait_for(lambda: len(got) >= 5, 10), log.read_text()
             status = bus.get(keys.status("zf", "fusion", "0"), Status, timeout=2.0)
             assert status and status[0][1].counters["objects"] >= 5
-            t0 = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(timeout=5) == 0
-            assert time.monotonic() - t0 < 1.5
+            rc, took = terminate(proc)
+            assert rc == 0 and took < 1.5
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -1,6 +1,5 @@
 """The LiDAR service: .lvx replay on the fake bus, and the real process over Zenoh + UDP."""
 
-import signal
 import socket
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from shared.codec import decode
 from shared.fakebus import FakeBus
 from shared.schemas import ClockState, PointCloud, Status
 from shared.service import serve, wait_for
-from shared.testing import REPO, free_port, peer_env
+from shared.testing import REPO, free_port, peer_env, terminate
 
 
 def write_lvx(path, n=1500):
@@ -92,10 +91,8 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
         assert ok, "status queryable did not answer"
         st = decode(ok[0].payload.to_bytes(), str(ok[0].key_expr), str(ok[0].encoding), Status)
         assert st.info["driver"]["state"] == "connected" and st.counters["datagrams"] > 1000
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(5.0) == 0
-        assert time.monotonic() - t0 < 2.5
+        rc, took = terminate(proc)
+        assert rc == 0 and took < 2.5
     finally:
         if proc.poll() is None:
             proc.kill()

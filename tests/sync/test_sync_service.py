@@ -1,6 +1,5 @@
 """The sync service's logic on the fake bus, and the real process over real Zenoh."""
 
-import signal
 import time
 
 import numpy as np
@@ -14,7 +13,7 @@ from shared.codec import encoding_of
 from shared.fakebus import FakeBus
 from shared.schemas import Header, Image, PointCloud, Status, SyncedFrame
 from shared.service import Service, wait_for
-from shared.testing import free_port, peer_env, peer_settings, spawn
+from shared.testing import free_port, peer_env, peer_settings, spawn, terminate
 
 MS = 1_000_000
 T0 = 1_765_000_000 * 1_000_000_000
@@ -160,10 +159,8 @@ def test_sync_process_over_real_zenoh(tmp_path):
             assert wait_for(lambda: len(got) >= 6, 10), log.read_text()
             status = bus.get(keys.status("zr", "sync", "0"), Status, timeout=2.0)
             assert status and status[0][1].counters["frames"] >= 6
-            t0 = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(timeout=5) == 0
-            assert time.monotonic() - t0 < 1.5
+            rc, took = terminate(proc)
+            assert rc == 0 and took < 1.5
     finally:
         if proc.poll() is None:
             proc.kill()
