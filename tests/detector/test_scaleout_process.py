@@ -67,26 +67,35 @@ class Stream:
             self.stop.wait(max(0.0, nxt - time.monotonic()))
 
 
+
+class Collected:
+    """Detections received by the test's own subscriber (filled from the Zenoh worker thread)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.items: list[Detections] = []
+
+    def add(self, d: Detections) -> None:
+        with self._lock:
+            self.items.append(d)
+
+    def by(self, inst: str) -> list[int]:
+        """Frame ids detected by instance ``inst``, in arrival order."""
+        with self._lock:
+            return [d.header.sync_id for d in self.items if d.instance == inst]
+
 def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp_path):
     p0, pa, pb = free_port(), free_port(), free_port()
     common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch", "CABBAGE_WEIGHTS": str(tiny_ckpt),
                   "CABBAGE_IMGSZ": "64", "CABBAGE_CONF": "0.0005", "CABBAGE_MAX_DET": "3", "CABBAGE_POLL_MS": "100",
                   "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_LEAVE_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
-    got: list[Detections] = []
-    lock = threading.Lock()
-
-    def on_det(d):
-        with lock:
-            got.append(d)
-
-    def by(inst):
-        with lock:
-            return [d.header.sync_id for d in got if d.instance == inst]
+    got = Collected()
+    by = got.by
 
     logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
     procs = {}
     with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
-        bus.subscribe(keys.detections(ROBOT, CAM), Detections, on_det, mode="fifo", depth=256)
+        bus.subscribe(keys.detections(ROBOT, CAM), Detections, got.add, mode="fifo", depth=256)
         stream = Stream(bus)
         try:
             procs["a"] = spawn(["-m", "services.detector"],
@@ -134,21 +143,13 @@ def test_a_killed_instance_loses_no_frame_of_the_other_and_its_own_are_taken_ove
     common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch",
               "CABBAGE_WEIGHTS": str(tiny_ckpt), "CABBAGE_IMGSZ": "64", "CABBAGE_POLL_MS": "100",
               "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
-    got: list[Detections] = []
-    lock = threading.Lock()
-
-    def on_det(d):
-        with lock:
-            got.append(d)
-
-    def by(inst):
-        with lock:
-            return [d.header.sync_id for d in got if d.instance == inst]
+    got = Collected()
+    by = got.by
 
     logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
     procs = {}
     with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
-        bus.subscribe(keys.detections(ROBOT, CAM), Detections, on_det, mode="fifo", depth=256)
+        bus.subscribe(keys.detections(ROBOT, CAM), Detections, got.add, mode="fifo", depth=256)
         stream = Stream(bus)
         try:
             procs["a"] = spawn(["-m", "services.detector"], peer_env(pa, (p0,), CABBAGE_INSTANCE="a", **common),
