@@ -274,14 +274,16 @@ def camera_info_from_yaml(text: str, source: str = "<camera_info>") -> CameraInf
         raise CalibrationError(source, exc.reason) from exc
 
 
-def read_camera_info(path: str | Path) -> CameraInfo:
-    """Read a ROS camera_info YAML file."""
-    path = Path(path)
+def _read_text(path: str | Path) -> str:
     try:
-        text = path.read_text()
+        return Path(path).read_text()
     except OSError as exc:
         raise CalibrationError(str(path), f"cannot read: {exc.strerror or exc}") from exc
-    return camera_info_from_yaml(text, str(path))
+
+
+def read_camera_info(path: str | Path) -> CameraInfo:
+    """Read a ROS camera_info YAML file."""
+    return camera_info_from_yaml(_read_text(path), str(path))
 
 
 def write_camera_info(path: str | Path, ci: CameraInfo) -> None:
@@ -342,12 +344,7 @@ def extrinsic_to_yaml(ext: Extrinsic) -> str:
 
 def read_extrinsic(path: str | Path) -> Extrinsic:
     """Read the extrinsic YAML file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CalibrationError(str(path), f"cannot read: {exc.strerror or exc}") from exc
-    return extrinsic_from_yaml(text, str(path))
+    return extrinsic_from_yaml(_read_text(path), str(path))
 
 
 def write_extrinsic(path: str | Path, ext: Extrinsic) -> None:
