@@ -101,6 +101,9 @@ class EllipsoidSet:
     def __post_init__(self) -> None:
         m = len(self.centre)
         self.A_inv = np.linalg.inv(self.A) if m else np.zeros((0, 3, 3))
+        # The caster gathers these per (ray, part) pair: rows of A^-1 as 9 columns, and A^-1 c.
+        self.A_inv_cols = np.ascontiguousarray(self.A_inv.reshape(-1, 9).T)
+        self.A_inv_c = np.ascontiguousarray(np.einsum("mij,mj->im", self.A_inv, self.centre))
         self.radius = np.linalg.norm(self.A, axis=1).max(axis=1) if m else np.zeros(0)
         counts = np.bincount(self.owner, minlength=self.n_owners) if m else np.zeros(self.n_owners, int)
         width = int(counts.max()) if self.n_owners and m else 1
@@ -198,6 +201,10 @@ def intersect_heightfield(
     return t
 
 
+RAY_BLOCK = 32  # rays culled together: a scan pattern's neighbours (or sorted rays) point close together
+COHERENT_RAD = 0.05  # a block's median half-angle above this means the input is out of order: sort it
+
+
 def intersect_ellipsoids(
     es: EllipsoidSet, o: np.ndarray, d: np.ndarray, t_max: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -208,43 +215,41 @@ def intersect_ellipsoids(
     hit = np.full(n, -1, dtype=np.int64)
     if not len(es.centre) or not n:
         return np.where(hit >= 0, t_best, np.nan), hit
-    # 1) owners (plants, weeds) whose bounding sphere a ray can reach.
+    # 1) owners (plants, weeds) whose bounding sphere the bundle can reach, and their parts.
     o0 = o.mean(axis=0)
     delta = o - o0
     spread = float(np.sqrt((delta * delta).sum(1).max()))
     cand = _owners_in_cone(es, o0, spread, d)
-    if not len(cand):
+    parts = es.owner_ell[cand]
+    part_idx = parts[parts >= 0]
+    if not len(part_idx):
         return np.where(hit >= 0, t_best, np.nan), hit
     # A ray from o_i meets a sphere (c, r) only if the parallel ray from o0 passes within r + spread
-    # of c, i.e. within the angle asin((r + spread) / |c - o0|) of the direction to c. That is one
-    # (rays x owners) matrix product and a compare, in float32 with a small safety margin.
-    dx, dy, dz = (np.ascontiguousarray(d[:, k], dtype=np.float32) for k in range(3))
-    u_own, cos_own = _angular_discs(es.owner_centre[cand], es.owner_radius[cand], o0, spread)
-    dots = dx[:, None] * u_own[:, 0] + dy[:, None] * u_own[:, 1] + dz[:, None] * u_own[:, 2]
-    ri, ci = np.nonzero(dots >= cos_own[None, :])
-    if not len(ri):
-        return np.where(hit >= 0, t_best, np.nan), hit
-    # 2) the same test for every part of those owners (variable count per owner, no padding).
-    parts = es.owner_ell[cand]  # (C, W), -1 padded
-    counts = (parts >= 0).sum(1)
-    part_idx = parts[parts >= 0]  # owner by owner, in order
-    first_part = np.cumsum(counts) - counts
-    per = counts[ci]
-    ri = np.repeat(ri, per)
-    local = np.arange(len(ri)) - np.repeat(np.cumsum(per) - per, per)
-    slot = np.repeat(first_part[ci], per) + local
+    # of c, i.e. within the angle asin((r + spread) / |c - o0|) of the direction to c.
     u_part, cos_part = _angular_discs(es.centre[part_idx], es.radius[part_idx], o0, spread)
-    ux, uy, uz = (np.ascontiguousarray(u_part[:, k]) for k in range(3))
-    dots = dx[ri] * ux[slot] + dy[ri] * uy[slot] + dz[ri] * uz[slot]
-    ok = dots >= cos_part[slot]
+    # 2) blocks of RAY_BLOCK rays, each bounded by the cone around its mean direction, against every
+    # part's angular disc: a (blocks x parts) matrix product and compare, in float32 with a margin.
+    order, m, a_blk = _ray_blocks(d)
+    a_part = np.arccos(np.clip(cos_part, -1.0, 1.0))
+    sin_part = np.sqrt(np.maximum(1.0 - cos_part * cos_part, 0.0))
+    thr = np.cos(a_blk)[:, None] * cos_part[None, :] - np.sin(a_blk)[:, None] * sin_part[None, :]
+    thr[(a_blk[:, None] + a_part[None, :]) >= np.pi] = -2.0  # the cones overlap whatever the axes
+    bi, pj = np.nonzero(m @ u_part.T >= thr)
+    # 3) each ray of those blocks against the part's own disc.
+    ri = (bi[:, None] * RAY_BLOCK + np.arange(RAY_BLOCK)).ravel()
+    slot = np.repeat(pj, RAY_BLOCK)
+    keep = ri < n
+    ri, slot = order[ri[keep]], slot[keep]
+    dT = np.ascontiguousarray(d.T, dtype=np.float32)
+    ok = (np.take(dT, ri, axis=1) * np.take(u_part.T, slot, axis=1)).sum(axis=0) >= cos_part[slot]
     ri, ei = ri[ok], part_idx[slot[ok]]
-    # 3) exact quadric in each ellipsoid's unit-sphere space.
-    Ainv = es.A_inv[ei]
-    op = np.einsum("pij,pj->pi", Ainv, o[ri] - es.centre[ei])
-    dp = np.einsum("pij,pj->pi", Ainv, d[ri])
-    a = np.einsum("pi,pi->p", dp, dp)
-    b = np.einsum("pi,pi->p", op, dp)
-    c = np.einsum("pi,pi->p", op, op) - 1.0
+    # 4) exact quadric in each ellipsoid's unit-sphere space: o' = A^-1 (o - c), d' = A^-1 d.
+    G = np.take(es.A_inv_cols, ei, axis=1).reshape(3, 3, -1)
+    dp = (G * np.take(np.ascontiguousarray(d.T), ri, axis=1)[None]).sum(axis=1)
+    op = (G * np.take(np.ascontiguousarray(o.T), ri, axis=1)[None]).sum(axis=1) - np.take(es.A_inv_c, ei, axis=1)
+    a = (dp * dp).sum(axis=0)
+    b = (op * dp).sum(axis=0)
+    c = (op * op).sum(axis=0) - 1.0
     disc = b * b - a * c
     ok = disc >= 0.0
     sq = np.sqrt(np.where(ok, disc, 0.0))
@@ -256,12 +261,59 @@ def intersect_ellipsoids(
     ri, ei, t_hit = ri[ok], ei[ok], t_hit[ok]
     if not len(ri):
         return np.where(hit >= 0, t_best, np.nan), hit
-    # 4) nearest per ray (unbuffered minimum per ray index, then the part that attained it).
+    # 5) nearest per ray (unbuffered minimum per ray index, then the part that attained it).
     before = t_best.copy()
     np.minimum.at(t_best, ri, t_hit)
     won = (t_hit == t_best[ri]) & (t_hit < before[ri])
     hit[ri[won]] = ei[won]
     return np.where(hit >= 0, t_best, np.nan), hit
+
+
+def _ray_blocks(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group rays into blocks of RAY_BLOCK: (ray order, (B, 3) float32 block axes, (B,) half-angles).
+
+    Rays come in scan order (a rosette's neighbours point ~1.5 deg apart over 32 rays); input in any
+    other order is sorted by direction cell first, so the culling never depends on the caller.
+    """
+    n = len(d)
+    order = np.arange(n)
+    m, ang = _block_cones(d, order)
+    if np.median(ang) > COHERENT_RAD:
+        order = _direction_order(d)
+        m, ang = _block_cones(d, order)
+    return order, m, ang
+
+
+def _block_cones(d: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = len(order)
+    nb = -(-n // RAY_BLOCK)
+    rows = order[np.minimum(np.arange(nb * RAY_BLOCK), n - 1)].reshape(nb, RAY_BLOCK)
+    db = d[rows].astype(np.float32)
+    m = db.sum(axis=1)
+    m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+    cos = np.clip(np.einsum("bnk,bk->bn", db, m).min(axis=1), -1.0, 1.0)
+    return m, np.arccos(cos) + 1e-3  # margin covers float32 rounding of the dot products
+
+
+def _direction_order(d: np.ndarray, cell_rad: float = 0.035) -> np.ndarray:
+    """Rays sorted by a ~2 deg cell of their direction around the bundle's mean (serpentine rows)."""
+    m = d.sum(axis=0)
+    norm = np.linalg.norm(m)
+    if norm < 0.5 * len(d):  # rays all around: cells of the unit sphere's longitude and latitude
+        u = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / cell_rad).astype(np.int64)
+        v = np.floor((np.arcsin(np.clip(d[:, 2], -1, 1)) + np.pi / 2) / cell_rad).astype(np.int64)
+    else:
+        m = m / norm
+        e1 = np.cross(m, [1.0, 0.0, 0.0] if abs(m[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(m, e1)
+        u = np.floor((d @ e1) / cell_rad).astype(np.int64)
+        v = np.floor((d @ e2) / cell_rad).astype(np.int64)
+    u -= u.min()
+    v -= v.min()
+    width = int(u.max()) + 1
+    u = np.where(v % 2 == 1, width - 1 - u, u)
+    return np.argsort(v * width + u, kind="stable")
 
 
 def _angular_discs(centre: np.ndarray, radius: np.ndarray, o0: np.ndarray, spread: float

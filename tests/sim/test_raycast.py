@@ -183,3 +183,22 @@ def test_coarse_soil_march_agrees_with_a_fine_reference_on_clods(small_sim):
     err = np.abs(intersect_heightfield(hf, o, d) - ref)
     assert np.isfinite(err).all()
     assert np.percentile(err, 99) < 5e-4 and (err > 0.005).mean() < 1e-3
+
+
+def test_scan_order_and_shuffled_rays_find_the_same_hits_as_brute_force(small_sim):
+    """Culling works on blocks of neighbouring rays; out-of-order input is sorted first, so the hits
+    never depend on the order the rays come in."""
+    from services.lidar.virtual import rosette_directions
+    from services.sim.bench import _brute_ellipsoids
+
+    es = small_sim.scene.ell
+    o = small_sim.kin.lidar_origin(1.0)
+    d = rosette_directions(np.arange(4000) * 1e-5) @ small_sim.kin.R_world_lidar.T
+    t_scan, h_scan = intersect_ellipsoids(es, o, d)
+    perm = np.random.default_rng(0).permutation(len(d))
+    t_shuf, h_shuf = intersect_ellipsoids(es, o, d[perm])
+    t_ref, h_ref = _brute_ellipsoids(es, o, d)
+    assert (h_ref >= 0).mean() > 0.2  # the rays do meet plants
+    np.testing.assert_array_equal(h_scan, h_ref)
+    np.testing.assert_array_equal(h_shuf, h_ref[perm])
+    np.testing.assert_allclose(t_scan, t_ref, atol=1e-9)
