@@ -65,6 +65,11 @@ def status(robot: str, service: str, instance: str) -> str:
     return f"{ROOT}/{_seg('robot', robot)}/{_seg('service', service)}/{_seg('instance', instance)}/status"
 
 
+def odometry(robot: str) -> str:
+    """The robot's odometry (`Odometry`): from its base controller, or the simulator's."""
+    return f"{ROOT}/{_seg('robot', robot)}/odometry"
+
+
 def sim_truth(robot: str) -> str:
     """Simulator ground truth (`SimTruth`)."""
     return f"{ROOT}/{_seg('robot', robot)}/sim/truth"

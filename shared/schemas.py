@@ -262,6 +262,34 @@ class ClockState(Message):
     synced: bool = False
 
 
+class Odometry(Message):
+    """Pose of a robot frame (``child_frame_id``) in the odometry frame (``header.frame_id``) at
+    ``header.stamp_ns``, with its velocity; ROS ``nav_msgs/Odometry`` without covariances.
+
+    ``orientation`` is a unit quaternion (x, y, z, w); ``linear`` (m/s) and ``angular`` (rad/s) are
+    in the odometry frame. Fusion uses it to move older clouds, and the points of a cloud measured
+    while the robot moved, to where they are at the image's instant.
+    """
+
+    SCHEMA: ClassVar[str] = "Odometry"
+    header: Header
+    child_frame_id: str
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    linear: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    angular: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _finite_unit(self) -> Odometry:
+        values = (*self.position, *self.orientation, *self.linear, *self.angular)
+        if not all(np.isfinite(values)):
+            raise ValueError("odometry holds NaN or inf")
+        norm = float(np.linalg.norm(self.orientation))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"orientation is not a unit quaternion (norm {norm:.6f})")
+        return self
+
+
 class Status(Message):
     """What a service's status queryable answers."""
 
@@ -306,5 +334,6 @@ class SimTruth(Message):
     info: dict[str, Any] = {}
 
 
-ALL: tuple[type[Message], ...] = (Image, PointCloud, SyncedFrame, Detections, Objects, ClockState, Status, SimTruth)
+ALL: tuple[type[Message], ...] = (Image, PointCloud, SyncedFrame, Detections, Objects, ClockState, Odometry, Status,
+                                  SimTruth)
 REGISTRY: dict[str, type[Message]] = {cls.SCHEMA: cls for cls in ALL}

@@ -3,13 +3,18 @@
 Two FIFO subscriptions (frames, detections) feed one :class:`FrameJoiner` under a lock; each
 joined pair is fused on whichever worker completed it and published, one ``Objects`` per frame. Frames go
 through the cloud accumulator as they arrive, so a frame's stored cloud is already merged with
-the frames before it (``accumulate_frames``; the platform is assumed still, there is no odometry
-key yet). Calibration is read once at start: a bad file stops the service with its name and reason.
+the frames before it (``accumulate_frames``). Without odometry the platform is taken as still;
+with ``odometry`` on, each cloud's points are first moved to the image's instant by the robot's
+odometry (``keys.odometry``, every point from where the LiDAR was when it measured it) and older
+clouds are moved by it into the newest one, so accumulation works while the robot drives. A frame
+the odometry does not cover is fused alone (``odometry.missing``) and restarts the accumulation.
+Calibration is read once at start: a bad file stops the service with its name and reason.
 
 Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
 ``rejected.detections`` (no frame id, or an image size other than the calibration's),
-``rejected.frames`` (no frame id, unusable points). Latencies: ``fuse`` (the core) and
+``rejected.frames`` (no frame id, unusable points), ``odometry.received``, ``odometry.rejected``
+(another child frame), ``odometry.missing`` (a frame outside the odometry's span). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (the cloud's last point to publish).
 """
 
@@ -20,13 +25,15 @@ import threading
 import time
 from typing import Literal
 
+import numpy as np
 from pydantic import Field
 
 from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
 from services.fusion.core import STATUS_OK, Fuser, FusionConfig, FusionInputError, FusionResult
 from services.fusion.join import FrameJoiner
+from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
 from shared import keys
-from shared.schemas import Detections, Header, Object3D, Objects, SyncedFrame
+from shared.schemas import Detections, Header, Object3D, Objects, Odometry, SyncedFrame
 from shared.service import Service
 from shared.settings import ServiceSettings
 
@@ -46,7 +53,11 @@ class FusionSettings(ServiceSettings):
     cluster_gap_m: float = Field(0.05, gt=0, description="depth gap that splits clusters (robust)")
     min_points: int = Field(5, ge=1, description="fewer points: status no-range")
     cone_deg: float = Field(1.0, gt=0, description="cone half-angle of the paper's method")
-    accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still)")
+    accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still, or moved by odometry)")
+    odometry: bool = Field(False, description="subscribe to the robot's odometry: deskew clouds and accumulate while moving")
+    odometry_child_frame: str = Field("livox_frame", description="the frame whose pose the odometry gives")
+    lidar_in_child: str | None = Field(None, description="extrinsic YAML of T_child_lidar when the odometry "
+                                       "tracks another frame than the LiDAR (e.g. base_link); default identity")
     max_frames: int = Field(16, ge=1, description="frames held while waiting for their detections")
     max_wait_ms: float = Field(500.0, ge=0, description="how long detections wait for their frame")
 
@@ -103,6 +114,18 @@ def main(svc: Service) -> None:
     except CalibrationError as exc:
         raise SystemExit(f"fusion: bad calibration: {exc}") from exc
     cam = fuser.camera
+    poses = None
+    if st.odometry:
+        T_cl = None
+        if st.lidar_in_child:
+            try:
+                ext = read_extrinsic(st.lidar_in_child)
+            except CalibrationError as exc:
+                raise SystemExit(f"fusion: bad lidar_in_child: {exc}") from exc
+            T_cl = np.eye(4)
+            T_cl[:3, :3], T_cl[:3, 3] = ext.R, ext.t
+        poses = PoseBuffer(lidar_in_child=T_cl)
+    odom_lock = threading.Lock()
     joiner: FrameJoiner[tuple[SyncedFrame, object], Detections] = FrameJoiner(
         max_frames=st.max_frames, max_wait_ns=int(st.max_wait_ms * MS))
     lock = threading.Lock()
@@ -144,11 +167,23 @@ def main(svc: Service) -> None:
             svc.stats.inc("rejected.frames")
             svc.log.warning("SyncedFrame seq %d has no sync_id; cannot be joined", frame.header.seq)
             return
-        xyz = frame.cloud.xyz
+        c = frame.cloud
+        xyz = c.xyz
         if len(xyz) == 0:
             svc.stats.inc("frames_empty")
+        pose, still = None, True
+        if poses is not None:
+            t_ref = frame.header.stamp_ns
+            try:
+                with odom_lock:
+                    xyz = deskew(xyz, c.header.stamp_ns + c.t_offset_ns.astype(np.int64), poses, t_ref)
+                    pose = poses.pose_at(t_ref)
+            except PoseUnavailable as exc:
+                svc.stats.inc("odometry.missing")
+                svc.log.warning("frame %s: %s; fused alone", fid, exc)
+                still = False
         try:
-            cloud = fuser.add_cloud(xyz, frame.cloud.header.stamp_ns)
+            cloud = fuser.add_cloud(xyz, frame.header.stamp_ns, pose=pose, still=still)
         except FusionInputError as exc:
             svc.stats.inc("rejected.frames")
             svc.log.warning("frame %s: %s", fid, exc)
@@ -178,9 +213,22 @@ def main(svc: Service) -> None:
                 joiner.expire(time.monotonic_ns())
                 mirror_join_counts()
 
+    def on_odometry(msg: Odometry) -> None:
+        if msg.child_frame_id != st.odometry_child_frame:
+            svc.stats.inc("odometry.rejected")
+            svc.log.warning("odometry of frame %r ignored: expected %r (odometry_child_frame)",
+                            msg.child_frame_id, st.odometry_child_frame)
+            return
+        with odom_lock:
+            poses.add(msg.header.stamp_ns, msg.position, msg.orientation)
+        svc.stats.inc("odometry.poses")
+
+    if poses is not None:
+        svc.subscribe(keys.odometry(st.robot), Odometry, on_odometry, mode="fifo", depth=256, name="odometry")
     svc.subscribe(keys.frame(st.robot, st.cam), SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")
     svc.subscribe(keys.detections(st.robot, st.cam), Detections, on_detections, mode="fifo", depth=64,
                   name="detections")
     svc.thread(expire_loop, "join-expiry")
     svc.add_info(lambda: {"method": st.method, "estimator": st.estimator, "camera": cam.camera_name,
-                          "accumulate_frames": st.accumulate_frames, **joiner.info()})
+                          "accumulate_frames": st.accumulate_frames, "odometry": st.odometry,
+                          **joiner.info()})

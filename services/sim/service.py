@@ -5,6 +5,10 @@ fps``), so each ``SimTruth`` carries the stamp of the image it describes; with t
 as the camera service and the virtual Mid-40, all three describe one field at one time. Boxes and
 occluded fractions come from the camera's view at that instant (the id buffer only, no colour
 image). Counters: ``truth.published``, ``truth.skipped`` (instants the worker was too slow for).
+
+It also plays the robot's wheel odometry: the LiDAR's exact pose in the field on ``keys.odometry``
+at ``odom_hz`` (frame ``odom`` = the field, child ``odom_child_frame``), which fusion uses to
+deskew and accumulate clouds while the robot drives. Counter: ``odometry.published``.
 """
 
 from __future__ import annotations
@@ -18,9 +22,10 @@ from services.sim.errors import SimError
 from services.sim.render import CameraRenderer
 from services.sim.sim import FieldSim
 from shared import keys
-from shared.schemas import Header, PlantTruth, SimTruth
+from shared.schemas import Header, Odometry, PlantTruth, SimTruth
 from shared.service import Service
 from shared.settings import ServiceSettings
+from shared.transforms import matrix_to_quat
 
 
 class SimSettings(ServiceSettings):
@@ -30,6 +35,17 @@ class SimSettings(ServiceSettings):
     truth_fps: float | None = Field(None, gt=0, le=100,
                                     description="truth messages per second (default: the sim URL's fps, as the camera)")
     with_boxes: bool = Field(True, description="add image boxes and occlusion (costs an id-buffer render)")
+    odom_hz: float = Field(50.0, ge=0, le=1000, description="odometry messages per second (0: none)")
+    odom_child_frame: str = Field("livox_frame", description="frame id of the LiDAR, whose pose the odometry gives")
+
+
+def odometry_message(sim: FieldSim, stamp_ns: int, seq: int, child_frame: str = "livox_frame") -> Odometry:
+    """The LiDAR's pose in the field at host instant ``stamp_ns`` (what perfect odometry would say)."""
+    pose = sim.kin.lidar_pose(float(sim.scene_time(stamp_ns)))
+    return Odometry(header=Header(stamp_ns=int(stamp_ns), frame_id="odom", seq=seq), child_frame_id=child_frame,
+                    position=tuple(float(v) for v in pose.origin),
+                    orientation=tuple(float(v) for v in matrix_to_quat(pose.R)),
+                    linear=tuple(float(v) for v in sim.kin.velocity()))
 
 
 def truth_message(sim: FieldSim, renderer: CameraRenderer | None, stamp_ns: int, seq: int) -> SimTruth:
@@ -77,3 +93,22 @@ def main(svc: Service) -> None:
             nxt = max(nxt + 1, now_slot + 1)
 
     svc.thread(worker, "truth")
+
+    if st.odom_hz > 0:
+        odom_pub = svc.publisher(keys.odometry(st.robot), Odometry, qos="block", express=True, name="odometry")
+        odom_period = round(1e9 / st.odom_hz)
+
+        def odometry() -> None:
+            seq = 0
+            nxt = (time.time_ns() - sim.start_ns) // odom_period + 1
+            while not svc.stopping:
+                due = sim.start_ns + nxt * odom_period
+                wait = (due - time.time_ns()) / 1e9
+                if wait > 0 and svc.wait(wait):
+                    break
+                odom_pub.put(odometry_message(sim, due, seq, st.odom_child_frame))
+                svc.stats.inc("odometry.published")
+                seq += 1
+                nxt = max(nxt + 1, (time.time_ns() - sim.start_ns) // odom_period + 1)
+
+        svc.thread(odometry, "odometry")

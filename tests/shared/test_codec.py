@@ -5,8 +5,8 @@ from hypothesis.extra import numpy as hnp
 
 from shared import codec
 from shared.codec import DecodeError, decode, encode, encoding_of
-from shared.schemas import (ClockState, Detections, Header, Image, Object3D, Objects, PlantTruth, PointCloud,
-                            SimTruth, Status, SyncedFrame)
+from shared.schemas import (ClockState, Detections, Header, Image, Object3D, Objects, Odometry, PlantTruth,
+                            PointCloud, SimTruth, Status, SyncedFrame)
 
 
 def cloud(n: int, seed: int = 0) -> PointCloud:
@@ -43,6 +43,8 @@ def all_messages():
         Objects(header=Header(stamp_ns=9, frame_id="livox", sync_id=11), detections_stamp_ns=8, n_detections=1,
                 objects=[obj]),
         ClockState(header=Header(stamp_ns=1, frame_id="livox"), mode="boot", offset_ns=10, skew_ppm=12.5),
+        Odometry(header=Header(stamp_ns=3, frame_id="odom"), child_frame_id="livox_frame", position=(1.0, 2.0, 0.5),
+                 orientation=(0.0, 0.0, 0.38268343, 0.92387953), linear=(0.5, 0.0, 0.0)),
         Status(service="x", instance="0", robot="r", pid=1, uptime_s=2.5, counters={"a": 1},
                latency_ms={"t": {"p50": 1.0}}, info={"temp": "ok"}),
         SimTruth(header=Header(stamp_ns=1, frame_id="field"),
@@ -173,3 +175,14 @@ def test_detections_validate_class_ids():
     with pytest.raises(ValueError, match="class id out of range"):
         Detections(**{**d.model_dump(), "class_ids": np.array([0, 1, 0], np.int32)})
     assert np.allclose(d.centers[0], [1, 2])
+
+
+@pytest.mark.parametrize("bad, why", [
+    ({"orientation": (0.0, 0.0, 0.0, 2.0)}, "unit quaternion"),
+    ({"position": (float("nan"), 0.0, 0.0)}, "NaN"),
+])
+def test_odometry_refuses_a_non_unit_quaternion_and_nan(bad, why):
+    kw = dict(header=Header(stamp_ns=3, frame_id="odom"), child_frame_id="base", position=(0.0, 0.0, 0.0),
+              orientation=(0.0, 0.0, 0.0, 1.0)) | bad
+    with pytest.raises(ValueError, match=why):
+        Odometry(**kw)

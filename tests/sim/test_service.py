@@ -8,7 +8,8 @@ import pytest
 
 from shared import keys
 from shared.bus import ZenohBus
-from shared.schemas import SimTruth
+from shared.schemas import Odometry, SimTruth
+from shared.transforms import quat_to_matrix
 from shared.testing import free_port, peer_env, peer_settings, spawn
 
 URL = "sim://field?seed=2&rows=3&length=5&fps=5"
@@ -20,11 +21,13 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
                    CABBAGE_STATUS_PERIOD_S="1")
     proc = spawn(["-m", "services.sim"], env, tmp_path / "sim.log")
     got: list[SimTruth] = []
+    odom: list[Odometry] = []
     try:
         with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
             bus.subscribe(keys.sim_truth("r7"), SimTruth, got.append, mode="fifo")
+            bus.subscribe(keys.odometry("r7"), Odometry, odom.append, mode="fifo", depth=1024)
             end = time.monotonic() + 40
-            while len(got) < 4 and time.monotonic() < end and proc.poll() is None:
+            while (len(got) < 4 or len(odom) < 20) and time.monotonic() < end and proc.poll() is None:
                 time.sleep(0.1)
     finally:
         proc.terminate()
@@ -50,3 +53,19 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
         assert np.linalg.norm(pb - pa) == pytest.approx(0.5 * dt, rel=1e-6)
         moved += 1
     assert moved >= 1
+
+    # Odometry at 50 Hz on its own grid: the LiDAR's exact pose, so a head's field position seen
+    # through the truth's LiDAR coordinates and the odometry pose of the same instant agree.
+    o_stamps = np.array([o.header.stamp_ns for o in odom])
+    assert (o_stamps % 20_000_000 == 0).all() and (np.diff(o_stamps) > 0).all()
+    by_stamp = {o.header.stamp_ns: o for o in odom}
+    common = [t for t in got if t.header.stamp_ns in by_stamp]
+    assert common, (stamps, o_stamps[:5])
+    for t in common:
+        o = by_stamp[t.header.stamp_ns]
+        assert o.child_frame_id == "livox_frame" and o.header.frame_id == "odom"
+        R = quat_to_matrix(np.array(o.orientation))
+        for p in t.plants[:5]:
+            field = R @ np.array(p.head_lidar) + np.array(o.position)
+            head_field = np.array(p.position_field)
+            assert np.linalg.norm(field[:2] - head_field[:2]) < 0.05  # the head sits above its base

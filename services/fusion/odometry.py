@@ -1,0 +1,181 @@
+"""Poses from odometry, for moving clouds to the instant of an image. Pure numpy; no bus.
+
+:class:`PoseBuffer` keeps the last few seconds of ``T_odom_lidar`` samples and answers the pose at
+any instant inside them (translation interpolated linearly, rotation by normalised quaternion
+interpolation, which is slerp to within 1e-4 rad for the few degrees a robot turns between two
+samples), extrapolated along the last two samples for at most ``max_extrapolate_ns``.
+
+:func:`deskew` moves every point of a cloud, each measured at its own instant from wherever the
+LiDAR was then, into the LiDAR frame at one reference instant: ``p_ref = T(t_ref)^-1 T(t_i) p_i``.
+A Mid-40 on a robot at 0.5 m/s moves 25 mm during a 50 ms frame; without this the points of one
+plant are smeared along the track by that much.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+import numpy as np
+
+from shared.transforms import matrix_to_quat, quat_to_matrix
+
+__all__ = ["PoseBuffer", "PoseUnavailable", "deskew"]
+
+
+class PoseUnavailable(LookupError):
+    """No odometry covers an instant (none yet, too old, or too far past the newest sample)."""
+
+    def __init__(self, t_ns: int, first_ns: int | None, last_ns: int | None) -> None:
+        self.t_ns = int(t_ns)
+        span = "no samples" if first_ns is None else f"samples cover {first_ns} .. {last_ns}"
+        super().__init__(f"no odometry at {t_ns} ns ({span})")
+
+
+class PoseBuffer:
+    """The last ``horizon_ns`` of odometry poses, each the LiDAR's pose in the odometry frame.
+
+    ``lidar_in_child`` (4x4, ``T_child_lidar``) is applied to every sample when the odometry
+    tracks another frame (the robot's base); identity by default.
+    """
+
+    def __init__(self, horizon_ns: int = 3_000_000_000, max_extrapolate_ns: int = 60_000_000,
+                 lidar_in_child: np.ndarray | None = None) -> None:
+        self.horizon_ns = int(horizon_ns)
+        self.max_extrapolate_ns = int(max_extrapolate_ns)
+        self._T_cl = None if lidar_in_child is None else np.asarray(lidar_in_child, dtype=np.float64)
+        self._t: list[int] = []
+        self._p: list[np.ndarray] = []
+        self._q: list[np.ndarray] = []
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, stamp_ns: int, position, orientation_xyzw) -> None:
+        """One sample of the child frame's pose; out-of-order samples are inserted in place."""
+        p = np.asarray(position, dtype=np.float64).reshape(3)
+        q = np.asarray(orientation_xyzw, dtype=np.float64).reshape(4)
+        q = q / np.linalg.norm(q)
+        if self._T_cl is not None:
+            R = quat_to_matrix(q)
+            p = R @ self._T_cl[:3, 3] + p
+            q = matrix_to_quat(R @ self._T_cl[:3, :3])
+        t = int(stamp_ns)
+        i = bisect.bisect_left(self._t, t)
+        if i < len(self._t) and self._t[i] == t:
+            self._p[i], self._q[i] = p, q
+        else:
+            self._t.insert(i, t)
+            self._p.insert(i, p)
+            self._q.insert(i, q)
+        cut = bisect.bisect_left(self._t, self._t[-1] - self.horizon_ns)
+        if cut:
+            del self._t[:cut], self._p[:cut], self._q[:cut]
+        self._arrays = None
+
+    def span(self) -> tuple[int, int] | None:
+        """(first, last) sample stamps, or None when empty."""
+        return (self._t[0], self._t[-1]) if self._t else None
+
+    def _stacked(self) -> tuple[np.ndarray, ...]:
+        """Samples as arrays (stamps, positions, quaternions, rotations) and, per interval between
+        two samples, the skew matrix K of its rotation vector and K @ K (for `deskew`)."""
+        if self._arrays is None:
+            q = np.array(self._q)
+            # Consecutive quaternions on the same hemisphere, so interpolation takes the short way.
+            flip = np.cumprod(np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0, -1.0, 1.0))
+            q[1:] *= flip[:, None]
+            R = quat_to_matrix(q)
+            theta = _rotvecs(q[:-1], q[1:])  # body-frame rotation from each sample to the next
+            K = np.zeros((len(theta), 3, 3))
+            K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -theta[:, 2], theta[:, 1], -theta[:, 0]
+            K -= K.transpose(0, 2, 1)
+            self._arrays = (np.array(self._t, dtype=np.int64), np.array(self._p), q, R, K, K @ K)
+        return self._arrays
+
+    def poses_at(self, t_ns) -> tuple[np.ndarray, np.ndarray]:
+        """Rotations (N, 3, 3) and translations (N, 3) of ``T_odom_lidar`` at instants ``t_ns`` (N,).
+
+        Raises `PoseUnavailable` naming the first instant outside what the samples cover.
+        """
+        ts = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        if not self._t:
+            raise PoseUnavailable(int(ts[0]) if len(ts) else 0, None, None)
+        t, p, q = self._stacked()[:3]
+        lo, hi = t[0] - self.max_extrapolate_ns, t[-1] + self.max_extrapolate_ns
+        bad = (ts < lo) | (ts > hi)
+        if bad.any():
+            raise PoseUnavailable(int(ts[np.argmax(bad)]), int(t[0]), int(t[-1]))
+        if len(t) == 1:  # one sample: the pose holds around it
+            return np.broadcast_to(quat_to_matrix(q[0]), (len(ts), 3, 3)), np.broadcast_to(p[0], (len(ts), 3))
+        j = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)  # segment (j-1, j); the end ones extrapolate
+        t0, t1 = t[j - 1], t[j]
+        w = ((ts - t0) / (t1 - t0).astype(np.float64))[:, None]
+        pos = p[j - 1] + w * (p[j] - p[j - 1])
+        quat = q[j - 1] + w * (q[j] - q[j - 1])
+        return quat_to_matrix(quat), pos
+
+    def pose_at(self, t_ns: int) -> np.ndarray:
+        """``T_odom_lidar`` (4x4) at one instant; `PoseUnavailable` outside the samples."""
+        R, p = self.poses_at([t_ns])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R[0], p[0]
+        return T
+
+
+def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: int) -> np.ndarray:
+    """Points (N, 3), each measured at ``t_ns[i]``, in the LiDAR frame at ``t_ref_ns`` (float64).
+
+    Raises `PoseUnavailable` when the odometry does not cover every instant involved.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    ts = np.asarray(t_ns, dtype=np.int64)
+    if len(pts) != len(ts):
+        raise ValueError(f"{len(pts)} points but {len(ts)} times")
+    if not len(pts):
+        return pts.reshape(0, 3)
+    T_ref = buffer.pose_at(t_ref_ns)
+    buffer.poses_at(ts[[int(np.argmin(ts)), int(np.argmax(ts))]])  # raises if any instant is uncovered
+    t, pos, _, R, K, K2 = buffer._stacked()
+    if len(t) == 1:
+        return pts.copy()  # one sample: no motion known, the pose holds
+    order = None
+    if len(ts) > 1 and np.any(ts[1:] < ts[:-1]):
+        order = np.argsort(ts, kind="stable")
+        pts, ts = pts[order], ts[order]
+    R_ref_T = T_ref[:3, :3].T
+    X = np.ascontiguousarray(pts.T)  # (3, N): every product below is a 3x3 times a 3xn block
+    out = np.empty_like(X)
+    # Time-sorted points fall into a few odometry intervals, each a contiguous slice: one dense
+    # product per interval, not per point. Inside an interval the rotation grows linearly about its
+    # axis, to second order in the angle (exact to ~1e-7 rad for the 0.01 rad a turning robot makes
+    # in 20 ms): p_ref = M0 (I + w K + w^2 K^2 / 2) p + R_ref^T (t_a + w (t_b - t_a) - t_ref).
+    cut = np.searchsorted(ts, t[1:-1], side="left")  # first point of each later interval
+    bounds = np.concatenate([[0], cut, [len(ts)]])
+    for a in np.nonzero(bounds[1:] > bounds[:-1])[0]:
+        lo, hi = bounds[a], bounds[a + 1]
+        w = (ts[lo:hi] - t[a]) / float(t[a + 1] - t[a])
+        M0 = R_ref_T @ R[a]
+        x = X[:, lo:hi]
+        trans = R_ref_T @ (pos[a] - T_ref[:3, 3])
+        step = R_ref_T @ (pos[a + 1] - pos[a])
+        out[:, lo:hi] = (M0 @ x + ((M0 @ K[a]) @ x + step[:, None]) * w
+                         + (0.5 * (M0 @ K2[a]) @ x) * (w * w) + trans[:, None])
+    res = out.T
+    if order is not None:
+        back = np.empty_like(res)
+        back[order] = res
+        return back
+    return np.ascontiguousarray(res)
+
+
+def _rotvecs(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Rotation vectors (M, 3) of conj(qa) * qb, quaternions (x, y, z, w) on one hemisphere."""
+    va, wa = qa[:, :3], qa[:, 3:]
+    vb, wb = qb[:, :3], qb[:, 3:]
+    v = wa * vb - wb * va - np.cross(va, vb)
+    w = (wa * wb + np.einsum("ij,ij->i", va, vb)[:, None])[:, 0]
+    n = np.linalg.norm(v, axis=1)
+    ang = 2.0 * np.arctan2(n, w)
+    scale = np.where(n > 1e-12, ang / np.maximum(n, 1e-300), 2.0)
+    return v * scale[:, None]

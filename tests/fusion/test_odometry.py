@@ -1,0 +1,188 @@
+"""Odometry: pose interpolation, deskewing a cloud measured on the move, and the service
+accumulating clouds while the robot drives."""
+
+import numpy as np
+import pytest
+
+from services.fusion import synthetic as sy
+from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
+from shared import keys
+from shared.schemas import Header, Odometry
+from shared.transforms import matrix_to_quat, quat_to_matrix
+from tests.fusion.test_service import CAM, EXT, T0, calib, dets_msg, fake_service, frame_msg  # noqa: F401 (fixture)
+
+MS = 1_000_000
+V = np.array([0.5, 0.05, 0.0])  # m/s, LiDAR-frame axes at t = 0
+YAW_RATE = 0.4  # rad/s: a robot turning, so rotation matters too
+
+
+def rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def true_pose(t_ns, t_ref_ns=0):
+    """T_world_lidar at t: a constant-rate turn with a constant velocity (world = LiDAR at t_ref)."""
+    dt = (t_ns - t_ref_ns) * 1e-9
+    return rot_z(YAW_RATE * dt), V * dt
+
+
+def filled(buffer, t0_ns, t1_ns, step_ns=20 * MS, t_ref_ns=0):
+    for t in range(t0_ns, t1_ns + 1, step_ns):
+        R, p = true_pose(t, t_ref_ns)
+        buffer.add(t, p, matrix_to_quat(R))
+    return buffer
+
+
+def test_quaternion_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = quat_to_matrix(q)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        q2 = matrix_to_quat(R)
+        assert np.allclose(q2, q, atol=1e-9) or np.allclose(q2, -q, atol=1e-9)
+
+
+def test_poses_between_samples_follow_the_motion():
+    b = filled(PoseBuffer(), -500 * MS, 500 * MS)
+    ts = np.array([-437, -3, 0, 11, 250, 499]) * MS
+    R, p = b.poses_at(ts)
+    for k, t in enumerate(ts):
+        Rt, pt = true_pose(t)
+        np.testing.assert_allclose(p[k], pt, atol=1e-9)  # linear motion: interpolation is exact
+        np.testing.assert_allclose(R[k], Rt, atol=1e-6)  # nlerp of a 8 mrad step: ~1e-7
+
+
+def test_outside_the_samples_is_refused_by_name_and_a_little_past_the_end_extrapolates():
+    b = filled(PoseBuffer(max_extrapolate_ns=60 * MS), 0, 400 * MS)
+    with pytest.raises(PoseUnavailable, match=str(-100 * MS)):
+        b.pose_at(-100 * MS)
+    with pytest.raises(PoseUnavailable, match="samples cover 0 .. 400000000"):
+        b.pose_at(480 * MS)
+    np.testing.assert_allclose(b.pose_at(440 * MS)[:3, 3], true_pose(440 * MS)[1], atol=1e-9)
+    with pytest.raises(PoseUnavailable, match="no samples"):
+        PoseBuffer().pose_at(0)
+
+
+def test_out_of_order_samples_are_sorted_and_old_ones_leave_the_horizon():
+    b = PoseBuffer(horizon_ns=1000 * MS)
+    for t in (200, 0, 100, 900, 1500, 700, 300):
+        R, p = true_pose(t * MS)
+        b.add(t * MS, p, matrix_to_quat(R))
+    assert b.span() == (700 * MS, 1500 * MS)  # 0 .. 300 are more than 1 s older than 1500
+    assert len(b) == 3
+    np.testing.assert_allclose(b.pose_at(800 * MS)[:3, 3], true_pose(800 * MS)[1], atol=1e-9)
+
+
+def test_deskew_puts_points_measured_on_the_move_where_they_are_at_the_reference_instant():
+    rng = np.random.default_rng(1)
+    world = rng.uniform([1.0, -1.0, -0.5], [3.0, 1.0, 0.5], (6000, 3))
+    ts = np.sort(rng.integers(-25 * MS, 25 * MS, len(world)))
+    local = np.empty_like(world)
+    for i, t in enumerate(ts):  # the test's own per-point reference, a loop on purpose
+        R, p = true_pose(t)
+        local[i] = R.T @ (world[i] - p)
+    b = filled(PoseBuffer(), -100 * MS, 100 * MS)
+    R0, p0 = true_pose(10 * MS)
+    expected = (world - p0) @ R0  # R0^T (w - p0), row form
+    out = deskew(local, ts, b, 10 * MS)
+    assert np.abs(out - expected).max() < 1e-6
+    assert np.abs(local - expected).max() > 0.01  # without it the cloud is smeared by centimetres
+    perm = rng.permutation(len(ts))
+    np.testing.assert_allclose(deskew(local[perm], ts[perm], b, 10 * MS), out[perm], atol=1e-12)
+    with pytest.raises(PoseUnavailable):
+        deskew(local, ts + 400 * MS, b, 10 * MS)
+
+
+def test_odometry_of_the_base_is_moved_to_the_lidar_by_the_mount():
+    T_bl = np.eye(4)
+    T_bl[:3, :3], T_bl[:3, 3] = rot_z(0.3), [0.4, -0.1, 0.8]
+    b = PoseBuffer(lidar_in_child=T_bl)
+    T_ob = np.eye(4)
+    T_ob[:3, :3], T_ob[:3, 3] = rot_z(1.1), [5.0, 2.0, 0.0]
+    b.add(0, T_ob[:3, 3], matrix_to_quat(T_ob[:3, :3]))
+    np.testing.assert_allclose(b.pose_at(0), T_ob @ T_bl, atol=1e-12)
+
+
+# --- the service: a robot driving towards three heads ---------------------------------------------
+
+T_REF = 400 * MS  # the last frame's instant; the world is the LiDAR frame then
+
+
+def moving_frames(targets, scene, rng, fids=range(5)):
+    """Frames 0..4 at 10 Hz, each 50 ms of points measured from where the LiDAR was at each instant."""
+    frames = []
+    for fid in fids:
+        t_img = fid * 100 * MS
+        pts, offs = [], []
+        for slot in range(10):  # 5 ms slots: one origin each (the scene's raycaster takes one)
+            t = t_img - 25 * MS + slot * 5 * MS
+            R, p = true_pose(t, T_REF)
+            u = sy.scan_directions(600, rng)
+            r = sy.raycast(scene, u @ R.T, origin=p)
+            ok = np.isfinite(r) & (r < 50)
+            pts.append(u[ok] * (r[ok] + rng.normal(0, 0.02, ok.sum()))[:, None])
+            offs.append(np.full(ok.sum(), slot * 5 * MS))
+        msg = frame_msg(fid, np.concatenate(pts))
+        msg.cloud.header.stamp_ns = T0 + t_img - 25 * MS
+        msg.cloud.t_offset_ns = np.concatenate(offs).astype(np.uint32)
+        msg.cloud.header.frame_id = "livox_frame"
+        frames.append(msg)
+    return frames
+
+
+def odometry_msgs(t0_ns, t1_ns):
+    out = []
+    for k, t in enumerate(range(t0_ns, t1_ns + 1, 20 * MS)):
+        R, p = true_pose(t, T_REF)
+        out.append(Odometry(header=Header(stamp_ns=T0 + t, frame_id="odom", seq=k), child_frame_id="livox_frame",
+                            position=tuple(p), orientation=tuple(matrix_to_quat(R)), linear=tuple(V)))
+    return out
+
+
+def test_service_accumulates_while_driving_only_with_odometry(calib):
+    rng = np.random.default_rng(4)
+    targets = [sy.ranging_target([1.3 + 0.2 * i, -0.3 + 0.3 * i, 0.05], 0.07, CAM, EXT, i) for i in range(3)]
+    scene = sy.Scene([t.sphere for t in targets], [sy.Plane(np.array([0, 0, -0.3]), np.array([0, 0, 1.0]))])
+    frames = moving_frames(targets, scene, rng)
+    err, sig = {}, {}
+    for case in ("odometry", "still"):
+        bus, svc = fake_service(calib, accumulate_frames=5, odometry=case == "odometry")
+        if case == "odometry":
+            for m in odometry_msgs(-100 * MS, 500 * MS):
+                bus.put(keys.odometry("r1"), m)
+        for f in frames:
+            bus.put(keys.frame("r1", "c0"), f)
+        bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+        (msg,) = bus.published[keys.objects("r1", "c0")]
+        assert all(o.status == "ok" for o in msg.objects)
+        err[case] = np.array([np.linalg.norm(np.array(o.position_lidar) - t.truth_lidar)
+                              for o, t in zip(msg.objects, targets)])
+        sig[case] = np.array([o.sigma_m for o in msg.objects])
+        if case == "odometry":
+            c = svc.stats.counters()
+            assert c["odometry.poses"] == 31 and "odometry.missing" not in c
+    # five frames of 2 cm noise moved exactly: errors within their own sigma (~2.5 mm)
+    assert np.all(err["odometry"] < 4 * sig["odometry"]) and err["odometry"].mean() < 0.005, (err, sig)
+    # taken as still, 0.2 m of driving smears the heads: worse, and more scattered
+    assert err["still"].max() > 3 * err["odometry"].mean() and np.all(sig["still"] > sig["odometry"]), (err, sig)
+
+
+def test_service_fuses_a_frame_the_odometry_misses_alone_and_counts_it(calib):
+    rng = np.random.default_rng(5)
+    targets = [sy.ranging_target([1.5, 0.0, 0.05], 0.07, CAM, EXT, 0)]
+    scene = sy.Scene([t.sphere for t in targets], [])
+    bus, svc = fake_service(calib, accumulate_frames=5, odometry=True)
+    bus.put(keys.odometry("r1"), odometry_msgs(0, 0)[0].model_copy(update={"child_frame_id": "base_link"}))
+    for m in odometry_msgs(-100 * MS, 200 * MS):  # covers frames 0-2 only
+        bus.put(keys.odometry("r1"), m)
+    for f in moving_frames(targets, scene, rng):
+        bus.put(keys.frame("r1", "c0"), f)
+    bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+    (msg,) = bus.published[keys.objects("r1", "c0")]
+    assert msg.objects[0].status == "ok"
+    c = svc.stats.counters()
+    assert c["odometry.rejected"] == 1 and c["odometry.missing"] == 2  # frames 3 and 4
+    assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.03
