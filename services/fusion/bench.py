@@ -290,6 +290,8 @@ def _detector_backend(args: argparse.Namespace):
 
 def run_bench(args: argparse.Namespace) -> int:
     """Entry of ``cabbage bench fusion``."""
+    if getattr(args, "field", False):
+        return run_field_bench(args)
     try:
         backend = None
         if getattr(args, "box_source", "truth") == "detector":
@@ -323,4 +325,30 @@ def run_bench(args: argparse.Namespace) -> int:
     except BenchError as exc:
         print(f"cabbage bench fusion: {exc}")
         return 2
+    return 0
+
+
+def run_field_bench(args: argparse.Namespace) -> int:
+    """``cabbage bench fusion --field``: see :mod:`services.fusion.field_bench`."""
+    from rich.progress import Progress
+
+    from services.fusion.field_bench import field_errors, format_field
+
+    pooled: dict[str, dict] = {}
+    with Progress(transient=True) as bar:
+        task = bar.add_task("field", total=len(args.seeds) * round(args.field_seconds * 10))
+        for seed in args.seeds:
+            res = field_errors(seconds=args.field_seconds, seed=seed,
+                               progress=lambda i, n: bar.advance(task))
+            for name, o in res.items():
+                p = pooled.setdefault(name, {"errors": [], "boxes": 0, "located": 0})
+                p["errors"].append(o["errors"])
+                p["boxes"] += o["boxes"]
+                p["located"] += o["located"]
+    for p in pooled.values():
+        p["errors"] = np.concatenate(p["errors"])
+    print(f"fusion on the simulated field (robot at 0.5 m/s, Mid-40 2 cm noise, +-25 ms windows at 10 Hz, "
+          f"labelled boxes), {args.field_seconds:g} s x seeds {args.seeds}; error against the ray-hit truth, "
+          "LiDAR frame:")
+    print(format_field(pooled))
     return 0

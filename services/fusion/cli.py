@@ -17,6 +17,10 @@ def register_bench(bench_subparsers) -> None:
     p = bench_subparsers.add_parser(
         "fusion", help="fusion accuracy on the paper's 20 ranging targets and speed (10k points x 20 boxes), "
                        "paper vs robust side by side")
+    p.add_argument("--field", action="store_true",
+                   help="instead: fusion on the simulated crop row while driving (single frames vs deskewed "
+                        "and accumulated by odometry), GT boxes, against the simulator's ray-hit truth")
+    p.add_argument("--field-seconds", type=float, default=4.0, help="seconds of driving per seed for --field")
     p.add_argument("--scene", choices=("sim", "synthetic"), default="sim",
                    help="ranging scene: the simulator's bench, or the analytic stand-in")
     p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")

@@ -525,7 +525,8 @@ def _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma_med, config):
     (a, b) are linear coordinates of a point's direction off the ray and r its angle from it. The linear terms absorb a tilted surface, the radial term a curved one (a cabbage head),
     both of which bias a plain median because the points are spread around the ray, not on it.
     One refit after dropping points beyond 3 RMS of the first fit keeps it robust. Boxes with too
-    few points or a degenerate spread keep the median. ``quartic`` adds the r^4 term: it follows
+    few points, a degenerate spread, or a fitted depth outside the depths of their own points keep
+    the median. ``quartic`` adds the r^4 term: it follows
     a sphere further from the ray, so a wider window can be used.
     """
     depth, sigma, n_used = median.copy(), sigma_med.copy(), sz.copy()
@@ -581,7 +582,14 @@ def _quadric_depth(s, lx, ly, lat2, st, sz, median, sigma_med, config):
     dof = np.maximum(n_fit - k, 1)
     rss = ind @ (w * resid * resid)
     var0 = inv[:, 0, 0] * rss / dof
-    good = cond_ok & (n_fit >= config.quadric_min_points)
+    # The fitted surface is only trusted near the depths it was fitted to (a dome's apex lies a
+    # little in front of its nearest point, hence the margin): a patch of leaves that a quadric
+    # cannot follow can send its value on the ray metres away.
+    c0 = coef[:, 0]
+    lo, hi = s[st_u], s[st_u + sz_u - 1]
+    margin = np.maximum(0.25 * (hi - lo), 0.01)
+    inside = (c0 >= lo - margin) & (c0 <= hi + margin)
+    good = cond_ok & inside & (n_fit >= config.quadric_min_points)
     sel = np.flatnonzero(use)[good]
     depth[sel] = coef[good, 0]
     sigma[sel] = np.sqrt(var0[good])

@@ -13,6 +13,7 @@ URL: ``sim://field?seed=0&stage=0.5&speed=0.5&fps=10&scale=1&start_ns=0&config=s
 ``fps``        camera frame rate (default 10)
 ``scale``      camera resolution factor (1 = 1624 x 1240)
 ``start_ns``   host time (ns) of scene time 0; default 0 (the epoch), which every process shares
+``readout_ms`` exposure-to-host delay of the simulated camera (default 15, a USB3 machine-vision camera)
 ``config``     a YAML file of `SimConfig` fields (nested: ``field: {stage: 0.8}``); the query wins
 =============  ==========================================================================
 
@@ -34,7 +35,7 @@ from services.sim.errors import SimConfigError
 from services.sim.render import CameraRenderer
 from services.sim.sim import FieldSim, ScenePointSource
 
-_QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows", "length"}
+_QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows", "length", "readout_ms"}
 
 
 def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
@@ -67,12 +68,12 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
             if key in q:
                 doc.setdefault(section, {})[field] = float(q[key]) if key != "rows" else int(q[key])
         opts = {"fps": float(q.get("fps", 10.0)), "scale": float(q.get("scale", 1.0)),
-                "start_ns": int(q.get("start_ns", 0))}
+                "start_ns": int(q.get("start_ns", 0)), "readout_ms": float(q.get("readout_ms", 15.0))}
         cfg = SimConfig.model_validate(doc)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         raise SimConfigError("url", f"{url!r}: {exc}") from exc
-    if not (0 < opts["fps"] <= 200) or not (0.05 <= opts["scale"] <= 2):
-        raise SimConfigError("url", f"{url!r}: fps must be in (0, 200] and scale in [0.05, 2]")
+    if not (0 < opts["fps"] <= 200) or not (0.05 <= opts["scale"] <= 2) or not (0 <= opts["readout_ms"] <= 1000):
+        raise SimConfigError("url", f"{url!r}: fps must be in (0, 200], scale in [0.05, 2], readout_ms in [0, 1000]")
     return cfg, opts
 
 
@@ -94,17 +95,23 @@ class SimCameraSource:
 
     Frame k is the scene at host time ``start_ns + k / fps`` and is stamped with exactly that time
     (the middle of its exposure), so it lines up with what the virtual Mid-40 saw at that instant.
-    ``read()`` sleeps until the frame's instant has passed, then renders; frames it is too slow for
-    are skipped and counted in ``skipped``, as a real camera drops frames nobody collected.
+    A real camera hands a frame over a fixed ``readout_ms`` after its exposure, whatever the scene
+    looks like; the simulator's drawing time is not the sensor's, so the frame is rendered ahead
+    (the scene is a function of time) and ``read()`` returns it at ``stamp + readout``, or as soon
+    as it is drawn when drawing takes longer. A consumer that falls behind gets the newest frame
+    due; the ones in between are skipped and counted in ``skipped``, as a real camera drops frames
+    nobody collected.
     """
 
     live = False
 
     def __init__(self, sim: FieldSim, fps: float = 10.0, scale: float = 1.0, url: str = "sim://field",
-                 effects: CameraEffects | None = None, clock=time.time_ns, sleep=time.sleep) -> None:
+                 effects: CameraEffects | None = None, clock=time.time_ns, sleep=time.sleep,
+                 readout_ms: float = 15.0) -> None:
         self.url = url
         self.sim = sim
         self.period_ns = round(1e9 / fps)
+        self.readout_ns = round(readout_ms * 1e6)
         K = sim.config.rig.intrinsics
         self.renderer = CameraRenderer(sim.scene, K.scaled(scale) if scale != 1 else K, effects)
         self._clock, self._sleep = clock, sleep
@@ -118,14 +125,19 @@ class SimCameraSource:
         from services.camera.sources import Frame as CameraFrame
 
         now = self._clock()
-        slot = (now - self.sim.start_ns) // self.period_ns  # the last instant that has passed
-        if self._next is not None and slot < self._next:
-            self._sleep((self.sim.start_ns + self._next * self.period_ns - now) / 1e9)
+        due = (now - self.sim.start_ns - self.readout_ns) // self.period_ns  # the newest frame handed over by now
+        if self._next is None:
+            slot = due
+        elif due < self._next:
             slot = self._next
-        elif self._next is not None and slot > self._next:
-            self.skipped += int(slot - self._next)
+        else:
+            slot = due
+            self.skipped += int(due - self._next)
         stamp = int(self.sim.start_ns + slot * self.period_ns)
         f = self.renderer.render(float(self.sim.scene_time(stamp)))
+        wait = stamp + self.readout_ns - self._clock()
+        if wait > 0:
+            self._sleep(wait / 1e9)
         self._next = slot + 1
         self.last_frame = f
         self.index += 1
@@ -143,7 +155,8 @@ def open_camera_source(url: str = "sim://field") -> SimCameraSource:
         cfg, opts = parse_sim_url(url)
     except SimConfigError as exc:
         raise SourceURLError(url, exc.reason) from exc
-    return SimCameraSource(shared_sim(cfg, opts["start_ns"]), fps=opts["fps"], scale=opts["scale"], url=url)
+    return SimCameraSource(shared_sim(cfg, opts["start_ns"]), fps=opts["fps"], scale=opts["scale"], url=url,
+                           readout_ms=opts["readout_ms"])
 
 
 def open_point_source(url: str = "sim://field", range_sigma_m: float = 0.02) -> ScenePointSource:

@@ -72,3 +72,16 @@ def test_box_jitter_moves_boxes_not_truth():
     moved = jitter_boxes(targets, 3.0, seed=0)
     d = np.array([m.box - t.box for m, t in zip(moved, targets)])
     assert 1.0 < d.std() < 6.0 and all(np.array_equal(m.truth_lidar, t.truth_lidar) for m, t in zip(moved, targets))
+
+
+def test_field_bench_accumulating_by_odometry_locates_more_and_closer():
+    from services.fusion.field_bench import FieldCase, field_errors, format_field
+
+    cases = (FieldCase("single", 1, False, 3.0), FieldCase("odometry", 10, True, 1.5))
+    res = field_errors(cases, seconds=1.5, seed=0)
+    one, acc = res["single"], res["odometry"]
+    assert one["boxes"] == acc["boxes"] > 20
+    assert acc["located"] > one["located"]
+    med = {k: np.median(np.linalg.norm(r["errors"], axis=1)) for k, r in res.items()}
+    assert med["odometry"] < med["single"], med
+    assert "odometry" in format_field(res)

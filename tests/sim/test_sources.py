@@ -69,7 +69,7 @@ def test_point_source_accounts_for_the_robot_moving_during_a_scan(small_sim):
 def test_sim_url_parsing():
     cfg, opts = parse_sim_url("sim://field?seed=4&stage=0.8&speed=0.3&fps=5&scale=0.5&start_ns=7&rows=3&length=6")
     assert (cfg.seed, cfg.field.stage, cfg.robot.speed_mps, cfg.field.rows, cfg.field.length_m) == (4, 0.8, 0.3, 3, 6.0)
-    assert opts == {"fps": 5.0, "scale": 0.5, "start_ns": 7}
+    assert opts == {"fps": 5.0, "scale": 0.5, "start_ns": 7, "readout_ms": 15.0}
     for bad in ("sim://forest", "sim://field?colour=red", "sim://field?stage=2", "sim://field?fps=0", "file:x"):
         with pytest.raises(SimConfigError):
             parse_sim_url(bad)
@@ -90,11 +90,11 @@ class _Clock:
 
 def test_camera_source_stamps_frames_on_the_scene_time_grid(small_sim):
     clock = _Clock(small_sim.start_ns + 1_234_000_000)
-    src = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep)
+    src = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep, readout_ms=15)
     f0 = src.read()
-    assert f0.stamp_ns == small_sim.start_ns + 1_200_000_000  # the last instant that passed
-    f1 = src.read()  # waits for the next instant
-    assert f1.stamp_ns == f0.stamp_ns + 100_000_000 and clock.slept[-1] == pytest.approx(0.066, abs=1e-6)
+    assert f0.stamp_ns == small_sim.start_ns + 1_200_000_000 and not clock.slept  # handed over at 1.215 s
+    f1 = src.read()  # drawn ahead, handed over 15 ms after its instant
+    assert f1.stamp_ns == f0.stamp_ns + 100_000_000 and clock.slept[-1] == pytest.approx(0.081, abs=1e-6)
     clock.now += 350_000_000  # the consumer stalled
     f2 = src.read()
     assert f2.stamp_ns == f1.stamp_ns + 300_000_000 and src.skipped == 2  # 1.4 s and 1.5 s never shown

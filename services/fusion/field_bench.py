@@ -1,0 +1,125 @@
+"""``cabbage bench fusion --field``: fusion on the simulated crop row, with the robot driving.
+
+The ranging bench measures clean heads on flat soil; this one measures what the stack sees: leafy
+plants of every stage, neighbours overlapping, a robot at 0.5 m/s. For each camera instant at
+10 Hz the Mid-40 rosette of the +-25 ms around it is cast into the scene with 2 cm range noise
+(the points sync's window mode gives fusion), the boxes are the simulator's labelled ones, and
+the truth is where the camera ray through each true box centre first meets the plant (the point
+a camera-LiDAR fuser measures for that box). Configurations run side by side on the same clouds:
+single frames as they come, and clouds deskewed and accumulated by the simulator's exact odometry
+(what ``python -m services.sim`` publishes), each with its ray window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.fusion.calib_io import CameraInfo, Extrinsic
+from services.fusion.core import STATUS_OK, Fuser, FusionConfig
+from services.fusion.odometry import PoseBuffer, deskew
+from shared.transforms import matrix_to_quat
+
+WINDOW_S = 0.025  # half of sync's window
+POINTS_PER_S = 100_000  # Mid-40
+
+
+@dataclass(frozen=True)
+class FieldCase:
+    """One configuration: frames merged (1: none), deskew by odometry, the ray window."""
+
+    name: str
+    accumulate: int = 1
+    deskew: bool = True
+    ray_radius_deg: float = 3.0
+
+
+DEFAULT_CASES = (
+    FieldCase("1 frame, as sync cuts it", 1, False, 3.0),
+    FieldCase("1 frame, deskewed", 1, True, 3.0),
+    FieldCase("10 frames (1 s) by odometry, 3 deg", 10, True, 3.0),
+    FieldCase("10 frames (1 s) by odometry, 1.5 deg", 10, True, 1.5),
+    FieldCase("10 frames (1 s) by odometry, 1 deg", 10, True, 1.0),
+)
+
+
+def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale: float = 0.5,
+                 start_s: float = 20.0, progress=None) -> dict[str, dict]:
+    """Errors (N, 3) in mm, LiDAR frame, and the located / boxed counts for every case."""
+    from services.lidar.virtual import rosette_directions
+    from services.sim.config import SimConfig
+    from services.sim.geometry import extrinsic_from_rig
+    from services.sim.render import CameraRenderer
+    from services.sim.sim import FieldSim, ScenePointSource
+
+    cfg = SimConfig.model_validate({"seed": seed})
+    sim = FieldSim(cfg, start_ns=0)
+    K = cfg.rig.intrinsics.scaled(scale) if scale != 1 else cfg.rig.intrinsics
+    renderer = CameraRenderer(sim.scene, K)
+    camera = CameraInfo(K.width, K.height, K.matrix(), np.zeros(5), camera_name="sim")
+    e = extrinsic_from_rig(cfg.rig)
+    ext = Extrinsic(e.R, e.t)
+    src = ScenePointSource(sim, seed=seed)
+    poses = PoseBuffer(horizon_ns=int((seconds + 3) * 1e9))
+    for k in range(int((seconds + 2) * 50)):  # the odometry the simulator publishes, at 50 Hz
+        t = start_s - 1.0 + k * 0.02
+        p = sim.kin.lidar_pose(t)
+        poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
+    fusers = {c.name: Fuser(camera, ext, FusionConfig(ray_radius_deg=c.ray_radius_deg), accumulate_frames=c.accumulate)
+              for c in cases}
+    out = {c.name: {"errors": [], "boxes": 0, "located": 0} for c in cases}
+    n_frames = int(seconds * 10)
+    per = int(2 * WINDOW_S * POINTS_PER_S)
+    for f in range(n_frames):
+        t = start_s + 0.1 * f
+        t_ns = round(t * 1e9)
+        tt = t - WINDOW_S + np.arange(per) / POINTS_PER_S
+        dirs = rosette_directions(tt)
+        ranges, _ = src.cast(dirs, np.round(tt * 1e9).astype(np.int64))
+        ok = np.isfinite(ranges)
+        raw = dirs[ok] * ranges[ok, None]
+        stamps = np.round(tt[ok] * 1e9).astype(np.int64)
+        fixed = deskew(raw, stamps, poses, t_ns)
+        boxes = [b for b in renderer.truth_boxes(t) if b.visible_px >= 150 and b.occluded <= 0.85]
+        hits = sim.ray_hits(t, boxes, K)
+        lidar = sim.kin.lidar_pose(t)
+        xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
+        for c in cases:
+            fu = fusers[c.name]
+            cloud = fu.add_cloud(fixed if c.deskew else raw, t_ns,
+                                 pose=poses.pose_at(t_ns) if c.accumulate > 1 else None)
+            if not len(boxes):
+                continue
+            res = fu.fuse(cloud, xyxy)
+            o = out[c.name]
+            for i, b in enumerate(boxes):
+                if b.plant not in hits:
+                    continue  # the centre ray meets soil or a neighbour first: no truth for this box
+                o["boxes"] += 1
+                if res.status[i] == STATUS_OK:
+                    o["located"] += 1
+                    o["errors"].append(res.position_lidar[i] - lidar.to_sensor(hits[b.plant][None])[0])
+        if progress is not None:
+            progress(f + 1, n_frames)
+    for o in out.values():
+        o["errors"] = np.array(o["errors"]).reshape(-1, 3) * 1e3
+    return out
+
+
+def format_field(results: dict[str, dict]) -> str:
+    """One line per case: located fraction, per-axis MAE and median, |err| p50/p90 and within 10/50 mm."""
+    head = (f"{'case':<38} {'located':>11} {'MAE x/y/z mm':>17} {'median x/y/z':>15} "
+            f"{'|e| p50':>7} {'p90':>6} {'<=10':>5} {'<=50':>5}")
+    lines = [head, "-" * len(head)]
+    for name, o in results.items():
+        e = o["errors"]
+        if not len(e):
+            lines.append(f"{name:<38} {o['located']:>5}/{o['boxes']:<5} (nothing located)")
+            continue
+        a, n = np.abs(e), np.linalg.norm(e, axis=1)
+        mae = "/".join(f"{v:.1f}" for v in a.mean(0))
+        med = "/".join(f"{v:.1f}" for v in np.median(a, 0))
+        lines.append(f"{name:<38} {o['located']:>5}/{o['boxes']:<5} {mae:>17} {med:>15} {np.median(n):>7.1f} "
+                     f"{np.percentile(n, 90):>6.1f} {np.mean(n <= 10):>5.2f} {np.mean(n <= 50):>5.2f}")
+    return "\n".join(lines)
