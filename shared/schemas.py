@@ -55,6 +55,12 @@ class Header(BaseModel):
     sync_id: int | None = None
 
 
+def sync_id_of(image_header: Header) -> int:
+    """The frame id sync gives the ``SyncedFrame`` of an image: the image's own stamp. A detector
+    working on raw images stamps its detections with it, so fusion joins them with the frame."""
+    return int(image_header.stamp_ns)
+
+
 class Image(Message):
     """A camera image, JPEG-compressed or raw (``bgr8`` / ``mono8``, row-major, no padding)."""
 

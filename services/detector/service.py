@@ -35,7 +35,7 @@ from pydantic import Field, field_validator, model_validator
 from services.detector.dispatch import Held, Shard
 from shared import keys
 from shared.bus import BoundedQueue
-from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame
+from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame, sync_id_of
 from shared.service import Service
 from shared.settings import ServiceSettings
 
@@ -211,7 +211,9 @@ def main(svc: Service, backend: Any = None) -> None:
         arrive(msg.header.sync_id, msg.header.stamp_ns, msg.image, msg.header.sync_id)
 
     def on_image(msg: Image) -> None:
-        arrive(msg.header.seq, msg.header.stamp_ns, msg, msg.header.sync_id)
+        # Detections carry the id sync will give this image's frame, so fusion can join them with
+        # it: detecting the raw image runs while sync still waits for the LiDAR window to close.
+        arrive(msg.header.seq, msg.header.stamp_ns, msg, sync_id_of(msg.header))
 
     def on_detections(d: Detections) -> None:
         fid = d.header.sync_id if st.source == "frame" else d.header.seq

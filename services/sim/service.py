@@ -84,8 +84,7 @@ def main(svc: Service) -> None:
                 svc.stats.inc("truth.errors")
                 svc.log.error("truth at %d: %s", due, exc)
             else:
-                pub.put(msg)
-                svc.stats.inc("truth.published")
+                pub.put(msg)  # counted as truth.published by the publisher
                 seq += 1
             now_slot = (time.time_ns() - sim.start_ns) // period
             if now_slot > nxt:
@@ -106,8 +105,7 @@ def main(svc: Service) -> None:
                 wait = (due - time.time_ns()) / 1e9
                 if wait > 0 and svc.wait(wait):
                     break
-                odom_pub.put(odometry_message(sim, due, seq, st.odom_child_frame))
-                svc.stats.inc("odometry.published")
+                odom_pub.put(odometry_message(sim, due, seq, st.odom_child_frame))  # odometry.published
                 seq += 1
                 nxt = max(nxt + 1, (time.time_ns() - sim.start_ns) // odom_period + 1)
 

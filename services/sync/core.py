@@ -18,7 +18,7 @@ from typing import Literal
 
 from services.sync.policy import ApproximateTimeSync, SyncInputError
 from services.sync.window import WindowInputError, WindowSync
-from shared.schemas import Header, Image, PointCloud, SyncedFrame
+from shared.schemas import Header, Image, PointCloud, SyncedFrame, sync_id_of
 
 IMAGE, CLOUD = 0, 1
 
@@ -99,7 +99,7 @@ class FrameSync:
     def _header(self, img: Image) -> Header:
         self.seq += 1
         return Header(stamp_ns=img.header.stamp_ns, frame_id=img.header.frame_id, seq=self.seq,
-                      sync_id=img.header.stamp_ns)
+                      sync_id=sync_id_of(img.header))
 
     def _pair(self, img: Image, cloud: PointCloud) -> SyncedFrame:
         return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="nearest",

@@ -88,7 +88,8 @@ def test_raw_camera_images_by_setting(tiny_ckpt):
             bus.put(keys.image("r1", "c0"), img)
             assert wait_for(lambda n=seq: svc.stats.get("frames.detected") == n - 3, 10)
         out = bus.published[keys.detections("r1", "c0")]
-        assert [(d.header.seq, d.header.sync_id) for d in out] == [(4, None), (5, None)]
+        # the frame id sync gives these images (their stamps), so fusion joins the detections
+        assert [(d.header.seq, d.header.sync_id) for d in out] == [(4, T0 + 4 * MS), (5, T0 + 5 * MS)]
         assert out[0].centers.shape == (len(out[0]), 2)
     finally:
         svc.stop()
