@@ -122,6 +122,10 @@ class VirtualConfig:
     clock_offset_ns: int = 12_345_000_000  # device time at start: a sensor booted 12 s ago
     clock_skew_ppm: float = 0.0
     packet_rate_hz: float = 1000.0
+    # Packets prepared per cast: the scene is a function of time, so the points of the next 20 ms
+    # are cast in one call (a point source's cost is mostly per call: 100 rays take ~1 ms, 2,000
+    # take ~3 ms) and each packet still leaves when its last point has been measured.
+    cast_ahead_packets: int = 20
     data_type: int = 0
     status_code: int = 0
     firmware: tuple[int, int, int, int] = (3, 8, 0, 0)
@@ -337,7 +341,9 @@ class VirtualMid40:
         period_ns = int(1e9 / self.cfg.packet_rate_hz)
         n = p.POINTS_PER_PACKET[0]
         interval = p.MID40_POINT_INTERVAL_NS
-        batch = 10
+        ahead = max(1, int(self.cfg.cast_ahead_packets))
+        ready: deque[bytes] = deque()  # packets self._sent, self._sent + 1, ... already encoded
+        ready_epoch = None
         while not self._stop.is_set():
             if not self.streaming:
                 self._stop.wait(0.01)
@@ -349,26 +355,31 @@ class VirtualMid40:
                 epoch, host = self._stream_epoch, self.host
             if host is None:
                 continue
+            if epoch != ready_epoch:
+                ready.clear()
+                ready_epoch = epoch
             now = time.monotonic_ns()
             # a packet leaves once its last point has been measured
             due = (now - epoch - (n - 1) * interval) // period_ns + 1
             if due - self._sent > 200:  # fell far behind (host stalled us): skip, as a sensor would
                 self.counters["packets_skipped"] += due - self._sent
                 self._sent = due
+                ready.clear()
             while self._sent < due and not self._stop.is_set():
-                k = min(batch, due - self._sent)
-                for j, raw in enumerate(self._make_packets(epoch, self._sent, k, period_ns)):
-                    try:
-                        self._data.sendto(raw, (host[0], host[1]))
-                        self.counters["packets_sent"] += 1
-                    except OSError:
-                        self.counters["send_errors"] += 1
-                        continue
+                if not ready:
+                    ready.extend(self._make_packets(epoch, self._sent, ahead, period_ns))
+                raw = ready.popleft()
+                try:
+                    self._data.sendto(raw, (host[0], host[1]))
+                    self.counters["packets_sent"] += 1
+                except OSError:
+                    self.counters["send_errors"] += 1
+                else:
                     # how long after its last point a packet left: the sender's own latency, which a
                     # one-way clock estimator cannot tell from a clock offset
-                    last_point = epoch + (self._sent + j) * period_ns + (n - 1) * interval
+                    last_point = epoch + self._sent * period_ns + (n - 1) * interval
                     self.send_lateness_ns.append(time.monotonic_ns() - last_point)
-                self._sent += k
+                self._sent += 1
             next_due = epoch + (self._sent * period_ns) + (n - 1) * interval
             self._stop.wait(max(0.0, (next_due - time.monotonic_ns()) / 1e9))
 
