@@ -92,11 +92,11 @@ class Backend:
 
 
 class TorchBackend(Backend):
-    """PyTorch eager inference of a ``YOLO`` model."""
+    """PyTorch eager inference of a ``YOLO`` model, fused for inference (``YOLO.fuse``)."""
 
     def __init__(self, model: YOLO, imgsz: int = 640, device: str = "cpu", **kw) -> None:
         super().__init__(**kw)
-        self.model = model.eval().to(device)
+        self.model = model.eval().to(device).fuse()
         self.imgsz, self.device, self.names = imgsz, device, model.cfg.names
 
     @classmethod

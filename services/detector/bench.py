@@ -2,7 +2,9 @@
 
 All four (model, runtime) pairs are timed round-robin in one process, so a load change on the
 machine hits them alike; medians are reported with the SCEW / YOLOv8n ratio per runtime. Times
-are the network forward pass on one image (batch 1), decode included, NMS not.
+are the network forward pass on one image (batch 1), decode included, NMS not. Both runtimes run
+the inference form (``YOLO.fuse``), as the backends do; ``--unfused`` adds the training-form
+modules under torch to the same round-robin, so the fusion's gain is measured side by side too.
 """
 
 from __future__ import annotations
@@ -19,12 +21,13 @@ import torch
 
 def latency_round_robin(models: list[torch.nn.Module], imgsz: int = 640, repeats: int = 20, warmup: int = 2
                         ) -> list[float]:
-    """Median batch-1 eager latency (ms) of each model, timed in turns so load changes hit all alike."""
+    """Median batch-1 eager latency (ms) of each model in its inference form (``YOLO.fuse``, what
+    ``TorchBackend`` runs), timed in turns so load changes hit all alike."""
     x = torch.rand(1, 3, imgsz, imgsz)
     ts: list[list[float]] = [[] for _ in models]
+    models = [m.eval().fuse() for m in models]
     with torch.no_grad():
         for m in models:
-            m.eval()
             for _ in range(warmup):
                 m(x)
         for _ in range(repeats):
@@ -79,7 +82,10 @@ def run_bench(args: argparse.Namespace) -> int:
     runners = {}
     x = torch.rand(1, 3, args.imgsz, args.imgsz)
     for n, m in models.items():
-        runners[(n, "torch")] = lambda m=m: m(x)
+        fused = m.fuse()
+        runners[(n, "torch")] = lambda f=fused: f(x)
+        if args.unfused:
+            runners[(n, "torch-unfused")] = lambda m=m: m(x)
     tmp = tempfile.TemporaryDirectory()
     if not args.no_onnx:
         import onnxruntime as ort

@@ -115,7 +115,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                      f"{100 * m:.1f} | {lat:.1f} | {1000 / lat:.1f} |")
     lines.append("")
     lines.append(f"Metrics at the training image size ({', '.join(sorted({str(r[8]) for r in rows}))} px) on "
-                 f"{args.data}; latency: torch eager, CPU, {torch.get_num_threads()} threads, batch 1, median.")
+                 f"{args.data}; latency: torch eager (fused for inference), CPU, {torch.get_num_threads()} threads, batch 1, median.")
     text = "\n".join(lines)
     print(text)
     if args.markdown:
@@ -230,6 +230,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--nc", type=int, default=1)
     p.add_argument("--no-onnx", action="store_true")
+    p.add_argument("--unfused", action="store_true", help="also time the unfused (training-form) models under torch")
     p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
     p.add_argument("--sites", action="store_true", help="with --flops-only: cost of each module at each site")
     p.add_argument("--json", default=None, help="also write results as JSON here")

@@ -25,8 +25,10 @@ class ExportError(RuntimeError):
 def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17) -> Path:
     """Write ``model`` (eval mode, decoded output (B, 4 + nc, A)) as ONNX with a dynamic batch axis.
 
-    The model config and image size travel in the file's metadata (``cabbage_model_config``,
-    ``cabbage_imgsz``), so the ONNX backend needs nothing else.
+    What is exported is ``model.fuse()``: BatchNorm folded, ConvNeXt V2 blocks and EMA in their
+    inference forms (check it against the unfused model with ``check_parity``). The model config
+    and image size travel in the file's metadata (``cabbage_model_config``, ``cabbage_imgsz``), so
+    the ONNX backend needs nothing else.
     """
     import onnx
 
@@ -34,7 +36,8 @@ def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17
         raise ExportError(path, f"opset {opset} < 17 (LayerNormalization needs 17)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model = model.eval()
+    cfg = model.cfg
+    model = model.eval().fuse().cpu()
     dummy = torch.zeros(1, 3, imgsz, imgsz)
     with torch.no_grad():
         # The TorchScript-based exporter: the dynamo one needs onnxscript, which we do not ship.
@@ -43,7 +46,7 @@ def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17
                           dynamic_axes={"images": {0: "batch"}, "output0": {0: "batch"}})
     m = onnx.load(str(path))
     onnx.checker.check_model(m)
-    for k, v in (("cabbage_model_config", json.dumps(model.cfg.model_dump())), ("cabbage_imgsz", str(imgsz))):
+    for k, v in (("cabbage_model_config", json.dumps(cfg.model_dump())), ("cabbage_imgsz", str(imgsz))):
         p = m.metadata_props.add()
         p.key, p.value = k, v
     onnx.save(m, str(path))

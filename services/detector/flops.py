@@ -20,7 +20,13 @@ def _conv_macs(m: nn.Conv2d, out: torch.Tensor) -> int:
 
 
 def count_flops(model: nn.Module, imgsz: int | tuple[int, int] = 640, batch: int = 1) -> float:
-    """FLOPs (not GFLOPs) of one forward pass at ``imgsz`` (square int or (H, W)), eval mode."""
+    """FLOPs (not GFLOPs) of one forward pass at ``imgsz`` (square int or (H, W)), eval mode.
+
+    Counts the architecture as built: a fused inference copy (``YOLO.fuse``) is refused, since its
+    rewritten blocks do the same work with other layers than the ones counted here.
+    """
+    if getattr(model, "fused", False):
+        raise ValueError("count_flops: this model is fused for inference; count the unfused model")
     h, w = (imgsz, imgsz) if isinstance(imgsz, int) else imgsz
     total = 0
 

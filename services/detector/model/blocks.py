@@ -33,6 +33,27 @@ class Conv(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(self.bn(self.conv(x)))
 
+    def fuse(self) -> Conv:
+        """Fold the BatchNorm into the conv (eval-time statistics), in place; the block then runs Conv2d -> SiLU."""
+        if not isinstance(self.bn, nn.Identity):
+            self.conv, self.bn = fuse_conv_bn(self.conv, self.bn), nn.Identity()
+        return self
+
+
+def fuse_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
+    """A Conv2d (with bias) equal to ``bn(conv(x))`` in eval mode: W * s, (b - mean) * s + beta, s = g / sqrt(var + eps).
+
+    Folded in float64 so the fused weights round once, not at every step.
+    """
+    fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                      conv.dilation, conv.groups, bias=True, padding_mode=conv.padding_mode)
+    with torch.no_grad():
+        s = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
+        b = conv.bias.double() if conv.bias is not None else torch.zeros_like(s)
+        fused.weight.copy_(conv.weight.double() * s.view(-1, 1, 1, 1))
+        fused.bias.copy_((b - bn.running_mean.double()) * s + bn.bias.double())
+    return fused.to(device=conv.weight.device, dtype=conv.weight.dtype).requires_grad_(False)
+
 
 class Bottleneck(nn.Module):
     """Two 3x3 Convs with an optional residual (only when shapes match)."""
@@ -96,6 +117,67 @@ class ConvNeXtV2Block(nn.Module):
         y = self.act(F.conv2d(y, self.pwconv1.weight[:, :, None, None], self.pwconv1.bias))  # C -> 4C
         y = F.conv2d(self.grn(y), self.pwconv2.weight[:, :, None, None], self.pwconv2.bias)  # 4C -> C
         return x + y
+
+    def fuse(self) -> ConvNeXtV2Inference:
+        """The inference-only equivalent of this block (see ``ConvNeXtV2Inference``)."""
+        return ConvNeXtV2Inference(self)
+
+
+class ConvNeXtV2Inference(nn.Module):
+    """Eval-only rewrite of a trained ``ConvNeXtV2Block``: the same output, fewer passes over the 4C map.
+
+    - The LayerNorm affine goes into the first pointwise layer: W1 diag(w), b1 + W1 b.
+    - GRN's ``gamma * (y * n) + beta + y`` is ``y * (1 + gamma * n) + beta``: W2 beta joins the
+      second bias, and the per-channel scale ``1 + gamma * n`` (it depends on the image) scales the
+      columns of W2 for that image in eager mode, so GRN never writes the expanded map.
+    - Eager: the depthwise conv runs on NHWC memory (5x faster than on NCHW at 32 channels,
+      80 x 80), so LayerNorm is one kernel over contiguous channels of a permuted view, and both
+      pointwise layers are batched matrix products (a 32 -> 128 1x1 conv on NCHW measured 6x
+      slower). The expansion is computed as W1 @ y^T, so the 4C map comes out channels-first
+      and GRN's norm reduces contiguous rows (over NHWC memory it measured 10x slower).
+    - ONNX export: channels-first with 1x1 convs, which ONNX Runtime runs in its blocked layout,
+      and GRN's scale as one Mul (a per-image weight would keep its convs off that layout).
+    """
+
+    def __init__(self, block: ConvNeXtV2Block) -> None:
+        super().__init__()
+        dw = block.dwconv
+        self.dwconv = nn.Conv2d(dw.in_channels, dw.out_channels, dw.kernel_size, padding=dw.padding, groups=dw.groups)
+        self.dwconv.load_state_dict(dw.state_dict())
+        self.dwconv.requires_grad_(False).to(memory_format=torch.channels_last)
+        self.dim, self.ln_eps, self.grn_eps = dw.in_channels, block.norm.eps, block.grn.eps
+        with torch.no_grad():
+            w1, b1 = block.pwconv1.weight.double(), block.pwconv1.bias.double()
+            w2, b2 = block.pwconv2.weight.double(), block.pwconv2.bias.double()
+            dt = block.pwconv1.weight.dtype
+            self.register_buffer("w1", (w1 * block.norm.weight.double()[None]).to(dt))  # (4C, C)
+            self.register_buffer("b1", (b1 + w1 @ block.norm.bias.double()).to(dt))
+            self.register_buffer("gamma", block.grn.gamma.reshape(-1).detach().clone())  # (4C,)
+            self.register_buffer("w2", w2.to(dt))  # (C, 4C)
+            self.register_buffer("b2", (b2 + w2 @ block.grn.beta.double().reshape(-1)).to(dt))
+
+    def _grn_scale(self, gx: torch.Tensor) -> torch.Tensor:
+        """(B, 4C) L2 norms over H, W -> GRN's per-channel factor 1 + gamma * Nx."""
+        return 1 + self.gamma * (gx / (gx.mean(1, keepdim=True) + self.grn_eps))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.onnx.is_in_onnx_export():
+            return self._forward_onnx(x)
+        b, c, h, w = x.shape
+        y = self.dwconv(x.contiguous(memory_format=torch.channels_last))  # NHWC memory
+        y = F.layer_norm(y.permute(0, 2, 3, 1), (self.dim,), None, None, self.ln_eps).reshape(b, h * w, c)
+        y = F.gelu(torch.baddbmm(self.b1[:, None], self.w1.expand(b, -1, -1), y.transpose(1, 2)))  # (B, 4C, HW)
+        scale = self._grn_scale(torch.linalg.vector_norm(y, dim=2))
+        y = torch.baddbmm(self.b2[:, None], self.w2 * scale[:, None, :], y)  # 4C -> C, (B, C, HW)
+        return x + y.view(b, c, h, w)
+
+    def _forward_onnx(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.dwconv(x)
+        y = y - y.mean(1, keepdim=True)
+        y = y * torch.rsqrt(y.pow(2).mean(1, keepdim=True) + self.ln_eps)  # LayerNorm over C
+        y = F.gelu(F.conv2d(y, self.w1[:, :, None, None], self.b1))  # C -> 4C
+        scale = self._grn_scale(torch.sqrt((y * y).sum(dim=(2, 3))))
+        return x + F.conv2d(y * scale[:, :, None, None], self.w2[:, :, None, None], self.b2)  # 4C -> C
 
 
 class C2f(nn.Module):
@@ -198,6 +280,79 @@ class EMA(nn.Module):
         d2 = torch.softmax(x2.mean(dim=(2, 3)).reshape(n, 1, -1), dim=-1)
         weights = d1 @ x2.reshape(n, c // self.groups, -1) + d2 @ x1.reshape(n, c // self.groups, -1)
         return (g * weights.reshape(n, 1, h, w).sigmoid()).reshape(b, c, h, w)
+
+    def fuse(self) -> EMAInference:
+        """The inference-only equivalent of this module (see ``EMAInference``)."""
+        return EMAInference(self)
+
+
+class EMAInference(nn.Module):
+    """Eval-only rewrite of a trained ``EMA``: the same output with fewer passes and small ops.
+
+    - The GroupNorm has one channel per group, so each channel of the normalised 1x1 branch has
+      mean exactly its GroupNorm bias over H, W: that branch's softmaxed descriptor is the constant
+      ``softmax(gn.bias)``, not a mean and a softmax per image.
+    - Groups are never split off into the batch: the per-group 1x1 and 3x3 convs are grouped convs
+      on the whole map, the GroupNorm one over all C channels (weights tiled G times).
+    - Eager, on NHWC memory (a view (B, HW, C)): the cross-spatial products are matrix products
+      with (C, G) block-diagonal matrices, the GroupNorm is folded into the second descriptor's
+      weights on the gated map (the normalised map is never written, only its mean and variance
+      taken), and means over HW are GEMVs: torch's reductions over HW of NHWC memory measured
+      5-10x slower. The ONNX export keeps NCHW, whose reductions ONNX Runtime runs well.
+    """
+
+    def __init__(self, ema: EMA) -> None:
+        super().__init__()
+        g, cg = ema.groups, ema.conv1x1.in_channels
+        self.groups, self.gn_eps = g, ema.gn.eps
+        dt = ema.conv3x3.weight.dtype
+        with torch.no_grad():
+            eye = torch.eye(g, dtype=dt)
+            self.register_buffer("w1", ema.conv1x1.weight.repeat(g, 1, 1, 1))  # (C, Cg, 1, 1), grouped
+            self.register_buffer("w1t", torch.kron(eye, ema.conv1x1.weight[:, :, 0, 0]).T.contiguous())  # (C, C)
+            self.register_buffer("b1", ema.conv1x1.bias.repeat(g))
+            self.conv3x3 = nn.Conv2d(g * cg, g * cg, 3, padding=1, groups=g)
+            self.conv3x3.weight.copy_(ema.conv3x3.weight.repeat(g, 1, 1, 1))
+            self.conv3x3.bias.copy_(ema.conv3x3.bias.repeat(g))
+            self.conv3x3.requires_grad_(False).to(memory_format=torch.channels_last)
+            self.register_buffer("gn_w", ema.gn.weight.repeat(g))
+            self.register_buffer("gn_b", ema.gn.bias.repeat(g))
+            d1 = torch.softmax(ema.gn.bias.double(), 0).to(dt)  # the 1x1 branch's descriptor, (Cg,)
+            self.register_buffer("d1", d1)
+            self.register_buffer("mask", torch.kron(eye, torch.ones(cg, 1, dtype=dt)))  # (C, G): channel -> group
+            self.register_buffer("d1_bd", self.mask * d1.repeat(g)[:, None])  # (C, G)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.onnx.is_in_onnx_export():
+            return self._forward_onnx(x)
+        b, c, h, w = x.shape
+        g = self.groups
+        x = x.contiguous(memory_format=torch.channels_last)
+        xl = x.permute(0, 2, 3, 1)  # (B, H, W, C), a view
+        pooled = torch.cat([xl.mean(2), xl.mean(1)], 1).view(-1, c)  # (B * (H + W), C): pooled along W, along H
+        a_h, a_w = torch.split(torch.addmm(self.b1, pooled, self.w1t).view(b, h + w, c).sigmoid(), [h, w], 1)
+        z = (xl * a_h[:, :, None] * a_w[:, None]).view(b, h * w, c)  # gated 1x1 branch before its GroupNorm
+        avg = torch.full((b, 1, h * w), 1.0 / (h * w), dtype=x.dtype, device=x.device)
+        mu = torch.bmm(avg, z)  # (B, 1, C)
+        var = torch.bmm(avg, (z - mu).square())  # centred: no cancellation on channels with a large mean
+        x2 = self.conv3x3(x).permute(0, 2, 3, 1).reshape(b, h * w, c)  # 3x3 branch, (B, HW, C)
+        d2 = torch.softmax(torch.bmm(avg, x2).view(b, g, -1), -1).view(b, 1, c)  # (B, 1, C)
+        k = d2 * self.gn_w * torch.rsqrt(var + self.gn_eps)  # GroupNorm folded into d2's weights
+        shift = (d2 * self.gn_b - k * mu) @ self.mask  # (B, 1, G)
+        weights = torch.baddbmm(torch.matmul(x2, self.d1_bd) + shift, z, k.transpose(1, 2) * self.mask)  # (B, HW, G)
+        out = xl.reshape(b, h * w, c) * torch.matmul(weights.sigmoid(), self.mask.T)  # each group's gate on its channels
+        return out.view(b, h, w, c).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
+
+    def _forward_onnx(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        g, cg = self.groups, c // self.groups
+        pooled = torch.cat([x.mean(dim=3, keepdim=True), x.mean(dim=2, keepdim=True).transpose(2, 3)], dim=2)
+        a_h, a_w = torch.split(F.conv2d(pooled, self.w1, self.b1, groups=g).sigmoid(), [h, w], dim=2)
+        x1 = F.group_norm(x * a_h * a_w.transpose(2, 3), self.conv3x3.out_channels, self.gn_w, self.gn_b, self.gn_eps)
+        x2 = self.conv3x3(x).reshape(b, g, cg, h * w)
+        d2 = torch.softmax(x2.mean(dim=3), dim=-1)[:, :, None]  # (B, G, 1, Cg)
+        weights = self.d1.view(1, 1, 1, -1) @ x2 + d2 @ x1.reshape(b, g, cg, h * w)  # (B, G, 1, HW)
+        return (x.reshape(b, g, cg, h * w) * weights.sigmoid()).reshape(b, c, h, w)
 
 
 class DFL(nn.Module):

@@ -69,7 +69,7 @@ class Detect(nn.Module):
         """Raw level maps -> (B, 4 + nc, A): boxes xywh in input pixels, sigmoid class scores."""
         b = out[0].shape[0]
         anchors, stride_t = make_anchors(out, self.strides)
-        x = torch.cat([o.view(b, self.no, -1) for o in out], 2)
+        x = torch.cat([o.reshape(b, self.no, -1) for o in out], 2)
         box, cls = x.split((4 * self.reg_max, self.nc), 1)
         xyxy = dist2bbox(self.dfl(box), anchors.T.unsqueeze(0), dim=1)
         xy = (xyxy[:, :2] + xyxy[:, 2:]) / 2

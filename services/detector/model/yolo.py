@@ -14,6 +14,7 @@ Layer index (Ultralytics) -> name:
 from __future__ import annotations
 
 import math
+from copy import deepcopy
 from typing import Literal
 
 import torch
@@ -21,7 +22,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, field_validator
 from torch import nn
 
-from .blocks import EMA, SPPF, C2f, Conv, SPDConv
+from .blocks import EMA, SPPF, C2f, Conv, ConvNeXtV2Block, SPDConv
 from .head import Detect
 
 STRIDED = ("stem", "down1", "down2", "down3", "down4", "pan_down3", "pan_down4")
@@ -162,12 +163,46 @@ class YOLO(nn.Module):
         self.head = Detect(cfg.nc, (c64, c128, c256), (8, 16, 32), cfg.reg_max)
         self.head.bias_init(640)
 
+    fused: bool = False
+
+    def fuse(self) -> YOLO:
+        """An inference-only copy with the same outputs (to float rounding) and fewer passes over memory.
+
+        Every Conv's BatchNorm is folded into its conv weights, ConvNeXt V2 blocks and EMA become
+        their eval-time rewrites (``ConvNeXtV2Block.fuse``, ``EMA.fuse``), and the copy keeps its
+        4D weights and activations in channels-last memory (oneDNN's fast layout; measured 25-30 %
+        less time for both models at 640 with 2 threads). ``self`` is untouched, so training and
+        checkpoints keep the original modules; the copy refuses ``train()``. Parameter count and
+        FLOPs are those of ``self``: count them there.
+        """
+        if self.fused:
+            return self
+        device = next(self.parameters()).device
+        m = deepcopy(self).cpu().eval()  # rewrites build their buffers on the CPU
+        m.requires_grad_(False)
+        for parent in list(m.modules()):
+            for name, child in parent.named_children():
+                if isinstance(child, Conv):
+                    child.fuse()
+                elif isinstance(child, (ConvNeXtV2Block, EMA)):
+                    setattr(parent, name, child.fuse())
+        m.fused = True
+        return m.to(device=device, memory_format=torch.channels_last)
+
+    def train(self, mode: bool = True) -> YOLO:
+        """As ``nn.Module.train``; a fused model (folded BatchNorm, no GRN/LayerNorm params) cannot train."""
+        if mode and self.fused:
+            raise RuntimeError("this YOLO was fused for inference (YOLO.fuse); train the unfused model")
+        return super().train(mode)
+
     def _a(self, name: str, x: torch.Tensor) -> torch.Tensor:
         """Apply EMA after layer ``name`` if the config puts one there."""
         return self.ema[name](x) if name in self.ema else x
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor] | torch.Tensor:
         a = self._a
+        if self.fused:  # NHWC memory end to end: oneDNN's convs and the rewritten blocks' fast layout
+            x = x.contiguous(memory_format=torch.channels_last)
         x = self.down1(self.stem(x))
         x = a("c2f1", self.c2f1(x))
         p3 = a("c2f2", self.c2f2(self.down2(x)))
