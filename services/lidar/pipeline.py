@@ -51,9 +51,9 @@ class LidarPipeline:
             self.status = pkt.status
             self.status_changes += 1
         stamp = self.clock.convert(pkt.timestamp_ns, host_ns, pkt.timestamp_type)
-        if not 0 <= stamp < _MAX_STAMP_NS:
+        if not (0 <= stamp < _MAX_STAMP_NS and 0 <= pkt.timestamp_ns < _MAX_STAMP_NS):
             # a device stamp of centuries (or a clock state it threw off): not representable as
-            # int64 host nanoseconds with its points' offsets: decoded, but dropped and counted
+            # int64 nanoseconds with its points' offsets, on either clock: decoded, but dropped and counted
             self.stamps_out_of_range += 1
             return []
         return self.assembler.push(pkt, stamp)

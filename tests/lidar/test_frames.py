@@ -148,3 +148,13 @@ def test_fuzz_pipeline_never_raises(items):
     pipe.flush()
     c = pipe.counters()
     assert c["packets"] + sum(v for k, v in c.items() if k.startswith("bad_packet.")) == len(items)
+
+
+def test_a_device_stamp_beyond_int64_is_counted_not_raised():
+    """Found by the fuzz test: a boot-time stamp of 2**63 ns converts to a small host stamp (the
+    clock takes it as its offset) but cannot be held as the frame's int64 device time."""
+    pipe = LidarPipeline(period_ns=10_000_000)
+    n = p.PACKET_LEN[0] - p.PACKET_HEADER_LEN
+    raw = bytes([5, 0, 1, 0, 0, 0, 0, 0, 0, 0]) + (2**63).to_bytes(8, "little") + bytes(n)
+    assert pipe.process(raw, 0) == [] and pipe.flush() == []
+    assert pipe.counters()["stamps_out_of_range"] == 1
