@@ -201,6 +201,7 @@ def intersect_heightfield(
     return t
 
 
+MAX_SPREAD_M = 0.25  # ray origins further apart than this are cast as separate bundles
 RAY_BLOCK = 32  # rays culled together: a scan pattern's neighbours (or sorted rays) point close together
 COHERENT_RAD = 0.05  # a block's median half-angle above this means the input is out of order: sort it
 
@@ -219,6 +220,16 @@ def intersect_ellipsoids(
     o0 = o.mean(axis=0)
     delta = o - o0
     spread = float(np.sqrt((delta * delta).sum(1).max()))
+    if spread > MAX_SPREAD_M and n > 1:
+        # Origins far apart (the robot starting its row over within one batch of rays): culling
+        # inflates every sphere by the spread, so split the bundle along its widest axis instead.
+        axis = int(np.argmax(np.ptp(o, axis=0)))
+        order = np.argsort(o[:, axis], kind="stable")
+        t_out = np.empty(n)
+        for part in (order[: n // 2], order[n // 2:]):
+            tp, hp = intersect_ellipsoids(es, o[part], d[part], None if t_max is None else t_max[part])
+            t_out[part], hit[part] = tp, hp
+        return t_out, hit
     cand = _owners_in_cone(es, o0, spread, d)
     parts = es.owner_ell[cand]
     part_idx = parts[parts >= 0]

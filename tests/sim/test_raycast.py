@@ -202,3 +202,19 @@ def test_scan_order_and_shuffled_rays_find_the_same_hits_as_brute_force(small_si
     np.testing.assert_array_equal(h_scan, h_ref)
     np.testing.assert_array_equal(h_shuf, h_ref[perm])
     np.testing.assert_allclose(t_scan, t_ref, atol=1e-9)
+
+
+def test_origins_far_apart_are_cast_as_separate_bundles(small_sim):
+    """A batch of rays across the robot's restart at the field's end has origins metres apart; the
+    caster splits it (culling with spheres inflated by metres took seconds) and still finds what
+    brute force finds from each origin."""
+    from services.lidar.virtual import rosette_directions
+    from services.sim.bench import _brute_ellipsoids
+
+    es = small_sim.scene.ell
+    d = rosette_directions(np.arange(2000) * 1e-5) @ small_sim.kin.R_world_lidar.T
+    o = np.repeat([small_sim.kin.lidar_origin(1.0), small_sim.kin.lidar_origin(3.0)], [1500, 500], axis=0)
+    t, h = intersect_ellipsoids(es, o, d)
+    ref = np.concatenate([_brute_ellipsoids(es, o[0], d[:1500])[1], _brute_ellipsoids(es, o[-1], d[1500:])[1]])
+    np.testing.assert_array_equal(h, ref)
+    assert (h >= 0).mean() > 0.2
