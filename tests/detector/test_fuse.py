@@ -7,10 +7,12 @@ import pytest
 import torch
 
 from services.detector.model.blocks import (
+    DFL,
     EMA,
     Conv,
     ConvNeXtV2Block,
     ConvNeXtV2Inference,
+    DFLInference,
     EMAInference,
     fuse_conv_bn,
 )
@@ -100,7 +102,7 @@ def test_fused_model_matches_unfused_and_leaves_it_alone(cfg):
     f = m.fuse()
     assert f.fused and not m.fused and f.fuse() is f
     assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in f.modules())
-    assert not any(isinstance(mod, (ConvNeXtV2Block, EMA)) for mod in f.modules())
+    assert not any(isinstance(mod, (ConvNeXtV2Block, EMA, DFL)) for mod in f.modules())
     x = torch.rand(2, 3, 96, 128)
     with torch.no_grad():
         _assert_detections_close(f(x), m(x), 128)
@@ -130,3 +132,11 @@ def test_flop_counter_refuses_a_fused_model():
 
     with pytest.raises(ValueError, match="fused for inference"):
         count_flops(build_model(yolov8n_config(1)).fuse(), 64)
+
+
+def test_dfl_inference_matches_dfl():
+    d = DFL(16)
+    f = d.fuse()
+    assert isinstance(f, DFLInference)
+    x = torch.randn(2, 64, 37) * 4
+    assert (f(x) - d(x)).abs().max().item() <= 1e-5

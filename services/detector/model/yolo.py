@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, field_validator
 from torch import nn
 
-from .blocks import EMA, SPPF, C2f, Conv, ConvNeXtV2Block, SPDConv
+from .blocks import DFL, EMA, SPPF, C2f, Conv, ConvNeXtV2Block, SPDConv
 from .head import Detect
 
 STRIDED = ("stem", "down1", "down2", "down3", "down4", "pan_down3", "pan_down4")
@@ -168,10 +168,10 @@ class YOLO(nn.Module):
     def fuse(self) -> YOLO:
         """An inference-only copy with the same outputs (to float rounding) and fewer passes over memory.
 
-        Every Conv's BatchNorm is folded into its conv weights, ConvNeXt V2 blocks and EMA become
-        their eval-time rewrites (``ConvNeXtV2Block.fuse``, ``EMA.fuse``), and the copy keeps its
-        4D weights and activations in channels-last memory (oneDNN's fast layout; measured 25-30 %
-        less time for both models at 640 with 2 threads). ``self`` is untouched, so training and
+        Every Conv's BatchNorm is folded into its conv weights, ConvNeXt V2 blocks, EMA and DFL
+        become their eval-time rewrites (``ConvNeXtV2Block.fuse``, ``EMA.fuse``, ``DFL.fuse``), and
+        the copy keeps its 4D weights and activations in channels-last memory (oneDNN's fast layout;
+        measured 25-30 % less time for both models at 640 with 2 threads). ``self`` is untouched, so training and
         checkpoints keep the original modules; the copy refuses ``train()``. Parameter count and
         FLOPs are those of ``self``: count them there.
         """
@@ -184,7 +184,7 @@ class YOLO(nn.Module):
             for name, child in parent.named_children():
                 if isinstance(child, Conv):
                     child.fuse()
-                elif isinstance(child, (ConvNeXtV2Block, EMA)):
+                elif isinstance(child, (ConvNeXtV2Block, EMA, DFL)):
                     setattr(parent, name, child.fuse())
         m.fused = True
         return m.to(device=device, memory_format=torch.channels_last)
