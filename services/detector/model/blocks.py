@@ -152,6 +152,7 @@ class ConvNeXtV2Inference(nn.Module):
             dt = block.pwconv1.weight.dtype
             self.register_buffer("w1", (w1 * block.norm.weight.double()[None]).to(dt))  # (4C, C)
             self.register_buffer("b1", (b1 + w1 @ block.norm.bias.double()).to(dt))
+            self.register_buffer("w1b", torch.cat([self.w1, self.b1[:, None]], 1))  # (4C, C + 1): bias as a column
             self.register_buffer("gamma", block.grn.gamma.reshape(-1).detach().clone())  # (4C,)
             self.register_buffer("w2", w2.to(dt))  # (C, 4C)
             self.register_buffer("b2", (b2 + w2 @ block.grn.beta.double().reshape(-1)).to(dt))
@@ -166,7 +167,10 @@ class ConvNeXtV2Inference(nn.Module):
         b, c, h, w = x.shape
         y = self.dwconv(x.contiguous(memory_format=torch.channels_last))  # NHWC memory
         y = F.layer_norm(y.permute(0, 2, 3, 1), (self.dim,), None, None, self.ln_eps).reshape(b, h * w, c)
-        y = F.gelu(torch.baddbmm(self.b1[:, None], self.w1.expand(b, -1, -1), y.transpose(1, 2)))  # (B, 4C, HW)
+        # The bias rides in the product on a column of ones: writing it first (baddbmm) costs a pass
+        # over the 4C map, the ones column one over a C map (measured 3-5 % off the block).
+        y = torch.cat([y, y.new_ones(b, h * w, 1)], 2)
+        y = F.gelu(torch.matmul(self.w1b, y.transpose(1, 2)))  # C -> 4C, (B, 4C, HW)
         scale = self._grn_scale(torch.linalg.vector_norm(y, dim=2))
         y = torch.baddbmm(self.b2[:, None], self.w2 * scale[:, None, :], y)  # 4C -> C, (B, C, HW)
         return x + y.view(b, c, h, w)
@@ -331,16 +335,18 @@ class EMAInference(nn.Module):
         xl = x.permute(0, 2, 3, 1)  # (B, H, W, C), a view
         pooled = torch.cat([xl.mean(2), xl.mean(1)], 1).view(-1, c)  # (B * (H + W), C): pooled along W, along H
         a_h, a_w = torch.split(torch.addmm(self.b1, pooled, self.w1t).view(b, h + w, c).sigmoid(), [h, w], 1)
-        z = (xl * a_h[:, :, None] * a_w[:, None]).view(b, h * w, c)  # gated 1x1 branch before its GroupNorm
+        # In-place steps below work on fresh tensors only; they save a map-sized allocation each.
+        z = (xl * a_h[:, :, None]).mul_(a_w[:, None]).view(b, h * w, c)  # gated 1x1 branch before its GroupNorm
         avg = torch.full((b, 1, h * w), 1.0 / (h * w), dtype=x.dtype, device=x.device)
         mu = torch.bmm(avg, z)  # (B, 1, C)
-        var = torch.bmm(avg, (z - mu).square())  # centred: no cancellation on channels with a large mean
+        dev = z - mu
+        var = torch.bmm(avg, dev.mul_(dev))  # centred: no cancellation on channels with a large mean
         x2 = self.conv3x3(x).permute(0, 2, 3, 1).reshape(b, h * w, c)  # 3x3 branch, (B, HW, C)
         d2 = torch.softmax(torch.bmm(avg, x2).view(b, g, -1), -1).view(b, 1, c)  # (B, 1, C)
         k = d2 * self.gn_w * torch.rsqrt(var + self.gn_eps)  # GroupNorm folded into d2's weights
         shift = (d2 * self.gn_b - k * mu) @ self.mask  # (B, 1, G)
         weights = torch.baddbmm(torch.matmul(x2, self.d1_bd) + shift, z, k.transpose(1, 2) * self.mask)  # (B, HW, G)
-        out = xl.reshape(b, h * w, c) * torch.matmul(weights.sigmoid(), self.mask.T)  # each group's gate on its channels
+        out = torch.matmul(weights.sigmoid(), self.mask.T).mul_(xl.reshape(b, h * w, c))  # each group's gate on its channels
         return out.view(b, h, w, c).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
 
     def _forward_onnx(self, x: torch.Tensor) -> torch.Tensor:
