@@ -283,7 +283,9 @@ def _detector_backend(args: argparse.Namespace):
 
     path = Path(args.weights) if args.weights else DEFAULT_WEIGHTS["torch"]
     try:
-        return load_backend(path)
+        # The targets are small in a 1624 x 1240 image: at the weights' training size (320) most
+        # vanish in the letterbox (8/20 found), at 640 all 20 are found with IoU 0.82-0.95.
+        return load_backend(path, imgsz=getattr(args, "imgsz", 640) or None)
     except (BackendError, OSError) as exc:
         raise BenchError(f"detector weights {path}: {exc}") from exc
 

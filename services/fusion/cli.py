@@ -30,6 +30,8 @@ def register_bench(bench_subparsers) -> None:
     p.add_argument("--box-jitter-px", type=float, default=0.0,
                    help="move every box edge by N(0, this) pixels (how box error shows in the result)")
     p.add_argument("--weights", default="", help="detector weights for --box-source detector (default: the shipped ones)")
+    p.add_argument("--imgsz", type=int, default=640,
+                   help="detector input size for --box-source detector (0: the weights' training size)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="noise seeds (errors pooled)")
     p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run")
     p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run")
