@@ -70,43 +70,37 @@ def main(svc: Service) -> None:
     period = round(1e9 / (st.truth_fps or opts["fps"]))
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
 
-    def worker() -> None:
-        seq = 0
-        nxt = (time.time_ns() - sim.start_ns) // period + 1
-        while not svc.stopping:
-            due = sim.start_ns + nxt * period
-            wait = (due - time.time_ns()) / 1e9
-            if wait > 0 and svc.wait(wait):
-                break
-            try:
-                msg = truth_message(sim, renderer, due, seq)
-            except (SimError, ValueError) as exc:  # bad state for one instant: count it, go on
-                svc.stats.inc("truth.errors")
-                svc.log.error("truth at %d: %s", due, exc)
-            else:
-                pub.put(msg)  # counted as truth.published by the publisher
-                seq += 1
-            now_slot = (time.time_ns() - sim.start_ns) // period
-            if now_slot > nxt:
-                svc.stats.inc("truth.skipped", int(now_slot - nxt))
-            nxt = max(nxt + 1, now_slot + 1)
-
-    svc.thread(worker, "truth")
-
+    svc.thread(lambda: _publish_on_grid(svc, sim, period, lambda due, seq: truth_message(sim, renderer, due, seq),
+                                        pub, "truth"), "truth")
     if st.odom_hz > 0:
         odom_pub = svc.publisher(keys.odometry(st.robot), Odometry, qos="block", express=True, name="odometry")
-        odom_period = round(1e9 / st.odom_hz)
+        svc.thread(lambda: _publish_on_grid(
+            svc, sim, round(1e9 / st.odom_hz),
+            lambda due, seq: odometry_message(sim, due, seq, st.odom_child_frame), odom_pub, "odometry"), "odometry")
 
-        def odometry() -> None:
-            seq = 0
-            nxt = (time.time_ns() - sim.start_ns) // odom_period + 1
-            while not svc.stopping:
-                due = sim.start_ns + nxt * odom_period
-                wait = (due - time.time_ns()) / 1e9
-                if wait > 0 and svc.wait(wait):
-                    break
-                odom_pub.put(odometry_message(sim, due, seq, st.odom_child_frame))  # odometry.published
-                seq += 1
-                nxt = max(nxt + 1, (time.time_ns() - sim.start_ns) // odom_period + 1)
 
-        svc.thread(odometry, "odometry")
+def _publish_on_grid(svc: Service, sim: FieldSim, period: int, make, pub, name: str) -> None:
+    """Publish ``make(due_ns, seq)`` at every host instant ``start_ns + k * period`` from now on.
+
+    The publisher counts ``<name>.published``; instants the worker was too slow for are counted
+    as ``<name>.skipped``, a message that cannot be made as ``<name>.errors`` (logged, loop goes on).
+    """
+    seq = 0
+    nxt = (time.time_ns() - sim.start_ns) // period + 1
+    while not svc.stopping:
+        due = sim.start_ns + nxt * period
+        wait = (due - time.time_ns()) / 1e9
+        if wait > 0 and svc.wait(wait):
+            break
+        try:
+            msg = make(due, seq)
+        except (SimError, ValueError) as exc:  # bad state for one instant: count it, go on
+            svc.stats.inc(f"{name}.errors")
+            svc.log.error("%s at %d: %s", name, due, exc)
+        else:
+            pub.put(msg)
+            seq += 1
+        now_slot = (time.time_ns() - sim.start_ns) // period
+        if now_slot > nxt:
+            svc.stats.inc(f"{name}.skipped", int(now_slot - nxt))
+        nxt = max(nxt + 1, now_slot + 1)
