@@ -119,6 +119,9 @@ class OnnxBackend(Backend):
 
         super().__init__(**kw)
         so = ort.SessionOptions()
+        # All graph rewrites (ORT's default, stated): BatchNorm into Conv, x * sigmoid(x) into
+        # QuickGelu, the erf GELU into Gelu, convs in its blocked NCHWc layout.
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads:
             so.intra_op_num_threads = threads
             so.inter_op_num_threads = 1

@@ -4,7 +4,8 @@ All four (model, runtime) pairs are timed round-robin in one process, so a load 
 machine hits them alike; medians are reported with the SCEW / YOLOv8n ratio per runtime. Times
 are the network forward pass on one image (batch 1), decode included, NMS not. Both runtimes run
 the inference form (``YOLO.fuse``), as the backends do; ``--unfused`` adds the training-form
-modules under torch to the same round-robin, so the fusion's gain is measured side by side too.
+modules (torch, and exported as they are to ONNX Runtime) to the same round-robin, so the
+fusion's gain is measured side by side too.
 """
 
 from __future__ import annotations
@@ -100,9 +101,10 @@ def run_bench(args: argparse.Namespace) -> int:
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         xn = x.numpy()
         for n, m in models.items():
-            path = export_onnx(m, Path(tmp.name) / f"{n}.onnx", args.imgsz)
-            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-            runners[(n, "onnxruntime")] = lambda s=sess: s.run(None, {"images": xn})
+            for rt, fuse in (("onnxruntime", True), ("onnxruntime-unfused", False))[: 1 + args.unfused]:
+                path = export_onnx(m, Path(tmp.name) / f"{n}-{rt}.onnx", args.imgsz, fuse=fuse)
+                sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+                runners[(n, rt)] = lambda s=sess: s.run(None, {"images": xn})
     times: dict = {k: [] for k in runners}
     with torch.no_grad():
         for _ in range(args.warmup):

@@ -230,7 +230,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--nc", type=int, default=1)
     p.add_argument("--no-onnx", action="store_true")
-    p.add_argument("--unfused", action="store_true", help="also time the unfused (training-form) models under torch")
+    p.add_argument("--unfused", action="store_true", help="also time the unfused (training-form) models, torch and ONNX")
     p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
     p.add_argument("--sites", action="store_true", help="with --flops-only: cost of each module at each site")
     p.add_argument("--json", default=None, help="also write results as JSON here")

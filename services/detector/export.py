@@ -22,11 +22,12 @@ class ExportError(RuntimeError):
         self.path, self.reason = str(path), reason
 
 
-def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17) -> Path:
+def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17, fuse: bool = True) -> Path:
     """Write ``model`` (eval mode, decoded output (B, 4 + nc, A)) as ONNX with a dynamic batch axis.
 
-    What is exported is ``model.fuse()``: BatchNorm folded, ConvNeXt V2 blocks and EMA in their
-    inference forms (check it against the unfused model with ``check_parity``). The model config
+    What is exported is ``model.fuse()``: BatchNorm folded, ConvNeXt V2 blocks, EMA and DFL in
+    their inference forms (check it against the unfused model with ``check_parity``);
+    ``fuse=False`` exports the training-form modules as they are (for benchmarks). The model config
     and image size travel in the file's metadata (``cabbage_model_config``, ``cabbage_imgsz``), so
     the ONNX backend needs nothing else.
     """
@@ -37,7 +38,7 @@ def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
-    model = model.eval().fuse().cpu()
+    model = model.eval().fuse().cpu() if fuse else model.eval().cpu()
     dummy = torch.zeros(1, 3, imgsz, imgsz)
     with torch.no_grad():
         # The TorchScript-based exporter: the dynamo one needs onnxscript, which we do not ship.

@@ -30,12 +30,14 @@ def _randomised(cfg):
     return m
 
 
+@pytest.mark.parametrize("fuse", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("cfg", [yolov8n_config(2), scew_config(2)], ids=["yolov8n", "scew"])
-def test_onnx_parity_and_dynamic_batch(cfg, tmp_path):
+def test_onnx_parity_and_dynamic_batch(cfg, fuse, tmp_path):
+    """Both export forms against the unfused torch model (check_parity runs the model as given)."""
     import onnx
 
     m = _randomised(cfg)
-    path = export_onnx(m, tmp_path / "m.onnx", imgsz=128)
+    path = export_onnx(m, tmp_path / "m.onnx", imgsz=128, fuse=fuse)
     proto = onnx.load(str(path))
     assert proto.opset_import[0].version >= 17
     assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
