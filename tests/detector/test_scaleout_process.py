@@ -106,6 +106,8 @@ def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp
             procs["b"] = spawn(["-m", "services.detector"],
                                peer_env(pb, (p0, pa), CABBAGE_INSTANCE="b", **common), logs["b"])
             assert wait_for(lambda: len(by("b")) >= 4, 40), logs["b"].read_text()
+            # both share the stream before a leaves (on a loaded machine a may lag behind b's start)
+            assert wait_for(lambda: any(f > min(by("b")) for f in by("a")), 20), (by("a"), by("b"))
             procs["a"].send_signal(signal.SIGTERM)
             assert procs["a"].wait(10) == 0, logs["a"].read_text()
             stop_fid = stream.fid
