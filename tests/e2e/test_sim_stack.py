@@ -57,14 +57,24 @@ def test_objects_flow_and_land_on_the_plants(stack):
 
 
 @pytest.mark.slow
-def test_objects_at_10_hz_within_10_mm_and_200_ms(stack):
-    """The issue's targets: >= 9 Hz, positions within 10 mm of truth, end-to-end p99 <= 200 ms."""
+def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
+    """The issue's rate and latency targets: >= 9 Hz, cloud frame end -> objects p99 <= 200 ms."""
     rate, lat, errs = _window(stack, 15.0)
     report = _report(rate, lat, errs)
     print(report)
     assert errs.size > 20, report + "\n" + stack.logs()
     assert rate >= 9.0, report
     assert np.percentile(lat, 99) <= 200.0, report
+
+
+@pytest.mark.slow
+def test_positions_within_10_mm_of_truth(stack):
+    """The issue's accuracy target, read strictly: 95 % of the located plants within 10 mm of the
+    simulator's ray-hit truth (objects more than 50 mm from every plant are not matched)."""
+    rate, lat, errs = _window(stack, 15.0)
+    report = _report(rate, lat, errs)
+    print(report)
+    assert errs.size > 20, report + "\n" + stack.logs()
     assert np.percentile(errs, 95) <= 10.0, report
 
 
