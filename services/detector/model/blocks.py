@@ -170,7 +170,8 @@ class ConvNeXtV2Inference(nn.Module):
         # The bias rides in the product on a column of ones: writing it first (baddbmm) costs a pass
         # over the 4C map, the ones column one over a C map (measured 3-5 % off the block).
         y = torch.cat([y, y.new_ones(b, h * w, 1)], 2)
-        y = F.gelu(torch.matmul(self.w1b, y.transpose(1, 2)))  # C -> 4C, (B, 4C, HW)
+        # In place on the fresh product: one 4C-map allocation (and its page faults) fewer.
+        y = torch.ops.aten.gelu_(torch.matmul(self.w1b, y.transpose(1, 2)))  # C -> 4C, (B, 4C, HW)
         scale = self._grn_scale(torch.linalg.vector_norm(y, dim=2))
         y = torch.baddbmm(self.b2[:, None], self.w2 * scale[:, None, :], y)  # 4C -> C, (B, C, HW)
         return x + y.view(b, c, h, w)
@@ -346,7 +347,8 @@ class EMAInference(nn.Module):
         k = d2 * self.gn_w * torch.rsqrt(var + self.gn_eps)  # GroupNorm folded into d2's weights
         shift = (d2 * self.gn_b - k * mu) @ self.mask  # (B, 1, G)
         weights = torch.baddbmm(torch.matmul(x2, self.d1_bd) + shift, z, k.transpose(1, 2) * self.mask)  # (B, HW, G)
-        out = torch.matmul(weights.sigmoid(), self.mask.T).mul_(xl.reshape(b, h * w, c))  # each group's gate on its channels
+        # Each group's gate spread over its channels, written into ``dev``'s memory (dead by now).
+        out = torch.matmul(weights.sigmoid(), self.mask.T, out=dev).mul_(xl.reshape(b, h * w, c))
         return out.view(b, h, w, c).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
 
     def _forward_onnx(self, x: torch.Tensor) -> torch.Tensor:
