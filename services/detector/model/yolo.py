@@ -171,7 +171,7 @@ class YOLO(nn.Module):
         Every Conv's BatchNorm is folded into its conv weights, ConvNeXt V2 blocks, EMA and DFL
         become their eval-time rewrites (``ConvNeXtV2Block.fuse``, ``EMA.fuse``, ``DFL.fuse``), and
         the copy keeps its 4D weights and activations in channels-last memory (oneDNN's fast layout;
-        measured 25-30 % less time for both models at 640 with 2 threads). ``self`` is untouched, so training and
+        in one 2-thread run at 640 it took 27-28 % off both BN-folded models). ``self`` is untouched, so training and
         checkpoints keep the original modules; the copy refuses ``train()``. Parameter count and
         FLOPs are those of ``self``: count them there.
         """
