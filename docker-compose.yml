@@ -134,7 +134,9 @@ services:
   sim:
     <<: *service
     profiles: [sim]
-    command: ["python", "-m", "services.sim"]
+    # Ground truth for scoring, not part of the robot's pipeline: it yields the CPU to the services
+    # it scores (its messages carry their instant's stamp, so a late one is still right).
+    command: ["nice", "-n", "10", "python", "-m", "services.sim"]
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
       CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"

@@ -155,10 +155,12 @@ def localise(nodes: list[Node], hosts: set[str], port_map: dict[int, int] | None
     out = []
     for n in nodes:
         cmd = [fix(c) for c in n.command]
-        if cmd and cmd[0] in ("python", "python3"):
-            cmd[0] = sys.executable
-        elif cmd and cmd[0] == "cabbage":
-            cmd[:1] = [sys.executable, "-m", "shared.cli"]
+        # a `nice -n N` prefix stays; what follows it is the program
+        k = 3 if cmd[:2] == ["nice", "-n"] and len(cmd) > 3 else 0
+        if len(cmd) > k and cmd[k] in ("python", "python3"):
+            cmd[k] = sys.executable
+        elif len(cmd) > k and cmd[k] == "cabbage":
+            cmd[k:k + 1] = [sys.executable, "-m", "shared.cli"]
         out.append(Node(n.name, cmd, {k: fix(v) for k, v in n.env.items()}, n.depends_on, n.profiles))
     return out
 

@@ -47,6 +47,9 @@ def _env_of(spec: dict) -> dict[str, str]:
 
 def _module(spec: dict) -> str:
     cmd = spec["command"]
+    if isinstance(cmd, list) and cmd[:2] == ["nice", "-n"]:  # a lower priority, then the program
+        assert cmd[2].lstrip("-").isdigit(), f"command {cmd}: nice needs a number"
+        cmd = cmd[3:]
     assert isinstance(cmd, list) and cmd[:2] == ["python", "-m"], f"command {cmd} is not python -m <module>"
     return cmd[2]
 

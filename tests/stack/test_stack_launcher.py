@@ -38,7 +38,7 @@ COMPOSE = textwrap.dedent("""
       simonly:
         image: cabbage
         profiles: [sim]
-        command: ["python", "-m", "tests.shared.probe_service"]
+        command: ["nice", "-n", "10", "python", "-m", "tests.shared.probe_service"]
         depends_on: [leaf]
         environment:
           CABBAGE_ROBOT: stackbot
@@ -68,6 +68,8 @@ def test_graph_follows_compose_semantics(compose):
     assert local[1].env["CABBAGE_ZENOH_CONNECT"] == "tcp/127.0.0.1:17447"
     assert local[0].command[0] == sys.executable
     assert compose_ports(nodes) == {7447}
+    simonly = localise(load_graph(compose, ["sim"], env={}), compose_hosts(compose))[2]
+    assert simonly.command[:4] == ["nice", "-n", "10", sys.executable]  # the prefix stays, python is ours
 
 
 def test_graph_errors_name_the_file(tmp_path):
