@@ -211,11 +211,11 @@ services:
       CABBAGE_CAMERA_INFO: deploy/calib/sim/camera_info.yaml
       CABBAGE_EXTRINSIC: deploy/calib/sim/extrinsic.yaml
       # The simulator plays the robot's odometry: each cloud is deskewed to its image's instant
-      # and the last 10 frames (1 s) are merged while driving, which allows a tight 1.5 deg window
-      # around each box's ray (offline on the field, seed 0: median |err| 15.0 -> 8.5 mm).
+      # and the last 10 frames (1 s) are merged while driving, which allows a tight 1 deg window
+      # around each box's ray (`cabbage bench fusion --field`, 5 seeds: |err| p50 15.3 -> 9.2 mm).
       CABBAGE_ODOMETRY: "true"
       CABBAGE_ACCUMULATE_FRAMES: "10"
-      CABBAGE_RAY_RADIUS_DEG: "1.5"
+      CABBAGE_RAY_RADIUS_DEG: "1.0"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]
