@@ -36,23 +36,33 @@ class PoseBuffer:
 
     ``lidar_in_child`` (4x4, ``T_child_lidar``) is applied to every sample when the odometry
     tracks another frame (the robot's base); identity by default.
+
+    A sample more than ``horizon_ns`` older than the newest is dropped (counted in ``stale``): one
+    that arrived late. ``restart_after`` such samples in a row mean the odometry's clock went back
+    (a restarted controller, a stepped host clock) or the newest stamp was wrong; the buffer then
+    starts over from them (counted in ``resets``) instead of refusing every later sample.
     """
 
     def __init__(self, horizon_ns: int = 3_000_000_000, max_extrapolate_ns: int = 60_000_000,
-                 lidar_in_child: np.ndarray | None = None) -> None:
+                 lidar_in_child: np.ndarray | None = None, restart_after: int = 5) -> None:
         self.horizon_ns = int(horizon_ns)
         self.max_extrapolate_ns = int(max_extrapolate_ns)
         self._T_cl = None if lidar_in_child is None else np.asarray(lidar_in_child, dtype=np.float64)
         self._t: list[int] = []
         self._p: list[np.ndarray] = []
         self._q: list[np.ndarray] = []
-        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._arrays: tuple[np.ndarray, ...] | None = None
+        self.restart_after = max(1, int(restart_after))
+        self._run: list[tuple[int, np.ndarray, np.ndarray]] = []  # consecutive stale samples
+        self.stale = 0
+        self.resets = 0
 
     def __len__(self) -> int:
         return len(self._t)
 
     def add(self, stamp_ns: int, position, orientation_xyzw) -> None:
-        """One sample of the child frame's pose; out-of-order samples are inserted in place."""
+        """One sample of the child frame's pose; out-of-order samples within the horizon are
+        inserted in place, older ones are handled as the class says."""
         p = np.asarray(position, dtype=np.float64).reshape(3)
         q = np.asarray(orientation_xyzw, dtype=np.float64).reshape(4)
         q = q / np.linalg.norm(q)
@@ -61,6 +71,26 @@ class PoseBuffer:
             p = R @ self._T_cl[:3, 3] + p
             q = matrix_to_quat(R @ self._T_cl[:3, :3])
         t = int(stamp_ns)
+        if self._t and t < self._t[-1] - self.horizon_ns:
+            self.stale += 1
+            self._run.append((t, p, q))
+            if len(self._run) < self.restart_after:
+                return
+            run, self._run = self._run, []
+            self._t.clear()
+            self._p.clear()
+            self._q.clear()
+            self.resets += 1
+            for t_s, p_s, q_s in run[:-1]:  # at most restart_after - 1 samples
+                self._insert(t_s, p_s, q_s)
+        self._run.clear()
+        self._insert(t, p, q)
+        cut = bisect.bisect_left(self._t, self._t[-1] - self.horizon_ns)
+        if cut:
+            del self._t[:cut], self._p[:cut], self._q[:cut]
+        self._arrays = None
+
+    def _insert(self, t: int, p: np.ndarray, q: np.ndarray) -> None:
         i = bisect.bisect_left(self._t, t)
         if i < len(self._t) and self._t[i] == t:
             self._p[i], self._q[i] = p, q
@@ -68,10 +98,6 @@ class PoseBuffer:
             self._t.insert(i, t)
             self._p.insert(i, p)
             self._q.insert(i, q)
-        cut = bisect.bisect_left(self._t, self._t[-1] - self.horizon_ns)
-        if cut:
-            del self._t[:cut], self._p[:cut], self._q[:cut]
-        self._arrays = None
 
     def span(self) -> tuple[int, int] | None:
         """(first, last) sample stamps, or None when empty."""

@@ -13,8 +13,10 @@ Calibration is read once at start: a bad file stops the service with its name an
 Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
 ``rejected.detections`` (no frame id, or an image size other than the calibration's),
-``rejected.frames`` (no frame id, unusable points), ``odometry.received``, ``odometry.rejected``
-(another child frame), ``odometry.missing`` (a frame outside the odometry's span). Latencies: ``fuse`` (the core) and
+``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples kept),
+``odometry.rejected`` (another child frame), ``odometry.stale`` (a sample older than the buffer's
+horizon, dropped), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
+``odometry.missing`` (a frame outside the odometry's span). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (the cloud's last point to publish).
 """
 
@@ -220,8 +222,18 @@ def main(svc: Service) -> None:
                             msg.child_frame_id, st.odometry_child_frame)
             return
         with odom_lock:
+            stale, resets = poses.stale, poses.resets
             poses.add(msg.header.stamp_ns, msg.position, msg.orientation)
-        svc.stats.inc("odometry.poses")
+            stale, resets = poses.stale - stale, poses.resets - resets
+        if stale:
+            svc.stats.inc("odometry.stale", stale)
+        if resets:
+            svc.stats.inc("odometry.resets", resets)
+            svc.log.warning("odometry stamp %d is older than the buffer's horizon, as were the %d before it: "
+                            "its clock went back; odometry restarts from them", msg.header.stamp_ns,
+                            poses.restart_after - 1)
+        if resets or not stale:
+            svc.stats.inc("odometry.poses")
 
     if poses is not None:
         svc.subscribe(keys.odometry(st.robot), Odometry, on_odometry, mode="fifo", depth=256, name="odometry")

@@ -76,6 +76,31 @@ def test_out_of_order_samples_are_sorted_and_old_ones_leave_the_horizon():
     np.testing.assert_allclose(b.pose_at(800 * MS)[:3, 3], true_pose(800 * MS)[1], atol=1e-9)
 
 
+def test_a_late_sample_is_dropped_but_a_clock_that_went_back_restarts_the_buffer():
+    b = filled(PoseBuffer(horizon_ns=1000 * MS, restart_after=3), 5000 * MS, 6000 * MS)
+    late = true_pose(100 * MS)
+    b.add(100 * MS, late[1], matrix_to_quat(late[0]))  # one sample 5 s late: dropped
+    assert (b.stale, b.resets, b.span()) == (1, 0, (5000 * MS, 6000 * MS))
+    b.add(6020 * MS, *(lambda R, p: (p, matrix_to_quat(R)))(*true_pose(6020 * MS)))  # fresh: the run ends
+    filled(b, 0, 40 * MS)  # three in a row from a clock restarted at 0
+    assert (b.stale, b.resets, b.span(), len(b)) == (4, 1, (0, 40 * MS), 3)
+    filled(b, 60 * MS, 200 * MS)  # and the odometry goes on in the new timeline
+    np.testing.assert_allclose(b.pose_at(150 * MS)[:3, 3], true_pose(150 * MS)[1], atol=1e-9)
+
+
+def test_deskew_keeps_nan_points_to_themselves_and_one_sample_holds_the_pose():
+    b = filled(PoseBuffer(), -100 * MS, 100 * MS)
+    pts = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 0.0], [2.0, 0.0, 1.0]])
+    ts = np.array([-20, 0, 20]) * MS
+    out = deskew(pts, ts, b, 0)
+    assert np.isnan(out[1]).all() and np.isfinite(out[[0, 2]]).all()
+    np.testing.assert_allclose(out[[0, 2]], deskew(pts[[0, 2]], ts[[0, 2]], b, 0), atol=1e-12)
+    one = PoseBuffer()
+    one.add(0, [1.0, 2.0, 0.0], matrix_to_quat(rot_z(0.5)))
+    np.testing.assert_array_equal(deskew(pts[[0, 2]], ts[[0, 2]], one, 10 * MS), pts[[0, 2]])
+    assert deskew(np.zeros((0, 3)), np.zeros(0, np.int64), one, 0).shape == (0, 3)
+
+
 def test_deskew_puts_points_measured_on_the_move_where_they_are_at_the_reference_instant():
     rng = np.random.default_rng(1)
     world = rng.uniform([1.0, -1.0, -0.5], [3.0, 1.0, 0.5], (6000, 3))
@@ -186,3 +211,25 @@ def test_service_fuses_a_frame_the_odometry_misses_alone_and_counts_it(calib):
     c = svc.stats.counters()
     assert c["odometry.rejected"] == 1 and c["odometry.missing"] == 2  # frames 3 and 4
     assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.03
+
+
+def test_service_follows_an_odometry_whose_clock_went_back(calib):
+    """Odometry of an earlier run stamped 100 s ahead (the controller restarted since): the samples
+    of the new timeline are not all dropped as older than the buffer; the frames are deskewed."""
+    rng = np.random.default_rng(6)
+    targets = [sy.ranging_target([1.5, 0.0, 0.05], 0.07, CAM, EXT, 0)]
+    scene = sy.Scene([t.sphere for t in targets], [])
+    bus, svc = fake_service(calib, accumulate_frames=5, odometry=True)
+    for m in odometry_msgs(100_000 * MS, 100_100 * MS):
+        bus.put(keys.odometry("r1"), m)
+    for m in odometry_msgs(-100 * MS, 500 * MS):
+        bus.put(keys.odometry("r1"), m)
+    for f in moving_frames(targets, scene, rng):
+        bus.put(keys.frame("r1", "c0"), f)
+    bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+    (msg,) = bus.published[keys.objects("r1", "c0")]
+    c = svc.stats.counters()
+    assert c["odometry.resets"] == 1 and c["odometry.stale"] == 5 and "odometry.missing" not in c, c
+    assert c["odometry.poses"] == 6 + 31 - 4  # the four stale ones before the restart were not kept
+    assert msg.objects[0].status == "ok"
+    assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.01
