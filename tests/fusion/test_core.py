@@ -372,3 +372,37 @@ def test_grid_bucketing_finds_exactly_the_points_in_each_box(seed, n, nb):
             m = front & (u >= a) & (u <= c) & (v >= b) & (v <= d) & (u < w) & (v < h)
             want |= {(int(i), j) for i in np.flatnonzero(m)}
     assert got == want
+
+
+def _segment_on_quadric(c0, c3, r2_lo, n=200, seed=0):
+    """One box's points on depth = c0 + c3 r^2 (r the direction off the ray over the window),
+    none nearer the ray than sqrt(r2_lo): the inputs of the quadric estimator, depth-sorted."""
+    from services.fusion.core import FusionConfig as Cfg
+
+    rng = np.random.default_rng(seed)
+    cfg = Cfg(estimator="quadric")
+    r2 = np.sort(rng.uniform(r2_lo, 1.0, n))
+    y = c0 + c3 * r2
+    lat = np.sqrt(r2) * np.tan(np.radians(cfg.ray_radius_deg)) * y
+    phi = rng.uniform(0, 2 * np.pi, n)
+    lx, ly = lat * np.cos(phi), lat * np.sin(phi)
+    st, sz = np.array([0]), np.array([n])
+    return (y, lx, ly, lat * lat, st, sz, np.array([np.median(y)]), np.array([0.01]), cfg)
+
+
+def test_quadric_depth_is_kept_only_near_the_depths_of_its_own_points():
+    """A surface whose points all lie off the ray (leaves around a gap) fits exactly, but its value
+    on the ray lies in front of every point it was fitted to: the median is kept instead."""
+    from services.fusion.core import _quadric_depth
+
+    # a dome seen around its apex: the fit's c0 is the apex, among the points' depths: used
+    depth, _, n = _quadric_depth(*_segment_on_quadric(1.20, 0.10, 0.0))
+    assert depth[0] == pytest.approx(1.20, abs=1e-6) and n[0] == 200
+    # the same shape seen only from r^2 >= 0.5: c0 = 1.20 is 5 cm before the nearest point (1.25),
+    # beyond the margin (a quarter of the 5 cm depth spread): the median stays
+    args = _segment_on_quadric(1.20, 0.10, 0.5)
+    depth, _, _ = _quadric_depth(*args)
+    assert depth[0] == args[6][0] and depth[0] > 1.25
+    # a steep leaf (0.6 m of depth over the window), only r^2 >= 0.6 seen: c0 0.36 m off
+    args = _segment_on_quadric(1.00, 0.60, 0.6)
+    assert _quadric_depth(*args)[0][0] == args[6][0]
