@@ -273,8 +273,9 @@ class Odometry(Message):
     ``header.stamp_ns``, with its velocity; ROS ``nav_msgs/Odometry`` without covariances.
 
     ``orientation`` is a unit quaternion (x, y, z, w); ``linear`` (m/s) and ``angular`` (rad/s) are
-    in the odometry frame. Fusion uses it to move older clouds, and the points of a cloud measured
-    while the robot moved, to where they are at the image's instant.
+    in the odometry frame, not in the child frame as ROS's twist is: a bridge from ROS rotates them.
+    Fusion uses only the pose (the velocities are informative), to move older clouds, and the
+    points of a cloud measured while the robot moved, to where they are at the image's instant.
     """
 
     SCHEMA: ClassVar[str] = "Odometry"
