@@ -178,7 +178,7 @@ def main(svc: Service) -> None:
             t_ref = frame.header.stamp_ns
             try:
                 with odom_lock:
-                    xyz = deskew(xyz, c.header.stamp_ns + c.t_offset_ns.astype(np.int64), poses, t_ref)
+                    xyz = deskew(xyz, c.point_times_ns(), poses, t_ref)
                     pose = poses.pose_at(t_ref)
             except PoseUnavailable as exc:
                 svc.stats.inc("odometry.missing")
