@@ -25,9 +25,11 @@ __all__ = ["PoseBuffer", "PoseUnavailable", "deskew"]
 class PoseUnavailable(LookupError):
     """No odometry covers an instant (none yet, too old, or too far past the newest sample)."""
 
-    def __init__(self, t_ns: int, first_ns: int | None, last_ns: int | None) -> None:
+    def __init__(self, t_ns: int, first_ns: int | None, last_ns: int | None, extrapolate_ns: int = 0) -> None:
         self.t_ns = int(t_ns)
         span = "no samples" if first_ns is None else f"samples cover {first_ns} .. {last_ns}"
+        if first_ns is not None and extrapolate_ns:
+            span += f", extrapolated {extrapolate_ns / 1e6:g} ms either side"
         super().__init__(f"no odometry at {t_ns} ns ({span})")
 
 
@@ -131,7 +133,7 @@ class PoseBuffer:
         lo, hi = t[0] - self.max_extrapolate_ns, t[-1] + self.max_extrapolate_ns
         bad = (ts < lo) | (ts > hi)
         if bad.any():
-            raise PoseUnavailable(int(ts[np.argmax(bad)]), int(t[0]), int(t[-1]))
+            raise PoseUnavailable(int(ts[np.argmax(bad)]), int(t[0]), int(t[-1]), self.max_extrapolate_ns)
         if len(t) == 1:  # one sample: the pose holds around it
             return np.broadcast_to(quat_to_matrix(q[0]), (len(ts), 3, 3)), np.broadcast_to(p[0], (len(ts), 3))
         j = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)  # segment (j-1, j); the end ones extrapolate
@@ -152,12 +154,15 @@ class PoseBuffer:
 def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: int) -> np.ndarray:
     """Points (N, 3), each measured at ``t_ns[i]``, in the LiDAR frame at ``t_ref_ns`` (float64).
 
-    Raises `PoseUnavailable` when the odometry does not cover every instant involved.
+    Raises `PoseUnavailable` when the odometry does not cover every instant involved, ValueError
+    naming the input when the shapes are wrong.
     """
     pts = np.asarray(points, dtype=np.float64)
     ts = np.asarray(t_ns, dtype=np.int64)
-    if len(pts) != len(ts):
-        raise ValueError(f"{len(pts)} points but {len(ts)} times")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"deskew: points must be (N, 3), got shape {pts.shape}")
+    if ts.shape != (len(pts),):
+        raise ValueError(f"deskew: {len(pts)} points but t_ns has shape {ts.shape}")
     if not len(pts):
         return pts.reshape(0, 3)
     T_ref = buffer.pose_at(t_ref_ns)

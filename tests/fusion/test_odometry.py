@@ -117,8 +117,12 @@ def test_deskew_puts_points_measured_on_the_move_where_they_are_at_the_reference
     assert np.abs(local - expected).max() > 0.01  # without it the cloud is smeared by centimetres
     perm = rng.permutation(len(ts))
     np.testing.assert_allclose(deskew(local[perm], ts[perm], b, 10 * MS), out[perm], atol=1e-12)
-    with pytest.raises(PoseUnavailable):
+    with pytest.raises(PoseUnavailable, match="extrapolated 60 ms either side"):
         deskew(local, ts + 400 * MS, b, 10 * MS)
+    with pytest.raises(ValueError, match=r"points must be \(N, 3\), got shape \(6000, 2\)"):
+        deskew(local[:, :2], ts, b, 10 * MS)
+    with pytest.raises(ValueError, match="6000 points but t_ns has shape"):
+        deskew(local, ts[:-1], b, 10 * MS)
 
 
 def test_odometry_of_the_base_is_moved_to_the_lidar_by_the_mount():
