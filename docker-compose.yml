@@ -134,8 +134,10 @@ services:
   sim:
     <<: *service
     profiles: [sim]
-    # Ground truth for scoring, not part of the robot's pipeline: it yields the CPU to the services
-    # it scores (its messages carry their instant's stamp, so a late one is still right).
+    # Ground truth for scoring: it yields the CPU to the services it scores (its messages carry
+    # their instant's stamp, so a late one is still right). It also plays the odometry fusion-sim
+    # deskews by, which is pipeline: fusion extrapolates 60 ms past the newest pose, a frame later
+    # than that is fused alone (fusion's `odometry.missing` counter shows whether nice 10 costs it).
     command: ["nice", "-n", "10", "python", "-m", "services.sim"]
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
