@@ -33,6 +33,7 @@ import numpy as np
 from . import synthetic as sy
 from .calib_io import CameraInfo, Extrinsic
 from .core import FusionConfig, fuse_paper, fuse_robust
+from .odometry import PoseBuffer, deskew
 
 REFERENCE_CSV = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "fusion_20_targets.csv"
 
@@ -248,30 +249,50 @@ def speed_scene(n_points: int = 10_000, n_boxes: int = 20, seed: int = 0):
     return pts, np.array([t.box for t in tg]), cam, ext
 
 
+def speed_odometry(n_points: int, seed: int = 0) -> tuple[np.ndarray, PoseBuffer]:
+    """Point instants over a 50 ms frame and 50 Hz odometry of a robot driving at 0.5 m/s while
+    turning at 0.4 rad/s, for timing `deskew` on the speed scene's frame."""
+    from shared.transforms import matrix_to_quat
+
+    ts = np.sort(np.random.default_rng(seed).integers(-25_000_000, 25_000_000, n_points))
+    buf = PoseBuffer()
+    for t_ns in range(-200_000_000, 200_000_001, 20_000_000):
+        a = 0.4 * t_ns * 1e-9
+        c, s_ = np.cos(a), np.sin(a)
+        buf.add(t_ns, [0.5 * t_ns * 1e-9, 0.0, 0.0], matrix_to_quat(np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])))
+    return ts, buf
+
+
 def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict[str, float]:
-    """Median ms per frame of both methods, alternating in one run, and robust / paper."""
+    """Median ms per frame of both methods and of deskewing the frame by odometry (what the service
+    adds with ``odometry: true``), alternating in one run, and robust / paper, deskew / robust."""
     pts, boxes, cam, ext = speed_scene(n_points, n_boxes)
+    ts, buf = speed_odometry(len(pts))
     cfg_p, cfg_r = FusionConfig(method="paper"), FusionConfig()
-    tp, tr, cp, cr = [], [], [], []
+    tp, tr, td, cp, cr, cd = [], [], [], [], [], []
     for _ in range(10):  # warm caches and numpy's dispatch
         fuse_paper(pts, boxes, cam, ext, cfg_p)
         fuse_robust(pts, boxes, cam, ext, cfg_r)
+        deskew(pts, ts, buf, 0)
     # Alternating blocks of 10 calls, so neither method runs with the other's arrays in the
     # caches (the paper's (N, B) masks alone are megabytes); wall time and this thread's CPU time,
     # the steadier of the two on a shared machine.
     block = 10
     for _ in range(max(1, repeats // block)):
-        for fn, cfg, wall, cpu in ((fuse_paper, cfg_p, tp, cp), (fuse_robust, cfg_r, tr, cr)):
+        for fn, wall, cpu in ((lambda: fuse_paper(pts, boxes, cam, ext, cfg_p), tp, cp),
+                              (lambda: fuse_robust(pts, boxes, cam, ext, cfg_r), tr, cr),
+                              (lambda: deskew(pts, ts, buf, 0), td, cd)):
             for _ in range(block):
                 t0, c0 = time.perf_counter(), time.thread_time()
-                fn(pts, boxes, cam, ext, cfg)
+                fn()
                 wall.append(time.perf_counter() - t0)
                 cpu.append(time.thread_time() - c0)
     med = lambda v: float(np.median(v)) * 1e3
     return {"points": len(pts), "boxes": len(boxes), "paper_ms": med(tp), "robust_ms": med(tr),
             "ratio": med(tr) / med(tp), "paper_cpu_ms": med(cp), "robust_cpu_ms": med(cr),
             "cpu_ratio": med(cr) / med(cp), "robust_p90_ms": float(np.percentile(tr, 90)) * 1e3,
-            "paper_min_ms": float(np.min(tp)) * 1e3, "robust_min_ms": float(np.min(tr)) * 1e3}
+            "paper_min_ms": float(np.min(tp)) * 1e3, "robust_min_ms": float(np.min(tr)) * 1e3,
+            "deskew_ms": med(td), "deskew_cpu_ms": med(cd), "deskew_ratio": med(td) / med(tr)}
 
 
 def _detector_backend(args: argparse.Namespace):
@@ -324,6 +345,8 @@ def run_bench(args: argparse.Namespace) -> int:
                   f"  robust/paper {s['cpu_ratio']:.2f}")
             print(f"  best  paper {s['paper_min_ms']:.3f} ms  robust {s['robust_min_ms']:.3f} ms"
                   "  (fastest frame: what an unloaded machine approaches)")
+            print(f"  deskew by odometry (50 ms frame, 50 Hz poses): wall {s['deskew_ms']:.3f} ms, cpu "
+                  f"{s['deskew_cpu_ms']:.3f} ms, deskew/robust {s['deskew_ratio']:.2f}")
     except BenchError as exc:
         print(f"cabbage bench fusion: {exc}")
         return 2

@@ -85,3 +85,16 @@ def test_field_bench_accumulating_by_odometry_locates_more_and_closer():
     med = {k: np.median(np.linalg.norm(r["errors"], axis=1)) for k, r in res.items()}
     assert med["odometry"] < med["single"], med
     assert "odometry" in format_field(res)
+
+
+def test_speed_run_reports_deskew_beside_the_methods():
+    """A few repeats only: that the deskew row is there and its timing is of a real deskew."""
+    from services.fusion.bench import speed_odometry, speed_scene
+    from services.fusion.odometry import deskew
+
+    s = speed(n_points=2000, n_boxes=5, repeats=10)
+    assert s["deskew_ms"] > 0 and s["deskew_ratio"] > 0
+    pts = speed_scene(2000, 5)[0]
+    ts, buf = speed_odometry(len(pts))
+    moved = np.linalg.norm(deskew(pts, ts, buf, 0) - pts, axis=1)
+    assert moved.max() > 0.01  # 25 ms at 0.5 m/s and 0.4 rad/s moves the points by centimetres
