@@ -18,7 +18,7 @@ import numpy as np
 
 from services.fusion.calib_io import CameraInfo, Extrinsic
 from services.fusion.core import STATUS_OK, Fuser, FusionConfig
-from services.fusion.odometry import PoseBuffer, deskew
+from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
 from shared.transforms import matrix_to_quat
 
 WINDOW_S = 0.025  # half of sync's window
@@ -80,15 +80,20 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         ok = np.isfinite(ranges)
         raw = dirs[ok] * ranges[ok, None]
         stamps = np.round(tt[ok] * 1e9).astype(np.int64)
-        fixed = deskew(raw, stamps, poses, t_ns)
+        try:
+            fixed, pose = deskew(raw, stamps, poses, t_ns), poses.pose_at(t_ns)
+        except PoseUnavailable:  # the robot starts its row over inside this frame: fused alone, as the service does
+            fixed = pose = None
         boxes = [b for b in renderer.truth_boxes(t) if b.visible_px >= 150 and b.occluded <= 0.85]
         hits = sim.ray_hits(t, boxes, K)
         lidar = sim.kin.lidar_pose(t)
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
         for c in cases:
             fu = fusers[c.name]
-            cloud = fu.add_cloud(fixed if c.deskew else raw, t_ns,
-                                 pose=poses.pose_at(t_ns) if c.accumulate > 1 else None)
+            if fixed is None:
+                cloud = fu.add_cloud(raw, t_ns, pose=None, still=False)
+            else:
+                cloud = fu.add_cloud(fixed if c.deskew else raw, t_ns, pose=pose if c.accumulate > 1 else None)
             if not len(boxes):
                 continue
             res = fu.fuse(cloud, xyxy)

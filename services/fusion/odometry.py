@@ -23,14 +23,16 @@ __all__ = ["PoseBuffer", "PoseUnavailable", "deskew"]
 
 
 class PoseUnavailable(LookupError):
-    """No odometry covers an instant (none yet, too old, or too far past the newest sample)."""
+    """No odometry covers an instant (none yet, too old, too far past the newest sample, or inside
+    a jump of the odometry between two samples)."""
 
-    def __init__(self, t_ns: int, first_ns: int | None, last_ns: int | None, extrapolate_ns: int = 0) -> None:
+    def __init__(self, t_ns: int, first_ns: int | None, last_ns: int | None, extrapolate_ns: int = 0,
+                 reason: str | None = None) -> None:
         self.t_ns = int(t_ns)
         span = "no samples" if first_ns is None else f"samples cover {first_ns} .. {last_ns}"
         if first_ns is not None and extrapolate_ns:
             span += f", extrapolated {extrapolate_ns / 1e6:g} ms either side"
-        super().__init__(f"no odometry at {t_ns} ns ({span})")
+        super().__init__(f"no odometry at {t_ns} ns ({reason or span})")
 
 
 class PoseBuffer:
@@ -43,10 +45,15 @@ class PoseBuffer:
     that arrived late. ``restart_after`` such samples in a row mean the odometry's clock went back
     (a restarted controller, a stepped host clock) or the newest stamp was wrong; the buffer then
     starts over from them (counted in ``resets``) instead of refusing every later sample.
+
+    Two samples further apart than ``max_speed_mps`` (or ``max_turn_rad_s``) allow are a jump, not
+    motion (a relocalised odometry, the simulator starting its row over): instants strictly between
+    them, or extrapolated along them, have no pose, rather than one interpolated metres off.
     """
 
     def __init__(self, horizon_ns: int = 3_000_000_000, max_extrapolate_ns: int = 60_000_000,
-                 lidar_in_child: np.ndarray | None = None, restart_after: int = 5) -> None:
+                 lidar_in_child: np.ndarray | None = None, restart_after: int = 5,
+                 max_speed_mps: float = 5.0, max_turn_rad_s: float = 3.0) -> None:
         self.horizon_ns = int(horizon_ns)
         self.max_extrapolate_ns = int(max_extrapolate_ns)
         self._T_cl = None if lidar_in_child is None else np.asarray(lidar_in_child, dtype=np.float64)
@@ -55,6 +62,7 @@ class PoseBuffer:
         self._q: list[np.ndarray] = []
         self._arrays: tuple[np.ndarray, ...] | None = None
         self.restart_after = max(1, int(restart_after))
+        self.max_speed_mps, self.max_turn_rad_s = float(max_speed_mps), float(max_turn_rad_s)
         self._run: list[tuple[int, np.ndarray, np.ndarray]] = []  # consecutive stale samples
         self.stale = 0
         self.resets = 0
@@ -107,7 +115,8 @@ class PoseBuffer:
 
     def _stacked(self) -> tuple[np.ndarray, ...]:
         """Samples as arrays (stamps, positions, quaternions, rotations) and, per interval between
-        two samples, the skew matrix K of its rotation vector and K @ K (for `deskew`)."""
+        two samples, the skew matrix K of its rotation vector, K @ K (for `deskew`) and whether it
+        is a jump."""
         if self._arrays is None:
             q = np.array(self._q)
             # Consecutive quaternions on the same hemisphere, so interpolation takes the short way.
@@ -118,13 +127,18 @@ class PoseBuffer:
             K = np.zeros((len(theta), 3, 3))
             K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -theta[:, 2], theta[:, 1], -theta[:, 0]
             K -= K.transpose(0, 2, 1)
-            self._arrays = (np.array(self._t, dtype=np.int64), np.array(self._p), q, R, K, K @ K)
+            t, p = np.array(self._t, dtype=np.int64), np.array(self._p)
+            dt = np.diff(t) * 1e-9
+            jump = ((np.linalg.norm(np.diff(p, axis=0), axis=1) > self.max_speed_mps * dt)
+                    | (np.linalg.norm(theta, axis=1) > self.max_turn_rad_s * dt))
+            self._arrays = (t, p, q, R, K, K @ K, jump)
         return self._arrays
 
     def poses_at(self, t_ns) -> tuple[np.ndarray, np.ndarray]:
         """Rotations (N, 3, 3) and translations (N, 3) of ``T_odom_lidar`` at instants ``t_ns`` (N,).
 
-        Raises `PoseUnavailable` naming the first instant outside what the samples cover.
+        Raises `PoseUnavailable` naming the first instant outside what the samples cover (or
+        inside a jump, see the class).
         """
         ts = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
         if not self._t:
@@ -138,10 +152,19 @@ class PoseBuffer:
             return np.broadcast_to(quat_to_matrix(q[0]), (len(ts), 3, 3)), np.broadcast_to(p[0], (len(ts), 3))
         j = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)  # segment (j-1, j); the end ones extrapolate
         t0, t1 = t[j - 1], t[j]
+        inside_jump = self._stacked()[6][j - 1] & (ts != t0) & (ts != t1)
+        if inside_jump.any():
+            k = int(np.argmax(inside_jump))
+            raise PoseUnavailable(int(ts[k]), int(t[0]), int(t[-1]), reason=self._jump_reason(j[k] - 1))
         w = ((ts - t0) / (t1 - t0).astype(np.float64))[:, None]
         pos = p[j - 1] + w * (p[j] - p[j - 1])
         quat = q[j - 1] + w * (q[j] - q[j - 1])
         return quat_to_matrix(quat), pos
+
+    def _jump_reason(self, a: int) -> str:
+        t, p = self._stacked()[:2]
+        return (f"the odometry jumps {np.linalg.norm(p[a + 1] - p[a]):.3g} m between its samples at {t[a]} and "
+                f"{t[a + 1]} ns, beyond {self.max_speed_mps:g} m/s or {self.max_turn_rad_s:g} rad/s")
 
     def pose_at(self, t_ns: int) -> np.ndarray:
         """``T_odom_lidar`` (4x4) at one instant; `PoseUnavailable` outside the samples."""
@@ -167,7 +190,7 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
         return pts.reshape(0, 3)
     T_ref = buffer.pose_at(t_ref_ns)
     buffer.poses_at(ts[[int(np.argmin(ts)), int(np.argmax(ts))]])  # raises if any instant is uncovered
-    t, pos, _, R, K, K2 = buffer._stacked()
+    t, pos, _, R, K, K2, jump = buffer._stacked()
     if len(t) == 1:
         return pts.copy()  # one sample: no motion known, the pose holds
     order = None
@@ -185,6 +208,10 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
     bounds = np.concatenate([[0], cut, [len(ts)]])
     for a in np.nonzero(bounds[1:] > bounds[:-1])[0]:
         lo, hi = bounds[a], bounds[a + 1]
+        if jump[a]:
+            between = np.flatnonzero((ts[lo:hi] != t[a]) & (ts[lo:hi] != t[a + 1]))
+            if len(between):
+                raise PoseUnavailable(int(ts[lo + between[0]]), int(t[0]), int(t[-1]), reason=buffer._jump_reason(a))
         w = (ts[lo:hi] - t[a]) / float(t[a + 1] - t[a])
         M0 = R_ref_T @ R[a]
         x = X[:, lo:hi]

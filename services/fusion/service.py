@@ -16,7 +16,7 @@ overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outsid
 ``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples kept),
 ``odometry.rejected`` (another child frame), ``odometry.stale`` (a sample older than the buffer's
 horizon, dropped), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
-``odometry.missing`` (a frame outside the odometry's span). Latencies: ``fuse`` (the core) and
+``odometry.missing`` (a frame the odometry does not cover, or one across a jump in it). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (the cloud's last point to publish).
 """
 

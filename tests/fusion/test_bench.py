@@ -78,7 +78,9 @@ def test_field_bench_accumulating_by_odometry_locates_more_and_closer():
     from services.fusion.field_bench import FieldCase, field_errors, format_field
 
     cases = (FieldCase("single", 1, False, 3.0), FieldCase("odometry", 10, True, 1.5))
-    res = field_errors(cases, seconds=1.5, seed=0)
+    # 31.0 .. 32.4 s: the robot starts its 8 m row over at 32 s (a jump in the odometry), and the
+    # frame across it is fused alone, as the service does, while accumulation starts over
+    res = field_errors(cases, seconds=1.5, seed=0, start_s=31.0)
     one, acc = res["single"], res["odometry"]
     assert one["boxes"] == acc["boxes"] > 20
     assert acc["located"] > one["located"]

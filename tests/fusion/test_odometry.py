@@ -88,6 +88,35 @@ def test_a_late_sample_is_dropped_but_a_clock_that_went_back_restarts_the_buffer
     np.testing.assert_allclose(b.pose_at(150 * MS)[:3, 3], true_pose(150 * MS)[1], atol=1e-9)
 
 
+def test_a_jump_between_two_samples_has_no_pose_inside_it():
+    """The simulator starting its row over (8 m back in one 20 ms step): interpolating would put
+    the instants between the samples anywhere on those 8 m."""
+    b = PoseBuffer()
+    for k in range(11):  # 0 .. 200 ms at 0.5 m/s, then from 220 ms on 8 m back
+        t = k * 20 * MS
+        b.add(t, [0.5 * t * 1e-9, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    b.add(220 * MS, [0.5 * 0.22 - 8.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    b.add(240 * MS, [0.5 * 0.24 - 8.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(b.pose_at(190 * MS)[:3, 3], [0.095, 0, 0], atol=1e-12)  # before it: motion
+    np.testing.assert_allclose(b.pose_at(200 * MS)[:3, 3], [0.1, 0, 0], atol=1e-12)  # its ends: samples
+    np.testing.assert_allclose(b.pose_at(230 * MS)[:3, 3], [0.115 - 8.0, 0, 0], atol=1e-12)
+    with pytest.raises(PoseUnavailable, match=r"jumps 7.99 m between its samples at 200000000 and 220000000 ns"):
+        b.pose_at(210 * MS)
+    pts = np.ones((3, 3))
+    deskew(pts, np.array([180, 200, 200]) * MS, b, 190 * MS)  # up to the jump's first sample: fine
+    with pytest.raises(PoseUnavailable, match="jumps"):
+        deskew(pts, np.array([180, 205, 225]) * MS, b, 190 * MS)
+    # a turn of 0.5 rad in 20 ms (25 rad/s) is a jump too; 0.04 rad (2 rad/s) is not
+    r = PoseBuffer()
+    for t, a in ((0, 0.0), (20 * MS, 0.04), (40 * MS, 0.54)):
+        r.add(t, [0.0, 0.0, 0.0], matrix_to_quat(rot_z(a)))
+    np.testing.assert_allclose(r.pose_at(10 * MS)[:3, :3], rot_z(0.02), atol=1e-9)
+    with pytest.raises(PoseUnavailable, match="rad/s"):
+        r.pose_at(30 * MS)
+    with pytest.raises(PoseUnavailable, match="jumps"):  # nor extrapolated along it
+        r.pose_at(50 * MS)
+
+
 def test_deskew_keeps_nan_points_to_themselves_and_one_sample_holds_the_pose():
     b = filled(PoseBuffer(), -100 * MS, 100 * MS)
     pts = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 0.0], [2.0, 0.0, 1.0]])
