@@ -13,9 +13,9 @@ Calibration is read once at start: a bad file stops the service with its name an
 Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
 ``rejected.detections`` (no frame id, or an image size other than the calibration's),
-``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples kept),
+``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples of the child frame),
 ``odometry.rejected`` (another child frame), ``odometry.stale`` (a sample older than the buffer's
-horizon, dropped), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
+horizon: dropped, unless enough in a row restart it), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
 ``odometry.missing`` (a frame the odometry does not cover, or one across a jump in it). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (the cloud's last point to publish).
 """
@@ -232,8 +232,7 @@ def main(svc: Service) -> None:
             svc.log.warning("odometry stamp %d is older than the buffer's horizon, as were the %d before it: "
                             "its clock went back; odometry restarts from them", msg.header.stamp_ns,
                             poses.restart_after - 1)
-        if resets or not stale:
-            svc.stats.inc("odometry.poses")
+        svc.stats.inc("odometry.poses")
 
     if poses is not None:
         svc.subscribe(keys.odometry(st.robot), Odometry, on_odometry, mode="fifo", depth=256, name="odometry")

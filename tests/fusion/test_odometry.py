@@ -263,6 +263,6 @@ def test_service_follows_an_odometry_whose_clock_went_back(calib):
     (msg,) = bus.published[keys.objects("r1", "c0")]
     c = svc.stats.counters()
     assert c["odometry.resets"] == 1 and c["odometry.stale"] == 5 and "odometry.missing" not in c, c
-    assert c["odometry.poses"] == 6 + 31 - 4  # the four stale ones before the restart were not kept
+    assert c["odometry.poses"] == 6 + 31
     assert msg.objects[0].status == "ok"
     assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.01
