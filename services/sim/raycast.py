@@ -104,7 +104,10 @@ class EllipsoidSet:
         # The caster gathers these per (ray, part) pair: rows of A^-1 as 9 columns, and A^-1 c.
         self.A_inv_cols = np.ascontiguousarray(self.A_inv.reshape(-1, 9).T)
         self.A_inv_c = np.ascontiguousarray(np.einsum("mij,mj->im", self.A_inv, self.centre))
-        self.radius = np.linalg.norm(self.A, axis=1).max(axis=1) if m else np.zeros(0)
+        # Bounding radius: the largest |A u| over |u| = 1, A's spectral norm. The longest column is
+        # that only when the columns are orthogonal (the scene's semi-axes); a sheared or symmetric
+        # A reaches further, and a smaller sphere would cull rays that hit.
+        self.radius = np.linalg.norm(self.A, ord=2, axis=(1, 2)) if m else np.zeros(0)
         counts = np.bincount(self.owner, minlength=self.n_owners) if m else np.zeros(self.n_owners, int)
         width = int(counts.max()) if self.n_owners and m else 1
         self.owner_ell = np.full((self.n_owners, width), -1, dtype=np.int64)

@@ -218,3 +218,22 @@ def test_origins_far_apart_are_cast_as_separate_bundles(small_sim):
     ref = np.concatenate([_brute_ellipsoids(es, o[0], d[:1500])[1], _brute_ellipsoids(es, o[-1], d[1500:])[1]])
     np.testing.assert_array_equal(h, ref)
     assert (h >= 0).mean() > 0.2
+
+
+def test_an_ellipsoid_whose_matrix_is_not_its_semi_axes_is_bounded_by_its_reach():
+    """A symmetric A (long axis along (0, 1, 1)): its columns are 0.71 long but it reaches 1.0 from
+    its centre; culling with the longest column missed rays at its ends."""
+    from services.sim.bench import _brute_ellipsoids
+    from services.sim.raycast import EllipsoidSet
+
+    u, v = np.array([0, 1.0, 1.0]) / np.sqrt(2), np.array([0, 1.0, -1.0]) / np.sqrt(2)
+    A = np.outer(u, u) + 0.05 * np.outer(v, v) + 0.05 * np.outer([1.0, 0, 0], [1.0, 0, 0])
+    es = EllipsoidSet(centre=np.array([[5.0, 0, 0]]), A=A[None], owner=np.array([0]), n_owners=1)
+    assert es.radius[0] == pytest.approx(1.0)
+    along = np.linspace(-0.98, 0.98, 64)[:, None] * u + [5.0, 0, 0]  # rays at points along its long axis
+    d = along / np.linalg.norm(along, axis=1, keepdims=True)
+    t, h = intersect_ellipsoids(es, np.zeros(3), d)
+    t_ref, h_ref = _brute_ellipsoids(es, np.zeros(3), d)
+    assert (h_ref == 0).all()
+    np.testing.assert_array_equal(h, h_ref)
+    np.testing.assert_allclose(t, t_ref, atol=1e-9)
