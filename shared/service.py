@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -48,6 +49,23 @@ class Service:
         self._info: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], Any]] = []
         self._rates_cache: dict[str, float] = {}
+        self._quiet: dict[str, list[float]] = {}  # warn_every: key -> [last logged (monotonic), suppressed]
+        self._quiet_lock = threading.Lock()
+
+    def warn_every(self, key: str, every_s: float, msg: str, *args: Any) -> None:
+        """Log a warning at most once per ``every_s`` for ``key`` (a fault that repeats with every
+        message, e.g. at 10 Hz, would bury the log); the next one says how many were left out.
+        The fault's own counter still counts each occurrence."""
+        now = time.monotonic()
+        with self._quiet_lock:
+            last = self._quiet.setdefault(key, [-math.inf, 0])
+            if now - last[0] < every_s:
+                last[1] += 1
+                return
+            skipped, last[0], last[1] = int(last[1]), now, 0
+        if skipped:
+            msg += f" ({skipped} more like it in the last {every_s:g} s not logged)"
+        self.log.warning(msg, *args)
 
     # --- wiring -----------------------------------------------------------------------------------
     def publisher(self, key: str, schema: type[M], **kw: Any):

@@ -182,7 +182,7 @@ def main(svc: Service) -> None:
                     pose = poses.pose_at(t_ref)
             except PoseUnavailable as exc:
                 svc.stats.inc("odometry.missing")
-                svc.log.warning("frame %s: %s; fused alone", fid, exc)
+                svc.warn_every("odometry.missing", 5.0, "frame %s: %s; fused alone", fid, exc)
                 still = False
         try:
             cloud = fuser.add_cloud(xyz, frame.header.stamp_ns, pose=pose, still=still)
@@ -199,9 +199,9 @@ def main(svc: Service) -> None:
         fid = dets.header.sync_id
         if fid is None or (dets.width, dets.height) != (cam.width, cam.height):
             svc.stats.inc("rejected.detections")
-            svc.log.warning("detections seq %d: %s", dets.header.seq,
-                            "no sync_id" if fid is None else
-                            f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}")
+            svc.warn_every("rejected.detections", 5.0, "detections seq %d: %s", dets.header.seq,
+                           "no sync_id" if fid is None else
+                           f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}")
             return
         with lock:
             pairs = joiner.add_detections(fid, dets.instance, dets, time.monotonic_ns())
@@ -218,8 +218,8 @@ def main(svc: Service) -> None:
     def on_odometry(msg: Odometry) -> None:
         if msg.child_frame_id != st.odometry_child_frame:
             svc.stats.inc("odometry.rejected")
-            svc.log.warning("odometry of frame %r ignored: expected %r (odometry_child_frame)",
-                            msg.child_frame_id, st.odometry_child_frame)
+            svc.warn_every("odometry.rejected", 5.0, "odometry of frame %r ignored: expected %r (odometry_child_frame)",
+                           msg.child_frame_id, st.odometry_child_frame)
             return
         with odom_lock:
             stale, resets = poses.stale, poses.resets

@@ -353,7 +353,8 @@ class VirtualMid40:
                     self._stream_epoch = time.monotonic_ns()
                     self._sent = 0
                 epoch, host = self._stream_epoch, self.host
-            if host is None:
+            if host is None:  # streaming was asked for before a host connected: wait, do not spin
+                self._stop.wait(0.01)
                 continue
             if epoch != ready_epoch:
                 ready.clear()
