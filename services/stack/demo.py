@@ -76,6 +76,7 @@ def run_stack_and_observe(args, robot: str = "robot1"):
             while not stop.wait(1.0) and time.monotonic() < end:
                 obs.score()
             measured_s = time.monotonic() - t0
+            obs.close()  # the status queries below and the shutdown are not part of the window
             # per node, keyed by its pid too so that status rows (which know their pid) find theirs
             cpu = {}
             for name in launcher.procs:

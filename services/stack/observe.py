@@ -50,6 +50,7 @@ class Observer:
         self.gate_m = gate_m
         self.t0 = time.monotonic()
         self.warmup_s = warmup_s
+        self.closed = False  # close(): the measured window is over, later objects are not counted
         self._lock = threading.Lock()
         self.truth_msgs: dict[int, SimTruth] = {}
         self.frames = 0
@@ -70,9 +71,14 @@ class Observer:
                 for k in sorted(self.truth_msgs)[:100]:
                     del self.truth_msgs[k]
 
+    def close(self) -> None:
+        """End the measured window: objects arriving later (while the caller asks every service
+        for its status, or stops the stack) are not counted; those already received still score."""
+        self.closed = True
+
     def _on_objects(self, msg: Objects) -> None:
         now = time.time_ns()
-        if time.monotonic() - self.t0 < self.warmup_s:
+        if self.closed or time.monotonic() - self.t0 < self.warmup_s:
             return
         with self._lock:
             self.frames += 1
