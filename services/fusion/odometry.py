@@ -48,12 +48,14 @@ class PoseBuffer:
 
     Two samples further apart than ``max_speed_mps`` (or ``max_turn_rad_s``) allow are a jump, not
     motion (a relocalised odometry, the simulator starting its row over): instants strictly between
-    them, or extrapolated along them, have no pose, rather than one interpolated metres off.
+    them, or extrapolated along them, have no pose, rather than one interpolated metres off. So do
+    instants in a gap longer than ``max_gap_ns`` between two samples (a dropout: the robot may have
+    turned and come back in it, which a straight interpolation cannot know).
     """
 
     def __init__(self, horizon_ns: int = 3_000_000_000, max_extrapolate_ns: int = 60_000_000,
                  lidar_in_child: np.ndarray | None = None, restart_after: int = 5,
-                 max_speed_mps: float = 5.0, max_turn_rad_s: float = 3.0) -> None:
+                 max_speed_mps: float = 5.0, max_turn_rad_s: float = 3.0, max_gap_ns: int = 250_000_000) -> None:
         self.horizon_ns = int(horizon_ns)
         self.max_extrapolate_ns = int(max_extrapolate_ns)
         self._T_cl = None if lidar_in_child is None else np.asarray(lidar_in_child, dtype=np.float64)
@@ -63,6 +65,7 @@ class PoseBuffer:
         self._arrays: tuple[np.ndarray, ...] | None = None
         self.restart_after = max(1, int(restart_after))
         self.max_speed_mps, self.max_turn_rad_s = float(max_speed_mps), float(max_turn_rad_s)
+        self.max_gap_ns = int(max_gap_ns)
         self._run: list[tuple[int, np.ndarray, np.ndarray]] = []  # consecutive stale samples
         self.stale = 0
         self.resets = 0
@@ -130,7 +133,8 @@ class PoseBuffer:
             t, p = np.array(self._t, dtype=np.int64), np.array(self._p)
             dt = np.diff(t) * 1e-9
             jump = ((np.linalg.norm(np.diff(p, axis=0), axis=1) > self.max_speed_mps * dt)
-                    | (np.linalg.norm(theta, axis=1) > self.max_turn_rad_s * dt))
+                    | (np.linalg.norm(theta, axis=1) > self.max_turn_rad_s * dt)
+                    | (np.diff(t) > self.max_gap_ns))
             self._arrays = (t, p, q, R, K, K @ K, jump)
         return self._arrays
 
@@ -163,6 +167,9 @@ class PoseBuffer:
 
     def _jump_reason(self, a: int) -> str:
         t, p = self._stacked()[:2]
+        if t[a + 1] - t[a] > self.max_gap_ns:
+            return (f"the odometry has a {(t[a + 1] - t[a]) / 1e6:.0f} ms gap between its samples at {t[a]} and "
+                    f"{t[a + 1]} ns, beyond max_gap_ns {self.max_gap_ns / 1e6:.0f} ms")
         return (f"the odometry jumps {np.linalg.norm(p[a + 1] - p[a]):.3g} m between its samples at {t[a]} and "
                 f"{t[a + 1]} ns, beyond {self.max_speed_mps:g} m/s or {self.max_turn_rad_s:g} rad/s")
 

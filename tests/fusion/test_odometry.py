@@ -266,3 +266,18 @@ def test_service_follows_an_odometry_whose_clock_went_back(calib):
     assert c["odometry.poses"] == 6 + 31
     assert msg.objects[0].status == "ok"
     assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.01
+
+
+def test_a_dropout_in_the_odometry_has_no_pose_inside_it():
+    """A 600 ms gap between samples: the robot may have turned and come back, so instants in it are
+    refused by name instead of interpolated along a straight line; the samples themselves hold."""
+    b = PoseBuffer(max_gap_ns=250 * MS)
+    for t in (0, 20, 40, 640, 660):
+        R, p = true_pose(t * MS)
+        b.add(t * MS, p, matrix_to_quat(R))
+    np.testing.assert_allclose(b.pose_at(30 * MS)[:3, 3], true_pose(30 * MS)[1], atol=1e-9)
+    np.testing.assert_allclose(b.pose_at(640 * MS)[:3, 3], true_pose(640 * MS)[1], atol=1e-9)
+    with pytest.raises(PoseUnavailable, match="600 ms gap"):
+        b.pose_at(300 * MS)
+    with pytest.raises(PoseUnavailable, match="gap"):
+        deskew(np.ones((3, 3)), np.array([30, 300, 650]) * MS, b, 650 * MS)
