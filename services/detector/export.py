@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 from pathlib import Path
@@ -38,7 +39,8 @@ def export_onnx(model: YOLO, path: str | Path, imgsz: int = 640, opset: int = 17
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
-    model = model.eval().fuse().cpu() if fuse else model.eval().cpu()
+    # a copy either way: the caller's model keeps its mode and device
+    model = model.fuse() if fuse else copy.deepcopy(model).cpu().eval()
     dummy = torch.zeros(1, 3, imgsz, imgsz)
     with torch.no_grad():
         # The TorchScript-based exporter: the dynamo one needs onnxscript, which we do not ship.

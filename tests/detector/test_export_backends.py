@@ -93,3 +93,14 @@ def test_torch_and_onnx_backends_agree(tmp_path):
     (tmp_path / "bad.onnx").write_bytes(b"garbage")
     with pytest.raises(BackendError, match="bad.onnx: ONNX Runtime cannot load it"):
         OnnxBackend(tmp_path / "bad.onnx")
+
+
+def test_export_leaves_the_callers_model_as_it_was(tmp_path):
+    """Exporting (fused or not) works on a copy: the model keeps its training mode."""
+    from services.detector.export import export_onnx
+    from services.detector.model.yolo import build_model, yolov8n_config
+
+    model = build_model(yolov8n_config(nc=1)).train()
+    for fuse in (True, False):
+        export_onnx(model, tmp_path / f"m{fuse}.onnx", imgsz=64, fuse=fuse)
+        assert model.training
