@@ -14,7 +14,7 @@ Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expi
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
 ``rejected.detections`` (no frame id, or an image size other than the calibration's),
 ``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples of the child frame),
-``odometry.rejected`` (another child frame), ``odometry.stale`` (a sample older than the buffer's
+``odometry.rejected`` (another child or parent frame), ``odometry.stale`` (a sample older than the buffer's
 horizon: dropped, unless enough in a row restart it), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
 ``odometry.missing`` (a frame the odometry does not cover, or one across a jump in it). Latencies: ``fuse`` (the core) and
 ``end_to_end`` (the cloud's last point to publish).
@@ -58,6 +58,8 @@ class FusionSettings(ServiceSettings):
     accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still, or moved by odometry)")
     odometry: bool = Field(False, description="subscribe to the robot's odometry: deskew clouds and accumulate while moving")
     odometry_child_frame: str = Field("livox_frame", description="the frame whose pose the odometry gives")
+    odometry_frame: str = Field("odom", description="the frame the odometry's poses are in (two sources in "
+                                "different frames cannot be mixed)")
     lidar_in_child: str | None = Field(None, description="extrinsic YAML of T_child_lidar when the odometry "
                                        "tracks another frame than the LiDAR (e.g. base_link); default identity")
     max_frames: int = Field(16, ge=1, description="frames held while waiting for their detections")
@@ -216,10 +218,11 @@ def main(svc: Service) -> None:
                 mirror_join_counts()
 
     def on_odometry(msg: Odometry) -> None:
-        if msg.child_frame_id != st.odometry_child_frame:
+        if msg.child_frame_id != st.odometry_child_frame or msg.header.frame_id != st.odometry_frame:
             svc.stats.inc("odometry.rejected")
-            svc.warn_every("odometry.rejected", 5.0, "odometry of frame %r ignored: expected %r (odometry_child_frame)",
-                           msg.child_frame_id, st.odometry_child_frame)
+            svc.warn_every("odometry.rejected", 5.0, "odometry of %r in %r ignored: expected %r in %r "
+                           "(odometry_child_frame, odometry_frame)", msg.child_frame_id, msg.header.frame_id,
+                           st.odometry_child_frame, st.odometry_frame)
             return
         with odom_lock:
             stale, resets = poses.stale, poses.resets

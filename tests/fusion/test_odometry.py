@@ -234,6 +234,9 @@ def test_service_fuses_a_frame_the_odometry_misses_alone_and_counts_it(calib):
     scene = sy.Scene([t.sphere for t in targets], [])
     bus, svc = fake_service(calib, accumulate_frames=5, odometry=True)
     bus.put(keys.odometry("r1"), odometry_msgs(0, 0)[0].model_copy(update={"child_frame_id": "base_link"}))
+    other_parent = odometry_msgs(0, 0)[0]
+    other_parent.header.frame_id = "map"  # another source's frame: its poses cannot be mixed in
+    bus.put(keys.odometry("r1"), other_parent)
     for m in odometry_msgs(-100 * MS, 200 * MS):  # covers frames 0-2 only
         bus.put(keys.odometry("r1"), m)
     for f in moving_frames(targets, scene, rng):
@@ -242,7 +245,7 @@ def test_service_fuses_a_frame_the_odometry_misses_alone_and_counts_it(calib):
     (msg,) = bus.published[keys.objects("r1", "c0")]
     assert msg.objects[0].status == "ok"
     c = svc.stats.counters()
-    assert c["odometry.rejected"] == 1 and c["odometry.missing"] == 2  # frames 3 and 4
+    assert c["odometry.rejected"] == 2 and c["odometry.missing"] == 2  # frames 3 and 4
     assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.03
 
 
