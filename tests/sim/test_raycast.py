@@ -19,6 +19,17 @@ def _random_down_rays(rng, n):
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def _sphere_first_hits(o, d, centre, r):
+    """(rays, spheres) distances to the first hit in closed form, inf where a ray misses:
+    t = -b - sqrt(b^2 - c) with b = d.(o - c), c = |o - c|^2 - r^2."""
+    oc = o[:, None, :] - centre[None]
+    bb = np.einsum("nk,nmk->nm", d, oc)
+    cc = np.einsum("nmk,nmk->nm", oc, oc) - r[None] ** 2
+    disc = bb * bb - cc
+    tt = -bb - np.sqrt(np.maximum(disc, 0.0))
+    return np.where((disc >= 0) & (tt > 0), tt, np.inf)
+
+
 def _grid(fn, res=0.005, x0=-3.0, y0=-3.0, n=1201):
     x = x0 + np.arange(n) * res
     y = y0 + np.arange(n) * res
@@ -77,14 +88,7 @@ def test_sphere_hits_match_the_closed_form_first_root():
     d = np.where(rng.random((n, 1)) < 0.5, target - o, _random_down_rays(rng, n))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     t, idx = intersect_ellipsoids(es, o, d)
-    # Closed form per (ray, sphere): t = -b - sqrt(b^2 - c) with b = d.(o - c), c = |o - c|^2 - r^2.
-    oc = o[:, None, :] - centre[None]
-    bb = np.einsum("nk,nmk->nm", d, oc)
-    cc = np.einsum("nmk,nmk->nm", oc, oc) - r[None] ** 2
-    disc = bb * bb - cc
-    with np.errstate(invalid="ignore"):
-        tt = -bb - np.sqrt(disc)
-    tt = np.where((disc >= 0) & (tt > 0), tt, np.inf)
+    tt = _sphere_first_hits(o, d, centre, r)
     best = tt.min(axis=1)
     hit = np.isfinite(best)
     assert 0.3 < hit.mean() < 0.95
@@ -127,12 +131,7 @@ def test_moving_origins_are_culled_conservatively():
     o = np.column_stack([np.linspace(-0.3, 0.3, n), np.zeros(n), np.full(n, 1.8)])
     d = _random_down_rays(rng, n)
     t, _ = intersect_ellipsoids(es, o, d)
-    oc = o[:, None, :] - centre[None]
-    bb = np.einsum("nk,nmk->nm", d, oc)
-    cc = np.einsum("nmk,nmk->nm", oc, oc) - r[None] ** 2
-    disc = bb * bb - cc
-    with np.errstate(invalid="ignore"):
-        tt = np.where((disc >= 0) & (-bb - np.sqrt(disc) > 0), -bb - np.sqrt(np.maximum(disc, 0)), np.inf)
+    tt = _sphere_first_hits(o, d, centre, r)
     best = tt.min(axis=1)
     np.testing.assert_array_equal(np.isfinite(t), np.isfinite(best))
 
