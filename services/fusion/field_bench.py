@@ -51,7 +51,7 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
     from services.sim.config import SimConfig
     from services.sim.geometry import extrinsic_from_rig
     from services.sim.render import CameraRenderer
-    from services.sim.sim import FieldSim, ScenePointSource
+    from services.sim.sim import FieldSim, ScenePointSource, labelled
 
     cfg = SimConfig.model_validate({"seed": seed})
     sim = FieldSim(cfg, start_ns=0)
@@ -84,7 +84,7 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
             fixed, pose = deskew(raw, stamps, poses, t_ns), poses.pose_at(t_ns)
         except PoseUnavailable:  # the robot starts its row over inside this frame: fused alone, as the service does
             fixed = pose = None
-        boxes = [b for b in renderer.truth_boxes(t) if b.visible_px >= 150 and b.occluded <= 0.85]
+        boxes = labelled(renderer.truth_boxes(t))
         hits = sim.ray_hits(t, boxes, K)
         lidar = sim.kin.lidar_pose(t)
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)

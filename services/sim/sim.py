@@ -207,5 +207,10 @@ class ScenePointSource:
 
 
 def labelled_boxes(frame: Frame, min_visible_px: int = 150, max_occluded: float = 0.85) -> list[BoxTruth]:
+    """Boxes of a rendered frame worth a label (see `labelled`)."""
+    return labelled(frame.boxes, min_visible_px, max_occluded)
+
+
+def labelled(boxes: list[BoxTruth], min_visible_px: int = 150, max_occluded: float = 0.85) -> list[BoxTruth]:
     """Boxes worth a label: enough of the plant in view, and not (almost) hidden by leaves in front."""
-    return [b for b in frame.boxes if b.visible_px >= min_visible_px and b.occluded <= max_occluded]
+    return [b for b in boxes if b.visible_px >= min_visible_px and b.occluded <= max_occluded]
