@@ -44,3 +44,17 @@ def make_yolo_dataset(root: Path, n_train: int = 8, n_val: int = 2, size: int = 
 @pytest.fixture
 def tiny_data(tmp_path):
     return make_yolo_dataset(tmp_path / "ds", n_train=4)
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tmp_path_factory):
+    """An untrained YOLOv8n checkpoint: real weights file, real inference, meaningless boxes."""
+    import torch
+
+    from services.detector.model.yolo import build_model, yolov8n_config
+    from services.detector.train import save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
+    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
+    return path

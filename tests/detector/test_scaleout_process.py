@@ -6,6 +6,7 @@ import signal
 import threading
 import time
 from collections import Counter
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -18,19 +19,6 @@ from shared.testing import free_port, peer_env, peer_settings, spawn
 
 MS = 1_000_000
 ROBOT, CAM = "zs", "c0"
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    import torch
-
-    from services.detector.model.yolo import build_model, yolov8n_config
-    from services.detector.train import save_checkpoint
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
-    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
-    return path
 
 
 class Stream:
@@ -84,49 +72,71 @@ class Collected:
         with self._lock:
             return [d.header.sync_id for d in self.items if d.instance == inst]
 
-def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp_path):
-    p0, pa, pb = free_port(), free_port(), free_port()
-    common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch", "CABBAGE_WEIGHTS": str(tiny_ckpt),
-                  "CABBAGE_IMGSZ": "64", "CABBAGE_CONF": "0.0005", "CABBAGE_MAX_DET": "3", "CABBAGE_POLL_MS": "100",
-                  "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_LEAVE_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
-    got = Collected()
-    by = got.by
+class Rig:
+    """The test's own session (a peer the detectors connect to), what it collects, the frame
+    stream, and the detector processes it starts (``start``); closed by `detector_rig`."""
 
-    logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
-    procs = {}
+    def __init__(self, bus, tmp_path, env):
+        self.bus, self.env = bus, env
+        self.got = Collected()
+        self.by = self.got.by
+        bus.subscribe(keys.detections(ROBOT, CAM), Detections, self.got.add, mode="fifo", depth=256)
+        self.stream = Stream(bus)
+        self.logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
+        self.procs, self.ports = {}, {}
+
+    def start(self, name, after=()):
+        """Spawn detector ``name``, connected to the test's session and to the instances ``after``."""
+        self.ports[name] = free_port()
+        env = peer_env(self.ports[name], (self.env["_port"], *(self.ports[n] for n in after)),
+                       CABBAGE_INSTANCE=name, **{k: v for k, v in self.env.items() if k != "_port"})
+        self.procs[name] = spawn(["-m", "services.detector"], env, self.logs[name])
+
+
+@contextmanager
+def detector_rig(tmp_path, ckpt, **env):
+    """Yield a `Rig`; on exit stop the stream and SIGTERM (then wait for) every detector left."""
+    p0 = free_port()
+    env = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch", "CABBAGE_WEIGHTS": str(ckpt),
+           "CABBAGE_IMGSZ": "64", "CABBAGE_POLL_MS": "100", "CABBAGE_JOIN_GRACE_MS": "500",
+           "CABBAGE_STATUS_PERIOD_S": "1", **env, "_port": p0}
     with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
-        bus.subscribe(keys.detections(ROBOT, CAM), Detections, got.add, mode="fifo", depth=256)
-        stream = Stream(bus)
+        rig = Rig(bus, tmp_path, env)
         try:
-            procs["a"] = spawn(["-m", "services.detector"],
-                               peer_env(pa, (p0,), CABBAGE_INSTANCE="a", **common), logs["a"])
-            assert wait_for(lambda: bus.alive(keys.alive(ROBOT, "detector", "a"), 0.5), 40), logs["a"].read_text()
-            stream.thread.start()
-            assert wait_for(lambda: len(by("a")) >= 3, 30), logs["a"].read_text()
-            procs["b"] = spawn(["-m", "services.detector"],
-                               peer_env(pb, (p0, pa), CABBAGE_INSTANCE="b", **common), logs["b"])
-            assert wait_for(lambda: len(by("b")) >= 4, 40), logs["b"].read_text()
-            # both share the stream before a leaves (on a loaded machine a may lag behind b's start)
-            assert wait_for(lambda: any(f > min(by("b")) for f in by("a")), 20), (by("a"), by("b"))
-            procs["a"].send_signal(signal.SIGTERM)
-            assert procs["a"].wait(10) == 0, logs["a"].read_text()
-            stop_fid = stream.fid
-            time.sleep(0.6)
-            stream.corrupt_next = True
-            assert wait_for(lambda: sum(f > stop_fid + 6 for f in by("b")) >= 4, 20), logs["b"].read_text()
-            stream.stop.set()
-            stream.thread.join(2)
-            last = stream.fid - 1
-            assert wait_for(lambda: max(by("b")) >= last - 1, 5)
-            time.sleep(0.5)
-            (_, st_b), = bus.get(keys.status(ROBOT, "detector", "b"), Status)
+            yield rig
         finally:
-            stream.stop.set()
-            for p in procs.values():
+            rig.stream.stop.set()
+            for p in rig.procs.values():
                 if p.poll() is None:
                     p.send_signal(signal.SIGTERM)
-            for p in procs.values():
+            for p in rig.procs.values():
                 p.wait(10)
+
+
+def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp_path):
+    with detector_rig(tmp_path, tiny_ckpt, CABBAGE_CONF="0.0005", CABBAGE_MAX_DET="3",
+                      CABBAGE_LEAVE_GRACE_MS="500") as rig:
+        bus, stream, procs, logs, by = rig.bus, rig.stream, rig.procs, rig.logs, rig.by
+        rig.start("a")
+        assert wait_for(lambda: bus.alive(keys.alive(ROBOT, "detector", "a"), 0.5), 40), logs["a"].read_text()
+        stream.thread.start()
+        assert wait_for(lambda: len(by("a")) >= 3, 30), logs["a"].read_text()
+        rig.start("b", after=("a",))
+        assert wait_for(lambda: len(by("b")) >= 4, 40), logs["b"].read_text()
+        # both share the stream before a leaves (on a loaded machine a may lag behind b's start)
+        assert wait_for(lambda: any(f > min(by("b")) for f in by("a")), 20), (by("a"), by("b"))
+        procs["a"].send_signal(signal.SIGTERM)
+        assert procs["a"].wait(10) == 0, logs["a"].read_text()
+        stop_fid = stream.fid
+        time.sleep(0.6)
+        stream.corrupt_next = True
+        assert wait_for(lambda: sum(f > stop_fid + 6 for f in by("b")) >= 4, 20), logs["b"].read_text()
+        stream.stop.set()
+        stream.thread.join(2)
+        last = stream.fid - 1
+        assert wait_for(lambda: max(by("b")) >= last - 1, 5)
+        time.sleep(0.5)
+        (_, st_b), = bus.get(keys.status(ROBOT, "detector", "b"), Status)
     a, b = by("a"), by("b")
     first = min(a)
     counts = Counter(a + b)
@@ -141,43 +151,23 @@ def test_two_instances_split_the_stream_through_a_join_and_a_stop(tiny_ckpt, tmp
 
 @pytest.mark.slow
 def test_a_killed_instance_loses_no_frame_of_the_other_and_its_own_are_taken_over_or_counted(tiny_ckpt, tmp_path):
-    p0, pa, pb = free_port(), free_port(), free_port()
-    common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": "torch",
-              "CABBAGE_WEIGHTS": str(tiny_ckpt), "CABBAGE_IMGSZ": "64", "CABBAGE_POLL_MS": "100",
-              "CABBAGE_JOIN_GRACE_MS": "500", "CABBAGE_STATUS_PERIOD_S": "1"}
-    got = Collected()
-    by = got.by
-
-    logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
-    procs = {}
-    with ZenohBus.open(peer_settings(listen_port=p0)) as bus:
-        bus.subscribe(keys.detections(ROBOT, CAM), Detections, got.add, mode="fifo", depth=256)
-        stream = Stream(bus)
-        try:
-            procs["a"] = spawn(["-m", "services.detector"], peer_env(pa, (p0,), CABBAGE_INSTANCE="a", **common),
-                               logs["a"])
-            procs["b"] = spawn(["-m", "services.detector"], peer_env(pb, (p0, pa), CABBAGE_INSTANCE="b", **common),
-                               logs["b"])
-            for n in "ab":
-                assert wait_for(lambda n=n: bus.alive(keys.alive(ROBOT, "detector", n), 0.5), 40), logs[n].read_text()
-            stream.thread.start()
-            assert wait_for(lambda: len(by("a")) >= 4 and len(by("b")) >= 4, 40), logs["b"].read_text()
-            procs["b"].kill()
-            procs["b"].wait(5)
-            kill_fid = stream.fid
-            assert wait_for(lambda: sum(f > kill_fid + 3 for f in by("a")) >= 6, 20), logs["a"].read_text()
-            stream.stop.set()
-            stream.thread.join(2)
-            last = stream.fid - 1
-            assert wait_for(lambda: max(by("a")) >= last - 1, 5)
-            (_, st_a), = bus.get(keys.status(ROBOT, "detector", "a"), Status)
-        finally:
-            stream.stop.set()
-            for p in procs.values():
-                if p.poll() is None:
-                    p.send_signal(signal.SIGTERM)
-            for p in procs.values():
-                p.wait(10)
+    with detector_rig(tmp_path, tiny_ckpt) as rig:
+        bus, stream, procs, logs, by = rig.bus, rig.stream, rig.procs, rig.logs, rig.by
+        rig.start("a")
+        rig.start("b", after=("a",))
+        for n in "ab":
+            assert wait_for(lambda n=n: bus.alive(keys.alive(ROBOT, "detector", n), 0.5), 40), logs[n].read_text()
+        stream.thread.start()
+        assert wait_for(lambda: len(by("a")) >= 4 and len(by("b")) >= 4, 40), logs["b"].read_text()
+        procs["b"].kill()
+        procs["b"].wait(5)
+        kill_fid = stream.fid
+        assert wait_for(lambda: sum(f > kill_fid + 3 for f in by("a")) >= 6, 20), logs["a"].read_text()
+        stream.stop.set()
+        stream.thread.join(2)
+        last = stream.fid - 1
+        assert wait_for(lambda: max(by("a")) >= last - 1, 5)
+        (_, st_a), = bus.get(keys.status(ROBOT, "detector", "a"), Status)
     a, b = by("a"), by("b")
     counts = Counter(a + b)
     first = max(min(a), min(b))

@@ -20,20 +20,6 @@ MS = 1_000_000
 T0 = 1_765_000_000 * 1_000_000_000
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    """An untrained YOLOv8n checkpoint: real weights file, real inference, meaningless boxes."""
-    import torch
-
-    from services.detector.model.yolo import build_model, yolov8n_config
-    from services.detector.train import save_checkpoint
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
-    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
-    return path
-
-
 def synced(fid, bgr=None, data=None, w=96, h=64):
     """A SyncedFrame with a JPEG image (``data`` replaces its bytes) and an empty cloud."""
     stamp = T0 + fid * 100 * MS
