@@ -252,14 +252,13 @@ def speed_scene(n_points: int = 10_000, n_boxes: int = 20, seed: int = 0):
 def speed_odometry(n_points: int, seed: int = 0) -> tuple[np.ndarray, PoseBuffer]:
     """Point instants over a 50 ms frame and 50 Hz odometry of a robot driving at 0.5 m/s while
     turning at 0.4 rad/s, for timing `deskew` on the speed scene's frame."""
+    from services.fusion.calib_io import rotation_from_rpy
     from shared.transforms import matrix_to_quat
 
     ts = np.sort(np.random.default_rng(seed).integers(-25_000_000, 25_000_000, n_points))
     buf = PoseBuffer()
     for t_ns in range(-200_000_000, 200_000_001, 20_000_000):
-        a = 0.4 * t_ns * 1e-9
-        c, s_ = np.cos(a), np.sin(a)
-        buf.add(t_ns, [0.5 * t_ns * 1e-9, 0.0, 0.0], matrix_to_quat(np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])))
+        buf.add(t_ns, [0.5 * t_ns * 1e-9, 0.0, 0.0], matrix_to_quat(rotation_from_rpy(0.0, 0.0, 0.4 * t_ns * 1e-9)))
     return ts, buf
 
 

@@ -6,19 +6,15 @@ import pytest
 
 from services.fusion import synthetic as sy
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
+from services.sim.geometry import rot_z
 from shared import keys
 from shared.schemas import Header, Odometry
 from shared.transforms import matrix_to_quat, quat_to_matrix
-from tests.fusion.test_service import CAM, EXT, T0, calib, dets_msg, fake_service, frame_msg  # noqa: F401 (fixture)
+from tests.fusion.test_service import CAM, EXT, T0, dets_msg, fake_service, frame_msg
 
 MS = 1_000_000
 V = np.array([0.5, 0.05, 0.0])  # m/s, LiDAR-frame axes at t = 0
 YAW_RATE = 0.4  # rad/s: a robot turning, so rotation matters too
-
-
-def rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def true_pose(t_ns, t_ref_ns=0):
@@ -81,7 +77,8 @@ def test_a_late_sample_is_dropped_but_a_clock_that_went_back_restarts_the_buffer
     late = true_pose(100 * MS)
     b.add(100 * MS, late[1], matrix_to_quat(late[0]))  # one sample 5 s late: dropped
     assert (b.stale, b.resets, b.span()) == (1, 0, (5000 * MS, 6000 * MS))
-    b.add(6020 * MS, *(lambda R, p: (p, matrix_to_quat(R)))(*true_pose(6020 * MS)))  # fresh: the run ends
+    R, p = true_pose(6020 * MS)
+    b.add(6020 * MS, p, matrix_to_quat(R))  # fresh: the run ends
     filled(b, 0, 40 * MS)  # three in a row from a clock restarted at 0
     assert (b.stale, b.resets, b.span(), len(b)) == (4, 1, (0, 40 * MS), 3)
     filled(b, 60 * MS, 200 * MS)  # and the odometry goes on in the new timeline

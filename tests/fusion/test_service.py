@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from services.fusion import synthetic as sy
-from services.fusion.calib_io import write_camera_info, write_extrinsic
+from services.fusion.calib_io import write_camera_info
 from services.fusion.join import FrameJoiner
 from services.fusion.service import FusionSettings, main
 from shared import keys
@@ -63,13 +63,6 @@ def test_joiner_bounded_wait_late_duplicate_and_unused_are_counted():
 
 
 # --- the service on the fake bus -----------------------------------------------------------------
-
-
-@pytest.fixture
-def calib(tmp_path):
-    write_camera_info(tmp_path / "camera.yaml", CAM)
-    write_extrinsic(tmp_path / "extrinsic.yaml", EXT)
-    return tmp_path
 
 
 def make_scene(seed=0):
