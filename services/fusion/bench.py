@@ -362,7 +362,7 @@ def run_field_bench(args: argparse.Namespace) -> int:
     with Progress(transient=True) as bar:
         task = bar.add_task("field", total=len(args.seeds) * round(args.field_seconds * 10))
         for seed in args.seeds:
-            res = field_errors(seconds=args.field_seconds, seed=seed,
+            res = field_errors(seconds=args.field_seconds, seed=seed, sigma_m=args.field_sigma_mm / 1e3,
                                progress=lambda i, n: bar.advance(task))
             for name, o in res.items():
                 p = pooled.setdefault(name, {"errors": [], "boxes": 0, "located": 0})
@@ -371,7 +371,7 @@ def run_field_bench(args: argparse.Namespace) -> int:
                 p["located"] += o["located"]
     for p in pooled.values():
         p["errors"] = np.concatenate(p["errors"])
-    print(f"fusion on the simulated field (robot at 0.5 m/s, Mid-40 2 cm noise, +-25 ms windows at 10 Hz, "
+    print(f"fusion on the simulated field (robot at 0.5 m/s, range noise {args.field_sigma_mm:g} mm, +-25 ms windows at 10 Hz, "
           f"labelled boxes), {args.field_seconds:g} s x seeds {args.seeds}; error against the ray-hit truth, "
           "LiDAR frame:")
     print(format_field(pooled))

@@ -21,6 +21,8 @@ def register_bench(bench_subparsers) -> None:
                    help="instead: fusion on the simulated crop row while driving (single frames vs deskewed "
                         "and accumulated by odometry), GT boxes, against the simulator's ray-hit truth")
     p.add_argument("--field-seconds", type=float, default=4.0, help="seconds of driving per seed for --field")
+    p.add_argument("--field-sigma-mm", type=float, default=20.0,
+                   help="range noise for --field (the Mid-40's 20 mm; 0: what the leaves alone cost)")
     p.add_argument("--scene", choices=("sim", "synthetic"), default="sim",
                    help="ranging scene: the simulator's bench, or the analytic stand-in")
     p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")

@@ -45,8 +45,10 @@ DEFAULT_CASES = (
 
 
 def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale: float = 0.5,
-                 start_s: float = 20.0, progress=None) -> dict[str, dict]:
-    """Errors (N, 3) in mm, LiDAR frame, and the located / boxed counts for every case."""
+                 start_s: float = 20.0, progress=None, sigma_m: float = 0.02) -> dict[str, dict]:
+    """Errors (N, 3) in mm, LiDAR frame, and the located / boxed counts for every case.
+
+    ``sigma_m``: the range noise (the Mid-40's 2 cm; 0 shows what the leaves alone cost)."""
     from services.lidar.virtual import rosette_directions
     from services.sim.config import SimConfig
     from services.sim.geometry import extrinsic_from_rig
@@ -60,7 +62,7 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
     camera = CameraInfo(K.width, K.height, K.matrix(), np.zeros(5), camera_name="sim")
     e = extrinsic_from_rig(cfg.rig)
     ext = Extrinsic(e.R, e.t)
-    src = ScenePointSource(sim, seed=seed)
+    src = ScenePointSource(sim, range_sigma_m=sigma_m, seed=seed)
     poses = PoseBuffer(horizon_ns=int((seconds + 3) * 1e9))
     for k in range(int((seconds + 2) * 50)):  # the odometry the simulator publishes, at 50 Hz
         t = start_s - 1.0 + k * 0.02
