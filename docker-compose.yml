@@ -217,11 +217,13 @@ services:
       CABBAGE_CAMERA_INFO: deploy/calib/sim/camera_info.yaml
       CABBAGE_EXTRINSIC: deploy/calib/sim/extrinsic.yaml
       # The simulator plays the robot's odometry: each cloud is deskewed to its image's instant
-      # and the last 10 frames (1 s) are merged while driving, which allows a tight 1 deg window
-      # around each box's ray (`cabbage bench fusion --field`, 5 seeds: |err| p50 15.3 -> 9.2 mm).
+      # and the last 10 frames (1 s) are merged while driving, which allows a tight 0.6 deg window
+      # around each box's ray, where a median follows the leaves better than a quadric
+      # (`cabbage bench fusion --field`, 5 seeds: |err| p50 15.2 -> 5.7 mm, p95 102 -> 33 mm).
       CABBAGE_ODOMETRY: "true"
       CABBAGE_ACCUMULATE_FRAMES: "10"
-      CABBAGE_RAY_RADIUS_DEG: "1.0"
+      CABBAGE_RAY_RADIUS_DEG: "0.6"
+      CABBAGE_ESTIMATOR: median
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]

@@ -93,6 +93,8 @@ class FusionConfig:
     trim: float = 0.2  # fraction dropped at each end by the trimmed mean
     min_depth_m: float = 0.1  # points nearer the camera plane than this are ignored
     quadric_min_points: int = 12  # fewer: the quadric falls back to the median
+    # > 0: the cluster holding most of the box's N points nearest the ray wins, not the nearest
+    central_votes: int = 10
 
     def __post_init__(self):
         if self.method not in ("paper", "robust"):
@@ -103,6 +105,8 @@ class FusionConfig:
             raise ValueError(f"box_shrink must be in (0, 1], got {self.box_shrink}")
         if not 0 <= self.trim < 0.5:
             raise ValueError(f"trim must be in [0, 0.5), got {self.trim}")
+        if self.central_votes < 0:
+            raise ValueError(f"central_votes must be >= 0, got {self.central_votes}")
         if self.min_points < 1 or self.min_cluster_points < 1:
             raise ValueError("min_points and min_cluster_points must be >= 1")
 
@@ -464,7 +468,18 @@ def fuse_robust(
     seg_size = np.diff(np.append(seg_start, s.size))
     seg_box = bi[seg_start]
     dense = np.flatnonzero(seg_size >= config.min_cluster_points)
+    if config.central_votes > 0 and dense.size:
+        # each box's central_votes points nearest the ray (in angle) vote for their cluster; the
+        # cluster with the most votes wins, the nearer on a tie. Near a leaf edge the nearest
+        # cluster is often a leaf beside the ray, not the surface the ray meets.
+        seg_of = np.cumsum(new_seg) - 1
+        by_angle = np.lexsort((lat2 / (s * s), bi))  # bi is sorted: boxes stay contiguous
+        rank = np.empty(s.size, np.int64)
+        rank[by_angle] = np.arange(s.size) - np.searchsorted(bi, np.arange(nb))[bi[by_angle]]
+        votes = np.bincount(seg_of[rank < config.central_votes], minlength=seg_start.size)
+        dense = dense[np.lexsort((dense, -votes[dense], seg_box[dense]))]
     # segments are in (box, depth) order, so the first dense segment of a box is its nearest
+    # (or, with votes, its most voted)
     boxes_with, first = np.unique(seg_box[dense], return_index=True)
     chosen = dense[first]
     start = np.zeros(nb, np.int64)

@@ -27,20 +27,29 @@ POINTS_PER_S = 100_000  # Mid-40
 
 @dataclass(frozen=True)
 class FieldCase:
-    """One configuration: frames merged (1: none), deskew by odometry, the ray window."""
+    """One configuration: frames merged (1: none), deskew by odometry, the ray window, the depth
+    estimator and the cluster rule (``central_votes`` 0: the nearest cluster)."""
 
     name: str
     accumulate: int = 1
     deskew: bool = True
     ray_radius_deg: float = 3.0
+    estimator: str = "quadric"
+    central_votes: int = 10
+
+    def config(self) -> FusionConfig:
+        return FusionConfig(ray_radius_deg=self.ray_radius_deg, estimator=self.estimator,
+                            central_votes=self.central_votes)
 
 
 DEFAULT_CASES = (
     FieldCase("1 frame, as sync cuts it", 1, False, 3.0),
     FieldCase("1 frame, deskewed", 1, True, 3.0),
     FieldCase("10 frames (1 s) by odometry, 3 deg", 10, True, 3.0),
-    FieldCase("10 frames (1 s) by odometry, 1.5 deg", 10, True, 1.5),
-    FieldCase("10 frames (1 s) by odometry, 1 deg", 10, True, 1.0),
+    FieldCase("10 f, 1 deg, nearest cluster", 10, True, 1.0, central_votes=0),
+    FieldCase("10 f, 1 deg", 10, True, 1.0),
+    FieldCase("10 f, 0.6 deg, median", 10, True, 0.6, "median"),
+    FieldCase("10 f, 0.5 deg, median", 10, True, 0.5, "median"),
 )
 
 
@@ -68,9 +77,8 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         t = start_s - 1.0 + k * 0.02
         p = sim.kin.lidar_pose(t)
         poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
-    fusers = {c.name: Fuser(camera, ext, FusionConfig(ray_radius_deg=c.ray_radius_deg), accumulate_frames=c.accumulate)
-              for c in cases}
-    out = {c.name: {"errors": [], "boxes": 0, "located": 0} for c in cases}
+    fusers = {c.name: Fuser(camera, ext, c.config(), accumulate_frames=c.accumulate) for c in cases}
+    out = {c.name: {"errors": [], "range": [], "boxes": 0, "located": 0} for c in cases}
     n_frames = int(seconds * 10)
     per = int(2 * WINDOW_S * POINTS_PER_S)
     for f in range(n_frames):
@@ -106,27 +114,43 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
                 o["boxes"] += 1
                 if res.status[i] == STATUS_OK:
                     o["located"] += 1
-                    o["errors"].append(res.position_lidar[i] - lidar.to_sensor(hits[b.plant][None])[0])
+                    truth = lidar.to_sensor(hits[b.plant][None])[0]
+                    o["errors"].append(res.position_lidar[i] - truth)
+                    o["range"].append(float(np.linalg.norm(truth)))
         if progress is not None:
             progress(f + 1, n_frames)
     for o in out.values():
         o["errors"] = np.array(o["errors"]).reshape(-1, 3) * 1e3
+        o["range"] = np.array(o["range"])
     return out
 
 
-def format_field(results: dict[str, dict]) -> str:
-    """One line per case: located fraction, per-axis MAE and median, |err| p50/p90 and within 10/50 mm."""
-    head = (f"{'case':<38} {'located':>11} {'MAE x/y/z mm':>17} {'median x/y/z':>15} "
-            f"{'|e| p50':>7} {'p90':>6} {'<=10':>5} {'<=50':>5}")
+def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -> str:
+    """One line per case: located fraction, per-axis MAE and median, |err| p50/p90/p95 and within
+    10/50 mm; then |err| p95 by the truth's range from the LiDAR for each case."""
+    head = (f"{'case':<32} {'located':>11} {'MAE x/y/z mm':>17} {'median x/y/z':>15} "
+            f"{'|e| p50':>7} {'p90':>6} {'p95':>6} {'<=10':>5} {'<=50':>5}")
     lines = [head, "-" * len(head)]
     for name, o in results.items():
         e = o["errors"]
         if not len(e):
-            lines.append(f"{name:<38} {o['located']:>5}/{o['boxes']:<5} (nothing located)")
+            lines.append(f"{name:<32} {o['located']:>5}/{o['boxes']:<5} (nothing located)")
             continue
         a, n = np.abs(e), np.linalg.norm(e, axis=1)
         mae = "/".join(f"{v:.1f}" for v in a.mean(0))
         med = "/".join(f"{v:.1f}" for v in np.median(a, 0))
-        lines.append(f"{name:<38} {o['located']:>5}/{o['boxes']:<5} {mae:>17} {med:>15} {np.median(n):>7.1f} "
-                     f"{np.percentile(n, 90):>6.1f} {np.mean(n <= 10):>5.2f} {np.mean(n <= 50):>5.2f}")
+        lines.append(f"{name:<32} {o['located']:>5}/{o['boxes']:<5} {mae:>17} {med:>15} {np.median(n):>7.1f} "
+                     f"{np.percentile(n, 90):>6.1f} {np.percentile(n, 95):>6.1f} {np.mean(n <= 10):>5.2f} "
+                     f"{np.mean(n <= 50):>5.2f}")
+    labels = [f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">{lo:g} m" for lo, hi in zip(bands[:-1], bands[1:])]
+    lines += ["", f"{'|e| p95 mm (located) by range':<32} " + " ".join(f"{lab:>14}" for lab in labels)]
+    for name, o in results.items():
+        if not len(o["errors"]):
+            continue
+        n, rng = np.linalg.norm(o["errors"], axis=1), o.get("range", np.zeros(0))
+        cells = []
+        for lo, hi in zip(bands[:-1], bands[1:]):
+            m = (rng >= lo) & (rng < hi)
+            cells.append(f"{np.percentile(n[m], 95):>7.1f} ({int(m.sum()):>4})" if m.any() else f"{'-':>14}")
+        lines.append(f"{name:<32} " + " ".join(cells))
     return "\n".join(lines)

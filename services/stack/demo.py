@@ -110,8 +110,10 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
     if all_err:
         e = np.concatenate(all_err)
         mae = np.abs(e).mean(0)
+        n = np.linalg.norm(e, axis=1)
         con.print(f"positions: {len(e)} located observations of {len(obs.plants)} plants; MAE x/y/z = "
-                  f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(np.linalg.norm(e, axis=1)):.1f} mm")
+                  f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(n):.1f} mm, "
+                  f"p95 {np.percentile(n, 95):.1f} mm, {np.mean(n <= 10):.0%} within 10 mm")
     if obs.fusion_err_mm:
         f = np.array(obs.fusion_err_mm)
         mae = np.abs(f).mean(0)

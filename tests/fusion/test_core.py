@@ -210,6 +210,28 @@ def test_soil_behind_the_target_is_rejected():
     assert err_split < 0.02 and err_no_split > 0.2, (err_split, err_no_split)
 
 
+def test_the_cluster_on_the_ray_wins_over_a_nearer_leaf_beside_it():
+    """A leaf 10 cm nearer covers only the rim of the window (0.5-0.9 deg off the ray); the surface
+    the ray meets fills it to the centre. The nearest cluster is the leaf; the votes of the points
+    nearest the ray pick the surface."""
+    rng = np.random.default_rng(11)
+    ext = sy.rig_extrinsic(0.0)
+    u, v = 900.0, 560.0
+    r = lidar_dir_of_pixel(u, v, ext)
+    leaf = cone_points(r, rng.uniform(0.5, 0.9, 40), np.full(40, 1.00), rng)
+    surface = cone_points(r, rng.uniform(0.0, 0.9, 40), np.full(40, 1.10), rng)
+    pts = np.concatenate([leaf, surface])
+    box = box_around(u, v, 60.0)
+    base = {"estimator": "median", "ray_radius_deg": 1.0}
+    nearest = fuse_robust(pts, box, CAM, ext, FusionConfig(central_votes=0, **base))
+    voted = fuse_robust(pts, box, CAM, ext, FusionConfig(**base))
+    assert nearest.range_m[0] == pytest.approx(1.00, abs=1e-3)
+    assert voted.range_m[0] == pytest.approx(1.10, abs=1e-3)
+    assert voted.n_points[0] == 40
+    with pytest.raises(ValueError, match="central_votes"):
+        FusionConfig(central_votes=-1)
+
+
 def test_quadric_removes_the_curvature_bias_of_the_median():
     """Noise-free sphere: the median of a disc of points sits behind the surface point on the ray."""
     rng = np.random.default_rng(9)
