@@ -111,6 +111,22 @@ class TorchBackend(Backend):
         return self.model(torch.from_numpy(x).to(self.device)).cpu()
 
 
+def ort_session_options(threads: int = 0):
+    """ONNX Runtime session options of the ONNX backend (the benchmark times the same)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    # All graph rewrites (ORT's default, stated): BatchNorm into Conv, x * sigmoid(x) into
+    # QuickGelu, the erf GELU into Gelu, convs in its blocked NCHWc layout. The pool threads spin
+    # a moment after each parallel section (ORT's default, kept): a 640 px SCEW-YOLOv8 forward has
+    # a few hundred of them, and waking a sleeping thread for each measured 47 -> 57 ms on 2 threads.
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads:
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+    return so
+
+
 class OnnxBackend(Backend):
     """ONNX Runtime inference of a file written by ``export_onnx``."""
 
@@ -118,15 +134,9 @@ class OnnxBackend(Backend):
         import onnxruntime as ort
 
         super().__init__(**kw)
-        so = ort.SessionOptions()
-        # All graph rewrites (ORT's default, stated): BatchNorm into Conv, x * sigmoid(x) into
-        # QuickGelu, the erf GELU into Gelu, convs in its blocked NCHWc layout.
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            so.intra_op_num_threads = threads
-            so.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), ort_session_options(threads),
+                                                providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own untyped Fail/InvalidGraph exceptions
             raise BackendError(str(path), f"ONNX Runtime cannot load it ({e})") from e
         meta = self.session.get_modelmeta().custom_metadata_map

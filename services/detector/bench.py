@@ -1,10 +1,10 @@
 """``cabbage bench detector``: YOLOv8n vs SCEW-YOLOv8 latency, torch eager and ONNX Runtime, side by side.
 
-All four (model, runtime) pairs are timed round-robin in one process, so a load change on the
-machine hits them alike; medians are reported with the SCEW / YOLOv8n ratio per runtime. Times
+All four (model, runtime) pairs are timed in one process, in short blocks that take turns, so a
+load change on the machine hits them alike; ONNX Runtime runs with the backend's session options. Medians are reported with the SCEW / YOLOv8n ratio per runtime. Times
 are the network forward pass on one image (batch 1), decode included, NMS not. Both runtimes run
 the inference form (``YOLO.fuse``), as the backends do; ``--unfused`` adds the training-form
-modules (torch, and exported as they are to ONNX Runtime) to the same round-robin, so the
+modules (torch, and exported as they are to ONNX Runtime) to the same rotation, so the
 fusion's gain is measured side by side too.
 """
 
@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+BLOCK = 5  # timed runs of one (model, runtime) pair before the next pair takes its turn
 
 
 def latency_round_robin(models: list[torch.nn.Module], imgsz: int = 640, repeats: int = 20, warmup: int = 2
@@ -91,14 +93,10 @@ def run_bench(args: argparse.Namespace) -> int:
     if not args.no_onnx:
         import onnxruntime as ort
 
+        from .backends import ort_session_options
         from .export import export_onnx
 
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = args.threads
-        so.inter_op_num_threads = 1
-        # ORT's pool threads spin after each run by default; round-robin with torch, that spinning
-        # steals the cores torch needs next (measured: torch 2-thread 315 ms alone, 3.2 s interleaved).
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so = ort_session_options(args.threads)  # as the ONNX backend runs it
         xn = x.numpy()
         for n, m in models.items():
             for rt, fuse in (("onnxruntime", True), ("onnxruntime-unfused", False))[: 1 + args.unfused]:
@@ -106,18 +104,26 @@ def run_bench(args: argparse.Namespace) -> int:
                 sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
                 runners[(n, rt)] = lambda s=sess: s.run(None, {"images": xn})
     times: dict = {k: [] for k in runners}
+    # Blocks of BLOCK runs, one pair after another, over and over: a load change hits all pairs
+    # alike, and ONNX Runtime's threads, which spin a moment after each run as the backend leaves
+    # them, are done spinning before the next pair's block (one warm-up run) starts.
     with torch.no_grad():
         for _ in range(args.warmup):
             for f in runners.values():
                 f()
-        for _ in range(args.repeats):  # round-robin: each pair sees the same machine load
+        left = args.repeats
+        while left > 0:
+            n_block = min(BLOCK, left)
             for k, f in runners.items():
-                t = time.perf_counter()
                 f()
-                times[k].append(time.perf_counter() - t)
+                for _ in range(n_block):
+                    t = time.perf_counter()
+                    f()
+                    times[k].append(time.perf_counter() - t)
+            left -= n_block
     tmp.cleanup()
     table = Table(title=f"detector latency, {args.imgsz}px, batch 1, {args.threads} threads, "
-                        f"median of {args.repeats} (round-robin)")
+                        f"median of {args.repeats} (blocks of {BLOCK}, interleaved)")
     for col in ("model", "runtime", "params", "GFLOPs", "median ms", "p90 ms", "FPS"):
         table.add_column(col)
     result["latency_ms"] = {}
