@@ -128,6 +128,16 @@ def main(svc: Service) -> None:
                 ext = read_extrinsic(st.lidar_in_child)
             except CalibrationError as exc:
                 raise SystemExit(f"fusion: bad lidar_in_child: {exc}") from exc
+            # read_extrinsic names an unlabelled file camera -> lidar; a file that names its parent
+            # frame must name the frame the odometry tracks (a camera-LiDAR file given here by
+            # mistake would move every cloud by the camera's mounting)
+            if ext.parent_frame not in ("camera", st.odometry_child_frame):
+                raise SystemExit(f"fusion: bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
+                                 f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
+                                 "(odometry_child_frame)")
+            if ext.parent_frame == "camera":
+                svc.log.warning("lidar_in_child %s names no parent_frame (or 'camera'): taken as T_%s_lidar",
+                                st.lidar_in_child, st.odometry_child_frame)
             T_cl = np.eye(4)
             T_cl[:3, :3], T_cl[:3, 3] = ext.R, ext.t
         poses = PoseBuffer(lidar_in_child=T_cl)

@@ -159,6 +159,15 @@ def test_service_refuses_bad_calibration_with_the_file_name(tmp_path):
         main(Service("fusion", st, FakeBus()))
 
 
+def test_service_refuses_a_lidar_in_child_file_of_another_frame(calib):
+    (calib / "base_lidar.yaml").write_text("parent_frame: base_footprint\nchild_frame: lidar\n"
+                                           "rotation: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\ntranslation: [0.3, 0, 0.5]\n")
+    st = FusionSettings(camera_info=str(calib / "camera.yaml"), extrinsic=str(calib / "extrinsic.yaml"),
+                        odometry=True, odometry_child_frame="base_link", lidar_in_child=str(calib / "base_lidar.yaml"))
+    with pytest.raises(SystemExit, match="base_lidar.yaml.*'base_footprint'.*'base_link'"):
+        main(Service("fusion", st, FakeBus()))
+
+
 def test_accumulation_in_the_service_narrows_sigma(calib):
     rng, targets, scene = make_scene(2)
     clouds = [sy.scan(scene, rng) for _ in range(5)]
