@@ -343,7 +343,7 @@ class VirtualMid40:
         interval = p.MID40_POINT_INTERVAL_NS
         ahead = max(1, int(self.cfg.cast_ahead_packets))
         ready: deque[bytes] = deque()  # packets self._sent, self._sent + 1, ... already encoded
-        ready_epoch = None
+        ready_key = None  # (epoch, status, spherical, timestamp type) they were encoded under
         while not self._stop.is_set():
             if not self.streaming:
                 self._stop.wait(0.01)
@@ -356,9 +356,13 @@ class VirtualMid40:
             if host is None:  # streaming was asked for before a host connected: wait, do not spin
                 self._stop.wait(0.01)
                 continue
-            if epoch != ready_epoch:
+            # Encoded packets carry the status word, point format and timestamp type of the moment
+            # they were made: a change to any of them drops those not yet sent, so no packet
+            # stamped after the change goes out with the old header.
+            key = (epoch, self.status.raw, self.spherical, self.timestamp_type)
+            if key != ready_key:
                 ready.clear()
-                ready_epoch = epoch
+                ready_key = key
             now = time.monotonic_ns()
             # a packet leaves once its last point has been measured
             due = (now - epoch - (n - 1) * interval) // period_ns + 1
@@ -367,6 +371,8 @@ class VirtualMid40:
                 self._sent = due
                 ready.clear()
             while self._sent < due and not self._stop.is_set():
+                if (epoch, self.status.raw, self.spherical, self.timestamp_type) != ready_key:
+                    break  # changed while sending: the next turn of the loop starts over
                 if not ready:
                     ready.extend(self._make_packets(epoch, self._sent, ahead, period_ns))
                 raw = ready.popleft()

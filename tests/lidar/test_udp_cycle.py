@@ -270,3 +270,40 @@ def test_record_command_writes_a_replayable_lvx(tmp_path):
     assert r.devices[0].lidar_code == vcfg.broadcast_code
     stamps = [p.decode_packet(raw).timestamp_ns for _, raw in r.packets()]
     assert len(stamps) >= 800 and np.all(np.diff(stamps) == 1_000_000)
+
+
+class _Tap:
+    """Stands in for the device's data socket: records every datagram and sends it on."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock, self.sent, self.lock = sock, [], threading.Lock()
+
+    def sendto(self, data, addr):
+        with self.lock:
+            self.sent.append(bytes(data))
+        return self.sock.sendto(data, addr)
+
+    def __getattr__(self, name):
+        return getattr(self.sock, name)
+
+
+def test_a_status_change_reaches_every_packet_stamped_after_it():
+    """Packets are encoded ahead in batches; none measured after a status change keeps the old word."""
+    vcfg, dcfg = pair()
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        tap = _Tap(dev._data)
+        dev._data = tap
+        assert wait_for(lambda: len(rx.frames) >= 3, 5.0)
+        # frames end on batch boundaries (100 ms = 5 batches of 20 packets): change mid-batch
+        time.sleep(0.009)
+        changed_at = dev.device_ns(time.monotonic_ns())
+        dev.set_status(dirty_warn=1)
+        with tap.lock:
+            n_before = len(tap.sent)
+        assert wait_for(lambda: len(tap.sent) >= n_before + 100, 3.0)
+        with tap.lock:
+            pkts = [p.decode_packet(b) for b in tap.sent]
+    after = [k for k in pkts if k.timestamp_ns > changed_at]
+    assert len(after) >= 50
+    assert all(k.status.field("dirty_warn") == 1 for k in after)
+    assert any(k.status.field("dirty_warn") == 0 for k in pkts)  # the tap saw the stream before, too
