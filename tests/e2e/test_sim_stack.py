@@ -20,25 +20,29 @@ def _window(stack, seconds: float):
     obs = stack.observer
     obs.score()
     with obs._lock:
-        n_lat, n_t = len(obs.latency_ms), len(obs.frame_times)
+        n_lat, n_t, n_f = len(obs.latency_ms), len(obs.frame_times), len(obs.fusion_err_mm)
     errs0 = {pid: len(sc.measured) for pid, sc in obs.plants.items()}
     time.sleep(seconds)
     obs.score()
     with obs._lock:
         lat = np.array(obs.latency_ms[n_lat:])
         times = np.array(obs.frame_times[n_t:])
+        fusion_alone = np.linalg.norm(np.array(obs.fusion_err_mm[n_f:]).reshape(-1, 3), axis=1)
     errs = [np.linalg.norm(sc.errors_mm()[errs0.get(pid, 0):], axis=1) for pid, sc in obs.plants.items()]
     errs = np.concatenate([e for e in errs if e.size]) if errs else np.zeros(0)
     rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
-    return rate, lat, errs
+    return rate, lat, errs, fusion_alone
 
 
-def _report(rate, lat, errs) -> str:
+def _report(rate, lat, errs, fa) -> str:
+    """One line: rate, latency, |err| against the truth, and against the ray through the detected
+    box centre (fusion alone: the difference is what the detector's box centres add)."""
     def pct(a, q):
         return np.percentile(a, q) if a.size else float("nan")
 
     return (f"rate {rate:.1f} Hz, latency p50 {pct(lat, 50):.0f} ms p99 {pct(lat, 99):.0f} ms, {errs.size} located, "
-            f"|err| p50 {pct(errs, 50):.1f} mm p95 {pct(errs, 95):.1f} mm")
+            f"|err| p50 {pct(errs, 50):.1f} mm p95 {pct(errs, 95):.1f} mm (against the ray through the detected box "
+            f"centre: p50 {pct(fa, 50):.1f} p95 {pct(fa, 95):.1f} mm)")
 
 
 def test_objects_flow_and_land_on_the_plants(stack):
@@ -47,8 +51,8 @@ def test_objects_flow_and_land_on_the_plants(stack):
     The bounds catch wiring faults (a wrong frame, calibration, clock or scale puts objects 100 mm
     and more off, or stops them); the issue's targets are checked by the slow test below.
     """
-    rate, lat, errs = _window(stack, 10.0)
-    report = _report(rate, lat, errs)
+    rate, lat, errs, fa = _window(stack, 10.0)
+    report = _report(rate, lat, errs, fa)
     print(report)
     assert errs.size > 20, report + "\n" + stack.logs()
     assert rate >= 3.0, report
@@ -59,8 +63,8 @@ def test_objects_flow_and_land_on_the_plants(stack):
 @pytest.mark.slow
 def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
     """The issue's rate and latency targets: >= 9 Hz, cloud frame end -> objects p99 <= 200 ms."""
-    rate, lat, errs = _window(stack, 15.0)
-    report = _report(rate, lat, errs)
+    rate, lat, errs, fa = _window(stack, 15.0)
+    report = _report(rate, lat, errs, fa)
     print(report)
     assert errs.size > 20, report + "\n" + stack.logs()
     assert rate >= 9.0, report
@@ -71,8 +75,8 @@ def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
 def test_positions_within_10_mm_of_truth(stack):
     """The issue's accuracy target, read strictly: 95 % of the located plants within 10 mm of the
     simulator's ray-hit truth (objects more than 50 mm from every plant are not matched)."""
-    rate, lat, errs = _window(stack, 15.0)
-    report = _report(rate, lat, errs)
+    rate, lat, errs, fa = _window(stack, 15.0)
+    report = _report(rate, lat, errs, fa)
     print(report)
     assert errs.size > 20, report + "\n" + stack.logs()
     assert np.percentile(errs, 95) <= 10.0, report
