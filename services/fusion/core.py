@@ -184,7 +184,8 @@ def _as_boxes(boxes: np.ndarray) -> np.ndarray:
 def _finite_points(pts: np.ndarray, stats: FrameStats) -> np.ndarray:
     stats.points_in = len(pts)
     # NaN and inf survive a sum (inf - inf is NaN), and one 1-D test is much faster than all(axis=1)
-    good = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
+    with np.errstate(over="ignore", invalid="ignore"):  # a sum past float max is inf: dropped, as meant
+        good = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
     n_bad = int(len(pts) - np.count_nonzero(good))
     stats.points_nonfinite = n_bad
     return pts[good] if n_bad else pts
@@ -342,6 +343,9 @@ def fuse_paper(
 
 
 GRID_PX = 16  # bucket size of the pixel grid that finds the points inside each box
+# Depths beyond this are garbage for any LiDAR (the Mid-40 reaches 260 m); leaving them out keeps
+# one absurd point from squashing the (box, depth) sort key of all the others.
+MAX_DEPTH_M = 1000.0
 
 
 def _pairs_in_boxes(u: np.ndarray, v: np.ndarray, front: np.ndarray, sb: np.ndarray, width: int, height: int
@@ -426,13 +430,16 @@ def fuse_robust(
     # the cloud in the camera frame, projected once for all boxes. Float32 rows (3, N): one BLAS
     # call moves the cloud, where (N, 3) @ (3, 3) or per-column arithmetic is 5-10x slower;
     # float32 costs < 1 um at 2 m, and the depth estimates below are computed in float64.
-    P = np.ascontiguousarray(pts.T, dtype=np.float32)
-    C = extrinsic.R.astype(np.float32) @ P
-    C += extrinsic.t.astype(np.float32)[:, None]
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowing points are left out below
+        P = np.ascontiguousarray(pts.T, dtype=np.float32)
+        C = extrinsic.R.astype(np.float32) @ P
+        C += extrinsic.t.astype(np.float32)[:, None]
     X, Y, Z = C
     # No masking and gathering of every array: points behind the camera or outside the image
     # are only left out of the grid below, so per-point work stays at a few passes over N.
-    front = Z > config.min_depth_m
+    # a finite LiDAR point can still overflow float32 on the way (garbage coordinates near 3e38)
+    with np.errstate(over="ignore", invalid="ignore"):
+        front = (Z > config.min_depth_m) & np.isfinite(X + Y + Z)
     res.stats.points_projected = int(np.count_nonzero(front))
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = _project_columns(X, Y, Z, camera)
@@ -447,15 +454,16 @@ def fuse_robust(
     s = np.einsum("im,im->m", q, d)
     lat2 = np.einsum("im,im->m", q, q) - s * s
     tan2 = np.tan(np.radians(config.ray_radius_deg)) ** 2
-    near = np.flatnonzero((lat2 <= tan2 * s * s) & (s > 0))
+    near = np.flatnonzero((lat2 <= tan2 * s * s) & (s > 0) & (s < MAX_DEPTH_M))
     if near.size == 0:
         return _finish(res, live, np.zeros(nb, bool), None, rays, b, camera, extrinsic)
     # lateral offsets: x and y of q - s d, linear coordinates on the plane across the ray (d_z > 0)
     lx = q[0] - s * d[0]
     ly = q[1] - s * d[1]
     # One (5, M) array so that each selection below is one gather, not five; sorting by
-    # box + depth / (largest depth + 1) orders the pairs by (box, depth) in one argsort.
-    F = np.stack([bi + s / (float(s.max()) + 1.0), s, lat2, lx, ly])[:, near]
+    # box + depth / (MAX_DEPTH_M + 1) orders the pairs by (box, depth) in one argsort (a lexsort
+    # of the two measured 5x slower at 3,000 pairs).
+    F = np.stack([bi + s * (1.0 / (MAX_DEPTH_M + 1.0)), s, lat2, lx, ly])[:, near]
     F = F[:, np.argsort(F[0])]
     bi = F[0].astype(np.int64)
     s, lat2, lx, ly = F[1], F[2], F[3], F[4]

@@ -5,7 +5,9 @@ Detections may come from several detector instances, out of order, before or aft
 ``max_frames`` frames and holds detections whose frame has not arrived for at most ``max_wait_ns``.
 Everything that cannot be joined is counted by reason, never silently lost:
 
-``late``        detections for a frame already evicted (older than every frame held)
+``late``        detections for a frame already evicted (older than every frame held, by less than
+                ``step_ns``: further back is a camera clock that stepped back, whose frames
+                are still to come)
 ``expired``     detections whose frame did not arrive within ``max_wait_ns``
 ``duplicate``   a second detections message for a frame (a detector replica that took the frame
                 over from a slow one, or a re-publish): the first one is fused, once
@@ -32,12 +34,16 @@ class _Held(Generic[F]):
 class FrameJoiner(Generic[F, D]):
     """Pairs (frame, detections) by frame id; ``now_ns`` is passed in so tests control time."""
 
-    def __init__(self, max_frames: int = 16, max_wait_ns: int = 500_000_000, max_pending: int = 64):
-        if max_frames < 1 or max_pending < 1 or max_wait_ns < 0:
-            raise ValueError("max_frames and max_pending must be >= 1, max_wait_ns >= 0")
+    def __init__(self, max_frames: int = 16, max_wait_ns: int = 500_000_000, max_pending: int = 64,
+                 step_ns: int = 10_000_000_000):
+        if max_frames < 1 or max_pending < 1 or max_wait_ns < 0 or step_ns <= 0:
+            raise ValueError("max_frames and max_pending must be >= 1, max_wait_ns >= 0, step_ns > 0")
         self.max_frames = max_frames
         self.max_wait_ns = max_wait_ns
         self.max_pending = max_pending
+        # Frame ids are image stamps (ns). An id this far below the evicted ones is not a late
+        # message but a camera clock that went back (a restarted camera or simulator, a stepped clock).
+        self.step_ns = step_ns
         self._frames: OrderedDict[int, _Held[F]] = OrderedDict()  # insertion = arrival order
         self._pending: OrderedDict[tuple[int, str, int], tuple[D, int]] = OrderedDict()
         self._newest_id: int | None = None
@@ -58,6 +64,8 @@ class FrameJoiner(Generic[F, D]):
         self.expire(now_ns)
         if frame_id in self._frames:
             return out  # the same frame twice (a re-publish): the first copy stands
+        if self._clock_stepped_back(frame_id):
+            self._evicted_below = None  # the old clock's ids say nothing about the new one's
         self._frames[frame_id] = _Held(frame)
         self._newest_id = frame_id if self._newest_id is None else max(self._newest_id, frame_id)
         while len(self._frames) > self.max_frames:
@@ -78,7 +86,7 @@ class FrameJoiner(Generic[F, D]):
         if frame_id in self._frames:
             pair = self._join(frame_id, dets)
             return [] if pair is None else [pair]
-        if self._evicted_below is not None and frame_id <= self._evicted_below:
+        if self._evicted_below is not None and frame_id <= self._evicted_below and not self._clock_stepped_back(frame_id):
             self.counts["late"] += 1
             return []
         self._n += 1
@@ -87,6 +95,9 @@ class FrameJoiner(Generic[F, D]):
             self._pending.popitem(last=False)
             self.counts["overflow"] += 1
         return []
+
+    def _clock_stepped_back(self, frame_id: int) -> bool:
+        return self._evicted_below is not None and frame_id < self._evicted_below - self.step_ns
 
     def expire(self, now_ns: int) -> int:
         """Drop detections that waited longer than ``max_wait_ns``; returns how many."""

@@ -232,6 +232,27 @@ def test_the_cluster_on_the_ray_wins_over_a_nearer_leaf_beside_it():
         FusionConfig(central_votes=-1)
 
 
+def test_a_garbage_point_near_float32_max_changes_no_box():
+    """Finite in float64, such a point overflows on the way to the camera frame; it must not
+    reach the per-box sorting (one absurd depth once left every box's depths unsorted)."""
+    rng = np.random.default_rng(12)
+    ext = sy.rig_extrinsic(0.0)
+    pts, boxes = [], []
+    for u, v in ((700.0, 500.0), (1100.0, 700.0)):
+        r = lidar_dir_of_pixel(u, v, ext)
+        pts += [cone_points(r, rng.uniform(0, 0.9, 15), np.full(15, 1.0), rng),
+                cone_points(r, rng.uniform(0, 0.9, 40), np.full(40, 1.5), rng)]
+        boxes.append(box_around(u, v, 60.0)[0])
+    pts, boxes = np.concatenate(pts), np.array(boxes)
+    cfg = FusionConfig(estimator="median", central_votes=0, ray_radius_deg=1.0)
+    clean = fuse_robust(pts, boxes, CAM, ext, cfg)
+    np.testing.assert_allclose(clean.range_m, 1.0, atol=1e-3)  # the nearest cluster, both boxes
+    for bad in ([3e38, 0, -3e38], [3e38, 3e38, 0], [-3e38, 0, 3e38]):
+        with np.errstate(over="raise"):  # and no overflow warning reaches the service's log
+            res = fuse_robust(np.concatenate([pts, np.array([bad], np.float32)]), boxes, CAM, ext, cfg)
+        np.testing.assert_allclose(res.range_m, clean.range_m, atol=1e-9)
+
+
 def test_quadric_removes_the_curvature_bias_of_the_median():
     """Noise-free sphere: the median of a disc of points sits behind the surface point on the ray."""
     rng = np.random.default_rng(9)

@@ -62,6 +62,25 @@ def test_joiner_bounded_wait_late_duplicate_and_unused_are_counted():
     assert j.counts["overflow"] == 1 and j.pending() == 2
 
 
+def test_joiner_after_the_camera_clock_steps_back_detections_before_their_frame_still_join():
+    """Ids are image stamps: a restarted camera starts them over far below the evicted ones."""
+    s = 1_000_000_000
+    j = FrameJoiner(max_frames=4, max_wait_ns=10 * s, step_ns=10 * s)
+    for k in range(10):  # the old clock: frames at 1000-1009 s, each joined
+        j.add_frame((1000 + k) * s, f"f{k}", k)
+        j.add_detections((1000 + k) * s, "a", f"d{k}", k)
+    assert j.counts["joined"] == 10
+    pairs = []
+    for k in range(10):  # the new clock from 10 s: detections first, then their frame
+        pairs += j.add_detections((10 + k) * s, "a", f"n{k}", 100 + k)
+        pairs += j.add_frame((10 + k) * s, f"g{k}", 100 + k)
+    assert pairs == [(f"g{k}", f"n{k}") for k in range(10)] and j.counts["late"] == 0
+    # lateness itself is still seen on the new clock: frame 10 s was evicted long ago
+    assert j.add_detections(10 * s, "b", "late", 200) == [] and j.counts["late"] == 1
+    with pytest.raises(ValueError):
+        FrameJoiner(step_ns=0)
+
+
 # --- the service on the fake bus -----------------------------------------------------------------
 
 
