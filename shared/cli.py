@@ -5,6 +5,11 @@ Service packages add their own sub-commands: a module ``services/<name>/cli.py``
 ``register_bench(bench_subparsers)`` (``cabbage bench <name>``). Each parser sets
 ``func=callable(args) -> int``. Those modules must import heavy things (torch, cv2) inside the
 command functions, so ``cabbage --help`` stays fast.
+
+Errors: a command that raises one of the project's input or configuration errors
+(:data:`USER_ERRORS`, or :class:`CommandError`) ends with one line, ``cabbage <command>: error:
+<message>``, and exit status 2; Ctrl-C ends it with status 130. Anything else is a bug and keeps its
+traceback. ``cabbage -v`` prints the traceback of a user error too.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 
 SERVICE_CLI_MODULES = (
     "services.lidar.cli",
@@ -27,6 +33,80 @@ SERVICE_CLI_MODULES = (
     "services.router.cli",
     "services.stack.cli",
 )
+
+# The project's errors that mean "this input, file or setting is unusable": a message for the user,
+# not a bug. Named by dotted path, not imported, so ``cabbage --help`` loads no service module; a
+# subclass of one of these counts too (tests/cli/test_errors.py checks that every name resolves
+# and that every error class in services/ and shared/ is classified).
+USER_ERRORS = frozenset({
+    "services.calib.errors.CalibInputError",
+    "services.camera.sources.SourceError",
+    "services.detector.backends.BackendError",
+    "services.detector.data.DatasetError",
+    "services.detector.dispatch.ShardInfoError",
+    "services.detector.export.ExportError",
+    "services.detector.model.yolo.WeightMappingError",
+    "services.detector.service.ModelLoadError",
+    "services.detector.service_bench.BenchSetupError",
+    "services.detector.train.CheckpointError",
+    "services.farm.service.FarmConfigError",
+    "services.farm.store.StoreError",
+    "services.fusion.bench.BenchError",
+    "services.fusion.calib_io.CalibrationError",
+    "services.fusion.core.FusionInputError",
+    "services.lidar.lvx.LvxFormatError",
+    "services.lidar.protocol.ProtocolError",
+    "services.lidar.service.LidarSourceError",
+    "services.router.service.RouterConfigError",
+    "services.sim.errors.SimError",
+    "services.stack.graph.GraphError",
+    "services.sync.core.SyncFrameError",
+    "services.sync.policy.SyncConfigError",
+    "services.sync.policy.SyncInputError",
+    "services.sync.window.WindowInputError",
+    "shared.bus.BusError",
+    "shared.cli.CommandError",
+    "shared.codec.DecodeError",
+    "shared.keys.KeyError_",
+    "shared.schemas.ImageDecodeError",
+    "shared.settings.ConfigFileError",
+})
+
+
+class CommandError(ValueError):
+    """A command's own arguments cannot be used (a bad combination, an unwritable output path)."""
+
+
+def _dotted(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def user_error_message(exc: BaseException) -> str | None:
+    """The one-line message for a user error, or None when ``exc`` is not one (a bug)."""
+    if any(_dotted(c) in USER_ERRORS for c in type(exc).__mro__):
+        return " ".join(str(exc).split()) or type(exc).__name__
+    # A settings class (CABBAGE_* environment, settings file) refusing a value: pydantic's
+    # ValidationError, titled with the class. Other ValidationErrors are bugs in our own code.
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError) and exc.title.endswith("Settings"):
+        parts = []
+        for e in exc.errors():
+            field = ".".join(str(x) for x in e["loc"])
+            got = f" = {e['input']!r}" if not isinstance(e.get("input"), dict) else ""
+            parts.append(f"{field}{got} (CABBAGE_{field.upper()} or the settings file): {e['msg']}")
+        return f"{exc.title}: " + "; ".join(parts)
+    return None
+
+
+def _set_progs(parser: argparse.ArgumentParser) -> None:
+    """Every parser stores its own prog (``cabbage lidar record``); the deepest one parsed wins, so
+    an error names the command that was run."""
+    parser.set_defaults(_prog=parser.prog)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _set_progs(child)
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
@@ -52,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("status", help="find every live service and print its status table")
     p.add_argument("--robot", default="*", help="robot name (default: every robot)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print raw JSON instead of a table")
     p.set_defaults(func=_cmd_status)
 
@@ -75,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
         if hasattr(mod, "register_bench"):
             mod.register_bench(bench_sub)
     bench.set_defaults(func=lambda a: (bench.print_help(), 2)[1])
+    _set_progs(parser)
     return parser
 
 
@@ -86,7 +167,20 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    rc = args.func(args)
+    prog = getattr(args, "_prog", parser.prog)
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        msg = user_error_message(exc)
+        if msg is None:
+            raise  # a bug: the traceback is what a developer needs
+        if args.verbose:
+            traceback.print_exception(exc)
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return 2
     return int(rc or 0)
 
 

@@ -10,7 +10,13 @@ import argparse
 import logging
 from pathlib import Path
 
+from shared.cli import CommandError
+
 log = logging.getLogger(__name__)
+
+# What ``train --model`` builds (services.detector.train.model_config_for); the 16 ablation groups
+# are the paper's (tests/cli/test_errors.py checks the list against the model code).
+MODEL_NAMES = ("yolov8n", "scew", *(f"ablation-{g}" for g in range(1, 17)))
 
 
 def _resolve_data(data: str, out: Path, val_fraction: float, seed: int) -> str:
@@ -22,7 +28,7 @@ def _resolve_data(data: str, out: Path, val_fraction: float, seed: int) -> str:
         for ann, img in (("annotation", "image"), ("Annotations", "JPEGImages")):
             if (p / ann).is_dir() and (p / img).is_dir():
                 return str(import_voc(p / ann, p / img, out / "data", val_fraction=val_fraction, seed=seed))
-        raise SystemExit(f"{p}: a folder must hold annotation/ + image/ (or Annotations/ + JPEGImages/)")
+        raise CommandError(f"--data {p}: a folder must hold annotation/ + image/ (or Annotations/ + JPEGImages/)")
     return data
 
 
@@ -64,7 +70,7 @@ def _eval_checkpoint(path: str, data: str, imgsz: int | None, batch: int, device
     model, ck = load_checkpoint(path)
     spec = load_data_yaml(data)
     if len(spec.names) != model.cfg.nc:
-        raise SystemExit(f"{path}: model has {model.cfg.nc} classes, {data} has {len(spec.names)}")
+        raise CommandError(f"{path}: model has {model.cfg.nc} classes, {data} has {len(spec.names)}")
     size = imgsz or ck.get("train_config", {}).get("imgsz", 640)
     ds = YoloDataset(spec.val or spec.train, len(spec.names), size, None)
     return model, validate(model.to(device), ds, spec.names, batch, 0.001, 0.7, device), size
@@ -131,33 +137,74 @@ def _cmd_export(args: argparse.Namespace) -> int:
         out = save_slim(args.weights, args.output or Path(args.weights).with_suffix(".fp16.pt"))
         print(f"{out}: fp16 weights + configs, {out.stat().st_size / 1e6:.1f} MB")
         return 0
-    model, _ = load_checkpoint(args.weights)
+    if args.imgsz < 0 or args.imgsz % 32:
+        raise CommandError(f"--imgsz {args.imgsz}: want a multiple of 32 (the model's largest stride), "
+                           "or 0 for the checkpoint's training size")
+    model, ck = load_checkpoint(args.weights)
+    # The training size by default: that is what val measures and what the shipped ONNX files hold,
+    # so exporting next to a shipped checkpoint reproduces its ONNX instead of changing its size.
+    imgsz = args.imgsz or int(ck.get("train_config", {}).get("imgsz", 640))
     out = Path(args.output or Path(args.weights).with_suffix(".onnx"))
-    export_onnx(model, out, args.imgsz, args.opset)
-    diff = check_parity(model, out, args.imgsz)
-    print(f"{out}: opset {args.opset}, dynamic batch; parity vs torch: {diff}")
+    export_onnx(model, out, imgsz, args.opset)
+    diff = check_parity(model, out, imgsz)
+    print(f"{out}: {imgsz} px, opset {args.opset}, dynamic batch; parity vs torch: {diff}")
     return 0
+
+
+def _predict_jobs(sources: list[str], out: Path) -> tuple[list[tuple[Path, Path]], list[str]]:
+    """(input image, annotated output) pairs, and the sources that were not there.
+
+    A folder's images keep their path below the folder (``a/x.jpg`` and ``b/x.jpg`` stay apart); a
+    file given by name goes to ``out/<name>``. Two inputs that would land on one output are refused.
+    """
+    from .data import IMG_SUFFIXES
+
+    jobs: dict[Path, Path] = {}
+    missing = []
+    for s in sources:
+        p = Path(s)
+        if p.is_dir():
+            pairs = [(x, out / x.relative_to(p)) for x in sorted(p.rglob("*"))
+                     if x.suffix.lower() in IMG_SUFFIXES and x.is_file()]
+            if not pairs:
+                missing.append(f"{p} (no {'/'.join(IMG_SUFFIXES)} image in it)")
+        elif p.exists():
+            pairs = [(p, out / p.name)]
+        else:
+            missing.append(f"{p} (no such file or folder)")
+            continue
+        for src, dst in pairs:
+            if dst in jobs and jobs[dst].resolve() != src.resolve():
+                raise CommandError(f"{jobs[dst]} and {src} would both be written to {dst}: "
+                                   "give their folder instead, or predict them in two runs")
+            jobs[dst] = src
+    return [(src, dst) for dst, src in jobs.items()], missing
+
+
+def _summary(items: list[str], limit: int = 5) -> str:
+    more = f" and {len(items) - limit} more" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     import cv2
 
     from .backends import load_backend
-    from .data import IMG_SUFFIXES, DatasetError, read_image
+    from .data import DatasetError, read_image
 
-    be = load_backend(args.weights, conf=args.conf, iou=args.iou, threads=args.threads)
-    files = []
-    for s in args.source:
-        p = Path(s)
-        files += sorted(x for x in p.rglob("*") if x.suffix.lower() in IMG_SUFFIXES) if p.is_dir() else [p]
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    bad = 0
-    for f in files:
+    jobs, missing = _predict_jobs(args.source, out)
+    for m in missing:
+        log.warning("skipped %s", m)
+    if not jobs:
+        raise CommandError(f"no image to predict on: {_summary(missing)}")
+    be = load_backend(args.weights, conf=args.conf, iou=args.iou, threads=args.threads)
+    bad = []
+    for f, dst in jobs:
         try:
             img = read_image(f)
         except DatasetError as e:
-            bad += 1
+            bad.append(str(e))
             log.warning("skipped %s", e)
             continue
         pred = be.predict([img])[0]
@@ -165,9 +212,15 @@ def _cmd_predict(args: argparse.Namespace) -> int:
             name = be.names[c] if c < len(be.names) else str(c)
             cv2.rectangle(img, (x1, y1), (x2, y2), (0, 255, 0) if c == 0 else (0, 0, 255), 2)
             cv2.putText(img, f"{name} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
-        cv2.imwrite(str(out / f.name), img)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(dst), img):
+            raise CommandError(f"--out {out}: cannot write {dst}")
         print(f"{f}: {len(pred.scores)} objects")
-    print(f"wrote {len(files) - bad} annotated images to {out}" + (f"; skipped {bad} unreadable" if bad else ""))
+    written = len(jobs) - len(bad)
+    if not written:
+        raise CommandError(f"no image could be read: {_summary(bad)}")
+    skipped = len(bad) + len(missing)
+    print(f"wrote {written} annotated images to {out}" + (f"; skipped {skipped} unreadable or missing" if skipped else ""))
     return 0
 
 
@@ -179,18 +232,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train YOLOv8n / SCEW-YOLOv8 (or an ablation group) on a YOLO or VOC dataset")
-    p.add_argument("--model", default="scew", help="yolov8n | scew | ablation-<1..16>")
+    p.add_argument("--model", default="scew", choices=MODEL_NAMES, metavar="{yolov8n,scew,ablation-1..16}",
+                   help="architecture: YOLOv8n, SCEW-YOLOv8, or a group of the paper's ablation (default: %(default)s)")
     p.add_argument("--out", default=None, help="run folder (default runs/<model>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/weights/last.pt")
     _add_train_args(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("val", help="P, R, mAP@0.5, mAP@0.5:0.95 of a checkpoint, per class")
-    p.add_argument("--weights", required=True)
+    p.add_argument("--weights", required=True, help=".pt checkpoint (from train, or export --format pt16)")
     p.add_argument("--data", required=True, help="data YAML")
     p.add_argument("--imgsz", type=int, default=None, help="default: the checkpoint's training size")
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch", type=int, default=8, help="images per forward pass (default: %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default: %(default)s)")
     p.set_defaults(func=_cmd_val)
 
     p = sub.add_parser("compare", help="train or load models and write the paper's comparison table (Markdown)")
@@ -204,21 +258,24 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (opset >= 17, dynamic batch) and check parity")
-    p.add_argument("--weights", required=True)
-    p.add_argument("--output", default=None)
-    p.add_argument("--imgsz", type=int, default=640)
-    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--weights", required=True, help=".pt checkpoint")
+    p.add_argument("--output", default=None,
+                   help="file to write (default: the weights path with .onnx, or .fp16.pt for pt16)")
+    p.add_argument("--imgsz", type=int, default=0,
+                   help="input size of the graph, a multiple of 32 (default 0: the checkpoint's training size)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset, 17 or later (default: %(default)s)")
     p.add_argument("--format", choices=("onnx", "pt16"), default="onnx",
                    help="onnx, or pt16: a slim fp16 checkpoint for committing")
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("predict", help="detect on image files/folders and write annotated images")
     p.add_argument("--weights", required=True, help=".pt checkpoint or exported .onnx")
-    p.add_argument("source", nargs="+")
-    p.add_argument("--out", default="runs/predict")
-    p.add_argument("--conf", type=float, default=0.25)
-    p.add_argument("--iou", type=float, default=0.7)
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("source", nargs="+", help="image files and/or folders (searched recursively)")
+    p.add_argument("--out", default="runs/predict",
+                   help="folder for the annotated images; a folder's sub-paths are kept (default: %(default)s)")
+    p.add_argument("--conf", type=float, default=0.25, help="minimum detection score (default: %(default)s)")
+    p.add_argument("--iou", type=float, default=0.7, help="IoU threshold of non-maximum suppression (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads of ONNX Runtime for .onnx weights (default 0: its own choice)")
     p.set_defaults(func=_cmd_predict)
 
 

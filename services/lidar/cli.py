@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from shared.cli import CommandError
+
 
 def _addr(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
@@ -22,8 +24,11 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
     status = 0
     if args.status:
-        fields = dict(kv.split("=", 1) for kv in args.status.split(","))
-        status = StatusCode.build(**{k: int(v) for k, v in fields.items()}).raw
+        try:
+            fields = {k: int(v) for k, v in (kv.split("=", 1) for kv in args.status.split(","))}
+            status = StatusCode.build(**fields).raw
+        except (ValueError, TypeError, KeyError) as exc:
+            raise CommandError(f"--status {args.status!r}: want NAME=INT,... e.g. dirty_warn=1 ({exc})") from exc
     cfg = VirtualConfig(broadcast_code=args.code, ip=args.ip, cmd_port=args.cmd_port, discovery_addr=args.discovery,
                         clock_offset_ns=int(args.offset_s * 1e9), clock_skew_ppm=args.skew_ppm,
                         data_type=args.data_type, status_code=status)
@@ -52,28 +57,61 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
+    import os
+    import signal
+    import sys
     import threading
+    import time
 
     from .driver import DriverConfig, LivoxDriver
     from .lvx import LvxDevice, LvxWriter
 
+    # Before waiting for a sensor: a bad path would otherwise only show once it is connected.
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(folder):
+        raise CommandError(f"{args.out}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise CommandError(f"{args.out}: folder {folder} is not writable")
+    if os.path.isdir(args.out):
+        raise CommandError(f"{args.out}: is a folder; give a file name (e.g. {os.path.join(args.out, 'rec.lvx')})")
     cfg = DriverConfig(broadcast_code=args.code, device_ip=args.device_ip, discovery_port=args.discovery_port,
                        bind_ip=args.bind_ip)
     with LivoxDriver(cfg) as drv:
         if not drv.connected_event.wait(args.connect_timeout):
-            print(f"no Livox sensor connected within {args.connect_timeout} s ({drv.state})")
+            print(f"cabbage lidar record: no Livox sensor connected within {args.connect_timeout} s ({drv.state})",
+                  file=sys.stderr)
             return 1
         done = threading.Event()
+        interrupted = threading.Event()
+
+        def _on_sigint(*_):
+            # End the recording like the timer does, so the last frame is written and the file stays
+            # readable; the packet loop sees it within its 0.1 s receive timeout.
+            interrupted.set()
+            done.set()
+
         timer = threading.Timer(args.seconds, done.set)
-        timer.start()
-        with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
-            for raw, _ in drv.packets(done):
-                try:
-                    w.write(raw)
-                except ValueError:
-                    continue  # not a point packet (the pipeline would count it); not recorded
-        timer.cancel()
-    print(f"{args.out}: {w.packets} packets in {w.frames} frames")
+        # signal handlers can only be set from the main thread (a test may call this from another)
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, _on_sigint) if main_thread else None
+        t0 = time.monotonic()
+        try:
+            timer.start()
+            with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
+                for raw, _ in drv.packets(done):
+                    try:
+                        w.write(raw)
+                    except ValueError:
+                        continue  # not a point packet (the pipeline would count it); not recorded
+        finally:
+            timer.cancel()
+            if main_thread:
+                signal.signal(signal.SIGINT, previous)
+    summary = f"{args.out}: {w.packets} packets in {w.frames} frames"
+    if interrupted.is_set():
+        print(f"cabbage lidar record: interrupted after {time.monotonic() - t0:.1f} s; kept {summary}", file=sys.stderr)
+        return 130
+    print(summary)
     return 0
 
 
@@ -104,12 +142,15 @@ def register_cli(sub) -> None:
     v.set_defaults(func=_cmd_virtual)
     r = lsub.add_parser("record", help="record a live sensor into an .lvx file")
     r.add_argument("out", help="output .lvx path")
-    r.add_argument("--seconds", type=float, default=10.0)
+    r.add_argument("--seconds", type=float, default=10.0,
+                   help="how long to record; Ctrl-C ends it early and keeps what was recorded (default: %(default)s)")
     r.add_argument("--code", default=None, help="broadcast code of the sensor")
     r.add_argument("--device-ip", default=None, help="sensor address (skips discovery)")
-    r.add_argument("--discovery-port", type=int, default=55000)
-    r.add_argument("--bind-ip", default="0.0.0.0")
-    r.add_argument("--connect-timeout", type=float, default=10.0)
+    r.add_argument("--discovery-port", type=int, default=55000,
+                   help="UDP port the sensor broadcasts to (default: %(default)s)")
+    r.add_argument("--bind-ip", default="0.0.0.0", help="local address to listen on (default: %(default)s)")
+    r.add_argument("--connect-timeout", type=float, default=10.0,
+                   help="seconds to wait for the sensor to connect (default: %(default)s)")
     r.set_defaults(func=_cmd_record)
     lidar.set_defaults(func=lambda a: (lidar.print_help(), 2)[1])
 

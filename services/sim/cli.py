@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+
+from shared.cli import CommandError
 
 
 def register_cli(sub) -> None:
@@ -45,10 +48,11 @@ def register_cli(sub) -> None:
 def register_bench(bench_sub) -> None:
     """Add ``cabbage bench sim``."""
     b = bench_sub.add_parser("sim", help="simulator: frame render time, rays/s, scan coverage")
-    b.add_argument("--frames", type=int, default=15)
-    b.add_argument("--rays", type=int, default=10_000)
-    b.add_argument("--repeat", type=int, default=15)
-    b.add_argument("--json", action="store_true")
+    b.add_argument("--frames", type=int, default=15,
+                   help="timed renders per image size, full and 640 px (the median is reported; default: %(default)s)")
+    b.add_argument("--rays", type=int, default=10_000, help="rays per timed LiDAR cast (default: %(default)s)")
+    b.add_argument("--repeat", type=int, default=15, help="timed casts (the median is reported; default: %(default)s)")
+    b.add_argument("--json", action="store_true", help="print the figures as JSON instead of a table")
     b.set_defaults(func=_cmd_bench)
 
 
@@ -60,9 +64,12 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     from services.sim.dataset import SPLITS, generate_dataset
     from services.sim.scene import STAGES
 
-    split = tuple(float(v) for v in args.split.split(","))
+    try:
+        split = tuple(float(v) for v in args.split.split(","))
+    except ValueError:
+        split = ()
     if len(split) != 3:
-        raise SystemExit(f"--split {args.split!r}: want three numbers, e.g. 0.8,0.1,0.1")
+        raise CommandError(f"--split {args.split!r}: want three numbers, e.g. 0.8,0.1,0.1")
     with Progress() as prog:
         task = prog.add_task("rendering", total=args.n)
         try:
@@ -71,7 +78,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
                                        min_visible_px=args.min_visible_px, max_occluded=args.max_occluded,
                                        progress=lambda k: prog.advance(task, k))
         except ValueError as exc:  # bad arguments (named in the message)
-            print(f"cabbage sim dataset: {exc}")
+            print(f"cabbage sim dataset: error: {exc}", file=sys.stderr)
             return 2
     table = Table(title=f"boxes per stage ({args.out})")
     table.add_column("split")
@@ -104,7 +111,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if args.cloud > 0:
         draw_cloud(img, sim, renderer.K, args.t, args.cloud)
     if not cv2.imwrite(args.out, img, [cv2.IMWRITE_JPEG_QUALITY, args.quality]):
-        raise SystemExit(f"cannot write {args.out}")
+        raise CommandError(f"--out {args.out}: cannot write (a missing folder, or not .jpg/.png?)")
     print(f"{args.out}: {len(fr.boxes)} plants in view")
     return 0
 
