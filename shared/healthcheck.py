@@ -3,7 +3,8 @@
 What the compose healthchecks run inside each container. It opens a short-lived *client* session
 (never listening, so it cannot collide with the service's own endpoints), asks
 ``keys.status(robot, SERVICE, instance)`` and checks that a valid ``Status`` of that service comes
-back within ``--timeout``. Robot, instance and endpoints come from the container's ``CABBAGE_*``
+back within ``--timeout``, and that none of its worker threads has died (``thread_errors`` > 0: the
+service is going down and a restart is due, so the container must not be reported healthy). Robot, instance and endpoints come from the container's ``CABBAGE_*``
 environment, like the service's own settings; ``--connect`` overrides the endpoint (the router's
 container has no router to connect to but itself).
 """
@@ -29,9 +30,18 @@ def check(service: str, settings: ServiceSettings, timeout: float = 2.0) -> tupl
         return False, f"{key}: {exc}"
     for _, st in replies:
         if st.service == service and st.instance == settings.instance:
-            errors = st.counters.get("thread_errors", 0)
-            return True, f"{key}: up {st.uptime_s:.0f} s, pid {st.pid}, thread_errors={errors}"
+            return verdict(key, st)
     return False, f"{key}: no status answer within {timeout} s"
+
+
+def verdict(key: str, st: Status) -> tuple[bool, str]:
+    """(healthy, why) from a service's answer: healthy unless a worker thread has died."""
+    errors = st.counters.get("thread_errors", 0)
+    line = f"{key}: up {st.uptime_s:.0f} s, pid {st.pid}, thread_errors={errors}"
+    if not errors:
+        return True, line
+    died = st.info.get("failed_workers") or {}
+    return False, line + "".join(f"; worker {n} died: {why}" for n, why in died.items())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,12 @@ gives it a liveliness token, a status queryable (counters, rates, latency percen
 rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: workers joined, declarations
 undeclared, session closed, process exited, within a second.
 
+A worker thread that an exception escapes has left the service without one of its stages: the
+runner logs it once with its traceback, shows it in the status (``failed_workers``), and stops the
+service, which then exits with :data:`EXIT_WORKER_DIED` so that a restart policy (compose's
+``restart:``, ``cabbage up``) starts a fresh one. Bad input never gets that far: workers count and
+skip a bad message themselves.
+
 ``python -m services.x`` is :func:`run_main`; tests call :func:`serve` with a :class:`FakeBus` or a
 :class:`ZenohBus` of their own.
 """
@@ -32,6 +38,8 @@ from shared.settings import ConfigFileError, ServiceSettings, describe, load
 from shared.stats import Stats
 
 S = TypeVar("S", bound=ServiceSettings)
+
+EXIT_WORKER_DIED = 1  # a worker thread died on an unexpected exception (0: stopped; 2: bad settings; 3: no bus)
 M = TypeVar("M", bound=Message)
 
 
@@ -51,6 +59,7 @@ class Service:
         self._rates_cache: dict[str, float] = {}
         self._quiet: dict[str, list[float]] = {}  # warn_every: key -> [last logged (monotonic), suppressed]
         self._quiet_lock = threading.Lock()
+        self.failed_workers: dict[str, str] = {}  # worker name -> the exception that ended it
 
     def warn_every(self, key: str, every_s: float, msg: str, *args: Any) -> None:
         """Log a warning at most once per ``every_s`` for ``key`` (a fault that repeats with every
@@ -80,9 +89,12 @@ class Service:
         def guarded() -> None:
             try:
                 target()
-            except Exception:
+            except Exception as exc:
+                # recorded before the stop, so serve() sees the failure when its wait returns
+                self.failed_workers[name] = f"{type(exc).__name__}: {exc}"
                 self.stats.inc("thread_errors")
-                self.log.exception("worker %s died", name)
+                self.log.exception("worker %s died (%s): stopping the service", name, type(exc).__name__)
+                self.stop_event.set()
 
         t = threading.Thread(target=guarded, name=name, daemon=True)
         self._threads.append(t)
@@ -111,6 +123,8 @@ class Service:
 
     def status(self) -> Status:
         info: dict[str, Any] = {}
+        if self.failed_workers:
+            info["failed_workers"] = dict(self.failed_workers)
         for fn in self._info:
             try:
                 info.update(fn())
@@ -150,7 +164,8 @@ class Service:
 
 def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], bus: Any = None,
           ready: Callable[[Service], Any] | None = None, stop_event: threading.Event | None = None) -> int:
-    """Run ``main`` as service ``name`` until stopped; returns an exit code.
+    """Run ``main`` as service ``name`` until stopped; returns an exit code: 0 when asked to stop
+    (or ``main`` stopped it), :data:`EXIT_WORKER_DIED` when a worker thread died.
 
     With ``bus=None`` a Zenoh session is opened from ``settings`` and closed at the end.
     """
@@ -175,12 +190,17 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
             ready(svc)
         while not svc.wait(0.2):
             pass
-        return 0
     finally:
         svc._shutdown()
         if own:
             bus.close()
-        svc.log.info("%s/%s stopped", name, settings.instance)
+        if svc.failed_workers:  # the traceback was logged when the worker died
+            svc.log.warning("%s/%s stopped because worker %s died", name, settings.instance,
+                            ", ".join(svc.failed_workers))
+        else:
+            svc.log.info("%s/%s stopped", name, settings.instance)
+    # a worker that died while stopping counts too
+    return EXIT_WORKER_DIED if svc.failed_workers else 0
 
 
 def setup_logging(level: str = "INFO") -> None:

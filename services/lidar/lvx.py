@@ -22,7 +22,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol, Self
@@ -173,30 +173,44 @@ class LvxReader:
         self.errors: Counter[str] = Counter()
 
     def frames(self) -> Iterator[tuple[int, list[tuple[int, bytes]]]]:
-        """Yield ``(frame_index, [(device_index, datagram), ...])`` in file order."""
+        """Yield ``(frame_index, [(device_index, datagram), ...])`` in file order.
+
+        A file that breaks off inside a frame (a recording cut short) yields the whole packages of
+        that frame that are in the file, then raises :class:`LvxFormatError` at the frame's offset;
+        so does a file that ends inside a frame header. A frame header whose offsets make no sense
+        raises at once: nothing after it can be found.
+        """
         d = self._data
         off = self.data_offset
         while off + FRAME_HEADER.size <= len(d):
             cur, nxt, index = FRAME_HEADER.unpack_from(d, off)
-            if cur != off or nxt <= cur + FRAME_HEADER.size or nxt > len(d):
+            if cur != off or nxt <= cur + FRAME_HEADER.size:
                 self.errors["bad_frame_header"] += 1
                 raise LvxFormatError(self.path, off, f"frame header offsets {cur} -> {nxt} do not fit the file")
+            cut = nxt > len(d)
+            end = min(nxt, len(d))
             pos = off + FRAME_HEADER.size
             pkgs = []
-            while pos < nxt:
-                if pos + 1 + PACKET_HEADER_LEN > nxt:
+            while pos < end:
+                if pos + 1 + PACKET_HEADER_LEN > end:
                     self.errors["truncated_package"] += 1
                     break
                 n = _datagram_len(d[pos + 1 + 9])
-                if n is None or pos + 1 + n > nxt:
+                if n is None or pos + 1 + n > end:
                     self.errors["unknown_data_type" if n is None else "truncated_package"] += 1
                     break
                 pkgs.append((d[pos], d[pos + 1: pos + 1 + n]))
                 pos += 1 + n
             yield index, pkgs
+            if cut:
+                self.errors["truncated_file"] += 1
+                raise LvxFormatError(self.path, off, f"file ends at byte {len(d)} inside frame {index} "
+                                                     f"(its header says it ends at byte {nxt})")
             off = nxt
         if off != len(d):
-            self.errors["trailing_bytes"] += 1
+            self.errors["truncated_file"] += 1
+            raise LvxFormatError(self.path, off, f"file ends inside a frame header ({len(d) - off} of "
+                                                 f"{FRAME_HEADER.size} bytes)")
 
     def packets(self) -> Iterator[tuple[int, bytes]]:
         """Yield ``(device_index, datagram)`` for every package of every frame."""
@@ -241,15 +255,32 @@ class LvxSource:
     stamps each packet ``first host time + (its device time - first device time) + packet
     duration``, i.e. as if it had arrived without delay. ``loop`` restarts at the end (for
     demos); device stamps keep increasing across loops so the stream looks continuous.
+
+    A file that breaks off (:meth:`LvxReader.frames`) is replayed up to the break: the error is
+    kept in ``error`` and handed to ``on_error`` once, and the replay ends there (or, with
+    ``loop``, starts again from the top), so a recording cut short is still a recording.
     """
 
     def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, device_index: int | None = None,
-                 stop_event: threading.Event | None = None):
+                 stop_event: threading.Event | None = None,
+                 on_error: Callable[[LvxFormatError], object] | None = None):
         self.reader = LvxReader(path)
         self.realtime = realtime
         self.loop = loop
         self.device_index = device_index
         self._stop = stop_event if stop_event is not None else threading.Event()
+        self.error: LvxFormatError | None = None
+        self._on_error = on_error
+
+    def _readable(self) -> Iterator[tuple[int, bytes]]:
+        """The reader's packets up to the first format error, which is kept and reported once."""
+        try:
+            yield from self.reader.packets()
+        except LvxFormatError as exc:
+            if self.error is None:
+                self.error = exc
+                if self._on_error is not None:
+                    self._on_error(exc)
 
     def stop(self) -> None:
         self._stop.set()
@@ -261,7 +292,7 @@ class LvxSource:
         shift = 0
         while not self._stop.is_set():
             first = last = None
-            for idx, raw in self.reader.packets():
+            for idx, raw in self._readable():
                 if self._stop.is_set():
                     return
                 if self.device_index is not None and idx != self.device_index:

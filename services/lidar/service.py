@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
+from collections.abc import Callable
 from typing import Literal
 
 from pydantic import Field
@@ -90,21 +91,25 @@ class LidarSourceError(RuntimeError):
     """The configured source cannot be opened (a port in use, a missing or malformed .lvx file)."""
 
 
-def make_source(s: LidarSettings, stop_event: threading.Event | None = None):
-    """The packet source the settings name; ``stop_event`` ends its iteration."""
+def make_source(s: LidarSettings, stop_event: threading.Event | None = None,
+                on_lvx_error: Callable[[LvxFormatError], object] | None = None):
+    """The packet source the settings name; ``stop_event`` ends its iteration; ``on_lvx_error``
+    hears of an .lvx file that breaks off (the replay ends at the break)."""
     try:
-        return _make_source(s, stop_event)
+        return _make_source(s, stop_event, on_lvx_error)
     except (OSError, LvxFormatError) as exc:
         what = f".lvx file {s.lvx_path}" if s.source == "lvx" else (
             f"UDP ports (discovery {s.discovery_port}, command {s.host_cmd_port}, data {s.host_data_port} on {s.bind_ip})")
         raise LidarSourceError(f"cannot open {what}: {exc}") from exc
 
 
-def _make_source(s: LidarSettings, stop_event: threading.Event | None):
+def _make_source(s: LidarSettings, stop_event: threading.Event | None,
+                 on_lvx_error: Callable[[LvxFormatError], object] | None):
     if s.source == "lvx":
         if not s.lvx_path:
             raise LidarSourceError("source=lvx needs lvx_path")
-        return LvxSource(s.lvx_path, realtime=s.lvx_realtime, loop=s.lvx_loop, stop_event=stop_event)
+        return LvxSource(s.lvx_path, realtime=s.lvx_realtime, loop=s.lvx_loop, stop_event=stop_event,
+                         on_error=on_lvx_error)
     return LiveSource(DriverConfig(
         broadcast_code=s.broadcast_code, device_ip=s.device_ip, device_cmd_port=s.device_cmd_port,
         discovery_port=s.discovery_port, bind_ip=s.bind_ip, host_ip=s.host_ip, host_cmd_port=s.host_cmd_port,
@@ -118,7 +123,14 @@ def main(svc: Service) -> None:
     s: LidarSettings = svc.settings  # type: ignore[assignment]
     period_ns = int(s.frame_period_ms * 1e6)
     pipe = LidarPipeline(period_ns=period_ns)
-    source = make_source(s, svc.stop_event)
+
+    def lvx_broke_off(exc: LvxFormatError) -> None:
+        # bad input, not a fault of the service: what was readable is replayed, the end is normal
+        svc.stats.inc("lvx_format_errors")
+        svc.log.warning("replay of %s stops at byte %d: %s%s", exc.path, exc.offset, exc.reason,
+                        " (looping over what was read)" if s.lvx_loop else "")
+
+    source = make_source(s, svc.stop_event, lvx_broke_off)
     cloud_pub = svc.publisher(keys.cloud(s.robot, s.lidar), PointCloud, qos="drop")
     clock_pub = svc.publisher(keys.clock(s.robot, s.lidar), ClockState, qos="block")
     queue = BoundedQueue(s.publish_queue)

@@ -63,7 +63,10 @@ def test_header_bytes_by_hand(tmp_path):
         (lambda b: b[:20] + b"\0\0\0\0" + b[24:], "magic"),
         (lambda b: b[:17] + b"\x00" + b[18:], "version"),
         (lambda b: b[:40], "truncated device info"),
-        (lambda b: b[:96] + struct.pack("<Q", 10**9) + b[104:], "do not fit"),
+        (lambda b: b[:88] + struct.pack("<Q", 7) + b[96:], "do not fit"),
+        (lambda b: b[:96] + struct.pack("<Q", 100) + b[104:], "do not fit"),
+        (lambda b: b[:96] + struct.pack("<Q", 10**9) + b[104:], "file ends at byte 1431 inside frame 0"),
+        (lambda b: b + b"\0" * 5, "file ends inside a frame header"),
     ],
 )
 def test_bad_files_named(tmp_path, patch, reason):
@@ -92,6 +95,35 @@ def test_unknown_data_type_package_is_counted_and_skipped(tmp_path):
     back = list(r.packets())
     assert r.errors["unknown_data_type"] == 1
     assert len(back) == 120 - 48  # the rest of that frame is skipped, later frames survive
+
+
+def test_a_recording_cut_short_is_replayed_up_to_the_break(tmp_path):
+    path = tmp_path / "full.lvx"
+    pk = packets(230)
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in pk:
+            w.write(raw)
+    cut = tmp_path / "cut.lvx"
+    frame2 = 88 + 2 * (24 + 50 * 1319)
+    cut.write_bytes(path.read_bytes()[:frame2 + 24 + 7 * 1319 + 500])  # 7.4 packages into frame 2
+    r = LvxReader(cut)
+    got = []
+    with pytest.raises(LvxFormatError, match=f"file ends at byte {cut.stat().st_size} inside frame 2") as err:
+        for _, raw in r.packets():
+            got.append(raw)
+    assert err.value.offset == frame2 and err.value.path == str(cut)
+    assert got == pk[:107] and r.errors["truncated_file"] == 1
+
+    heard = []
+    src = LvxSource(cut, realtime=False, on_error=heard.append)
+    assert [raw for raw, _ in src.packets()] == pk[:107]  # the replay ends at the break, no exception
+    assert heard == [src.error] and src.error.offset == frame2
+
+    looped = LvxSource(cut, realtime=False, loop=True, on_error=heard.append)
+    for n, _ in enumerate(looped.packets(), 1):
+        if n == 3 * 107:
+            looped.stop()
+    assert len(heard) == 2  # reported once, though every pass meets the break
 
 
 def test_fast_replay_feeds_pipeline(tmp_path):

@@ -169,6 +169,21 @@ def test_unopenable_source_is_a_clear_error(tmp_path):
     assert b"cannot open .lvx file" in out.stderr and b"missing.lvx" in out.stderr
 
 
+def test_truncated_lvx_is_replayed_up_to_the_break_and_exit_at_end_is_honoured(tmp_path):
+    """A recording cut short (the recorder killed mid-write) is bad input, not a dead worker."""
+    full = tmp_path / "full.lvx"
+    write_lvx(full)
+    cut = tmp_path / "trunc.lvx"
+    cut.write_bytes(full.read_bytes()[:700_000])
+    env = peer_env(None, (), CABBAGE_SOURCE="lvx", CABBAGE_LVX_PATH=str(cut), CABBAGE_LVX_REALTIME="false",
+                   CABBAGE_EXIT_AT_END="true")
+    out = subprocess.run([sys.executable, "-m", "services.lidar"], env=env, cwd=REPO, capture_output=True, text=True,
+                         timeout=30, check=False)
+    assert out.returncode == 0, out.stderr
+    assert f"replay of {cut} stops at byte 659828: file ends at byte 700000 inside frame 10" in out.stderr
+    assert "Traceback" not in out.stderr and "source ended" in out.stderr
+
+
 def test_bad_datagrams_show_in_service_counters():
     disc = free_port(socket.SOCK_DGRAM)
     settings = LidarSettings(robot="r7", discovery_port=disc, bind_ip="127.0.0.1", clock_publish_s=0.1,
