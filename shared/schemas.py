@@ -182,6 +182,13 @@ class SyncedFrame(Message):
     cloud: PointCloud
     interval_ns: int  # image stamp - cloud stamp
     mode: Literal["nearest", "window"] = "nearest"
+    # The image's instant on the cloud's time base: its stamp plus sync's camera offset (the
+    # instant fusion deskews the cloud to). None from senders older than this field: the stamp.
+    instant_ns: int | None = None
+
+    def image_instant_ns(self) -> int:
+        """When the image was taken, on the cloud's (host) time base."""
+        return self.header.stamp_ns if self.instant_ns is None else self.instant_ns
 
 
 class Detections(Message):

@@ -52,6 +52,10 @@ class FrameJoiner(Generic[F, D]):
         self.counts: dict[str, int] = {k: 0 for k in
                                        ("joined", "late", "expired", "duplicate", "overflow", "frames_unused")}
 
+    def has_frame(self, frame_id: int) -> bool:
+        """Whether this frame is held (a second copy of it would be a re-publish)."""
+        return frame_id in self._frames
+
     def held_frames(self) -> int:
         return len(self._frames)
 

@@ -3,7 +3,8 @@
 :class:`PoseBuffer` keeps the last few seconds of ``T_odom_lidar`` samples and answers the pose at
 any instant inside them (translation interpolated linearly, rotation by normalised quaternion
 interpolation, which is slerp to within 1e-4 rad for the few degrees a robot turns between two
-samples), extrapolated along the last two samples for at most ``max_extrapolate_ns``.
+samples), extrapolated for at most ``max_extrapolate_ns`` along the end sample and one at least
+``min_extrapolate_base_ns`` from it.
 
 :func:`deskew` moves every point of a cloud, each measured at its own instant from wherever the
 LiDAR was then, into the LiDAR frame at one reference instant: ``p_ref = T(t_ref)^-1 T(t_i) p_i``.
@@ -55,9 +56,13 @@ class PoseBuffer:
 
     def __init__(self, horizon_ns: int = 3_000_000_000, max_extrapolate_ns: int = 60_000_000,
                  lidar_in_child: np.ndarray | None = None, restart_after: int = 5,
-                 max_speed_mps: float = 5.0, max_turn_rad_s: float = 3.0, max_gap_ns: int = 250_000_000) -> None:
+                 max_speed_mps: float = 5.0, max_turn_rad_s: float = 3.0, max_gap_ns: int = 250_000_000,
+                 min_extrapolate_base_ns: int = 10_000_000) -> None:
         self.horizon_ns = int(horizon_ns)
         self.max_extrapolate_ns = int(max_extrapolate_ns)
+        # Past either end the motion is extrapolated along samples at least this far apart: two
+        # samples 1 ms apart would turn 0.5 mm of noise into 30 mm at 60 ms.
+        self.min_extrapolate_base_ns = int(min_extrapolate_base_ns)
         self._T_cl = None if lidar_in_child is None else np.asarray(lidar_in_child, dtype=np.float64)
         self._t: list[int] = []
         self._p: list[np.ndarray] = []
@@ -154,16 +159,37 @@ class PoseBuffer:
             raise PoseUnavailable(int(ts[np.argmax(bad)]), int(t[0]), int(t[-1]), self.max_extrapolate_ns)
         if len(t) == 1:  # one sample: the pose holds around it
             return np.broadcast_to(quat_to_matrix(q[0]), (len(ts), 3, 3)), np.broadcast_to(p[0], (len(ts), 3))
-        j = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)  # segment (j-1, j); the end ones extrapolate
-        t0, t1 = t[j - 1], t[j]
-        inside_jump = self._stacked()[6][j - 1] & (ts != t0) & (ts != t1)
+        n = len(t)
+        i1 = np.clip(np.searchsorted(t, ts), 1, n - 1)  # segment (i0, i1) around each instant
+        i0 = i1 - 1
+        # past the ends: along the end sample and the nearest one min_extrapolate_base_ns away
+        base = self.min_extrapolate_base_ns
+        i0[ts > t[-1]] = min(max(int(np.searchsorted(t, t[-1] - base, side="right")) - 1, 0), n - 2)
+        i1[ts < t[0]] = max(min(int(np.searchsorted(t, t[0] + base, side="left")), n - 1), 1)
+        jumps = np.concatenate([[0], np.cumsum(self._stacked()[6])])  # jumps before each sample
+        t0, t1 = t[i0], t[i1]
+        inside_jump = (jumps[i1] > jumps[i0]) & (ts != t0) & (ts != t1)
         if inside_jump.any():
             k = int(np.argmax(inside_jump))
-            raise PoseUnavailable(int(ts[k]), int(t[0]), int(t[-1]), reason=self._jump_reason(j[k] - 1))
+            first = int(i0[k] + np.argmax(self._stacked()[6][i0[k]:i1[k]]))
+            raise PoseUnavailable(int(ts[k]), int(t[0]), int(t[-1]), reason=self._jump_reason(first))
         w = ((ts - t0) / (t1 - t0).astype(np.float64))[:, None]
-        pos = p[j - 1] + w * (p[j] - p[j - 1])
-        quat = q[j - 1] + w * (q[j] - q[j - 1])
+        pos = p[i0] + w * (p[i1] - p[i0])
+        quat = q[i0] + w * (q[i1] - q[i0])
         return quat_to_matrix(quat), pos
+
+    def continuous(self, t0_ns: int, t1_ns: int) -> bool:
+        """Whether the odometry runs without a jump or a gap from ``t0_ns`` to ``t1_ns`` (either
+        order): clouds of those two instants can be merged by their poses. Instants outside the
+        samples count as continuous here; `poses_at` refuses them on its own."""
+        if len(self._t) < 2:
+            return True
+        a, b = sorted((int(t0_ns), int(t1_ns)))
+        t, jump = self._stacked()[0], self._stacked()[6]
+        # intervals (t[k], t[k + 1]) that overlap (a, b)
+        lo = max(int(np.searchsorted(t, a, side="right")) - 1, 0)
+        hi = min(int(np.searchsorted(t, b, side="left")), len(t) - 1)
+        return not bool(jump[lo:hi].any())
 
     def _jump_reason(self, a: int) -> str:
         t, p = self._stacked()[:2]
@@ -211,8 +237,17 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
     # product per interval, not per point. Inside an interval the rotation grows linearly about its
     # axis, to second order in the angle (exact to ~1e-7 rad for the 0.01 rad a turning robot makes
     # in 20 ms): p_ref = M0 (I + w K + w^2 K^2 / 2) p + R_ref^T (t_a + w (t_b - t_a) - t_ref).
-    cut = np.searchsorted(ts, t[1:-1], side="left")  # first point of each later interval
-    bounds = np.concatenate([[0], cut, [len(ts)]])
+    # Points before the first sample or after the last are extrapolated by `poses_at` (along a
+    # base of samples far enough apart), one rotation each: at most the few ms of points past the
+    # newest odometry sample.
+    first_in = int(np.searchsorted(ts, t[0], side="left"))
+    end_in = int(np.searchsorted(ts, t[-1], side="right"))
+    outside = np.r_[0:first_in, end_in:len(ts)]
+    if len(outside):
+        R_o, p_o = buffer.poses_at(ts[outside])
+        out[:, outside] = R_ref_T @ (np.einsum("mij,jm->im", R_o, X[:, outside]) + (p_o - T_ref[:3, 3]).T)
+    cut = np.clip(np.searchsorted(ts, t[1:-1], side="left"), first_in, end_in)  # first point of each later interval
+    bounds = np.concatenate([[first_in], cut, [end_in]])
     for a in np.nonzero(bounds[1:] > bounds[:-1])[0]:
         lo, hi = bounds[a], bounds[a + 1]
         if jump[a]:

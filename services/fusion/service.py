@@ -28,6 +28,7 @@ import time
 from typing import Literal
 
 import numpy as np
+import yaml
 from pydantic import Field
 
 from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
@@ -128,20 +129,23 @@ def main(svc: Service) -> None:
                 ext = read_extrinsic(st.lidar_in_child)
             except CalibrationError as exc:
                 raise SystemExit(f"fusion: bad lidar_in_child: {exc}") from exc
-            # read_extrinsic names an unlabelled file camera -> lidar; a file that names its parent
-            # frame must name the frame the odometry tracks (a camera-LiDAR file given here by
-            # mistake would move every cloud by the camera's mounting)
-            if ext.parent_frame not in ("camera", st.odometry_child_frame):
+            # A file that names its parent frame must name the frame the odometry tracks: the
+            # camera-LiDAR extrinsic given here by mistake (our tools write parent_frame: camera)
+            # would move every cloud by the camera's mounting. Unlabelled files are taken as meant.
+            with open(st.lidar_in_child) as fh:
+                labelled = "parent_frame" in (yaml.safe_load(fh) or {})
+            if labelled and ext.parent_frame != st.odometry_child_frame:
                 raise SystemExit(f"fusion: bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
                                  f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
                                  "(odometry_child_frame)")
-            if ext.parent_frame == "camera":
-                svc.log.warning("lidar_in_child %s names no parent_frame (or 'camera'): taken as T_%s_lidar",
+            if not labelled:
+                svc.log.warning("lidar_in_child %s names no parent_frame: taken as T_%s_lidar",
                                 st.lidar_in_child, st.odometry_child_frame)
             T_cl = np.eye(4)
             T_cl[:3, :3], T_cl[:3, 3] = ext.R, ext.t
         poses = PoseBuffer(lidar_in_child=T_cl)
     odom_lock = threading.Lock()
+    last_ref: list[int | None] = [None]  # the instant of the last cloud accumulated by odometry
     joiner: FrameJoiner[tuple[SyncedFrame, object], Detections] = FrameJoiner(
         max_frames=st.max_frames, max_wait_ns=int(st.max_wait_ms * MS))
     lock = threading.Lock()
@@ -183,23 +187,33 @@ def main(svc: Service) -> None:
             svc.stats.inc("rejected.frames")
             svc.log.warning("SyncedFrame seq %d has no sync_id; cannot be joined", frame.header.seq)
             return
+        with lock:
+            if joiner.has_frame(fid):  # a re-publish: the first copy stands, and is accumulated once
+                svc.stats.inc("frames_duplicate")
+                return
         c = frame.cloud
         xyz = c.xyz
         if len(xyz) == 0:
             svc.stats.inc("frames_empty")
         pose, still = None, True
+        t_ref = frame.image_instant_ns()  # the image's instant on the cloud's time base
         if poses is not None:
-            t_ref = frame.header.stamp_ns
             try:
                 with odom_lock:
                     xyz = deskew(xyz, c.point_times_ns(), poses, t_ref)
                     pose = poses.pose_at(t_ref)
+                    # older clouds cannot be moved across a jump or a gap of the odometry
+                    # (a relocalisation between two frames, which no point of either saw)
+                    if last_ref[0] is not None and not poses.continuous(last_ref[0], t_ref):
+                        svc.stats.inc("odometry.discontinuous")
+                        fuser.accumulator.clear()
             except PoseUnavailable as exc:
                 svc.stats.inc("odometry.missing")
                 svc.warn_every("odometry.missing", 5.0, "frame %s: %s; fused alone", fid, exc)
                 still = False
+            last_ref[0] = t_ref
         try:
-            cloud = fuser.add_cloud(xyz, frame.header.stamp_ns, pose=pose, still=still)
+            cloud = fuser.add_cloud(xyz, t_ref, pose=pose, still=still)
         except FusionInputError as exc:
             svc.stats.inc("rejected.frames")
             svc.log.warning("frame %s: %s", fid, exc)

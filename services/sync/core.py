@@ -103,11 +103,12 @@ class FrameSync:
 
     def _pair(self, img: Image, cloud: PointCloud) -> SyncedFrame:
         return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="nearest",
-                           interval_ns=self.image_stamp(img) - self.cloud_stamp(cloud))
+                           interval_ns=self.image_stamp(img) - self.cloud_stamp(cloud),
+                           instant_ns=self.image_stamp(img))
 
     def _window_frame(self, img: Image, cloud: PointCloud) -> SyncedFrame:
         # The window is centred on the image instant: interval = image - window centre = 0 by
         # construction; the cut cloud's header.stamp_ns is the window start.
         centre = cloud.header.stamp_ns + self.p.window_ns
         return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="window",
-                           interval_ns=self.image_stamp(img) - centre)
+                           interval_ns=self.image_stamp(img) - centre, instant_ns=self.image_stamp(img))

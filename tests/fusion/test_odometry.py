@@ -281,3 +281,83 @@ def test_a_dropout_in_the_odometry_has_no_pose_inside_it():
         b.pose_at(300 * MS)
     with pytest.raises(PoseUnavailable, match="gap"):
         deskew(np.ones((3, 3)), np.array([30, 300, 650]) * MS, b, 650 * MS)
+
+
+def test_clouds_on_both_sides_of_an_odometry_jump_are_not_merged(calib):
+    """The odometry relocalises 0.2 m between frames 2 and 3, where no point of either was measured:
+    moved by those poses, frames 0-2 would land 0.2 m in front of the heads as ghosts."""
+    rng = np.random.default_rng(7)
+    targets = [sy.ranging_target([1.3 + 0.2 * i, -0.3 + 0.3 * i, 0.05], 0.07, CAM, EXT, i) for i in range(3)]
+    scene = sy.Scene([t.sphere for t in targets], [sy.Plane(np.array([0, 0, -0.3]), np.array([0, 0, 1.0]))])
+    frames = moving_frames(targets, scene, rng)
+    bus, svc = fake_service(calib, accumulate_frames=5, odometry=True)
+    for m in odometry_msgs(-100 * MS, 500 * MS):
+        if m.header.stamp_ns - T0 >= 250 * MS:  # the relocalised odometry, 0.2 m further on
+            m = m.model_copy(update={"position": tuple(np.array(m.position) + [0.2, 0.0, 0.0])})
+        bus.put(keys.odometry("r1"), m)
+    for f in frames:
+        bus.put(keys.frame("r1", "c0"), f)
+    bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+    (msg,) = bus.published[keys.objects("r1", "c0")]
+    err = [np.linalg.norm(np.array(o.position_lidar) - t.truth_lidar) for o, t in zip(msg.objects, targets)]
+    assert all(o.status == "ok" for o in msg.objects) and max(err) < 0.01, err
+    assert svc.stats.counters()["odometry.discontinuous"] == 1
+
+
+def test_a_frame_published_twice_is_accumulated_once(calib):
+    rng = np.random.default_rng(8)
+    targets = [sy.ranging_target([1.5, 0.0, 0.05], 0.07, CAM, EXT, 0)]
+    scene = sy.Scene([t.sphere for t in targets], [])
+    frames = moving_frames(targets, scene, rng, fids=(3, 4))
+    n_points = []
+    for copies in (1, 4):
+        bus, svc = fake_service(calib, accumulate_frames=5, odometry=True, estimator="median")
+        for m in odometry_msgs(200 * MS, 500 * MS):
+            bus.put(keys.odometry("r1"), m)
+        for _ in range(copies):
+            bus.put(keys.frame("r1", "c0"), frames[0])
+        bus.put(keys.frame("r1", "c0"), frames[1])
+        bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+        (msg,) = bus.published[keys.objects("r1", "c0")]
+        assert msg.objects[0].status == "ok"
+        n_points.append(msg.objects[0].n_points)
+    assert n_points[0] == n_points[1], n_points
+    assert svc.stats.counters()["frames_duplicate"] == 3
+
+
+def test_the_cloud_is_deskewed_to_the_image_instant_sync_gives(calib):
+    """With a camera offset, the image's instant on the LiDAR's clock is not its stamp: sync says
+    which (SyncedFrame.instant_ns), and the position is the heads' at that instant."""
+    rng = np.random.default_rng(9)
+    targets = [sy.ranging_target([1.5, 0.0, 0.05], 0.07, CAM, EXT, 0)]
+    scene = sy.Scene([t.sphere for t in targets], [])
+    (frame,) = moving_frames(targets, scene, rng, fids=[4])
+    offset = -40 * MS  # the camera's stamps run 40 ms late on the LiDAR's clock
+    frame.header.stamp_ns -= offset  # the image's own stamp ...
+    frame.instant_ns = T0 + 400 * MS  # ... and where sync put it on the LiDAR's clock
+    frame.image.header.stamp_ns = frame.header.stamp_ns
+    bus, svc = fake_service(calib, odometry=True)
+    for m in odometry_msgs(-100 * MS, 500 * MS):
+        bus.put(keys.odometry("r1"), m)
+    bus.put(keys.frame("r1", "c0"), frame)
+    bus.put(keys.detections("r1", "c0"), dets_msg(4, [t.box for t in targets]))
+    (msg,) = bus.published[keys.objects("r1", "c0")]
+    assert msg.objects[0].status == "ok"
+    # at 0.5 m/s, deskewing to the stamp instead would put the head 20 mm further on
+    assert np.linalg.norm(np.array(msg.objects[0].position_lidar) - targets[0].truth_lidar) < 0.008
+
+
+def test_extrapolation_runs_along_samples_far_enough_apart():
+    """Samples at 0, 20, 40 and 41 ms, the last 0.5 mm off: along the last two alone, 60 ms ahead
+    would be 30 mm off; along 20 ms of base it stays within a millimetre or two."""
+    b = PoseBuffer()
+    q = matrix_to_quat(np.eye(3))
+    for t_ms, noise in ((0, 0.0), (20, 0.0), (40, 0.0), (41, 0.0005)):
+        b.add(t_ms * MS, [0.5 * t_ms / 1000 + noise, 0.0, 0.0], q)
+    x = b.pose_at(100 * MS)[0, 3]
+    assert abs(x - 0.050) < 0.002, x
+    x_before = b.pose_at(-50 * MS)[0, 3]
+    assert abs(x_before + 0.025) < 1e-9, x_before  # before the first: along 0 -> 20 ms
+    # deskew extrapolates the same way: a point measured at 100 ms, referred to 41 ms
+    p = deskew(np.zeros((1, 3)), np.array([100 * MS]), b, 41 * MS)
+    np.testing.assert_allclose(p[0], [x - b.pose_at(41 * MS)[0, 3], 0.0, 0.0], atol=1e-9)

@@ -185,6 +185,10 @@ def test_service_refuses_a_lidar_in_child_file_of_another_frame(calib):
                         odometry=True, odometry_child_frame="base_link", lidar_in_child=str(calib / "base_lidar.yaml"))
     with pytest.raises(SystemExit, match="base_lidar.yaml.*'base_footprint'.*'base_link'"):
         main(Service("fusion", st, FakeBus()))
+    # the camera-LiDAR extrinsic by mistake: our tools write it with parent_frame: camera
+    st = st.model_copy(update={"lidar_in_child": str(calib / "extrinsic.yaml")})
+    with pytest.raises(SystemExit, match="extrinsic.yaml.*'camera'.*'base_link'"):
+        main(Service("fusion", st, FakeBus()))
 
 
 def test_accumulation_in_the_service_narrows_sigma(calib):
