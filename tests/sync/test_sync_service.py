@@ -90,6 +90,8 @@ def test_camera_offset_shifts_the_match():
         assert abs(f.interval_ns) <= 18.4 * MS
         # interval is measured after correction: image stamp - 40 ms - cloud centre
         assert f.interval_ns == f.image.header.stamp_ns - 40 * MS - (f.cloud.header.stamp_ns + 50 * MS)
+        # the image's instant on the LiDAR's clock, which fusion deskews the cloud to
+        assert f.instant_ns == f.image_instant_ns() == f.header.stamp_ns - 40 * MS
 
 
 def test_max_interval_refuses_far_pairs_and_counts_them():
@@ -113,7 +115,7 @@ def test_window_mode_cuts_points_around_the_image():
         stamp = f.image.header.stamp_ns
         assert f.mode == "window" and len(t) > 0
         assert t.min() >= stamp - 10 * MS and t.max() <= stamp + 10 * MS
-        assert f.interval_ns == 0
+        assert f.interval_ns == 0 and f.instant_ns == stamp  # no camera offset here
 
 
 def test_malformed_and_refused_input_is_counted_and_nothing_is_lost():
