@@ -34,7 +34,7 @@ from pydantic import ValidationError
 from shared import keys
 from shared.bus import BusError, ZenohBus
 from shared.schemas import Message, Status
-from shared.settings import ConfigFileError, ServiceSettings, describe, load
+from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load
 from shared.stats import Stats
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -204,7 +204,10 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
 
 
 def setup_logging(level: str = "INFO") -> None:
-    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO), stream=sys.stderr,
+    """Log to stderr at ``level`` (a name of :data:`shared.settings.LOG_LEVELS`; settings check it)."""
+    if str(level).upper() not in LOG_LEVELS:
+        raise ValueError(f"log level {level!r} is not one of {', '.join(LOG_LEVELS)}")
+    logging.basicConfig(level=getattr(logging, str(level).upper()), stream=sys.stderr,
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", force=True)
 
 
@@ -227,7 +230,7 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         overrides[field] = value
     try:
         settings = load(settings_cls, args.config, **overrides)
-    except (ConfigFileError, ValidationError) as exc:
+    except (SettingsError, ValidationError) as exc:
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
         return 2
     setup_logging(settings.log_level)

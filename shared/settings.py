@@ -3,21 +3,34 @@
 Each service subclasses :class:`ServiceSettings` with its own fields. The YAML file is named by
 ``CABBAGE_CONFIG`` or ``--config``; a key in it is a field name (``robot: r2``). Lists may be given
 in the environment as comma-separated strings (``CABBAGE_ZENOH_CONNECT=tcp/10.0.0.2:7447,tcp/...``).
+
+:func:`load` refuses a key of the YAML file or an override that is no setting of the class (a typo
+would otherwise leave the default in force without a word), and says which value was bad in the
+user's terms: the environment variable, the file's key or the ``--set`` key it came from. Unknown
+``CABBAGE_*`` environment variables are let through: one env file serves several services.
 """
 
 from __future__ import annotations
 
+import difflib
 import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 
-class ConfigFileError(ValueError):
-    """The YAML settings file is missing, unreadable or not a mapping."""
+class SettingsError(ValueError):
+    """Settings that cannot be used: the YAML file is missing, unreadable or not a mapping, a key or
+    override names no setting, or a value is invalid. The message names the file, the key or the
+    environment variable."""
+
+
+ConfigFileError = SettingsError  # the earlier name, which callers catch
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
@@ -80,24 +93,77 @@ class ServiceSettings(BusSettings):
 
     robot: str = Field("robot1", description="robot name, the second segment of every key")
     instance: str = Field("0", description="instance name of this process (several may run)")
-    log_level: str = Field("INFO", description="logging level")
+    log_level: str = Field("INFO", description="logging level: " + ", ".join(LOG_LEVELS))
     status_period_s: float = Field(5.0, gt=0, description="seconds between one-line rate logs")
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _log_level(cls, v: Any) -> Any:
+        name = str(v).strip().upper()
+        name = {"WARN": "WARNING", "FATAL": "CRITICAL"}.get(name, name)
+        if name not in LOG_LEVELS:
+            raise ValueError(f"{v!r} is not a log level (one of {', '.join(LOG_LEVELS)})")
+        return name
 
 
 def load(cls: type[BaseSettings], config: str | None = None, **overrides: Any) -> BaseSettings:
-    """Build settings of ``cls``: overrides > environment > YAML file (``config`` or CABBAGE_CONFIG)."""
+    """Build settings of ``cls``: overrides (``--set``) > environment > YAML file (``config`` or
+    CABBAGE_CONFIG) > defaults. Raises :class:`SettingsError` for an unknown key of the file or of
+    the overrides, with the nearest setting's name, and for an invalid value, naming its origin."""
+    path = str(config) if config is not None else os.environ.get("CABBAGE_CONFIG") or None
+    doc = _read_yaml(path) if path else {}
+    unknown = [f"unknown setting {k!r} in {path}{_hint(cls, k)}" for k in doc if k not in cls.model_fields]
+    unknown += [f"unknown setting {k!r} given by --set{_hint(cls, k)}" for k in overrides if k not in cls.model_fields]
+    if unknown:
+        raise SettingsError("; ".join(unknown))
+    old = os.environ.get("CABBAGE_CONFIG")
     if config is not None:
-        _read_yaml(config)  # fail early with a clear message
-        old = os.environ.get("CABBAGE_CONFIG")
         os.environ["CABBAGE_CONFIG"] = str(config)
-        try:
-            return cls(**overrides)
-        finally:
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        raise SettingsError(_explain(cls, exc, overrides, path, doc)) from None
+    finally:
+        if config is not None:
             if old is None:
                 os.environ.pop("CABBAGE_CONFIG", None)
             else:
                 os.environ["CABBAGE_CONFIG"] = old
-    return cls(**overrides)
+
+
+def _hint(cls: type[BaseSettings], key: str) -> str:
+    near = difflib.get_close_matches(str(key), list(cls.model_fields), n=1, cutoff=0.6)
+    return f" (did you mean {near[0]}?)" if near else ""
+
+
+def _explain(cls: type[BaseSettings], exc: ValidationError, overrides: dict[str, Any], path: str | None,
+             doc: dict[str, Any]) -> str:
+    """Each of pydantic's errors in terms of what the user set, without pydantic's URLs."""
+    prefix = cls.model_config.get("env_prefix", "")
+    env = {k.upper(): v for k, v in os.environ.items()}
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = err.get("loc") or ()
+        msg = err["msg"].removeprefix("Value error, ")
+        if not loc:
+            lines.append(msg)
+            continue
+        field, rest = str(loc[0]), "".join(f"[{x}]" for x in loc[1:])
+        var = f"{prefix}{field}".upper()
+        if err["type"] == "missing":
+            lines.append(f"{var} (or {field} in a settings file) is required and not set")
+            continue
+        # the value in force came from the strongest source that has one (see load())
+        if field in overrides:
+            where = f"--set {field}{rest}"
+        elif var in env:
+            where = f"{var}{rest}"
+        elif field in doc:
+            where = f"{path}: {field}{rest}"
+        else:
+            where = f"{field}{rest}"
+        lines.append(f"{where} ({err.get('input')!r}): {msg}")
+    return "; ".join(lines)
 
 
 def describe(cls: type[BaseSettings]) -> str:

@@ -1,7 +1,8 @@
 import pytest
+from pydantic import Field
 
 from shared import keys
-from shared.settings import ConfigFileError, ServiceSettings, load
+from shared.settings import ConfigFileError, ServiceSettings, SettingsError, load
 
 
 def test_keys_follow_the_table():
@@ -45,3 +46,73 @@ def test_bad_settings_file_names_the_file(tmp_path):
         load(ServiceSettings, str(bad))
     with pytest.raises(ConfigFileError, match="missing.yaml"):
         load(ServiceSettings, str(tmp_path / "missing.yaml"))
+
+
+class _Fusionish(ServiceSettings):
+    accumulate_frames: int = Field(1, ge=1)
+    method: str = "ours"
+
+
+def test_a_typo_in_the_settings_file_or_in_set_is_refused_with_the_nearest_name(tmp_path):
+    cfg = tmp_path / "fusion.yaml"
+    cfg.write_text("acumulate_frames: 3\nmehtod: paper\n")
+    with pytest.raises(SettingsError) as err:
+        load(_Fusionish, str(cfg))
+    assert str(err.value) == (f"unknown setting 'acumulate_frames' in {cfg} (did you mean accumulate_frames?); "
+                              f"unknown setting 'mehtod' in {cfg} (did you mean method?)")
+    with pytest.raises(SettingsError, match=r"unknown setting 'acumulate_frames' given by --set "
+                                            r"\(did you mean accumulate_frames\?\)"):
+        load(_Fusionish, acumulate_frames="3")
+    with pytest.raises(SettingsError, match=r"unknown setting 'zzz' given by --set$"):  # nothing near: no guess
+        load(_Fusionish, zzz="3")
+
+
+def test_a_typo_in_a_file_named_by_cabbage_config_is_refused_too(tmp_path, monkeypatch):
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text("robto: r2\n")
+    monkeypatch.setenv("CABBAGE_CONFIG", str(cfg))
+    with pytest.raises(SettingsError, match="unknown setting 'robto' in .*s.yaml .did you mean robot"):
+        load(ServiceSettings)
+    ServiceSettings()  # the class itself (the healthcheck's) does not judge another service's file
+
+
+@pytest.mark.parametrize("level, want", [("debug", "DEBUG"), ("Warn", "WARNING"), ("ERROR", "ERROR")])
+def test_log_levels_are_normalised(level, want):
+    assert load(ServiceSettings, log_level=level).log_level == want
+
+
+def test_a_bad_value_is_named_by_where_it_came_from_without_pydantic_urls(tmp_path, monkeypatch):
+    monkeypatch.setenv("CABBAGE_LOG_LEVEL", "verbose")
+    with pytest.raises(SettingsError) as err:
+        load(ServiceSettings)
+    assert str(err.value) == ("CABBAGE_LOG_LEVEL ('verbose'): 'verbose' is not a log level "
+                              "(one of DEBUG, INFO, WARNING, ERROR, CRITICAL)")
+    monkeypatch.delenv("CABBAGE_LOG_LEVEL")
+    monkeypatch.setenv("CABBAGE_ACCUMULATE_FRAMES", "abc")
+    with pytest.raises(SettingsError, match=r"^CABBAGE_ACCUMULATE_FRAMES \('abc'\): Input should be a valid integer"):
+        load(_Fusionish)
+    monkeypatch.delenv("CABBAGE_ACCUMULATE_FRAMES")
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text("accumulate_frames: 0\nzenoh_connect: [tcp/a:1, 5]\n")
+    with pytest.raises(SettingsError) as err:
+        load(_Fusionish, str(cfg), status_period_s="x")
+    text = str(err.value)
+    assert f"{cfg}: accumulate_frames (0): Input should be greater than or equal to 1" in text
+    assert f"{cfg}: zenoh_connect[1] (5): Input should be a valid string" in text
+    assert "--set status_period_s ('x'): Input should be a valid number" in text
+    assert "errors.pydantic.dev" not in text and "validation error" not in text
+
+
+def test_a_service_refuses_bad_settings_with_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    from shared.testing import REPO, peer_env
+
+    cfg = tmp_path / "probe.yaml"
+    cfg.write_text("stauts_period_s: 1\n")
+    out = subprocess.run([sys.executable, "-m", "tests.shared.probe_service", "--config", str(cfg)], cwd=REPO,
+                         env=peer_env(), capture_output=True, text=True, timeout=30, check=False)
+    assert out.returncode == 2
+    assert out.stderr.strip() == (f"probe: bad settings: unknown setting 'stauts_period_s' in {cfg} "
+                                  "(did you mean status_period_s?)")
