@@ -35,11 +35,11 @@ SERVICE_CLI_MODULES = (
 )
 
 # The project's errors that mean "this input, file or setting is unusable": a message for the user,
-# not a bug. Named by dotted path, not imported, so ``cabbage --help`` loads no service module; a
-# subclass of one of these counts too (tests/cli/test_errors.py checks that every name resolves
-# and that every error class in services/ and shared/ is classified).
+# not a bug. Named by dotted path, not imported, so ``cabbage --help`` loads no service module (a
+# class can only have been raised once its module is loaded); a subclass of one of these counts
+# too. tests/cli/test_errors.py checks that every name resolves and that every error class in
+# services/ and shared/ is classified.
 USER_ERRORS = frozenset({
-    "services.calib.errors.CalibInputError",
     "services.camera.sources.SourceError",
     "services.detector.backends.BackendError",
     "services.detector.data.DatasetError",
@@ -77,13 +77,21 @@ class CommandError(ValueError):
     """A command's own arguments cannot be used (a bad combination, an unwritable output path)."""
 
 
-def _dotted(cls: type) -> str:
-    return f"{cls.__module__}.{cls.__qualname__}"
+def _loaded_user_errors() -> tuple[type, ...]:
+    """The classes of :data:`USER_ERRORS` whose modules are loaded (looked up by attribute, so an
+    alias such as an earlier name of a class counts)."""
+    found = []
+    for dotted in USER_ERRORS:
+        mod, _, name = dotted.rpartition(".")
+        cls = getattr(sys.modules.get(mod), name, None)
+        if isinstance(cls, type) and issubclass(cls, BaseException):
+            found.append(cls)
+    return tuple(found)
 
 
 def user_error_message(exc: BaseException) -> str | None:
     """The one-line message for a user error, or None when ``exc`` is not one (a bug)."""
-    if any(_dotted(c) in USER_ERRORS for c in type(exc).__mro__):
+    if isinstance(exc, _loaded_user_errors()):
         return " ".join(str(exc).split()) or type(exc).__name__
     # A settings class (CABBAGE_* environment, settings file) refusing a value: pydantic's
     # ValidationError, titled with the class. Other ValidationErrors are bugs in our own code.
