@@ -141,13 +141,19 @@ def _toposort(nodes: dict[str, Node], compose: Path) -> list[Node]:
 
 
 def localise(nodes: list[Node], hosts: set[str], port_map: dict[int, int] | None = None) -> list[Node]:
-    """Rewrite endpoints naming compose services to 127.0.0.1 (and mapped ports); python -> this python."""
+    """Rewrite endpoints naming compose services to 127.0.0.1 (and mapped ports); python -> this python.
+
+    Plain listen-on-all endpoints (``tcp/0.0.0.0:7447``) are narrowed to loopback too: on the robot's
+    own network only its services use them. A ``tls/`` door keeps the address the compose file gives:
+    it is the mutually authenticated one that exists for remote farms (``cabbage farm --connect
+    tls/robot1.local:7448``), and on loopback no farm could reach it.
+    """
     port_map = port_map or {}
 
     def fix(value: str) -> str:
         def sub(m: re.Match) -> str:
             proto, host, port = m.group(1), m.group(2), int(m.group(3))
-            if host in hosts or host in ("0.0.0.0", "localhost", "[::]"):
+            if host in hosts or host == "localhost" or (host in ("0.0.0.0", "[::]") and proto != "tls"):
                 host = "127.0.0.1"
             return f"{proto}/{host}:{port_map.get(port, port)}"
         return _ENDPOINT.sub(sub, value)

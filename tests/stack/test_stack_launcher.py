@@ -102,3 +102,22 @@ def test_launcher_runs_restarts_and_stops_the_graph(compose):
     text = out.getvalue()
     assert "hub  | " in text and "leaf | " in text
     assert "leaf | exited with code -9" in text
+
+
+def test_local_graph_keeps_the_farms_tls_door_open_and_narrows_plain_tcp(monkeypatch, tmp_path):
+    """`cabbage up` with the router's certificates: the farm must reach tls/<robot>:7448 from outside."""
+    import argparse
+
+    from services.stack.cli import DEFAULT_COMPOSE
+    from services.stack.graph import Node
+    from services.stack.run import local_graph
+
+    monkeypatch.setenv("CABBAGE_TLS_DIR", str(tmp_path))  # certificates present: the TLS door opens
+    monkeypatch.delenv("CABBAGE_ROUTER_LISTEN", raising=False)
+    nodes, _ = local_graph(argparse.Namespace(compose=DEFAULT_COMPOSE, only="router", env=[]), [])
+    assert nodes[0].env["CABBAGE_ZENOH_LISTEN"] == "tcp/127.0.0.1:7447,tls/0.0.0.0:7448"
+    # the door keeps its address when its port moves; a tls endpoint naming a compose service is local
+    moved = localise([Node("r", ["python", "--connect=tls/router:7448"], {"L": "tls/0.0.0.0:7448,tcp/0.0.0.0:7447"})],
+                     {"router"}, {7448: 17448, 7447: 17447})[0]
+    assert moved.env["L"] == "tls/0.0.0.0:17448,tcp/127.0.0.1:17447"
+    assert moved.command[1] == "--connect=tls/127.0.0.1:17448"
