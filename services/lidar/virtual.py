@@ -346,6 +346,10 @@ class VirtualMid40:
         ready_key = None  # (epoch, status, spherical, timestamp type) they were encoded under
         while not self._stop.is_set():
             if not self.streaming:
+                # a sensor that is not streaming measures nothing: it resumes from the moment it
+                # streams again, never with a burst of packets stamped while it was not
+                with self._lock:
+                    self._stream_epoch = None
                 self._stop.wait(0.01)
                 continue
             with self._lock:

@@ -307,3 +307,25 @@ def test_a_status_change_reaches_every_packet_stamped_after_it():
     assert len(after) >= 50
     assert all(k.status.field("dirty_warn") == 1 for k in after)
     assert any(k.status.field("dirty_warn") == 0 for k in pkts)  # the tap saw the stream before, too
+
+
+def test_after_standby_the_stream_resumes_from_now_without_a_backlog():
+    vcfg, dcfg = pair()
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        tap = _Tap(dev._data)
+        dev._data = tap
+        assert wait_for(lambda: len(rx.frames) >= 3, 5.0)
+        dev.standby = True  # for about 120 ms: a backlog a sender would still send, not skip
+        time.sleep(0.02)  # let a packet in flight go
+        t_off = dev.device_ns(time.monotonic_ns())
+        time.sleep(0.1)
+        t_on = dev.device_ns(time.monotonic_ns())
+        dev.standby = False
+        with tap.lock:
+            n_before = len(tap.sent)
+        assert wait_for(lambda: len(tap.sent) >= n_before + 50, 3.0)
+        with tap.lock:
+            stamps = np.array([p.decode_packet(b).timestamp_ns for b in tap.sent])
+    during = (stamps > t_off) & (stamps < t_on - 1_000_000)
+    assert not during.any(), f"{during.sum()} packets stamped while in standby"
+    assert (stamps >= t_on - 1_000_000).sum() >= 50
