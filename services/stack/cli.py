@@ -46,6 +46,9 @@ def register_cli(sub) -> None:
     _up_args(p)
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--no-restart", action="store_true", help="do not restart a service that exits")
+    p.add_argument("--max-restarts", type=int, default=5, metavar="N",
+                   help="give up on a service after N failed restarts in a row, each within 30 s of its start "
+                        "(-1: never; default: %(default)s); cabbage up then exits non-zero")
     p.set_defaults(func=_cmd_up)
 
     d = sub.add_parser("demo", help="the whole stack on the simulator; prints positions against ground truth",

@@ -3,7 +3,10 @@
 Each node is started with its compose environment over ours (``CABBAGE_*`` settings, endpoints
 rewritten to 127.0.0.1). Ctrl-C or SIGTERM stops them in reverse start order: SIGTERM first, SIGKILL
 after a grace period. A node that exits on its own is reported and, with ``restart=True``, started
-again after a back-off, as compose's ``restart: unless-stopped`` would.
+again after a back-off, as compose's ``restart: unless-stopped`` would, except that one failing over
+and over (``max_restarts`` non-zero exits in a row, each within ``stable_s`` of its start) is given
+up on rather than restarted for ever. :meth:`Launcher.failures` says which nodes ended in failure:
+given up on, exited non-zero and not restarted, or exited non-zero (or had to be killed) at stop.
 """
 
 from __future__ import annotations
@@ -34,16 +37,22 @@ class Proc:
     starts: int = 0
     exits: list[int] = field(default_factory=list)
     handled: int = 0  # start count whose exit has been reported
+    started_at: float = 0.0  # monotonic time of the latest start
+    failed_runs: int = 0  # non-zero exits in a row, each soon after its start
+    failure: str | None = None  # why this node ended in failure (see Launcher.failures)
 
 
 class Launcher:
     """Start, watch and stop the processes of a graph."""
 
     def __init__(self, nodes: list[Node], out: IO[str] | None = None, restart: bool = True,
-                 log_dir: Path | None = None, base_env: dict[str, str] | None = None):
+                 log_dir: Path | None = None, base_env: dict[str, str] | None = None,
+                 max_restarts: int | None = 5, stable_s: float = 30.0):
         self.nodes = nodes
         self.out = out or sys.stdout
         self.restart = restart
+        self.max_restarts = max_restarts  # None: restart for ever, as compose does
+        self.stable_s = stable_s
         self.log_dir = log_dir
         self.base_env = dict(os.environ if base_env is None else base_env)
         self.procs: dict[str, Proc] = {n.name: Proc(n) for n in nodes}
@@ -79,6 +88,7 @@ class Launcher:
         p.popen = subprocess.Popen(p.node.command, cwd=REPO, env=env, stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, start_new_session=True)
         p.starts += 1
+        p.started_at = time.monotonic()
         sink = open(self.log_dir / f"{name}.log", "ab") if self.log_dir else None
         threading.Thread(target=self._pump, args=(name, p.popen.stdout, sink), daemon=True,
                          name=f"log-{name}").start()
@@ -104,13 +114,27 @@ class Launcher:
                 rc = p.popen.returncode
                 p.exits.append(rc)
                 self._emit(name, f"exited with code {rc}")
-                if self.restart and not self._stop.is_set():
-                    delay = min(backoff.get(name, 0.1) * 2, 10.0)  # 0.2 s, 0.4 s, ... as compose restarts at once
-                    backoff[name] = delay
-                    self._emit(name, f"restarting in {delay:.1f} s")
-                    if self._stop.wait(delay):
-                        return
-                    self.start_node(name)
+                if self._stop.is_set():
+                    continue  # stop() judges the exit codes
+                if time.monotonic() - p.started_at >= self.stable_s:
+                    p.failed_runs = 0  # it ran a good while: a fresh fault, not a crash loop
+                    backoff.pop(name, None)
+                p.failed_runs = p.failed_runs + 1 if rc != 0 else 0
+                if not self.restart:
+                    if rc != 0:
+                        p.failure = f"exited with code {rc} (not restarted)"
+                    continue
+                if self.max_restarts is not None and p.failed_runs > self.max_restarts:
+                    p.failure = f"gave up after {self.max_restarts} restarts (last exit code {rc})"
+                    self._emit(name, p.failure)
+                    log.error("%s: %s", name, p.failure)
+                    continue
+                delay = min(backoff.get(name, 0.1) * 2, 10.0)  # 0.2 s, 0.4 s, ... as compose restarts at once
+                backoff[name] = delay
+                self._emit(name, f"restarting in {delay:.1f} s")
+                if self._stop.wait(delay):
+                    return
+                self.start_node(name)
 
     def alive(self) -> dict[str, bool]:
         return {n: p.popen is not None and p.popen.poll() is None for n, p in self.procs.items()}
@@ -125,23 +149,36 @@ class Launcher:
         """Stop every process (reverse start order); returns their exit codes."""
         self._stop.set()
         order = [self.procs[n.name] for n in reversed(self.nodes)]
+        running = set()
         for p in order:
             if p.popen is not None and p.popen.poll() is None:
+                running.add(p.node.name)
                 p.popen.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace
         codes: dict[str, int | None] = {}
         for p in order:
             if p.popen is None:
                 continue
+            name = p.node.name
             try:
-                codes[p.node.name] = p.popen.wait(max(0.0, deadline - time.monotonic()))
+                codes[name] = p.popen.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self._emit(p.node.name, f"did not stop within {grace:.0f} s: killed")
+                self._emit(name, f"did not stop within {grace:.0f} s: killed")
                 p.popen.kill()
-                codes[p.node.name] = p.popen.wait()
+                codes[name] = p.popen.wait()
+                p.failure = p.failure or f"did not stop within {grace:.0f} s: killed"
+            rc = codes[name]
+            # a process without a SIGTERM handler ends with -SIGTERM: that is a clean stop too
+            if p.failure is None and rc not in (0, -signal.SIGTERM):
+                p.failure = (f"exited with code {rc} at stop" if name in running
+                             else f"exited with code {rc} and was down at stop")
         if self._watcher is not None:
             self._watcher.join(1.0)
         return codes
+
+    def failures(self) -> dict[str, str]:
+        """The nodes that ended in failure, each with why (empty when all ended well)."""
+        return {name: p.failure for name, p in self.procs.items() if p.failure}
 
     def __enter__(self) -> Launcher:
         self.start()

@@ -45,6 +45,8 @@ def local_graph(args, profiles: list[str]):
 
 
 def run_up(args) -> int:
+    """``cabbage up``: 0 when every service ended well, 1 when one ended in failure (the log says
+    which and why), 2 when the graph cannot be built."""
     try:
         nodes, port_map = local_graph(args, args.profile)
     except GraphError as exc:
@@ -58,7 +60,8 @@ def run_up(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs)
+    launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs,
+                        max_restarts=None if args.max_restarts < 0 else args.max_restarts)
     launcher.start()
     t0 = time.monotonic()
     try:
@@ -66,8 +69,11 @@ def run_up(args) -> int:
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
     finally:
-        codes = launcher.stop()
-    bad = {n: c for n, c in codes.items() if c not in (0, -15, None)}
-    for n, c in bad.items():
-        log.warning("%s exited with %s", n, c)
+        launcher.stop()
+    failed = launcher.failures()
+    for name, why in failed.items():
+        log.error("%s %s", name, why)
+    if failed:
+        log.error("%d of %d services ended in failure: %s", len(failed), len(nodes), ", ".join(failed))
+        return 1
     return 0

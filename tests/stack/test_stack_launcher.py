@@ -121,3 +121,75 @@ def test_local_graph_keeps_the_farms_tls_door_open_and_narrows_plain_tcp(monkeyp
                      {"router"}, {7448: 17448, 7447: 17447})[0]
     assert moved.env["L"] == "tls/0.0.0.0:17448,tcp/127.0.0.1:17447"
     assert moved.command[1] == "--connect=tls/127.0.0.1:17448"
+
+
+def _py(code: str) -> list[str]:
+    return [sys.executable, "-c", code]
+
+
+def test_launcher_reports_which_services_ended_in_failure():
+    from services.stack.graph import Node
+
+    nodes = [
+        Node("crashloop", _py("import sys; sys.exit(3)"), {}),
+        Node("fine", _py("import time; time.sleep(60)"), {}),
+        Node("badstop", _py("import signal, sys, time\n"
+                            "signal.signal(signal.SIGTERM, lambda *_: sys.exit(5))\nprint('up', flush=True)\n"
+                            "time.sleep(60)"), {}),
+    ]
+    out = io.StringIO()
+    launcher = Launcher(nodes, out=out, restart=True, max_restarts=2)
+    launcher.start()
+    try:
+        assert wait_for(lambda: "crashloop" in launcher.failures(), 15), out.getvalue()
+        assert launcher.procs["crashloop"].starts == 3  # the first run and 2 restarts
+        assert wait_for(lambda: "badstop   | up" in out.getvalue(), 10), out.getvalue()
+    finally:
+        launcher.stop()
+    assert launcher.failures() == {"crashloop": "gave up after 2 restarts (last exit code 3)",
+                                   "badstop": "exited with code 5 at stop"}
+    assert "crashloop | gave up after 2 restarts (last exit code 3)" in out.getvalue()
+
+
+def test_without_restart_a_non_zero_exit_is_a_failure_and_a_zero_exit_is_not():
+    from services.stack.graph import Node
+
+    nodes = [Node("done", _py("pass"), {}), Node("broken", _py("import sys; sys.exit(4)"), {})]
+    launcher = Launcher(nodes, out=io.StringIO(), restart=False)
+    launcher.start()
+    try:
+        assert wait_for(lambda: all(p.exits for p in launcher.procs.values()), 10)
+    finally:
+        launcher.stop()
+    assert launcher.failures() == {"broken": "exited with code 4 (not restarted)"}
+    assert all(p.starts == 1 for p in launcher.procs.values())
+
+
+def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
+    import subprocess
+
+    from shared.testing import REPO
+
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(textwrap.dedent("""
+        services:
+          ok:
+            command: ["python", "-c", "import time; time.sleep(60)"]
+          broken:
+            command: ["python", "-c", "import sys; sys.exit(7)"]
+    """))
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose), "--duration", "1.5",
+                          "--no-restart"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                         capture_output=True, text=True, timeout=60, check=False)
+    text = out.stdout + out.stderr
+    assert out.returncode == 1, text
+    assert "broken exited with code 7 (not restarted)" in text and "1 of 2 services ended in failure: broken" in text
+    compose.write_text(textwrap.dedent("""
+        services:
+          ok:
+            command: ["python", "-c", "import time; time.sleep(60)"]
+    """))
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose), "--duration", "1"],
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr  # stopped by SIGTERM without a handler: a clean stop
