@@ -201,8 +201,11 @@ services:
     environment:
       CABBAGE_CAMERA_INFO: ${CABBAGE_CALIB:-deploy/calib}/camera_info.yaml
       CABBAGE_EXTRINSIC: ${CABBAGE_CALIB:-deploy/calib}/extrinsic.yaml
+    # CABBAGE_CALIB: this robot's calibration folder as an absolute path (unset: deploy/calib). It is
+    # mounted at the same path in the container, so the two file paths above hold there and for
+    # `cabbage up` alike.
     volumes:
-      - ./${CABBAGE_CALIB:-deploy/calib}:/app/${CABBAGE_CALIB:-deploy/calib}:ro
+      - ${CABBAGE_CALIB:-./deploy/calib}:${CABBAGE_CALIB:-/app/deploy/calib}:ro
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "fusion"]
