@@ -301,24 +301,17 @@ def fuse_paper(
     p = pts.astype(np.float64, copy=False) - origin
     rng = np.linalg.norm(p, axis=1)
     valid = rng > 0
-    cosang = (p @ r.T) / np.where(valid, rng, 1.0)[:, None]  # (N, B)
-    in_cone = (cosang >= np.cos(np.radians(config.cone_deg))) & valid[:, None]
     res.stats.points_projected = int(valid.sum())
-    # 4. mean +- 1 sigma of the kept ranges (population sigma, as numpy's default). Two passes
-    # (deviations from the mean), not E[r^2] - E[r]^2, which cancels to 0 when the spread is tiny
-    # against the range and would then drop every point.
-    w = in_cone.astype(np.float64)
-    n1 = w.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean1 = (rng @ w) / n1
-        dev = np.abs(rng[:, None] - mean1[None, :])  # (N, B)
-        std1 = np.sqrt(((dev * dev) * w).sum(axis=0) / n1)
-    keep = in_cone & (dev <= std1[None, :])
-    w2 = keep.astype(np.float64)
-    n2 = w2.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        d = (rng @ w2) / n2
-        var2 = (np.square(rng[:, None] - d[None, :]) * w2).sum(axis=0) / n2
+    inv_rng = 1.0 / np.where(valid, rng, 1.0)
+    # Steps 3-6 work on (N, boxes) arrays; boxes go in chunks so that those stay near 2 M
+    # values (an accumulated 100k-point cloud with 30 boxes would otherwise take ~150 MB).
+    step = max(1, (2_000_000 // max(len(p), 1)))
+    d = np.empty(len(live))
+    var2 = np.empty(len(live))
+    n2 = np.empty(len(live))
+    for c0 in range(0, len(live), step):
+        d[c0:c0 + step], var2[c0:c0 + step], n2[c0:c0 + step] = _paper_ranges(
+            p, rng, inv_rng, valid, r[c0:c0 + step], config.cone_deg)
     # 5. fewer than min_points: no position
     good = n2 >= config.min_points
     # 6. position = mean range times the direction
@@ -337,6 +330,29 @@ def fuse_paper(
     for i, g in zip(live.tolist(), good.tolist()):
         res.status[i] = STATUS_OK if g else STATUS_NO_RANGE
     return _finish_stats(res)
+
+
+def _paper_ranges(p, rng, inv_rng, valid, r, cone_deg):
+    """Steps 3 and 4 of the paper for boxes with directions r (b, 3): mean range, variance and
+    count of the points kept, each (b,)."""
+    cosang = (p @ r.T) * inv_rng[:, None]  # (N, b)
+    in_cone = (cosang >= np.cos(np.radians(cone_deg))) & valid[:, None]
+    # 4. mean +- 1 sigma of the kept ranges (population sigma, as numpy's default). Two passes
+    # (deviations from the mean), not E[r^2] - E[r]^2, which cancels to 0 when the spread is tiny
+    # against the range and would then drop every point.
+    w = in_cone.astype(np.float64)
+    n1 = w.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean1 = (rng @ w) / n1
+        dev = np.abs(rng[:, None] - mean1[None, :])  # (N, B)
+        std1 = np.sqrt(((dev * dev) * w).sum(axis=0) / n1)
+    keep = in_cone & (dev <= std1[None, :])
+    w2 = keep.astype(np.float64)
+    n2 = w2.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = (rng @ w2) / n2
+        var2 = (np.square(rng[:, None] - d[None, :]) * w2).sum(axis=0) / n2
+    return d, var2, n2
 
 
 # --- our method --------------------------------------------------------------------------------

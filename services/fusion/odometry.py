@@ -240,13 +240,16 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
     # Points before the first sample or after the last are extrapolated by `poses_at` (along a
     # base of samples far enough apart), one rotation each: at most the few ms of points past the
     # newest odometry sample.
-    first_in = int(np.searchsorted(ts, t[0], side="left"))
-    end_in = int(np.searchsorted(ts, t[-1], side="right"))
-    outside = np.r_[0:first_in, end_in:len(ts)]
-    if len(outside):
+    first_in, end_in = 0, len(ts)
+    if ts[0] < t[0] or ts[-1] > t[-1]:
+        first_in = int(np.searchsorted(ts, t[0], side="left"))
+        end_in = int(np.searchsorted(ts, t[-1], side="right"))
+        outside = np.r_[0:first_in, end_in:len(ts)]
         R_o, p_o = buffer.poses_at(ts[outside])
         out[:, outside] = R_ref_T @ (np.einsum("mij,jm->im", R_o, X[:, outside]) + (p_o - T_ref[:3, 3]).T)
-    cut = np.clip(np.searchsorted(ts, t[1:-1], side="left"), first_in, end_in)  # first point of each later interval
+    cut = np.searchsorted(ts, t[1:-1], side="left")  # first point of each later interval
+    if first_in or end_in < len(ts):
+        cut = np.clip(cut, first_in, end_in)
     bounds = np.concatenate([[first_in], cut, [end_in]])
     for a in np.nonzero(bounds[1:] > bounds[:-1])[0]:
         lo, hi = bounds[a], bounds[a + 1]
