@@ -249,11 +249,12 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("compare", help="train or load models and write the paper's comparison table (Markdown)")
     p.add_argument("--models", nargs="+", required=True, help="checkpoints and/or model names to train")
-    p.add_argument("--out", default="runs/compare")
+    p.add_argument("--out", default="runs/compare", help="folder for the runs of named models (default: %(default)s)")
     p.add_argument("--markdown", default=None, help="also write the table to this file")
     p.add_argument("--reuse", action="store_true", help="reuse <out>/<name>/weights/best.pt when present")
-    p.add_argument("--latency-repeats", type=int, default=20)
-    p.add_argument("--latency-imgsz", type=int, default=640)
+    p.add_argument("--latency-repeats", type=int, default=20,
+                   help="timed forward passes per model (the median is reported; default: %(default)s)")
+    p.add_argument("--latency-imgsz", type=int, default=640, help="image size of the latency runs (default: %(default)s)")
     _add_train_args(p)
     p.set_defaults(func=_cmd_compare)
 
@@ -281,12 +282,12 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p = bench_sub.add_parser("detector", help="YOLOv8n vs SCEW-YOLOv8 latency at 640, torch and ONNX Runtime")
-    p.add_argument("--imgsz", type=int, default=640)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--imgsz", type=int, default=640, help="input size (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads of torch and ONNX Runtime (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=30, help="timed runs per model and runtime (median)")
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--nc", type=int, default=1)
-    p.add_argument("--no-onnx", action="store_true")
+    p.add_argument("--warmup", type=int, default=3, help="untimed runs first (default: %(default)s)")
+    p.add_argument("--nc", type=int, default=1, help="classes of the benchmarked models (default: %(default)s)")
+    p.add_argument("--no-onnx", action="store_true", help="torch only, no ONNX export and ONNX Runtime")
     p.add_argument("--unfused", action="store_true", help="also time the unfused (training-form) models, torch and ONNX")
     p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
     p.add_argument("--sites", action="store_true", help="with --flops-only: cost of each module at each site")

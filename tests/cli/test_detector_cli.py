@@ -1,5 +1,5 @@
-"""``cabbage export`` and ``cabbage predict`` defaults and inputs; ``--help`` of the commands that
-had options without a word of help."""
+"""``cabbage export`` and ``cabbage predict`` defaults and inputs; every option of every command
+says in ``--help`` what it does."""
 
 from __future__ import annotations
 
@@ -110,11 +110,19 @@ def _subparser(parser: argparse.ArgumentParser, *path: str) -> argparse.Argument
     return parser
 
 
-@pytest.mark.parametrize("path", [("val",), ("export",), ("predict",), ("bench", "sim"), ("lidar", "record")])
-def test_every_option_says_what_it_does(path):
-    parser = _subparser(cli.build_parser(), *path)
-    bare = [a.dest for a in parser._actions if not a.help]
-    assert not bare, f"cabbage {' '.join(path)}: options without help: {bare}"
+def _commands(parser: argparse.ArgumentParser, path=()):
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                yield from _commands(child, (*path, name))
+
+
+def test_every_option_says_what_it_does():
+    bare = [f"cabbage {' '.join(path)} {a.option_strings[0] if a.option_strings else a.dest}"
+            for path, parser in _commands(cli.build_parser()) for a in parser._actions
+            if not a.help and not isinstance(a, argparse._SubParsersAction)]
+    assert not bare, f"options without help: {bare}"
 
 
 @pytest.mark.parametrize("path, dest", [(("train",), "model"), (("status",), "timeout"), (("val",), "batch"),
