@@ -15,7 +15,7 @@ from shared.cli import CommandError
 log = logging.getLogger(__name__)
 
 # What ``train --model`` builds (services.detector.train.model_config_for); the 16 ablation groups
-# are the paper's (tests/cli/test_errors.py checks the list against the model code).
+# are the paper's (tests/cli/test_detector_cli.py checks the list against the model code).
 MODEL_NAMES = ("yolov8n", "scew", *(f"ablation-{g}" for g in range(1, 17)))
 
 
@@ -161,11 +161,13 @@ def _predict_jobs(sources: list[str], out: Path) -> tuple[list[tuple[Path, Path]
 
     jobs: dict[Path, Path] = {}
     missing = []
+    out_abs = out.resolve()
     for s in sources:
         p = Path(s)
         if p.is_dir():
+            # --out inside a source folder: the images of an earlier run are not inputs
             pairs = [(x, out / x.relative_to(p)) for x in sorted(p.rglob("*"))
-                     if x.suffix.lower() in IMG_SUFFIXES and x.is_file()]
+                     if x.suffix.lower() in IMG_SUFFIXES and x.is_file() and out_abs not in x.resolve().parents]
             if not pairs:
                 missing.append(f"{p} (no {'/'.join(IMG_SUFFIXES)} image in it)")
         elif p.exists():
@@ -212,7 +214,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
             name = be.names[c] if c < len(be.names) else str(c)
             cv2.rectangle(img, (x1, y1), (x2, y2), (0, 255, 0) if c == 0 else (0, 0, 255), 2)
             cv2.putText(img, f"{name} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
-        dst.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CommandError(f"--out {out}: cannot make {dst.parent} ({e.strerror})") from e
         if not cv2.imwrite(str(dst), img):
             raise CommandError(f"--out {out}: cannot write {dst}")
         print(f"{f}: {len(pred.scores)} objects")

@@ -64,6 +64,24 @@ def test_predict_keeps_sub_paths_apart(onnx_model, tmp_path, capsys):
     assert "wrote 2 annotated images" in capsys.readouterr().out
 
 
+def test_predict_leaves_out_an_earlier_runs_images_inside_the_source(onnx_model, tmp_path, capsys):
+    src = tmp_path / "src"
+    _img(src / "x.png")
+    out = src / "pred"
+    for _ in range(2):
+        assert cli.main(["predict", "--weights", str(onnx_model), str(src), "--out", str(out)]) == 0
+        assert "wrote 1 annotated images" in capsys.readouterr().out
+    assert sorted(p.relative_to(src).as_posix() for p in src.rglob("*.png")) == ["pred/x.png", "x.png"]
+
+
+def test_predict_names_an_out_it_cannot_make(onnx_model, tmp_path, capsys):
+    _img(tmp_path / "src" / "x.png")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert cli.main(["predict", "--weights", str(onnx_model), str(tmp_path / "src"), "--out", str(blocker / "o")]) == 2
+    assert capsys.readouterr().err.startswith(f"cabbage predict: error: --out {blocker / 'o'}: cannot make")
+
+
 def test_predict_refuses_two_inputs_for_one_output(onnx_model, tmp_path, capsys):
     a, b = tmp_path / "a" / "x.png", tmp_path / "b" / "x.png"
     _img(a), _img(b)
