@@ -4,6 +4,11 @@ files them in SQLite (:mod:`services.farm.store`) and shows a live summary.
 Thin shell: a Zenoh callback copies each sample into a bounded FIFO; one worker decodes and stores.
 A payload that does not decode, or arrives on a key that is not an objects key, is counted and
 logged with its key, and dropped; what was stored stays stored.
+
+A robot that is offline does not keep the farm from the others: each robot router has its own
+session (:class:`RobotLinks`); those not reachable at start are logged and tried again in the
+background, with back-off, and filed from as soon as they answer. The farm gives up only when it
+reaches none at start.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import signal
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +50,7 @@ class FarmOptions:
     key: str | None = None
     db: str = "farm.sqlite"
     queue: int = 1024  # received messages waiting for the database
+    retry_max_s: float = 30.0  # back-off cap between tries to reach a robot that is offline
 
 
 def zenoh_configs(opts: FarmOptions) -> list:
@@ -119,9 +126,11 @@ class Farm:
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="farm-store", daemon=True)
         self._subs: list[Any] = []
+        self._lock = threading.Lock()  # attach() may run on RobotLinks' retry thread
+        self._closed = False
 
-    def attach(self, session, selector: str | None = None) -> None:
-        """Subscribe ``session`` to ``selector`` (default: every robot's objects)."""
+    def attach(self, session, selector: str | None = None) -> bool:
+        """Subscribe ``session`` to ``selector`` (default: every robot's objects); False once closed."""
         selector = selector or keys.all_objects()
 
         def on_sample(sample) -> None:  # Zenoh thread: copy and queue, nothing else
@@ -130,10 +139,14 @@ class Farm:
             if not self.queue.put(raw):
                 self.stats.inc("dropped")
 
-        if not self._worker.is_alive():
-            self._worker.start()
-        self._subs.append(session.declare_subscriber(selector, on_sample))
+        with self._lock:
+            if self._closed:
+                return False
+            if not self._worker.is_alive():
+                self._worker.start()
+            self._subs.append(session.declare_subscriber(selector, on_sample))
         log.info("farm subscribed to %s", selector)
+        return True
 
     def handle(self, raw: Raw) -> None:
         """Decode and store one payload; never raises."""
@@ -164,16 +177,111 @@ class Farm:
                 self.handle(raw)
 
     def close(self) -> None:
-        for sub in self._subs:
+        with self._lock:
+            self._closed = True
+            subs, self._subs = self._subs, []
+        for sub in subs:
             sub.undeclare()
-        self._subs = []
         self._stop.set()
         self.queue.close()
         if self._worker.is_alive():
             self._worker.join(timeout=5.0)
 
 
-def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm"):
+class RobotLinks:
+    """The farm's sessions, one per robot router. :meth:`start` tries each router once and attaches
+    the farm to those that answer; the others are tried again on a background thread (back-off from
+    ``retry_s`` doubling to ``retry_max_s``) and attached when they answer. ``open_session`` is
+    ``zenoh.open`` (a parameter so that the retry logic can be driven without a network)."""
+
+    def __init__(self, confs: list, farm: Farm, retry_s: float = 1.0, retry_max_s: float = 30.0,
+                 open_session: Callable[[Any], Any] | None = None):
+        import zenoh
+
+        # a zenoh.Config is consumed by open: keep each as text to build a fresh one per try
+        self._texts = [str(c) for c in confs]
+        self.endpoints = [", ".join(json.loads(c.get_json("connect/endpoints"))) for c in confs]
+        self.farm = farm
+        self.retry_s, self.retry_max_s = retry_s, max(retry_s, retry_max_s)
+        self._open = open_session or zenoh.open
+        self._config = zenoh.Config.from_json5
+        self.sessions: dict[str, Any] = {}  # endpoint -> open session
+        self.errors: dict[str, str] = {}  # endpoint -> why the latest try failed
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def unreachable(self) -> list[str]:
+        with self._lock:
+            return [ep for ep in self.endpoints if ep not in self.sessions]
+
+    def _try(self, i: int) -> str | None:
+        """Open and attach robot ``i``; None on success, else why not."""
+        import zenoh
+
+        ep = self.endpoints[i]
+        try:
+            sess = self._open(self._config(self._texts[i]))
+        except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
+            self.errors[ep] = str(exc)
+            return str(exc)
+        self.errors.pop(ep, None)
+        with self._lock:
+            keep = not self._stop.is_set() and self.farm.attach(sess)
+            if keep:
+                self.sessions[ep] = sess
+        if not keep:  # the farm stopped while this session was opening
+            sess.close()
+        return None
+
+    def start(self) -> list[str]:
+        """Try every robot once; returns the endpoints reached. The rest are retried in the background."""
+        for i, ep in enumerate(self.endpoints):
+            why = self._try(i)
+            if why is not None:
+                log.warning("farm: cannot reach %s (%s); trying again in the background", ep, why)
+        reached = [ep for ep in self.endpoints if ep in self.sessions]
+        if len(reached) < len(self.endpoints):
+            self._thread = threading.Thread(target=self._retry, name="farm-retry", daemon=True)
+            self._thread.start()
+        return reached
+
+    def _retry(self) -> None:
+        delay = {i: self.retry_s for i in range(len(self.endpoints))}
+        due = {i: time.monotonic() + self.retry_s for i, ep in enumerate(self.endpoints) if ep not in self.sessions}
+        while due and not self._stop.wait(max(0.0, min(due.values()) - time.monotonic())):
+            now = time.monotonic()
+            for i in [i for i, t in due.items() if t <= now]:
+                if self._stop.is_set():
+                    return
+                why = self._try(i)
+                if why is None:
+                    del due[i]
+                    log.info("farm: reached %s", self.endpoints[i])
+                else:
+                    delay[i] = min(delay[i] * 2, self.retry_max_s)
+                    due[i] = time.monotonic() + delay[i]
+                    log.debug("farm: still cannot reach %s (%s); next try in %.0f s", self.endpoints[i], why,
+                              delay[i])
+
+    def stop_retrying(self) -> None:
+        """End the background tries (a try under way is closed when it returns)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+    def close(self) -> None:
+        """Stop retrying and close every session (after the farm has undeclared its subscribers)."""
+        self.stop_retrying()
+        with self._lock:
+            sessions, self.sessions = list(self.sessions.values()), {}
+        for sess in sessions:
+            sess.close()
+
+
+def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm",
+                  unreachable: list[str] | None = None):
     """A rich Table of what is stored, per robot camera, with the receive counters in the caption."""
     from rich.table import Table
 
@@ -195,13 +303,15 @@ def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm")
     classes = store.class_counts()
     if classes:
         parts.append("classes: " + ", ".join(f"{k} {v}" for k, v in classes.items()))
+    if unreachable:
+        parts.append("not reached yet: " + ", ".join(unreachable))
     t.caption = "; ".join(parts) or "nothing received yet"
     return t
 
 
 def run(opts: FarmOptions, duration: float | None = None, live: bool = True, refresh_s: float = 1.0) -> int:
-    """Run the farm until SIGINT/SIGTERM (or ``duration`` seconds); returns an exit code."""
-    import zenoh
+    """Run the farm until SIGINT/SIGTERM (or ``duration`` seconds); returns an exit code: 0, 2 for
+    bad options, 3 when no robot router could be reached at start."""
     from rich.console import Console
     from rich.live import Live
 
@@ -223,31 +333,30 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     with ExitStack() as stack:
         stack.enter_context(store)
         farm = Farm(store, opts.queue, stats)
-        sessions = []
-        for conf in confs:
-            endpoints = json.loads(conf.get_json("connect/endpoints"))
-            try:
-                sessions.append(zenoh.open(conf))
-            except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
-                for sess in sessions:
-                    sess.close()
-                print(f"farm: {BusError(f'cannot reach {endpoints}: {exc}')}")
-                return 3
-        for sess in sessions:
-            stack.callback(sess.close)
-        stack.callback(farm.close)  # first out: undeclare and file the rest while the sessions are open
-        for sess in sessions:
-            farm.attach(sess)
+        links = RobotLinks(confs, farm, retry_max_s=opts.retry_max_s)
+        # out in this order: no more tries, then undeclare and file the rest while the sessions are
+        # open, then the sessions
+        stack.callback(links.close)
+        stack.callback(farm.close)
+        stack.callback(links.stop_retrying)
+        if not links.start():
+            why = "; ".join(f"{ep}: {e}" for ep, e in links.errors.items())
+            print(f"farm: {BusError(f'cannot reach {links.endpoints}, no robot router answered ({why})')}")
+            return 3
         end = None if duration is None else time.monotonic() + duration
         if live and console.is_terminal:
-            with Live(summary_table(store, stats), console=console, refresh_per_second=4) as view:
+            with Live(summary_table(store, stats, unreachable=links.unreachable), console=console,
+                      refresh_per_second=4) as view:
                 while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
-                    view.update(summary_table(store, stats))
+                    view.update(summary_table(store, stats, unreachable=links.unreachable))
         else:
             while not stop.wait(refresh_s) and (end is None or time.monotonic() < end):
                 f, o = store.counts()
-                log.info("farm: %d frames, %d objects stored (%s)", f, o,
-                         ", ".join(f"{k}={v}" for k, v in sorted(stats.counters().items())))
+                missing = links.unreachable
+                log.info("farm: %d frames, %d objects stored (%s)%s", f, o,
+                         ", ".join(f"{k}={v}" for k, v in sorted(stats.counters().items())),
+                         f"; not reached yet: {', '.join(missing)}" if missing else "")
+        links.stop_retrying()
         farm.close()
-        console.print(summary_table(store, stats, title=f"cabbage farm: {opts.db}"))
+        console.print(summary_table(store, stats, title=f"cabbage farm: {opts.db}", unreachable=links.unreachable))
     return 0

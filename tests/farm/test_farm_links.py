@@ -1,0 +1,129 @@
+"""The farm and offline robots: it files from the robots it reaches, retries the others in the
+background, and gives up only when it reaches none at start."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+
+import pytest
+import zenoh
+
+from services.farm.service import Farm, FarmOptions, RobotLinks, zenoh_configs
+from services.farm.store import ObjectStore
+from shared import keys
+from shared.schemas import Objects
+from shared.service import wait_for
+from shared.testing import REPO, free_port
+from tests.router.helpers import RouterProc, make_certs, robot_client
+from tests.router.test_security import objects_msg
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    return make_certs(tmp_path_factory.mktemp("certs"))
+
+
+def _identity(certs) -> list[str]:
+    return ["--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key")]
+
+
+def _rows(db) -> list[tuple]:
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+            return con.execute("SELECT robot, sync_id FROM objects ORDER BY id").fetchall()
+    except sqlite3.OperationalError:  # not created yet
+        return []
+
+
+class _Session:
+    """Stands in for a Zenoh session in the retry-logic test: subscriptions only."""
+
+    closed = False
+
+    def declare_subscriber(self, selector, cb):
+        return type("Sub", (), {"undeclare": lambda self: None})()
+
+    def close(self):
+        self.closed = True
+
+
+def test_robot_links_retry_the_unreachable_with_back_off(tmp_path, certs):
+    confs = zenoh_configs(FarmOptions(connect=["tls/up:7448", "tls/later:7448"], ca=str(certs / "ca.pem"),
+                                      cert=str(certs / "farm.pem"), key=str(certs / "farm.key")))
+    tries: dict[str, int] = {"tls/up:7448": 0, "tls/later:7448": 0}
+    answered = threading.Event()
+
+    def open_session(conf):
+        import json
+
+        (ep,) = json.loads(conf.get_json("connect/endpoints"))
+        tries[ep] += 1
+        if ep == "tls/later:7448" and tries[ep] < 3:
+            raise zenoh.ZError("Unable to connect")
+        if ep == "tls/later:7448":
+            answered.set()
+        return _Session()
+
+    with ObjectStore(str(tmp_path / "f.sqlite")) as store:
+        farm = Farm(store)
+        links = RobotLinks(confs, farm, retry_s=0.05, retry_max_s=0.1, open_session=open_session)
+        assert links.start() == ["tls/up:7448"]
+        assert links.unreachable == ["tls/later:7448"] and "Unable to connect" in links.errors["tls/later:7448"]
+        assert answered.wait(5)
+        assert wait_for(lambda: not links.unreachable, 2)
+        assert tries == {"tls/up:7448": 1, "tls/later:7448": 3} and not links.errors
+        assert len(farm._subs) == 2  # the late robot was subscribed to as well
+        sessions = list(links.sessions.values())
+        farm.close()
+        links.close()
+    assert all(s.closed for s in sessions)
+
+
+def test_farm_keeps_filing_from_the_robot_that_is_up_and_picks_up_the_one_that_comes_back(tmp_path, certs):
+    up = RouterProc(tmp_path, certs, robot="r1")
+    later = RouterProc(tmp_path, certs, robot="r2")
+    farm = None
+    try:
+        assert up.wait_listening() and later.wait_listening(), up.text() + later.text()
+        later.stop()  # robot 2 is offline when the farm starts
+        db = tmp_path / "farm.sqlite"
+        log = tmp_path / "farm.log"
+        with open(log, "wb") as out:
+            farm = subprocess.Popen(
+                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{up.tls_port}",
+                 "--connect", f"tls/127.0.0.1:{later.tls_port}", *_identity(certs), "--db", str(db), "--no-live",
+                 "--refresh", "0.2", "--retry-max", "1"],
+                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+        with robot_client(up) as bus:
+            pub = bus.publisher(keys.objects("r1", "cam0"), Objects, qos="block")
+            assert wait_for(lambda: pub.put(objects_msg(1)) and any(r[0] == "r1" for r in _rows(db)), 20, 0.1), \
+                log.read_text()
+        assert farm.poll() is None, log.read_text()
+        assert f"cannot reach tls/127.0.0.1:{later.tls_port}" in log.read_text()
+        later.proc = later._spawn()  # robot 2 comes online on the same ports
+        assert later.wait_listening(), later.text()
+        with robot_client(later) as bus:
+            pub = bus.publisher(keys.objects("r2", "cam0"), Objects, qos="block")
+            assert wait_for(lambda: pub.put(objects_msg(2)) and any(r[0] == "r2" for r in _rows(db)), 20, 0.1), \
+                log.read_text()
+        assert f"reached tls/127.0.0.1:{later.tls_port}" in log.read_text()
+        farm.send_signal(signal.SIGTERM)
+        assert farm.wait(10) == 0, log.read_text()
+    finally:
+        if farm is not None and farm.poll() is None:
+            farm.kill()
+        up.stop()
+        later.stop()
+
+
+def test_farm_exits_3_when_no_robot_answers_at_start(tmp_path, certs):
+    dead = [f"tls/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"]
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "farm", "--connect", dead[0], "--connect", dead[1],
+                          *_identity(certs), "--db", str(tmp_path / "x.sqlite"), "--duration", "5", "--no-live"],
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert out.returncode == 3, out.stdout + out.stderr
+    assert f"cannot reach {dead}, no robot router answered" in out.stdout
