@@ -192,15 +192,16 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
             pass
     finally:
         svc._shutdown()
+        # a worker that died while stopping counts; one that outlived the join and then trips over
+        # the closed bus does not (it is still logged)
+        died = list(svc.failed_workers)
         if own:
             bus.close()
-        if svc.failed_workers:  # the traceback was logged when the worker died
-            svc.log.warning("%s/%s stopped because worker %s died", name, settings.instance,
-                            ", ".join(svc.failed_workers))
+        if died:  # the traceback was logged when the worker died
+            svc.log.warning("%s/%s stopped because worker %s died", name, settings.instance, ", ".join(died))
         else:
             svc.log.info("%s/%s stopped", name, settings.instance)
-    # a worker that died while stopping counts too
-    return EXIT_WORKER_DIED if svc.failed_workers else 0
+    return EXIT_WORKER_DIED if died else 0
 
 
 def setup_logging(level: str = "INFO") -> None:
