@@ -197,10 +197,12 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
         except Exception as exc:
             retry = (settings.zenoh_mode == "client" and "Unable to connect" in str(exc)
                      and time.monotonic() + delay < deadline and not (stop is not None and stop.is_set()))
+            where = (f"config file {settings.zenoh_config}" if settings.zenoh_config else
+                     f"mode {settings.zenoh_mode}, connect {settings.zenoh_connect}, listen {settings.zenoh_listen}")
             if not retry:
-                raise BusError(f"cannot open Zenoh session (mode {settings.zenoh_mode}, connect "
-                               f"{settings.zenoh_connect}, listen {settings.zenoh_listen}): {exc}") from exc
-            log.info("no router at %s yet; retrying in %.1f s", settings.zenoh_connect, delay)
+                raise BusError(f"cannot open Zenoh session ({where}): {exc}") from exc
+            log.info("no router at %s yet; retrying in %.1f s",
+                     settings.zenoh_config or settings.zenoh_connect, delay)
             if stop is not None:
                 stop.wait(delay)
             else:
