@@ -236,13 +236,15 @@ class RobotLinks:
         return None
 
     def start(self) -> list[str]:
-        """Try every robot once; returns the endpoints reached. The rest are retried in the background."""
-        for i, ep in enumerate(self.endpoints):
-            why = self._try(i)
-            if why is not None:
-                log.warning("farm: cannot reach %s (%s); trying again in the background", ep, why)
+        """Try every robot once; returns the endpoints reached. When some were, the rest are retried
+        in the background and logged; when none was, nothing is retried (the farm gives up)."""
+        for i in range(len(self.endpoints)):
+            self._try(i)
         reached = [ep for ep in self.endpoints if ep in self.sessions]
-        if len(reached) < len(self.endpoints):
+        if reached and len(reached) < len(self.endpoints):
+            for ep, why in self.errors.items():
+                log.warning("farm: cannot reach %s (%s); filing from %s meanwhile, trying again in the background",
+                            ep, why, ", ".join(reached))
             self._thread = threading.Thread(target=self._retry, name="farm-retry", daemon=True)
             self._thread.start()
         return reached
