@@ -106,13 +106,17 @@ class ServiceSettings(BusSettings):
         return name
 
 
-def load(cls: type[BaseSettings], config: str | None = None, **overrides: Any) -> BaseSettings:
+def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_others: bool = False,
+         **overrides: Any) -> BaseSettings:
     """Build settings of ``cls``: overrides (``--set``) > environment > YAML file (``config`` or
     CABBAGE_CONFIG) > defaults. Raises :class:`SettingsError` for an unknown key of the file or of
-    the overrides, with the nearest setting's name, and for an invalid value, naming its origin."""
+    the overrides, with the nearest setting's name, and for an invalid value, naming its origin.
+    ``file_may_hold_others``: the file is another service's (a tool reading only the bus
+    endpoints from it), so its other keys are not typos."""
     path = str(config) if config is not None else os.environ.get("CABBAGE_CONFIG") or None
     doc = _read_yaml(path) if path else {}
-    unknown = [f"unknown setting {k!r} in {path}{_hint(cls, k)}" for k in doc if k not in cls.model_fields]
+    unknown = [] if file_may_hold_others else [
+        f"unknown setting {k!r} in {path}{_hint(cls, k)}" for k in doc if k not in cls.model_fields]
     unknown += [f"unknown setting {k!r} given by --set{_hint(cls, k)}" for k in overrides if k not in cls.model_fields]
     if unknown:
         raise SettingsError("; ".join(unknown))

@@ -21,7 +21,9 @@ def _bus(args: argparse.Namespace):
     from shared.bus import ZenohBus
     from shared.settings import ServiceSettings, load
 
-    settings = load(ServiceSettings, config=args.config) if args.config else ServiceSettings()
+    # --config may be a service's own settings file: only its bus endpoints and robot are read
+    settings = load(ServiceSettings, config=args.config, file_may_hold_others=True) if args.config \
+        else ServiceSettings()
     robot = args.robot or settings.robot
     return ZenohBus.open(settings), robot
 

@@ -67,6 +67,16 @@ def test_a_typo_in_the_settings_file_or_in_set_is_refused_with_the_nearest_name(
         load(_Fusionish, zzz="3")
 
 
+def test_a_tool_reading_the_bus_endpoints_from_a_services_file_takes_its_other_keys(tmp_path):
+    """`cabbage calib --config fusion.yaml`: the fusion keys are not typos of ServiceSettings."""
+    cfg = tmp_path / "fusion.yaml"
+    cfg.write_text("robot: r7\naccumulate_frames: 3\n")
+    st = load(ServiceSettings, str(cfg), file_may_hold_others=True)
+    assert st.robot == "r7"
+    with pytest.raises(SettingsError, match="unknown setting 'accumulate_frames'"):
+        load(ServiceSettings, str(cfg))
+
+
 def test_a_typo_in_a_file_named_by_cabbage_config_is_refused_too(tmp_path, monkeypatch):
     cfg = tmp_path / "s.yaml"
     cfg.write_text("robto: r2\n")
