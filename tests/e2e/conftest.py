@@ -32,7 +32,10 @@ class Stack:
         self.launcher.start()
         self.bus = ZenohBus.open(client_settings(self.port, zenoh_open_timeout_s=60))
         self.robot = next(n.env["CABBAGE_ROBOT"] for n in self.nodes if "CABBAGE_ROBOT" in n.env)
-        self.observer = Observer(self.bus, self.robot)
+        # the scene the simulator plays, so the observer can also score fusion alone (against
+        # the ray through each detected box centre), as `cabbage demo` does
+        sim_url = next((n.env["CABBAGE_SIM_URL"] for n in self.nodes if n.env.get("CABBAGE_SIM_URL")), None)
+        self.observer = Observer(self.bus, self.robot, sim_url=sim_url)
         self.tmp = tmp
 
     def logs(self) -> str:

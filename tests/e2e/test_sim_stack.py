@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -16,11 +17,32 @@ from shared.service import wait_for
 pytestmark = pytest.mark.e2e
 
 
-def _window(stack, seconds: float):
+@dataclass
+class Window:
+    """What the observer saw during one window of the running stack."""
+
+    rate: float  # Objects messages per second
+    lat: np.ndarray  # end-to-end latency, ms
+    errs: np.ndarray  # |position - truth| of the matched located objects, mm
+    fusion_alone: np.ndarray  # |position - the ray through the detected box centre's hit|, mm
+    unmatched: int  # located objects more than the observer's gate (50 mm) from every plant
+
+    def report(self) -> str:
+        def pct(a, q):
+            return np.percentile(a, q) if a.size else float("nan")
+
+        share = self.unmatched / max(self.unmatched + self.errs.size, 1)
+        return (f"rate {self.rate:.1f} Hz, latency p50 {pct(self.lat, 50):.0f} ms p99 {pct(self.lat, 99):.0f} ms, "
+                f"{self.errs.size} located and matched, {self.unmatched} unmatched ({share:.0%}), |err| p50 "
+                f"{pct(self.errs, 50):.1f} mm p95 {pct(self.errs, 95):.1f} mm (against the ray through the detected "
+                f"box centre: p50 {pct(self.fusion_alone, 50):.1f} p95 {pct(self.fusion_alone, 95):.1f} mm)")
+
+
+def _window(stack, seconds: float) -> Window:
     obs = stack.observer
     obs.score()
     with obs._lock:
-        n_lat, n_t, n_f = len(obs.latency_ms), len(obs.frame_times), len(obs.fusion_err_mm)
+        n_lat, n_t, n_f, n_u = len(obs.latency_ms), len(obs.frame_times), len(obs.fusion_err_mm), obs.unmatched
     errs0 = {pid: len(sc.measured) for pid, sc in obs.plants.items()}
     time.sleep(seconds)
     obs.score()
@@ -28,21 +50,11 @@ def _window(stack, seconds: float):
         lat = np.array(obs.latency_ms[n_lat:])
         times = np.array(obs.frame_times[n_t:])
         fusion_alone = np.linalg.norm(np.array(obs.fusion_err_mm[n_f:]).reshape(-1, 3), axis=1)
+        unmatched = obs.unmatched - n_u
     errs = [np.linalg.norm(sc.errors_mm()[errs0.get(pid, 0):], axis=1) for pid, sc in obs.plants.items()]
     errs = np.concatenate([e for e in errs if e.size]) if errs else np.zeros(0)
     rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
-    return rate, lat, errs, fusion_alone
-
-
-def _report(rate, lat, errs, fa) -> str:
-    """One line: rate, latency, |err| against the truth, and against the ray through the detected
-    box centre (fusion alone: the difference is what the detector's box centres add)."""
-    def pct(a, q):
-        return np.percentile(a, q) if a.size else float("nan")
-
-    return (f"rate {rate:.1f} Hz, latency p50 {pct(lat, 50):.0f} ms p99 {pct(lat, 99):.0f} ms, {errs.size} located, "
-            f"|err| p50 {pct(errs, 50):.1f} mm p95 {pct(errs, 95):.1f} mm (against the ray through the detected box "
-            f"centre: p50 {pct(fa, 50):.1f} p95 {pct(fa, 95):.1f} mm)")
+    return Window(rate, lat, errs, fusion_alone, unmatched)
 
 
 def test_objects_flow_and_land_on_the_plants(stack):
@@ -51,35 +63,43 @@ def test_objects_flow_and_land_on_the_plants(stack):
     The bounds catch wiring faults (a wrong frame, calibration, clock or scale puts objects 100 mm
     and more off, or stops them); the issue's targets are checked by the slow test below.
     """
-    rate, lat, errs, fa = _window(stack, 10.0)
-    report = _report(rate, lat, errs, fa)
+    w = _window(stack, 10.0)
+    report = w.report()
     print(report)
-    assert errs.size > 20, report + "\n" + stack.logs()
-    assert rate >= 3.0, report
-    assert np.median(errs) <= 30.0, report
-    assert lat.size and np.percentile(lat, 50) <= 1000.0, report
+    assert w.errs.size > 20, report + "\n" + stack.logs()
+    # Most located objects land on a plant (the demo: about 10 % do not, boxes whose centre ray
+    # meets soil or a neighbour), and those that do are centimetre-close (the demo: p50 10 mm):
+    # a frame, calibration or clock fault moves them 100 mm and more, out of the 50 mm gate.
+    assert w.unmatched <= 0.25 * (w.unmatched + w.errs.size), report
+    assert np.median(w.errs) <= 20.0, report
+    # the rate and latency bounds are loose: CI machines are slower and busier than the robot
+    assert w.rate >= 3.0, report
+    assert w.lat.size and np.percentile(w.lat, 50) <= 1000.0, report
 
 
 @pytest.mark.slow
 def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
     """The issue's rate and latency targets: >= 9 Hz, cloud frame end -> objects p99 <= 200 ms."""
-    rate, lat, errs, fa = _window(stack, 15.0)
-    report = _report(rate, lat, errs, fa)
+    w = _window(stack, 15.0)
+    report = w.report()
     print(report)
-    assert errs.size > 20, report + "\n" + stack.logs()
-    assert rate >= 9.0, report
-    assert np.percentile(lat, 99) <= 200.0, report
+    assert w.errs.size > 20, report + "\n" + stack.logs()
+    assert w.rate >= 9.0, report
+    assert np.percentile(w.lat, 99) <= 200.0, report
 
 
 @pytest.mark.slow
 def test_positions_within_10_mm_of_truth(stack):
     """The issue's accuracy target, read strictly: 95 % of the located plants within 10 mm of the
-    simulator's ray-hit truth (objects more than 50 mm from every plant are not matched)."""
-    rate, lat, errs, fa = _window(stack, 15.0)
-    report = _report(rate, lat, errs, fa)
+    simulator's ray-hit truth (objects more than 50 mm from every plant are not matched; the report
+    counts them). Not met: a run gives p95 about 36 mm, p50 about 10 mm; with the simulator's own
+    boxes and no range noise fusion is still p95 33 mm on these leafy plants (docs/fusion.md, "On
+    the field, while driving"). Kept as the target, outside the default run."""
+    w = _window(stack, 15.0)
+    report = w.report()
     print(report)
-    assert errs.size > 20, report + "\n" + stack.logs()
-    assert np.percentile(errs, 95) <= 10.0, report
+    assert w.errs.size > 20, report + "\n" + stack.logs()
+    assert np.percentile(w.errs, 95) <= 10.0, report
 
 
 def test_detector_killed_resumes_within_5_s_and_nothing_else_restarts(stack):
