@@ -69,7 +69,7 @@ def test_folder_to_jpeg_images_with_offset_and_sequence(folder):
     assert "encode" in lat and "capture_to_publish" in lat
     # stamps keep the 50 fps pacing (20 ms) after the constant offset
     gaps = np.diff([m.header.stamp_ns for m in imgs]) / 1e6
-    assert np.all(gaps > 15)
+    assert np.all(gaps > 15) and 18 <= np.median(gaps) <= 25, gaps
 
 
 def test_make_image_applies_offset_and_raw_encoding():

@@ -84,8 +84,7 @@ def test_the_validator_rejects_a_broken_compose_file():
 def test_every_service_setting_is_a_real_field_with_a_valid_value(name, monkeypatch):
     spec = _services()[name]
     module = _module(spec)
-    if importlib.util.find_spec(f"{module}.__main__") is None:
-        pytest.skip(f"{module} has no __main__ yet: its settings cannot be checked")
+    assert importlib.util.find_spec(f"{module}.__main__") is not None, f"{name}: {module} has no __main__"
     cls = _settings_class(module)
     env = _env_of(spec)
     fields = {f"CABBAGE_{f.upper()}" for f in cls.model_fields}
@@ -147,7 +146,7 @@ def test_network_layout_keeps_plain_tcp_on_the_robot():
 
 def test_the_stack_launcher_reads_the_same_graph():
     """`cabbage up` (services/stack) loads this file: every node keeps its command and settings."""
-    graph = pytest.importorskip("services.stack.graph", reason="services.stack is not there yet")
+    from services.stack import graph
     nodes = {n.name: n for n in graph.load_graph(COMPOSE, ["sim"], env={})}
     assert sorted(nodes) == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim",
                              "sync"]

@@ -151,10 +151,8 @@ def box_iou(a, b):
     return inter / (area(a)[:, None] + area(b)[None] - inter)
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS["onnx"].is_file(),
-                    reason=f"the shipped weights {DEFAULT_WEIGHTS['onnx'].name} are not in the repo yet "
-                           "(trained by `cabbage train` on `cabbage sim dataset`, see services/detector/weights/)")
 def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_path):
+    assert DEFAULT_WEIGHTS["onnx"].is_file(), f"the shipped weights {DEFAULT_WEIGHTS['onnx']} are missing"
     from services.sim.sim import FieldSim, labelled_boxes
 
     port = free_port()

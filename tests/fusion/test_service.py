@@ -241,6 +241,7 @@ def test_fusion_process_over_real_zenoh(calib, tmp_path):
             proc.kill()
     assert sorted(o.header.sync_id for o in got) == list(range(5))
     for msg in got:
+        assert len(msg.objects) == len(targets) == msg.n_detections
         for obj, tg in zip(msg.objects, targets):
             assert obj.status == "ok"
             assert np.linalg.norm(np.array(obj.position_lidar) - tg.truth_lidar) < 0.02

@@ -148,7 +148,7 @@ def test_realtime_replay_is_paced(tmp_path):
     t0 = time.monotonic()
     n = sum(1 for _ in LvxSource(path, realtime=True).packets())
     elapsed = time.monotonic() - t0
-    assert n == 200 and 0.18 <= elapsed < 1.0  # 200 packets of 1 ms
+    assert n == 200 and 0.18 <= elapsed < 0.6  # 200 packets of 1 ms
 
 
 def test_loop_keeps_device_time_increasing(tmp_path):

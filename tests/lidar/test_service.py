@@ -81,7 +81,9 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
             s1.undeclare()
             s2.undeclare()
             truth = [abs(c.header.stamp_ns - dev.true_host_ns(c.device_stamp_ns)) for c in got[-5:]]
-        assert max(truth) < 3_000_000, truth
+        # A frame's stamp is its first point's host instant: the clock model takes each packet's
+        # 1 ms of measuring off its arrival; without that the stamps would run ~0.9 ms late.
+        assert max(truth) < 3_000_000 and np.median(truth) < 600_000, truth
         assert all(c.packets_lost == 0 for c in got[2:])
         assert len(got[-1]) > 5000
         assert clocks and clocks[-1].mode == "boot" and clocks[-1].samples > 300

@@ -48,7 +48,9 @@ def test_the_deployed_router_config_passes_its_checks(certs, tmp_path):
 
 def test_without_a_tls_endpoint_no_certificate_is_needed(tmp_path):
     """What a local run without certificates (CABBAGE_ZENOH_LISTEN=tcp/...) relies on."""
-    load_router_config(DEPLOY / "zenoh" / "router.json5", ["tcp/127.0.0.1:0"], str(tmp_path / "none"))
+    conf = load_router_config(DEPLOY / "zenoh" / "router.json5", ["tcp/127.0.0.1:0"], str(tmp_path / "none"))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("mode")) == "router"
 
 
 def test_missing_certificates_are_named(tmp_path):
