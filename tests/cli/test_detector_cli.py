@@ -14,15 +14,9 @@ from shared import cli
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    import torch
+    from tests.detector.helpers import tiny_checkpoint
 
-    from services.detector.model.yolo import build_model, yolov8n_config
-    from services.detector.train import save_checkpoint
-
-    torch.manual_seed(0)
-    p = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_checkpoint(p, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 96})
-    return p
+    return tiny_checkpoint(tmp_path_factory.mktemp("ck") / "tiny.pt", imgsz=96)
 
 
 @pytest.fixture(scope="module")

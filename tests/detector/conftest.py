@@ -49,12 +49,6 @@ def tiny_data(tmp_path):
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory):
     """An untrained YOLOv8n checkpoint: real weights file, real inference, meaningless boxes."""
-    import torch
+    from tests.detector.helpers import tiny_checkpoint
 
-    from services.detector.model.yolo import build_model, yolov8n_config
-    from services.detector.train import save_checkpoint
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
-    save_checkpoint(path, build_model(yolov8n_config(1, ("cabbage",))), train_config={"imgsz": 64})
-    return path
+    return tiny_checkpoint(tmp_path_factory.mktemp("weights") / "tiny.pt", imgsz=64)

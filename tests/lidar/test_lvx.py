@@ -20,6 +20,16 @@ def packets(n, t0=2_000_000_000, seed=0):
     return out
 
 
+
+def recording(path, n: int):
+    """An LVX file of one device holding ``n`` packets of ``packets(n)``; returns (path, packets)."""
+    pk = packets(n)
+    with LvxWriter(path, [LvxDevice("X")]) as w:
+        for raw in pk:
+            w.write(raw)
+    return path, pk
+
+
 def test_write_and_read_back(tmp_path):
     path = tmp_path / "a.lvx"
     pk = packets(230)
@@ -81,11 +91,7 @@ def test_bad_files_named(tmp_path, patch, reason):
 
 
 def test_unknown_data_type_package_is_counted_and_skipped(tmp_path):
-    path = tmp_path / "u.lvx"
-    pk = packets(120)
-    with LvxWriter(path, [LvxDevice("X")]) as w:
-        for raw in pk:
-            w.write(raw)
+    path, _ = recording(tmp_path / "u.lvx", 120)
     data = bytearray(path.read_bytes())
     # corrupt the data type of the 3rd package of the first frame
     first_pkg = 88 + 24
@@ -98,11 +104,7 @@ def test_unknown_data_type_package_is_counted_and_skipped(tmp_path):
 
 
 def test_a_recording_cut_short_is_replayed_up_to_the_break(tmp_path):
-    path = tmp_path / "full.lvx"
-    pk = packets(230)
-    with LvxWriter(path, [LvxDevice("X")]) as w:
-        for raw in pk:
-            w.write(raw)
+    path, pk = recording(tmp_path / "full.lvx", 230)
     cut = tmp_path / "cut.lvx"
     frame2 = 88 + 2 * (24 + 50 * 1319)
     cut.write_bytes(path.read_bytes()[:frame2 + 24 + 7 * 1319 + 500])  # 7.4 packages into frame 2
@@ -127,10 +129,7 @@ def test_a_recording_cut_short_is_replayed_up_to_the_break(tmp_path):
 
 
 def test_fast_replay_feeds_pipeline(tmp_path):
-    path = tmp_path / "r.lvx"
-    with LvxWriter(path, [LvxDevice("X")]) as w:
-        for raw in packets(500):
-            w.write(raw)
+    path, _ = recording(tmp_path / "r.lvx", 500)
     pipe = LidarPipeline()
     frames = []
     for raw, host in LvxSource(path, realtime=False).packets():
@@ -141,10 +140,7 @@ def test_fast_replay_feeds_pipeline(tmp_path):
 
 
 def test_realtime_replay_is_paced(tmp_path):
-    path = tmp_path / "rt.lvx"
-    with LvxWriter(path, [LvxDevice("X")]) as w:
-        for raw in packets(200):
-            w.write(raw)
+    path, _ = recording(tmp_path / "rt.lvx", 200)
     t0 = time.monotonic()
     n = sum(1 for _ in LvxSource(path, realtime=True).packets())
     elapsed = time.monotonic() - t0
@@ -152,10 +148,7 @@ def test_realtime_replay_is_paced(tmp_path):
 
 
 def test_loop_keeps_device_time_increasing(tmp_path):
-    path = tmp_path / "l.lvx"
-    with LvxWriter(path, [LvxDevice("X")]) as w:
-        for raw in packets(60):
-            w.write(raw)
+    path, _ = recording(tmp_path / "l.lvx", 60)
     src = LvxSource(path, realtime=False, loop=True)
     stamps = []
     for raw, _ in src.packets():

@@ -1,5 +1,6 @@
 """Full cycle over real UDP on 127.0.0.1: the driver against the virtual Mid-40."""
 
+import contextlib
 import socket
 import threading
 import time
@@ -286,23 +287,36 @@ class _Tap:
     def __getattr__(self, name):
         return getattr(self.sock, name)
 
+    def packets(self) -> list:
+        with self.lock:
+            return [p.decode_packet(b) for b in self.sent]
 
-def test_a_status_change_reaches_every_packet_stamped_after_it():
-    """Packets are encoded ahead in batches; none measured after a status change keeps the old word."""
+    def wait_more(self, n: int, timeout: float = 3.0) -> bool:
+        with self.lock:
+            n0 = len(self.sent)
+        return wait_for(lambda: len(self.sent) >= n0 + n, timeout)
+
+
+@contextlib.contextmanager
+def _tapped_stream():
+    """A virtual Mid-40 streaming to a driver, its data socket tapped: (device, tap)."""
     vcfg, dcfg = pair()
     with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
         tap = _Tap(dev._data)
         dev._data = tap
         assert wait_for(lambda: len(rx.frames) >= 3, 5.0)
+        yield dev, tap
+
+
+def test_a_status_change_reaches_every_packet_stamped_after_it():
+    """Packets are encoded ahead in batches; none measured after a status change keeps the old word."""
+    with _tapped_stream() as (dev, tap):
         # frames end on batch boundaries (100 ms = 5 batches of 20 packets): change mid-batch
         time.sleep(0.009)
         changed_at = dev.device_ns(time.monotonic_ns())
         dev.set_status(dirty_warn=1)
-        with tap.lock:
-            n_before = len(tap.sent)
-        assert wait_for(lambda: len(tap.sent) >= n_before + 100, 3.0)
-        with tap.lock:
-            pkts = [p.decode_packet(b) for b in tap.sent]
+        assert tap.wait_more(100)
+        pkts = tap.packets()
     after = [k for k in pkts if k.timestamp_ns > changed_at]
     assert len(after) >= 50
     assert all(k.status.field("dirty_warn") == 1 for k in after)
@@ -310,22 +324,15 @@ def test_a_status_change_reaches_every_packet_stamped_after_it():
 
 
 def test_after_standby_the_stream_resumes_from_now_without_a_backlog():
-    vcfg, dcfg = pair()
-    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
-        tap = _Tap(dev._data)
-        dev._data = tap
-        assert wait_for(lambda: len(rx.frames) >= 3, 5.0)
+    with _tapped_stream() as (dev, tap):
         dev.standby = True  # for about 120 ms: a backlog a sender would still send, not skip
         time.sleep(0.02)  # let a packet in flight go
         t_off = dev.device_ns(time.monotonic_ns())
         time.sleep(0.1)
         t_on = dev.device_ns(time.monotonic_ns())
         dev.standby = False
-        with tap.lock:
-            n_before = len(tap.sent)
-        assert wait_for(lambda: len(tap.sent) >= n_before + 50, 3.0)
-        with tap.lock:
-            stamps = np.array([p.decode_packet(b).timestamp_ns for b in tap.sent])
+        assert tap.wait_more(50)
+        stamps = np.array([k.timestamp_ns for k in tap.packets()])
     during = (stamps > t_off) & (stamps < t_on - 1_000_000)
     assert not during.any(), f"{during.sum()} packets stamped while in standby"
     assert (stamps >= t_on - 1_000_000).sum() >= 50
