@@ -44,9 +44,11 @@ def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.nda
     batch = np.full((len(images), imgsz, imgsz, 3), PAD_VALUE, np.uint8)
     meta = np.zeros((len(images), 3), np.float32)
     for i, img in enumerate(images):
-        if not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0:
-            raise BackendError(f"image {i}", f"expected a non-empty HxW or HxWx3 uint8 array, got "
-                                             f"{getattr(img, 'shape', type(img).__name__)}")
+        if (not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0
+                or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.dtype != np.uint8):
+            raise BackendError(f"image {i}", f"expected a non-empty HxW, HxWx3 or HxWx4 uint8 array, got "
+                                             f"{getattr(img, 'shape', type(img).__name__)}"
+                                             f"{' ' + str(img.dtype) if isinstance(img, np.ndarray) else ''}")
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w = img.shape[:2]

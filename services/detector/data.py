@@ -101,7 +101,11 @@ def read_label_file(path: Path, nc: int) -> np.ndarray:
     if not path.exists():
         raise LabelError(path, "missing label file (an empty file marks an image without objects)")
     rows = []
-    for ln, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise LabelError(path, f"cannot read as text ({e})") from e
+    for ln, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         parts = line.split()
@@ -112,7 +116,7 @@ def read_label_file(path: Path, nc: int) -> np.ndarray:
         except ValueError as e:
             raise LabelError(path, f"line {ln}: not a number ({e})") from e
         c = vals[0]
-        if c != int(c) or not 0 <= c < nc:
+        if not np.isfinite(c) or c != int(c) or not 0 <= c < nc:
             raise LabelError(path, f"line {ln}: class id {parts[0]} out of range 0..{nc - 1}")
         if not all(-0.01 <= v <= 1.01 for v in vals[1:]) or vals[3] <= 0 or vals[4] <= 0:
             raise LabelError(path, f"line {ln}: box {parts[1:]} is not a normalised xywh box")
@@ -121,14 +125,17 @@ def read_label_file(path: Path, nc: int) -> np.ndarray:
 
 
 def read_image(path: Path) -> np.ndarray:
-    """Read an image as 3-channel BGR uint8 (grayscale is expanded). Raises ``ImageError``."""
+    """Read an image as 3-channel BGR uint8 (grayscale is expanded, alpha dropped, 16-bit scaled,
+    EXIF orientation applied as image viewers and labelling tools show it). Raises ``ImageError``."""
     try:
         buf = np.fromfile(str(path), np.uint8)
     except OSError as e:
         raise ImageError(path, f"cannot read ({e})") from e
     if buf.size == 0:
         raise ImageError(path, "empty file")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    # IMREAD_COLOR applies EXIF orientation (IMREAD_UNCHANGED does not, so a phone photo's labels
+    # would sit rotated against its pixels); ANYDEPTH keeps 16-bit depth for the scaling below
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if img is None:
         raise ImageError(path, "not a decodable image (corrupt or unknown format)")
     if img.ndim == 2:
@@ -192,7 +199,8 @@ def import_voc(annotations: str | Path, images: str | Path, out: str | Path, nam
     """Convert a Pascal VOC dataset into YOLO format with a seeded train/val split.
 
     Writes ``out/images/{train,val}``, ``out/labels/{train,val}`` and ``out/data.yaml``; returns the
-    YAML path. Classes are sorted by name unless ``names`` is given. Boxes are clipped to the image.
+    YAML path. Classes are sorted by name unless ``names`` is given. Boxes (1-based inclusive pixel
+    indices, as VOC writes them) become 0-based edges and are clipped to the image.
     """
     annotations, images, out = Path(annotations), Path(images), Path(out)
     xmls = sorted(annotations.glob("*.xml"))
@@ -222,8 +230,9 @@ def import_voc(annotations: str | Path, images: str | Path, out: str | Path, nam
         for name, x1, y1, x2, y2 in objs:
             if name not in idx:
                 raise LabelError(x, f"class {name!r} is not one of {names}")
-            x1, x2 = np.clip([x1, x2], 0, w)
-            y1, y2 = np.clip([y1, y2], 0, h)
+            # VOC boxes are 1-based inclusive pixel indices: pixel xmin's left edge is xmin - 1
+            x1, x2 = np.clip([x1 - 1, x2], 0, w)
+            y1, y2 = np.clip([y1 - 1, y2], 0, h)
             if x2 - x1 < 1 or y2 - y1 < 1:
                 continue
             lines.append(f"{idx[name]} {(x1 + x2) / 2 / w:.6f} {(y1 + y2) / 2 / h:.6f} "

@@ -67,21 +67,27 @@ class DetectionMetrics:
     n_gt: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     conf: float = 0.0
 
+    def _mean(self, per_class: np.ndarray) -> float:
+        """Mean over the classes the ground truth has (as COCO): a class absent from a split is
+        not a class the detector failed on."""
+        present = self.n_gt > 0 if self.n_gt.size == per_class.size else np.ones(per_class.size, bool)
+        return float(per_class[present].mean()) if present.any() else 0.0
+
     @property
     def mp(self) -> float:
-        return float(self.precision.mean()) if self.precision.size else 0.0
+        return self._mean(self.precision)
 
     @property
     def mr(self) -> float:
-        return float(self.recall.mean()) if self.recall.size else 0.0
+        return self._mean(self.recall)
 
     @property
     def map50(self) -> float:
-        return float(self.ap50.mean()) if self.ap50.size else 0.0
+        return self._mean(self.ap50)
 
     @property
     def map(self) -> float:
-        return float(self.ap.mean()) if self.ap.size else 0.0
+        return self._mean(self.ap)
 
     def summary(self) -> dict[str, float]:
         return {"precision": self.mp, "recall": self.mr, "mAP50": self.map50, "mAP50-95": self.map}
@@ -134,6 +140,7 @@ class MetricAccumulator:
             for t in range(tp.shape[1]):
                 ap[c, t] = coco_ap(rec[:, t], prec[:, t])
         f1 = 2 * p_curve * r_curve / (p_curve + r_curve + 1e-16)
-        i = int(f1.mean(0).argmax()) if nc else 0
+        present = n_gt > 0
+        i = int(f1[present].mean(0).argmax()) if present.any() else 0
         return DetectionMetrics(names=self.names, precision=p_curve[:, i], recall=r_curve[:, i],
                                 ap50=ap[:, 0], ap=ap.mean(1), n_gt=n_gt, conf=float(px[i]))

@@ -35,7 +35,8 @@ def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, classes: torch.Tensor
     """Per-class NMS in one pass: boxes of different classes are shifted apart so they never overlap."""
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)
-    offset = classes.to(boxes.dtype)[:, None] * (boxes.max() + 1)
+    # the span of all coordinates (not the largest one: boxes partly off the image are negative)
+    offset = classes.to(boxes.dtype)[:, None] * (boxes.max() - boxes.min() + 1)
     return nms(boxes + offset, scores, iou_thres)
 
 

@@ -43,8 +43,9 @@ def test_import_voc_writes_yolo_with_seeded_split(tmp_path):
     assert spec.names == ("sugarbeet", "weed")
     assert len(spec.train) == 3 and len(spec.val) == 2
     lab = read_label_file(label_path_for(spec.train[0]), 2)
-    # box 1: (10,5)-(30,25) in 100x50; box 2 clipped to the image: (90,40)-(100,50)
-    assert lab.ravel().tolist() == pytest.approx([0, 0.2, 0.3, 0.2, 0.4, 1, 0.95, 0.9, 0.1, 0.2], abs=1e-5)
+    # VOC pixels 10..30 x 5..25 (1-based, inclusive) are edges 9..30 x 4..25 in 100x50; box 2
+    # clipped to the image: edges 89..100 x 39..50
+    assert lab.ravel().tolist() == pytest.approx([0, 0.195, 0.29, 0.21, 0.42, 1, 0.945, 0.89, 0.11, 0.22], abs=1e-5)
     y2 = import_voc(ann, img, tmp_path / "out2", val_fraction=0.4, seed=1)
     assert [p.name for p in load_data_yaml(y2).val] == [p.name for p in spec.val]
 
@@ -86,6 +87,29 @@ def test_bad_labels_named_errors(tmp_path):
         read_label_file(tmp_path / "missing.txt", 2)
     (tmp_path / "empty.txt").write_text("")
     assert read_label_file(tmp_path / "empty.txt", 2).shape == (0, 5)
+    for bad in ("nan", "inf", "1e400"):  # not an integer class id either
+        p.write_text(f"{bad} 0.5 0.5 0.1 0.1\n")
+        with pytest.raises(LabelError, match=rf"a\.txt: line 1: class id {bad} out of range"):
+            read_label_file(p, 2)
+    p.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(LabelError, match=r"a\.txt: cannot read as text"):
+        read_label_file(p, 2)
+
+
+def test_exif_orientation_is_applied_as_viewers_and_labelling_tools_show_it(tmp_path):
+    """A 40 x 20 JPEG tagged Orientation 6 (rotate 90 degrees clockwise to display) reads 20 x 40."""
+    import struct
+
+    img = np.zeros((20, 40, 3), np.uint8)
+    img[:, :10] = 255  # the left quarter white: after the rotation, the top quarter
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    tiff = b"MM\x00*\x00\x00\x00\x08" + struct.pack(">H", 1) + struct.pack(">HHIHH", 0x0112, 3, 1, 6, 0) \
+        + struct.pack(">I", 0)
+    app1 = b"\xff\xe1" + struct.pack(">H", len(tiff) + 8) + b"Exif\x00\x00" + tiff
+    (tmp_path / "exif.jpg").write_bytes(jpg[:2] + app1 + jpg[2:])
+    out = read_image(tmp_path / "exif.jpg")
+    assert out.shape == (40, 20, 3)
+    assert out[:8].mean() > 200 and out[12:].mean() < 50
 
 
 def test_scan_skips_and_counts_bad_files_or_raises_when_strict(tiny_data):

@@ -88,6 +88,11 @@ def test_torch_and_onnx_backends_agree(tmp_path):
         assert (pa.boxes[:, [0, 2]] <= w).all() and (pa.boxes[:, [1, 3]] <= h).all()
     with pytest.raises(BackendError, match="image 0"):
         TorchBackend(m, imgsz=128).predict([np.zeros((0, 0, 3), np.uint8)])
+    # a float image in [0, 1] would become all zeros in the uint8 batch, uint16 wrap modulo 256,
+    # one channel fail to broadcast: each is refused by name instead
+    for bad in (np.full((8, 8, 3), 0.8, np.float32), np.full((8, 8, 3), 40000, np.uint16), np.zeros((8, 8, 1), np.uint8)):
+        with pytest.raises(BackendError, match=r"image 1: expected .* uint8 array"):
+            TorchBackend(m, imgsz=128).predict([images[0], bad])
     with pytest.raises(BackendError, match="no such file"):
         load_backend(tmp_path / "missing.onnx")
     (tmp_path / "bad.onnx").write_bytes(b"garbage")

@@ -86,3 +86,21 @@ def test_map50_95_counts_iou_thresholds_and_classes():
     assert m.ap.tolist() == pytest.approx([0.3, 0.0])
     assert m.map50 == pytest.approx(0.5) and m.map == pytest.approx(0.15)
     assert m.n_gt.tolist() == [1, 1]
+
+
+def test_classes_without_ground_truth_do_not_count_in_the_means():
+    """A split with no object of class b (its false positives included) is scored on class a alone."""
+    acc = MetricAccumulator(("a", "b"))
+    acc.add(np.array([[0, 0, 10, 10, 0.9, 0], [50, 50, 60, 60, 0.8, 1]]), np.array([[0, 0, 0, 10, 10]]))
+    m = acc.compute()
+    assert m.n_gt.tolist() == [1, 0] and m.ap50.tolist() == pytest.approx([1.0, 0.0])
+    assert m.map50 == pytest.approx(1.0) and m.map == pytest.approx(1.0)
+    assert m.mp == pytest.approx(1.0) and m.mr == pytest.approx(1.0)
+    empty = MetricAccumulator(("a",)).compute()
+    assert empty.map50 == 0.0 and empty.mp == 0.0
+
+
+def test_batched_nms_keeps_classes_apart_at_negative_coordinates():
+    boxes = torch.tensor([[0.0, 0, 100, 100], [-100.0, -100, 0, 0]])
+    keep = batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), 0.5)
+    assert sorted(keep.tolist()) == [0, 1]
