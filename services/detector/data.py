@@ -76,8 +76,15 @@ def load_data_yaml(path: str | Path) -> DataSpec:
         root = path.parent / root
     names = d["names"]
     names = tuple(names[k] for k in sorted(names)) if isinstance(names, dict) else tuple(names)
-    train = _list_images(root / d["train"])
-    val = _list_images(root / d["val"]) if d.get("val") else []
+    def split(key: str) -> list[Path]:
+        """A split is a folder, a .txt list, or a list of those (as Ultralytics allows)."""
+        entries = d.get(key) or []
+        entries = entries if isinstance(entries, list) else [entries]
+        if not all(isinstance(e, str) for e in entries):
+            raise DatasetError(path, f"'{key}' must be a path or a list of paths, got {d[key]!r}")
+        return [img for e in entries for img in _list_images(root / e)]
+
+    train, val = split("train"), split("val")
     return DataSpec(names=names, train=train, val=val, root=root)
 
 

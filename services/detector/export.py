@@ -70,7 +70,9 @@ def check_parity(model: YOLO, path: str | Path, imgsz: int = 640, batch: int = 2
     g = torch.Generator().manual_seed(seed)
     x = torch.rand(batch, 3, imgsz, imgsz, generator=g)
     with torch.no_grad():
+        was_training = model.training
         ref = model.eval()(x).numpy()
+        model.train(was_training)  # the caller's model comes back in the mode it was given
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     out = sess.run(None, {"images": x.numpy()})[0]
     if out.shape != ref.shape:

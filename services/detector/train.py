@@ -270,8 +270,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                 imgs = b["img"].to(cfg.device).float() / 255
                 loss, parts = crit(model(imgs), b)
                 if not torch.isfinite(loss):
+                    # skipped before backward: the gradients already accumulated from this step's
+                    # earlier batches are kept (zeroing them here threw those batches away too)
                     log.warning("non-finite loss at epoch %d batch %d: skipped", epoch, i)
-                    opt.zero_grad()
                     continue
                 loss.backward()
                 if (i + 1) % accumulate == 0 or i + 1 == nb:

@@ -154,3 +154,18 @@ def test_dataset_items_and_collate_are_seeded(tiny_data):
 
 def torch_equal(a, b):
     return a.shape == b.shape and bool((a == b).all())
+
+
+def test_a_split_may_be_a_list_of_folders_and_a_bad_one_is_named(tiny_data):
+    import yaml
+
+    d = yaml.safe_load(tiny_data.read_text())
+    d["train"] = ["images/train", "images/val"]
+    both = tiny_data.with_name("both.yaml")
+    both.write_text(yaml.safe_dump(d))
+    spec = load_data_yaml(both)
+    assert len(spec.train) == 4 + 2 and len(spec.val) == 2
+    d["train"] = [{"not": "a path"}]
+    both.write_text(yaml.safe_dump(d))
+    with pytest.raises(DatasetError, match=r"both\.yaml.*'train' must be a path or a list of paths"):
+        load_data_yaml(both)
