@@ -7,8 +7,13 @@ within +-W of the image instant out of consecutive frames.
 
 Time bases: an image's matching stamp is its header stamp plus ``camera_offset_ns`` (a fixed
 camera-to-LiDAR offset, measured once, e.g. with a flash on a board). A cloud's matching stamp is
-its first point's host time plus ``period/2`` by default (``cloud_stamp="middle"``): a 100 ms
-Mid-40 frame is best represented by its centre, not its start.
+its frame's centre by default (``cloud_stamp="middle"``; ``"start"``: its start): a 100 ms Mid-40
+frame is best represented by its centre. The frame's interval comes from the lidar service's
+host-time grid, ``[n * period, (n + 1) * period)`` (:func:`services.sync.window.frame_span`), since
+``header.stamp_ns`` is the first *kept* point and lags the frame start by any stretch without
+returns. A cloud not on that grid (or ``frames_on_grid=False``) falls back to first point +
+``period/2``: then the centre is late by however long the frame's head had no returns (the
+schema carries no frame start to do better).
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from services.sync.policy import ApproximateTimeSync, SyncInputError
-from services.sync.window import WindowInputError, WindowSync
+from services.sync.window import WindowInputError, WindowSync, frame_span
 from shared.schemas import Header, Image, PointCloud, SyncedFrame, sync_id_of
 
 IMAGE, CLOUD = 0, 1
@@ -41,6 +46,7 @@ class SyncParams:
     cloud_stamp: Literal["start", "middle"] = "middle"
     window_ns: int = 20_000_000
     max_clouds: int = 8
+    frames_on_grid: bool = True  # clouds are frames on the host-time grid [n * period, (n + 1) * period)
 
 
 class FrameSync:
@@ -56,7 +62,7 @@ class FrameSync:
             2, params.queue_size, age_penalty=params.age_penalty, max_interval_ns=params.max_interval_ns,
             inter_message_lower_bounds_ns=[params.image_lower_bound_ns, params.cloud_lower_bound_ns])
         self.window = WindowSync(params.window_ns, max_clouds=params.max_clouds,
-                                 max_pending=max(params.queue_size, 1))
+                                 max_pending=max(params.queue_size, 1), frames_on_grid=params.frames_on_grid)
         self.seq = 0
 
     def image_stamp(self, img: Image) -> int:
@@ -64,7 +70,12 @@ class FrameSync:
 
     def cloud_stamp(self, cloud: PointCloud) -> int:
         s = cloud.header.stamp_ns
-        return s + cloud.period_ns // 2 if self.p.cloud_stamp == "middle" else s
+        if isinstance(s, bool) or not isinstance(s, int):
+            return s  # the policy refuses it with a named error
+        start, end, on_grid = frame_span(cloud, self.p.frames_on_grid)
+        if not on_grid:  # first kept point: late by any head without returns (see the module doc)
+            start, end = s, s + cloud.period_ns
+        return start + (end - start) // 2 if self.p.cloud_stamp == "middle" else start
 
     def add_image(self, img: Image) -> list[SyncedFrame]:
         """Offer an image; returns the frames this completes (maybe none)."""

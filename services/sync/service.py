@@ -2,8 +2,9 @@
 
 Both inputs are FIFO subscriptions (the pairing needs every message, not only the newest); their
 worker threads feed one :class:`FrameSync` under a lock. Counters (status and rate log): ``frames``,
-``unmatched.image``/``unmatched.cloud`` and why (``overflow``, ``too_far``), ``rejected``; the
-``interval`` latency window holds |image - cloud| in ms.
+``unmatched.image``/``unmatched.cloud`` and why (``overflow``, ``too_far``), ``rejected``; in window
+mode ``window.*`` (``incomplete``, ``gap``: windows across a hole such as a lost frame,
+``cloud_gaps``, ``clouds_off_grid``, ...); the ``interval`` latency window holds |image - cloud| in ms.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ class SyncSettings(ServiceSettings):
     cloud_stamp: Literal["start", "middle"] = Field("middle", description="which instant of a LiDAR frame is matched")
     window_ms: float = Field(20.0, ge=0, lt=2000, description="W of window mode: points within +-W of the image")
     max_clouds: int = Field(8, ge=1, description="clouds kept for window mode")
+    frames_on_grid: bool = Field(True, description="LiDAR frames are [n*period, (n+1)*period) on host time (the "
+                                 "lidar service's); false: trust only each cloud's first/last point times")
 
 
 def params_from(st: SyncSettings) -> SyncParams:
@@ -45,7 +48,7 @@ def params_from(st: SyncSettings) -> SyncParams:
         mode=st.mode, max_interval_ns=int(st.max_interval_ms * MS), camera_offset_ns=int(st.camera_offset_ms * MS),
         queue_size=st.queue_size, age_penalty=st.age_penalty, image_lower_bound_ns=int(st.image_period_min_ms * MS),
         cloud_lower_bound_ns=int(st.cloud_period_min_ms * MS), cloud_stamp=st.cloud_stamp,
-        window_ns=int(st.window_ms * MS), max_clouds=st.max_clouds)
+        window_ns=int(st.window_ms * MS), max_clouds=st.max_clouds, frames_on_grid=st.frames_on_grid)
 
 
 def main(svc: Service) -> None:

@@ -5,10 +5,23 @@ A Mid-40 frame spans 100 ms; on a moving robot, the nearest whole frame mixes po
 ``t``, cuts out the points whose per-point host time lies in ``[t - W, t + W]``, across cloud
 boundaries. Pure: no bus, no clock; everything is driven by the stamps it is given.
 
-An image is answered once the clouds seen so far cover ``t + W`` (a cloud covers
-``[stamp, stamp + period)``), so a late image is answered at once and an early one waits for the
-cloud that completes its window. Images waiting longer than ``max_pending`` are given up on and
-counted.
+What a cloud covers (:func:`frame_span`): ``header.stamp_ns`` is the first *kept* point, not the
+frame's start (a frame whose first 30 ms had no returns is stamped 30 ms late), so
+``stamp + period`` would claim time that belongs to the next frame. The lidar service assembles
+frames on a fixed host-time grid, ``[n * period, (n + 1) * period)`` (:mod:`services.lidar.frames`):
+with ``frames_on_grid`` (default) a cloud covers its grid slot, found from its stamp, when all its
+points lie inside that slot; otherwise (or with ``frames_on_grid=False``, for a source not on such a
+grid) only ``[first point, last point]`` is known, and the stretch to the next cloud counts as
+covered only when the two meet within ``gap_tolerance_ns``.
+
+An image is answered once the newest cloud's span reaches ``t + W``, so a late image is answered
+at once and an early one waits for the cloud that completes its window; every pending image is
+checked, not only the oldest, so an out-of-order image does not hold covered ones back. A match is
+``complete`` when the held clouds cover ``[t - W, t + W]`` without a hole: they reach back to
+``t - W`` and consecutive spans meet within ``gap_tolerance_ns``. A frame lost on the bus is such a
+hole: the match is still made, and counted (``incomplete``, and ``gap`` for a hole between held
+clouds; ``cloud_gaps`` counts the holes themselves as clouds arrive). Images waiting longer than
+``max_pending`` are given up on and counted.
 """
 
 from __future__ import annotations
@@ -37,15 +50,37 @@ class WindowMatch(NamedTuple):
     image: Any
     cloud: PointCloud  # header.stamp_ns = window start; t_offset_ns from it
     n_clouds: int  # how many input clouds contributed points
-    complete: bool  # True when the buffered clouds reach back to t - W (no data missing)
+    complete: bool  # True when the held clouds cover [t - W, t + W] without a hole (no data missing)
 
 
 @dataclass
 class _Held:
-    start_ns: int
+    stamp_ns: int  # header stamp (first kept point)
+    start_ns: int  # span known to be covered: [start, end)
     end_ns: int
     times: np.ndarray  # int64 absolute host time of every point
     cloud: PointCloud
+
+
+def frame_span(cloud: PointCloud, on_grid: bool = True, times: np.ndarray | None = None) -> tuple[int, int, bool]:
+    """The host-time interval ``[start, end)`` ``cloud`` is known to cover, and whether it is a grid slot.
+
+    On the grid (``on_grid`` and every point inside the slot ``[s - s % period, +period)`` of the
+    stamp ``s``): that slot. Otherwise only the points' own span, ``[first, last + 1)`` (``[s, s)``
+    for a cloud without points). ``times``: ``cloud.point_times_ns()`` if already computed.
+    """
+    s = cloud.header.stamp_ns
+    n = len(cloud.t_offset_ns)
+    if times is not None:
+        last = int(times.max()) if n else None
+    else:
+        last = s + int(cloud.t_offset_ns.max()) if n else None
+    p = cloud.period_ns
+    if on_grid and p > 0:
+        a = s - s % p
+        if last is None or last < a + p:
+            return a, a + p, True
+    return s, (s if last is None else last + 1), False
 
 
 def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0,
@@ -93,14 +128,22 @@ class WindowSync:
         half_width_ns: W; the window is ``[t - W, t + W]``.
         max_clouds: clouds kept (bounded memory); older ones fall out.
         max_pending: images waiting for their window; beyond, the oldest is given up (counted).
+        frames_on_grid: clouds are frames on the host-time grid ``[n * period, (n + 1) * period)``
+            (what :mod:`services.lidar` publishes); a cloud that is not is counted
+            (``clouds_off_grid``) and only its points' span is trusted.
+        gap_tolerance_ns: consecutive clouds whose spans are at most this far apart are contiguous
+            (2 ms: two Mid-40 packets); more is a hole (a lost frame, or a stretch without returns
+            that only the grid could vouch for).
     """
 
     half_width_ns: int
     max_clouds: int = 8
     max_pending: int = 8
+    frames_on_grid: bool = True
+    gap_tolerance_ns: int = 2_000_000
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ("images", "clouds", "matched", "incomplete", "unmatched_empty", "unmatched_overflow",
-         "unmatched_stale", "clouds_out_of_order"), 0))
+        ("images", "clouds", "matched", "incomplete", "gap", "unmatched_empty", "unmatched_overflow",
+         "unmatched_stale", "clouds_out_of_order", "clouds_off_grid", "cloud_gaps"), 0))
 
     def __post_init__(self) -> None:
         if self.half_width_ns < 0 or self.half_width_ns >= 2**32 // 2:
@@ -111,17 +154,21 @@ class WindowSync:
 
     def add_cloud(self, cloud: PointCloud) -> list[WindowMatch]:
         """Offer a LiDAR frame; return the images whose windows it completes."""
-        start = cloud.header.stamp_ns
-        if self._clouds and start < self._clouds[-1].start_ns:
+        stamp = cloud.header.stamp_ns
+        if isinstance(stamp, bool) or not isinstance(stamp, int):
+            raise WindowInputError("cloud", stamp, "stamp_ns must be an int (nanoseconds)")
+        if self._clouds and stamp < self._clouds[-1].stamp_ns:
             # A frame older than the newest one would break the coverage reasoning: refuse it.
             self.counters["clouds_out_of_order"] += 1
-            raise WindowInputError("cloud", start, f"older than the newest held cloud ({self._clouds[-1].start_ns})")
+            raise WindowInputError("cloud", stamp, f"older than the newest held cloud ({self._clouds[-1].stamp_ns})")
         self.counters["clouds"] += 1
         times = cloud.point_times_ns()
-        end = start + cloud.period_ns
-        if len(times):
-            end = max(end, int(times.max()) + 1)
-        self._clouds.append(_Held(start, end, times, cloud))
+        start, end, on_grid = frame_span(cloud, self.frames_on_grid, times)
+        if self.frames_on_grid and not on_grid:
+            self.counters["clouds_off_grid"] += 1
+        if self._clouds and start - self._clouds[-1].end_ns > self.gap_tolerance_ns:
+            self.counters["cloud_gaps"] += 1
+        self._clouds.append(_Held(stamp, start, end, times, cloud))
         return self._drain()
 
     def add_image(self, stamp_ns: int, image: Any = None) -> list[WindowMatch]:
@@ -144,22 +191,44 @@ class WindowSync:
         """Images waiting for their window to be covered."""
         return len(self._pending)
 
+    def _runs(self) -> list[tuple[int, int]]:
+        """The held clouds' spans merged where consecutive ones meet within the tolerance: O(clouds)."""
+        runs: list[tuple[int, int]] = []
+        for h in self._clouds:
+            if runs and h.start_ns - runs[-1][1] <= self.gap_tolerance_ns:
+                runs[-1] = (runs[-1][0], max(runs[-1][1], h.end_ns))
+            else:
+                runs.append((h.start_ns, h.end_ns))
+        return runs
+
     def _drain(self) -> list[WindowMatch]:
         out: list[WindowMatch] = []
-        if not self._clouds:
+        if not self._clouds or not self._pending:
             return out
-        covered_to = self._clouds[-1].end_ns
+        covered_to = self._clouds[-1].end_ns  # exclusive: the newest cloud's span
         w = self.half_width_ns
-        while self._pending and self._pending[0][0] + w < covered_to:
-            stamp, image = self._pending.popleft()
-            held = [h for h in self._clouds if h.end_ns > stamp - w and h.start_ns <= stamp + w]
+        if not any(stamp + w < covered_to for stamp, _ in self._pending):
+            return out
+        runs = self._runs()
+        waiting: deque[tuple[int, Any]] = deque()
+        for stamp, image in self._pending:
+            lo, hi = stamp - w, stamp + w
+            if hi >= covered_to:  # its window reaches past what is known: wait for the next cloud
+                waiting.append((stamp, image))
+                continue
+            held = [h for h in self._clouds if h.end_ns > lo and h.start_ns <= hi]
             self._seq += 1
             cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held])
             if n == 0:
                 self.counters["unmatched_empty"] += 1
                 continue
-            complete = self._clouds[0].start_ns <= stamp - w
+            complete = any(a <= lo and hi < b for a, b in runs)
+            # A hole between two held runs inside the window (as opposed to the window reaching back
+            # past the oldest cloud held): a frame lost on the way, or an unvouched stretch.
+            gap = not complete and any(runs[k][1] <= hi and runs[k + 1][0] > lo for k in range(len(runs) - 1))
             self.counters["matched"] += 1
             self.counters["incomplete"] += not complete
+            self.counters["gap"] += gap
             out.append(WindowMatch(stamp, image, cloud, n, complete))
+        self._pending = waiting
         return out

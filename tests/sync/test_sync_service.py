@@ -169,3 +169,41 @@ def test_sync_process_over_real_zenoh(tmp_path):
     for f in got:
         assert f.image.header.seq == int(f.cloud.xyz[0, 0])
         assert f.interval_ns == 2 * MS
+
+
+def headless(t_ms, head_ms, seq=0, n=100, period_ms=100):
+    """cloud(t_ms) whose first ``head_ms`` had no returns: stamped at its first kept point."""
+    c = cloud(t_ms, seq, n, period_ms)
+    keep = c.t_offset_ns >= head_ms * MS
+    first = int(c.t_offset_ns[keep].min())
+    return PointCloud(header=Header(stamp_ns=c.header.stamp_ns + first, frame_id="livox", seq=seq),
+                      device_stamp_ns=c.device_stamp_ns + first, period_ns=c.period_ns, xyz=c.xyz[keep],
+                      reflectivity=c.reflectivity[keep], tag=c.tag[keep],
+                      t_offset_ns=(c.t_offset_ns[keep] - first).astype(np.uint32))
+
+
+def test_nearest_matches_the_frame_centre_on_the_grid_not_first_point_plus_half_a_period():
+    c = headless(100, 30, seq=1)  # frame [100, 200) ms, first return at 130 ms
+    assert c.header.stamp_ns == T0 + 130 * MS
+    assert FrameSync(SyncParams()).cloud_stamp(c) == T0 + 150 * MS
+    assert FrameSync(SyncParams(cloud_stamp="start")).cloud_stamp(c) == T0 + 100 * MS
+    # Without the grid, the documented fallback: first kept point + period/2 (30 ms late here).
+    assert FrameSync(SyncParams(frames_on_grid=False)).cloud_stamp(c) == T0 + 180 * MS
+    # Points reaching past the grid slot (a source not on the grid): the fallback too.
+    off = cloud(130, seq=2)
+    assert FrameSync(SyncParams()).cloud_stamp(off) == T0 + 180 * MS
+    # The pairing follows: an image at 150 ms pairs with interval 0, not -30 ms.
+    core = FrameSync(SyncParams(max_interval_ns=50 * MS))
+    frames = core.add_cloud(c) + core.add_image(image(150, seq=1)) + core.add_cloud(cloud(200, seq=2))
+    assert [f.interval_ns for f in frames] == [0]
+
+
+def test_window_counters_show_a_lost_frame():
+    bus, svc = fake_service(mode="window", window_ms=20)
+    bus.put(keys.cloud("r1", "l0"), cloud(0, seq=0))
+    bus.put(keys.image("r1", "c0"), image(195, seq=1))  # 175..215 ms
+    bus.put(keys.cloud("r1", "l0"), cloud(200, seq=2))  # [100, 200) lost on the way
+    frames = bus.published[keys.frame("r1", "c0")]
+    assert len(frames) == 1 and frames[0].cloud.point_times_ns().min() >= T0 + 200 * MS
+    c = svc.stats.counters()
+    assert c["window.gap"] == c["window.incomplete"] == c["window.cloud_gaps"] == 1

@@ -124,3 +124,101 @@ def test_random_windows_match_brute_force():
         cloud, _ = cut_window(clouds, center, w)
         allt = np.concatenate([c.point_times_ns() for c in clouds])
         assert len(cloud) == int(((allt >= center - w) & (allt <= center + w)).sum())
+
+
+def without_head(cloud, head_ms):
+    """The same frame with no returns in its first ``head_ms``: its stamp moves to the first point kept."""
+    t = cloud.point_times_ns()
+    keep = t >= cloud.header.stamp_ns + head_ms * MS
+    stamp = int(t[keep].min())
+    return PointCloud(header=Header(stamp_ns=stamp, frame_id="livox", seq=cloud.header.seq),
+                      device_stamp_ns=cloud.device_stamp_ns + (stamp - cloud.header.stamp_ns),
+                      period_ns=cloud.period_ns, xyz=cloud.xyz[keep], reflectivity=cloud.reflectivity[keep],
+                      tag=cloud.tag[keep], t_offset_ns=(t[keep] - stamp).astype(np.uint32), packets=cloud.packets)
+
+
+@pytest.mark.parametrize("on_grid", [True, False])
+def test_a_frame_with_no_returns_at_its_start_does_not_claim_the_next_frames_time(on_grid):
+    # Frame 1 is [100, 200) ms, but its first 30 ms had no returns: its stamp is 130 ms. An image
+    # at 195 ms (window 175..215 ms) needs points of frame 2: it must wait for it, then get them.
+    ws = WindowSync(half_width_ns=20 * MS, frames_on_grid=on_grid)
+    ws.add_cloud(make_cloud(0))
+    assert ws.add_cloud(without_head(make_cloud(1), 30)) == []
+    stamp = T0 + 195 * MS
+    assert ws.add_image(stamp, "img") == [] and ws.pending() == 1
+    out = ws.add_cloud(make_cloud(2))
+    assert len(out) == 1 and out[0].complete and out[0].n_clouds == 2
+    np.testing.assert_array_equal(np.sort(out[0].cloud.xyz[:, 0].astype(np.int64)),
+                                  expected_indices(stamp, 20 * MS, frames=range(3)))
+    assert ws.counters["incomplete"] == ws.counters["gap"] == 0
+
+
+@pytest.mark.parametrize("on_grid", [True, False])
+def test_an_image_in_the_no_return_head_is_complete_only_when_the_grid_says_so(on_grid):
+    # Window 95..135 ms: frame 0's end, then frame 1's 30 ms without returns, then its first points.
+    # On the lidar's 100 ms grid the frame is known to start at 100 ms: nothing is missing. From the
+    # points alone, the 30 ms hole could be a lost frame's tail: not complete (never over-claimed).
+    ws = WindowSync(half_width_ns=20 * MS, frames_on_grid=on_grid)
+    ws.add_cloud(make_cloud(0))
+    ws.add_cloud(without_head(make_cloud(1), 30))
+    out = ws.add_image(T0 + 115 * MS, "img")
+    assert len(out) == 1 and out[0].complete is on_grid
+    assert ws.counters["gap"] == (0 if on_grid else 1)
+    want = expected_indices(T0 + 115 * MS, 20 * MS, frames=range(2))
+    want = want[(want < 1000) | (want >= 1300)]  # frame 1's points before 130 ms do not exist
+    np.testing.assert_array_equal(np.sort(out[0].cloud.xyz[:, 0].astype(np.int64)), want)
+
+
+@pytest.mark.parametrize("on_grid", [True, False])
+def test_a_lost_frame_makes_the_windows_across_it_incomplete(on_grid):
+    # Frames [0, 100) and [200, 300) ms held, [100, 200) lost on the bus.
+    ws = WindowSync(half_width_ns=20 * MS, frames_on_grid=on_grid)
+    ws.add_cloud(make_cloud(0))
+    stamp = T0 + 195 * MS  # window 175..215 ms: only 200..215 ms was received
+    assert ws.add_image(stamp, "across") == []
+    out = ws.add_cloud(make_cloud(2))
+    assert len(out) == 1 and not out[0].complete
+    t = out[0].cloud.point_times_ns()
+    assert t.min() >= T0 + 200 * MS and t.max() <= stamp + 20 * MS
+    assert ws.counters["gap"] == ws.counters["incomplete"] == 1 and ws.counters["cloud_gaps"] == 1
+    # A window wholly inside a received frame is still complete.
+    out = ws.add_image(T0 + 250 * MS, "inside")
+    assert len(out) == 1 and out[0].complete and ws.counters["gap"] == 1
+    # Edge: a window that ends before the gap starts is not touched by it.
+    out = ws.add_image(T0 + 60 * MS, "before")
+    assert len(out) == 1 and out[0].complete
+
+
+def test_an_out_of_order_image_does_not_hold_back_covered_ones():
+    ws = WindowSync(half_width_ns=20 * MS)
+    ws.add_cloud(make_cloud(0))
+    ws.add_cloud(make_cloud(1))  # covered up to 200 ms
+    assert ws.add_image(T0 + 250 * MS, "future") == []  # needs frame 2
+    out = ws.add_image(T0 + 150 * MS, "covered")  # arrives later, but its window is already there
+    assert [o.image for o in out] == ["covered"] and out[0].complete
+    assert [o.image for o in ws.add_cloud(make_cloud(2))] == ["future"]
+
+
+def test_a_cloud_off_the_grid_falls_back_to_its_points_and_is_counted():
+    # Points from 130 to 229 ms with period 100 ms cannot be the grid slot [100, 200): only the
+    # points' own span is trusted, [130, 229] ms.
+    ws = WindowSync(half_width_ns=10 * MS)
+    c = make_cloud(0)
+    shifted = c.model_copy(update={"header": Header(stamp_ns=T0 + 130 * MS, frame_id="livox")})
+    ws.add_cloud(shifted)
+    assert ws.counters["clouds_off_grid"] == 1
+    assert ws.add_image(T0 + 225 * MS, "past-last-point") == []  # 235 ms is past the last point
+    out = ws.add_image(T0 + 215 * MS, "inside")
+    assert len(out) == 1 and out[0].complete
+
+
+def test_a_bad_cloud_period_or_stamp_is_refused_or_tolerated_not_a_crash():
+    ws = WindowSync(half_width_ns=10 * MS)
+    zero = make_cloud(0).model_copy(update={"period_ns": 0})
+    ws.add_cloud(zero)  # no grid to derive: the points' span is used
+    assert ws.counters["clouds_off_grid"] == 1
+    bad = make_cloud(1)
+    bad.header.stamp_ns = 1.5e18  # pydantic does not re-validate on assignment
+    with pytest.raises(WindowInputError, match="must be an int"):
+        ws.add_cloud(bad)
+    assert len(ws.add_image(T0 + 50 * MS, "ok")) == 1

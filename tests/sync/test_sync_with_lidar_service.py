@@ -64,7 +64,9 @@ def test_sync_pairs_simulated_camera_with_lidar_service_clouds(tmp_path, mode):
     if mode == "nearest":
         for f in late:
             assert len(f.cloud) > 5000 and abs(f.interval_ns) <= 50 * MS
-            assert f.interval_ns == f.image.header.stamp_ns - (f.cloud.header.stamp_ns + f.cloud.period_ns // 2)
+            # the frame's centre on the lidar's host-time grid, not first kept point + period/2
+            s, p = f.cloud.header.stamp_ns, f.cloud.period_ns
+            assert f.interval_ns == f.image.header.stamp_ns - (s - s % p + p // 2)
         # Both run at 10 Hz with an arbitrary phase between them: the pairing is stable, so the
         # interval stays at that phase give or take stamp jitter (a camera slot missed under load
         # restarts its schedule and may move the phase once: hence "most", not "all").
