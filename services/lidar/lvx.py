@@ -309,7 +309,8 @@ class LvxSource:
                 if dev0 is None:
                     dev0 = stamp
                 rel = stamp - dev0
-                dur = POINTS_PER_PACKET.get(raw[9], 100) * MID40_POINT_INTERVAL_NS
+                # a packet leaves when its last point is measured: (n - 1) intervals after its stamp
+                dur = (POINTS_PER_PACKET.get(raw[9], 100) - 1) * MID40_POINT_INTERVAL_NS
                 if self.realtime:
                     wait = (mono0 + rel + dur - time.monotonic_ns()) / 1e9
                     if wait > 0 and self._stop.wait(wait):

@@ -21,7 +21,9 @@ class LidarPipeline:
     """Decode, convert the clock and assemble frames; bad datagrams are counted, never raised.
 
     ``min_latency_ns=None`` assumes a packet leaves the sensor when its last point is measured,
-    i.e. removes one packet duration from the delay before clock estimation.
+    i.e. removes that packet's duration from its delay before clock estimation: 990 us for the
+    100-point types, 950 us for the 96-point ones, 470 us for the 48-record dual returns. A given
+    value is taken as the fixed latency of every packet instead.
     """
 
     def __init__(
@@ -32,10 +34,11 @@ class LidarPipeline:
         keep_no_returns: bool = False,
         clock: MinDelayClock | None = None,
     ) -> None:
-        if min_latency_ns is None:
-            min_latency_ns = (POINTS_PER_PACKET[0] - 1) * point_interval_ns
+        # per data type: how long after its first point a packet can leave (its last point)
+        self._duration_ns = ({dt: (n - 1) * point_interval_ns for dt, n in POINTS_PER_PACKET.items()}
+                             if min_latency_ns is None else {})
         self.decoder = CountingDecoder()
-        self.clock = clock if clock is not None else MinDelayClock(min_latency_ns=min_latency_ns)
+        self.clock = clock if clock is not None else MinDelayClock(min_latency_ns=min_latency_ns or 0)
         self.assembler = FrameAssembler(period_ns, point_interval_ns, keep_no_returns)
         self.status = StatusCode(0)
         self.status_changes = 0
@@ -50,7 +53,8 @@ class LidarPipeline:
         if pkt.status.raw != self.status.raw:
             self.status = pkt.status
             self.status_changes += 1
-        stamp = self.clock.convert(pkt.timestamp_ns, host_ns, pkt.timestamp_type)
+        stamp = self.clock.convert(pkt.timestamp_ns, host_ns - self._duration_ns.get(pkt.data_type, 0),
+                                   pkt.timestamp_type)
         if not (0 <= stamp < _MAX_STAMP_NS and 0 <= pkt.timestamp_ns < _MAX_STAMP_NS):
             # a device stamp of centuries (or a clock state it threw off): not representable as
             # int64 nanoseconds with its points' offsets, on either clock: decoded, but dropped and counted
