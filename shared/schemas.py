@@ -185,6 +185,9 @@ class SyncedFrame(Message):
     # The image's instant on the cloud's time base: its stamp plus sync's camera offset (the
     # instant fusion deskews the cloud to). None from senders older than this field: the stamp.
     instant_ns: int | None = None
+    # Window mode: whether the held clouds covered the whole window without a hole (a cloud lost on
+    # the bus, a frame cut short); None in nearest mode and from older senders.
+    complete: bool | None = None
 
     def image_instant_ns(self) -> int:
         """When the image was taken, on the cloud's (host) time base."""

@@ -81,7 +81,8 @@ class FrameSync:
         """Offer an image; returns the frames this completes (maybe none)."""
         try:
             if self.p.mode == "window":
-                return [self._window_frame(m.image, m.cloud) for m in self.window.add_image(self.image_stamp(img), img)]
+                return [self._window_frame(m.image, m.cloud, m.complete)
+                        for m in self.window.add_image(self.image_stamp(img), img)]
             return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
                     self.policy.add(IMAGE, self.image_stamp(img), img)]
         except (SyncInputError, WindowInputError) as exc:
@@ -91,7 +92,7 @@ class FrameSync:
         """Offer a LiDAR frame; returns the frames this completes (maybe none)."""
         try:
             if self.p.mode == "window":
-                return [self._window_frame(m.image, m.cloud) for m in self.window.add_cloud(cloud)]
+                return [self._window_frame(m.image, m.cloud, m.complete) for m in self.window.add_cloud(cloud)]
             return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
                     self.policy.add(CLOUD, self.cloud_stamp(cloud), cloud)]
         except (SyncInputError, WindowInputError) as exc:
@@ -117,9 +118,10 @@ class FrameSync:
                            interval_ns=self.image_stamp(img) - self.cloud_stamp(cloud),
                            instant_ns=self.image_stamp(img))
 
-    def _window_frame(self, img: Image, cloud: PointCloud) -> SyncedFrame:
+    def _window_frame(self, img: Image, cloud: PointCloud, complete: bool) -> SyncedFrame:
         # The window is centred on the image instant: interval = image - window centre = 0 by
         # construction; the cut cloud's header.stamp_ns is the window start.
         centre = cloud.header.stamp_ns + self.p.window_ns
         return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="window",
-                           interval_ns=self.image_stamp(img) - centre, instant_ns=self.image_stamp(img))
+                           interval_ns=self.image_stamp(img) - centre, instant_ns=self.image_stamp(img),
+                           complete=complete)

@@ -116,6 +116,7 @@ def test_window_mode_cuts_points_around_the_image():
         assert f.mode == "window" and len(t) > 0
         assert t.min() >= stamp - 10 * MS and t.max() <= stamp + 10 * MS
         assert f.interval_ns == 0 and f.instant_ns == stamp  # no camera offset here
+        assert f.complete is not None
 
 
 def test_malformed_and_refused_input_is_counted_and_nothing_is_lost():
@@ -205,5 +206,6 @@ def test_window_counters_show_a_lost_frame():
     bus.put(keys.cloud("r1", "l0"), cloud(200, seq=2))  # [100, 200) lost on the way
     frames = bus.published[keys.frame("r1", "c0")]
     assert len(frames) == 1 and frames[0].cloud.point_times_ns().min() >= T0 + 200 * MS
+    assert frames[0].complete is False  # and fusion is told so
     c = svc.stats.counters()
     assert c["window.gap"] == c["window.incomplete"] == c["window.cloud_gaps"] == 1
