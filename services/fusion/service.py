@@ -195,6 +195,8 @@ def main(svc: Service) -> None:
         xyz = c.xyz
         if len(xyz) == 0:
             svc.stats.inc("frames_empty")
+        if frame.complete is False:  # sync's window had a hole (a cloud lost on the way): fused as it is
+            svc.stats.inc("frames_incomplete")
         pose, still = None, True
         t_ref = frame.image_instant_ns()  # the image's instant on the cloud's time base
         if poses is not None:
