@@ -7,16 +7,32 @@ Work per packet is a few list appends; conversion to metres happens once per fra
 concatenated points, so there is no Python loop over points.
 
 Lost packets are gaps in the device-time cadence: consecutive Mid-40 packets are exactly one
-packet duration (100 points x 10 us = 1 ms) apart on the device clock.
+packet duration (100 points x 10 us = 1 ms) apart on the device clock. The last few gaps are
+remembered, so a packet that arrives late takes its loss back (it counts as reordered); a packet
+with the device stamp of one already taken is a duplicate datagram, dropped and counted. PPS
+stamps (type 4) restart at zero on each pulse and are unwrapped before this bookkeeping.
+
+Faults never grow memory: a packet more than ``restart_ns`` before the frame in progress means
+the host timeline restarted (the host clock stepped back and the clock estimator re-based): what
+is pending is closed and the frame grid restarts at the new time (``restarts``). At most
+``max_pending`` packets are held; beyond that a packet is dropped and counted (``packets_dropped``).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, PointPacket, to_cartesian
+from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, PointPacket, TimestampType, to_cartesian
+
+_SEC = 1_000_000_000
+_PPS = int(TimestampType.PPS)  # a plain int: compared once per packet
+_PPS_LATE_NS = 100_000_000  # a stamp this close before the newest one, across a pulse, is a late packet
+_RECENT = 16  # device stamps remembered to recognise duplicate datagrams
+_MISSING = 32  # missing packets remembered, so that a late arrival takes its loss back
+_MISSING_GAP = 8  # gaps up to this many packets are remembered packet by packet; longer ones are outages
 
 
 @dataclass(slots=True)
@@ -52,13 +68,16 @@ class _Pending:
 
 @dataclass(slots=True)
 class AssemblerStats:
-    packets: int = 0
-    packets_lost: int = 0
+    packets: int = 0  # pushed, duplicates and drops included
+    packets_lost: int = 0  # gaps in the device cadence, less those that arrived late
     reordered: int = 0
     clock_jumps: int = 0
     late_points: int = 0
     no_returns: int = 0
     frames: int = 0
+    packets_duplicate: int = 0  # same device stamp as a packet already taken: dropped
+    packets_dropped: int = 0  # pending list full (``max_pending``): dropped
+    restarts: int = 0  # host timeline restarted (stamps far before the frame in progress)
 
 
 class FrameAssembler:
@@ -67,6 +86,10 @@ class FrameAssembler:
     :meth:`push` takes a decoded packet and the host time of its first point and returns the
     frames it completed (usually none, one every ``period_ns``). :meth:`flush` closes the frame in
     progress. No-return points are dropped (and counted) unless ``keep_no_returns``.
+
+    ``restart_ns`` (default 3 periods): a packet that far before the frame in progress restarts
+    the frame grid. ``max_pending`` (default twice the packets a frame can hold, plus 16): the
+    most packets held at once.
     """
 
     def __init__(
@@ -76,6 +99,8 @@ class FrameAssembler:
         keep_no_returns: bool = False,
         reboot_ns: int = 1_000_000_000,
         jump_ns: int = 10_000_000_000,
+        restart_ns: int | None = None,
+        max_pending: int | None = None,
     ) -> None:
         if period_ns <= 0:
             raise ValueError(f"frame period must be positive, got {period_ns} ns")
@@ -84,6 +109,13 @@ class FrameAssembler:
         self.keep_no_returns = keep_no_returns
         self.reboot_ns = reboot_ns
         self.jump_ns = jump_ns
+        self.restart_ns = 3 * self.period_ns if restart_ns is None else int(restart_ns)
+        if max_pending is None:
+            shortest = min(POINTS_PER_PACKET.values()) * max(1, self.interval_ns)
+            max_pending = 2 * (-(-self.period_ns // shortest)) + 16
+        if max_pending < 1:
+            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        self.max_pending = int(max_pending)
         self.stats = AssemblerStats()
         self._pending: list[_Pending] = []
         self._start: int | None = None
@@ -91,52 +123,119 @@ class FrameAssembler:
         self._last_device: int | None = None
         self._status = 0
         self._ts_type = 0
+        self._recent: deque[int] = deque(maxlen=_RECENT)  # device stamps taken (unwrapped)
+        self._missing: deque[tuple[int, int]] = deque(maxlen=_MISSING)  # (expected stamp, frames then)
+        self._pps_ref: int | None = None  # newest unwrapped PPS stamp
+        self._pps_base = 0
 
     def push(self, pkt: PointPacket, host_ns: int) -> list[Frame]:
         """Add one packet (``host_ns``: host time of its first point); return completed frames."""
         n_fire = POINTS_PER_PACKET[pkt.data_type]
         dur = n_fire * self.interval_ns
-        d = pkt.timestamp_ns
+        raw = pkt.timestamp_ns
+        ts_type = pkt.timestamp_type
+        stats = self.stats
+        stats.packets += 1
+        if ts_type == _PPS:
+            if self._ts_type != _PPS:
+                self._pps_ref = None
+            d = self._unwrap_pps(raw)
+        else:
+            d = raw
         last = self._last_device
-        if last is not None and (pkt.timestamp_type != self._ts_type or d - last > self.jump_ns):
+        if last is not None and (ts_type != self._ts_type or d - last > self.jump_ns):
             # the device clock changed base (time sync acquired, mode switch): not packet loss
-            self.stats.clock_jumps += 1
+            stats.clock_jumps += 1
             last = None
-        if last is not None:
+        if last is None:
+            self._last_device = d
+            self._recent.clear()
+            self._missing.clear()
+        else:
             delta = d - last
-            if delta <= 0:
-                if delta < -self.reboot_ns:
-                    self._last_device = d
-                else:
-                    self.stats.reordered += 1
-            else:
+            if delta > 0:
                 gap = (delta + dur // 2) // dur - 1
                 if gap > 0:
                     self._lost_in_frame += gap
-                    self.stats.packets_lost += gap
+                    stats.packets_lost += gap
+                    if gap <= _MISSING_GAP:
+                        self._missing.extend((last + k * dur, stats.frames) for k in range(1, gap + 1))
                 self._last_device = d
-        else:
-            self._last_device = d
-        self.stats.packets += 1
+            elif delta < -self.reboot_ns:
+                self._last_device = d  # the device rebooted: a new cadence
+                self._recent.clear()
+                self._missing.clear()
+            elif delta == 0 or d in self._recent:
+                stats.packets_duplicate += 1
+                return []
+            else:
+                stats.reordered += 1
+                self._take_back(d, dur)
+        self._recent.append(d)
         self._status = pkt.status.raw
-        self._ts_type = pkt.timestamp_type
+        self._ts_type = ts_type
         last_ns = host_ns + (n_fire - 1) * self.interval_ns
         if self._start is None:
             self._start = host_ns - host_ns % self.period_ns
         out: list[Frame] = []
         if host_ns < self._start:
-            # arrived after the frame of its first point was closed (reordering, a clock step):
-            # the points before the current frame are lost, the rest still count
-            self.stats.late_points += min(n_fire, -((host_ns - self._start) // self.interval_ns))
+            if host_ns < self._start - self.restart_ns:
+                # far before the frame in progress: the host timeline restarted (its clock stepped
+                # back). Close what is pending, start the grid again at the new time.
+                stats.restarts += 1
+                out.extend(self.flush())
+                self._start = host_ns - host_ns % self.period_ns
+            else:
+                # arrived after the frame of its first point was closed (reordering): the points
+                # before the current frame are lost, the rest still count
+                stats.late_points += min(n_fire, -((host_ns - self._start) // self.interval_ns))
+                if last_ns < self._start:
+                    return out  # nothing of it is left for the frame in progress
         # packets far in the future (a gap in the stream) close the frame in progress first
-        while self._start is not None and host_ns >= self._start + self.period_ns:
+        while host_ns >= self._start + self.period_ns:
             out.extend(self._close())
             if not self._pending:
                 self._start = host_ns - host_ns % self.period_ns
-        self._pending.append(_Pending(pkt.points, pkt.data_type, host_ns, d, last_ns))
+        if len(self._pending) >= self.max_pending:
+            stats.packets_dropped += 1
+            return out
+        self._pending.append(_Pending(pkt.points, pkt.data_type, host_ns, raw, last_ns))
         while last_ns >= self._start + self.period_ns:
             out.extend(self._close())
         return out
+
+    def _take_back(self, d: int, dur: int) -> None:
+        """A late packet: if it was counted lost, it was not."""
+        half = dur // 2
+        for j, (expected, frames_then) in enumerate(self._missing):
+            if abs(d - expected) <= half:
+                del self._missing[j]
+                self.stats.packets_lost -= 1
+                if frames_then == self.stats.frames:  # its loss is in the frame still open
+                    self._lost_in_frame -= 1
+                return
+
+    def _unwrap_pps(self, raw: int) -> int:
+        """PPS stamps restart at zero on each pulse: one monotonic count, as the clock unwraps them.
+
+        A drop of more than half a second is the pulse (as in :mod:`.clock`); a stamp just before
+        the pulse arriving just after it (within ``_PPS_LATE_NS`` of the newest) is a late packet
+        of the second before, not a second pulse."""
+        ref = self._pps_ref
+        if ref is None:
+            self._pps_ref, self._pps_base = raw, 0
+            return raw
+        u = self._pps_base + raw
+        if u < ref - _SEC // 2:
+            u += _SEC
+            newest = True
+        elif u - _SEC >= ref - _PPS_LATE_NS:
+            return u - _SEC
+        else:
+            newest = u > ref
+        if newest:
+            self._pps_ref, self._pps_base = u, u - raw
+        return u
 
     def flush(self) -> list[Frame]:
         """Close the frame in progress (end of a file or of a stream)."""
