@@ -108,8 +108,9 @@ class MinDelayClock:
         refit_s: float = 1.0,
         min_latency_ns: int = 0,
         jump_ns: int = 1_000_000_000,
+        step_ns: int = 100_000_000,
         jump_count: int = 3,
-        stale_s: float = 5.0,
+        stale_s: float = 1.0,
         backstep_ns: int = 100_000_000,
         warmup_s: float = 2.0,
         verify_tolerance_ns: int = 5_000_000,
@@ -119,6 +120,10 @@ class MinDelayClock:
         self.warmup_ns = int(warmup_s * 1e9)
         self.min_latency_ns = int(min_latency_ns)
         self.jump_ns = jump_ns
+        # Once the line is fitted, a residual beyond step_ns is a clock step, not delay: ntpd steps
+        # the host clock for offsets over 128 ms (smaller ones it slews, which the hull follows).
+        # Before the fit the residuals of the first samples can be large: jump_ns gates then.
+        self.step_ns = min(int(step_ns), int(jump_ns))
         self.jump_count = jump_count
         self.stale_ns = int(stale_s * 1e9)
         self.backstep_ns = backstep_ns
@@ -182,19 +187,22 @@ class MinDelayClock:
         y = y_int - self._ref_y
         line = self._a + self._b * x
         resid = y - line
-        if -self.jump_ns <= resid <= self.jump_ns:
+        gate = self.step_ns if self._fitted else self.jump_ns
+        if -gate <= resid <= gate:
             if self._jumps or self._late_since is not None:
                 self._jumps = 0
                 self._late_since = None
         else:
             # beyond the gate: not learnt from (one such pair would bend the hull) until confirmed
-            if resid < 0:
+            if resid < 0:  # earlier than the fastest path allows: the host clock went back
                 self._jumps += 1
                 confirmed = self._jumps >= self.jump_count
             else:
+                # late for stale_s of HOST time: the host clock went forward. Host, not device,
+                # time: a stalled sender's backlog spans seconds of device time but arrives at once.
                 if self._late_since is None:
-                    self._late_since = device_ns
-                confirmed = device_ns - self._late_since > self.stale_ns
+                    self._late_since = host_ns
+                confirmed = host_ns - self._late_since > self.stale_ns
             if not confirmed:
                 return device_ns if (self._absolute and self._verified) else device_ns + self._ref_y + int(line)
             self.reset()

@@ -86,6 +86,22 @@ def test_host_clock_step_forward_resets_after_stale_period():
     assert abs(int(conv[-1]) - (int(t[-1]) + 2_000_000_000)) < 1_000_000  # follows the new host clock
 
 
+@pytest.mark.parametrize("step_ms", [500, -500, 150, -150])
+def test_a_host_clock_step_under_a_second_is_followed_within_about_a_second(step_ms):
+    """ntpd steps the host clock for offsets over 128 ms: the estimator starts over on the new
+    clock instead of carrying the old offset (or a fake skew) for the hull's 30 s window."""
+    t, d, h = simulate(14, skew_ppm=20.0, seconds=14.0)
+    h = h.copy()
+    step = (t - t[0]) >= 6_000_000_000
+    h[step] += step_ms * 1_000_000
+    clock = MinDelayClock()
+    conv = run(clock, d, h)
+    assert clock.resets == 1
+    truth = t + np.where(step, step_ms * 1_000_000, 0)
+    settled = (t - t[0]) >= 8_000_000_000  # 2 s after the step
+    assert np.percentile(np.abs(conv[settled] - truth[settled]), 99) <= 1_000_000
+
+
 def test_absolute_time_verified_passes_through():
     t, _, h = simulate(8, skew_ppm=0.0, seconds=4.0)
     clock = MinDelayClock()
