@@ -12,9 +12,10 @@ remembered, so a packet that arrives late takes its loss back (it counts as reor
 with the device stamp of one already taken is a duplicate datagram, dropped and counted. PPS
 stamps (type 4) restart at zero on each pulse and are unwrapped before this bookkeeping.
 
-Faults never grow memory: a packet more than ``restart_ns`` before the frame in progress means
-the host timeline restarted (the host clock stepped back and the clock estimator re-based): what
-is pending is closed and the frame grid restarts at the new time (``restarts``). At most
+Faults never grow memory: a packet more than ``restart_ns`` before the frame in progress, or
+``_RESTART_RUN`` packets in a row more than a period before it, mean the host timeline restarted
+(the host clock stepped back and the clock estimator re-based): what is pending is closed and the
+frame grid restarts at the new time (``restarts``). At most
 ``max_pending`` packets are held; beyond that a packet is dropped and counted (``packets_dropped``).
 """
 
@@ -32,6 +33,7 @@ _PPS = int(TimestampType.PPS)  # a plain int: compared once per packet
 _PPS_LATE_NS = 100_000_000  # a stamp this close before the newest one, across a pulse, is a late packet
 _RECENT = 16  # device stamps remembered to recognise duplicate datagrams
 _MISSING = 32  # missing packets remembered, so that a late arrival takes its loss back
+_RESTART_RUN = 3  # packets in a row over a period late: a step back, not reordering
 _MISSING_GAP = 8  # gaps up to this many packets are remembered packet by packet; longer ones are outages
 
 
@@ -88,7 +90,7 @@ class FrameAssembler:
     progress. No-return points are dropped (and counted) unless ``keep_no_returns``.
 
     ``restart_ns`` (default 3 periods): a packet that far before the frame in progress restarts
-    the frame grid. ``max_pending`` (default twice the packets a frame can hold, plus 16): the
+    the frame grid (so do ``_RESTART_RUN`` in a row more than one period before it). ``max_pending`` (default twice the packets a frame can hold, plus 16): the
     most packets held at once.
     """
 
@@ -127,6 +129,7 @@ class FrameAssembler:
         self._missing: deque[tuple[int, int]] = deque(maxlen=_MISSING)  # (expected stamp, frames then)
         self._pps_ref: int | None = None  # newest unwrapped PPS stamp
         self._pps_base = 0
+        self._late_run = 0  # consecutive packets more than a period before the frame in progress
 
     def push(self, pkt: PointPacket, host_ns: int) -> list[Frame]:
         """Add one packet (``host_ns``: host time of its first point); return completed frames."""
@@ -179,10 +182,13 @@ class FrameAssembler:
             self._start = host_ns - host_ns % self.period_ns
         out: list[Frame] = []
         if host_ns < self._start:
-            if host_ns < self._start - self.restart_ns:
+            early = self._start - host_ns
+            self._late_run = self._late_run + 1 if early > self.period_ns else 0
+            if early > self.restart_ns or self._late_run >= _RESTART_RUN:
                 # far before the frame in progress: the host timeline restarted (its clock stepped
                 # back). Close what is pending, start the grid again at the new time.
                 stats.restarts += 1
+                self._late_run = 0
                 out.extend(self.flush())
                 self._start = host_ns - host_ns % self.period_ns
             else:
@@ -191,6 +197,8 @@ class FrameAssembler:
                 stats.late_points += min(n_fire, -((host_ns - self._start) // self.interval_ns))
                 if last_ns < self._start:
                     return out  # nothing of it is left for the frame in progress
+        elif self._late_run:
+            self._late_run = 0
         # packets far in the future (a gap in the stream) close the frame in progress first
         while host_ns >= self._start + self.period_ns:
             out.extend(self._close())

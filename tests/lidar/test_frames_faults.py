@@ -5,6 +5,7 @@ does, through :class:`LidarPipeline` (decode -> clock -> frames) or straight int
 """
 
 import numpy as np
+import pytest
 
 from services.lidar import protocol as p
 from services.lidar.frames import FrameAssembler
@@ -73,6 +74,29 @@ def test_an_hour_step_back_is_one_restart_and_bounded():
     assert asm.stats.restarts == 1 and len(frames) == 4 and len(late) == 30
     assert late[0].start_ns == 5_400_000_000 and len(late[0]) == 10_000  # what was pending, flushed
     assert sum(len(f) for f in frames + late + asm.flush()) == 3_500 * 100
+
+
+@pytest.mark.parametrize("step_ms", [150, 250])
+def test_step_back_of_a_few_periods_restarts_after_a_run(step_ms):
+    """Under restart_ns, but three packets in a row over a period late: a step, not reordering."""
+    pipe = LidarPipeline(period_ns=100_000_000)
+    frames, n = [], 3_000
+    for i in range(2 * n):
+        d = 1_000_000_000 + i * MS
+        frames += pipe.process(datagram(d, i), HOST0 + i * MS + 1_010_000 - (step_ms * MS if i >= n else 0))
+    frames += pipe.flush()
+    c = pipe.counters()
+    assert c["clock_resets"] == 1 and pipe.assembler.stats.restarts == 1
+    assert c["late_points"] <= 2 * 100  # the run's first two packets, not step_ms of points
+    assert sum(len(f) for f in frames) + c["late_points"] == 2 * n * 100
+
+
+def test_two_very_late_packets_are_reordering_not_a_restart():
+    asm = FrameAssembler(period_ns=10_000_000)  # 10 packets a frame
+    frames = push_all(asm, [*range(30), *range(32, 60), 30, 31, *range(60, 100)])
+    assert asm.stats.restarts == 0 and asm.stats.late_points == 200
+    assert asm.stats.reordered == 2 and asm.stats.packets_lost == 0
+    assert [len(f) for f in frames] == [1_000] * 3 + [800] + [1_000] * 5
 
 
 def test_slightly_late_packet_is_not_a_restart():
