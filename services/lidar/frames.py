@@ -10,7 +10,10 @@ Lost packets are gaps in the device-time cadence: consecutive Mid-40 packets are
 packet duration (100 points x 10 us = 1 ms) apart on the device clock. The last few gaps are
 remembered, so a packet that arrives late takes its loss back (it counts as reordered); a packet
 with the device stamp of one already taken is a duplicate datagram, dropped and counted. PPS
-stamps (type 4) restart at zero on each pulse and are unwrapped before this bookkeeping.
+stamps (type 4) restart at zero on each pulse and are unwrapped before this bookkeeping. Device
+time that steps back by more than ``backstep_ns`` (a PTP master's step, a PPS outage across a
+pulse) is re-based after ``_BACK_RUN`` packets in a row, as a clock jump, rather than counting
+every packet as reordered until the stamps pass the old ones.
 
 Faults never grow memory: a packet more than ``restart_ns`` before the frame in progress, or
 ``_RESTART_RUN`` packets in a row more than a period before it, mean the host timeline restarted
@@ -34,6 +37,7 @@ _PPS_LATE_NS = 100_000_000  # a stamp this close before the newest one, across a
 _RECENT = 16  # device stamps remembered to recognise duplicate datagrams
 _MISSING = 32  # missing packets remembered, so that a late arrival takes its loss back
 _RESTART_RUN = 3  # packets in a row over a period late: a step back, not reordering
+_BACK_RUN = 3  # packets in a row over backstep_ns behind the newest: the device clock stepped back
 _MISSING_GAP = 8  # gaps up to this many packets are remembered packet by packet; longer ones are outages
 
 
@@ -101,6 +105,7 @@ class FrameAssembler:
         keep_no_returns: bool = False,
         reboot_ns: int = 1_000_000_000,
         jump_ns: int = 10_000_000_000,
+        backstep_ns: int = 100_000_000,
         restart_ns: int | None = None,
         max_pending: int | None = None,
     ) -> None:
@@ -111,6 +116,7 @@ class FrameAssembler:
         self.keep_no_returns = keep_no_returns
         self.reboot_ns = reboot_ns
         self.jump_ns = jump_ns
+        self.backstep_ns = backstep_ns
         self.restart_ns = 3 * self.period_ns if restart_ns is None else int(restart_ns)
         if max_pending is None:
             shortest = min(POINTS_PER_PACKET.values()) * max(1, self.interval_ns)
@@ -129,6 +135,7 @@ class FrameAssembler:
         self._missing: deque[tuple[int, int]] = deque(maxlen=_MISSING)  # (expected stamp, frames then)
         self._pps_ref: int | None = None  # newest unwrapped PPS stamp
         self._pps_base = 0
+        self._back_run = 0  # consecutive packets over backstep_ns behind the newest device stamp
         self._late_run = 0  # consecutive packets more than a period before the frame in progress
 
     def push(self, pkt: PointPacket, host_ns: int) -> list[Frame]:
@@ -152,6 +159,7 @@ class FrameAssembler:
             last = None
         if last is None:
             self._last_device = d
+            self._back_run = 0
             self._recent.clear()
             self._missing.clear()
         else:
@@ -164,14 +172,29 @@ class FrameAssembler:
                     if gap <= _MISSING_GAP:
                         self._missing.extend((last + k * dur, stats.frames) for k in range(1, gap + 1))
                 self._last_device = d
+                if self._back_run:
+                    self._back_run = 0
             elif delta < -self.reboot_ns:
                 self._last_device = d  # the device rebooted: a new cadence
+                self._back_run = 0
                 self._recent.clear()
                 self._missing.clear()
             elif delta == 0 or d in self._recent:
                 stats.packets_duplicate += 1
                 return []
+            elif delta < -self.backstep_ns and self._back_run + 1 >= _BACK_RUN:
+                # the device clock stepped back: a new cadence, the run before this was not reordering
+                stats.clock_jumps += 1
+                stats.reordered -= self._back_run
+                self._back_run = 0
+                self._last_device = d
+                self._recent.clear()
+                self._missing.clear()
             else:
+                if delta < -self.backstep_ns:
+                    self._back_run += 1
+                elif self._back_run:
+                    self._back_run = 0
                 stats.reordered += 1
                 self._take_back(d, dur)
         self._recent.append(d)

@@ -194,3 +194,34 @@ def test_pps_reordering_across_a_pulse():
     pipe, frames = _pps_stream(set(), order=order)
     c = pipe.counters()
     assert c["packets_lost"] == 0 and c["reordered"] == 1 and pipe.assembler.stats.packets_duplicate == 0
+
+
+def test_pps_outage_across_a_pulse_is_a_clock_jump_not_a_freeze():
+    """700 ms lost across a pulse: stamps are modulo 1 s, so it reads as a 300 ms step back (the
+    clock resets on it too). It is re-based after 3 packets, instead of 300 counted reordered."""
+    outage = set(range(500, 1_200))  # device time 0.8 s .. 1.5 s, the pulse at 1.0 s
+    pipe, frames = _pps_stream(outage | {2_500, 2_501, 2_502})
+    c = pipe.counters()
+    assert c["reordered"] == 0 and c["clock_jumps"] == 1
+    assert c["packets_lost"] == 3  # the later, unambiguous loss; the outage itself reads as a jump
+    assert pipe.assembler.stats.packets_duplicate == 0
+    assert sum(len(f) for f in frames) == (5_000 - 703) * 100
+
+
+# ------------------------------------------------------------------ device clock stepped back
+
+
+def test_device_clock_stepped_back_is_rebased_not_frozen():
+    """A PTP master steps device time back 0.5 s (under the 1 s reboot threshold)."""
+    asm = FrameAssembler(period_ns=100_000_000)
+    frames = []
+    for i in range(2_000):
+        if 1_500 <= i < 1_505:
+            continue  # truly lost, 0.5 s after the step
+        d = 5_000_000_000 + i * MS - (500 * MS if i >= 1_000 else 0)
+        frames += asm.push(p.decode_packet(datagram(d, i, timestamp_type=p.TimestampType.PTP)), HOST0 + i * MS)
+    frames += asm.flush()
+    s = asm.stats
+    assert s.clock_jumps == 1 and s.reordered == 0 and s.packets_duplicate == 0
+    assert s.packets_lost == 5
+    assert sum(len(f) for f in frames) == 1_995 * 100
