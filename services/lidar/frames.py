@@ -94,8 +94,9 @@ class FrameAssembler:
     progress. No-return points are dropped (and counted) unless ``keep_no_returns``.
 
     ``restart_ns`` (default 3 periods): a packet that far before the frame in progress restarts
-    the frame grid (so do ``_RESTART_RUN`` in a row more than one period before it). ``max_pending`` (default twice the packets a frame can hold, plus 16): the
-    most packets held at once.
+    the frame grid (so do ``_RESTART_RUN`` in a row more than one period before it).
+    ``max_pending`` (default twice the packets a frame can hold, plus 16): the most packets held
+    at once. ``backstep_ns``: device time this far back for ``_BACK_RUN`` packets is re-based.
     """
 
     def __init__(

@@ -173,8 +173,9 @@ def _pps_stream(lost, seconds=5, order=None):
         if i in lost:
             continue
         t = 300 * MS + i * MS  # true device time since the first pulse
-        frames += pipe.process(datagram(t % 1_000_000_000, i, timestamp_type=p.TimestampType.PPS),
-                               HOST0 + t + 1_010_000)
+        frames += pipe.process(
+            datagram(t % 1_000_000_000, i, timestamp_type=p.TimestampType.PPS), HOST0 + t + 1_010_000
+        )
     return pipe, frames + pipe.flush()
 
 
@@ -194,6 +195,7 @@ def test_pps_reordering_across_a_pulse():
     pipe, frames = _pps_stream(set(), order=order)
     c = pipe.counters()
     assert c["packets_lost"] == 0 and c["reordered"] == 1 and pipe.assembler.stats.packets_duplicate == 0
+    assert c["clock_jumps"] == 0 and sum(len(f) for f in frames) + c["late_points"] == 2_000 * 100
 
 
 def test_pps_outage_across_a_pulse_is_a_clock_jump_not_a_freeze():
@@ -219,7 +221,9 @@ def test_device_clock_stepped_back_is_rebased_not_frozen():
         if 1_500 <= i < 1_505:
             continue  # truly lost, 0.5 s after the step
         d = 5_000_000_000 + i * MS - (500 * MS if i >= 1_000 else 0)
-        frames += asm.push(p.decode_packet(datagram(d, i, timestamp_type=p.TimestampType.PTP)), HOST0 + i * MS)
+        frames += asm.push(
+            p.decode_packet(datagram(d, i, timestamp_type=p.TimestampType.PTP)), HOST0 + i * MS
+        )
     frames += asm.flush()
     s = asm.stats
     assert s.clock_jumps == 1 and s.reordered == 0 and s.packets_duplicate == 0
