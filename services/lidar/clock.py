@@ -134,7 +134,7 @@ class MinDelayClock:
         self.mode = TimestampType.NO_SYNC
         self._absolute = False
         self._pps_base = 0
-        self._pps_last = -1
+        self._pps_ref: int | None = None  # newest unwrapped PPS stamp
         self._clear()
 
     # ------------------------------------------------------------------ state
@@ -239,11 +239,25 @@ class MinDelayClock:
         self._a, self._b = 0.0, 0.0
 
     def _unwrap_pps(self, device_ns: int) -> int:
-        # PPS-only stamps restart from zero at every pulse: unwrap them into one monotonic count
-        if self._pps_last >= 0 and device_ns < self._pps_last - 500_000_000:
-            self._pps_base += 1_000_000_000
-        self._pps_last = device_ns
-        return self._pps_base + device_ns
+        # PPS-only stamps restart from zero at every pulse: unwrap them into one monotonic count. A
+        # drop of more than half a second is the pulse; a stamp just before the pulse arriving just
+        # after it (within 100 ms of the newest, unwrapped a second back) is a late packet of the
+        # second before, not another pulse (which would put every later stamp a second ahead).
+        ref = self._pps_ref
+        if ref is None:
+            self._pps_ref, self._pps_base = device_ns, 0
+            return device_ns
+        u = self._pps_base + device_ns
+        if u < ref - 500_000_000:
+            u += 1_000_000_000
+            newest = True
+        elif u - 1_000_000_000 >= ref - 100_000_000:
+            return u - 1_000_000_000
+        else:
+            newest = u > ref
+        if newest:
+            self._pps_ref, self._pps_base = u, u - device_ns
+        return u
 
     def _refit(self, x_now: int) -> None:
         pts = list(self._buckets)

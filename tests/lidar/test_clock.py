@@ -130,6 +130,14 @@ def test_pps_sawtooth_is_unwrapped():
     assert np.percentile(np.abs(conv[after] - t[after]), 99) <= 200_000
 
 
+def test_a_pps_packet_from_before_the_pulse_arriving_after_it_is_not_a_second_pulse():
+    ms = 1_000_000
+    clock = MinDelayClock()
+    raw = [998.5, 999.5, 0.5, 998.5, 1.5]  # the 4th was sent before the pulse, delivered after
+    out = [clock._unwrap_pps(int(r * ms)) / ms for r in raw]
+    assert out == [998.5, 999.5, 1000.5, 998.5, 1001.5]
+
+
 def test_min_latency_is_removed():
     t, d, h = simulate(11, skew_ppm=0.0, seconds=5.0)
     clock = MinDelayClock(min_latency_ns=990_000)
