@@ -143,7 +143,8 @@ class WindowSync:
     gap_tolerance_ns: int = 2_000_000
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
         ("images", "clouds", "matched", "incomplete", "gap", "unmatched_empty", "unmatched_overflow",
-         "unmatched_stale", "clouds_out_of_order", "clouds_off_grid", "cloud_gaps"), 0))
+         "unmatched_stale", "clouds_out_of_order", "clouds_off_grid", "cloud_gaps",
+         "clouds_duplicate"), 0))
 
     def __post_init__(self) -> None:
         if self.half_width_ns < 0 or self.half_width_ns >= 2**32 // 2:
@@ -157,6 +158,10 @@ class WindowSync:
         stamp = cloud.header.stamp_ns
         if isinstance(stamp, bool) or not isinstance(stamp, int):
             raise WindowInputError("cloud", stamp, "stamp_ns must be an int (nanoseconds)")
+        if self._clouds and stamp == self._clouds[-1].stamp_ns and cloud.header.seq == self._clouds[-1].cloud.header.seq:
+            # the same frame again (a re-publish): its points would appear twice in a window
+            self.counters["clouds_duplicate"] += 1
+            return []
         if self._clouds and stamp < self._clouds[-1].stamp_ns:
             # A frame older than the newest one would break the coverage reasoning: refuse it.
             self.counters["clouds_out_of_order"] += 1

@@ -222,3 +222,12 @@ def test_a_bad_cloud_period_or_stamp_is_refused_or_tolerated_not_a_crash():
     with pytest.raises(WindowInputError, match="must be an int"):
         ws.add_cloud(bad)
     assert len(ws.add_image(T0 + 50 * MS, "ok")) == 1
+
+
+def test_a_cloud_published_twice_is_held_once():
+    w = WindowSync(20 * MS)
+    assert w.add_cloud(make_cloud(0)) == []
+    w.add_cloud(make_cloud(0))  # a re-publish of the same frame
+    (m,) = w.add_image(T0 + 50 * MS)
+    assert len(m.cloud) == len(expected_indices(T0 + 50 * MS, 20 * MS, frames=[0]))
+    assert w.counters["clouds_duplicate"] == 1 and w.counters["clouds"] == 1
