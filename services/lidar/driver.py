@@ -190,7 +190,7 @@ class LivoxDriver:
                                p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port), p.CmdType.ACK)
                     handshake_at = now
             elif self.state in ("handshaking", "starting"):
-                if now - handshake_at > max(self.cfg.ack_timeout_s * 4, 1.0):
+                if now - handshake_at > self._handshake_timeout_s:
                     self.counters["handshake_timeouts"] += 1
                     self._lose(now, "no answer to the handshake", forget=True)
                     retry_at = now + self._backoff
@@ -207,11 +207,16 @@ class LivoxDriver:
                     self._lose(now, f"{why} for {self.cfg.loss_timeout_s:.1f} s")
                     retry_at = now + self._backoff
                     self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
-            # forget acks that never came
+            # forget acks that never came: as late as the handshake may be answered (an ack
+            # forgotten sooner would be refused as unmatched, and the handshake time out anyway)
             for k, t in list(self._pending.items()):
-                if now - t > self.cfg.ack_timeout_s:
+                if now - t > self._handshake_timeout_s:
                     del self._pending[k]
                     self.counters["ack_timeouts"] += 1
+
+    @property
+    def _handshake_timeout_s(self) -> float:
+        return max(self.cfg.ack_timeout_s * 4, 1.0)
 
     def _lose(self, now: float, why: str, forget: bool = False) -> None:
         # After a lost connection the handshake is first retried at the known address (the sensor

@@ -128,6 +128,7 @@ class VirtualConfig:
     cast_ahead_packets: int = 20
     data_type: int = 0
     status_code: int = 0
+    handshake_delay_s: float = 0.0  # answer the handshake this late (a busy sensor, a slow link)
     firmware: tuple[int, int, int, int] = (3, 8, 0, 0)
 
 
@@ -293,6 +294,8 @@ class VirtualMid40:
                     return
                 self.host = (req.host_ip, req.data_port, req.cmd_port)
                 self._last_heartbeat = time.monotonic()
+            if self.cfg.handshake_delay_s > 0:
+                self._stop.wait(self.cfg.handshake_delay_s)
             self._send_cmd(p.ack(frame), (req.host_ip, req.cmd_port))
             return
         if self.host is None:

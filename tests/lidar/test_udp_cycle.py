@@ -336,3 +336,13 @@ def test_after_standby_the_stream_resumes_from_now_without_a_backlog():
     during = (stamps > t_off) & (stamps < t_on - 1_000_000)
     assert not during.any(), f"{during.sum()} packets stamped while in standby"
     assert (stamps >= t_on - 1_000_000).sum() >= 50
+
+
+def test_a_handshake_answered_late_but_within_its_timeout_connects_first_time():
+    """Acks were forgotten after 0.5 s while the handshake waits 2 s: a sensor answering at 1 s
+    was refused as unmatched, timed out and reconnected over and over."""
+    vcfg, dcfg = pair(handshake_delay_s=1.0)
+    with VirtualMid40(vcfg), Receiver(LivoxDriver(dcfg)) as rx:
+        assert wait_for(lambda: rx.driver.state == "connected", 5.0), rx.driver.counters
+        assert rx.driver.counters["handshake_timeouts"] == 0
+        assert rx.driver.counters.get("unmatched_ack", 0) == 0
