@@ -154,6 +154,7 @@ class MinDelayClock:
         self._last_d = 0
         self._first_d = 0
         self._jumps = 0
+        self._backsteps = 0
         self._late_since: int | None = None
         self._residual = 0.0
         self._verified = False
@@ -178,9 +179,20 @@ class MinDelayClock:
         self.samples += 1
         y_int = host_ns - self.min_latency_ns - device_ns
         ref_d = self._ref_d
-        if ref_d is None or device_ns < self._last_d - self.backstep_ns:
-            if ref_d is not None:
-                self.reset()  # reboot: the boot clock started again
+        if ref_d is not None and device_ns < self._last_d - self.backstep_ns:
+            # Older than the newest by more than backstep_ns: a reboot (the boot clock started
+            # again) once jump_count come in a row; a single one is a packet held up on the way,
+            # converted by the line as it is but not learnt from.
+            self._backsteps += 1
+            if self._backsteps < self.jump_count:
+                if self._absolute and self._verified:
+                    return device_ns
+                return device_ns + self._ref_y + int(self._a + self._b * (device_ns - ref_d))
+            self.reset()
+            ref_d = None
+        else:
+            self._backsteps = 0
+        if ref_d is None:
             self._start(device_ns, y_int)
             ref_d = device_ns
         x = device_ns - ref_d
@@ -216,6 +228,8 @@ class MinDelayClock:
                 self._cur_x, self._cur_y = x, y
                 if not self._fitted:
                     self._a, self._b = y, 0.0
+        elif self._cur_bucket is not None and bucket < self._cur_bucket:
+            pass  # a packet of a bucket already closed (reordered): the hull needs buckets in order
         else:
             if self._cur_bucket is not None:
                 self._buckets.append((self._cur_x, self._cur_y))

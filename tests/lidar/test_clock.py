@@ -158,3 +158,23 @@ def test_lower_hull_and_line():
     y = 3 + 0.5 * x + rng.exponential(1, 200)
     a, b, _ = fit_min_delay_line(list(x), list(y))
     assert np.all(y - (a + b * x) >= -1e-9)
+
+
+@pytest.mark.parametrize("held_ms", [60, 300])
+def test_a_packet_held_up_on_the_way_is_neither_a_reboot_nor_bends_the_hull(held_ms):
+    """One packet arrives after those of the next held_ms: 300 ms is past the 100 ms reboot gate
+    (it reset the estimator as a reboot), 60 ms lands in a bucket already closed (it put the
+    buckets out of order, which the hull assumes)."""
+    t, d, h = simulate(15, skew_ppm=10.0, seconds=6.0)
+    h = h.copy()
+    i = len(d) // 2
+    j = i + int(np.searchsorted(t[i:] - t[i], held_ms * 1_000_000))
+    h[i] = h[j] + 1_000
+    order = np.argsort(h, kind="stable")
+    t, d, h = t[order], d[order], h[order]
+    clock = MinDelayClock()
+    conv = run(clock, d, h)
+    assert clock.resets == 0
+    xs = [x for x, _ in clock._buckets]
+    assert xs == sorted(xs)
+    assert np.percentile(np.abs(conv[-2000:] - t[-2000:]), 99) <= 200_000

@@ -207,7 +207,11 @@ def test_pps_outage_across_a_pulse_is_a_clock_jump_not_a_freeze():
     assert c["reordered"] == 0 and c["clock_jumps"] == 1
     assert c["packets_lost"] == 3  # the later, unambiguous loss; the outage itself reads as a jump
     assert pipe.assembler.stats.packets_duplicate == 0
-    assert sum(len(f) for f in frames) == (5_000 - 703) * 100
+    # the clock takes a step back for a reboot only at its third packet (a single packet held up
+    # on the way is not one): the first two are stamped by the old line, land before the frame
+    # and count as late points
+    assert sum(len(f) for f in frames) == (5_000 - 703 - 2) * 100
+    assert pipe.assembler.stats.late_points == 200
 
 
 # ------------------------------------------------------------------ device clock stepped back
