@@ -497,7 +497,9 @@ def fuse_robust(
         # cluster with the most votes wins, the nearer on a tie. Near a leaf edge the nearest
         # cluster is often a leaf beside the ray, not the surface the ray meets.
         seg_of = np.cumsum(new_seg) - 1
-        by_angle = np.lexsort((lat2 / (s * s), bi))  # bi is sorted: boxes stay contiguous
+        # one argsort of box + angle in [0, 1) (lat2 / s^2 <= tan2 < 1 at the 45 deg the window
+        # allows at most), not a lexsort of the two (5x slower at 3,000 pairs)
+        by_angle = np.argsort(bi + (lat2 / (s * s)) * (0.999 / max(tan2, 1e-12)))
         rank = np.empty(s.size, np.int64)
         rank[by_angle] = np.arange(s.size) - np.searchsorted(bi, np.arange(nb))[bi[by_angle]]
         votes = np.bincount(seg_of[rank < config.central_votes], minlength=seg_start.size)
