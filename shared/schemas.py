@@ -142,6 +142,11 @@ class PointCloud(Message):
     t_offset_ns: NDArray  # (N,) uint32, from header.stamp_ns
     packets: int = 0
     packets_lost: int = 0
+    # The host-time interval [start, end) the frame collected points for (a first stretch without
+    # returns leaves header.stamp_ns later than start): what sync's window mode knows is covered.
+    # None from sources that do not say.
+    frame_start_ns: int | None = None
+    frame_end_ns: int | None = None
 
     @model_validator(mode="after")
     def _arrays(self) -> PointCloud:

@@ -69,6 +69,8 @@ def frame_to_cloud(frame: Frame, frame_id: str, seq: int, period_ns: int) -> Poi
         t_offset_ns=frame.t_offset_ns,
         packets=frame.packets,
         packets_lost=frame.packets_lost,
+        frame_start_ns=frame.start_ns,
+        frame_end_ns=frame.end_ns,
     )
 
 

@@ -65,6 +65,8 @@ class _Held:
 def frame_span(cloud: PointCloud, on_grid: bool = True, times: np.ndarray | None = None) -> tuple[int, int, bool]:
     """The host-time interval ``[start, end)`` ``cloud`` is known to cover, and whether it is a grid slot.
 
+    The cloud's own ``frame_start_ns`` / ``frame_end_ns`` when it carries them (this stack's lidar
+    service does), else inferred:
     On the grid (``on_grid`` and every point inside the slot ``[s - s % period, +period)`` of the
     stamp ``s``): that slot. Otherwise only the points' own span, ``[first, last + 1)`` (``[s, s)``
     for a cloud without points). ``times``: ``cloud.point_times_ns()`` if already computed.
@@ -75,6 +77,11 @@ def frame_span(cloud: PointCloud, on_grid: bool = True, times: np.ndarray | None
         last = int(times.max()) if n else None
     else:
         last = s + int(cloud.t_offset_ns.max()) if n else None
+    fs, fe = cloud.frame_start_ns, cloud.frame_end_ns
+    # the interval the source says it collected for, when its points lie in it (points outside
+    # would be a source's bug: the inference below is then the safe answer)
+    if fs is not None and fe is not None and fs <= s and (last is None or last < fe):
+        return fs, fe, True
     p = cloud.period_ns
     if on_grid and p > 0:
         a = s - s % p

@@ -85,6 +85,9 @@ def test_service_process_streams_virtual_mid40_over_zenoh(tmp_path):
         # 1 ms of measuring off its arrival; without that the stamps would run ~0.9 ms late.
         assert max(truth) < 3_000_000 and np.median(truth) < 600_000, truth
         assert all(c.packets_lost == 0 for c in got[2:])
+        # each cloud says the interval it collected for (sync's window coverage reads it)
+        assert all(c.frame_start_ns <= c.header.stamp_ns < c.frame_end_ns for c in got)
+        assert all(c.frame_end_ns - c.frame_start_ns == c.period_ns for c in got[1:-1])
         assert len(got[-1]) > 5000
         assert clocks and clocks[-1].mode == "boot" and clocks[-1].samples > 300
         # skew accuracy needs more than the ~1.5 s this test runs (see test_clock and `cabbage bench lidar`)

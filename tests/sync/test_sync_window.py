@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.sync.window import WindowInputError, WindowSync, cut_window
+from services.sync.window import WindowInputError, WindowSync, cut_window, frame_span
 from shared.schemas import Header, PointCloud
 
 MS = 1_000_000
@@ -231,3 +231,15 @@ def test_a_cloud_published_twice_is_held_once():
     (m,) = w.add_image(T0 + 50 * MS)
     assert len(m.cloud) == len(expected_indices(T0 + 50 * MS, 20 * MS, frames=[0]))
     assert w.counters["clouds_duplicate"] == 1 and w.counters["clouds"] == 1
+
+
+def test_a_cloud_that_says_its_frame_interval_is_taken_at_its_word():
+    """Off any grid (a source whose frames start anywhere): the frame bounds the cloud carries."""
+    c = make_cloud(0)
+    off = c.model_copy(update={"header": c.header.model_copy(update={"stamp_ns": c.header.stamp_ns + 7 * MS}),
+                               "t_offset_ns": np.maximum(c.t_offset_ns.astype(np.int64) - 7 * MS, 0).astype(np.uint32)})
+    assert frame_span(off, on_grid=False)[:2] == (off.header.stamp_ns, off.point_times_ns().max() + 1)
+    said = off.model_copy(update={"frame_start_ns": T0 + 3 * MS, "frame_end_ns": T0 + 103 * MS})
+    assert frame_span(said, on_grid=False) == (T0 + 3 * MS, T0 + 103 * MS, True)
+    liar = off.model_copy(update={"frame_start_ns": T0, "frame_end_ns": T0 + 50 * MS})  # points past its end
+    assert frame_span(liar, on_grid=False)[2] is False
