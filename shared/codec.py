@@ -1,6 +1,6 @@
 """msgpack codec for :mod:`shared.schemas` messages.
 
-Layout: one msgpack map, the model's fields plus ``_schema`` (e.g. ``cabbage.PointCloud.v1``). A numpy
+Layout: one msgpack map, the model's fields plus ``_schema`` (e.g. ``cabbage.PointCloud.v2``). A numpy
 array becomes the map ``{"__nd__": [dtype, shape, raw little-endian bytes]}``, so any msgpack reader
 can take it apart; :func:`decode` turns it back into an array with ``np.frombuffer`` (no copy of the
 data: the array is a read-only view of the unpacked bytes).

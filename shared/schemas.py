@@ -132,6 +132,7 @@ class PointCloud(Message):
     """
 
     SCHEMA: ClassVar[str] = "PointCloud"
+    VERSION: ClassVar[int] = 2  # v2: frame_start_ns, frame_end_ns (a v1 receiver refuses them by version)
     header: Header
     device_stamp_ns: int
     time_mode: Literal["boot", "ptp", "gps", "pps", "host", "sim"] = "boot"
@@ -182,6 +183,7 @@ class SyncedFrame(Message):
     """An image and the LiDAR points of the same instant, under one frame id (``header.sync_id``)."""
 
     SCHEMA: ClassVar[str] = "SyncedFrame"
+    VERSION: ClassVar[int] = 2  # v2: instant_ns, complete (a v1 receiver refuses them by version)
     header: Header
     image: Image
     cloud: PointCloud

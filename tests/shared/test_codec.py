@@ -79,7 +79,7 @@ def test_arrays_decode_without_copy():
 
 
 def test_encoding_names_schema_and_version():
-    assert encoding_of(PointCloud) == "application/msgpack;cabbage.PointCloud.v1"
+    assert encoding_of(PointCloud) == "application/msgpack;cabbage.PointCloud.v2"
 
 
 _DTYPES = ["<f4", "<f8", "u1", "<u2", "<u4", "<i4", "<i8", "|b1", "<f2", "i1"]
@@ -149,10 +149,10 @@ def test_wrong_schema_and_version_are_refused():
         decode(payload, "k", expect=Image)
     with pytest.raises(DecodeError, match="where 'cabbage.Image.v1' is expected"):
         decode(payload, "k", encoding_of(PointCloud), expect=Image)
-    with pytest.raises(DecodeError, match="version v2 is not supported"):
-        decode(payload.replace(b"cabbage.PointCloud.v1", b"cabbage.PointCloud.v2"), "k")
+    with pytest.raises(DecodeError, match="version v3 is not supported"):
+        decode(payload.replace(b"cabbage.PointCloud.v2", b"cabbage.PointCloud.v3"), "k")
     with pytest.raises(DecodeError, match="unknown schema"):
-        decode(payload.replace(b"cabbage.PointCloud.v1", b"cabbage.PointClaud.v1"), "k")
+        decode(payload.replace(b"cabbage.PointCloud.v2", b"cabbage.PointClaud.v2"), "k")
     with pytest.raises(DecodeError, match="is not application/msgpack"):
         decode(payload, "k", "application/json")
 
