@@ -321,7 +321,9 @@ class FrameAssembler:
         xyz = np.concatenate([p[2] for p in parts])
         refl = np.concatenate([p[3] for p in parts])
         tag = np.concatenate([p[4] for p in parts])
-        if len(parts) > 1:
+        # several formats, or a packet that arrived after a later one: put the points in time order
+        # (the frame's stamp is its earliest point; t_offset_ns must not wrap below it)
+        if len(parts) > 1 or (t.size > 1 and bool(np.any(t[1:] < t[:-1]))):
             order = np.argsort(t, kind="stable")
             t, dev, xyz, refl, tag = t[order], dev[order], xyz[order], refl[order], tag[order]
         if t.size:

@@ -233,3 +233,18 @@ def test_device_clock_stepped_back_is_rebased_not_frozen():
     assert s.clock_jumps == 1 and s.reordered == 0 and s.packets_duplicate == 0
     assert s.packets_lost == 5
     assert sum(len(f) for f in frames) == 1_995 * 100
+
+
+def test_a_frame_whose_first_packet_came_second_is_stamped_at_its_earliest_point():
+    """Packet 50, the first of the second frame, arrives after 51: the frame's stamp is still its
+    earliest point and no offset wraps below it (a wrapped uint32 offset made sync believe the
+    frame ran 4.3 s into the future)."""
+    asm = FrameAssembler(period_ns=50 * MS)
+    base = 10_000_000_000  # on the 50 ms grid
+    frames = []
+    for i in list(range(50)) + [51, 50] + list(range(52, 160)):
+        d = base + i * MS
+        frames += asm.push(p.decode_packet(datagram(d, i)), d)
+    f = frames[1]
+    assert f.stamp_ns == f.start_ns == base + 50 * MS
+    assert int(f.t_offset_ns.max()) < 50 * MS and bool(np.all(np.diff(f.t_offset_ns.astype(np.int64)) >= 0))
