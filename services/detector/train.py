@@ -269,18 +269,21 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
                         pg["lr"] = cfg.lr0 * lf(epoch)
                 imgs = b["img"].to(cfg.device).float() / 255
                 loss, parts = crit(model(imgs), b)
-                if not torch.isfinite(loss):
+                finite = bool(torch.isfinite(loss))
+                if finite:
+                    loss.backward()
+                else:
                     # skipped before backward: the gradients already accumulated from this step's
-                    # earlier batches are kept (zeroing them here threw those batches away too)
+                    # earlier batches are kept and stepped at the boundary as usual (zeroing them
+                    # threw those batches away; skipping the boundary carried them into the next step)
                     log.warning("non-finite loss at epoch %d batch %d: skipped", epoch, i)
-                    continue
-                loss.backward()
                 if (i + 1) % accumulate == 0 or i + 1 == nb:
                     nn.utils.clip_grad_norm_(model.parameters(), 10.0)
                     opt.step()
                     opt.zero_grad()
                     ema.update(model)
-                mloss = (mloss * i + parts.cpu()) / (i + 1)
+                if finite:
+                    mloss = (mloss * i + parts.cpu()) / (i + 1)
                 bar.update(task, advance=1, parts=f"box {mloss[0]:.3f} cls {mloss[1]:.3f} dfl {mloss[2]:.3f}")
         met = validate(ema.ema, val_ds, spec.names, cfg.batch, cfg.val_conf, cfg.val_iou, cfg.device)
         fit = 0.1 * met.map50 + 0.9 * met.map
