@@ -226,11 +226,16 @@ class RobotLinks:
         except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
             self.errors[ep] = str(exc)
             return str(exc)
+        try:
+            with self._lock:
+                keep = not self._stop.is_set() and self.farm.attach(sess)
+                if keep:
+                    self.sessions[ep] = sess
+        except zenoh.ZError as exc:  # the link went while subscribing: closed, tried again later
+            sess.close()
+            self.errors[ep] = str(exc)
+            return str(exc)
         self.errors.pop(ep, None)
-        with self._lock:
-            keep = not self._stop.is_set() and self.farm.attach(sess)
-            if keep:
-                self.sessions[ep] = sess
         if not keep:  # the farm stopped while this session was opening
             sess.close()
         return None
