@@ -173,6 +173,7 @@ class MinDelayClock:
             if self._ref_d is not None:
                 self.reset()
             self.mode = timestamp_type
+            self._pps_ref, self._pps_base = None, 0  # a PPS count starts over with the mode
             self._absolute = timestamp_type in ABSOLUTE_TIMESTAMP_TYPES
         if timestamp_type == 4:  # PPS
             device_ns = self._unwrap_pps(device_ns)
