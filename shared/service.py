@@ -149,17 +149,21 @@ class Service:
             parts.append(f"{k} p50={v['p50']:.2f}ms p99={v['p99']:.2f}ms")
         return f"{self.name}/{self.settings.instance}: " + (", ".join(parts) or "idle")
 
-    def _shutdown(self) -> None:
+    def _shutdown(self) -> list[str]:
+        """Stop the workers (1 s each), then run the closers; returns the workers that died before
+        the closers ran (one still blocked that trips over its closed source is not a failure)."""
         self.stop_event.set()
         for t in self._threads:
             t.join(timeout=1.0)
             if t.is_alive():
                 self.log.warning("worker %s did not stop within 1 s", t.name)
+        died = list(self.failed_workers)
         for fn in reversed(self._closers):
             try:
                 fn()
             except Exception:
                 self.log.exception("error at stop")
+        return died
 
 
 def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], bus: Any = None,
@@ -191,10 +195,9 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
         while not svc.wait(0.2):
             pass
     finally:
-        svc._shutdown()
         # a worker that died while stopping counts; one that outlived the join and then trips over
-        # the closed bus does not (it is still logged)
-        died = list(svc.failed_workers)
+        # a closed source or the closed bus does not (it is still logged)
+        died = svc._shutdown()
         if own:
             bus.close()
         if died:  # the traceback was logged when the worker died
