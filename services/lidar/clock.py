@@ -31,7 +31,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-from .protocol import ABSOLUTE_TIMESTAMP_TYPES, TimestampType
+from .protocol import ABSOLUTE_TIMESTAMP_TYPES, PpsUnwrapper, TimestampType
 
 MODE_NAMES = {
     TimestampType.NO_SYNC: "boot",
@@ -133,8 +133,7 @@ class MinDelayClock:
         self.samples = 0
         self.mode = TimestampType.NO_SYNC
         self._absolute = False
-        self._pps_base = 0
-        self._pps_ref: int | None = None  # newest unwrapped PPS stamp
+        self._pps = PpsUnwrapper()
         self._clear()
 
     # ------------------------------------------------------------------ state
@@ -173,10 +172,10 @@ class MinDelayClock:
             if self._ref_d is not None:
                 self.reset()
             self.mode = timestamp_type
-            self._pps_ref, self._pps_base = None, 0  # a PPS count starts over with the mode
+            self._pps.reset()  # a PPS count starts over with the mode
             self._absolute = timestamp_type in ABSOLUTE_TIMESTAMP_TYPES
         if timestamp_type == 4:  # PPS
-            device_ns = self._unwrap_pps(device_ns)
+            device_ns = self._pps.unwrap(device_ns)
         self.samples += 1
         y_int = host_ns - self.min_latency_ns - device_ns
         ref_d = self._ref_d
@@ -186,9 +185,7 @@ class MinDelayClock:
             # converted by the line as it is but not learnt from.
             self._backsteps += 1
             if self._backsteps < self.jump_count:
-                if self._absolute and self._verified:
-                    return device_ns
-                return device_ns + self._ref_y + int(self._a + self._b * (device_ns - ref_d))
+                return self._stamp(device_ns, self._a + self._b * (device_ns - ref_d))
             self.reset()
             ref_d = None
         else:
@@ -217,7 +214,7 @@ class MinDelayClock:
                     self._late_since = host_ns
                 confirmed = host_ns - self._late_since > self.stale_ns
             if not confirmed:
-                return device_ns if (self._absolute and self._verified) else device_ns + self._ref_y + int(line)
+                return self._stamp(device_ns, line)
             self.reset()
             self._start(device_ns, y_int)
             x = y = 0
@@ -242,6 +239,14 @@ class MinDelayClock:
         line = self._a + self._b * x
         line = min(line, y)  # causality: a packet cannot arrive before it was sent
         self._residual += (y - line - self._residual) * 0.01
+        # _stamp inlined: the hot path's one exit that every packet takes
+        if self._absolute and self._verified:
+            return device_ns
+        return device_ns + self._ref_y + int(line)
+
+    def _stamp(self, device_ns: int, line: float) -> int:
+        """The host stamp of ``device_ns``: passed through when verified absolute time, else the
+        device stamp plus the fitted offset ``line`` (relative to the reference pair)."""
         if self._absolute and self._verified:
             return device_ns
         return device_ns + self._ref_y + int(line)
@@ -252,27 +257,6 @@ class MinDelayClock:
         self._last_d = device_ns
         self._first_d = device_ns
         self._a, self._b = 0.0, 0.0
-
-    def _unwrap_pps(self, device_ns: int) -> int:
-        # PPS-only stamps restart from zero at every pulse: unwrap them into one monotonic count. A
-        # drop of more than half a second is the pulse; a stamp just before the pulse arriving just
-        # after it (within 100 ms of the newest, unwrapped a second back) is a late packet of the
-        # second before, not another pulse (which would put every later stamp a second ahead).
-        ref = self._pps_ref
-        if ref is None:
-            self._pps_ref, self._pps_base = device_ns, 0
-            return device_ns
-        u = self._pps_base + device_ns
-        if u < ref - 500_000_000:
-            u += 1_000_000_000
-            newest = True
-        elif u - 1_000_000_000 >= ref - 100_000_000:
-            return u - 1_000_000_000
-        else:
-            newest = u > ref
-        if newest:
-            self._pps_ref, self._pps_base = u, u - device_ns
-        return u
 
     def _refit(self, x_now: int) -> None:
         pts = list(self._buckets)

@@ -29,11 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, PointPacket, TimestampType, to_cartesian
+from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, PointPacket, PpsUnwrapper, TimestampType, to_cartesian
 
-_SEC = 1_000_000_000
 _PPS = int(TimestampType.PPS)  # a plain int: compared once per packet
-_PPS_LATE_NS = 100_000_000  # a stamp this close before the newest one, across a pulse, is a late packet
 _RECENT = 16  # device stamps remembered to recognise duplicate datagrams
 _MISSING = 32  # missing packets remembered, so that a late arrival takes its loss back
 _RESTART_RUN = 3  # packets in a row over a period late: a step back, not reordering
@@ -134,8 +132,7 @@ class FrameAssembler:
         self._ts_type = 0
         self._recent: deque[int] = deque(maxlen=_RECENT)  # device stamps taken (unwrapped)
         self._missing: deque[tuple[int, int]] = deque(maxlen=_MISSING)  # (expected stamp, frames then)
-        self._pps_ref: int | None = None  # newest unwrapped PPS stamp
-        self._pps_base = 0
+        self._pps = PpsUnwrapper()
         self._back_run = 0  # consecutive packets over backstep_ns behind the newest device stamp
         self._late_run = 0  # consecutive packets more than a period before the frame in progress
 
@@ -149,8 +146,8 @@ class FrameAssembler:
         stats.packets += 1
         if ts_type == _PPS:
             if self._ts_type != _PPS:
-                self._pps_ref = None
-            d = self._unwrap_pps(raw)
+                self._pps.reset()
+            d = self._pps.unwrap(raw)
         else:
             d = raw
         last = self._last_device
@@ -246,28 +243,6 @@ class FrameAssembler:
                 if frames_then == self.stats.frames:  # its loss is in the frame still open
                     self._lost_in_frame -= 1
                 return
-
-    def _unwrap_pps(self, raw: int) -> int:
-        """PPS stamps restart at zero on each pulse: one monotonic count, as the clock unwraps them.
-
-        A drop of more than half a second is the pulse (as in :mod:`.clock`); a stamp just before
-        the pulse arriving just after it (within ``_PPS_LATE_NS`` of the newest) is a late packet
-        of the second before, not a second pulse."""
-        ref = self._pps_ref
-        if ref is None:
-            self._pps_ref, self._pps_base = raw, 0
-            return raw
-        u = self._pps_base + raw
-        if u < ref - _SEC // 2:
-            u += _SEC
-            newest = True
-        elif u - _SEC >= ref - _PPS_LATE_NS:
-            return u - _SEC
-        else:
-            newest = u > ref
-        if newest:
-            self._pps_ref, self._pps_base = u, u - raw
-        return u
 
     def flush(self) -> list[Frame]:
         """Close the frame in progress (end of a file or of a stream)."""

@@ -108,6 +108,39 @@ class TimestampType(enum.IntEnum):
 ABSOLUTE_TIMESTAMP_TYPES = frozenset({TimestampType.PTP, TimestampType.GPS})
 
 
+class PpsUnwrapper:
+    """PPS stamps (type 4) restart at zero on each pulse: :meth:`unwrap` makes them one monotonic
+    count. A drop of more than half a second is the pulse; a stamp just before a pulse that
+    arrives just after it (unwrapped a second back, within ``late_ns`` of the newest) is a late
+    packet of the second before, not another pulse (which would put every later stamp a second
+    ahead). The clock estimator and the frame assembler each keep one."""
+
+    __slots__ = ("late_ns", "_ref", "_base")
+
+    def __init__(self, late_ns: int = 100_000_000) -> None:
+        self.late_ns = late_ns
+        self.reset()
+
+    def reset(self) -> None:
+        self._ref: int | None = None  # newest unwrapped stamp
+        self._base = 0
+
+    def unwrap(self, raw: int) -> int:
+        ref = self._ref
+        if ref is None:
+            self._ref, self._base = raw, 0
+            return raw
+        u = self._base + raw
+        if u < ref - 500_000_000:
+            u += 1_000_000_000
+        elif u - 1_000_000_000 >= ref - self.late_ns:
+            return u - 1_000_000_000
+        elif u <= ref:
+            return u
+        self._ref, self._base = u, u - raw
+        return u
+
+
 # --------------------------------------------------------------------------- errors
 
 

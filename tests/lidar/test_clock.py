@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from services.lidar.clock import MinDelayClock, fit_min_delay_line, lower_hull
-from services.lidar.protocol import TimestampType
+from services.lidar.protocol import PpsUnwrapper, TimestampType
 
 
 def simulate(seed, *, skew_ppm, seconds=20.0, rate_hz=1000, mean_delay_ms=0.5, spike_p=0.02,
@@ -132,9 +132,9 @@ def test_pps_sawtooth_is_unwrapped():
 
 def test_a_pps_packet_from_before_the_pulse_arriving_after_it_is_not_a_second_pulse():
     ms = 1_000_000
-    clock = MinDelayClock()
+    pps = PpsUnwrapper()  # what the clock (and the frame assembler) unwrap with
     raw = [998.5, 999.5, 0.5, 998.5, 1.5]  # the 4th was sent before the pulse, delivered after
-    out = [clock._unwrap_pps(int(r * ms)) / ms for r in raw]
+    out = [pps.unwrap(int(r * ms)) / ms for r in raw]
     assert out == [998.5, 999.5, 1000.5, 998.5, 1001.5]
 
 
