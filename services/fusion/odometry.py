@@ -124,7 +124,8 @@ class PoseBuffer:
     def _stacked(self) -> tuple[np.ndarray, ...]:
         """Samples as arrays (stamps, positions, quaternions, rotations) and, per interval between
         two samples, the skew matrix K of its rotation vector, K @ K (for `deskew`) and whether it
-        is a jump."""
+        is a jump; last, per sample, how many jumps come before it (a jump lies between samples i
+        and j when the counts differ)."""
         if self._arrays is None:
             q = np.array(self._q)
             # Consecutive quaternions on the same hemisphere, so interpolation takes the short way.
@@ -140,7 +141,7 @@ class PoseBuffer:
             jump = ((np.linalg.norm(np.diff(p, axis=0), axis=1) > self.max_speed_mps * dt)
                     | (np.linalg.norm(theta, axis=1) > self.max_turn_rad_s * dt)
                     | (np.diff(t) > self.max_gap_ns))
-            self._arrays = (t, p, q, R, K, K @ K, jump)
+            self._arrays = (t, p, q, R, K, K @ K, jump, np.concatenate([[0], np.cumsum(jump)]))
         return self._arrays
 
     def poses_at(self, t_ns) -> tuple[np.ndarray, np.ndarray]:
@@ -166,12 +167,12 @@ class PoseBuffer:
         base = self.min_extrapolate_base_ns
         i0[ts > t[-1]] = min(max(int(np.searchsorted(t, t[-1] - base, side="right")) - 1, 0), n - 2)
         i1[ts < t[0]] = max(min(int(np.searchsorted(t, t[0] + base, side="left")), n - 1), 1)
-        jumps = np.concatenate([[0], np.cumsum(self._stacked()[6])])  # jumps before each sample
+        jump, jumps_before = self._stacked()[6:]
         t0, t1 = t[i0], t[i1]
-        inside_jump = (jumps[i1] > jumps[i0]) & (ts != t0) & (ts != t1)
+        inside_jump = (jumps_before[i1] > jumps_before[i0]) & (ts != t0) & (ts != t1)
         if inside_jump.any():
             k = int(np.argmax(inside_jump))
-            first = int(i0[k] + np.argmax(self._stacked()[6][i0[k]:i1[k]]))
+            first = int(i0[k] + np.argmax(jump[i0[k]:i1[k]]))
             raise PoseUnavailable(int(ts[k]), int(t[0]), int(t[-1]), reason=self._jump_reason(first))
         w = ((ts - t0) / (t1 - t0).astype(np.float64))[:, None]
         pos = p[i0] + w * (p[i1] - p[i0])
@@ -185,11 +186,11 @@ class PoseBuffer:
         if len(self._t) < 2:
             return True
         a, b = sorted((int(t0_ns), int(t1_ns)))
-        t, jump = self._stacked()[0], self._stacked()[6]
-        # intervals (t[k], t[k + 1]) that overlap (a, b)
+        t, jumps_before = self._stacked()[0], self._stacked()[7]
+        # intervals (t[k], t[k + 1]) that overlap (a, b): k from lo to hi - 1
         lo = max(int(np.searchsorted(t, a, side="right")) - 1, 0)
         hi = min(int(np.searchsorted(t, b, side="left")), len(t) - 1)
-        return not bool(jump[lo:hi].any())
+        return hi <= lo or jumps_before[hi] == jumps_before[lo]
 
     def _jump_reason(self, a: int) -> str:
         t, p = self._stacked()[:2]
@@ -223,7 +224,7 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
         return pts.reshape(0, 3)
     T_ref = buffer.pose_at(t_ref_ns)
     buffer.poses_at(ts[[int(np.argmin(ts)), int(np.argmax(ts))]])  # raises if any instant is uncovered
-    t, pos, _, R, K, K2, jump = buffer._stacked()
+    t, pos, _, R, K, K2, jump, _ = buffer._stacked()
     if len(t) == 1:
         return pts.copy()  # one sample: no motion known, the pose holds
     order = None
