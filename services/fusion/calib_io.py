@@ -116,6 +116,8 @@ class Extrinsic:
     t: np.ndarray
     parent_frame: str = "camera"
     child_frame: str = "lidar"
+    # whether the file named its parent frame (an unlabelled one reads as camera -> lidar)
+    parent_given: bool = field(default=True, compare=False)
 
     def __post_init__(self):
         R = np.asarray(self.R, dtype=np.float64)
@@ -327,7 +329,8 @@ def extrinsic_from_yaml(text: str, source: str = "<extrinsic>") -> Extrinsic:
         validate_rotation(R, source)
     except CalibrationError as exc:
         raise CalibrationError(source, f"extrinsic {exc.reason}") from exc
-    return Extrinsic(R, t, str(doc.get("parent_frame", "camera")), str(doc.get("child_frame", "lidar")))
+    return Extrinsic(R, t, str(doc.get("parent_frame", "camera")), str(doc.get("child_frame", "lidar")),
+                     parent_given="parent_frame" in doc)
 
 
 def extrinsic_to_yaml(ext: Extrinsic) -> str:

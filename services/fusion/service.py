@@ -28,7 +28,6 @@ import time
 from typing import Literal
 
 import numpy as np
-import yaml
 from pydantic import Field
 
 from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
@@ -132,20 +131,18 @@ def main(svc: Service) -> None:
             # A file that names its parent frame must name the frame the odometry tracks: the
             # camera-LiDAR extrinsic given here by mistake (our tools write parent_frame: camera)
             # would move every cloud by the camera's mounting. Unlabelled files are taken as meant.
-            with open(st.lidar_in_child) as fh:
-                labelled = "parent_frame" in (yaml.safe_load(fh) or {})
-            if labelled and ext.parent_frame != st.odometry_child_frame:
+            if ext.parent_given and ext.parent_frame != st.odometry_child_frame:
                 raise SystemExit(f"fusion: bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
                                  f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
                                  "(odometry_child_frame)")
-            if not labelled:
+            if not ext.parent_given:
                 svc.log.warning("lidar_in_child %s names no parent_frame: taken as T_%s_lidar",
                                 st.lidar_in_child, st.odometry_child_frame)
             T_cl = np.eye(4)
             T_cl[:3, :3], T_cl[:3, 3] = ext.R, ext.t
         poses = PoseBuffer(lidar_in_child=T_cl)
     odom_lock = threading.Lock()
-    last_ref: list[int | None] = [None]  # the instant of the last cloud accumulated by odometry
+    last_ref: int | None = None  # the instant of the last cloud accumulated by odometry
     joiner: FrameJoiner[tuple[SyncedFrame, object], Detections] = FrameJoiner(
         max_frames=st.max_frames, max_wait_ns=int(st.max_wait_ms * MS))
     lock = threading.Lock()
@@ -182,6 +179,7 @@ def main(svc: Service) -> None:
             svc.stats.observe("end_to_end", (time.time_ns() - msg.cloud_end_ns) / MS)
 
     def on_frame(frame: SyncedFrame) -> None:
+        nonlocal last_ref
         fid = frame.header.sync_id
         if fid is None:
             svc.stats.inc("rejected.frames")
@@ -206,14 +204,14 @@ def main(svc: Service) -> None:
                     pose = poses.pose_at(t_ref)
                     # older clouds cannot be moved across a jump or a gap of the odometry
                     # (a relocalisation between two frames, which no point of either saw)
-                    if last_ref[0] is not None and not poses.continuous(last_ref[0], t_ref):
+                    if last_ref is not None and not poses.continuous(last_ref, t_ref):
                         svc.stats.inc("odometry.discontinuous")
                         fuser.accumulator.clear()
             except PoseUnavailable as exc:
                 svc.stats.inc("odometry.missing")
                 svc.warn_every("odometry.missing", 5.0, "frame %s: %s; fused alone", fid, exc)
                 still = False
-            last_ref[0] = t_ref
+            last_ref = t_ref
         try:
             cloud = fuser.add_cloud(xyz, t_ref, pose=pose, still=still)
         except FusionInputError as exc:
