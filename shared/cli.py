@@ -91,19 +91,10 @@ def _loaded_user_errors() -> tuple[type, ...]:
 
 def user_error_message(exc: BaseException) -> str | None:
     """The one-line message for a user error, or None when ``exc`` is not one (a bug)."""
+    # (settings are built by shared.settings.load, whose SettingsError names the variable or file
+    # key; a pydantic ValidationError reaching here is a bug in our own code)
     if isinstance(exc, _loaded_user_errors()):
         return " ".join(str(exc).split()) or type(exc).__name__
-    # A settings class (CABBAGE_* environment, settings file) refusing a value: pydantic's
-    # ValidationError, titled with the class. Other ValidationErrors are bugs in our own code.
-    from pydantic import ValidationError
-
-    if isinstance(exc, ValidationError) and exc.title.endswith("Settings"):
-        parts = []
-        for e in exc.errors():
-            field = ".".join(str(x) for x in e["loc"])
-            got = f" = {e['input']!r}" if not isinstance(e.get("input"), dict) else ""
-            parts.append(f"{field}{got} (CABBAGE_{field.upper()} or the settings file): {e['msg']}")
-        return f"{exc.title}: " + "; ".join(parts)
     return None
 
 

@@ -7,7 +7,7 @@ import json
 from shared import keys
 from shared.bus import ZenohBus
 from shared.schemas import Status
-from shared.settings import BusSettings
+from shared.settings import BusSettings, load
 
 
 def collect(bus, robot: str = "*", timeout: float = 2.0) -> list[tuple[str, str, str, Status | None]]:
@@ -22,7 +22,9 @@ def collect(bus, robot: str = "*", timeout: float = 2.0) -> list[tuple[str, str,
 
 
 def run_status(args) -> int:
-    settings = BusSettings()
+    # a bad CABBAGE_* value is a SettingsError naming the variable; a CABBAGE_CONFIG file may be a
+    # service's, of which only the bus endpoints are read
+    settings = load(BusSettings, file_may_hold_others=True)
     with ZenohBus.open(settings) as bus:
         rows = collect(bus, args.robot, args.timeout)
     if args.json:

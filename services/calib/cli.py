@@ -22,8 +22,7 @@ def _bus(args: argparse.Namespace):
     from shared.settings import ServiceSettings, load
 
     # --config may be a service's own settings file: only its bus endpoints and robot are read
-    settings = load(ServiceSettings, config=args.config, file_may_hold_others=True) if args.config \
-        else ServiceSettings()
+    settings = load(ServiceSettings, config=args.config, file_may_hold_others=True)
     robot = args.robot or settings.robot
     return ZenohBus.open(settings), robot
 
