@@ -8,12 +8,12 @@ within +-W of the image instant out of consecutive frames.
 Time bases: an image's matching stamp is its header stamp plus ``camera_offset_ns`` (a fixed
 camera-to-LiDAR offset, measured once, e.g. with a flash on a board). A cloud's matching stamp is
 its frame's centre by default (``cloud_stamp="middle"``; ``"start"``: its start): a 100 ms Mid-40
-frame is best represented by its centre. The frame's interval comes from the lidar service's
-host-time grid, ``[n * period, (n + 1) * period)`` (:func:`services.sync.window.frame_span`), since
+frame is best represented by its centre. The frame's interval is the one the cloud carries
+(``frame_start_ns``/``frame_end_ns``, set by the lidar service), else the host-time grid slot
+``[n * period, (n + 1) * period)`` (:func:`services.sync.window.frame_span`), since
 ``header.stamp_ns`` is the first *kept* point and lags the frame start by any stretch without
-returns. A cloud not on that grid (or ``frames_on_grid=False``) falls back to first point +
-``period/2``: then the centre is late by however long the frame's head had no returns (the
-schema carries no frame start to do better).
+returns. A cloud with neither (or ``frames_on_grid=False`` and no interval) falls back to first
+point + ``period/2``: then the centre is late by however long the frame's head had no returns.
 """
 
 from __future__ import annotations
