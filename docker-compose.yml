@@ -153,8 +153,24 @@ services:
 
   sync:
     <<: *service
+    profiles: [robot]
     command: ["python", "-m", "services.sync"]
     env_file: [deploy/env/robot.env, deploy/env/sync.env]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]
+
+  # The same sync for the simulated field, whose fusion deskews every point by odometry: there each
+  # image takes the points of +-50 ms, the whole stream at 10 Hz, not the +-25 ms that keeps a
+  # moving robot's frame sharp without odometry (`cabbage bench fusion --field`: with fusion-sim's
+  # 0.4 deg window, |err| p50 5.8 -> 4.4 mm, p95 34.6 -> 29.7 mm against +-25 ms at 0.6 deg).
+  sync-sim:
+    <<: *service
+    profiles: [sim]
+    command: ["python", "-m", "services.sync"]
+    env_file: [deploy/env/robot.env, deploy/env/sync.env]
+    environment:
+      CABBAGE_WINDOW_MS: "50"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]
@@ -220,12 +236,13 @@ services:
       CABBAGE_CAMERA_INFO: deploy/calib/sim/camera_info.yaml
       CABBAGE_EXTRINSIC: deploy/calib/sim/extrinsic.yaml
       # The simulator plays the robot's odometry: each cloud is deskewed to its image's instant
-      # and the last 10 frames (1 s) are merged while driving, which allows a tight 0.6 deg window
-      # around each box's ray, where a median follows the leaves better than a quadric
-      # (`cabbage bench fusion --field`, 5 seeds: |err| p50 15.2 -> 5.7 mm, p95 102 -> 33 mm).
+      # and the last 10 frames (1 s, every point of it with sync-sim's +-50 ms) are merged while
+      # driving, which allows a tight 0.4 deg window around each box's ray, where a median follows
+      # the leaves better than a quadric (`cabbage bench fusion --field`, 5 seeds: |err| p50
+      # 16.2 -> 4.4 mm, p95 102 -> 30 mm against one frame at 3 deg).
       CABBAGE_ODOMETRY: "true"
       CABBAGE_ACCUMULATE_FRAMES: "10"
-      CABBAGE_RAY_RADIUS_DEG: "0.6"
+      CABBAGE_RAY_RADIUS_DEG: "0.4"
       CABBAGE_ESTIMATOR: median
     healthcheck:
       <<: *health

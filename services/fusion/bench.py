@@ -365,15 +365,17 @@ def run_field_bench(args: argparse.Namespace) -> int:
             res = field_errors(seconds=args.field_seconds, seed=seed, sigma_m=args.field_sigma_mm / 1e3,
                                progress=lambda i, n: bar.advance(task))
             for name, o in res.items():
-                p = pooled.setdefault(name, {"errors": [], "range": [], "boxes": 0, "located": 0})
+                p = pooled.setdefault(name, {"errors": [], "range": [], "slope": [], "boxes": 0, "located": 0})
                 p["errors"].append(o["errors"])
                 p["range"].append(o["range"])
+                p["slope"].append(o["slope"])
                 p["boxes"] += o["boxes"]
                 p["located"] += o["located"]
     for p in pooled.values():
         p["errors"] = np.concatenate(p["errors"])
         p["range"] = np.concatenate(p["range"])
-    print(f"fusion on the simulated field (robot at 0.5 m/s, range noise {args.field_sigma_mm:g} mm, +-25 ms windows at 10 Hz, "
+        p["slope"] = np.concatenate(p["slope"])
+    print(f"fusion on the simulated field (robot at 0.5 m/s, range noise {args.field_sigma_mm:g} mm, 10 Hz, "
           f"labelled boxes), {args.field_seconds:g} s x seeds {args.seeds}; error against the ray-hit truth, "
           "LiDAR frame:")
     print(format_field(pooled))

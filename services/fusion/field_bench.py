@@ -2,12 +2,18 @@
 
 The ranging bench measures clean heads on flat soil; this one measures what the stack sees: leafy
 plants of every stage, neighbours overlapping, a robot at 0.5 m/s. For each camera instant at
-10 Hz the Mid-40 rosette of the +-25 ms around it is cast into the scene with 2 cm range noise
-(the points sync's window mode gives fusion), the boxes are the simulator's labelled ones, and
-the truth is where the camera ray through each true box centre first meets the plant (the point
-a camera-LiDAR fuser measures for that box). Configurations run side by side on the same clouds:
-single frames as they come, and clouds deskewed and accumulated by the simulator's exact odometry
-(what ``python -m services.sim`` publishes), each with its ray window.
+10 Hz the Mid-40 rosette of the +-50 ms around it is cast into the scene with 2 cm range noise,
+and each case takes the points of its sync window (``window_ms``: +-25 ms keeps half of the
+stream, +-50 ms all of it), the boxes are the simulator's labelled ones, and the truth is where
+the camera ray through each true box centre first meets the plant (the point a camera-LiDAR fuser
+measures for that box). Configurations run side by side on the same clouds: single frames as they
+come, and clouds deskewed and accumulated by the simulator's exact odometry (what
+``python -m services.sim`` publishes), each with its ray window.
+
+Each truth also carries how far it moves when the box centre moves by one pixel (``slope``, mm per
+px, the largest of the four neighbours; inf where a neighbour's ray meets another object): on a
+leaf seen edge-on or near its edge the point a box "means" is not defined to a pixel, and no fuser
+can be held to millimetres there. The report splits the error by it.
 """
 
 from __future__ import annotations
@@ -21,14 +27,15 @@ from services.fusion.core import STATUS_OK, Fuser, FusionConfig
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
 from shared.transforms import matrix_to_quat
 
-WINDOW_S = 0.025  # half of sync's window
+CAST_S = 0.05  # half of the span cast around each image: the whole stream at 10 Hz
 POINTS_PER_S = 100_000  # Mid-40
+STEADY_MM_PER_PX = 3.0  # a truth that moves less for a pixel of box centre: the surface faces the camera
 
 
 @dataclass(frozen=True)
 class FieldCase:
     """One configuration: frames merged (1: none), deskew by odometry, the ray window, the depth
-    estimator and the cluster rule (``central_votes`` 0: the nearest cluster)."""
+    estimator, the cluster rule (``central_votes`` 0: the nearest cluster) and sync's window."""
 
     name: str
     accumulate: int = 1
@@ -36,6 +43,7 @@ class FieldCase:
     ray_radius_deg: float = 3.0
     estimator: str = "quadric"
     central_votes: int = 10
+    window_ms: float = 25.0  # sync's W: the points within +-W of the image
 
     def config(self) -> FusionConfig:
         return FusionConfig(ray_radius_deg=self.ray_radius_deg, estimator=self.estimator,
@@ -50,12 +58,15 @@ DEFAULT_CASES = (
     FieldCase("10 f, 1 deg", 10, True, 1.0),
     FieldCase("10 f, 0.6 deg, median", 10, True, 0.6, "median"),
     FieldCase("10 f, 0.5 deg, median", 10, True, 0.5, "median"),
+    FieldCase("10 f, 0.6 deg, median, +-50 ms", 10, True, 0.6, "median", window_ms=50.0),
+    FieldCase("10 f, 0.4 deg, median, +-50 ms", 10, True, 0.4, "median", window_ms=50.0),
 )
 
 
 def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale: float = 0.5,
                  start_s: float = 20.0, progress=None, sigma_m: float = 0.02) -> dict[str, dict]:
-    """Errors (N, 3) in mm, LiDAR frame, and the located / boxed counts for every case.
+    """Errors (N, 3) in mm, LiDAR frame, the truth's range and slope (mm per px) of each, and the
+    located / boxed counts for every case.
 
     ``sigma_m``: the range noise (the Mid-40's 2 cm; 0 shows what the leaves alone cost)."""
     from services.lidar.virtual import rosette_directions
@@ -78,13 +89,15 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         p = sim.kin.lidar_pose(t)
         poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
     fusers = {c.name: Fuser(camera, ext, c.config(), accumulate_frames=c.accumulate) for c in cases}
-    out = {c.name: {"errors": [], "range": [], "boxes": 0, "located": 0} for c in cases}
+    out = {c.name: {"errors": [], "range": [], "slope": [], "boxes": 0, "located": 0} for c in cases}
+    if max(c.window_ms for c in cases) > CAST_S * 1e3:
+        raise ValueError(f"a case's window_ms exceeds the {CAST_S * 1e3:g} ms cast around each image")
     n_frames = int(seconds * 10)
-    per = int(2 * WINDOW_S * POINTS_PER_S)
+    per = int(2 * CAST_S * POINTS_PER_S)
     for f in range(n_frames):
         t = start_s + 0.1 * f
         t_ns = round(t * 1e9)
-        tt = t - WINDOW_S + np.arange(per) / POINTS_PER_S
+        tt = t - CAST_S + np.arange(per) / POINTS_PER_S
         dirs = rosette_directions(tt)
         ranges, _ = src.cast(dirs, np.round(tt * 1e9).astype(np.int64))
         ok = np.isfinite(ranges)
@@ -96,14 +109,17 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
             fixed = pose = None
         boxes = labelled(renderer.truth_boxes(t))
         hits = sim.ray_hits(t, boxes, K)
+        slope = _truth_slope(sim, t, boxes, K)
         lidar = sim.kin.lidar_pose(t)
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
         for c in cases:
             fu = fusers[c.name]
+            inside = np.abs(stamps - t_ns) < round(c.window_ms * 1e6)
             if fixed is None:
-                cloud = fu.add_cloud(raw, t_ns, pose=None, still=False)
+                cloud = fu.add_cloud(raw[inside], t_ns, pose=None, still=False)
             else:
-                cloud = fu.add_cloud(fixed if c.deskew else raw, t_ns, pose=pose if c.accumulate > 1 else None)
+                cloud = fu.add_cloud((fixed if c.deskew else raw)[inside], t_ns,
+                                     pose=pose if c.accumulate > 1 else None)
             if not len(boxes):
                 continue
             res = fu.fuse(cloud, xyxy)
@@ -117,12 +133,31 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
                     truth = lidar.to_sensor(hits[b.plant][None])[0]
                     o["errors"].append(res.position_lidar[i] - truth)
                     o["range"].append(float(np.linalg.norm(truth)))
+                    o["slope"].append(float(slope[i]))
         if progress is not None:
             progress(f + 1, n_frames)
     for o in out.values():
         o["errors"] = np.array(o["errors"]).reshape(-1, 3) * 1e3
         o["range"] = np.array(o["range"])
+        o["slope"] = np.array(o["slope"])
     return out
+
+
+def _truth_slope(sim, t: float, boxes, K) -> np.ndarray:
+    """How far (mm) each box's ray-hit truth moves when its centre moves one pixel left, right, up
+    or down: the largest of the four, inf where a shifted ray meets another object first."""
+    if not boxes:
+        return np.zeros(0)
+    xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64)
+    centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
+    p0, of0 = sim.pixel_hits(t, centre, K)
+    worst = np.zeros(len(boxes))
+    for step in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
+        p, of = sim.pixel_hits(t, centre + np.array(step), K)
+        moved = np.linalg.norm(p - p0, axis=1) * 1e3
+        moved[of != of0] = np.inf
+        worst = np.maximum(worst, moved)
+    return worst
 
 
 def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -> str:
@@ -143,6 +178,17 @@ def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -
                      f"{np.percentile(n, 90):>6.1f} {np.percentile(n, 95):>6.1f} {np.mean(n <= 10):>5.2f} "
                      f"{np.mean(n <= 50):>5.2f}")
     labels = [f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">{lo:g} m" for lo, hi in zip(bands[:-1], bands[1:])]
+    lines += ["", f"{'|e| p50 / p95 mm by truth slope':<32} "
+              f"{f'<= {STEADY_MM_PER_PX:g} mm/px':>22} {'steeper or edge':>22}"]
+    for name, o in results.items():
+        if not len(o["errors"]) or not len(o.get("slope", [])):
+            continue
+        n, sl = np.linalg.norm(o["errors"], axis=1), o["slope"]
+        cells = []
+        for m in (sl <= STEADY_MM_PER_PX, ~(sl <= STEADY_MM_PER_PX)):
+            cells.append(f"{np.median(n[m]):>5.1f} / {np.percentile(n[m], 95):>5.1f} ({int(m.sum()):>4})" if m.any()
+                         else f"{'-':>22}")
+        lines.append(f"{name:<32} " + " ".join(f"{c:>22}" for c in cells))
     lines += ["", f"{'|e| p95 mm (located) by range':<32} " + " ".join(f"{lab:>14}" for lab in labels)]
     for name, o in results.items():
         if not len(o["errors"]):

@@ -123,7 +123,7 @@ def test_profiles_swap_the_sensors_and_leave_the_pipeline():
         return sorted(n for n, s in svc.items() if not s.get("profiles") or set(s["profiles"]) & set(profiles))
 
     assert active("robot") == ["camera", "detector", "fusion", "lidar", "router", "sync"]
-    assert active("sim") == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim", "sync"]
+    assert active("sim") == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim", "sync-sim"]
     assert "detector-gpu" in active("sim", "gpu")
     gpu = svc["detector-gpu"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"] and "gpu" in svc["detector-gpu"]["profiles"]
@@ -149,7 +149,7 @@ def test_the_stack_launcher_reads_the_same_graph():
     from services.stack import graph
     nodes = {n.name: n for n in graph.load_graph(COMPOSE, ["sim"], env={})}
     assert sorted(nodes) == ["camera-sim", "detector", "fusion-sim", "lidar-sim", "mid40-sim", "router", "sim",
-                             "sync"]
+                             "sync-sim"]
     assert nodes["router"].command[:3] == ["python", "-m", "services.router"]
     scene = nodes["camera-sim"].env["CABBAGE_SOURCE"]
     assert scene.startswith("sim://") and nodes["sim"].env["CABBAGE_SIM_URL"] == scene  # one field for all
@@ -174,6 +174,16 @@ def test_sim_calibration_is_the_simulators_rig(tmp_path):
             f"deploy/calib/sim/{name} is stale: run `cabbage fusion sim-calib --out deploy/calib/sim --scale 0.5`"
     env = _env_of(_services()["fusion-sim"])
     assert env["CABBAGE_CAMERA_INFO"] == "deploy/calib/sim/camera_info.yaml"
+
+
+def test_the_simulated_field_hands_fusion_every_point():
+    """sync-sim's window covers the whole 10 Hz stream (+-50 ms), and fusion-sim deskews it by odometry;
+    the robot's sync keeps +-25 ms (no odometry there by default)."""
+    svc = _services()
+    assert _env_of(svc["sync-sim"])["CABBAGE_WINDOW_MS"] == "50"
+    assert _env_of(svc["sync"])["CABBAGE_WINDOW_MS"] == "25"
+    assert _env_of(svc["fusion-sim"])["CABBAGE_ODOMETRY"] == "true"
+    assert svc["sync-sim"]["command"] == svc["sync"]["command"]
 
 
 def test_the_virtual_mid40_is_where_lidar_sim_looks_for_it():

@@ -89,6 +89,24 @@ def test_field_bench_accumulating_by_odometry_locates_more_and_closer():
     assert "odometry" in format_field(res)
 
 
+def test_field_bench_window_and_truth_slope():
+    """+-50 ms hands fusion twice the points of +-25 ms (more boxes located on one frame), and every
+    located box carries the slope of its truth: mm per pixel of box centre, inf at an edge."""
+    from services.fusion.field_bench import STEADY_MM_PER_PX, FieldCase, field_errors, format_field
+
+    cases = (FieldCase("half", 1, True, 0.6, "median"), FieldCase("all", 1, True, 0.6, "median", window_ms=50.0))
+    res = field_errors(cases, seconds=0.6, seed=1)
+    assert res["all"]["located"] > res["half"]["located"] > 0
+    for o in res.values():
+        sl = o["slope"]
+        assert len(sl) == len(o["errors"]) and np.all(sl >= 0)
+        # most truths lie on surfaces that face the camera, some at an edge or along a leaf
+        assert 0.2 < np.mean(sl <= STEADY_MM_PER_PX) < 1.0, sl
+    assert "by truth slope" in format_field(res)
+    with pytest.raises(ValueError, match="window_ms"):
+        field_errors((FieldCase("too wide", window_ms=80.0),), seconds=0.1)
+
+
 def test_speed_run_reports_deskew_beside_the_methods():
     """A few repeats only: that the deskew row is there and its timing is of a real deskew."""
     from services.fusion.bench import speed_odometry, speed_scene
