@@ -161,16 +161,18 @@ services:
       test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]
 
   # The same sync for the simulated field, whose fusion deskews every point by odometry: there each
-  # image takes the points of +-50 ms, the whole stream at 10 Hz, not the +-25 ms that keeps a
-  # moving robot's frame sharp without odometry (`cabbage bench fusion --field`: with fusion-sim's
-  # 0.4 deg window, |err| p50 5.8 -> 4.4 mm, p95 34.6 -> 29.7 mm against +-25 ms at 0.6 deg).
+  # image takes the points from 75 ms before it to 25 ms after, the whole stream at 10 Hz for the
+  # wait of +-25 ms (which keeps a moving robot's frame sharp without odometry, and drops half the
+  # points). `cabbage bench fusion --field`, with fusion-sim's 0.4 deg window: |err| p50 5.8 -> 4.4 mm,
+  # p95 34.6 -> 29.7 mm against +-25 ms at 0.6 deg.
   sync-sim:
     <<: *service
     profiles: [sim]
     command: ["python", "-m", "services.sync"]
     env_file: [deploy/env/robot.env, deploy/env/sync.env]
     environment:
-      CABBAGE_WINDOW_MS: "50"
+      CABBAGE_WINDOW_MS: "75"
+      CABBAGE_WINDOW_AHEAD_MS: "25"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]

@@ -2,9 +2,9 @@
 
 The ranging bench measures clean heads on flat soil; this one measures what the stack sees: leafy
 plants of every stage, neighbours overlapping, a robot at 0.5 m/s. For each camera instant at
-10 Hz the Mid-40 rosette of the +-50 ms around it is cast into the scene with 2 cm range noise,
-and each case takes the points of its sync window (``window_ms``: +-25 ms keeps half of the
-stream, +-50 ms all of it), the boxes are the simulator's labelled ones, and the truth is where
+10 Hz the Mid-40 rosette from 75 ms before to 50 ms after it is cast into the scene with 2 cm
+range noise, and each case takes the points of its sync window (``window_ms`` before the image,
+``window_ahead_ms`` after it: +-25 ms keeps half of the stream, +-50 ms or -75/+25 ms all of it), the boxes are the simulator's labelled ones, and the truth is where
 the camera ray through each true box centre first meets the plant (the point a camera-LiDAR fuser
 measures for that box). Configurations run side by side on the same clouds: single frames as they
 come, and clouds deskewed and accumulated by the simulator's exact odometry (what
@@ -27,7 +27,7 @@ from services.fusion.core import STATUS_OK, Fuser, FusionConfig
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
 from shared.transforms import matrix_to_quat
 
-CAST_S = 0.05  # half of the span cast around each image: the whole stream at 10 Hz
+CAST_BEFORE_S, CAST_AFTER_S = 0.075, 0.05  # the span cast around each image
 POINTS_PER_S = 100_000  # Mid-40
 STEADY_MM_PER_PX = 3.0  # a truth that moves less for a pixel of box centre: the surface faces the camera
 
@@ -44,6 +44,7 @@ class FieldCase:
     estimator: str = "quadric"
     central_votes: int = 10
     window_ms: float = 25.0  # sync's W: the points within +-W of the image
+    window_ahead_ms: float | None = None  # sync's A, if not W: the points within [-W, +A]
 
     def config(self) -> FusionConfig:
         return FusionConfig(ray_radius_deg=self.ray_radius_deg, estimator=self.estimator,
@@ -60,6 +61,7 @@ DEFAULT_CASES = (
     FieldCase("10 f, 0.5 deg, median", 10, True, 0.5, "median"),
     FieldCase("10 f, 0.6 deg, median, +-50 ms", 10, True, 0.6, "median", window_ms=50.0),
     FieldCase("10 f, 0.4 deg, median, +-50 ms", 10, True, 0.4, "median", window_ms=50.0),
+    FieldCase("10 f, 0.4 deg, median, -75/+25 ms", 10, True, 0.4, "median", window_ms=75.0, window_ahead_ms=25.0),
 )
 
 
@@ -90,14 +92,17 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
     fusers = {c.name: Fuser(camera, ext, c.config(), accumulate_frames=c.accumulate) for c in cases}
     out = {c.name: {"errors": [], "range": [], "slope": [], "boxes": 0, "located": 0} for c in cases}
-    if max(c.window_ms for c in cases) > CAST_S * 1e3:
-        raise ValueError(f"a case's window_ms exceeds the {CAST_S * 1e3:g} ms cast around each image")
+    for c in cases:
+        ahead = c.window_ms if c.window_ahead_ms is None else c.window_ahead_ms
+        if c.window_ms > CAST_BEFORE_S * 1e3 or ahead > CAST_AFTER_S * 1e3:
+            raise ValueError(f"case {c.name!r}: window_ms {c.window_ms:g} / window_ahead_ms {ahead:g} reach past "
+                             f"the {CAST_BEFORE_S * 1e3:g} / {CAST_AFTER_S * 1e3:g} ms cast before / after each image")
     n_frames = int(seconds * 10)
-    per = int(2 * CAST_S * POINTS_PER_S)
+    per = int((CAST_BEFORE_S + CAST_AFTER_S) * POINTS_PER_S)
     for f in range(n_frames):
         t = start_s + 0.1 * f
         t_ns = round(t * 1e9)
-        tt = t - CAST_S + np.arange(per) / POINTS_PER_S
+        tt = t - CAST_BEFORE_S + np.arange(per) / POINTS_PER_S
         dirs = rosette_directions(tt)
         ranges, _ = src.cast(dirs, np.round(tt * 1e9).astype(np.int64))
         ok = np.isfinite(ranges)
@@ -114,7 +119,8 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
         for c in cases:
             fu = fusers[c.name]
-            inside = np.abs(stamps - t_ns) < round(c.window_ms * 1e6)
+            ahead = c.window_ms if c.window_ahead_ms is None else c.window_ahead_ms
+            inside = (stamps >= t_ns - round(c.window_ms * 1e6)) & (stamps < t_ns + round(ahead * 1e6))
             if fixed is None:
                 cloud = fu.add_cloud(raw[inside], t_ns, pose=None, still=False)
             else:

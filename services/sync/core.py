@@ -45,6 +45,7 @@ class SyncParams:
     cloud_lower_bound_ns: int = 0
     cloud_stamp: Literal["start", "middle"] = "middle"
     window_ns: int = 20_000_000
+    window_ahead_ns: int | None = None  # the window's reach after the image, when not window_ns
     max_clouds: int = 8
     frames_on_grid: bool = True  # clouds are frames on the host-time grid [n * period, (n + 1) * period)
 
@@ -61,7 +62,7 @@ class FrameSync:
         self.policy = ApproximateTimeSync(
             2, params.queue_size, age_penalty=params.age_penalty, max_interval_ns=params.max_interval_ns,
             inter_message_lower_bounds_ns=[params.image_lower_bound_ns, params.cloud_lower_bound_ns])
-        self.window = WindowSync(params.window_ns, max_clouds=params.max_clouds,
+        self.window = WindowSync(params.window_ns, ahead_ns=params.window_ahead_ns, max_clouds=params.max_clouds,
                                  max_pending=max(params.queue_size, 1), frames_on_grid=params.frames_on_grid)
         self.seq = 0
 

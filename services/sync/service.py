@@ -37,6 +37,10 @@ class SyncSettings(ServiceSettings):
     cloud_period_min_ms: float = Field(0.0, ge=0, description="lower bound on the cloud period")
     cloud_stamp: Literal["start", "middle"] = Field("middle", description="which instant of a LiDAR frame is matched")
     window_ms: float = Field(20.0, ge=0, lt=2000, description="W of window mode: points within +-W of the image")
+    window_ahead_ms: float | None = Field(None, ge=0, lt=2000,
+                                          description="A of window mode, when it is not W: points within [-W, +A] "
+                                          "of the image. The points after it are the wait: with fusion deskewing "
+                                          "by odometry, W=75 A=25 takes the whole 10 Hz stream for a 25 ms wait")
     max_clouds: int = Field(8, ge=1, description="clouds kept for window mode")
     frames_on_grid: bool = Field(True, description="LiDAR frames are [n*period, (n+1)*period) on host time (the "
                                  "lidar service's); false: trust only each cloud's first/last point times")
@@ -48,7 +52,8 @@ def params_from(st: SyncSettings) -> SyncParams:
         mode=st.mode, max_interval_ns=int(st.max_interval_ms * MS), camera_offset_ns=int(st.camera_offset_ms * MS),
         queue_size=st.queue_size, age_penalty=st.age_penalty, image_lower_bound_ns=int(st.image_period_min_ms * MS),
         cloud_lower_bound_ns=int(st.cloud_period_min_ms * MS), cloud_stamp=st.cloud_stamp,
-        window_ns=int(st.window_ms * MS), max_clouds=st.max_clouds, frames_on_grid=st.frames_on_grid)
+        window_ns=int(st.window_ms * MS), max_clouds=st.max_clouds, frames_on_grid=st.frames_on_grid,
+        window_ahead_ns=None if st.window_ahead_ms is None else int(st.window_ahead_ms * MS))
 
 
 def main(svc: Service) -> None:

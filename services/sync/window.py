@@ -1,4 +1,5 @@
-"""``window`` sync mode: the LiDAR points measured within +-W of an image's instant.
+"""``window`` sync mode: the LiDAR points measured within +-W of an image's instant (or, with a
+lead ``A`` of its own, within ``[t - W, t + A]``).
 
 A Mid-40 frame spans 100 ms; on a moving robot, the nearest whole frame mixes points from up to
 100 ms away from the exposure. Instead, this keeps the last few clouds and, for each image stamp
@@ -13,6 +14,11 @@ with ``frames_on_grid`` (default) a cloud covers its grid slot, found from its s
 points lie inside that slot; otherwise (or with ``frames_on_grid=False``, for a source not on such a
 grid) only ``[first point, last point]`` is known, and the stretch to the next cloud counts as
 covered only when the two meet within ``gap_tolerance_ns``.
+
+The points after the image are what costs latency: an image waits for them, not for the ones
+before it. Where fusion moves every point to the image's instant by odometry, which points it
+gets no longer matters for motion, so ``[t - 75 ms, t + 25 ms]`` hands it the whole 10 Hz stream
+(each point once) for the wait of ``+-25 ms``. Below, ``t + W`` stands for ``t + A``.
 
 An image is answered once the newest cloud's span reaches ``t + W``, so a late image is answered
 at once and an early one waits for the cloud that completes its window; every pending image is
@@ -91,14 +97,15 @@ def frame_span(cloud: PointCloud, on_grid: bool = True, times: np.ndarray | None
 
 
 def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0,
-               times: list[np.ndarray] | None = None) -> tuple[PointCloud, int]:
-    """Points of ``clouds`` whose host time lies in ``[center - W, center + W]``, merged in one cloud.
+               times: list[np.ndarray] | None = None, ahead_ns: int | None = None) -> tuple[PointCloud, int]:
+    """Points of ``clouds`` whose host time lies in ``[center - W, center + A]`` (``A``: ``ahead_ns``,
+    by default W), merged in one cloud.
 
     The result's ``header.stamp_ns`` is ``center - W`` and its ``t_offset_ns`` count from there, so
     every kept point keeps its exact host time. ``times`` may give each cloud's
     ``point_times_ns()`` already computed. Returns the cloud and how many inputs contributed.
     """
-    lo, hi = center_ns - half_width_ns, center_ns + half_width_ns
+    lo, hi = center_ns - half_width_ns, center_ns + (half_width_ns if ahead_ns is None else ahead_ns)
     parts = []
     for j, c in enumerate(clouds):
         t = times[j] if times is not None else c.point_times_ns()
@@ -133,6 +140,7 @@ class WindowSync:
 
     Args:
         half_width_ns: W; the window is ``[t - W, t + W]``.
+        ahead_ns: A, the window's reach after the image when it differs from W: ``[t - W, t + A]``.
         max_clouds: clouds kept (bounded memory); older ones fall out.
         max_pending: images waiting for their window; beyond, the oldest is given up (counted).
         frames_on_grid: clouds are frames on the host-time grid ``[n * period, (n + 1) * period)``
@@ -144,6 +152,7 @@ class WindowSync:
     """
 
     half_width_ns: int
+    ahead_ns: int | None = None
     max_clouds: int = 8
     max_pending: int = 8
     frames_on_grid: bool = True
@@ -156,6 +165,11 @@ class WindowSync:
     def __post_init__(self) -> None:
         if self.half_width_ns < 0 or self.half_width_ns >= 2**32 // 2:
             raise WindowInputError("config", None, f"half_width_ns={self.half_width_ns} out of [0, 2.1 s)")
+        if self.ahead_ns is None:
+            self.ahead_ns = self.half_width_ns
+        if self.ahead_ns < 0 or self.half_width_ns + self.ahead_ns >= 2**32 // 2:
+            raise WindowInputError("config", None, f"ahead_ns={self.ahead_ns}: negative, or the window "
+                                   "[t - half_width_ns, t + ahead_ns] spans 2.1 s or more")
         self._clouds: deque[_Held] = deque(maxlen=self.max_clouds)
         self._pending: deque[tuple[int, Any]] = deque()
         self._seq = 0
@@ -188,7 +202,7 @@ class WindowSync:
         if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
             raise WindowInputError("image", stamp_ns, "stamp_ns must be an int (nanoseconds)")
         self.counters["images"] += 1
-        if self._clouds and stamp_ns + self.half_width_ns < self._clouds[0].start_ns:
+        if self._clouds and stamp_ns + self.ahead_ns < self._clouds[0].start_ns:
             # Its window ended before the oldest frame we still hold: those points are gone.
             self.counters["unmatched_stale"] += 1
             return []
@@ -218,19 +232,20 @@ class WindowSync:
         if not self._clouds or not self._pending:
             return out
         covered_to = self._clouds[-1].end_ns  # exclusive: the newest cloud's span
-        w = self.half_width_ns
-        if not any(stamp + w < covered_to for stamp, _ in self._pending):
+        w, a = self.half_width_ns, self.ahead_ns
+        if not any(stamp + a < covered_to for stamp, _ in self._pending):
             return out
         runs = self._runs()
         waiting: deque[tuple[int, Any]] = deque()
         for stamp, image in self._pending:
-            lo, hi = stamp - w, stamp + w
+            lo, hi = stamp - w, stamp + a
             if hi >= covered_to:  # its window reaches past what is known: wait for the next cloud
                 waiting.append((stamp, image))
                 continue
             held = [h for h in self._clouds if h.end_ns > lo and h.start_ns <= hi]
             self._seq += 1
-            cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held])
+            cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held],
+                                  ahead_ns=a)
             if n == 0:
                 self.counters["unmatched_empty"] += 1
                 continue

@@ -177,10 +177,15 @@ def test_sim_calibration_is_the_simulators_rig(tmp_path):
 
 
 def test_the_simulated_field_hands_fusion_every_point():
-    """sync-sim's window covers the whole 10 Hz stream (+-50 ms), and fusion-sim deskews it by odometry;
-    the robot's sync keeps +-25 ms (no odometry there by default)."""
+    """sync-sim's window covers the whole 10 Hz stream (75 ms before each image, 25 after), and
+    fusion-sim deskews it by odometry; the robot's sync keeps +-25 ms (no odometry there by default)."""
+    from services.sync.service import SyncSettings, params_from
+
     svc = _services()
-    assert _env_of(svc["sync-sim"])["CABBAGE_WINDOW_MS"] == "50"
+    env = _env_of(svc["sync-sim"])
+    p = params_from(SyncSettings(**{k[len("CABBAGE_"):].lower(): v for k, v in env.items()
+                                    if k[len("CABBAGE_"):].lower() in SyncSettings.model_fields}))
+    assert p.mode == "window" and p.window_ns + p.window_ahead_ns == 100_000_000 and p.window_ahead_ns == 25_000_000
     assert _env_of(svc["sync"])["CABBAGE_WINDOW_MS"] == "25"
     assert _env_of(svc["fusion-sim"])["CABBAGE_ODOMETRY"] == "true"
     assert svc["sync-sim"]["command"] == svc["sync"]["command"]

@@ -103,7 +103,7 @@ def test_field_bench_window_and_truth_slope():
         # most truths lie on surfaces that face the camera, some at an edge or along a leaf
         assert 0.2 < np.mean(sl <= STEADY_MM_PER_PX) < 1.0, sl
     assert "by truth slope" in format_field(res)
-    with pytest.raises(ValueError, match="window_ms"):
+    with pytest.raises(ValueError, match="too wide"):
         field_errors((FieldCase("too wide", window_ms=80.0),), seconds=0.1)
 
 

@@ -78,6 +78,36 @@ def test_sync_waits_for_coverage_then_emits():
     assert [o.image for o in out] == ["late"] and out[0].n_clouds == 1
 
 
+def test_a_window_reaching_further_back_than_ahead_waits_only_for_its_lead():
+    """[t - 75, t + 25] ms: the image is answered as soon as t + 25 ms is covered, with every point
+    of the 100 ms before that, each from its own frame, and complete when the frames reach back."""
+    ws = WindowSync(half_width_ns=75 * MS, ahead_ns=25 * MS)
+    ws.add_cloud(make_cloud(0))
+    stamp = T0 + 180 * MS  # needs points from 105 ms to 205 ms: frames 1 and 2
+    assert ws.add_image(stamp, "img") == []
+    assert ws.add_cloud(make_cloud(1)) == []  # covered to 200 ms: 5 ms short
+    out = ws.add_cloud(make_cloud(2))
+    assert len(out) == 1 and out[0].complete and out[0].n_clouds == 2
+    got = np.sort(out[0].cloud.xyz[:, 0].astype(np.int64))
+    t = np.concatenate([T0 + k * 100 * MS + (np.arange(1000) * 100 * MS) // 1000 for k in range(3)])
+    idx = np.arange(3000)
+    np.testing.assert_array_equal(got, idx[(t >= stamp - 75 * MS) & (t <= stamp + 25 * MS)])
+    assert out[0].cloud.header.stamp_ns == stamp - 75 * MS and out[0].cloud.period_ns == 100 * MS
+    # at 170 ms, with frames 0 and 1 (to 200 ms): the lead of 25 ms is covered, +-75 ms is not
+    for ahead, answered in ((25 * MS, 1), (None, 0)):
+        w = WindowSync(half_width_ns=75 * MS, ahead_ns=ahead)
+        w.add_cloud(make_cloud(0))
+        w.add_cloud(make_cloud(1))
+        assert len(w.add_image(T0 + 170 * MS, "img")) == answered and w.pending() == 1 - answered
+    # its stale test is its lead: an image whose [t - 75, t + 25] ended before the oldest frame held
+    old = WindowSync(half_width_ns=75 * MS, ahead_ns=25 * MS, max_clouds=1)
+    old.add_cloud(make_cloud(3))
+    assert old.add_image(T0 + 270 * MS, "stale") == [] and old.counters["unmatched_stale"] == 1
+    assert old.add_image(T0 + 280 * MS, "edge") != []  # reaches 305 ms: frame 3 holds its end
+    with pytest.raises(WindowInputError, match="ahead_ns"):
+        WindowSync(half_width_ns=75 * MS, ahead_ns=-1)
+
+
 def test_incomplete_and_stale_and_empty_are_counted():
     ws = WindowSync(half_width_ns=30 * MS, max_clouds=2)
     ws.add_cloud(make_cloud(5))
