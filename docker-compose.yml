@@ -163,8 +163,8 @@ services:
   # The same sync for the simulated field, whose fusion deskews every point by odometry: there each
   # image takes the points from 75 ms before it to 25 ms after, the whole stream at 10 Hz for the
   # wait of +-25 ms (which keeps a moving robot's frame sharp without odometry, and drops half the
-  # points). `cabbage bench fusion --field`, with fusion-sim's 0.4 deg window: |err| p50 5.8 -> 4.4 mm,
-  # p95 34.6 -> 29.7 mm against +-25 ms at 0.6 deg.
+  # points). `cabbage bench fusion --field`, with fusion-sim's 0.4 deg window: |err| p50 5.1 -> 4.3 mm,
+  # p95 33.7 -> 29.3 mm against +-25 ms at 0.6 deg.
   sync-sim:
     <<: *service
     profiles: [sim]
@@ -241,7 +241,7 @@ services:
       # and the last 10 frames (1 s, every point of it with sync-sim's +-50 ms) are merged while
       # driving, which allows a tight 0.4 deg window around each box's ray, where a median follows
       # the leaves better than a quadric (`cabbage bench fusion --field`, 5 seeds: |err| p50
-      # 16.2 -> 4.4 mm, p95 102 -> 30 mm against one frame at 3 deg).
+      # 15.0 -> 4.3 mm, p95 103 -> 29 mm against one frame at 3 deg).
       CABBAGE_ODOMETRY: "true"
       CABBAGE_ACCUMULATE_FRAMES: "10"
       CABBAGE_RAY_RADIUS_DEG: "0.4"
