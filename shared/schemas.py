@@ -347,12 +347,16 @@ class PlantTruth(BaseModel):
     # measures for that box); None without a box or when something else is in front of the centre.
     ray_hit_lidar: Vec3 | None = None
     ray_hit_cam: Vec3 | None = None
+    # How far the ray hit moves (mm) when the box centre moves one pixel (the worst of four; inf where a
+    # shifted ray meets something else): small on a surface facing the camera, large along a leaf.
+    ray_hit_mm_per_px: float | None = None
 
 
 class SimTruth(Message):
     """Everything the simulator knows at one instant (``header.stamp_ns``)."""
 
     SCHEMA: ClassVar[str] = "SimTruth"
+    VERSION: ClassVar[int] = 2  # v2: PlantTruth.ray_hit_mm_per_px (a v1 receiver refuses it by version)
     header: Header
     plants: list[PlantTruth]
     info: dict[str, Any] = {}

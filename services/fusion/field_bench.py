@@ -25,11 +25,11 @@ import numpy as np
 from services.fusion.calib_io import CameraInfo, Extrinsic
 from services.fusion.core import STATUS_OK, Fuser, FusionConfig
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
+from services.sim.sim import STEADY_MM_PER_PX
 from shared.transforms import matrix_to_quat
 
 CAST_BEFORE_S, CAST_AFTER_S = 0.075, 0.05  # the span cast around each image
 POINTS_PER_S = 100_000  # Mid-40
-STEADY_MM_PER_PX = 3.0  # a truth that moves less for a pixel of box centre: the surface faces the camera
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,7 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
             fixed = pose = None
         boxes = labelled(renderer.truth_boxes(t))
         hits = sim.ray_hits(t, boxes, K)
-        slope = _truth_slope(sim, t, boxes, K)
+        slope = sim.ray_hit_slopes(t, boxes, K)
         lidar = sim.kin.lidar_pose(t)
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
         for c in cases:
@@ -148,22 +148,6 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         o["slope"] = np.array(o["slope"])
     return out
 
-
-def _truth_slope(sim, t: float, boxes, K) -> np.ndarray:
-    """How far (mm) each box's ray-hit truth moves when its centre moves one pixel left, right, up
-    or down: the largest of the four, inf where a shifted ray meets another object first."""
-    if not boxes:
-        return np.zeros(0)
-    xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64)
-    centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
-    p0, of0 = sim.pixel_hits(t, centre, K)
-    worst = np.zeros(len(boxes))
-    for step in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
-        p, of = sim.pixel_hits(t, centre + np.array(step), K)
-        moved = np.linalg.norm(p - p0, axis=1) * 1e3
-        moved[of != of0] = np.inf
-        worst = np.maximum(worst, moved)
-    return worst
 
 
 def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -> str:

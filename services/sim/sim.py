@@ -66,6 +66,11 @@ def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
     return RayHits(t=t, owner=owner, normal=normal, albedo=albedo.astype(np.float32), dirs=d)
 
 
+# A ray-hit truth that moves at most this far (mm) per pixel of box centre lies on a surface facing the
+# camera; the accuracy reports split their errors by it (`FieldSim.ray_hit_slopes`).
+STEADY_MM_PER_PX = 3.0
+
+
 class FieldSim:
     """The simulator as the services use it: build once, then ask for frames, rays and truth."""
 
@@ -128,12 +133,33 @@ class FieldSim:
         pts, plant_of = self.pixel_hits(t_s, np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1), K)
         return {b.plant: pts[k] for k, b in enumerate(boxes) if plant_of[k] == b.plant}
 
+    def ray_hit_slopes(self, t_s: float, boxes: list[BoxTruth], K=None) -> np.ndarray:
+        """How far (mm) each box's ray hit moves when its centre moves one pixel left, right, up or
+        down: the largest of the four; inf where a shifted ray meets something else first.
+
+        Small on a surface that faces the camera; large along a leaf seen edge-on, inf at its edge:
+        there the point a box stands for is not defined to the pixel a detector's box is good for.
+        """
+        if not boxes:
+            return np.zeros(0)
+        xyxy = np.array([b.xyxy for b in boxes], dtype=float)
+        centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
+        p0, of0 = self.pixel_hits(t_s, centre, K)
+        worst = np.zeros(len(boxes))
+        for step in ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)):
+            p, of = self.pixel_hits(t_s, centre + np.array(step), K)
+            moved = np.linalg.norm(p - p0, axis=1) * 1e3
+            moved[of != of0] = np.inf
+            worst = np.maximum(worst, moved)
+        return worst
+
     def truth(self, t_s: float, boxes: list[BoxTruth] | None = None, K=None) -> list[dict]:
         """Ground truth of every cabbage at ``t_s``: field, LiDAR and camera coordinates.
 
         ``boxes`` (from a rendered frame at the same instant, in intrinsics ``K``) adds each plant's
-        image box, occluded fraction and the ray hit through its box centre (see `ray_hits`);
-        plants without a box have ``box=None``. Dicts match ``shared.schemas.PlantTruth``.
+        image box, occluded fraction, the ray hit through its box centre (see `ray_hits`) and how
+        far that moves per pixel (`ray_hit_slopes`); plants without a box have ``box=None``. Dicts
+        match ``shared.schemas.PlantTruth``.
         """
         sc = self.scene
         lp = self.kin.lidar_pose(t_s)
@@ -144,6 +170,7 @@ class FieldSim:
         head_c, top_c = self.extrinsic.apply(head_l), self.extrinsic.apply(top_l)
         by_plant = {b.plant: b for b in boxes or []}
         ray_hit = self.ray_hits(t_s, boxes or [], K)
+        slope = dict(zip((b.plant for b in boxes or []), self.ray_hit_slopes(t_s, boxes or [], K).tolist()))
         out = []
         for i, p in enumerate(sc.plants):
             b = by_plant.get(i)
@@ -157,6 +184,7 @@ class FieldSim:
                 "occluded": 0.0 if b is None else round(b.occluded, 4),
                 "ray_hit_lidar": None if hit_l is None else tuple(float(v) for v in hit_l),
                 "ray_hit_cam": None if hit_l is None else tuple(float(v) for v in self.extrinsic.apply(hit_l)),
+                "ray_hit_mm_per_px": None if hit_l is None else slope[i],
             })
         return out
 

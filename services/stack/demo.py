@@ -27,6 +27,18 @@ class _Null:
         pass
 
 
+def split_by_truth_slope(err_mm: np.ndarray, slope: np.ndarray) -> str:
+    """|err| p50 / p95 where the truth is steady to a pixel of box centre, and where it is not."""
+    from services.sim.sim import STEADY_MM_PER_PX
+
+    parts = []
+    for label, m in ((f"truth moving <= {STEADY_MM_PER_PX:g} mm per px of box centre", slope <= STEADY_MM_PER_PX),
+                     ("steeper or at an edge", ~(slope <= STEADY_MM_PER_PX))):
+        parts.append(f"{label}: {m.mean():.0%}, |err| p50 {np.median(err_mm[m]):.1f} p95 "
+                     f"{np.percentile(err_mm[m], 95):.1f} mm" if m.any() else f"{label}: none")
+    return "; ".join(parts)
+
+
 def _router_port(nodes) -> int:
     """The port of the graph's router (the node running services.router), as rewritten locally."""
     for n in nodes:
@@ -97,11 +109,12 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
     for col in ("plant", "stage", "n", "truth x", "truth y", "truth z", "err x", "err y", "err z", "|err| mean",
                 "|err| max"):
         t.add_column(col, justify="right")
-    all_err = []
+    all_err, all_slope = [], []
     for pid in sorted(obs.plants):
         sc = obs.plants[pid]
         e = sc.errors_mm()
         all_err.append(e)
+        all_slope.append(np.array(sc.slope, dtype=float))
         tr = np.array(sc.truth).mean(0) * 1000
         n = np.linalg.norm(e, axis=1)
         t.add_row(str(pid), f"{sc.stage:.2f}", str(len(e)), *(f"{v:.0f}" for v in tr),
@@ -114,6 +127,7 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
         con.print(f"positions: {len(e)} located observations of {len(obs.plants)} plants; MAE x/y/z = "
                   f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(n):.1f} mm, "
                   f"p95 {np.percentile(n, 95):.1f} mm, {np.mean(n <= 10):.0%} within 10 mm")
+        con.print(split_by_truth_slope(n, np.concatenate(all_slope)))
     if obs.fusion_err_mm:
         f = np.array(obs.fusion_err_mm)
         mae = np.abs(f).mean(0)

@@ -20,6 +20,7 @@ class PlantScore:
 
     truth: list[np.ndarray] = field(default_factory=list)
     measured: list[np.ndarray] = field(default_factory=list)
+    slope: list[float] = field(default_factory=list)  # the truth's mm per pixel of box centre (PlantTruth)
     stage: float = 0.0
 
     def errors_mm(self) -> np.ndarray:
@@ -88,8 +89,9 @@ class Observer:
             self._pending.append((msg, now))
 
     def _truth_at(self, stamps: np.ndarray, truths: dict[int, SimTruth], t_ns: int) -> dict[int, tuple]:
-        """Per plant id: (ray hit in the LiDAR frame, stage) at ``t_ns``, linearly interpolated
-        between the two truth messages around it (the robot moves between them)."""
+        """Per plant id: (ray hit in the LiDAR frame, stage, mm per px) at ``t_ns``, the hit linearly
+        interpolated between the two truth messages around it (the robot moves between them), the
+        slope the larger of the two (inf where a message has none)."""
         i = int(np.searchsorted(stamps, t_ns))
         if 0 < i < len(stamps):
             t0, t1 = int(stamps[i - 1]), int(stamps[i])
@@ -100,7 +102,11 @@ class Observer:
         a = 0.0 if t1 == t0 else (t_ns - t0) / (t1 - t0)
         p0 = {p.id: p for p in truths[t0].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
         p1 = {p.id: p for p in truths[t1].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
-        return {pid: ((1 - a) * np.array(p0[pid].ray_hit_lidar) + a * np.array(p1[pid].ray_hit_lidar), p0[pid].stage)
+        def slope(p) -> float:
+            return np.inf if p.ray_hit_mm_per_px is None else p.ray_hit_mm_per_px
+
+        return {pid: ((1 - a) * np.array(p0[pid].ray_hit_lidar) + a * np.array(p1[pid].ray_hit_lidar), p0[pid].stage,
+                      max(slope(p0[pid]), slope(p1[pid])))
                 for pid in p0.keys() & p1.keys()}
 
     def score(self) -> None:
@@ -133,6 +139,7 @@ class Observer:
                 sc = self.plants[ids[j]]
                 sc.truth.append(hits[j])
                 sc.measured.append(pos)
+                sc.slope.append(truth[ids[j]][2])
                 sc.stage = truth[ids[j]][1]
 
     def _score_fusion(self, msg: Objects) -> None:

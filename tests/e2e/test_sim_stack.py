@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from services.stack.demo import split_by_truth_slope
 from shared import keys
 from shared.service import wait_for
 
@@ -26,6 +27,7 @@ class Window:
     errs: np.ndarray  # |position - truth| of the matched located objects, mm
     fusion_alone: np.ndarray  # |position - the ray through the detected box centre's hit|, mm
     unmatched: int  # located objects more than the observer's gate (50 mm) from every plant
+    slope: np.ndarray  # mm per pixel of box centre of each matched object's truth
 
     def report(self) -> str:
         def pct(a, q):
@@ -35,7 +37,8 @@ class Window:
         return (f"rate {self.rate:.1f} Hz, latency p50 {pct(self.lat, 50):.0f} ms p99 {pct(self.lat, 99):.0f} ms, "
                 f"{self.errs.size} located and matched, {self.unmatched} unmatched ({share:.0%}), |err| p50 "
                 f"{pct(self.errs, 50):.1f} mm p95 {pct(self.errs, 95):.1f} mm (against the ray through the detected "
-                f"box centre: p50 {pct(self.fusion_alone, 50):.1f} p95 {pct(self.fusion_alone, 95):.1f} mm)")
+                f"box centre: p50 {pct(self.fusion_alone, 50):.1f} p95 {pct(self.fusion_alone, 95):.1f} mm); "
+                + split_by_truth_slope(self.errs, self.slope))
 
 
 def _window(stack, seconds: float) -> Window:
@@ -53,8 +56,10 @@ def _window(stack, seconds: float) -> Window:
         unmatched = obs.unmatched - n_u
     errs = [np.linalg.norm(sc.errors_mm()[errs0.get(pid, 0):], axis=1) for pid, sc in obs.plants.items()]
     errs = np.concatenate([e for e in errs if e.size]) if errs else np.zeros(0)
+    slope = [np.array(sc.slope[errs0.get(pid, 0):], dtype=float) for pid, sc in obs.plants.items()]
+    slope = np.concatenate(slope) if slope else np.zeros(0)
     rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
-    return Window(rate, lat, errs, fusion_alone, unmatched)
+    return Window(rate, lat, errs, fusion_alone, unmatched, slope)
 
 
 def test_objects_flow_and_land_on_the_plants(stack):

@@ -21,3 +21,37 @@ def test_ray_hit_truth_projects_to_the_box_centre_and_lies_on_its_plant():
         assert np.allclose(sim.extrinsic.apply(np.array(p["ray_hit_lidar"])), p["ray_hit_cam"], atol=1e-9)
         # on the plant: no farther from its head centre than the plant is wide
         assert np.linalg.norm(np.array(p["ray_hit_lidar"]) - np.array(p["head_lidar"])) < 0.5
+
+
+def test_ray_hit_slope_is_how_far_the_truth_moves_for_a_pixel():
+    """The slope is the largest move of the ray hit over the four one-pixel shifts of the box centre
+    (inf where a shifted ray meets another object); a pixel turns the ray by at least cos^2(angle
+    off the optical axis) / fx, which moves a hit at least range times that sideways (a surface
+    square to the ray), more on a tilted one."""
+    sim = FieldSim()
+    r = CameraRenderer(sim.scene, sim.config.rig.intrinsics.scaled(0.5))
+    t = 3.0
+    boxes = r.truth_boxes(t)
+    truth = {p["id"]: p for p in sim.truth(t, boxes, r.K)}
+    slopes = sim.ray_hit_slopes(t, boxes, r.K)
+    xyxy = np.array([b.xyxy for b in boxes])
+    centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
+    p0, of0 = sim.pixel_hits(t, centre, r.K)
+    moves = []
+    for step in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        p, of = sim.pixel_hits(t, centre + np.array(step, float), r.K)
+        m = np.linalg.norm(p - p0, axis=1) * 1e3
+        moves.append(np.where(of == of0, m, np.inf))
+    np.testing.assert_array_equal(slopes, np.max(moves, axis=0))
+    finite = np.isfinite(slopes)
+    assert (slopes <= 3).any() and (slopes > 3).any()  # faces square to the camera, and leaves seen edge-on
+    for k, b in enumerate(boxes):
+        tp = truth[b.plant]
+        if tp["ray_hit_cam"] is None:
+            continue
+        assert tp["ray_hit_mm_per_px"] == slopes[k]
+        if finite[k]:
+            pc = np.array(tp["ray_hit_cam"])
+            cos = pc[2] / np.linalg.norm(pc)
+            lateral = np.linalg.norm(pc) * cos * cos / max(r.K.fx, r.K.fy) * 1e3
+            assert slopes[k] >= 0.99 * lateral, (slopes[k], lateral)
