@@ -78,6 +78,10 @@ def random_effects(rng: np.random.Generator) -> CameraEffects:
     )
 
 
+def _finite_or_none(v: float | None) -> float | None:
+    return v if v is not None and np.isfinite(v) else None
+
+
 def generate_dataset(out: str | Path, n: int, seed: int = 0, imgsz: int | None = None, stage_classes: bool = False,
                      frames_per_scene: int = 4, split: tuple[float, float, float] = (0.8, 0.1, 0.1),
                      min_visible_px: int = 150, max_occluded: float = 0.85, jpeg_quality: int = 92,
@@ -129,14 +133,16 @@ def generate_dataset(out: str | Path, n: int, seed: int = 0, imgsz: int | None =
                 summary.boxes[which][st] += 1
             (out / "labels" / which / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
             labelled = {b.plant for b in boxes}
-            truth = [dict(t_, stage_name=sim.scene.plants[t_["id"]].stage_name, labelled=t_["id"] in labelled)
+            truth = [dict(t_, stage_name=sim.scene.plants[t_["id"]].stage_name, labelled=t_["id"] in labelled,
+                          # plain JSON has no inf: null where a neighbouring pixel's ray meets something else
+                          ray_hit_mm_per_px=_finite_or_none(t_["ray_hit_mm_per_px"]))
                      for t_ in sim.truth(t, fr.boxes, renderer.K) if t_["box"] is not None]
             weeds = int(len(np.unique(fr.ids[fr.ids > 0])) - len(fr.boxes))
             summary.weeds_in_view += max(weeds, 0)
             doc = {"image": f"images/{which}/{name}.jpg", "t_s": t, "width": W, "height": H,
                    "intrinsics": renderer.K.model_dump(), "T_cam_lidar": sim.extrinsic.matrix().tolist(),
                    "config": cfg.model_dump(mode="json"), "plants": truth}
-            (out / "truth" / which / f"{name}.json").write_text(json.dumps(doc))
+            (out / "truth" / which / f"{name}.json").write_text(json.dumps(doc, allow_nan=False))
             summary.images[which] += 1
             done += 1
             if progress:
