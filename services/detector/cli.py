@@ -37,8 +37,12 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--data", required=True, help="data YAML, or a Pascal VOC folder (imported with a seeded split)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="validation share when importing VOC")
+    p.add_argument("--weights", default=None,
+                   help="start from this checkpoint's weights, e.g. the shipped services/detector/weights/"
+                        "scew-yolov8.pt, to fine-tune on your own field's images (its architecture and class "
+                        "count must be --model's and the data's); default: from scratch")
     for name, field in TrainConfig.model_fields.items():
-        if name in ("data", "model", "out"):
+        if name in ("data", "model", "out", "weights"):
             continue
         flag = "--" + name.replace("_", "-")
         ann = field.annotation

@@ -44,3 +44,4 @@ class TrainConfig(BaseModel):
     val_conf: float = 0.001
     val_iou: float = 0.7
     max_batches: int = 0  # >0: stop each epoch after this many batches (smoke runs)
+    weights: str | None = None  # start from this checkpoint's weights (fine-tuning), not from scratch

@@ -195,6 +195,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     """Train; returns the run folder (weights/best.pt, weights/last.pt, results.csv, results.png).
 
     With ``resume`` the run continues from ``out/weights/last.pt``: model, EMA, optimizer, epoch.
+    ``cfg.weights`` starts a new run from a checkpoint's weights (fine-tuning; the optimizer, EMA and
+    schedule start afresh); a resumed run takes its own last.pt instead.
     """
     out = Path(cfg.out)
     wdir = out / "weights"
@@ -211,6 +213,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         log.warning("skipped %s: %s", *e)
     mcfg = model_config_for(cfg.model, nc, spec.names)
     model = build_model(mcfg).to(cfg.device)
+    if cfg.weights and not resume:
+        init, _ = load_checkpoint(cfg.weights, expect=mcfg)
+        model.load_state_dict(init.state_dict())
+        log.info("starting from the weights of %s", cfg.weights)
     accumulate = max(round(cfg.nbs / cfg.batch), 1)
     wd = cfg.weight_decay * cfg.batch * accumulate / cfg.nbs
     opt = _optimizer(model, cfg, wd)

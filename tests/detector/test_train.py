@@ -47,6 +47,19 @@ def test_training_is_repeatable_and_resume_continues_identically(tiny_data, tmp_
     assert [_total(r) for r in _rows(resumed)] == pytest.approx([_total(r) for r in _rows(full)], rel=1e-5)
 
 
+def test_fine_tuning_starts_from_the_given_weights(tiny_data, tmp_path):
+    """--weights: the first epoch of a new run starts where the given checkpoint ended (its loss is
+    that of the trained model, not of a fresh one); a checkpoint of another architecture is refused."""
+    first = train(_cfg(tiny_data, tmp_path / "first", epochs=3))
+    last = first / "weights" / "last.pt"
+    tuned = train(_cfg(tiny_data, tmp_path / "tuned", epochs=1, weights=str(last)))
+    fresh = train(_cfg(tiny_data, tmp_path / "fresh", epochs=1))
+    assert _total(_rows(tuned)[0]) < _total(_rows(fresh)[0])
+    assert _total(_rows(tuned)[0]) < _total(_rows(first)[0])
+    with pytest.raises(CheckpointError, match="architecture differs"):
+        train(_cfg(tiny_data, tmp_path / "other", epochs=1, model="scew", weights=str(last)))
+
+
 def test_checkpoint_of_another_architecture_is_refused_by_name(tmp_path):
     p = tmp_path / "v8.pt"
     save_checkpoint(p, build_model(yolov8n_config(2)))
