@@ -164,7 +164,8 @@ services:
   # image takes the points from 75 ms before it to 25 ms after, the whole stream at 10 Hz for the
   # wait of +-25 ms (which keeps a moving robot's frame sharp without odometry, and drops half the
   # points). `cabbage bench fusion --field`, with fusion-sim's 0.4 deg window: |err| p50 5.1 -> 4.3 mm,
-  # p95 33.7 -> 29.3 mm against +-25 ms at 0.6 deg.
+  # p95 33.7 -> 29.3 mm against +-25 ms at 0.6 deg. The two add up to the period of the scene's
+  # fps=10: at another CABBAGE_SIM_SCENE fps, make them add up to 1000 / fps ms.
   sync-sim:
     <<: *service
     profiles: [sim]
@@ -238,7 +239,7 @@ services:
       CABBAGE_CAMERA_INFO: deploy/calib/sim/camera_info.yaml
       CABBAGE_EXTRINSIC: deploy/calib/sim/extrinsic.yaml
       # The simulator plays the robot's odometry: each cloud is deskewed to its image's instant
-      # and the last 10 frames (1 s, every point of it with sync-sim's +-50 ms) are merged while
+      # and the last 10 frames (1 s, every point of it with sync-sim's -75/+25 ms) are merged while
       # driving, which allows a tight 0.4 deg window around each box's ray, where a median follows
       # the leaves better than a quadric (`cabbage bench fusion --field`, 5 seeds: |err| p50
       # 15.0 -> 4.3 mm, p95 103 -> 29 mm against one frame at 3 deg).

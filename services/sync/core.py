@@ -3,7 +3,7 @@
 ``nearest``: the approximate-time policy (:mod:`services.sync.policy`) on two topics, image (0)
 and cloud (1), pairs each image with one whole LiDAR frame; a pair whose stamps differ by more than
 ``max_interval`` is never made. ``window``: :mod:`services.sync.window` cuts the points measured
-within +-W of the image instant out of consecutive frames.
+from W before the image instant to W (or its own lead A) after it out of consecutive frames.
 
 Time bases: an image's matching stamp is its header stamp plus ``camera_offset_ns`` (a fixed
 camera-to-LiDAR offset, measured once, e.g. with a flash on a board). A cloud's matching stamp is
@@ -120,9 +120,9 @@ class FrameSync:
                            instant_ns=self.image_stamp(img))
 
     def _window_frame(self, img: Image, cloud: PointCloud, complete: bool) -> SyncedFrame:
-        # The window is centred on the image instant: interval = image - window centre = 0 by
-        # construction; the cut cloud's header.stamp_ns is the window start.
-        centre = cloud.header.stamp_ns + self.p.window_ns
+        # The cut cloud's header.stamp_ns is the window start, W before the image instant (its end,
+        # A after it, need not be as far): interval = image - that instant = 0 by construction.
+        instant = cloud.header.stamp_ns + self.p.window_ns
         return SyncedFrame(header=self._header(img), image=img, cloud=cloud, mode="window",
-                           interval_ns=self.image_stamp(img) - centre, instant_ns=self.image_stamp(img),
+                           interval_ns=self.image_stamp(img) - instant, instant_ns=self.image_stamp(img),
                            complete=complete)

@@ -1,10 +1,11 @@
 """``window`` sync mode: the LiDAR points measured within +-W of an image's instant (or, with a
-lead ``A`` of its own, within ``[t - W, t + A]``).
+lead ``A`` of its own, from W before it to A after it).
 
 A Mid-40 frame spans 100 ms; on a moving robot, the nearest whole frame mixes points from up to
 100 ms away from the exposure. Instead, this keeps the last few clouds and, for each image stamp
-``t``, cuts out the points whose per-point host time lies in ``[t - W, t + W]``, across cloud
-boundaries. Pure: no bus, no clock; everything is driven by the stamps it is given.
+``t``, cuts out the points whose per-point host time lies in ``[t - W, t + A)`` (``A`` = W unless
+given), across cloud boundaries. The end is open, so windows of W + A = the image period tile the
+stream: each point lands in exactly one. Pure: no bus, no clock; everything is driven by the stamps it is given.
 
 What a cloud covers (:func:`frame_span`): ``header.stamp_ns`` is the first *kept* point, not the
 frame's start (a frame whose first 30 ms had no returns is stamped 30 ms late), so
@@ -17,13 +18,13 @@ covered only when the two meet within ``gap_tolerance_ns``.
 
 The points after the image are what costs latency: an image waits for them, not for the ones
 before it. Where fusion moves every point to the image's instant by odometry, which points it
-gets no longer matters for motion, so ``[t - 75 ms, t + 25 ms]`` hands it the whole 10 Hz stream
+gets no longer matters for motion, so ``[t - 75 ms, t + 25 ms)`` hands it the whole 10 Hz stream
 (each point once) for the wait of ``+-25 ms``. Below, ``t + W`` stands for ``t + A``.
 
 An image is answered once the newest cloud's span reaches ``t + W``, so a late image is answered
 at once and an early one waits for the cloud that completes its window; every pending image is
 checked, not only the oldest, so an out-of-order image does not hold covered ones back. A match is
-``complete`` when the held clouds cover ``[t - W, t + W]`` without a hole: they reach back to
+``complete`` when the held clouds cover ``[t - W, t + W)`` without a hole: they reach back to
 ``t - W`` and consecutive spans meet within ``gap_tolerance_ns``. A frame lost on the bus is such a
 hole: the match is still made, and counted (``incomplete``, and ``gap`` for a hole between held
 clouds; ``cloud_gaps`` counts the holes themselves as clouds arrive). Images waiting longer than
@@ -56,7 +57,7 @@ class WindowMatch(NamedTuple):
     image: Any
     cloud: PointCloud  # header.stamp_ns = window start; t_offset_ns from it
     n_clouds: int  # how many input clouds contributed points
-    complete: bool  # True when the held clouds cover [t - W, t + W] without a hole (no data missing)
+    complete: bool  # True when the held clouds cover [t - W, t + A) without a hole (no data missing)
 
 
 @dataclass
@@ -98,7 +99,7 @@ def frame_span(cloud: PointCloud, on_grid: bool = True, times: np.ndarray | None
 
 def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq: int = 0,
                times: list[np.ndarray] | None = None, ahead_ns: int | None = None) -> tuple[PointCloud, int]:
-    """Points of ``clouds`` whose host time lies in ``[center - W, center + A]`` (``A``: ``ahead_ns``,
+    """Points of ``clouds`` whose host time lies in ``[center - W, center + A)`` (``A``: ``ahead_ns``,
     by default W), merged in one cloud.
 
     The result's ``header.stamp_ns`` is ``center - W`` and its ``t_offset_ns`` count from there, so
@@ -109,7 +110,7 @@ def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq
     parts = []
     for j, c in enumerate(clouds):
         t = times[j] if times is not None else c.point_times_ns()
-        keep = (t >= lo) & (t <= hi)
+        keep = (t >= lo) & (t < hi)
         if keep.any():
             parts.append((c, t, keep))
     frame_id = clouds[0].header.frame_id if clouds else "lidar"
@@ -134,13 +135,16 @@ def cut_window(clouds: list[PointCloud], center_ns: int, half_width_ns: int, seq
     return cloud, len(parts)
 
 
+MAX_SPAN_NS = 2**32 - 1  # W + A at most: the cut cloud's t_offset_ns are uint32
+
+
 @dataclass
 class WindowSync:
     """Buffers clouds and pending images; emits ``WindowMatch`` when a window is covered.
 
     Args:
-        half_width_ns: W; the window is ``[t - W, t + W]``.
-        ahead_ns: A, the window's reach after the image when it differs from W: ``[t - W, t + A]``.
+        half_width_ns: W; the window is ``[t - W, t + W)``.
+        ahead_ns: A, the window's reach after the image when it differs from W: ``[t - W, t + A)``.
         max_clouds: clouds kept (bounded memory); older ones fall out.
         max_pending: images waiting for their window; beyond, the oldest is given up (counted).
         frames_on_grid: clouds are frames on the host-time grid ``[n * period, (n + 1) * period)``
@@ -163,13 +167,12 @@ class WindowSync:
          "clouds_duplicate"), 0))
 
     def __post_init__(self) -> None:
-        if self.half_width_ns < 0 or self.half_width_ns >= 2**32 // 2:
-            raise WindowInputError("config", None, f"half_width_ns={self.half_width_ns} out of [0, 2.1 s)")
         if self.ahead_ns is None:
             self.ahead_ns = self.half_width_ns
-        if self.ahead_ns < 0 or self.half_width_ns + self.ahead_ns >= 2**32 // 2:
-            raise WindowInputError("config", None, f"ahead_ns={self.ahead_ns}: negative, or the window "
-                                   "[t - half_width_ns, t + ahead_ns] spans 2.1 s or more")
+        # the cut cloud's per-point offsets from t - W are uint32 ns: W + A stays under 4.29 s
+        if self.half_width_ns < 0 or self.ahead_ns < 0 or self.half_width_ns + self.ahead_ns > MAX_SPAN_NS:
+            raise WindowInputError("config", None, f"half_width_ns={self.half_width_ns}, ahead_ns={self.ahead_ns}: "
+                                   f"each must be >= 0 and the window they span under {MAX_SPAN_NS / 1e9:.2f} s")
         self._clouds: deque[_Held] = deque(maxlen=self.max_clouds)
         self._pending: deque[tuple[int, Any]] = deque()
         self._seq = 0
@@ -202,7 +205,7 @@ class WindowSync:
         if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
             raise WindowInputError("image", stamp_ns, "stamp_ns must be an int (nanoseconds)")
         self.counters["images"] += 1
-        if self._clouds and stamp_ns + self.ahead_ns < self._clouds[0].start_ns:
+        if self._clouds and stamp_ns + self.ahead_ns <= self._clouds[0].start_ns:
             # Its window ended before the oldest frame we still hold: those points are gone.
             self.counters["unmatched_stale"] += 1
             return []
@@ -233,13 +236,13 @@ class WindowSync:
             return out
         covered_to = self._clouds[-1].end_ns  # exclusive: the newest cloud's span
         w, a = self.half_width_ns, self.ahead_ns
-        if not any(stamp + a < covered_to for stamp, _ in self._pending):
+        if not any(stamp + a <= covered_to for stamp, _ in self._pending):
             return out
         runs = self._runs()
         waiting: deque[tuple[int, Any]] = deque()
         for stamp, image in self._pending:
             lo, hi = stamp - w, stamp + a
-            if hi >= covered_to:  # its window reaches past what is known: wait for the next cloud
+            if hi > covered_to:  # its window reaches past what is known: wait for the next cloud
                 waiting.append((stamp, image))
                 continue
             held = [h for h in self._clouds if h.end_ns > lo and h.start_ns <= hi]
@@ -249,7 +252,7 @@ class WindowSync:
             if n == 0:
                 self.counters["unmatched_empty"] += 1
                 continue
-            complete = any(a <= lo and hi < b for a, b in runs)
+            complete = any(r0 <= lo and hi <= r1 for r0, r1 in runs)
             # A hole between two held runs inside the window (as opposed to the window reaching back
             # past the oldest cloud held): a frame lost on the way, or an unvouched stretch.
             gap = not complete and any(runs[k][1] <= hi and runs[k + 1][0] > lo for k in range(len(runs) - 1))

@@ -33,7 +33,7 @@ def make_cloud(k, n=1000, period_ms=100, seed=0, shuffle=False):
 def expected_indices(center, w, n=1000, period_ms=100, frames=range(10)):
     t = np.concatenate([T0 + k * period_ms * MS + (np.arange(n) * period_ms * MS) // n for k in frames])
     idx = np.concatenate([k * n + np.arange(n) for k in frames])
-    return idx[(t >= center - w) & (t <= center + w)]
+    return idx[(t >= center - w) & (t < center + w)]
 
 
 @pytest.mark.parametrize("shuffle", [False, True])
@@ -45,7 +45,7 @@ def test_cut_across_two_frames(shuffle):
     got = np.sort(cloud.xyz[:, 0].astype(np.int64))
     np.testing.assert_array_equal(got, expected_indices(center, w, frames=range(3)))
     times = cloud.point_times_ns()
-    assert times.min() >= center - w and times.max() <= center + w
+    assert times.min() >= center - w and times.max() < center + w
     assert cloud.header.stamp_ns == center - w and cloud.header.seq == 4
     # Every point kept its exact host time: index i of frame k was at T0 + k*100 ms + (i%1000)*100 us.
     idx = cloud.xyz[:, 0].astype(np.int64)
@@ -54,11 +54,25 @@ def test_cut_across_two_frames(shuffle):
     assert cloud.device_stamp_ns - cloud.header.stamp_ns == clouds[0].device_stamp_ns - clouds[0].header.stamp_ns
 
 
-def test_window_edges_are_inclusive():
+def test_window_start_is_in_and_its_end_is_out():
     clouds = [make_cloud(0)]
-    center, w = T0 + 50 * MS, 100_000  # exactly points 499, 500, 501
+    center, w = T0 + 50 * MS, 100_000  # points 499, 500 (and 501 sits on the open end)
     cloud, _ = cut_window(clouds, center, w)
-    assert sorted(cloud.xyz[:, 0].astype(int)) == [499, 500, 501]
+    assert sorted(cloud.xyz[:, 0].astype(int)) == [499, 500]
+
+
+def test_windows_one_period_long_take_every_point_exactly_once():
+    """[t - 75, t + 25) ms at images 100 ms apart tile the stream: no point in two windows, none lost
+    (with a closed end the point on each boundary went to both)."""
+    ws = WindowSync(half_width_ns=75 * MS, ahead_ns=25 * MS, max_clouds=8)
+    got = []
+    for k in range(6):
+        ws.add_cloud(make_cloud(k))
+    for k in range(1, 5):
+        got += [m.cloud.xyz[:, 0].astype(np.int64) for m in ws.add_image(T0 + (100 * k + 30) * MS, k)]
+    idx = np.concatenate(got)
+    assert len(idx) == 4000 and len(np.unique(idx)) == 4000
+    np.testing.assert_array_equal(np.sort(idx), np.arange(550, 4550))  # 55 ms .. 455 ms, 10 points per ms
 
 
 def test_sync_waits_for_coverage_then_emits():
@@ -91,7 +105,7 @@ def test_a_window_reaching_further_back_than_ahead_waits_only_for_its_lead():
     got = np.sort(out[0].cloud.xyz[:, 0].astype(np.int64))
     t = np.concatenate([T0 + k * 100 * MS + (np.arange(1000) * 100 * MS) // 1000 for k in range(3)])
     idx = np.arange(3000)
-    np.testing.assert_array_equal(got, idx[(t >= stamp - 75 * MS) & (t <= stamp + 25 * MS)])
+    np.testing.assert_array_equal(got, idx[(t >= stamp - 75 * MS) & (t < stamp + 25 * MS)])
     assert out[0].cloud.header.stamp_ns == stamp - 75 * MS and out[0].cloud.period_ns == 100 * MS
     # at 170 ms, with frames 0 and 1 (to 200 ms): the lead of 25 ms is covered, +-75 ms is not
     for ahead, answered in ((25 * MS, 1), (None, 0)):
@@ -99,13 +113,17 @@ def test_a_window_reaching_further_back_than_ahead_waits_only_for_its_lead():
         w.add_cloud(make_cloud(0))
         w.add_cloud(make_cloud(1))
         assert len(w.add_image(T0 + 170 * MS, "img")) == answered and w.pending() == 1 - answered
-    # its stale test is its lead: an image whose [t - 75, t + 25] ended before the oldest frame held
+    # its stale test is its lead: an image whose [t - 75, t + 25) ended before the oldest frame held
     old = WindowSync(half_width_ns=75 * MS, ahead_ns=25 * MS, max_clouds=1)
     old.add_cloud(make_cloud(3))
     assert old.add_image(T0 + 270 * MS, "stale") == [] and old.counters["unmatched_stale"] == 1
     assert old.add_image(T0 + 280 * MS, "edge") != []  # reaches 305 ms: frame 3 holds its end
     with pytest.raises(WindowInputError, match="ahead_ns"):
         WindowSync(half_width_ns=75 * MS, ahead_ns=-1)
+    # the cut cloud's offsets are uint32 ns: a window up to 4.29 s long is fine, longer is refused
+    WindowSync(half_width_ns=2_000 * MS, ahead_ns=2_000 * MS)
+    with pytest.raises(WindowInputError, match="under 4.29 s"):
+        WindowSync(half_width_ns=3_000 * MS, ahead_ns=1_300 * MS)
 
 
 def test_incomplete_and_stale_and_empty_are_counted():
@@ -153,7 +171,7 @@ def test_random_windows_match_brute_force():
         w = int(rng.uniform(0.1, 80) * MS)
         cloud, _ = cut_window(clouds, center, w)
         allt = np.concatenate([c.point_times_ns() for c in clouds])
-        assert len(cloud) == int(((allt >= center - w) & (allt <= center + w)).sum())
+        assert len(cloud) == int(((allt >= center - w) & (allt < center + w)).sum())
 
 
 def without_head(cloud, head_ms):
