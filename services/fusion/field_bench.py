@@ -109,22 +109,31 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         raw = dirs[ok] * ranges[ok, None]
         stamps = np.round(tt[ok] * 1e9).astype(np.int64)
         try:
-            fixed, pose = deskew(raw, stamps, poses, t_ns), poses.pose_at(t_ns)
-        except PoseUnavailable:  # the robot starts its row over inside this frame: fused alone, as the service does
-            fixed = pose = None
+            pose = poses.pose_at(t_ns)
+        except PoseUnavailable:
+            pose = None
         boxes = labelled(renderer.truth_boxes(t))
         hits = sim.ray_hits(t, boxes, K)
         slope = sim.ray_hit_slopes(t, boxes, K)
         lidar = sim.kin.lidar_pose(t)
         xyxy = np.array([b.xyxy for b in boxes], dtype=np.float64).reshape(-1, 4)
+        fixed: dict[tuple[float, float], np.ndarray | None] = {}
         for c in cases:
             fu = fusers[c.name]
             ahead = c.window_ms if c.window_ahead_ms is None else c.window_ahead_ms
             inside = (stamps >= t_ns - round(c.window_ms * 1e6)) & (stamps < t_ns + round(ahead * 1e6))
-            if fixed is None:
+            # each window deskewed on its own, as the service gets it: a case whose span the odometry
+            # covers is not held back by a wider one's
+            key = (c.window_ms, ahead)
+            if key not in fixed:
+                try:
+                    fixed[key] = None if pose is None else deskew(raw[inside], stamps[inside], poses, t_ns)
+                except PoseUnavailable:  # the robot starts its row over inside it: fused alone, as the service does
+                    fixed[key] = None
+            if fixed[key] is None:
                 cloud = fu.add_cloud(raw[inside], t_ns, pose=None, still=False)
             else:
-                cloud = fu.add_cloud((fixed if c.deskew else raw)[inside], t_ns,
+                cloud = fu.add_cloud(fixed[key] if c.deskew else raw[inside], t_ns,
                                      pose=pose if c.accumulate > 1 else None)
             if not len(boxes):
                 continue

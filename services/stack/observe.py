@@ -89,11 +89,13 @@ class Observer:
             self._pending.append((msg, now))
 
     def _truth_at(self, stamps: np.ndarray, truths: dict[int, SimTruth], t_ns: int) -> dict[int, tuple]:
-        """Per plant id: (ray hit in the LiDAR frame, stage, mm per px) at ``t_ns``, the hit linearly
-        interpolated between the two truth messages around it (the robot moves between them), the
-        slope the larger of the two (inf where a message has none)."""
+        """Per plant id: (ray hit in the LiDAR frame, stage, mm per px) at ``t_ns``: the truth message
+        of that instant, else the hit linearly interpolated between the two around it (the robot
+        moves between them) and the larger of their slopes (inf where a message has none)."""
         i = int(np.searchsorted(stamps, t_ns))
-        if 0 < i < len(stamps):
+        if i < len(stamps) and int(stamps[i]) == t_ns:  # the usual case: truth on the camera's grid
+            t0 = t1 = t_ns
+        elif 0 < i < len(stamps):
             t0, t1 = int(stamps[i - 1]), int(stamps[i])
         elif len(stamps) and abs(int(stamps[min(i, len(stamps) - 1)]) - t_ns) < 5_000_000:
             t0 = t1 = int(stamps[min(i, len(stamps) - 1)])
