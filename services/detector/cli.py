@@ -32,15 +32,16 @@ def _resolve_data(data: str, out: Path, val_fraction: float, seed: int) -> str:
     return data
 
 
-def _add_train_args(p: argparse.ArgumentParser) -> None:
+def _add_train_args(p: argparse.ArgumentParser, fine_tune: bool = True) -> None:
     from .config import TrainConfig
 
     p.add_argument("--data", required=True, help="data YAML, or a Pascal VOC folder (imported with a seeded split)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="validation share when importing VOC")
-    p.add_argument("--weights", default=None,
-                   help="start from this checkpoint's weights, e.g. the shipped services/detector/weights/"
-                        "scew-yolov8.pt, to fine-tune on your own field's images (its architecture and class "
-                        "count must be --model's and the data's); default: from scratch")
+    if fine_tune:  # not for compare: its models start alike, from scratch
+        p.add_argument("--weights", default=None,
+                       help="start from this checkpoint's weights, e.g. the shipped services/detector/weights/"
+                            "scew-yolov8.pt, to fine-tune on your own field's images (its architecture and "
+                            "class count must be --model's and the data's); default: from scratch")
     for name, field in TrainConfig.model_fields.items():
         if name in ("data", "model", "out", "weights"):
             continue
@@ -53,7 +54,7 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 def _train_config(args: argparse.Namespace, model: str, out: Path):
     from .config import TrainConfig
 
-    kw = {n: getattr(args, n) for n in TrainConfig.model_fields if n not in ("data", "model", "out")}
+    kw = {n: getattr(args, n) for n in TrainConfig.model_fields if n not in ("data", "model", "out") and hasattr(args, n)}
     data = _resolve_data(args.data, out, args.val_fraction, args.seed)
     return TrainConfig(data=data, model=model, out=str(out), **kw)
 
@@ -264,7 +265,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--latency-repeats", type=int, default=20,
                    help="timed forward passes per model (the median is reported; default: %(default)s)")
     p.add_argument("--latency-imgsz", type=int, default=640, help="image size of the latency runs (default: %(default)s)")
-    _add_train_args(p)
+    _add_train_args(p, fine_tune=False)
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (opset >= 17, dynamic batch) and check parity")

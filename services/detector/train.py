@@ -213,8 +213,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         log.warning("skipped %s: %s", *e)
     mcfg = model_config_for(cfg.model, nc, spec.names)
     model = build_model(mcfg).to(cfg.device)
-    if cfg.weights and not resume:
+    if cfg.weights and resume:
+        log.info("resuming from %s: --weights %s is not used", wdir / "last.pt", cfg.weights)
+    elif cfg.weights:
         init, _ = load_checkpoint(cfg.weights, expect=mcfg)
+        if tuple(init.cfg.names) != tuple(spec.names):
+            # same count, other meaning: class k of the checkpoint becomes class k of the data
+            log.warning("%s was trained on classes %s, the data has %s: each index keeps its weights",
+                        cfg.weights, list(init.cfg.names), list(spec.names))
         model.load_state_dict(init.state_dict())
         log.info("starting from the weights of %s", cfg.weights)
     accumulate = max(round(cfg.nbs / cfg.batch), 1)

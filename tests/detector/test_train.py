@@ -60,6 +60,14 @@ def test_fine_tuning_starts_from_the_given_weights(tiny_data, tmp_path):
         train(_cfg(tiny_data, tmp_path / "other", epochs=1, model="scew", weights=str(last)))
 
 
+def test_fine_tuning_on_other_class_names_says_so(tiny_data, tmp_path, caplog):
+    p = tmp_path / "ab.pt"
+    save_checkpoint(p, build_model(yolov8n_config(2, ("apple", "banana"))))
+    with caplog.at_level("WARNING", logger="services.detector.train"):
+        train(_cfg(tiny_data, tmp_path / "run", epochs=1, max_batches=1, weights=str(p)))
+    assert "trained on classes ['apple', 'banana'], the data has ['green', 'red']" in caplog.text
+
+
 def test_checkpoint_of_another_architecture_is_refused_by_name(tmp_path):
     p = tmp_path / "v8.pt"
     save_checkpoint(p, build_model(yolov8n_config(2)))
