@@ -82,11 +82,18 @@ def _eval_checkpoint(path: str, data: str, imgsz: int | None, batch: int, device
 
 
 def _cmd_val(args: argparse.Namespace) -> int:
+    import numpy as np
+
     _, m, size = _eval_checkpoint(args.weights, args.data, args.imgsz, args.batch, args.device)
     print(f"{args.weights} at {size}px: P {m.mp:.4f} R {m.mr:.4f} mAP50 {m.map50:.4f} mAP50-95 {m.map:.4f}")
     for i, n in enumerate(m.names):
         print(f"  {n:>12}: gt {m.n_gt[i]:4d} P {m.precision[i]:.4f} R {m.recall[i]:.4f} "
               f"AP50 {m.ap50[i]:.4f} AP50-95 {m.ap[i]:.4f}")
+    if m.centre_err.size:
+        e = m.centre_err
+        print(f"box centre error of the {e.size} detections matched at IoU 0.5 with score >= {m.conf:.3f}: "
+              f"p50 {np.median(e):.2f} p90 {np.percentile(e, 90):.2f} p95 {np.percentile(e, 95):.2f} px "
+              f"of the {size} px input")
     return 0
 
 

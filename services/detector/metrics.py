@@ -19,14 +19,17 @@ def box_iou_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / (aa[:, None] + ab[None, :] - inter + 1e-9)
 
 
-def match_detections(det: np.ndarray, gt: np.ndarray, thresholds: np.ndarray = IOU_THRESHOLDS) -> np.ndarray:
+def match_detections(det: np.ndarray, gt: np.ndarray, thresholds: np.ndarray = IOU_THRESHOLDS,
+                     return_match: bool = False):
     """True-positive flags (N, T) for detections (N, 6: xyxy, score, cls) of one image against gt
     (M, 5: cls, xyxy). A gt matches at most one detection, same class only, highest score first
-    (COCO's greedy matching), at each IoU threshold independently.
+    (COCO's greedy matching), at each IoU threshold independently. With ``return_match`` also the
+    gt index each detection matched at the first threshold (N,), -1 where none.
     """
     tp = np.zeros((len(det), len(thresholds)), dtype=bool)
+    match = np.full(len(det), -1, dtype=np.int64)
     if len(det) == 0 or len(gt) == 0:
-        return tp
+        return (tp, match) if return_match else tp
     order = np.argsort(-det[:, 4], kind="stable")
     iou = box_iou_np(det[order, :4], gt[:, 1:5])
     iou[det[order, 5][:, None] != gt[:, 0][None, :]] = 0.0
@@ -39,7 +42,9 @@ def match_detections(det: np.ndarray, gt: np.ndarray, thresholds: np.ndarray = I
             if c[j] >= 0:
                 taken[j] = True
                 tp[order[di], ti] = True
-    return tp
+                if ti == 0:
+                    match[order[di]] = j
+    return (tp, match) if return_match else tp
 
 
 def coco_ap(recall: np.ndarray, precision: np.ndarray) -> float:
@@ -66,6 +71,9 @@ class DetectionMetrics:
     ap: np.ndarray = field(default_factory=lambda: np.zeros(0))  # 0.5:0.95
     n_gt: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     conf: float = 0.0
+    # |detected - true box centre| (px of the images given) of the detections matched at IoU 0.5 whose
+    # score reaches ``conf``: what a fuser that ranges along the box centre's ray inherits
+    centre_err: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def _mean(self, per_class: np.ndarray) -> float:
         """Mean over the classes the ground truth has (as COCO): a class absent from a split is
@@ -102,12 +110,19 @@ class MetricAccumulator:
         self._conf: list[np.ndarray] = []
         self._cls: list[np.ndarray] = []
         self._gt_cls: list[np.ndarray] = []
+        self._centre: list[np.ndarray] = []  # (N,) centre error of each detection, NaN if unmatched
 
     def add(self, det: np.ndarray, gt: np.ndarray) -> None:
         """det (N, 6) [x1, y1, x2, y2, score, cls]; gt (M, 5) [cls, x1, y1, x2, y2], same pixels."""
         det = np.asarray(det, dtype=np.float64).reshape(-1, 6)
         gt = np.asarray(gt, dtype=np.float64).reshape(-1, 5)
-        self._tp.append(match_detections(det, gt))
+        tp, match = match_detections(det, gt, return_match=True)
+        self._tp.append(tp)
+        err = np.full(len(det), np.nan)
+        m = match >= 0
+        d = (det[m, :2] + det[m, 2:4]) / 2 - (gt[match[m], 1:3] + gt[match[m], 3:5]) / 2
+        err[m] = np.hypot(d[:, 0], d[:, 1])
+        self._centre.append(err)
         self._conf.append(det[:, 4])
         self._cls.append(det[:, 5].astype(int))
         self._gt_cls.append(gt[:, 0].astype(int))
@@ -118,8 +133,9 @@ class MetricAccumulator:
         conf = np.concatenate(self._conf) if self._conf else np.zeros(0)
         cls = np.concatenate(self._cls) if self._cls else np.zeros(0, int)
         gt_cls = np.concatenate(self._gt_cls) if self._gt_cls else np.zeros(0, int)
+        centre = np.concatenate(self._centre) if self._centre else np.zeros(0)
         order = np.argsort(-conf, kind="stable")
-        tp, conf, cls = tp[order], conf[order], cls[order]
+        tp, conf, cls, centre = tp[order], conf[order], cls[order], centre[order]
         px = np.linspace(0, 1, 1000)
         ap = np.zeros((nc, tp.shape[1]))
         p_curve = np.zeros((nc, len(px)))
@@ -142,5 +158,6 @@ class MetricAccumulator:
         f1 = 2 * p_curve * r_curve / (p_curve + r_curve + 1e-16)
         present = n_gt > 0
         i = int(f1[present].mean(0).argmax()) if present.any() else 0
+        kept = centre[(conf >= px[i]) & np.isfinite(centre)]
         return DetectionMetrics(names=self.names, precision=p_curve[:, i], recall=r_curve[:, i],
-                                ap50=ap[:, 0], ap=ap.mean(1), n_gt=n_gt, conf=float(px[i]))
+                                ap50=ap[:, 0], ap=ap.mean(1), n_gt=n_gt, conf=float(px[i]), centre_err=kept)

@@ -104,3 +104,19 @@ def test_batched_nms_keeps_classes_apart_at_negative_coordinates():
     boxes = torch.tensor([[0.0, 0, 100, 100], [-100.0, -100, 0, 0]])
     keep = batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), 0.5)
     assert sorted(keep.tolist()) == [0, 1]
+
+
+def test_centre_error_of_matched_detections_at_the_operating_point():
+    """Boxes moved by (3, 4) px and (0, 1) px are off by 5 and 1 px at their centres; an unmatched
+    detection and one below the F1-optimal score are left out."""
+    acc = MetricAccumulator(("cabbage",))
+    gt = np.array([[0, 0, 0, 40, 40], [0, 100, 100, 140, 140]], float)
+    det = np.array([[3, 4, 43, 44, 0.9, 0], [100, 101, 140, 141, 0.8, 0], [300, 300, 340, 340, 0.6, 0]], float)
+    acc.add(det, gt)
+    # a third object found only at a score under the operating point: ten false alarms above it
+    # make that score not worth keeping
+    low = [[10, 10, 50, 50, 0.01, 0]] + [[400 + 50 * k, 0, 440 + 50 * k, 40, 0.02, 0] for k in range(10)]
+    acc.add(np.array(low, float), np.array([[0, 12, 10, 52, 50]], float))
+    m = acc.compute()
+    assert m.conf > 0.01
+    assert sorted(m.centre_err.tolist()) == pytest.approx([1.0, 5.0])
