@@ -97,9 +97,10 @@ def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
 def test_positions_within_10_mm_of_truth(stack):
     """The issue's accuracy target, read strictly: 95 % of the located plants within 10 mm of the
     simulator's ray-hit truth (objects more than 50 mm from every plant are not matched; the report
-    counts them). Not met: a run gives p95 about 36 mm, p50 about 10 mm; with the simulator's own
-    boxes and no range noise fusion is still p95 33 mm on these leafy plants (docs/fusion.md, "On
-    the field, while driving"). Kept as the target, outside the default run."""
+    counts them). Not met: a run gives p95 about 30 mm, p50 about 8 mm (session 4); with the
+    simulator's own boxes and no range noise fusion is still p95 about 30 mm on these leafy plants,
+    and where the truth itself moves more than 3 mm per pixel of box centre the tail is 50 mm
+    (docs/fusion.md, "On the field, while driving"). Kept as the target, outside the default run."""
     w = _window(stack, 15.0)
     report = w.report()
     print(report)
