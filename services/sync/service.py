@@ -38,7 +38,7 @@ class SyncSettings(ServiceSettings):
     cloud_stamp: Literal["start", "middle"] = Field("middle", description="which instant of a LiDAR frame is matched")
     window_ms: float = Field(20.0, ge=0, lt=2000, description="W of window mode: points within +-W of the image")
     window_ahead_ms: float | None = Field(None, ge=0, lt=2000,
-                                          description="A of window mode, when it is not W: points within [-W, +A] "
+                                          description="A of window mode, when it is not W: points within [-W, +A) "
                                           "of the image. The points after it are the wait: with fusion deskewing "
                                           "by odometry, W=75 A=25 takes the whole 10 Hz stream for a 25 ms wait")
     max_clouds: int = Field(8, ge=1, description="clouds kept for window mode")
