@@ -44,7 +44,7 @@ class FieldCase:
     estimator: str = "quadric"
     central_votes: int = 10
     window_ms: float = 25.0  # sync's W: the points within +-W of the image
-    window_ahead_ms: float | None = None  # sync's A, if not W: the points within [-W, +A]
+    window_ahead_ms: float | None = None  # sync's A, if not W: the points within [-W, +A)
 
     def config(self) -> FusionConfig:
         return FusionConfig(ray_radius_deg=self.ray_radius_deg, estimator=self.estimator,
