@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from services.sync.core import FrameSync, SyncFrameError, SyncParams
 from shared import keys
@@ -45,6 +45,14 @@ class SyncSettings(ServiceSettings):
     frames_on_grid: bool = Field(True, description="LiDAR frames are [n*period, (n+1)*period) on host time (the "
                                  "lidar service's); false: trust only each cloud's first/last point times")
 
+
+    @model_validator(mode="after")
+    def _window_not_empty(self) -> SyncSettings:
+        ahead = self.window_ms if self.window_ahead_ms is None else self.window_ahead_ms
+        if self.mode == "window" and self.window_ms + ahead <= 0:
+            raise ValueError("window mode with window_ms 0 and window_ahead_ms 0 (or unset) cuts an empty "
+                             "window: no image would get a point")
+        return self
 
 def params_from(st: SyncSettings) -> SyncParams:
     """Settings in ms -> the core's parameters in ns."""

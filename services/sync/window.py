@@ -245,7 +245,7 @@ class WindowSync:
             if hi > covered_to:  # its window reaches past what is known: wait for the next cloud
                 waiting.append((stamp, image))
                 continue
-            held = [h for h in self._clouds if h.end_ns > lo and h.start_ns <= hi]
+            held = [h for h in self._clouds if h.end_ns > lo and h.start_ns < hi]
             self._seq += 1
             cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held],
                                   ahead_ns=a)
@@ -255,7 +255,7 @@ class WindowSync:
             complete = any(r0 <= lo and hi <= r1 for r0, r1 in runs)
             # A hole between two held runs inside the window (as opposed to the window reaching back
             # past the oldest cloud held): a frame lost on the way, or an unvouched stretch.
-            gap = not complete and any(runs[k][1] <= hi and runs[k + 1][0] > lo for k in range(len(runs) - 1))
+            gap = not complete and any(runs[k][1] < hi and runs[k + 1][0] > lo for k in range(len(runs) - 1))
             self.counters["matched"] += 1
             self.counters["incomplete"] += not complete
             self.counters["gap"] += gap

@@ -120,6 +120,14 @@ def test_a_window_reaching_further_back_than_ahead_waits_only_for_its_lead():
     assert old.add_image(T0 + 280 * MS, "edge") != []  # reaches 305 ms: frame 3 holds its end
     with pytest.raises(WindowInputError, match="ahead_ns"):
         WindowSync(half_width_ns=75 * MS, ahead_ns=-1)
+    # a hole that starts where the window ends is not a hole in it: frame 1 lost, an image whose
+    # [t - 80, t + 25) ends at frame 1's start is incomplete only for reaching back before frame 0
+    holey = WindowSync(half_width_ns=80 * MS, ahead_ns=25 * MS)
+    holey.add_cloud(make_cloud(0))
+    holey.add_cloud(make_cloud(2))
+    out = holey.add_image(T0 + 75 * MS, "edge")
+    assert len(out) == 1 and not out[0].complete
+    assert holey.counters["incomplete"] == 1 and holey.counters["gap"] == 0
     # the cut cloud's offsets are uint32 ns: a window up to 4.29 s long is fine, longer is refused
     WindowSync(half_width_ns=2_000 * MS, ahead_ns=2_000 * MS)
     with pytest.raises(WindowInputError, match="under 4.29 s"):
@@ -291,3 +299,14 @@ def test_a_cloud_that_says_its_frame_interval_is_taken_at_its_word():
     assert frame_span(said, on_grid=False) == (T0 + 3 * MS, T0 + 103 * MS, True)
     liar = off.model_copy(update={"frame_start_ns": T0, "frame_end_ns": T0 + 50 * MS})  # points past its end
     assert frame_span(liar, on_grid=False)[2] is False
+
+
+def test_an_empty_window_is_refused_by_the_settings_not_met_with_silence():
+    import pydantic
+
+    from services.sync.service import SyncSettings
+
+    with pytest.raises(pydantic.ValidationError, match="empty window"):
+        SyncSettings(mode="window", window_ms=0)
+    SyncSettings(mode="nearest", window_ms=0)  # unused in nearest mode
+    SyncSettings(mode="window", window_ms=0, window_ahead_ms=25)  # [t, t + 25 ms)
