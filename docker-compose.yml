@@ -151,7 +151,7 @@ services:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "sim"]
 
-  sync:
+  sync: &sync
     <<: *service
     profiles: [robot]
     command: ["python", "-m", "services.sync"]
@@ -167,16 +167,11 @@ services:
   # p95 33.7 -> 29.3 mm against +-25 ms at 0.6 deg. The two add up to the period of the scene's
   # fps=10: at another CABBAGE_SIM_SCENE fps, make them add up to 1000 / fps ms.
   sync-sim:
-    <<: *service
+    <<: *sync
     profiles: [sim]
-    command: ["python", "-m", "services.sync"]
-    env_file: [deploy/env/robot.env, deploy/env/sync.env]
     environment:
       CABBAGE_WINDOW_MS: "75"
       CABBAGE_WINDOW_AHEAD_MS: "25"
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.healthcheck", "sync"]
 
   detector:
     <<: *service

@@ -150,8 +150,7 @@ class FieldSim:
         p, of = p.reshape(5, len(boxes), 3), of.reshape(5, len(boxes))
         moved = np.linalg.norm(p[1:] - p[0], axis=2) * 1e3
         moved[of[1:] != of[0]] = np.inf
-        worst = moved.max(axis=0)
-        return worst
+        return moved.max(axis=0)
 
     def truth(self, t_s: float, boxes: list[BoxTruth] | None = None, K=None) -> list[dict]:
         """Ground truth of every cabbage at ``t_s``: field, LiDAR and camera coordinates.
