@@ -356,7 +356,7 @@ def run_field_bench(args: argparse.Namespace) -> int:
     """``cabbage bench fusion --field``: see :mod:`services.fusion.field_bench`."""
     from rich.progress import Progress
 
-    from services.fusion.field_bench import field_errors, format_field
+    from services.fusion.field_bench import ARRAYS, field_errors, format_field
 
     pooled: dict[str, dict] = {}
     with Progress(transient=True) as bar:
@@ -365,16 +365,14 @@ def run_field_bench(args: argparse.Namespace) -> int:
             res = field_errors(seconds=args.field_seconds, seed=seed, sigma_m=args.field_sigma_mm / 1e3,
                                progress=lambda i, n: bar.advance(task))
             for name, o in res.items():
-                p = pooled.setdefault(name, {"errors": [], "range": [], "slope": [], "boxes": 0, "located": 0})
-                p["errors"].append(o["errors"])
-                p["range"].append(o["range"])
-                p["slope"].append(o["slope"])
+                p = pooled.setdefault(name, {**{k: [] for k in ARRAYS}, "boxes": 0, "located": 0})
+                for k in ARRAYS:
+                    p[k].append(o[k])
                 p["boxes"] += o["boxes"]
                 p["located"] += o["located"]
     for p in pooled.values():
-        p["errors"] = np.concatenate(p["errors"])
-        p["range"] = np.concatenate(p["range"])
-        p["slope"] = np.concatenate(p["slope"])
+        for k in ARRAYS:
+            p[k] = np.concatenate(p[k])
     print(f"fusion on the simulated field (robot at 0.5 m/s, range noise {args.field_sigma_mm:g} mm, 10 Hz, "
           f"labelled boxes), {args.field_seconds:g} s x seeds {args.seeds}; error against the ray-hit truth, "
           "LiDAR frame:")

@@ -91,7 +91,8 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         p = sim.kin.lidar_pose(t)
         poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
     fusers = {c.name: Fuser(camera, ext, c.config(), accumulate_frames=c.accumulate) for c in cases}
-    out = {c.name: {"errors": [], "range": [], "slope": [], "boxes": 0, "located": 0} for c in cases}
+    out = {c.name: {"errors": [], "range": [], "slope": [], "sigma": [], "n_points": [], "boxes": 0, "located": 0}
+           for c in cases}
     for c in cases:
         ahead = c.window_ms if c.window_ahead_ms is None else c.window_ahead_ms
         if c.window_ms > CAST_BEFORE_S * 1e3 or ahead > CAST_AFTER_S * 1e3:
@@ -149,13 +150,21 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
                     o["errors"].append(res.position_lidar[i] - truth)
                     o["range"].append(float(np.linalg.norm(truth)))
                     o["slope"].append(float(slope[i]))
+                    o["sigma"].append(float(res.sigma_m[i]) * 1e3)
+                    o["n_points"].append(int(res.n_points[i]))
         if progress is not None:
             progress(f + 1, n_frames)
     for o in out.values():
         o["errors"] = np.array(o["errors"]).reshape(-1, 3) * 1e3
-        o["range"] = np.array(o["range"])
-        o["slope"] = np.array(o["slope"])
+        for k in ARRAYS[1:]:
+            o[k] = np.array(o[k])
     return out
+
+
+# what field_errors returns per case, one entry per located box
+ARRAYS = ("errors", "range", "slope", "sigma", "n_points")
+# the fuser's own standard error of the range (Object3D.sigma_m), mm, as a consumer's quality gate
+SIGMA_GATES_MM = (3.0, 5.0)
 
 
 
@@ -188,6 +197,20 @@ def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -
             cells.append(f"{np.median(n[m]):>5.1f} / {np.percentile(n[m], 95):>5.1f} ({int(m.sum()):>4})" if m.any()
                          else f"{'-':>22}")
         lines.append(f"{name:<32} " + " ".join(f"{c:>22}" for c in cells))
+    lines += ["", f"{'by its own sigma_m (Object3D)':<32} "
+              + " ".join(f"{f'sigma <= {g:g} mm: boxes, p50/p95':>30}" for g in SIGMA_GATES_MM)
+              + f"  {'points p50, sigma p50':>22}"]
+    for name, o in results.items():
+        if not len(o["errors"]) or not len(o.get("sigma", [])):
+            continue
+        n, sg = np.linalg.norm(o["errors"], axis=1), o["sigma"]
+        cells = []
+        for g in SIGMA_GATES_MM:
+            m = sg <= g
+            cells.append(f"{m.sum() / max(o['boxes'], 1):>4.0%} {np.median(n[m]):>5.1f} / {np.percentile(n[m], 95):>5.1f}"
+                         if m.any() else "-")
+        lines.append(f"{name:<32} " + " ".join(f"{c:>30}" for c in cells)
+                     + f"  {np.median(o['n_points']):>10.0f}, {np.median(sg):>5.1f} mm")
     lines += ["", f"{'|e| p95 mm (located) by range':<32} " + " ".join(f"{lab:>14}" for lab in labels)]
     for name, o in results.items():
         if not len(o["errors"]):

@@ -39,6 +39,18 @@ def split_by_truth_slope(err_mm: np.ndarray, slope: np.ndarray) -> str:
     return "; ".join(parts)
 
 
+def split_by_sigma(err_mm: np.ndarray, sigma_mm: np.ndarray, gates_mm=(3.0, 5.0)) -> str:
+    """|err| p50 / p95 and the share within 10 mm of the observations whose published sigma_m (fusion's
+    standard error of the range) is within each gate: what a consumer that filters on it gets."""
+    parts = []
+    for g in gates_mm:
+        m = sigma_mm <= g
+        parts.append(f"sigma_m <= {g:g} mm: {m.mean():.0%}, |err| p50 {np.median(err_mm[m]):.1f} p95 "
+                     f"{np.percentile(err_mm[m], 95):.1f} mm, {np.mean(err_mm[m] <= 10):.0%} within 10 mm"
+                     if m.any() else f"sigma_m <= {g:g} mm: none")
+    return "; ".join(parts)
+
+
 def _router_port(nodes) -> int:
     """The port of the graph's router (the node running services.router), as rewritten locally."""
     for n in nodes:
@@ -109,12 +121,13 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
     for col in ("plant", "stage", "n", "truth x", "truth y", "truth z", "err x", "err y", "err z", "|err| mean",
                 "|err| max"):
         t.add_column(col, justify="right")
-    all_err, all_slope = [], []
+    all_err, all_slope, all_sigma = [], [], []
     for pid in sorted(obs.plants):
         sc = obs.plants[pid]
         e = sc.errors_mm()
         all_err.append(e)
         all_slope.append(np.array(sc.slope, dtype=float))
+        all_sigma.append(np.array(sc.sigma, dtype=float))
         tr = np.array(sc.truth).mean(0) * 1000
         n = np.linalg.norm(e, axis=1)
         t.add_row(str(pid), f"{sc.stage:.2f}", str(len(e)), *(f"{v:.0f}" for v in tr),
@@ -128,6 +141,7 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
                   f"{mae[0]:.1f} / {mae[1]:.1f} / {mae[2]:.1f} mm; |err| p50 {np.median(n):.1f} mm, "
                   f"p95 {np.percentile(n, 95):.1f} mm, {np.mean(n <= 10):.0%} within 10 mm")
         con.print(split_by_truth_slope(n, np.concatenate(all_slope)))
+        con.print(split_by_sigma(n, np.concatenate(all_sigma)))
     if obs.fusion_err_mm:
         f = np.array(obs.fusion_err_mm)
         mae = np.abs(f).mean(0)

@@ -21,6 +21,7 @@ class PlantScore:
     truth: list[np.ndarray] = field(default_factory=list)
     measured: list[np.ndarray] = field(default_factory=list)
     slope: list[float] = field(default_factory=list)  # the truth's mm per pixel of box centre (PlantTruth)
+    sigma: list[float] = field(default_factory=list)  # the sigma_m fusion published with each, mm (inf: none)
     stage: float = 0.0
 
     def errors_mm(self) -> np.ndarray:
@@ -142,6 +143,7 @@ class Observer:
                 sc.truth.append(hits[j])
                 sc.measured.append(pos)
                 sc.slope.append(truth[ids[j]][2])
+                sc.sigma.append(np.inf if obj.sigma_m is None else obj.sigma_m * 1000.0)
                 sc.stage = truth[ids[j]][1]
 
     def _score_fusion(self, msg: Objects) -> None:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from services.stack.demo import split_by_truth_slope
+from services.stack.demo import split_by_sigma, split_by_truth_slope
 from shared import keys
 from shared.service import wait_for
 
@@ -28,6 +28,7 @@ class Window:
     fusion_alone: np.ndarray  # |position - the ray through the detected box centre's hit|, mm
     unmatched: int  # located objects more than the observer's gate (50 mm) from every plant
     slope: np.ndarray  # mm per pixel of box centre of each matched object's truth
+    sigma: np.ndarray  # the sigma_m fusion published with each matched object, mm
 
     def report(self) -> str:
         def pct(a, q):
@@ -38,7 +39,7 @@ class Window:
                 f"{self.errs.size} located and matched, {self.unmatched} unmatched ({share:.0%}), |err| p50 "
                 f"{pct(self.errs, 50):.1f} mm p95 {pct(self.errs, 95):.1f} mm (against the ray through the detected "
                 f"box centre: p50 {pct(self.fusion_alone, 50):.1f} p95 {pct(self.fusion_alone, 95):.1f} mm); "
-                + split_by_truth_slope(self.errs, self.slope))
+                + split_by_truth_slope(self.errs, self.slope) + "; " + split_by_sigma(self.errs, self.sigma))
 
 
 def _window(stack, seconds: float) -> Window:
@@ -58,8 +59,10 @@ def _window(stack, seconds: float) -> Window:
     errs = np.concatenate([e for e in errs if e.size]) if errs else np.zeros(0)
     slope = [np.array(sc.slope[errs0.get(pid, 0):], dtype=float) for pid, sc in obs.plants.items()]
     slope = np.concatenate(slope) if slope else np.zeros(0)
+    sigma = [np.array(sc.sigma[errs0.get(pid, 0):], dtype=float) for pid, sc in obs.plants.items()]
+    sigma = np.concatenate(sigma) if sigma else np.zeros(0)
     rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
-    return Window(rate, lat, errs, fusion_alone, unmatched, slope)
+    return Window(rate, lat, errs, fusion_alone, unmatched, slope, sigma)
 
 
 def test_objects_flow_and_land_on_the_plants(stack):

@@ -102,7 +102,11 @@ def test_field_bench_window_and_truth_slope():
         assert len(sl) == len(o["errors"]) and np.all(sl >= 0)
         # most truths lie on surfaces that face the camera, some at an edge or along a leaf
         assert 0.2 < np.mean(sl <= STEADY_MM_PER_PX) < 1.0, sl
-    assert "by truth slope" in format_field(res)
+        # each located box also carries the standard error fusion publishes and the points it used
+        assert len(o["sigma"]) == len(o["n_points"]) == len(sl)
+        assert np.all(np.isfinite(o["sigma"]) & (o["sigma"] > 0)) and np.all(o["n_points"] >= 5)
+    text = format_field(res)
+    assert "by truth slope" in text and "sigma <= 3 mm" in text
     with pytest.raises(ValueError, match="too wide"):
         field_errors((FieldCase("too wide", window_ms=80.0),), seconds=0.1)
 

@@ -43,17 +43,31 @@ def test_an_object_on_a_truth_instant_takes_that_truth_and_its_slope():
                        ray_hit_cam=(0, 0, x), ray_hit_mm_per_px=slope)
         return SimTruth(header=Header(stamp_ns=t, frame_id="field"), plants=[p])
 
-    def objects(t, x):
+    def objects(t, x, sigma_m=None):
         o = Object3D(detection=0, class_id=0, class_name="cabbage", score=0.9, box=(0, 0, 10, 10),
-                     position_lidar=(x, 0.0, 0.0))
+                     position_lidar=(x, 0.0, 0.0), sigma_m=sigma_m)
         return Objects(header=Header(stamp_ns=t, frame_id="livox", sync_id=t), detections_stamp_ns=t,
                        n_detections=1, objects=[o], cloud_end_ns=t)
 
     bus.put(keys.sim_truth("r1"), truth(T, 1.00, None))  # an edge at T
     bus.put(keys.sim_truth("r1"), truth(T + 100_000_000, 1.10, 1.0))
-    bus.put(keys.objects("r1", "cam0"), objects(T + 100_000_000, 1.101))
+    bus.put(keys.objects("r1", "cam0"), objects(T + 100_000_000, 1.101, sigma_m=0.002))
     bus.put(keys.objects("r1", "cam0"), objects(T + 50_000_000, 1.05))
     obs.score()
     sc = obs.plants[7]
     np.testing.assert_allclose(np.array(sc.truth)[:, 0], [1.10, 1.05])
     assert sc.slope == [1.0, np.inf]
+    assert sc.sigma == [2.0, np.inf]  # mm, as published; none published: inf, outside any gate
+
+
+def test_split_by_sigma_reports_what_a_consumer_filtering_on_it_gets():
+    import numpy as np
+
+    from services.stack.demo import split_by_sigma
+
+    err = np.array([1.0, 3.0, 30.0, 4.0, 60.0])
+    sigma = np.array([1.0, 2.9, 4.0, np.inf, 9.0])
+    text = split_by_sigma(err, sigma)
+    assert "sigma_m <= 3 mm: 40%, |err| p50 2.0 p95 2.9 mm, 100% within 10 mm" in text
+    assert "sigma_m <= 5 mm: 60%, |err| p50 3.0 p95 27.3 mm, 67% within 10 mm" in text
+    assert split_by_sigma(err, np.full(5, np.inf)) == "sigma_m <= 3 mm: none; sigma_m <= 5 mm: none"
