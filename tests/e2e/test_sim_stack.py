@@ -103,7 +103,10 @@ def test_positions_within_10_mm_of_truth(stack):
     counts them). Not met: a run gives p95 about 30 mm, p50 about 8 mm (session 4); with the
     simulator's own boxes and no range noise fusion is still p95 about 30 mm on these leafy plants,
     and where the truth itself moves more than 3 mm per pixel of box centre the tail is 50 mm
-    (docs/fusion.md, "On the field, while driving"). Kept as the target, outside the default run."""
+    (docs/fusion.md, "On the field, while driving"). The report adds what the objects whose published
+    sigma_m is within 3 mm give (session 5: about a fifth of them, p95 10.5-13 mm, 89-92 % within
+    10 mm; the rest of their error is the detector's box centre). Kept as the target, outside the
+    default run."""
     w = _window(stack, 15.0)
     report = w.report()
     print(report)
