@@ -30,6 +30,13 @@ key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1"
 # kept, so more robots and farms can be added under the same CA.
 if [[ -f $out/ca.pem && -f $out/ca.key ]]; then
   echo "reusing the CA in $out"
+elif [[ -f $out/ca.pem ]]; then
+  # A new CA here would overwrite ca.pem, and every robot and farm holding certificates of the old
+  # one would stop trusting the new ones: refuse, and say how to go on.
+  echo "make-certs: $out/ca.pem exists but $out/ca.key does not: copy the CA's key back from where it" >&2
+  echo "is kept offline to add certificates under the same CA, or remove $out/ca.pem to start a new CA" >&2
+  echo "(every robot and farm then needs the new ca.pem and new certificates)" >&2
+  exit 2
 else
   key "$out/ca.key"
   openssl req -x509 -new -key "$out/ca.key" -sha256 -days "$DAYS" -subj "/O=cabbage/CN=cabbage-ca" \

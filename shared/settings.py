@@ -15,7 +15,7 @@ from __future__ import annotations
 import difflib
 import os
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args, get_origin
 
 import yaml
 from pydantic import Field, ValidationError, field_validator
@@ -170,10 +170,26 @@ def _explain(cls: type[BaseSettings], exc: ValidationError, overrides: dict[str,
     return "; ".join(lines)
 
 
+def _choices(annotation: Any) -> tuple | None:
+    """The values a Literal setting (or an optional Literal) takes; None for any other type."""
+    if get_origin(annotation) is Literal:
+        return get_args(annotation)
+    for arg in get_args(annotation):  # Literal[...] | None
+        if get_origin(arg) is Literal:
+            return get_args(arg)
+    return None
+
+
 def describe(cls: type[BaseSettings]) -> str:
-    """One line per setting: environment variable, default, description (for ``--help``)."""
+    """One line per setting: environment variable, description, its choices where it has a fixed set,
+    and its default, or that it is required (for ``--help``)."""
     lines = []
     for name, f in cls.model_fields.items():
-        default = f.default_factory() if f.default_factory is not None else f.default
-        lines.append(f"  CABBAGE_{name.upper():<28} {name}: {f.description or ''} [default: {default!r}]")
+        choices = _choices(f.annotation)
+        one_of = f" (one of: {', '.join(str(c) for c in choices)})" if choices else ""
+        if f.is_required():
+            tail = "[required]"
+        else:
+            tail = f"[default: {f.default_factory() if f.default_factory is not None else f.default!r}]"
+        lines.append(f"  CABBAGE_{name.upper():<28} {name}: {f.description or ''}{one_of} {tail}")
     return "\n".join(lines)

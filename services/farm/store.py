@@ -40,7 +40,7 @@ CREATE TABLE IF NOT EXISTS objects (
     x REAL, y REAL, z REAL,             -- position in the LiDAR frame, metres (NULL: no-range)
     cam_x REAL, cam_y REAL, cam_z REAL, -- position in the camera frame, metres
     range_m REAL,
-    sigma_m REAL,                       -- uncertainty: std-dev of the ranges used, metres
+    sigma_m REAL,                       -- uncertainty: standard error of the range, metres
     n_points INTEGER NOT NULL,
     head_size_m REAL,
     method TEXT NOT NULL,

@@ -128,6 +128,24 @@ def test_make_certs_gives_what_the_router_and_the_farm_need(certs):
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
+def test_make_certs_refuses_to_replace_a_ca_whose_key_is_not_there(certs, tmp_path):
+    """Re-run to add a host with ca.key kept offline: a new CA would overwrite ca.pem, and nothing
+    signed by the old one would be trusted any more; the script stops and says why instead."""
+    import subprocess
+
+    out = tmp_path / "certs"
+    out.mkdir()
+    (out / "ca.pem").write_bytes((certs / "ca.pem").read_bytes())
+    run = subprocess.run(["bash", str(DEPLOY / "make-certs.sh"), str(out), "robot2.local"], capture_output=True,
+                         text=True, env={"PATH": "/usr/bin:/bin"}, check=False)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "ca.key does not" in run.stderr
+    assert (out / "ca.pem").read_bytes() == (certs / "ca.pem").read_bytes() and not (out / "router.pem").exists()
+    # with the key copied back it signs under the same CA
+    make_certs(out, "robot2.local", reuse_ca_from=certs)
+    assert (out / "ca.pem").read_bytes() == (certs / "ca.pem").read_bytes() and (out / "router.pem").exists()
+
+
 def test_private_keys_are_ignored_by_git():
     import subprocess
 

@@ -126,3 +126,20 @@ def test_a_service_refuses_bad_settings_with_exit_2(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip() == (f"probe: bad settings: unknown setting 'stauts_period_s' in {cfg} "
                                   "(did you mean status_period_s?)")
+
+
+def test_help_lists_the_choices_of_a_fixed_set_and_says_what_is_required():
+    from typing import Literal
+
+    from shared.settings import describe
+
+    class S(ServiceSettings):
+        mode: Literal["nearest", "window"] = Field("nearest", description="how to match")
+        stamp: Literal["start", "middle"] | None = Field(None, description="which instant")
+        calib: str = Field(description="calibration file")
+
+    lines = {ln.split()[0]: ln for ln in describe(S).splitlines()}
+    assert lines["CABBAGE_MODE"].endswith("how to match (one of: nearest, window) [default: 'nearest']")
+    assert "(one of: start, middle) [default: None]" in lines["CABBAGE_STAMP"]
+    assert lines["CABBAGE_CALIB"].endswith("calibration file [required]")
+    assert "one of" not in lines["CABBAGE_LOG_LEVEL"] and "Undefined" not in describe(S)
