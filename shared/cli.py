@@ -129,7 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("status", help="find every live service and print its status table")
+    p = sub.add_parser(
+        "status", help="find every live service and print its status table",
+        description="Find every live service (liveliness tokens) and print its counters, rates and latencies. "
+                    "The bus endpoints come from the environment as for a service: on a robot point "
+                    "CABBAGE_ZENOH_CONNECT at its router (CABBAGE_ZENOH_CONNECT=tcp/127.0.0.1:7447 cabbage "
+                    "status on the robot itself), or CABBAGE_ZENOH_CONFIG at a Zenoh config file (the farm's, "
+                    "over TLS); CABBAGE_CONFIG may name a service's settings file, of which only the bus "
+                    "endpoints are read. Exit status 1 when nothing answers.")
     p.add_argument("--robot", default="*", help="robot name (default: every robot)")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print raw JSON instead of a table")
