@@ -44,7 +44,8 @@ class CameraSettings(ServiceSettings):
     max_fps: float = Field(0.0, ge=0, description="publish at most this many frames/s (0: no limit)")
     replay_fps: float | None = Field(None, gt=0, description="pace for files/folders (default: the file's own rate; folders 10)")
     loop: bool = Field(False, description="start files and folders over at their end")
-    stamp_offset_ms: float = Field(0.0, description="subtracted from the host capture time (exposure + transfer delay)")
+    stamp_offset_ms: float = Field(0.0, description="subtracted from the host capture time: the exposure + "
+                                   "transfer delay, so the stamp is mid-exposure (deploy/README.md, camera timing)")
     late_ms: float = Field(100.0, gt=0, description="capture-to-publish time beyond which a frame counts as late")
     backoff_s: float = Field(0.5, gt=0, description="first reopen delay of a live source that failed")
     max_backoff_s: float = Field(10.0, gt=0, description="largest reopen delay")

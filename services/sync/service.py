@@ -30,7 +30,8 @@ class SyncSettings(ServiceSettings):
     lidar: str = Field("lidar0", description="LiDAR name (cloud key)")
     mode: Literal["nearest", "window"] = Field("nearest", description="nearest whole frame, or points within +-window_ms")
     max_interval_ms: float = Field(50.0, ge=0, description="largest |image - cloud| of a pair (nearest mode)")
-    camera_offset_ms: float = Field(0.0, description="added to image stamps to put them on the LiDAR's time base")
+    camera_offset_ms: float = Field(0.0, description="added to image stamps to put them on the LiDAR's time base: "
+                                    "a residual after the camera's own stamp_offset_ms, usually 0")
     queue_size: int = Field(10, ge=1, description="messages held per input while pairing")
     age_penalty: float = Field(0.1, ge=0, description="preference for newer pairs (message_filters default)")
     image_period_min_ms: float = Field(0.0, ge=0, description="lower bound on the image period (lets pairs out sooner)")
