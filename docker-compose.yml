@@ -128,7 +128,7 @@ services:
     environment:
       CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"
       # Raw frames through Zenoh's shared memory (1.5 MB at half scale): no JPEG encode here and
-      # no decode in the detector, about 7 % of a core on this machine (camera 41 -> 36 %,
+      # no decode in the detector, about 9 % of a core on this machine (camera 41 -> 36 %,
       # detector 43 -> 39 % in `cabbage demo`); the robot's camera.env keeps JPEG.
       CABBAGE_ENCODING: bgr8
     healthcheck:
