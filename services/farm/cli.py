@@ -13,7 +13,11 @@ def _farm(args) -> int:
 
 def register_cli(subparsers) -> None:
     """``cabbage farm --connect tls/HOST:PORT --ca ca.pem --cert farm.pem --key farm.key``."""
-    p = subparsers.add_parser("farm", help="farm server: store every robot's objects in SQLite, live summary")
+    p = subparsers.add_parser(
+        "farm", help="farm server: store every robot's objects in SQLite, live summary",
+        description="Connect to each robot's router (over TLS with the farm's certificate: deploy/README.md), "
+                    "subscribe to cabbage/*/fusion/**, store every object in SQLite and show a live table per "
+                    "robot camera. A robot that does not answer is retried while the others are filed.")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="robot router endpoint, e.g. tls/robot1.local:7448 (repeatable; the farm keeps "
                         "filing from those it reaches while it retries the others)")

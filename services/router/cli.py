@@ -12,13 +12,34 @@ import sys
 import tempfile
 
 
+DESCRIPTION = "The robot's Zenoh router (router mode, from a JSON5 file)."
+
+
+class _HelpWithSettings(argparse.Action):
+    """``-h``: the usage and options, then every runner setting; the settings class is imported only
+    here, so that ``cabbage --help`` does not load the router."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from services.router.service import RouterSettings
+        from shared.settings import describe
+
+        parser.formatter_class = argparse.RawDescriptionHelpFormatter
+        parser.epilog = "settings (environment variables, or keys of the --settings YAML file):\n" + describe(RouterSettings)
+        parser.print_help()
+        parser.exit()
+
+
 def _parser(prog: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="The robot's Zenoh router (router mode, from a JSON5 file).")
+    p = argparse.ArgumentParser(prog=prog, description=DESCRIPTION, add_help=False)
     _add_args(p)
     return p
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-h", "--help", action=_HelpWithSettings, help="show this help message and exit")
     p.add_argument("--config", help="Zenoh JSON5 config of the router (default: CABBAGE_ROUTER_CONFIG, "
                                     "else deploy/zenoh/router.json5); CABBAGE_ZENOH_LISTEN and "
                                     "CABBAGE_TLS_DIR override its endpoints and certificate paths")
@@ -71,7 +92,8 @@ def run(argv: list[str] | None = None) -> int:
 
 def register_cli(subparsers) -> None:
     """``cabbage router``."""
-    p = subparsers.add_parser("router", help="run the robot's Zenoh router (router mode, TLS + access control)")
+    p = subparsers.add_parser("router", help="run the robot's Zenoh router (router mode, TLS + access control)",
+                              description=DESCRIPTION, add_help=False)
     _add_args(p)
     p.set_defaults(func=_run_args)
 

@@ -10,9 +10,12 @@ from services.stack.launcher import REPO
 DEFAULT_COMPOSE = REPO / "docker-compose.yml"
 
 
-def _up_args(p: argparse.ArgumentParser) -> None:
+def _up_args(p: argparse.ArgumentParser, default_profile: str | None = None) -> None:
     p.add_argument("--compose", type=Path, default=DEFAULT_COMPOSE, help="compose file (default: the repo's)")
-    p.add_argument("--profile", action="append", default=[], help="compose profile to enable (repeatable)")
+    p.add_argument("--profile", action="append", default=[],
+                   help="compose profile to enable, repeatable: robot (camera + Livox), sim (the simulator), gpu "
+                        + (f"(default: {default_profile})" if default_profile else
+                           "(default: none, i.e. only the services without a profile: router and detector)"))
     p.add_argument("--only", help="comma-separated services to run (default: all of the active profiles)")
     p.add_argument("--free-ports", action="store_true",
                    help="move every endpoint port to a free one (run beside another stack)")
@@ -55,7 +58,7 @@ def register_cli(sub) -> None:
                        description="Runs `cabbage up --profile sim` for a set time while listening to the "
                                    "results, then prints each plant's position against the simulator's ground "
                                    "truth, detection counts, rates and latencies.")
-    _up_args(d)
+    _up_args(d, "sim")
     d.add_argument("--duration", type=float, default=30.0, help="seconds of stack run time (default 30)")
     d.add_argument("--warmup", type=float, default=5.0, help="seconds ignored at the start (default 5)")
     d.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
@@ -64,7 +67,7 @@ def register_cli(sub) -> None:
 
 def register_bench(bench_sub) -> None:
     b = bench_sub.add_parser("stack", help="end-to-end latency histogram and CPU per service at 10 Hz (simulator)")
-    _up_args(b)
+    _up_args(b, "sim")
     b.add_argument("--duration", type=float, default=30.0, help="measured seconds (default 30)")
     b.add_argument("--warmup", type=float, default=8.0, help="seconds ignored at the start (default 8)")
     b.add_argument("--quiet", action="store_true", default=True, help=argparse.SUPPRESS)
