@@ -20,24 +20,32 @@ def register_bench(bench_subparsers) -> None:
     p.add_argument("--field", action="store_true",
                    help="instead: fusion on the simulated crop row while driving (single frames vs deskewed "
                         "and accumulated by odometry), GT boxes, against the simulator's ray-hit truth")
-    p.add_argument("--field-seconds", type=float, default=4.0, help="seconds of driving per seed for --field")
+    p.add_argument("--field-seconds", type=float, default=4.0,
+                   help="seconds of driving per seed for --field (default: %(default)s)")
     p.add_argument("--field-sigma-mm", type=float, default=20.0,
-                   help="range noise for --field (the Mid-40's 20 mm; 0: what the leaves alone cost)")
+                   help="range noise for --field, mm (default: %(default)s, the Mid-40's; 0: what the leaves "
+                        "alone cost)")
     p.add_argument("--scene", choices=("sim", "synthetic"), default="sim",
-                   help="ranging scene: the simulator's bench, or the analytic stand-in")
-    p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08], help="camera-LiDAR baselines, m")
-    p.add_argument("--frames", type=int, nargs="+", default=[1, 10], help="frames accumulated (0.1 s each)")
+                   help="ranging scene: the simulator's bench, or the analytic stand-in (default: %(default)s)")
+    p.add_argument("--baselines", type=float, nargs="+", default=[0.0, 0.08],
+                   help="camera-LiDAR baselines, m (default: %(default)s)")
+    p.add_argument("--frames", type=int, nargs="+", default=[1, 10],
+                   help="frames accumulated, 0.1 s each (default: %(default)s)")
     p.add_argument("--box-source", choices=("truth", "detector"), default="truth",
-                   help="boxes from ground truth, or from the detector on the rendered images (--scene sim)")
+                   help="boxes from ground truth, or from the detector on the rendered images (--scene sim; "
+                        "default: %(default)s)")
     p.add_argument("--box-jitter-px", type=float, default=0.0,
                    help="move every box edge by N(0, this) pixels (how box error shows in the result)")
-    p.add_argument("--weights", default="", help="detector weights for --box-source detector (default: the shipped ones)")
+    p.add_argument("--weights", default="",
+                   help="detector weights for --box-source detector (default: the shipped ones)")
     p.add_argument("--imgsz", type=int, default=640,
-                   help="detector input size for --box-source detector (0: the weights' training size)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="noise seeds (errors pooled)")
-    p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run")
-    p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run")
-    p.add_argument("--repeats", type=int, default=300, help="timed frames in the speed run")
+                   help="detector input size for --box-source detector (0: the weights' training size; "
+                        "default: %(default)s)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                   help="noise seeds, errors pooled (default: %(default)s)")
+    p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run (default: %(default)s)")
+    p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run (default: %(default)s)")
+    p.add_argument("--repeats", type=int, default=300, help="timed frames in the speed run (default: %(default)s)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--accuracy-only", action="store_true", help="skip the speed run")
     g.add_argument("--speed-only", action="store_true", help="skip the accuracy run")
