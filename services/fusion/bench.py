@@ -130,13 +130,22 @@ class SimRanging:
             out.append(TargetTruth(i, np.asarray(t.point_lidar, dtype=np.float64), np.asarray(t.box_xyxy, float)))
         return out
 
-    def detector_targets(self, backend) -> list[TargetTruth]:
-        """The targets with their box from ``backend`` (its best-scoring box on the rendered
-        image of the setup; NaN when it finds nothing), truth unchanged."""
+    def detector_targets(self, backend, min_iou: float = 0.5) -> list[TargetTruth]:
+        """The targets with their box from ``backend``: its best-scoring box on the rendered image of
+        the setup that overlaps the target's true box by ``min_iou`` (a detection of that target, as
+        detection metrics count one), NaN when it has none; truth unchanged. A box elsewhere (on the
+        soil, on nothing) is a missed target, not a ranging of the target."""
+        from services.detector.metrics import box_iou_np
+
         out = []
         for t in self.targets():
             pred = backend.predict([self._bench.frame(t.id).bgr])[0]
-            box = pred.boxes[int(np.argmax(pred.scores))].astype(np.float64) if len(pred.scores) else np.full(4, np.nan)
+            box = np.full(4, np.nan)
+            if len(pred.scores):
+                iou = box_iou_np(np.asarray(pred.boxes, np.float64), t.box[None].astype(np.float64))[:, 0]
+                hit = np.flatnonzero(iou >= min_iou)
+                if hit.size:
+                    box = pred.boxes[hit[np.argmax(pred.scores[hit])]].astype(np.float64)
             out.append(TargetTruth(t.id, t.truth_lidar, box))
         return out
 

@@ -65,6 +65,33 @@ def test_simulator_ranging_scene_plugs_in():
     assert by["paper"].positioned < 1.0 or by["paper"].mae_mm[0] > 100
 
 
+@pytest.mark.skipif(not REFERENCE_CSV.exists(), reason="../shared/reference not beside the repo")
+def test_the_detector_row_takes_a_box_on_the_target_not_the_best_scoring_one_elsewhere():
+    """A detector's top box on the soil beside a target is a miss, not a ranging of that target (it
+    would range the soil, metres from the truth): the row takes the best box overlapping the target."""
+    from services.detector.backends import Prediction
+    from services.fusion.bench import SimRanging
+
+    scene = SimRanging(baseline_m=0.0, n_targets=2)
+    truth = scene.targets()
+
+    class Boxes:  # what a detector hands back, scripted per image: one call per target, in order
+        def __init__(self, per_call):
+            self.per_call = list(per_call)
+
+        def predict(self, images):
+            boxes, scores = self.per_call.pop(0)
+            return [Prediction(np.array(boxes, np.float32).reshape(-1, 4), np.array(scores, np.float32),
+                               np.zeros(len(scores), np.int64))]
+
+    off = [10.0, 10.0, 40.0, 40.0]  # top left of the image, far from every target
+    near = truth[0].box + np.array([2.0, -1.0, 2.0, 1.0])
+    got = scene.detector_targets(Boxes([([off, near], [0.9, 0.6]), ([off], [0.95])]))
+    np.testing.assert_allclose(got[0].box, near, atol=1e-4)
+    assert np.all(np.isnan(got[1].box))  # its only box lies elsewhere: missed
+    assert all(np.array_equal(g.truth_lidar, t.truth_lidar) for g, t in zip(got, truth))
+
+
 def test_box_jitter_moves_boxes_not_truth():
     from services.fusion.bench import jitter_boxes
 
