@@ -76,7 +76,7 @@ def test_objects_flow_and_land_on_the_plants(stack):
     print(report)
     assert w.errs.size > 20, report + "\n" + stack.logs()
     # Most located objects land on a plant (the demo: about 10 % do not, boxes whose centre ray
-    # meets soil or a neighbour), and those that do are centimetre-close (the demo: p50 10 mm):
+    # meets soil or a neighbour), and those that do are centimetre-close (the demo: p50 about 7 mm):
     # a frame, calibration or clock fault moves them 100 mm and more, out of the 50 mm gate.
     assert w.unmatched <= 0.25 * (w.unmatched + w.errs.size), report
     assert np.median(w.errs) <= 20.0, report
