@@ -1,5 +1,8 @@
-# Bootstraps .venv idempotently: torch 2.13.0 (CPU wheel on disk) first, then the project.
+# Bootstraps .venv idempotently: torch 2.13.0 first, then the project. On our build machines pip
+# finds torch's CPU wheel on disk; elsewhere TORCH_INDEX=https://download.pytorch.org/whl/cpu takes
+# the CPU build from PyTorch's index instead of the default index's CUDA build (several GB).
 PY ?= python3
+TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -11,7 +14,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install -q -e '.[dev,export]'
 	touch $(STAMP)
 
