@@ -15,8 +15,10 @@ Two methods, both vectorised over points and boxes (no Python loop over either):
     * the cloud moved into the camera frame and projected (with distortion) once per frame; per
       box the points inside the shrunk box and within ``ray_radius_deg`` of the ray are kept;
     * soil/background rejection: the kept points sorted by depth along the ray, split wherever the
-      depth gap exceeds ``cluster_gap_m``, and the nearest cluster with at least
-      ``min_cluster_points`` taken (the rule of Autoware's roi_pointcloud_fusion
+      depth gap exceeds ``cluster_gap_m`` into clusters of at least ``min_cluster_points``; the
+      ``central_votes`` points nearest the ray vote and the most voted is taken, unless the
+      nearest cluster with ``min_votes`` of them lies ``parallax_gap_m`` in front of it
+      (``central_votes`` 0: the nearest cluster, the rule of Autoware's roi_pointcloud_fusion
       ``closest_cluster``);
     * a robust depth along the ray: the cluster's median, a trimmed mean, or a local quadric
       surface fit evaluated on the ray (removes the bias of a curved or tilted surface);
@@ -93,8 +95,12 @@ class FusionConfig:
     trim: float = 0.2  # fraction dropped at each end by the trimmed mean
     min_depth_m: float = 0.1  # points nearer the camera plane than this are ignored
     quadric_min_points: int = 12  # fewer: the quadric falls back to the median
-    # > 0: the cluster holding most of the box's N points nearest the ray wins, not the nearest
+    # > 0: the box's N points nearest the ray vote for their cluster and the most voted wins, unless
+    # the nearest cluster with min_votes lies more than parallax_gap_m in front of it (min_votes 0:
+    # always the most voted; see fuse_robust)
     central_votes: int = 10
+    min_votes: int = 4
+    parallax_gap_m: float = 0.3
 
     def __post_init__(self):
         if self.method not in ("paper", "robust"):
@@ -107,6 +113,10 @@ class FusionConfig:
             raise ValueError(f"trim must be in [0, 0.5), got {self.trim}")
         if self.central_votes < 0:
             raise ValueError(f"central_votes must be >= 0, got {self.central_votes}")
+        if self.min_votes < 0:
+            raise ValueError(f"min_votes must be >= 0, got {self.min_votes}")
+        if not self.parallax_gap_m >= 0:
+            raise ValueError(f"parallax_gap_m must be >= 0, got {self.parallax_gap_m}")
         if self.min_points < 1 or self.min_cluster_points < 1:
             raise ValueError("min_points and min_cluster_points must be >= 1")
 
@@ -493,9 +503,9 @@ def fuse_robust(
     seg_box = bi[seg_start]
     dense = np.flatnonzero(seg_size >= config.min_cluster_points)
     if config.central_votes > 0 and dense.size:
-        # each box's central_votes points nearest the ray (in angle) vote for their cluster; the
-        # cluster with the most votes wins, the nearer on a tie. Near a leaf edge the nearest
-        # cluster is often a leaf beside the ray, not the surface the ray meets.
+        # each box's central_votes points nearest the ray (in angle) vote for their cluster and the
+        # most voted wins, the nearer on a tie: near a leaf edge the nearest cluster is often a
+        # leaf beside the ray, not the surface the ray meets, with few votes or none.
         seg_of = np.cumsum(new_seg) - 1
         # one argsort of box + angle in [0, 1) (lat2 / s^2 <= tan2 < 1 at the 45 deg the window
         # allows at most), not a lexsort of the two (5x slower at 3,000 pairs)
@@ -503,7 +513,30 @@ def fuse_robust(
         rank = np.empty(s.size, np.int64)
         rank[by_angle] = np.arange(s.size) - np.searchsorted(bi, np.arange(nb))[bi[by_angle]]
         votes = np.bincount(seg_of[rank < config.central_votes], minlength=seg_start.size)
-        dense = dense[np.lexsort((dense, -votes[dense], seg_box[dense]))]
+        voted = dense[np.lexsort((dense, -votes[dense], seg_box[dense]))]
+        if config.min_votes > 0:
+            # But the camera sees the nearest surface on its ray. A far cluster whose points look
+            # close to the ray from the camera can be one the LiDAR sees past the nearer one's
+            # edge from its own position a baseline away, where the camera cannot see (soil
+            # metres behind a head): the nearest cluster with min_votes wins over a most voted one
+            # lying more than parallax_gap_m behind it. Leaf layers of one plant lie closer
+            # together than that, and there the votes decide as before.
+            top_box, top_first = np.unique(seg_box[voted], return_index=True)
+            top = np.full(nb, -1)
+            top[top_box] = voted[top_first]
+            strong = dense[votes[dense] >= config.min_votes]  # in (box, depth) order
+            near_box, near_first = np.unique(seg_box[strong], return_index=True)
+            near = strong[near_first]
+            behind = s[seg_start[top[near_box]]] - s[seg_start[near] + seg_size[near] - 1]
+            swap = near_box[behind > config.parallax_gap_m]
+            if swap.size:
+                pick = np.full(nb, -1)
+                pick[near_box] = near
+                # the swapped boxes' chosen cluster goes first: a stable sort on "not chosen"
+                first_key = np.ones(voted.size, bool)
+                first_key[np.isin(voted, pick[swap])] = False
+                voted = voted[np.lexsort((np.arange(voted.size), first_key, seg_box[voted]))]
+        dense = voted
     # segments are in (box, depth) order, so the first dense segment of a box is its nearest
     # (or, with votes, its most voted)
     boxes_with, first = np.unique(seg_box[dense], return_index=True)

@@ -53,8 +53,12 @@ class FusionSettings(ServiceSettings):
     box_shrink: float = Field(0.6, gt=0, le=1, description="central fraction of a box used for points (robust)")
     ray_radius_deg: float = Field(3.0, gt=0, lt=45, description="largest angle of a point from the ray (robust)")
     cluster_gap_m: float = Field(0.05, gt=0, description="depth gap that splits clusters (robust)")
-    central_votes: int = Field(10, ge=0, description="the cluster holding most of the N points nearest the ray "
-                               "is the target; 0: the nearest cluster (robust)")
+    central_votes: int = Field(10, ge=0, description="the N points nearest the ray vote for their depth cluster; "
+                               "0: the nearest cluster is the target (robust)")
+    min_votes: int = Field(4, ge=0, description="the most voted cluster is the target, unless the nearest with this "
+                           "many votes lies parallax_gap_m in front of it (robust; 0: always the most voted)")
+    parallax_gap_m: float = Field(0.3, ge=0, description="see min_votes: a surface this far behind the nearest voted "
+                                  "one is taken as seen by the LiDAR past its edge (robust; docs/fusion.md)")
     min_points: int = Field(5, ge=1, description="fewer points: status no-range")
     cone_deg: float = Field(1.0, gt=0, description="cone half-angle of the paper's method")
     accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still, or moved by odometry)")
@@ -74,7 +78,8 @@ def fuser_from(st: FusionSettings) -> Fuser:
     extrinsic = read_extrinsic(st.extrinsic)
     cfg = FusionConfig(method=st.method, estimator=st.estimator, box_shrink=st.box_shrink,
                        ray_radius_deg=st.ray_radius_deg, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
-                       cone_deg=st.cone_deg, central_votes=st.central_votes)
+                       cone_deg=st.cone_deg, central_votes=st.central_votes, min_votes=st.min_votes,
+                       parallax_gap_m=st.parallax_gap_m)
     return Fuser(camera, extrinsic, cfg, accumulate_frames=st.accumulate_frames)
 
 

@@ -232,6 +232,55 @@ def test_the_cluster_on_the_ray_wins_over_a_nearer_leaf_beside_it():
         FusionConfig(central_votes=-1)
 
 
+def test_a_surface_the_lidar_sees_past_a_nearer_one_does_not_outvote_it():
+    """A head at 1.2 m fills the window; soil 11 m behind it shows through near the ray, as the LiDAR
+    sees it past the head's edge from a baseline away (the camera cannot). The soil holds 6 of the
+    10 points nearest the ray, the head 4 (min_votes), and lies more than parallax_gap_m behind:
+    the camera sees the nearer surface, so the head wins. With min_votes 0 (the most voted) the
+    soil did, 9.7 m off, on the ranging bench."""
+    rng = np.random.default_rng(13)
+    ext = sy.rig_extrinsic(0.0)
+    u, v = 900.0, 560.0
+    r = lidar_dir_of_pixel(u, v, ext)
+    # the 10 nearest in angle: 4 head points and 6 soil points, interleaved; then head points
+    # around them out to 0.9 deg, and a few more soil points (it was seen past the edge)
+    near_ang = np.linspace(0.01, 0.12, 10)
+    is_head = np.array([1, 0, 1, 0, 0, 0, 1, 1, 0, 0], bool)
+    head = cone_points(r, np.concatenate([near_ang[is_head], rng.uniform(0.15, 0.9, 60)]), np.full(64, 1.20),
+                       rng)
+    soil = cone_points(r, np.concatenate([near_ang[~is_head], rng.uniform(0.15, 0.3, 6)]),
+                       np.linspace(10.9, 11.1, 12), rng)
+    pts = np.concatenate([head, soil])
+    box = box_around(u, v, 60.0)
+    base = {"estimator": "median", "ray_radius_deg": 1.0}
+    res = fuse_robust(pts, box, CAM, ext, FusionConfig(**base))
+    assert res.range_m[0] == pytest.approx(1.20, abs=1e-3) and res.n_points[0] == 64
+    most_voted = fuse_robust(pts, box, CAM, ext, FusionConfig(min_votes=0, **base))
+    assert most_voted.range_m[0] > 10.0
+    # a cluster with fewer votes than min_votes keeps losing to the most voted: the leaf beside the
+    # ray (the test above) has none
+    only_three = fuse_robust(pts, box, CAM, ext, FusionConfig(min_votes=5, **base))
+    assert only_three.range_m[0] > 10.0
+    # a most voted surface less than parallax_gap_m behind (a lower leaf layer of the same plant)
+    # keeps the votes' choice
+    close_behind = fuse_robust(pts, box, CAM, ext, FusionConfig(parallax_gap_m=20.0, **base))
+    assert close_behind.range_m[0] > 10.0
+    with pytest.raises(ValueError, match="min_votes"):
+        FusionConfig(min_votes=-1)
+    with pytest.raises(ValueError, match="parallax_gap_m"):
+        FusionConfig(parallax_gap_m=-0.1)
+    # with other boxes in the same call (the rule runs over all boxes at once): each box as alone;
+    # a second one with a leaf beside its ray and its surface 10 cm behind keeps the votes' choice
+    u2, v2 = 500.0, 400.0
+    r2 = lidar_dir_of_pixel(u2, v2, ext)
+    leaf = cone_points(r2, rng.uniform(0.5, 0.9, 40), np.full(40, 1.00), rng)
+    surface = cone_points(r2, rng.uniform(0.0, 0.9, 40), np.full(40, 1.10), rng)
+    both = np.concatenate([pts, leaf, surface])
+    boxes = np.concatenate([box_around(u2, v2, 60.0), box, box_around(u2, v2, 60.0)])
+    together = fuse_robust(both, boxes, CAM, ext, FusionConfig(**base))
+    np.testing.assert_allclose(together.range_m, [1.10, 1.20, 1.10], atol=1e-3)
+
+
 def test_a_garbage_point_near_float32_max_changes_no_box():
     """Finite in float64, such a point overflows on the way to the camera frame; it must not
     reach the per-box sorting (one absurd depth once left every box's depths unsorted)."""
