@@ -104,7 +104,7 @@ def test_positions_within_10_mm_of_truth(stack):
     simulator's own boxes and no range noise fusion is still p95 about 30 mm on these leafy plants,
     and where the truth itself moves more than 3 mm per pixel of box centre the tail is 50 mm
     (docs/fusion.md, "On the field, while driving"). The report adds what the objects whose published
-    sigma_m is within 3 mm give (session 5: about a fifth of them, p95 10.5-13 mm, 89-92 % within
+    sigma_m is within 3 mm give (session 5: about a fifth of them, p95 10.1-14.6 mm, 88-95 % within
     10 mm; the rest of their error is the detector's box centre). Kept as the target, outside the
     default run."""
     w = _window(stack, 15.0)
