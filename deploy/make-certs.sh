@@ -37,6 +37,11 @@ elif [[ -f $out/ca.pem ]]; then
   echo "is kept offline to add certificates under the same CA, or remove $out/ca.pem to start a new CA" >&2
   echo "(every robot and farm then needs the new ca.pem and new certificates)" >&2
   exit 2
+elif [[ -f $out/ca.key ]]; then
+  # a CA key without its certificate: overwriting it would lose the key the CA signs with
+  echo "make-certs: $out/ca.key exists but $out/ca.pem does not: copy the CA's certificate back beside it," >&2
+  echo "or move ca.key away to start a new CA" >&2
+  exit 2
 else
   key "$out/ca.key"
   openssl req -x509 -new -key "$out/ca.key" -sha256 -days "$DAYS" -subj "/O=cabbage/CN=cabbage-ca" \

@@ -17,7 +17,7 @@ Two methods, both vectorised over points and boxes (no Python loop over either):
     * soil/background rejection: the kept points sorted by depth along the ray, split wherever the
       depth gap exceeds ``cluster_gap_m`` into clusters of at least ``min_cluster_points``; the
       ``central_votes`` points nearest the ray vote and the most voted is taken, unless the
-      nearest cluster with ``min_votes`` of them lies ``parallax_gap_m`` in front of it
+      nearest cluster with ``min_votes`` of them ends ``parallax_gap_m`` in front of where it begins
       (``central_votes`` 0: the nearest cluster, the rule of Autoware's roi_pointcloud_fusion
       ``closest_cluster``);
     * a robust depth along the ray: the cluster's median, a trimmed mean, or a local quadric
@@ -96,8 +96,8 @@ class FusionConfig:
     min_depth_m: float = 0.1  # points nearer the camera plane than this are ignored
     quadric_min_points: int = 12  # fewer: the quadric falls back to the median
     # > 0: the box's N points nearest the ray vote for their cluster and the most voted wins, unless
-    # the nearest cluster with min_votes lies more than parallax_gap_m in front of it (min_votes 0:
-    # always the most voted; see fuse_robust)
+    # the nearest cluster with min_votes ends more than parallax_gap_m in front of where it begins
+    # (min_votes 0: always the most voted; see fuse_robust)
     central_votes: int = 10
     min_votes: int = 4
     parallax_gap_m: float = 0.3
@@ -519,8 +519,8 @@ def fuse_robust(
             # close to the ray from the camera can be one the LiDAR sees past the nearer one's
             # edge from its own position a baseline away, where the camera cannot see (soil
             # metres behind a head): the nearest cluster with min_votes wins over a most voted one
-            # lying more than parallax_gap_m behind it. Leaf layers of one plant lie closer
-            # together than that, and there the votes decide as before.
+            # that begins more than parallax_gap_m behind where it ends. Leaf layers of one plant
+            # lie closer together than that, and there the votes decide as before.
             top_box, top_first = np.unique(seg_box[voted], return_index=True)
             top = np.full(nb, -1)
             top[top_box] = voted[top_first]

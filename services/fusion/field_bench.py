@@ -43,12 +43,13 @@ class FieldCase:
     ray_radius_deg: float = 3.0
     estimator: str = "quadric"
     central_votes: int = 10
+    min_votes: int = 4  # FusionConfig's parallax rule (0: always the most voted cluster)
     window_ms: float = 25.0  # sync's W: the points within +-W of the image
     window_ahead_ms: float | None = None  # sync's A, if not W: the points within [-W, +A)
 
     def config(self) -> FusionConfig:
         return FusionConfig(ray_radius_deg=self.ray_radius_deg, estimator=self.estimator,
-                            central_votes=self.central_votes)
+                            central_votes=self.central_votes, min_votes=self.min_votes)
 
 
 DEFAULT_CASES = (
@@ -62,6 +63,8 @@ DEFAULT_CASES = (
     FieldCase("10 f, 0.6 deg, median, +-50 ms", 10, True, 0.6, "median", window_ms=50.0),
     FieldCase("10 f, 0.4 deg, median, +-50 ms", 10, True, 0.4, "median", window_ms=50.0),
     FieldCase("10 f, 0.4 deg, median, -75/+25 ms", 10, True, 0.4, "median", window_ms=75.0, window_ahead_ms=25.0),
+    FieldCase("the same, most voted (min_votes 0)", 10, True, 0.4, "median", min_votes=0, window_ms=75.0,
+              window_ahead_ms=25.0),
 )
 
 

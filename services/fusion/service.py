@@ -56,7 +56,7 @@ class FusionSettings(ServiceSettings):
     central_votes: int = Field(10, ge=0, description="the N points nearest the ray vote for their depth cluster; "
                                "0: the nearest cluster is the target (robust)")
     min_votes: int = Field(4, ge=0, description="the most voted cluster is the target, unless the nearest with this "
-                           "many votes lies parallax_gap_m in front of it (robust; 0: always the most voted)")
+                           "many votes ends parallax_gap_m in front of it (robust; 0: always the most voted)")
     parallax_gap_m: float = Field(0.3, ge=0, description="see min_votes: a surface this far behind the nearest voted "
                                   "one is taken as seen by the LiDAR past its edge (robust; docs/fusion.md)")
     min_points: int = Field(5, ge=1, description="fewer points: status no-range")

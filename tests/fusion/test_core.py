@@ -269,16 +269,30 @@ def test_a_surface_the_lidar_sees_past_a_nearer_one_does_not_outvote_it():
         FusionConfig(min_votes=-1)
     with pytest.raises(ValueError, match="parallax_gap_m"):
         FusionConfig(parallax_gap_m=-0.1)
-    # with other boxes in the same call (the rule runs over all boxes at once): each box as alone;
-    # a second one with a leaf beside its ray and its surface 10 cm behind keeps the votes' choice
+    # with other boxes in the same call (the rule runs over all boxes at once), each box as alone:
+    # an empty box first (no cluster: box ids and positions among the boxes with clusters differ),
+    # then a leaf 10 cm in front of the surface its ray meets, holding 4 of the 10 votes (the
+    # surface 6): 10 cm is less than parallax_gap_m, so the most voted surface stays the target
     u2, v2 = 500.0, 400.0
     r2 = lidar_dir_of_pixel(u2, v2, ext)
-    leaf = cone_points(r2, rng.uniform(0.5, 0.9, 40), np.full(40, 1.00), rng)
-    surface = cone_points(r2, rng.uniform(0.0, 0.9, 40), np.full(40, 1.10), rng)
+    leaf = cone_points(r2, np.concatenate([near_ang[is_head], rng.uniform(0.5, 0.9, 36)]), np.full(40, 1.00), rng)
+    surface = cone_points(r2, np.concatenate([near_ang[~is_head], rng.uniform(0.15, 0.9, 34)]), np.full(40, 1.10),
+                          rng)
     both = np.concatenate([pts, leaf, surface])
-    boxes = np.concatenate([box_around(u2, v2, 60.0), box, box_around(u2, v2, 60.0)])
+    boxes = np.concatenate([box_around(300.0, 900.0, 20.0), box_around(u2, v2, 60.0), box, box_around(u2, v2, 60.0)])
     together = fuse_robust(both, boxes, CAM, ext, FusionConfig(**base))
-    np.testing.assert_allclose(together.range_m, [1.10, 1.20, 1.10], atol=1e-3)
+    assert together.status[0] != STATUS_OK
+    np.testing.assert_allclose(together.range_m[1:], [1.10, 1.20, 1.10], atol=1e-3)
+    # the gap is from the nearer cluster's far end to the voted one's near end: 10 cm here
+    leafy = fuse_robust(both, boxes, CAM, ext, FusionConfig(parallax_gap_m=0.05, **base))
+    np.testing.assert_allclose(leafy.range_m[1:], [1.00, 1.20, 1.00], atol=1e-3)
+    # a leaf reaching from 0.80 to 1.00 m (a chain of 5 cm steps, one cluster) still ends 10 cm in
+    # front of the surface: under a 0.2 m gap the surface stays, though the leaf begins 0.3 m in front
+    deep = cone_points(r2, np.concatenate([near_ang[is_head], rng.uniform(0.5, 0.9, 36)]),
+                       np.linspace(0.80, 1.00, 40), rng)
+    chained = fuse_robust(np.concatenate([deep, surface]), box_around(u2, v2, 60.0), CAM, ext,
+                          FusionConfig(parallax_gap_m=0.2, **base))
+    assert chained.range_m[0] == pytest.approx(1.10, abs=1e-3)
 
 
 def test_a_garbage_point_near_float32_max_changes_no_box():

@@ -141,6 +141,14 @@ def test_make_certs_refuses_to_replace_a_ca_whose_key_is_not_there(certs, tmp_pa
     assert run.returncode == 2, run.stdout + run.stderr
     assert "ca.key does not" in run.stderr
     assert (out / "ca.pem").read_bytes() == (certs / "ca.pem").read_bytes() and not (out / "router.pem").exists()
+    # a key without its certificate is not overwritten either
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    (lone / "ca.key").write_bytes((certs / "ca.key").read_bytes())
+    run = subprocess.run(["bash", str(DEPLOY / "make-certs.sh"), str(lone)], capture_output=True, text=True,
+                         env={"PATH": "/usr/bin:/bin"}, check=False)
+    assert run.returncode == 2 and "ca.pem does not" in run.stderr, run.stdout + run.stderr
+    assert (lone / "ca.key").read_bytes() == (certs / "ca.key").read_bytes()
     # with the key copied back it signs under the same CA
     make_certs(out, "robot2.local", reuse_ca_from=certs)
     assert (out / "ca.pem").read_bytes() == (certs / "ca.pem").read_bytes() and (out / "router.pem").exists()
