@@ -528,13 +528,10 @@ def fuse_robust(
             near_box, near_first = np.unique(seg_box[strong], return_index=True)
             near = strong[near_first]
             behind = s[seg_start[top[near_box]]] - s[seg_start[near] + seg_size[near] - 1]
-            swap = near_box[behind > config.parallax_gap_m]
-            if swap.size:
-                pick = np.full(nb, -1)
-                pick[near_box] = near
-                # the swapped boxes' chosen cluster goes first: a stable sort on "not chosen"
-                first_key = np.ones(voted.size, bool)
-                first_key[np.isin(voted, pick[swap])] = False
+            swapped = near[behind > config.parallax_gap_m]  # the clusters that win instead
+            if swapped.size:
+                # they go first in their box: a stable sort on "not swapped in"
+                first_key = ~np.isin(voted, swapped)
                 voted = voted[np.lexsort((np.arange(voted.size), first_key, seg_box[voted]))]
         dense = voted
     # segments are in (box, depth) order, so the first dense segment of a box is its nearest

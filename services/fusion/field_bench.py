@@ -30,6 +30,10 @@ from shared.transforms import matrix_to_quat
 
 CAST_BEFORE_S, CAST_AFTER_S = 0.075, 0.05  # the span cast around each image
 POINTS_PER_S = 100_000  # Mid-40
+# what field_errors returns per case, one entry per located box
+ARRAYS = ("errors", "range", "slope", "sigma", "n_points")
+# the fuser's own standard error of the range (Object3D.sigma_m), mm, as a consumer's quality gate
+SIGMA_GATES_MM = (3.0, 5.0)
 
 
 @dataclass(frozen=True)
@@ -94,8 +98,7 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         p = sim.kin.lidar_pose(t)
         poses.add(round(t * 1e9), p.origin, matrix_to_quat(p.R))
     fusers = {c.name: Fuser(camera, ext, c.config(), accumulate_frames=c.accumulate) for c in cases}
-    out = {c.name: {"errors": [], "range": [], "slope": [], "sigma": [], "n_points": [], "boxes": 0, "located": 0}
-           for c in cases}
+    out = {c.name: {**{k: [] for k in ARRAYS}, "boxes": 0, "located": 0} for c in cases}
     for c in cases:
         ahead = c.window_ms if c.window_ahead_ms is None else c.window_ahead_ms
         if c.window_ms > CAST_BEFORE_S * 1e3 or ahead > CAST_AFTER_S * 1e3:
@@ -162,13 +165,6 @@ def field_errors(cases=DEFAULT_CASES, seconds: float = 4.0, seed: int = 0, scale
         for k in ARRAYS[1:]:
             o[k] = np.array(o[k])
     return out
-
-
-# what field_errors returns per case, one entry per located box
-ARRAYS = ("errors", "range", "slope", "sigma", "n_points")
-# the fuser's own standard error of the range (Object3D.sigma_m), mm, as a consumer's quality gate
-SIGMA_GATES_MM = (3.0, 5.0)
-
 
 
 def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -> str:

@@ -27,28 +27,28 @@ class _Null:
         pass
 
 
+def _subset(label: str, err_mm: np.ndarray, m: np.ndarray, within_10: bool = False) -> str:
+    """``label: share, |err| p50 / p95`` of the observations ``m`` selects (and the share within 10 mm)."""
+    if not m.any():
+        return f"{label}: none"
+    e = err_mm[m]
+    tail = f", {np.mean(e <= 10):.0%} within 10 mm" if within_10 else ""
+    return f"{label}: {m.mean():.0%}, |err| p50 {np.median(e):.1f} p95 {np.percentile(e, 95):.1f} mm{tail}"
+
+
 def split_by_truth_slope(err_mm: np.ndarray, slope: np.ndarray) -> str:
     """|err| p50 / p95 where the truth is steady to a pixel of box centre, and where it is not."""
     from services.sim.sim import STEADY_MM_PER_PX
 
-    parts = []
-    for label, m in ((f"truth moving <= {STEADY_MM_PER_PX:g} mm per px of box centre", slope <= STEADY_MM_PER_PX),
-                     ("steeper or at an edge", ~(slope <= STEADY_MM_PER_PX))):
-        parts.append(f"{label}: {m.mean():.0%}, |err| p50 {np.median(err_mm[m]):.1f} p95 "
-                     f"{np.percentile(err_mm[m], 95):.1f} mm" if m.any() else f"{label}: none")
-    return "; ".join(parts)
+    steady = slope <= STEADY_MM_PER_PX
+    return "; ".join((_subset(f"truth moving <= {STEADY_MM_PER_PX:g} mm per px of box centre", err_mm, steady),
+                      _subset("steeper or at an edge", err_mm, ~steady)))
 
 
 def split_by_sigma(err_mm: np.ndarray, sigma_mm: np.ndarray, gates_mm=(3.0, 5.0)) -> str:
     """|err| p50 / p95 and the share within 10 mm of the observations whose published sigma_m (fusion's
     standard error of the range) is within each gate: what a consumer that filters on it gets."""
-    parts = []
-    for g in gates_mm:
-        m = sigma_mm <= g
-        parts.append(f"sigma_m <= {g:g} mm: {m.mean():.0%}, |err| p50 {np.median(err_mm[m]):.1f} p95 "
-                     f"{np.percentile(err_mm[m], 95):.1f} mm, {np.mean(err_mm[m] <= 10):.0%} within 10 mm"
-                     if m.any() else f"sigma_m <= {g:g} mm: none")
-    return "; ".join(parts)
+    return "; ".join(_subset(f"sigma_m <= {g:g} mm", err_mm, sigma_mm <= g, within_10=True) for g in gates_mm)
 
 
 def _router_port(nodes) -> int:
