@@ -134,7 +134,10 @@ def load_model(st: DetectorSettings):
         from services.detector.train import CheckpointError
     except ImportError as exc:  # a broken install, not a bad file; still a clear start-up failure
         raise ModelLoadError(path, f"the detector backends cannot be imported ({exc})") from exc
-    if st.backend == "torch" and st.threads:
+    if st.threads:
+        # Also with ONNX Runtime: torch still runs the NMS, and its own pool (a thread per core)
+        # spins after each parallel op, on the cores ORT and the other services need
+        # (`cabbage bench stack`: the detector 45-47 -> 35-38 % of a core with 1 thread).
         torch.set_num_threads(st.threads)
     try:
         kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}

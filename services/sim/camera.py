@@ -107,7 +107,7 @@ class SimCameraSource:
 
     def __init__(self, sim: FieldSim, fps: float = 10.0, scale: float = 1.0, url: str = "sim://field",
                  effects: CameraEffects | None = None, clock=time.time_ns, sleep=time.sleep,
-                 readout_ms: float = 15.0) -> None:
+                 readout_ms: float = 15.0, with_truth: bool = False) -> None:
         self.url = url
         self.sim = sim
         self.period_ns = round(1e9 / fps)
@@ -115,10 +115,13 @@ class SimCameraSource:
         K = sim.config.rig.intrinsics
         self.renderer = CameraRenderer(sim.scene, K.scaled(scale) if scale != 1 else K, effects)
         self._clock, self._sleep = clock, sleep
+        # The camera service wants pixels only; the labelled boxes cost about a sixth of a frame's
+        # drawing (the truth publisher and the dataset writer make their own).
+        self.with_truth = with_truth
         self._next: int | None = None
         self.index = 0
         self.skipped = 0
-        self.last_frame = None  # the sim Frame (ids, boxes, pose) behind the last read
+        self.last_frame = None  # the sim Frame (ids, pose; boxes if with_truth) behind the last read
 
     def read(self):
         """Next frame as ``services.camera.sources.Frame(bgr, stamp_ns, index)``."""
@@ -134,7 +137,7 @@ class SimCameraSource:
             slot = due
             self.skipped += int(due - self._next)
         stamp = int(self.sim.start_ns + slot * self.period_ns)
-        f = self.renderer.render(float(self.sim.scene_time(stamp)))
+        f = self.renderer.render(float(self.sim.scene_time(stamp)), with_truth=self.with_truth)
         wait = stamp + self.readout_ns - self._clock()
         if wait > 0:
             self._sleep(wait / 1e9)

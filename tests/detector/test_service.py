@@ -200,3 +200,19 @@ def test_a_poll_slower_than_half_a_grace_is_refused():
     with pytest.raises(ValidationError, match="poll_ms=300 must be at most half of join_grace_ms=500"):
         DetectorSettings(poll_ms=300)
     assert DetectorSettings(poll_ms=300, join_grace_ms=0, leave_grace_ms=0).poll_ms == 300
+
+
+def test_onnx_backend_also_limits_torchs_own_threads():
+    """torch runs the NMS behind ONNX Runtime too: its pool must follow `threads`, or its spinning
+    workers take the cores ORT and the other services need."""
+    import torch
+
+    if not DEFAULT_WEIGHTS["onnx"].is_file():
+        pytest.skip("no shipped ONNX weights")
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        load_model(DetectorSettings(backend="onnx", threads=1))
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -102,6 +102,14 @@ def test_camera_source_stamps_frames_on_the_scene_time_grid(small_sim):
     # The frame shows the scene at its stamp: same boxes as a direct render at that scene time.
     direct = src.renderer.render(float(small_sim.scene_time(f2.stamp_ns)))
     np.testing.assert_array_equal(direct.bgr, f2.bgr)
+    # The camera service draws pixels only; the labelled boxes come when asked for.
+    assert src.last_frame.boxes == [] and direct.boxes
+    src_t = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep, readout_ms=15,
+                            with_truth=True)
+    f3 = src_t.read()
+    again = src_t.renderer.render(float(small_sim.scene_time(f3.stamp_ns)))
+    np.testing.assert_array_equal(again.bgr, f3.bgr)
+    assert [b.xyxy for b in src_t.last_frame.boxes] == [b.xyxy for b in again.boxes] and again.boxes
 
 
 def test_camera_and_point_source_share_one_scene():
