@@ -16,8 +16,10 @@ overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outsid
 ``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples of the child frame),
 ``odometry.rejected`` (another child or parent frame), ``odometry.stale`` (a sample older than the buffer's
 horizon: dropped, unless enough in a row restart it), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
-``odometry.missing`` (a frame the odometry does not cover, or one across a jump in it). Latencies: ``fuse`` (the core) and
-``end_to_end`` (the cloud's last point to publish).
+``odometry.missing`` (a frame the odometry does not cover, or one across a jump in it). Latencies: ``fuse`` (the core),
+``end_to_end`` (the cloud's last point to publish), and ``frame_in`` / ``detections_in`` (the image's
+stamp to the arrival here of its synced frame / its detections: the later of the two is what
+``end_to_end`` waited for, so they say whether sync's window or the detector holds a frame up).
 """
 
 from __future__ import annotations
@@ -185,6 +187,7 @@ def main(svc: Service) -> None:
 
     def on_frame(frame: SyncedFrame) -> None:
         nonlocal last_ref
+        svc.stats.observe("frame_in", (time.time_ns() - frame.header.stamp_ns) / MS)
         fid = frame.header.sync_id
         if fid is None:
             svc.stats.inc("rejected.frames")
@@ -229,6 +232,7 @@ def main(svc: Service) -> None:
             fuse_and_publish(pairs)
 
     def on_detections(dets: Detections) -> None:
+        svc.stats.observe("detections_in", (time.time_ns() - dets.image_stamp_ns) / MS)
         fid = dets.header.sync_id
         if fid is None or (dets.width, dets.height) != (cam.width, cam.height):
             svc.stats.inc("rejected.detections")

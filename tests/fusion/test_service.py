@@ -143,6 +143,10 @@ def test_service_fuses_out_of_order_detections_and_publishes_every_detection(cal
         assert msg.unlocated == 1
     c = svc.stats.counters()
     assert c["objects"] == 2 and c["located"] == 6 and c["no_range"] == 2 and c["join.joined"] == 2
+    # what each frame waited for: every arrival is timed from its image's stamp
+    lat = svc.stats.latencies()
+    assert {"fuse", "end_to_end", "frame_in", "detections_in"} <= set(lat)
+    assert (lat["frame_in"]["n"], lat["detections_in"]["n"], lat["end_to_end"]["n"]) == (3, 2, 2)
 
 
 def test_service_counts_bad_input_and_keeps_going(calib):
