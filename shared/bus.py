@@ -15,7 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, Self, TypeVar
 
 from shared.codec import DecodeError, decode, encode, encoding_of
 from shared.schemas import Message
@@ -333,7 +333,7 @@ class ZenohBus:
         if self._owns and not self.session.is_closed():
             self.session.close()
 
-    def __enter__(self) -> ZenohBus:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

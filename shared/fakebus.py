@@ -12,7 +12,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
 from shared.bus import Mode, Publisher, Qos, Raw, Subscription
 from shared.codec import decode, encode, encoding_of
@@ -106,7 +106,7 @@ class FakeBus:
         self._queryables.clear()
         self.closed = True
 
-    def __enter__(self) -> FakeBus:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -18,6 +18,7 @@ can be held to millimetres there. The report splits the error by it.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,9 +185,9 @@ def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -
         lines.append(f"{name:<32} {o['located']:>5}/{o['boxes']:<5} {mae:>17} {med:>15} {np.median(n):>7.1f} "
                      f"{np.percentile(n, 90):>6.1f} {np.percentile(n, 95):>6.1f} {np.mean(n <= 10):>5.2f} "
                      f"{np.mean(n <= 50):>5.2f}")
-    labels = [f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">{lo:g} m" for lo, hi in zip(bands[:-1], bands[1:])]
-    lines += ["", f"{'|e| p50 / p95 mm by truth slope':<32} "
-              f"{f'<= {STEADY_MM_PER_PX:g} mm/px':>22} {'steeper or edge':>22}"]
+    labels = [f"{lo:g}-{hi:g} m" if np.isfinite(hi) else f">{lo:g} m" for lo, hi in itertools.pairwise(bands)]
+    lines += ["", (f"{'|e| p50 / p95 mm by truth slope':<32} "
+              f"{f'<= {STEADY_MM_PER_PX:g} mm/px':>22} {'steeper or edge':>22}")]
     for name, o in results.items():
         if not len(o["errors"]) or not len(o.get("slope", [])):
             continue
@@ -216,7 +217,7 @@ def format_field(results: dict[str, dict], bands=(0.0, 1.0, 1.5, 2.0, np.inf)) -
             continue
         n, rng = np.linalg.norm(o["errors"], axis=1), o.get("range", np.zeros(0))
         cells = []
-        for lo, hi in zip(bands[:-1], bands[1:]):
+        for lo, hi in itertools.pairwise(bands):
             m = (rng >= lo) & (rng < hi)
             cells.append(f"{np.percentile(n[m], 95):>7.1f} ({int(m.sum()):>4})" if m.any() else f"{'-':>14}")
         lines.append(f"{name:<32} " + " ".join(cells))

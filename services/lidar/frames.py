@@ -29,7 +29,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, PointPacket, PpsUnwrapper, TimestampType, to_cartesian
+from .protocol import (
+    MID40_POINT_INTERVAL_NS,
+    POINTS_PER_PACKET,
+    PointPacket,
+    PpsUnwrapper,
+    TimestampType,
+    to_cartesian,
+)
 
 _PPS = int(TimestampType.PPS)  # a plain int: compared once per packet
 _RECENT = 16  # device stamps remembered to recognise duplicate datagrams

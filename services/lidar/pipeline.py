@@ -13,7 +13,6 @@ from .clock import MinDelayClock
 from .frames import Frame, FrameAssembler
 from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, CountingDecoder, StatusCode
 
-
 _MAX_STAMP_NS = 2**63 - 10**12  # room for a frame's point offsets in int64 nanoseconds
 
 

@@ -115,7 +115,7 @@ class PpsUnwrapper:
     packet of the second before, not another pulse (which would put every later stamp a second
     ahead). The clock estimator and the frame assembler each keep one."""
 
-    __slots__ = ("late_ns", "_ref", "_base")
+    __slots__ = ("_base", "_ref", "late_ns")
 
     def __init__(self, late_ns: int = 100_000_000) -> None:
         self.late_ns = late_ns

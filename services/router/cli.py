@@ -11,7 +11,6 @@ import os
 import sys
 import tempfile
 
-
 DESCRIPTION = "The robot's Zenoh router (router mode, from a JSON5 file)."
 
 

@@ -187,7 +187,7 @@ def run_bench_stack(args) -> int:
     res = run_stack_and_observe(args)
     if res is None:
         return 130
-    obs, statuses, cpu, _ = res
+    obs, _statuses, cpu, _ = res
     lat = np.array(obs.latency_ms)
     if not lat.size:
         con.print("no objects received: nothing to measure")

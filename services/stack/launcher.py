@@ -20,7 +20,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Self
 
 from services.stack.graph import Node
 
@@ -180,7 +180,7 @@ class Launcher:
         """The nodes that ended in failure, each with why (empty when all ended well)."""
         return {name: p.failure for name, p in self.procs.items() if p.failure}
 
-    def __enter__(self) -> Launcher:
+    def __enter__(self) -> Self:
         self.start()
         return self
 

@@ -336,7 +336,7 @@ def test_the_cloud_is_deskewed_to_the_image_instant_sync_gives(calib):
     frame.header.stamp_ns -= offset  # the image's own stamp ...
     frame.instant_ns = T0 + 400 * MS  # ... and where sync put it on the LiDAR's clock
     frame.image.header.stamp_ns = frame.header.stamp_ns
-    bus, svc = fake_service(calib, odometry=True)
+    bus, _svc = fake_service(calib, odometry=True)
     for m in odometry_msgs(-100 * MS, 500 * MS):
         bus.put(keys.odometry("r1"), m)
     bus.put(keys.frame("r1", "c0"), frame)

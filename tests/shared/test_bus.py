@@ -1,5 +1,4 @@
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -8,7 +7,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from shared import keys
 from shared.bus import BoundedQueue, ZenohBus

@@ -1,12 +1,25 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from shared import codec
 from shared.codec import DecodeError, decode, encode, encoding_of
-from shared.schemas import (ClockState, Detections, Header, Image, Object3D, Objects, Odometry, PlantTruth,
-                            PointCloud, SimTruth, Status, SyncedFrame)
+from shared.schemas import (
+    ClockState,
+    Detections,
+    Header,
+    Image,
+    Object3D,
+    Objects,
+    Odometry,
+    PlantTruth,
+    PointCloud,
+    SimTruth,
+    Status,
+    SyncedFrame,
+)
 
 
 def cloud(n: int, seed: int = 0) -> PointCloud:
@@ -182,7 +195,7 @@ def test_detections_validate_class_ids():
     ({"position": (float("nan"), 0.0, 0.0)}, "NaN"),
 ])
 def test_odometry_refuses_a_non_unit_quaternion_and_nan(bad, why):
-    kw = dict(header=Header(stamp_ns=3, frame_id="odom"), child_frame_id="base", position=(0.0, 0.0, 0.0),
-              orientation=(0.0, 0.0, 0.0, 1.0)) | bad
+    kw = {"header": Header(stamp_ns=3, frame_id="odom"), "child_frame_id": "base", "position": (0.0, 0.0, 0.0),
+              "orientation": (0.0, 0.0, 0.0, 1.0)} | bad
     with pytest.raises(ValueError, match=why):
         Odometry(**kw)

@@ -9,8 +9,8 @@ import pytest
 from shared import keys
 from shared.bus import ZenohBus
 from shared.schemas import Odometry, SimTruth
-from shared.transforms import quat_to_matrix
 from shared.testing import free_port, peer_env, peer_settings, spawn
+from shared.transforms import quat_to_matrix
 
 URL = "sim://field?seed=2&rows=3&length=5&fps=5"
 
