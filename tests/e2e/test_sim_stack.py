@@ -119,8 +119,9 @@ def test_positions_within_10_mm_of_truth(stack):
     and where the truth itself moves more than 3 mm per pixel of box centre the tail is 50 mm
     (docs/fusion.md, "On the field, while driving"). The report adds what the objects whose published
     sigma_m is within 3 mm give (session 5: about a fifth of them, p95 10.1-14.6 mm, 88-95 % within
-    10 mm; the rest of their error is the detector's box centre). Kept as the target, outside the
-    default run."""
+    10 mm; the rest of their error is the detector's box centre). Range noise alone sets a floor:
+    a median of each box's own points with the Mid-40's 2 cm per point lands within 10 mm for about
+    94 % of the boxes (session 6, docs/fusion.md). Kept as the target, outside the default run."""
     w = _window(stack, 15.0)
     report = w.report()
     print(report)
