@@ -60,7 +60,7 @@ class DetectorSettings(ServiceSettings):
     backend: Literal["onnx", "torch"] = Field("onnx", description="inference backend")
     weights: str = Field("", description="checkpoint (.pt, torch) or export (.onnx); empty: the shipped SCEW-YOLOv8")
     device: str = Field("cpu", description="torch device (cpu, cuda:0)")
-    threads: int = Field(1, ge=0, description="inference threads (0: the library's default)")
+    threads: int = Field(1, ge=0, description="inference threads, also torch's for the NMS (0: the libraries' defaults)")
     imgsz: int = Field(0, ge=0, description="model input size, square, a multiple of 32 (0: what the weights were trained/exported at)")
     conf: float = Field(0.25, ge=0, le=1, description="score threshold")
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
