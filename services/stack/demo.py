@@ -180,6 +180,23 @@ def run_demo(args) -> int:
     return 0 if obs.plants else 1
 
 
+# The services' own latencies that say where a frame's time goes (see `stage_latencies`).
+STAGES = {"detector": ("infer", "frame_to_detections"), "fusion": ("frame_in", "detections_in", "fuse")}
+
+
+def stage_latencies(statuses) -> str:
+    """Where a frame's time goes, from the services' own latencies (the last 1,024 samples each):
+    the detector's inference and its image stamp to publish, and when a frame's synced cloud and
+    its detections reached fusion (ms after the image's stamp). ``statuses``: `collect`'s rows."""
+    parts = []
+    for _robot, service, _inst, st in statuses:
+        for name in STAGES.get(service, ()) if st is not None else ():
+            v = st.latency_ms.get(name)
+            if v:
+                parts.append(f"{service} {name} p50 {v['p50']:.0f} p99 {v['p99']:.0f} ms")
+    return "; ".join(sorted(parts)) or "no stage latencies"
+
+
 def run_bench_stack(args) -> int:
     from rich.console import Console
 
@@ -187,7 +204,7 @@ def run_bench_stack(args) -> int:
     res = run_stack_and_observe(args)
     if res is None:
         return 130
-    obs, _statuses, cpu, _ = res
+    obs, statuses, cpu, _ = res
     lat = np.array(obs.latency_ms)
     if not lat.size:
         con.print("no objects received: nothing to measure")
@@ -202,4 +219,5 @@ def run_bench_stack(args) -> int:
               f"p99 {np.percentile(lat, 99):.1f} ms")
     con.print("CPU per service (% of one core): "
               + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted((k, v) for k, v in cpu.items() if isinstance(k, str))))
+    con.print("stages: " + stage_latencies(statuses))
     return 0

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from services.stack.demo import split_by_sigma, split_by_truth_slope
+from services.stack.demo import split_by_sigma, split_by_truth_slope, stage_latencies
 from shared import keys
-from shared.schemas import Status
 from shared.service import wait_for
+from shared.status_cmd import collect
 
 pytestmark = pytest.mark.e2e
 
@@ -86,24 +86,11 @@ def test_objects_flow_and_land_on_the_plants(stack):
     assert w.lat.size and np.percentile(w.lat, 50) <= 1000.0, report
 
 
-def _stages(stack) -> str:
-    """Where the time goes, from the services' own latencies (their last 1,024 samples): the
-    detector's inference, and when a frame's synced cloud and its detections reached fusion."""
-    want = {"detector": ("infer", "frame_to_detections"), "fusion": ("frame_in", "detections_in", "fuse")}
-    parts = []
-    for _key, st in stack.bus.get(keys.all_status(stack.robot), Status, timeout=2.0):
-        for name in want.get(st.service, ()):
-            if name in st.latency_ms:
-                v = st.latency_ms[name]
-                parts.append(f"{st.service} {name} p50 {v['p50']:.0f} p99 {v['p99']:.0f} ms")
-    return "; ".join(sorted(parts)) or "no stage latencies"
-
-
 @pytest.mark.slow
 def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
     """The issue's rate and latency targets: >= 9 Hz, cloud frame end -> objects p99 <= 200 ms."""
     w = _window(stack, 15.0)
-    report = w.report() + "\nstages: " + _stages(stack)
+    report = w.report() + "\nstages: " + stage_latencies(collect(stack.bus, stack.robot, 2.0))
     print(report)
     assert w.errs.size > 20, report + "\n" + stack.logs()
     assert w.rate >= 9.0, report

@@ -71,3 +71,22 @@ def test_split_by_sigma_reports_what_a_consumer_filtering_on_it_gets():
     assert "sigma_m <= 3 mm: 40%, |err| p50 2.0 p95 2.9 mm, 100% within 10 mm" in text
     assert "sigma_m <= 5 mm: 60%, |err| p50 3.0 p95 27.3 mm, 67% within 10 mm" in text
     assert split_by_sigma(err, np.full(5, np.inf)) == "sigma_m <= 3 mm: none; sigma_m <= 5 mm: none"
+
+
+def test_stage_latencies_name_each_stage_from_the_services_status():
+    from services.stack.demo import stage_latencies
+    from shared.schemas import Status
+
+    def st(service, lat):
+        return Status(service=service, instance="0", robot="r", pid=1, uptime_s=1.0,
+                      latency_ms={k: {"p50": p50, "p90": 0.0, "p99": p99, "max": p99, "n": 10.0}
+                                  for k, (p50, p99) in lat.items()})
+
+    rows = [("r", "fusion", "sim", st("fusion", {"frame_in": (55.6, 64.2), "detections_in": (52.4, 74.6),
+                                                 "end_to_end": (40.0, 55.0)})),
+            ("r", "detector", "0", st("detector", {"infer": (30.2, 51.0)})),
+            ("r", "sync", "0", st("sync", {"interval": (1.0, 2.0)})),
+            ("r", "camera", "sim", None)]  # alive, but its status did not answer
+    assert stage_latencies(rows) == ("detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
+                                     "fusion frame_in p50 56 p99 64 ms")
+    assert stage_latencies(rows[2:]) == "no stage latencies"
