@@ -63,8 +63,10 @@ class FusionSettings(ServiceSettings):
                                   "one is taken as seen by the LiDAR past its edge (robust; docs/fusion.md)")
     min_points: int = Field(5, ge=1, description="fewer points: status no-range")
     cone_deg: float = Field(1.0, gt=0, description="cone half-angle of the paper's method")
-    accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still, or moved by odometry)")
-    odometry: bool = Field(False, description="subscribe to the robot's odometry: deskew clouds and accumulate while moving")
+    accumulate_frames: int = Field(1, ge=1, description="clouds merged per fusion (platform still, or moved by odometry); "
+                                   "the simulated stack: 10 with odometry, 0.4 deg, median (docs/fusion.md)")
+    odometry: bool = Field(False, description="subscribe to the robot's odometry: deskew each cloud, and move older ones "
+                           "into the newest when accumulate_frames > 1")
     odometry_child_frame: str = Field("livox_frame", description="the frame whose pose the odometry gives")
     odometry_frame: str = Field("odom", description="the frame the odometry's poses are in (two sources in "
                                 "different frames cannot be mixed)")
@@ -187,12 +189,13 @@ def main(svc: Service) -> None:
 
     def on_frame(frame: SyncedFrame) -> None:
         nonlocal last_ref
-        svc.stats.observe("frame_in", (time.time_ns() - frame.header.stamp_ns) / MS)
+        arrived = time.time_ns()
         fid = frame.header.sync_id
         if fid is None:
             svc.stats.inc("rejected.frames")
             svc.log.warning("SyncedFrame seq %d has no sync_id; cannot be joined", frame.header.seq)
             return
+        svc.stats.observe("frame_in", (arrived - frame.header.stamp_ns) / MS)
         with lock:
             if joiner.has_frame(fid):  # a re-publish: the first copy stands, and is accumulated once
                 svc.stats.inc("frames_duplicate")
@@ -232,7 +235,7 @@ def main(svc: Service) -> None:
             fuse_and_publish(pairs)
 
     def on_detections(dets: Detections) -> None:
-        svc.stats.observe("detections_in", (time.time_ns() - dets.image_stamp_ns) / MS)
+        arrived = time.time_ns()
         fid = dets.header.sync_id
         if fid is None or (dets.width, dets.height) != (cam.width, cam.height):
             svc.stats.inc("rejected.detections")
@@ -240,6 +243,7 @@ def main(svc: Service) -> None:
                            "no sync_id" if fid is None else
                            f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}")
             return
+        svc.stats.observe("detections_in", (arrived - dets.image_stamp_ns) / MS)
         with lock:
             pairs = joiner.add_detections(fid, dets.instance, dets, time.monotonic_ns())
             mirror_join_counts()

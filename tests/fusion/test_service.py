@@ -143,10 +143,30 @@ def test_service_fuses_out_of_order_detections_and_publishes_every_detection(cal
         assert msg.unlocated == 1
     c = svc.stats.counters()
     assert c["objects"] == 2 and c["located"] == 6 and c["no_range"] == 2 and c["join.joined"] == 2
-    # what each frame waited for: every arrival is timed from its image's stamp
+
+
+def test_service_times_each_arrival_from_its_images_stamp(calib, monkeypatch):
+    """frame_in / detections_in: the image's stamp to the arrival of its frame / detections (not
+    the detections' own publish stamp); rejected messages are not timed."""
+    import types
+
+    import services.fusion.service as fusion_service
+
+    now = T0 + 1000 * MS
+    monkeypatch.setattr(fusion_service, "time", types.SimpleNamespace(
+        time_ns=lambda: now, perf_counter=time.perf_counter, monotonic_ns=time.monotonic_ns))
+    bus, svc = fake_service(calib)
+    rng, targets, scene = make_scene()
+    boxes = [t.box for t in targets]
+    for fid in (1, 2, 3):  # images at T0 + 100, 200, 300 ms
+        bus.put(keys.frame("r1", "c0"), frame_msg(fid, sy.scan(scene, rng)))
+    for fid in (1, 2):  # published 30 ms after their images (dets_msg): that is not what is timed
+        bus.put(keys.detections("r1", "c0"), dets_msg(fid, boxes))
+    bus.put(keys.detections("r1", "c0"), dets_msg(3, boxes, width=CAM.width + 1))  # rejected: not timed
     lat = svc.stats.latencies()
-    assert {"fuse", "end_to_end", "frame_in", "detections_in"} <= set(lat)
-    assert (lat["frame_in"]["n"], lat["detections_in"]["n"], lat["end_to_end"]["n"]) == (3, 2, 2)
+    assert (lat["frame_in"]["n"], lat["frame_in"]["p50"], lat["frame_in"]["max"]) == (3, 800.0, 900.0)
+    assert (lat["detections_in"]["n"], lat["detections_in"]["p50"], lat["detections_in"]["max"]) == (2, 850.0, 900.0)
+    assert svc.stats.counters()["rejected.detections"] == 1 and lat["end_to_end"]["n"] == 2
 
 
 def test_service_counts_bad_input_and_keeps_going(calib):
