@@ -56,10 +56,12 @@ class DetectorSettings(ServiceSettings):
     """Settings of ``python -m services.detector`` (environment ``CABBAGE_<FIELD>``)."""
 
     cam: str = Field("cam0", description="camera name (frame/image key and detections key)")
-    source: Literal["frame", "image"] = Field("frame", description="synced frames, or raw camera images")
+    source: Literal["frame", "image"] = Field("frame", description="frame: synced frames, after sync's window closes; "
+                                              "image: raw camera images, detected meanwhile (lower latency; "
+                                              "deploy/env/detector.env)")
     backend: Literal["onnx", "torch"] = Field("onnx", description="inference backend")
     weights: str = Field("", description="checkpoint (.pt, torch) or export (.onnx); empty: the shipped SCEW-YOLOv8")
-    device: str = Field("cpu", description="torch device (cpu, cuda:0)")
+    device: str = Field("cpu", description="torch device (cpu, cuda:0); the onnx backend runs on the CPU only")
     threads: int = Field(1, ge=0, description="inference threads, also torch's for the NMS (0: the libraries' defaults)")
     imgsz: int = Field(0, ge=0, description="model input size, square, a multiple of 32 (0: what the weights were trained/exported at)")
     conf: float = Field(0.25, ge=0, le=1, description="score threshold")
@@ -77,6 +79,9 @@ class DetectorSettings(ServiceSettings):
             grace = getattr(self, name)
             if grace and self.poll_ms * 2 > grace:
                 raise ValueError(f"poll_ms={self.poll_ms:g} must be at most half of {name}={grace:g}")
+        # ONNX Runtime here has its CPU provider only: a GPU asked of it would be ignored in silence
+        if self.backend == "onnx" and self.device != "cpu":
+            raise ValueError(f"device={self.device!r} needs backend=torch (the onnx backend runs on the CPU)")
         return self
 
     @field_validator("instance")
@@ -137,7 +142,7 @@ def load_model(st: DetectorSettings):
     if st.threads:
         # Also with ONNX Runtime: torch still runs the NMS, and its own pool (a thread per core)
         # spins after each parallel op, on the cores ORT and the other services need
-        # (`cabbage bench stack`: the detector 45-47 -> 35-38 % of a core with 1 thread).
+        # (services/detector/README.md, "In the service").
         torch.set_num_threads(st.threads)
     try:
         kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}

@@ -194,7 +194,9 @@ def stage_latencies(statuses) -> str:
             v = st.latency_ms.get(name)
             if v:
                 parts.append(f"{service} {name} p50 {v['p50']:.0f} p99 {v['p99']:.0f} ms")
-    return "; ".join(sorted(parts)) or "no stage latencies"
+    # the services' windows start with them, warm-up included: not the observer's measured window
+    return ("stages (each service's own latencies since it started): " + "; ".join(sorted(parts))
+            if parts else "no stage latencies")
 
 
 def run_bench_stack(args) -> int:
@@ -219,5 +221,5 @@ def run_bench_stack(args) -> int:
               f"p99 {np.percentile(lat, 99):.1f} ms")
     con.print("CPU per service (% of one core): "
               + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted((k, v) for k, v in cpu.items() if isinstance(k, str))))
-    con.print("stages: " + stage_latencies(statuses))
+    con.print(stage_latencies(statuses))
     return 0

@@ -130,6 +130,10 @@ def test_settings_refusals_name_the_file(tiny_ckpt, tmp_path):
     for kw, msg in cases:
         with pytest.raises(ModelLoadError, match=msg):
             load_model(DetectorSettings(**kw))
+    # ONNX Runtime runs on the CPU here: a GPU asked of it is refused, not ignored
+    with pytest.raises(ValueError, match="device='cuda:0' needs backend=torch"):
+        DetectorSettings(backend="onnx", device="cuda:0")
+    assert DetectorSettings(backend="torch", device="cuda:0").device == "cuda:0"
 
 
 def test_process_refuses_to_start_without_usable_weights(tmp_path):

@@ -90,7 +90,7 @@ def test_objects_flow_and_land_on_the_plants(stack):
 def test_objects_at_10_hz_with_end_to_end_p99_within_200_ms(stack):
     """The issue's rate and latency targets: >= 9 Hz, cloud frame end -> objects p99 <= 200 ms."""
     w = _window(stack, 15.0)
-    report = w.report() + "\nstages: " + stage_latencies(collect(stack.bus, stack.robot, 2.0))
+    report = w.report() + "\n" + stage_latencies(collect(stack.bus, stack.robot, 2.0))
     print(report)
     assert w.errs.size > 20, report + "\n" + stack.logs()
     assert w.rate >= 9.0, report

@@ -195,12 +195,13 @@ def test_scan_order_and_shuffled_rays_find_the_same_hits_as_brute_force(small_si
     d = rosette_directions(np.arange(4000) * 1e-5) @ small_sim.kin.R_world_lidar.T
     t_scan, h_scan = intersect_ellipsoids(es, o, d)
     perm = np.random.default_rng(0).permutation(len(d))
-    _t_shuf, h_shuf = intersect_ellipsoids(es, o, d[perm])
+    t_shuf, h_shuf = intersect_ellipsoids(es, o, d[perm])
     t_ref, h_ref = _brute_ellipsoids(es, o, d)
     assert (h_ref >= 0).mean() > 0.2  # the rays do meet plants
     np.testing.assert_array_equal(h_scan, h_ref)
     np.testing.assert_array_equal(h_shuf, h_ref[perm])
     np.testing.assert_allclose(t_scan, t_ref, atol=1e-9)
+    np.testing.assert_allclose(t_shuf, t_ref[perm], atol=1e-9)
 
 
 def test_origins_far_apart_are_cast_as_separate_bundles(small_sim):
@@ -213,9 +214,10 @@ def test_origins_far_apart_are_cast_as_separate_bundles(small_sim):
     es = small_sim.scene.ell
     d = rosette_directions(np.arange(2000) * 1e-5) @ small_sim.kin.R_world_lidar.T
     o = np.repeat([small_sim.kin.lidar_origin(1.0), small_sim.kin.lidar_origin(3.0)], [1500, 500], axis=0)
-    _t, h = intersect_ellipsoids(es, o, d)
-    ref = np.concatenate([_brute_ellipsoids(es, o[0], d[:1500])[1], _brute_ellipsoids(es, o[-1], d[1500:])[1]])
-    np.testing.assert_array_equal(h, ref)
+    t, h = intersect_ellipsoids(es, o, d)
+    near, far = _brute_ellipsoids(es, o[0], d[:1500]), _brute_ellipsoids(es, o[-1], d[1500:])
+    np.testing.assert_array_equal(h, np.concatenate([near[1], far[1]]))
+    np.testing.assert_allclose(t, np.concatenate([near[0], far[0]]), atol=1e-9)
     assert (h >= 0).mean() > 0.2
 
 
