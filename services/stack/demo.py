@@ -148,8 +148,10 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
         con.print(f"fusion alone (against the ray through the detected box centre): MAE x/y/z = {mae[0]:.1f} / "
                   f"{mae[1]:.1f} / {mae[2]:.1f} mm, mean x/y/z = {f[:, 0].mean():+.1f} / {f[:, 1].mean():+.1f} / "
                   f"{f[:, 2].mean():+.1f} mm over {len(f)}")
-    con.print(f"objects: {obs.n_objects} ({obs.n_no_range} without range, {obs.unmatched} not matched to a plant); "
-              f"frames with objects: {obs.frames} at {obs.rate_hz():.1f} Hz")
+    outside = (f": {obs.n_no_range_outside_fov} of them outside the Mid-40's 38.4 deg circle"
+               if obs.sim is not None and obs.n_no_range else "")
+    con.print(f"objects: {obs.n_objects} ({obs.n_no_range} without range{outside}; {obs.unmatched} not matched "
+              f"to a plant); frames with objects: {obs.frames} at {obs.rate_hz():.1f} Hz")
     if obs.latency_ms:
         lat = np.array(obs.latency_ms)
         con.print(f"end-to-end latency (cloud frame end -> objects received): p50 {np.percentile(lat, 50):.0f} ms, "

@@ -60,6 +60,9 @@ class Observer:
         self.latency_ms: list[float] = []
         self.n_objects = 0
         self.n_no_range = 0
+        # of those, the ones whose box-centre ray leaves the Mid-40's circular field of view (known
+        # with the scene at hand): the camera's 49 x 39 degree view overhangs its 38.4 degree circle
+        self.n_no_range_outside_fov = 0
         self.unmatched = 0
         self.plants: dict[int, PlantScore] = defaultdict(PlantScore)
         self._pending: list[tuple[Objects, int]] = []
@@ -122,6 +125,7 @@ class Observer:
             self._pending = [(m, t) for m, t in self._pending if m.header.stamp_ns > newest]
         for msg, _ in ready:
             self._score_fusion(msg)
+            self._score_no_range(msg)
             truth = self._truth_at(stamps, truths, msg.header.stamp_ns)
             ids = list(truth)
             hits = np.array([truth[i][0] for i in ids]).reshape(-1, 3)
@@ -158,6 +162,20 @@ class Observer:
         on_plant = plant >= 0
         err = (np.array([o.position_lidar for o in ok]) - hit_l)[on_plant] * 1000.0
         self.fusion_err_mm.extend(err[np.linalg.norm(err, axis=1) < 1000.0 * self.gate_m])
+
+    def _score_no_range(self, msg: Objects) -> None:
+        from services.lidar.virtual import FOV_DEG
+
+        boxes = np.array([o.box for o in msg.objects if o.status != "ok" or o.position_lidar is None],
+                         dtype=float).reshape(-1, 4)
+        if self.sim is None or not len(boxes):
+            return
+        t = float(self.sim.scene_time(msg.header.stamp_ns))
+        pts, _ = self.sim.pixel_hits(t, np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1),
+                                     self.K)
+        p = self.sim.kin.lidar_pose(t).to_sensor(pts)  # where the LiDAR would have to look
+        off_axis = np.degrees(np.arccos(np.clip(p[:, 0] / np.linalg.norm(p, axis=1), -1.0, 1.0)))
+        self.n_no_range_outside_fov += int(np.count_nonzero(~(off_axis <= FOV_DEG / 2)))  # NaN: nothing hit
 
     def rate_hz(self) -> float:
         with self._lock:

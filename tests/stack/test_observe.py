@@ -90,3 +90,28 @@ def test_stage_latencies_name_each_stage_from_the_services_status():
     assert stage_latencies(rows) == ("stages (each service's own latencies since it started): detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
                                      "fusion frame_in p50 56 p99 64 ms")
     assert stage_latencies(rows[2:]) == "no stage latencies"
+
+
+def test_objects_without_range_outside_the_lidars_circle_are_told_apart():
+    """With the scene at hand the observer says which objects had no range because their box-centre
+    ray leaves the Mid-40's 38.4 degree circle (the image's corners) and which had none inside it."""
+    from shared.schemas import Object3D, SimTruth
+
+    bus = FakeBus()
+    obs = Observer(bus, "r1", sim_url="sim://field?fps=10&scale=0.5")  # 812 x 620 images
+    t = obs.sim.start_ns + 20 * 1_000_000_000
+
+    def no_range(box):
+        return Object3D(detection=0, class_id=0, class_name="cabbage", score=0.9, box=box, status="no-range")
+
+    # centre ray at the image centre (about 4 deg off the LiDAR's axis), at a corner (28 deg), at the
+    # bottom edge (20 deg, just outside the 19.2 deg half-angle), and one located object (not counted)
+    objs = [no_range((396, 300, 416, 320)), no_range((0, 0, 10, 10)), no_range((396, 590, 416, 610)),
+            Object3D(detection=3, class_id=0, class_name="cabbage", score=0.9, box=(0, 0, 10, 10),
+                     position_lidar=(1.0, 0.0, 0.0))]
+    bus.put(keys.sim_truth("r1"), SimTruth(header=Header(stamp_ns=t, frame_id="field"), plants=[]))
+    bus.put(keys.objects("r1", "cam0"), Objects(header=Header(stamp_ns=t, frame_id="livox", sync_id=1),
+                                                detections_stamp_ns=t, n_detections=4, objects=objs,
+                                                cloud_end_ns=t))
+    obs.score()
+    assert (obs.n_objects, obs.n_no_range, obs.n_no_range_outside_fov) == (4, 3, 2)
