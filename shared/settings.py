@@ -190,6 +190,7 @@ def describe(cls: type[BaseSettings]) -> str:
         if f.is_required():
             tail = "[required]"
         else:
-            tail = f"[default: {f.default_factory() if f.default_factory is not None else f.default!r}]"
+            default = f.default_factory() if f.default_factory is not None else f.default
+            tail = f"[default: {default!r}]"
         lines.append(f"  CABBAGE_{name.upper():<28} {name}: {f.description or ''}{one_of} {tail}")
     return "\n".join(lines)

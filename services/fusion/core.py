@@ -514,6 +514,8 @@ def fuse_robust(
         rank[by_angle] = np.arange(s.size) - np.searchsorted(bi, np.arange(nb))[bi[by_angle]]
         votes = np.bincount(seg_of[rank < config.central_votes], minlength=seg_start.size)
         voted = dense[np.lexsort((dense, -votes[dense], seg_box[dense]))]
+        boxes_with, first = np.unique(seg_box[voted], return_index=True)
+        chosen = voted[first]  # per box with a cluster, the most voted
         if config.min_votes > 0:
             # But the camera sees the nearest surface on its ray. A far cluster whose points look
             # close to the ray from the camera can be one the LiDAR sees past the nearer one's
@@ -521,23 +523,19 @@ def fuse_robust(
             # metres behind a head): the nearest cluster with min_votes wins over a most voted one
             # that begins more than parallax_gap_m behind where it ends. Leaf layers of one plant
             # lie closer together than that, and there the votes decide as before.
-            top_box, top_first = np.unique(seg_box[voted], return_index=True)
             top = np.full(nb, -1)
-            top[top_box] = voted[top_first]
+            top[boxes_with] = chosen
             strong = dense[votes[dense] >= config.min_votes]  # in (box, depth) order
             near_box, near_first = np.unique(seg_box[strong], return_index=True)
             near = strong[near_first]
             behind = s[seg_start[top[near_box]]] - s[seg_start[near] + seg_size[near] - 1]
-            swapped = near[behind > config.parallax_gap_m]  # the clusters that win instead
-            if swapped.size:
-                # they go first in their box: a stable sort on "not swapped in"
-                first_key = ~np.isin(voted, swapped)
-                voted = voted[np.lexsort((np.arange(voted.size), first_key, seg_box[voted]))]
-        dense = voted
-    # segments are in (box, depth) order, so the first dense segment of a box is its nearest
-    # (or, with votes, its most voted)
-    boxes_with, first = np.unique(seg_box[dense], return_index=True)
-    chosen = dense[first]
+            far = behind > config.parallax_gap_m
+            top[near_box[far]] = near[far]  # the clusters that win instead
+            chosen = top[boxes_with]
+    else:
+        # segments are in (box, depth) order, so the first dense segment of a box is its nearest
+        boxes_with, first = np.unique(seg_box[dense], return_index=True)
+        chosen = dense[first]
     start = np.zeros(nb, np.int64)
     size = np.zeros(nb, np.int64)
     start[boxes_with] = seg_start[chosen]

@@ -124,8 +124,7 @@ class Observer:
             ready = [(m, t) for m, t in self._pending if m.header.stamp_ns <= newest]
             self._pending = [(m, t) for m, t in self._pending if m.header.stamp_ns > newest]
         for msg, _ in ready:
-            self._score_fusion(msg)
-            self._score_no_range(msg)
+            self._score_rays(msg)
             truth = self._truth_at(stamps, truths, msg.header.stamp_ns)
             ids = list(truth)
             hits = np.array([truth[i][0] for i in ids]).reshape(-1, 3)
@@ -150,31 +149,27 @@ class Observer:
                 sc.sigma.append(np.inf if obj.sigma_m is None else obj.sigma_m * 1000.0)
                 sc.stage = truth[ids[j]][1]
 
-    def _score_fusion(self, msg: Objects) -> None:
-        ok = [o for o in msg.objects if o.status == "ok" and o.position_lidar is not None]
-        if self.sim is None or not ok:
-            return
-        t = float(self.sim.scene_time(msg.header.stamp_ns))
-        boxes = np.array([o.box for o in ok], dtype=float)
-        pts, plant = self.sim.pixel_hits(t, np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1),
-                                         self.K)
-        hit_l = self.sim.kin.lidar_pose(t).to_sensor(pts)
-        on_plant = plant >= 0
-        err = (np.array([o.position_lidar for o in ok]) - hit_l)[on_plant] * 1000.0
-        self.fusion_err_mm.extend(err[np.linalg.norm(err, axis=1) < 1000.0 * self.gate_m])
-
-    def _score_no_range(self, msg: Objects) -> None:
+    def _score_rays(self, msg: Objects) -> None:
+        """With the scene at hand, one cast of every object's box-centre ray: a located object's error
+        against where that ray meets the scene (fusion alone), and for one without a range whether
+        the ray leaves the Mid-40's circular field of view."""
         from services.lidar.virtual import FOV_DEG
 
-        boxes = np.array([o.box for o in msg.objects if o.status != "ok" or o.position_lidar is None],
-                         dtype=float).reshape(-1, 4)
-        if self.sim is None or not len(boxes):
+        if self.sim is None or not msg.objects:
             return
         t = float(self.sim.scene_time(msg.header.stamp_ns))
-        pts, _ = self.sim.pixel_hits(t, np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1),
-                                     self.K)
-        p = self.sim.kin.lidar_pose(t).to_sensor(pts)  # where the LiDAR would have to look
-        off_axis = np.degrees(np.arccos(np.clip(p[:, 0] / np.linalg.norm(p, axis=1), -1.0, 1.0)))
+        boxes = np.array([o.box for o in msg.objects], dtype=float)
+        pts, plant = self.sim.pixel_hits(t, np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1),
+                                         self.K)
+        hit_l = self.sim.kin.lidar_pose(t).to_sensor(pts)  # where the LiDAR would have to look
+        ok = np.array([o.status == "ok" and o.position_lidar is not None for o in msg.objects])
+        on_plant = ok & (plant >= 0)
+        if on_plant.any():
+            pos = np.array([o.position_lidar for o, m in zip(msg.objects, on_plant) if m])
+            err = (pos - hit_l[on_plant]) * 1000.0
+            self.fusion_err_mm.extend(err[np.linalg.norm(err, axis=1) < 1000.0 * self.gate_m])
+        h = hit_l[~ok]
+        off_axis = np.degrees(np.arccos(np.clip(h[:, 0] / np.linalg.norm(h, axis=1), -1.0, 1.0)))
         self.n_no_range_outside_fov += int(np.count_nonzero(~(off_axis <= FOV_DEG / 2)))  # NaN: nothing hit
 
     def rate_hz(self) -> float:

@@ -87,7 +87,8 @@ def test_stage_latencies_name_each_stage_from_the_services_status():
             ("r", "detector", "0", st("detector", {"infer": (30.2, 51.0)})),
             ("r", "sync", "0", st("sync", {"interval": (1.0, 2.0)})),
             ("r", "camera", "sim", None)]  # alive, but its status did not answer
-    assert stage_latencies(rows) == ("stages (each service's own latencies since it started): detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
+    assert stage_latencies(rows) == ("stages (each service's own latencies since it started): "
+                                     "detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
                                      "fusion frame_in p50 56 p99 64 ms")
     assert stage_latencies(rows[2:]) == "no stage latencies"
 
