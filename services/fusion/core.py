@@ -215,6 +215,19 @@ def _box_status(boxes: np.ndarray, width: int, height: int) -> tuple[list[str], 
     return status, clipped
 
 
+def _start(points, boxes, camera: CameraInfo, method: str) -> tuple[np.ndarray, FusionResult, np.ndarray, np.ndarray]:
+    """What both methods do first: check the inputs, drop non-finite points, give each box its
+    status before any point is looked at. Returns the points, the result, the clipped boxes and
+    the indices of the boxes still to fuse."""
+    pts = _as_points(points)
+    boxes = _as_boxes(boxes)
+    res = FusionResult.empty(len(boxes), method)
+    pts = _finite_points(pts, res.stats)
+    res.status, clipped = _box_status(boxes, camera.width, camera.height)
+    live = np.flatnonzero(np.array([s == STATUS_OK for s in res.status], dtype=bool))
+    return pts, res, clipped, live
+
+
 def _finish_stats(res: FusionResult) -> FusionResult:
     s = res.stats
     s.boxes_in = len(res.status)
@@ -289,13 +302,7 @@ def fuse_paper(
     With ``config.paper_true_ray`` the cone and the ranges are taken from the camera centre
     instead of the LiDAR origin (method name ``paper+ray``); everything else is unchanged.
     """
-    pts = _as_points(points)
-    boxes = _as_boxes(boxes)
-    res = FusionResult.empty(len(boxes), "paper+ray" if config.paper_true_ray else "paper")
-    pts = _finite_points(pts, res.stats)
-    status, clipped = _box_status(boxes, camera.width, camera.height)
-    res.status = status
-    live = np.flatnonzero(np.array([s == STATUS_OK for s in status], dtype=bool))
+    pts, res, clipped, live = _start(points, boxes, camera, "paper+ray" if config.paper_true_ray else "paper")
     if live.size == 0:
         return _finish_stats(res)
     b = clipped[live]  # detector boxes lie in the image; a box that does not is cut to it first
@@ -439,13 +446,7 @@ def fuse_robust(
     config: FusionConfig = FusionConfig(),
 ) -> FusionResult:
     """Our method for every box at once. ``points`` (N, 3) LiDAR frame, ``boxes`` (B, 4) xyxy pixels."""
-    pts = _as_points(points)
-    boxes = _as_boxes(boxes)
-    res = FusionResult.empty(len(boxes), "robust")
-    pts = _finite_points(pts, res.stats)
-    status, clipped = _box_status(boxes, camera.width, camera.height)
-    res.status = status
-    live = np.flatnonzero(np.array([s == STATUS_OK for s in status], dtype=bool))
+    pts, res, clipped, live = _start(points, boxes, camera, "robust")
     if live.size == 0:
         return _finish_stats(res)
     nb = live.size
