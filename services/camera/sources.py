@@ -388,5 +388,6 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
     if kind == "folder":
         return ImageFolderSource(url, path, fps=want_fps or 10.0, loop=want_loop)
     if not path.is_file():
-        raise SourceOpenError(url, f"{path} is not a file")
+        why = "is not a file" if path.exists() else "is not a file: it does not exist"
+        raise SourceOpenError(url, f"{path} {why}")
     return OpenCVSource(url, str(path), live=False, fps=want_fps, loop=want_loop)
