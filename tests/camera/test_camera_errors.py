@@ -14,7 +14,7 @@ from shared.testing import REPO, peer_env
 ])
 def test_unusable_source_is_one_line_exit_2(tmp_path, source, needle):
     env = peer_env(CABBAGE_SOURCE=source.format(tmp=tmp_path), CABBAGE_ROBOT="camerr")
-    proc = subprocess.run([sys.executable, "-m", "services.camera"], cwd=REPO, env=env,
+    proc = subprocess.run([sys.executable, "-m", "services.camera"], check=False, cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
