@@ -1,4 +1,4 @@
-"""``cabbage up``, ``cabbage demo`` and ``cabbage bench stack``."""
+"""``cabbage up``, ``cabbage demo``, ``cabbage bench stack`` and ``cabbage bench soak``."""
 
 from __future__ import annotations
 
@@ -72,3 +72,7 @@ def register_bench(bench_sub) -> None:
     b.add_argument("--warmup", type=float, default=8.0, help="seconds ignored at the start (default 8)")
     b.add_argument("--quiet", action="store_true", default=True, help=argparse.SUPPRESS)
     b.set_defaults(func=_cmd_bench_stack)
+
+    from services.stack.soak import register as register_soak
+
+    register_soak(bench_sub, _up_args)

@@ -11,6 +11,7 @@ given up on, exited non-zero and not restarted, or exited non-zero (or had to be
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -71,13 +72,17 @@ class Launcher:
             self.out.write(prefix + line.rstrip("\n") + "\n")
             self.out.flush()
 
-    def _pump(self, name: str, stream: IO[bytes], sink: IO[bytes] | None) -> None:
-        for raw in iter(stream.readline, b""):
-            if sink is not None:
-                sink.write(raw)
-                sink.flush()
-            self._emit(name, raw.decode(errors="replace"))
-        stream.close()
+    def _pump(self, name: str, stream: IO[bytes], log_path: Path | None) -> None:
+        # the log file lives as long as this run of the service's output, closed explicitly rather
+        # than by the collector
+        with contextlib.ExitStack() as files:
+            sink = files.enter_context(open(log_path, "ab")) if log_path is not None else None
+            for raw in iter(stream.readline, b""):
+                if sink is not None:
+                    sink.write(raw)
+                    sink.flush()
+                self._emit(name, raw.decode(errors="replace"))
+            stream.close()
 
     def start_node(self, name: str) -> None:
         p = self.procs[name]
@@ -89,8 +94,8 @@ class Launcher:
                                    stderr=subprocess.STDOUT, start_new_session=True)
         p.starts += 1
         p.started_at = time.monotonic()
-        sink = open(self.log_dir / f"{name}.log", "ab") if self.log_dir else None
-        threading.Thread(target=self._pump, args=(name, p.popen.stdout, sink), daemon=True,
+        log_path = self.log_dir / f"{name}.log" if self.log_dir else None
+        threading.Thread(target=self._pump, args=(name, p.popen.stdout, log_path), daemon=True,
                          name=f"log-{name}").start()
         log.info("started %s (pid %d): %s", name, p.popen.pid, " ".join(p.node.command))
 

@@ -192,3 +192,30 @@ def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
                          timeout=60, check=False)
     assert out.returncode == 0, out.stdout + out.stderr  # stopped by SIGTERM without a handler: a clean stop
+
+
+def test_log_dir_keeps_every_run_and_closes_each_runs_file(tmp_path):
+    """--logs: each run of a service appends to DIR/<service>.log, and no descriptor on it is left
+    open once the runs have ended (a crash-looping service must not pile up files in `cabbage up`)."""
+    from services.stack.graph import Node
+
+    nodes = [Node("flaky", _py("import sys; print('run', flush=True); sys.exit(3)"), {})]
+    launcher = Launcher(nodes, out=io.StringIO(), restart=True, max_restarts=2, log_dir=tmp_path / "logs")
+    launcher.start()
+    try:
+        assert wait_for(lambda: "flaky" in launcher.failures(), 15)
+    finally:
+        launcher.stop()
+    log_file = tmp_path / "logs" / "flaky.log"
+    assert wait_for(lambda: log_file.read_text().count("run\n") == 3, 5), log_file.read_text()
+
+    def open_on_it() -> int:
+        n = 0
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                n += os.readlink(f"/proc/self/fd/{fd}") == str(log_file)
+            except OSError:
+                pass
+        return n
+
+    assert wait_for(lambda: open_on_it() == 0, 5), f"{open_on_it()} descriptors still open on {log_file}"

@@ -1,0 +1,81 @@
+"""`cabbage bench soak`: its pure parts, and a short run of real services from the repo's compose file."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.stack.launcher import REPO
+from services.stack.soak import growth_per_hour, loss_counters, rss_mb
+
+
+def test_growth_per_hour_is_the_slope_after_the_start_up_quarter():
+    t = np.arange(0, 3600, 60.0)
+    flat_after_start = np.where(t < 600, 100 + t / 10, 160.0)  # start-up fill, then steady
+    assert abs(growth_per_hour(t, flat_after_start)) < 1.0
+    leak = 200 + 30.0 * t / 3600  # 30 MiB per hour
+    assert abs(growth_per_hour(t, leak) - 30.0) < 1e-6
+    with_gaps = leak.copy()
+    with_gaps[10] = np.nan  # a sample taken while the service restarted
+    assert abs(growth_per_hour(t, with_gaps) - 30.0) < 1e-6
+    assert np.isnan(growth_per_hour(t[:2], leak[:2]))  # fewer than 3 samples: no slope
+
+
+def test_loss_counters_pick_what_was_lost_late_or_refused():
+    c = {"frames": 10, "frames.late": 2, "join.expired": 1, "rejected.detections": 3, "points": 9,
+         "queue.dropped": 4, "window.incomplete": 1, "objects.published": 10}
+    assert loss_counters(c) == {"frames.late": 2, "join.expired": 1, "rejected.detections": 3, "queue.dropped": 4,
+                                "window.incomplete": 1}
+
+
+def test_rss_of_this_process_and_of_none():
+    assert 10 < rss_mb(os.getpid()) < 100_000
+    assert np.isnan(rss_mb(2**22 + 12345))
+
+
+def _children(pid: int) -> dict[int, str]:
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                out[int(d.name)] = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
+    """Router and sync only (no objects flow, so the rate check fails too): every interval has a row
+    with each service's memory; sync killed mid-run is restarted and the verdict names it."""
+    out = tmp_path / "soak.csv"
+    cmd = [sys.executable, "-m", "shared.cli", "bench", "soak", "--only", "router,sync-sim", "--free-ports",
+           "--duration", "6", "--every", "2", "--warmup", "1", "--csv", str(out)]
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env={**os.environ, "COLUMNS": "200"})
+    try:
+        deadline = time.monotonic() + 60
+        sync = []
+        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 0):
+            sync = [pid for pid, c in _children(p.pid).items() if "services.sync" in c]
+            time.sleep(0.2)
+        assert sync, "sync never started"
+        os.kill(sync[0], signal.SIGKILL)
+        text, _ = p.communicate(timeout=60)
+    finally:
+        p.kill()
+    assert p.returncode == 1, text
+    assert "restarted: sync-sim x1" in text, text
+    assert "rate below 9 Hz in 3 interval(s)" in text, text
+    assert "memory growth not judged" in text, text
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 3, rows
+    assert all(float(r["router.rss_mb"]) > 10 for r in rows), rows
+    assert rows[-1]["sync-sim.restarts"] == "1", rows
