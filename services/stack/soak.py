@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import logging
+import os
 import signal
 import threading
 import time
@@ -79,6 +80,7 @@ class Interval:
     err_p50: float
     err_p95: float
     within_10: float
+    load1: float  # the host's 1-minute load average at the end of the interval (a busy host explains a slow one)
     rss: dict[str, float] = field(default_factory=dict)
     cpu: dict[str, float] = field(default_factory=dict)  # share of one core over the interval
     restarts: dict[str, int] = field(default_factory=dict)  # since the run began
@@ -88,7 +90,8 @@ class Interval:
         r: dict[str, object] = {"t_s": round(self.t_s, 1), "rate_hz": round(self.rate_hz, 2), "frames": self.frames,
                                 "latency_p50_ms": round(self.lat_p50, 1), "latency_p99_ms": round(self.lat_p99, 1),
                                 "located": self.located, "err_p50_mm": round(self.err_p50, 2),
-                                "err_p95_mm": round(self.err_p95, 2), "within_10mm": round(self.within_10, 3)}
+                                "err_p95_mm": round(self.err_p95, 2), "within_10mm": round(self.within_10, 3),
+                                "load1": round(self.load1, 2)}
         for n in sorted(self.rss):
             r[f"{n}.rss_mb"] = round(self.rss[n], 1)
             r[f"{n}.cpu"] = round(self.cpu.get(n, float("nan")), 3)
@@ -171,6 +174,7 @@ def run_soak(args) -> int:
                     lat_p50=_pct(lat, 50), lat_p99=_pct(lat, 99), located=int(errs.size),
                     err_p50=_pct(errs, 50), err_p95=_pct(errs, 95),
                     within_10=float(np.mean(errs <= 10.0)) if errs.size else float("nan"),
+                    load1=os.getloadavg()[0],
                     rss={n: rss_mb(launcher.pid(n)) for n in launcher.procs},
                     # a restarted service's CPU clock starts again: its interval share is unknown
                     cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if cpu_now[n] >= cpu_prev[n] else float("nan")
@@ -189,7 +193,8 @@ def run_soak(args) -> int:
                 rss_total = sum(v for v in iv.rss.values() if np.isfinite(v))
                 con.print(f"[{i + 1}/{n_int}] {iv.t_s:6.0f} s: {iv.rate_hz:4.1f} Hz, latency p50 {iv.lat_p50:.0f} "
                           f"p99 {iv.lat_p99:.0f} ms, |err| p50 {iv.err_p50:.1f} p95 {iv.err_p95:.1f} mm "
-                          f"({iv.located} located), RSS {rss_total:.0f} MiB, restarts {sum(iv.restarts.values())}")
+                          f"({iv.located} located), RSS {rss_total:.0f} MiB, restarts {sum(iv.restarts.values())}, "
+                          f"load {iv.load1:.1f}")
     finally:
         launcher.stop()
         for s, h in old.items():
