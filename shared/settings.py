@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import difflib
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
 
@@ -31,6 +32,7 @@ class SettingsError(ValueError):
 ConfigFileError = SettingsError  # the earlier name, which callers catch
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+_ENDPOINT = re.compile(r"^[A-Za-z][A-Za-z0-9+_-]*/\S+$")  # <protocol>/<address>[?metadata][#config]
 
 
 def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
@@ -80,6 +82,17 @@ class BusSettings(BaseSettings):
     def _csv(cls, v: Any) -> Any:
         if isinstance(v, str):
             return [s.strip() for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("zenoh_connect", "zenoh_listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        # checked here so that a missing protocol is named by its variable; Zenoh's own refusal is
+        # a Rust error dump that names neither the setting nor the fix
+        bad = [e for e in v if not _ENDPOINT.match(e)]
+        if bad:
+            raise ValueError(f"{', '.join(map(repr, bad))}: not a Zenoh endpoint "
+                             "(<protocol>/<address>, e.g. tcp/127.0.0.1:7447 or tls/robot1.local:7448)")
         return v
 
     @classmethod
@@ -136,6 +149,10 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
 
 
 def _hint(cls: type[BaseSettings], key: str) -> str:
+    prefix = cls.model_config.get("env_prefix", "")
+    field = str(key)[len(prefix):].lower() if prefix and str(key).upper().startswith(prefix) else None
+    if field in cls.model_fields:  # an env file's line pasted into YAML
+        return f" (a settings file takes the field name: {field})"
     near = difflib.get_close_matches(str(key), list(cls.model_fields), n=1, cutoff=0.6)
     return f" (did you mean {near[0]}?)" if near else ""
 
