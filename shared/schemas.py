@@ -24,6 +24,13 @@ def _as_array(value: Any) -> np.ndarray:
 NDArray = Annotated[np.ndarray, PlainValidator(_as_array)]
 """A numpy array field; validated for dtype and shape by the model that holds it."""
 
+MAX_STAMP_NS = 2**63 - 10**12
+"""Stamps are int64 nanoseconds with room for a frame's point offsets (year 2262, less 1000 s)."""
+
+StampNs = Annotated[int, Field(ge=0, lt=MAX_STAMP_NS)]
+"""A host-clock stamp: a negative one or one past int64 is refused when a message is decoded, so it
+never reaches numpy arithmetic (an OverflowError in a worker) or a time-ordered buffer."""
+
 
 def _check(name: str, arr: np.ndarray, dtype: str, shape: tuple[int | None, ...]) -> None:
     if arr.dtype != np.dtype(dtype):
@@ -49,10 +56,10 @@ class Header(BaseModel):
     """Stamp (host clock, ns), sensor frame, sequence number, and the synced frame id if any."""
 
     model_config = ConfigDict(extra="forbid")
-    stamp_ns: int
+    stamp_ns: StampNs
     frame_id: str
     seq: int = 0
-    sync_id: int | None = None
+    sync_id: StampNs | None = None
 
 
 def sync_id_of(image_header: Header) -> int:
@@ -146,8 +153,8 @@ class PointCloud(Message):
     # The host-time interval [start, end) the frame collected points for (a first stretch without
     # returns leaves header.stamp_ns later than start): what sync's window mode knows is covered.
     # None from sources that do not say.
-    frame_start_ns: int | None = None
-    frame_end_ns: int | None = None
+    frame_start_ns: StampNs | None = None
+    frame_end_ns: StampNs | None = None
 
     @model_validator(mode="after")
     def _arrays(self) -> PointCloud:
@@ -191,7 +198,7 @@ class SyncedFrame(Message):
     mode: Literal["nearest", "window"] = "nearest"
     # The image's instant on the cloud's time base: its stamp plus sync's camera offset (the
     # instant fusion deskews the cloud to). None from senders older than this field: the stamp.
-    instant_ns: int | None = None
+    instant_ns: StampNs | None = None
     # Window mode: whether the held clouds covered the whole window without a hole (a cloud lost on
     # the bus, a frame cut short); None in nearest mode and from older senders.
     complete: bool | None = None
@@ -206,7 +213,7 @@ class Detections(Message):
 
     SCHEMA: ClassVar[str] = "Detections"
     header: Header
-    image_stamp_ns: int
+    image_stamp_ns: StampNs
     width: int
     height: int
     boxes: NDArray  # (N, 4) float32 xyxy
