@@ -153,6 +153,10 @@ class WindowSync:
         gap_tolerance_ns: consecutive clouds whose spans are at most this far apart are contiguous
             (2 ms: two Mid-40 packets); more is a hole (a lost frame, or a stretch without returns
             that only the grid could vouch for).
+        restart_after: this many clouds in a row older than the newest held one restart the cloud
+            buffer from the last of them (``restarts``): either that newest one was stamped in the
+            future or the host clock stepped back, and refusing every later cloud would stop the
+            stream for good. Fewer (a frame reordered on the way) are refused one by one.
     """
 
     half_width_ns: int
@@ -161,10 +165,11 @@ class WindowSync:
     max_pending: int = 8
     frames_on_grid: bool = True
     gap_tolerance_ns: int = 2_000_000
+    restart_after: int = 3
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
         ("images", "clouds", "matched", "incomplete", "gap", "unmatched_empty", "unmatched_overflow",
          "unmatched_stale", "clouds_out_of_order", "clouds_off_grid", "cloud_gaps",
-         "clouds_duplicate"), 0))
+         "clouds_duplicate", "restarts"), 0))
 
     def __post_init__(self) -> None:
         if self.ahead_ns is None:
@@ -176,6 +181,7 @@ class WindowSync:
         self._clouds: deque[_Held] = deque(maxlen=self.max_clouds)
         self._pending: deque[tuple[int, Any]] = deque()
         self._seq = 0
+        self._behind = 0  # clouds refused in a row as older than the newest held one
 
     def add_cloud(self, cloud: PointCloud) -> list[WindowMatch]:
         """Offer a LiDAR frame; return the images whose windows it completes."""
@@ -187,9 +193,15 @@ class WindowSync:
             self.counters["clouds_duplicate"] += 1
             return []
         if self._clouds and stamp < self._clouds[-1].stamp_ns:
-            # A frame older than the newest one would break the coverage reasoning: refuse it.
-            self.counters["clouds_out_of_order"] += 1
-            raise WindowInputError("cloud", stamp, f"older than the newest held cloud ({self._clouds[-1].stamp_ns})")
+            self._behind += 1
+            if self._behind < self.restart_after:
+                # A frame older than the newest one would break the coverage reasoning: refuse it.
+                self.counters["clouds_out_of_order"] += 1
+                raise WindowInputError("cloud", stamp,
+                                       f"older than the newest held cloud ({self._clouds[-1].stamp_ns})")
+            self.counters["restarts"] += 1
+            self._clouds.clear()  # pending images stay: the clouds from here on may still cover them
+        self._behind = 0
         self.counters["clouds"] += 1
         times = cloud.point_times_ns()
         start, end, on_grid = frame_span(cloud, self.frames_on_grid, times)
