@@ -120,14 +120,14 @@ class Subscription(Generic[M]):
         try:
             msg = decode(raw.payload, raw.key, raw.encoding, self.schema)
         except DecodeError as exc:
-            self.stats.inc(f"{self.name}.malformed")
+            self.stats.fault(f"{self.name}.malformed", f"{exc.key}: {exc.reason}")
             log.warning("dropped malformed payload on %s: %s", exc.key, exc.reason)
             return
         self.stats.inc(f"{self.name}.decoded")
         try:
             self.handler(msg)
-        except Exception:  # a handler bug must not kill the worker; it is counted and logged
-            self.stats.inc(f"{self.name}.handler_errors")
+        except Exception as exc:  # a handler bug must not kill the worker; it is counted and logged
+            self.stats.fault(f"{self.name}.handler_errors", f"{raw.key}: {type(exc).__name__}: {exc}")
             log.exception("handler for %s failed", raw.key)
 
     def _run(self) -> None:

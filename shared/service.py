@@ -125,6 +125,9 @@ class Service:
         info: dict[str, Any] = {}
         if self.failed_workers:
             info["failed_workers"] = dict(self.failed_workers)
+        reasons = self.stats.reasons()
+        if reasons:  # what the latest bad input of each kind was and why it was refused
+            info["last_errors"] = reasons
         for fn in self._info:
             try:
                 info.update(fn())

@@ -14,7 +14,9 @@ class Stats:
 
     ``inc("frames")`` counts; ``observe("infer", ms)`` records a latency into a window of the last
     ``window`` samples; ``snapshot()`` gives counters, rates since the previous snapshot and
-    latency percentiles (p50/p90/p99/max, ms).
+    latency percentiles (p50/p90/p99/max, ms). ``fault("x.malformed", "key: why")`` counts like
+    ``inc`` and keeps the latest reason of each such counter, so the status can say what the bad
+    input was and why it was refused, not only how often.
     """
 
     def __init__(self, window: int = 1024):
@@ -24,12 +26,24 @@ class Stats:
         self._lat_n: dict[str, int] = defaultdict(int)
         self._window = window
         self._last_counts: dict[str, int] = {}
+        self._reasons: dict[str, str] = {}  # fault counter -> its latest reason
         self._last_t = time.monotonic()
         self.started = time.monotonic()
 
     def inc(self, name: str, n: int = 1) -> None:
         with self._lock:
             self._counters[name] += n
+
+    def fault(self, name: str, reason: str, n: int = 1) -> None:
+        """Count bad input under ``name`` and keep ``reason`` (naming the input) as its latest."""
+        with self._lock:
+            self._counters[name] += n
+            self._reasons[name] = reason
+
+    def reasons(self) -> dict[str, str]:
+        """The latest reason of every fault counter."""
+        with self._lock:
+            return dict(self._reasons)
 
     def get(self, name: str) -> int:
         with self._lock:

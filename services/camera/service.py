@@ -6,6 +6,7 @@ frame to a latest-only slot; a frame overwritten there before it was encoded is 
 The publish thread JPEG-encodes (or wraps raw BGR) and publishes. Counters: ``frames.captured``,
 ``frames.dropped``, ``frames.rate_limited``, ``frames.late`` (capture-to-publish over ``late_ms``),
 ``frames.behind_schedule`` (a replay or simulator slot missed: the source could not keep its rate),
+``frames.unreadable`` (a file of a folder that does not decode: skipped, its name in the status),
 ``source.reopens``, ``source.failures``; latencies ``encode`` and ``capture_to_publish`` (ms).
 """
 
@@ -105,7 +106,7 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     slot = BoundedQueue(1)
     limiter = RateLimiter(st.max_fps)
     late_ns = int(st.late_ms * 1e6)
-    seen_behind = {"n": 0}
+    seen = {"n": 0, "unreadable": 0}
 
     def info() -> dict:
         d = {"source": st.source, "encoding": st.encoding, "cam": st.cam}
@@ -121,15 +122,21 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
                 try:
                     frame = src.read()
                 except SourceError as exc:  # a file or folder that breaks mid-way
-                    stats.inc("source.failures")
+                    stats.fault("source.failures", str(exc))
                     svc.log.error("%s", exc)
                     if st.stop_at_end:
                         svc.stop()
                     break
-                behind = getattr(getattr(src, "inner", src), "late", 0) or 0
-                if behind > seen_behind["n"]:
-                    stats.inc("frames.behind_schedule", behind - seen_behind["n"])
-                    seen_behind["n"] = behind
+                inner = getattr(src, "inner", src)
+                behind = getattr(inner, "late", 0) or 0
+                if behind > seen["n"]:
+                    stats.inc("frames.behind_schedule", behind - seen["n"])
+                    seen["n"] = behind
+                bad = getattr(inner, "unreadable", 0) or 0
+                if bad > seen["unreadable"]:  # a file of a folder that does not decode: skipped
+                    stats.fault("frames.unreadable", f"{st.source}: {inner.last_unreadable}",
+                                bad - seen["unreadable"])
+                    seen["unreadable"] = bad
                 if frame is None and svc.stopping:
                     break  # a live source gives up its retries when the service stops
                 if frame is None:
@@ -159,7 +166,7 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
             try:
                 msg = make_image(frame, seq, st)
             except ValueError as exc:  # e.g. a frame of a shape the encoder refuses
-                stats.inc("frames.bad")
+                stats.fault("frames.bad", f"{st.source}: frame {frame.index}: {exc}")
                 svc.log.warning("frame %d from %s not published: %s", frame.index, st.source, exc)
                 continue
             stats.observe("encode", (time.perf_counter() - t0) * 1e3)

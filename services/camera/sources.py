@@ -189,6 +189,7 @@ class ImageFolderSource:
         self._pos = 0
         self._index = 0
         self.unreadable = 0
+        self.last_unreadable: str | None = None  # the latest file skipped, and why
 
     @property
     def late(self) -> int:
@@ -207,7 +208,8 @@ class ImageFolderSource:
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
                 self.unreadable += 1
-                log.warning("%s: %s does not decode as an image, skipped", self.url, path.name)
+                self.last_unreadable = f"{path.name} does not decode as an image"
+                log.warning("%s: %s, skipped", self.url, self.last_unreadable)
                 continue
             stamp = self._pacer.wait()
             self._index += 1

@@ -213,8 +213,9 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def on_frame(msg: SyncedFrame) -> None:
         if msg.header.sync_id is None:
-            svc.stats.inc("frames.rejected")
-            svc.log.warning("SyncedFrame seq %d has no sync_id: cannot be detected for a frame id", msg.header.seq)
+            svc.stats.fault("frames.rejected", f"{in_key}: SyncedFrame seq {msg.header.seq} has no sync_id")
+            svc.log.warning("SyncedFrame seq %d on %s has no sync_id: cannot be detected for a frame id",
+                            msg.header.seq, in_key)
             return
         arrive(msg.header.sync_id, msg.header.stamp_ns, msg.image, msg.header.sync_id)
 
@@ -235,18 +236,19 @@ def main(svc: Service, backend: Any = None) -> None:
         try:
             bgr = img.to_bgr()
         except ImageDecodeError as exc:
-            svc.stats.inc("frames.corrupt")
+            svc.stats.fault("frames.corrupt", f"{in_key}: frame {job.fid}: {exc}")
             svc.log.warning("frame %d on %s: %s; skipped", job.fid, in_key, exc)
             return
         t0 = time.perf_counter()
         try:
             (pred,) = backend.predict([bgr])
         except backend_errors as exc:
-            svc.stats.inc("frames.corrupt")
+            svc.stats.fault("frames.corrupt", f"{in_key}: frame {job.fid}: the model refused the image "
+                                              f"({exc})")
             svc.log.warning("frame %d on %s: the model refused the image (%s); skipped", job.fid, in_key, exc)
             return
         except RuntimeError as exc:  # torch / ONNX Runtime failing on one frame must not stop the worker
-            svc.stats.inc("frames.failed")
+            svc.stats.fault("frames.failed", f"{in_key}: frame {job.fid}: inference failed ({exc})")
             svc.log.error("frame %d on %s: inference failed (%s); skipped", job.fid, in_key, exc)
             return
         infer_ms = (time.perf_counter() - t0) * 1e3

@@ -59,6 +59,7 @@ class LivoxDriver:
     def __init__(self, config: DriverConfig | None = None):
         self.cfg = config or DriverConfig()
         self.counters: Counter[str] = Counter()
+        self.last_errors: dict[str, str] = {}  # counter of a refused frame -> its latest reason
         self.state = "discovering"
         self.device: tuple[str, int] | None = None  # device command address
         self.device_code: str | None = None
@@ -234,6 +235,8 @@ class LivoxDriver:
             _, payload = p.parse(raw)
         except p.MalformedFrame as exc:
             self.counters[f"bad_discovery.{exc.reason}"] += 1
+            self.last_errors[f"bad_discovery.{exc.reason}"] = (f"discovery port {self.cfg.discovery_port}, "
+                                                               f"from {addr[0]}:{addr[1]}: {exc}")
             return
         if not isinstance(payload, p.Broadcast):
             self.counters["unexpected_discovery"] += 1
@@ -253,6 +256,8 @@ class LivoxDriver:
             frame, payload = p.parse(raw)
         except p.MalformedFrame as exc:
             self.counters[f"bad_command.{exc.reason}"] += 1
+            self.last_errors[f"bad_command.{exc.reason}"] = (f"command port {self.cmd_port}, "
+                                                             f"from {addr[0]}:{addr[1]}: {exc}")
             log.debug("bad command frame from %s: %s", addr, exc)
             return
         if self.device is None or addr != self.device:

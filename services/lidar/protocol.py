@@ -816,13 +816,14 @@ class CountingDecoder:
         self.errors: Counter[str] = Counter()
         self.packets = 0
         self.last_error: MalformedPacket | None = None
+        self.last_by_reason: dict[str, MalformedPacket] = {}  # what the status shows for each reason
 
     def decode(self, buf: bytes) -> PointPacket | None:
         try:
             pkt = decode_packet(buf)
         except MalformedPacket as exc:
             self.errors[exc.reason] += 1
-            self.last_error = exc
+            self.last_error = self.last_by_reason[exc.reason] = exc
             return None
         self.packets += 1
         return pkt

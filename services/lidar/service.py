@@ -182,13 +182,22 @@ def main(svc: Service) -> None:
     def mirror_counters() -> None:
         # the core's and the driver's counters (bad input by reason, reconnects...) also go into
         # the service stats, so the rate log line and `cabbage status` show them
+        # the bad ones with their latest reason, which names the port (or file) it came in on
+        where = (f"data port {source.driver.data_port}" if isinstance(source, LiveSource)
+                 else f".lvx file {s.lvx_path}")
         with lock:
             current = {f"pipeline.{k}": v for k, v in pipe.counters().items()}
+            reasons = {f"pipeline.bad_packet.{k}": f"{where}: {e}"
+                       for k, e in pipe.decoder.last_by_reason.items()}
         if isinstance(source, LiveSource):
             current.update({f"driver.{k}": v for k, v in dict(source.driver.counters).items()})
+            reasons.update({f"driver.{k}": v for k, v in dict(source.driver.last_errors).items()})
         for k, v in current.items():
             if v != mirrored.get(k, 0):
-                svc.stats.inc(k, v - mirrored.get(k, 0))
+                if k in reasons:
+                    svc.stats.fault(k, reasons[k], v - mirrored.get(k, 0))
+                else:
+                    svc.stats.inc(k, v - mirrored.get(k, 0))
                 mirrored[k] = v
 
     def publish_clock() -> None:

@@ -83,7 +83,7 @@ def main(svc: Service) -> None:
                 svc.stats.inc(k, v - published.get(k, 0))
                 published[k] = v
 
-    def on(kind: str, fn):
+    def on(kind: str, key: str, fn):
         def handler(msg) -> None:
             # One lock for pairing and publishing: frames leave in the order they were made and the
             # counter mirror is not raced by the other input's worker.
@@ -91,15 +91,15 @@ def main(svc: Service) -> None:
                 try:
                     frames = fn(msg)
                 except SyncFrameError as exc:
-                    svc.stats.inc(f"rejected.{kind}")
-                    svc.log.warning("%s", exc)
+                    svc.stats.fault(f"rejected.{kind}", f"{key}: {exc}")
+                    svc.log.warning("%s: %s", key, exc)
                     return
                 emit(frames)
         return handler
 
-    svc.subscribe(keys.image(st.robot, st.cam), Image, on("image", core.add_image), mode="fifo", depth=32,
-                  name="image")
-    svc.subscribe(keys.cloud(st.robot, st.lidar), PointCloud, on("cloud", core.add_cloud), mode="fifo", depth=16,
+    k_image, k_cloud = keys.image(st.robot, st.cam), keys.cloud(st.robot, st.lidar)
+    svc.subscribe(k_image, Image, on("image", k_image, core.add_image), mode="fifo", depth=32, name="image")
+    svc.subscribe(k_cloud, PointCloud, on("cloud", k_cloud, core.add_cloud), mode="fifo", depth=16,
                   name="cloud")
     svc.add_info(lambda: {"mode": st.mode, "max_interval_ms": st.max_interval_ms, "held": core.policy.held(),
                           "window_pending": core.window.pending()})
