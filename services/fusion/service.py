@@ -12,7 +12,8 @@ Calibration is read once at start: a bad file stops the service with its name an
 
 Counters: ``objects``, ``located``, ``no_range``, ``join.*`` (joined, late, expired, duplicate,
 overflow, frames_unused), ``frames_empty``, ``points_nonfinite``, ``boxes_outside``, ``boxes_bad``,
-``rejected.detections`` (no frame id, or an image size other than the calibration's),
+``rejected.detections`` (no frame id, an image size other than the calibration's, more than
+``MAX_BOXES`` boxes, a score that is not finite),
 ``rejected.frames`` (no frame id, unusable points), ``odometry.poses`` (samples of the child frame),
 ``odometry.rejected`` (another child or parent frame), ``odometry.stale`` (a sample older than the buffer's
 horizon: dropped, unless enough in a row restart it), ``odometry.resets`` (the odometry's clock went back: the buffer started over),
@@ -42,6 +43,11 @@ from shared.service import Service
 from shared.settings import ServiceSettings
 
 MS = 1_000_000
+# Most boxes one Detections message may carry here: the robust core's per-box sums take memory in
+# boxes x points-in-boxes, so many overlapping boxes cost it dearly (copies of one box over a
+# 5,500-point scan: 300 took 0.4 s and 350 MB, 1000 took 7.9 s and 3 GB, 10,000 asked for 89 GB).
+# The detector sends at most its max_det, 300 by default.
+MAX_BOXES = 300
 
 
 class FusionSettings(ServiceSettings):
@@ -156,6 +162,7 @@ def main(svc: Service) -> None:
         max_frames=st.max_frames, max_wait_ns=int(st.max_wait_ms * MS))
     lock = threading.Lock()
     pub = svc.publisher(keys.objects(st.robot, st.cam), Objects, qos="block", express=True, name="objects")
+    k_frame, k_dets = keys.frame(st.robot, st.cam), keys.detections(st.robot, st.cam)
     mirrored: dict[str, int] = {}
     seq = [0]
 
@@ -171,8 +178,8 @@ def main(svc: Service) -> None:
             try:
                 res = fuser.fuse(cloud, dets.boxes)
             except FusionInputError as exc:
-                svc.stats.inc("rejected.frames")
-                svc.log.warning("frame %s: %s", frame.header.sync_id, exc)
+                svc.stats.fault("rejected.frames", f"{k_frame}: frame {frame.header.sync_id}: {exc}")
+                svc.log.warning("frame %s on %s: %s", frame.header.sync_id, k_frame, exc)
                 continue
             svc.stats.observe("fuse", (time.perf_counter() - t0) * 1e3)
             s = res.stats
@@ -192,8 +199,9 @@ def main(svc: Service) -> None:
         arrived = time.time_ns()
         fid = frame.header.sync_id
         if fid is None:
-            svc.stats.inc("rejected.frames")
-            svc.log.warning("SyncedFrame seq %d has no sync_id; cannot be joined", frame.header.seq)
+            why = f"SyncedFrame seq {frame.header.seq} has no sync_id"
+            svc.stats.fault("rejected.frames", f"{k_frame}: {why}")
+            svc.log.warning("%s on %s; cannot be joined", why, k_frame)
             return
         svc.stats.observe("frame_in", (arrived - frame.header.stamp_ns) / MS)
         with lock:
@@ -226,8 +234,8 @@ def main(svc: Service) -> None:
         try:
             cloud = fuser.add_cloud(xyz, t_ref, pose=pose, still=still)
         except FusionInputError as exc:
-            svc.stats.inc("rejected.frames")
-            svc.log.warning("frame %s: %s", fid, exc)
+            svc.stats.fault("rejected.frames", f"{k_frame}: frame {fid}: {exc}")
+            svc.log.warning("frame %s on %s: %s", fid, k_frame, exc)
             return
         with lock:
             pairs = joiner.add_frame(fid, (frame, cloud), time.monotonic_ns())
@@ -237,11 +245,15 @@ def main(svc: Service) -> None:
     def on_detections(dets: Detections) -> None:
         arrived = time.time_ns()
         fid = dets.header.sync_id
-        if fid is None or (dets.width, dets.height) != (cam.width, cam.height):
-            svc.stats.inc("rejected.detections")
-            svc.warn_every("rejected.detections", 5.0, "detections seq %d: %s", dets.header.seq,
-                           "no sync_id" if fid is None else
-                           f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}")
+        why = ("no sync_id" if fid is None else
+               f"image {dets.width}x{dets.height}, calibration is {cam.width}x{cam.height}"
+               if (dets.width, dets.height) != (cam.width, cam.height) else
+               f"{len(dets)} boxes, more than the {MAX_BOXES} fusion takes" if len(dets) > MAX_BOXES else
+               "a score is NaN or infinite" if not np.isfinite(dets.scores).all() else None)
+        if why is not None:
+            svc.stats.fault("rejected.detections", f"{k_dets}: detections seq {dets.header.seq}: {why}")
+            svc.warn_every("rejected.detections", 5.0, "detections seq %d on %s: %s", dets.header.seq, k_dets,
+                           why)
             return
         svc.stats.observe("detections_in", (arrived - dets.image_stamp_ns) / MS)
         with lock:
@@ -258,7 +270,9 @@ def main(svc: Service) -> None:
 
     def on_odometry(msg: Odometry) -> None:
         if msg.child_frame_id != st.odometry_child_frame or msg.header.frame_id != st.odometry_frame:
-            svc.stats.inc("odometry.rejected")
+            svc.stats.fault("odometry.rejected", f"{keys.odometry(st.robot)}: odometry of {msg.child_frame_id!r} "
+                            f"in {msg.header.frame_id!r}, expected {st.odometry_child_frame!r} "
+                            f"in {st.odometry_frame!r}")
             svc.warn_every("odometry.rejected", 5.0, "odometry of %r in %r ignored: expected %r in %r "
                            "(odometry_child_frame, odometry_frame)", msg.child_frame_id, msg.header.frame_id,
                            st.odometry_child_frame, st.odometry_frame)
@@ -278,9 +292,8 @@ def main(svc: Service) -> None:
 
     if poses is not None:
         svc.subscribe(keys.odometry(st.robot), Odometry, on_odometry, mode="fifo", depth=256, name="odometry")
-    svc.subscribe(keys.frame(st.robot, st.cam), SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")
-    svc.subscribe(keys.detections(st.robot, st.cam), Detections, on_detections, mode="fifo", depth=64,
-                  name="detections")
+    svc.subscribe(k_frame, SyncedFrame, on_frame, mode="fifo", depth=8, name="frame")
+    svc.subscribe(k_dets, Detections, on_detections, mode="fifo", depth=64, name="detections")
     svc.thread(expire_loop, "join-expiry")
     svc.add_info(lambda: {"method": st.method, "estimator": st.estimator, "camera": cam.camera_name,
                           "accumulate_frames": st.accumulate_frames, "odometry": st.odometry,
