@@ -108,6 +108,24 @@ def _set_progs(parser: argparse.ArgumentParser) -> None:
                 _set_progs(child)
 
 
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Append ``(default: X)`` to the help of every option that has a default its help does not
+    state, so that no command leaves a reader guessing what runs when an option is left out (where
+    its output goes, how long it waits)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _show_defaults(child)
+            continue
+        d = action.default
+        if (not action.option_strings or action.required or action.help in (None, argparse.SUPPRESS)
+                or d is None or d is False or d == argparse.SUPPRESS or isinstance(d, list)
+                or "default" in action.help.lower()):
+            continue
+        shown = " ".join(map(str, d)) if isinstance(d, tuple) else str(d)
+        action.help += f" (default: {shown.replace('%', '%%') or 'none'})"
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     from shared.status_cmd import run_status
 
@@ -162,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
             mod.register_bench(bench_sub)
     bench.set_defaults(func=lambda a: (bench.print_help(), 2)[1])
     _set_progs(parser)
+    _show_defaults(parser)
     return parser
 
 

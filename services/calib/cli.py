@@ -264,7 +264,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--camera-name", default="camera", help="camera_name in the YAML")
     p.add_argument("--max-edge-width", type=float, default=5.0,
                    help="reject views whose board edges are wider than this many px (blur)")
-    p.add_argument("--border", type=float, default=None, help="reject views with corners nearer the border (px)")
+    p.add_argument("--border", type=float, default=None, help="reject views with corners nearer the border (px; default: the "
+                   "corner refinement window's half-size + 2)")
     p.add_argument("--views", type=int, default=25, help="--from-key: views to collect")
     p.add_argument("--timeout", type=float, default=120.0, help="--from-key: seconds to collect for")
     _bus_args(p)

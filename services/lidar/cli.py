@@ -130,7 +130,8 @@ def register_cli(sub) -> None:
     v.add_argument("--ip", default="127.0.0.1", help="address to bind the sensor to")
     v.add_argument("--cmd-port", type=int, default=65000, help="sensor command port (0: any)")
     v.add_argument("--discovery", type=_addr, default=("127.0.0.1", 55000),
-                   help="where to send broadcasts, HOST:PORT (255.255.255.255:55000 on a real network)")
+                   help="where to send broadcasts, HOST:PORT (default: 127.0.0.1:55000; 255.255.255.255:55000 on a "
+                        "real network)")
     v.add_argument("--offset-s", type=float, default=12.345, help="device clock at start, seconds")
     v.add_argument("--skew-ppm", type=float, default=0.0, help="device clock rate error")
     v.add_argument("--data-type", type=int, choices=(0, 1), default=0, help="0 Cartesian, 1 spherical")
