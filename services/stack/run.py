@@ -29,6 +29,12 @@ def local_graph(args, profiles: list[str]):
     if "CABBAGE_ROUTER_LISTEN" not in env and "CABBAGE_TLS_DIR" not in env and not certs.exists():
         env["CABBAGE_ROUTER_LISTEN"] = "tcp/0.0.0.0:7447"
         log.info("no %s: the router's TLS door for the farm stays closed (deploy/make-certs.sh makes them)", certs)
+    if getattr(args, "free_ports", False) and "CABBAGE_MID40_PORT" not in env:
+        import socket
+
+        # the virtual Mid-40's UDP command port is not a Zenoh endpoint, so the port map below does
+        # not see it: without this a second sim stack's lidar handshakes with the first one's sensor
+        env["CABBAGE_MID40_PORT"] = str(free_port(socket.SOCK_DGRAM))
     nodes = load_graph(args.compose, profiles, only, env=env)
     for item in getattr(args, "env", None) or []:
         head, sep, value = item.partition("=")

@@ -219,3 +219,25 @@ def test_log_dir_keeps_every_run_and_closes_each_runs_file(tmp_path):
         return n
 
     assert wait_for(lambda: open_on_it() == 0, 5), f"{open_on_it()} descriptors still open on {log_file}"
+
+
+def test_free_ports_also_move_the_virtual_mid40s_udp_port(monkeypatch):
+    """Two sim stacks on one host (`--free-ports`, the e2e tests beside a demo) must not share the
+    virtual sensor: its command port is not a Zenoh endpoint, so it is moved on its own."""
+    import argparse
+
+    from services.stack.cli import DEFAULT_COMPOSE
+    from services.stack.run import local_graph
+
+    monkeypatch.delenv("CABBAGE_MID40_PORT", raising=False)
+
+    def mid40_ports(free: bool) -> tuple[str, str]:
+        args = argparse.Namespace(compose=DEFAULT_COMPOSE, only="mid40-sim,lidar-sim", env=[], free_ports=free)
+        nodes = {n.name: n for n in local_graph(args, ["sim"])[0]}
+        cmd = nodes["mid40-sim"].command
+        return cmd[cmd.index("--cmd-port") + 1], nodes["lidar-sim"].env["CABBAGE_DEVICE_CMD_PORT"]
+
+    assert mid40_ports(False) == ("65000", "65000")
+    a, b = mid40_ports(True), mid40_ports(True)
+    assert a[0] == a[1] and b[0] == b[1]  # the sensor and its client agree
+    assert "65000" not in (a[0], b[0]) and a[0] != b[0], (a, b)
