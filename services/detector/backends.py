@@ -53,7 +53,9 @@ def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.nda
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w = img.shape[:2]
         r = min(imgsz / h, imgsz / w)
-        nh, nw = round(h * r), round(w * r)
+        # at least one pixel: a 20000x1 frame would round to a height of 0, which cv2.resize refuses
+        # with a cv2.error that no caller expects (it ended the detector's worker)
+        nh, nw = max(1, round(h * r)), max(1, round(w * r))
         top, left = (imgsz - nh) // 2, (imgsz - nw) // 2
         batch[i, top:top + nh, left:left + nw] = cv2.resize(img[..., :3], (nw, nh), interpolation=cv2.INTER_LINEAR)
         meta[i] = (r, left, top)
