@@ -43,6 +43,7 @@ class DriverConfig:
     host_data_port: int = 0
     heartbeat_s: float = 0.8
     loss_timeout_s: float = 3.0
+    silence_log_s: float = 10.0  # while no sensor is found, say so this often (a hang would look the same)
     ack_timeout_s: float = 0.5
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 8.0
@@ -73,6 +74,9 @@ class LivoxDriver:
         self._connected_at = 0.0
         self._backoff = self.cfg.backoff_initial_s
         self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
+        self._others: dict[str, str] = {}  # broadcast codes heard that are not the configured one -> address
+        self._searching_since = 0.0
+        self._next_silence_log = 0.0
         self._thread: threading.Thread | None = None
 
         self._disc = None
@@ -92,6 +96,9 @@ class LivoxDriver:
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> LivoxDriver:
+        self._searching_since = time.monotonic()
+        self._next_silence_log = self._searching_since + self.cfg.silence_log_s
+        log.info("%s", self._searching())
         self._thread = threading.Thread(target=self._control_loop, name="livox-control", daemon=True)
         self._thread.start()
         return self
@@ -184,6 +191,7 @@ class LivoxDriver:
                     self._on_command(raw, addr)
             now = time.monotonic()
             if self.state == "discovering":
+                self._note_silence(now)
                 if self.device is not None and now >= retry_at:
                     self._set_state("handshaking")
                     # typed as an ack, byte for byte what the Livox SDK sends
@@ -215,6 +223,29 @@ class LivoxDriver:
                     del self._pending[k]
                     self.counters["ack_timeouts"] += 1
 
+    def _searching(self) -> str:
+        """What the driver is waiting for, in the user's terms (settings named as in the env files)."""
+        if self.cfg.device_ip is not None:
+            return (f"handshaking with the Livox at {self.cfg.device_ip}:{self.cfg.device_cmd_port} "
+                    "(CABBAGE_DEVICE_IP, no discovery)")
+        want = (f"broadcast code {self.cfg.broadcast_code} (CABBAGE_BROADCAST_CODE)" if self.cfg.broadcast_code
+                else "any sensor")
+        return f"waiting for a Livox broadcast on UDP {self.cfg.bind_ip}:{self.cfg.discovery_port}, {want}"
+
+    def _note_silence(self, now: float) -> None:
+        """While no sensor is found: one warning every ``silence_log_s`` naming what was heard instead."""
+        if self.device is not None or now < self._next_silence_log:
+            return
+        self._next_silence_log = now + self.cfg.silence_log_s
+        if self._others:
+            heard = ", ".join(f"{c} at {a}" for c, a in sorted(self._others.items()))
+            why = f"heard only other sensors: {heard}"
+        else:
+            why = ("heard no broadcast at all: is the sensor powered, cabled, and on this host's subnet, "
+                   "and is the port open in the firewall?")
+        log.warning("no Livox found after %.0f s %s; %s", now - self._searching_since,
+                    self._searching().replace("waiting for", "of waiting for", 1), why)
+
     @property
     def _handshake_timeout_s(self) -> float:
         return max(self.cfg.ack_timeout_s * 4, 1.0)
@@ -228,6 +259,8 @@ class LivoxDriver:
         self._pending.clear()
         if forget and self.cfg.device_ip is None:
             self.device = None
+            self._searching_since = now
+            self._next_silence_log = now + self.cfg.silence_log_s
         self.counters["reconnects"] += 1
 
     def _on_discovery(self, raw: bytes, addr: tuple[str, int]) -> None:
@@ -243,6 +276,10 @@ class LivoxDriver:
             return
         if self.cfg.broadcast_code and payload.broadcast_code != self.cfg.broadcast_code:
             self.counters["other_device"] += 1
+            if payload.broadcast_code not in self._others:  # once per sensor: a typo shows at once
+                log.warning("ignoring Livox %s at %s: not broadcast code %s (CABBAGE_BROADCAST_CODE)",
+                            payload.broadcast_code, addr[0], self.cfg.broadcast_code)
+            self._others[payload.broadcast_code] = addr[0]
             return
         if self.device is None and self.state == "discovering":
             self.device = addr

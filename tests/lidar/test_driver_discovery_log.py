@@ -1,0 +1,42 @@
+"""While no sensor is found, the driver says what it waits for and what it heard instead (real UDP)."""
+
+import logging
+import socket
+
+from services.lidar.driver import DriverConfig, LivoxDriver
+from services.lidar.virtual import VirtualConfig, VirtualMid40
+from shared.service import wait_for
+from shared.testing import free_port
+
+
+def _messages(caplog):
+    return [r.getMessage() for r in caplog.records if r.name == "cabbage.lidar.driver"]
+
+
+def test_a_broadcast_code_that_matches_no_sensor_names_the_sensors_heard(caplog):
+    caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
+    port = free_port(socket.SOCK_DGRAM)
+    vcfg = VirtualConfig(broadcast_code="3GGDJ6K00100001", discovery_addr=("127.0.0.1", port),
+                         broadcast_interval_s=0.1)
+    dcfg = DriverConfig(broadcast_code="0TFDG3U99101431", discovery_port=port, bind_ip="127.0.0.1",
+                        silence_log_s=0.5)
+    with VirtualMid40(vcfg), LivoxDriver(dcfg) as drv:
+        assert wait_for(lambda: any("no Livox found" in m for m in _messages(caplog)), 5), _messages(caplog)
+        assert drv.state == "discovering" and drv.counters["other_device"] >= 2
+    msgs = _messages(caplog)
+    assert msgs[0] == (f"waiting for a Livox broadcast on UDP 127.0.0.1:{port}, broadcast code 0TFDG3U99101431 "
+                       "(CABBAGE_BROADCAST_CODE)")
+    ignoring = [m for m in msgs if m.startswith("ignoring")]
+    assert ignoring == [("ignoring Livox 3GGDJ6K00100001 at 127.0.0.1: not broadcast code 0TFDG3U99101431 "
+                         "(CABBAGE_BROADCAST_CODE)")]  # once, however often it broadcasts
+    silent = next(m for m in msgs if "no Livox found" in m)
+    assert silent.endswith("heard only other sensors: 3GGDJ6K00100001 at 127.0.0.1"), silent
+
+
+def test_silence_is_repeated_while_nothing_broadcasts(caplog):
+    caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
+    port = free_port(socket.SOCK_DGRAM)
+    with LivoxDriver(DriverConfig(discovery_port=port, bind_ip="127.0.0.1", silence_log_s=0.3)):
+        assert wait_for(lambda: sum("no Livox found" in m for m in _messages(caplog)) >= 2, 5), _messages(caplog)
+    silent = [m for m in _messages(caplog) if "no Livox found" in m]
+    assert f"UDP 127.0.0.1:{port}, any sensor; heard no broadcast at all" in silent[0], silent
