@@ -1,0 +1,59 @@
+"""Bad input to the sync service over real Zenoh: refused by name, counted in the status, and
+neither the service nor the clouds it already held are lost."""
+
+from services.sync.service import SyncSettings, main
+from shared import keys
+from shared.schemas import SyncedFrame
+from shared.service import wait_for
+from tests.shared.badinput import bad_payloads, running
+from tests.sync.test_sync_service import MS, T0, cloud, image
+
+YEAR_NS = 365 * 86_400 * 10**9
+
+
+def test_malformed_images_and_clouds_are_named_in_the_status_and_held_clouds_survive():
+    st = SyncSettings(robot="rb", cam="c0", lidar="l0", mode="window", window_ms=20)
+    k_img, k_cloud = keys.image("rb", "c0"), keys.cloud("rb", "l0")
+    with running("sync", st, main) as h:
+        out: list[SyncedFrame] = []
+        h.sender.subscribe(keys.frame("rb", "c0"), SyncedFrame, out.append, mode="fifo")
+        h.put(k_cloud, cloud(0, seq=7))  # held: the image sent last is matched against it
+        h.wait_counter("window.clouds", 1)
+        for key, name, good, other in ((k_img, "image", image(60, seq=1), cloud(0)),
+                                       (k_cloud, "cloud", cloud(100, seq=8), image(60))):
+            for n, (what, (payload, enc, reason)) in enumerate(bad_payloads(good, other).items(), start=1):
+                h.send(key, payload, enc)
+                status = h.wait_counter(f"{name}.malformed", n)
+                last = status.info["last_errors"][f"{name}.malformed"]
+                assert last.startswith(f"{key}: ") and reason in last, (what, last)
+        c = h.status().counters
+        assert c["image.malformed"] == 6 and c["cloud.malformed"] == 7 and not c.get("cloud.handler_errors")
+        h.put(k_img, image(60, seq=1))
+        assert wait_for(lambda: out, 5.0)
+        # the image's window [40, 80) ms was cut from the cloud held before all that
+        assert out[0].image.header.seq == 1 and len(out[0].cloud) == 40
+        assert set(out[0].cloud.xyz[:, 0]) == {7.0}
+
+
+def test_a_cloud_stamped_years_ahead_does_not_stop_window_mode():
+    """Within int64, so it decodes: the clouds after it are refused as older until three in a row
+    restart the buffer (before the fix every later cloud was refused, for good)."""
+    st = SyncSettings(robot="rb", cam="c0", lidar="l0", mode="window", window_ms=20)
+    k_img, k_cloud = keys.image("rb", "c0"), keys.cloud("rb", "l0")
+    future = cloud(0, seq=99)
+    future.header.stamp_ns = T0 + 10 * YEAR_NS
+    future.frame_start_ns = future.frame_end_ns = None
+    with running("sync", st, main) as h:
+        out: list[SyncedFrame] = []
+        h.sender.subscribe(keys.frame("rb", "c0"), SyncedFrame, out.append, mode="fifo")
+        h.put(k_cloud, future)
+        for k in range(4):
+            h.put(k_cloud, cloud(k * 100, seq=k))
+        status = h.wait_counter("window.restarts", 1)
+        assert status.counters["rejected.cloud"] == 2
+        last = status.info["last_errors"]["rejected.cloud"]
+        assert last.startswith(f"{k_cloud}: cloud seq=1") and "older than the newest held cloud" in last
+        h.put(k_img, image(250, seq=5))
+        assert wait_for(lambda: out, 5.0), h.status().counters
+        assert out[0].image.header.seq == 5 and set(out[0].cloud.xyz[:, 0]) == {2.0}
+        assert out[0].cloud.header.stamp_ns == T0 + 230 * MS
