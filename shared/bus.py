@@ -211,6 +211,19 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
             conf = zenoh_config(settings)  # a Config is consumed by open
 
 
+def connect_endpoints(settings: BusSettings) -> list[str]:
+    """The endpoints a session from ``settings`` is meant to reach: CABBAGE_ZENOH_CONNECT, or the
+    ``connect/endpoints`` of the config file that replaces it (empty where it cannot be read)."""
+    if not settings.zenoh_config:
+        return list(settings.zenoh_connect)
+    import zenoh
+
+    try:
+        return list(json.loads(zenoh.Config.from_file(settings.zenoh_config).get_json("connect/endpoints")) or [])
+    except (zenoh.ZError, ValueError):  # the session opened from this file; a key it lacks means none
+        return []
+
+
 class Publisher(Generic[M]):
     """Encodes messages of one schema and puts them on one key."""
 
@@ -246,10 +259,22 @@ class ZenohBus:
         self._owns = owns_session
         self._closables: list[Any] = []
         self._lock = threading.Lock()
+        self.connect_endpoints: list[str] = []  # what the session was told to reach (see links())
+        self.connect_source = ""  # the setting they came from, for messages
 
     @classmethod
     def open(cls, settings: BusSettings, stats: Stats | None = None, stop: threading.Event | None = None) -> ZenohBus:
-        return cls(open_session(settings, stop), stats)
+        bus = cls(open_session(settings, stop), stats)
+        bus.connect_endpoints = connect_endpoints(settings)
+        bus.connect_source = (f"CABBAGE_ZENOH_CONFIG {settings.zenoh_config}" if settings.zenoh_config
+                              else "CABBAGE_ZENOH_CONNECT")
+        return bus
+
+    def links(self) -> int:
+        """Routers and peers the session is connected to now. A peer whose connect endpoints answer
+        nothing opens all the same and retries in the background: without this it looks idle."""
+        info = self.session.info
+        return len(list(info.routers_zid())) + len(list(info.peers_zid()))
 
     def _keep(self, obj: Any) -> Any:
         with self._lock:
@@ -309,7 +334,7 @@ class ZenohBus:
             try:
                 out.append((key, decode(reply.ok.payload.to_bytes(), key, str(reply.ok.encoding), schema)))
             except DecodeError as exc:
-                self.stats.inc("query.malformed")
+                self.stats.fault("query.malformed", f"reply from {exc.key}: {exc.reason}")
                 log.warning("bad reply from %s: %s", exc.key, exc.reason)
         return out
 

@@ -189,6 +189,7 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
         def rate_log() -> None:
             while not svc.wait(settings.status_period_s):
                 svc.log.info(svc.rate_line())
+                _warn_if_unlinked(svc, bus)
 
         svc.thread(rate_log, "rate-log")
         svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())
@@ -208,6 +209,21 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
         else:
             svc.log.info("%s/%s stopped", name, settings.instance)
     return EXIT_WORKER_DIED if died else 0
+
+
+def _warn_if_unlinked(svc: Service, bus: Any) -> None:
+    """With connect endpoints and no router or peer linked (the router is not up, the address or
+    port is wrong), say so every rate line: the service would otherwise just look idle."""
+    endpoints = getattr(bus, "connect_endpoints", None)
+    if not endpoints or svc.stats.uptime() < 2.0:  # a session needs a moment to link at start
+        return
+    try:
+        if bus.links() > 0:
+            return
+    except Exception:  # noqa: BLE001 - a diagnostic must never end the rate-log worker (and the service)
+        return
+    svc.log.warning("connected to nothing: no router or peer answers at %s (%s); Zenoh keeps trying",
+                    ", ".join(endpoints), bus.connect_source)
 
 
 def setup_logging(level: str = "INFO") -> None:
