@@ -38,7 +38,8 @@ class CameraSettings(ServiceSettings):
     """Settings of ``python -m services.camera`` (environment ``CABBAGE_<FIELD>``)."""
 
     cam: str = Field("cam0", description="camera name, part of the image key")
-    source: str = Field("sim://field", description="frame source URL (device index, rtsp://, gst:, file, folder, sim://)")
+    source: str = Field("sim://field", description="frame source URL (device index or /dev path such as "
+                        "/dev/v4l/by-id/..., rtsp://, gst:, file, folder, sim://)")
     frame_id: str = Field("camera", description="header.frame_id of published images")
     encoding: Literal["jpeg", "bgr8"] = Field("jpeg", description="jpeg or raw bgr8")
     jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality")

@@ -113,6 +113,19 @@ class Pacer:
 
 
 # ------------------------------------------------------------------------------------- sources
+def _device_hint(target: Any) -> str:
+    """Why a V4L2 device may not open, where the file system can tell: the node is absent (not
+    plugged in, another index, not passed into the container) or not ours to open."""
+    path = Path(f"/dev/video{target}") if isinstance(target, int) else Path(str(target))
+    if not str(path).startswith("/dev/"):
+        return ""
+    if not path.exists():
+        return f": {path} does not exist (unplugged, another index, or not passed into the container)"
+    if not os.access(path, os.R_OK | os.W_OK):
+        return f": no permission to open {path} (the video group)"
+    return f": {path} is there but does not capture (in use by another process?)"
+
+
 class OpenCVSource:
     """Any ``cv2.VideoCapture`` target: device index, stream URL, GStreamer pipeline, video file.
 
@@ -130,7 +143,7 @@ class OpenCVSource:
         self._cap = cv2.VideoCapture(target, api) if api is not None else cv2.VideoCapture(target)
         if not self._cap.isOpened():
             self._cap.release()
-            raise SourceOpenError(url, "OpenCV could not open it")
+            raise SourceOpenError(url, "OpenCV could not open it" + (_device_hint(target) if live else ""))
         if width:
             self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
         if height:
@@ -346,7 +359,7 @@ def source_kind(url: str) -> str:
         return "stream"
     if scheme == "gst" or " ! " in url:
         return "gst"
-    if scheme == "device" or url.isdigit() or url.startswith("/dev/video"):
+    if scheme == "device" or url.isdigit() or url.startswith("/dev/"):  # /dev/v4l/by-id/...: a stable name
         return "device"
     path, _ = _local_path(url, scheme)
     if scheme == "folder" or (scheme == "" and path.is_dir()):

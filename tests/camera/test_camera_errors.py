@@ -1,10 +1,12 @@
-"""The camera process refuses a source that cannot work with one line naming it, not a traceback."""
+"""The camera refuses a source that cannot work with one line naming it, not a traceback, and says why a
+device does not open where the file system can tell."""
 
 import subprocess
 import sys
 
 import pytest
 
+from services.camera.sources import SourceOpenError, open_source, source_kind
 from shared.testing import REPO, peer_env
 
 
@@ -20,3 +22,11 @@ def test_unusable_source_is_one_line_exit_2(tmp_path, source, needle):
     assert "Traceback" not in proc.stderr, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("camera: camera source ") and needle in last and "CABBAGE_SOURCE" in last, proc.stderr
+
+
+def test_a_device_that_does_not_open_says_whether_its_node_exists():
+    assert source_kind("/dev/v4l/by-id/usb-Cam_0001-video-index0") == "device"  # udev's stable names
+    with pytest.raises(SourceOpenError, match=r"could not open it: /dev/video97 does not exist"):
+        open_source("97")
+    with pytest.raises(SourceOpenError, match=r"/dev/v4l/by-id/usb-none-video-index0 does not exist"):
+        open_source("/dev/v4l/by-id/usb-none-video-index0")
