@@ -133,7 +133,10 @@ def main(svc: Service) -> None:
     try:
         fuser = fuser_from(st)
     except CalibrationError as exc:
-        raise SystemExit(f"fusion: bad calibration: {exc}") from exc
+        var = {str(st.camera_info): "CABBAGE_CAMERA_INFO", str(st.extrinsic): "CABBAGE_EXTRINSIC"}.get(exc.source)
+        made_by = "cabbage calib intrinsics" if var == "CABBAGE_CAMERA_INFO" else "cabbage calib extrinsics"
+        where = f" ({var}; {made_by} makes it, docs/calib/README.md)" if var else ""
+        raise SystemExit(f"fusion: bad calibration: {exc}{where}") from exc
     cam = fuser.camera
     poses = None
     if st.odometry:

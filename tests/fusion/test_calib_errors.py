@@ -1,0 +1,34 @@
+"""The fusion process refuses missing or unusable calibration in one line naming the file, its setting
+and the command that makes it (a real process, as compose and ``cabbage up`` start it)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from shared.testing import REPO, peer_env
+
+SIM = REPO / "deploy/calib/sim"
+
+
+def _fusion(tmp_path, camera_info, extrinsic):
+    env = peer_env(CABBAGE_ROBOT="calerr", CABBAGE_CAMERA_INFO=str(camera_info).format(tmp=tmp_path),
+                   CABBAGE_EXTRINSIC=str(extrinsic).format(tmp=tmp_path))
+    return subprocess.run([sys.executable, "-m", "services.fusion"], check=False, cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("camera_info, extrinsic, needle", [
+    ("{tmp}/camera_info.yaml", SIM / "extrinsic.yaml",
+     "camera_info.yaml: cannot read: No such file or directory (CABBAGE_CAMERA_INFO; cabbage calib intrinsics"),
+    (SIM / "camera_info.yaml", "{tmp}/extrinsic.yaml",
+     "extrinsic.yaml: cannot read: No such file or directory (CABBAGE_EXTRINSIC; cabbage calib extrinsics"),
+    (SIM / "extrinsic.yaml", SIM / "camera_info.yaml",  # the two swapped
+     "extrinsic.yaml: missing key 'image_width' (CABBAGE_CAMERA_INFO;"),
+])
+def test_bad_calibration_is_one_line_naming_its_setting(tmp_path, camera_info, extrinsic, needle):
+    proc = _fusion(tmp_path, camera_info, extrinsic)
+    assert proc.returncode != 0, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("fusion: bad calibration: ") and needle in last, proc.stderr
