@@ -128,7 +128,7 @@ def main(svc: Service) -> None:
 
     def lvx_broke_off(exc: LvxFormatError) -> None:
         # bad input, not a fault of the service: what was readable is replayed, the end is normal
-        svc.stats.inc("lvx_format_errors")
+        svc.stats.fault("lvx_format_errors", f".lvx file {exc.path}: stops at byte {exc.offset}: {exc.reason}")
         svc.log.warning("replay of %s stops at byte %d: %s%s", exc.path, exc.offset, exc.reason,
                         " (looping over what was read)" if s.lvx_loop else "")
 

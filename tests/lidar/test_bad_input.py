@@ -15,6 +15,7 @@ from shared import keys
 from shared.schemas import PointCloud
 from shared.service import wait_for
 from shared.testing import free_port
+from tests.lidar.test_service import write_lvx
 from tests.shared.badinput import running
 
 
@@ -95,3 +96,17 @@ def test_bad_datagrams_on_every_port_are_counted_by_reason_and_port_and_the_stre
         assert after.counters.get("packets_lost", 0) == 0 and after.counters.get("pipeline.packets_lost", 0) == 0
         seqs = [c.header.seq for c in clouds]
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # not one frame skipped
+
+
+def test_an_lvx_file_cut_short_is_named_in_the_status_and_what_was_read_is_replayed(tmp_path):
+    full, cut = tmp_path / "full.lvx", tmp_path / "cut.lvx"
+    write_lvx(full, n=500)
+    cut.write_bytes(full.read_bytes()[:-5000])  # the recorder killed mid-write
+    st = LidarSettings(robot="rl", lidar="mid40", source="lvx", lvx_path=str(cut), lvx_realtime=False,
+                       clock_publish_s=0.1)
+    with running("lidar", st, main) as h:
+        h.wait_counter("frames", 5, timeout=10)
+        last = h.wait_counter("lvx_format_errors", 1).info["last_errors"]["lvx_format_errors"]
+        assert last.startswith(f".lvx file {cut}: stops at byte ") and "file ends at byte" in last, last
+        status = h.status()
+        assert status.info["pipeline"]["packets"] > 450 and not status.info["pipeline"].get("bad_packet.truncated")
