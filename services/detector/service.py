@@ -125,11 +125,17 @@ def load_model(st: DetectorSettings):
     path = weights_path(st)
     want = ".onnx" if st.backend == "onnx" else ".pt"
     if not path.is_file():
-        hint = " (the shipped weights are missing: train and export them, see services/detector/weights/README.md)" \
-            if not st.weights else ""
+        if not st.weights:
+            hint = " (the shipped weights are missing: train and export them, see services/detector/weights/README.md)"
+        else:  # compose mounts runs/ at /app/runs, the containers' working directory
+            hint = (f" (CABBAGE_WEIGHTS; a relative path is from the working directory, {Path.cwd()})"
+                    if not path.is_absolute() else " (CABBAGE_WEIGHTS)")
         raise ModelLoadError(path, f"no such file{hint}")
     if path.suffix != want:
-        raise ModelLoadError(path, f"backend {st.backend} needs a {want} file, not {path.suffix or 'no suffix'}")
+        fix = (f"export it with `cabbage export --weights {path}`, or set CABBAGE_BACKEND=torch"
+               if want == ".onnx" else "set CABBAGE_BACKEND=onnx")
+        raise ModelLoadError(path, f"backend {st.backend} needs a {want} file, not "
+                                   f"{path.suffix or 'no suffix'} ({fix})")
     if st.imgsz % 32:  # 0 (the model's own) passes
         raise ModelLoadError(path, f"imgsz {st.imgsz} is not a multiple of 32")
     try:
