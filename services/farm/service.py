@@ -153,17 +153,17 @@ class Farm:
         try:
             msg = decode(raw.payload, raw.key, raw.encoding, Objects)
         except DecodeError as exc:
-            self.stats.inc("malformed")
+            self.stats.fault("malformed", f"{exc.key}: {exc.reason}")
             log.warning("dropped malformed payload on %s: %s", exc.key, exc.reason)
             return
         try:
             n = self.store.add(raw.key, msg, raw.recv_ns)
         except StoreError as exc:
-            self.stats.inc("bad_key")
+            self.stats.fault("bad_key", f"{exc.key}: {exc.reason}")
             log.warning("dropped message on %s: %s", exc.key, exc.reason)
             return
         except sqlite3.Error as exc:  # disk full, file removed, locked too long: count it, keep receiving
-            self.stats.inc("db_errors")
+            self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
             log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
             return
         self.stats.inc("frames")
@@ -312,6 +312,8 @@ def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm",
         parts.append("classes: " + ", ".join(f"{k} {v}" for k, v in classes.items()))
     if unreachable:
         parts.append("not reached yet: " + ", ".join(unreachable))
+    for k, why in sorted(stats.reasons().items()):  # what the latest refused message of each kind was
+        parts.append(f"last {k}: {why}")
     t.caption = "; ".join(parts) or "nothing received yet"
     return t
 
