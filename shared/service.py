@@ -34,7 +34,7 @@ from pydantic import ValidationError
 from shared import keys
 from shared.bus import BusError, ZenohBus
 from shared.schemas import Message, Status
-from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load
+from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
 from shared.stats import Stats
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -257,6 +257,8 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
         return 2
     setup_logging(settings.log_level)
+    for line in near_miss_env(settings_cls):
+        logging.getLogger(f"cabbage.{name}").warning("%s", line)
     stop = threading.Event()
 
     def on_signal(signum, _frame) -> None:

@@ -148,6 +148,35 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
                 os.environ["CABBAGE_CONFIG"] = old
 
 
+# CABBAGE_* variables that are not settings of a service: the file of settings, and what compose
+# (docker-compose.yml) and deploy/ read for themselves
+_NOT_SETTINGS = {"CABBAGE_CONFIG", "CABBAGE_CALIB", "CABBAGE_IMAGE", "CABBAGE_SIM_SCENE", "CABBAGE_MID40_PORT",
+                 "CABBAGE_ROUTER_LISTEN", "CABBAGE_CAMERA_DEVICE"}
+
+
+def near_miss_env(cls: type[BaseSettings], environ: dict[str, str] | None = None) -> list[str]:
+    """``CABBAGE_*`` variables that are no setting of ``cls`` but close to one of its names: a typo in
+    an env file (CABBAGE_RAY_RADIUS for CABBAGE_RAY_RADIUS_DEG) that would leave the default in
+    force without a word. One message each. Other unknown variables pass silently, since one env
+    file serves several services."""
+    prefix = cls.model_config.get("env_prefix", "").upper()
+    environ = os.environ if environ is None else environ
+    fields = list(cls.model_fields)
+    out = []
+    for var in sorted(environ):
+        name = var.upper()
+        if not prefix or not name.startswith(prefix) or name in _NOT_SETTINGS:
+            continue
+        key = name[len(prefix):].lower()
+        if key in cls.model_fields:
+            continue
+        near = difflib.get_close_matches(key, fields, n=1, cutoff=0.8)
+        if near:
+            out.append(f"{var} is no setting of this service and is left unused: did you mean "
+                       f"{prefix}{near[0].upper()}? (ignore this if it is meant for another service)")
+    return out
+
+
 def _hint(cls: type[BaseSettings], key: str) -> str:
     prefix = cls.model_config.get("env_prefix", "")
     field = str(key)[len(prefix):].lower() if prefix and str(key).upper().startswith(prefix) else None
