@@ -226,11 +226,14 @@ def _choices(annotation: Any) -> tuple | None:
     return None
 
 
-def describe(cls: type[BaseSettings]) -> str:
+def describe(cls: type[BaseSettings], exclude: tuple[str, ...] = ()) -> str:
     """One line per setting: environment variable, description, its choices where it has a fixed set,
-    and its default, or that it is required (for ``--help``)."""
+    and its default, or that it is required (for ``--help``). ``exclude``: fields the program does
+    not read, left out so that nobody sets them to no effect."""
     lines = []
     for name, f in cls.model_fields.items():
+        if name in exclude:
+            continue
         choices = _choices(f.annotation)
         one_of = f" (one of: {', '.join(str(c) for c in choices)})" if choices else ""
         if f.is_required():

@@ -10,8 +10,11 @@ import argparse
 import os
 import sys
 import tempfile
+import textwrap
 
 DESCRIPTION = "The robot's Zenoh router (router mode, from a JSON5 file)."
+# bus settings the router does not read: its session is opened from the checked JSON5 file
+IGNORED = ("zenoh_mode", "zenoh_connect", "zenoh_config", "zenoh_multicast", "zenoh_shm", "zenoh_open_timeout_s")
 
 
 class _HelpWithSettings(argparse.Action):
@@ -26,7 +29,12 @@ class _HelpWithSettings(argparse.Action):
         from shared.settings import describe
 
         parser.formatter_class = argparse.RawDescriptionHelpFormatter
-        parser.epilog = "settings (environment variables, or keys of the --settings YAML file):\n" + describe(RouterSettings)
+        ignored = ", ".join("CABBAGE_" + f.upper() for f in IGNORED)
+        note = textwrap.fill(f"The router's mode, connect endpoints, scouting and shared memory come from its JSON5 "
+                             f"file: {ignored} do not apply to it; CABBAGE_ZENOH_LISTEN replaces the file's "
+                             "listen endpoints.", 100)
+        parser.epilog = (f"{note}\n\nsettings (environment variables, or keys of the --settings YAML file):\n"
+                         + describe(RouterSettings, exclude=IGNORED))
         parser.print_help()
         parser.exit()
 
@@ -43,7 +51,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                                     "else deploy/zenoh/router.json5); CABBAGE_ZENOH_LISTEN and "
                                     "CABBAGE_TLS_DIR override its endpoints and certificate paths")
     p.add_argument("--settings", help="YAML settings file of the runner (robot, instance, log level)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override one setting")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one setting (repeatable)")
 
 
 def _run_args(args: argparse.Namespace) -> int:
