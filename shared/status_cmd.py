@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 from shared import keys
 from shared.bus import ZenohBus
@@ -25,15 +26,29 @@ def run_status(args) -> int:
     # a bad CABBAGE_* value is a SettingsError naming the variable; a CABBAGE_CONFIG file may be a
     # service's, of which only the bus endpoints are read
     settings = load(BusSettings, file_may_hold_others=True)
+    if "CABBAGE_ZENOH_OPEN_TIMEOUT_S" not in os.environ:
+        # a service waits a minute for its router to come up; a question asked by hand should not
+        settings = settings.model_copy(update={"zenoh_open_timeout_s": max(args.timeout, 5.0)})
     with ZenohBus.open(settings) as bus:
         rows = collect(bus, args.robot, args.timeout)
+        linked = bus.links() > 0
+    endpoints = ", ".join(bus.connect_endpoints) or "none"
     if args.json:
         print(json.dumps([{"robot": r, "service": s, "instance": i,
                            "status": st.model_dump() if st else None} for r, s, i, st in rows], indent=2))
         return 0 if rows else 1
     if not rows:
-        print(f"no live service found (robot {args.robot!r}, connect {settings.zenoh_connect or 'none'}); "
-              "set CABBAGE_ZENOH_CONNECT to the robot's router or a peer")
+        if not bus.connect_endpoints and not linked:
+            print(f"no live service found (robot {args.robot!r}): no endpoint to ask; set CABBAGE_ZENOH_CONNECT to "
+                  "the robot's router (tcp/127.0.0.1:7447 on the robot) or a peer, or CABBAGE_ZENOH_CONFIG to a "
+                  "Zenoh config file")
+        elif linked:
+            print(f"no live service found (robot {args.robot!r}): the router or peer at {endpoints} answered, "
+                  "but no service of that robot is up behind it")
+        else:
+            print(f"no live service found (robot {args.robot!r}): nothing answers at {endpoints} "
+                  f"({bus.connect_source or 'CABBAGE_ZENOH_CONNECT'}); point CABBAGE_ZENOH_CONNECT at the "
+                  "robot's router (tcp/127.0.0.1:7447 on the robot) or a peer")
         return 1
     from rich.console import Console
     from rich.table import Table
