@@ -89,7 +89,7 @@ class BusSettings(BaseSettings):
     def _endpoints(cls, v: list[str]) -> list[str]:
         # checked here so that a missing protocol is named by its variable; Zenoh's own refusal is
         # a Rust error dump that names neither the setting nor the fix
-        bad = [e for e in v if not _ENDPOINT.match(e)]
+        bad = [e for e in v if not is_endpoint(e)]
         if bad:
             raise ValueError(f"{', '.join(map(repr, bad))}: not a Zenoh endpoint "
                              "(<protocol>/<address>, e.g. tcp/127.0.0.1:7447 or tls/robot1.local:7448)")
@@ -175,6 +175,11 @@ def near_miss_env(cls: type[BaseSettings], environ: dict[str, str] | None = None
             out.append(f"{var} is no setting of this service and is left unused: did you mean "
                        f"{prefix}{near[0].upper()}? (ignore this if it is meant for another service)")
     return out
+
+
+def is_endpoint(text: str) -> bool:
+    """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447)."""
+    return bool(_ENDPOINT.match(str(text)))
 
 
 def _hint(cls: type[BaseSettings], key: str) -> str:

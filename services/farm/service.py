@@ -30,6 +30,7 @@ from shared import keys
 from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
 from shared.schemas import Objects
+from shared.settings import is_endpoint
 from shared.stats import Stats
 
 log = logging.getLogger("cabbage.farm")
@@ -85,6 +86,10 @@ def zenoh_config(opts: FarmOptions):
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("listen/endpoints", "[]")
+    bad = [e for e in opts.connect if not is_endpoint(e)]
+    if bad:
+        raise FarmConfigError(f"--connect {', '.join(bad)}: not a Zenoh endpoint (<protocol>/<address>, "
+                              "e.g. tls/robot1.local:7448)")
     try:
         conf.insert_json5("mode", '"client"')
         if opts.connect:
@@ -111,6 +116,10 @@ def zenoh_config(opts: FarmOptions):
                            ("connect_private_key", "--key")):
             if not have.get(need):
                 raise FarmConfigError(f"a tls/ endpoint needs the farm's {flag} (transport/link/tls/{need})")
+            if not Path(have[need]).is_file():  # a file's relative path is the working directory's
+                raise FarmConfigError(f"--config {opts.config}: transport/link/tls/{need} {have[need]}: no such "
+                                      f"file (seen from {Path.cwd()}; the robot's certificates go there: deploy/README.md, "
+                                      f"Certificates; or give {flag})")
     return conf
 
 

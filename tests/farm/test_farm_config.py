@@ -38,7 +38,7 @@ def test_command_line_overrides_the_deployed_farm_file(identity):
     ({"connect": ["tls/h:7448"], "ca": "ID/ca.pem"}, "needs the farm's --cert"),
     ({"connect": ["tls/h:7448"], "ca": "ID/ca.pem", "cert": "ID/farm.pem"}, "needs the farm's --key"),
     ({"connect": ["tls/h:7448"], "ca": "ID/nope.pem"}, "--ca ID/nope.pem: no such file"),
-    ({"connect": ["robot1:7448"]}, "--connect ['robot1:7448']: not usable endpoints"),
+    ({"connect": ["robot1:7448"]}, "--connect robot1:7448: not a Zenoh endpoint"),
     ({}, "no endpoint to connect to"),
     ({"config": "ID/missing.json5"}, "--config ID/missing.json5: no such file"),
 ])
