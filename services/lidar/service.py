@@ -7,13 +7,14 @@ Publishes ``PointCloud`` frames on ``keys.cloud(robot, lidar)`` and the clock es
 
 from __future__ import annotations
 
+import ipaddress
 import itertools
 import threading
 import time
 from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from shared import keys
 from shared.bus import BoundedQueue
@@ -26,7 +27,7 @@ from .driver import DriverConfig, LiveSource
 from .frames import Frame
 from .lvx import LvxFormatError, LvxSource
 from .pipeline import LidarPipeline
-from .protocol import DISCOVERY_PORT
+from .protocol import BROADCAST_CODE_LEN, DISCOVERY_PORT
 
 
 class LidarSettings(ServiceSettings):
@@ -41,12 +42,12 @@ class LidarSettings(ServiceSettings):
     exit_at_end: bool = Field(False, description="stop the service when an .lvx replay ends")
     broadcast_code: str | None = Field(None, description="connect only to the sensor with this broadcast code")
     device_ip: str | None = Field(None, description="skip discovery: handshake with this sensor address")
-    device_cmd_port: int = Field(65000, description="the sensor's command port (with device_ip)")
-    discovery_port: int = Field(DISCOVERY_PORT, description="UDP port the sensors broadcast to")
+    device_cmd_port: int = Field(65000, ge=1, le=65535, description="the sensor's command port (with device_ip)")
+    discovery_port: int = Field(DISCOVERY_PORT, ge=1, le=65535, description="UDP port the sensors broadcast to")
     bind_ip: str = Field("0.0.0.0", description="host address to bind the UDP sockets to")
     host_ip: str | None = Field(None, description="host address given to the sensor (default: route to it)")
-    host_cmd_port: int = Field(0, description="host command port (0: any free port)")
-    host_data_port: int = Field(0, description="host data port (0: any free port)")
+    host_cmd_port: int = Field(0, ge=0, le=65535, description="host command port (0: any free port)")
+    host_data_port: int = Field(0, ge=0, le=65535, description="host data port (0: any free port)")
     spherical: bool = Field(False, description="ask the sensor for spherical points (data type 1)")
     utc_sync: bool = Field(False, description="set the sensor clock to host UTC (GPS-type stamps, verified)")
     heartbeat_s: float = Field(0.8, gt=0, description="heartbeat period")
@@ -54,6 +55,30 @@ class LidarSettings(ServiceSettings):
     frame_period_ms: float = Field(100.0, gt=0, description="frame length on host time")
     clock_publish_s: float = Field(1.0, gt=0, description="period of the ClockState messages")
     publish_queue: int = Field(8, ge=1, description="frames buffered between assembly and publishing")
+
+    @field_validator("broadcast_code", mode="before")
+    @classmethod
+    def _code(cls, v: Any) -> Any:
+        # pasted from the sensor's label: surrounding blanks would make it match no sensor
+        if isinstance(v, str):
+            v = v.strip() or None
+            if v is not None and len(v) > BROADCAST_CODE_LEN - 1:
+                raise ValueError(f"{len(v)} characters: a Livox broadcast code has at most "
+                                 f"{BROADCAST_CODE_LEN - 1}, so it would match no sensor")
+        return v
+
+    @field_validator("device_ip", "bind_ip", "host_ip")
+    @classmethod
+    def _ipv4(cls, v: str | None) -> str | None:
+        # Livox SDK 1 carries addresses as four bytes; a host name failed later, inside the driver's
+        # control thread, which then died and left the service idle for good
+        if v is not None:
+            try:
+                ipaddress.IPv4Address(v)
+            except ValueError:
+                raise ValueError("not an IPv4 address (the Livox SDK 1 protocol knows no host names "
+                                 "or IPv6)") from None
+        return v
 
 
 def frame_to_cloud(frame: Frame, frame_id: str, seq: int, period_ns: int) -> PointCloud:
