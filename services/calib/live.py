@@ -24,6 +24,23 @@ from shared.schemas import Image, ImageDecodeError, PointCloud, SyncedFrame
 log = logging.getLogger("cabbage.calib")
 
 
+NO_DATA_NOTE_S = 10.0  # while a live collection has received nothing, say so this often
+
+
+def why_nothing(bus) -> str:
+    """What to check when a key stays silent: the link itself, or whether anyone publishes on it."""
+    endpoints = getattr(bus, "connect_endpoints", None)
+    try:
+        unlinked = bool(endpoints) and bus.links() == 0
+    except Exception:  # noqa: BLE001 - a hint must not hide the error it explains
+        unlinked = False
+    if unlinked:
+        return f"nothing answers at {', '.join(endpoints)} ({bus.connect_source})"
+    if endpoints is not None and not endpoints:
+        return "no endpoint to listen through: set CABBAGE_ZENOH_CONNECT to the robot's router or a peer"
+    return "is the service that publishes it running, with this robot and camera/LiDAR name? (cabbage status)"
+
+
 @dataclass
 class ViewCollection:
     """What :func:`collect_views` saw: the kept views and counts of the rest by reason."""
@@ -73,9 +90,13 @@ def collect_views(bus, key: str, board: Board, *, views: int = 25, timeout_s: fl
 
     sub = bus.subscribe(key, Image, on_image, mode="latest", name="calib_image")
     try:
-        deadline = time.monotonic() + timeout_s
+        start = time.monotonic()
+        deadline, note_at = start + timeout_s, start + NO_DATA_NOTE_S
         while not done.is_set() and time.monotonic() < deadline and not (stop and stop.is_set()):
             done.wait(0.1)
+            if time.monotonic() >= note_at and not col.frames:
+                note_at += NO_DATA_NOTE_S
+                log.warning("no image on %s after %.0f s: %s", key, time.monotonic() - start, why_nothing(bus))
     finally:
         done.set()
         sub.close()
@@ -106,7 +127,7 @@ def accumulate_cloud(bus, key: str, *, seconds: float = 20.0, max_points: int = 
     try:
         wait = seconds + 10.0 if timeout_s is None else timeout_s
         if not first.wait(wait):
-            raise CalibInputError(key, f"no point cloud within {wait:.0f} s")
+            raise CalibInputError(key, f"no point cloud within {wait:g} s: {why_nothing(bus)}")
         end = time.monotonic() + seconds
         while time.monotonic() < end and not acc.full and not (stop and stop.is_set()):
             time.sleep(0.05)
@@ -128,7 +149,7 @@ def latest_message(bus, key: str, schema, *, timeout_s: float = 10.0):
     sub = bus.subscribe(key, schema, on_msg, mode="latest", name=f"calib_{schema.SCHEMA.lower()}")
     try:
         if not ev.wait(timeout_s):
-            raise CalibInputError(key, f"no {schema.SCHEMA} within {timeout_s:.0f} s")
+            raise CalibInputError(key, f"no {schema.SCHEMA} within {timeout_s:g} s: {why_nothing(bus)}")
     finally:
         sub.close()
     return got[0]
