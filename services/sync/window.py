@@ -216,6 +216,11 @@ class WindowSync:
         """Offer an image stamp (already offset-corrected); return what can be answered now."""
         if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
             raise WindowInputError("image", stamp_ns, "stamp_ns must be an int (nanoseconds)")
+        if stamp_ns < self.half_width_ns:
+            # its cut cloud would be stamped before 0 ns, which no message may carry: refused here,
+            # as it would otherwise stay pending and fail every drain after it
+            raise WindowInputError("image", stamp_ns, f"its window would start before 0 ns (W = "
+                                   f"{self.half_width_ns} ns): a camera clock that was never set?")
         self.counters["images"] += 1
         if self._clouds and stamp_ns + self.ahead_ns <= self._clouds[0].start_ns:
             # Its window ended before the oldest frame we still hold: those points are gone.

@@ -57,3 +57,24 @@ def test_a_cloud_stamped_years_ahead_does_not_stop_window_mode():
         assert wait_for(lambda: out, 5.0), h.status().counters
         assert out[0].image.header.seq == 5 and set(out[0].cloud.xyz[:, 0]) == {2.0}
         assert out[0].cloud.header.stamp_ns == T0 + 230 * MS
+
+
+def test_an_image_stamped_near_zero_is_refused_by_name_and_window_mode_goes_on():
+    """A camera whose clock was never set stamps near 1970: the window cut for it would start
+    before 0 ns. Before the fix it stayed pending and every later image and cloud failed with it."""
+    st = SyncSettings(robot="rb", cam="c0", lidar="l0", mode="window", window_ms=20)
+    k_img, k_cloud = keys.image("rb", "c0"), keys.cloud("rb", "l0")
+    early = image(0, seq=1)
+    early.header.stamp_ns = 5 * MS
+    with running("sync", st, main) as h:
+        out: list[SyncedFrame] = []
+        h.sender.subscribe(keys.frame("rb", "c0"), SyncedFrame, out.append, mode="fifo")
+        h.put(k_img, early)
+        last = h.wait_counter("rejected.image", 1).info["last_errors"]["rejected.image"]
+        assert last.startswith(f"{k_img}: image seq=1: ") and "its window would start before 0 ns" in last
+        for k in range(3):
+            h.put(k_cloud, cloud(k * 100, seq=k))
+            h.put(k_img, image(k * 100 + 50, seq=10 + k))
+        assert wait_for(lambda: len(out) == 3, 5.0), h.status().counters
+        assert [f.image.header.seq for f in out] == [10, 11, 12]
+        assert not any(k.endswith("handler_errors") for k in h.status().counters)
