@@ -195,6 +195,11 @@ class Shard:
         self._held.pop(fid, None)
         if stamp_ns > self._last_ack.get(instance, -1):
             self._last_ack[instance] = stamp_ns
+            if len(self._last_ack) > _MAX_ACKERS:
+                # names no poll has seen (anything may publish on the detections key, under any
+                # instance name) must not grow this without bound; the members' stamps stay
+                for name in [n for n in self._last_ack if n not in self.members and n != instance]:
+                    del self._last_ack[name]
 
     def begin_leave(self) -> int:
         """Start a graceful leave; returns the stamp after which this instance detects nothing."""
@@ -248,6 +253,7 @@ def _stamp(peer: str, info: dict[str, Any], name: str) -> int | None:
 
 
 _MASK = (1 << 64) - 1
+_MAX_ACKERS = 256  # instance names whose newest acknowledged frame is remembered, beyond the members
 
 
 def _weight(fid: int, name: str) -> int:

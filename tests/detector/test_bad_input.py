@@ -69,3 +69,18 @@ def test_bad_frames_acks_and_peer_replies_are_named_and_detection_goes_on(tiny_c
         assert [d.header.sync_id for d in out if d.instance == "0"] == [1, 5, 6]
         assert not status.counters.get("thread_errors") and not any(k.endswith("handler_errors")
                                                                       for k in status.counters)
+
+
+def test_acks_under_ever_new_instance_names_do_not_grow_the_shard_without_bound():
+    """Anything may publish Detections on the key, under any instance name: the shard remembers each
+    name's newest acknowledged frame (to close a crashed peer there), but not without bound."""
+    from services.detector.dispatch import Shard
+
+    s = Shard("a", join_grace_ns=0)
+    s.update_peers({"b"}, {"b": {"join_ns": 0, "leave_ns": None}})
+    s.on_ack(1, 100, "b")
+    for k in range(10_000):
+        s.on_ack(2 + k, 200 + k, f"stranger{k}")
+    assert len(s._last_ack) <= 257 and s._last_ack["b"] == 100
+    s.update_peers(set(), {})  # b's token is gone without a leave stamp: closed at its last ack
+    assert s.members["b"].leave_ns == 100 and s.counts["crashed_peers"] == 1
