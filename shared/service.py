@@ -60,6 +60,7 @@ class Service:
         self._quiet: dict[str, list[float]] = {}  # warn_every: key -> [last logged (monotonic), suppressed]
         self._quiet_lock = threading.Lock()
         self.failed_workers: dict[str, str] = {}  # worker name -> the exception that ended it
+        self._inputs: list[tuple[str, str]] = []  # (key, counter name) of the inputs checked for silence
 
     def warn_every(self, key: str, every_s: float, msg: str, *args: Any) -> None:
         """Log a warning at most once per ``every_s`` for ``key`` (a fault that repeats with every
@@ -80,8 +81,26 @@ class Service:
     def publisher(self, key: str, schema: type[M], **kw: Any):
         return self.bus.publisher(key, schema, **kw)
 
-    def subscribe(self, key: str, schema: type[M], handler: Callable[[M], Any], **kw: Any):
-        return self.bus.subscribe(key, schema, handler, **kw)
+    def subscribe(self, key: str, schema: type[M], handler: Callable[[M], Any], *, expect: bool = True, **kw: Any):
+        """Subscribe ``handler`` to ``key``. ``expect``: the service needs this input, so a key on
+        which nothing ever arrives is warned about (see :meth:`warn_silent_inputs`)."""
+        sub = self.bus.subscribe(key, schema, handler, **kw)
+        if expect:
+            self._inputs.append((key, kw.get("name") or schema.SCHEMA.lower()))
+        return sub
+
+    def warn_silent_inputs(self) -> None:
+        """Warn about each expected input that has received nothing since start, ``silent_input_s``
+        after it, then every 30 s: a robot, camera or LiDAR name that differs between two env files
+        (or a publisher that is not up) otherwise shows only as an idle service."""
+        limit = getattr(self.settings, "silent_input_s", 0.0)
+        up = self.stats.uptime()
+        if not limit or up < limit:
+            return
+        for key, name in self._inputs:
+            if self.stats.get(f"{name}.received") == 0:
+                self.warn_every(f"silent-input:{key}", 30.0, "nothing received on %s in %.0f s: is its publisher "
+                                "running, with the same robot and camera/LiDAR names? (cabbage status)", key, up)
 
     def thread(self, target: Callable[[], Any], name: str) -> threading.Thread:
         """Start a worker thread; it should return soon after ``stopping`` turns true."""
@@ -190,6 +209,7 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
             while not svc.wait(settings.status_period_s):
                 svc.log.info(svc.rate_line())
                 _warn_if_unlinked(svc, bus)
+                svc.warn_silent_inputs()
 
         svc.thread(rate_log, "rate-log")
         svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())

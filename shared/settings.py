@@ -108,6 +108,8 @@ class ServiceSettings(BusSettings):
     instance: str = Field("0", description="instance name of this process (several may run)")
     log_level: str = Field("INFO", description="logging level: " + ", ".join(LOG_LEVELS))
     status_period_s: float = Field(5.0, gt=0, description="seconds between one-line rate logs")
+    silent_input_s: float = Field(10.0, ge=0, description="an input with nothing received this many seconds "
+                                  "after start is warned about, again every 30 s (0: never)")
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -40,6 +40,10 @@ from shared.service import Service
 from shared.settings import ServiceSettings
 
 MS = 1_000_000
+# Frames are stamped on host clocks: one stamped further ahead of this host's clock is refused. As
+# the first frame it would put this instance's join stamp there (it would never detect), later its
+# leave stamp (its peers would never take over its share after it left).
+MAX_AHEAD_NS = 60_000 * MS
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = {"torch": WEIGHTS_DIR / "scew-yolov8.pt", "onnx": WEIGHTS_DIR / "scew-yolov8.onnx"}
 
@@ -211,6 +215,12 @@ def main(svc: Service, backend: Any = None) -> None:
             svc.stats.inc("frames.skipped")
 
     def arrive(fid: int, stamp_ns: int, image: Image, sync_id: int | None) -> None:
+        ahead = stamp_ns - time.time_ns()
+        if ahead > MAX_AHEAD_NS:
+            why = f"frame {fid} is stamped {ahead / 1e9:.0f} s ahead of this host's clock"
+            svc.stats.fault("frames.rejected", f"{in_key}: {why}")
+            svc.warn_every("frames.ahead", 5.0, "%s on %s: refused", why, in_key)
+            return
         with lock:
             d = shard.on_frame(fid, stamp_ns, (image, sync_id))
             mirror()
@@ -364,8 +374,9 @@ def main(svc: Service, backend: Any = None) -> None:
     else:
         in_key = keys.image(st.robot, st.cam)
         svc.subscribe(in_key, Image, on_image, mode="fifo", depth=8, name="image")
+    # other instances' detections (scale-out); silent when this one runs alone
     svc.subscribe(keys.detections(st.robot, st.cam), Detections, on_detections, mode="fifo", depth=256,
-                  name="acks")
+                  name="acks", expect=False)
     svc.thread(worker, "detector-infer")
     svc.thread(poll, "detector-peers")
 
