@@ -3,6 +3,8 @@ acknowledgements, images that do not decode or have no frame id, a frame of extr
 peer whose status reply is garbage are each named in the status; the service keeps detecting and
 keeps its place in the shard table."""
 
+import time
+
 import numpy as np
 
 from services.detector.service import DetectorSettings, main
@@ -84,3 +86,20 @@ def test_acks_under_ever_new_instance_names_do_not_grow_the_shard_without_bound(
     assert len(s._last_ack) <= 257 and s._last_ack["b"] == 100
     s.update_peers(set(), {})  # b's token is gone without a leave stamp: closed at its last ack
     assert s.members["b"].leave_ns == 100 and s.counts["crashed_peers"] == 1
+
+
+def test_a_first_frame_stamped_years_ahead_is_refused_and_the_instance_still_joins(tiny_ckpt):
+    """Before the refusal it set the join stamp ten years ahead: no frame after it was detected."""
+    st = DetectorSettings(robot="rd", cam="c0", backend="torch", weights=str(tiny_ckpt), imgsz=64, join_grace_ms=0,
+                          poll_ms=50, conf=0.0005, max_det=3)
+    k_frame = keys.frame("rd", "c0")
+    ahead = synced(1)
+    ahead.header.stamp_ns = ahead.image.header.stamp_ns = time.time_ns() + 10 * 365 * 86_400 * 10**9
+    with running("detector", st, main) as h:
+        h.put(k_frame, ahead)
+        last = h.wait_counter("frames.rejected", 1).info["last_errors"]["frames.rejected"]
+        assert last.startswith(f"{k_frame}: frame 1 is stamped 3153") and "s ahead of this host's clock" in last
+        for fid in (2, 3):
+            h.put(k_frame, synced(fid))
+        status = h.wait_counter("frames.detected", 2, timeout=20)
+        assert status.info["shard"]["join_ns"] == T0 + 2 * 100 * MS
