@@ -76,6 +76,25 @@ def _read_env_file(path: Path) -> dict[str, str]:
     return out
 
 
+def _check_names(compose: Path, services: dict[str, Any], profiles, only) -> None:
+    """A profile or ``--only`` service the file does not have is a typo: refused with the names it
+    has (a misspelt profile ran just the services without one, a misspelt service nothing)."""
+    known = sorted({p for spec in services.values() for p in ((spec or {}).get("profiles") or [])})
+    bad = [p for p in profiles if p not in known]
+    if bad:
+        raise GraphError(f"{compose}: no profile {', '.join(map(repr, bad))} (its profiles: {', '.join(known)})")
+    if only is None:
+        return
+    bad = [n for n in only if n not in services]
+    if bad:
+        raise GraphError(f"{compose}: no service {', '.join(map(repr, bad))} (its services: "
+                         f"{', '.join(services)})")
+    off = [f"{n} (profile {', '.join((services[n] or {})['profiles'])})" for n in only
+           if (services[n] or {}).get("profiles") and not set(services[n]["profiles"]) & set(profiles)]
+    if off:
+        raise GraphError(f"--only names services outside the active profiles: {', '.join(off)}; add --profile")
+
+
 def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), only: list[str] | None = None,
                env: dict[str, str] | None = None) -> list[Node]:
     """The services that ``docker compose --profile ... up`` would start, in dependency order."""
@@ -90,6 +109,7 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
     services = (doc or {}).get("services")
     if not isinstance(services, dict) or not services:
         raise GraphError(f"{compose}: no services")
+    _check_names(compose, services, profiles, only)
     nodes: dict[str, Node] = {}
     for name, spec in services.items():
         spec = spec or {}
