@@ -7,7 +7,10 @@ settings file is ``--settings``. Both end in :func:`shared.service.run_main`.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
+import re
+import socket
 import sys
 import tempfile
 import textwrap
@@ -39,6 +42,25 @@ class _HelpWithSettings(argparse.Action):
         parser.exit()
 
 
+def busy_listen_endpoints(endpoints: list[str]) -> list[str]:
+    """The tcp/ and tls/ endpoints whose address another process already listens on. Checked before
+    the session opens: Zenoh's own refusal names a temporary file and no way out."""
+    busy = []
+    for ep in endpoints:
+        m = re.match(r"^(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)$", re.split(r"[?#]", str(ep))[0])
+        if not m or m.group(2) == "0":
+            continue
+        host, port = m.group(1), int(m.group(2))
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener: TIME_WAIT is no owner
+            try:
+                s.bind((host, port))
+            except OSError as exc:  # an unresolvable or foreign address is left to Zenoh to report
+                if exc.errno == errno.EADDRINUSE:
+                    busy.append(str(ep))
+    return busy
+
+
 def _parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=DESCRIPTION, add_help=False)
     _add_args(p)
@@ -56,6 +78,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run_args(args: argparse.Namespace) -> int:
+    import json
+
     import zenoh
     from pydantic import ValidationError
 
@@ -75,6 +99,12 @@ def _run_args(args: argparse.Namespace) -> int:
     try:
         settings = load(RouterSettings, args.settings, **overrides)
         conf = load_router_config(settings.router_config, settings.zenoh_listen, settings.tls_dir)
+        eps = json.loads(conf.get_json("listen/endpoints"))
+        busy = busy_listen_endpoints(eps.get("router") or [] if isinstance(eps, dict) else eps)
+        if busy:
+            raise RouterConfigError(settings.router_config, f"cannot listen on {', '.join(busy)}: the address "
+                                    "is in use (another router or stack runs on this host: stop it, or start "
+                                    "this one with other endpoints, e.g. `cabbage up --free-ports`)")
     except (ConfigFileError, ValidationError, RouterConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
