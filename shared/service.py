@@ -22,6 +22,7 @@ import argparse
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -254,11 +255,18 @@ def setup_logging(level: str = "INFO") -> None:
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", force=True)
 
 
+def _plain(doc: str) -> str:
+    """A ``__main__`` docstring as help text: without the reST-quoted command it opens with, which
+    the usage line already shows (``python -m services.sync``: pair ... -> Pair ...)."""
+    text = re.sub(r"^``[^`]+``:\s*", "", doc.strip())
+    return text[:1].upper() + text[1:]
+
+
 def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], argv: list[str] | None = None,
              description: str = "") -> int:
     """The body of a service's ``__main__``: parse ``--config``, load settings, handle signals, serve."""
     parser = argparse.ArgumentParser(
-        prog=f"python -m services.{name}", description=description,
+        prog=f"python -m services.{name}", description=_plain(description),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="settings (environment variables, or keys of the --config YAML file):\n" + describe(settings_cls))
     parser.add_argument("--config", help="YAML settings file (also CABBAGE_CONFIG)")
