@@ -233,6 +233,13 @@ def _choices(annotation: Any) -> tuple | None:
     return None
 
 
+def _bounds(metadata: list[Any]) -> str:
+    """The limits a setting's value must keep (``; 1 <= x <= 100``), from its pydantic constraints."""
+    ops = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}
+    parts = [f"{ops[k]} {getattr(m, k)}" for m in metadata for k in ops if getattr(m, k, None) is not None]
+    return f"; {', '.join(parts)}" if parts else ""
+
+
 def describe(cls: type[BaseSettings], exclude: tuple[str, ...] = ()) -> str:
     """One line per setting: environment variable, description, its choices where it has a fixed set,
     and its default, or that it is required (for ``--help``). ``exclude``: fields the program does
@@ -243,10 +250,11 @@ def describe(cls: type[BaseSettings], exclude: tuple[str, ...] = ()) -> str:
             continue
         choices = _choices(f.annotation)
         one_of = f" (one of: {', '.join(str(c) for c in choices)})" if choices else ""
+        bounds = _bounds(f.metadata)
         if f.is_required():
-            tail = "[required]"
+            tail = f"[required{bounds}]"
         else:
             default = f.default_factory() if f.default_factory is not None else f.default
-            tail = f"[default: {default!r}]"
+            tail = f"[default: {default!r}{bounds}]"
         lines.append(f"  CABBAGE_{name.upper():<28} {name}: {f.description or ''}{one_of} {tail}")
     return "\n".join(lines)

@@ -1,8 +1,9 @@
 """Settings mistakes a newcomer makes on the first day, refused in their own terms."""
 
 import pytest
+from pydantic import Field
 
-from shared.settings import ServiceSettings, SettingsError, load
+from shared.settings import ServiceSettings, SettingsError, describe, load
 
 
 @pytest.mark.parametrize("var, value, bad", [
@@ -31,3 +32,14 @@ def test_an_env_file_line_pasted_into_a_settings_file_is_told_the_field_name(tmp
     with pytest.raises(SettingsError, match=r"unknown setting 'CABBAGE_ROBOT' in .*sync.yaml "
                                             r"\(a settings file takes the field name: robot\)"):
         load(ServiceSettings, str(cfg))
+
+
+def test_help_says_the_limits_a_value_must_keep():
+    class _Cam(ServiceSettings):
+        jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality")
+        fps: float | None = Field(None, gt=0, description="pace")
+
+    lines = {ln.split()[0]: ln for ln in describe(_Cam).splitlines()}
+    assert lines["CABBAGE_JPEG_QUALITY"].endswith("JPEG quality [default: 90; >= 1, <= 100]")
+    assert lines["CABBAGE_FPS"].endswith("pace [default: None; > 0]")
+    assert lines["CABBAGE_ROBOT"].endswith("[default: 'robot1']")  # no limits, nothing added
