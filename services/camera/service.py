@@ -39,7 +39,8 @@ class CameraSettings(ServiceSettings):
 
     cam: str = Field("cam0", description="camera name, part of the image key")
     source: str = Field("sim://field", description="frame source URL (device index or /dev path such as "
-                        "/dev/v4l/by-id/..., rtsp://, gst:, file, folder, sim://)")
+                        "/dev/v4l/by-id/..., a size with device:0?width=1624&height=1240, rtsp://, gst:, file, "
+                        "folder, sim://)")
     frame_id: str = Field("camera", description="header.frame_id of published images")
     encoding: Literal["jpeg", "bgr8"] = Field("jpeg", description="jpeg or raw bgr8")
     jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality")

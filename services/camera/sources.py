@@ -3,7 +3,8 @@
 ``open_source(url)`` picks the source from the URL:
 
 ====================================  ==============================================================
-``0``, ``device:0``, ``/dev/video0``  OpenCV capture device (V4L2 / whatever OpenCV finds)
+``0``, ``device:0``, ``/dev/video0``  OpenCV capture device (V4L2 / whatever OpenCV finds); a size
+                                      with ``device:0?width=1624&height=1240`` (else the driver's)
 ``rtsp://...``, ``http(s)://...``     network stream through OpenCV (FFmpeg backend)
 ``gst:<pipeline>`` or ``... ! ...``   GStreamer pipeline (needs OpenCV built with GStreamer)
 ``file:<path>`` or ``<path>.mp4``     video file, paced at its own frame rate (``?fps=`` overrides)
@@ -148,6 +149,14 @@ class OpenCVSource:
             self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
         if height:
             self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        size = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if live:
+            log.info("camera source %r opened, %dx%d", url, *size)
+        if (width and size[0] != width) or (height and size[1] != height):
+            # a driver that cannot give the size keeps its own without a word; the intrinsics must be
+            # calibrated at the size that is delivered (fusion refuses detections of another size)
+            log.warning("camera source %r: asked for %sx%s, it delivers %dx%d", url, width or "any",
+                        height or "any", *size)
         self.fps = fps or self._cap.get(cv2.CAP_PROP_FPS) or 0.0
         self._pacer = Pacer(self.fps) if (not live and self.fps > 0) else None
         self._index = 0

@@ -4,9 +4,11 @@ device does not open where the file system can tell."""
 import subprocess
 import sys
 
+import cv2
+import numpy as np
 import pytest
 
-from services.camera.sources import SourceOpenError, open_source, source_kind
+from services.camera.sources import OpenCVSource, SourceOpenError, open_source, source_kind
 from shared.testing import REPO, peer_env
 
 
@@ -30,3 +32,16 @@ def test_a_device_that_does_not_open_says_whether_its_node_exists():
         open_source("97")
     with pytest.raises(SourceOpenError, match=r"/dev/v4l/by-id/usb-none-video-index0 does not exist"):
         open_source("/dev/v4l/by-id/usb-none-video-index0")
+
+
+def test_a_size_the_source_does_not_deliver_is_warned_about(tmp_path, caplog):
+    path = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
+    for _ in range(3):
+        vw.write(np.zeros((120, 160, 3), np.uint8))
+    vw.release()
+    caplog.set_level("INFO", logger="cabbage.camera.sources")
+    OpenCVSource("clip", str(path), live=False, width=1624, height=1240).close()
+    OpenCVSource("clip", str(path), live=False, width=160).close()
+    msgs = [r.getMessage() for r in caplog.records]
+    assert msgs == ["camera source 'clip': asked for 1624x1240, it delivers 160x120"], msgs
