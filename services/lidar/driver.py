@@ -74,6 +74,7 @@ class LivoxDriver:
         self._connected_at = 0.0
         self._backoff = self.cfg.backoff_initial_s
         self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
+        self._told = ""  # where the last handshake asked the sensor to send (for the timeout's message)
         self._others: dict[str, str] = {}  # broadcast codes heard that are not the configured one -> address
         self._searching_since = 0.0
         self._next_silence_log = 0.0
@@ -197,11 +198,15 @@ class LivoxDriver:
                     # typed as an ack, byte for byte what the Livox SDK sends
                     self._send(p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE,
                                p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port), p.CmdType.ACK)
+                    self._told = f"{self._host_ip()}, command port {self.cmd_port}, data port {self.data_port}"
                     handshake_at = now
             elif self.state in ("handshaking", "starting"):
                 if now - handshake_at > self._handshake_timeout_s:
                     self.counters["handshake_timeouts"] += 1
-                    self._lose(now, "no answer to the handshake", forget=True)
+                    suspects = ("a wrong CABBAGE_DEVICE_IP, " if self.cfg.device_ip else "") + (
+                        "a firewall on this host, or an address the sensor cannot reach: CABBAGE_HOST_IP")
+                    self._lose(now, f"no answer to the handshake, which asked the sensor to answer {self._told} "
+                                    f"({suspects})", forget=True)
                     retry_at = now + self._backoff
                     self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
             elif self.state == "connected":

@@ -40,3 +40,13 @@ def test_silence_is_repeated_while_nothing_broadcasts(caplog):
         assert wait_for(lambda: sum("no Livox found" in m for m in _messages(caplog)) >= 2, 5), _messages(caplog)
     silent = [m for m in _messages(caplog) if "no Livox found" in m]
     assert f"UDP 127.0.0.1:{port}, any sensor; heard no broadcast at all" in silent[0], silent
+
+
+def test_an_unanswered_handshake_says_where_the_sensor_was_asked_to_answer(caplog):
+    caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
+    silent = free_port(socket.SOCK_DGRAM)  # nothing answers there
+    with LivoxDriver(DriverConfig(device_ip="127.0.0.1", device_cmd_port=silent, bind_ip="127.0.0.1")) as drv:
+        assert wait_for(lambda: any("lost: no answer to the handshake" in m for m in _messages(caplog)), 5)
+        ports = f"command port {drv.cmd_port}, data port {drv.data_port}"
+    lost = next(m for m in _messages(caplog) if "no answer to the handshake" in m)
+    assert f"which asked the sensor to answer 127.0.0.1, {ports} (a wrong CABBAGE_DEVICE_IP, a firewall" in lost, lost
