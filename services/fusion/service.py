@@ -145,7 +145,7 @@ def main(svc: Service) -> None:
             try:
                 ext = read_extrinsic(st.lidar_in_child)
             except CalibrationError as exc:
-                raise SystemExit(f"fusion: bad lidar_in_child: {exc}") from exc
+                raise SystemExit(f"fusion: bad lidar_in_child: {exc} (CABBAGE_LIDAR_IN_CHILD)") from exc
             # A file that names its parent frame must name the frame the odometry tracks: the
             # camera-LiDAR extrinsic given here by mistake (our tools write parent_frame: camera)
             # would move every cloud by the camera's mounting. Unlabelled files are taken as meant.

@@ -32,3 +32,15 @@ def test_bad_calibration_is_one_line_naming_its_setting(tmp_path, camera_info, e
     assert "Traceback" not in proc.stderr, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("fusion: bad calibration: ") and needle in last, proc.stderr
+
+
+def test_a_missing_lidar_in_child_names_its_setting(tmp_path):
+    env = peer_env(CABBAGE_ROBOT="calerr", CABBAGE_CAMERA_INFO=str(SIM / "camera_info.yaml"),
+                   CABBAGE_EXTRINSIC=str(SIM / "extrinsic.yaml"), CABBAGE_ODOMETRY="true",
+                   CABBAGE_LIDAR_IN_CHILD=str(tmp_path / "base_link.yaml"))
+    proc = subprocess.run([sys.executable, "-m", "services.fusion"], check=False, cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert last.startswith("fusion: bad lidar_in_child: ") and last.endswith(
+        "base_link.yaml: cannot read: No such file or directory (CABBAGE_LIDAR_IN_CHILD)"), proc.stderr
