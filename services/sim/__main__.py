@@ -2,8 +2,18 @@
 
 import sys
 
+from services.sim.errors import SimConfigError
 from services.sim.service import SimSettings, main
 from shared.service import run_main
 
+
+def _main() -> int:
+    try:
+        return run_main("sim", SimSettings, main, description=__doc__)
+    except SimConfigError as exc:  # a scene URL that makes no field: one line naming it, exit 2 as bad settings
+        print(f"sim: {exc} (CABBAGE_SIM_URL)", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(run_main("sim", SimSettings, main, description=__doc__))
+    sys.exit(_main())

@@ -1,0 +1,21 @@
+"""The truth publisher refuses a scene URL that makes no field in one line naming it, not a traceback."""
+
+import subprocess
+import sys
+
+import pytest
+
+from shared.testing import REPO, peer_env
+
+
+@pytest.mark.parametrize("url, needle", [
+    ("sim://feld", "'sim://feld': unknown scene 'feld' (have: field)"),
+    ("sim://field?fps=abc", "'sim://field?fps=abc': could not convert"),
+])
+def test_a_bad_scene_url_is_one_line_exit_2(url, needle):
+    proc = subprocess.run([sys.executable, "-m", "services.sim"], check=False, cwd=REPO,
+                          env=peer_env(CABBAGE_SIM_URL=url, CABBAGE_ROBOT="simerr"),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("sim: sim config url: ") and needle in last and last.endswith("(CABBAGE_SIM_URL)"), last
