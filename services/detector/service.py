@@ -154,6 +154,10 @@ def load_model(st: DetectorSettings):
         # spins after each parallel op, on the cores ORT and the other services need
         # (services/detector/README.md, "In the service").
         torch.set_num_threads(st.threads)
+    if st.backend == "torch" and st.device.startswith("cuda") and not torch.cuda.is_available():
+        why = ("this torch is a CPU-only build: the image needs a CUDA torch (deploy/Dockerfile, TORCH_INDEX)"
+               if torch.version.cuda is None else "no CUDA device is visible to this process")
+        raise ModelLoadError(path, f"CABBAGE_DEVICE={st.device}, but {why}; or set CABBAGE_DEVICE=cpu")
     try:
         kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}
         if st.backend == "torch":  # an ONNX file has its input size fixed at export
@@ -163,7 +167,7 @@ def load_model(st: DetectorSettings):
         backend = load_backend(path, **kw)
     except (BackendError, CheckpointError) as exc:
         raise ModelLoadError(path, str(getattr(exc, "reason", exc))) from exc
-    except RuntimeError as exc:  # e.g. a CUDA device that is not there
+    except (RuntimeError, AssertionError) as exc:  # a CUDA device that is not there; torch asserts on a CPU build
         raise ModelLoadError(path, f"cannot run on {st.device} ({exc})") from exc
     if st.imgsz and backend.imgsz != st.imgsz:
         raise ModelLoadError(path, f"exported for input {backend.imgsz}, settings ask for {st.imgsz} "

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import torch
 
 from services.detector.service import DetectorSettings, ModelLoadError, load_model
 from shared.testing import REPO
@@ -23,3 +24,12 @@ def test_unusable_weights_name_the_setting_and_the_fix(kw, needle):
     with pytest.raises(ModelLoadError) as err:
         load_model(DetectorSettings(**kw))
     assert needle.format(cwd=Path.cwd()) in str(err.value), err.value
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is there: the torch backend runs on it")
+def test_a_cuda_device_without_cuda_names_the_setting_and_the_way_out():
+    with pytest.raises(ModelLoadError) as err:
+        load_model(DetectorSettings(backend="torch", device="cuda:0"))
+    why = ("this torch is a CPU-only build: the image needs a CUDA torch" if torch.version.cuda is None
+           else "no CUDA device is visible to this process")
+    assert f"CABBAGE_DEVICE=cuda:0, but {why}" in str(err.value) and "CABBAGE_DEVICE=cpu" in str(err.value), err.value
