@@ -14,6 +14,16 @@ def _addr(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _ipv4(text: str) -> str:
+    import ipaddress
+
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not an IPv4 address (the Livox SDK 1 protocol knows "
+                                         "no host names or IPv6)") from None
+
+
 def _cmd_virtual(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -75,7 +85,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
     if os.path.isdir(args.out):
         raise CommandError(f"{args.out}: is a folder; give a file name (e.g. {os.path.join(args.out, 'rec.lvx')})")
     cfg = DriverConfig(broadcast_code=args.code, device_ip=args.device_ip, discovery_port=args.discovery_port,
-                       bind_ip=args.bind_ip)
+                       bind_ip=args.bind_ip, names={"broadcast_code": "--code", "device_ip": "--device-ip",
+                                                    "host_ip": ""})
     with LivoxDriver(cfg) as drv:
         if not drv.connected_event.wait(args.connect_timeout):
             print(f"cabbage lidar record: no Livox sensor connected within {args.connect_timeout} s ({drv.state})",
@@ -146,10 +157,10 @@ def register_cli(sub) -> None:
     r.add_argument("--seconds", type=float, default=10.0,
                    help="how long to record; Ctrl-C ends it early and keeps what was recorded (default: %(default)s)")
     r.add_argument("--code", default=None, help="broadcast code of the sensor")
-    r.add_argument("--device-ip", default=None, help="sensor address (skips discovery)")
+    r.add_argument("--device-ip", type=_ipv4, default=None, help="sensor address (skips discovery)")
     r.add_argument("--discovery-port", type=int, default=55000,
                    help="UDP port the sensor broadcasts to (default: %(default)s)")
-    r.add_argument("--bind-ip", default="0.0.0.0", help="local address to listen on (default: %(default)s)")
+    r.add_argument("--bind-ip", type=_ipv4, default="0.0.0.0", help="local address to listen on (default: %(default)s)")
     r.add_argument("--connect-timeout", type=float, default=10.0,
                    help="seconds to wait for the sensor to connect (default: %(default)s)")
     r.set_defaults(func=_cmd_record)

@@ -21,7 +21,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Self
 
 from . import protocol as p
@@ -44,6 +44,9 @@ class DriverConfig:
     heartbeat_s: float = 0.8
     loss_timeout_s: float = 3.0
     silence_log_s: float = 10.0  # while no sensor is found, say so this often (a hang would look the same)
+    # how the messages name the settings, field -> name: the service's environment variables by
+    # default; a command line passes its options (an empty name leaves the setting out)
+    names: dict[str, str] = field(default_factory=dict)
     ack_timeout_s: float = 0.5
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 8.0
@@ -203,8 +206,9 @@ class LivoxDriver:
             elif self.state in ("handshaking", "starting"):
                 if now - handshake_at > self._handshake_timeout_s:
                     self.counters["handshake_timeouts"] += 1
-                    suspects = ("a wrong CABBAGE_DEVICE_IP, " if self.cfg.device_ip else "") + (
-                        "a firewall on this host, or an address the sensor cannot reach: CABBAGE_HOST_IP")
+                    suspects = (f"a wrong {self._name('device_ip')}, " if self.cfg.device_ip else "") + (
+                        "a firewall on this host, or an address the sensor cannot reach"
+                        + (f": {self._name('host_ip')}" if self._name("host_ip") else ""))
                     self._lose(now, f"no answer to the handshake, which asked the sensor to answer {self._told} "
                                     f"({suspects})", forget=True)
                     retry_at = now + self._backoff
@@ -228,12 +232,15 @@ class LivoxDriver:
                     del self._pending[k]
                     self.counters["ack_timeouts"] += 1
 
+    def _name(self, setting: str) -> str:
+        return self.cfg.names.get(setting, f"CABBAGE_{setting.upper()}")
+
     def _searching(self) -> str:
         """What the driver is waiting for, in the user's terms (settings named as in the env files)."""
         if self.cfg.device_ip is not None:
             return (f"handshaking with the Livox at {self.cfg.device_ip}:{self.cfg.device_cmd_port} "
-                    "(CABBAGE_DEVICE_IP, no discovery)")
-        want = (f"broadcast code {self.cfg.broadcast_code} (CABBAGE_BROADCAST_CODE)" if self.cfg.broadcast_code
+                    f"({self._name('device_ip')}, no discovery)")
+        want = (f"broadcast code {self.cfg.broadcast_code} ({self._name('broadcast_code')})" if self.cfg.broadcast_code
                 else "any sensor")
         return f"waiting for a Livox broadcast on UDP {self.cfg.bind_ip}:{self.cfg.discovery_port}, {want}"
 
@@ -282,8 +289,8 @@ class LivoxDriver:
         if self.cfg.broadcast_code and payload.broadcast_code != self.cfg.broadcast_code:
             self.counters["other_device"] += 1
             if payload.broadcast_code not in self._others:  # once per sensor: a typo shows at once
-                log.warning("ignoring Livox %s at %s: not broadcast code %s (CABBAGE_BROADCAST_CODE)",
-                            payload.broadcast_code, addr[0], self.cfg.broadcast_code)
+                log.warning("ignoring Livox %s at %s: not broadcast code %s (%s)", payload.broadcast_code,
+                            addr[0], self.cfg.broadcast_code, self._name("broadcast_code"))
             self._others[payload.broadcast_code] = addr[0]
             return
         if self.device is None and self.state == "discovering":

@@ -50,3 +50,13 @@ def test_an_unanswered_handshake_says_where_the_sensor_was_asked_to_answer(caplo
         ports = f"command port {drv.cmd_port}, data port {drv.data_port}"
     lost = next(m for m in _messages(caplog) if "no answer to the handshake" in m)
     assert f"which asked the sensor to answer 127.0.0.1, {ports} (a wrong CABBAGE_DEVICE_IP, a firewall" in lost, lost
+
+
+def test_a_command_line_has_its_options_named_instead_of_the_variables(caplog):
+    caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
+    port = free_port(socket.SOCK_DGRAM)
+    cfg = DriverConfig(broadcast_code="0TFDG3U99101431", discovery_port=port, bind_ip="127.0.0.1",
+                       names={"broadcast_code": "--code"})
+    with LivoxDriver(cfg):
+        pass
+    assert _messages(caplog)[0].endswith("broadcast code 0TFDG3U99101431 (--code)"), _messages(caplog)

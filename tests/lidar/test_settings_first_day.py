@@ -3,6 +3,7 @@
 import pytest
 
 from services.lidar.service import LidarSettings
+from shared import cli
 from shared.settings import SettingsError, load
 
 
@@ -33,3 +34,10 @@ def test_addresses_that_work(monkeypatch):
     monkeypatch.setenv("CABBAGE_HOST_IP", "192.168.1.50")
     st = load(LidarSettings)
     assert (st.device_ip, st.host_ip, st.bind_ip) == ("192.168.1.105", "192.168.1.50", "0.0.0.0")
+
+
+def test_lidar_record_refuses_a_host_name_for_the_sensor(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["lidar", "record", "/tmp/never.lvx", "--device-ip", "lidar.local"])
+    assert exit_.value.code == 2
+    assert "argument --device-ip: 'lidar.local': not an IPv4 address" in capsys.readouterr().err
