@@ -50,9 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("service", help="service name, as in its keys (lidar, camera, sync, ...)")
     p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0)")
     p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONNECT)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the answer")
+    p.add_argument("--timeout", type=float, default=2.0,
+                   help="seconds to wait for the router, then as long for the answer (default: %(default)s)")
     args = p.parse_args(argv)
-    over = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None}
+    # the router not up is an answer too: said within the check's time, before compose's own
+    # timeout kills the check (a service waits a minute for its router; a check must not)
+    over = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None, "zenoh_open_timeout_s": args.timeout}
     if args.instance:
         over["instance"] = args.instance
     if args.connect:

@@ -41,3 +41,14 @@ def test_a_client_without_its_router_gives_up_in_seconds():
     out, took = _status(env)
     assert out.returncode == 2 and "cannot open Zenoh session" in out.stderr, out.stderr
     assert took < 30, took  # the services' default wait is 60 s
+
+
+def test_a_healthcheck_without_its_router_answers_within_its_own_time():
+    env = peer_env(connect_ports=(free_port(),), CABBAGE_ZENOH_MODE="client", CABBAGE_ZENOH_LISTEN="")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "shared.healthcheck", "lidar", "--timeout", "1"], check=False,
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert out.returncode == 1 and out.stdout.startswith("unhealthy: cabbage/robot1/lidar/0/status: cannot open"), \
+        out.stdout + out.stderr
+    assert took < 20, took  # compose kills a check after 5 s; the services' own wait for a router is 60 s
