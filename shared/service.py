@@ -41,7 +41,14 @@ from shared.stats import Stats
 S = TypeVar("S", bound=ServiceSettings)
 
 EXIT_WORKER_DIED = 1  # a worker thread died on an unexpected exception (0: stopped; 2: bad settings; 3: no bus)
+EXIT_BAD_SETTINGS = 2  # settings refused, or a file or source they name cannot serve (StartError)
 M = TypeVar("M", bound=Message)
+
+
+class StartError(Exception):
+    """What a service's ``main`` raises when a file or source its settings name cannot serve (a
+    calibration, the weights): :func:`run_main` prints it as one line, ``<service>: <message>``,
+    and exits with :data:`EXIT_BAD_SETTINGS`, as for settings refused outright."""
 
 
 class Service:
@@ -283,7 +290,7 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         settings = load(settings_cls, args.config, **overrides)
     except (SettingsError, ValidationError) as exc:
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_SETTINGS
     setup_logging(settings.log_level)
     for line in near_miss_env(settings_cls):
         logging.getLogger(f"cabbage.{name}").warning("%s", line)
@@ -302,6 +309,9 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
             return 0  # asked to stop while still looking for the router
         print(f"{name}: {exc}", file=sys.stderr)
         return 3
+    except StartError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return EXIT_BAD_SETTINGS
 
 
 def wait_for(pred: Callable[[], bool], timeout: float, step: float = 0.02) -> bool:

@@ -36,7 +36,7 @@ from services.detector.dispatch import Held, Shard
 from shared import keys
 from shared.bus import BoundedQueue
 from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame, sync_id_of
-from shared.service import Service
+from shared.service import Service, StartError
 from shared.settings import ServiceSettings
 
 MS = 1_000_000
@@ -190,7 +190,7 @@ def main(svc: Service, backend: Any = None) -> None:
         try:
             backend = load_model(st)
         except ModelLoadError as exc:
-            raise SystemExit(f"detector: cannot load the model: {exc}") from exc
+            raise StartError(f"cannot load the model: {exc}") from exc
         mid = model_id(weights_path(st))
     else:
         mid = getattr(backend, "model_id", type(backend).__name__)

@@ -39,7 +39,7 @@ from services.fusion.join import FrameJoiner
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
 from shared import keys
 from shared.schemas import Detections, Header, Object3D, Objects, Odometry, SyncedFrame
-from shared.service import Service
+from shared.service import Service, StartError
 from shared.settings import ServiceSettings
 
 MS = 1_000_000
@@ -136,7 +136,7 @@ def main(svc: Service) -> None:
         var = {str(st.camera_info): "CABBAGE_CAMERA_INFO", str(st.extrinsic): "CABBAGE_EXTRINSIC"}.get(exc.source)
         made_by = "cabbage calib intrinsics" if var == "CABBAGE_CAMERA_INFO" else "cabbage calib extrinsics"
         where = f" ({var}; {made_by} makes it, docs/calib/README.md)" if var else ""
-        raise SystemExit(f"fusion: bad calibration: {exc}{where}") from exc
+        raise StartError(f"bad calibration: {exc}{where}") from exc
     cam = fuser.camera
     poses = None
     if st.odometry:
@@ -145,14 +145,14 @@ def main(svc: Service) -> None:
             try:
                 ext = read_extrinsic(st.lidar_in_child)
             except CalibrationError as exc:
-                raise SystemExit(f"fusion: bad lidar_in_child: {exc} (CABBAGE_LIDAR_IN_CHILD)") from exc
+                raise StartError(f"bad lidar_in_child: {exc} (CABBAGE_LIDAR_IN_CHILD)") from exc
             # A file that names its parent frame must name the frame the odometry tracks: the
             # camera-LiDAR extrinsic given here by mistake (our tools write parent_frame: camera)
             # would move every cloud by the camera's mounting. Unlabelled files are taken as meant.
             if ext.parent_given and ext.parent_frame != st.odometry_child_frame:
-                raise SystemExit(f"fusion: bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
-                                 f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
-                                 "(odometry_child_frame)")
+                raise StartError(f"bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
+                               f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
+                               "(odometry_child_frame)")
             if not ext.parent_given:
                 svc.log.warning("lidar_in_child %s names no parent_frame: taken as T_%s_lidar",
                                 st.lidar_in_child, st.odometry_child_frame)

@@ -28,7 +28,7 @@ def _fusion(tmp_path, camera_info, extrinsic):
 ])
 def test_bad_calibration_is_one_line_naming_its_setting(tmp_path, camera_info, extrinsic, needle):
     proc = _fusion(tmp_path, camera_info, extrinsic)
-    assert proc.returncode != 0, proc.stderr
+    assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("fusion: bad calibration: ") and needle in last, proc.stderr
@@ -41,6 +41,6 @@ def test_a_missing_lidar_in_child_names_its_setting(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "services.fusion"], check=False, cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=60)
     last = proc.stderr.strip().splitlines()[-1]
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert last.startswith("fusion: bad lidar_in_child: ") and last.endswith(
         "base_link.yaml: cannot read: No such file or directory (CABBAGE_LIDAR_IN_CHILD)"), proc.stderr

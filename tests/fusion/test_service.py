@@ -15,7 +15,7 @@ from shared.bus import ZenohBus
 from shared.codec import encoding_of
 from shared.fakebus import FakeBus
 from shared.schemas import Detections, Header, Image, Objects, PointCloud, Status, SyncedFrame
-from shared.service import Service, wait_for
+from shared.service import Service, StartError, wait_for
 from shared.testing import free_port, peer_env, peer_settings, spawn, terminate
 
 MS = 1_000_000
@@ -198,7 +198,7 @@ def test_service_refuses_bad_calibration_with_the_file_name(tmp_path):
     write_camera_info(tmp_path / "camera.yaml", CAM)
     (tmp_path / "extrinsic.yaml").write_text("rotation: [[2, 0, 0], [0, 2, 0], [0, 0, 2]]\ntranslation: [0, 0, 0]\n")
     st = FusionSettings(camera_info=str(tmp_path / "camera.yaml"), extrinsic=str(tmp_path / "extrinsic.yaml"))
-    with pytest.raises(SystemExit, match="extrinsic.yaml.*not orthonormal"):
+    with pytest.raises(StartError, match="extrinsic.yaml.*not orthonormal"):
         main(Service("fusion", st, FakeBus()))
 
 
@@ -207,11 +207,11 @@ def test_service_refuses_a_lidar_in_child_file_of_another_frame(calib):
                                            "rotation: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\ntranslation: [0.3, 0, 0.5]\n")
     st = FusionSettings(camera_info=str(calib / "camera.yaml"), extrinsic=str(calib / "extrinsic.yaml"),
                         odometry=True, odometry_child_frame="base_link", lidar_in_child=str(calib / "base_lidar.yaml"))
-    with pytest.raises(SystemExit, match="base_lidar.yaml.*'base_footprint'.*'base_link'"):
+    with pytest.raises(StartError, match="base_lidar.yaml.*'base_footprint'.*'base_link'"):
         main(Service("fusion", st, FakeBus()))
     # the camera-LiDAR extrinsic by mistake: our tools write it with parent_frame: camera
     st = st.model_copy(update={"lidar_in_child": str(calib / "extrinsic.yaml")})
-    with pytest.raises(SystemExit, match="extrinsic.yaml.*'camera'.*'base_link'"):
+    with pytest.raises(StartError, match="extrinsic.yaml.*'camera'.*'base_link'"):
         main(Service("fusion", st, FakeBus()))
 
 
