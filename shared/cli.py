@@ -156,7 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "over TLS); CABBAGE_CONFIG may name a service's settings file, of which only the bus "
                     "endpoints are read. Exit status 1 when nothing answers.")
     p.add_argument("--robot", default="*", help="robot name (default: every robot)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default: %(default)s)")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default: %(default)s); a client waits "
+                                                        "as long, at least 5 s, for its router")
     p.add_argument("--json", action="store_true", help="print raw JSON instead of a table")
     p.set_defaults(func=_cmd_status)
 
