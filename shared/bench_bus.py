@@ -102,11 +102,11 @@ def latency_run(shm: bool, count: int, rate: float) -> dict[str, dict[str, float
                     pub.put(msg)
                     time.sleep(1 / rate)
 
-                def received() -> int:
+                def received(name: str = name) -> int:
                     st = bus.get(keys.status(ROBOT, "benchrx", "0"), Status, 1.0)
                     return st[0][1].counters.get(f"{name}.n", 0) if st else 0
 
-                wait_for(lambda: received() >= want, 10, 0.2)
+                wait_for(lambda want=want: received() >= want, 10, 0.2)
                 st = bus.get(keys.status(ROBOT, "benchrx", "0"), Status, 1.0)[0][1]
                 results[name] = dict(st.latency_ms.get(name, {}), received=st.counters.get(f"{name}.n", 0),
                                      sent=want)

@@ -68,7 +68,7 @@ def _hook(d: dict) -> Any:
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise ValueError(f"bad array shape {shape!r}")
     if not isinstance(raw, (bytes, bytearray)):
-        raise ValueError("array data is not binary")
+        raise ValueError("array data is not binary")  # noqa: TRY004 (every decode failure is one ValueError)
     count = int(np.prod(shape, dtype=np.int64)) if shape else 1
     if count * dtype.itemsize != len(raw):
         raise ValueError(f"array of {dtype_s} {shape} needs {count * dtype.itemsize} bytes, payload has {len(raw)}")

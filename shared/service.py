@@ -158,7 +158,7 @@ class Service:
         for fn in self._info:
             try:
                 info.update(fn())
-            except Exception as exc:  # a broken provider must not break the status query
+            except Exception as exc:  # noqa: BLE001 (a broken provider must not break the status query)
                 info.setdefault("info_errors", []).append(str(exc))
         return Status(service=self.name, instance=self.settings.instance, robot=self.settings.robot,
                       pid=os.getpid(), uptime_s=self.stats.uptime(), counters=self.stats.counters(),

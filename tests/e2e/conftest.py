@@ -27,7 +27,7 @@ class Stack:
         os.environ.setdefault("CABBAGE_ROUTER_LISTEN", "tcp/0.0.0.0:7447")
         self.nodes, self.port_map = local_graph(args, ["sim"])
         self.port = _router_port(self.nodes)
-        self.log = open(tmp / "stack.log", "w")
+        self.log = open(tmp / "stack.log", "w")  # noqa: SIM115 (closed by close())
         self.launcher = Launcher(self.nodes, out=self.log, restart=True, log_dir=tmp / "logs")
         self.launcher.start()
         self.bus = ZenohBus.open(client_settings(self.port, zenoh_open_timeout_s=60))

@@ -93,7 +93,8 @@ def test_cabbage_status_lists_a_running_service(tmp_path):
         deadline = time.monotonic() + 20
         while True:
             out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot",
-                                  "--timeout", "1", "--json"], cwd=REPO, env=env, capture_output=True, text=True)
+                                  "--timeout", "1", "--json"], cwd=REPO, env=env, capture_output=True, text=True,
+                                 check=False)
             if (out.returncode == 0 and "ticks" in out.stdout) or time.monotonic() > deadline:
                 break
         assert out.returncode == 0, out.stdout + out.stderr
@@ -101,7 +102,7 @@ def test_cabbage_status_lists_a_running_service(tmp_path):
         assert [(r["robot"], r["service"], r["instance"]) for r in rows] == [("probebot", "probe", "0")]
         assert rows[0]["status"]["counters"]["ticks"] > 0
         table = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot"], cwd=REPO,
-                               env=dict(env, COLUMNS="200"), capture_output=True, text=True)
+                               env=dict(env, COLUMNS="200"), capture_output=True, text=True, check=False)
         assert table.returncode == 0 and "probebot" in table.stdout and "ticks=" in table.stdout, table.stdout
     finally:
         proc.terminate()
