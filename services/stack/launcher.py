@@ -31,6 +31,29 @@ _COLOURS = ["36", "33", "35", "32", "34", "31", "96", "93", "95", "92"]
 REPO = Path(__file__).resolve().parents[2]
 
 
+# Each service runs under this exec wrapper (Linux): it asks the kernel to send it SIGTERM, a clean
+# stop, when the launcher's spawning thread dies, then becomes the service (same pid). So a
+# `cabbage up` killed -9, or by the OOM killer, does not leave its services holding the ports and
+# the sensor: they run in their own sessions and nothing else would tell them. If the launcher
+# died before the request was made, the parent is already another process: it exits at once.
+# Spawning happens on the thread that calls start() and on the watcher, both alive until stop().
+# (A preexec_fn would do the same without the extra interpreter start, about 20 ms, but is not
+# safe with the log threads running.)
+_EXEC_WITH_PDEATHSIG = (
+    "import ctypes, os, signal, sys\n"
+    "ctypes.CDLL(None).prctl(1, signal.SIGTERM)\n"  # 1: PR_SET_PDEATHSIG
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit(143)\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n"
+)
+
+
+def _wrapped(command: list[str]) -> list[str]:
+    if not sys.platform.startswith("linux"):
+        return list(command)
+    return [sys.executable, "-S", "-c", _EXEC_WITH_PDEATHSIG, str(os.getpid()), *command]
+
+
 @dataclass
 class Proc:
     node: Node
@@ -90,7 +113,7 @@ class Launcher:
         env.update(p.node.env)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         env.setdefault("PYTHONUNBUFFERED", "1")
-        p.popen = subprocess.Popen(p.node.command, cwd=REPO, env=env, stdout=subprocess.PIPE,
+        p.popen = subprocess.Popen(_wrapped(p.node.command), cwd=REPO, env=env, stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, start_new_session=True)
         p.starts += 1
         p.started_at = time.monotonic()

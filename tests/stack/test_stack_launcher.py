@@ -3,6 +3,7 @@ import os
 import signal
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -241,3 +242,40 @@ def test_free_ports_also_move_the_virtual_mid40s_udp_port(monkeypatch):
     a, b = mid40_ports(True), mid40_ports(True)
     assert a[0] == a[1] and b[0] == b[1]  # the sensor and its client agree
     assert "65000" not in (a[0], b[0]) and a[0] != b[0], (a, b)
+
+
+def test_services_stop_when_the_launcher_is_killed(tmp_path):
+    """`cabbage up` killed -9 (or by the OOM killer): its services, each in its own session, get
+    SIGTERM from the kernel and stop, rather than live on holding the ports and the sensor."""
+    import subprocess
+
+    pidfile = tmp_path / "pid"
+    child = ("import os, signal, sys, time\n"
+             f"open({str(pidfile)!r}, 'w').write(str(os.getpid()))\n"
+             "signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))\n"
+             "time.sleep(120)")
+    launcher_code = ("import io, sys, time\n"
+                     "from services.stack.graph import Node\n"
+                     "from services.stack.launcher import Launcher\n"
+                     f"Launcher([Node('svc', [sys.executable, '-c', {child!r}], {{}})], out=io.StringIO()).start()\n"
+                     "time.sleep(120)")
+    from services.stack.launcher import REPO
+
+    up = subprocess.Popen([sys.executable, "-c", launcher_code], cwd=REPO)
+    try:
+        assert wait_for(lambda: pidfile.exists() and pidfile.read_text().strip(), 20), "the service never started"
+        svc = int(pidfile.read_text())
+        up.kill()
+        up.wait(10)
+
+        def gone() -> bool:
+            try:
+                os.kill(svc, 0)
+            except ProcessLookupError:
+                return True
+            # a zombie of init's is gone too
+            return Path(f"/proc/{svc}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+
+        assert wait_for(gone, 5), f"service {svc} outlived its launcher"
+    finally:
+        up.kill()
