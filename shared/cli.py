@@ -69,6 +69,7 @@ USER_ERRORS = frozenset({
     "shared.codec.DecodeError",
     "shared.keys.KeyError_",
     "shared.schemas.ImageDecodeError",
+    "shared.service.StartError",
     "shared.settings.ConfigFileError",
 })
 

@@ -99,7 +99,8 @@ def test_a_first_frame_stamped_years_ahead_is_refused_and_the_instance_still_joi
         h.put(k_frame, ahead)
         last = h.wait_counter("frames.rejected", 1).info["last_errors"]["frames.rejected"]
         assert last.startswith(f"{k_frame}: frame 1 is stamped 3153") and "s ahead of this host's clock" in last
-        for fid in (2, 3):
+        for n, fid in enumerate((2, 3), 1):
+            # one at a time: the frame queue keeps the newest only, so two at once may be one skipped
             h.put(k_frame, synced(fid))
-        status = h.wait_counter("frames.detected", 2, timeout=20)
+            status = h.wait_counter("frames.detected", n, timeout=20)
         assert status.info["shard"]["join_ns"] == T0 + 2 * 100 * MS
