@@ -37,16 +37,21 @@ LOSS_WORDS = ("drop", "late", "expired", "overflow", "incomplete", "lost", "reje
 JUDGE_GROWTH_AFTER_S = 600.0
 
 
-def rss_mb(pid: int) -> float:
-    """Resident memory of ``pid`` in MiB (NaN when it is gone)."""
+def memory_mb(pid: int) -> tuple[float, float]:
+    """Resident memory of ``pid`` in MiB: all of it, and its anonymous part (heap, arrays, arenas),
+    NaN for both when it is gone. The anonymous part is what a leak grows; the rest is library
+    code paged in as new paths run, and pages the kernel reclaims under memory pressure."""
+    rss = anon = float("nan")
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                    rss = int(line.split()[1]) / 1024.0
+                elif line.startswith("RssAnon:"):
+                    anon = int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    return float("nan")
+    return rss, anon
 
 
 def loss_counters(counters: dict[str, int]) -> dict[str, int]:
@@ -82,6 +87,7 @@ class Interval:
     within_10: float
     load1: float  # the host's 1-minute load average at the end of the interval (a busy host explains a slow one)
     rss: dict[str, float] = field(default_factory=dict)
+    anon: dict[str, float] = field(default_factory=dict)  # the anonymous part of rss (see memory_mb)
     cpu: dict[str, float] = field(default_factory=dict)  # share of one core over the interval
     restarts: dict[str, int] = field(default_factory=dict)  # since the run began
     losses: dict[str, int] = field(default_factory=dict)  # "service.counter" -> value since start
@@ -94,6 +100,7 @@ class Interval:
                                 "load1": round(self.load1, 2)}
         for n in sorted(self.rss):
             r[f"{n}.rss_mb"] = round(self.rss[n], 1)
+            r[f"{n}.anon_mb"] = round(self.anon.get(n, float("nan")), 1)
             r[f"{n}.cpu"] = round(self.cpu.get(n, float("nan")), 3)
             r[f"{n}.restarts"] = self.restarts.get(n, 0)
         return r
@@ -165,6 +172,7 @@ def run_soak(args) -> int:
                 now = time.monotonic()
                 lat, times, errs = _take(obs)
                 cpu_now = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
+                mem = {n: memory_mb(launcher.pid(n)) for n in launcher.procs}
                 statuses = collect(bus, robot, 2.0)
                 losses = {f"{svc}.{k}": v for _r, svc, _i, st in statuses if st is not None
                           for k, v in loss_counters(st.counters).items()}
@@ -175,7 +183,7 @@ def run_soak(args) -> int:
                     err_p50=_pct(errs, 50), err_p95=_pct(errs, 95),
                     within_10=float(np.mean(errs <= 10.0)) if errs.size else float("nan"),
                     load1=os.getloadavg()[0],
-                    rss={n: rss_mb(launcher.pid(n)) for n in launcher.procs},
+                    rss={n: m[0] for n, m in mem.items()}, anon={n: m[1] for n, m in mem.items()},
                     # a restarted service's CPU clock starts again: its interval share is unknown
                     cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if cpu_now[n] >= cpu_prev[n] else float("nan")
                          for n in launcher.procs},
@@ -211,17 +219,19 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
 
     t = np.array([r.t_s for r in rows])
     tab = Table(title=f"soak: {len(rows)} intervals of {args.every:.0f} s ({t[-1] / 60:.1f} min)")
-    for col in ("service", "RSS first MiB", "RSS last MiB", "RSS growth MiB/h", "CPU % mean", "restarts"):
+    for col in ("service", "RSS first MiB", "RSS last MiB", "RSS growth MiB/h", "anon first MiB", "anon last MiB",
+                "anon growth MiB/h", "CPU % mean", "restarts"):
         tab.add_column(col, justify="right" if col != "service" else "left")
     grew = []
     for n in sorted(rows[0].rss):
         rss = np.array([r.rss.get(n, np.nan) for r in rows])
+        anon = np.array([r.anon.get(n, np.nan) for r in rows])
         cpu = np.array([r.cpu.get(n, np.nan) for r in rows])
-        g = growth_per_hour(t, rss)
-        if np.isfinite(g) and g > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
-            grew.append(f"{n} {g:+.1f} MiB/h")
-        tab.add_row(n, f"{rss[0]:.0f}", f"{rss[-1]:.0f}", f"{g:+.1f}", f"{100 * np.nanmean(cpu):.0f}",
-                    str(rows[-1].restarts.get(n, 0)))
+        g, ga = growth_per_hour(t, rss), growth_per_hour(t, anon)
+        if np.isfinite(ga) and ga > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
+            grew.append(f"{n} {ga:+.1f} MiB/h")
+        tab.add_row(n, f"{rss[0]:.0f}", f"{rss[-1]:.0f}", f"{g:+.1f}", f"{anon[0]:.0f}", f"{anon[-1]:.0f}", f"{ga:+.1f}",
+                    f"{100 * np.nanmean(cpu):.0f}", str(rows[-1].restarts.get(n, 0)))
     con.print(tab)
     rate = np.array([r.rate_hz for r in rows])
     p99 = np.array([r.lat_p99 for r in rows])
@@ -240,13 +250,13 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
     if t[-1] < JUDGE_GROWTH_AFTER_S:
         con.print(f"memory growth not judged: the run is shorter than {JUDGE_GROWTH_AFTER_S / 60:.0f} min")
     if grew:
-        problems.append(f"memory growing faster than {args.max_growth:g} MiB/h: " + ", ".join(grew))
+        problems.append(f"anonymous memory growing faster than {args.max_growth:g} MiB/h: " + ", ".join(grew))
     if np.min(rate) < args.min_rate:
         problems.append(f"rate below {args.min_rate:g} Hz in {int(np.sum(rate < args.min_rate))} interval(s)")
     failures = launcher.failures()
     if failures:
         problems.append("failed: " + ", ".join(f"{n} ({why})" for n, why in sorted(failures.items())))
-    con.print("verdict: " + ("; ".join(problems) if problems else "steady (no restart, no memory growth over "
+    con.print("verdict: " + ("; ".join(problems) if problems else "steady (no restart, no anonymous memory growth over "
                                                                     f"{args.max_growth:g} MiB/h, rate >= {args.min_rate:g} Hz)"))
     if args.csv is not None:
         con.print(f"per-interval rows: {args.csv}")
@@ -261,7 +271,8 @@ def register(bench_sub, up_args) -> None:
                     "samples it every --every seconds: each service's resident memory, CPU and restarts, and the "
                     "stack's rate, end-to-end latency and position error against the simulator's truth in that "
                     "interval. Prints a line per interval, writes the rows to --csv, and ends with a summary: "
-                    "memory growth per hour (least squares over the last three quarters of the run), the worst "
+                    "memory growth per hour (least squares over the last three quarters of the run; the verdict "
+                    "reads the anonymous part, heap and arrays, since library pages come and go), the worst "
                     "interval, loss counters that grew. Exits 1 when a service restarted, memory grew faster "
                     "than --max-growth (judged on runs of 10 min or more) or the rate fell below --min-rate. Ctrl-C ends it early with the summary.")
     up_args(b, "sim")
@@ -270,7 +281,7 @@ def register(bench_sub, up_args) -> None:
     b.add_argument("--warmup", type=float, default=10.0, help="seconds ignored at the start (default 10)")
     b.add_argument("--csv", type=Path, help="write one row per interval to this CSV file")
     b.add_argument("--max-growth", type=float, default=20.0, metavar="MIB_PER_H",
-                   help="memory growth per service, MiB per hour, above which the run fails (default 20)")
+                   help="anonymous memory growth per service, MiB per hour, above which the run fails (default 20)")
     b.add_argument("--min-rate", type=float, default=9.0, metavar="HZ",
                    help="objects rate below which an interval fails the run (default 9)")
     b.set_defaults(func=lambda a: run_soak(a), quiet=True)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from services.stack.launcher import REPO
-from services.stack.soak import growth_per_hour, loss_counters, rss_mb
+from services.stack.soak import growth_per_hour, loss_counters, memory_mb
 
 
 def test_growth_per_hour_is_the_slope_after_the_start_up_quarter():
@@ -33,9 +33,14 @@ def test_loss_counters_pick_what_was_lost_late_or_refused():
                                 "window.incomplete": 1}
 
 
-def test_rss_of_this_process_and_of_none():
-    assert 10 < rss_mb(os.getpid()) < 100_000
-    assert np.isnan(rss_mb(2**22 + 12345))
+def test_memory_of_this_process_and_of_none():
+    rss, anon = memory_mb(os.getpid())
+    assert 10 < rss < 100_000 and 0 < anon < rss
+    block = np.ones(64 * 2**20 // 8)  # 64 MiB of heap, touched
+    rss2, anon2 = memory_mb(os.getpid())
+    assert anon2 - anon > 60 and rss2 - rss > 60, (anon, anon2)
+    del block
+    assert all(np.isnan(memory_mb(2**22 + 12345)))
 
 
 def _children(pid: int) -> dict[int, str]:
@@ -77,5 +82,5 @@ def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
     assert "memory growth not judged" in text, text
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 3, rows
-    assert all(float(r["router.rss_mb"]) > 10 for r in rows), rows
+    assert all(float(r["router.rss_mb"]) > float(r["router.anon_mb"]) > 5 for r in rows), rows
     assert rows[-1]["sync-sim.restarts"] == "1", rows
