@@ -63,5 +63,10 @@ def run_status(args) -> int:
         counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes"))
         lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items()))
         table.add_row(r, s, i, str(st.pid), f"{st.uptime_s:.0f}", counters, lat)
-    Console().print(table)
+    con = Console()
+    con.print(table)
+    # what each service refused last, and why (the counters above say how often)
+    for r, s, i, st in rows:
+        for counter, reason in sorted(((st.info or {}).get("last_errors") or {}).items()) if st else ():
+            con.print(f"{r}/{s}/{i} {counter}: {reason}", markup=False, highlight=False)
     return 0

@@ -52,3 +52,23 @@ def test_a_healthcheck_without_its_router_answers_within_its_own_time():
     assert out.returncode == 1 and out.stdout.startswith("unhealthy: cabbage/robot1/lidar/0/status: cannot open"), \
         out.stdout + out.stderr
     assert took < 20, took  # compose kills a check after 5 s; the services' own wait for a router is 60 s
+
+
+def test_the_table_says_what_each_service_refused_last_and_why():
+    """The counters say how often; the lines under the table say what and why (info.last_errors)."""
+    from services.sync.service import SyncSettings, main
+    from shared import keys
+    from tests.shared.badinput import bad_payloads, running
+    from tests.sync.test_sync_service import cloud, image
+
+    st = SyncSettings(robot="rs", cam="c0", lidar="l0", mode="window", window_ms=20)
+    k_img = keys.image("rs", "c0")
+    with running("sync", st, main) as h:
+        payload, enc, reason = bad_payloads(image(60, seq=1), cloud(0))["truncated msgpack"]
+        h.send(k_img, payload, enc)
+        h.wait_counter("image.malformed", 1)
+        port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
+        out, _ = _status(dict(peer_env(connect_ports=(port,)), COLUMNS="250"), "--robot", "rs")
+    assert out.returncode == 0, out.stdout + out.stderr
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("rs/sync/0 image.malformed: ")), None)
+    assert line is not None and f"{k_img}: " in line and reason in line, out.stdout
