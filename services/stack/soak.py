@@ -167,7 +167,14 @@ def run_soak(args) -> int:
             log.info("soak: %d intervals of %.0f s (%.0f s); Ctrl-C ends it early with the summary so far",
                      n_int, args.every, n_int * args.every)
             for i in range(n_int):
-                if stop.wait(max(0.0, t0 + (i + 1) * args.every - time.monotonic())):
+                end = t0 + (i + 1) * args.every
+                # scored each second, as the demo does: a minute of objects scored at once (their
+                # box-centre rays cast into the scene) took this process a burst of CPU that the
+                # stack beside it paid for in latency
+                while not stop.is_set() and time.monotonic() < end:
+                    stop.wait(min(1.0, max(0.0, end - time.monotonic())))
+                    obs.score()
+                if stop.is_set():
                     break
                 now = time.monotonic()
                 lat, times, errs = _take(obs)
