@@ -33,13 +33,17 @@ def test_loss_counters_pick_what_was_lost_late_or_refused():
                                 "window.incomplete": 1}
 
 
-def test_memory_of_this_process_and_of_none():
-    rss, anon = memory_mb(os.getpid())
-    assert 10 < rss < 100_000 and 0 < anon < rss
-    block = np.ones(64 * 2**20 // 8)  # 64 MiB of heap, touched
-    rss2, anon2 = memory_mb(os.getpid())
-    assert anon2 - anon > 60 and rss2 - rss > 60, (anon, anon2)
-    del block
+def test_memory_of_a_process_that_holds_64_mib_and_of_none():
+    # a fresh process: in this one, freed heap from earlier tests may take a new block unseen
+    code = "import numpy as np, sys, time; a = np.ones(64 * 2**20 // 8); print('held', flush=True); time.sleep(30)"
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "held"
+        rss, anon = memory_mb(p.pid)
+    finally:
+        p.kill()
+        p.wait()
+    assert 64 <= anon < rss < 100_000, (rss, anon)
     assert all(np.isnan(memory_mb(2**22 + 12345)))
 
 
