@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -73,10 +74,13 @@ def _cpu_seconds(pid: int) -> float:
         return float("nan")
 
 
-def run_stack_and_observe(args, robot: str = "robot1"):
-    """Start the sim stack, observe it for ``args.duration`` s after ``args.warmup``; returns results."""
+@contextlib.contextmanager
+def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
+    """Start the sim stack of ``args`` (profiles, --only, --env, --logs...) and an observer on its
+    router; yields ``(launcher, bus, observer, stop)``. ``stop`` is set by ``signals``; the stack is
+    stopped and the handlers restored on the way out. Shared by the demo, `bench stack` and `bench
+    soak`."""
     from shared.bus import ZenohBus
-    from shared.status_cmd import collect
     from shared.testing import client_settings
 
     profiles = list(args.profile) or ["sim"]
@@ -84,34 +88,40 @@ def run_stack_and_observe(args, robot: str = "robot1"):
     robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)
     port = _router_port(nodes)
     stop = threading.Event()
-    old = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in signals}
     launcher = Launcher(nodes, out=_Null() if args.quiet else sys.stdout, restart=True, log_dir=args.logs)
     launcher.start()
-    cpu0: dict[str, float] = {}
     try:
         with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
             sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
-            obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
-            if stop.wait(args.warmup):
-                return None
-            cpu0 = {name: _cpu_seconds(launcher.pid(name)) for name in launcher.procs}
-            t0 = time.monotonic()
-            end = t0 + args.duration
-            while not stop.wait(1.0) and time.monotonic() < end:
-                obs.score()
-            measured_s = time.monotonic() - t0
-            obs.close()  # the status queries below and the shutdown are not part of the window
-            # per node, keyed by its pid too so that status rows (which know their pid) find theirs
-            cpu = {}
-            for name in launcher.procs:
-                frac = (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s
-                cpu[name] = cpu[launcher.pid(name)] = frac
-            obs.score()
-            statuses = collect(bus, robot, 2.0)
-            return obs, statuses, cpu, launcher
+            yield launcher, bus, Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url), stop
     finally:
         launcher.stop()
-        signal.signal(signal.SIGINT, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def run_stack_and_observe(args):
+    """Start the sim stack, observe it for ``args.duration`` s after ``args.warmup``; returns results."""
+    from shared.status_cmd import collect
+
+    with observed_stack(args) as (launcher, bus, obs, stop):
+        if stop.wait(args.warmup):
+            return None
+        cpu0 = {name: _cpu_seconds(launcher.pid(name)) for name in launcher.procs}
+        t0 = time.monotonic()
+        end = t0 + args.duration
+        while not stop.wait(1.0) and time.monotonic() < end:
+            obs.score()
+        measured_s = time.monotonic() - t0
+        obs.close()  # the status queries below and the shutdown are not part of the window
+        # per node, keyed by its pid too so that status rows (which know their pid) find theirs
+        cpu = {}
+        for name in launcher.procs:
+            frac = (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s
+            cpu[name] = cpu[launcher.pid(name)] = frac
+        obs.score()
+        return obs, collect(bus, obs.robot, 2.0), cpu, launcher
 
 
 def _print_report(obs: Observer, statuses, cpu, con) -> None:

@@ -14,17 +14,15 @@ import csv
 import logging
 import os
 import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from services.stack.demo import _cpu_seconds, _Null, _router_port
+from services.stack.demo import _cpu_seconds, observed_stack
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
-from services.stack.run import local_graph
 
 log = logging.getLogger("cabbage.soak")
 
@@ -126,9 +124,7 @@ def _pct(a: np.ndarray, q: float) -> float:
 def run_soak(args) -> int:
     from rich.console import Console
 
-    from shared.bus import ZenohBus
     from shared.status_cmd import collect
-    from shared.testing import client_settings
 
     con = Console()
     if not (args.every > 0 and args.duration >= args.every):
@@ -142,79 +138,63 @@ def run_soak(args) -> int:
         except OSError as exc:
             con.print(f"--csv {args.csv}: cannot write it ({exc.strerror or exc})")
             return 2
-    profiles = list(args.profile) or ["sim"]
-    nodes, _ = local_graph(args, profiles)
-    robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), "robot1")
-    port = _router_port(nodes)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    launcher = Launcher(nodes, out=_Null(), restart=True, log_dir=args.logs)
     rows: list[Interval] = []
     writer = None
-    files = contextlib.ExitStack()
-    launcher.start()
-    try:
-        with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
-            sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
-            obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
-            if stop.wait(args.warmup):
-                return 130
-            _take(obs)
-            starts0 = {n: p.starts for n, p in launcher.procs.items()}
-            cpu_prev = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
-            t0 = t_prev = time.monotonic()
-            n_int = max(1, round(args.duration / args.every))
-            log.info("soak: %d intervals of %.0f s (%.0f s); Ctrl-C ends it early with the summary so far",
-                     n_int, args.every, n_int * args.every)
-            for i in range(n_int):
-                end = t0 + (i + 1) * args.every
-                # scored each second, as the demo does: a minute of objects scored at once (their
-                # box-centre rays cast into the scene) took this process a burst of CPU that the
-                # stack beside it paid for in latency
-                while not stop.is_set() and time.monotonic() < end:
-                    stop.wait(min(1.0, max(0.0, end - time.monotonic())))
-                    obs.score()
-                if stop.is_set():
-                    break
-                now = time.monotonic()
-                lat, times, errs = _take(obs)
-                cpu_now = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
-                mem = {n: memory_mb(launcher.pid(n)) for n in launcher.procs}
-                statuses = collect(bus, robot, 2.0)
-                losses = {f"{svc}.{k}": v for _r, svc, _i, st in statuses if st is not None
-                          for k, v in loss_counters(st.counters).items()}
-                iv = Interval(
-                    t_s=now - t0, frames=len(times),
-                    rate_hz=(len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0,
-                    lat_p50=_pct(lat, 50), lat_p99=_pct(lat, 99), located=int(errs.size),
-                    err_p50=_pct(errs, 50), err_p95=_pct(errs, 95),
-                    within_10=float(np.mean(errs <= 10.0)) if errs.size else float("nan"),
-                    load1=os.getloadavg()[0],
-                    rss={n: m[0] for n, m in mem.items()}, anon={n: m[1] for n, m in mem.items()},
-                    # a restarted service's CPU clock starts again: its interval share is unknown
-                    cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if cpu_now[n] >= cpu_prev[n] else float("nan")
-                         for n in launcher.procs},
-                    restarts={n: p.starts - starts0[n] for n, p in launcher.procs.items()},
-                    losses=losses)
-                cpu_prev, t_prev = cpu_now, now
-                rows.append(iv)
-                if args.csv is not None:
-                    if writer is None:
-                        fh = files.enter_context(open(args.csv, "w", newline=""))  # noqa: SIM115 (ExitStack)
-                        writer = csv.DictWriter(fh, fieldnames=list(iv.row()), extrasaction="ignore")
-                        writer.writeheader()
-                    writer.writerow(iv.row())
-                    fh.flush()
-                rss_total = sum(v for v in iv.rss.values() if np.isfinite(v))
-                con.print(f"[{i + 1}/{n_int}] {iv.t_s:6.0f} s: {iv.rate_hz:4.1f} Hz, latency p50 {iv.lat_p50:.0f} "
-                          f"p99 {iv.lat_p99:.0f} ms, |err| p50 {iv.err_p50:.1f} p95 {iv.err_p95:.1f} mm "
-                          f"({iv.located} located), RSS {rss_total:.0f} MiB, restarts {sum(iv.restarts.values())}, "
-                          f"load {iv.load1:.1f}")
-    finally:
-        launcher.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
-        files.close()
+    with contextlib.ExitStack() as files, \
+            observed_stack(args, (signal.SIGINT, signal.SIGTERM)) as (launcher, bus, obs, stop):
+        if stop.wait(args.warmup):
+            return 130
+        _take(obs)
+        starts0 = {n: p.starts for n, p in launcher.procs.items()}
+        cpu_prev = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
+        t0 = t_prev = time.monotonic()
+        n_int = max(1, round(args.duration / args.every))
+        log.info("soak: %d intervals of %.0f s (%.0f s); Ctrl-C ends it early with the summary so far",
+                 n_int, args.every, n_int * args.every)
+        for i in range(n_int):
+            end = t0 + (i + 1) * args.every
+            # scored each second, as the demo does: a minute of objects scored at once (their
+            # box-centre rays cast into the scene) took this process a burst of CPU that the
+            # stack beside it paid for in latency
+            while not stop.is_set() and time.monotonic() < end:
+                stop.wait(min(1.0, max(0.0, end - time.monotonic())))
+                obs.score()
+            if stop.is_set():
+                break
+            now = time.monotonic()
+            lat, times, errs = _take(obs)
+            cpu_now = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
+            mem = {n: memory_mb(launcher.pid(n)) for n in launcher.procs}
+            statuses = collect(bus, obs.robot, 2.0)
+            losses = {f"{svc}.{k}": v for _r, svc, _i, st in statuses if st is not None
+                      for k, v in loss_counters(st.counters).items()}
+            iv = Interval(
+                t_s=now - t0, frames=len(times),
+                rate_hz=(len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0,
+                lat_p50=_pct(lat, 50), lat_p99=_pct(lat, 99), located=int(errs.size),
+                err_p50=_pct(errs, 50), err_p95=_pct(errs, 95),
+                within_10=float(np.mean(errs <= 10.0)) if errs.size else float("nan"),
+                load1=os.getloadavg()[0],
+                rss={n: m[0] for n, m in mem.items()}, anon={n: m[1] for n, m in mem.items()},
+                # a restarted service's CPU clock starts again: its interval share is unknown
+                cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if cpu_now[n] >= cpu_prev[n] else float("nan")
+                     for n in launcher.procs},
+                restarts={n: p.starts - starts0[n] for n, p in launcher.procs.items()},
+                losses=losses)
+            cpu_prev, t_prev = cpu_now, now
+            rows.append(iv)
+            if args.csv is not None:
+                if writer is None:
+                    fh = files.enter_context(open(args.csv, "w", newline=""))
+                    writer = csv.DictWriter(fh, fieldnames=list(iv.row()), extrasaction="ignore")
+                    writer.writeheader()
+                writer.writerow(iv.row())
+                fh.flush()
+            rss_total = sum(v for v in iv.rss.values() if np.isfinite(v))
+            con.print(f"[{i + 1}/{n_int}] {iv.t_s:6.0f} s: {iv.rate_hz:4.1f} Hz, latency p50 {iv.lat_p50:.0f} "
+                      f"p99 {iv.lat_p99:.0f} ms, |err| p50 {iv.err_p50:.1f} p95 {iv.err_p95:.1f} mm "
+                      f"({iv.located} located), RSS {rss_total:.0f} MiB, restarts {sum(iv.restarts.values())}, "
+                      f"load {iv.load1:.1f}")
     if not rows:
         con.print("no interval completed: nothing to report")
         return 1
@@ -291,4 +271,4 @@ def register(bench_sub, up_args) -> None:
                    help="anonymous memory growth per service, MiB per hour, above which the run fails (default 20)")
     b.add_argument("--min-rate", type=float, default=9.0, metavar="HZ",
                    help="objects rate below which an interval fails the run (default 9)")
-    b.set_defaults(func=lambda a: run_soak(a), quiet=True)
+    b.set_defaults(func=run_soak, quiet=True)  # the services' logs go to --logs, not the terminal
