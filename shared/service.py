@@ -19,6 +19,7 @@ skip a bad message themselves.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import math
 import os
@@ -222,6 +223,7 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
         svc.thread(rate_log, "rate-log")
         svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())
         main(svc)
+        freeze_startup_heap()
         if ready is not None:
             ready(svc)
         while not svc.wait(0.2):
@@ -237,6 +239,22 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
         else:
             svc.log.info("%s/%s stopped", name, settings.instance)
     return EXIT_WORKER_DIED if died else 0
+
+
+def freeze_startup_heap() -> int:
+    """Take what exists once a service is set up (modules, the model, the scene) out of the cyclic
+    garbage collector's view; returns the number of objects frozen.
+
+    A full collection scans every live container object: with torch and ONNX Runtime imported the
+    detector holds about 185,000 at start, and each full pass took 42-64 ms on an idle core, holding
+    the GIL, so every worker of the process stopped with it; the passes came every 8-10 s and gave
+    the end-to-end latency its tail. Reference counting still frees a frozen object when its last
+    reference goes (only a cycle among them would now stay, and what a service builds at its start
+    it keeps to its end); garbage made later is collected as before, by passes that scan only it.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _warn_if_unlinked(svc: Service, bus: Any) -> None:

@@ -81,6 +81,7 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     stopped and the handlers restored on the way out. Shared by the demo, `bench stack` and `bench
     soak`."""
     from shared.bus import ZenohBus
+    from shared.service import freeze_startup_heap
     from shared.testing import client_settings
 
     profiles = list(args.profile) or ["sim"]
@@ -94,7 +95,11 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     try:
         with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
             sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
-            yield launcher, bus, Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url), stop
+            obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
+            # the observer stamps each arrival: a full collection over the scene it holds would
+            # show up as the stack's latency
+            freeze_startup_heap()
+            yield launcher, bus, obs, stop
     finally:
         launcher.stop()
         for sig, handler in old.items():

@@ -28,6 +28,30 @@ class PlantScore:
         return (np.array(self.measured) - np.array(self.truth)) * 1000.0
 
 
+@dataclass(frozen=True, slots=True)
+class TruthFrame:
+    """The cabbages of one SimTruth message that their camera ray meets, as arrays.
+
+    The observer keeps a minute of truth; as messages (a model, a dict and tuples per plant) that
+    was tens of thousands of objects for the cyclic collector to walk, in 35-140 ms passes every 7 s
+    (`cabbage bench stack`), in the process that stamps each Objects arrival: every pass read as the
+    stack's latency. As arrays the passes took 2-3 ms.
+    """
+
+    ids: np.ndarray  # (n,) plant ids
+    hits: np.ndarray  # (n, 3) the ray hit in the LiDAR frame, m
+    stage: np.ndarray  # (n,)
+    slope: np.ndarray  # (n,) mm per px of box centre; inf where the message has none
+
+    @classmethod
+    def of(cls, msg: SimTruth) -> TruthFrame:
+        ps = [p for p in msg.plants if p.kind == "cabbage" and p.ray_hit_lidar is not None]
+        return cls(ids=np.array([p.id for p in ps], np.int64),
+                   hits=np.array([p.ray_hit_lidar for p in ps], float).reshape(-1, 3),
+                   stage=np.array([p.stage for p in ps], float),
+                   slope=np.array([np.inf if p.ray_hit_mm_per_px is None else p.ray_hit_mm_per_px for p in ps], float))
+
+
 class Observer:
     """Collects Objects and SimTruth from the bus; matches each object to the nearest true plant.
 
@@ -54,7 +78,7 @@ class Observer:
         self.warmup_s = warmup_s
         self.closed = False  # close(): the measured window is over, later objects are not counted
         self._lock = threading.Lock()
-        self.truth_msgs: dict[int, SimTruth] = {}
+        self.truth_msgs: dict[int, TruthFrame] = {}
         self.frames = 0
         self.frame_times: list[float] = []
         self.latency_ms: list[float] = []
@@ -71,7 +95,7 @@ class Observer:
 
     def _on_truth(self, msg: SimTruth) -> None:
         with self._lock:
-            self.truth_msgs[msg.header.stamp_ns] = msg
+            self.truth_msgs[msg.header.stamp_ns] = TruthFrame.of(msg)
             if len(self.truth_msgs) > 600:
                 for k in sorted(self.truth_msgs)[:100]:
                     del self.truth_msgs[k]
@@ -92,7 +116,7 @@ class Observer:
                 self.latency_ms.append((now - msg.cloud_end_ns) / 1e6)
             self._pending.append((msg, now))
 
-    def _truth_at(self, stamps: np.ndarray, truths: dict[int, SimTruth], t_ns: int) -> dict[int, tuple]:
+    def _truth_at(self, stamps: np.ndarray, truths: dict[int, TruthFrame], t_ns: int) -> dict[int, tuple]:
         """Per plant id: (ray hit in the LiDAR frame, stage, mm per px) at ``t_ns``: the truth message
         of that instant, else the hit linearly interpolated between the two around it (the robot
         moves between them) and the larger of their slopes (inf where a message has none)."""
@@ -106,14 +130,11 @@ class Observer:
         else:
             return {}
         a = 0.0 if t1 == t0 else (t_ns - t0) / (t1 - t0)
-        p0 = {p.id: p for p in truths[t0].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
-        p1 = {p.id: p for p in truths[t1].plants if p.kind == "cabbage" and p.ray_hit_lidar is not None}
-        def slope(p) -> float:
-            return np.inf if p.ray_hit_mm_per_px is None else p.ray_hit_mm_per_px
-
-        return {pid: ((1 - a) * np.array(p0[pid].ray_hit_lidar) + a * np.array(p1[pid].ray_hit_lidar), p0[pid].stage,
-                      max(slope(p0[pid]), slope(p1[pid])))
-                for pid in p0.keys() & p1.keys()}
+        f0, f1 = truths[t0], truths[t1]
+        ids, i0, i1 = np.intersect1d(f0.ids, f1.ids, return_indices=True)  # the plants in both
+        hit = (1 - a) * f0.hits[i0] + a * f1.hits[i1]
+        slope = np.maximum(f0.slope[i0], f1.slope[i1])
+        return {int(pid): (hit[k], float(f0.stage[i0[k]]), float(slope[k])) for k, pid in enumerate(ids)}
 
     def score(self) -> None:
         """Match what arrived so far (truth may arrive after the objects it belongs to)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ from services.stack.launcher import REPO, Launcher
 from services.stack.observe import Observer
 from services.stack.run import local_graph
 from shared.bus import ZenohBus
+from shared.service import freeze_startup_heap
 from shared.testing import client_settings
 
 WEIGHTS = REPO / "services" / "detector" / "weights"
@@ -36,6 +38,9 @@ class Stack:
         # the ray through each detected box centre), as `cabbage demo` does
         sim_url = next((n.env["CABBAGE_SIM_URL"] for n in self.nodes if n.env.get("CABBAGE_SIM_URL")), None)
         self.observer = Observer(self.bus, self.robot, sim_url=sim_url)
+        # this process stamps each arrival: a full collection over everything pytest holds would
+        # read as the stack's latency (the services freeze theirs the same way)
+        freeze_startup_heap()
         self.tmp = tmp
 
     def logs(self) -> str:
@@ -57,6 +62,7 @@ class Stack:
         self.bus.close()
         self.launcher.stop()
         self.log.close()
+        gc.unfreeze()
 
 
 @pytest.fixture(scope="module")

@@ -74,3 +74,47 @@ def test_a_service_process_whose_worker_dies_exits_non_zero(tmp_path):
     assert out.stderr.count(" ERROR ") == 1 and "Traceback" in out.stderr, out.stderr
     assert "probe failed on purpose after 3 ticks" in out.stderr
     assert "stopped because worker probe-loop died" in out.stderr
+
+
+_FREEZE_PROBE = """
+import gc, json, sys, threading
+from shared.fakebus import FakeBus
+from shared.service import serve
+from shared.settings import ServiceSettings
+
+held = []
+seen = {}
+stop = threading.Event()
+
+def main(svc):
+    # what a service builds at its start: a model, a scene (containers the collector tracks)
+    held.extend([i] for i in range(200_000))
+
+def ready(svc):
+    seen["frozen"] = gc.get_freeze_count()
+    seen["scanned"] = len(gc.get_objects())  # what a full collection still walks
+    stop.set()
+
+rc = serve("probe", ServiceSettings(), main, bus=FakeBus(), ready=ready, stop_event=stop)
+print(json.dumps(dict(seen, rc=rc, held=len(held))))
+"""
+
+
+def test_the_runner_takes_a_services_startup_heap_out_of_the_collectors_scans():
+    """What a service built at its start (torch, the model, the scene: 185,000 objects in the
+    detector) is frozen before it runs, so the cyclic collector's full passes, which hold the GIL
+    and stopped every worker of the detector for 42-64 ms each, walk only what came later. In a
+    process of its own: freezing is for the whole interpreter."""
+    import json
+    import subprocess
+    import sys
+
+    from shared.testing import REPO
+
+    out = subprocess.run([sys.executable, "-c", _FREEZE_PROBE], cwd=REPO, capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert out.returncode == 0, out.stderr
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    assert seen["rc"] == 0 and seen["held"] == 200_000
+    assert seen["frozen"] >= 200_000, seen
+    assert seen["scanned"] < 20_000, seen  # without the freeze: over 200,000

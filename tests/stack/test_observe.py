@@ -2,6 +2,9 @@
 
 import time
 
+import numpy as np
+import pytest
+
 from services.stack.observe import Observer
 from shared import keys
 from shared.fakebus import FakeBus
@@ -116,3 +119,33 @@ def test_objects_without_range_outside_the_lidars_circle_are_told_apart():
                                                 cloud_end_ns=t))
     obs.score()
     assert (obs.n_objects, obs.n_no_range, obs.n_no_range_outside_fov) == (4, 3, 2)
+
+
+def test_a_minute_of_truth_leaves_the_collector_little_to_walk():
+    """The observer stamps each arrival, so a long pass of the cyclic collector in its process reads
+    as the stack's latency: the minute of truth it keeps is held as arrays, a few objects per
+    message (as SimTruth models of 40 plants: 86 per message; in the demo 35-140 ms passes every 7 s)."""
+    import gc
+
+    from shared.schemas import PlantTruth, SimTruth
+
+    bus = FakeBus()
+    obs = Observer(bus, "r1")
+    T = 1_700_000_000_000_000_000
+
+    def truth(t):
+        return SimTruth(header=Header(stamp_ns=t, frame_id="field"), plants=[
+            PlantTruth(id=i, position_field=(i, 0, 0), top_lidar=(1, i, 0), head_lidar=(1, i, 0), top_cam=(i, 0, 1),
+                       head_cam=(i, 0, 1), box=(0, 0, 10, 10), ray_hit_lidar=(1.0, 0.01 * i, 0.0),
+                       ray_hit_cam=(0.01 * i, 0, 1.0), ray_hit_mm_per_px=1.0) for i in range(40)])
+
+    gc.collect()
+    before = len(gc.get_objects())
+    for k in range(600):  # as the bus hands them over (a FakeBus keeps what was put)
+        obs._on_truth(truth(T + k * 100_000_000))
+    gc.collect()
+    held = len(gc.get_objects()) - before
+    assert len(obs.truth_msgs) > 500
+    assert held < 5 * len(obs.truth_msgs), held  # as SimTruth models: 51,601
+    hits = obs._truth_at(np.array(sorted(obs.truth_msgs)), obs.truth_msgs, T + 550_000_000)
+    assert sorted(hits) == list(range(40)) and hits[3][0][1] == pytest.approx(0.03)
