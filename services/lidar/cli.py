@@ -52,6 +52,9 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with VirtualMid40(cfg, source) as dev:
+        from shared.service import freeze_startup_heap
+
+        freeze_startup_heap()  # the scene: a full collection over it would hold the packet stream up
         print(f"virtual Mid-40 {cfg.broadcast_code} on {cfg.ip}:{dev.cmd_port}, broadcasting to "
               f"{cfg.discovery_addr[0]}:{cfg.discovery_addr[1]}", flush=True)
         t_end = time.monotonic() + args.duration if args.duration > 0 else None
