@@ -198,13 +198,16 @@ def run_demo(args) -> int:
 
 
 # The services' own latencies that say where a frame's time goes (see `stage_latencies`).
-STAGES = {"detector": ("infer", "frame_to_detections"), "fusion": ("frame_in", "detections_in", "fuse")}
+STAGES = {"detector": ("infer", "frame_to_detections"),
+          "fusion": ("frame_in", "detections_in", "fuse", "end_to_end")}
 
 
 def stage_latencies(statuses) -> str:
     """Where a frame's time goes, from the services' own latencies (the last 1,024 samples each):
     the detector's inference and its image stamp to publish, and when a frame's synced cloud and
-    its detections reached fusion (ms after the image's stamp). ``statuses``: `collect`'s rows."""
+    its detections reached fusion (ms after the image's stamp), and fusion's own end to end: cloud
+    frame end to the objects' publication, where the observer's figure adds the transport to it
+    and its own process's scheduling. ``statuses``: `collect`'s rows."""
     parts = []
     for _robot, service, _inst, st in statuses:
         for name in STAGES.get(service, ()) if st is not None else ():

@@ -92,7 +92,7 @@ def test_stage_latencies_name_each_stage_from_the_services_status():
             ("r", "camera", "sim", None)]  # alive, but its status did not answer
     assert stage_latencies(rows) == ("stages (each service's own latencies since it started): "
                                      "detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
-                                     "fusion frame_in p50 56 p99 64 ms")
+                                     "fusion end_to_end p50 40 p99 55 ms; fusion frame_in p50 56 p99 64 ms")
     assert stage_latencies(rows[2:]) == "no stage latencies"
 
 
