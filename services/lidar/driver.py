@@ -80,6 +80,7 @@ class LivoxDriver:
         self._told = ""  # where the last handshake asked the sensor to send (for the timeout's message)
         self._others: dict[str, str] = {}  # broadcast codes heard that are not the configured one -> address
         self._searching_since = 0.0
+        self._started_at = 0.0
         self._next_silence_log = 0.0
         self._thread: threading.Thread | None = None
 
@@ -100,7 +101,7 @@ class LivoxDriver:
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> LivoxDriver:
-        self._searching_since = time.monotonic()
+        self._started_at = self._searching_since = time.monotonic()
         self._next_silence_log = self._searching_since + self.cfg.silence_log_s
         log.info("%s", self._searching())
         self._thread = threading.Thread(target=self._control_loop, name="livox-control", daemon=True)
@@ -209,8 +210,12 @@ class LivoxDriver:
                     suspects = (f"a wrong {self._name('device_ip')}, " if self.cfg.device_ip else "") + (
                         "a firewall on this host, or an address the sensor cannot reach"
                         + (f": {self._name('host_ip')}" if self._name("host_ip") else ""))
+                    # A sensor switched on with the robot boots for several seconds: until the
+                    # first connection, unanswered handshakes of the first silence_log_s are news,
+                    # not yet a fault (`make demo` started with two such warnings every time).
+                    booting = self.counters["connects"] == 0 and now - self._started_at < self.cfg.silence_log_s
                     self._lose(now, f"no answer to the handshake, which asked the sensor to answer {self._told} "
-                                    f"({suspects})", forget=True)
+                                    f"({suspects})", forget=True, booting=booting)
                     retry_at = now + self._backoff
                     self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
             elif self.state == "connected":
@@ -262,11 +267,17 @@ class LivoxDriver:
     def _handshake_timeout_s(self) -> float:
         return max(self.cfg.ack_timeout_s * 4, 1.0)
 
-    def _lose(self, now: float, why: str, forget: bool = False) -> None:
+    def _lose(self, now: float, why: str, forget: bool = False, booting: bool = False) -> None:
         # After a lost connection the handshake is first retried at the known address (the sensor
         # may still think it is connected and not broadcast); if that goes unanswered too, the
         # address is forgotten and discovery waits for a broadcast (the sensor may have a new IP).
-        log.warning("livox %s lost: %s; reconnecting in %.1f s", self.device_code or self.device, why, self._backoff)
+        if booting:
+            log.info("livox %s: no answer to the handshake yet (a sensor takes a few seconds to boot); trying again "
+                     "in %.1f s, and warning if it still does not answer %.0f s after start",
+                     self.device_code or self.device, self._backoff, self.cfg.silence_log_s)
+        else:
+            log.warning("livox %s lost: %s; reconnecting in %.1f s", self.device_code or self.device, why,
+                        self._backoff)
         self._set_state("discovering")
         self._pending.clear()
         if forget and self.cfg.device_ip is None:

@@ -45,7 +45,8 @@ def test_silence_is_repeated_while_nothing_broadcasts(caplog):
 def test_an_unanswered_handshake_says_where_the_sensor_was_asked_to_answer(caplog):
     caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
     silent = free_port(socket.SOCK_DGRAM)  # nothing answers there
-    with LivoxDriver(DriverConfig(device_ip="127.0.0.1", device_cmd_port=silent, bind_ip="127.0.0.1")) as drv:
+    cfg = DriverConfig(device_ip="127.0.0.1", device_cmd_port=silent, bind_ip="127.0.0.1", silence_log_s=0.0)
+    with LivoxDriver(cfg) as drv:
         assert wait_for(lambda: any("lost: no answer to the handshake" in m for m in _messages(caplog)), 5)
         ports = f"command port {drv.cmd_port}, data port {drv.data_port}"
     lost = next(m for m in _messages(caplog) if "no answer to the handshake" in m)
@@ -60,3 +61,21 @@ def test_a_command_line_has_its_options_named_instead_of_the_variables(caplog):
     with LivoxDriver(cfg):
         pass
     assert _messages(caplog)[0].endswith("broadcast code 0TFDG3U99101431 (--code)"), _messages(caplog)
+
+
+def test_a_sensor_still_booting_is_news_before_it_is_a_warning(caplog):
+    """A Mid-40 switched on with the robot (or the simulator's, building its field) answers after a
+    few seconds: unanswered handshakes before the first connection are logged as news for
+    silence_log_s, then as the warning that names the suspects."""
+    caplog.set_level(logging.INFO, logger="cabbage.lidar.driver")
+    silent = free_port(socket.SOCK_DGRAM)
+    cfg = DriverConfig(device_ip="127.0.0.1", device_cmd_port=silent, bind_ip="127.0.0.1", silence_log_s=2.0,
+                       ack_timeout_s=0.25)  # handshakes time out after 1 s: at 1 s (news), then 2.5 s
+    with LivoxDriver(cfg) as drv:
+        assert wait_for(lambda: any(r.levelno == logging.WARNING for r in caplog.records), 8), _messages(caplog)
+        assert drv.counters["handshake_timeouts"] >= 2
+    records = [r for r in caplog.records if r.name == "cabbage.lidar.driver"]
+    first_warning = next(i for i, r in enumerate(records) if r.levelno == logging.WARNING)
+    booting = [r for r in records[:first_warning] if "no answer to the handshake yet" in r.getMessage()]
+    assert booting and all(r.levelno == logging.INFO for r in booting), [r.getMessage() for r in records]
+    assert "lost: no answer to the handshake" in records[first_warning].getMessage()
