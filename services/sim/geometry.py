@@ -124,6 +124,10 @@ class RigKinematics:
         y = self.robot.lateral_m + s * self._heading[1]
         return np.stack([x, y], axis=-1)
 
+    def lap(self, t_s: float) -> int:
+        """How many times the robot has started over by scene time ``t_s``."""
+        return int(math.floor(self.robot.speed_mps * t_s / self.travel_m))
+
     def lidar_origin(self, t_s: np.ndarray | float) -> np.ndarray:
         """LiDAR optical centre in the world at ``t_s``; shape (..., 3)."""
         xy = self.robot_xy(t_s)

@@ -27,7 +27,11 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
             bus.subscribe(keys.sim_truth("r7"), SimTruth, got.append, mode="fifo")
             bus.subscribe(keys.odometry("r7"), Odometry, odom.append, mode="fifo", depth=1024)
             end = time.monotonic() + 40
-            while (len(got) < 4 or len(odom) < 20) and time.monotonic() < end and proc.poll() is None:
+            def wrapped() -> bool:  # a 5 m field gives the robot 1 m of drive: it starts over every 2 s
+                return "starts over" in (tmp_path / "sim.log").read_text()
+
+            while ((len(got) < 4 or len(odom) < 20 or not wrapped()) and time.monotonic() < end
+                   and proc.poll() is None):
                 time.sleep(0.1)
     finally:
         proc.terminate()
@@ -35,6 +39,7 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
     log = (tmp_path / "sim.log").read_text()
     assert len(got) >= 3, log
     assert rc == 0, log
+    assert "the simulated robot reached the end of its 1.0 m drive and starts over" in log, log
     stamps = np.array([m.header.stamp_ns for m in got])
     assert (stamps % 200_000_000 == 0).all()  # 5 fps grid from start_ns = 0
     assert (np.diff(stamps) > 0).all()
