@@ -126,7 +126,7 @@ class RigKinematics:
 
     def lap(self, t_s: float) -> int:
         """How many times the robot has started over by scene time ``t_s``."""
-        return int(math.floor(self.robot.speed_mps * t_s / self.travel_m))
+        return math.floor(self.robot.speed_mps * t_s / self.travel_m)
 
     def lidar_origin(self, t_s: np.ndarray | float) -> np.ndarray:
         """LiDAR optical centre in the world at ``t_s``; shape (..., 3)."""
