@@ -191,8 +191,12 @@ def test_cli_intrinsics_from_live_camera_over_zenoh(tmp_path):
 
 @pytest.mark.slow
 def test_cli_extrinsics_from_live_keys_over_zenoh(tmp_path, sim_data):
-    """`cabbage calib extrinsics --from-key`: the simulator's cloud streamed as 0.1 s frames and its
-    camera frame, over Zenoh, into the command in another process; the result meets the spec."""
+    """`cabbage calib extrinsics --from-key`: the simulator's 10 s of still rosette streamed as the
+    Mid-40 would, 10,000-point frames at 10 Hz, and its camera frame, over Zenoh, into the command
+    in another process holding 10 s; the result meets the spec. (Streamed ten times faster, the
+    10 s went round 2.6 times in a 3 s hold: the same points over again look like a denser cloud,
+    the edge cells shrink to match, and the fit's confidence fell to 0.19, under the 0.3 the
+    command asks before writing.)"""
     from services.calib.extrinsics import rotation_angle_deg
     from services.fusion.calib_io import read_extrinsic
     from shared.bus import ZenohBus
@@ -213,11 +217,11 @@ def test_cli_extrinsics_from_live_keys_over_zenoh(tmp_path, sim_data):
             if k % 10 == 0:
                 ipub.put(Image.from_bgr(d.image, Header(stamp_ns=time.time_ns(), frame_id="cam0", seq=k)))
 
-        th = _publish_in_thread(send, 0.01, stop)
+        th = _publish_in_thread(send, 0.1, stop)
         try:
             proc = subprocess.run(
                 [sys.executable, "-m", "shared.cli", "calib", "extrinsics", "--from-key", "--robot", "r9",
-                 "--lidar", "lidar0", "--cam", "cam0", "--seconds", "3", "--camera", str(tmp_path / "camera.yaml"),
+                 "--lidar", "lidar0", "--cam", "cam0", "--seconds", "10", "--camera", str(tmp_path / "camera.yaml"),
                  "--init", str(tmp_path / "init.yaml"), "--out", str(tmp_path / "ext.yaml")],
                 cwd=REPO, env=peer_env(connect_ports=(port,)), capture_output=True, text=True, timeout=240,
                 check=False)
