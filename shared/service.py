@@ -245,10 +245,12 @@ def freeze_startup_heap() -> int:
     """Take what exists once a service is set up (modules, the model, the scene) out of the cyclic
     garbage collector's view; returns the number of objects frozen.
 
-    A full collection scans every live container object: with torch and ONNX Runtime imported the
-    detector holds about 185,000 at start, and each full pass took 42-64 ms on an idle core, holding
-    the GIL, so every worker of the process stopped with it; the passes came every 8-10 s and gave
-    the end-to-end latency its tail. Reference counting still frees a frozen object when its last
+    A full collection scans every live container object and holds the GIL, so every worker of the
+    process stops with it: with torch and ONNX Runtime imported the detector holds about 185,000
+    at start, and a full pass over them took 42-64 ms on an idle core (in a `cabbage bench stack`
+    run the services' passes, 40-204 ms, came in their first seconds; the observer's, every 7 s,
+    were what gave the measured latency its tail: see services.stack.observe.TruthFrame). After
+    the freeze a pass took 0.4-3 ms. Reference counting still frees a frozen object when its last
     reference goes (only a cycle among them would now stay, and what a service builds at its start
     it keeps to its end); garbage made later is collected as before, by passes that scan only it.
     """
