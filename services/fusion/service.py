@@ -151,8 +151,8 @@ def main(svc: Service) -> None:
             # would move every cloud by the camera's mounting. Unlabelled files are taken as meant.
             if ext.parent_given and ext.parent_frame != st.odometry_child_frame:
                 raise StartError(f"bad lidar_in_child: {st.lidar_in_child}: its parent_frame is "
-                               f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
-                               "(odometry_child_frame)")
+                                 f"{ext.parent_frame!r}, the odometry tracks {st.odometry_child_frame!r} "
+                                 "(odometry_child_frame)")
             if not ext.parent_given:
                 svc.log.warning("lidar_in_child %s names no parent_frame: taken as T_%s_lidar",
                                 st.lidar_in_child, st.odometry_child_frame)

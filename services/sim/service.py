@@ -74,16 +74,17 @@ def main(svc: Service) -> None:
                                         pub, "truth"), "truth")
     if st.odom_hz > 0:
         odom_pub = svc.publisher(keys.odometry(st.robot), Odometry, qos="block", express=True, name="odometry")
-        lap = {"n": None}
+        lap: int | None = None
 
         def odometry(due: int, seq: int) -> Odometry:
             # The robot starts its field over at the end (the scene runs forever): say so, as fusion
             # warns of the odometry's jump back across it.
+            nonlocal lap
             n = sim.kin.lap(float(sim.scene_time(due)))
-            if lap["n"] is not None and n != lap["n"]:
+            if lap is not None and n != lap:
                 svc.log.info("the simulated robot reached the end of its %.1f m drive and starts over: the odometry "
                              "jumps back and fusion fuses the frames across the jump without deskew", sim.kin.travel_m)
-            lap["n"] = n
+            lap = n
             return odometry_message(sim, due, seq, st.odom_child_frame)
 
         svc.thread(lambda: _publish_on_grid(svc, sim, round(1e9 / st.odom_hz), odometry, odom_pub, "odometry"),
