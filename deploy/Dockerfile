@@ -6,7 +6,10 @@
 # dependency and changes least, so edits to the project rebuild only the last layers. The GPU
 # detector (compose profile gpu) needs an image built with a CUDA torch wheel instead:
 #   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu126 ...
-FROM python:3.11-slim
+# BASE_IMAGE: any Debian-based image with CPython 3.11 and pip (a site with its own registry mirror
+# names its copy of python:3.11-slim here).
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu

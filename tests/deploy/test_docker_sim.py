@@ -10,9 +10,11 @@ lidar-sim's 127.0.0.1 as on the robot, and the test stays off fixed host ports.
 from __future__ import annotations
 
 import io
+import os
 import subprocess
 import tarfile
 import time
+import urllib.request
 import uuid
 
 import pytest
@@ -23,6 +25,12 @@ docker = pytest.importorskip("docker", reason="the docker SDK is not installed (
 
 COMPOSE = REPO / "docker-compose.yml"
 TAG = "cabbage-perception:test"
+# Where Docker Hub or PyTorch's wheel index is out of reach (an air-gapped site, a registry mirror):
+# build arguments for deploy/Dockerfile as KEY=VALUE words, e.g.
+#   CABBAGE_DOCKER_BUILD_ARGS="BASE_IMAGE=mirror.local/python:3.11-slim TORCH_INDEX=http://mirror.local/whl/cpu"
+# and the network the build's RUN steps use (CABBAGE_DOCKER_BUILD_NETWORK=host reaches a mirror on the host).
+BUILD_ARGS = dict(w.split("=", 1) for w in os.environ.get("CABBAGE_DOCKER_BUILD_ARGS", "").split())
+BUILD_NETWORK = os.environ.get("CABBAGE_DOCKER_BUILD_NETWORK") or None
 
 COUNT_OBJECTS = """
 import sys, time
@@ -49,6 +57,35 @@ def engine():
     client.close()
 
 
+def _dockerfile_default(arg: str) -> str:
+    """The default deploy/Dockerfile gives build argument `arg` (`ARG NAME=VALUE`)."""
+    for line in (REPO / "deploy" / "Dockerfile").read_text().splitlines():
+        if line.startswith(f"ARG {arg}="):
+            return line.split("=", 1)[1].strip()
+    raise AssertionError(f"deploy/Dockerfile has no ARG {arg}=...")
+
+
+@pytest.fixture(scope="module")
+def build_inputs(engine):
+    """The base image and torch's index the build will use: skipped, saying so, where either is out
+    of reach (a machine without Docker Hub or PyTorch's index; see CABBAGE_DOCKER_BUILD_ARGS)."""
+    base = BUILD_ARGS.get("BASE_IMAGE", _dockerfile_default("BASE_IMAGE"))
+    index = BUILD_ARGS.get("TORCH_INDEX", _dockerfile_default("TORCH_INDEX"))
+    hint = "set CABBAGE_DOCKER_BUILD_ARGS='BASE_IMAGE=... TORCH_INDEX=...' to mirrors (deploy/README.md)"
+    try:
+        engine.images.get(base)
+    except docker.errors.ImageNotFound:
+        try:
+            engine.images.pull(base)
+        except docker.errors.DockerException as exc:
+            pytest.skip(f"base image {base} is neither here nor pullable ({exc.__class__.__name__}: {exc}); {hint}")
+    try:
+        urllib.request.urlopen(index.rstrip("/") + "/torch/", timeout=10).close()
+    except (OSError, ValueError) as exc:
+        pytest.skip(f"torch's package index {index} does not answer ({exc}); {hint}")
+    return base, index
+
+
 def _context() -> io.BytesIO:
     """The build context deploy/Dockerfile.dockerignore describes: tracked sources only, no keys."""
     files = subprocess.run(["git", "ls-files", "pyproject.toml", "README.md", "docker-compose.yml", "shared",
@@ -69,17 +106,21 @@ def _health(spec: dict) -> dict | None:
     h = spec.get("healthcheck")
     if h is None:  # mid40-sim: a simulated sensor, no bus service to ask
         return None
-    return {"test": h["test"], "interval": ns("2s"), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
+    # The compose file's own interval: a check costs ~0.3 s of CPU, and seven of them every 2 s took a
+    # core of the 2-core dev machine and cut the stack to 4.5 Hz (2026-12-13). The SDK has no
+    # start_interval, so the first verdict comes one interval after the start.
+    return {"test": h["test"], "interval": ns(h["interval"]), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
             "start_period": ns(h.get("start_period", "0s"))}
 
 
 @pytest.mark.timeout(3600)
-def test_image_builds_and_the_sim_profile_delivers_objects(engine):
+def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs):
     import yaml
 
     from services.stack.graph import load_graph
 
-    engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True)
+    engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True,
+                        buildargs=BUILD_ARGS, network_mode=BUILD_NETWORK)
     specs = yaml.safe_load(COMPOSE.read_text())["services"]
     nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_ROUTER_LISTEN": "tcp/0.0.0.0:7447"})
     net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
@@ -118,6 +159,7 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine):
         rc, out = fusion.exec_run(["python", "-c", COUNT_OBJECTS, "10"])
         assert rc == 0, out.decode(errors="replace")
         frames, objects = map(int, out.split())
+        print(f"sim profile in containers: {frames} Objects messages with {objects} objects in 10 s")
         assert frames >= 50 and objects > 0, f"{frames} Objects messages with {objects} objects in 10 s"
     finally:
         for c in reversed(containers):
