@@ -1,16 +1,20 @@
 """Where a Docker engine answers: build the image with the docker SDK and run the sim profile.
 
-Skipped, saying why, where the docker SDK is not installed or no engine answers. The graph (commands,
-settings, order) is read with the same loader as `cabbage up` from docker-compose.yml; containers
-get the compose file's healthchecks. One deviation: instead of the host's network, mid40-sim joins the
-test network and lidar-sim shares mid40-sim's network namespace, so the virtual sensor is still on
-lidar-sim's 127.0.0.1 as on the robot, and the test stays off fixed host ports.
+Skipped, saying why, where the docker SDK is not installed, no engine answers, or the base image or
+torch's index is out of reach. The graph (commands, settings, order) is read with the same loader as
+`cabbage up` from docker-compose.yml; containers get the compose file's healthchecks, IPC namespace
+and networking: mid40-sim and lidar-sim on the host's network, the virtual sensor on its loopback,
+lidar-sim reaching the router through the port the router publishes on 127.0.0.1. Two ports differ
+from the file's, so the test does not collide with a stack already running on the host: the
+router's published port (free, 7447 in the file) and the sensor's command port (CABBAGE_MID40_PORT,
+free, 65000 by default).
 """
 
 from __future__ import annotations
 
 import io
 import os
+import socket
 import subprocess
 import tarfile
 import time
@@ -113,6 +117,12 @@ def _health(spec: dict) -> dict | None:
             "start_period": ns(h.get("start_period", "0s"))}
 
 
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 @pytest.mark.timeout(3600)
 def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs):
     import yaml
@@ -122,26 +132,33 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs)
     engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True,
                         buildargs=BUILD_ARGS, network_mode=BUILD_NETWORK)
     specs = yaml.safe_load(COMPOSE.read_text())["services"]
-    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_ROUTER_LISTEN": "tcp/0.0.0.0:7447"})
+    router_port = _free_port(socket.SOCK_STREAM)
+    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_ROUTER_LISTEN": "tcp/0.0.0.0:7447",
+                                              "CABBAGE_MID40_PORT": str(_free_port(socket.SOCK_DGRAM))})
     net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
     containers = []
     try:
-        ids: dict[str, str] = {}
-        for node in nodes:  # dependency order: router first, mid40-sim before lidar-sim
-            env = dict(node.env)
-            if node.name == "lidar-sim":
-                env["CABBAGE_ZENOH_CONNECT"] = "tcp/router:7447"
+        router = None
+        for node in nodes:  # dependency order: router first
+            spec, env = specs[node.name], dict(node.env)
+            host_net = spec.get("network_mode") == "host"
+            if node.name == "lidar-sim":  # on the host's network: the router's published port
+                assert host_net and env["CABBAGE_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447", (spec, env)
+                env["CABBAGE_ZENOH_CONNECT"] = f"tcp/127.0.0.1:{router_port}"
+            if node.name == "router":
+                assert "127.0.0.1:7447:7447" in spec["ports"], spec["ports"]
             c = engine.containers.create(
                 TAG, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
-                healthcheck=_health(specs[node.name]), init=True,
-                ipc_mode="shareable" if node.name == "router" else f"container:{ids['router']}",
-                shm_size="512m" if node.name == "router" else None,
-                network_mode=f"container:{ids['mid40-sim']}" if node.name == "lidar-sim" else None)
-            if node.name != "lidar-sim":
+                healthcheck=_health(spec), init=True,
+                ipc_mode="shareable" if router is None else f"container:{router.id}",
+                shm_size=spec.get("shm_size"),
+                ports={"7447/tcp": ("127.0.0.1", router_port)} if node.name == "router" else None,
+                network_mode="host" if host_net else None)
+            if not host_net:
                 net.connect(c, aliases=[node.name])
             c.start()
             containers.append(c)
-            ids[node.name] = c.id
+            router = router or c
         deadline = time.monotonic() + 300
         while True:
             states = {}
