@@ -6,16 +6,21 @@ torch's index is out of reach. The graph (commands, settings, order) is read wit
 and networking: mid40-sim and lidar-sim on the host's network, the virtual sensor on its loopback,
 lidar-sim reaching the router through the port the router publishes on 127.0.0.1. Two ports differ
 from the file's, so the test does not collide with a stack already running on the host: the
-router's published port (free, 7447 in the file) and the sensor's command port (CABBAGE_MID40_PORT,
-free, 65000 by default).
+router's published ports (free, 7447 and 7448 in the file) and the sensor's command port
+(CABBAGE_MID40_PORT, free, 65000 by default). The router gets certificates from deploy/make-certs.sh
+mounted where the file mounts deploy/certs, and a farm on the host files the objects it receives
+through the TLS port.
 """
 
 from __future__ import annotations
 
 import io
 import os
+import signal
 import socket
+import sqlite3
 import subprocess
+import sys
 import tarfile
 import time
 import urllib.request
@@ -23,7 +28,9 @@ import uuid
 
 import pytest
 
+from shared.service import wait_for
 from shared.testing import REPO
+from tests.router.helpers import make_certs
 
 docker = pytest.importorskip("docker", reason="the docker SDK is not installed (`pip install docker`)")
 
@@ -117,6 +124,14 @@ def _health(spec: dict) -> dict | None:
             "start_period": ns(h.get("start_period", "0s"))}
 
 
+def _farm_rows(db) -> int:
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+            return con.execute("SELECT COUNT(*) FROM objects WHERE robot = 'robot1'").fetchone()[0]
+    except sqlite3.OperationalError:  # not created yet
+        return 0
+
+
 def _free_port(kind: int) -> int:
     with socket.socket(socket.AF_INET, kind) as sock:
         sock.bind(("127.0.0.1", 0))
@@ -124,7 +139,7 @@ def _free_port(kind: int) -> int:
 
 
 @pytest.mark.timeout(3600)
-def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs):
+def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(engine, build_inputs, tmp_path):
     import yaml
 
     from services.stack.graph import load_graph
@@ -132,9 +147,10 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs)
     engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True,
                         buildargs=BUILD_ARGS, network_mode=BUILD_NETWORK)
     specs = yaml.safe_load(COMPOSE.read_text())["services"]
-    router_port = _free_port(socket.SOCK_STREAM)
-    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_ROUTER_LISTEN": "tcp/0.0.0.0:7447",
-                                              "CABBAGE_MID40_PORT": str(_free_port(socket.SOCK_DGRAM))})
+    router_port, tls_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    certs = make_certs(tmp_path / "certs")  # the router's and the farm's, as deploy/README.md makes them
+    # The router listens as the file says by default: plain TCP for the robot, mTLS on 7448 for the farm.
+    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_MID40_PORT": str(_free_port(socket.SOCK_DGRAM))})
     net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
     containers = []
     try:
@@ -146,13 +162,15 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs)
                 assert host_net and env["CABBAGE_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447", (spec, env)
                 env["CABBAGE_ZENOH_CONNECT"] = f"tcp/127.0.0.1:{router_port}"
             if node.name == "router":
-                assert "127.0.0.1:7447:7447" in spec["ports"], spec["ports"]
+                assert "127.0.0.1:7447:7447" in spec["ports"] and "7448:7448" in spec["ports"], spec["ports"]
+                assert "./deploy/certs:/app/deploy/certs:ro" in spec["volumes"], spec["volumes"]
             c = engine.containers.create(
                 TAG, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
                 healthcheck=_health(spec), init=True,
                 ipc_mode="shareable" if router is None else f"container:{router.id}",
                 shm_size=spec.get("shm_size"),
-                ports={"7447/tcp": ("127.0.0.1", router_port)} if node.name == "router" else None,
+                ports={"7447/tcp": ("127.0.0.1", router_port), "7448/tcp": tls_port} if node.name == "router" else None,
+                volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
                 network_mode="host" if host_net else None)
             if not host_net:
                 net.connect(c, aliases=[node.name])
@@ -178,6 +196,23 @@ def test_image_builds_and_the_sim_profile_delivers_objects(engine, build_inputs)
         frames, objects = map(int, out.split())
         print(f"sim profile in containers: {frames} Objects messages with {objects} objects in 10 s")
         assert frames >= 50 and objects > 0, f"{frames} Objects messages with {objects} objects in 10 s"
+
+        # The farm, on the host, through the router's published TLS port with its certificate.
+        db, log = tmp_path / "farm.sqlite", tmp_path / "farm.log"
+        with open(log, "wb") as out:
+            farm = subprocess.Popen(
+                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{tls_port}",
+                 "--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key"),
+                 "--db", str(db), "--no-live", "--refresh", "0.5"],
+                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            filed = wait_for(lambda: _farm_rows(db) >= 100, 30, 0.5)
+        finally:
+            farm.send_signal(signal.SIGTERM)
+            rc = farm.wait(15)
+        print(f"the farm over TLS filed {_farm_rows(db)} objects of robot1")
+        assert filed, log.read_text()
+        assert rc == 0, log.read_text()
     finally:
         for c in reversed(containers):
             c.remove(force=True)
