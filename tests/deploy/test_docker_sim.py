@@ -9,7 +9,8 @@ from the file's, so the test does not collide with a stack already running on th
 router's published ports (free, 7447 and 7448 in the file) and the sensor's command port
 (CABBAGE_MID40_PORT, free, 65000 by default). The router gets certificates from deploy/make-certs.sh
 mounted where the file mounts deploy/certs, and a farm on the host files the objects it receives
-through the TLS port.
+through the TLS port. Last, the detector's process is killed: the engine restarts it by the file's
+restart policy, objects resume within 5 s and no other container restarts.
 """
 
 from __future__ import annotations
@@ -25,10 +26,15 @@ import tarfile
 import time
 import urllib.request
 import uuid
+from pathlib import Path
 
 import pytest
 
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import Objects
 from shared.service import wait_for
+from shared.settings import ServiceSettings
 from shared.testing import REPO
 from tests.router.helpers import make_certs
 
@@ -171,7 +177,8 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 shm_size=spec.get("shm_size"),
                 ports={"7447/tcp": ("127.0.0.1", router_port), "7448/tcp": tls_port} if node.name == "router" else None,
                 volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
-                network_mode="host" if host_net else None)
+                network_mode="host" if host_net else None,
+                restart_policy={"Name": spec["restart"]} if spec.get("restart") else None)
             if not host_net:
                 net.connect(c, aliases=[node.name])
             c.start()
@@ -213,6 +220,36 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
         print(f"the farm over TLS filed {_farm_rows(db)} objects of robot1")
         assert filed, log.read_text()
         assert rc == 0, log.read_text()
+
+        # The file's restart policy: the detector's process killed, the engine starts it again and
+        # the objects resume within 5 s; nothing else restarts.
+        arrivals: list[float] = []
+        settings = ServiceSettings(zenoh_mode="client", zenoh_connect=[f"tcp/127.0.0.1:{router_port}"], zenoh_listen=[])
+        with ZenohBus.open(settings) as bus:
+            bus.subscribe(keys.all_objects(), Objects, lambda m: arrivals.append(time.monotonic()), mode="fifo")
+            assert wait_for(lambda: len(arrivals) >= 5, 10), "the host sees no objects through the published port"
+            detector = next(c for c in containers if c.name.endswith("-detector"))
+            init = detector.attrs["State"]["Pid"]  # docker-init (compose's `init: true`); the service is its child
+            children = Path(f"/proc/{init}/task/{init}/children").read_text().split()
+            assert children, f"no process under the detector's init {init}"
+            t_kill = time.monotonic()
+            for pid in children:
+                os.kill(int(pid), signal.SIGKILL)
+
+            def restarted() -> bool:
+                detector.reload()
+                return detector.attrs["RestartCount"] >= 1 and detector.status == "running"
+
+            assert wait_for(restarted, 10, 0.05), detector.attrs["State"]
+            t_restart = time.monotonic() + 0.5  # whatever the old process had in flight has landed by then
+            assert wait_for(lambda: arrivals[-1] > t_restart, 20, 0.05), detector.logs(tail=20).decode(errors="replace")
+            resumed = next(t for t in arrivals if t > t_restart) - t_kill
+        print(f"detector killed: the engine restarted it, objects resumed {resumed:.1f} s after the kill")
+        for c in containers:
+            c.reload()
+        assert {c.name: c.attrs["RestartCount"] for c in containers if c is not detector} == \
+            {c.name: 0 for c in containers if c is not detector}
+        assert resumed <= 5.0, f"objects resumed {resumed:.1f} s after the detector was killed"
     finally:
         for c in reversed(containers):
             c.remove(force=True)
