@@ -34,9 +34,10 @@ x-service: &service
     driver: json-file
     options: { max-size: "10m", max-file: "3" }
 
-# A check costs ~0.3 s of CPU (a Python process, the imports, one Zenoh session; measured on the
-# 2-core dev machine), so it runs every 30 s (six services: ~3 % of the machine), every 2 s while
-# a container starts.
+# A check is a Python process with one Zenoh session: 0.05 s of CPU (shared/healthcheck.py imports
+# Zenoh and msgpack only; with the bus's imports it was 0.4 s, and on the 2-core dev machine the
+# frames of the half second after each had p90 102 against 62 ms). Every 30 s, every 2 s while a
+# container starts.
 x-health: &health
   interval: 30s
   timeout: 5s

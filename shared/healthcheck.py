@@ -4,44 +4,137 @@ What the compose healthchecks run inside each container. It opens a short-lived 
 (never listening, so it cannot collide with the service's own endpoints), asks
 ``keys.status(robot, SERVICE, instance)`` and checks that a valid ``Status`` of that service comes
 back within ``--timeout``, and that none of its worker threads has died (``thread_errors`` > 0: the
-service is going down and a restart is due, so the container must not be reported healthy). Robot, instance and endpoints come from the container's ``CABBAGE_*``
-environment, like the service's own settings; ``--connect`` overrides the endpoint (the router's
-container has no router to connect to but itself).
+service is going down and a restart is due, so the container must not be reported healthy). Robot,
+instance and endpoints come from the container's ``CABBAGE_*`` environment (``CABBAGE_ROBOT``,
+``CABBAGE_INSTANCE``, ``CABBAGE_ZENOH_CONNECT``; a ``CABBAGE_CONFIG`` file too, where one is set),
+like the service's own settings; ``--connect`` overrides the endpoint (the router's container has
+no router to connect to but itself).
+
+It imports Zenoh and msgpack only, not the bus, the schemas or the settings (pydantic, numpy): a
+check is a new Python process every 30 s in each of seven containers, and those imports made it
+0.4 s of CPU against 0.04 s (``cabbage bench router``). On a 2-core robot the heavy check's bursts
+put the frames of the next half second at p90 102 against 62 ms (2026-12-13). The reply is
+checked against the fields the verdict reads; ``tests/shared/test_healthcheck.py`` holds the
+encoding and field names here to ``shared.schemas.Status``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+import time
+from collections.abc import Mapping
+from typing import Any
 
 from shared import keys
-from shared.bus import BusError, ZenohBus
-from shared.schemas import Status
-from shared.settings import ServiceSettings
+
+# shared.codec.encoding_of(shared.schemas.Status), kept here so a check needs neither import
+STATUS_ENCODING = "application/msgpack;cabbage.Status.v1"
+# field -> accepted types, for the fields of a Status the verdict reads
+_FIELDS: dict[str, tuple[type, ...]] = {"service": (str,), "instance": (str,), "robot": (str,), "pid": (int,),
+                                        "uptime_s": (int, float), "counters": (dict,), "info": (dict,)}
 
 
-def check(service: str, settings: ServiceSettings, timeout: float = 2.0) -> tuple[bool, str]:
-    """(healthy, one line saying why) for ``service`` of ``settings.robot``/``settings.instance``."""
-    key = keys.status(settings.robot, service, settings.instance)
+class ReplyError(ValueError):
+    """A status reply that is not a Status."""
+
+
+def parse_status(payload: bytes, encoding: str) -> dict[str, Any]:
+    """The fields of a Status reply, or :class:`ReplyError` saying what is wrong with it."""
+    import msgpack
+
+    if encoding != STATUS_ENCODING:
+        raise ReplyError(f"encoding {encoding!r}, not {STATUS_ENCODING!r}")
     try:
-        with ZenohBus.open(settings) as bus:
-            replies = bus.get(key, Status, timeout)
-    except BusError as exc:
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except (ValueError, msgpack.ExtraData) as exc:  # msgpack's errors are ValueErrors
+        raise ReplyError(f"not msgpack ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise ReplyError(f"a msgpack {type(doc).__name__}, not a map")
+    for name, types in _FIELDS.items():
+        if name in ("counters", "info") and name not in doc:
+            continue  # defaults to empty in the schema
+        if not isinstance(doc.get(name), types) or isinstance(doc.get(name), bool):
+            raise ReplyError(f"field {name!r} is {doc.get(name)!r}")
+    return doc
+
+
+def verdict(key: str, st: Mapping[str, Any] | Any) -> tuple[bool, str]:
+    """(healthy, why) from a service's answer (its Status, or the fields of one): healthy unless a
+    worker thread has died."""
+    if not isinstance(st, Mapping):
+        st = st.model_dump()
+    counters, info = st.get("counters") or {}, st.get("info") or {}
+    errors = counters.get("thread_errors", 0)
+    line = f"{key}: up {st['uptime_s']:.0f} s, pid {st['pid']}, thread_errors={errors}"
+    if not errors:
+        return True, line
+    died = info.get("failed_workers") or {}
+    return False, line + "".join(f"; worker {n} died: {why}" for n, why in died.items())
+
+
+def _open(connect: list[str], timeout: float):
+    """A client session to ``connect``, retried with back-off for ``timeout`` s (a router that is
+    starting), or the error of the last try."""
+    import zenoh
+
+    deadline, delay = time.monotonic() + timeout, 0.1
+    while True:
+        conf = zenoh.Config()
+        for path, value in (("mode", "client"), ("connect/endpoints", connect), ("listen/endpoints", []),
+                            ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
+                            ("transport/shared_memory/enabled", False)):
+            conf.insert_json5(path, json.dumps(value))
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:  # zenoh.ZError; a bad endpoint string too
+            if "Unable to connect" not in str(exc) or time.monotonic() + delay >= deadline:
+                raise ConnectionError(f"cannot open a Zenoh session to {', '.join(connect)}: {exc}") from exc
+            time.sleep(delay)
+            delay = min(delay * 2, 1.0)
+
+
+def check(service: str, robot: str, instance: str, connect: list[str], timeout: float = 2.0) -> tuple[bool, str]:
+    """(healthy, one line saying why) for ``service`` of ``robot``/``instance``, asked through ``connect``."""
+    import zenoh
+
+    key = keys.status(robot, service, instance)
+    try:
+        session = _open(connect, timeout)
+    except ConnectionError as exc:
         return False, f"{key}: {exc}"
-    for _, st in replies:
-        if st.service == service and st.instance == settings.instance:
-            return verdict(key, st)
+    bad = []
+    try:
+        for reply in session.get(key, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                st = parse_status(reply.ok.payload.to_bytes(), str(reply.ok.encoding))
+            except ReplyError as exc:
+                bad.append(str(exc))
+                continue
+            if st["service"] == service and st["instance"] == instance:
+                return verdict(key, st)
+    finally:
+        session.close()
+    if bad:
+        return False, f"{key}: no valid status answer within {timeout} s (malformed: {'; '.join(bad)})"
     return False, f"{key}: no status answer within {timeout} s"
 
 
-def verdict(key: str, st: Status) -> tuple[bool, str]:
-    """(healthy, why) from a service's answer: healthy unless a worker thread has died."""
-    errors = st.counters.get("thread_errors", 0)
-    line = f"{key}: up {st.uptime_s:.0f} s, pid {st.pid}, thread_errors={errors}"
-    if not errors:
-        return True, line
-    died = st.info.get("failed_workers") or {}
-    return False, line + "".join(f"; worker {n} died: {why}" for n, why in died.items())
+def _from_environment() -> tuple[str, str, list[str]]:
+    """Robot, instance and connect endpoints as a service's settings would read them."""
+    if os.environ.get("CABBAGE_CONFIG"):  # a settings file as well: read as the service reads it
+        from shared.settings import ServiceSettings
+
+        st = ServiceSettings()
+        return st.robot, st.instance, list(st.zenoh_connect)
+    robot = os.environ.get("CABBAGE_ROBOT") or keys.DEFAULT_ROBOT
+    instance = os.environ.get("CABBAGE_INSTANCE") or keys.DEFAULT_INSTANCE
+    connect = [e.strip() for e in os.environ.get("CABBAGE_ZENOH_CONNECT", "").split(",") if e.strip()]
+    return robot, instance, connect
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,18 +146,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=2.0,
                    help="seconds to wait for the router, then as long for the answer (default: %(default)s)")
     args = p.parse_args(argv)
-    # the router not up is an answer too: said within the check's time, before compose's own
-    # timeout kills the check (a service waits a minute for its router; a check must not)
-    over = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None, "zenoh_open_timeout_s": args.timeout}
-    if args.instance:
-        over["instance"] = args.instance
-    if args.connect:
-        over["zenoh_connect"] = args.connect
-    settings = ServiceSettings(**over)
-    if not settings.zenoh_connect:
+    try:
+        robot, instance, connect = _from_environment()
+    except ValueError as exc:  # a settings file that does not load (SettingsError, ValidationError): its own error names it
+        print(f"healthcheck: {exc}", file=sys.stderr)
+        return 2
+    instance = args.instance or instance
+    connect = args.connect or connect
+    if not connect:
         print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect", file=sys.stderr)
         return 2
-    ok, line = check(args.service, settings, args.timeout)
+    # the router not up is an answer too: said within the check's time, before compose's own
+    # timeout kills the check (a service waits a minute for its router; a check must not)
+    ok, line = check(args.service, robot, instance, connect, args.timeout)
     print(("healthy: " if ok else "unhealthy: ") + line)
     return 0 if ok else 1
 

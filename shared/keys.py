@@ -10,6 +10,10 @@ from __future__ import annotations
 import re
 
 ROOT = "cabbage"
+# What a service is called in its keys unless CABBAGE_ROBOT / CABBAGE_INSTANCE say otherwise
+# (shared.settings.ServiceSettings; the healthcheck reads them without importing the settings).
+DEFAULT_ROBOT = "robot1"
+DEFAULT_INSTANCE = "0"
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
 

@@ -22,6 +22,8 @@ import yaml
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
+from shared import keys
+
 
 class SettingsError(ValueError):
     """Settings that cannot be used: the YAML file is missing, unreadable or not a mapping, a key or
@@ -104,8 +106,8 @@ class BusSettings(BaseSettings):
 class ServiceSettings(BusSettings):
     """Settings every service has."""
 
-    robot: str = Field("robot1", description="robot name, the second segment of every key")
-    instance: str = Field("0", description="instance name of this process (several may run)")
+    robot: str = Field(keys.DEFAULT_ROBOT, description="robot name, the second segment of every key")
+    instance: str = Field(keys.DEFAULT_INSTANCE, description="instance name of this process (several may run)")
     log_level: str = Field("INFO", description="logging level: " + ", ".join(LOG_LEVELS))
     status_period_s: float = Field(5.0, gt=0, description="seconds between one-line rate logs")
     silent_input_s: float = Field(10.0, ge=0, description="an input with nothing received this many seconds "

@@ -35,7 +35,7 @@ from shared.bus import ZenohBus
 from shared.schemas import Objects
 from shared.service import wait_for
 from shared.settings import ServiceSettings
-from shared.testing import REPO
+from shared.testing import REPO, free_port
 from tests.router.helpers import make_certs
 
 docker = pytest.importorskip("docker", reason="the docker SDK is not installed (`pip install docker`)")
@@ -123,7 +123,7 @@ def _health(spec: dict) -> dict | None:
     h = spec.get("healthcheck")
     if h is None:  # mid40-sim: a simulated sensor, no bus service to ask
         return None
-    # The compose file's own interval: a check costs ~0.3 s of CPU, and seven of them every 2 s took a
+    # The compose file's own interval: seven checks every 2 s, when each cost 0.4 s of CPU, took a
     # core of the 2-core dev machine and cut the stack to 4.5 Hz (2026-12-13). The SDK has no
     # start_interval, so the first verdict comes one interval after the start.
     return {"test": h["test"], "interval": ns(h["interval"]), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
@@ -138,12 +138,6 @@ def _farm_rows(db) -> int:
         return 0
 
 
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.mark.timeout(3600)
 def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(engine, build_inputs, tmp_path):
     import yaml
@@ -153,10 +147,10 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
     engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True,
                         buildargs=BUILD_ARGS, network_mode=BUILD_NETWORK)
     specs = yaml.safe_load(COMPOSE.read_text())["services"]
-    router_port, tls_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    router_port, tls_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     certs = make_certs(tmp_path / "certs")  # the router's and the farm's, as deploy/README.md makes them
     # The router listens as the file says by default: plain TCP for the robot, mTLS on 7448 for the farm.
-    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_MID40_PORT": str(_free_port(socket.SOCK_DGRAM))})
+    nodes = load_graph(COMPOSE, ["sim"], env={"CABBAGE_MID40_PORT": str(free_port(socket.SOCK_DGRAM))})
     net = engine.networks.create(f"cabbage-test-{uuid.uuid4().hex[:8]}")
     containers = []
     try:
