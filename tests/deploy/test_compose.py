@@ -116,6 +116,17 @@ def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_pol
         assert spec["ipc"] == "service:router"  # one /dev/shm for Zenoh's shared memory
 
 
+def test_healthchecks_run_on_engines_before_docker_25():
+    """Compose refuses ``start_interval`` on an engine older than Docker 25 (API 1.44): "can't set
+    healthcheck.start_interval as feature require Docker Engine v25 or later" (docker/compose #11360).
+    Without it a check runs every ``interval`` from the start, so that is short enough to start by."""
+    for name, spec in _services().items():
+        check = spec.get("healthcheck") or {}
+        assert "start_interval" not in check, name
+        if check:
+            assert float(check["interval"].rstrip("s")) <= 10, (name, check["interval"])
+
+
 def test_profiles_swap_the_sensors_and_leave_the_pipeline():
     svc = _services()
 

@@ -124,8 +124,7 @@ def _health(spec: dict) -> dict | None:
     if h is None:  # mid40-sim: a simulated sensor, no bus service to ask
         return None
     # The compose file's own interval: seven checks every 2 s, when each cost 0.4 s of CPU, took a
-    # core of the 2-core dev machine and cut the stack to 4.5 Hz (2026-12-13). The SDK has no
-    # start_interval, so the first verdict comes one interval after the start.
+    # core of the 2-core dev machine and cut the stack to 4.5 Hz (2026-12-13).
     return {"test": h["test"], "interval": ns(h["interval"]), "timeout": ns(h["timeout"]), "retries": int(h["retries"]),
             "start_period": ns(h.get("start_period", "0s"))}
 
