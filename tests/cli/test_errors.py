@@ -18,6 +18,7 @@ from shared.testing import REPO
 # Error classes that are not a user's mistake: they reach a command only through a bug.
 NOT_USER_ERRORS = {
     "services.fusion.odometry.PoseUnavailable",  # a service-internal lookup miss, handled where raised
+    "shared.healthcheck.ReplyError",  # another process's bad status reply: check() makes it the verdict
 }
 
 
