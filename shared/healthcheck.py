@@ -29,6 +29,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from shared import keys
+from shared.endpoints import is_endpoint
 
 # shared.codec.encoding_of(shared.schemas.Status), kept here so a check needs neither import
 STATUS_ENCODING = "application/msgpack;cabbage.Status.v1"
@@ -155,6 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     connect = args.connect or connect
     if not connect:
         print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect", file=sys.stderr)
+        return 2
+    bad = [e for e in connect if not is_endpoint(e)]
+    if bad:
+        origin = "--connect" if args.connect else "CABBAGE_ZENOH_CONNECT"
+        print(f"healthcheck: {origin} {', '.join(map(repr, bad))}: not a Zenoh endpoint (<protocol>/<address>, "
+              "e.g. tcp/127.0.0.1:7447)", file=sys.stderr)
         return 2
     # the router not up is an answer too: said within the check's time, before compose's own
     # timeout kills the check (a service waits a minute for its router; a check must not)

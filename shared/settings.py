@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import difflib
 import os
-import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
 
@@ -23,6 +22,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 from shared import keys
+from shared.endpoints import is_endpoint
 
 
 class SettingsError(ValueError):
@@ -34,7 +34,6 @@ class SettingsError(ValueError):
 ConfigFileError = SettingsError  # the earlier name, which callers catch
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
-_ENDPOINT = re.compile(r"^[A-Za-z][A-Za-z0-9+_-]*/\S+$")  # <protocol>/<address>[?metadata][#config]
 
 
 def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
@@ -179,11 +178,6 @@ def near_miss_env(cls: type[BaseSettings], environ: dict[str, str] | None = None
             out.append(f"{var} is no setting of this service and is left unused: did you mean "
                        f"{prefix}{near[0].upper()}? (ignore this if it is meant for another service)")
     return out
-
-
-def is_endpoint(text: str) -> bool:
-    """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447)."""
-    return bool(_ENDPOINT.match(str(text)))
 
 
 def _hint(cls: type[BaseSettings], key: str) -> str:

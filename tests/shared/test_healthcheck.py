@@ -110,3 +110,13 @@ def test_robot_instance_and_endpoints_come_from_the_environment_or_its_settings_
     assert _from_environment() == ("r7", "left", ["tcp/c:3"])  # the environment over the file, as for the service
     monkeypatch.delenv("CABBAGE_INSTANCE")
     assert _from_environment() == ("r7", "right", ["tcp/c:3"])
+
+
+@pytest.mark.parametrize(("args", "env", "origin"), [
+    (["--connect", "127.0.0.1:7447"], {}, "--connect '127.0.0.1:7447'"),
+    ([], {"CABBAGE_ZENOH_CONNECT": "tcp/127.0.0.1:7447,nope"}, "CABBAGE_ZENOH_CONNECT 'nope'"),
+])
+def test_an_endpoint_without_its_protocol_is_named_not_a_traceback(args, env, origin):
+    out = _healthcheck("lidar", *args, **env)
+    assert out.returncode == 2 and out.stderr.strip() == (
+        f"healthcheck: {origin}: not a Zenoh endpoint (<protocol>/<address>, e.g. tcp/127.0.0.1:7447)"), out.stderr
