@@ -26,7 +26,6 @@ import tarfile
 import time
 import urllib.request
 import uuid
-from pathlib import Path
 
 import pytest
 
@@ -60,6 +59,17 @@ with ZenohBus.open(ServiceSettings(zenoh_mode="client", zenoh_listen=[])) as bus
     bus.subscribe(keys.all_objects(), Objects, got.append, mode="fifo")
     time.sleep(float(sys.argv[1]))
 print(len(got), sum(len(m.objects) for m in got))
+"""
+
+
+# Inside a container: SIGKILL the service, the child of docker-init (compose's `init: true`, PID 1),
+# as a crash would end it (an exec'd process is no child of PID 1, so it kills only the service).
+KILL_SERVICE = """
+import os, signal
+pids = open("/proc/1/task/1/children").read().split()
+assert pids, "no process under the container's init"
+for pid in pids:
+    os.kill(int(pid), signal.SIGKILL)
 """
 
 
@@ -222,12 +232,9 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
             bus.subscribe(keys.all_objects(), Objects, lambda m: arrivals.append(time.monotonic()), mode="fifo")
             assert wait_for(lambda: len(arrivals) >= 5, 10), "the host sees no objects through the published port"
             detector = next(c for c in containers if c.name.endswith("-detector"))
-            init = detector.attrs["State"]["Pid"]  # docker-init (compose's `init: true`); the service is its child
-            children = Path(f"/proc/{init}/task/{init}/children").read_text().split()
-            assert children, f"no process under the detector's init {init}"
             t_kill = time.monotonic()
-            for pid in children:
-                os.kill(int(pid), signal.SIGKILL)
+            rc, out = detector.exec_run(["python", "-c", KILL_SERVICE])
+            assert rc == 0, out.decode(errors="replace")
 
             def restarted() -> bool:
                 detector.reload()
