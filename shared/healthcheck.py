@@ -11,11 +11,12 @@ like the service's own settings; ``--connect`` overrides the endpoint (the route
 no router to connect to but itself).
 
 It imports Zenoh and msgpack only, not the bus, the schemas or the settings (pydantic, numpy): a
-check is a new Python process every 30 s in each of seven containers, and those imports made it
-0.4 s of CPU against 0.04 s (``cabbage bench router``). On a 2-core robot the heavy check's bursts
-put the frames of the next half second at p90 102 against 62 ms (2026-12-13). The reply is
+check is a new Python process every 10 s in each of seven containers, and those imports made it
+0.4 s of CPU against 0.05 s (``cabbage bench router``). On the 2-core dev machine the heavy check's
+bursts put the frames of the next half second at p90 102 against 62 ms (2026-12-13). The reply is
 checked against the fields the verdict reads; ``tests/shared/test_healthcheck.py`` holds the
-encoding and field names here to ``shared.schemas.Status``.
+encoding and fields here to ``shared.schemas.Status``. Exit status: 0 healthy, 1 unhealthy, 2 a
+setting or argument that cannot work (named on stderr).
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ def parse_status(payload: bytes, encoding: str) -> dict[str, Any]:
     if encoding != STATUS_ENCODING:
         raise ReplyError(f"encoding {encoding!r}, not {STATUS_ENCODING!r}")
     try:
-        doc = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (ValueError, msgpack.ExtraData) as exc:  # msgpack's errors are ValueErrors
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, TypeError) as exc:  # msgpack's errors are ValueErrors; an unhashable key a TypeError
         raise ReplyError(f"not msgpack ({exc})") from exc
     if not isinstance(doc, dict):
         raise ReplyError(f"a msgpack {type(doc).__name__}, not a map")
@@ -59,6 +60,11 @@ def parse_status(payload: bytes, encoding: str) -> dict[str, Any]:
             continue  # defaults to empty in the schema
         if not isinstance(doc.get(name), types) or isinstance(doc.get(name), bool):
             raise ReplyError(f"field {name!r} is {doc.get(name)!r}")
+    died = doc.get("info", {}).get("failed_workers")
+    if died is not None and not isinstance(died, dict):
+        raise ReplyError(f"info.failed_workers is {died!r}, not a map")
+    if not isinstance(doc.get("counters", {}).get("thread_errors", 0), int):
+        raise ReplyError(f"counters.thread_errors is {doc['counters']['thread_errors']!r}")
     return doc
 
 
@@ -98,7 +104,8 @@ def _open(connect: list[str], timeout: float):
 
 
 def check(service: str, robot: str, instance: str, connect: list[str], timeout: float = 2.0) -> tuple[bool, str]:
-    """(healthy, one line saying why) for ``service`` of ``robot``/``instance``, asked through ``connect``."""
+    """(healthy, one line saying why) for ``service`` of ``robot``/``instance``, asked through
+    ``connect``; :class:`keys.KeyError_` where those make no key."""
     import zenoh
 
     key = keys.status(robot, service, instance)
@@ -125,17 +132,31 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
     return False, f"{key}: no status answer within {timeout} s"
 
 
-def _from_environment() -> tuple[str, str, list[str]]:
-    """Robot, instance and connect endpoints as a service's settings would read them."""
+def _from_environment(connect: list[str] | None = None) -> tuple[str, str, list[str]]:
+    """Robot, instance and connect endpoints as a service's settings would read them (``connect``:
+    given on the command line, wins)."""
     if os.environ.get("CABBAGE_CONFIG"):  # a settings file as well: read as the service reads it
-        from shared.settings import ServiceSettings
+        from shared.settings import ServiceSettings, load
 
-        st = ServiceSettings()
+        over: dict[str, Any] = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None}
+        if connect:
+            over["zenoh_connect"] = connect
+        st = load(ServiceSettings, file_may_hold_others=True, **over)
         return st.robot, st.instance, list(st.zenoh_connect)
-    robot = os.environ.get("CABBAGE_ROBOT") or keys.DEFAULT_ROBOT
-    instance = os.environ.get("CABBAGE_INSTANCE") or keys.DEFAULT_INSTANCE
-    connect = [e.strip() for e in os.environ.get("CABBAGE_ZENOH_CONNECT", "").split(",") if e.strip()]
+    # as pydantic-settings reads them: names in any case, an empty value is a value
+    env = {k.upper(): v for k, v in os.environ.items() if k.upper().startswith("CABBAGE_")}
+    robot = env.get("CABBAGE_ROBOT", keys.DEFAULT_ROBOT)
+    instance = env.get("CABBAGE_INSTANCE", keys.DEFAULT_INSTANCE)
+    if not connect:
+        connect = [e.strip() for e in env.get("CABBAGE_ZENOH_CONNECT", "").split(",") if e.strip()]
     return robot, instance, connect
+
+
+def seconds(text: str) -> float:
+    value = float(text)
+    if not 0 < value < 3600:  # also refuses nan and inf
+        raise argparse.ArgumentTypeError(f"{text!r}: give seconds above 0 and below 3600")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,16 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("service", help="service name, as in its keys (lidar, camera, sync, ...)")
     p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0)")
     p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONNECT)")
-    p.add_argument("--timeout", type=float, default=2.0,
+    p.add_argument("--timeout", type=seconds, default=2.0,
                    help="seconds to wait for the router, then as long for the answer (default: %(default)s)")
     args = p.parse_args(argv)
     try:
-        robot, instance, connect = _from_environment()
-    except ValueError as exc:  # a settings file that does not load (SettingsError, ValidationError): its own error names it
+        robot, instance, connect = _from_environment(args.connect)
+    except ValueError as exc:  # a settings file or value that does not load (SettingsError): it names itself
         print(f"healthcheck: {exc}", file=sys.stderr)
         return 2
     instance = args.instance or instance
-    connect = args.connect or connect
     if not connect:
         print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect", file=sys.stderr)
         return 2
@@ -165,7 +185,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # the router not up is an answer too: said within the check's time, before compose's own
     # timeout kills the check (a service waits a minute for its router; a check must not)
-    ok, line = check(args.service, robot, instance, connect, args.timeout)
+    try:
+        ok, line = check(args.service, robot, instance, connect, args.timeout)
+    except keys.KeyError_ as exc:  # a robot, service or instance name no key can hold
+        print(f"healthcheck: {exc}", file=sys.stderr)
+        return 2
     print(("healthy: " if ok else "unhealthy: ") + line)
     return 0 if ok else 1
 

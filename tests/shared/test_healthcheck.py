@@ -25,18 +25,34 @@ def _healthcheck(*args: str, **env: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=60, env=peer_env(**env))
 
 
-def test_the_check_reads_the_status_schema_it_is_held_to():
+STATUSES = [
+    STATUS,
+    Status(service="fusion", instance="sim", robot="r", pid=2**31, uptime_s=0, counters={}, info={}),
+    Status(service="lidar", instance="0", robot="r", pid=1, uptime_s=1e9, counters={"thread_errors": 2, "big": 2**62},
+           rates={"x": 1.5}, latency_ms={"a": {"p50": 1.0}},
+           info={"failed_workers": {"rx": "OSError: gone"}, "cam": "cam0", "shard": {"members": [1, 2]}}),
+]
+
+
+@pytest.mark.parametrize("st", STATUSES)
+def test_the_check_reads_every_status_the_codec_writes_as_the_model_reads_it(st):
     assert STATUS_ENCODING == encoding_of(Status)
     assert set(_FIELDS) <= set(Status.model_fields)
-    assert parse_status(encode(STATUS), encoding_of(Status))["counters"] == {"frames": 2}
+    assert verdict("k", parse_status(encode(st), encoding_of(Status))) == verdict("k", st)
 
 
 def test_a_check_imports_neither_pydantic_nor_numpy():
-    """A check is a new process every 30 s in every container: 0.4 s of CPU with the bus's imports."""
-    probe = ("import sys, shared.healthcheck; print(sorted(m for m in ('numpy', 'pydantic', 'pydantic_settings', "
-             "'shared.bus', 'shared.schemas', 'shared.settings') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout
+    """A check is a new process every 10 s in every container: 0.4 s of CPU with the bus's imports.
+    The whole run of one, not only its import: the check imports Zenoh and msgpack where it needs them."""
+    probe = ("import runpy, sys\n"
+             "sys.argv = ['healthcheck', 'lidar', '--timeout', '0.2', '--connect', 'tcp/127.0.0.1:1']\n"
+             "try:\n    runpy.run_module('shared.healthcheck', run_name='__main__')\nexcept SystemExit as e:\n"
+             "    assert e.code == 1, e.code\n"
+             "print(sorted(m for m in ('numpy', 'pydantic', 'pydantic_settings', 'yaml', 'shared.bus', 'shared.schemas', "
+             "'shared.settings') if m in sys.modules), 'zenoh' in sys.modules)")
+    env = {k: v for k, v in peer_env().items() if k != "CABBAGE_CONFIG"}
+    out = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip().splitlines()[-1] == "[] True", out.stdout + out.stderr
 
 
 @pytest.mark.parametrize(("payload", "encoding", "reason"), [
@@ -59,6 +75,12 @@ def test_a_status_missing_a_field_or_of_the_wrong_type_names_the_field():
             parse_status(msgpack.packb({**doc, name: bad}), STATUS_ENCODING)
     with pytest.raises(ReplyError, match="a msgpack list, not a map"):
         parse_status(msgpack.packb([doc]), STATUS_ENCODING)
+    with pytest.raises(ReplyError, match="info.failed_workers is"):
+        parse_status(msgpack.packb({**doc, "info": {"failed_workers": ["rx"]}}), STATUS_ENCODING)
+    with pytest.raises(ReplyError, match="counters.thread_errors is"):
+        parse_status(msgpack.packb({**doc, "counters": {"thread_errors": "1"}}), STATUS_ENCODING)
+    with pytest.raises(ReplyError, match="not msgpack"):  # a map key msgpack can hold and a dict cannot
+        parse_status(b"\x81\x91\x01\x02", STATUS_ENCODING)
 
 
 def test_verdict_reads_a_status_or_its_fields_alike():
@@ -120,3 +142,35 @@ def test_an_endpoint_without_its_protocol_is_named_not_a_traceback(args, env, or
     out = _healthcheck("lidar", *args, **env)
     assert out.returncode == 2 and out.stderr.strip() == (
         f"healthcheck: {origin}: not a Zenoh endpoint (<protocol>/<address>, e.g. tcp/127.0.0.1:7447)"), out.stderr
+
+
+@pytest.mark.parametrize(("args", "env", "stderr"), [
+    (["--timeout", "nan"], {}, "argument --timeout: 'nan': give seconds above 0 and below 3600"),
+    (["--timeout", "-1"], {}, "argument --timeout: '-1': give seconds above 0 and below 3600"),
+    (["--connect", "tcp/127.0.0.1:1"], {"CABBAGE_ROBOT": "robot 1"}, "robot='robot 1': key segments may hold only"),
+    (["--connect", "tcp/127.0.0.1:1", "--instance", "a/b"], {}, "instance='a/b': key segments may hold only"),
+])
+def test_a_setting_or_argument_that_cannot_work_exits_2_and_says_which(args, env, stderr):
+    out = _healthcheck("lidar", *args, **env)
+    assert out.returncode == 2 and stderr in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_with_a_settings_file_a_given_endpoint_wins_and_a_bad_variable_is_named(monkeypatch, tmp_path):
+    from shared.settings import SettingsError
+
+    conf = tmp_path / "svc.yaml"
+    conf.write_text("robot: ry\n")
+    monkeypatch.setenv("CABBAGE_CONFIG", str(conf))
+    monkeypatch.setenv("CABBAGE_ZENOH_CONNECT", "127.0.0.1:7447")
+    assert _from_environment(["tcp/127.0.0.1:9"]) == ("ry", "0", ["tcp/127.0.0.1:9"])
+    with pytest.raises(SettingsError, match="CABBAGE_ZENOH_CONNECT"):
+        _from_environment()
+
+
+def test_variables_are_read_in_any_case_as_the_services_read_them(monkeypatch):
+    for name in ("CABBAGE_CONFIG", "CABBAGE_ROBOT", "CABBAGE_INSTANCE", "CABBAGE_ZENOH_CONNECT"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("cabbage_robot", "r2")
+    monkeypatch.setenv("Cabbage_Zenoh_Connect", "tcp/a:1")
+    assert _from_environment() == ("r2", "0", ["tcp/a:1"]) == (
+        ServiceSettings().robot, ServiceSettings().instance, ServiceSettings().zenoh_connect)
