@@ -36,8 +36,9 @@ x-service: &service
 
 # A check is a Python process with one Zenoh session: 0.05 s of CPU (shared/healthcheck.py imports
 # Zenoh and msgpack only; with the bus's imports it was 0.4 s, and on the 2-core dev machine the
-# frames of the half second after each had p90 102 against 62 ms). Every 10 s: seven services cost
-# ~4 % of one core, and a service is healthy, and what waits for it starts, 10 s after it is up.
+# frames of the half second after each had p90 102 against 62 ms). Every 10 s from a container's
+# start: seven services cost ~4 % of one core, and a service is found healthy (and what waits for
+# it started) at the first check after it is up, 10 s after its start at the earliest.
 # No start_interval: Compose refuses a file with one on an engine older than Docker 25 (API 1.44),
 # and a robot's engine may well be older.
 x-health: &health

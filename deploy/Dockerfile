@@ -6,13 +6,20 @@
 # dependency and changes least, so edits to the project rebuild only the last layers. The GPU
 # detector (compose profile gpu) needs an image built with a CUDA torch wheel instead:
 #   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu126 ...
-# BASE_IMAGE: any Debian-based image with CPython 3.11 and pip (a site with its own registry mirror
-# names its copy of python:3.11-slim here).
+# BASE_IMAGE: a Debian-based image with CPython 3.11, `python` and `pip` on PATH and apt (a site
+# with its own registry mirror names its copy of python:3.11-slim here).
 ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE}
 
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# A site's own package mirror and base (pip reads these from each RUN step's environment; unset, it
+# uses PyPI): PIP_INDEX_URL=http://pypi.farm.local/simple, PIP_TRUSTED_HOST=pypi.farm.local for one
+# on plain http (TORCH_INDEX too), PIP_BREAK_SYSTEM_PACKAGES=1 for a BASE_IMAGE whose Python is the
+# distribution's own (Debian's refuses pip installs into it otherwise).
+ARG PIP_INDEX_URL
+ARG PIP_TRUSTED_HOST
+ARG PIP_BREAK_SYSTEM_PACKAGES
 
 ENV PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
