@@ -182,10 +182,10 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
                 network_mode="host" if host_net else None,
                 restart_policy={"Name": spec["restart"]} if spec.get("restart") else None)
+            containers.append(c)  # removed at the end even if what follows fails
             if not host_net:
                 net.connect(c, aliases=[node.name])
             c.start()
-            containers.append(c)
             router = router or c
         deadline = time.monotonic() + 300
         while True:
@@ -219,7 +219,12 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
             filed = wait_for(lambda: _farm_rows(db) >= 100, 30, 0.5)
         finally:
             farm.send_signal(signal.SIGTERM)
-            rc = farm.wait(15)
+            try:
+                rc = farm.wait(15)
+            except subprocess.TimeoutExpired:
+                farm.kill()
+                farm.wait()
+                rc = "no exit 15 s after SIGTERM"
         print(f"the farm over TLS filed {_farm_rows(db)} objects of robot1")
         assert filed, log.read_text()
         assert rc == 0, log.read_text()
@@ -233,8 +238,8 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
             assert wait_for(lambda: len(arrivals) >= 5, 10), "the host sees no objects through the published port"
             detector = next(c for c in containers if c.name.endswith("-detector"))
             t_kill = time.monotonic()
-            rc, out = detector.exec_run(["python", "-c", KILL_SERVICE])
-            assert rc == 0, out.decode(errors="replace")
+            # detached: the container's end takes the killer with it, so its own exit status is no news
+            detector.exec_run(["python", "-c", KILL_SERVICE], detach=True)
 
             def restarted() -> bool:
                 detector.reload()
@@ -251,6 +256,15 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
             {c.name: 0 for c in containers if c is not detector}
         assert resumed <= 5.0, f"objects resumed {resumed:.1f} s after the detector was killed"
     finally:
+        left = []
         for c in reversed(containers):
-            c.remove(force=True)
-        net.remove()
+            try:
+                c.remove(force=True)
+            except docker.errors.DockerException as exc:
+                left.append(f"{c.name}: {exc}")
+        try:
+            net.remove()
+        except docker.errors.DockerException as exc:
+            left.append(f"{net.name}: {exc}")
+        if left:
+            print("not cleaned up:", "; ".join(left))
