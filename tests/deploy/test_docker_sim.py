@@ -45,7 +45,14 @@ TAG = "cabbage-perception:test"
 # build arguments for deploy/Dockerfile as KEY=VALUE words, e.g.
 #   CABBAGE_DOCKER_BUILD_ARGS="BASE_IMAGE=mirror.local/python:3.11-slim TORCH_INDEX=http://mirror.local/whl/cpu"
 # and the network the build's RUN steps use (CABBAGE_DOCKER_BUILD_NETWORK=host reaches a mirror on the host).
-BUILD_ARGS = dict(w.split("=", 1) for w in os.environ.get("CABBAGE_DOCKER_BUILD_ARGS", "").split())
+def _build_args(text: str) -> dict[str, str]:
+    bad = [w for w in text.split() if "=" not in w.strip("=")]
+    if bad:
+        raise ValueError(f"CABBAGE_DOCKER_BUILD_ARGS: {', '.join(map(repr, bad))}: not KEY=VALUE")
+    return dict(w.split("=", 1) for w in text.split())
+
+
+BUILD_ARGS = _build_args(os.environ.get("CABBAGE_DOCKER_BUILD_ARGS", ""))
 BUILD_NETWORK = os.environ.get("CABBAGE_DOCKER_BUILD_NETWORK") or None
 
 COUNT_OBJECTS = """
