@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Generic, Literal, Self, TypeVar
 
 from shared.codec import DecodeError, decode, encode, encoding_of
+from shared.endpoints import session_fields
 from shared.schemas import Message
 from shared.settings import BusSettings
 from shared.stats import Stats
@@ -169,12 +170,9 @@ def zenoh_config(settings: BusSettings):
     if not listen and settings.zenoh_mode == "peer":
         listen = ["tcp/127.0.0.1:0"]  # never listen on every interface by accident
     try:
-        conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-        conf.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
-        conf.insert_json5("scouting/gossip/enabled", json.dumps(settings.zenoh_multicast))
-        conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.zenoh_shm))
+        for path, value in session_fields(settings.zenoh_mode, settings.zenoh_connect, listen,
+                                          settings.zenoh_multicast, settings.zenoh_shm):
+            conf.insert_json5(path, value)
     except Exception as exc:
         raise BusError(f"invalid Zenoh settings: {exc}") from exc
     return conf

@@ -1,13 +1,29 @@
-"""The form of a Zenoh endpoint, checked before Zenoh sees it (its own refusal is a Rust error dump
-that names neither the setting nor the fix). No imports beyond ``re``: the healthcheck uses it."""
+"""Zenoh endpoints and the session fields the stack sets, with no imports beyond ``re`` and ``json``
+(Zenoh itself is imported by the caller): the settings, the bus and the healthcheck share them."""
 
 from __future__ import annotations
 
+import json
 import re
 
 _ENDPOINT = re.compile(r"^[A-Za-z][A-Za-z0-9+_-]*/\S+$")  # <protocol>/<address>[?metadata][#config]
 
 
 def is_endpoint(text: str) -> bool:
-    """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447)."""
+    """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447).
+    Checked before Zenoh sees it: Zenoh's own refusal is a Rust error dump that names neither the
+    setting nor the fix."""
     return bool(_ENDPOINT.match(str(text)))
+
+
+def split_list(text: str) -> list[str]:
+    """A comma-separated setting (``tcp/a:7447, tcp/b:7447``) as its non-empty items."""
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def session_fields(mode: str, connect: list[str], listen: list[str], multicast: bool,
+                   shm: bool) -> list[tuple[str, str]]:
+    """(path, JSON5 value) pairs of a Zenoh config for ``zenoh.Config.insert_json5``."""
+    return [("mode", json.dumps(mode)), ("connect/endpoints", json.dumps(list(connect))),
+            ("listen/endpoints", json.dumps(list(listen))), ("scouting/multicast/enabled", json.dumps(multicast)),
+            ("scouting/gossip/enabled", json.dumps(multicast)), ("transport/shared_memory/enabled", json.dumps(shm))]

@@ -22,7 +22,6 @@ setting or argument that cannot work (named on stderr).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -30,7 +29,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from shared import keys
-from shared.endpoints import is_endpoint
+from shared.endpoints import is_endpoint, session_fields, split_list
 
 # shared.codec.encoding_of(shared.schemas.Status), kept here so a check needs neither import
 STATUS_ENCODING = "application/msgpack;cabbage.Status.v1"
@@ -90,10 +89,8 @@ def _open(connect: list[str], timeout: float):
     deadline, delay = time.monotonic() + timeout, 0.1
     while True:
         conf = zenoh.Config()
-        for path, value in (("mode", "client"), ("connect/endpoints", connect), ("listen/endpoints", []),
-                            ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
-                            ("transport/shared_memory/enabled", False)):
-            conf.insert_json5(path, json.dumps(value))
+        for path, value in session_fields("client", connect, [], multicast=False, shm=False):
+            conf.insert_json5(path, value)
         try:
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError; a bad endpoint string too
@@ -148,7 +145,7 @@ def _from_environment(connect: list[str] | None = None) -> tuple[str, str, list[
     robot = env.get("CABBAGE_ROBOT", keys.DEFAULT_ROBOT)
     instance = env.get("CABBAGE_INSTANCE", keys.DEFAULT_INSTANCE)
     if not connect:
-        connect = [e.strip() for e in env.get("CABBAGE_ZENOH_CONNECT", "").split(",") if e.strip()]
+        connect = split_list(env.get("CABBAGE_ZENOH_CONNECT", ""))
     return robot, instance, connect
 
 

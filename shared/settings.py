@@ -22,7 +22,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 from shared import keys
-from shared.endpoints import is_endpoint
+from shared.endpoints import is_endpoint, split_list
 
 
 class SettingsError(ValueError):
@@ -82,7 +82,7 @@ class BusSettings(BaseSettings):
     @classmethod
     def _csv(cls, v: Any) -> Any:
         if isinstance(v, str):
-            return [s.strip() for s in v.split(",") if s.strip()]
+            return split_list(v)
         return v
 
     @field_validator("zenoh_connect", "zenoh_listen")

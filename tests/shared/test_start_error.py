@@ -26,9 +26,8 @@ def test_start_error_is_one_line_and_exit_2(capsys, monkeypatch):
             signal.signal(sig, handler)
         # and its logging: a handler on this test's captured stderr, closed after it, would fail
         # every later test's log line ("I/O operation on closed file" in tests/cli/test_errors.py)
-        for h in logging.root.handlers:
-            if h not in handlers:
-                logging.root.removeHandler(h)
+        for h in set(logging.root.handlers) - set(handlers):
+            h.close()
         logging.root.handlers[:] = handlers
         logging.root.setLevel(level)
     assert rc == EXIT_BAD_SETTINGS == 2
