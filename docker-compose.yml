@@ -13,8 +13,9 @@
 # reaches the router on 7448, TLS with mutual authentication (deploy/zenoh/router.json5).
 # Shared memory: every container shares the router's IPC namespace, so Zenoh's shared-memory
 # transport works between them (payloads of >= 3 KB: images, clouds, frames).
-
-name: cabbage
+# Compose v2 (`docker compose`) and v1.29 (`docker-compose`, the package of Debian 12 and Ubuntu
+# 22.04) both run this file: no top-level `name:`, which v1 refuses; the project name, cabbage,
+# comes from .env beside this file, which both read (and `cabbage up` too, for ${...} defaults).
 
 x-service: &service
   image: ${CABBAGE_IMAGE:-cabbage-perception:latest}

@@ -4,7 +4,8 @@
 Compose semantics kept: services without ``profiles`` always run, the others only when one of their
 profiles is active; ``depends_on`` orders the start; ``environment`` (map or list) and ``env_file``
 (relative to the compose file) give the settings, with ``${VAR}`` / ``${VAR:-default}`` interpolation
-from the caller's environment. For local processes, endpoints that name a compose service
+from the caller's environment over the ``.env`` file beside the compose file (Compose's project
+environment file). For local processes, endpoints that name a compose service
 (``tcp/router:7447``) are rewritten to 127.0.0.1, optionally onto other ports so that several stacks
 can run on one machine.
 """
@@ -99,7 +100,8 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
                env: dict[str, str] | None = None) -> list[Node]:
     """The services that ``docker compose --profile ... up`` would start, in dependency order."""
     compose = Path(compose)
-    env = dict(os.environ if env is None else env)
+    dotenv = compose.parent / ".env"
+    env = {**(_read_env_file(dotenv) if dotenv.is_file() else {}), **(os.environ if env is None else env)}
     try:
         doc = yaml.safe_load(interpolate(compose.read_text(), env))
     except OSError as exc:

@@ -70,6 +70,39 @@ def test_compose_file_validates_against_the_compose_specification():
     assert not errors, "\n".join(f"{'/'.join(map(str, e.path))}: {e.message}" for e in errors)
 
 
+def _compose_clis() -> list[list[str]]:
+    """Compose front ends on this machine: the v2 plugin (``docker compose``), v1 (``docker-compose``)."""
+    import shutil
+    import subprocess
+
+    found = []
+    for cli in (["docker", "compose"], ["docker-compose"]):
+        if shutil.which(cli[0]) and subprocess.run([*cli, "version"], check=False, capture_output=True).returncode == 0:
+            found.append(cli)
+    return found
+
+
+def test_every_compose_front_end_here_accepts_the_file_with_each_profile():
+    """The schema is the newest Compose's; a robot's Compose may be older: Debian 12's and Ubuntu
+    22.04's package is v1.29, which refused the file outright while it had a top-level ``name:``.
+    Each Compose found here parses and interpolates the file as it would for ``up`` (no engine needed)."""
+    import subprocess
+
+    clis = _compose_clis()
+    if not clis:
+        pytest.skip("no Compose here (neither `docker compose` nor `docker-compose` answers `version`)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "CABBAGE_"))}
+    for cli in clis:
+        for profiles in (["robot"], ["sim"], ["sim", "gpu"]):
+            args = [a for p in profiles for a in ("--profile", p)]
+            r = subprocess.run([*cli, "-f", str(COMPOSE), "--project-directory", str(REPO), *args, "config"],
+                               check=False, capture_output=True, text=True, env=env, cwd=REPO)
+            assert r.returncode == 0, f"{' '.join(cli)} {' '.join(args)} config: {r.stderr.strip()}"
+            doc = yaml.safe_load(r.stdout)
+            assert {"router", "detector"} <= set(doc["services"]), (cli, profiles)
+            assert doc.get("name", "cabbage") == "cabbage"  # v2 prints the project name (.env); v1 does not
+
+
 def test_the_validator_rejects_a_broken_compose_file():
     """The schema check above can fail: a misspelt key and a command of the wrong type are caught."""
     jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is not installed (dev extra)")
@@ -125,6 +158,31 @@ def test_healthchecks_run_on_engines_before_docker_25():
         assert "start_interval" not in check, name
         if check:
             assert float(check["interval"].rstrip("s")) <= 10, (name, check["interval"])
+
+
+def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
+    """The context filter sits at the root as ``.dockerignore``, the one file every builder reads:
+    the legacy builder (Docker 20.10's default), the docker SDK and Compose v1 ignore a
+    ``<Dockerfile>.dockerignore``, and with only that the keys in deploy/certs went into the image
+    (``COPY deploy/``). Checked with the SDK's own matcher over a tree laid out like a robot's."""
+    from docker.utils.build import exclude_paths
+
+    assert not (REPO / "deploy" / "Dockerfile.dockerignore").exists()  # BuildKit would prefer it
+    keep = ["pyproject.toml", "README.md", "docker-compose.yml", "deploy/Dockerfile", "deploy/install_deps.py",
+            "deploy/zenoh/router.json5", "deploy/certs/README.txt", "shared/cli.py", "services/lidar/core.py"]
+    drop = ["deploy/certs/ca.key", "deploy/certs/ca.pem", "deploy/certs/farm.key", "deploy/extra.key",
+            "shared/__pycache__/cli.cpython-311.pyc", ".venv/bin/python", "runs/detector/best.pt",
+            "tests/e2e/test_sim_stack.py", ".git/HEAD", "farm.db"]
+    for f in keep + drop:
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_text("x")
+    patterns = [ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines()
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    sent = exclude_paths(str(tmp_path), patterns)
+    missing = [f for f in keep if f != "deploy/certs/README.txt" and f not in sent]
+    assert not missing, f"the Dockerfile needs these and .dockerignore leaves them out: {missing}"
+    leaked = sorted(f for f in sent if f in drop or f.startswith("deploy/certs/"))
+    assert not leaked, f".dockerignore lets these into the build context: {leaked}"
 
 
 def test_profiles_swap_the_sensors_and_leave_the_pipeline():

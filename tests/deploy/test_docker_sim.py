@@ -15,46 +15,19 @@ restart policy, objects resume within 5 s and no other container restarts.
 
 from __future__ import annotations
 
-import io
-import os
-import signal
 import socket
-import sqlite3
-import subprocess
-import sys
-import tarfile
 import time
-import urllib.request
 import uuid
 
 import pytest
 
-from shared import keys
-from shared.bus import ZenohBus
-from shared.schemas import Objects
-from shared.service import wait_for
-from shared.settings import ServiceSettings
 from shared.testing import REPO, free_port
+from tests.deploy.dockerkit import ObjectsWatch, farm_files_objects, kill_detector_and_time_resume
 from tests.router.helpers import make_certs
 
 docker = pytest.importorskip("docker", reason="the docker SDK is not installed (`pip install docker`)")
 
 COMPOSE = REPO / "docker-compose.yml"
-TAG = "cabbage-perception:test"
-# Where Docker Hub or PyTorch's wheel index is out of reach (an air-gapped site, a registry mirror):
-# build arguments for deploy/Dockerfile as KEY=VALUE words, e.g.
-#   CABBAGE_DOCKER_BUILD_ARGS="BASE_IMAGE=mirror.local/python:3.11-slim TORCH_INDEX=http://mirror.local/whl/cpu"
-# and the network the build's RUN steps use (CABBAGE_DOCKER_BUILD_NETWORK=host reaches a mirror on the host).
-def _build_args(text: str) -> dict[str, str]:
-    bad = [w for w in text.split() if "=" not in w.strip("=")]
-    if bad:
-        raise ValueError(f"CABBAGE_DOCKER_BUILD_ARGS: {', '.join(map(repr, bad))}: not KEY=VALUE")
-    return dict(w.split("=", 1) for w in text.split())
-
-
-BUILD_ARGS = _build_args(os.environ.get("CABBAGE_DOCKER_BUILD_ARGS", ""))
-BUILD_NETWORK = os.environ.get("CABBAGE_DOCKER_BUILD_NETWORK") or None
-
 COUNT_OBJECTS = """
 import sys, time
 from shared import keys
@@ -67,70 +40,6 @@ with ZenohBus.open(ServiceSettings(zenoh_mode="client", zenoh_listen=[])) as bus
     time.sleep(float(sys.argv[1]))
 print(len(got), sum(len(m.objects) for m in got))
 """
-
-
-# Inside a container: SIGKILL the service, the child of docker-init (compose's `init: true`, PID 1),
-# as a crash would end it (an exec'd process is no child of PID 1, so it kills only the service).
-KILL_SERVICE = """
-import os, signal
-pids = open("/proc/1/task/1/children").read().split()
-assert pids, "no process under the container's init"
-for pid in pids:
-    os.kill(int(pid), signal.SIGKILL)
-"""
-
-
-@pytest.fixture(scope="module")
-def engine():
-    try:
-        client = docker.from_env(timeout=10)
-        client.ping()
-    except docker.errors.DockerException as exc:
-        pytest.skip(f"no Docker engine answers ({exc.__class__.__name__}: {exc})")
-    yield client
-    client.close()
-
-
-def _dockerfile_default(arg: str) -> str:
-    """The default deploy/Dockerfile gives build argument `arg` (`ARG NAME=VALUE`)."""
-    for line in (REPO / "deploy" / "Dockerfile").read_text().splitlines():
-        if line.startswith(f"ARG {arg}="):
-            return line.split("=", 1)[1].strip()
-    raise AssertionError(f"deploy/Dockerfile has no ARG {arg}=...")
-
-
-@pytest.fixture(scope="module")
-def build_inputs(engine):
-    """The base image and torch's index the build will use: skipped, saying so, where either is out
-    of reach (a machine without Docker Hub or PyTorch's index; see CABBAGE_DOCKER_BUILD_ARGS)."""
-    base = BUILD_ARGS.get("BASE_IMAGE", _dockerfile_default("BASE_IMAGE"))
-    index = BUILD_ARGS.get("TORCH_INDEX", _dockerfile_default("TORCH_INDEX"))
-    hint = "set CABBAGE_DOCKER_BUILD_ARGS='BASE_IMAGE=... TORCH_INDEX=...' to mirrors (deploy/README.md)"
-    try:
-        engine.images.get(base)
-    except docker.errors.ImageNotFound:
-        try:
-            engine.images.pull(base)
-        except docker.errors.DockerException as exc:
-            pytest.skip(f"base image {base} is neither here nor pullable ({exc.__class__.__name__}: {exc}); {hint}")
-    try:
-        urllib.request.urlopen(index.rstrip("/") + "/torch/", timeout=10).close()
-    except (OSError, ValueError) as exc:
-        pytest.skip(f"torch's package index {index} does not answer ({exc}); {hint}")
-    return base, index
-
-
-def _context() -> io.BytesIO:
-    """The build context deploy/Dockerfile.dockerignore describes: tracked sources only, no keys."""
-    files = subprocess.run(["git", "ls-files", "pyproject.toml", "README.md", "docker-compose.yml", "shared",
-                            "services", "deploy"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        for f in files:
-            if not f.endswith(".key"):
-                tar.add(REPO / f, arcname=f)
-    buf.seek(0)
-    return buf
 
 
 def _health(spec: dict) -> dict | None:
@@ -146,22 +55,12 @@ def _health(spec: dict) -> dict | None:
             "start_period": ns(h.get("start_period", "0s"))}
 
 
-def _farm_rows(db) -> int:
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
-            return con.execute("SELECT COUNT(*) FROM objects WHERE robot = 'robot1'").fetchone()[0]
-    except sqlite3.OperationalError:  # not created yet
-        return 0
-
-
 @pytest.mark.timeout(3600)
-def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(engine, build_inputs, tmp_path):
+def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(engine, image, tmp_path):
     import yaml
 
     from services.stack.graph import load_graph
 
-    engine.images.build(fileobj=_context(), custom_context=True, dockerfile="deploy/Dockerfile", tag=TAG, rm=True,
-                        buildargs=BUILD_ARGS, network_mode=BUILD_NETWORK)
     specs = yaml.safe_load(COMPOSE.read_text())["services"]
     router_port, tls_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
     certs = make_certs(tmp_path / "certs")  # the router's and the farm's, as deploy/README.md makes them
@@ -181,7 +80,7 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 assert "127.0.0.1:7447:7447" in spec["ports"] and "7448:7448" in spec["ports"], spec["ports"]
                 assert "./deploy/certs:/app/deploy/certs:ro" in spec["volumes"], spec["volumes"]
             c = engine.containers.create(
-                TAG, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
+                image, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
                 healthcheck=_health(spec), init=True,
                 ipc_mode="shareable" if router is None else f"container:{router.id}",
                 shm_size=spec.get("shm_size"),
@@ -215,47 +114,13 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
         assert frames >= 50 and objects > 0, f"{frames} Objects messages with {objects} objects in 10 s"
 
         # The farm, on the host, through the router's published TLS port with its certificate.
-        db, log = tmp_path / "farm.sqlite", tmp_path / "farm.log"
-        with open(log, "wb") as out:
-            farm = subprocess.Popen(
-                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{tls_port}",
-                 "--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.pem"), "--key", str(certs / "farm.key"),
-                 "--db", str(db), "--no-live", "--refresh", "0.5"],
-                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
-        try:
-            filed = wait_for(lambda: _farm_rows(db) >= 100, 30, 0.5)
-        finally:
-            farm.send_signal(signal.SIGTERM)
-            try:
-                rc = farm.wait(15)
-            except subprocess.TimeoutExpired:
-                farm.kill()
-                farm.wait()
-                rc = "no exit 15 s after SIGTERM"
-        print(f"the farm over TLS filed {_farm_rows(db)} objects of robot1")
-        assert filed, log.read_text()
-        assert rc == 0, log.read_text()
+        print(f"the farm over TLS filed {farm_files_objects(tls_port, certs, tmp_path)} objects of robot1")
 
         # The file's restart policy: the detector's process killed, the engine starts it again and
         # the objects resume within 5 s; nothing else restarts.
-        arrivals: list[float] = []
-        settings = ServiceSettings(zenoh_mode="client", zenoh_connect=[f"tcp/127.0.0.1:{router_port}"], zenoh_listen=[])
-        with ZenohBus.open(settings) as bus:
-            bus.subscribe(keys.all_objects(), Objects, lambda m: arrivals.append(time.monotonic()), mode="fifo")
-            assert wait_for(lambda: len(arrivals) >= 5, 10), "the host sees no objects through the published port"
-            detector = next(c for c in containers if c.name.endswith("-detector"))
-            t_kill = time.monotonic()
-            # detached: the container's end takes the killer with it, so its own exit status is no news
-            detector.exec_run(["python", "-c", KILL_SERVICE], detach=True)
-
-            def restarted() -> bool:
-                detector.reload()
-                return detector.attrs["RestartCount"] >= 1 and detector.status == "running"
-
-            assert wait_for(restarted, 10, 0.05), detector.attrs["State"]
-            t_restart = time.monotonic() + 0.5  # whatever the old process had in flight has landed by then
-            assert wait_for(lambda: arrivals[-1] > t_restart, 20, 0.05), detector.logs(tail=20).decode(errors="replace")
-            resumed = next(t for t in arrivals if t > t_restart) - t_kill
+        detector = next(c for c in containers if c.name.endswith("-detector"))
+        with ObjectsWatch(router_port) as watch:
+            resumed = kill_detector_and_time_resume(detector, watch)
         print(f"detector killed: the engine restarted it, objects resumed {resumed:.1f} s after the kill")
         for c in containers:
             c.reload()

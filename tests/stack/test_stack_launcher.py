@@ -72,6 +72,16 @@ def test_graph_follows_compose_semantics(compose):
     assert simonly.command[:4] == ["nice", "-n", "10", sys.executable]  # the prefix stays, python is ours
 
 
+def test_the_project_env_file_gives_defaults_that_the_environment_overrides(compose):
+    """Compose interpolates from ``.env`` beside the file, the shell winning: so does the graph."""
+    (compose.parent / ".env").write_text("# project\nCOMPOSE_PROJECT_NAME=probe\nPROBE_PERIOD='3'\n")
+    assert load_graph(compose, env={})[1].env["CABBAGE_STATUS_PERIOD_S"] == "3"
+    assert load_graph(compose, env={"PROBE_PERIOD": "4"})[1].env["CABBAGE_STATUS_PERIOD_S"] == "4"
+    (compose.parent / ".env").write_text("PROBE_PERIOD\n")
+    with pytest.raises(GraphError, match=r"\.env: line 'PROBE_PERIOD' is not KEY=VALUE"):
+        load_graph(compose, env={})
+
+
 def test_graph_errors_name_the_file(tmp_path):
     bad = tmp_path / "c.yml"
     bad.write_text("services:\n  a: {image: x}\n")
