@@ -54,15 +54,18 @@ def run_status(args) -> int:
     from rich.table import Table
 
     table = Table(title="cabbage services")
-    for col in ("robot", "service", "instance", "pid", "up (s)", "counters", "latency p50/p99 ms"):
-        table.add_column(col)
+    # One column of counters and latencies, a line each, folded rather than cut where the terminal
+    # is narrow (an ssh session, a pipe: 80 columns), so every name and value stays whole.
+    for col in ("robot/service/instance", "pid", "up (s)"):
+        table.add_column(col, overflow="fold")
+    table.add_column("counters; latency p50/p99 ms", overflow="fold")
     for r, s, i, st in rows:
         if st is None:
-            table.add_row(r, s, i, "?", "?", "(alive, no status answer)", "")
+            table.add_row(f"{r}/{s}/{i}", "?", "?", "(alive, no status answer)")
             continue
-        counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes"))
-        lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items()))
-        table.add_row(r, s, i, str(st.pid), f"{st.uptime_s:.0f}", counters, lat)
+        lines = [f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")]
+        lines += [f"{k} {v['p50']:.1f}/{v['p99']:.1f} ms" for k, v in sorted(st.latency_ms.items())]
+        table.add_row(f"{r}/{s}/{i}", str(st.pid), f"{st.uptime_s:.0f}", "\n".join(lines))
     con = Console()
     con.print(table)
     # what each service refused last, and why (the counters above say how often)

@@ -69,6 +69,9 @@ def test_the_table_says_what_each_service_refused_last_and_why():
         h.wait_counter("image.malformed", 1)
         port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
         out, _ = _status(dict(peer_env(connect_ports=(port,)), COLUMNS="250"), "--robot", "rs")
+        narrow, _ = _status(dict(peer_env(connect_ports=(port,)), COLUMNS="80"), "--robot", "rs")
     assert out.returncode == 0, out.stdout + out.stderr
+    # 80 columns (ssh, a pipe): each counter on a line of its own, whole, not cut to "image.malfo…"
+    assert "…" not in narrow.stdout and "image.malformed=1" in narrow.stdout, narrow.stdout
     line = next((ln for ln in out.stdout.splitlines() if ln.startswith("rs/sync/0 image.malformed: ")), None)
     assert line is not None and f"{k_img}: " in line and reason in line, out.stdout
