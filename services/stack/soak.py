@@ -201,14 +201,27 @@ def run_soak(args) -> int:
     return _summary(con, rows, launcher, args)
 
 
+def _stat(fn, values: np.ndarray, fmt: str = "{:.0f}") -> str:
+    """``fn`` over the finite values, formatted; "n/a" where there are none (no warning)."""
+    finite = values[np.isfinite(values)]
+    return fmt.format(fn(finite)) if finite.size else "n/a"
+
+
+def _signed(v: float) -> str:
+    return f"{v:+.1f}" if np.isfinite(v) else "n/a"  # too few intervals for a slope
+
+
 def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
+    from rich import box
     from rich.table import Table
 
     t = np.array([r.t_s for r in rows])
-    tab = Table(title=f"soak: {len(rows)} intervals of {args.every:.0f} s ({t[-1] / 60:.1f} min)")
-    for col in ("service", "RSS first MiB", "RSS last MiB", "RSS growth MiB/h", "anon first MiB", "anon last MiB",
-                "anon growth MiB/h", "CPU % mean", "restarts"):
-        tab.add_column(col, justify="right" if col != "service" else "left")
+    # Few, short columns without rules between them: whole at 80 columns (ssh, a pipe).
+    tab = Table(title=f"soak: {len(rows)} intervals of {args.every:.0f} s ({t[-1] / 60:.1f} min)", box=box.SIMPLE_HEAD,
+                caption="MiB first->last; growth: least squares over the last 3/4 of the run")
+    tab.add_column("service", no_wrap=True)
+    for col in ("RSS MiB", "RSS MiB/h", "anon MiB", "anon MiB/h", "CPU %", "restarts"):
+        tab.add_column(col, justify="right", no_wrap=True)
     grew = []
     for n in sorted(rows[0].rss):
         rss = np.array([r.rss.get(n, np.nan) for r in rows])
@@ -217,15 +230,19 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
         g, ga = growth_per_hour(t, rss), growth_per_hour(t, anon)
         if np.isfinite(ga) and ga > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
             grew.append(f"{n} {ga:+.1f} MiB/h")
-        tab.add_row(n, f"{rss[0]:.0f}", f"{rss[-1]:.0f}", f"{g:+.1f}", f"{anon[0]:.0f}", f"{anon[-1]:.0f}", f"{ga:+.1f}",
-                    f"{100 * np.nanmean(cpu):.0f}", str(rows[-1].restarts.get(n, 0)))
+        tab.add_row(n, f"{rss[0]:.0f}->{rss[-1]:.0f}", _signed(g), f"{anon[0]:.0f}->{anon[-1]:.0f}", _signed(ga),
+                    _stat(np.nanmean, 100 * cpu, "{:.0f}"), str(rows[-1].restarts.get(n, 0)))
     con.print(tab)
     rate = np.array([r.rate_hz for r in rows])
     p99 = np.array([r.lat_p99 for r in rows])
     e95 = np.array([r.err_p95 for r in rows])
-    con.print(f"rate per interval: min {np.min(rate):.1f}, median {np.median(rate):.1f} Hz; latency p99 per interval: "
-              f"median {np.nanmedian(p99):.0f}, max {np.nanmax(p99):.0f} ms; |err| p95 per interval: first "
-              f"{e95[0]:.1f}, last {e95[-1]:.1f}, max {np.nanmax(e95):.1f} mm")
+    if np.all(rate == 0):
+        con.print("rate per interval: 0 Hz throughout: no Objects reached the observer (is fusion among the services "
+                  "run? --only limits them)")
+    else:
+        con.print(f"rate per interval: min {np.min(rate):.1f}, median {np.median(rate):.1f} Hz; latency p99 per "
+                  f"interval: median {_stat(np.nanmedian, p99)}, max {_stat(np.nanmax, p99)} ms; |err| p95 per "
+                  f"interval: first {e95[0]:.1f}, last {e95[-1]:.1f}, max {_stat(np.nanmax, e95, '{:.1f}')} mm")
     first, last = rows[0].losses, rows[-1].losses
     crept = {k: v - first.get(k, 0) for k, v in last.items() if v - first.get(k, 0) > 0}
     con.print("loss counters grown since the first interval: "

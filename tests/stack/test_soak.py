@@ -63,12 +63,13 @@ def _children(pid: int) -> dict[int, str]:
 
 def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
     """Router and sync only (no objects flow, so the rate check fails too): every interval has a row
-    with each service's memory; sync killed mid-run is restarted and the verdict names it."""
+    with each service's memory; sync killed mid-run is restarted and the verdict names it. At 80
+    columns the summary keeps each service's name and figures whole, and says why there is no rate."""
     out = tmp_path / "soak.csv"
     cmd = [sys.executable, "-m", "shared.cli", "bench", "soak", "--only", "router,sync-sim", "--free-ports",
            "--duration", "6", "--every", "2", "--warmup", "1", "--csv", str(out)]
     p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         env={**os.environ, "COLUMNS": "200"})
+                         env={**os.environ, "COLUMNS": "80"})
     try:
         deadline = time.monotonic() + 60
         sync = []
@@ -84,6 +85,10 @@ def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
     assert "restarted: sync-sim x1" in text, text
     assert "rate below 9 Hz in 3 interval(s)" in text, text
     assert "memory growth not judged" in text, text
+    assert "0 Hz throughout: no Objects reached the observer" in text and "Warning" not in text, text
+    table = [ln.split() for ln in text.splitlines() if ln.strip().startswith(("router ", "sync-sim "))]
+    assert [r[0] for r in table] == ["router", "sync-sim"] and all("->" in r[1] and "…" not in "".join(r)
+                                                                  for r in table), text
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 3, rows
     assert all(float(r["router.rss_mb"]) > float(r["router.anon_mb"]) > 5 for r in rows), rows
