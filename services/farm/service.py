@@ -299,19 +299,24 @@ class RobotLinks:
 def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm",
                   unreachable: list[str] | None = None):
     """A rich Table of what is stored, per robot camera, with the receive counters in the caption."""
+    from rich import box
     from rich.table import Table
 
-    t = Table(title=title)
-    for col in ("robot", "cam", "frames", "objects", "located", "rate Hz", "mean score", "mean σ mm", "last (UTC)"):
-        t.add_column(col, justify="left" if col in ("robot", "cam") else "right")
-    for s in store.summary():
+    # short headers and no rules between columns: whole at 80 columns (an ssh session, a pipe)
+    t = Table(title=title, box=box.SIMPLE_HEAD)
+    t.add_column("robot/cam", overflow="fold")  # a long robot name folds; the figures stay whole
+    for col in ("frames", "objects", "located", "Hz", "score", "σ mm", "last UTC"):
+        t.add_column(col, justify="right", no_wrap=True)
+    streams = store.summary()
+    for s in streams:
         last = time.strftime("%H:%M:%S", time.gmtime(s.last_ns / 1e9))
         sigma = "-" if s.mean_sigma_mm is None else f"{s.mean_sigma_mm:.1f}"
-        t.add_row(s.robot, s.cam, str(s.frames), str(s.objects), str(s.located), f"{s.rate_hz:.1f}",
+        t.add_row(f"{s.robot}/{s.cam}", str(s.frames), str(s.objects), str(s.located), f"{s.rate_hz:.1f}",
                   f"{s.mean_score:.2f}", sigma, last)
     c = stats.counters()
     lat = stats.latencies().get("robot_to_farm")
-    parts = [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "db_errors", "dropped")
+    parts = ["score, σ: means"] if streams else []
+    parts += [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "db_errors", "dropped")
              if k in c]
     if lat:
         # robot stamp to farm receive: meaningful only where both clocks are synchronised (NTP/PTP)

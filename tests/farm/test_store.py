@@ -142,3 +142,26 @@ def test_an_unknown_synchronous_mode_is_refused_before_the_file_is_touched(tmp_p
     with pytest.raises(StoreError, match="synchronous='SOMETIMES'"):
         ObjectStore(tmp_path / "farm.sqlite", synchronous="SOMETIMES")
     assert not (tmp_path / "farm.sqlite").exists()
+
+
+def test_the_summary_table_is_whole_at_80_columns():
+    """An ssh session or a pipe gives the live table 80 columns: every header and figure stays whole."""
+    import io
+
+    from rich.console import Console
+
+    from services.farm.service import Farm, summary_table
+
+    rng = np.random.default_rng(8)
+    with ObjectStore() as st:
+        for robot in ("robot1", "robot12"):
+            for seq in range(25):  # 10 Hz for 2.4 s
+                st.add(keys.objects(robot, "cam0"), random_objects(rng, seq, 17, 1_797_000_000_000_000_000 + seq * 100_000_000))
+        con = Console(width=80, record=True, file=io.StringIO())
+        con.print(summary_table(st, Farm(st).stats))
+        text = con.export_text()
+    lines = [ln.split() for ln in text.splitlines()]
+    assert ["robot/cam", "frames", "objects", "located", "Hz", "score", "σ", "mm", "last", "UTC"] in lines, text
+    rows = [w for w in lines if w[:1] in (["robot1/cam0"], ["robot12/cam0"])]
+    assert [w[:3] for w in rows] == [["robot1/cam0", "25", "425"], ["robot12/cam0", "25", "425"]], text
+    assert all(w[4] == "10.0" for w in rows) and "…" not in text, text
