@@ -22,6 +22,14 @@ def collect(bus, robot: str = "*", timeout: float = 2.0) -> list[tuple[str, str,
     return rows
 
 
+def status_lines(st: Status) -> str:
+    """A service's counters (``name=value``; byte counts left out) then its latencies
+    (``name p50/p99 ms``), a line each: for a table column with ``overflow="fold"``."""
+    lines = [f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")]
+    lines += [f"{k} {v['p50']:.1f}/{v['p99']:.1f} ms" for k, v in sorted(st.latency_ms.items())]
+    return "\n".join(lines)
+
+
 def run_status(args) -> int:
     # a bad CABBAGE_* value is a SettingsError naming the variable; a CABBAGE_CONFIG file may be a
     # service's, of which only the bus endpoints are read
@@ -63,9 +71,7 @@ def run_status(args) -> int:
         if st is None:
             table.add_row(f"{r}/{s}/{i}", "?", "?", "(alive, no status answer)")
             continue
-        lines = [f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")]
-        lines += [f"{k} {v['p50']:.1f}/{v['p99']:.1f} ms" for k, v in sorted(st.latency_ms.items())]
-        table.add_row(f"{r}/{s}/{i}", str(st.pid), f"{st.uptime_s:.0f}", "\n".join(lines))
+        table.add_row(f"{r}/{s}/{i}", str(st.pid), f"{st.uptime_s:.0f}", status_lines(st))
     con = Console()
     con.print(table)
     # what each service refused last, and why (the counters above say how often)

@@ -16,6 +16,7 @@ from services.stack.graph import GraphError
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
 from services.stack.run import local_graph
+from shared.status_cmd import status_lines
 
 log = logging.getLogger("cabbage.demo")
 
@@ -130,12 +131,15 @@ def run_stack_and_observe(args):
 
 
 def _print_report(obs: Observer, statuses, cpu, con) -> None:
+    from rich import box
     from rich.table import Table
 
-    t = Table(title="plants: measured position (LiDAR frame) against simulator truth (ray hit through the true box centre), mm")
-    for col in ("plant", "stage", "n", "truth x", "truth y", "truth z", "err x", "err y", "err z", "|err| mean",
-                "|err| max"):
-        t.add_column(col, justify="right")
+    # Short headers, no rules between columns, figures never cut: whole at 80 columns (a pipe, ssh).
+    t = Table(title="plants: measured position (LiDAR frame) against simulator truth (ray hit through the true box centre), mm",
+              box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True,
+              caption="err: mean over the plant's n observations; |err|: mean, max")
+    for col in ("plant", "stage", "n", "truth x", "y", "z", "err x", "y", "z", "|err|", "max"):
+        t.add_column(col, justify="right", no_wrap=True)
     all_err, all_slope, all_sigma = [], [], []
     for pid in sorted(obs.plants):
         sc = obs.plants[pid]
@@ -172,12 +176,12 @@ def _print_report(obs: Observer, statuses, cpu, con) -> None:
         con.print(f"end-to-end latency (cloud frame end -> objects received): p50 {np.percentile(lat, 50):.0f} ms, "
                   f"p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
     s = Table(title="services")
-    for col in ("service", "instance", "CPU %", "counters", "latency p50/p99 ms"):
-        s.add_column(col)
+    s.add_column("service/instance", overflow="fold")
+    s.add_column("CPU %", justify="right")
+    s.add_column("counters; latency p50/p99 ms", overflow="fold")  # whole at 80 columns too
     for _r, svc, inst, st in statuses:
-        counters = ", ".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if not k.endswith(".bytes")) if st else "?"
-        lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(st.latency_ms.items())) if st else ""
-        s.add_row(svc, inst, f"{100 * cpu.get(st.pid if st else -1, float('nan')):.0f}", counters, lat)
+        s.add_row(f"{svc}/{inst}", f"{100 * cpu.get(st.pid if st else -1, float('nan')):.0f}",
+                  status_lines(st) if st else "(no status answer)")
     con.print(s)
 
 

@@ -4,6 +4,7 @@ sees, the detector's kill."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -18,6 +19,16 @@ from shared.schemas import Objects
 from shared.service import wait_for
 from shared.settings import ServiceSettings
 from shared.testing import REPO
+
+
+def compose_clis() -> list[list[str]]:
+    """Compose front ends on this machine: the v2 plugin (``docker compose``), v1 (``docker-compose``)."""
+    found = []
+    for cli in (["docker", "compose"], ["docker-compose"]):
+        if shutil.which(cli[0]) and subprocess.run([*cli, "version"], check=False, capture_output=True).returncode == 0:
+            found.append(cli)
+    return found
+
 
 # Inside a container: SIGKILL the service, the child of docker-init (compose's `init: true`, PID 1),
 # as a crash would end it (an exec'd process is no child of PID 1, so it kills only the service).

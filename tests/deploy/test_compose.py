@@ -16,6 +16,7 @@ from pydantic import ValidationError
 
 from shared.settings import ServiceSettings
 from shared.testing import REPO
+from tests.deploy.dockerkit import compose_clis
 
 COMPOSE = REPO / "docker-compose.yml"
 SPEC = REPO.parent / "shared" / "reference" / "compose-spec" / "compose-spec.json"
@@ -70,25 +71,13 @@ def test_compose_file_validates_against_the_compose_specification():
     assert not errors, "\n".join(f"{'/'.join(map(str, e.path))}: {e.message}" for e in errors)
 
 
-def _compose_clis() -> list[list[str]]:
-    """Compose front ends on this machine: the v2 plugin (``docker compose``), v1 (``docker-compose``)."""
-    import shutil
-    import subprocess
-
-    found = []
-    for cli in (["docker", "compose"], ["docker-compose"]):
-        if shutil.which(cli[0]) and subprocess.run([*cli, "version"], check=False, capture_output=True).returncode == 0:
-            found.append(cli)
-    return found
-
-
 def test_every_compose_front_end_here_accepts_the_file_with_each_profile():
     """The schema is the newest Compose's; a robot's Compose may be older: Debian 12's and Ubuntu
     22.04's package is v1.29, which refused the file outright while it had a top-level ``name:``.
     Each Compose found here parses and interpolates the file as it would for ``up`` (no engine needed)."""
     import subprocess
 
-    clis = _compose_clis()
+    clis = compose_clis()
     if not clis:
         pytest.skip("no Compose here (neither `docker compose` nor `docker-compose` answers `version`)")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "CABBAGE_"))}

@@ -27,8 +27,12 @@ import pytest
 
 from shared.service import wait_for
 from shared.testing import REPO
-from tests.deploy.dockerkit import ObjectsWatch, farm_files_objects, kill_detector_and_time_resume
-from tests.deploy.test_compose import _compose_clis
+from tests.deploy.dockerkit import (
+    ObjectsWatch,
+    compose_clis,
+    farm_files_objects,
+    kill_detector_and_time_resume,
+)
 from tests.router.helpers import make_certs
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
@@ -47,7 +51,7 @@ def _busy(port: int, kind: int) -> bool:
 
 @pytest.fixture
 def compose_cli():
-    clis = _compose_clis()
+    clis = compose_clis()
     if not clis:
         pytest.skip("no Compose here (neither `docker compose` nor `docker-compose` answers `version`)")
     for port, kind in ((7447, socket.SOCK_STREAM), (7448, socket.SOCK_STREAM), (65000, socket.SOCK_DGRAM)):

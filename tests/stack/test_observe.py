@@ -149,3 +149,35 @@ def test_a_minute_of_truth_leaves_the_collector_little_to_walk():
     assert held < 5 * len(obs.truth_msgs), held  # as SimTruth models: 51,601
     hits = obs._truth_at(np.array(sorted(obs.truth_msgs)), obs.truth_msgs, T + 550_000_000)
     assert sorted(hits) == list(range(40)) and hits[3][0][1] == pytest.approx(0.03)
+
+
+def test_the_demo_report_keeps_every_figure_whole_at_80_columns():
+    """A pipe or an ssh session gives `cabbage demo` 80 columns: the plants table fits, no figure cut."""
+    import io
+
+    from rich.console import Console
+
+    from services.stack.demo import _print_report
+    from shared.schemas import Object3D, PlantTruth, SimTruth
+
+    bus = FakeBus()
+    obs = Observer(bus, "r1")
+    T = 1_700_000_000_000_000_000
+    far = (-2.5063, -1.5131, -1.2172)  # a wide row: four-digit truths with their signs
+    for k in range(120):
+        t = T + k * 100_000_000
+        p = PlantTruth(id=136, position_field=(0, 0, 0), top_lidar=far, head_lidar=far, top_cam=(0, 0, 1),
+                       head_cam=(0, 0, 1), box=(0, 0, 10, 10), ray_hit_lidar=far, ray_hit_cam=(0, 0, 1),
+                       ray_hit_mm_per_px=1.0)
+        bus.put(keys.sim_truth("r1"), SimTruth(header=Header(stamp_ns=t, frame_id="field"), plants=[p]))
+        o = Object3D(detection=0, class_id=0, class_name="cabbage", score=0.9, box=(0, 0, 10, 10),
+                     position_lidar=(far[0] + 0.0144, far[1] - 0.040, far[2] + 0.0111), sigma_m=0.002)
+        bus.put(keys.objects("r1", "cam0"), Objects(header=Header(stamp_ns=t, frame_id="livox", sync_id=k),
+                                                    detections_stamp_ns=t, n_detections=1, objects=[o], cloud_end_ns=t))
+    obs.score()
+    con = Console(width=80, record=True, file=io.StringIO())
+    _print_report(obs, [], {}, con)
+    text = con.export_text()
+    row = next(ln.split() for ln in text.splitlines() if ln.split()[:1] == ["136"])
+    assert row[2:9] == ["120", "-2506", "-1513", "-1217", "+14.4", "-40.0", "+11.1"], text
+    assert "…" not in text, text
