@@ -45,7 +45,9 @@ def _cmd_bench_stack(args: argparse.Namespace) -> int:
 def register_cli(sub) -> None:
     p = sub.add_parser("up", help="run the robot stack (docker-compose.yml) as local processes, no Docker",
                        description="Runs the services of docker-compose.yml as local processes with the same "
-                                   "commands and settings, logs prefixed per service; Ctrl-C stops them all.")
+                                   "commands and settings, logs prefixed per service; Ctrl-C stops them all. "
+                                   "As Compose does, ${VAR} in the file takes its value from the environment, "
+                                   "else from the .env file beside it, else the file's default.")
     _up_args(p)
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--no-restart", action="store_true", help="do not restart a service that exits")
