@@ -1,7 +1,8 @@
 """Inference backends behind one interface: ``predict(images) -> list[Prediction]`` in original pixels.
 
 ``TorchBackend`` runs a checkpoint, ``OnnxBackend`` an exported file through ONNX Runtime. Both
-share the letterbox pre-processing and the decode / NMS / un-letterbox post-processing.
+share the letterbox pre-processing and the decode / NMS / un-letterbox post-processing, which are
+NumPy: torch is imported only by the torch backend, so an ONNX detector starts without it.
 """
 
 from __future__ import annotations
@@ -9,14 +10,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
-from .data import PAD_VALUE
-from .model.yolo import YOLO, ModelConfig
+from .model.config import ModelConfig
 from .nms import postprocess
+
+if TYPE_CHECKING:
+    import torch
+
+    from .model.yolo import YOLO
+
+PAD_VALUE = 114  # the letterbox's grey, as YOLOv8's (training pads with it too: data.py)
 
 
 class BackendError(ValueError):
@@ -63,12 +70,11 @@ def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.nda
     return x, meta
 
 
-def finish(pred: torch.Tensor, meta: np.ndarray, shapes: list[tuple[int, int]], conf: float, iou: float,
+def finish(pred: np.ndarray | torch.Tensor, meta: np.ndarray, shapes: list[tuple[int, int]], conf: float, iou: float,
            max_det: int) -> list[Prediction]:
     """NMS, then undo the letterbox: boxes back to each image's pixels, clipped to it."""
     out = []
-    for det, (r, pw, ph), (h, w) in zip(postprocess(pred, conf, iou, max_det), meta, shapes):
-        d = det.numpy()
+    for d, (r, pw, ph), (h, w) in zip(postprocess(pred, conf, iou, max_det), meta, shapes):
         boxes = (d[:, :4] - np.array([pw, ph, pw, ph], np.float32)) / r
         boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
         out.append(Prediction(boxes.astype(np.float32), d[:, 4].astype(np.float32), d[:, 5].astype(np.int64)))
@@ -76,7 +82,7 @@ def finish(pred: torch.Tensor, meta: np.ndarray, shapes: list[tuple[int, int]], 
 
 
 class Backend:
-    """Shared ``predict``; subclasses implement ``_forward(x) -> (B, 4 + nc, A) tensor``."""
+    """Shared ``predict``; subclasses implement ``_forward(x) -> (B, 4 + nc, A)`` (array or tensor)."""
 
     imgsz: int
     names: tuple[str, ...]
@@ -84,7 +90,7 @@ class Backend:
     def __init__(self, conf: float = 0.25, iou: float = 0.7, max_det: int = 300) -> None:
         self.conf, self.iou, self.max_det = conf, iou, max_det
 
-    def _forward(self, x: np.ndarray) -> torch.Tensor:
+    def _forward(self, x: np.ndarray) -> np.ndarray | torch.Tensor:
         raise NotImplementedError
 
     def predict(self, images: list[np.ndarray]) -> list[Prediction]:
@@ -110,9 +116,11 @@ class TorchBackend(Backend):
         model, ck = load_checkpoint(path)
         return cls(model, imgsz or ck.get("train_config", {}).get("imgsz", 640), **kw)
 
-    @torch.no_grad()
     def _forward(self, x: np.ndarray) -> torch.Tensor:
-        return self.model(torch.from_numpy(x).to(self.device)).cpu()
+        import torch
+
+        with torch.no_grad():
+            return self.model(torch.from_numpy(x).to(self.device)).cpu()
 
 
 def ort_session_options(threads: int = 0):
@@ -150,8 +158,8 @@ class OnnxBackend(Backend):
         self.names = self.cfg.names
         self.imgsz = int(meta.get("cabbage_imgsz", 640))
 
-    def _forward(self, x: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(self.session.run(None, {"images": x})[0])
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {"images": x})[0]
 
 
 def load_backend(path: str | Path, **kw) -> Backend:

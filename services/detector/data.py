@@ -20,10 +20,11 @@ import numpy as np
 import torch
 import yaml
 
+from .backends import PAD_VALUE  # the letterbox's grey, shared with inference
+
 log = logging.getLogger(__name__)
 
 IMG_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-PAD_VALUE = 114
 
 
 class DatasetError(ValueError):

@@ -1,13 +1,24 @@
-"""Vectorised non-maximum suppression of our own, and the post-processing of raw model output."""
+"""Vectorised non-maximum suppression of our own, and the post-processing of raw model output.
+
+NumPy only: the ONNX detector runs without importing torch (1.9 s and ~200 MiB less at every start
+of the service); torch callers hand their tensors over as they are (``postprocess`` takes either).
+"""
 
 from __future__ import annotations
 
-import torch
-
-from .loss import pairwise_iou
+import numpy as np
 
 
-def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_thres: float) -> torch.Tensor:
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix (N, M) of xyxy boxes a (N, 4) and b (M, 4); 0 where both are empty."""
+    inter_wh = np.clip(np.minimum(a[:, None, 2:], b[None, :, 2:]) - np.maximum(a[:, None, :2], b[None, :, :2]), 0, None)
+    inter = inter_wh[..., 0] * inter_wh[..., 1]
+    area = lambda x: np.clip(x[:, 2] - x[:, 0], 0, None) * np.clip(x[:, 3] - x[:, 1], 0, None)
+    union = area(a)[:, None] + area(b)[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_thres: float) -> np.ndarray:
     """Greedy NMS, exact, without a Python loop over boxes.
 
     Boxes are sorted by score; box i survives iff no surviving higher-scored box overlaps it by
@@ -15,48 +26,52 @@ def nms(boxes: torch.Tensor, scores: torch.Tensor, iou_thres: float) -> torch.Te
     upper-triangular overlap matrix; each step settles at least one more box, and in practice a
     handful of steps settle all (suppression chains are short). Returns kept indices, best first.
     """
-    if boxes.numel() == 0:
-        return torch.zeros(0, dtype=torch.long, device=boxes.device)
-    order = scores.argsort(descending=True)
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(-scores, kind="stable")
     b = boxes[order]
-    over = torch.triu(pairwise_iou(b, b) > iou_thres, diagonal=1)  # over[j, i]: j beats i
-    keep = torch.ones(len(b), dtype=torch.bool, device=b.device)
+    over = np.triu(box_iou(b, b) > iou_thres, k=1)  # over[j, i]: j beats i
+    keep = np.ones(len(b), bool)
     while True:
         # A box is suppressed iff some kept, higher-scored box overlaps it.
         new = ~(over & keep[:, None]).any(0)
-        if torch.equal(new, keep):
+        if np.array_equal(new, keep):
             break
         keep = new
     return order[keep]
 
 
-def batched_nms(boxes: torch.Tensor, scores: torch.Tensor, classes: torch.Tensor, iou_thres: float
-                ) -> torch.Tensor:
+def batched_nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou_thres: float) -> np.ndarray:
     """Per-class NMS in one pass: boxes of different classes are shifted apart so they never overlap."""
-    if boxes.numel() == 0:
-        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
     # the span of all coordinates (not the largest one: boxes partly off the image are negative)
-    offset = classes.to(boxes.dtype)[:, None] * (boxes.max() - boxes.min() + 1)
+    offset = classes.astype(boxes.dtype)[:, None] * (boxes.max() - boxes.min() + 1)
     return nms(boxes + offset, scores, iou_thres)
 
 
-def postprocess(pred: torch.Tensor, conf_thres: float = 0.25, iou_thres: float = 0.7, max_det: int = 300,
-                max_candidates: int = 3000) -> list[torch.Tensor]:
-    """Decoded model output (B, 4 + nc, A) -> per image a (N, 6) tensor [x1, y1, x2, y2, score, class].
+def postprocess(pred, conf_thres: float = 0.25, iou_thres: float = 0.7, max_det: int = 300,
+                max_candidates: int = 3000) -> list[np.ndarray]:
+    """Decoded model output (B, 4 + nc, A), an array or a torch tensor (any device) -> per image an
+    (N, 6) float32 array [x1, y1, x2, y2, score, class].
 
     One label per box (the best class), as YOLOv8 does at inference.
     """
+    if hasattr(pred, "detach"):  # a torch tensor: to the host, without importing torch here
+        pred = pred.detach().cpu().numpy()
+    pred = np.asarray(pred, np.float32)
     out = []
     nc = pred.shape[1] - 4
-    for p in pred.transpose(1, 2):  # (A, 4 + nc); a loop over images, not boxes
-        score, cls = p[:, 4:4 + nc].max(1)
+    for p in pred.transpose(0, 2, 1):  # (A, 4 + nc); a loop over images, not boxes
+        cls = p[:, 4:4 + nc].argmax(1)
+        score = p[np.arange(len(p)), 4 + cls]
         sel = score > conf_thres
         p, score, cls = p[sel], score[sel], cls[sel]
-        if score.numel() > max_candidates:
-            top = score.topk(max_candidates).indices
+        if len(score) > max_candidates:
+            top = np.argsort(-score, kind="stable")[:max_candidates]
             p, score, cls = p[top], score[top], cls[top]
         xy, wh = p[:, :2], p[:, 2:4]
-        boxes = torch.cat((xy - wh / 2, xy + wh / 2), 1)
+        boxes = np.concatenate((xy - wh / 2, xy + wh / 2), 1)
         keep = batched_nms(boxes, score, cls, iou_thres)[:max_det]
-        out.append(torch.cat((boxes[keep], score[keep, None], cls[keep, None].to(boxes.dtype)), 1))
+        out.append(np.concatenate((boxes[keep], score[keep, None], cls[keep, None].astype(np.float32)), 1))
     return out

@@ -66,7 +66,7 @@ class DetectorSettings(ServiceSettings):
     backend: Literal["onnx", "torch"] = Field("onnx", description="inference backend")
     weights: str = Field("", description="checkpoint (.pt, torch) or export (.onnx); empty: the shipped SCEW-YOLOv8")
     device: str = Field("cpu", description="torch device (cpu, cuda:0); the onnx backend runs on the CPU only")
-    threads: int = Field(1, ge=0, description="inference threads, also torch's for the NMS (0: the libraries' defaults)")
+    threads: int = Field(1, ge=0, description="inference threads (ONNX Runtime's or torch's; 0: the library's default)")
     imgsz: int = Field(0, ge=0, description="model input size, square, a multiple of 32 (0: what the weights were trained/exported at)")
     conf: float = Field(0.25, ge=0, le=1, description="score threshold")
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
@@ -143,21 +143,24 @@ def load_model(st: DetectorSettings):
     if st.imgsz % 32:  # 0 (the model's own) passes
         raise ModelLoadError(path, f"imgsz {st.imgsz} is not a multiple of 32")
     try:
-        import torch
-
         from services.detector.backends import BackendError, load_backend
-        from services.detector.train import CheckpointError
+
+        errors: tuple[type[Exception], ...] = (BackendError,)
+        if st.backend == "torch":  # the ONNX path never imports torch (1.9 s and ~200 MiB at each start)
+            import torch
+
+            from services.detector.train import CheckpointError
+
+            errors += (CheckpointError,)
     except ImportError as exc:  # a broken install, not a bad file; still a clear start-up failure
         raise ModelLoadError(path, f"the detector backends cannot be imported ({exc})") from exc
-    if st.threads:
-        # Also with ONNX Runtime: torch still runs the NMS, and its own pool (a thread per core)
-        # spins after each parallel op, on the cores ORT and the other services need
-        # (services/detector/README.md, "In the service").
-        torch.set_num_threads(st.threads)
-    if st.backend == "torch" and st.device.startswith("cuda") and not torch.cuda.is_available():
-        why = ("this torch is a CPU-only build: the image needs a CUDA torch (deploy/Dockerfile, TORCH_INDEX)"
-               if torch.version.cuda is None else "no CUDA device is visible to this process")
-        raise ModelLoadError(path, f"CABBAGE_DEVICE={st.device}, but {why}; or set CABBAGE_DEVICE=cpu")
+    if st.backend == "torch":
+        if st.threads:
+            torch.set_num_threads(st.threads)
+        if st.device.startswith("cuda") and not torch.cuda.is_available():
+            why = ("this torch is a CPU-only build: the image needs a CUDA torch (deploy/Dockerfile, TORCH_INDEX)"
+                   if torch.version.cuda is None else "no CUDA device is visible to this process")
+            raise ModelLoadError(path, f"CABBAGE_DEVICE={st.device}, but {why}; or set CABBAGE_DEVICE=cpu")
     try:
         kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}
         if st.backend == "torch":  # an ONNX file has its input size fixed at export
@@ -165,7 +168,7 @@ def load_model(st: DetectorSettings):
         else:
             kw.update(threads=st.threads)
         backend = load_backend(path, **kw)
-    except (BackendError, CheckpointError) as exc:
+    except errors as exc:
         raise ModelLoadError(path, str(getattr(exc, "reason", exc))) from exc
     except (RuntimeError, AssertionError) as exc:  # a CUDA device that is not there; torch asserts on a CPU build
         raise ModelLoadError(path, f"cannot run on {st.device} ({exc})") from exc

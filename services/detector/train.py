@@ -125,7 +125,7 @@ def validate(model: YOLO, dataset: YoloDataset, names: tuple[str, ...], batch: i
             sel = b["batch_idx"] == i
             xywh = b["bboxes"][sel] * s
             gt = torch.cat((b["cls"][sel, None], xywh[:, :2] - xywh[:, 2:] / 2, xywh[:, :2] + xywh[:, 2:] / 2), 1)
-            acc.add(d.cpu().numpy(), gt.numpy())
+            acc.add(d, gt.numpy())
     model.train(was)
     return acc.compute()
 

@@ -10,9 +10,10 @@ from services.detector.nms import batched_nms, nms, postprocess
 
 
 def _greedy_reference(boxes, scores, thr):
-    order = scores.argsort(descending=True).tolist()
+    """A Python loop over boxes, with the training loss's own IoU (torch): independent of nms.py."""
+    order = np.argsort(-scores, kind="stable").tolist()
     keep = []
-    iou = pairwise_iou(boxes, boxes)
+    iou = pairwise_iou(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy()
     for i in order:
         if all(iou[i, j] <= thr for j in keep):
             keep.append(i)
@@ -21,26 +22,27 @@ def _greedy_reference(boxes, scores, thr):
 
 @pytest.mark.parametrize("seed", range(5))
 def test_nms_equals_greedy_reference(seed):
-    g = torch.Generator().manual_seed(seed)
-    xy = torch.rand(200, 2, generator=g) * 100
-    wh = torch.rand(200, 2, generator=g) * 30 + 2
-    boxes = torch.cat((xy, xy + wh), 1)
-    scores = torch.rand(200, generator=g)
+    g = np.random.default_rng(seed)
+    xy = g.random((200, 2), np.float32) * 100
+    wh = g.random((200, 2), np.float32) * 30 + 2
+    boxes = np.concatenate((xy, xy + wh), 1)
+    scores = g.random(200, np.float32)
     assert nms(boxes, scores, 0.5).tolist() == _greedy_reference(boxes, scores, 0.5)
 
 
 def test_nms_chain_case_by_hand():
     # A suppresses B, B would suppress C, but B is gone so C survives (exact greedy, not Fast-NMS).
-    boxes = torch.tensor([[0.0, 0, 10, 10], [3.0, 0, 13, 10], [6.0, 0, 16, 10]])
-    scores = torch.tensor([0.9, 0.8, 0.7])
+    boxes = np.array([[0.0, 0, 10, 10], [3.0, 0, 13, 10], [6.0, 0, 16, 10]], np.float32)
+    scores = np.array([0.9, 0.8, 0.7], np.float32)
     assert nms(boxes, scores, 0.4).tolist() == [0, 2]
-    assert nms(torch.zeros(0, 4), torch.zeros(0), 0.5).numel() == 0
+    assert nms(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), 0.5).size == 0
 
 
 def test_batched_nms_keeps_overlapping_boxes_of_other_classes():
-    boxes = torch.tensor([[0.0, 0, 10, 10], [0.0, 0, 10, 10]])
-    assert sorted(batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), 0.5).tolist()) == [0, 1]
-    assert batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]), 0.5).tolist() == [0]
+    boxes = np.array([[0.0, 0, 10, 10], [0.0, 0, 10, 10]], np.float32)
+    scores = np.array([0.9, 0.8], np.float32)
+    assert sorted(batched_nms(boxes, scores, np.array([0, 1]), 0.5).tolist()) == [0, 1]
+    assert batched_nms(boxes, scores, np.array([1, 1]), 0.5).tolist() == [0]
 
 
 def test_postprocess_converts_xywh_and_filters():
@@ -49,8 +51,9 @@ def test_postprocess_converts_xywh_and_filters():
     pred[0, 5, 0] = 0.9
     pred[0, :4, 1] = torch.tensor([10.0, 10, 4, 4])
     pred[0, 4, 1] = 0.1  # below conf
-    out = postprocess(pred, conf_thres=0.25)[0]
-    assert out.tolist() == [pytest.approx([8.0, 8.0, 12.0, 12.0, 0.9, 1.0])]
+    out = postprocess(pred, conf_thres=0.25)[0]  # a torch tensor, as the torch backend and training give it
+    assert out.dtype == np.float32 and out.tolist() == [pytest.approx([8.0, 8.0, 12.0, 12.0, 0.9, 1.0])]
+    assert postprocess(pred.numpy(), conf_thres=0.25)[0].tolist() == out.tolist()  # an array, as ONNX Runtime
 
 
 def test_coco_ap_by_hand():
@@ -101,8 +104,8 @@ def test_classes_without_ground_truth_do_not_count_in_the_means():
 
 
 def test_batched_nms_keeps_classes_apart_at_negative_coordinates():
-    boxes = torch.tensor([[0.0, 0, 100, 100], [-100.0, -100, 0, 0]])
-    keep = batched_nms(boxes, torch.tensor([0.9, 0.8]), torch.tensor([0, 1]), 0.5)
+    boxes = np.array([[0.0, 0, 100, 100], [-100.0, -100, 0, 0]], np.float32)
+    keep = batched_nms(boxes, np.array([0.9, 0.8], np.float32), np.array([0, 1]), 0.5)
     assert sorted(keep.tolist()) == [0, 1]
 
 

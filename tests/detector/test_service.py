@@ -2,6 +2,8 @@
 of the real process, and the real process over real Zenoh on a simulator frame with the shipped weights."""
 
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -14,7 +16,7 @@ from shared.bus import ZenohBus
 from shared.fakebus import FakeBus
 from shared.schemas import Detections, Header, Image, PointCloud, Status, SyncedFrame
 from shared.service import Service, wait_for
-from shared.testing import free_port, peer_env, peer_settings, spawn
+from shared.testing import REPO, free_port, peer_env, peer_settings, spawn
 
 MS = 1_000_000
 T0 = 1_765_000_000 * 1_000_000_000
@@ -206,17 +208,18 @@ def test_a_poll_slower_than_half_a_grace_is_refused():
     assert DetectorSettings(poll_ms=300, join_grace_ms=0, leave_grace_ms=0).poll_ms == 300
 
 
-def test_onnx_backend_also_limits_torchs_own_threads():
-    """torch runs the NMS behind ONNX Runtime too: its pool must follow `threads`, or its spinning
-    workers take the cores ORT and the other services need."""
-    import torch
-
+def test_the_onnx_detector_never_imports_torch():
+    """Pre- and post-processing are NumPy: an ONNX detector loads and detects without torch, which
+    took 1.9 s of every (re)start and ~200 MiB (and its thread pool spun after each NMS op on the
+    cores ORT and the other services need). A fresh interpreter, as a service starts."""
     if not DEFAULT_WEIGHTS["onnx"].is_file():
         pytest.skip("no shipped ONNX weights")
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        load_model(DetectorSettings(backend="onnx", threads=1))
-        assert torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(before)
+    code = ("import sys, numpy as np\n"
+            "from services.detector.service import DetectorSettings, load_model\n"
+            "be = load_model(DetectorSettings(backend='onnx', threads=1))\n"
+            "(p,) = be.predict([np.full((620, 812, 3), 90, np.uint8)])\n"
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')), p.boxes.shape[1])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120,
+                         check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["[]", "4"], out.stdout

@@ -15,102 +15,25 @@ from __future__ import annotations
 
 import math
 from copy import deepcopy
-from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, field_validator
 from torch import nn
 
 from .blocks import DFL, EMA, SPPF, C2f, Conv, ConvNeXtV2Block, SPDConv
+from .config import (  # noqa: F401  (the config lives without torch; re-exported here)
+    C2FS,
+    EMA_SITES,
+    SCEW_CX,
+    SCEW_EMA,
+    SCEW_SPD,
+    STRIDED,
+    ModelConfig,
+    ablation_config,
+    scew_config,
+    yolov8n_config,
+)
 from .head import Detect
-
-STRIDED = ("stem", "down1", "down2", "down3", "down4", "pan_down3", "pan_down4")
-C2FS = ("c2f1", "c2f2", "c2f3", "c2f4", "td_p4", "td_p3", "pan_p4", "pan_p5")
-EMA_SITES = C2FS + ("sppf",)
-
-# Our SCEW placements (reasoning in services/detector/README.md; figures from `cabbage bench
-# detector --flops-only`). Each strided 3x3 conv of YOLOv8n costs the same FLOPs at every stage
-# (channels double as the map halves), and SPD-Conv multiplies it by 4: +0.71 GFLOPs wherever it
-# goes. Only at the P4->P5 downsample does it also add the ~0.8 M parameters the paper's 3.8 M
-# implies (earlier stages add 1-221 k). C2f-CX in the P3 and P4 backbone stages (7x7 depthwise
-# context at the scales where the crop's leaves overlap) gives back 0.46 GFLOPs, and EMA on the
-# three neck outputs re-weights each scale right before the head. One class, 640: 3.82 M, 8.51 GFLOPs.
-SCEW_SPD = ("down4",)
-SCEW_CX = ("c2f2", "c2f3")
-SCEW_EMA = ("td_p3", "pan_p4", "pan_p5")
-
-
-class ModelConfig(BaseModel):
-    """Everything needed to rebuild a model; stored in every checkpoint."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    name: str = "yolov8n"
-    nc: int = 1
-    names: tuple[str, ...] = ()
-    width: float = 0.25
-    depth: float = 0.33
-    max_channels: int = 1024
-    reg_max: int = 16
-    spd: tuple[str, ...] = ()
-    spd_kernel: int = 3
-    cx: tuple[str, ...] = ()
-    ema: tuple[str, ...] = ()
-    ema_groups: int = 8
-    box_loss: Literal["ciou", "wiou"] = "ciou"
-
-    @field_validator("spd")
-    @classmethod
-    def _check_spd(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(STRIDED)
-        if bad:
-            raise ValueError(f"spd: unknown strided conv(s) {sorted(bad)}; choose from {STRIDED}")
-        return v
-
-    @field_validator("cx")
-    @classmethod
-    def _check_cx(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(C2FS)
-        if bad:
-            raise ValueError(f"cx: unknown C2f(s) {sorted(bad)}; choose from {C2FS}")
-        return v
-
-    @field_validator("ema")
-    @classmethod
-    def _check_ema(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(EMA_SITES)
-        if bad:
-            raise ValueError(f"ema: unknown site(s) {sorted(bad)}; choose from {EMA_SITES}")
-        return v
-
-
-def yolov8n_config(nc: int = 1, names: tuple[str, ...] = ()) -> ModelConfig:
-    """Plain YOLOv8n."""
-    return ModelConfig(name="yolov8n", nc=nc, names=names)
-
-
-def scew_config(nc: int = 1, names: tuple[str, ...] = (), spd: bool = True, cx: bool = True,
-                ema: bool = True, wiou: bool = True) -> ModelConfig:
-    """SCEW-YOLOv8 with each of its four improvements switched on or off (the ablation groups)."""
-    flags = "".join(c for c, on in zip("SCEW", (spd, cx, ema, wiou)) if on)
-    return ModelConfig(
-        name="scew-yolov8" if flags == "SCEW" else (f"yolov8n-{flags}" if flags else "yolov8n"),
-        nc=nc, names=names,
-        spd=SCEW_SPD if spd else (), cx=SCEW_CX if cx else (), ema=SCEW_EMA if ema else (),
-        box_loss="wiou" if wiou else "ciou")
-
-
-def ablation_config(group: int, nc: int = 1, names: tuple[str, ...] = ()) -> ModelConfig:
-    """Config of group 1..16 of the paper's ablation (../shared/reference/ablation.csv order)."""
-    table = {
-        1: "", 2: "S", 3: "C", 4: "E", 5: "W", 6: "SC", 7: "SE", 8: "SW", 9: "CE", 10: "CW", 11: "EW",
-        12: "SCE", 13: "SCW", 14: "SEW", 15: "CEW", 16: "SCEW",
-    }
-    if group not in table:
-        raise ValueError(f"ablation group {group} does not exist (1..16)")
-    f = table[group]
-    return scew_config(nc, names, spd="S" in f, cx="C" in f, ema="E" in f, wiou="W" in f)
 
 
 def _ch(c: int, cfg: ModelConfig) -> int:
