@@ -12,6 +12,10 @@ Checked: every service with a healthcheck turns healthy; the farm on the host fi
 TLS; the detector's process killed, Compose's restart policy starts it again, objects resume within
 5 s and nothing else restarts; ``restart router``: objects flow again through the new router, every
 service reconnected (the lidar on the host network among them); ``down`` removes it all.
+
+And the ``robot`` profile's LiDAR path: ``router`` and ``lidar`` (host network) as containers, a
+virtual Mid-40 on the host speaking the Livox protocol over real UDP; the lidar service finds it by
+its discovery broadcast, as on a robot, and its clouds reach the host through the router.
 """
 
 from __future__ import annotations
@@ -20,12 +24,17 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import time
 import uuid
 
 import pytest
 
+from shared import keys
+from shared.bus import ZenohBus
+from shared.schemas import PointCloud
 from shared.service import wait_for
+from shared.settings import ServiceSettings
 from shared.testing import REPO
 from tests.deploy.dockerkit import (
     ObjectsWatch,
@@ -42,6 +51,8 @@ HEALTHCHECKED = 7  # of the sim profile's 8 services: all but mid40-sim, a simul
 
 def _busy(port: int, kind: int) -> bool:
     with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:  # as a server binds: a closed connection in TIME_WAIT is no user
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("0.0.0.0", port))
         except OSError:
@@ -54,50 +65,70 @@ def compose_cli():
     clis = compose_clis()
     if not clis:
         pytest.skip("no Compose here (neither `docker compose` nor `docker-compose` answers `version`)")
-    for port, kind in ((7447, socket.SOCK_STREAM), (7448, socket.SOCK_STREAM), (65000, socket.SOCK_DGRAM)):
+    for port, kind in ((7447, socket.SOCK_STREAM), (7448, socket.SOCK_STREAM), (65000, socket.SOCK_DGRAM),
+                       (55000, socket.SOCK_DGRAM)):
         if _busy(port, kind):
-            pytest.skip(f"port {port} is in use on this host (a stack running?): the compose file publishes it")
+            pytest.skip(f"port {port} is in use on this host (a stack running?): the compose file uses it")
     return clis[0]
+
+
+class Project:
+    """The compose file in a project of its own: a copy with .env and deploy/env, fresh certificates."""
+
+    def __init__(self, cli: list[str], engine, image: str, root):
+        self.cli, self.engine, self.root = cli, engine, root
+        self.name = f"cabbage-test-{uuid.uuid4().hex[:8]}"
+        shutil.copy(REPO / "docker-compose.yml", root)
+        shutil.copy(REPO / ".env", root)
+        shutil.copytree(REPO / "deploy" / "env", root / "deploy" / "env")
+        self.certs = make_certs(root / "deploy" / "certs")
+        (root / "runs").mkdir()
+        self.env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "CABBAGE_"))}
+        self.env.update(CABBAGE_IMAGE=image, COMPOSE_PROJECT_NAME=self.name)
+
+    def __call__(self, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+        return subprocess.run([*self.cli, *args], cwd=self.root, env=self.env, check=False, capture_output=True,
+                              text=True, timeout=timeout)
+
+    def containers(self) -> dict:
+        return {c.labels["com.docker.compose.service"]: c for c in
+                self.engine.containers.list(all=True, filters={"label": f"com.docker.compose.project={self.name}"})}
+
+    def healthy(self, want: int) -> bool:
+        """``want`` containers healthy; fails at once if one has exited."""
+        cs = self.containers()
+        states = {n: c.attrs["State"].get("Health", {}).get("Status", c.status) for n, c in cs.items()}
+        assert all(c.status in ("running", "restarting", "created") for c in cs.values()), states
+        return sum(s == "healthy" for s in states.values()) == want
+
+    def down(self, *profiles: str) -> None:
+        t0 = time.monotonic()
+        r = self(*[a for p in profiles for a in ("--profile", p)], "down", "--timeout", "10", timeout=120)
+        print(f"down in {time.monotonic() - t0:.1f} s")
+        assert r.returncode == 0, r.stderr
+        assert not self.containers(), f"left after down: {sorted(self.containers())}"
 
 
 def test_compose_runs_the_sim_profile_through_a_detector_kill_and_a_router_restart(compose_cli, engine, image,
                                                                                     tmp_path):
-    project = f"cabbage-test-{uuid.uuid4().hex[:8]}"
-    shutil.copy(REPO / "docker-compose.yml", tmp_path)
-    shutil.copy(REPO / ".env", tmp_path)
-    shutil.copytree(REPO / "deploy" / "env", tmp_path / "deploy" / "env")
-    certs = make_certs(tmp_path / "deploy" / "certs")
-    (tmp_path / "runs").mkdir()
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "CABBAGE_"))}
-    env.update(CABBAGE_IMAGE=image, COMPOSE_PROJECT_NAME=project)
+    project = Project(compose_cli, engine, image, tmp_path)
 
     def compose(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-        return subprocess.run([*compose_cli, "--profile", "sim", *args], cwd=tmp_path, env=env, check=False,
-                              capture_output=True, text=True, timeout=timeout)
-
-    def containers() -> dict:
-        return {c.labels["com.docker.compose.service"]: c
-                for c in engine.containers.list(all=True, filters={"label": f"com.docker.compose.project={project}"})}
+        return project("--profile", "sim", *args, timeout=timeout)
 
     try:
         up = compose("up", "-d", "--no-build")
         assert up.returncode == 0, up.stderr
         t0 = time.monotonic()
-
-        def healthy() -> bool:
-            states = {n: c.attrs["State"].get("Health", {}).get("Status", c.status) for n, c in containers().items()}
-            assert all(c.status in ("running", "restarting", "created") for c in containers().values()), states
-            return sum(s == "healthy" for s in states.values()) == HEALTHCHECKED
-
-        assert wait_for(healthy, 300, 1), compose("ps").stdout
+        assert wait_for(lambda: project.healthy(HEALTHCHECKED), 300, 1), compose("ps").stdout
         print(f"{' '.join(compose_cli)}: {HEALTHCHECKED} services healthy {time.monotonic() - t0:.0f} s after up -d")
 
-        print(f"the farm over TLS filed {farm_files_objects(7448, certs, tmp_path)} objects of robot1")
+        print(f"the farm over TLS filed {farm_files_objects(7448, project.certs, tmp_path)} objects of robot1")
 
         with ObjectsWatch(7447) as watch:
-            resumed = kill_detector_and_time_resume(containers()["detector"], watch)
+            resumed = kill_detector_and_time_resume(project.containers()["detector"], watch)
             print(f"detector killed: Compose's restart policy started it again, objects resumed {resumed:.1f} s later")
-            restarts = {n: c.attrs["RestartCount"] for n, c in containers().items()}
+            restarts = {n: c.attrs["RestartCount"] for n, c in project.containers().items()}
             assert restarts == {**{n: 0 for n in restarts}, "detector": 1}, restarts
             assert resumed <= 5.0, f"objects resumed {resumed:.1f} s after the detector was killed"
 
@@ -105,15 +136,43 @@ def test_compose_runs_the_sim_profile_through_a_detector_kill_and_a_router_resta
             r = compose("restart", "router")
             assert r.returncode == 0, r.stderr
             back = watch.resumed_after(t_restart, time.monotonic() + 0.5, timeout=30)
-            assert back is not None, {n: c.logs(tail=10).decode(errors="replace") for n, c in containers().items()}
+            assert back is not None, {n: c.logs(tail=10).decode(errors="replace")
+                                      for n, c in project.containers().items()}
             print(f"router restarted: objects flowed again {back:.1f} s after `restart router` began")
         # Every service is still the one started, reconnected rather than restarted; each answers its check.
-        assert wait_for(healthy, 60, 1), compose("ps").stdout
-        assert {n: c.attrs["RestartCount"] for n, c in containers().items()} == {**restarts}
+        assert wait_for(lambda: project.healthy(HEALTHCHECKED), 60, 1), compose("ps").stdout
+        assert {n: c.attrs["RestartCount"] for n, c in project.containers().items()} == restarts
     finally:
-        t_down = time.monotonic()
-        down = compose("down", "--timeout", "10", timeout=120)
-        left = containers()
-        print(f"down in {time.monotonic() - t_down:.1f} s")
-    assert down.returncode == 0, down.stderr
-    assert not left, f"left after down: {sorted(left)}"
+        project.down("sim")
+
+
+def test_the_robot_profiles_lidar_finds_a_mid40_by_its_broadcast_and_publishes_its_clouds(compose_cli, engine,
+                                                                                         image, tmp_path):
+    project = Project(compose_cli, engine, image, tmp_path)
+    sensor = None
+    try:
+        up = project("--profile", "robot", "up", "-d", "--no-build", "router", "lidar")
+        assert up.returncode == 0, up.stderr
+        # the sensor on the host: its discovery broadcast to 55000, its command port 65000, real UDP
+        sensor = subprocess.Popen([sys.executable, "-m", "shared.cli", "lidar", "virtual", "--duration", "120"],
+                                  cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.STDOUT)
+        assert wait_for(lambda: project.healthy(2), 120, 1), project("ps").stdout
+        clouds = []
+        settings = ServiceSettings(zenoh_mode="client", zenoh_connect=["tcp/127.0.0.1:7447"], zenoh_listen=[])
+        with ZenohBus.open(settings) as bus:
+            bus.subscribe(keys.cloud("robot1", "lidar0"), PointCloud, clouds.append, mode="fifo", depth=256)
+            assert wait_for(lambda: clouds, 30), project.containers()["lidar"].logs(tail=20).decode(errors="replace")
+            n0, t0 = len(clouds), time.monotonic()
+            time.sleep(5)
+            got, took = clouds[n0:], time.monotonic() - t0
+        points = sum(len(c.xyz) for c in got)
+        print(f"robot profile: lidar found the Mid-40 by its broadcast; {len(got) / took:.1f} clouds/s, "
+              f"{points / took:,.0f} points/s")
+        assert len(got) / took >= 15, len(got)  # CABBAGE_FRAME_PERIOD_MS=50 (deploy/env/lidar.env): 20 a second
+        assert points / took >= 80_000, points  # the Mid-40's 100,000 points a second
+    finally:
+        if sensor is not None:
+            sensor.terminate()
+            sensor.wait(10)
+        project.down("robot")
