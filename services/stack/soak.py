@@ -231,7 +231,7 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
         if np.isfinite(ga) and ga > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
             grew.append(f"{n} {ga:+.1f} MiB/h")
         tab.add_row(n, f"{rss[0]:.0f}->{rss[-1]:.0f}", _signed(g), f"{anon[0]:.0f}->{anon[-1]:.0f}", _signed(ga),
-                    _stat(np.nanmean, 100 * cpu, "{:.0f}"), str(rows[-1].restarts.get(n, 0)))
+                    _stat(np.mean, 100 * cpu), str(rows[-1].restarts.get(n, 0)))
     con.print(tab)
     rate = np.array([r.rate_hz for r in rows])
     p99 = np.array([r.lat_p99 for r in rows])
@@ -241,8 +241,8 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
                   "run? --only limits them)")
     else:
         con.print(f"rate per interval: min {np.min(rate):.1f}, median {np.median(rate):.1f} Hz; latency p99 per "
-                  f"interval: median {_stat(np.nanmedian, p99)}, max {_stat(np.nanmax, p99)} ms; |err| p95 per "
-                  f"interval: first {e95[0]:.1f}, last {e95[-1]:.1f}, max {_stat(np.nanmax, e95, '{:.1f}')} mm")
+                  f"interval: median {_stat(np.median, p99)}, max {_stat(np.max, p99)} ms; |err| p95 per "
+                  f"interval: first {e95[0]:.1f}, last {e95[-1]:.1f}, max {_stat(np.max, e95, '{:.1f}')} mm")
     first, last = rows[0].losses, rows[-1].losses
     crept = {k: v - first.get(k, 0) for k, v in last.items() if v - first.get(k, 0) > 0}
     con.print("loss counters grown since the first interval: "

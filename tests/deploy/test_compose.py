@@ -158,8 +158,8 @@ def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
 
     assert not (REPO / "deploy" / "Dockerfile.dockerignore").exists()  # BuildKit would prefer it
     keep = ["pyproject.toml", "README.md", "docker-compose.yml", "deploy/Dockerfile", "deploy/install_deps.py",
-            "deploy/zenoh/router.json5", "deploy/certs/README.txt", "shared/cli.py", "services/lidar/core.py"]
-    drop = ["deploy/certs/ca.key", "deploy/certs/ca.pem", "deploy/certs/farm.key", "deploy/extra.key",
+            "deploy/zenoh/router.json5", "shared/cli.py", "services/lidar/core.py"]
+    drop = ["deploy/certs/README.txt", "deploy/certs/ca.key", "deploy/certs/ca.pem", "deploy/certs/farm.key", "deploy/extra.key",
             "shared/__pycache__/cli.cpython-311.pyc", ".venv/bin/python", "runs/detector/best.pt",
             "tests/e2e/test_sim_stack.py", ".git/HEAD", "farm.db"]
     for f in keep + drop:
@@ -168,7 +168,7 @@ def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
     patterns = [ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines()
                 if ln.strip() and not ln.lstrip().startswith("#")]
     sent = exclude_paths(str(tmp_path), patterns)
-    missing = [f for f in keep if f != "deploy/certs/README.txt" and f not in sent]
+    missing = [f for f in keep if f not in sent]
     assert not missing, f"the Dockerfile needs these and .dockerignore leaves them out: {missing}"
     leaked = sorted(f for f in sent if f in drop or f.startswith("deploy/certs/"))
     assert not leaked, f".dockerignore lets these into the build context: {leaked}"

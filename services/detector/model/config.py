@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
 STRIDED = ("stem", "down1", "down2", "down3", "down4", "pan_down3", "pan_down4")
 C2FS = ("c2f1", "c2f2", "c2f3", "c2f4", "td_p4", "td_p3", "pan_p4", "pan_p5")
@@ -42,28 +42,14 @@ class ModelConfig(BaseModel):
     ema_groups: int = 8
     box_loss: Literal["ciou", "wiou"] = "ciou"
 
-    @field_validator("spd")
+    @field_validator("spd", "cx", "ema")
     @classmethod
-    def _check_spd(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(STRIDED)
+    def _check_sites(cls, v: tuple[str, ...], info: ValidationInfo) -> tuple[str, ...]:
+        allowed, what = {"spd": (STRIDED, "strided conv(s)"), "cx": (C2FS, "C2f(s)"),
+                         "ema": (EMA_SITES, "site(s)")}[info.field_name]
+        bad = set(v) - set(allowed)
         if bad:
-            raise ValueError(f"spd: unknown strided conv(s) {sorted(bad)}; choose from {STRIDED}")
-        return v
-
-    @field_validator("cx")
-    @classmethod
-    def _check_cx(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(C2FS)
-        if bad:
-            raise ValueError(f"cx: unknown C2f(s) {sorted(bad)}; choose from {C2FS}")
-        return v
-
-    @field_validator("ema")
-    @classmethod
-    def _check_ema(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        bad = set(v) - set(EMA_SITES)
-        if bad:
-            raise ValueError(f"ema: unknown site(s) {sorted(bad)}; choose from {EMA_SITES}")
+            raise ValueError(f"{info.field_name}: unknown {what} {sorted(bad)}; choose from {allowed}")
         return v
 
 
