@@ -19,7 +19,9 @@ skip a bad message themselves.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import gc
+import io
 import logging
 import math
 import os
@@ -37,6 +39,7 @@ from shared import keys
 from shared.bus import BusError, ZenohBus
 from shared.schemas import Message, Status
 from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
+from shared.signals import SignalWatch
 from shared.stats import Stats
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -312,26 +315,31 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
         return EXIT_BAD_SETTINGS
     setup_logging(settings.log_level)
+    # SIGUSR1 writes every thread's stack to stderr (the service's log) and goes on: what the
+    # launcher sends a service that did not stop in time before it kills it, and what anyone may
+    # send one that looks stuck
+    try:
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (io.UnsupportedOperation, AttributeError, ValueError):
+        pass  # stderr is no file (run in-process under a capture): nowhere to write them
     for line in near_miss_env(settings_cls):
         logging.getLogger(f"cabbage.{name}").warning("%s", line)
     stop = threading.Event()
 
-    def on_signal(signum, _frame) -> None:
+    def said(signum: int) -> None:
         logging.getLogger(f"cabbage.{name}").info("%s received, stopping", signal.Signals(signum).name)
-        stop.set()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        return serve(name, settings, main, stop_event=stop)
-    except BusError as exc:
-        if stop.is_set():
-            return 0  # asked to stop while still looking for the router
-        print(f"{name}: {exc}", file=sys.stderr)
-        return 3
-    except StartError as exc:
-        print(f"{name}: {exc}", file=sys.stderr)
-        return EXIT_BAD_SETTINGS
+    with SignalWatch.stopping(stop, log=said):
+        try:
+            return serve(name, settings, main, stop_event=stop)
+        except BusError as exc:
+            if stop.is_set():
+                return 0  # asked to stop while still looking for the router
+            print(f"{name}: {exc}", file=sys.stderr)
+            return 3
+        except StartError as exc:
+            print(f"{name}: {exc}", file=sys.stderr)
+            return EXIT_BAD_SETTINGS
 
 
 def wait_for(pred: Callable[[], bool], timeout: float, step: float = 0.02) -> bool:

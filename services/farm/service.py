@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sqlite3
 import threading
 import time
@@ -31,6 +30,7 @@ from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
 from shared.schemas import Objects
 from shared.settings import is_endpoint
+from shared.signals import SignalWatch
 from shared.stats import Stats
 
 log = logging.getLogger("cabbage.farm")
@@ -344,8 +344,6 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
         print(f"farm: {exc}")
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     try:
         store = ObjectStore(opts.db)
     except (sqlite3.Error, StoreError) as exc:
@@ -354,6 +352,7 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     console = Console()
     stats = Stats()
     with ExitStack() as stack:
+        stack.enter_context(SignalWatch.stopping(stop))
         stack.enter_context(store)
         farm = Farm(store, opts.queue, stats)
         links = RobotLinks(confs, farm, retry_max_s=opts.retry_max_s)

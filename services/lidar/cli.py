@@ -25,9 +25,10 @@ def _ipv4(text: str) -> str:
 
 
 def _cmd_virtual(args: argparse.Namespace) -> int:
-    import signal
     import threading
     import time
+
+    from shared.signals import SignalWatch
 
     from .protocol import StatusCode
     from .virtual import VirtualConfig, VirtualMid40
@@ -49,9 +50,7 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
         source = open_point_source(args.scene)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with VirtualMid40(cfg, source) as dev:
+    with SignalWatch.stopping(stop), VirtualMid40(cfg, source) as dev:
         from shared.service import freeze_startup_heap
 
         freeze_startup_heap()  # the scene: a full collection over it would hold the packet stream up
@@ -70,11 +69,14 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
+    import contextlib
     import os
     import signal
     import sys
     import threading
     import time
+
+    from shared.signals import SignalWatch
 
     from .driver import DriverConfig, LivoxDriver
     from .lvx import LvxDevice, LvxWriter
@@ -98,7 +100,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         done = threading.Event()
         interrupted = threading.Event()
 
-        def _on_sigint(*_):
+        def _on_sigint(_signum):
             # End the recording like the timer does, so the last frame is written and the file stays
             # readable; the packet loop sees it within its 0.1 s receive timeout.
             interrupted.set()
@@ -107,20 +109,18 @@ def _cmd_record(args: argparse.Namespace) -> int:
         timer = threading.Timer(args.seconds, done.set)
         # signal handlers can only be set from the main thread (a test may call this from another)
         main_thread = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, _on_sigint) if main_thread else None
         t0 = time.monotonic()
-        try:
-            timer.start()
-            with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
-                for raw, _ in drv.packets(done):
-                    try:
-                        w.write(raw)
-                    except ValueError:
-                        continue  # not a point packet (the pipeline would count it); not recorded
-        finally:
-            timer.cancel()
-            if main_thread:
-                signal.signal(signal.SIGINT, previous)
+        with SignalWatch(_on_sigint, [signal.SIGINT]) if main_thread else contextlib.nullcontext():
+            try:
+                timer.start()
+                with LvxWriter(args.out, [LvxDevice(drv.device_code or "unknown")]) as w:
+                    for raw, _ in drv.packets(done):
+                        try:
+                            w.write(raw)
+                        except ValueError:
+                            continue  # not a point packet (the pipeline would count it); not recorded
+            finally:
+                timer.cancel()
     summary = f"{args.out}: {w.packets} packets in {w.frames} frames"
     if interrupted.is_set():
         print(f"cabbage lidar record: interrupted after {time.monotonic() - t0:.1f} s; kept {summary}", file=sys.stderr)

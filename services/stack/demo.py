@@ -16,6 +16,7 @@ from services.stack.graph import GraphError
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
 from services.stack.run import local_graph
+from shared.signals import SignalWatch
 from shared.status_cmd import status_lines
 
 log = logging.getLogger("cabbage.demo")
@@ -90,21 +91,19 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)
     port = _router_port(nodes)
     stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in signals}
     launcher = Launcher(nodes, out=_Null() if args.quiet else sys.stdout, restart=True, log_dir=args.logs)
-    launcher.start()
-    try:
-        with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
-            sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
-            obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
-            # the observer stamps each arrival: a full collection over the scene it holds would
-            # show up as the stack's latency
-            freeze_startup_heap()
-            yield launcher, bus, obs, stop
-    finally:
-        launcher.stop()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+    with SignalWatch.stopping(stop, signals):
+        launcher.start()
+        try:
+            with ZenohBus.open(client_settings(port, zenoh_open_timeout_s=60), stop=stop) as bus:
+                sim_url = next((n.env.get("CABBAGE_SIM_URL") for n in nodes if n.env.get("CABBAGE_SIM_URL")), None)
+                obs = Observer(bus, robot, warmup_s=args.warmup, sim_url=sim_url)
+                # the observer stamps each arrival: a full collection over the scene it holds would
+                # show up as the stack's latency
+                freeze_startup_heap()
+                yield launcher, bus, obs, stop
+        finally:
+            launcher.stop()
 
 
 def run_stack_and_observe(args):

@@ -191,10 +191,16 @@ class Launcher:
             try:
                 codes[name] = p.popen.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self._emit(name, f"did not stop within {grace:.0f} s: killed")
+                self._emit(name, f"did not stop within {grace:g} s: killed (a service of ours writes the "
+                                 "stack of each of its threads to its log first)")
+                p.popen.send_signal(signal.SIGUSR1)  # shared.service: dump the stacks, go on
+                try:
+                    p.popen.wait(0.5)
+                except subprocess.TimeoutExpired:
+                    pass
                 p.popen.kill()
                 codes[name] = p.popen.wait()
-                p.failure = p.failure or f"did not stop within {grace:.0f} s: killed"
+                p.failure = p.failure or f"did not stop within {grace:g} s: killed"
             rc = codes[name]
             # a process without a SIGTERM handler ends with -SIGTERM: that is a clean stop too
             if p.failure is None and rc not in (0, -signal.SIGTERM):

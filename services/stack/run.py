@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 
 from services.stack.graph import GraphError, compose_hosts, compose_ports, load_graph, localise
 from services.stack.launcher import Launcher
+from shared.signals import SignalWatch
 
 log = logging.getLogger("cabbage.up")
 
@@ -64,18 +64,17 @@ def run_up(args) -> int:
     if port_map:
         log.info("ports moved: %s", ", ".join(f"{a}->{b}" for a, b in sorted(port_map.items())))
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs,
                         max_restarts=None if args.max_restarts < 0 else args.max_restarts)
-    launcher.start()
-    t0 = time.monotonic()
-    try:
-        while not stop.wait(0.2):
-            if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                break
-    finally:
-        launcher.stop()
+    with SignalWatch.stopping(stop):
+        launcher.start()
+        t0 = time.monotonic()
+        try:
+            while not stop.wait(0.2):
+                if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                    break
+        finally:
+            launcher.stop()
     failed = launcher.failures()
     for name, why in failed.items():
         log.error("%s %s", name, why)

@@ -82,11 +82,14 @@ def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
     finally:
         p.kill()
     assert p.returncode == 1, text
-    assert "restarted: sync-sim x1" in text, text
+    assert "restarted: sync-sim x1" in text and "did not stop" not in text, text
     assert "rate below 9 Hz in 3 interval(s)" in text, text
     assert "memory growth not judged" in text, text
     assert "0 Hz throughout: no Objects reached the observer" in text and "Warning" not in text, text
-    table = [ln.split() for ln in text.splitlines() if ln.strip().startswith(("router ", "sync-sim "))]
+    # the summary's rows: a service's name and its memory "first->last" (a folded verdict line may
+    # also start with a service's name)
+    table = [ln.split() for ln in text.splitlines()
+             if ln.strip().startswith(("router ", "sync-sim ")) and "->" in ln.split()[1]]
     assert [r[0] for r in table] == ["router", "sync-sim"] and all("->" in r[1] and "…" not in "".join(r)
                                                                   for r in table), text
     rows = list(csv.DictReader(out.open()))

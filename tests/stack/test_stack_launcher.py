@@ -161,6 +161,30 @@ def test_launcher_reports_which_services_ended_in_failure():
     assert "crashloop | gave up after 2 restarts (last exit code 3)" in out.getvalue()
 
 
+def test_a_service_that_does_not_stop_leaves_its_stacks_in_the_log_and_is_killed():
+    """It ignores SIGTERM (as one hung in its stop would): after the grace it gets SIGUSR1, which
+    the service runner turns into every thread's stack on stderr, and then SIGKILL."""
+    from services.stack.graph import Node
+
+    code = ("import faulthandler, signal, time\n"
+            "faulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "def stuck_in_its_stop():\n"
+            "    time.sleep(60)\n"
+            "print('up', flush=True)\n"
+            "stuck_in_its_stop()\n")
+    out = io.StringIO()
+    launcher = Launcher([Node("stuck", _py(code), {})], out=out, restart=False)
+    launcher.start()
+    try:
+        assert wait_for(lambda: "stuck | up" in out.getvalue(), 10), out.getvalue()
+    finally:
+        codes = launcher.stop(grace=0.5)
+    assert codes == {"stuck": -signal.SIGKILL}
+    assert launcher.failures() == {"stuck": "did not stop within 0.5 s: killed"}
+    assert wait_for(lambda: "in stuck_in_its_stop" in out.getvalue(), 5), out.getvalue()
+
+
 def test_without_restart_a_non_zero_exit_is_a_failure_and_a_zero_exit_is_not():
     from services.stack.graph import Node
 
