@@ -20,6 +20,8 @@ import logging
 import sys
 import traceback
 
+from shared.signals import dump_stacks_on_sigusr1
+
 SERVICE_CLI_MODULES = (
     "services.lidar.cli",
     "services.sim.cli",
@@ -195,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     prog = getattr(args, "_prog", parser.prog)
+    dump_stacks_on_sigusr1()  # as the services do: `cabbage up` may run a command of ours (mid40-sim)
     try:
         rc = args.func(args)
     except KeyboardInterrupt:

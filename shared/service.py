@@ -19,9 +19,7 @@ skip a bad message themselves.
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import gc
-import io
 import logging
 import math
 import os
@@ -39,7 +37,7 @@ from shared import keys
 from shared.bus import BusError, ZenohBus
 from shared.schemas import Message, Status
 from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
-from shared.signals import SignalWatch
+from shared.signals import SignalWatch, dump_stacks_on_sigusr1
 from shared.stats import Stats
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -315,13 +313,7 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
         return EXIT_BAD_SETTINGS
     setup_logging(settings.log_level)
-    # SIGUSR1 writes every thread's stack to stderr (the service's log) and goes on: what the
-    # launcher sends a service that did not stop in time before it kills it, and what anyone may
-    # send one that looks stuck
-    try:
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
-    except (io.UnsupportedOperation, AttributeError, ValueError):
-        pass  # stderr is no file (run in-process under a capture): nowhere to write them
+    dump_stacks_on_sigusr1()
     for line in near_miss_env(settings_cls):
         logging.getLogger(f"cabbage.{name}").warning("%s", line)
     stop = threading.Event()
@@ -329,7 +321,8 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
     def said(signum: int) -> None:
         logging.getLogger(f"cabbage.{name}").info("%s received, stopping", signal.Signals(signum).name)
 
-    with SignalWatch.stopping(stop, log=said):
+    # restore=False: the process ends after it, and a second SIGTERM must not cut that short
+    with SignalWatch.stopping(stop, log=said, restore=False):
         try:
             return serve(name, settings, main, stop_event=stop)
         except BusError as exc:

@@ -15,6 +15,8 @@ main thread is blocked in native code (a Zenoh open, a socket), which a Python h
 """
 from __future__ import annotations
 
+import faulthandler
+import io
 import logging
 import os
 import signal
@@ -31,59 +33,96 @@ def _ignore(_signum, _frame) -> None:
     """The Python-level handler: nothing (the number reached the pipe before it runs)."""
 
 
+def dump_stacks_on_sigusr1() -> bool:
+    """SIGUSR1 writes every thread's stack to stderr (the process's log) and the process goes on.
+
+    What the launcher sends a process of ours that did not stop in time, just before it kills it,
+    and what anyone may send one that looks stuck. False where stderr is no file to write them to
+    (closed, or a capture in a test): SIGUSR1 is then left as it was.
+    """
+    try:
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (io.UnsupportedOperation, AttributeError, ValueError, RuntimeError):
+        return False
+    return True
+
+
 class SignalWatch:
     """Call ``callback(signal_number)`` on a thread of its own for each of ``signals`` received.
 
     Use as a context manager from the main thread (Python sets handlers only there); leaving it puts
-    the previous handlers and wake-up fd back. ``SignalWatch.stopping(event)`` is the common case:
-    set ``event`` on SIGTERM or SIGINT.
+    the previous wake-up fd back, and the previous handlers too unless ``restore`` is False. A
+    process's entry point passes False: the stop was asked for, and a later SIGTERM (a restarted
+    service gets a second one, its parent-death signal) or Ctrl-C must not end the teardown after
+    the watch with SIGTERM's default exit (-15, hiding the real exit status and skipping atexit) or
+    a KeyboardInterrupt; such signals are dropped from then on. ``SignalWatch.stopping(event)`` is
+    the common case: set ``event`` on SIGTERM or SIGINT.
     """
 
-    def __init__(self, callback: Callable[[int], Any], signals: Iterable[int] = STOP_SIGNALS):
+    def __init__(self, callback: Callable[[int], Any], signals: Iterable[int] = STOP_SIGNALS,
+                 restore: bool = True):
         self.callback = callback
         self.signals = tuple(int(s) for s in signals)
+        self.restore = restore
         self._old_handlers: dict[int, Any] = {}
-        self._old_fd = -1
+        self._old_fd: int | None = None  # the wake-up fd before ours; None until ours is set
         self._fds: tuple[int, int] | None = None
         self._thread: threading.Thread | None = None
 
     @classmethod
     def stopping(cls, event: threading.Event, signals: Iterable[int] = STOP_SIGNALS,
-                 log: Callable[[int], Any] | None = None) -> SignalWatch:
+                 log: Callable[[int], Any] | None = None, restore: bool = True) -> SignalWatch:
         """A watch that sets ``event`` (after ``log(signum)``, if given) on each of ``signals``."""
         def on_signal(signum: int) -> None:
             if log is not None:
                 log(signum)
             event.set()
-        return cls(on_signal, signals)
+        return cls(on_signal, signals, restore=restore)
 
     def __enter__(self) -> Self:
         if threading.current_thread() is not threading.main_thread():
             raise ValueError("SignalWatch: signal handlers can only be set from the main thread")
-        r, w = os.pipe()
-        os.set_blocking(w, False)  # set_wakeup_fd wants it so: a full pipe must not block the handler
-        self._fds = (r, w)
-        self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
-        for s in self.signals:
-            self._old_handlers[s] = signal.signal(s, _ignore)
-        self._thread = threading.Thread(target=self._read, args=(r,), name="signal-watch", daemon=True)
-        self._thread.start()
+        try:
+            r, w = os.pipe()
+            self._fds = (r, w)
+            os.set_blocking(w, False)  # set_wakeup_fd wants it so: a full pipe must not block the handler
+            self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+            for s in self.signals:
+                self._old_handlers[s] = signal.signal(s, _ignore)
+            self._thread = threading.Thread(target=self._read, args=(r,), name="signal-watch", daemon=True)
+            self._thread.start()
+        except BaseException:
+            # half set up (no thread to be had, a Ctrl-C between two handlers): leave nothing behind,
+            # least of all SIGTERM on a handler whose pipe nobody reads
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
         for s, old in self._old_handlers.items():
-            signal.signal(s, old)
+            # None: the handler was not set from Python; the default is the nearest we can put back
+            signal.signal(s, (signal.SIG_DFL if old is None else old) if self.restore else _ignore)
         self._old_handlers.clear()
-        signal.set_wakeup_fd(self._old_fd)
-        if self._fds is not None:
-            r, w = self._fds
-            os.close(w)  # the reader sees the end of the pipe and returns
-            if self._thread is not None:
-                self._thread.join(1.0)
-            os.close(r)
-            self._fds = None
+        if self._fds is None:
+            return
+        if self._old_fd is not None:
+            signal.set_wakeup_fd(self._old_fd)
+        r, w = self._fds
+        self._fds = None
+        os.close(w)  # the reader sees the end of the pipe, returns and closes its end
+        thread, self._thread = self._thread, None
+        if thread is not None and thread.ident is not None:  # started
+            thread.join(1.0)  # a callback still running goes on alone; the read end is its to close
+        else:
+            os.close(r)  # the reader never started
 
     def _read(self, r: int) -> None:
+        try:
+            self._relay(r)
+        finally:
+            os.close(r)
+
+    def _relay(self, r: int) -> None:
         while True:
             try:
                 data = os.read(r, 64)
@@ -91,7 +130,8 @@ class SignalWatch:
                 return
             if not data:
                 return
-            if self._old_fd >= 0:  # someone watched before us: they still hear of every signal
+            if self._old_fd is not None and self._old_fd >= 0:
+                # someone watched before us: they still hear of every signal
                 try:
                     os.write(self._old_fd, data)
                 except OSError:

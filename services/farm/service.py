@@ -352,7 +352,7 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     console = Console()
     stats = Stats()
     with ExitStack() as stack:
-        stack.enter_context(SignalWatch.stopping(stop))
+        stack.enter_context(SignalWatch.stopping(stop, restore=False))  # the process ends after it
         stack.enter_context(store)
         farm = Farm(store, opts.queue, stats)
         links = RobotLinks(confs, farm, retry_max_s=opts.retry_max_s)

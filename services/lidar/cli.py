@@ -50,7 +50,7 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
 
         source = open_point_source(args.scene)
     stop = threading.Event()
-    with SignalWatch.stopping(stop), VirtualMid40(cfg, source) as dev:
+    with SignalWatch.stopping(stop, restore=False), VirtualMid40(cfg, source) as dev:
         from shared.service import freeze_startup_heap
 
         freeze_startup_heap()  # the scene: a full collection over it would hold the packet stream up

@@ -66,7 +66,7 @@ def run_up(args) -> int:
     stop = threading.Event()
     launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs,
                         max_restarts=None if args.max_restarts < 0 else args.max_restarts)
-    with SignalWatch.stopping(stop):
+    with SignalWatch.stopping(stop, restore=False):  # the process ends after it
         launcher.start()
         t0 = time.monotonic()
         try:

@@ -1,12 +1,15 @@
 """SignalWatch: a stop on SIGTERM/SIGINT that never deadlocks and is not held up by native code."""
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from shared.signals import SignalWatch
 
@@ -157,3 +160,122 @@ def test_only_the_main_thread_can_watch():
     t.start()
     t.join()
     assert err and "main thread" in err[0]
+
+
+def test_a_sigterm_after_a_service_stopped_does_not_cut_its_exit_short():
+    """A restarted service gets a second SIGTERM (its parent-death signal) up to a moment after the
+    first; when it comes after the runner's watch, in the process's own teardown, SIGTERM's default
+    action ended it with -15: its real exit status was lost and atexit never ran."""
+    code = r"""
+import atexit, sys, time
+from shared.service import run_main
+from shared.settings import ServiceSettings
+
+def teardown():
+    print("tearing down", flush=True)
+    time.sleep(1.0)
+    print("torn down", flush=True)
+
+atexit.register(teardown)
+print("up", flush=True)
+# no router at this port: the runner keeps looking for one until it is told to stop (then exit 0)
+sys.exit(run_main("probe", ServiceSettings, lambda svc: None, argv=[]))
+"""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, CABBAGE_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", CABBAGE_ROBOT="sigprobe")
+    p = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE,
+                         stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        assert p.stdout.readline().strip() == "up"
+        time.sleep(0.5)  # into the runner's watch
+        p.send_signal(signal.SIGTERM)
+        assert p.stdout.readline().strip() == "tearing down"
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=20)
+    finally:
+        p.kill()
+    assert p.returncode == 0 and out.strip() == "torn down", (p.returncode, out)
+
+
+def test_a_watch_that_cannot_start_its_thread_leaves_nothing_behind(monkeypatch):
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    fd = signal.set_wakeup_fd(-1)
+    signal.set_wakeup_fd(fd)
+
+    def refuse(self):
+        raise RuntimeError("can't start new thread")
+
+    monkeypatch.setattr(threading.Thread, "start", refuse)
+    watch = SignalWatch.stopping(threading.Event())
+    try:
+        with watch:
+            raise AssertionError("the watch started")
+    except RuntimeError as exc:
+        assert "new thread" in str(exc)
+    monkeypatch.undo()
+    assert {s: signal.getsignal(s) for s in before} == before
+    assert signal.set_wakeup_fd(fd) == fd
+    assert watch._fds is None
+
+
+def test_signals_still_reach_the_wakeup_fd_that_was_there_before():
+    """asyncio (or another watch) may own the wake-up fd: it hears of every signal while we watch,
+    and owns it again after."""
+    import socket
+
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    b.settimeout(2.0)
+    old = signal.set_wakeup_fd(a.fileno())
+    try:
+        stop = threading.Event()
+        with SignalWatch.stopping(stop, [signal.SIGUSR1]):
+            signal.raise_signal(signal.SIGUSR1)
+            assert stop.wait(2.0)
+            assert b.recv(16) == bytes([signal.SIGUSR1])
+        assert signal.set_wakeup_fd(a.fileno()) == a.fileno()
+    finally:
+        signal.set_wakeup_fd(old)
+        a.close()
+        b.close()
+
+
+def test_a_callback_still_running_at_the_exit_keeps_its_pipe():
+    """The read end is the reader's to close: closed under a callback that outlived the exit's
+    wait, its number could be reused by the next file opened, and the reader would read from that."""
+    started, release = threading.Event(), threading.Event()
+
+    def slow(_signum):
+        started.set()
+        release.wait(10)
+
+    with SignalWatch(slow, [signal.SIGUSR1]) as w:
+        signal.raise_signal(signal.SIGUSR1)
+        assert started.wait(2.0)
+        r, reader = w._fds[0], w._thread
+    try:
+        os.fstat(r)  # the exit waited its second and left: the reader still holds its end
+        assert reader.is_alive()
+    finally:
+        release.set()
+    reader.join(5)
+    assert not reader.is_alive()
+    with pytest.raises(OSError):
+        os.fstat(r)  # and closed it once done
+
+
+def test_stacks_on_sigusr1_need_a_stderr_to_write_to():
+    without = ("import sys; from shared.signals import dump_stacks_on_sigusr1; sys.stderr = None; "
+               "print(dump_stacks_on_sigusr1())")
+    out = subprocess.run([sys.executable, "-c", without], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out
+    with_ = ("import os, signal, time; from shared.signals import dump_stacks_on_sigusr1; "
+             "print(dump_stacks_on_sigusr1(), flush=True); os.kill(os.getpid(), signal.SIGUSR1); "
+             "time.sleep(0.2); print('alive')")
+    out = subprocess.run([sys.executable, "-c", with_], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and out.stdout.split() == ["True", "alive"], out
+    assert "most recent call first" in out.stderr, out.stderr
