@@ -33,7 +33,7 @@ from typing import Any, TypeVar
 
 from pydantic import ValidationError
 
-from shared import keys
+from shared import blas, keys
 from shared.bus import BusError, ZenohBus
 from shared.schemas import Message, Status
 from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
@@ -313,6 +313,7 @@ def run_main(name: str, settings_cls: type[S], main: Callable[[Service], Any], a
         print(f"{name}: bad settings: {exc}", file=sys.stderr)
         return EXIT_BAD_SETTINGS
     setup_logging(settings.log_level)
+    blas.limit_threads(settings.blas_threads)
     dump_stacks_on_sigusr1()
     for line in near_miss_env(settings_cls):
         logging.getLogger(f"cabbage.{name}").warning("%s", line)

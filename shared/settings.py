@@ -111,6 +111,8 @@ class ServiceSettings(BusSettings):
     status_period_s: float = Field(5.0, gt=0, description="seconds between one-line rate logs")
     silent_input_s: float = Field(10.0, ge=0, description="an input with nothing received this many seconds "
                                   "after start is warned about, again every 30 s (0: never)")
+    blas_threads: int = Field(1, ge=0, description="threads NumPy's BLAS (OpenBLAS) may use; its idle ones spin "
+                              "for a while after each call, a core's worth at 10 Hz (0: one per core)")
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -1,0 +1,90 @@
+"""NumPy's BLAS on one thread in every process of ours unless told otherwise (shared.blas)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from shared import blas
+from shared.testing import REPO, peer_env
+
+# what a service sees of its BLAS from inside its main: the runner has applied blas_threads by then
+_PROBE = r"""
+import json, os, signal, sys
+from threadpoolctl import threadpool_info
+from shared.service import run_main
+from shared.settings import ServiceSettings
+
+def main(svc):
+    libs = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    print(json.dumps({"blas": libs, "env": os.environ.get("OPENBLAS_NUM_THREADS")}), flush=True)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+sys.exit(run_main("blasprobe", ServiceSettings, main, argv=sys.argv[1:]))
+"""
+
+_DEFAULT = r"""
+import json, numpy
+from threadpoolctl import threadpool_info
+print(json.dumps([i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]))
+"""
+
+
+def _probe(*argv: str, **env: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", _PROBE, *argv], cwd=REPO, env=peer_env(CABBAGE_ROBOT="blasbot", **env),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _library_default() -> list[int]:
+    env = {k: v for k, v in peer_env().items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", _DEFAULT], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=60, check=True)
+    return json.loads(out.stdout)
+
+
+def test_a_service_runs_numpys_blas_on_one_thread_by_default():
+    seen = _probe()
+    assert seen["blas"] and set(seen["blas"]) == {1}, seen  # NumPy's OpenBLAS, at least
+    assert seen["env"] is None  # the environment is left to what a child process sets for itself
+
+
+def test_blas_threads_is_a_setting_and_0_leaves_the_librarys_own_count():
+    assert set(_probe(CABBAGE_BLAS_THREADS="2")["blas"]) == {2}
+    assert _probe("--set", "blas_threads=0")["blas"] == _library_default()
+
+
+def test_the_virtual_mid40_a_command_run_as_a_service_reads_the_same_variable():
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "lidar", "virtual", "--duration", "0.1"], cwd=REPO,
+                         env=peer_env(CABBAGE_BLAS_THREADS="many"), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out
+    assert "CABBAGE_BLAS_THREADS='many': want a whole number of threads" in out.stderr, out.stderr
+
+
+def test_limit_threads_caps_what_is_loaded_and_refuses_a_negative_count():
+    import numpy  # noqa: F401  (loaded: there is a library to cap)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    with threadpool_limits(limits=None):  # whatever this test does to the pool is undone after it
+        libs = blas.limit_threads(1)
+        assert libs and all(i["num_threads"] == 1 for i in libs)
+        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+    with pytest.raises(ValueError, match="0 .* or more"):
+        blas.limit_threads(-1)
+    assert blas.limit_threads(0) == []
+
+
+@pytest.mark.parametrize("raw, want", [("", 1), (" 3 ", 3), ("0", 0)])
+def test_threads_from_env(monkeypatch, raw, want):
+    monkeypatch.setenv(blas.ENV, raw)
+    assert blas.threads_from_env() == want
+
+
+@pytest.mark.parametrize("raw", ["many", "-1", "1.5"])
+def test_threads_from_env_names_the_variable(monkeypatch, raw):
+    monkeypatch.setenv(blas.ENV, raw)
+    with pytest.raises(ValueError, match=f"CABBAGE_BLAS_THREADS={raw!r}"):
+        blas.threads_from_env()
