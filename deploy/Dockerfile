@@ -45,7 +45,7 @@ COPY services/ services/
 COPY deploy/ deploy/
 COPY docker-compose.yml ./
 RUN pip install --no-deps . \
- && python -c "import shared.cli, zenoh, torch, cv2; print('torch', torch.__version__)"
+ && python -c "import shared.cli, zenoh, torch, cv2, threadpoolctl; print('torch', torch.__version__)"
 
 # Compose gives each service its command; the image alone shows what there is.
 CMD ["cabbage", "--help"]

@@ -22,6 +22,10 @@ log = logging.getLogger("cabbage.blas")
 ENV = "CABBAGE_BLAS_THREADS"
 
 
+class BlasThreadsError(ValueError):
+    """``CABBAGE_BLAS_THREADS`` (or a count given) is no whole number of threads >= 0."""
+
+
 def limit_threads(n: int) -> list[dict]:
     """Let NumPy's BLAS use ``n`` threads in this process from now on (0: leave its own count).
 
@@ -30,7 +34,7 @@ def limit_threads(n: int) -> list[dict]:
     up``'s services) applies its own setting.
     """
     if n < 0:
-        raise ValueError(f"BLAS threads: want 0 (the library's default) or more, got {n}")
+        raise BlasThreadsError(f"BLAS threads: want 0 (the library's default) or more, got {n}")
     if n == 0:
         return []
     import numpy  # noqa: F401  (its BLAS is the one to cap; loaded already in every service)
@@ -54,7 +58,7 @@ def threads_from_env(default: int = 1) -> int:
     try:
         n = int(raw)
     except ValueError:
-        raise ValueError(f"{ENV}={raw!r}: want a whole number of threads (0: the library's default)") from None
+        raise BlasThreadsError(f"{ENV}={raw!r}: want a whole number of threads (0: the library's default)") from None
     if n < 0:
-        raise ValueError(f"{ENV}={raw!r}: want 0 (the library's default) or more")
+        raise BlasThreadsError(f"{ENV}={raw!r}: want 0 (the library's default) or more")
     return n

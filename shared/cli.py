@@ -66,6 +66,7 @@ USER_ERRORS = frozenset({
     "services.sync.policy.SyncConfigError",
     "services.sync.policy.SyncInputError",
     "services.sync.window.WindowInputError",
+    "shared.blas.BlasThreadsError",
     "shared.bus.BusError",
     "shared.cli.CommandError",
     "shared.codec.DecodeError",

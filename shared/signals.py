@@ -55,7 +55,8 @@ class SignalWatch:
     process's entry point passes False: the stop was asked for, and a later SIGTERM (a restarted
     service gets a second one, its parent-death signal) or Ctrl-C must not end the teardown after
     the watch with SIGTERM's default exit (-15, hiding the real exit status and skipping atexit) or
-    a KeyboardInterrupt; such signals are dropped from then on. ``SignalWatch.stopping(event)`` is
+    a KeyboardInterrupt; such signals are dropped from then on (a teardown that hangs then ends by
+    SIGKILL, as the launcher and Docker send after their grace, or Ctrl-\\). ``SignalWatch.stopping(event)`` is
     the common case: set ``event`` on SIGTERM or SIGINT.
     """
 
@@ -93,7 +94,9 @@ class SignalWatch:
             self._thread.start()
         except BaseException:
             # half set up (no thread to be had, a Ctrl-C between two handlers): leave nothing behind,
-            # least of all SIGTERM on a handler whose pipe nobody reads
+            # least of all SIGTERM on a handler whose pipe nobody reads (restore or not: the watch
+            # never began, so nothing was asked to stop)
+            self.restore = True
             self.__exit__()
             raise
         return self

@@ -34,6 +34,8 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
     from .protocol import StatusCode
     from .virtual import VirtualConfig, VirtualMid40
 
+    # it runs as a service of the sim stack, casting rays at 100,000 points/s: its BLAS as theirs
+    blas.limit_threads(blas.threads_from_env())
     status = 0
     if args.status:
         try:
@@ -50,11 +52,6 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
         from services.sim.camera import open_point_source
 
         source = open_point_source(args.scene)
-    # it runs as a service of the sim stack, casting rays at 100,000 points/s: its BLAS as theirs
-    try:
-        blas.limit_threads(blas.threads_from_env())
-    except ValueError as exc:
-        raise CommandError(str(exc)) from exc
     stop = threading.Event()
     with SignalWatch.stopping(stop, restore=False), VirtualMid40(cfg, source) as dev:
         from shared.service import freeze_startup_heap

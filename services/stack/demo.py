@@ -86,6 +86,10 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     from shared.service import freeze_startup_heap
     from shared.testing import client_settings
 
+    from shared import blas
+
+    # the observer casts the truth's rays at 10 Hz, as the simulator does: its BLAS as theirs
+    blas.limit_threads(blas.threads_from_env())
     profiles = list(args.profile) or ["sim"]
     nodes, _ = local_graph(args, profiles)
     robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)

@@ -191,7 +191,7 @@ sys.exit(run_main("probe", ServiceSettings, lambda svc: None, argv=[]))
                          stderr=subprocess.DEVNULL, text=True, env=env)
     try:
         assert p.stdout.readline().strip() == "up"
-        time.sleep(0.5)  # into the runner's watch
+        assert _catches(p.pid, signal.SIGTERM, 20)  # in the runner's watch
         p.send_signal(signal.SIGTERM)
         assert p.stdout.readline().strip() == "tearing down"
         p.send_signal(signal.SIGTERM)
@@ -201,7 +201,19 @@ sys.exit(run_main("probe", ServiceSettings, lambda svc: None, argv=[]))
     assert p.returncode == 0 and out.strip() == "torn down", (p.returncode, out)
 
 
-def test_a_watch_that_cannot_start_its_thread_leaves_nothing_behind(monkeypatch):
+def _catches(pid: int, sig: int, timeout: float) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (Linux: SigCgt in /proc/PID/status)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:") and int(line.split()[1], 16) >> (sig - 1) & 1:
+                return True
+        time.sleep(0.01)
+    return False
+
+
+@pytest.mark.parametrize("restore", [True, False])
+def test_a_watch_that_cannot_start_its_thread_leaves_nothing_behind(monkeypatch, restore):
     before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     fd = signal.set_wakeup_fd(-1)
     signal.set_wakeup_fd(fd)
@@ -210,7 +222,7 @@ def test_a_watch_that_cannot_start_its_thread_leaves_nothing_behind(monkeypatch)
         raise RuntimeError("can't start new thread")
 
     monkeypatch.setattr(threading.Thread, "start", refuse)
-    watch = SignalWatch.stopping(threading.Event())
+    watch = SignalWatch.stopping(threading.Event(), restore=restore)  # a watch that never began asked nothing
     try:
         with watch:
             raise AssertionError("the watch started")

@@ -4,6 +4,8 @@ exit 2, the code of bad settings (1 is a worker that died), whichever service it
 import logging
 import signal
 
+from threadpoolctl import threadpool_limits
+
 from shared.service import EXIT_BAD_SETTINGS, StartError, run_main
 from shared.settings import ServiceSettings
 from shared.testing import peer_env
@@ -20,7 +22,8 @@ def test_start_error_is_one_line_and_exit_2(capsys, monkeypatch):
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     handlers, level = logging.root.handlers[:], logging.root.level
     try:
-        rc = run_main("probe", ServiceSettings, main, argv=[])
+        with threadpool_limits(limits=None):  # and the BLAS pool run_main caps, pytest's own again
+            rc = run_main("probe", ServiceSettings, main, argv=[])
     finally:  # run_main installs the service's handlers: pytest's own come back
         for sig, handler in before.items():
             signal.signal(sig, handler)
