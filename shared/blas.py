@@ -46,6 +46,11 @@ def limit_threads(n: int) -> list[dict]:
     for i in after:
         log.debug("BLAS %s (%s): %d thread(s), was %s", i["internal_api"], i["prefix"], i["num_threads"],
                   before.get(i["filepath"], "?"))
+        if i.get("threading_layer") == "openmp":
+            # an OpenMP build takes the count per calling thread: the workers started later (the
+            # subscribers, where fusion runs) keep OMP_NUM_THREADS's; pip's wheels are pthreads builds
+            log.warning("BLAS %s is an OpenMP build: the cap to %d thread(s) holds for this thread only; "
+                        "set OMP_NUM_THREADS=%d in the service's environment", i["filepath"], n, n)
     return after
 
 

@@ -125,3 +125,16 @@ def test_the_observer_of_demo_and_benches_caps_its_blas_too(monkeypatch):
     with threadpool_limits(limits=3, user_api="blas"), pytest.raises(Reached):
         with demo.observed_stack(argparse.Namespace(profile=[])):
             raise AssertionError("a stack started")
+
+
+def test_an_openmp_build_is_named_with_what_to_set(monkeypatch, caplog):
+    import threadpoolctl
+
+    fake = [{"user_api": "blas", "internal_api": "openblas", "prefix": "libopenblas", "num_threads": 1,
+             "filepath": "/usr/lib/libopenblas.so.0", "threading_layer": "openmp"}]
+    monkeypatch.setattr(threadpoolctl, "threadpool_info", lambda: fake)
+    monkeypatch.setattr(threadpoolctl, "threadpool_limits", lambda **kw: None)
+    with caplog.at_level("WARNING", logger="cabbage.blas"):
+        blas.limit_threads(1)
+    assert "/usr/lib/libopenblas.so.0 is an OpenMP build" in caplog.text
+    assert "OMP_NUM_THREADS=1" in caplog.text
