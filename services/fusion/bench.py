@@ -303,6 +303,44 @@ def speed(n_points: int = 10_000, n_boxes: int = 20, repeats: int = 300) -> dict
             "deskew_ms": med(td), "deskew_cpu_ms": med(cd), "deskew_ratio": med(td) / med(tr)}
 
 
+def paced_cpu(n_points: int = 100_000, n_boxes: int = 20, hz: float = 10.0, seconds: float = 2.0,
+              rounds: int = 2) -> dict[str, float]:
+    """The process's CPU (every thread) while the robust method fuses ``n_points`` (fusion-sim's
+    accumulated cloud: 10 frames of 10,000) at ``hz``, as the service does, with NumPy's BLAS on
+    one thread (the services' ``blas_threads``) and on the library's own count, alternating.
+
+    A frame's own thread time does not show what BLAS's helper threads burn between frames
+    (OpenBLAS's spin-wait): this does. Returns % of a core per arm (median of ``rounds``) and the
+    fuse's median wall time in each.
+    """
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    pts, boxes, cam, ext = speed_scene(n_points, n_boxes)
+    cfg = FusionConfig()
+    default = max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=1)
+    arms = {"one": 1, "default": None}
+    cpu: dict[str, list[float]] = {k: [] for k in arms}
+    wall: dict[str, list[float]] = {k: [] for k in arms}
+    period = 1.0 / hz
+    for _ in range(rounds):
+        for name, limit in arms.items():
+            with threadpool_limits(limits=limit, user_api="blas"):
+                fuse_robust(pts, boxes, cam, ext, cfg)
+                t_end = time.perf_counter() + seconds
+                w0, c0 = time.perf_counter(), time.process_time()
+                nxt = w0
+                while nxt < t_end:
+                    t0 = time.perf_counter()
+                    fuse_robust(pts, boxes, cam, ext, cfg)
+                    wall[name].append(time.perf_counter() - t0)
+                    nxt += period
+                    time.sleep(max(0.0, nxt - time.perf_counter()))
+                cpu[name].append((time.process_time() - c0) / (time.perf_counter() - w0) * 100)
+    return {"points": n_points, "hz": hz, "default_threads": default,
+            "one_cpu_pct": float(np.median(cpu["one"])), "default_cpu_pct": float(np.median(cpu["default"])),
+            "one_ms": float(np.median(wall["one"])) * 1e3, "default_ms": float(np.median(wall["default"])) * 1e3}
+
+
 def _detector_backend(args: argparse.Namespace):
     """The detector for the second row: the given weights, or the ones the detector service ships."""
     if args.scene != "sim":
@@ -355,6 +393,11 @@ def run_bench(args: argparse.Namespace) -> int:
                   "  (fastest frame: what an unloaded machine approaches)")
             print(f"  deskew by odometry (50 ms frame, 50 Hz poses): wall {s['deskew_ms']:.3f} ms, cpu "
                   f"{s['deskew_cpu_ms']:.3f} ms, deskew/robust {s['deskew_ratio']:.2f}")
+            c = paced_cpu()
+            print(f"  at {c['hz']:g} Hz on {c['points']:,} points (fusion-sim's accumulated cloud), the process's "
+                  f"CPU, every thread: BLAS on 1 thread {c['one_cpu_pct']:.0f} % of a core (fuse "
+                  f"{c['one_ms']:.2f} ms), on the library's own {c['default_threads']} threads {c['default_cpu_pct']:.0f} % "
+                  f"(fuse {c['default_ms']:.2f} ms)")
     except BenchError as exc:
         print(f"cabbage bench fusion: {exc}")
         return 2

@@ -149,3 +149,28 @@ def test_speed_run_reports_deskew_beside_the_methods():
     ts, buf = speed_odometry(len(pts))
     moved = np.linalg.norm(deskew(pts, ts, buf, 0) - pts, axis=1)
     assert moved.max() > 0.01  # 25 ms at 0.5 m/s and 0.4 rad/s moves the points by centimetres
+
+
+def test_paced_cpu_measures_both_arms_and_leaves_the_pool_as_it_was():
+    from threadpoolctl import threadpool_info
+
+    from services.fusion.bench import paced_cpu
+
+    before = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    c = paced_cpu(n_points=2000, n_boxes=5, hz=50, seconds=0.2, rounds=1)
+    assert c["one_cpu_pct"] > 0 and c["default_cpu_pct"] > 0 and c["one_ms"] > 0 and c["default_ms"] > 0
+    assert c["default_threads"] == max(before, default=1)
+    assert [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"] == before
+
+
+@pytest.mark.bench
+def test_blas_on_one_thread_keeps_fusion_at_10_hz_off_the_second_core():
+    """Why the services cap BLAS (shared.blas): OpenBLAS's helper spins between fusion's frames."""
+    from services.fusion.bench import paced_cpu
+
+    c = paced_cpu()
+    print(c)
+    if c["default_threads"] < 2:
+        pytest.skip("BLAS runs one thread here anyway")
+    assert c["one_cpu_pct"] < 0.5 * c["default_cpu_pct"], c
+    assert c["one_ms"] < 1.5 * c["default_ms"], c  # and the fuse is not slower for it
