@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 
@@ -42,6 +43,7 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     from services.fusion.calib_io import write_camera_info
 
     try:
+        _check_writable("--out", args.out, image=False)  # before minutes of collecting views
         board = Board.parse(args.board, args.square)
         kw = {"max_edge_width_px": args.max_edge_width}
         if args.border is not None:
@@ -87,16 +89,51 @@ def _read_image(path: str):
     return img
 
 
-def cmd_extrinsics(args: argparse.Namespace) -> int:
+def _check_writable(option: str, path: str, image: bool) -> None:
+    """Refuse an output path that cannot be written (a folder; for an image, an extension OpenCV
+    has no writer for) before the work that leads to it."""
+    from pathlib import Path
+
     import cv2
 
+    from services.calib.errors import CalibInputError
+
+    if Path(path).is_dir():
+        raise CalibInputError(option, f"{path} is a folder; give a file name")
+    if image and not cv2.haveImageWriter(str(path)):
+        raise CalibInputError(option, f"{path}: OpenCV has no writer for that extension (use .png or .jpg)")
+
+
+def _write_image(path: str, img, quality: int | None = None) -> None:
+    """Write an image, parent folders created; any failure is a CalibInputError naming the path."""
+    from pathlib import Path
+
+    import cv2
+
+    from services.calib.errors import CalibInputError
+
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] \
+        if quality is not None and str(path).lower().endswith((".jpg", ".jpeg")) else []
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        ok = cv2.imwrite(str(path), img, params)
+    except (OSError, cv2.error) as exc:
+        raise CalibInputError(str(path), f"could not write the image: {exc}") from exc
+    if not ok:
+        raise CalibInputError(str(path), "could not write the image (unknown extension or no permission)")
+
+
+def cmd_extrinsics(args: argparse.Namespace) -> int:
     from services.calib.cloud import load_cloud
     from services.calib.errors import CalibInputError
     from services.calib.extrinsics import calibrate_extrinsic, cloud_edges, image_edges, rotation_angle_deg
     from services.calib.overlay import render_overlay
-    from services.fusion.calib_io import read_camera_info, read_extrinsic, write_extrinsic
+    from services.fusion.calib_io import read_camera_info, read_extrinsic, write_extrinsic, write_text
 
     try:
+        for opt, path in (("--out", args.out), ("--check", args.check), ("--report", args.report)):
+            if path:  # found out now, not after a minute's calibration
+                _check_writable(opt, path, image=opt == "--check")
         camera = read_camera_info(args.camera)
         init = read_extrinsic(args.init)
         if args.from_key:
@@ -131,6 +168,12 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
                   f"{args.min_confidence:g}; {args.out} not written (check the initial guess, and that the "
                   "scene shows outlines at several depths)", file=sys.stderr)
             return 3
+        if result.spread_rot_deg > args.max_spread_deg or 100 * result.spread_t_m > args.max_spread_cm:
+            print(f"cabbage calib: error: restarts that fit almost as well lie {result.spread_rot_deg:.3f} deg and "
+                  f"{100 * result.spread_t_m:.2f} cm from the result, over --max-spread-deg {args.max_spread_deg:g} / "
+                  f"--max-spread-cm {args.max_spread_cm:g}: the scene does not pin the extrinsic down (translation "
+                  f"shows only through outlines at several depths); {args.out} not written", file=sys.stderr)
+            return 3
         write_extrinsic(args.out, result.extrinsic)
         print(f"wrote {args.out}")
         if args.truth:
@@ -142,16 +185,17 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
             print(f"against {args.truth}: initial guess {rot0:.3f} deg / {100 * dt0:.2f} cm off, "
                   f"result {rot:.3f} deg / {100 * dt:.2f} cm off")
         if args.check:
-            cv2.imwrite(str(args.check), render_overlay(image, xyz, camera, result.extrinsic))
+            _write_image(args.check, render_overlay(image, xyz, camera, result.extrinsic))
             print(f"wrote {args.check}")
         if args.report:
-            with open(args.report, "w") as fh:
-                json.dump({"residual_px": result.residual_px, "rms_px": result.rms_px,
-                           "inlier_fraction": result.inlier_fraction, "contrast": result.contrast,
-                           "confidence": result.confidence, "sigma_rot_deg": result.sigma_rot_deg.tolist(),
-                           "sigma_t_m": result.sigma_t_m.tolist(), "spread_rot_deg": result.spread_rot_deg,
-                           "spread_t_m": result.spread_t_m, "n_edges": result.n_edges,
-                           "seconds": elapsed, "stages": result.stages}, fh, indent=1)
+            write_text(args.report, json.dumps(
+                {"residual_px": result.residual_px, "rms_px": result.rms_px,
+                 "inlier_fraction": result.inlier_fraction, "contrast": result.contrast,
+                 "confidence": result.confidence, "sigma_rot_deg": result.sigma_rot_deg.tolist(),
+                 "sigma_t_m": result.sigma_t_m.tolist(), "spread_rot_deg": result.spread_rot_deg,
+                 "spread_t_m": result.spread_t_m, "n_edges": result.n_edges,
+                 "seconds": elapsed, "stages": result.stages}, indent=1))
+            print(f"wrote {args.report}")
     except _errors() as exc:
         return _fail(exc)
     return 0
@@ -167,6 +211,11 @@ def cmd_check(args: argparse.Namespace) -> int:
     from services.fusion.calib_io import read_camera_info, read_extrinsic
 
     try:
+        if not (args.scale > 0 and math.isfinite(args.scale)):
+            raise CalibInputError("--scale", f"{args.scale:g}: the output's size factor must be a number > 0")
+        if not 0 <= args.quality <= 100:
+            raise CalibInputError("--quality", f"{args.quality}: JPEG quality goes from 0 to 100")
+        _check_writable("--out", args.out, image=True)
         camera = read_camera_info(args.camera)
         ext = read_extrinsic(args.extrinsic)
         if args.from_key:
@@ -184,9 +233,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         out = render_overlay(image, xyz, camera, ext, radius=args.radius)
         if args.scale != 1.0:
             out = cv2.resize(out, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
-        params = [cv2.IMWRITE_JPEG_QUALITY, args.quality] if str(args.out).lower().endswith((".jpg", ".jpeg")) else []
-        if not cv2.imwrite(str(args.out), out, params):
-            raise CalibInputError(str(args.out), "could not write the image (unknown extension or bad path)")
+        _write_image(args.out, out, quality=args.quality)
         print(f"wrote {args.out} ({len(xyz)} points)")
     except _errors() as exc:
         return _fail(exc)
@@ -283,6 +330,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--min-confidence", type=float, default=0.3,
                    help="below this confidence nothing is written and the exit status is 3 (default 0.3; "
                         "runs that missed the basin on the simulator scored 0.06-0.17, good ones 0.70-0.82)")
+    p.add_argument("--max-spread-deg", type=float, default=0.2,
+                   help="nothing is written (exit status 3) when restarts fitting almost as well as the result "
+                        "lie further from it than this in rotation (default 0.2; 0.04-0.06 on the simulator's field)")
+    p.add_argument("--max-spread-cm", type=float, default=1.0,
+                   help="... or further than this in translation, cm (default 1.0; 0.15-0.26 on the simulator's field)")
     p.add_argument("--lidar", default="lidar0", help="--from-key: LiDAR name in the keys")
     p.add_argument("--seconds", type=float, default=20.0, help="--from-key: seconds of cloud to accumulate")
     _bus_args(p)

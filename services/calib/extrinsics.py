@@ -651,7 +651,11 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     ts = np.arange(-trans_range_m, trans_range_m + 1e-9, trans_step_m)
     tgrid = np.stack(np.meshgrid(ts, ts, ts, indexing="ij"), -1).reshape(-1, 3)
     tau_v = valley_tau_px
-    sub_v = sub[:1500]  # the valley grid has ~10^4 candidates per start: half the points suffice
+    # the valley grid has ~10^4 candidates per start: half the points suffice. Where all of pc0 is
+    # kept in sub, these are its first rows in range-image order (the nearer part of the view); a
+    # random half measured worse on the simulator's seed 8 (worst of 7 guesses 0.073 against 0.056
+    # deg, cabbage bench calib --scene-seed 8, 2026-12-23), so the order is left as it is
+    sub_v = sub[:1500]
 
     def comp(dt: np.ndarray) -> np.ndarray:  # (..., 3) translations -> cancelling rotation vectors
         return np.stack([dt[..., 1] / z_med, -dt[..., 0] / z_med, np.zeros(dt.shape[:-1])], axis=-1)

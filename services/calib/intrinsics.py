@@ -143,8 +143,11 @@ def detect_view(image: np.ndarray, board: Board, name: str = "view", *, border_p
 def list_images(folder: str | Path, pattern: str = "*") -> list[Path]:
     """Image files of a folder whose names match ``pattern`` (a glob), sorted by name.
 
-    Raises CalibInputError if the folder is not there.
+    Raises CalibInputError if the folder is not there, or for a pattern that is empty or reaches
+    outside it (absolute, or with a ``..`` part).
     """
+    if not pattern or Path(pattern).is_absolute() or ".." in Path(pattern).parts:
+        raise CalibInputError("--glob", f"{pattern!r}: give a file name pattern inside the folder, such as '*.png'")
     p = Path(folder)
     if not p.exists():
         raise CalibInputError(str(p), "no such folder")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.calib.errors import CalibInputError
 from services.calib.extrinsics import project_points
 from services.fusion.calib_io import CameraInfo, Extrinsic
 
@@ -28,9 +29,16 @@ def render_overlay(image: np.ndarray, xyz: np.ndarray, camera: CameraInfo, extri
 
     Far points are drawn first so nearer ones stay on top; ``near``/``far`` default to the 2nd and
     98th depth percentiles of the points in view. A legend with the depth range goes in a corner.
+    Raises :class:`CalibInputError` for an image of another size than ``camera``'s (the points
+    would land in the wrong places) or a negative ``radius``.
     """
     import cv2
 
+    if radius < 0:
+        raise CalibInputError("radius", f"the dot radius is {radius} px; it must be >= 0")
+    if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
+        raise CalibInputError("image", f"image is {image.shape[1]}x{image.shape[0]}, camera_info says "
+                                       f"{camera.width}x{camera.height}: give the camera_info of that size")
     if image.ndim == 2:
         out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     else:

@@ -53,20 +53,32 @@ def _parse_header(raw: bytes, source: str) -> tuple[dict[str, list[str]], int]:
             return header, pos
 
 
+def _ints(vals: list[str], key: str, source: str) -> list[int]:
+    try:
+        return [int(v) for v in vals]
+    except ValueError:
+        raise PcdError(source, f"{key} {' '.join(vals)}: not whole numbers") from None
+
+
 def _record_dtype(h: dict[str, list[str]], source: str) -> tuple[np.dtype, list[str], list[int]]:
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in h:
             raise PcdError(source, f"header lacks {key}")
     names = h["FIELDS"]
-    counts = [int(c) for c in h.get("COUNT", ["1"] * len(names))]
+    counts = _ints(h.get("COUNT", ["1"] * len(names)), "COUNT", source)
+    sizes = _ints(h["SIZE"], "SIZE", source)
+    if any(c < 1 for c in counts):
+        raise PcdError(source, f"COUNT {h['COUNT']}: every field needs a count >= 1")
     if not (len(names) == len(h["SIZE"]) == len(h["TYPE"]) == len(counts)):
         raise PcdError(source, f"FIELDS, SIZE, TYPE and COUNT differ in length: {names}, {h['SIZE']}, "
                                f"{h['TYPE']}, {counts}")
     parts = []
-    for i, (name, size, typ, count) in enumerate(zip(names, h["SIZE"], h["TYPE"], counts)):
-        code = _TYPES.get((typ.upper(), int(size)))
+    for i, (name, size, typ, count) in enumerate(zip(names, sizes, h["TYPE"], counts)):
+        code = _TYPES.get((typ.upper(), size))
         if code is None:
             raise PcdError(source, f"field {name!r}: TYPE {typ} SIZE {size} is not a PCD type")
+        if name in ("x", "y", "z") and count != 1:
+            raise PcdError(source, f"field {name!r} has COUNT {count}; a coordinate is one number per point")
         label = name if name != "_" else f"_pad{i}"  # PCL pads with fields named "_"
         parts.append((label, code, (count,)) if count > 1 else (label, code))
     try:

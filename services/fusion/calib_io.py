@@ -38,6 +38,7 @@ __all__ = [
     "read_extrinsic",
     "write_camera_info",
     "write_extrinsic",
+    "write_text",
 ]
 
 # Tolerance for "is this matrix a rotation": calibration tools write 6+ significant digits,
@@ -288,11 +289,20 @@ def read_camera_info(path: str | Path) -> CameraInfo:
     return camera_info_from_yaml(_read_text(path), str(path))
 
 
+def write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path``, parent folders created; a path that cannot be written (a folder,
+    no permission, a full disk) is a :class:`CalibrationError` naming it."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as exc:
+        raise CalibrationError(str(path), f"cannot write: {exc.strerror or exc}") from exc
+
+
 def write_camera_info(path: str | Path, ci: CameraInfo) -> None:
     """Write a ROS camera_info YAML file (parent folders created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(camera_info_to_yaml(ci))
+    write_text(path, camera_info_to_yaml(ci))
 
 
 # --- extrinsic YAML ----------------------------------------------------------------------------
@@ -338,8 +348,8 @@ def extrinsic_to_yaml(ext: Extrinsic) -> str:
     tr = ", ".join(_ros_number(v) for v in ext.t)
     return (
         "# T_cam_lidar: p_cam = R @ p_lidar + t (metres)\n"
-        f"parent_frame: {ext.parent_frame}\n"
-        f"child_frame: {ext.child_frame}\n"
+        f"parent_frame: {_yaml_scalar(ext.parent_frame)}\n"
+        f"child_frame: {_yaml_scalar(ext.child_frame)}\n"
         f"rotation:{_matrix_block(3, 3, ext.R)}\n"
         f"translation: [{tr}]\n"
     )
@@ -352,9 +362,7 @@ def read_extrinsic(path: str | Path) -> Extrinsic:
 
 def write_extrinsic(path: str | Path, ext: Extrinsic) -> None:
     """Write the extrinsic YAML file (parent folders created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(extrinsic_to_yaml(ext))
+    write_text(path, extrinsic_to_yaml(ext))
 
 
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

@@ -134,5 +134,79 @@ def test_extrinsics_cli_refuses_to_write_a_low_confidence_result(tmp_path, capsy
     assert main([*args, "--min-confidence", "0.999"]) == 3
     assert "below --min-confidence" in capsys.readouterr().err
     assert not (tmp_path / "ext.yaml").exists()
-    assert main(args) == 0  # the same run with the default threshold writes its result
+    # A board at one depth: confident (every edge point on an edge) but translation trades off
+    # against rotation; the restarts that fit as well lie 0.37 deg / 1.3 cm apart, so by default
+    # nothing is written, though the initial guess was exact
+    assert main(args) == 3
+    assert "not pin the extrinsic down" in capsys.readouterr().err
+    assert not (tmp_path / "ext.yaml").exists()
+    assert main([*args, "--max-spread-deg", "2", "--max-spread-cm", "10"]) == 0
     assert (tmp_path / "ext.yaml").exists()
+
+
+def _check_files(tmp_path, image_shape=(100, 200, 3)):
+    write_camera_info(tmp_path / "camera.yaml", CAM)
+    write_extrinsic(tmp_path / "ext.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3)))
+    cv2.imwrite(str(tmp_path / "image.png"), np.full(image_shape, 40, np.uint8))
+    write_pcd(tmp_path / "c.pcd", np.array([[2.0, 0.0, 0.0], [3.0, 0.5, 0.2]]))
+    return ["calib", "check", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
+            "--camera", str(tmp_path / "camera.yaml"), "--extrinsic", str(tmp_path / "ext.yaml")]
+
+
+@pytest.mark.parametrize("extra, reason", [
+    (["--out", "{tmp}/check.xyz"], "--out: {tmp}/check.xyz: OpenCV has no writer for that extension"),
+    (["--out", "{tmp}"], "--out: {tmp} is a folder"),
+    (["--scale", "0"], "--scale: 0: the output's size factor must be a number > 0"),
+    (["--scale", "nan"], "--scale: nan"),
+    (["--radius", "-1"], "radius: the dot radius is -1 px"),
+    (["--quality", "101"], "--quality: 101"),
+])
+def test_check_cli_bad_options_are_named(tmp_path, capsys, extra, reason):
+    args = _check_files(tmp_path) + [a.format(tmp=tmp_path) for a in extra]
+    if "--out" not in extra:
+        args += ["--out", str(tmp_path / "check.png")]
+    assert main(args) == 2
+    assert reason.format(tmp=tmp_path) in capsys.readouterr().err
+    assert not (tmp_path / "check.png").exists()
+
+
+def test_check_cli_refuses_an_image_of_another_size_than_the_camera(tmp_path, capsys):
+    args = _check_files(tmp_path, image_shape=(50, 100, 3)) + ["--out", str(tmp_path / "check.png")]
+    assert main(args) == 2
+    assert "image is 100x50, camera_info says 200x100" in capsys.readouterr().err
+
+
+def test_check_cli_makes_the_output_folder(tmp_path, capsys):
+    out = tmp_path / "new" / "sub" / "check.jpg"
+    assert main(_check_files(tmp_path) + ["--out", str(out), "--quality", "50"]) == 0
+    assert cv2.imread(str(out)).shape == (100, 200, 3)
+
+
+def test_extrinsics_cli_refuses_unwritable_outputs_before_calibrating(tmp_path, capsys):
+    _board_scene(tmp_path)
+    base = ["calib", "extrinsics", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
+            "--camera", str(tmp_path / "camera.yaml"), "--init", str(tmp_path / "init.yaml")]
+    for extra, reason in ((["--check", str(tmp_path / "o.xyz")], "--check: "),
+                          (["--out", str(tmp_path)], "--out: "),
+                          (["--report", str(tmp_path)], "--report: ")):
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr()
+        assert reason in err.err and "edge points" not in err.out  # refused before the calibration ran
+
+
+def test_extrinsics_cli_writes_check_and_report_into_new_folders(tmp_path, capsys):
+    import json
+
+    _board_scene(tmp_path)
+    rc = main(["calib", "extrinsics", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
+               "--camera", str(tmp_path / "camera.yaml"), "--init", str(tmp_path / "init.yaml"),
+               "--out", str(tmp_path / "a" / "ext.yaml"), "--check", str(tmp_path / "b" / "check.png"),
+               "--report", str(tmp_path / "c" / "report.json"), "--max-spread-deg", "2", "--max-spread-cm", "10"])
+    assert rc == 0, capsys.readouterr()
+    assert cv2.imread(str(tmp_path / "b" / "check.png")).shape == (240, 320, 3)
+    assert json.loads((tmp_path / "c" / "report.json").read_text())["inlier_fraction"] > 0.5
+
+
+def test_intrinsics_cli_out_a_folder_is_refused_before_reading_views(tmp_path, capsys):
+    assert main(["calib", "intrinsics", "--images", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    assert f"--out: {tmp_path} is a folder" in capsys.readouterr().err

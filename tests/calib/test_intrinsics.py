@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from services.calib.errors import CalibInputError, NoUsableViews
-from services.calib.intrinsics import Board, CoverageSelector, calibrate, calibrate_folder, detect_view
+from services.calib.intrinsics import Board, CoverageSelector, calibrate, calibrate_folder, detect_view, list_images
 from services.fusion.calib_io import read_camera_info, write_camera_info
 from tests.calib.boards import K_TRUE, centred_pose, render_board, view_set
 
@@ -113,6 +113,21 @@ def test_empty_and_missing_folders(tmp_path):
         calibrate_folder(tmp_path, Board(8, 6, 0.03))
     with pytest.raises(CalibInputError, match="no such folder"):
         calibrate_folder(tmp_path / "nope", Board(8, 6, 0.03))
+
+
+@pytest.mark.parametrize("pattern", ["", "/x*.png", "../*.png", "a/../../*.png"])
+def test_a_glob_outside_the_folder_is_refused(tmp_path, pattern):
+    (tmp_path / "views").mkdir()
+    cv2.imwrite(str(tmp_path / "outside.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(CalibInputError, match="inside the folder") as info:
+        list_images(tmp_path / "views", pattern)
+    assert info.value.source == "--glob"
+
+
+def test_a_glob_into_a_subfolder_works(tmp_path):
+    (tmp_path / "left").mkdir()
+    cv2.imwrite(str(tmp_path / "left" / "a.png"), np.zeros((8, 8), np.uint8))
+    assert list_images(tmp_path, "left/*.png") == [tmp_path / "left" / "a.png"]
 
 
 def test_board_parse():

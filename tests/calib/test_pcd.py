@@ -61,6 +61,14 @@ def test_ascii_with_comments_and_ints():
     (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\n", "need 6"),
     (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 x\n", "not numeric"),
     (b"HELLO 1\n", "unknown header line"),
+    (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT a 1 1\nPOINTS 1\nDATA ascii\n1 2 3\n",
+     "COUNT a 1 1: not whole numbers"),
+    (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 four 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n",
+     "SIZE 4 four 4: not whole numbers"),
+    (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 2 1 1\nPOINTS 1\nDATA ascii\n1 1 2 3\n",
+     "'x' has COUNT 2"),
+    (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 0\nPOINTS 1\nDATA ascii\n1 2 3\n",
+     "count >= 1"),
 ])
 def test_defects_are_named(raw, reason):
     with pytest.raises(PcdError, match=reason) as info:

@@ -113,6 +113,15 @@ def test_extrinsic_round_trip_and_forms(tmp_path):
     np.testing.assert_allclose(ext.R @ ext.camera_centre_lidar + ext.t, 0, atol=1e-12)
 
 
+@pytest.mark.parametrize("name", ["cam0: front", "cam0 #left", "yes", "", "[cam]", "12", " lidar", "a\nb"])
+def test_extrinsic_frame_names_read_back_as_written(tmp_path, name):
+    # calib extrinsics copies the initial guess's frame names into its result: whatever they are,
+    # fusion must read that file back
+    write_extrinsic(tmp_path / "ext.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3), name, name + "_l"))
+    back = read_extrinsic(tmp_path / "ext.yaml")
+    assert (back.parent_frame, back.child_frame) == (name, name + "_l")
+
+
 @pytest.mark.parametrize(
     "doc, reason",
     [
