@@ -186,12 +186,13 @@ def test_extrinsics_cli_refuses_unwritable_outputs_before_calibrating(tmp_path, 
     _board_scene(tmp_path)
     base = ["calib", "extrinsics", "--cloud", str(tmp_path / "c.pcd"), "--image", str(tmp_path / "image.png"),
             "--camera", str(tmp_path / "camera.yaml"), "--init", str(tmp_path / "init.yaml")]
-    for extra, reason in ((["--check", str(tmp_path / "o.xyz")], "--check: "),
+    for extra, reason in ((["--check", str(tmp_path / "o.xyz"), "--out", str(tmp_path / "e.yaml")], "--check: "),
                           (["--out", str(tmp_path)], "--out: "),
-                          (["--report", str(tmp_path)], "--report: ")):
+                          (["--report", str(tmp_path), "--out", str(tmp_path / "e.yaml")], "--report: ")):
         assert main([*base, *extra]) == 2
         err = capsys.readouterr()
         assert reason in err.err and "edge points" not in err.out  # refused before the calibration ran
+        assert not (tmp_path / "e.yaml").exists()
 
 
 def test_extrinsics_cli_writes_check_and_report_into_new_folders(tmp_path, capsys):
