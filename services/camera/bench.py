@@ -34,8 +34,8 @@ def sample_frames(count: int = 4) -> tuple[list[np.ndarray], str]:
     import cv2
 
     files = sorted(FIELD_IMAGES.glob("*.png"))[:count] if FIELD_IMAGES.is_dir() else []
-    frames = [cv2.resize(cv2.imread(str(p)), (W, H), interpolation=cv2.INTER_CUBIC) for p in files]
-    frames = [f for f in frames if f is not None]
+    read = [cv2.imread(str(p)) for p in files]  # a file that does not decode is left out
+    frames = [cv2.resize(f, (W, H), interpolation=cv2.INTER_CUBIC) for f in read if f is not None]
     if frames:
         return frames, f"field images ({FIELD_IMAGES}, resized)"
     rng = np.random.default_rng(0)

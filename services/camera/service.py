@@ -24,8 +24,8 @@ from services.camera.sources import (
     FrameSource,
     ReopeningSource,
     SourceError,
+    check_source_url,
     open_source,
-    source_kind,
 )
 from shared import keys
 from shared.bus import BoundedQueue
@@ -56,17 +56,26 @@ class CameraSettings(ServiceSettings):
 
 
 class RateLimiter:
-    """Lets a frame through when at least ``1/max_fps`` has passed since the last one let through."""
+    """Thins frames to ``max_fps`` on average: a frame goes through when its stamp reaches the next
+    slot of a ``1/max_fps`` grid (the grid restarts after a gap of over one period).
+
+    A minimum gap between frames would not do: a 25 fps camera under a 10 fps limit (frames 40 ms
+    apart) would give one frame in three, 8.3 fps; on the grid it gives 10, 80 and 120 ms apart.
+    """
 
     def __init__(self, max_fps: float):
-        # 2 % slack so that a 30 fps device under a 30 fps limit is not thinned by jitter.
-        self.min_gap_ns = int(0.98e9 / max_fps) if max_fps > 0 else 0
-        self._last: int | None = None
+        self.period_ns = round(1e9 / max_fps) if max_fps > 0 else 0
+        # 2 % slack so that a 30 fps device under a 30 fps limit is not thinned by jitter
+        self._slack_ns = self.period_ns // 50
+        self._next: int | None = None
 
     def allow(self, stamp_ns: int) -> bool:
-        if self.min_gap_ns and self._last is not None and stamp_ns - self._last < self.min_gap_ns:
+        if not self.period_ns:
+            return True
+        if self._next is not None and stamp_ns < self._next - self._slack_ns:
             return False
-        self._last = stamp_ns
+        on_grid = self._next is not None and stamp_ns < self._next + self.period_ns
+        self._next = (self._next if on_grid else stamp_ns) + self.period_ns
         return True
 
 
@@ -90,7 +99,7 @@ def open_configured_source(settings: CameraSettings, should_stop: Callable[[], b
     def opener() -> FrameSource:
         return open_source(url, fps=settings.replay_fps, loop=settings.loop)
 
-    if source_kind(url) not in LIVE_KINDS:
+    if check_source_url(url) not in LIVE_KINDS:
         return opener()
     return ReopeningSource(opener, url, backoff_s=settings.backoff_s, max_backoff_s=settings.max_backoff_s,
                            should_stop=should_stop, sleep=sleep, notify=notify)
@@ -123,14 +132,17 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
             while not svc.stopping:
                 try:
                     frame = src.read()
-                except SourceError as exc:  # a file or folder that breaks mid-way
+                except SourceError as exc:  # a file or folder that breaks mid-way: it will not mend
                     stats.fault("source.failures", str(exc))
-                    svc.log.error("%s", exc)
-                    if st.stop_at_end:
-                        svc.stop()
+                    svc.log.error("%s: the camera has nothing more to publish", exc)
+                    # a failure, not an end: the exit status says so, and so does the status
+                    # (unhealthy), whatever stop_at_end says
+                    svc.failed_workers["camera-capture"] = f"{type(exc).__name__}: {exc}"
+                    svc.stop()
                     break
                 inner = getattr(src, "inner", src)
-                behind = getattr(inner, "late", 0) or 0
+                # replays count missed slots as late, the simulator's camera as skipped
+                behind = (getattr(inner, "late", 0) or 0) + (getattr(inner, "skipped", 0) or 0)
                 if behind > seen["n"]:
                     stats.inc("frames.behind_schedule", behind - seen["n"])
                     seen["n"] = behind

@@ -23,6 +23,7 @@ Every source, the simulator's included (:mod:`services.sim.camera`), satisfies t
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -319,9 +320,52 @@ def _num(url: str, q: dict[str, list[str]], name: str, default: float | None) ->
     if v is None:
         return default
     try:
-        return float(v)
+        x = float(v)
     except ValueError:
         raise SourceURLError(url, f"parameter {name}={v!r} is not a number") from None
+    if not (math.isfinite(x) and x > 0):
+        raise SourceURLError(url, f"parameter {name}={v!r} must be a number > 0")
+    return x
+
+
+# the query parameters each kind reads (a stream's query is the stream's own, sim:// checks its own)
+_PARAMS = {"device": ("width", "height"), "file": ("fps", "loop"), "folder": ("fps", "loop")}
+
+
+def _check_params(url: str, kind: str, q: dict[str, list[str]]) -> None:
+    unknown = sorted(set(q) - set(_PARAMS[kind]))
+    if unknown:
+        raise SourceURLError(url, f"unknown parameter{'s' * (len(unknown) > 1)} {', '.join(unknown)} for a {kind} "
+                                  f"(it takes {', '.join(_PARAMS[kind])})")
+
+
+def _device_params(url: str, scheme: str) -> tuple[Any, int | None, int | None]:
+    """A device URL's target (index or path) and its requested width and height."""
+    base, q = _split_query(url.split(":", 1)[1] if scheme == "device" else url)
+    _check_params(url, "device", q)
+    w, h = _num(url, q, "width", None), _num(url, q, "height", None)
+    for name, x in (("width", w), ("height", h)):
+        if x is not None and x != int(x):
+            raise SourceURLError(url, f"parameter {name}={x:g} is not a whole number of pixels")
+    return (int(base) if base.isdigit() else base), (int(w) if w else None), (int(h) if h else None)
+
+
+def check_source_url(url: str) -> str:
+    """The kind of source ``url`` names, after checking its parameters, without opening it.
+
+    A live source is opened later, and again after each failure; this finds a typo at start
+    (``SourceURLError``), where it is one line and exit 2, not a retry loop.
+    """
+    url = str(url).strip()
+    kind = source_kind(url)
+    scheme = _scheme(url)
+    if kind == "device":
+        _device_params(url, scheme)
+    elif kind in ("file", "folder"):
+        _, q = _local_path(url, scheme)
+        _check_params(url, kind, q)
+        _num(url, q, "fps", None)
+    return kind
 
 
 def _has_gstreamer() -> bool:
@@ -402,11 +446,10 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
             raise SourceOpenError(url, "this OpenCV build has no GStreamer support (cv2.getBuildInformation)")
         return OpenCVSource(url, pipeline, live=True, api=cv2.CAP_GSTREAMER)
     if kind == "device":
-        base, q = _split_query(url.split(":", 1)[1] if scheme == "device" else url)
-        target: Any = int(base) if base.isdigit() else base
-        w, h = _num(url, q, "width", None), _num(url, q, "height", None)
-        return OpenCVSource(url, target, live=True, width=int(w) if w else None, height=int(h) if h else None)
+        target, w, h = _device_params(url, scheme)
+        return OpenCVSource(url, target, live=True, width=w, height=h)
     path, q = _local_path(url, scheme)
+    _check_params(url, kind, q)
     want_fps = _num(url, q, "fps", fps)
     want_loop = _flag(q, "loop", bool(loop))
     if kind == "folder":

@@ -15,6 +15,13 @@ from shared.testing import REPO, peer_env
 @pytest.mark.parametrize("source, needle", [
     ("{tmp}/no-such-clip.mp4", "no-such-clip.mp4 is not a file: it does not exist"),
     ("bogus://x", "'bogus://x': not a device index"),
+    # a live source is opened (and retried) later: its parameters are checked at start all the same
+    ("device:0?width=big", "parameter width='big' is not a number"),
+    ("device:0?width=nan", "parameter width='nan' must be a number > 0"),
+    ("device:0?width=1e400", "must be a number > 0"),
+    ("device:0?widht=1624", "unknown parameter widht for a device (it takes width, height)"),
+    ("device:0?width=1624.5", "width=1624.5 is not a whole number"),
+    ("folder:{tmp}?fps=-1", "parameter fps='-1' must be a number > 0"),
 ])
 def test_unusable_source_is_one_line_exit_2(tmp_path, source, needle):
     env = peer_env(CABBAGE_SOURCE=source.format(tmp=tmp_path), CABBAGE_ROBOT="camerr")
@@ -45,3 +52,23 @@ def test_a_size_the_source_does_not_deliver_is_warned_about(tmp_path, caplog):
     OpenCVSource("clip", str(path), live=False, width=160).close()
     msgs = [r.getMessage() for r in caplog.records]
     assert msgs == ["camera source 'clip': asked for 1624x1240, it delivers 160x120"], msgs
+
+
+@pytest.mark.parametrize("query, needle", [
+    ("?fps=0", "fps='0' must be a number > 0"),
+    ("?fps=-5", "fps='-5' must be a number > 0"),
+    ("?fsp=50", "unknown parameter fsp for a file"),
+    ("?width=32&loop=1", "unknown parameter width for a file"),
+])
+def test_replay_parameters_are_checked(tmp_path, query, needle):
+    from services.camera.sources import SourceURLError
+
+    path = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
+    vw.write(np.zeros((24, 32, 3), np.uint8))
+    vw.release()
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((24, 32, 3), np.uint8))
+    with pytest.raises(SourceURLError, match=needle):
+        open_source(f"file:{path}{query}")
+    with pytest.raises(SourceURLError, match=needle.replace("a file", "a folder")):
+        open_source(f"folder:{tmp_path}{query}")

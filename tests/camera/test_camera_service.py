@@ -97,6 +97,24 @@ def test_rate_limit():
     assert all(RateLimiter(0).allow(int(s)) for s in stamps)
 
 
+@pytest.mark.parametrize("camera_fps", [12, 15, 25, 30, 10])
+def test_rate_limit_holds_the_rate_for_cameras_between_it_and_twice_it(camera_fps):
+    # a minimum gap gave 6.0 / 7.5 / 8.4 fps for 12 / 15 / 25 fps cameras under a 10 fps limit
+    rng = np.random.default_rng(camera_fps)
+    stamps = np.arange(10 * camera_fps) * (1e9 / camera_fps) + rng.normal(0, 1e6, 10 * camera_fps)  # 1 ms jitter
+    lim = RateLimiter(10.0)
+    kept = np.array([s for s in stamps.astype(np.int64) if lim.allow(int(s))])
+    assert abs(len(kept) - 100) <= 1, len(kept)
+    assert np.diff(kept).min() > 0.5e8  # no bursts: never two frames within half a period
+
+
+def test_rate_limit_restarts_after_a_gap_without_a_burst():
+    lim = RateLimiter(10.0)
+    assert lim.allow(0) and lim.allow(100_000_000)
+    assert lim.allow(2_000_000_000)  # 1.9 s of nothing (a camera that stalled)
+    assert not lim.allow(2_040_000_000) and lim.allow(2_100_000_000)
+
+
 def test_bad_source_fails_at_start_with_its_reason():
     st = CameraSettings(source="/no/such/clip.mp4")
     svc = Service("camera", st, FakeBus())
@@ -154,6 +172,35 @@ class _Pluggable:
 
     def close(self):
         pass
+
+
+def test_a_finite_source_that_breaks_ends_the_service_as_a_failure():
+    class Breaks(ListSource):
+        def read(self):
+            if self.i >= 2:
+                raise SourceReadError(self.url, "no file in the folder decodes as an image")
+            return super().read()
+
+    for stop_at_end in (True, False):
+        svc = Service("camera", CameraSettings(encoding="bgr8", stop_at_end=stop_at_end), FakeBus())
+        main(svc, source=Breaks([np.zeros((8, 8, 3), np.uint8)] * 5))
+        assert svc.stop_event.wait(5)  # it stops even when told to stay up at a source's end
+        svc._shutdown()
+        assert "decodes as an image" in svc.failed_workers["camera-capture"]
+        assert svc.stats.get("source.failures") == 1
+
+
+def test_simulator_slots_it_could_not_keep_are_counted_behind_schedule():
+    from services.camera.sources import open_source
+
+    url = "sim://field?fps=100&scale=0.25"  # faster than this machine renders
+    svc = Service("camera", CameraSettings(robot="r1", cam="c0", source=url, encoding="bgr8"), FakeBus())
+    src = open_source(url)
+    main(svc, source=src)
+    assert wait_for(lambda: src.skipped > 0, 10)
+    svc.stop()
+    svc._shutdown()
+    assert svc.stats.get("frames.behind_schedule") == src.skipped
 
 
 def test_device_that_disappears_is_reopened_and_counted():
