@@ -253,7 +253,7 @@ class Object3D(BaseModel):
     detection: int  # index into the frame's Detections
     class_id: int
     class_name: str
-    score: float
+    score: Annotated[float, Field(allow_inf_nan=False)]  # a store's NOT NULL column: NaN would be NULL
     box: tuple[float, float, float, float]
     status: Literal["ok", "no-range"] = "ok"  # no-range: too few LiDAR points to place it
     position_lidar: Vec3 | None = None

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.farm.store import ObjectStore, StoreError
+from services.farm.store import ObjectStore, StoreError, StoreValueError
 from shared import keys
 from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
@@ -60,10 +60,14 @@ def zenoh_configs(opts: FarmOptions) -> list:
     import zenoh
 
     base = zenoh_config(opts)
-    if len(opts.connect) <= 1:
+    # the endpoints the config holds: --connect's, or the file's without any
+    endpoints = json.loads(base.get_json("connect/endpoints") or "[]")
+    if isinstance(endpoints, dict):  # Zenoh's per-mode form: {"client": [...], ...}
+        endpoints = endpoints.get("client", [])
+    if len(endpoints) <= 1:
         return [base]
     out = []
-    for ep in opts.connect:
+    for ep in endpoints:
         conf = zenoh.Config.from_json5(str(base))
         conf.insert_json5("connect/endpoints", json.dumps([ep]))
         out.append(conf)
@@ -128,8 +132,9 @@ class Farm:
     bounded FIFO, and one worker files what arrives. ``attach()`` subscribes; ``close()`` stops and
     files what is still queued."""
 
-    def __init__(self, store: ObjectStore, queue: int = 1024, stats: Stats | None = None):
+    def __init__(self, store: ObjectStore, queue: int = 1024, stats: Stats | None = None, busy_retry_s: float = 60.0):
         self.store = store
+        self.busy_retry_s = busy_retry_s  # how long one message is retried while the file is locked
         self.stats = stats or Stats()
         self.queue = BoundedQueue(queue)
         self._stop = threading.Event()
@@ -165,16 +170,39 @@ class Farm:
             self.stats.fault("malformed", f"{exc.key}: {exc.reason}")
             log.warning("dropped malformed payload on %s: %s", exc.key, exc.reason)
             return
-        try:
-            n = self.store.add(raw.key, msg, raw.recv_ns)
-        except StoreError as exc:
-            self.stats.fault("bad_key", f"{exc.key}: {exc.reason}")
-            log.warning("dropped message on %s: %s", exc.key, exc.reason)
-            return
-        except sqlite3.Error as exc:  # disk full, file removed, locked too long: count it, keep receiving
-            self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
-            log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
-            return
+        delay = 0.1
+        deadline = time.monotonic() + self.busy_retry_s
+        while True:
+            try:
+                n = self.store.add(raw.key, msg, raw.recv_ns)
+                break
+            except StoreError as exc:
+                self.stats.fault("bad_value" if isinstance(exc, StoreValueError) else "bad_key",
+                                 f"{exc.key}: {exc.reason}")
+                log.warning("dropped message on %s: %s", exc.key, exc.reason)
+                return
+            except sqlite3.OperationalError as exc:
+                # another program holds the file (a backup, the sqlite3 shell): the same message is
+                # tried again while the queue takes what arrives meanwhile
+                busy = "locked" in str(exc) or "busy" in str(exc)
+                if busy and time.monotonic() < deadline and not self._stop.wait(delay):
+                    self.stats.inc("db_retries")
+                    if delay == 0.1:
+                        log.warning("%s is locked by another program: trying again for up to %.0f s",
+                                    self.store.path, self.busy_retry_s)
+                    delay = min(2 * delay, 2.0)
+                    continue
+                self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
+                log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
+                return
+            except sqlite3.Error as exc:  # disk full, file removed: count it, keep receiving
+                self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
+                log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
+                return
+            except Exception as exc:  # never the worker's end: it is the only one filing
+                self.stats.fault("store_errors", f"{raw.key}: {type(exc).__name__}: {exc}")
+                log.exception("could not file the message on %s", raw.key)
+                return
         self.stats.inc("frames")
         self.stats.inc("objects", n)
         self.stats.observe("robot_to_farm", (raw.recv_ns - msg.header.stamp_ns) / 1e6)

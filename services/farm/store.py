@@ -7,6 +7,7 @@ nothing of Zenoh. One row per object in ``objects`` and one per received message
 
 from __future__ import annotations
 
+import math
 import sqlite3
 import threading
 import time
@@ -51,6 +52,9 @@ CREATE INDEX IF NOT EXISTS frames_robot_time ON frames (robot, cam, stamp_ns);
 """
 
 
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+
+
 class StoreError(ValueError):
     """A message the store cannot file (wrong key); names the key and the reason."""
 
@@ -58,6 +62,10 @@ class StoreError(ValueError):
         super().__init__(f"{key}: {reason}")
         self.key = key
         self.reason = reason
+
+
+class StoreValueError(StoreError):
+    """A message whose values the file cannot hold (an integer beyond 64 bits); names the key."""
 
 
 def parse_objects_key(key: str) -> tuple[str, str]:
@@ -166,6 +174,9 @@ class ObjectStore:
             rows.append((robot, cam, h.stamp_ns, h.frame_id, h.sync_id, o.detection, o.class_id, o.class_name,
                          o.score, o.status, *p, *c, o.range_m, o.sigma_m, o.n_points, o.head_size_m, o.method,
                          *o.box))
+        for v in (h.stamp_ns, h.seq, h.sync_id, msg.n_detections, msg.unlocated, *(x for r in rows for x in r)):
+            if type(v) is int and not _INT64_MIN <= v <= _INT64_MAX:
+                raise StoreValueError(key, f"the number {v} does not fit SQLite's 64-bit integers")
         with self._lock:
             with self._db:  # one transaction: a frame and its objects land together or not at all
                 self._db.execute("BEGIN")
@@ -192,8 +203,9 @@ class ObjectStore:
         for o in msg.objects:
             t.objects += 1
             t.located += o.status == "ok"
-            t.score_sum += o.score
-            if o.sigma_m is not None:
+            if math.isfinite(o.score):  # SQLite keeps NaN as NULL, which AVG leaves out: so do these
+                t.score_sum += o.score
+            if o.sigma_m is not None and math.isfinite(o.sigma_m):
                 t.sigma_sum += o.sigma_m
                 t.sigma_n += 1
             self._classes[o.class_name] = self._classes.get(o.class_name, 0) + 1

@@ -46,21 +46,28 @@ def test_bad_objects_are_counted_with_their_reason_and_what_was_stored_stays(tmp
                 assert wait_for(lambda n=n: farm.stats.get("malformed") == n, 5.0), what
                 last = farm.stats.reasons()["malformed"]
                 assert last.startswith(f"{key}: ") and reason in last, (what, last)
-            # decodes, but cannot be filed: a key that is not an objects key, a NaN score
+            # a NaN score (the file's score column is NOT NULL): the schema refuses it by name
+            doc = msgpack.unpackb(encode(good[1]), raw=False)
+            doc["objects"][0]["score"] = math.nan
+            send(key, msgpack.packb(doc, use_bin_type=True), encoding_of(good[1]))
+            n += 1
+            assert wait_for(lambda: farm.stats.get("malformed") == n, 5.0)
+            assert "score" in farm.stats.reasons()["malformed"] and "finite number" in farm.stats.reasons()["malformed"]
+            # decodes, but cannot be filed: a key that is not an objects key, a number beyond 64 bits
             odd = "cabbage/r1/fusion/cam0/other"
             send(odd, encode(good[1]), encoding_of(good[1]))
             assert wait_for(lambda: farm.stats.get("bad_key") == 1, 5.0)
             assert farm.stats.reasons()["bad_key"].startswith(f"{odd}: not an objects key")
             doc = msgpack.unpackb(encode(good[1]), raw=False)
-            doc["objects"][0]["score"] = math.nan
+            doc["objects"][0]["n_points"] = 2**64 - 1
             send(key, msgpack.packb(doc, use_bin_type=True), encoding_of(good[1]))
-            assert wait_for(lambda: farm.stats.get("db_errors") == 1, 5.0)
-            assert "NOT NULL constraint failed: objects.score" in farm.stats.reasons()["db_errors"]
+            assert wait_for(lambda: farm.stats.get("bad_value") == 1, 5.0)
+            assert "64-bit integers" in farm.stats.reasons()["bad_value"]
             send(key, encode(good[2]), encoding_of(good[2]))
             assert wait_for(lambda: db.counts() == (2, 6), 5.0)
         finally:
             farm.close()
         assert [r["sync_id"] for r in db.objects()] == [0, 0, 0, 2, 2, 2]
         caption = summary_table(db, farm.stats).caption
-        assert "malformed=6" in caption and f"last bad_key: {odd}: not an objects key" in caption
+        assert "malformed=7" in caption and f"last bad_key: {odd}: not an objects key" in caption
 

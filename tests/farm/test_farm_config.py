@@ -60,3 +60,15 @@ def test_one_session_per_robot_router(identity):
                                       cert=str(identity / "farm.pem"), key=str(identity / "farm.key")))
     assert [json.loads(c.get_json("connect/endpoints")) for c in confs] == [["tls/robot1:7448"], ["tls/robot2:7448"]]
     assert all(json.loads(c.get_json("transport/link/tls/enable_mtls")) is True for c in confs)
+
+
+def test_a_config_file_with_several_routers_gets_one_session_each(identity, tmp_path):
+    """The file's endpoints, without --connect: one client keeps one router, so one session each."""
+    from services.farm.service import zenoh_configs
+
+    f = tmp_path / "farm.json5"
+    f.write_text(json.dumps({"mode": "client", "connect": {"endpoints": ["tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"]},
+                             "scouting": {"multicast": {"enabled": False}}}))
+    confs = zenoh_configs(FarmOptions(config=str(f)))
+    assert [json.loads(c.get_json("connect/endpoints")) for c in confs] == [["tcp/127.0.0.1:7001"],
+                                                                             ["tcp/127.0.0.1:7002"]]

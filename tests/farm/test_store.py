@@ -165,3 +165,83 @@ def test_the_summary_table_is_whole_at_80_columns():
     rows = [w for w in lines if w[:1] in (["robot1/cam0"], ["robot12/cam0"])]
     assert [w[:3] for w in rows] == [["robot1/cam0", "25", "425"], ["robot12/cam0", "25", "425"]], text
     assert all(w[4] == "10.0" for w in rows) and "…" not in text, text
+
+
+def test_a_number_sqlite_cannot_hold_is_counted_and_the_worker_files_what_follows():
+    # msgpack carries uint64: a seq of 2**64 - 1 decodes, and SQLite's OverflowError killed the
+    # worker for good (the farm kept receiving and filed nothing more)
+    from services.farm.service import Farm
+
+    rng = np.random.default_rng(9)
+    with ObjectStore() as st:
+        farm = Farm(st)
+        k = keys.objects("r1", "cam0")
+        bad = random_objects(rng, 0, 2, 2)
+        bad.header.seq = 2**64 - 1
+        farm.handle(Raw(k, encode(bad), encoding_of(bad), 2))
+        huge_points = random_objects(rng, 3, 1, 3)
+        huge_points.objects[0].n_points = 2**63
+        farm.handle(Raw(k, encode(huge_points), encoding_of(huge_points), 3))
+        good = random_objects(rng, 4, 3, 4)
+        farm.handle(Raw(k, encode(good), encoding_of(good), 4))
+        assert farm.stats.get("bad_value") == 2 and farm.stats.get("frames") == 1
+        assert "does not fit SQLite's 64-bit integers" in farm.stats.reasons()["bad_value"]
+        assert st.counts() == (1, 3)
+
+
+def test_a_crash_in_the_store_is_counted_not_the_workers_end(monkeypatch):
+    from services.farm.service import Farm
+
+    with ObjectStore() as st:
+        farm = Farm(st)
+        msg = random_objects(np.random.default_rng(3), 0, 2, 1)
+        k = keys.objects("r1", "cam0")
+        real_add = st.add
+        monkeypatch.setattr(st, "add", lambda *a: (_ for _ in ()).throw(RuntimeError("boom")))
+        farm.handle(Raw(k, encode(msg), encoding_of(msg), 1))
+        monkeypatch.setattr(st, "add", real_add)
+        farm.handle(Raw(k, encode(msg), encoding_of(msg), 2))
+        assert farm.stats.get("store_errors") == 1 and farm.stats.get("frames") == 1
+
+
+def test_a_locked_file_is_waited_for_and_the_message_is_filed(tmp_path):
+    import sqlite3
+    import threading
+
+    from services.farm.service import Farm
+
+    db = tmp_path / "farm.sqlite"
+    st = ObjectStore(db)
+    st._db.execute("PRAGMA busy_timeout = 100")  # the store's own wait, short for the test
+    farm = Farm(st, busy_retry_s=30)
+    other = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
+    other.execute("BEGIN IMMEDIATE")  # a backup or the sqlite3 shell holding the write lock
+    threading.Timer(1.0, other.rollback).start()
+    msg = random_objects(np.random.default_rng(4), 0, 4, 1)
+    farm.handle(Raw(keys.objects("r1", "cam0"), encode(msg), encoding_of(msg), 1))
+    assert st.counts() == (1, 4) and farm.stats.get("db_errors") == 0
+    assert farm.stats.get("db_retries") >= 1
+    other.close()
+    st.close()
+
+
+def test_nan_in_a_message_leaves_the_live_summary_as_the_file_has_it():
+    rng = np.random.default_rng(11)
+    with ObjectStore() as st:
+        a = random_objects(rng, 0, 4, 1)
+        a.objects[0].sigma_m = float("nan")
+        a.objects[0].status = "ok"
+        a.objects[1].sigma_m = 0.004
+        st.add(keys.objects("r1", "cam0"), a)
+        live, db = st.summary()[0], st.summary_from_db()[0]
+        assert np.isfinite(live.mean_sigma_mm)
+        assert live.mean_sigma_mm == pytest.approx(db.mean_sigma_mm)
+
+
+def test_a_score_that_is_not_a_number_is_refused_by_the_schema():
+    # the store's score column is NOT NULL and SQLite files NaN as NULL: the message would be lost
+    # at the database; the schema names it at decoding instead
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="finite number"):
+        Object3D(detection=0, class_id=0, class_name="cabbage", score=float("nan"), box=(0, 0, 1, 1))
