@@ -68,7 +68,9 @@ CsvList = Annotated[list[str], NoDecode]
 class BusSettings(BaseSettings):
     """How to reach the Zenoh network."""
 
-    model_config = SettingsConfigDict(env_prefix="CABBAGE_", extra="ignore")
+    # no setting means anything at inf or nan: CABBAGE_AGE_PENALTY=inf passed ge=0 and made every
+    # pairing raise
+    model_config = SettingsConfigDict(env_prefix="CABBAGE_", extra="ignore", allow_inf_nan=False)
 
     zenoh_mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode")
     zenoh_connect: CsvList = Field(default_factory=list, description="endpoints to connect to, e.g. tcp/127.0.0.1:7447")

@@ -84,8 +84,11 @@ class FrameSync:
             if self.p.mode == "window":
                 return [self._window_frame(m.image, m.cloud, m.complete)
                         for m in self.window.add_image(self.image_stamp(img), img)]
-            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
-                    self.policy.add(IMAGE, self.image_stamp(img), img)]
+            stamp = self.image_stamp(img)
+            if stamp < 0:  # no message may carry it as its instant: refused before it takes a pair
+                raise SyncFrameError(f"image seq={img.header.seq}: stamp {img.header.stamp_ns} ns + camera_offset "
+                                     f"{self.p.camera_offset_ns} ns is before 0 ns: a camera clock that was never set?")
+            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in self.policy.add(IMAGE, stamp, img)]
         except (SyncInputError, WindowInputError) as exc:
             raise SyncFrameError(f"image seq={img.header.seq}: {exc}") from exc
 

@@ -25,6 +25,7 @@ the exact product lies within one part in 2**64 of an integer.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -119,8 +120,8 @@ class ApproximateTimeSync:
             raise SyncConfigError(f"n_topics must be an int >= 2, got {n!r}")
         if not isinstance(self.queue_size, int) or self.queue_size < 1:
             raise SyncConfigError(f"queue_size must be an int >= 1, got {self.queue_size!r}")
-        if not self.age_penalty >= 0:
-            raise SyncConfigError(f"age_penalty must be >= 0, got {self.age_penalty!r}")
+        if not (self.age_penalty >= 0 and math.isfinite(self.age_penalty)):
+            raise SyncConfigError(f"age_penalty must be a finite number >= 0, got {self.age_penalty!r}")
         if self.max_interval_ns is None:
             self.max_interval_ns = NO_MAX_INTERVAL_NS
         if self.max_interval_ns < 0:

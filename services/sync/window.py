@@ -169,7 +169,7 @@ class WindowSync:
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
         ("images", "clouds", "matched", "incomplete", "gap", "unmatched_empty", "unmatched_overflow",
          "unmatched_stale", "clouds_out_of_order", "clouds_off_grid", "cloud_gaps",
-         "clouds_duplicate", "restarts"), 0))
+         "clouds_duplicate", "images_duplicate", "restarts"), 0))
 
     def __post_init__(self) -> None:
         if self.ahead_ns is None:
@@ -180,6 +180,7 @@ class WindowSync:
                                    f"each must be >= 0 and the window they span under {MAX_SPAN_NS / 1e9:.2f} s")
         self._clouds: deque[_Held] = deque(maxlen=self.max_clouds)
         self._pending: deque[tuple[int, Any]] = deque()
+        self._answered: deque[int] = deque(maxlen=32)  # stamps of the latest images answered
         self._seq = 0
         self._behind = 0  # clouds refused in a row as older than the newest held one
 
@@ -221,6 +222,11 @@ class WindowSync:
             # as it would otherwise stay pending and fail every drain after it
             raise WindowInputError("image", stamp_ns, f"its window would start before 0 ns (W = "
                                    f"{self.half_width_ns} ns): a camera clock that was never set?")
+        if stamp_ns in self._answered or any(stamp_ns == p for p, _ in self._pending):
+            # the same image again (a republishing camera, a second path through a router): its
+            # frame would be cut twice under one sync id
+            self.counters["images_duplicate"] += 1
+            return []
         self.counters["images"] += 1
         if self._clouds and stamp_ns + self.ahead_ns <= self._clouds[0].start_ns:
             # Its window ended before the oldest frame we still hold: those points are gone.
@@ -262,6 +268,7 @@ class WindowSync:
             if hi > covered_to:  # its window reaches past what is known: wait for the next cloud
                 waiting.append((stamp, image))
                 continue
+            self._answered.append(stamp)
             held = [h for h in self._clouds if h.end_ns > lo and h.start_ns < hi]
             self._seq += 1
             cloud, n = cut_window([h.cloud for h in held], stamp, w, seq=self._seq, times=[h.times for h in held],

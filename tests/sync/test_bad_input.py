@@ -1,6 +1,8 @@
 """Bad input to the sync service over real Zenoh: refused by name, counted in the status, and
 neither the service nor the clouds it already held are lost."""
 
+import pytest
+
 from services.sync.service import SyncSettings, main
 from shared import keys
 from shared.schemas import SyncedFrame
@@ -78,3 +80,28 @@ def test_an_image_stamped_near_zero_is_refused_by_name_and_window_mode_goes_on()
         assert wait_for(lambda: len(out) == 3, 5.0), h.status().counters
         assert [f.image.header.seq for f in out] == [10, 11, 12]
         assert not any(k.endswith("handler_errors") for k in h.status().counters)
+
+
+def test_nearest_mode_refuses_an_image_whose_offset_puts_it_before_zero():
+    """With a negative camera_offset an image stamped near 0 had its instant below 0: the policy
+    paired it, the SyncedFrame then failed validation (a handler error) and the pair was lost."""
+    from services.sync.core import FrameSync, SyncFrameError, SyncParams
+    from shared.schemas import Header, Image, PointCloud
+
+    core = FrameSync(SyncParams(camera_offset_ns=-5 * MS))
+    img = Image(header=Header(stamp_ns=2 * MS, frame_id="camera", seq=1), encoding="mono8", width=1, height=1,
+                data=b"\0")
+    core.add_cloud(PointCloud.empty(Header(stamp_ns=0, frame_id="livox", seq=0), period_ns=10 * MS))
+    with pytest.raises(SyncFrameError, match=r"image seq=1: .* is before 0 ns"):
+        core.add_image(img)
+    assert core.seq == 0 and core.policy.held() == [0, 1]
+
+
+@pytest.mark.parametrize("env", [{"CABBAGE_AGE_PENALTY": "inf"}, {"CABBAGE_MAX_INTERVAL_MS": "nan"}])
+def test_settings_that_are_not_finite_are_refused(monkeypatch, env):
+    from pydantic import ValidationError
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(ValidationError, match="finite number"):
+        SyncSettings()

@@ -310,3 +310,13 @@ def test_an_empty_window_is_refused_by_the_settings_not_met_with_silence():
         SyncSettings(mode="window", window_ms=0)
     SyncSettings(mode="nearest", window_ms=0)  # unused in nearest mode
     SyncSettings(mode="window", window_ms=0, window_ahead_ms=25)  # [t, t + 25 ms)
+
+
+def test_an_image_published_twice_is_answered_once():
+    w = WindowSync(20 * MS)
+    w.add_cloud(make_cloud(0))
+    assert w.add_image(T0 + 150 * MS) == []  # waits for the next frame
+    assert w.add_image(T0 + 150 * MS) == []  # the same image while pending
+    (m,) = w.add_cloud(make_cloud(1))
+    assert w.add_image(T0 + 150 * MS) == []  # ... and after it was answered
+    assert w.counters["images_duplicate"] == 2 and w.counters["images"] == 1 and w.counters["matched"] == 1
