@@ -76,6 +76,7 @@ class LivoxDriver:
         self._last_data = 0.0
         self._connected_at = 0.0
         self._backoff = self.cfg.backoff_initial_s
+        self._retry_at = 0.0  # monotonic time of the next handshake try
         self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
         self._told = ""  # where the last handshake asked the sensor to send (for the timeout's message)
         self._others: dict[str, str] = {}  # broadcast codes heard that are not the configured one -> address
@@ -177,65 +178,84 @@ class LivoxDriver:
             self.connected_event.clear()
 
     def _control_loop(self) -> None:
-        next_heartbeat = 0.0
-        handshake_at = 0.0
-        retry_at = 0.0
         if self.cfg.device_ip is not None:
             self.device = (self.cfg.device_ip, self.cfg.device_cmd_port)
+        self._next_heartbeat = 0.0
+        self._handshake_at = 0.0
         while not self._stop.is_set():
-            socks = [s for s in (self._disc, self._cmd) if s is not None]
-            ready, _, _ = select.select(socks, [], [], 0.05)
-            for s in ready:
+            try:
+                self._control_step()
+            except Exception:  # the one thread that keeps the sensor connected: it must not end
+                self.counters["control_errors"] += 1
+                log.exception("livox control loop error; going on")
+                self._stop.wait(0.1)
+
+    def _defer(self, now: float) -> None:
+        """The next handshake after the current backoff, which then doubles (up to its cap)."""
+        self._retry_at = now + self._backoff
+        self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
+
+    def _control_step(self) -> None:
+        """One turn of the control loop: read what came, then handshake, heartbeat or give up."""
+        socks = [s for s in (self._disc, self._cmd) if s is not None]
+        ready, _, _ = select.select(socks, [], [], 0.05)
+        for s in ready:
+            try:
+                raw, addr = s.recvfrom(2048)
+            except OSError:
+                continue
+            if s is self._disc:
+                self._on_discovery(raw, addr)
+            else:
+                self._on_command(raw, addr)
+        now = time.monotonic()
+        if self.state == "discovering":
+            self._note_silence(now)
+            if self.device is not None and now >= self._retry_at:
                 try:
-                    raw, addr = s.recvfrom(2048)
-                except OSError:
-                    continue
-                if s is self._disc:
-                    self._on_discovery(raw, addr)
-                else:
-                    self._on_command(raw, addr)
-            now = time.monotonic()
-            if self.state == "discovering":
-                self._note_silence(now)
-                if self.device is not None and now >= retry_at:
-                    self._set_state("handshaking")
-                    # typed as an ack, byte for byte what the Livox SDK sends
-                    self._send(p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE,
-                               p.HandshakeRequest(self._host_ip(), self.data_port, self.cmd_port), p.CmdType.ACK)
-                    self._told = f"{self._host_ip()}, command port {self.cmd_port}, data port {self.data_port}"
-                    handshake_at = now
-            elif self.state in ("handshaking", "starting"):
-                if now - handshake_at > self._handshake_timeout_s:
-                    self.counters["handshake_timeouts"] += 1
-                    suspects = (f"a wrong {self._name('device_ip')}, " if self.cfg.device_ip else "") + (
-                        "a firewall on this host, or an address the sensor cannot reach"
-                        + (f": {self._name('host_ip')}" if self._name("host_ip") else ""))
-                    # A sensor switched on with the robot boots for several seconds: until the
-                    # first connection, unanswered handshakes of the first silence_log_s are news,
-                    # not yet a fault (`make demo` started with two such warnings every time).
-                    booting = self.counters["connects"] == 0 and now - self._started_at < self.cfg.silence_log_s
-                    self._lose(now, f"no answer to the handshake, which asked the sensor to answer {self._told} "
-                                    f"({suspects})", forget=True, booting=booting)
-                    retry_at = now + self._backoff
-                    self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
-            elif self.state == "connected":
-                if now >= next_heartbeat:
-                    self._send(p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT)
-                    next_heartbeat = now + self.cfg.heartbeat_s
-                silent_for = now - self._last_ack
-                no_data_for = now - max(self._last_data, self._connected_at)
-                if silent_for > self.cfg.loss_timeout_s or no_data_for > self.cfg.loss_timeout_s:
-                    why = "no heartbeat answer" if silent_for > self.cfg.loss_timeout_s else "no data"
-                    self.counters["device_lost"] += 1
-                    self._lose(now, f"{why} for {self.cfg.loss_timeout_s:.1f} s")
-                    retry_at = now + self._backoff
-                    self._backoff = min(self._backoff * 2, self.cfg.backoff_max_s)
-            # forget acks that never came: as late as the handshake may be answered (an ack
-            # forgotten sooner would be refused as unmatched, and the handshake time out anyway)
-            for k, t in list(self._pending.items()):
-                if now - t > self._handshake_timeout_s:
-                    del self._pending[k]
-                    self.counters["ack_timeouts"] += 1
+                    host = self._host_ip()
+                except OSError as exc:  # no route yet (the interface still down at boot)
+                    self.counters["no_route"] += 1
+                    why = f"no route to the sensor at {self.device[0]}: {exc.strerror or exc}"
+                    self.last_errors["no_route"] = why
+                    log.warning("livox %s: %s; trying again in %.1f s", self.device_code or self.device[0], why,
+                                self._backoff)
+                    self._defer(now)
+                    return
+                self._set_state("handshaking")
+                # typed as an ack, byte for byte what the Livox SDK sends
+                self._send(p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE,
+                           p.HandshakeRequest(host, self.data_port, self.cmd_port), p.CmdType.ACK)
+                self._told = f"{host}, command port {self.cmd_port}, data port {self.data_port}"
+                self._handshake_at = now
+        elif self.state in ("handshaking", "starting"):
+            if now - self._handshake_at > self._handshake_timeout_s:
+                self.counters["handshake_timeouts"] += 1
+                suspects = (f"a wrong {self._name('device_ip')}, " if self.cfg.device_ip else "") + (
+                    "a firewall on this host, or an address the sensor cannot reach"
+                    + (f": {self._name('host_ip')}" if self._name("host_ip") else ""))
+                # A sensor switched on with the robot boots for several seconds: until the
+                # first connection, unanswered handshakes of the first silence_log_s are news,
+                # not yet a fault (`make demo` started with two such warnings every time).
+                booting = self.counters["connects"] == 0 and now - self._started_at < self.cfg.silence_log_s
+                self._lose(now, f"no answer to the handshake, which asked the sensor to answer {self._told} "
+                                f"({suspects})", forget=True, booting=booting)
+        elif self.state == "connected":
+            if now >= self._next_heartbeat:
+                self._send(p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT)
+                self._next_heartbeat = now + self.cfg.heartbeat_s
+            silent_for = now - self._last_ack
+            no_data_for = now - max(self._last_data, self._connected_at)
+            if silent_for > self.cfg.loss_timeout_s or no_data_for > self.cfg.loss_timeout_s:
+                why = "no heartbeat answer" if silent_for > self.cfg.loss_timeout_s else "no data"
+                self.counters["device_lost"] += 1
+                self._lose(now, f"{why} for {self.cfg.loss_timeout_s:.1f} s")
+        # forget acks that never came: as late as the handshake may be answered (an ack
+        # forgotten sooner would be refused as unmatched, and the handshake time out anyway)
+        for k, t in list(self._pending.items()):
+            if now - t > self._handshake_timeout_s:
+                del self._pending[k]
+                self.counters["ack_timeouts"] += 1
 
     def _name(self, setting: str) -> str:
         return self.cfg.names.get(setting, f"CABBAGE_{setting.upper()}")
@@ -280,6 +300,7 @@ class LivoxDriver:
                         self._backoff)
         self._set_state("discovering")
         self._pending.clear()
+        self._defer(now)  # every loss backs off: a refused handshake was retried at once, thousands a second
         if forget and self.cfg.device_ip is None:
             self.device = None
             self._searching_since = now

@@ -115,8 +115,8 @@ class FrameAssembler:
         restart_ns: int | None = None,
         max_pending: int | None = None,
     ) -> None:
-        if period_ns <= 0:
-            raise ValueError(f"frame period must be positive, got {period_ns} ns")
+        if not 0 < period_ns < 4_000_000_000:  # points' offsets from the frame start are uint32 ns
+            raise ValueError(f"frame period must be positive and under 4 s, got {period_ns} ns")
         self.period_ns = int(period_ns)
         self.interval_ns = int(point_interval_ns)
         self.keep_no_returns = keep_no_returns

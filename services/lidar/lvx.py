@@ -114,7 +114,10 @@ class LvxWriter:
         """Append one UDP point packet as received from the device."""
         if len(datagram) < PACKET_HEADER_LEN or _datagram_len(datagram[9]) != len(datagram):
             raise ValueError(f"not a point packet: {len(datagram)} bytes, data type {datagram[9] if len(datagram) > 9 else '?'}")
-        (stamp,) = struct.unpack_from("<Q", datagram, 10)
+        try:  # GPS-type stamps are date fields, not a count: frames are cut on decoded time
+            stamp = decode_timestamp(datagram[8], datagram[10:18])
+        except ValueError:
+            (stamp,) = struct.unpack_from("<Q", datagram, 10)
         if self._frame_start is None:
             self._frame_start = stamp
         elif stamp >= self._frame_start + self.frame_ns or stamp < self._frame_start:

@@ -52,7 +52,8 @@ class LidarSettings(ServiceSettings):
     utc_sync: bool = Field(False, description="set the sensor clock to host UTC (GPS-type stamps, verified)")
     heartbeat_s: float = Field(0.8, gt=0, description="heartbeat period")
     loss_timeout_s: float = Field(3.0, gt=0, description="no ack or data for this long = sensor lost")
-    frame_period_ms: float = Field(100.0, gt=0, description="frame length on host time")
+    frame_period_ms: float = Field(100.0, gt=0, lt=4000, description="frame length on host time (a point's "
+                                   "offset in its frame is uint32 ns: under 4 s)")
     clock_publish_s: float = Field(1.0, gt=0, description="period of the ClockState messages")
     publish_queue: int = Field(8, ge=1, description="frames buffered between assembly and publishing")
 

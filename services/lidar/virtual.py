@@ -329,7 +329,11 @@ class VirtualMid40:
                 self.standby = mode == 3
             self._send_cmd(p.ack(frame, p.ReturnCode(0 if ok else 1)), reply_to)
         elif key == (p.CmdSet.LIDAR, p.LidarCmd.SET_UTC_SYNC):
-            utc = payload.to_ns()  # type: ignore[union-attr]
+            try:
+                utc = payload.to_ns()  # type: ignore[union-attr]
+            except ValueError:  # fields out of range: refused, as the device does
+                self._send_cmd(p.ack(frame, p.ReturnCode(1)), reply_to)
+                return
             with self._lock:
                 self._reset_clock(utc)
                 self.timestamp_type = p.TimestampType.GPS

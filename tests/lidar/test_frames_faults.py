@@ -248,3 +248,14 @@ def test_a_frame_whose_first_packet_came_second_is_stamped_at_its_earliest_point
     f = frames[1]
     assert f.stamp_ns == f.start_ns == base + 50 * MS
     assert int(f.t_offset_ns.max()) < 50 * MS and bool(np.all(np.diff(f.t_offset_ns.astype(np.int64)) >= 0))
+
+
+def test_a_frame_period_whose_offsets_would_wrap_is_refused():
+    """Per-point offsets are uint32 ns: a 5 s frame wrapped them silently."""
+    from services.lidar.frames import FrameAssembler
+    from services.lidar.service import LidarSettings
+
+    with pytest.raises(ValueError, match="under 4 s"):
+        FrameAssembler(period_ns=5_000_000_000)
+    with pytest.raises(ValueError, match="frame_period_ms"):
+        LidarSettings(frame_period_ms=5000)

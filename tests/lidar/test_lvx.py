@@ -162,3 +162,20 @@ def test_memory_source():
     pk = packets(3)
     assert [h for _, h in MemorySource(pk, host0_ns=10).packets()] == [10, 1_000_010, 2_000_010]
     assert list(MemorySource([(pk[0], 5)]).packets()) == [(pk[0], 5)]
+
+
+def test_gps_stamped_packets_are_cut_into_frames_of_their_duration(tmp_path):
+    """Type 3 stamps are date fields: read as a u64 count, packets 1 ms apart looked ~4e12 ns apart
+    and every packet became a frame of its own."""
+    from services.lidar import protocol as p
+    from services.lidar.lvx import LvxDevice, LvxWriter
+
+    pts = p.cartesian_points(np.ones((100, 3), np.int64), np.full(100, 7))
+    t0 = 1_765_000_000_000_000_000
+    counts = {}
+    for ts_type in (p.TimestampType.NO_SYNC, p.TimestampType.GPS):
+        with LvxWriter(tmp_path / f"{int(ts_type)}.lvx", [LvxDevice("0TFDFCE00502151")], frame_duration_ms=50) as w:
+            for i in range(1000):  # one second of packets
+                w.write(p.encode_packet(pts, t0 + i * 1_000_000, timestamp_type=ts_type))
+        counts[int(ts_type)] = w.frames
+    assert counts == {0: 20, 3: 20}

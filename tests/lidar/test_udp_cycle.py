@@ -349,3 +349,64 @@ def test_a_handshake_answered_late_but_within_its_timeout_connects_first_time():
         assert wait_for(lambda: rx.driver.state == "connected", 5.0), rx.driver.counters
         assert rx.driver.counters["handshake_timeouts"] == 0
         assert rx.driver.counters.get("unmatched_ack", 0) == 0
+
+
+def test_a_refused_handshake_is_retried_with_backoff():
+    """A sensor held by another host (Livox Viewer on a laptop) refuses the handshake: the driver
+    answered each refusal with the next handshake at once, thousands a second, a warning each."""
+    vcfg, dcfg = pair(heartbeat_timeout_s=60.0)
+    with VirtualMid40(vcfg) as dev:
+        dev.host = ("10.1.2.3", 50001, 50002)  # connected to someone else
+        dev._last_heartbeat = time.monotonic() + 60
+        dcfg.device_ip, dcfg.device_cmd_port, dcfg.backoff_initial_s = "127.0.0.1", dev.cmd_port, 0.5
+        drv = LivoxDriver(dcfg).start()
+        time.sleep(2.0)
+        drv.stop()
+    # 0.5 s doubling: tries at 0, 0.5, 1.5 s
+    assert 2 <= dev.counters["handshake_refused"] <= 4, dev.counters["handshake_refused"]
+    assert drv.counters["handshake_refused"] == dev.counters["handshake_refused"]
+
+
+def test_no_route_to_the_sensor_is_waited_out(monkeypatch):
+    """device_ip set and the interface not up yet at boot: connect() for the host address raised
+    ENETUNREACH in the control thread, which died; the driver never connected."""
+    import errno
+
+    real, calls = LivoxDriver._host_ip, []
+
+    def no_route_at_first(self):
+        calls.append(1)
+        if len(calls) <= 2:
+            raise OSError(errno.ENETUNREACH, "Network is unreachable")
+        return real(self)
+
+    monkeypatch.setattr(LivoxDriver, "_host_ip", no_route_at_first)
+    vcfg, dcfg = pair()
+    with VirtualMid40(vcfg) as dev:
+        dcfg.device_ip, dcfg.device_cmd_port, dcfg.backoff_initial_s = "127.0.0.1", dev.cmd_port, 0.1
+        drv = LivoxDriver(dcfg).start()
+        try:
+            assert wait_for(lambda: drv.state == "connected", 5.0), (drv.state, drv.counters)
+            assert drv.counters["no_route"] == 2 and "Network is unreachable" in drv.last_errors["no_route"]
+        finally:
+            drv.stop()
+
+
+def test_the_virtual_mid40_refuses_an_impossible_utc_time_and_keeps_answering():
+    """A SET_UTC_SYNC with month 13 killed the virtual sensor's command thread (no heartbeat answered
+    after it); a device answers ret_code 1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as disc:
+        disc.bind(("127.0.0.1", 0))
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(2.0)
+        port = s.getsockname()[1]
+        with VirtualMid40(VirtualConfig(discovery_addr=disc.getsockname())) as dev:
+            addr = ("127.0.0.1", dev.cmd_port)
+            s.sendto(p.command(1, p.CmdSet.GENERAL, p.GeneralCmd.HANDSHAKE, p.HandshakeRequest("127.0.0.1", port, port)),
+                     addr)
+            assert p.parse(s.recv(2048))[1].ret_code == 0
+            s.sendto(p.command(2, p.CmdSet.LIDAR, p.LidarCmd.SET_UTC_SYNC, p.UtcSyncRequest(26, 13, 1, 0, 0)), addr)
+            assert p.parse(s.recv(2048))[1].ret_code == 1
+            s.sendto(p.command(3, p.CmdSet.GENERAL, p.GeneralCmd.HEARTBEAT), addr)
+            frame, ack = p.parse(s.recv(2048))
+            assert (frame.cmd_id, ack.ret_code) == (p.GeneralCmd.HEARTBEAT, 0)
