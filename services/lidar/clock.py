@@ -130,6 +130,9 @@ class MinDelayClock:
         self.verify_tolerance_ns = verify_tolerance_ns
         self._n_buckets = max(2, round(window_s / bucket_s))
         self.resets = 0
+        # set by convert(): its stamp came from the line a reset may be about to replace (the first
+        # packets after a reboot or a device clock step, until jump_count of them confirm it)
+        self.suspect = False
         self.samples = 0
         self.mode = TimestampType.NO_SYNC
         self._absolute = False
@@ -168,6 +171,7 @@ class MinDelayClock:
     def convert(self, device_ns: int, host_ns: int, timestamp_type: int = TimestampType.NO_SYNC) -> int:
         """Learn from one (device stamp, host receive time) pair; return its host-clock stamp."""
         # hot path (1,000 calls/s per sensor): integers and attributes only, no allocation
+        self.suspect = False
         if timestamp_type != self.mode:
             if self._ref_d is not None:
                 self.reset()
@@ -185,6 +189,7 @@ class MinDelayClock:
             # converted by the line as it is but not learnt from.
             self._backsteps += 1
             if self._backsteps < self.jump_count:
+                self.suspect = True  # the start of a reset, or a late packet: the next ones tell
                 return self._stamp(device_ns, self._a + self._b * (device_ns - ref_d))
             self.reset()
             ref_d = None
@@ -214,6 +219,7 @@ class MinDelayClock:
                     self._late_since = host_ns
                 confirmed = host_ns - self._late_since > self.stale_ns
             if not confirmed:
+                self.suspect = resid < 0  # a device clock step forward, until jump_count confirm it
                 return self._stamp(device_ns, line)
             self.reset()
             self._start(device_ns, y_int)

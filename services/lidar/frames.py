@@ -240,6 +240,13 @@ class FrameAssembler:
             out.extend(self._close())
         return out
 
+    def new_cadence(self) -> None:
+        """The device clock was reset (its converter confirmed a reboot or a step): the next packet
+        starts a new device cadence, and the stamps between the two are not packets lost."""
+        if self._last_device is not None:
+            self.stats.clock_jumps += 1
+        self._last_device = None
+
     def _take_back(self, d: int, dur: int) -> None:
         """A late packet: if it was counted lost, it was not."""
         half = dur // 2

@@ -14,6 +14,7 @@ from .frames import Frame, FrameAssembler
 from .protocol import MID40_POINT_INTERVAL_NS, POINTS_PER_PACKET, CountingDecoder, StatusCode
 
 _MAX_STAMP_NS = 2**63 - 10**12  # room for a frame's point offsets in int64 nanoseconds
+_MAX_HELD = 16  # packets held while the clock is suspect (it confirms a reset within jump_count)
 
 
 class LidarPipeline:
@@ -43,6 +44,9 @@ class LidarPipeline:
         self.status_changes = 0
         self.sources: Counter[str] = Counter()
         self.stamps_out_of_range = 0
+        self._held: list = []  # (packet, stamp) converted while the clock was suspect
+        self._held_resets = 0
+        self.restamped = 0  # packets held across a clock reset and stamped on its new line
 
     def process(self, datagram: bytes, host_ns: int) -> list[Frame]:
         """One datagram from the data port and its receive time; returns completed frames."""
@@ -52,8 +56,32 @@ class LidarPipeline:
         if pkt.status.raw != self.status.raw:
             self.status = pkt.status
             self.status_changes += 1
-        stamp = self.clock.convert(pkt.timestamp_ns, host_ns - self._duration_ns.get(pkt.data_type, 0),
-                                   pkt.timestamp_type)
+        clock = self.clock
+        resets = clock.resets
+        stamp = clock.convert(pkt.timestamp_ns, host_ns - self._duration_ns.get(pkt.data_type, 0),
+                              pkt.timestamp_type)
+        if clock.suspect and len(self._held) < _MAX_HELD:
+            # Stamped by the line a reset may replace: after a reboot the old line puts it seconds in
+            # the past, after a device step forward seconds ahead, and one such frame restarted the
+            # grid (a frame stamped in the past, an interval published twice). Held until the next
+            # packets tell: re-stamped on the new line, or pushed as stamped (a late packet).
+            if not self._held:
+                self._held_resets = resets
+            self._held.append((pkt, stamp))
+            return []
+        if not self._held:
+            return self._push(pkt, stamp)
+        held, self._held = self._held, []
+        if clock.resets != self._held_resets:  # confirmed: a new line, and a new device cadence
+            self.assembler.new_cadence()
+            held = [(hp, clock.to_host(hp.timestamp_ns)) for hp, _ in held]
+            self.restamped += len(held)
+        out: list[Frame] = []
+        for hp, hs in [*held, (pkt, stamp)]:
+            out += self._push(hp, hs)
+        return out
+
+    def _push(self, pkt, stamp: int) -> list[Frame]:
         if not (0 <= stamp < _MAX_STAMP_NS and 0 <= pkt.timestamp_ns < _MAX_STAMP_NS):
             # a device stamp of centuries (or a clock state it threw off): not representable as
             # int64 nanoseconds with its points' offsets, on either clock: decoded, but dropped and counted
@@ -62,7 +90,9 @@ class LidarPipeline:
         return self.assembler.push(pkt, stamp)
 
     def flush(self) -> list[Frame]:
-        return self.assembler.flush()
+        held, self._held = self._held, []
+        out = [f for hp, hs in held for f in self._push(hp, hs)]
+        return out + self.assembler.flush()
 
     def counters(self) -> dict[str, int]:
         """Everything counted so far, flat, for the status queryable."""
@@ -80,6 +110,7 @@ class LidarPipeline:
             "no_returns": s.no_returns,
             "clock_resets": self.clock.resets,
             "stamps_out_of_range": self.stamps_out_of_range,
+            "restamped": self.restamped,
         }
         out.update({f"bad_packet.{k}": v for k, v in self.decoder.errors.items()})
         return out

@@ -53,9 +53,11 @@ def test_host_clock_stepped_back_restarts_the_frame_grid():
     assert c["clock_resets"] == 1  # the estimator saw the step and re-based
     assert asm.stats.restarts == 1
     assert len(before) == 200 and len(after) >= 198  # about one frame per 100 ms on both sides
-    # the first is what was pending at the step (the 2 packets the clock stamped on the old line
-    # before it confirmed the step); then frames on the new grid, 60 s earlier
-    assert after[0].start_ns == HOST0 + 20_000 * MS and len(after[0]) == 200 + 2
+    # the first is what was pending at the step (the last packet's 2 points past the frame end);
+    # then frames on the new grid, 60 s earlier, from the first packet after the step: the 2 that
+    # came before the clock confirmed it are held and stamped on the new line, not the old one
+    assert after[0].start_ns == HOST0 + 20_000 * MS and len(after[0]) == 2
+    assert pipe.restamped == 2
     assert all(HOST0 - 40_000 * MS <= f.start_ns < HOST0 - 20_000 * MS for f in after[1:])
     assert max_pending <= 102  # a frame's packets and a straddler, never the 20,000 that piled up
     # nothing received is lost: every point is in a frame or counted late
@@ -208,10 +210,10 @@ def test_pps_outage_across_a_pulse_is_a_clock_jump_not_a_freeze():
     assert c["packets_lost"] == 3  # the later, unambiguous loss; the outage itself reads as a jump
     assert pipe.assembler.stats.packets_duplicate == 0
     # the clock takes a step back for a reboot only at its third packet (a single packet held up
-    # on the way is not one): the first two are stamped by the old line, land before the frame
-    # and count as late points
-    assert sum(len(f) for f in frames) == (5_000 - 703 - 2) * 100
-    assert pipe.assembler.stats.late_points == 200
+    # on the way is not one): the first two are held until then and stamped on the new line (on
+    # the old one they landed before the frame, 200 late points)
+    assert sum(len(f) for f in frames) == (5_000 - 703) * 100
+    assert pipe.assembler.stats.late_points == 0 and pipe.restamped == 2
 
 
 # ------------------------------------------------------------------ device clock stepped back
@@ -259,3 +261,40 @@ def test_a_frame_period_whose_offsets_would_wrap_is_refused():
         FrameAssembler(period_ns=5_000_000_000)
     with pytest.raises(ValueError, match="frame_period_ms"):
         LidarSettings(frame_period_ms=5000)
+
+
+# ------------------------------------------------------------------ the first packets of a reset
+
+
+def test_no_frame_is_stamped_in_the_past_after_a_device_reboot():
+    """The first packets after a reboot came before the clock confirmed it and were stamped on the
+    old line, uptime seconds in the past: the grid restarted for them and a frame went out stamped
+    19 s before the previous one."""
+    pipe, frames = LidarPipeline(), []
+    for i in range(5_000):
+        frames += pipe.process(datagram(20_000_000_000 + i * MS, i), HOST0 + i * MS + MS)
+    for j in range(3_000):  # rebooted 3 s later: the device clock starts again at 1 s
+        frames += pipe.process(datagram(1_000_000_000 + j * MS, j), HOST0 + (8_000 + j) * MS + MS)
+    frames += pipe.flush()
+    starts = [f.start_ns for f in frames]
+    assert starts == sorted(starts) and len(set(starts)) == len(starts)
+    assert min(f.stamp_ns for f in frames) >= HOST0
+    c = pipe.counters()
+    assert (c["clock_resets"], c["restamped"], c["packets_lost"]) == (1, 2, 0)
+    assert sum(len(f) for f in frames) + c["late_points"] == 8_000 * 100
+
+
+def test_a_device_clock_step_forward_does_not_split_a_frame():
+    """A PTP step of +3 s: the 2 packets before the clock confirmed it were stamped 3 s ahead, a
+    200-point frame went out there, the interval before it was published twice and 3,000 packets
+    were counted lost that were not."""
+    pipe, frames = LidarPipeline(), []
+    for i in range(4_000):
+        d = HOST0 + i * MS + (3_000 * MS if i >= 2_050 else 0)
+        frames += pipe.process(datagram(d, i, timestamp_type=p.TimestampType.PTP), HOST0 + i * MS + MS)
+    frames += pipe.flush()
+    starts = [f.start_ns for f in frames]
+    assert starts == sorted(starts) and len(set(starts)) == len(starts), "one frame interval published twice"
+    c = pipe.counters()
+    assert c["packets_lost"] == 0 and c["restamped"] == 2
+    assert max(f.end_ns for f in frames) <= HOST0 + 4_001 * MS + 100 * MS  # nothing 3 s ahead
