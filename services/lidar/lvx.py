@@ -37,6 +37,9 @@ from .protocol import (
     decode_timestamp,
 )
 
+# steps between consecutive packets of a recording that replay takes as the device clock's reset
+_REPLAY_BACK_NS, _REPLAY_JUMP_NS = 100_000_000, 1_000_000_000
+
 SIGNATURE = b"livox_tech"
 MAGIC = 0xAC0EA767
 VERSION = (1, 1, 0, 0)
@@ -291,7 +294,8 @@ class LvxSource:
     def packets(self) -> Iterator[tuple[bytes, int]]:
         host0 = time.time_ns()
         mono0 = time.monotonic_ns()
-        dev0: int | None = None
+        prev: int | None = None  # the previous packet's (shifted) device stamp
+        rel = 0  # replay time since the first packet: device time, continued across clock resets
         shift = 0
         while not self._stop.is_set():
             first = last = None
@@ -309,9 +313,12 @@ class LvxSource:
                 first = stamp if first is None else first
                 last = stamp
                 stamp += shift
-                if dev0 is None:
-                    dev0 = stamp
-                rel = stamp - dev0
+                if prev is not None:
+                    step = stamp - prev
+                    # a recording across a sensor reboot or clock step: its device clock starts
+                    # over, the replay goes on a packet later (everything after it came at once)
+                    rel += step if -_REPLAY_BACK_NS <= step <= _REPLAY_JUMP_NS else 1_000_000
+                prev = stamp
                 # a packet leaves when its last point is measured: (n - 1) intervals after its stamp
                 dur = (POINTS_PER_PACKET.get(raw[9], 100) - 1) * MID40_POINT_INTERVAL_NS
                 if self.realtime:

@@ -179,3 +179,20 @@ def test_gps_stamped_packets_are_cut_into_frames_of_their_duration(tmp_path):
                 w.write(p.encode_packet(pts, t0 + i * 1_000_000, timestamp_type=ts_type))
         counts[int(ts_type)] = w.frames
     assert counts == {0: 20, 3: 20}
+
+
+def test_a_recording_across_a_sensor_reboot_replays_at_its_pace(tmp_path):
+    """Replay paced by device time since the first packet: after a reboot in the recording its
+    clock starts over, and everything after it came out at once (fast replay: host stamps 19.5 s
+    back)."""
+    from services.lidar import protocol as p
+    from services.lidar.lvx import LvxDevice, LvxSource, LvxWriter
+
+    pts = p.cartesian_points(np.ones((100, 3), np.int64), np.full(100, 7))
+    with LvxWriter(tmp_path / "reboot.lvx", [LvxDevice("0TFDFCE00502151")]) as w:
+        for i in range(500):
+            w.write(p.encode_packet(pts, 20_000_000_000 + i * 1_000_000))
+        for i in range(500):  # rebooted: its clock starts again at 1 s
+            w.write(p.encode_packet(pts, 1_000_000_000 + i * 1_000_000))
+    fast = np.array([h for _, h in LvxSource(tmp_path / "reboot.lvx", realtime=False).packets()])
+    assert np.all(np.diff(fast) == 1_000_000)
