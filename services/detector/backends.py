@@ -44,12 +44,13 @@ class Prediction:
 
 
 def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.ndarray]:
-    """BGR uint8 images -> (B, 3, imgsz, imgsz) float32 RGB in [0, 1], and per image (ratio, pad_w, pad_h).
+    """BGR uint8 images -> (B, 3, imgsz, imgsz) float32 RGB in [0, 1], and per image (x ratio, y ratio,
+    pad_w, pad_h).
 
     One resize per image (OpenCV), then a single vectorised pad/transpose/scale for the batch.
     """
     batch = np.full((len(images), imgsz, imgsz, 3), PAD_VALUE, np.uint8)
-    meta = np.zeros((len(images), 3), np.float32)
+    meta = np.zeros((len(images), 4), np.float64)
     for i, img in enumerate(images):
         if (not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0
                 or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.dtype != np.uint8):
@@ -65,7 +66,7 @@ def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.nda
         nh, nw = max(1, round(h * r)), max(1, round(w * r))
         top, left = (imgsz - nh) // 2, (imgsz - nw) // 2
         batch[i, top:top + nh, left:left + nw] = cv2.resize(img[..., :3], (nw, nh), interpolation=cv2.INTER_LINEAR)
-        meta[i] = (r, left, top)
+        meta[i] = (nw / w, nh / h, left, top)  # each axis by its own resize (as training scales labels)
     x = np.ascontiguousarray(batch[..., ::-1].transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
     return x, meta
 
@@ -74,10 +75,13 @@ def finish(pred: np.ndarray | torch.Tensor, meta: np.ndarray, shapes: list[tuple
            max_det: int) -> list[Prediction]:
     """NMS, then undo the letterbox: boxes back to each image's pixels, clipped to it."""
     out = []
-    for d, (r, pw, ph), (h, w) in zip(postprocess(pred, conf, iou, max_det), meta, shapes):
-        boxes = (d[:, :4] - np.array([pw, ph, pw, ph], np.float32)) / r
-        boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float32))
-        out.append(Prediction(boxes.astype(np.float32), d[:, 4].astype(np.float32), d[:, 5].astype(np.int64)))
+    for d, (rx, ry, pw, ph), (h, w) in zip(postprocess(pred, conf, iou, max_det), meta, shapes):
+        boxes = (d[:, :4] - np.array([pw, ph, pw, ph])) / np.array([rx, ry, rx, ry])
+        boxes = np.clip(boxes, 0, np.array([w, h, w, h], np.float64))
+        # a box wholly in the letterbox padding is clipped to nothing: not a detection
+        keep = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+        out.append(Prediction(boxes[keep].astype(np.float32), d[keep, 4].astype(np.float32),
+                              d[keep, 5].astype(np.int64)))
     return out
 
 
@@ -154,9 +158,16 @@ class OnnxBackend(Backend):
         meta = self.session.get_modelmeta().custom_metadata_map
         if "cabbage_model_config" not in meta:
             raise BackendError(str(path), "no cabbage_model_config metadata: not exported by cabbage export")
-        self.cfg = ModelConfig(**json.loads(meta["cabbage_model_config"]))
+        try:
+            self.cfg = ModelConfig(**json.loads(meta["cabbage_model_config"]))
+            self.imgsz = int(meta.get("cabbage_imgsz", 640))
+        except (ValueError, TypeError) as e:  # JSON, pydantic's ValidationError, int() all ValueErrors
+            raise BackendError(str(path), f"bad cabbage metadata ({str(e).splitlines()[0]})") from e
         self.names = self.cfg.names
-        self.imgsz = int(meta.get("cabbage_imgsz", 640))
+        shape = self.session.get_inputs()[0].shape
+        if len(shape) == 4 and all(isinstance(d, int) for d in shape[2:]) and tuple(shape[2:]) != (self.imgsz,) * 2:
+            raise BackendError(str(path), f"its graph takes {shape[2]}x{shape[3]} input, its metadata says "
+                                          f"{self.imgsz}: export it again")
 
     def _forward(self, x: np.ndarray) -> np.ndarray:
         return self.session.run(None, {"images": x})[0]

@@ -270,9 +270,12 @@ def main(svc: Service, backend: Any = None) -> None:
                                               f"({exc})")
             svc.log.warning("frame %d on %s: the model refused the image (%s); skipped", job.fid, in_key, exc)
             return
-        except RuntimeError as exc:  # torch / ONNX Runtime failing on one frame must not stop the worker
-            svc.stats.fault("frames.failed", f"{in_key}: frame {job.fid}: inference failed ({exc})")
-            svc.log.error("frame %d on %s: inference failed (%s); skipped", job.fid, in_key, exc)
+        except Exception as exc:  # noqa: BLE001 - torch / ONNX Runtime (whose errors are no RuntimeError)
+            # failing on one frame must not stop the worker
+            svc.stats.fault("frames.failed", f"{in_key}: frame {job.fid}: inference failed "
+                                             f"({type(exc).__name__}: {exc})")
+            svc.log.error("frame %d on %s: inference failed (%s: %s); skipped", job.fid, in_key,
+                          type(exc).__name__, exc)
             return
         infer_ms = (time.perf_counter() - t0) * 1e3
         n = len(pred.boxes)

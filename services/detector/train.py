@@ -78,11 +78,20 @@ def load_checkpoint(path: str | Path, expect: ModelConfig | None = None, map_loc
         ck = torch.load(path, map_location=map_location, weights_only=False)
     except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
         raise CheckpointError(path, f"cannot read ({e})") from e
+    except (ImportError, AttributeError) as e:  # it pickles classes of another program (Ultralytics' own .pt)
+        raise CheckpointError(path, f"not a cabbage detector checkpoint: it needs {e}") from e
     if not isinstance(ck, dict) or "model_config" not in ck or "state_dict" not in ck:
         raise CheckpointError(path, "not a cabbage detector checkpoint (no model_config/state_dict)")
+    if not isinstance(ck["model_config"], dict) or not isinstance(ck["state_dict"], dict) or not all(
+            isinstance(v, torch.Tensor) for v in ck["state_dict"].values()):
+        raise CheckpointError(path, "not a cabbage detector checkpoint (model_config and state_dict must be "
+                                    "a mapping and a mapping of tensors)")
+    imgsz = (ck.get("train_config") or {}).get("imgsz") if isinstance(ck.get("train_config"), dict) else None
+    if imgsz is not None and not (type(imgsz) is int and imgsz > 0 and imgsz % 32 == 0):
+        raise CheckpointError(path, f"train_config.imgsz {imgsz!r} is not a positive multiple of 32")
     try:
         cfg = ModelConfig(**ck["model_config"])
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         raise CheckpointError(path, f"bad model_config ({e})") from e
     if expect is not None:
         keys = ("nc", "width", "depth", "spd", "cx", "ema", "spd_kernel", "ema_groups", "reg_max")

@@ -55,7 +55,7 @@ def test_preprocess_letterboxes_and_finish_maps_back_to_original_pixels():
     img[:, :, 2] = 255  # red in BGR
     x, meta = preprocess([img], 64)
     assert x.shape == (1, 3, 64, 64) and x.dtype == np.float32
-    assert meta[0].tolist() == pytest.approx([0.64, 0.0, 16.0])
+    assert meta[0].tolist() == pytest.approx([0.64, 0.64, 0.0, 16.0])
     assert x[0, 0, 32, 32] == pytest.approx(1.0) and x[0, 2, 32, 32] == 0.0  # RGB order
     assert x[0, 0, 0, 0] == pytest.approx(114 / 255)
     # One box at letterbox xywh (32, 32, 12.8, 6.4) = xyxy (25.6, 28.8)-(38.4, 35.2) -> original (40, 20)-(60, 30).
@@ -64,6 +64,29 @@ def test_preprocess_letterboxes_and_finish_maps_back_to_original_pixels():
     p = finish(pred, meta, [(50, 100)], conf=0.25, iou=0.7, max_det=300)[0]
     assert p.boxes[0].tolist() == pytest.approx([40.0, 20.0, 60.0, 30.0], abs=1e-4)
     assert p.classes.tolist() == [0] and p.scores[0] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("h, w, imgsz", [(1240, 1624, 320), (1024, 1224, 640), (501, 1001, 640), (7, 3000, 640)])
+def test_a_box_over_the_whole_resized_image_maps_back_to_the_whole_image(h, w, imgsz):
+    """Where the ratio does not divide the size, the resize rounds each axis on its own: one ratio for
+    both left the short axis up to 0.5 / r px off (1624 x 1240 at 320: a box to the bottom edge
+    ended 1.7 px above it). Training scales labels per axis too."""
+    x, meta = preprocess([np.zeros((h, w, 3), np.uint8)], imgsz)
+    rx, ry, left, top = meta[0]
+    nw, nh = round(w * rx), round(h * ry)
+    pred = torch.zeros(1, 5, 1)
+    pred[0, :, 0] = torch.tensor([left + nw / 2, top + nh / 2, nw, nh, 0.9], dtype=torch.float64)
+    p = finish(pred, meta, [(h, w)], conf=0.25, iou=0.7, max_det=300)[0]
+    assert p.boxes[0].tolist() == pytest.approx([0, 0, w, h], abs=1e-2)
+
+
+def test_a_box_in_the_letterbox_padding_is_not_a_detection():
+    x, meta = preprocess([np.zeros((1240, 1624, 3), np.uint8)], 320)
+    pred = torch.zeros(1, 5, 2)
+    pred[0, :, 0] = torch.tensor([160.0, 10.0, 40.0, 10.0, 0.9])  # in the top padding (rows 0-37)
+    pred[0, :, 1] = torch.tensor([160.0, 160.0, 40.0, 40.0, 0.8])
+    p = finish(pred, meta, [(1240, 1624)], conf=0.25, iou=0.7, max_det=300)[0]
+    assert len(p.boxes) == 1 and p.scores[0] == pytest.approx(0.8)
 
 
 def test_torch_and_onnx_backends_agree(tmp_path):

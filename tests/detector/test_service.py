@@ -223,3 +223,120 @@ def test_the_onnx_detector_never_imports_torch():
                          check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["[]", "4"], out.stdout
+
+
+def _oversized_jpeg() -> bytes:
+    """A real JPEG whose SOF header claims 60000 x 60000 pixels (OpenCV refuses with cv2.error)."""
+    import cv2
+
+    data = bytearray(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
+    i = data.index(b"\xff\xc0")
+    data[i + 5:i + 9] = (60000).to_bytes(2, "big") * 2
+    return bytes(data)
+
+
+@pytest.mark.parametrize("data", [b"", _oversized_jpeg()], ids=["empty", "60000x60000"])
+def test_jpeg_data_that_opencv_raises_on_is_counted_and_the_worker_goes_on(tiny_ckpt, data):
+    """cv2.imdecode raises (not None) on empty data and on a header past its pixel limit: that
+    ended the inference worker, and with it the service."""
+    bus, svc = fake_service(tiny_ckpt, conf=0.0005)
+    try:
+        bus.put(keys.frame("r1", "c0"), synced(1, data=data))
+        assert wait_for(lambda: svc.stats.get("frames.corrupt") == 1, 5)
+        bus.put(keys.frame("r1", "c0"), synced(2))
+        assert wait_for(lambda: svc.stats.get("frames.detected") == 1, 5)
+        assert not svc.failed_workers and not svc.stopping
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
+def test_an_inference_error_of_any_type_is_counted_and_the_worker_goes_on(tiny_ckpt, monkeypatch):
+    """ONNX Runtime's errors (InvalidArgument, Fail, ...) are no RuntimeError: the one that came ended
+    the worker."""
+    from services.detector.backends import TorchBackend
+
+    class Fail(Exception):  # onnxruntime.capi.onnxruntime_pybind11_state.Fail derives from Exception only
+        pass
+
+    real, calls = TorchBackend._forward, []
+
+    def fail_once(self, x):
+        calls.append(1)
+        if len(calls) == 1:
+            raise Fail("[ONNXRuntimeError] : 1 : FAIL : bad allocation")
+        return real(self, x)
+
+    monkeypatch.setattr(TorchBackend, "_forward", fail_once)
+    bus, svc = fake_service(tiny_ckpt, conf=0.0005)
+    try:
+        bus.put(keys.frame("r1", "c0"), synced(1))
+        assert wait_for(lambda: svc.stats.get("frames.failed") == 1, 5)
+        assert "Fail: [ONNXRuntimeError]" in svc.stats.reasons()["frames.failed"]
+        bus.put(keys.frame("r1", "c0"), synced(2))
+        assert wait_for(lambda: svc.stats.get("frames.detected") == 1, 5)
+        assert not svc.failed_workers
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
+def _bad_checkpoints(tmp, good: dict) -> dict:
+    import torch
+
+    out = {}
+    for name, obj in {"state_dict_a_list": {**good, "state_dict": [1, 2]},
+                      "model_config_a_list": {**good, "model_config": [1]},
+                      "imgsz_a_word": {**good, "train_config": {"imgsz": "big"}},
+                      "imgsz_not_32": {**good, "train_config": {"imgsz": 100}}}.items():
+        torch.save(obj, tmp / f"{name}.pt")
+        out[name] = tmp / f"{name}.pt"
+    # a pickle that needs another program's classes, as Ultralytics' own yolov8n.pt does
+    import importlib
+    import sys
+
+    (tmp / "not_cabbage_mod.py").write_text("class Model:\n    pass\n")
+    sys.path.insert(0, str(tmp))
+    try:
+        mod = importlib.import_module("not_cabbage_mod")
+        torch.save({"model": mod.Model()}, tmp / "foreign.pt")
+    finally:
+        sys.path.remove(str(tmp))
+        sys.modules.pop("not_cabbage_mod", None)
+    out["foreign"] = tmp / "foreign.pt"
+    return out
+
+
+def test_weights_that_are_not_ours_are_named_not_a_traceback(tmp_path, tiny_ckpt):
+    import torch
+
+    from services.detector.service import ModelLoadError
+
+    good = torch.load(tiny_ckpt, weights_only=False)
+    for name, path in _bad_checkpoints(tmp_path, good).items():
+        with pytest.raises(ModelLoadError, match=str(path)) as info:
+            load_model(DetectorSettings(backend="torch", weights=str(path)))
+        assert "cabbage detector checkpoint" in str(info.value) or "imgsz" in str(info.value), (name, info.value)
+
+
+def test_onnx_metadata_that_does_not_parse_or_fit_its_graph_is_named(tmp_path):
+    import onnx
+
+    from services.detector.service import ModelLoadError
+
+    shipped = DEFAULT_WEIGHTS["onnx"]
+    if not shipped.exists():
+        pytest.skip(f"{shipped} not shipped")
+    base = onnx.load(str(shipped))
+    size = next(p.value for p in base.metadata_props if p.key == "cabbage_imgsz")
+    for name, kv, reason in (("json", {"cabbage_model_config": "{not json"}, "bad cabbage metadata"),
+                             ("imgsz", {"cabbage_imgsz": "six-forty"}, "bad cabbage metadata"),
+                             ("size", {"cabbage_imgsz": str(int(size) * 2)}, f"its graph takes {size}x{size} input")):
+        m = onnx.ModelProto()
+        m.CopyFrom(base)
+        for p in m.metadata_props:
+            if p.key in kv:
+                p.value = kv[p.key]
+        onnx.save(m, str(tmp_path / f"{name}.onnx"))
+        with pytest.raises(ModelLoadError, match=reason):
+            load_model(DetectorSettings(backend="onnx", weights=str(tmp_path / f"{name}.onnx")))
