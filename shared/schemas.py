@@ -114,7 +114,13 @@ class Image(Message):
         import cv2
 
         if self.encoding == "jpeg":
-            arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+            if not self.data:
+                raise ImageDecodeError(f"frame seq={self.header.seq}: no JPEG data")
+            try:
+                arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+            except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV decodes
+                raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG data does not decode "
+                                       f"({str(exc).strip().splitlines()[-1]})") from None
             if arr is None:
                 raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG data does not decode")
             if arr.shape[:2] != (self.height, self.width):
