@@ -175,6 +175,9 @@ def validate_camera_info(ci: CameraInfo, source: str) -> None:
     if ci.K[2, 2] != 1.0 or ci.K[1, 0] != 0.0 or ci.K[2, 0] != 0.0 or ci.K[2, 1] != 0.0:
         raise CalibrationError(source, f"camera_matrix is not upper-triangular with K[2,2] = 1: {ci.K.tolist()}")
     counts = _DISTORTION_COUNTS.get(ci.distortion_model)
+    if counts is None:
+        raise CalibrationError(source, f"distortion_model {ci.distortion_model!r} is none of ROS's "
+                                       f"({', '.join(_DISTORTION_COUNTS)})")
     # ROS lets plumb_bob carry 4 or 5 numbers, and tools write an empty D for "no distortion"
     if counts is not None and ci.D.size not in (0, *counts) and not (
         ci.distortion_model == "plumb_bob" and ci.D.size in (4, 5)
@@ -236,8 +239,10 @@ def _read_matrix(doc: dict, key: str, shape: tuple[int, int] | None, source: str
     try:
         rows, cols = int(node["rows"]), int(node["cols"])
         data = np.asarray(node["data"], dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise CalibrationError(source, f"{key}: {exc}") from exc
+    if rows < 0 or cols < 0:
+        raise CalibrationError(source, f"{key} is {rows}x{cols}: rows and cols must be >= 0")
     if shape is not None and (rows, cols) != shape:
         raise CalibrationError(source, f"{key} is {rows}x{cols}, expected {shape[0]}x{shape[1]}")
     if data.size != rows * cols:
@@ -263,7 +268,7 @@ def camera_info_from_yaml(text: str, source: str = "<camera_info>") -> CameraInf
             raise CalibrationError(source, f"missing key {key!r}")
     try:
         width, height = int(doc["image_width"]), int(doc["image_height"])
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise CalibrationError(source, f"image size: {exc}") from exc
     K = _read_matrix(doc, "camera_matrix", (3, 3), source)
     R = _read_matrix(doc, "rectification_matrix", (3, 3), source)

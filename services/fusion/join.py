@@ -5,19 +5,21 @@ Detections may come from several detector instances, out of order, before or aft
 ``max_frames`` frames and holds detections whose frame has not arrived for at most ``max_wait_ns``.
 Everything that cannot be joined is counted by reason, never silently lost:
 
-``late``        detections for a frame already evicted (older than every frame held, by less than
-                ``step_ns``: further back is a camera clock that stepped back, whose frames
-                are still to come)
+``late``        detections for a frame already evicted (one of the last ``4 * max_frames`` evicted;
+                ids are compared exactly, so neither a frame stamped far ahead nor a camera clock
+                that stepped back makes the detections of later frames look late)
 ``expired``     detections whose frame did not arrive within ``max_wait_ns``
 ``duplicate``   a second detections message for a frame (a detector replica that took the frame
                 over from a slow one, or a re-publish): the first one is fused, once
 ``overflow``    detections pushed out of a full pending list (``max_pending``)
 ``frames_unused`` frames evicted without any detections joined to them
+
+A frame that comes again after it was evicted (a re-publish) is not held again: :meth:`seen`.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -34,27 +36,29 @@ class _Held(Generic[F]):
 class FrameJoiner(Generic[F, D]):
     """Pairs (frame, detections) by frame id; ``now_ns`` is passed in so tests control time."""
 
-    def __init__(self, max_frames: int = 16, max_wait_ns: int = 500_000_000, max_pending: int = 64,
-                 step_ns: int = 10_000_000_000):
-        if max_frames < 1 or max_pending < 1 or max_wait_ns < 0 or step_ns <= 0:
-            raise ValueError("max_frames and max_pending must be >= 1, max_wait_ns >= 0, step_ns > 0")
+    def __init__(self, max_frames: int = 16, max_wait_ns: int = 500_000_000, max_pending: int = 64):
+        if max_frames < 1 or max_pending < 1 or max_wait_ns < 0:
+            raise ValueError("max_frames and max_pending must be >= 1, max_wait_ns >= 0")
         self.max_frames = max_frames
         self.max_wait_ns = max_wait_ns
         self.max_pending = max_pending
-        # Frame ids are image stamps (ns). An id this far below the evicted ones is not a late
-        # message but a camera clock that went back (a restarted camera or simulator, a stepped clock).
-        self.step_ns = step_ns
         self._frames: OrderedDict[int, _Held[F]] = OrderedDict()  # insertion = arrival order
         self._pending: OrderedDict[tuple[int, str, int], tuple[D, int]] = OrderedDict()
-        self._newest_id: int | None = None
-        self._evicted_below: int | None = None  # every id <= this has been evicted
+        # the ids of the latest frames evicted, exactly (an ordering of ids says nothing: one frame
+        # stamped seconds ahead, or a camera clock stepped back, would make later ones look late)
+        self._gone_order: deque[int] = deque()
+        self._gone: set[int] = set()
         self._n = 0
         self.counts: dict[str, int] = {k: 0 for k in
                                        ("joined", "late", "expired", "duplicate", "overflow", "frames_unused")}
 
     def has_frame(self, frame_id: int) -> bool:
-        """Whether this frame is held (a second copy of it would be a re-publish)."""
+        """Whether this frame is held."""
         return frame_id in self._frames
+
+    def seen(self, frame_id: int) -> bool:
+        """Whether this frame is held or was lately evicted: a second copy of it is a re-publish."""
+        return frame_id in self._frames or frame_id in self._gone
 
     def held_frames(self) -> int:
         return len(self._frames)
@@ -66,17 +70,17 @@ class FrameJoiner(Generic[F, D]):
         """Store a frame; return the pairs it completes with detections that were waiting for it."""
         out: list[tuple[F, D]] = []
         self.expire(now_ns)
-        if frame_id in self._frames:
+        if self.seen(frame_id):
             return out  # the same frame twice (a re-publish): the first copy stands
-        if self._clock_stepped_back(frame_id):
-            self._evicted_below = None  # the old clock's ids say nothing about the new one's
         self._frames[frame_id] = _Held(frame)
-        self._newest_id = frame_id if self._newest_id is None else max(self._newest_id, frame_id)
         while len(self._frames) > self.max_frames:
             old_id, held = self._frames.popitem(last=False)
             if held.joined == 0:
                 self.counts["frames_unused"] += 1
-            self._evicted_below = old_id if self._evicted_below is None else max(self._evicted_below, old_id)
+            self._gone_order.append(old_id)
+            self._gone.add(old_id)
+            if len(self._gone_order) > 4 * self.max_frames:
+                self._gone.discard(self._gone_order.popleft())
         for key in [k for k in self._pending if k[0] == frame_id]:
             dets, _ = self._pending.pop(key)
             pair = self._join(frame_id, dets)
@@ -90,7 +94,7 @@ class FrameJoiner(Generic[F, D]):
         if frame_id in self._frames:
             pair = self._join(frame_id, dets)
             return [] if pair is None else [pair]
-        if self._evicted_below is not None and frame_id <= self._evicted_below and not self._clock_stepped_back(frame_id):
+        if frame_id in self._gone:
             self.counts["late"] += 1
             return []
         self._n += 1
@@ -99,9 +103,6 @@ class FrameJoiner(Generic[F, D]):
             self._pending.popitem(last=False)
             self.counts["overflow"] += 1
         return []
-
-    def _clock_stepped_back(self, frame_id: int) -> bool:
-        return self._evicted_below is not None and frame_id < self._evicted_below - self.step_ns
 
     def expire(self, now_ns: int) -> int:
         """Drop detections that waited longer than ``max_wait_ns``; returns how many."""

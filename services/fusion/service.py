@@ -78,19 +78,39 @@ class FusionSettings(ServiceSettings):
                                 "different frames cannot be mixed)")
     lidar_in_child: str | None = Field(None, description="extrinsic YAML of T_child_lidar when the odometry "
                                        "tracks another frame than the LiDAR (e.g. base_link); default identity")
+    accumulate_max_age_ms: float = Field(1100.0, gt=0, description="clouds older than this (behind the newest) "
+                                         "are not merged, whatever accumulate_frames says")
     max_frames: int = Field(16, ge=1, description="frames held while waiting for their detections")
     max_wait_ms: float = Field(500.0, ge=0, description="how long detections wait for their frame")
+
+
+MAX_MOUNT_OFFSET_M = 5.0  # an extrinsic translation longer than this is in the wrong unit
 
 
 def fuser_from(st: FusionSettings) -> Fuser:
     """Read the calibration files and build the fuser; raises CalibrationError naming the file."""
     camera = read_camera_info(st.camera_info)
+    if st.method == "robust":  # it undistorts box centres: a model it cannot is refused now, not per frame
+        try:
+            camera.plumb_bob()
+        except CalibrationError as exc:
+            raise CalibrationError(str(st.camera_info), f"{exc.reason}: the robust method undistorts with "
+                                                        "plumb_bob (method=paper does not undistort)") from exc
     extrinsic = read_extrinsic(st.extrinsic)
+    if extrinsic.parent_given and (extrinsic.parent_frame, extrinsic.child_frame) == ("lidar", "camera"):
+        # what Extrinsic.inverse() writes: used as it is, every point lands behind the camera
+        raise CalibrationError(str(st.extrinsic), "it says T_lidar_camera (parent_frame lidar, child_frame "
+                                                  "camera); fusion wants T_camera_lidar: invert it")
+    if float(np.linalg.norm(extrinsic.t)) > MAX_MOUNT_OFFSET_M:
+        raise CalibrationError(str(st.extrinsic), f"translation {extrinsic.t.tolist()} is "
+                                                  f"{np.linalg.norm(extrinsic.t):.1f} m long: it is in metres "
+                                                  f"(a camera and LiDAR on one robot are under {MAX_MOUNT_OFFSET_M:g} m apart)")
     cfg = FusionConfig(method=st.method, estimator=st.estimator, box_shrink=st.box_shrink,
                        ray_radius_deg=st.ray_radius_deg, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
                        cone_deg=st.cone_deg, central_votes=st.central_votes, min_votes=st.min_votes,
                        parallax_gap_m=st.parallax_gap_m)
-    return Fuser(camera, extrinsic, cfg, accumulate_frames=st.accumulate_frames)
+    return Fuser(camera, extrinsic, cfg, accumulate_frames=st.accumulate_frames,
+                 max_age_ns=int(st.accumulate_max_age_ms * MS))
 
 
 def _vec(a) -> tuple[float, float, float] | None:
@@ -138,6 +158,13 @@ def main(svc: Service) -> None:
         where = f" ({var}; {made_by} makes it, docs/calib/README.md)" if var else ""
         raise StartError(f"bad calibration: {exc}{where}") from exc
     cam = fuser.camera
+    if st.accumulate_frames * 100 > st.accumulate_max_age_ms:
+        svc.log.warning("accumulate_frames=%d reaches %d ms back at 10 Hz LiDAR frames, past accumulate_max_age_ms "
+                        "%g: at most %d frames are merged", st.accumulate_frames, st.accumulate_frames * 100,
+                        st.accumulate_max_age_ms, int(st.accumulate_max_age_ms // 100) + 1)
+    if st.lidar_in_child and not st.odometry:
+        svc.log.warning("lidar_in_child %s is only read with odometry=true (CABBAGE_ODOMETRY): ignored",
+                        st.lidar_in_child)
     poses = None
     if st.odometry:
         T_cl = None
@@ -180,7 +207,7 @@ def main(svc: Service) -> None:
             t0 = time.perf_counter()
             try:
                 res = fuser.fuse(cloud, dets.boxes)
-            except FusionInputError as exc:
+            except (FusionInputError, CalibrationError) as exc:
                 svc.stats.fault("rejected.frames", f"{k_frame}: frame {frame.header.sync_id}: {exc}")
                 svc.log.warning("frame %s on %s: %s", frame.header.sync_id, k_frame, exc)
                 continue
@@ -208,7 +235,7 @@ def main(svc: Service) -> None:
             return
         svc.stats.observe("frame_in", (arrived - frame.header.stamp_ns) / MS)
         with lock:
-            if joiner.has_frame(fid):  # a re-publish: the first copy stands, and is accumulated once
+            if joiner.seen(fid):  # a re-publish (held, or lately evicted): the first copy stands, accumulated once
                 svc.stats.inc("frames_duplicate")
                 return
         c = frame.cloud

@@ -65,7 +65,7 @@ def test_joiner_bounded_wait_late_duplicate_and_unused_are_counted():
 def test_joiner_after_the_camera_clock_steps_back_detections_before_their_frame_still_join():
     """Ids are image stamps: a restarted camera starts them over far below the evicted ones."""
     s = 1_000_000_000
-    j = FrameJoiner(max_frames=4, max_wait_ns=10 * s, step_ns=10 * s)
+    j = FrameJoiner(max_frames=4, max_wait_ns=10 * s)
     for k in range(10):  # the old clock: frames at 1000-1009 s, each joined
         j.add_frame((1000 + k) * s, f"f{k}", k)
         j.add_detections((1000 + k) * s, "a", f"d{k}", k)
@@ -78,7 +78,33 @@ def test_joiner_after_the_camera_clock_steps_back_detections_before_their_frame_
     # lateness itself is still seen on the new clock: frame 10 s was evicted long ago
     assert j.add_detections(10 * s, "b", "late", 200) == [] and j.counts["late"] == 1
     with pytest.raises(ValueError):
-        FrameJoiner(step_ns=0)
+        FrameJoiner(max_frames=0)
+
+
+def test_joiner_one_frame_stamped_ahead_does_not_make_the_next_ones_late():
+    """Lateness was 'id at or below the highest id ever evicted': one frame stamped 5 s ahead, once
+    evicted, made every detections-before-frame message after it late (16 of 50 frames out)."""
+    s = 1_000_000_000
+    j = FrameJoiner(max_frames=4, max_wait_ns=s)
+    pairs = []
+    j.add_frame(1005 * s, "ahead", 0)  # a frame 5 s ahead, never joined
+    for k in range(50):  # 10 Hz from 1000 s, detections before their frame
+        fid = 1000 * s + k * s // 10
+        pairs += j.add_detections(fid, "a", f"d{k}", k)
+        pairs += j.add_frame(fid, f"f{k}", k)
+    assert len(pairs) == 50 and j.counts["late"] == 0
+
+
+def test_joiner_a_frame_published_again_after_its_eviction_is_not_held_again():
+    """Its copy pushed out a frame still waiting, and its detections joined it a second time."""
+    j = FrameJoiner(max_frames=2, max_wait_ns=100)
+    assert j.add_frame(1, "f1", 0) == [] and j.add_detections(1, "a", "d1", 0) == [("f1", "d1")]
+    j.add_frame(2, "f2", 1)
+    j.add_frame(3, "f3", 2)  # evicts 1
+    assert j.seen(1) and not j.has_frame(1)
+    assert j.add_frame(1, "f1 again", 3) == [] and j.has_frame(2)  # 2 is still held
+    assert j.add_detections(1, "b", "d1 again", 4) == [] and j.counts["late"] == 1
+    assert j.add_detections(2, "a", "d2", 5) == [("f2", "d2")]
 
 
 # --- the service on the fake bus -----------------------------------------------------------------
@@ -200,6 +226,64 @@ def test_service_refuses_bad_calibration_with_the_file_name(tmp_path):
     st = FusionSettings(camera_info=str(tmp_path / "camera.yaml"), extrinsic=str(tmp_path / "extrinsic.yaml"))
     with pytest.raises(StartError, match="extrinsic.yaml.*not orthonormal"):
         main(Service("fusion", st, FakeBus()))
+
+
+@pytest.mark.parametrize("camera_yaml, reason", [
+    # a model the robust method cannot undistort: accepted at start, then every frame raised in the
+    # callback (a handler error) and nothing was ever published
+    ("distortion_model: equidistant\ndistortion_coefficients: {rows: 1, cols: 4, data: [0.1, 0, 0, 0]}",
+     "camera.yaml.*'equidistant' is not plumb_bob.*method=paper"),
+    ("distortion_model: fisheye\ndistortion_coefficients: {rows: 1, cols: 4, data: [0.1, 0, 0, 0]}",
+     "camera.yaml.*'fisheye' is none of ROS's"),
+    ("distortion_model: rational_polynomial\n"
+     "distortion_coefficients: {rows: 1, cols: 8, data: [0, 0, 0, 0, 0, 0.1, 0, 0]}",
+     "camera.yaml.*k4..k6 is not supported"),
+    # numbers that raised OverflowError / ValueError past the reader: a traceback and exit 1
+    ("image_width: .inf", "camera.yaml: image size"),
+    ("distortion_coefficients: {rows: -1, cols: -5, data: [0, 0, 0, 0, 0]}", "camera.yaml.*must be >= 0"),
+])
+def test_service_refuses_a_camera_info_it_cannot_use_at_start(calib, camera_yaml, reason):
+    import yaml
+
+    doc = yaml.safe_load((calib / "camera.yaml").read_text())
+    doc.update(yaml.safe_load(camera_yaml))
+    (calib / "camera.yaml").write_text(yaml.safe_dump(doc))
+    st = FusionSettings(camera_info=str(calib / "camera.yaml"), extrinsic=str(calib / "extrinsic.yaml"))
+    with pytest.raises(StartError, match=reason):
+        main(Service("fusion", st, FakeBus()))
+
+
+def test_service_refuses_an_inverted_or_millimetre_extrinsic(calib):
+    from services.fusion.calib_io import read_extrinsic, write_extrinsic
+
+    ext = read_extrinsic(calib / "extrinsic.yaml")
+    st = FusionSettings(camera_info=str(calib / "camera.yaml"), extrinsic=str(calib / "inv.yaml"))
+    write_extrinsic(calib / "inv.yaml", ext.inverse())  # what our own inverse() writes
+    with pytest.raises(StartError, match="inv.yaml: it says T_lidar_camera.*invert it"):
+        main(Service("fusion", st, FakeBus()))
+    write_extrinsic(calib / "inv.yaml", type(ext)(ext.R, ext.t * 1000))
+    with pytest.raises(StartError, match="inv.yaml: translation .* it is in metres"):
+        main(Service("fusion", st, FakeBus()))
+
+
+def test_service_says_what_it_ignores(calib, caplog):
+    caplog.set_level("WARNING")
+    bus, svc = fake_service(calib, accumulate_frames=20, lidar_in_child="/nonexistent/base_lidar.yaml")
+    try:
+        msgs = " ".join(r.getMessage() for r in caplog.records)
+        assert "accumulate_frames=20 reaches 2000 ms back" in msgs and "at most 12 frames" in msgs
+        assert "lidar_in_child /nonexistent/base_lidar.yaml is only read with odometry=true" in msgs
+    finally:
+        svc.stop()
+        svc._shutdown()
+    from services.fusion.service import fuser_from
+
+    st = FusionSettings(camera_info=str(calib / "camera.yaml"), extrinsic=str(calib / "extrinsic.yaml"),
+                        accumulate_frames=20, accumulate_max_age_ms=2100)
+    acc = fuser_from(st).accumulator
+    for k in range(25):  # a still platform, 10 Hz: 20 frames of the last 2.1 s are merged
+        merged = acc.add(np.full((10, 3), float(k), np.float32), k * 100 * MS)
+    assert len(acc) == 20 and len(merged) == 200
 
 
 def test_service_refuses_a_lidar_in_child_file_of_another_frame(calib):
