@@ -29,6 +29,7 @@ from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
 import yaml
+from pydantic import ValidationError
 
 from services.sim.config import CameraEffects, SimConfig
 from services.sim.errors import SimConfigError
@@ -46,10 +47,17 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
     name = (parts.netloc or parts.path.strip("/")) or "field"
     if name != "field":
         raise SimConfigError("url", f"{url!r}: unknown scene {name!r} (have: field)")
-    q = {k: v[-1] for k, v in parse_qs(parts.query).items()}
+    raw = parse_qs(parts.query, keep_blank_values=True)
+    q = {k: v[-1] for k, v in raw.items()}
     unknown = set(q) - _QUERY
     if unknown:
         raise SimConfigError("url", f"{url!r}: unknown parameters {sorted(unknown)} (have {sorted(_QUERY)})")
+    blank = sorted(k for k, v in q.items() if not v.strip())
+    repeated = sorted(k for k, v in raw.items() if len(v) > 1)
+    if blank or repeated:  # ?fps= fell back to the default, ?fps=5&fps=7 took the last, without a word
+        raise SimConfigError("url", f"{url!r}: " + "; ".join(
+            ([f"no value for {', '.join(blank)}"] if blank else []) + ([f"{', '.join(repeated)} given twice"]
+                                                                        if repeated else [])))
     doc: dict = {}
     path = q.get("config")
     if path:
@@ -66,11 +74,17 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
                                       "rows": ("field", "rows"), "length": ("field", "length_m"),
                                       "speed": ("robot", "speed_mps")}.items():
             if key in q:
-                doc.setdefault(section, {})[field] = float(q[key]) if key != "rows" else int(q[key])
+                if not isinstance(doc.setdefault(section, {}), dict):
+                    raise SimConfigError("config", f"{path}: {section} must be a mapping of its fields, "
+                                                   f"got {doc[section]!r}")
+                doc[section][field] = float(q[key]) if key != "rows" else int(q[key])
         opts = {"fps": float(q.get("fps", 10.0)), "scale": float(q.get("scale", 1.0)),
                 "start_ns": int(q.get("start_ns", 0)), "readout_ms": float(q.get("readout_ms", 15.0))}
         cfg = SimConfig.model_validate(doc)
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+    except ValidationError as exc:  # one line: each field with pydantic's reason
+        why = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise SimConfigError("url", f"{url!r}: {why}") from exc
+    except ValueError as exc:
         raise SimConfigError("url", f"{url!r}: {exc}") from exc
     if not (0 < opts["fps"] <= 200) or not (0.05 <= opts["scale"] <= 2) or not (0 <= opts["readout_ms"] <= 1000):
         raise SimConfigError("url", f"{url!r}: fps must be in (0, 200], scale in [0.05, 2], readout_ms in [0, 1000]")

@@ -20,7 +20,8 @@ from services.sim.errors import SimConfigError
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no field of a scene means anything at inf or nan (weeds=inf reached numpy's Poisson draw)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class CameraIntrinsics(_Model):
@@ -77,11 +78,11 @@ class FieldConfig(_Model):
     # Growth stage of the field, 0 = just transplanted seedling, 1 = harvest-ready head.
     stage: float = Field(0.5, ge=0.0, le=1.0)
     stage_spread: float = Field(0.08, ge=0.0, le=0.5)  # per-plant variation around `stage`
-    position_jitter_m: float = Field(0.025, ge=0.0)
+    position_jitter_m: float = Field(0.025, ge=0.0, le=0.5)
     missing_fraction: float = Field(0.04, ge=0.0, lt=1.0)  # gaps where a transplant failed
-    weeds_per_m2: float = Field(6.0, ge=0.0)
+    weeds_per_m2: float = Field(6.0, ge=0.0, le=200.0)
     seedling_like_weed_fraction: float = Field(0.4, ge=0.0, le=1.0)
-    clods_per_m2: float = Field(25.0, ge=0.0)
+    clods_per_m2: float = Field(25.0, ge=0.0, le=400.0)
     soil_wetness: float = Field(0.4, ge=0.0, le=1.0)  # 0 dry and pale, 1 wet and dark
     soil_texture_mm: float = Field(2.5, gt=0.5, le=20.0)  # albedo map resolution
     height_field_mm: float = Field(5.0, gt=1.0, le=50.0)  # geometry grid resolution
@@ -124,7 +125,7 @@ class CameraEffects(_Model):
 class SimConfig(_Model):
     """The whole simulation: one seed, one field, one rig, one robot, one sun."""
 
-    seed: int = 0
+    seed: int = Field(0, ge=0, lt=2**63)  # numpy's generators take no negative seed
     field: FieldConfig = FieldConfig()
     rig: RigConfig = RigConfig()
     sun: SunConfig = SunConfig()

@@ -73,4 +73,6 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
         for p in t.plants[:5]:
             field = R @ np.array(p.head_lidar) + np.array(o.position)
             head_field = np.array(p.position_field)
-            assert np.linalg.norm(field[:2] - head_field[:2]) < 0.05  # the head sits above its base
+            # the head sits exactly above its base: 1 mm (an 80 ms stale pose is 40 mm off at 0.5 m/s,
+            # which the 5 cm this once allowed let through)
+            assert np.linalg.norm(field[:2] - head_field[:2]) < 1e-3

@@ -11,6 +11,9 @@ from shared.testing import REPO, peer_env
 @pytest.mark.parametrize("url, needle", [
     ("sim://feld", "'sim://feld': unknown scene 'feld' (have: field)"),
     ("sim://field?fps=abc", "'sim://field?fps=abc': could not convert"),
+    # parsed, then numpy refused them while the scene was built: a traceback and exit 1
+    ("sim://field?seed=-1&length=3", "seed"),
+    ("sim://field?weeds=inf&length=3", "weeds_per_m2"),
 ])
 def test_a_bad_scene_url_is_one_line_exit_2(url, needle):
     proc = subprocess.run([sys.executable, "-m", "services.sim"], check=False, cwd=REPO,

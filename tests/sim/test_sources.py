@@ -75,6 +75,26 @@ def test_sim_url_parsing():
             parse_sim_url(bad)
 
 
+@pytest.mark.parametrize("url, reason", [
+    ("sim://field?fps=", "no value for fps"),  # fell back to 10 fps without a word
+    ("sim://field?seed=", "no value for seed"),
+    ("sim://field?fps=5&fps=7", "fps given twice"),
+    ("sim://field?seed=-1", "seed"),
+    ("sim://field?weeds=nan", "weeds_per_m2"),
+])
+def test_a_scene_url_that_would_be_misread_is_named(url, reason):
+    with pytest.raises(SimConfigError, match=reason):
+        parse_sim_url(url)
+
+
+@pytest.mark.parametrize("section", ["field: null", "robot: fast"])
+def test_a_config_section_that_is_not_a_mapping_is_named(tmp_path, section):
+    (tmp_path / "cfg.yaml").write_text(section + "\n")
+    key = "stage=0.7" if section.startswith("field") else "speed=0.3"
+    with pytest.raises(SimConfigError, match="must be a mapping"):  # was a TypeError traceback
+        parse_sim_url(f"sim://field?config={tmp_path / 'cfg.yaml'}&{key}")
+
+
 class _Clock:
     def __init__(self, now):
         self.now = now
