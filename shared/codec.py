@@ -8,6 +8,7 @@ data: the array is a read-only view of the unpacked bytes).
 
 from __future__ import annotations
 
+import math
 from typing import Any, TypeVar
 
 import msgpack
@@ -52,6 +53,15 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+_MAX_NDIM, _MAX_ROWS = 8, 2**31
+
+
+def _short(x: Any, n: int = 80) -> str:
+    """repr of payload content for an error, cut to ``n`` characters (it goes into logs and status)."""
+    r = repr(x)
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
 def _hook(d: dict) -> Any:
     nd = d.get("__nd__")
     if nd is None:
@@ -62,14 +72,18 @@ def _hook(d: dict) -> Any:
     try:
         dtype = np.dtype(dtype_s)
     except TypeError as exc:
-        raise ValueError(f"unknown array dtype {dtype_s!r}") from exc
+        raise ValueError(f"unknown array dtype {_short(dtype_s)}") from exc
     if dtype.kind not in _ALLOWED_KINDS or dtype.byteorder == ">":
-        raise ValueError(f"array dtype {dtype_s!r} is not accepted")
+        raise ValueError(f"array dtype {_short(dtype_s)} is not accepted")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-        raise ValueError(f"bad array shape {shape!r}")
+        raise ValueError(f"bad array shape {_short(shape)}")
+    if len(shape) > _MAX_NDIM or math.prod(max(s, 1) for s in shape) > _MAX_ROWS:
+        # a zero-size array of 2**40 rows is 0 bytes: where a list is expected, validation walked
+        # every row (1.2 KB of error each) until the process was killed
+        raise ValueError(f"array shape {_short(shape)} is beyond any message's")
     if not isinstance(raw, (bytes, bytearray)):
         raise ValueError("array data is not binary")  # noqa: TRY004 (every decode failure is one ValueError)
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)
     if count * dtype.itemsize != len(raw):
         raise ValueError(f"array of {dtype_s} {shape} needs {count * dtype.itemsize} bytes, payload has {len(raw)}")
     return np.frombuffer(raw, dtype=dtype, count=count).reshape(shape)
@@ -93,9 +107,9 @@ def decode(payload: bytes | bytearray | memoryview, key: str = "?", encoding: st
     if encoding is not None and encoding != "":
         mime, _, sid = str(encoding).partition(";")
         if mime != MIME:
-            raise DecodeError(key, f"encoding {encoding!r} is not {MIME}")
+            raise DecodeError(key, f"encoding {_short(encoding)} is not {MIME}")
         if expect is not None and sid and sid != expect.schema_id():
-            raise DecodeError(key, f"schema {sid!r} where {expect.schema_id()!r} is expected")
+            raise DecodeError(key, f"schema {_short(sid)} where {expect.schema_id()!r} is expected")
     try:
         doc = msgpack.unpackb(payload, raw=False, object_hook=_hook, strict_map_key=True)
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
@@ -109,14 +123,14 @@ def decode(payload: bytes | bytearray | memoryview, key: str = "?", encoding: st
         raise DecodeError(key, "payload carries no schema id")
     parts = sid.split(".")
     if len(parts) != 3 or parts[0] != "cabbage" or not parts[2].startswith("v"):
-        raise DecodeError(key, f"malformed schema id {sid!r}")
+        raise DecodeError(key, f"malformed schema id {_short(sid)}")
     cls = REGISTRY.get(parts[1])
     if cls is None:
-        raise DecodeError(key, f"unknown schema {parts[1]!r}")
+        raise DecodeError(key, f"unknown schema {_short(parts[1])}")
     if parts[2] != f"v{cls.VERSION}":
-        raise DecodeError(key, f"schema {parts[1]} version {parts[2]} is not supported (have v{cls.VERSION})")
+        raise DecodeError(key, f"schema {parts[1]} version {parts[2][:20]} is not supported (have v{cls.VERSION})")
     if expect is not None and cls is not expect:
-        raise DecodeError(key, f"schema {sid!r} where {expect.schema_id()!r} is expected")
+        raise DecodeError(key, f"schema {_short(sid)} where {expect.schema_id()!r} is expected")
     try:
         return cls.model_validate(doc)  # type: ignore[return-value]
     except ValidationError as exc:

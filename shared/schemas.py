@@ -28,6 +28,9 @@ MAX_STAMP_NS = 2**63 - 10**12
 """Stamps are int64 nanoseconds with room for a frame's point offsets (year 2262, less 1000 s)."""
 
 StampNs = Annotated[int, Field(ge=0, lt=MAX_STAMP_NS)]
+# The longest list a message may carry (classes, objects, plants): a 1 MB msgpack list of a
+# million small ints took 4 s and 1.1 GB to refuse item by item
+MAX_LIST = 100_000
 """A host-clock stamp: a negative one or one past int64 is refused when a message is decoded, so it
 never reaches numpy arithmetic (an OverflowError in a worker) or a time-ordered buffer."""
 
@@ -225,7 +228,7 @@ class Detections(Message):
     boxes: NDArray  # (N, 4) float32 xyxy
     scores: NDArray  # (N,) float32
     class_ids: NDArray  # (N,) int32
-    class_names: list[str]  # indexed by class id
+    class_names: Annotated[list[str], Field(max_length=MAX_LIST)]  # indexed by class id
     model_id: str
     inference_ms: float = 0.0
     instance: str = ""
@@ -278,7 +281,7 @@ class Objects(Message):
     header: Header  # stamp_ns: the synced frame's stamp; sync_id: its frame id
     detections_stamp_ns: int
     n_detections: int
-    objects: list[Object3D]
+    objects: Annotated[list[Object3D], Field(max_length=MAX_LIST)]
     unlocated: int = 0  # detections without enough points
     cloud_end_ns: int = 0  # host time of the last point of the frame's cloud: end-to-end latency starts here
 
@@ -371,7 +374,7 @@ class SimTruth(Message):
     SCHEMA: ClassVar[str] = "SimTruth"
     VERSION: ClassVar[int] = 2  # v2: PlantTruth.ray_hit_mm_per_px (a v1 receiver refuses it by version)
     header: Header
-    plants: list[PlantTruth]
+    plants: Annotated[list[PlantTruth], Field(max_length=MAX_LIST)]
     info: dict[str, Any] = {}
 
 

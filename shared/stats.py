@@ -9,6 +9,9 @@ from collections import defaultdict
 import numpy as np
 
 
+MAX_REASON = 500  # characters kept of a fault's reason
+
+
 class Stats:
     """Thread-safe named counters and latency windows.
 
@@ -36,6 +39,8 @@ class Stats:
 
     def fault(self, name: str, reason: str, n: int = 1) -> None:
         """Count bad input under ``name`` and keep ``reason`` (naming the input) as its latest."""
+        if len(reason) > MAX_REASON:  # it goes out in every status reply: a sender must not inflate it
+            reason = reason[: MAX_REASON - 3] + "..."
         with self._lock:
             self._counters[name] += n
             self._reasons[name] = reason

@@ -199,3 +199,34 @@ def test_odometry_refuses_a_non_unit_quaternion_and_nan(bad, why):
               "orientation": (0.0, 0.0, 0.0, 1.0)} | bad
     with pytest.raises(ValueError, match=why):
         Odometry(**kw)
+
+
+
+def test_a_zero_size_array_of_huge_shape_is_refused_before_validation_walks_it():
+    """{"__nd__": ["<f4", [2**40, 0], b""]} is 0 bytes: where a list is expected (Detections'
+    class_names) pydantic walked it row by row, 1.2 KB of error each, until the process aborted."""
+    import msgpack
+
+    doc = msgpack.unpackb(encode(detections()), raw=False)
+    doc["class_names"] = {"__nd__": ["<f4", [2**40, 0], b""]}
+    with pytest.raises(DecodeError, match="beyond any message's"):
+        decode(msgpack.packb(doc, use_bin_type=True), "k", None, Detections)
+
+
+def test_a_list_past_its_bound_is_refused_and_a_fault_reason_is_bounded():
+    import msgpack
+
+    from shared.stats import MAX_REASON, Stats
+
+    doc = msgpack.unpackb(encode(detections()), raw=False)
+    doc["class_names"] = ["c"] * 100_001
+    with pytest.raises(DecodeError, match="at most 100000 items"):
+        decode(msgpack.packb(doc, use_bin_type=True), "k", None, Detections)
+    doc = msgpack.unpackb(encode(detections()), raw=False)
+    doc["_schema"] = "x" * 5_000_000  # the reason went out in every status reply, 5 MB
+    with pytest.raises(DecodeError) as info:
+        decode(msgpack.packb(doc, use_bin_type=True), "k", None, Detections)
+    assert len(str(info.value)) < 200
+    s = Stats()
+    s.fault("f", "y" * 1_000_000)
+    assert len(s.reasons()["f"]) == MAX_REASON
