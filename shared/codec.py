@@ -77,13 +77,14 @@ def _hook(d: dict) -> Any:
         raise ValueError(f"array dtype {_short(dtype_s)} is not accepted")
     if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise ValueError(f"bad array shape {_short(shape)}")
-    if len(shape) > _MAX_NDIM or math.prod(max(s, 1) for s in shape) > _MAX_ROWS:
-        # a zero-size array of 2**40 rows is 0 bytes: where a list is expected, validation walked
-        # every row (1.2 KB of error each) until the process was killed
+    count = math.prod(shape)
+    if len(shape) > _MAX_NDIM or (count == 0 and math.prod(max(s, 1) for s in shape) > _MAX_ROWS):
+        # the bytes bound an array's size, except a zero-size one's: 2**40 rows of nothing are 0
+        # bytes, and where a list is expected validation walked every row (1.2 KB of error each)
+        # until the process was killed
         raise ValueError(f"array shape {_short(shape)} is beyond any message's")
     if not isinstance(raw, (bytes, bytearray)):
         raise ValueError("array data is not binary")  # noqa: TRY004 (every decode failure is one ValueError)
-    count = math.prod(shape)
     if count * dtype.itemsize != len(raw):
         raise ValueError(f"array of {dtype_s} {shape} needs {count * dtype.itemsize} bytes, payload has {len(raw)}")
     return np.frombuffer(raw, dtype=dtype, count=count).reshape(shape)
