@@ -28,11 +28,12 @@ MAX_STAMP_NS = 2**63 - 10**12
 """Stamps are int64 nanoseconds with room for a frame's point offsets (year 2262, less 1000 s)."""
 
 StampNs = Annotated[int, Field(ge=0, lt=MAX_STAMP_NS)]
+"""A host-clock stamp: a negative one or one past int64 is refused when a message is decoded, so it
+never reaches numpy arithmetic (an OverflowError in a worker) or a time-ordered buffer."""
+
 # The longest list a message may carry (classes, objects, plants): a 1 MB msgpack list of a
 # million small ints took 4 s and 1.1 GB to refuse item by item
 MAX_LIST = 100_000
-"""A host-clock stamp: a negative one or one past int64 is refused when a message is decoded, so it
-never reaches numpy arithmetic (an OverflowError in a worker) or a time-ordered buffer."""
 
 
 def _check(name: str, arr: np.ndarray, dtype: str, shape: tuple[int | None, ...]) -> None:

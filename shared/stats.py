@@ -8,7 +8,6 @@ from collections import defaultdict
 
 import numpy as np
 
-
 MAX_REASON = 500  # characters kept of a fault's reason
 
 

@@ -432,7 +432,7 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
     import cv2
 
     url = str(url).strip()
-    kind = source_kind(url)
+    kind = check_source_url(url)
     scheme = _scheme(url)
     if kind == "sim":
         from services.sim.camera import open_camera_source  # lazy: pulls in the simulator
@@ -449,7 +449,6 @@ def open_source(url: str, *, fps: float | None = None, loop: bool | None = None)
         target, w, h = _device_params(url, scheme)
         return OpenCVSource(url, target, live=True, width=w, height=h)
     path, q = _local_path(url, scheme)
-    _check_params(url, kind, q)
     want_fps = _num(url, q, "fps", fps)
     want_loop = _flag(q, "loop", bool(loop))
     if kind == "folder":

@@ -181,10 +181,10 @@ class Farm:
                                  f"{exc.key}: {exc.reason}")
                 log.warning("dropped message on %s: %s", exc.key, exc.reason)
                 return
-            except sqlite3.OperationalError as exc:
+            except sqlite3.Error as exc:
                 # another program holds the file (a backup, the sqlite3 shell): the same message is
                 # tried again while the queue takes what arrives meanwhile
-                busy = "locked" in str(exc) or "busy" in str(exc)
+                busy = isinstance(exc, sqlite3.OperationalError) and ("locked" in str(exc) or "busy" in str(exc))
                 if busy and time.monotonic() < deadline and not self._stop.wait(delay):
                     self.stats.inc("db_retries")
                     if delay == 0.1:
@@ -192,10 +192,7 @@ class Farm:
                                     self.store.path, self.busy_retry_s)
                     delay = min(2 * delay, 2.0)
                     continue
-                self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
-                log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
-                return
-            except sqlite3.Error as exc:  # disk full, file removed: count it, keep receiving
+                # disk full, file removed, locked too long: count it, keep receiving
                 self.stats.fault("db_errors", f"{raw.key}: {self.store.path}: {exc}")
                 log.error("could not file the message on %s in %s: %s", raw.key, self.store.path, exc)
                 return

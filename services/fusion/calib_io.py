@@ -179,7 +179,7 @@ def validate_camera_info(ci: CameraInfo, source: str) -> None:
         raise CalibrationError(source, f"distortion_model {ci.distortion_model!r} is none of ROS's "
                                        f"({', '.join(_DISTORTION_COUNTS)})")
     # ROS lets plumb_bob carry 4 or 5 numbers, and tools write an empty D for "no distortion"
-    if counts is not None and ci.D.size not in (0, *counts) and not (
+    if ci.D.size not in (0, *counts) and not (
         ci.distortion_model == "plumb_bob" and ci.D.size in (4, 5)
     ):
         raise CalibrationError(

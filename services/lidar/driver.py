@@ -77,6 +77,8 @@ class LivoxDriver:
         self._connected_at = 0.0
         self._backoff = self.cfg.backoff_initial_s
         self._retry_at = 0.0  # monotonic time of the next handshake try
+        self._handshake_at = 0.0  # ... of the last one sent
+        self._next_heartbeat = 0.0
         self._pending: dict[tuple[int, int, int], float] = {}  # (set, id, seq) -> sent at
         self._told = ""  # where the last handshake asked the sensor to send (for the timeout's message)
         self._others: dict[str, str] = {}  # broadcast codes heard that are not the configured one -> address
@@ -180,8 +182,6 @@ class LivoxDriver:
     def _control_loop(self) -> None:
         if self.cfg.device_ip is not None:
             self.device = (self.cfg.device_ip, self.cfg.device_cmd_port)
-        self._next_heartbeat = 0.0
-        self._handshake_at = 0.0
         while not self._stop.is_set():
             try:
                 self._control_step()

@@ -52,12 +52,12 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
     unknown = set(q) - _QUERY
     if unknown:
         raise SimConfigError("url", f"{url!r}: unknown parameters {sorted(unknown)} (have {sorted(_QUERY)})")
+    # ?fps= fell back to the default, ?fps=5&fps=7 took the last, without a word
     blank = sorted(k for k, v in q.items() if not v.strip())
     repeated = sorted(k for k, v in raw.items() if len(v) > 1)
-    if blank or repeated:  # ?fps= fell back to the default, ?fps=5&fps=7 took the last, without a word
-        raise SimConfigError("url", f"{url!r}: " + "; ".join(
-            ([f"no value for {', '.join(blank)}"] if blank else []) + ([f"{', '.join(repeated)} given twice"]
-                                                                        if repeated else [])))
+    problems = [f"no value for {', '.join(blank)}"] * bool(blank) + [f"{', '.join(repeated)} given twice"] * bool(repeated)
+    if problems:
+        raise SimConfigError("url", f"{url!r}: " + "; ".join(problems))
     doc: dict = {}
     path = q.get("config")
     if path:

@@ -82,11 +82,10 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     router; yields ``(launcher, bus, observer, stop)``. ``stop`` is set by ``signals``; the stack is
     stopped and the handlers restored on the way out. Shared by the demo, `bench stack` and `bench
     soak`."""
+    from shared import blas
     from shared.bus import ZenohBus
     from shared.service import freeze_startup_heap
     from shared.testing import client_settings
-
-    from shared import blas
 
     # the observer casts the truth's rays at 10 Hz, as the simulator does: its BLAS as theirs
     blas.limit_threads(blas.threads_from_env())

@@ -13,7 +13,14 @@ import pytest
 import yaml
 
 from services.calib.errors import CalibInputError, NoUsableViews
-from services.calib.intrinsics import Board, CoverageSelector, calibrate, calibrate_folder, detect_view, list_images
+from services.calib.intrinsics import (
+    Board,
+    CoverageSelector,
+    calibrate,
+    calibrate_folder,
+    detect_view,
+    list_images,
+)
 from services.fusion.calib_io import read_camera_info, write_camera_info
 from tests.calib.boards import K_TRUE, centred_pose, render_board, view_set
 

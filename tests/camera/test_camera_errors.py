@@ -41,12 +41,17 @@ def test_a_device_that_does_not_open_says_whether_its_node_exists():
         open_source("/dev/v4l/by-id/usb-none-video-index0")
 
 
-def test_a_size_the_source_does_not_deliver_is_warned_about(tmp_path, caplog):
-    path = tmp_path / "clip.avi"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
-    for _ in range(3):
-        vw.write(np.zeros((120, 160, 3), np.uint8))
+def _clip(path, w, h, frames):
+    """A black MJPG clip at 10 fps."""
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (w, h))
+    for _ in range(frames):
+        vw.write(np.zeros((h, w, 3), np.uint8))
     vw.release()
+    return path
+
+
+def test_a_size_the_source_does_not_deliver_is_warned_about(tmp_path, caplog):
+    path = _clip(tmp_path / "clip.avi", 160, 120, 3)
     caplog.set_level("INFO", logger="cabbage.camera.sources")
     OpenCVSource("clip", str(path), live=False, width=1624, height=1240).close()
     OpenCVSource("clip", str(path), live=False, width=160).close()
@@ -63,10 +68,7 @@ def test_a_size_the_source_does_not_deliver_is_warned_about(tmp_path, caplog):
 def test_replay_parameters_are_checked(tmp_path, query, needle):
     from services.camera.sources import SourceURLError
 
-    path = tmp_path / "clip.avi"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
-    vw.write(np.zeros((24, 32, 3), np.uint8))
-    vw.release()
+    path = _clip(tmp_path / "clip.avi", 32, 24, 1)
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((24, 32, 3), np.uint8))
     with pytest.raises(SourceURLError, match=needle):
         open_source(f"file:{path}{query}")

@@ -71,7 +71,7 @@ def test_a_box_over_the_whole_resized_image_maps_back_to_the_whole_image(h, w, i
     """Where the ratio does not divide the size, the resize rounds each axis on its own: one ratio for
     both left the short axis up to 0.5 / r px off (1624 x 1240 at 320: a box to the bottom edge
     ended 1.7 px above it). Training scales labels per axis too."""
-    x, meta = preprocess([np.zeros((h, w, 3), np.uint8)], imgsz)
+    _, meta = preprocess([np.zeros((h, w, 3), np.uint8)], imgsz)
     rx, ry, left, top = meta[0]
     nw, nh = round(w * rx), round(h * ry)
     pred = torch.zeros(1, 5, 1)
@@ -81,7 +81,7 @@ def test_a_box_over_the_whole_resized_image_maps_back_to_the_whole_image(h, w, i
 
 
 def test_a_box_in_the_letterbox_padding_is_not_a_detection():
-    x, meta = preprocess([np.zeros((1240, 1624, 3), np.uint8)], 320)
+    _, meta = preprocess([np.zeros((1240, 1624, 3), np.uint8)], 320)
     pred = torch.zeros(1, 5, 2)
     pred[0, :, 0] = torch.tensor([160.0, 10.0, 40.0, 10.0, 0.9])  # in the top padding (rows 0-37)
     pred[0, :, 1] = torch.tensor([160.0, 160.0, 40.0, 40.0, 0.8])

@@ -236,7 +236,7 @@ def test_service_refuses_bad_calibration_with_the_file_name(tmp_path):
     ("distortion_model: fisheye\ndistortion_coefficients: {rows: 1, cols: 4, data: [0.1, 0, 0, 0]}",
      "camera.yaml.*'fisheye' is none of ROS's"),
     ("distortion_model: rational_polynomial\n"
-     "distortion_coefficients: {rows: 1, cols: 8, data: [0, 0, 0, 0, 0, 0.1, 0, 0]}",
+     + "distortion_coefficients: {rows: 1, cols: 8, data: [0, 0, 0, 0, 0, 0.1, 0, 0]}",
      "camera.yaml.*k4..k6 is not supported"),
     # numbers that raised OverflowError / ValueError past the reader: a traceback and exit 1
     ("image_width: .inf", "camera.yaml: image size"),
@@ -268,7 +268,7 @@ def test_service_refuses_an_inverted_or_millimetre_extrinsic(calib):
 
 def test_service_says_what_it_ignores(calib, caplog):
     caplog.set_level("WARNING")
-    bus, svc = fake_service(calib, accumulate_frames=20, lidar_in_child="/nonexistent/base_lidar.yaml")
+    _, svc = fake_service(calib, accumulate_frames=20, lidar_in_child="/nonexistent/base_lidar.yaml")
     try:
         msgs = " ".join(r.getMessage() for r in caplog.records)
         assert "accumulate_frames=20 reaches 2000 ms back" in msgs and "at most 12 frames" in msgs

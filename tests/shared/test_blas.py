@@ -44,7 +44,7 @@ def _env(**env: str) -> dict[str, str]:
 
 def _probe(*argv: str, **env: str) -> dict:
     out = subprocess.run([sys.executable, "-c", _PROBE, *argv], cwd=REPO, env=_env(**env),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -68,7 +68,7 @@ def test_blas_threads_is_a_setting_and_0_leaves_the_librarys_own_count():
 
 def test_the_virtual_mid40_a_command_run_as_a_service_reads_the_same_variable():
     out = subprocess.run([sys.executable, "-m", "shared.cli", "lidar", "virtual", "--duration", "0.1"], cwd=REPO,
-                         env=_env(CABBAGE_BLAS_THREADS="many"), capture_output=True, text=True, timeout=60)
+                         env=_env(CABBAGE_BLAS_THREADS="many"), capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2, out
     assert "CABBAGE_BLAS_THREADS='many': want a whole number of threads" in out.stderr, out.stderr
 
@@ -108,9 +108,9 @@ def test_the_observer_of_demo_and_benches_caps_its_blas_too(monkeypatch):
     from services.stack import demo
 
     monkeypatch.setenv("CABBAGE_BLAS_THREADS", "many")
-    with pytest.raises(blas.BlasThreadsError, match="CABBAGE_BLAS_THREADS='many'"):
-        with demo.observed_stack(argparse.Namespace()):
-            raise AssertionError("a stack started")
+    with pytest.raises(blas.BlasThreadsError, match="CABBAGE_BLAS_THREADS='many'"), \
+            demo.observed_stack(argparse.Namespace()):
+        raise AssertionError("a stack started")
     monkeypatch.setenv("CABBAGE_BLAS_THREADS", "1")
 
     class Reached(Exception):
@@ -122,9 +122,9 @@ def test_the_observer_of_demo_and_benches_caps_its_blas_too(monkeypatch):
 
     monkeypatch.setattr(demo, "local_graph", graph)
     # three threads on the way in (put back after): a cap that did nothing shows
-    with threadpool_limits(limits=3, user_api="blas"), pytest.raises(Reached):
-        with demo.observed_stack(argparse.Namespace(profile=[])):
-            raise AssertionError("a stack started")
+    with threadpool_limits(limits=3, user_api="blas"), pytest.raises(Reached), \
+            demo.observed_stack(argparse.Namespace(profile=[])):
+        raise AssertionError("a stack started")
 
 
 def test_an_openmp_build_is_named_with_what_to_set(monkeypatch, caplog):

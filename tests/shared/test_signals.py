@@ -283,11 +283,11 @@ def test_a_callback_still_running_at_the_exit_keeps_its_pipe():
 def test_stacks_on_sigusr1_need_a_stderr_to_write_to():
     without = ("import sys; from shared.signals import dump_stacks_on_sigusr1; sys.stderr = None; "
                "print(dump_stacks_on_sigusr1())")
-    out = subprocess.run([sys.executable, "-c", without], cwd=REPO, capture_output=True, text=True, timeout=30)
+    out = subprocess.run([sys.executable, "-c", without], cwd=REPO, capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 0 and out.stdout.strip() == "False", out
     with_ = ("import os, signal, time; from shared.signals import dump_stacks_on_sigusr1; "
              "print(dump_stacks_on_sigusr1(), flush=True); os.kill(os.getpid(), signal.SIGUSR1); "
              "time.sleep(0.2); print('alive')")
-    out = subprocess.run([sys.executable, "-c", with_], cwd=REPO, capture_output=True, text=True, timeout=30)
+    out = subprocess.run([sys.executable, "-c", with_], cwd=REPO, capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 0 and out.stdout.split() == ["True", "alive"], out
     assert "most recent call first" in out.stderr, out.stderr

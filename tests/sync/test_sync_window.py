@@ -317,6 +317,6 @@ def test_an_image_published_twice_is_answered_once():
     w.add_cloud(make_cloud(0))
     assert w.add_image(T0 + 150 * MS) == []  # waits for the next frame
     assert w.add_image(T0 + 150 * MS) == []  # the same image while pending
-    (m,) = w.add_cloud(make_cloud(1))
+    assert len(w.add_cloud(make_cloud(1))) == 1
     assert w.add_image(T0 + 150 * MS) == []  # ... and after it was answered
     assert w.counters["images_duplicate"] == 2 and w.counters["images"] == 1 and w.counters["matched"] == 1
