@@ -18,26 +18,41 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
+NMS_BLOCK = 64  # boxes settled together; bounds the work of a long suppression chain
+
+
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_thres: float) -> np.ndarray:
     """Greedy NMS, exact, without a Python loop over boxes.
 
     Boxes are sorted by score; box i survives iff no surviving higher-scored box overlaps it by
-    more than ``iou_thres``. That fixed point is found by repeated matrix-vector steps on the
-    upper-triangular overlap matrix; each step settles at least one more box, and in practice a
-    handful of steps settle all (suppression chains are short). Returns kept indices, best first.
+    more than ``iou_thres``. The sorted boxes are settled in blocks of ``NMS_BLOCK``: a block's
+    boxes that a box kept in an earlier block overlaps go first (one IoU matrix against the kept
+    ones), then the rest of the block is found as a fixed point of matrix-vector steps on its own
+    upper-triangular overlap matrix. Each step settles at least one more box, so a chain of
+    suppressions costs at most a block's length of steps on a block-sized matrix: O(N^2) in all
+    instead of O(N^3) for one fixed point over every box (3,000 boxes in one chain: seconds).
+    Returns kept indices, best first.
     """
     if len(boxes) == 0:
         return np.zeros(0, np.int64)
     order = np.argsort(-scores, kind="stable")
     b = boxes[order]
-    over = np.triu(box_iou(b, b) > iou_thres, k=1)  # over[j, i]: j beats i
-    keep = np.ones(len(b), bool)
-    while True:
-        # A box is suppressed iff some kept, higher-scored box overlaps it.
-        new = ~(over & keep[:, None]).any(0)
-        if np.array_equal(new, keep):
-            break
-        keep = new
+    keep = np.zeros(len(b), bool)
+    for start in range(0, len(b), NMS_BLOCK):  # a loop over blocks (one for a usual frame)
+        blk = b[start:start + NMS_BLOCK]
+        alive = np.ones(len(blk), bool)
+        kept = np.flatnonzero(keep[:start])
+        if kept.size:
+            alive = ~(box_iou(b[kept], blk) > iou_thres).any(0)
+        over = np.triu(box_iou(blk, blk) > iou_thres, k=1) & alive[:, None]  # over[j, i]: j beats i
+        k = alive
+        while True:
+            # A box is suppressed iff some kept, higher-scored box overlaps it.
+            new = alive & ~(over & k[:, None]).any(0)
+            if np.array_equal(new, k):
+                break
+            k = new
+        keep[start:start + len(blk)] = k
     return order[keep]
 
 

@@ -30,6 +30,58 @@ def test_nms_equals_greedy_reference(seed):
     assert nms(boxes, scores, 0.5).tolist() == _greedy_reference(boxes, scores, 0.5)
 
 
+def _chain(n):
+    """n boxes 1 px apart, best first: each overlaps the next by IoU 9/11, so greedy keeps every other."""
+    x = np.arange(n, dtype=np.float32)
+    boxes = np.stack((x, np.zeros(n, np.float32), x + 10, np.full(n, 10, np.float32)), 1)
+    return boxes, np.linspace(1, 0.01, n).astype(np.float32)
+
+
+def test_nms_long_suppression_chain_across_blocks():
+    boxes, scores = _chain(300)  # longer than several blocks: each block starts mid-chain
+    keep = nms(boxes, scores, 0.7)
+    assert keep.tolist() == _greedy_reference(boxes, scores, 0.7) == list(range(0, 300, 2))
+
+
+@pytest.mark.parametrize("block", [1, 3, 7, 1000])
+def test_nms_is_the_same_whatever_the_block_size(block, monkeypatch):
+    import services.detector.nms as nms_mod
+    g = np.random.default_rng(block)
+    xy = g.random((150, 2), np.float32) * 60
+    wh = g.random((150, 2), np.float32) * 30 + 2
+    boxes = np.concatenate((xy, xy + wh), 1)
+    scores = g.random(150, np.float32)
+    monkeypatch.setattr(nms_mod, "NMS_BLOCK", block)
+    assert nms(boxes, scores, 0.5).tolist() == _greedy_reference(boxes, scores, 0.5)
+    chain_boxes, chain_scores = _chain(40)
+    assert nms(chain_boxes, chain_scores, 0.7).tolist() == list(range(0, 40, 2))
+
+
+@pytest.mark.bench
+def test_bench_nms_blocks_against_one_fixed_point(monkeypatch):
+    """A 3,000-box suppression chain (max_candidates): the blocks' cost against one fixed point over
+    every box, medians of 3 runs each, side by side. Run: pytest -m bench -k nms_blocks -s"""
+    import time
+
+    import services.detector.nms as nms_mod
+    boxes, scores = _chain(3000)
+
+    def median_ms(block):
+        monkeypatch.setattr(nms_mod, "NMS_BLOCK", block)
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            keep = nms(boxes, scores, 0.7)
+            times.append(time.perf_counter() - t)
+        assert len(keep) == 1500
+        return 1000 * float(np.median(times))
+
+    blocked, single = median_ms(64), median_ms(len(boxes))
+    print(f"\nNMS of a 3,000-box chain: blocks of 64 {blocked:.0f} ms, one fixed point {single:.0f} ms, "
+          f"x{single / blocked:.1f}")
+    assert blocked < single
+
+
 def test_nms_chain_case_by_hand():
     # A suppresses B, B would suppress C, but B is gone so C survives (exact greedy, not Fast-NMS).
     boxes = np.array([[0.0, 0, 10, 10], [3.0, 0, 13, 10], [6.0, 0, 16, 10]], np.float32)
