@@ -120,14 +120,42 @@ def test_truth_is_consistent_across_frames_and_frames(small_sim):
 def test_truth_top_is_hit_by_a_lidar_ray_aimed_at_it(small_sim):
     sim = small_sim
     truth = sim.truth(0.5)
-    near = [p for p in truth if 0.8 < np.linalg.norm(p["top_lidar"]) < 2.5]
-    assert near
-    for p in near[:10]:
+    near = [(i, p) for i, p in enumerate(truth) if 0.8 < np.linalg.norm(p["top_lidar"]) < 2.5]
+    assert len(near) >= 4
+    on_top = 0
+    for i, p in near[:10]:
         top = np.array(p["top_lidar"])
-        d = (top / np.linalg.norm(top))[None]
-        h = sim.cast_lidar(d, 0.5)
-        # The ray meets the surface at or before the plant's top (a neighbour's leaf may be in front).
+        h = sim.cast_lidar((top / np.linalg.norm(top))[None], 0.5)
+        # The ray meets the surface at or before the plant's top (a neighbour's leaf may be in front)...
         assert h.t[0] <= np.linalg.norm(top) + 1e-6
+        # ...and where nothing is in front, it meets this plant at the top itself.
+        owner = int(h.owner[0])
+        if owner >= 0 and sim.scene.owner_plant[owner] == i and abs(h.t[0] - np.linalg.norm(top)) < 1e-6:
+            on_top += 1
+    assert on_top >= len(near[:10]) // 2
+
+
+def test_truth_top_is_the_highest_point_of_the_plant(small_sim):
+    """Rays straight down on a 2 mm grid over each plant: the highest hit on the plant is its top."""
+    from services.sim.sim import cast_world
+
+    sc = small_sim.scene
+    checked = 0
+    for i, p in enumerate(sc.plants[:8]):
+        r = p.radius_m * 1.3
+        g = np.arange(-r, r, 0.002)
+        gx, gy = np.meshgrid(g + p.top[0], g + p.top[1])
+        origins = np.stack((gx.ravel(), gy.ravel(), np.full(gx.size, p.top[2] + 0.5)), 1)
+        dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)
+        h = cast_world(sc, origins, dirs)
+        mine = (h.owner >= 0) & (sc.owner_plant[np.maximum(h.owner, 0)] == i)
+        if not mine.any():
+            continue
+        z = origins[mine, 2] - h.t[mine]
+        assert z.max() <= p.top[2] + 1e-6, f"plant {i}: a point {1000 * (z.max() - p.top[2]):.1f} mm above its top"
+        if z.max() > p.top[2] - 0.002:  # the top itself is not under a neighbour's leaf
+            checked += 1
+    assert checked >= 5
 
 
 def test_the_box_contains_the_projected_head_when_the_plant_is_in_full_view(small_sim):
