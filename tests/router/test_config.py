@@ -154,6 +154,64 @@ def test_make_certs_refuses_to_replace_a_ca_whose_key_is_not_there(certs, tmp_pa
     assert (out / "ca.pem").read_bytes() == (certs / "ca.pem").read_bytes() and (out / "router.pem").exists()
 
 
+def _make_certs_run(out, *hosts, **env):
+    import subprocess
+
+    return subprocess.run(["bash", str(DEPLOY / "make-certs.sh"), str(out), *hosts], capture_output=True, text=True,
+                          env={"PATH": "/usr/bin:/bin", **env}, check=False)
+
+
+def _end(pem):
+    import subprocess
+    from datetime import datetime
+
+    line = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-enddate"], capture_output=True,
+                          text=True, check=True).stdout.strip().split("=", 1)[1]
+    return datetime.strptime(line, "%b %d %H:%M:%S %Y %Z")
+
+
+def test_make_certs_names_a_bad_host_and_leaves_nothing_behind(tmp_path):
+    run = _make_certs_run(tmp_path / "out", "robot1.local:7448")
+    assert run.returncode == 2 and "'robot1.local:7448' is neither a host name nor an IP address" in run.stderr
+    assert not (tmp_path / "out").exists()
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    run = _make_certs_run(blocked)
+    assert run.returncode == 2 and f"cannot make the folder {blocked}" in run.stderr, run.stderr
+    run = _make_certs_run(tmp_path / "x", DAYS="two")
+    assert run.returncode == 2 and "DAYS=two is not a whole number" in run.stderr
+
+
+def test_make_certs_with_the_wrong_ca_key_replaces_nothing(certs, tmp_path):
+    """The documented way to add a robot is to copy the CA's key back: the wrong key must not
+    cost the folder its working router key and certificate."""
+    out, other = tmp_path / "robot", make_certs(tmp_path / "other")
+    for f in certs.iterdir():
+        (out / f.name).parent.mkdir(exist_ok=True)
+        (out / f.name).write_bytes(f.read_bytes())
+    (out / "ca.key").write_bytes((other / "ca.key").read_bytes())
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    run = _make_certs_run(out, "robot2.local")
+    assert run.returncode == 2 and "ca.key is not the key of" in run.stderr, run.stdout + run.stderr
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before  # no leftovers either
+    (out / "ca.pem").write_text("-----BEGIN CERTIFICATE-----\nnot base64\n-----END CERTIFICATE-----\n")
+    run = _make_certs_run(out)
+    assert run.returncode == 1 and "reading" in run.stderr and "ca.pem failed:" in run.stderr, run.stderr
+    assert len(run.stderr.splitlines()) > 1  # openssl's own words follow
+    assert (out / "router.key").read_bytes() == before["router.key"]
+
+
+def test_make_certs_certificates_never_outlive_their_ca(tmp_path):
+    new = make_certs(tmp_path / "new")
+    assert (_end(new / "ca.pem") - _end(new / "router.pem")).days > 2500  # a 10-year CA, 825-day leaves
+    short = make_certs(tmp_path / "short", DAYS="30", CA_DAYS="30")
+    run = _make_certs_run(short)  # again under the same CA, asking for 825 days
+    assert run.returncode == 0 and "the CA expires in 29 days" in run.stderr, run.stdout + run.stderr
+    assert _end(short / "router.pem") <= _end(short / "ca.pem")
+    run = _make_certs_run(tmp_path / "bad", DAYS="900", CA_DAYS="800")
+    assert run.returncode == 2 and "outlive their CA" in run.stderr
+
+
 def test_private_keys_are_ignored_by_git():
     import subprocess
 
