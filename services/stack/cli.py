@@ -10,6 +10,38 @@ from services.stack.launcher import REPO
 DEFAULT_COMPOSE = REPO / "docker-compose.yml"
 
 
+def seconds(text: str) -> float:
+    """A duration above 0 s, finite (argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not 0 < value < float("inf"):  # nan fails too
+        raise argparse.ArgumentTypeError(f"{text!r}: give seconds above 0")
+    return value
+
+
+def seconds_or_zero(text: str) -> float:
+    """A duration of 0 s or more, finite (argparse type)."""
+    try:
+        if float(text) == 0:
+            return 0.0
+    except ValueError:
+        pass
+    return seconds(text)
+
+
+def restarts(text: str) -> int:
+    """A count of restarts, or -1 for never give up (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < -1:
+        raise argparse.ArgumentTypeError(f"{value}: give 0 or more restarts, or -1 for never give up")
+    return value
+
+
 def _up_args(p: argparse.ArgumentParser, default_profile: str | None = None) -> None:
     p.add_argument("--compose", type=Path, default=DEFAULT_COMPOSE, help="compose file (default: the repo's)")
     p.add_argument("--profile", action="append", default=[],
@@ -49,9 +81,9 @@ def register_cli(sub) -> None:
                                    "As Compose does, ${VAR} in the file takes its value from the environment, "
                                    "else from the .env file beside it, else the file's default.")
     _up_args(p)
-    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=seconds, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--no-restart", action="store_true", help="do not restart a service that exits")
-    p.add_argument("--max-restarts", type=int, default=5, metavar="N",
+    p.add_argument("--max-restarts", type=restarts, default=5, metavar="N",
                    help="give up on a service after N failed restarts in a row, each within 30 s of its start "
                         "(-1: never; default: %(default)s); cabbage up then exits non-zero")
     p.set_defaults(func=_cmd_up)
@@ -61,8 +93,8 @@ def register_cli(sub) -> None:
                                    "results, then prints each plant's position against the simulator's ground "
                                    "truth, detection counts, rates and latencies.")
     _up_args(d, "sim")
-    d.add_argument("--duration", type=float, default=30.0, help="seconds of stack run time (default 30)")
-    d.add_argument("--warmup", type=float, default=5.0, help="seconds ignored at the start (default 5)")
+    d.add_argument("--duration", type=seconds, default=30.0, help="seconds of stack run time (default 30)")
+    d.add_argument("--warmup", type=seconds_or_zero, default=5.0, help="seconds ignored at the start (default 5)")
     d.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
     d.set_defaults(func=_cmd_demo, demo=True)
 
@@ -70,8 +102,8 @@ def register_cli(sub) -> None:
 def register_bench(bench_sub) -> None:
     b = bench_sub.add_parser("stack", help="end-to-end latency histogram and CPU per service at 10 Hz (simulator)")
     _up_args(b, "sim")
-    b.add_argument("--duration", type=float, default=30.0, help="measured seconds (default 30)")
-    b.add_argument("--warmup", type=float, default=8.0, help="seconds ignored at the start (default 8)")
+    b.add_argument("--duration", type=seconds, default=30.0, help="measured seconds (default 30)")
+    b.add_argument("--warmup", type=seconds_or_zero, default=8.0, help="seconds ignored at the start (default 8)")
     b.add_argument("--quiet", action="store_true", default=True, help=argparse.SUPPRESS)
     b.set_defaults(func=_cmd_bench_stack)
 

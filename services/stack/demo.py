@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -15,7 +14,7 @@ import numpy as np
 from services.stack.graph import GraphError
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
-from services.stack.run import local_graph
+from services.stack.run import STOP_SIGNALS, check_log_dir, local_graph
 from shared.signals import SignalWatch
 from shared.status_cmd import status_lines
 
@@ -77,7 +76,7 @@ def _cpu_seconds(pid: int) -> float:
 
 
 @contextlib.contextmanager
-def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
+def observed_stack(args, signals=STOP_SIGNALS, robot: str = "robot1"):
     """Start the sim stack of ``args`` (profiles, --only, --env, --logs...) and an observer on its
     router; yields ``(launcher, bus, observer, stop)``. ``stop`` is set by ``signals``; the stack is
     stopped and the handlers restored on the way out. Shared by the demo, `bench stack` and `bench
@@ -93,6 +92,8 @@ def observed_stack(args, signals=(signal.SIGINT,), robot: str = "robot1"):
     nodes, _ = local_graph(args, profiles)
     robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)
     port = _router_port(nodes)
+    if not check_log_dir(args.logs):
+        raise GraphError(f"--logs {args.logs}: not a folder that can be written")
     stop = threading.Event()
     launcher = Launcher(nodes, out=_Null() if args.quiet else sys.stdout, restart=True, log_dir=args.logs)
     with SignalWatch.stopping(stop, signals):
@@ -116,7 +117,8 @@ def run_stack_and_observe(args):
     with observed_stack(args) as (launcher, bus, obs, stop):
         if stop.wait(args.warmup):
             return None
-        cpu0 = {name: _cpu_seconds(launcher.pid(name)) for name in launcher.procs}
+        pid0 = {name: launcher.pid(name) for name in launcher.procs}
+        cpu0 = {name: _cpu_seconds(pid) for name, pid in pid0.items()}
         t0 = time.monotonic()
         end = t0 + args.duration
         while not stop.wait(1.0) and time.monotonic() < end:
@@ -126,8 +128,9 @@ def run_stack_and_observe(args):
         # per node, keyed by its pid too so that status rows (which know their pid) find theirs
         cpu = {}
         for name in launcher.procs:
-            frac = (_cpu_seconds(launcher.pid(name)) - cpu0[name]) / measured_s
-            cpu[name] = cpu[launcher.pid(name)] = frac
+            pid = launcher.pid(name)  # a restarted service's CPU clock began again: its share is unknown
+            frac = (_cpu_seconds(pid) - cpu0[name]) / measured_s if pid == pid0[name] else float("nan")
+            cpu[name] = cpu[pid] = frac
         obs.score()
         return obs, collect(bus, obs.robot, 2.0), cpu, launcher
 
@@ -198,9 +201,20 @@ def run_demo(args) -> int:
         return 2
     if res is None:
         return 130
-    obs, statuses, cpu, _ = res
+    obs, statuses, cpu, launcher = res
     _print_report(obs, statuses, cpu, con)
-    return 0 if obs.plants else 1
+    return 0 if obs.plants and _stack_held(con, launcher) else 1
+
+
+def _stack_held(con, launcher: Launcher) -> bool:
+    """Print the services that restarted or ended in failure during the run; False if any failed."""
+    restarted = {n: p.starts - 1 for n, p in launcher.procs.items() if p.starts > 1}
+    if restarted:
+        con.print("restarted during the run: " + ", ".join(f"{n} x{c}" for n, c in sorted(restarted.items())))
+    failures = launcher.failures()
+    for name, why in sorted(failures.items()):
+        con.print(f"[red]{name} {why}[/red]")
+    return not failures
 
 
 # The services' own latencies that say where a frame's time goes (see `stage_latencies`).
@@ -232,7 +246,7 @@ def run_bench_stack(args) -> int:
     res = run_stack_and_observe(args)
     if res is None:
         return 130
-    obs, statuses, cpu, _ = res
+    obs, statuses, cpu, launcher = res
     lat = np.array(obs.latency_ms)
     if not lat.size:
         con.print("no objects received: nothing to measure")
@@ -248,4 +262,4 @@ def run_bench_stack(args) -> int:
     con.print("CPU per service (% of one core): "
               + ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted((k, v) for k, v in cpu.items() if isinstance(k, str))))
     con.print(stage_latencies(statuses))
-    return 0
+    return 0 if _stack_held(con, launcher) else 1

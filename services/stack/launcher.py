@@ -64,6 +64,8 @@ class Proc:
     started_at: float = 0.0  # monotonic time of the latest start
     failed_runs: int = 0  # non-zero exits in a row, each soon after its start
     failure: str | None = None  # why this node ended in failure (see Launcher.failures)
+    restart_at: float | None = None  # monotonic time of a restart that is due
+    backoff_s: float = 0.1  # the delay before the next restart is twice this (0.2 s, 0.4 s, ... 10 s)
 
 
 class Launcher:
@@ -86,41 +88,86 @@ class Launcher:
         self._colour = {n.name: _COLOURS[i % len(_COLOURS)] for i, n in enumerate(nodes)}
         self._tty = hasattr(self.out, "isatty") and self.out.isatty()
         self._watcher: threading.Thread | None = None
+        self._readers: list[threading.Thread] = []
+        self._spawn = threading.Lock()  # a restart and stop() never interleave
+        self._out_broken = False  # the terminal went away (a closed pipe): output goes to the logs only
+        self._said: set[str] = set()  # problems already logged once
+
+    def _once(self, what: str, msg: str, *args) -> None:
+        """Log a problem of the launcher's own output the first time it happens."""
+        if what not in self._said:
+            self._said.add(what)
+            log.warning(msg, *args)
 
     def _emit(self, name: str, line: str) -> None:
+        """One prefixed line to the terminal. Never raises: a service's output must keep being read
+        (or it blocks on a full pipe) whatever becomes of the terminal."""
+        if self._out_broken:
+            return
         prefix = f"{name:<{self._width}} | "
         if self._tty:
             prefix = f"\x1b[{self._colour[name]}m{prefix}\x1b[0m"
+        text = prefix + line.rstrip("\n") + "\n"
         with self._lock:
-            self.out.write(prefix + line.rstrip("\n") + "\n")
-            self.out.flush()
+            try:
+                try:
+                    self.out.write(text)
+                except UnicodeEncodeError:  # a terminal that is not UTF-8 (LANG=C)
+                    enc = getattr(self.out, "encoding", None) or "ascii"
+                    self.out.write(text.encode(enc, "backslashreplace").decode(enc))
+                self.out.flush()
+            except (OSError, ValueError) as exc:  # a closed pipe (`cabbage up | head`), a closed file
+                self._out_broken = True
+                self._once("out", "the terminal output failed (%s): the services' lines go to --logs only from now",
+                           exc)
 
     def _pump(self, name: str, stream: IO[bytes], log_path: Path | None) -> None:
+        """Read one run of a service's output to its end, whatever fails on the way (the log file,
+        the terminal): a reader that stopped would leave the service blocked on a full pipe."""
         # the log file lives as long as this run of the service's output, closed explicitly rather
         # than by the collector
         with contextlib.ExitStack() as files:
-            sink = files.enter_context(open(log_path, "ab")) if log_path is not None else None
+            sink = None
+            if log_path is not None:
+                try:
+                    sink = files.enter_context(open(log_path, "ab"))
+                except OSError as exc:
+                    self._once(f"log-{name}", "cannot write %s (%s): %s's output goes to the terminal only", log_path,
+                               exc.strerror or exc, name)
             for raw in iter(stream.readline, b""):
                 if sink is not None:
-                    sink.write(raw)
-                    sink.flush()
+                    try:
+                        sink.write(raw)
+                        sink.flush()
+                    except OSError as exc:  # a full disk
+                        self._once(f"log-{name}", "writing %s failed (%s): %s's output goes to the terminal only",
+                                   log_path, exc.strerror or exc, name)
+                        sink = None
                 self._emit(name, raw.decode(errors="replace"))
             stream.close()
 
-    def start_node(self, name: str) -> None:
+    def start_node(self, name: str) -> bool:
+        """Start ``name``; False (nothing started) once stop() has begun."""
         p = self.procs[name]
         env = dict(self.base_env)
         env.update(p.node.env)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         env.setdefault("PYTHONUNBUFFERED", "1")
-        p.popen = subprocess.Popen(_wrapped(p.node.command), cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                   stderr=subprocess.STDOUT, start_new_session=True)
-        p.starts += 1
-        p.started_at = time.monotonic()
+        with self._spawn:
+            if self._stop.is_set():
+                return False
+            p.popen = subprocess.Popen(_wrapped(p.node.command), cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, start_new_session=True)
+            p.starts += 1
+            p.started_at = time.monotonic()
+            p.restart_at = None
         log_path = self.log_dir / f"{name}.log" if self.log_dir else None
-        threading.Thread(target=self._pump, args=(name, p.popen.stdout, log_path), daemon=True,
-                         name=f"log-{name}").start()
+        reader = threading.Thread(target=self._pump, args=(name, p.popen.stdout, log_path), daemon=True,
+                                  name=f"log-{name}")
+        reader.start()
+        self._readers = [t for t in self._readers if t.is_alive()] + [reader]
         log.info("started %s (pid %d): %s", name, p.popen.pid, " ".join(p.node.command))
+        return True
 
     def start(self) -> None:
         if self.log_dir:
@@ -131,38 +178,54 @@ class Launcher:
         self._watcher.start()
 
     def _watch(self) -> None:
-        backoff: dict[str, float] = {}
+        # One pass every 0.2 s over every node: exits are seen within a pass of happening and
+        # restarts start when due, so one node's back-off never delays another's restart.
         while not self._stop.wait(0.2):
             for name, p in self.procs.items():
-                if p.popen is None or p.popen.poll() is None:
-                    continue
-                if p.handled == p.starts:
-                    continue
-                p.handled = p.starts
-                rc = p.popen.returncode
-                p.exits.append(rc)
-                self._emit(name, f"exited with code {rc}")
-                if self._stop.is_set():
-                    continue  # stop() judges the exit codes
-                if time.monotonic() - p.started_at >= self.stable_s:
-                    p.failed_runs = 0  # it ran a good while: a fresh fault, not a crash loop
-                    backoff.pop(name, None)
-                p.failed_runs = p.failed_runs + 1 if rc != 0 else 0
-                if not self.restart:
-                    if rc != 0:
-                        p.failure = f"exited with code {rc} (not restarted)"
-                    continue
-                if self.max_restarts is not None and p.failed_runs > self.max_restarts:
-                    p.failure = f"gave up after {self.max_restarts} restarts (last exit code {rc})"
-                    self._emit(name, p.failure)
-                    log.error("%s: %s", name, p.failure)
-                    continue
-                delay = min(backoff.get(name, 0.1) * 2, 10.0)  # 0.2 s, 0.4 s, ... as compose restarts at once
-                backoff[name] = delay
-                self._emit(name, f"restarting in {delay:.1f} s")
-                if self._stop.wait(delay):
-                    return
+                try:
+                    self._watch_one(name, p)
+                except Exception:  # the watcher must outlive anything one node does to it
+                    if f"watch-{name}" not in self._said:
+                        self._said.add(f"watch-{name}")
+                        log.exception("watching %s failed (said once; the watch goes on)", name)
+
+    def _watch_one(self, name: str, p: Proc) -> None:
+        if p.restart_at is not None:
+            if time.monotonic() >= p.restart_at:
                 self.start_node(name)
+            return
+        if p.popen is None or p.popen.poll() is None or p.handled == p.starts:
+            return
+        p.handled = p.starts
+        rc = p.popen.returncode
+        p.exits.append(rc)
+        self._emit(name, f"exited with code {rc}")
+        if self._stop.is_set():
+            return  # stop() judges the exit codes
+        if time.monotonic() - p.started_at >= self.stable_s:
+            p.failed_runs = 0  # it ran a good while: a fresh fault, not a crash loop
+            p.backoff_s = 0.1
+        p.failed_runs = p.failed_runs + 1 if rc != 0 else 0
+        if not self.restart:
+            if rc != 0:
+                p.failure = f"exited with code {rc} (not restarted)"
+            return
+        if self.max_restarts is not None and p.failed_runs > self.max_restarts:
+            p.failure = f"gave up after {self.max_restarts} restarts (last exit code {rc})"
+            self._emit(name, p.failure)
+            log.error("%s: %s", name, p.failure)
+            return
+        p.backoff_s = min(p.backoff_s * 2, 10.0)  # 0.2 s, 0.4 s, ... as compose restarts at once
+        self._emit(name, f"restarting in {p.backoff_s:.1f} s")
+        p.restart_at = time.monotonic() + p.backoff_s
+
+    def finished(self) -> bool:
+        """True once nothing runs and nothing is due to restart (every node ended, or was given up
+        on): waiting longer would wait for nothing."""
+        if self._watcher is None:
+            return False
+        return all(p.restart_at is None and (p.popen is None or (p.popen.poll() is not None and p.handled == p.starts))
+                   for p in self.procs.values())
 
     def alive(self) -> dict[str, bool]:
         return {n: p.popen is not None and p.popen.poll() is None for n, p in self.procs.items()}
@@ -175,7 +238,8 @@ class Launcher:
 
     def stop(self, grace: float = 5.0) -> dict[str, int | None]:
         """Stop every process (reverse start order); returns their exit codes."""
-        self._stop.set()
+        with self._spawn:  # a restart under way finishes first, and none starts after
+            self._stop.set()
         order = [self.procs[n.name] for n in reversed(self.nodes)]
         running = set()
         for p in order:
@@ -208,6 +272,11 @@ class Launcher:
                              else f"exited with code {rc} and was down at stop")
         if self._watcher is not None:
             self._watcher.join(1.0)
+        # the last lines of each service (a stack dump of one that was killed) reach the terminal
+        # and the log before this returns; a grandchild still holding a pipe is not waited for
+        deadline = time.monotonic() + 2.0
+        for t in self._readers:
+            t.join(max(0.0, deadline - time.monotonic()))
         return codes
 
     def failures(self) -> dict[str, str]:

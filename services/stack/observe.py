@@ -12,6 +12,8 @@ import numpy as np
 from shared import keys
 from shared.schemas import Objects, SimTruth
 
+MAX_PENDING = 3000  # object messages waiting for their truth: five minutes at 10 Hz
+
 
 @dataclass
 class PlantScore:
@@ -77,6 +79,7 @@ class Observer:
         self.t0 = time.monotonic()
         self.warmup_s = warmup_s
         self.closed = False  # close(): the measured window is over, later objects are not counted
+        self.closed_at: float | None = None  # monotonic time of close()
         self._lock = threading.Lock()
         self.truth_msgs: dict[int, TruthFrame] = {}
         self.frames = 0
@@ -90,6 +93,7 @@ class Observer:
         self.unmatched = 0
         self.plants: dict[int, PlantScore] = defaultdict(PlantScore)
         self._pending: list[tuple[Objects, int]] = []
+        self.unscored = 0  # object messages dropped unscored, no truth having come for them
         bus.subscribe(keys.all_objects(robot), Objects, self._on_objects, mode="fifo", depth=256, name="objects")
         bus.subscribe(keys.sim_truth(robot), SimTruth, self._on_truth, mode="fifo", depth=256, name="truth")
 
@@ -103,6 +107,7 @@ class Observer:
     def close(self) -> None:
         """End the measured window: objects arriving later (while the caller asks every service
         for its status, or stops the stack) are not counted; those already received still score."""
+        self.closed_at = time.monotonic()
         self.closed = True
 
     def _on_objects(self, msg: Objects) -> None:
@@ -115,6 +120,9 @@ class Observer:
             if msg.cloud_end_ns:
                 self.latency_ms.append((now - msg.cloud_end_ns) / 1e6)
             self._pending.append((msg, now))
+            if len(self._pending) > MAX_PENDING:  # no truth is coming (a stack without the simulator)
+                self.unscored += len(self._pending) - MAX_PENDING
+                del self._pending[:-MAX_PENDING]
 
     def _truth_at(self, stamps: np.ndarray, truths: dict[int, TruthFrame], t_ns: int) -> dict[int, tuple]:
         """Per plant id: (ray hit in the LiDAR frame, stage, mm per px) at ``t_ns``: the truth message
@@ -194,6 +202,9 @@ class Observer:
         self.n_no_range_outside_fov += int(np.count_nonzero(~(off_axis <= FOV_DEG / 2)))  # NaN: nothing hit
 
     def rate_hz(self) -> float:
+        """Frames with objects per second of the measured window (warm-up end to close(), or now):
+        a stack that stalls shows it, as it would not in the spacing of the frames that came."""
+        start = self.t0 + self.warmup_s
+        end = self.closed_at if self.closed_at is not None else time.monotonic()
         with self._lock:
-            t = self.frame_times
-            return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 2 and t[-1] > t[0] else 0.0
+            return self.frames / (end - start) if end > start else 0.0

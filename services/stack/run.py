@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 import time
 
 from services.stack.graph import GraphError, compose_hosts, compose_ports, load_graph, localise
 from services.stack.launcher import Launcher
 from shared.signals import SignalWatch
+
+# What ends `cabbage up` (and the demo and benches) cleanly: Ctrl-C, `kill`/systemd's SIGTERM, and
+# the hang-up of the terminal or ssh session it was started from, which would otherwise kill the
+# launcher outright and leave the services to their parent-death signal alone (no grace, no SIGKILL).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 log = logging.getLogger("cabbage.up")
 
@@ -50,6 +56,18 @@ def local_graph(args, profiles: list[str]):
     return localise(nodes, compose_hosts(args.compose), port_map), port_map
 
 
+def check_log_dir(path) -> bool:
+    """``--logs DIR`` made now, or named with the reason (a file of that name, no permission)."""
+    if path is None:
+        return True
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        log.error("--logs %s: cannot make that folder (%s)", path, exc.strerror or exc)
+        return False
+    return True
+
+
 def run_up(args) -> int:
     """``cabbage up``: 0 when every service ended well, 1 when one ended in failure (the log says
     which and why), 2 when the graph cannot be built."""
@@ -64,14 +82,19 @@ def run_up(args) -> int:
     if port_map:
         log.info("ports moved: %s", ", ".join(f"{a}->{b}" for a, b in sorted(port_map.items())))
     stop = threading.Event()
+    if not check_log_dir(args.logs):
+        return 2
     launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs,
                         max_restarts=None if args.max_restarts < 0 else args.max_restarts)
-    with SignalWatch.stopping(stop, restore=False):  # the process ends after it
+    with SignalWatch.stopping(stop, STOP_SIGNALS, restore=False):  # the process ends after it
         launcher.start()
         t0 = time.monotonic()
         try:
             while not stop.wait(0.2):
                 if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                    break
+                if launcher.finished():
+                    log.error("every service has ended and none is due to restart: nothing left to run")
                     break
         finally:
             launcher.stop()

@@ -13,13 +13,13 @@ import contextlib
 import csv
 import logging
 import os
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from services.stack.cli import seconds, seconds_or_zero
 from services.stack.demo import _cpu_seconds, observed_stack
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
@@ -134,19 +134,21 @@ def run_soak(args) -> int:
     if args.csv is not None:
         try:  # a CSV that cannot be written is said now, not an hour into the run
             args.csv.parent.mkdir(parents=True, exist_ok=True)
-            args.csv.touch()
+            with open(args.csv, "a"):  # a folder of that name fails here too
+                pass
         except OSError as exc:
             con.print(f"--csv {args.csv}: cannot write it ({exc.strerror or exc})")
             return 2
     rows: list[Interval] = []
     writer = None
     with contextlib.ExitStack() as files, \
-            observed_stack(args, (signal.SIGINT, signal.SIGTERM)) as (launcher, bus, obs, stop):
+            observed_stack(args) as (launcher, bus, obs, stop):
         if stop.wait(args.warmup):
             return 130
         _take(obs)
         starts0 = {n: p.starts for n, p in launcher.procs.items()}
-        cpu_prev = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
+        pid_prev = {n: launcher.pid(n) for n in launcher.procs}
+        cpu_prev = {n: _cpu_seconds(pid) for n, pid in pid_prev.items()}
         t0 = t_prev = time.monotonic()
         n_int = max(1, round(args.duration / args.every))
         log.info("soak: %d intervals of %.0f s (%.0f s); Ctrl-C ends it early with the summary so far",
@@ -163,25 +165,27 @@ def run_soak(args) -> int:
                 break
             now = time.monotonic()
             lat, times, errs = _take(obs)
-            cpu_now = {n: _cpu_seconds(launcher.pid(n)) for n in launcher.procs}
+            pid_now = {n: launcher.pid(n) for n in launcher.procs}
+            cpu_now = {n: _cpu_seconds(pid) for n, pid in pid_now.items()}
             mem = {n: memory_mb(launcher.pid(n)) for n in launcher.procs}
             statuses = collect(bus, obs.robot, 2.0)
-            losses = {f"{svc}.{k}": v for _r, svc, _i, st in statuses if st is not None
+            # per instance: the CPU and GPU detectors of one robot both answer as "detector"
+            losses = {f"{svc}/{inst}.{k}": v for _r, svc, inst, st in statuses if st is not None
                       for k, v in loss_counters(st.counters).items()}
             iv = Interval(
                 t_s=now - t0, frames=len(times),
-                rate_hz=(len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0,
+                rate_hz=len(times) / (now - t_prev),  # over the interval: a stall in it shows
                 lat_p50=_pct(lat, 50), lat_p99=_pct(lat, 99), located=int(errs.size),
                 err_p50=_pct(errs, 50), err_p95=_pct(errs, 95),
                 within_10=float(np.mean(errs <= 10.0)) if errs.size else float("nan"),
                 load1=os.getloadavg()[0],
                 rss={n: m[0] for n, m in mem.items()}, anon={n: m[1] for n, m in mem.items()},
                 # a restarted service's CPU clock starts again: its interval share is unknown
-                cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if cpu_now[n] >= cpu_prev[n] else float("nan")
+                cpu={n: (cpu_now[n] - cpu_prev[n]) / (now - t_prev) if pid_now[n] == pid_prev[n] else float("nan")
                      for n in launcher.procs},
                 restarts={n: p.starts - starts0[n] for n, p in launcher.procs.items()},
                 losses=losses)
-            cpu_prev, t_prev = cpu_now, now
+            cpu_prev, pid_prev, t_prev = cpu_now, pid_now, now
             rows.append(iv)
             if args.csv is not None:
                 if writer is None:
@@ -280,9 +284,9 @@ def register(bench_sub, up_args) -> None:
                     "interval, loss counters that grew. Exits 1 when a service restarted, memory grew faster "
                     "than --max-growth (judged on runs of 10 min or more) or the rate fell below --min-rate. Ctrl-C ends it early with the summary.")
     up_args(b, "sim")
-    b.add_argument("--duration", type=float, default=3600.0, help="measured seconds (default 3600)")
-    b.add_argument("--every", type=float, default=60.0, help="seconds per interval (default 60)")
-    b.add_argument("--warmup", type=float, default=10.0, help="seconds ignored at the start (default 10)")
+    b.add_argument("--duration", type=seconds, default=3600.0, help="measured seconds (default 3600)")
+    b.add_argument("--every", type=seconds, default=60.0, help="seconds per interval (default 60)")
+    b.add_argument("--warmup", type=seconds_or_zero, default=10.0, help="seconds ignored at the start (default 10)")
     b.add_argument("--csv", type=Path, help="write one row per interval to this CSV file")
     b.add_argument("--max-growth", type=float, default=20.0, metavar="MIB_PER_H",
                    help="anonymous memory growth per service, MiB per hour, above which the run fails (default 20)")

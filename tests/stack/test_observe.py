@@ -181,3 +181,50 @@ def test_the_demo_report_keeps_every_figure_whole_at_80_columns():
     row = next(ln.split() for ln in text.splitlines() if ln.split()[:1] == ["136"])
     assert row[2:9] == ["120", "-2506", "-1513", "-1217", "+14.4", "-40.0", "+11.1"], text
     assert "…" not in text, text
+
+
+def test_the_rate_is_over_the_window_so_a_stall_shows():
+    """Three frames in a burst, then nothing: the spacing of the frames that came said hundreds of
+    Hz; the window they came in says a few."""
+    bus = FakeBus()
+    obs = Observer(bus, "r1")
+    for i in range(3):
+        bus.put(keys.objects("r1", "cam0"), _objects(i, 40.0))
+    time.sleep(0.5)
+    obs.close()
+    assert 0 < obs.rate_hz() <= 3 / 0.5
+    time.sleep(0.2)
+    assert obs.rate_hz() == pytest.approx(3 / (obs.closed_at - obs.t0))  # the window ended at close()
+
+
+def test_objects_waiting_for_truth_that_never_comes_are_bounded():
+    from services.stack import observe
+
+    bus = FakeBus()
+    obs = Observer(bus, "r1")
+    for i in range(observe.MAX_PENDING + 25):
+        bus.put(keys.objects("r1", "cam0"), _objects(i, 40.0))
+    assert len(obs._pending) == observe.MAX_PENDING and obs.unscored == 25
+    assert obs._pending[-1][0].header.seq == observe.MAX_PENDING + 24  # the newest are kept
+
+
+def test_the_demo_names_restarts_and_failures_and_fails_on_them():
+    import io
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from services.stack.demo import _stack_held
+
+    def launcher(failures, starts):
+        return SimpleNamespace(failures=lambda: failures,
+                               procs={n: SimpleNamespace(starts=s) for n, s in starts.items()})
+
+    con = Console(file=io.StringIO(), width=200)
+    assert _stack_held(con, launcher({}, {"fusion-sim": 1, "sync-sim": 1}))
+    assert con.file.getvalue() == ""
+    assert not _stack_held(con, launcher({"fusion-sim": "gave up after 5 restarts (last exit code 1)"},
+                                         {"fusion-sim": 6, "sync-sim": 2}))
+    text = con.file.getvalue()
+    assert "restarted during the run: fusion-sim x5, sync-sim x1" in text
+    assert "fusion-sim gave up after 5 restarts (last exit code 1)" in text

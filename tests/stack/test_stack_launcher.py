@@ -313,3 +313,188 @@ def test_services_stop_when_the_launcher_is_killed(tmp_path):
         assert wait_for(gone, 5), f"service {svc} outlived its launcher"
     finally:
         up.kill()
+
+
+class _BrokenPipe(io.StringIO):
+    """A terminal that went away (`cabbage up | head` after head exits)."""
+
+    def write(self, s):
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def _chatty(done: Path, lines: int = 20_000) -> str:
+    # 20,000 lines of 100 bytes: 2 MB, thirty times what a pipe holds
+    return (f"import sys\nfor i in range({lines}):\n    print('x' * 99, flush=True)\n"
+            f"open({str(done)!r}, 'w').write('done')\n")
+
+
+def test_a_terminal_that_goes_away_does_not_freeze_the_services(tmp_path):
+    """The reader of a service's output must keep reading whatever becomes of the terminal: a
+    reader that stopped left the service blocked on its next write once the pipe filled."""
+    from services.stack.graph import Node
+
+    done = tmp_path / "done"
+    launcher = Launcher([Node("chatty", _py(_chatty(done)), {})], out=_BrokenPipe(), restart=False,
+                        log_dir=tmp_path / "logs")
+    launcher.start()
+    try:
+        assert wait_for(done.exists, 30), "the service blocked on its output"
+        assert wait_for(lambda: launcher.procs["chatty"].exits == [0], 10)
+    finally:
+        launcher.stop()
+    # the log still has every line
+    assert wait_for(lambda: (tmp_path / "logs" / "chatty.log").read_text().count("\n") == 20_000, 5)
+
+
+def test_a_log_file_that_cannot_be_written_and_a_terminal_that_is_not_utf8(tmp_path, caplog):
+    from services.stack.graph import Node
+
+    done = tmp_path / "done"
+    logs = tmp_path / "logs"
+    (logs / "chatty.log").mkdir(parents=True)  # a folder where the log file should go
+    raw = io.BytesIO()
+    out = io.TextIOWrapper(raw, encoding="ascii", write_through=True)
+    code = ("import sys\nsys.stdout.buffer.write(b'caf\\xc3\\xa9 \\xff\\n')\nsys.stdout.flush()\n"
+            + _chatty(done, 2_000))
+    launcher = Launcher([Node("chatty", _py(code), {})], out=out, restart=False, log_dir=logs)
+    with caplog.at_level("WARNING", logger="cabbage.up"):
+        launcher.start()
+        try:
+            assert wait_for(done.exists, 30), "the service blocked on its output"
+            assert wait_for(lambda: launcher.procs["chatty"].exits == [0], 10)
+        finally:
+            launcher.stop()
+    text = raw.getvalue().decode("ascii")
+    assert "chatty | caf\\xe9 \\ufffd" in text and text.count("x" * 99) == 2_000
+    assert [r.getMessage() for r in caplog.records if "cannot write" in r.getMessage()] == [
+        f"cannot write {logs / 'chatty.log'} (Is a directory): chatty's output goes to the terminal only"]
+
+
+def test_one_services_back_off_does_not_hold_back_anothers_restart(tmp_path):
+    """Back-offs ran inside the watcher's loop: a service waiting 10 s for its restart held up
+    the report and restart of every other one for as long."""
+    import time
+
+    from services.stack.graph import Node
+
+    marks = tmp_path / "marks"
+    once = ("import os, sys, time\n"
+            f"p = {str(marks)!r}\n"
+            "n = len(open(p).read().split()) if os.path.exists(p) else 0\n"
+            "open(p, 'a').write(f'{time.monotonic()} ')\n"
+            "time.sleep(1.0) if n == 0 else time.sleep(60)\n"
+            "sys.exit(1)\n")
+    nodes = [Node("crashloop", _py("import sys; sys.exit(3)"), {}), Node("once", _py(once), {})]
+    launcher = Launcher(nodes, out=io.StringIO(), restart=True, max_restarts=None)
+    launcher.procs["crashloop"].backoff_s = 5.0  # its next wait: 10 s
+    launcher.start()
+    try:
+        assert wait_for(lambda: marks.exists() and len(marks.read_text().split()) == 2, 8), \
+            "the other service's restart waited for the crash loop's back-off"
+        t = [float(x) for x in marks.read_text().split()]
+        assert t[1] - t[0] < 2.5  # 1 s of run, 0.2 s of back-off, a pass of the watcher and a start
+        assert launcher.procs["crashloop"].starts == 1
+    finally:
+        launcher.stop()
+    assert time.monotonic() > 0
+
+
+def test_stop_waits_for_the_last_lines_of_each_service():
+    """What a service prints as it stops (here 3,000 lines; a stack dump of one being killed)
+    reaches the terminal before stop() returns."""
+    from services.stack.graph import Node
+
+    code = ("import signal, sys, time\n"
+            "def bye(*_):\n"
+            "    for i in range(3000):\n"
+            "        print('line', i)\n"
+            "    print('LAST LINE', flush=True)\n"
+            "    sys.exit(0)\n"
+            "signal.signal(signal.SIGTERM, bye)\n"
+            "print('up', flush=True)\n"
+            "time.sleep(60)\n")
+    out = io.StringIO()
+    launcher = Launcher([Node("svc", _py(code), {})], out=out, restart=False)
+    launcher.start()
+    assert wait_for(lambda: "svc | up" in out.getvalue(), 10), out.getvalue()
+    launcher.stop()
+    text = out.getvalue()
+    assert "svc | LAST LINE" in text and text.count("svc | line ") == 3000
+
+
+def _cabbage(*args, timeout=60, **kw):
+    import subprocess
+
+    from shared.testing import REPO
+
+    return subprocess.run([sys.executable, "-m", "shared.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=timeout, check=False, **kw)
+
+
+def test_cabbage_up_ends_when_nothing_is_left_to_run(tmp_path):
+    import time
+
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(textwrap.dedent("""
+        services:
+          broken:
+            command: ["python", "-c", "import sys; sys.exit(7)"]
+    """))
+    t = time.monotonic()
+    out = _cabbage("up", "--compose", str(compose), "--max-restarts", "1", "--duration", "50")
+    text = out.stdout + out.stderr
+    assert out.returncode == 1, text
+    assert time.monotonic() - t < 30, "it waited for --duration with nothing running"
+    assert "nothing left to run" in text and "broken gave up after 1 restarts" in text, text
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["up", "--duration", "-5"], "'-5': give seconds above 0"),
+    (["up", "--duration", "nan"], "'nan': give seconds above 0"),
+    (["up", "--max-restarts", "-7"], "-7: give 0 or more restarts, or -1 for never give up"),
+    (["demo", "--warmup", "-1"], "'-1': give seconds above 0"),
+    (["bench", "soak", "--duration", "inf"], "'inf': give seconds above 0"),
+    (["bench", "stack", "--duration", "ten"], "'ten' is not a number of seconds"),
+])
+def test_bad_durations_and_counts_are_named(argv, needle):
+    out = _cabbage(*argv, timeout=30)
+    assert out.returncode == 2 and needle in out.stderr, out.stdout + out.stderr
+
+
+def test_a_logs_path_that_is_a_file_and_a_csv_that_is_a_folder_are_named(tmp_path):
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text("services:\n  ok:\n    command: ['python', '-c', 'pass']\n")
+    out = _cabbage("up", "--compose", str(compose), "--logs", str(compose), "--duration", "1")
+    assert out.returncode == 2 and f"--logs {compose}: cannot make that folder" in out.stderr, out.stderr
+    out = _cabbage("bench", "soak", "--csv", str(tmp_path), "--duration", "1", "--every", "1")
+    text = " ".join((out.stdout + out.stderr).split())  # rich folds the line at the terminal's width
+    assert out.returncode == 2 and f"--csv {tmp_path}: cannot write it (Is a directory)" in text, text
+
+
+def test_a_hang_up_stops_cabbage_up_and_its_services(tmp_path):
+    """An ssh session that drops sends SIGHUP: it stopped `cabbage up` at once and left its
+    services to the parent-death signal (no grace, no SIGKILL after it); now it is a clean stop."""
+    import subprocess
+    import time
+
+    from shared.testing import REPO
+
+    pidfile = tmp_path / "pid"
+    compose = tmp_path / "docker-compose.yml"
+    child = (f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(120)")
+    compose.write_text(f"services:\n  svc:\n    command: ['python', '-c', {child!r}]\n")
+    up = subprocess.Popen([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose)], cwd=REPO,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for(lambda: pidfile.exists() and pidfile.read_text().strip(), 20), "the service never started"
+        pid = int(pidfile.read_text())
+        up.send_signal(signal.SIGHUP)
+        text, _ = up.communicate(timeout=20)
+    finally:
+        up.kill()
+    assert up.returncode == 0, text  # stopped as asked: the service ended by SIGTERM
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and os.path.exists(f"/proc/{pid}"):
+        time.sleep(0.1)
+    assert not os.path.exists(f"/proc/{pid}")
