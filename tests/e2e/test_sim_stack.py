@@ -49,7 +49,9 @@ def _window(stack, seconds: float) -> Window:
     with obs._lock:
         n_lat, n_t, n_f, n_u = len(obs.latency_ms), len(obs.frame_times), len(obs.fusion_err_mm), obs.unmatched
     errs0 = {pid: len(sc.measured) for pid, sc in obs.plants.items()}
+    t0 = time.monotonic()
     time.sleep(seconds)
+    window_s = time.monotonic() - t0
     obs.score()
     with obs._lock:
         lat = np.array(obs.latency_ms[n_lat:])
@@ -62,7 +64,7 @@ def _window(stack, seconds: float) -> Window:
     slope = np.concatenate(slope) if slope else np.zeros(0)
     sigma = [np.array(sc.sigma[errs0.get(pid, 0):], dtype=float) for pid, sc in obs.plants.items()]
     sigma = np.concatenate(sigma) if sigma else np.zeros(0)
-    rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else 0.0
+    rate = len(times) / window_s  # over the window: a stall in it counts
     return Window(rate, lat, errs, fusion_alone, unmatched, slope, sigma)
 
 
