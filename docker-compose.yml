@@ -114,7 +114,7 @@ services:
     environment:
       CABBAGE_ZENOH_CONNECT: tcp/127.0.0.1:7447
       CABBAGE_DEVICE_IP: 127.0.0.1
-      CABBAGE_DEVICE_CMD_PORT: "${CABBAGE_MID40_PORT:-65000}"   # another value lets two sim stacks share a host
+      CABBAGE_DEVICE_CMD_PORT: "${CABBAGE_MID40_PORT:-65000}"   # the sensor's port, as mid40-sim's --cmd-port
     depends_on:
       router:
         condition: service_healthy
@@ -188,8 +188,18 @@ services:
       test: ["CMD", "python", "-m", "shared.healthcheck", "detector"]
       start_period: 60s           # model load
 
+  # Its own image: the one of every other service holds a CPU-only torch, which the detector
+  # refuses to start on cuda:0. Built from the same Dockerfile with a CUDA torch (PyPI's own build
+  # by default, several GB; a site's mirror or PyTorch's cuXXX index through CABBAGE_GPU_TORCH_INDEX).
   detector-gpu:
     <<: *service
+    image: ${CABBAGE_GPU_IMAGE:-cabbage-perception:gpu}
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_VARIANT: cuda
+        TORCH_INDEX: ${CABBAGE_GPU_TORCH_INDEX:-https://pypi.org/simple}
     profiles: [gpu]
     command: ["python", "-m", "services.detector"]
     env_file: [deploy/env/robot.env, deploy/env/detector.env]

@@ -187,6 +187,33 @@ def test_profiles_swap_the_sensors_and_leave_the_pipeline():
     assert gpu["capabilities"] == ["gpu"] and "gpu" in svc["detector-gpu"]["profiles"]
 
 
+def test_the_gpu_detector_has_an_image_of_its_own_with_a_cuda_torch():
+    """The image of every other service holds a CPU-only torch, on which the detector refuses
+    cuda:0: the gpu profile must build and run another image, and ask the Dockerfile for CUDA."""
+    svc = _services()
+    gpu, cpu = svc["detector-gpu"], svc["detector"]
+    assert gpu["image"] != cpu["image"] and ":gpu" in gpu["image"]
+    args = gpu["build"]["args"]
+    assert args["TORCH_VARIANT"] == "cuda" and "whl/cpu" not in args["TORCH_INDEX"]
+    assert "args" not in cpu["build"]  # the Dockerfile's defaults: the CPU index, TORCH_VARIANT=cpu
+    dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
+    assert "ARG TORCH_VARIANT=cpu" in dockerfile and "ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu" in dockerfile
+
+
+def test_install_deps_leaves_torch_to_its_own_layer():
+    """pyproject's torch range is not satisfied by a newer TORCH_VERSION: pip would then replace
+    the image's torch with the default index's (a CUDA build on a CPU image)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("install_deps", REPO / "deploy" / "install_deps.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    reqs = mod.requirements(REPO / "pyproject.toml")
+    assert not [r for r in reqs if r.lower().startswith("torch")]
+    assert any(r.startswith("onnxruntime") for r in reqs) and any(r.startswith("eclipse-zenoh") for r in reqs)
+    assert mod._name("Torch>=2.2") == "torch" and mod._name("pydantic_settings>=2.7") == "pydantic-settings"
+
+
 def test_network_layout_keeps_plain_tcp_on_the_robot():
     svc = _services()
     assert svc["lidar"]["network_mode"] == "host" and svc["lidar-sim"]["network_mode"] == "host"
