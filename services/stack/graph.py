@@ -3,9 +3,10 @@
 
 Compose semantics kept: services without ``profiles`` always run, the others only when one of their
 profiles is active; ``depends_on`` orders the start; ``environment`` (map or list) and ``env_file``
-(relative to the compose file) give the settings, with ``${VAR}`` / ``${VAR:-default}`` interpolation
-from the caller's environment over the ``.env`` file beside the compose file (Compose's project
-environment file). For local processes, endpoints that name a compose service
+(relative to the compose file) give the settings, with Compose's interpolation (``${VAR}``,
+``${VAR:-default}``, ``${VAR-default}``, ``${VAR:?error}``, ``$$``) of the parsed values from the
+caller's environment over the ``.env`` file beside the compose file (Compose's project environment
+file). For local processes, endpoints that name a compose service
 (``tcp/router:7447``) are rewritten to 127.0.0.1, optionally onto other ports so that several stacks
 can run on one machine.
 """
@@ -26,13 +27,43 @@ class GraphError(ValueError):
     """The compose file cannot be turned into a runnable graph; names the file and the reason."""
 
 
-_INTERP = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
+# $$ | ${NAME...} | $NAME, as Compose reads them (the braced form may carry a modifier)
+_INTERP = re.compile(r"\$(?:(\$)|\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?[-?])([^}]*))?\}|([A-Za-z_][A-Za-z0-9_]*))")
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/([A-Za-z0-9_.\-]+):(\d+)")
 
 
 def interpolate(text: str, env: dict[str, str]) -> str:
-    """Compose-style ``${VAR}`` and ``${VAR:-default}``."""
-    return _INTERP.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), text)
+    """Compose's interpolation of one value: ``$$`` is a ``$``; ``${VAR}`` and ``$VAR`` the value
+    (empty when unset); ``${VAR:-default}`` the default when VAR is unset or empty, ``${VAR-default}``
+    only when it is unset; ``${VAR:?message}`` / ``${VAR?message}`` a GraphError naming VAR when it is
+    unset or empty / unset."""
+    def sub(m: re.Match) -> str:
+        if m.group(1):
+            return "$"
+        name = m.group(2) or m.group(5)
+        op, arg = m.group(3), m.group(4) or ""
+        value = env.get(name)
+        missing = value is None or (op is not None and op.startswith(":") and value == "")
+        if op in ("-", ":-"):
+            return arg if missing else value
+        if op in ("?", ":?"):
+            if missing:
+                raise GraphError(f"${{{name}}} is required: {arg or 'it is not set'}")
+            return value
+        return value or ""
+    return _INTERP.sub(sub, text)
+
+
+def _interpolate_tree(doc: Any, env: dict[str, str]) -> Any:
+    """Interpolate every string of the parsed file, as Compose does (after YAML, so a value with a
+    quote or a newline stays one value, and comments are left alone)."""
+    if isinstance(doc, str):
+        return interpolate(doc, env)
+    if isinstance(doc, dict):
+        return {k: _interpolate_tree(v, env) for k, v in doc.items()}
+    if isinstance(doc, list):
+        return [_interpolate_tree(v, env) for v in doc]
+    return doc
 
 
 @dataclass
@@ -46,7 +77,7 @@ class Node:
     profiles: list[str] = field(default_factory=list)
 
 
-def _env_list(value: Any, where: str) -> dict[str, str]:
+def _env_list(value: Any, where: str, env: dict[str, str]) -> dict[str, str]:
     if value is None:
         return {}
     if isinstance(value, dict):
@@ -55,7 +86,7 @@ def _env_list(value: Any, where: str) -> dict[str, str]:
         out = {}
         for item in value:
             k, sep, v = str(item).partition("=")
-            out[k] = v if sep else os.environ.get(k, "")
+            out[k] = v if sep else env.get(k, "")  # `- KEY`: from the environment the graph is read in
         return out
     raise GraphError(f"{where}: environment must be a map or a list")
 
@@ -103,11 +134,13 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
     dotenv = compose.parent / ".env"
     env = {**(_read_env_file(dotenv) if dotenv.is_file() else {}), **(os.environ if env is None else env)}
     try:
-        doc = yaml.safe_load(interpolate(compose.read_text(), env))
+        doc = _interpolate_tree(yaml.safe_load(compose.read_text()), env)
     except OSError as exc:
         raise GraphError(f"{compose}: cannot read ({exc.strerror})") from exc
     except yaml.YAMLError as exc:
         raise GraphError(f"{compose}: not valid YAML ({exc})") from exc
+    except GraphError as exc:
+        raise GraphError(f"{compose}: {exc}") from exc
     services = (doc or {}).get("services")
     if not isinstance(services, dict) or not services:
         raise GraphError(f"{compose}: no services")
@@ -133,7 +166,7 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
             path = (compose.parent / p)
             if path.exists() or required:
                 merged.update(_read_env_file(path))
-        merged.update(_env_list(spec.get("environment"), f"{compose}: service {name!r}"))
+        merged.update(_env_list(spec.get("environment"), f"{compose}: service {name!r}", env))
         deps = spec.get("depends_on") or []
         deps = list(deps) if isinstance(deps, (list, dict)) else []
         nodes[name] = Node(name, [str(c) for c in cmd], merged, deps, prof)

@@ -498,3 +498,30 @@ def test_a_hang_up_stops_cabbage_up_and_its_services(tmp_path):
     while time.monotonic() < deadline and os.path.exists(f"/proc/{pid}"):
         time.sleep(0.1)
     assert not os.path.exists(f"/proc/{pid}")
+
+
+def test_interpolation_is_composes(tmp_path):
+    """Compose's rules, applied to the parsed values: ${VAR-default} only when unset, $$ a dollar,
+    $VAR bare, ${VAR:?why} an error; a value with a quote in it stays one value; `- KEY` takes the
+    environment the graph is read in."""
+    env = {"EMPTY": "", "SET": "v", "QUOTED": 'a"b c'}
+    assert [interpolate(t, env) for t in ("${EMPTY:-d}", "${EMPTY-d}", "${UNSET-d}", "$SET/$$SET", "$${SET}")] \
+        == ["d", "", "d", "v/$SET", "${SET}"]
+    with pytest.raises(GraphError, match=r"\$\{UNSET\} is required: give it"):
+        interpolate("${UNSET:?give it}", env)
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(textwrap.dedent("""
+        services:
+          a:
+            # a comment naming ${UNSET:?not an error in a comment}
+            command: ["python", "-c", "${QUOTED}", "$$HOME"]
+            environment:
+              - SET
+              - OTHER=${SET-x}
+    """))
+    (node,) = load_graph(compose, env=env)
+    assert node.command == ["python", "-c", 'a"b c', "$HOME"]
+    assert node.env == {"SET": "v", "OTHER": "v"}
+    compose.write_text("services:\n  a:\n    command: ['${NEED:?set NEED to the robot name}']\n")
+    with pytest.raises(GraphError, match=r"docker-compose.yml: \$\{NEED\} is required: set NEED to the robot name"):
+        load_graph(compose, env={})
