@@ -90,6 +90,7 @@ class Launcher:
         self._watcher: threading.Thread | None = None
         self._readers: list[threading.Thread] = []
         self._spawn = threading.Lock()  # a restart and stop() never interleave
+        self._state = threading.Lock()  # finished() never sees an exit handled but its restart not yet due
         self._out_broken = False  # the terminal went away (a closed pipe): output goes to the logs only
         self._said: set[str] = set()  # problems already logged once
 
@@ -183,7 +184,8 @@ class Launcher:
         while not self._stop.wait(0.2):
             for name, p in self.procs.items():
                 try:
-                    self._watch_one(name, p)
+                    with self._state:
+                        self._watch_one(name, p)
                 except Exception:  # the watcher must outlive anything one node does to it
                     if f"watch-{name}" not in self._said:
                         self._said.add(f"watch-{name}")
@@ -224,8 +226,9 @@ class Launcher:
         on): waiting longer would wait for nothing."""
         if self._watcher is None:
             return False
-        return all(p.restart_at is None and (p.popen is None or (p.popen.poll() is not None and p.handled == p.starts))
-                   for p in self.procs.values())
+        with self._state:
+            return all(p.restart_at is None and (p.popen is None or (p.popen.poll() is not None and p.handled == p.starts))
+                       for p in self.procs.values())
 
     def alive(self) -> dict[str, bool]:
         return {n: p.popen is not None and p.popen.poll() is None for n, p in self.procs.items()}
