@@ -69,7 +69,7 @@ if [[ -f $out/ca.pem && -f $out/ca.key ]]; then
     || die "the CA in $out has expired ($(openssl x509 -in "$out/ca.pem" -noout -enddate)): make a new CA in an empty folder"
   # A certificate must not outlive the CA that signed it: cap its life at the CA's.
   ca_end=$(date -d "$(openssl x509 -in "$out/ca.pem" -noout -enddate | cut -d= -f2)" +%s)
-  left=$(( (ca_end - $(date +%s)) / 86400 ))
+  left=$(( (ca_end - $(date +%s) - 3600) / 86400 ))  # whole days, with an hour to spare for the signing
   if (( left < DAYS )); then
     (( left >= 1 )) || die "the CA in $out expires within a day: make a new CA in an empty folder"
     echo "make-certs: the CA expires in $left days: the new certificates last $left days, not $DAYS" >&2

@@ -20,7 +20,11 @@ rebuilt once per ``refit_s`` (every bucket while warming up).
 Reboots (the device clock jumps back), forward jumps (pairs fall more than ``jump_ns`` *below*
 the line for ``jump_count`` packets in a row) and a host clock stepped forward (every pair more
 than ``jump_ns`` above the line for ``stale_s``) reset the estimator. A burst of very late packets
-alone, e.g. from a stalled sender, is only delay and resets nothing. PTP and GPS stamps are already absolute:
+alone, e.g. from a stalled sender, is only delay and resets nothing. Given ``host_offset`` (live
+sources: the host's wall clock less its monotonic clock), late pairs are a step of the host clock
+only if that offset moved too: a host too busy to read its socket in time for longer than
+``stale_s`` (a reader 150 ms behind for 1.5 s reset the estimator twice and stamped clouds up to
+280 ms off; 500 ms behind for 3 s, up to 2.6 s off) is delay however long it lasts. PTP and GPS stamps are already absolute:
 they pass through unchanged once the estimator has *verified* them against the host clock
 (their minimum delay lies within ``verify_tolerance_ns``); if they fail the check, the
 estimate is used and the mismatch is reported.
@@ -28,7 +32,9 @@ estimate is used and the mismatch is reported.
 
 from __future__ import annotations
 
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from .protocol import ABSOLUTE_TIMESTAMP_TYPES, PpsUnwrapper, TimestampType
@@ -114,8 +120,12 @@ class MinDelayClock:
         backstep_ns: int = 100_000_000,
         warmup_s: float = 2.0,
         verify_tolerance_ns: int = 5_000_000,
+        host_offset: Callable[[], int] | None = None,
     ) -> None:
         self.bucket_ns = int(bucket_s * 1e9)
+        # wall minus monotonic host clock now (None: the host times are not live, e.g. a replay)
+        self.host_offset = host_offset
+        self._host_ref = host_offset() if host_offset is not None else 0
         self.refit_ns = int(refit_s * 1e9)
         self.warmup_ns = int(warmup_s * 1e9)
         self.min_latency_ns = int(min_latency_ns)
@@ -160,6 +170,11 @@ class MinDelayClock:
         self._late_since: int | None = None
         self._residual = 0.0
         self._verified = False
+
+    @staticmethod
+    def live_host_offset() -> int:
+        """The host's wall clock less its monotonic clock: what a step of the wall clock moves."""
+        return time.time_ns() - time.monotonic_ns()
 
     def reset(self) -> None:
         """Forget everything learnt (the device rebooted or its clock jumped)."""
@@ -212,6 +227,11 @@ class MinDelayClock:
             if resid < 0:  # earlier than the fastest path allows: the host clock went back
                 self._jumps += 1
                 confirmed = self._jumps >= self.jump_count
+            elif self.host_offset is not None and abs(self.host_offset() - self._host_ref) < self.step_ns:
+                # late, but the host clock has not moved against its monotonic clock: delay (the
+                # reader or the sender behind), converted by the line as it stands
+                self._late_since = None
+                confirmed = False
             else:
                 # late for stale_s of HOST time: the host clock went forward. Host, not device,
                 # time: a stalled sender's backlog spans seconds of device time but arrives at once.
@@ -258,6 +278,8 @@ class MinDelayClock:
         return device_ns + self._ref_y + int(line)
 
     def _start(self, device_ns: int, y_int: int) -> None:
+        if self.host_offset is not None:
+            self._host_ref = self.host_offset()
         self._ref_d = device_ns
         self._ref_y = y_int
         self._last_d = device_ns
@@ -270,6 +292,8 @@ class MinDelayClock:
         xs = [float(p[0]) for p in pts]  # floats: the hull's cross products would overflow into big ints
         ys = [float(p[1]) for p in pts]
         self._a, self._b, self._hull = fit_min_delay_line(xs, ys)
+        if self.host_offset is not None:  # once a second: follows a slewing host clock
+            self._host_ref = self.host_offset()
         self._fitted = len(pts) >= 2
         self._last_fit_x = x_now
         self._verified = self._absolute and self._check_absolute()  # cached for the hot path

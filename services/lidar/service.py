@@ -22,7 +22,7 @@ from shared.schemas import ClockState, Header, PointCloud
 from shared.service import Service
 from shared.settings import ServiceSettings
 
-from .clock import MODE_NAMES
+from .clock import MODE_NAMES, MinDelayClock
 from .driver import DriverConfig, LiveSource
 from .frames import Frame
 from .lvx import LvxFormatError, LvxSource
@@ -150,7 +150,11 @@ def main(svc: Service) -> None:
     """Wire a source and the pipeline to the bus; returns once the worker threads run."""
     s: LidarSettings = svc.settings  # type: ignore[assignment]
     period_ns = int(s.frame_period_ms * 1e6)
-    pipe = LidarPipeline(period_ns=period_ns)
+    # a live sensor's packets are stamped on arrival: its clock can tell a host too busy to read
+    # them in time from a step of the host clock (a replay's times come from the file)
+    live = s.source == "udp"
+    pipe = LidarPipeline(period_ns=period_ns, clock=MinDelayClock(
+        min_latency_ns=0, host_offset=MinDelayClock.live_host_offset) if live else None)
 
     def lvx_broke_off(exc: LvxFormatError) -> None:
         # bad input, not a fault of the service: what was readable is replayed, the end is normal

@@ -86,6 +86,47 @@ def test_host_clock_step_forward_resets_after_stale_period():
     assert abs(int(conv[-1]) - (int(t[-1]) + 2_000_000_000)) < 1_000_000  # follows the new host clock
 
 
+def _host_behind(t, h, lag_ms, hold_s, start_s=6.0):
+    """Receive times of a host too busy to read its socket in time: lag_ms behind for hold_s."""
+    rel = (t - t[0]) / 1e9
+    lag = np.interp(rel, [start_s, start_s + 0.2, start_s + 0.2 + hold_s, start_s + 0.4 + hold_s],
+                    [0.0, lag_ms, lag_ms, 0.0], left=0.0, right=0.0)
+    return h + (lag * 1e6).astype(np.int64)
+
+
+@pytest.mark.parametrize(("lag_ms", "hold_s"), [(150, 1.5), (500, 3.0)])
+def test_a_host_too_busy_to_read_in_time_is_delay_not_a_clock_step(lag_ms, hold_s):
+    """Every packet late for longer than stale_s looks like a host clock stepped forward; the wall
+    clock against the monotonic one tells: it has not moved, so nothing resets and the stamps
+    stay on the line (without that, clouds were stamped up to 0.3 s / 2.6 s off)."""
+    t, d, h = simulate(21, skew_ppm=25.0, seconds=16.0, spike_p=0.0)
+    h = _host_behind(t, h, lag_ms, hold_s)
+    clock = MinDelayClock(host_offset=lambda: 0)  # wall minus monotonic: unchanged
+    conv = run(clock, d, h)
+    assert clock.resets == 0
+    after = (t - t[0]) >= 5_000_000_000
+    assert np.abs(conv[after] - t[after]).max() <= 1_000_000
+    blind = MinDelayClock()  # no live host clock to ask (a replay): the old reading, resets
+    run(blind, d, h)
+    assert blind.resets >= 2
+
+
+def test_with_a_live_host_clock_a_real_step_still_resets():
+    t, d, h = simulate(22, skew_ppm=0.0, seconds=14.0)
+    step = (t - t[0]) >= 6_000_000_000
+    h = h + np.where(step, 500_000_000, 0)
+    offset = {"now": 0}
+    clock = MinDelayClock(host_offset=lambda: offset["now"])
+    conv = []
+    for a, b, stepped in zip(d, h, step):
+        offset["now"] = 500_000_000 if stepped else 0  # the wall clock moved, the monotonic did not
+        conv.append(clock.convert(int(a), int(b)))
+    assert clock.resets == 1
+    truth = t + np.where(step, 500_000_000, 0)
+    settled = (t - t[0]) >= 8_000_000_000
+    assert np.percentile(np.abs(np.array(conv)[settled] - truth[settled]), 99) <= 1_000_000
+
+
 @pytest.mark.parametrize("step_ms", [500, -500, 150, -150])
 def test_a_host_clock_step_under_a_second_is_followed_within_about_a_second(step_ms):
     """ntpd steps the host clock for offsets over 128 ms: the estimator starts over on the new

@@ -1,7 +1,6 @@
 """The deployed Zenoh configs: the router checks its file, and the ACL names the keys of shared/keys.py."""
 
 import json
-import re
 
 import pytest
 import zenoh
@@ -207,7 +206,7 @@ def test_make_certs_certificates_never_outlive_their_ca(tmp_path):
     assert (_end(new / "ca.pem") - _end(new / "router.pem")).days > 2500  # a 10-year CA, 825-day leaves
     short = make_certs(tmp_path / "short", DAYS="30", CA_DAYS="30")
     run = _make_certs_run(short)  # again under the same CA, asking for 825 days
-    assert run.returncode == 0 and re.search(r"the CA expires in (29|30) days", run.stderr), run.stdout + run.stderr
+    assert run.returncode == 0 and "the CA expires in 29 days" in run.stderr, run.stdout + run.stderr
     assert _end(short / "router.pem") <= _end(short / "ca.pem")
     run = _make_certs_run(tmp_path / "bad", DAYS="900", CA_DAYS="800")
     assert run.returncode == 2 and "outlive their CA" in run.stderr
