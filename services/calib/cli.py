@@ -308,7 +308,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--board", default="8x6", help="inner corners COLSxROWS (default 8x6)")
     p.add_argument("--square", type=float, default=0.030, help="square size in metres (default 0.030)")
     p.add_argument("--out", default="camera_info.yaml",
-                   help="camera_info YAML to write (default: camera_info.yaml, the name fusion and compose read)")
+                   help="camera_info YAML to write, the file fusion reads (default: camera_info.yaml)")
     p.add_argument("--camera-name", default="camera", help="camera_name in the YAML")
     p.add_argument("--max-edge-width", type=float, default=5.0,
                    help="reject views whose board edges are wider than this many px (blur)")

@@ -30,6 +30,7 @@ def test_the_stated_default_is_the_value_in_force():
     parser = cli.build_parser()
     help_text = {path: a.help for path, a in _options(parser, "cabbage")
                  if a.option_strings[-1] == "--out" and path == "cabbage calib intrinsics"}
-    assert help_text == {"cabbage calib intrinsics": "camera_info YAML to write (default: camera.yaml)"}
+    assert help_text == {"cabbage calib intrinsics":
+                         "camera_info YAML to write, the file fusion reads (default: camera_info.yaml)"}
     args = parser.parse_args(["calib", "intrinsics", "--images", "x"])
-    assert args.out == "camera.yaml"
+    assert args.out == "camera_info.yaml"
