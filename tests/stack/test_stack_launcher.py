@@ -199,11 +199,16 @@ def test_without_restart_a_non_zero_exit_is_a_failure_and_a_zero_exit_is_not():
     assert all(p.starts == 1 for p in launcher.procs.values())
 
 
-def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
+def _cabbage(*args, timeout=60, **kw):
     import subprocess
 
     from shared.testing import REPO
 
+    return subprocess.run([sys.executable, "-m", "shared.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=timeout, check=False, **kw)
+
+
+def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
     compose = tmp_path / "docker-compose.yml"
     compose.write_text(textwrap.dedent("""
         services:
@@ -212,9 +217,7 @@ def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
           broken:
             command: ["python", "-c", "import sys; sys.exit(7)"]
     """))
-    out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose), "--duration", "1.5",
-                          "--no-restart"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
-                         capture_output=True, text=True, timeout=60, check=False)
+    out = _cabbage("up", "--compose", str(compose), "--duration", "1.5", "--no-restart")
     text = out.stdout + out.stderr
     assert out.returncode == 1, text
     assert "broken exited with code 7 (not restarted)" in text and "1 of 2 services ended in failure: broken" in text
@@ -223,9 +226,7 @@ def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
           ok:
             command: ["python", "-c", "import time; time.sleep(60)"]
     """))
-    out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose), "--duration", "1"],
-                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
-                         timeout=60, check=False)
+    out = _cabbage("up", "--compose", str(compose), "--duration", "1")
     assert out.returncode == 0, out.stdout + out.stderr  # stopped by SIGTERM without a handler: a clean stop
 
 
@@ -420,15 +421,6 @@ def test_stop_waits_for_the_last_lines_of_each_service():
     launcher.stop()
     text = out.getvalue()
     assert "svc | LAST LINE" in text and text.count("svc | line ") == 3000
-
-
-def _cabbage(*args, timeout=60, **kw):
-    import subprocess
-
-    from shared.testing import REPO
-
-    return subprocess.run([sys.executable, "-m", "shared.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=timeout, check=False, **kw)
 
 
 def test_cabbage_up_ends_when_nothing_is_left_to_run(tmp_path):
