@@ -266,7 +266,7 @@ class CameraRenderer:
             # Pixels the plant alone would cover inside the image: its outlines on a crop.
             ix0, iy0 = math.floor(cx0), math.floor(cy0)
             crop = np.zeros((math.ceil(cy1) - iy0 + 1, math.ceil(cx1) - ix0 + 1), np.uint8)
-            polys = [(np.round(p * 4).astype(np.int32) >> 2) - [ix0, iy0] for p in uv_c[m]]
+            polys = list((np.round(uv_c[m] * 4).astype(np.int32) >> 2) - np.array([ix0, iy0], np.int32))
             for poly in polys:  # one call each: a single call fills overlaps even-odd, leaving holes
                 cv2.fillPoly(crop, [poly], 1)
             amodal = int(crop.sum())

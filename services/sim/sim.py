@@ -127,11 +127,7 @@ class FieldSim:
     def ray_hits(self, t_s: float, boxes: list[BoxTruth], K=None) -> dict[int, np.ndarray]:
         """Per boxed plant index: the world point where the camera ray through its box centre first
         meets that plant (absent when soil, a weed or a neighbour is hit first)."""
-        if not boxes:
-            return {}
-        xyxy = np.array([b.xyxy for b in boxes], dtype=float)
-        pts, plant_of = self.pixel_hits(t_s, np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1), K)
-        return {b.plant: pts[k] for k, b in enumerate(boxes) if plant_of[k] == b.plant}
+        return self._box_rays(t_s, boxes, K)[0]
 
     def ray_hit_slopes(self, t_s: float, boxes: list[BoxTruth], K=None) -> np.ndarray:
         """How far (mm) each box's ray hit moves when its centre moves one pixel left, right, up or
@@ -140,17 +136,23 @@ class FieldSim:
         Small on a surface that faces the camera; large along a leaf seen edge-on, inf at its edge:
         there the point a box stands for is not defined to the pixel a detector's box is good for.
         """
+        return self._box_rays(t_s, boxes, K)[1]
+
+    def _box_rays(self, t_s: float, boxes: list[BoxTruth], K=None) -> tuple[dict[int, np.ndarray], np.ndarray]:
+        """`ray_hits` and `ray_hit_slopes` from one cast of the five pixels of every box: its centre
+        and one pixel left, right, up and down (3x faster than five casts; the centre's ray is the
+        first of them, so the hit costs no cast of its own)."""
         if not boxes:
-            return np.zeros(0)
+            return {}, np.zeros(0)
         xyxy = np.array([b.xyxy for b in boxes], dtype=float)
         centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
         steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-        # one cast of the five pixels of every box (3x faster than five casts)
         p, of = self.pixel_hits(t_s, (centre[None] + steps[:, None]).reshape(-1, 2), K)
         p, of = p.reshape(5, len(boxes), 3), of.reshape(5, len(boxes))
+        hits = {b.plant: p[0, k] for k, b in enumerate(boxes) if of[0, k] == b.plant}
         moved = np.linalg.norm(p[1:] - p[0], axis=2) * 1e3
         moved[of[1:] != of[0]] = np.inf
-        return moved.max(axis=0)
+        return hits, moved.max(axis=0)
 
     def truth(self, t_s: float, boxes: list[BoxTruth] | None = None, K=None) -> list[dict]:
         """Ground truth of every cabbage at ``t_s``: field, LiDAR and camera coordinates.
@@ -168,8 +170,8 @@ class FieldSim:
         head_l, top_l = lp.to_sensor(head), lp.to_sensor(top)
         head_c, top_c = self.extrinsic.apply(head_l), self.extrinsic.apply(top_l)
         by_plant = {b.plant: b for b in boxes or []}
-        ray_hit = self.ray_hits(t_s, boxes or [], K)
-        slope = dict(zip((b.plant for b in boxes or []), self.ray_hit_slopes(t_s, boxes or [], K).tolist()))
+        ray_hit, slopes = self._box_rays(t_s, boxes or [], K)
+        slope = dict(zip((b.plant for b in boxes or []), slopes.tolist()))
         out = []
         for i, p in enumerate(sc.plants):
             b = by_plant.get(i)
