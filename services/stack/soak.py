@@ -61,13 +61,25 @@ def growth_per_hour(t_s: np.ndarray, v: np.ndarray) -> float:
     """Least-squares slope of ``v`` over ``t_s`` (seconds), per hour; NaN with fewer than 3 samples.
     The first quarter of the samples is left out: caches, allocator pools and the model's first
     runs fill there, which is start-up, not a leak."""
+    return growth_fit(t_s, v)[0]
+
+
+def growth_fit(t_s: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """`growth_per_hour` and the standard error of that slope, per hour (NaN where there are too
+    few samples for either). A service whose memory swings by megabytes from one sample to the next
+    (fusion's accumulated cloud follows the scene) has a slope of tens of MiB/h over a quarter of an
+    hour from the swings alone: the error says how far the slope can be trusted."""
     ok = np.isfinite(v)
     t, v = t_s[ok], v[ok]
     skip = len(t) // 4
     t, v = t[skip:], v[skip:]
     if len(t) < 3 or t[-1] <= t[0]:
-        return float("nan")
-    return float(np.polyfit(t, v, 1)[0] * 3600.0)
+        return float("nan"), float("nan")
+    (slope, icpt) = np.polyfit(t, v, 1)
+    resid = v - (slope * t + icpt)
+    sxx = float(np.sum((t - t.mean()) ** 2))
+    se = float(np.sqrt(np.sum(resid**2) / (len(t) - 2) / sxx)) if len(t) > 2 and sxx > 0 else float("nan")
+    return float(slope * 3600.0), se * 3600.0
 
 
 @dataclass
@@ -222,7 +234,7 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
     t = np.array([r.t_s for r in rows])
     # Few, short columns without rules between them: whole at 80 columns (ssh, a pipe).
     tab = Table(title=f"soak: {len(rows)} intervals of {args.every:.0f} s ({t[-1] / 60:.1f} min)", box=box.SIMPLE_HEAD,
-                caption="MiB first->last; growth: least squares over the last 3/4 of the run")
+                caption="MiB first->last; growth: least squares over the last 3/4 of the run, ± its standard error")
     tab.add_column("service", no_wrap=True)
     for col in ("RSS MiB", "RSS MiB/h", "anon MiB", "anon MiB/h", "CPU %", "restarts"):
         tab.add_column(col, justify="right", no_wrap=True)
@@ -231,10 +243,14 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
         rss = np.array([r.rss.get(n, np.nan) for r in rows])
         anon = np.array([r.anon.get(n, np.nan) for r in rows])
         cpu = np.array([r.cpu.get(n, np.nan) for r in rows])
-        g, ga = growth_per_hour(t, rss), growth_per_hour(t, anon)
-        if np.isfinite(ga) and ga > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
-            grew.append(f"{n} {ga:+.1f} MiB/h")
-        tab.add_row(n, f"{rss[0]:.0f}->{rss[-1]:.0f}", _signed(g), f"{anon[0]:.0f}->{anon[-1]:.0f}", _signed(ga),
+        g = growth_per_hour(t, rss)
+        ga, se = growth_fit(t, anon)
+        # a leak is a slope above the limit by more than twice its error: the swings of a short run
+        # are not one (a 15 min run put fusion at +20.7 MiB/h with its anonymous memory 139 -> 140)
+        if np.isfinite(ga) and ga - 2 * se > args.max_growth and t[-1] >= JUDGE_GROWTH_AFTER_S:
+            grew.append(f"{n} {ga:+.1f} ± {se:.1f} MiB/h")
+        tab.add_row(n, f"{rss[0]:.0f}->{rss[-1]:.0f}", _signed(g), f"{anon[0]:.0f}->{anon[-1]:.0f}",
+                    _signed(ga) + (f"±{se:.0f}" if np.isfinite(se) else ""),
                     _stat(np.mean, 100 * cpu), str(rows[-1].restarts.get(n, 0)))
     con.print(tab)
     rate = np.array([r.rate_hz for r in rows])
@@ -258,13 +274,14 @@ def _summary(con, rows: list[Interval], launcher: Launcher, args) -> int:
     if t[-1] < JUDGE_GROWTH_AFTER_S:
         con.print(f"memory growth not judged: the run is shorter than {JUDGE_GROWTH_AFTER_S / 60:.0f} min")
     if grew:
-        problems.append(f"anonymous memory growing faster than {args.max_growth:g} MiB/h: " + ", ".join(grew))
+        problems.append(f"anonymous memory growing faster than {args.max_growth:g} MiB/h (by more than twice the "
+                        "slope's error): " + ", ".join(grew))
     if np.min(rate) < args.min_rate:
         problems.append(f"rate below {args.min_rate:g} Hz in {int(np.sum(rate < args.min_rate))} interval(s)")
     failures = launcher.failures()
     if failures:
         problems.append("failed: " + ", ".join(f"{n} ({why})" for n, why in sorted(failures.items())))
-    con.print("verdict: " + ("; ".join(problems) if problems else "steady (no restart, no anonymous memory growth over "
+    con.print("verdict: " + ("; ".join(problems) if problems else "steady (no restart, no anonymous memory growth clearly over "
                                                                     f"{args.max_growth:g} MiB/h, rate >= {args.min_rate:g} Hz)"))
     if args.csv is not None:
         con.print(f"per-interval rows: {args.csv}")
@@ -282,14 +299,15 @@ def register(bench_sub, up_args) -> None:
                     "memory growth per hour (least squares over the last three quarters of the run; the verdict "
                     "reads the anonymous part, heap and arrays, since library pages come and go), the worst "
                     "interval, loss counters that grew. Exits 1 when a service restarted, memory grew faster "
-                    "than --max-growth (judged on runs of 10 min or more) or the rate fell below --min-rate. Ctrl-C ends it early with the summary.")
+                    "than --max-growth by more than twice the slope's standard error (judged on runs of 10 min or more) or the rate fell below --min-rate. Ctrl-C ends it early with the summary.")
     up_args(b, "sim")
     b.add_argument("--duration", type=seconds, default=3600.0, help="measured seconds (default 3600)")
     b.add_argument("--every", type=seconds, default=60.0, help="seconds per interval (default 60)")
     b.add_argument("--warmup", type=seconds_or_zero, default=10.0, help="seconds ignored at the start (default 10)")
     b.add_argument("--csv", type=Path, help="write one row per interval to this CSV file")
     b.add_argument("--max-growth", type=float, default=20.0, metavar="MIB_PER_H",
-                   help="anonymous memory growth per service, MiB per hour, above which the run fails (default 20)")
+                   help="anonymous memory growth per service, MiB per hour, above which the run fails when the slope "
+                        "exceeds it by twice its standard error (default 20)")
     b.add_argument("--min-rate", type=float, default=9.0, metavar="HZ",
                    help="objects rate below which an interval fails the run (default 9)")
     b.set_defaults(func=run_soak, quiet=True)  # the services' logs go to --logs, not the terminal

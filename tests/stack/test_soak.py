@@ -96,3 +96,21 @@ def test_a_short_soak_samples_each_service_and_names_a_restart(tmp_path):
     assert len(rows) == 3, rows
     assert all(float(r["router.rss_mb"]) > float(r["router.anon_mb"]) > 5 for r in rows), rows
     assert rows[-1]["sync-sim.restarts"] == "1", rows
+
+
+def test_a_leak_is_a_slope_beyond_its_error_not_the_swings_of_a_short_run():
+    """Fusion's anonymous memory in a real 15 min soak (CSV of 2026-12-23): it swings by 7 MiB with
+    the scene and its slope came out at +20.7 MiB/h, first to last 139 -> 140 MiB. The error of that
+    slope is larger than the slope; a steady 30 MiB/h leak under the same swings stands out."""
+    from services.stack.soak import growth_fit
+
+    t = np.arange(60.0, 960.0, 60.0)
+    swings = np.array([138.8, 143.6, 138.1, 138.0, 139.1, 144.5, 142.3, 144.6, 139.4, 145.2, 147.1, 146.9,
+                       142.5, 144.8, 140.2])
+    slope, se = growth_fit(t, swings)
+    assert slope > 20 and slope - 2 * se < 20  # not judged a leak against the default 20 MiB/h
+    hour = np.arange(60.0, 3660.0, 60.0)
+    swing_hour = np.resize(swings - swings.mean(), hour.size)
+    slope, se = growth_fit(hour, 140 + 30.0 * hour / 3600 + swing_hour)
+    assert abs(slope - 30) < 5 and slope - 2 * se > 20  # a leak beyond the noise is caught
+    assert np.all(np.isnan(growth_fit(t[:2], swings[:2])))
