@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	@$(PY) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "make: $(PY) is Python %d.%d, the project needs 3.11 or newer: make PY=python3.11 ..." % sys.version_info[:2])'
 	@if [ -e $(VENV) ] && ! $(BIN)/python -c 'import sys, pip; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then \
 	  echo "make: $(VENV) has no pip or a Python older than 3.11 (a failed first run?): making it again"; rm -rf $(VENV); fi
-	test -x $(BIN)/python || $(PY) -m venv $(VENV) || { rm -rf $(VENV); \
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || { rm -rf $(VENV); \
 	  echo "make: '$(PY) -m venv' failed (Debian/Ubuntu: apt-get install python3-venv)" >&2; exit 1; }
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
