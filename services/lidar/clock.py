@@ -125,7 +125,7 @@ class MinDelayClock:
         self.bucket_ns = int(bucket_s * 1e9)
         # wall minus monotonic host clock now (None: the host times are not live, e.g. a replay)
         self.host_offset = host_offset
-        self._host_ref = host_offset() if host_offset is not None else 0
+        self._host_ref = 0  # read at each start of the line and each refit
         self.refit_ns = int(refit_s * 1e9)
         self.warmup_ns = int(warmup_s * 1e9)
         self.min_latency_ns = int(min_latency_ns)

@@ -92,8 +92,7 @@ def observed_stack(args, signals=STOP_SIGNALS, robot: str = "robot1"):
     nodes, _ = local_graph(args, profiles)
     robot = next((n.env.get("CABBAGE_ROBOT") for n in nodes if n.env.get("CABBAGE_ROBOT")), robot)
     port = _router_port(nodes)
-    if not check_log_dir(args.logs):
-        raise GraphError(f"--logs {args.logs}: not a folder that can be written")
+    check_log_dir(args.logs)
     stop = threading.Event()
     launcher = Launcher(nodes, out=_Null() if args.quiet else sys.stdout, restart=True, log_dir=args.logs)
     with SignalWatch.stopping(stop, signals):

@@ -94,11 +94,12 @@ class Launcher:
         self._out_broken = False  # the terminal went away (a closed pipe): output goes to the logs only
         self._said: set[str] = set()  # problems already logged once
 
-    def _once(self, what: str, msg: str, *args) -> None:
-        """Log a problem of the launcher's own output the first time it happens."""
+    def _once(self, what: str, msg: str, *args, exception: bool = False) -> None:
+        """Log a problem of the launcher's own the first time it happens (with its traceback if
+        ``exception``)."""
         if what not in self._said:
             self._said.add(what)
-            log.warning(msg, *args)
+            (log.exception if exception else log.warning)(msg, *args)
 
     def _emit(self, name: str, line: str) -> None:
         """One prefixed line to the terminal. Never raises: a service's output must keep being read
@@ -186,10 +187,9 @@ class Launcher:
                 try:
                     with self._state:
                         self._watch_one(name, p)
-                except Exception:  # the watcher must outlive anything one node does to it
-                    if f"watch-{name}" not in self._said:
-                        self._said.add(f"watch-{name}")
-                        log.exception("watching %s failed (said once; the watch goes on)", name)
+                except Exception:  # noqa: BLE001 - the watcher must outlive anything one node does to it
+                    self._once(f"watch-{name}", "watching %s failed (said once; the watch goes on)", name,
+                               exception=True)
 
     def _watch_one(self, name: str, p: Proc) -> None:
         if p.restart_at is not None:

@@ -78,8 +78,7 @@ class Observer:
         self.gate_m = gate_m
         self.t0 = time.monotonic()
         self.warmup_s = warmup_s
-        self.closed = False  # close(): the measured window is over, later objects are not counted
-        self.closed_at: float | None = None  # monotonic time of close()
+        self.closed_at: float | None = None  # monotonic time of close(): later objects are not counted
         self._lock = threading.Lock()
         self.truth_msgs: dict[int, TruthFrame] = {}
         self.frames = 0
@@ -108,7 +107,10 @@ class Observer:
         """End the measured window: objects arriving later (while the caller asks every service
         for its status, or stops the stack) are not counted; those already received still score."""
         self.closed_at = time.monotonic()
-        self.closed = True
+
+    @property
+    def closed(self) -> bool:
+        return self.closed_at is not None
 
     def _on_objects(self, msg: Objects) -> None:
         now = time.time_ns()

@@ -56,16 +56,14 @@ def local_graph(args, profiles: list[str]):
     return localise(nodes, compose_hosts(args.compose), port_map), port_map
 
 
-def check_log_dir(path) -> bool:
-    """``--logs DIR`` made now, or named with the reason (a file of that name, no permission)."""
-    if path is None:
-        return True
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        log.error("--logs %s: cannot make that folder (%s)", path, exc.strerror or exc)
-        return False
-    return True
+def check_log_dir(path) -> None:
+    """``--logs DIR`` made now; a GraphError names it and the reason (a file of that name, no
+    permission)."""
+    if path is not None:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise GraphError(f"--logs {path}: cannot make that folder ({exc.strerror or exc})") from exc
 
 
 def run_up(args) -> int:
@@ -73,6 +71,7 @@ def run_up(args) -> int:
     which and why), 2 when the graph cannot be built."""
     try:
         nodes, port_map = local_graph(args, args.profile)
+        check_log_dir(args.logs)
     except GraphError as exc:
         log.error("%s", exc)
         return 2
@@ -82,8 +81,6 @@ def run_up(args) -> int:
     if port_map:
         log.info("ports moved: %s", ", ".join(f"{a}->{b}" for a, b in sorted(port_map.items())))
     stop = threading.Event()
-    if not check_log_dir(args.logs):
-        return 2
     launcher = Launcher(nodes, restart=not args.no_restart, log_dir=args.logs,
                         max_restarts=None if args.max_restarts < 0 else args.max_restarts)
     with SignalWatch.stopping(stop, STOP_SIGNALS, restore=False):  # the process ends after it

@@ -78,7 +78,7 @@ def growth_fit(t_s: np.ndarray, v: np.ndarray) -> tuple[float, float]:
     (slope, icpt) = np.polyfit(t, v, 1)
     resid = v - (slope * t + icpt)
     sxx = float(np.sum((t - t.mean()) ** 2))
-    se = float(np.sqrt(np.sum(resid**2) / (len(t) - 2) / sxx)) if len(t) > 2 and sxx > 0 else float("nan")
+    se = float(np.sqrt(np.sum(resid**2) / (len(t) - 2) / sxx))  # 3+ samples over a span: sxx > 0
     return float(slope * 3600.0), se * 3600.0
 
 

@@ -208,24 +208,24 @@ def _cabbage(*args, timeout=60, **kw):
                           env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=timeout, check=False, **kw)
 
 
-def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
+_SLEEPER = 'ok: {command: ["python", "-c", "import time; time.sleep(60)"]}'
+_BROKEN = 'broken: {command: ["python", "-c", "import sys; sys.exit(7)"]}'
+
+
+def _compose_file(tmp_path: Path, *services: str) -> Path:
+    """A compose file of the given one-line service entries."""
     compose = tmp_path / "docker-compose.yml"
-    compose.write_text(textwrap.dedent("""
-        services:
-          ok:
-            command: ["python", "-c", "import time; time.sleep(60)"]
-          broken:
-            command: ["python", "-c", "import sys; sys.exit(7)"]
-    """))
+    compose.write_text("services:\n" + "".join(f"  {s}\n" for s in services))
+    return compose
+
+
+def test_cabbage_up_exits_non_zero_and_names_the_failed_service(tmp_path):
+    compose = _compose_file(tmp_path, _SLEEPER, _BROKEN)
     out = _cabbage("up", "--compose", str(compose), "--duration", "1.5", "--no-restart")
     text = out.stdout + out.stderr
     assert out.returncode == 1, text
     assert "broken exited with code 7 (not restarted)" in text and "1 of 2 services ended in failure: broken" in text
-    compose.write_text(textwrap.dedent("""
-        services:
-          ok:
-            command: ["python", "-c", "import time; time.sleep(60)"]
-    """))
+    _compose_file(tmp_path, _SLEEPER)
     out = _cabbage("up", "--compose", str(compose), "--duration", "1")
     assert out.returncode == 0, out.stdout + out.stderr  # stopped by SIGTERM without a handler: a clean stop
 
@@ -374,8 +374,6 @@ def test_a_log_file_that_cannot_be_written_and_a_terminal_that_is_not_utf8(tmp_p
 def test_one_services_back_off_does_not_hold_back_anothers_restart(tmp_path):
     """Back-offs ran inside the watcher's loop: a service waiting 10 s for its restart held up
     the report and restart of every other one for as long."""
-    import time
-
     from services.stack.graph import Node
 
     marks = tmp_path / "marks"
@@ -397,7 +395,6 @@ def test_one_services_back_off_does_not_hold_back_anothers_restart(tmp_path):
         assert launcher.procs["crashloop"].starts == 1
     finally:
         launcher.stop()
-    assert time.monotonic() > 0
 
 
 def test_stop_waits_for_the_last_lines_of_each_service():
@@ -426,12 +423,7 @@ def test_stop_waits_for_the_last_lines_of_each_service():
 def test_cabbage_up_ends_when_nothing_is_left_to_run(tmp_path):
     import time
 
-    compose = tmp_path / "docker-compose.yml"
-    compose.write_text(textwrap.dedent("""
-        services:
-          broken:
-            command: ["python", "-c", "import sys; sys.exit(7)"]
-    """))
+    compose = _compose_file(tmp_path, _BROKEN)
     t = time.monotonic()
     out = _cabbage("up", "--compose", str(compose), "--max-restarts", "1", "--duration", "50")
     text = out.stdout + out.stderr
@@ -454,8 +446,7 @@ def test_bad_durations_and_counts_are_named(argv, needle):
 
 
 def test_a_logs_path_that_is_a_file_and_a_csv_that_is_a_folder_are_named(tmp_path):
-    compose = tmp_path / "docker-compose.yml"
-    compose.write_text("services:\n  ok:\n    command: ['python', '-c', 'pass']\n")
+    compose = _compose_file(tmp_path, "ok: {command: ['python', '-c', 'pass']}")
     out = _cabbage("up", "--compose", str(compose), "--logs", str(compose), "--duration", "1")
     assert out.returncode == 2 and f"--logs {compose}: cannot make that folder" in out.stderr, out.stderr
     out = _cabbage("bench", "soak", "--csv", str(tmp_path), "--duration", "1", "--every", "1")
@@ -472,9 +463,8 @@ def test_a_hang_up_stops_cabbage_up_and_its_services(tmp_path):
     from shared.testing import REPO
 
     pidfile = tmp_path / "pid"
-    compose = tmp_path / "docker-compose.yml"
     child = (f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(120)")
-    compose.write_text(f"services:\n  svc:\n    command: ['python', '-c', {child!r}]\n")
+    compose = _compose_file(tmp_path, f"svc: {{command: ['python', '-c', {child!r}]}}")
     up = subprocess.Popen([sys.executable, "-m", "shared.cli", "up", "--compose", str(compose)], cwd=REPO,
                           env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True)
