@@ -43,10 +43,13 @@ sys.exit(0 if ok else 'torch from ${TORCH_INDEX} is ' + ('a CUDA' if cuda else '
 
 WORKDIR /app
 
-# Dependencies before the code: this layer is rebuilt only when pyproject.toml changes.
+# Dependencies before the code: this layer is rebuilt only when pyproject.toml or the constraints
+# change. deploy/constraints.txt holds each of them to the version the tests passed with
+# (`install_deps.py --freeze` writes it); --build-arg CONSTRAINTS= takes the newest that fit instead.
+ARG CONSTRAINTS=deploy/constraints.txt
 COPY pyproject.toml ./
-COPY deploy/install_deps.py deploy/
-RUN python deploy/install_deps.py
+COPY deploy/install_deps.py deploy/constraints.txt deploy/
+RUN python deploy/install_deps.py ${CONSTRAINTS:+--constraints "$CONSTRAINTS"}
 
 COPY shared/ shared/
 COPY services/ services/

@@ -158,6 +158,7 @@ def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
 
     assert not (REPO / "deploy" / "Dockerfile.dockerignore").exists()  # BuildKit would prefer it
     keep = ["pyproject.toml", "README.md", "docker-compose.yml", "deploy/Dockerfile", "deploy/install_deps.py",
+            "deploy/constraints.txt",
             "deploy/zenoh/router.json5", "shared/cli.py", "services/lidar/core.py"]
     drop = ["deploy/certs/README.txt", "deploy/certs/ca.key", "deploy/certs/ca.pem", "deploy/certs/farm.key", "deploy/extra.key",
             "shared/__pycache__/cli.cpython-311.pyc", ".venv/bin/python", "runs/detector/best.pt",
