@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
@@ -115,7 +116,19 @@ class SimCameraSource:
     as it is drawn when drawing takes longer. A consumer that falls behind gets the newest frame
     due; the ones in between are skipped and counted in ``skipped``, as a real camera drops frames
     nobody collected.
+
+    Drawing starts just in time: ``lead`` before the hand-over, where ``lead`` is the slowest of the
+    last ``RENDER_HISTORY`` drawings (wall time, so a busy host's slowness counts) times
+    ``LEAD_FACTOR`` plus ``LEAD_MARGIN_NS``. Drawn right after the previous hand-over instead, the
+    frame took the CPU exactly while the stack detected that previous frame, which a real camera
+    never does (`cabbage bench stack`, 7 alternating pairs on a 2-core host, medians: detector
+    inference 71 -> 60 ms, end-to-end p50 96 -> 74 ms, p99 404 -> 386 ms). A drawing that cannot
+    finish in time (the first, or a host gone slow) starts at once, as before.
     """
+
+    RENDER_HISTORY = 20
+    LEAD_FACTOR = 1.5
+    LEAD_MARGIN_NS = 10_000_000
 
     live = False
 
@@ -136,6 +149,7 @@ class SimCameraSource:
         self.index = 0
         self.skipped = 0
         self.last_frame = None  # the sim Frame (ids, pose; boxes if with_truth) behind the last read
+        self.render_ns: deque[int] = deque(maxlen=self.RENDER_HISTORY)  # wall time of recent drawings
 
     def read(self):
         """Next frame as ``services.camera.sources.Frame(bgr, stamp_ns, index)``."""
@@ -151,7 +165,13 @@ class SimCameraSource:
             slot = due
             self.skipped += int(due - self._next)
         stamp = int(self.sim.start_ns + slot * self.period_ns)
+        start = stamp + self.readout_ns - self.lead_ns()
+        early = start - self._clock()
+        if early > 0:
+            self._sleep(early / 1e9)
+        t0 = self._clock()
         f = self.renderer.render(float(self.sim.scene_time(stamp)), with_truth=self.with_truth)
+        self.render_ns.append(self._clock() - t0)
         wait = stamp + self.readout_ns - self._clock()
         if wait > 0:
             self._sleep(wait / 1e9)
@@ -159,6 +179,12 @@ class SimCameraSource:
         self.last_frame = f
         self.index += 1
         return CameraFrame(f.bgr, stamp, self.index - 1)
+
+    def lead_ns(self) -> int:
+        """How long before its hand-over a frame's drawing starts (a whole period until one was timed)."""
+        if not self.render_ns:
+            return self.period_ns
+        return min(self.period_ns, round(max(self.render_ns) * self.LEAD_FACTOR) + self.LEAD_MARGIN_NS)
 
     def close(self) -> None:
         self.last_frame = None

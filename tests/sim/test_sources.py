@@ -114,7 +114,8 @@ def test_camera_source_stamps_frames_on_the_scene_time_grid(small_sim):
     f0 = src.read()
     assert f0.stamp_ns == small_sim.start_ns + 1_200_000_000 and not clock.slept  # handed over at 1.215 s
     f1 = src.read()  # drawn ahead, handed over 15 ms after its instant
-    assert f1.stamp_ns == f0.stamp_ns + 100_000_000 and clock.slept[-1] == pytest.approx(0.081, abs=1e-6)
+    assert f1.stamp_ns == f0.stamp_ns + 100_000_000 and clock.now == f1.stamp_ns + 15_000_000
+    assert sum(clock.slept) == pytest.approx(0.081, abs=1e-6)
     clock.now += 350_000_000  # the consumer stalled
     f2 = src.read()
     assert f2.stamp_ns == f1.stamp_ns + 300_000_000 and src.skipped == 2  # 1.4 s and 1.5 s never shown
@@ -130,6 +131,49 @@ def test_camera_source_stamps_frames_on_the_scene_time_grid(small_sim):
     again = src_t.renderer.render(float(small_sim.scene_time(f3.stamp_ns)))
     np.testing.assert_array_equal(again.bgr, f3.bgr)
     assert [b.xyxy for b in src_t.last_frame.boxes] == [b.xyxy for b in again.boxes] and again.boxes
+
+
+def _timed_renders(src, clock, durations_ms):
+    """Make each drawing of ``src`` take the next of ``durations_ms`` on ``clock``; returns the start times."""
+    starts, draw, todo = [], src.renderer.render, list(durations_ms)
+
+    def render(t_s, **kw):
+        starts.append(clock.now)
+        clock.now += int(todo.pop(0) * 1e6)
+        return draw(t_s, **kw)
+
+    src.renderer.render = render
+    return starts
+
+
+def test_camera_source_draws_just_in_time_for_its_hand_over(small_sim):
+    # The drawing starts the slowest recent drawing x 1.5 + 10 ms before the hand-over, not right
+    # after the previous frame left (when the stack is busy with that frame).
+    clock = _Clock(small_sim.start_ns + 1_216_000_000)
+    src = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep, readout_ms=15)
+    starts = _timed_renders(src, clock, [30, 20, 30, 20])
+    f0 = src.read()  # nothing timed yet: drawn at once (and late: 1.216 s + 30 ms)
+    assert starts[0] == small_sim.start_ns + 1_216_000_000 and f0.stamp_ns == small_sim.start_ns + 1_200_000_000
+    hand_over = [f0.stamp_ns + k * 100_000_000 + 15_000_000 for k in (1, 2, 3)]
+    for k, lead_ms in enumerate([55, 55, 55]):  # max(30, 20, ...) ms x 1.5 + 10 ms
+        f = src.read()
+        assert starts[k + 1] == hand_over[k] - lead_ms * 1_000_000
+        assert f.stamp_ns + 15_000_000 == hand_over[k] == clock.now  # handed over on time, not early
+    assert src.lead_ns() == 55_000_000 and src.skipped == 0
+
+
+def test_camera_source_draws_at_once_when_a_drawing_would_not_fit(small_sim):
+    clock = _Clock(small_sim.start_ns + 1_216_000_000)
+    src = SimCameraSource(small_sim, fps=10, scale=0.2, clock=clock, sleep=clock.sleep, readout_ms=15)
+    starts = _timed_renders(src, clock, [80, 10, 10])
+    src.read()  # an 80 ms drawing: 80 x 1.5 + 10 ms is over a period, so the lead is the period
+    assert src.lead_ns() == 100_000_000
+    f1 = src.read()  # started at once (1.296 s), handed over at 1.315 s
+    assert starts[1] == small_sim.start_ns + 1_296_000_000 and clock.now == f1.stamp_ns + 15_000_000
+    src.render_ns.clear()
+    src.render_ns.extend([10_000_000] * SimCameraSource.RENDER_HISTORY)  # the slow one aged out
+    f2 = src.read()
+    assert starts[2] == f2.stamp_ns + 15_000_000 - 25_000_000
 
 
 def test_camera_and_point_source_share_one_scene():
