@@ -34,6 +34,22 @@ class BusError(RuntimeError):
     """The Zenoh session could not be opened or configured."""
 
 
+_LOGGED: dict[str, float] = {}  # _once_per: what -> when it was last logged (monotonic)
+_LOGGED_LOCK = threading.Lock()
+
+
+def _once_per(what: str, every_s: float) -> bool:
+    """True at most once per ``every_s`` for ``what``: one junk publisher at 100 Hz, or a handler
+    bug hit on every frame, logs a line now and then; the counters and their reasons keep the rest."""
+    now = time.monotonic()
+    with _LOGGED_LOCK:
+        last = _LOGGED.get(what)
+        if last is not None and now - last < every_s:
+            return False
+        _LOGGED[what] = now
+        return True
+
+
 # --------------------------------------------------------------------------------------------- queue
 @dataclass(slots=True)
 class Raw:
@@ -61,8 +77,10 @@ class BoundedQueue:
         self.closed = False
 
     def put(self, item: Any) -> bool:
-        """Enqueue; returns False when an older item had to be dropped."""
+        """Enqueue; returns False when an older item had to be dropped (or the queue is closed)."""
         with self._cv:
+            if self.closed:
+                return False
             dropped = len(self._q) >= self._depth
             if dropped:
                 self._q.popleft()
@@ -83,6 +101,13 @@ class BoundedQueue:
             self.closed = True
             self._cv.notify_all()
 
+    def clear(self) -> int:
+        """Drop what is queued; returns how many items that was."""
+        with self._cv:
+            n = len(self._q)
+            self._q.clear()
+            return n
+
     def __len__(self) -> int:
         return len(self._q)
 
@@ -92,7 +117,12 @@ class Subscription(Generic[M]):
     """Decodes queued payloads on a worker thread and calls ``handler(msg)`` for each.
 
     Counters (in ``stats``, prefixed with ``name``): ``received``, ``decoded``, ``malformed``,
-    ``dropped`` (queue overflow) and ``handler_errors``.
+    ``dropped`` (queue overflow), ``handler_errors`` and ``dropped_at_stop`` (still queued when
+    the close's deadline passed).
+
+    ``close()`` first stops the input (the transport's ``on_close`` hooks: Zenoh's undeclare),
+    then lets the worker finish what is queued until the deadline; :meth:`ZenohBus.close` does
+    the first step for every subscription before it waits on any of them.
     """
 
     def __init__(self, key: str, schema: type[M], handler: Callable[[M], Any], *, mode: Mode = "latest",
@@ -106,12 +136,26 @@ class Subscription(Generic[M]):
         self.name = name or schema.SCHEMA.lower()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._on_close: list[Callable[[], Any]] = []
+        self._closing = False
+        self._closed = False
         if threaded:
+            self.start()
+
+    def start(self) -> None:
+        """Start the worker thread (once; the constructor does unless ``threaded=False``)."""
+        if self._thread is None and not self._closing:
             self._thread = threading.Thread(target=self._run, name=f"sub-{self.name}", daemon=True)
             self._thread.start()
 
+    def on_close(self, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` when the subscription closes, before its worker is waited on (undeclare)."""
+        self._on_close.append(fn)
+
     # Called from the transport (Zenoh callback thread): no heavy work here.
     def push(self, raw: Raw) -> None:
+        if self._closing:  # a sample in flight while the input was undeclared
+            return
         self.stats.inc(f"{self.name}.received")
         if not self.queue.put(raw):
             self.stats.inc(f"{self.name}.dropped")
@@ -122,20 +166,30 @@ class Subscription(Generic[M]):
             msg = decode(raw.payload, raw.key, raw.encoding, self.schema)
         except DecodeError as exc:
             self.stats.fault(f"{self.name}.malformed", f"{exc.key}: {exc.reason}")
-            log.warning("dropped malformed payload on %s: %s", exc.key, exc.reason)
+            if _once_per(f"malformed:{id(self)}", 10.0):
+                log.warning("dropped malformed payload on %s: %s (logged at most every 10 s; counted in %s.malformed)",
+                            exc.key, exc.reason, self.name)
             return
         self.stats.inc(f"{self.name}.decoded")
         try:
             self.handler(msg)
         except Exception as exc:  # a handler bug must not kill the worker; it is counted and logged
             self.stats.fault(f"{self.name}.handler_errors", f"{raw.key}: {type(exc).__name__}: {exc}")
-            log.exception("handler for %s failed", raw.key)
+            if _once_per(f"handler:{id(self)}", 10.0):
+                log.exception("handler for %s failed (logged at most every 10 s; counted in %s.handler_errors)",
+                              raw.key, self.name)
+        except SystemExit as exc:  # sys.exit() in a handler ends only this thread: counted, the worker goes on
+            self.stats.fault(f"{self.name}.handler_errors", f"{raw.key}: {type(exc).__name__}: {exc}")
+            log.error("handler for %s raised %s (the subscription goes on)", raw.key, type(exc).__name__)
 
     def _run(self) -> None:
+        # after the input is closed, what is queued is still handled, until close()'s deadline
         while not self._stop.is_set():
             raw = self.queue.get(timeout=0.1)
             if raw is not None:
                 self.process(raw)
+            elif self.queue.closed:
+                break
 
     def drain(self) -> int:
         """Process whatever is queued on the calling thread (for threadless use); returns the count."""
@@ -148,11 +202,34 @@ class Subscription(Generic[M]):
             n += 1
         return n
 
-    def close(self) -> None:
-        self._stop.set()
+    def close_input(self) -> None:
+        """Stop taking samples (runs the ``on_close`` hooks); the worker finishes what is queued."""
+        if self._closing:
+            return
+        self._closing = True
+        for fn in self._on_close:
+            try:
+                fn()
+            except Exception:  # an undeclare that fails must not keep the rest from closing
+                log.debug("closing the input of %s", self.key, exc_info=True)
         self.queue.close()
+
+    def close(self, deadline: float | None = None) -> None:
+        """Close the input, let the worker handle what is queued until ``deadline`` (monotonic;
+        default 1 s from now), then stop it; what is left is counted as ``dropped_at_stop``."""
+        if self._closed:
+            return
+        self.close_input()
+        self._closed = True
+        if deadline is None:
+            deadline = time.monotonic() + 1.0
         if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
+            self._thread.join(timeout=max(0.0, deadline - time.monotonic()))
+        self._stop.set()
+        left = self.queue.clear()
+        if left:
+            self.stats.inc(f"{self.name}.dropped_at_stop", left)
+            log.warning("%s: %d message(s) still queued at stop were not handled", self.key, left)
 
 
 # -------------------------------------------------------------------------------------------- zenoh
@@ -279,6 +356,11 @@ class ZenohBus:
             self._closables.append(obj)
         return obj
 
+    def _forget(self, obj: Any) -> None:
+        with self._lock:
+            if obj in self._closables:
+                self._closables.remove(obj)
+
     def publisher(self, key: str, schema: type[M], *, qos: Qos = "drop", express: bool = False,
                   name: str | None = None) -> Publisher[M]:
         import zenoh
@@ -291,14 +373,17 @@ class ZenohBus:
 
     def subscribe(self, key: str, schema: type[M], handler: Callable[[M], Any], *, mode: Mode = "latest",
                   depth: int | None = None, name: str | None = None) -> Subscription[M]:
-        sub = Subscription(key, schema, handler, mode=mode, depth=depth, stats=self.stats, name=name)
+        sub = Subscription(key, schema, handler, mode=mode, depth=depth, stats=self.stats, name=name,
+                           threaded=False)
 
         def on_sample(sample) -> None:
             sub.push(Raw(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()))
 
-        zsub = self.session.declare_subscriber(key, on_sample)
-        self._keep(_Closer(lambda: (zsub.undeclare(), sub.close())))
-        return sub
+        zsub = self.session.declare_subscriber(key, on_sample)  # before the worker: a failure leaves none
+        sub.on_close(zsub.undeclare)  # closing the subscription stops its Zenoh subscriber too
+        sub.on_close(lambda: self._forget(sub))
+        sub.start()
+        return self._keep(sub)
 
     def token(self, key: str):
         tok = self.session.liveliness().declare_token(key)
@@ -312,9 +397,11 @@ class ZenohBus:
             try:
                 msg = answer()
                 query.reply(key, encode(msg), encoding=encoding_of(msg))
-            except Exception as exc:
-                log.exception("status query on %s failed", key)
-                query.reply_err(str(exc).encode())
+            except Exception as exc:  # the asker gets the reason (get() counts and names it)
+                self.stats.fault("query.answer_errors", f"{key}: {type(exc).__name__}: {exc}")
+                if _once_per(f"answer:{key}", 10.0):
+                    log.exception("query on %s failed (logged at most every 10 s; counted in query.answer_errors)", key)
+                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
 
         q = self.session.declare_queryable(key, on_query)
         self._keep(_Closer(q.undeclare))
@@ -327,6 +414,13 @@ class ZenohBus:
         out = []
         for reply in self.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
             if reply.ok is None:
+                err = reply.err
+                why = err.payload.to_bytes().decode("utf-8", "replace")[:500] if err is not None else ""
+                if why and why != "Timeout":  # Zenoh's own reply at the timeout is not an answer
+                    self.stats.fault("query.error_replies", f"{selector}: {why}")
+                    if _once_per(f"error-reply:{selector}", 10.0):
+                        log.warning("query %s: an error reply: %s (logged at most every 10 s; counted in "
+                                    "query.error_replies)", selector, why)
                 continue
             key = str(reply.ok.key_expr)
             try:
@@ -345,12 +439,18 @@ class ZenohBus:
         """One-off publish without declaring a publisher."""
         self.session.put(key, encode(msg), encoding=encoding_of(msg))
 
-    def close(self) -> None:
+    def close(self, timeout: float = 1.0) -> None:
+        """Undeclare every input, give their workers ``timeout`` s in all to handle what is queued
+        (they may still publish), then undeclare the rest and close the session."""
         with self._lock:
             items, self._closables = self._closables[::-1], []
-        for obj in items:
+        subs = [obj for obj in items if isinstance(obj, Subscription)]
+        for sub in subs:
+            sub.close_input()
+        deadline = time.monotonic() + timeout
+        for obj in subs + [obj for obj in items if not isinstance(obj, Subscription)]:
             try:
-                obj.close()
+                obj.close(deadline) if isinstance(obj, Subscription) else obj.close()
             except Exception:
                 log.debug("error while closing %r", obj, exc_info=True)
         if self._owns and not self.session.is_closed():

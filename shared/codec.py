@@ -90,6 +90,17 @@ def _hook(d: dict) -> Any:
     return np.frombuffer(raw, dtype=dtype, count=count).reshape(shape)
 
 
+def check_wire(value: Any) -> None:
+    """Raise ``ValueError`` naming why ``value`` would not come back out of `decode` as it went in
+    (msgpack packs a map with int keys, or anything `_default` turns into a list, but decode takes
+    string-keyed maps only): for free-form fields such as ``Status.info``, checked before sending."""
+    try:
+        msgpack.unpackb(msgpack.packb(value, default=_default, use_bin_type=True), raw=False,
+                        object_hook=_hook, strict_map_key=True)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ValueError(f"cannot travel in a message: {exc}") from exc
+
+
 def encode(msg: Message) -> bytes:
     """Serialise a message to msgpack bytes (arrays as raw bytes)."""
     doc = msg.model_dump(mode="python")

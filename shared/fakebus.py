@@ -77,7 +77,13 @@ class FakeBus:
                            stats=self.stats, name=name, threaded=self.threaded)
         with self._lock:
             self._subs.append(sub)
+        sub.on_close(lambda: self._drop(sub))  # a closed subscription gets nothing more
         return sub
+
+    def _drop(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
 
     def token(self, key: str) -> str:
         self._tokens.add(key)
@@ -99,7 +105,7 @@ class FakeBus:
         return sorted(k for k in self._tokens if key_matches(selector, k))
 
     def close(self) -> None:
-        for s in self._subs:
+        for s in list(self._subs):
             s.close()
         self._subs.clear()
         self._tokens.clear()

@@ -3,8 +3,9 @@
 A service is a function ``main(svc: Service)`` that declares its publishers and subscriptions on
 ``svc`` and returns (the runner then waits for a stop), or loops until ``svc.stopping``. The runner
 gives it a liveliness token, a status queryable (counters, rates, latency percentiles), a one-line
-rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: workers joined, declarations
-undeclared, session closed, process exited, within a second.
+rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: inputs undeclared and what
+they had queued handled (1 s for all; the rest counted as ``<input>.dropped_at_stop``), workers
+joined (1 s for all), closers run, declarations undeclared, session closed, process exited.
 
 A worker thread that an exception escapes has left the service without one of its stages: the
 runner logs it once with its traceback, shows it in the status (``failed_workers``), and stops the
@@ -35,6 +36,7 @@ from pydantic import ValidationError
 
 from shared import blas, keys
 from shared.bus import BusError, ZenohBus
+from shared.codec import check_wire
 from shared.schemas import Message, Status
 from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
 from shared.signals import SignalWatch, dump_stacks_on_sigusr1
@@ -71,6 +73,7 @@ class Service:
         self._quiet_lock = threading.Lock()
         self.failed_workers: dict[str, str] = {}  # worker name -> the exception that ended it
         self._inputs: list[tuple[str, str]] = []  # (key, counter name) of the inputs checked for silence
+        self._subs: list[Any] = []  # subscriptions made through subscribe(), closed first at stop
 
     def warn_every(self, key: str, every_s: float, msg: str, *args: Any) -> None:
         """Log a warning at most once per ``every_s`` for ``key`` (a fault that repeats with every
@@ -95,9 +98,20 @@ class Service:
         """Subscribe ``handler`` to ``key``. ``expect``: the service needs this input, so a key on
         which nothing ever arrives is warned about (see :meth:`warn_silent_inputs`)."""
         sub = self.bus.subscribe(key, schema, handler, **kw)
+        self._subs.append(sub)
         if expect:
             self._inputs.append((key, kw.get("name") or schema.SCHEMA.lower()))
         return sub
+
+    def _close_inputs(self, timeout: float = 1.0) -> None:
+        """At stop, before the workers and closers: no new input on any subscription of this
+        service, and what is queued is handled within ``timeout`` s in all (the rest counted as
+        ``<name>.dropped_at_stop``) while publishers, files and sockets are still open."""
+        for sub in self._subs:
+            sub.close_input()
+        deadline = time.monotonic() + timeout
+        for sub in self._subs:
+            sub.close(deadline)
 
     def warn_silent_inputs(self) -> None:
         """Warn about each expected input that has received nothing since start, ``silent_input_s``
@@ -159,7 +173,9 @@ class Service:
             info["last_errors"] = reasons
         for fn in self._info:
             try:
-                info.update(fn())
+                part = fn()
+                check_wire(part)  # a value the reply cannot carry would lose the whole status
+                info.update(part)
             except Exception as exc:  # noqa: BLE001 (a broken provider must not break the status query)
                 info.setdefault("info_errors", []).append(str(exc))
         return Status(service=self.name, instance=self.settings.instance, robot=self.settings.robot,
@@ -182,11 +198,12 @@ class Service:
         return f"{self.name}/{self.settings.instance}: " + (", ".join(parts) or "idle")
 
     def _shutdown(self) -> list[str]:
-        """Stop the workers (1 s each), then run the closers; returns the workers that died before
+        """Stop the workers (1 s for all), then run the closers; returns the workers that died before
         the closers ran (one still blocked that trips over its closed source is not a failure)."""
         self.stop_event.set()
+        deadline = time.monotonic() + 1.0  # for all of them: N stuck workers cost 1 s, not N
         for t in self._threads:
-            t.join(timeout=1.0)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
             if t.is_alive():
                 self.log.warning("worker %s did not stop within 1 s", t.name)
         died = list(self.failed_workers)
@@ -232,6 +249,7 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
     finally:
         # a worker that died while stopping counts; one that outlived the join and then trips over
         # a closed source or the closed bus does not (it is still logged)
+        svc._close_inputs()
         died = svc._shutdown()
         if own:
             bus.close()
