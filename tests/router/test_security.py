@@ -218,18 +218,19 @@ def test_the_farm_resumes_after_the_robot_router_restarts(certs, tmp_path):
              "--db", str(db), "--no-live"],
             cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
-        def publish_until(n_rows: int, seq0: int) -> bool:
+        def publish_until(stored, seq0: int) -> bool:
             with robot_client(r) as bus:
                 pub = bus.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
                 seq = iter(range(seq0, seq0 + 100_000))
-                return wait_for(lambda: pub.put(objects_msg(next(seq))) and len(_rows(db)) >= n_rows, 30, step=0.05)
+                return wait_for(lambda: pub.put(objects_msg(next(seq))) and stored(_rows(db)), 30, step=0.05)
 
-        assert publish_until(2, 0), r.text()
-        before = len(_rows(db))
+        assert publish_until(lambda rows: len(rows) >= 2, 0), r.text()
         assert r.restart() == 0
         assert r.wait_listening(), r.text()
-        assert publish_until(before + 2, 10_000), "the farm stored nothing after the router restart"
-        assert max(row[2] for row in _rows(db)) >= 11_000  # sync ids of messages sent after the restart
+        # a message sent after the restart (sync ids from 11,000): counting rows instead passed on
+        # messages from before it that the farm filed late, and failed when it checked their ids
+        assert publish_until(lambda rows: any(row[2] >= 11_000 for row in rows), 10_000), \
+            "the farm stored nothing sent after the router restart"
     finally:
         if farm is not None:
             farm.send_signal(signal.SIGTERM)
