@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import select
 import socket
+import sys
 import threading
 import time
 from collections import Counter
@@ -52,6 +53,38 @@ class DriverConfig:
     backoff_max_s: float = 8.0
     spherical: bool = False  # ask for spherical (data type 1) instead of Cartesian points
     utc_sync: bool = False  # set the sensor's clock to host UTC (lidar 0x0A); stamps become type 3
+
+
+# A Mid-40 sends 1,000 datagrams (about 1.3 MB) a second: 4 MiB holds 3 s of them, enough for a
+# reader held up by a garbage collection or a busy CPU. Linux caps SO_RCVBUF at net.core.rmem_max
+# (212,992 bytes on a stock kernel, 0.16 s of points) without a word.
+RCVBUF_BYTES = 4 * 1024 * 1024
+_SO_RCVBUFFORCE_LINUX = 33  # asm-generic/socket.h
+
+
+def grow_receive_buffer(sock: socket.socket, want: int = RCVBUF_BYTES) -> int:
+    """Ask for a ``want``-byte receive buffer and return what the kernel gave (bytes of data).
+
+    SO_RCVBUFFORCE goes past net.core.rmem_max where the process may (CAP_NET_ADMIN); otherwise
+    SO_RCVBUF, which the kernel caps there. Linux reports twice the usable size (its bookkeeping),
+    halved here. Less than asked is logged once with the fix, and the status shows it.
+    """
+    linux = sys.platform.startswith("linux")
+    force = getattr(socket, "SO_RCVBUFFORCE", _SO_RCVBUFFORCE_LINUX if linux else None)  # Python lacks the name
+    try:
+        if force is None:
+            raise PermissionError
+        sock.setsockopt(socket.SOL_SOCKET, force, want)
+    except OSError:  # not privileged (EPERM), or not Linux
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+    got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    got = got // 2 if linux else got
+    if got < want:
+        log.warning("the LiDAR data socket got a %d KiB receive buffer of the %d KiB asked for (%.2f s of a "
+                    "Mid-40's points): a reader held up longer loses packets (packets_lost). Raise the host's "
+                    "limit: sysctl -w net.core.rmem_max=%d (and in /etc/sysctl.d/ to keep it; see deploy/README.md)",
+                    got // 1024, want // 1024, got / 1.3e6, want)
+    return got
 
 
 class LivoxDriver:
@@ -95,7 +128,7 @@ class LivoxDriver:
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._cmd.bind((self.cfg.bind_ip, self.cfg.host_cmd_port))
         self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._data.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        self.rcvbuf_bytes = grow_receive_buffer(self._data)
         self._data.bind((self.cfg.bind_ip, self.cfg.host_data_port))
         self._data.settimeout(0.1)
         self.cmd_port = self._cmd.getsockname()[1]
@@ -400,6 +433,7 @@ class LivoxDriver:
             "status": self.status.as_dict(),
             "problems": self.status.problems(),
             "host_ports": {"cmd": self.cmd_port, "data": self.data_port},
+            "rcvbuf_bytes": self.rcvbuf_bytes,
             "counters": dict(self.counters),
         }
 
