@@ -24,7 +24,11 @@ alone, e.g. from a stalled sender, is only delay and resets nothing. Given ``hos
 sources: the host's wall clock less its monotonic clock), late pairs are a step of the host clock
 only if that offset moved too: a host too busy to read its socket in time for longer than
 ``stale_s`` (a reader 150 ms behind for 1.5 s reset the estimator twice and stamped clouds up to
-280 ms off; 500 ms behind for 3 s, up to 2.6 s off) is delay however long it lasts. PTP and GPS stamps are already absolute:
+280 ms off; 500 ms behind for 3 s, up to 2.6 s off) is delay however long it lasts. The other way
+round, pairs earlier than the line with that offset unmoved and a boot clock (which only goes back,
+at a reboot) mean that no clock stepped: the line was fitted on pairs a busy host or sender had
+delayed (at start, before faster ones came). The line starts over from them as at a reset, counted
+in ``relearns``, not ``resets``. PTP and GPS stamps are already absolute:
 they pass through unchanged once the estimator has *verified* them against the host clock
 (their minimum delay lies within ``verify_tolerance_ns``); if they fail the check, the
 estimate is used and the mismatch is reported.
@@ -61,6 +65,7 @@ class ClockEstimate:
     hull_points: int
     synced: bool  # estimate converged (or absolute time verified)
     verified: bool | None  # absolute modes only: device time agrees with the host clock
+    relearns: int = 0  # line fitted on delayed pairs, learnt again (no clock stepped)
 
 
 def lower_hull(xs: list[float], ys: list[float]) -> list[int]:
@@ -140,6 +145,7 @@ class MinDelayClock:
         self.verify_tolerance_ns = verify_tolerance_ns
         self._n_buckets = max(2, round(window_s / bucket_s))
         self.resets = 0
+        self.relearns = 0
         # set by convert(): its stamp came from the line a reset may be about to replace (the first
         # packets after a reboot or a device clock step, until jump_count of them confirm it)
         self.suspect = False
@@ -175,6 +181,16 @@ class MinDelayClock:
     def live_host_offset() -> int:
         """The host's wall clock less its monotonic clock: what a step of the wall clock moves."""
         return time.time_ns() - time.monotonic_ns()
+
+    def _host_unmoved(self) -> bool:
+        """A live host clock that has not stepped against its monotonic clock since the line's
+        last reading (False where there is no live clock to ask: a replay)."""
+        return self.host_offset is not None and abs(self.host_offset() - self._host_ref) < self.step_ns
+
+    @property
+    def restarts(self) -> int:
+        """Times the line started over: resets and relearns (the pipeline restamps on either)."""
+        return self.resets + self.relearns
 
     def reset(self) -> None:
         """Forget everything learnt (the device rebooted or its clock jumped)."""
@@ -224,10 +240,13 @@ class MinDelayClock:
                 self._late_since = None
         else:
             # beyond the gate: not learnt from (one such pair would bend the hull) until confirmed
+            relearn = False
             if resid < 0:  # earlier than the fastest path allows: the host clock went back
                 self._jumps += 1
                 confirmed = self._jumps >= self.jump_count
-            elif self.host_offset is not None and abs(self.host_offset() - self._host_ref) < self.step_ns:
+                # ... or, with it unmoved and a boot clock, the line sat on delayed pairs
+                relearn = confirmed and self.mode == TimestampType.NO_SYNC and self._host_unmoved()
+            elif self._host_unmoved():
                 # late, but the host clock has not moved against its monotonic clock: delay (the
                 # reader or the sender behind), converted by the line as it stands
                 self._late_since = None
@@ -241,7 +260,11 @@ class MinDelayClock:
             if not confirmed:
                 self.suspect = resid < 0  # a device clock step forward, until jump_count confirm it
                 return self._stamp(device_ns, line)
-            self.reset()
+            if relearn:
+                self.relearns += 1
+                self._clear()
+            else:
+                self.reset()
             self._start(device_ns, y_int)
             x = y = 0
         self._last_d = max(self._last_d, device_ns)
@@ -341,4 +364,5 @@ class MinDelayClock:
             hull_points=self._hull,
             synced=self.synced,
             verified=self.verified,
+            relearns=self.relearns,
         )

@@ -57,7 +57,7 @@ class LidarPipeline:
             self.status = pkt.status
             self.status_changes += 1
         clock = self.clock
-        resets = clock.resets
+        resets = clock.restarts
         stamp = clock.convert(pkt.timestamp_ns, host_ns - self._duration_ns.get(pkt.data_type, 0),
                               pkt.timestamp_type)
         if clock.suspect and len(self._held) < _MAX_HELD:
@@ -72,7 +72,7 @@ class LidarPipeline:
         if not self._held:
             return self._push(pkt, stamp)
         held, self._held = self._held, []
-        if clock.resets != self._held_resets:  # confirmed: a new line, and a new device cadence
+        if clock.restarts != self._held_resets:  # confirmed: a new line, and a new device cadence
             self.assembler.new_cadence()
             held = [(hp, clock.to_host(hp.timestamp_ns)) for hp, _ in held]
             self.restamped += len(held)
@@ -109,6 +109,7 @@ class LidarPipeline:
             "late_points": s.late_points,
             "no_returns": s.no_returns,
             "clock_resets": self.clock.resets,
+            "clock_relearns": self.clock.relearns,
             "stamps_out_of_range": self.stamps_out_of_range,
             "restamped": self.restamped,
         }

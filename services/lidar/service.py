@@ -245,7 +245,7 @@ def main(svc: Service) -> None:
             est = pipe.clock.estimate()
             out["clock"] = {"mode": est.mode, "offset_ns": est.offset_ns, "skew_ppm": est.skew_ppm,
                             "residual_ns": est.residual_ns, "synced": est.synced, "verified": est.verified,
-                            "resets": est.resets}
+                            "resets": est.resets, "relearns": est.relearns}
             out["sensor_status"] = pipe.status.as_dict()
         if isinstance(source, LiveSource):
             out["driver"] = source.driver.info()

@@ -219,3 +219,36 @@ def test_a_packet_held_up_on_the_way_is_neither_a_reboot_nor_bends_the_hull(held
     xs = [x for x, _ in clock._buckets]
     assert xs == sorted(xs)
     assert np.percentile(np.abs(conv[-2000:] - t[-2000:]), 99) <= 200_000
+
+
+@pytest.mark.parametrize("lag_ms", [110, 300])
+def test_a_line_fitted_on_delayed_pairs_is_learnt_again_and_no_reset_is_counted(lag_ms):
+    """A host (or sender) busy at start delays the first pairs; the line fitted on them sits lag_ms
+    high, and the faster pairs after it fall below it by more than step_ns. That looked like the
+    host clock going back (CI under load: resets counted in a test that only sent junk). With the
+    host's wall clock unmoved against its monotonic clock and a boot clock, no clock stepped: the
+    line starts over from the faster pairs, counted in relearns."""
+    t, d, h = simulate(23, skew_ppm=15.0, seconds=10.0, spike_p=0.0)
+    rel = (t - t[0]) / 1e9
+    h = h + np.where(rel < 0.6, lag_ms * 1_000_000, 0).astype(np.int64)  # the first 0.6 s held up
+    clock = MinDelayClock(host_offset=lambda: 0)
+    conv = run(clock, d, h)
+    assert clock.resets == 0 and clock.relearns == 1 and clock.restarts == 1
+    est = clock.estimate()
+    assert est.resets == 0 and est.relearns == 1
+    settled = rel >= 1.0
+    assert np.abs(conv[settled] - t[settled]).max() <= 1_000_000
+    blind = MinDelayClock()  # a replay: nothing to ask, the old reading (a reset)
+    run(blind, d, h)
+    assert blind.resets == 1 and blind.relearns == 0
+
+
+def test_pairs_early_by_a_host_clock_step_back_still_reset():
+    t, d, h = simulate(24, skew_ppm=0.0, seconds=10.0)
+    step = (t - t[0]) >= 5_000_000_000
+    offset = {"now": 0}
+    clock = MinDelayClock(host_offset=lambda: offset["now"])
+    for a, b, stepped in zip(d, h - np.where(step, 300_000_000, 0), step):
+        offset["now"] = -300_000_000 if stepped else 0  # the wall clock went back 300 ms
+        clock.convert(int(a), int(b))
+    assert clock.resets == 1 and clock.relearns == 0
