@@ -3,6 +3,7 @@ handled until one shared deadline or counted, and a status that cannot be answer
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -23,18 +24,23 @@ def _cloud(seq: int) -> PointCloud:
     return PointCloud.empty(Header(stamp_ns=time.time_ns(), frame_id="livox", seq=seq))
 
 
-def _linked(port: int):
+@contextlib.contextmanager
+def _linked():
+    """A receiving and a sending bus, peers over loopback TCP; both closed on the way out."""
+    port = free_port()
     rx = ZenohBus.open(peer_settings(port))
     tx = ZenohBus.open(peer_settings(connect_ports=(port,)))
-    return rx, tx
+    try:
+        yield rx, tx
+    finally:
+        tx.close()
+        rx.close()
 
 
 def test_a_closed_subscription_stops_its_zenoh_subscriber():
     # It kept receiving, counting and queueing every sample until the whole bus closed (calib's
     # live capture closes its inputs and goes on with the bus).
-    port = free_port()
-    rx, tx = _linked(port)
-    try:
+    with _linked() as (rx, tx):
         seen = []
         sub = rx.subscribe(KEY, PointCloud, lambda m: seen.append(m.header.seq), mode="fifo")
         pub = tx.publisher(KEY, PointCloud)
@@ -49,18 +55,13 @@ def test_a_closed_subscription_stops_its_zenoh_subscriber():
         again = []
         rx.subscribe(KEY, PointCloud, lambda m: again.append(m.header.seq), mode="fifo")
         assert wait_for(lambda: (pub.put(_cloud(99)) and bool(again)), 10)  # the key still works
-    finally:
-        tx.close()
-        rx.close()
 
 
 def test_closing_the_bus_handles_what_is_queued_within_one_deadline():
     # Subscriptions were closed one after another, 1 s each, and what was queued vanished uncounted.
-    port = free_port()
-    rx, tx = _linked(port)
     done = {k: [] for k in range(3)}
     gate = threading.Event()
-    try:
+    with _linked() as (rx, tx):
         for k in range(3):
             def slow(m, k=k):
                 gate.wait(5)
@@ -78,9 +79,6 @@ def test_closing_the_bus_handles_what_is_queued_within_one_deadline():
         t0 = time.monotonic()
         rx.close(timeout=0.4)
         took = time.monotonic() - t0
-    finally:
-        tx.close()
-        rx.close()
     assert took < 0.9, f"closing took {took:.2f} s: the workers were waited on one after another"
     for k in range(3):
         received = rx.stats.get(f"in{k}.received")
@@ -119,8 +117,6 @@ def test_a_fake_bus_subscription_closed_gets_nothing_more():
 
 
 def test_sys_exit_in_a_handler_is_counted_and_the_subscription_goes_on():
-    port = free_port()
-    rx, tx = _linked(port)
     seen = []
 
     def handler(m):
@@ -128,7 +124,7 @@ def test_sys_exit_in_a_handler_is_counted_and_the_subscription_goes_on():
         if m.header.seq == 1:
             raise SystemExit(3)
 
-    try:
+    with _linked() as (rx, tx):
         rx.subscribe(KEY, PointCloud, handler, mode="fifo")
         pub = tx.publisher(KEY, PointCloud)
         assert wait_for(lambda: (pub.put(_cloud(0)) and bool(seen)), 10)
@@ -136,9 +132,6 @@ def test_sys_exit_in_a_handler_is_counted_and_the_subscription_goes_on():
         pub.put(_cloud(2))
         assert wait_for(lambda: 2 in seen, 5), seen
         assert rx.stats.get("pointcloud.handler_errors") == 1
-    finally:
-        tx.close()
-        rx.close()
 
 
 def test_a_handler_bug_on_every_message_logs_now_and_then_and_counts_each(caplog):
@@ -156,9 +149,7 @@ def test_a_handler_bug_on_every_message_logs_now_and_then_and_counts_each(caplog
 def test_a_status_provider_whose_value_cannot_travel_is_named_and_the_status_still_answers():
     # An info provider giving an int-keyed map encoded, then every reply failed to decode: the
     # service looked alive with no status at all, and a detector peer's shard count went wrong.
-    port = free_port()
-    rx, tx = _linked(port)
-    try:
+    with _linked() as (rx, tx):
         svc = Service("probe", ServiceSettings(robot="r1"), tx)
         svc.add_info(lambda: {"stage_names": {1: "rosette"}})
         svc.add_info(lambda: {"good": 1})
@@ -169,15 +160,10 @@ def test_a_status_provider_whose_value_cannot_travel_is_named_and_the_status_sti
         assert info["good"] == 1 and "stage_names" not in info
         assert "cannot travel" in info["info_errors"][0]
         assert rx.stats.get("query.malformed") == 0
-    finally:
-        tx.close()
-        rx.close()
 
 
 def test_an_answer_that_fails_is_an_error_reply_the_asker_counts_and_names():
-    port = free_port()
-    rx, tx = _linked(port)
-    try:
+    with _linked() as (rx, tx):
         def broken():
             raise RuntimeError("no status today")
 
@@ -186,9 +172,6 @@ def test_an_answer_that_fails_is_an_error_reply_the_asker_counts_and_names():
                         and rx.stats.get("query.error_replies") > 0, 10)
         assert "no status today" in rx.stats.reasons()["query.error_replies"]
         assert tx.stats.get("query.answer_errors") >= 1
-    finally:
-        tx.close()
-        rx.close()
 
 
 def test_a_stopping_service_handles_its_queued_input_before_its_closers_run():
