@@ -3,9 +3,10 @@
 A service is a function ``main(svc: Service)`` that declares its publishers and subscriptions on
 ``svc`` and returns (the runner then waits for a stop), or loops until ``svc.stopping``. The runner
 gives it a liveliness token, a status queryable (counters, rates, latency percentiles), a one-line
-rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: inputs undeclared and what
-they had queued handled (1 s for all; the rest counted as ``<input>.dropped_at_stop``), workers
-joined (1 s for all), closers run, declarations undeclared, session closed, process exited.
+rate log every ``status_period_s``, and a clean stop on SIGTERM/SIGINT: workers joined (1 s for
+all; the inputs still flow meanwhile), inputs undeclared and what they had queued handled (1 s for
+all; the rest counted as ``<input>.dropped_at_stop``), closers run, declarations undeclared,
+session closed, process exited.
 
 A worker thread that an exception escapes has left the service without one of its stages: the
 runner logs it once with its traceback, shows it in the status (``failed_workers``), and stops the
@@ -104,9 +105,9 @@ class Service:
         return sub
 
     def _close_inputs(self, timeout: float = 1.0) -> None:
-        """At stop, before the workers and closers: no new input on any subscription of this
-        service, and what is queued is handled within ``timeout`` s in all (the rest counted as
-        ``<name>.dropped_at_stop``) while publishers, files and sockets are still open."""
+        """At stop, after the workers and before the closers: no new input on any subscription of
+        this service, and what is queued is handled within ``timeout`` s in all (the rest counted
+        as ``<name>.dropped_at_stop``) while publishers, files and sockets are still open."""
         for sub in self._subs:
             sub.close_input()
         deadline = time.monotonic() + timeout
@@ -198,7 +199,7 @@ class Service:
         return f"{self.name}/{self.settings.instance}: " + (", ".join(parts) or "idle")
 
     def _shutdown(self) -> list[str]:
-        """Stop the workers (1 s for all), then run the closers; returns the workers that died before
+        """Stop the workers (1 s for all), close the inputs (1 s for what they queued), then run the closers; returns the workers that died before
         the closers ran (one still blocked that trips over its closed source is not a failure)."""
         self.stop_event.set()
         deadline = time.monotonic() + 1.0  # for all of them: N stuck workers cost 1 s, not N
@@ -206,6 +207,9 @@ class Service:
             t.join(timeout=max(0.0, deadline - time.monotonic()))
             if t.is_alive():
                 self.log.warning("worker %s did not stop within 1 s", t.name)
+        # the inputs stay open while the workers stop (the detector keeps detecting its frames up to
+        # its leave stamp); then no new input, and what is queued is handled before the closers
+        self._close_inputs()
         died = list(self.failed_workers)
         for fn in reversed(self._closers):
             try:
@@ -249,7 +253,6 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
     finally:
         # a worker that died while stopping counts; one that outlived the join and then trips over
         # a closed source or the closed bus does not (it is still logged)
-        svc._close_inputs()
         died = svc._shutdown()
         if own:
             bus.close()

@@ -209,3 +209,35 @@ def test_a_stopping_service_handles_its_queued_input_before_its_closers_run():
     assert [m.header.seq for m in bus.published[out]] == [0, 1, 2, 3, 4, 5]
     bus.put(KEY, _cloud(9))  # the stopped service's input is closed
     assert handled == [0, 1, 2, 3, 4, 5]
+
+
+def test_inputs_still_flow_while_the_workers_stop():
+    # The detector's leave: on stop it keeps detecting its frames up to its leave stamp, about
+    # half a second of frames, and its peers leave those to it. Inputs closed before the workers
+    # lost that share, detected by nobody and counted nowhere.
+    from shared.service import serve
+
+    bus = FakeBus(threaded=True)
+    got_after_stop = []
+    stop, ready, stopping = threading.Event(), threading.Event(), threading.Event()
+
+    def main(svc):
+        svc.subscribe(KEY, PointCloud, lambda m: stop.is_set() and got_after_stop.append(m.header.seq), mode="fifo")
+
+        def leave():
+            svc.wait()
+            stopping.set()
+            time.sleep(0.4)  # finishing its share
+
+        svc.thread(leave, "leave")
+
+    t = threading.Thread(target=serve, args=("leaver", ServiceSettings(robot="r1"), main, bus),
+                         kwargs={"stop_event": stop, "ready": lambda svc: ready.set()})
+    t.start()
+    assert ready.wait(5)
+    stop.set()
+    assert stopping.wait(2)
+    for seq in range(3):
+        bus.put(KEY, _cloud(seq))
+    t.join(5)
+    assert got_after_stop == [0, 1, 2]
