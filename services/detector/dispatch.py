@@ -98,7 +98,8 @@ class Shard:
     newest_ns: int | None = None
     alone: bool = False  # no peer at start: join at the first frame, without the grace
     counts: dict[str, int] = field(default_factory=lambda: {"mine": 0, "other": 0, "joining": 0, "takeover": 0,
-                                                            "crashed_peers": 0, "bad_peer_info": 0})
+                                                            "crashed_peers": 0, "rejoined_peers": 0,
+                                                            "bad_peer_info": 0})
 
     def __post_init__(self) -> None:
         self.members.setdefault(self.me, Member())
@@ -127,8 +128,9 @@ class Shard:
         """Merge a poll of the peers: ``alive`` from liveliness, ``infos`` from their status queryables.
 
         Returns the held frames this instance must now take over, oldest first. A peer whose token is
-        gone without a leave stamp (a crash) is closed at its last acknowledged frame; a name that
-        comes back with a join stamp after its close (a restart) starts over.
+        gone without a leave stamp (a crash) is closed at its last acknowledged frame; a name whose
+        token comes back is a member again with the stamps it announces (a restart's new join stamp,
+        or the old one of an instance whose link dropped: ``rejoined_peers``).
         """
         changed = False
         for name in set(alive) | set(self.members):
@@ -146,7 +148,14 @@ class Shard:
                     self.members[name] = Member(join, leave)
                     changed = changed or join is not None
                 elif not m.alive:
-                    if join is not None and m.leave_ns is not None and join > m.leave_ns:
+                    # Back after a gap: a restart announces a join stamp after its close; the same
+                    # instance whose link dropped for a while (a router restart) its old one. Either
+                    # way it is a member again as it announces itself, as every peer that saw it
+                    # come back takes it: kept closed, it and its peers each detected every frame
+                    # for good, having closed one another.
+                    if join is not None:
+                        if m.leave_ns is None or join <= m.leave_ns:
+                            self.counts["rejoined_peers"] += 1
                         self.members[name] = Member(join, leave)
                         changed = True
                 elif info is not None and (m.join_ns, m.leave_ns) != (join, leave):

@@ -183,3 +183,25 @@ def test_an_instance_alone_at_start_detects_from_the_first_frame_and_a_newcomer_
         a.update_peers({"b"}, {"b": b.announce()})
         assert da.mine != db.mine
         assert db.mine is False or stamp >= PERIOD + GRACE
+
+
+def test_instances_whose_tokens_blink_out_take_each_other_back():
+    """A router restart: every token vanishes for a poll and comes back with the same join stamps.
+    Each instance closed the other as crashed and kept it closed (its join was not after its
+    close), so both detected every frame from then on. Back as they announce themselves, each frame
+    has one detector again once both have polled."""
+    w = World()
+    for name in ("a", "b", "c"):
+        w.start(name)
+    w.run(30)
+    alive = set(w.alive)
+    w.alive.clear()
+    for name in list(w.shards):  # the poll during the blip: nobody's token is there
+        w.poll(name)
+    w.alive |= alive
+    w.run(3)  # a poll each, back with the same stamps
+    first = w.fid
+    w.run(100)
+    after = [w.done[f] for f in range(first, w.fid - 2)]
+    assert after and set(after) == {1}, Counter(after)
+    assert all(s.counts["rejoined_peers"] == 2 for s in w.shards.values())
