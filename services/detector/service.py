@@ -245,10 +245,14 @@ def main(svc: Service, backend: Any = None) -> None:
     def on_image(msg: Image) -> None:
         # Detections carry the id sync will give this image's frame, so fusion can join them with
         # it: detecting the raw image runs while sync still waits for the LiDAR window to close.
-        arrive(msg.header.seq, msg.header.stamp_ns, msg, sync_id_of(msg.header))
+        # That id (the image's stamp) is also the shard's frame id: the camera's seq starts over at
+        # 0 when the camera restarts, and a reused seq still among the recent acks was taken as
+        # done, detected by nobody and counted nowhere.
+        fid = sync_id_of(msg.header)
+        arrive(fid, msg.header.stamp_ns, msg, fid)
 
     def on_detections(d: Detections) -> None:
-        fid = d.header.sync_id if st.source == "frame" else d.header.seq
+        fid = d.header.sync_id  # the frame's id in both sources (see on_image)
         if fid is None:
             return
         with lock:

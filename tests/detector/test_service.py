@@ -84,6 +84,26 @@ def test_raw_camera_images_by_setting(tiny_ckpt):
         svc._shutdown()
 
 
+def test_a_restarted_cameras_images_are_detected_though_their_seqs_start_over(tiny_ckpt):
+    # The shard's frame id was the camera's seq in image mode: after a camera restart its seqs
+    # 0, 1, ... were still among the recent acks, taken as done, and detected by nobody.
+    bus, svc = fake_service(tiny_ckpt, source="image", conf=0.0005, max_det=2)
+    try:
+        n = 0
+        for run in range(2):  # the camera, then the camera restarted: seq 0, 1, 2 again
+            for seq in range(3):
+                n += 1
+                img = Image.from_bgr(np.full((64, 96, 3), 40 * seq, np.uint8),
+                                     Header(stamp_ns=T0 + (run * 10 + seq) * 100 * MS, frame_id="camera", seq=seq))
+                bus.put(keys.image("r1", "c0"), img)
+                assert wait_for(lambda n=n: svc.stats.get("frames.detected") == n, 10), svc.stats.counters()
+        out = bus.published[keys.detections("r1", "c0")]
+        assert [d.header.seq for d in out] == [0, 1, 2, 0, 1, 2] and len({d.header.sync_id for d in out}) == 6
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
 class Gated:
     """A real backend that waits for a gate before its first prediction, so frames pile up behind it."""
 
