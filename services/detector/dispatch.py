@@ -164,6 +164,11 @@ class Shard:
             elif m is not None and m.alive:
                 m.alive = False
                 changed = True
+                last = self._last_ack.get(name)
+                if m.leave_ns is not None and last is not None and last < m.leave_ns:
+                    # gone before its leave stamp (a leave stamp set far ahead by a frame stamped
+                    # ahead, a leave cut short): nothing after its last published frame is its own
+                    m.leave_ns = last
                 if m.leave_ns is None:
                     self.counts["crashed_peers"] += 1
                     # Nothing after its last acknowledged frame is its any more; with no ack at all it

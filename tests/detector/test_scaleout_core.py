@@ -205,3 +205,23 @@ def test_instances_whose_tokens_blink_out_take_each_other_back():
     after = [w.done[f] for f in range(first, w.fid - 2)]
     assert after and set(after) == {1}, Counter(after)
     assert all(s.counts["rejoined_peers"] == 2 for s in w.shards.values())
+
+
+def test_an_instance_gone_before_its_leave_stamp_leaves_nothing_behind():
+    """One frame stamped 30 s ahead (within what the service accepts) put a leaver's stamp 30.5 s
+    out; it exits after its grace all the same, and the frames up to that stamp stayed its own:
+    detected by nobody. Gone, it is closed at its last published frame, and the rest is taken over."""
+    w = World()
+    for name in ("a", "b"):
+        w.start(name)
+    w.run(20)
+    for s in w.shards.values():
+        s.on_frame(10**9, w.fid * PERIOD + 30_000 * MS)
+    w.stop("b")
+    assert w.shards["b"].mine.leave_ns > w.fid * PERIOD + 30_000 * MS
+    w.run(5)  # b detects its share for a while, then exits with its leave stamp far ahead
+    w.alive.discard("b")
+    del w.shards["b"]
+    w.run(40)
+    after = [w.done[f] for f in range(20, w.fid - 2)]
+    assert set(after) == {1}, Counter(after)
