@@ -21,7 +21,7 @@ from shared.codec import DecodeError, decode, encode, encoding_of
 from shared.endpoints import session_fields
 from shared.schemas import Message
 from shared.settings import BusSettings
-from shared.stats import Stats
+from shared.stats import Stats, Throttle
 
 log = logging.getLogger("cabbage.bus")
 
@@ -32,22 +32,6 @@ Mode = Literal["latest", "fifo"]
 
 class BusError(RuntimeError):
     """The Zenoh session could not be opened or configured."""
-
-
-_LOGGED: dict[str, float] = {}  # _once_per: what -> when it was last logged (monotonic)
-_LOGGED_LOCK = threading.Lock()
-
-
-def _once_per(what: str, every_s: float) -> bool:
-    """True at most once per ``every_s`` for ``what``: one junk publisher at 100 Hz, or a handler
-    bug hit on every frame, logs a line now and then; the counters and their reasons keep the rest."""
-    now = time.monotonic()
-    with _LOGGED_LOCK:
-        last = _LOGGED.get(what)
-        if last is not None and now - last < every_s:
-            return False
-        _LOGGED[what] = now
-        return True
 
 
 # --------------------------------------------------------------------------------------------- queue
@@ -137,14 +121,14 @@ class Subscription(Generic[M]):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._on_close: list[Callable[[], Any]] = []
-        self._closing = False
         self._closed = False
+        self._quiet = Throttle()  # its malformed-payload and handler-failure logs
         if threaded:
             self.start()
 
     def start(self) -> None:
         """Start the worker thread (once; the constructor does unless ``threaded=False``)."""
-        if self._thread is None and not self._closing:
+        if self._thread is None and not self.queue.closed:
             self._thread = threading.Thread(target=self._run, name=f"sub-{self.name}", daemon=True)
             self._thread.start()
 
@@ -154,7 +138,7 @@ class Subscription(Generic[M]):
 
     # Called from the transport (Zenoh callback thread): no heavy work here.
     def push(self, raw: Raw) -> None:
-        if self._closing:  # a sample in flight while the input was undeclared
+        if self.queue.closed:  # a sample in flight while the input was undeclared: not counted
             return
         self.stats.inc(f"{self.name}.received")
         if not self.queue.put(raw):
@@ -166,7 +150,7 @@ class Subscription(Generic[M]):
             msg = decode(raw.payload, raw.key, raw.encoding, self.schema)
         except DecodeError as exc:
             self.stats.fault(f"{self.name}.malformed", f"{exc.key}: {exc.reason}")
-            if _once_per(f"malformed:{id(self)}", 10.0):
+            if self._quiet.allow("malformed", 10.0) is not None:
                 log.warning("dropped malformed payload on %s: %s (logged at most every 10 s; counted in %s.malformed)",
                             exc.key, exc.reason, self.name)
             return
@@ -175,7 +159,7 @@ class Subscription(Generic[M]):
             self.handler(msg)
         except Exception as exc:  # a handler bug must not kill the worker; it is counted and logged
             self.stats.fault(f"{self.name}.handler_errors", f"{raw.key}: {type(exc).__name__}: {exc}")
-            if _once_per(f"handler:{id(self)}", 10.0):
+            if self._quiet.allow("handler", 10.0) is not None:
                 log.exception("handler for %s failed (logged at most every 10 s; counted in %s.handler_errors)",
                               raw.key, self.name)
         except SystemExit as exc:  # sys.exit() in a handler ends only this thread: counted, the worker goes on
@@ -204,15 +188,14 @@ class Subscription(Generic[M]):
 
     def close_input(self) -> None:
         """Stop taking samples (runs the ``on_close`` hooks); the worker finishes what is queued."""
-        if self._closing:
+        if self.queue.closed:
             return
-        self._closing = True
+        self.queue.close()
         for fn in self._on_close:
             try:
                 fn()
             except Exception:  # an undeclare that fails must not keep the rest from closing
                 log.debug("closing the input of %s", self.key, exc_info=True)
-        self.queue.close()
 
     def close(self, deadline: float | None = None) -> None:
         """Close the input, let the worker handle what is queued until ``deadline`` (monotonic;
@@ -230,6 +213,16 @@ class Subscription(Generic[M]):
         if left:
             self.stats.inc(f"{self.name}.dropped_at_stop", left)
             log.warning("%s: %d message(s) still queued at stop were not handled", self.key, left)
+
+
+def close_subscriptions(subs: list[Subscription], timeout: float = 1.0) -> None:
+    """Close the input of every one of ``subs`` first, then give their workers ``timeout`` s in all
+    to handle what is queued (the rest counted as ``<name>.dropped_at_stop``)."""
+    for sub in subs:
+        sub.close_input()
+    deadline = time.monotonic() + timeout
+    for sub in subs:
+        sub.close(deadline)
 
 
 # -------------------------------------------------------------------------------------------- zenoh
@@ -334,6 +327,7 @@ class ZenohBus:
         self._owns = owns_session
         self._closables: list[Any] = []
         self._lock = threading.Lock()
+        self._quiet = Throttle()  # logs of failed answers and error replies
         self.connect_endpoints: list[str] = []  # what the session was told to reach (see links())
         self.connect_source = ""  # the setting they came from, for messages
 
@@ -399,7 +393,7 @@ class ZenohBus:
                 query.reply(key, encode(msg), encoding=encoding_of(msg))
             except Exception as exc:  # the asker gets the reason (get() counts and names it)
                 self.stats.fault("query.answer_errors", f"{key}: {type(exc).__name__}: {exc}")
-                if _once_per(f"answer:{key}", 10.0):
+                if self._quiet.allow(f"answer:{key}", 10.0) is not None:
                     log.exception("query on %s failed (logged at most every 10 s; counted in query.answer_errors)", key)
                 query.reply_err(f"{type(exc).__name__}: {exc}".encode())
 
@@ -418,7 +412,7 @@ class ZenohBus:
                 why = err.payload.to_bytes().decode("utf-8", "replace")[:500] if err is not None else ""
                 if why and why != "Timeout":  # Zenoh's own reply at the timeout is not an answer
                     self.stats.fault("query.error_replies", f"{selector}: {why}")
-                    if _once_per(f"error-reply:{selector}", 10.0):
+                    if self._quiet.allow(f"error-reply:{selector}", 10.0) is not None:
                         log.warning("query %s: an error reply: %s (logged at most every 10 s; counted in "
                                     "query.error_replies)", selector, why)
                 continue
@@ -444,13 +438,12 @@ class ZenohBus:
         (they may still publish), then undeclare the rest and close the session."""
         with self._lock:
             items, self._closables = self._closables[::-1], []
-        subs = [obj for obj in items if isinstance(obj, Subscription)]
-        for sub in subs:
-            sub.close_input()
-        deadline = time.monotonic() + timeout
-        for obj in subs + [obj for obj in items if not isinstance(obj, Subscription)]:
+        close_subscriptions([obj for obj in items if isinstance(obj, Subscription)], timeout)
+        for obj in items:
+            if isinstance(obj, Subscription):
+                continue
             try:
-                obj.close(deadline) if isinstance(obj, Subscription) else obj.close()
+                obj.close()
             except Exception:
                 log.debug("error while closing %r", obj, exc_info=True)
         if self._owns and not self.session.is_closed():

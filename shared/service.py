@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
-import math
 import os
 import re
 import signal
@@ -36,12 +35,12 @@ from typing import Any, TypeVar
 from pydantic import ValidationError
 
 from shared import blas, keys
-from shared.bus import BusError, ZenohBus
+from shared.bus import BusError, ZenohBus, close_subscriptions
 from shared.codec import check_wire
 from shared.schemas import Message, Status
 from shared.settings import LOG_LEVELS, ServiceSettings, SettingsError, describe, load, near_miss_env
 from shared.signals import SignalWatch, dump_stacks_on_sigusr1
-from shared.stats import Stats
+from shared.stats import Stats, Throttle
 
 S = TypeVar("S", bound=ServiceSettings)
 
@@ -70,8 +69,7 @@ class Service:
         self._info: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], Any]] = []
         self._rates_cache: dict[str, float] = {}
-        self._quiet: dict[str, list[float]] = {}  # warn_every: key -> [last logged (monotonic), suppressed]
-        self._quiet_lock = threading.Lock()
+        self._quiet = Throttle()  # warn_every
         self.failed_workers: dict[str, str] = {}  # worker name -> the exception that ended it
         self._inputs: list[tuple[str, str]] = []  # (key, counter name) of the inputs checked for silence
         self._subs: list[Any] = []  # subscriptions made through subscribe(), closed first at stop
@@ -80,13 +78,9 @@ class Service:
         """Log a warning at most once per ``every_s`` for ``key`` (a fault that repeats with every
         message, e.g. at 10 Hz, would bury the log); the next one says how many were left out.
         The fault's own counter still counts each occurrence."""
-        now = time.monotonic()
-        with self._quiet_lock:
-            last = self._quiet.setdefault(key, [-math.inf, 0])
-            if now - last[0] < every_s:
-                last[1] += 1
-                return
-            skipped, last[0], last[1] = int(last[1]), now, 0
+        skipped = self._quiet.allow(key, every_s)
+        if skipped is None:
+            return
         if skipped:
             msg += f" ({skipped} more like it in the last {every_s:g} s not logged)"
         self.log.warning(msg, *args)
@@ -108,11 +102,7 @@ class Service:
         """At stop, after the workers and before the closers: no new input on any subscription of
         this service, and what is queued is handled within ``timeout`` s in all (the rest counted
         as ``<name>.dropped_at_stop``) while publishers, files and sockets are still open."""
-        for sub in self._subs:
-            sub.close_input()
-        deadline = time.monotonic() + timeout
-        for sub in self._subs:
-            sub.close(deadline)
+        close_subscriptions(self._subs, timeout)
 
     def warn_silent_inputs(self) -> None:
         """Warn about each expected input that has received nothing since start, ``silent_input_s``

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import defaultdict
@@ -9,6 +10,26 @@ from collections import defaultdict
 import numpy as np
 
 MAX_REASON = 500  # characters kept of a fault's reason
+
+
+class Throttle:
+    """At most one pass per ``every_s`` for each key, and a count of what it held back: for logs
+    of a fault that repeats with every message (its own counter still counts each one)."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, list[float]] = {}  # key -> [last passed (monotonic), held back since]
+        self._lock = threading.Lock()
+
+    def allow(self, key: str, every_s: float) -> int | None:
+        """How many were held back since the last pass, when this one may pass; None when not."""
+        now = time.monotonic()
+        with self._lock:
+            last = self.last.setdefault(key, [-math.inf, 0])
+            if now - last[0] < every_s:
+                last[1] += 1
+                return None
+            skipped, last[0], last[1] = int(last[1]), now, 0
+            return skipped
 
 
 class Stats:
