@@ -407,22 +407,51 @@ class ZenohBus:
 
         out = []
         for reply in self.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
-            if reply.ok is None:
-                err = reply.err
-                why = err.payload.to_bytes().decode("utf-8", "replace")[:500] if err is not None else ""
-                if why and why != "Timeout":  # Zenoh's own reply at the timeout is not an answer
-                    self.stats.fault("query.error_replies", f"{selector}: {why}")
-                    if self._quiet.allow(f"error-reply:{selector}", 10.0) is not None:
-                        log.warning("query %s: an error reply: %s (logged at most every 10 s; counted in "
-                                    "query.error_replies)", selector, why)
-                continue
-            key = str(reply.ok.key_expr)
-            try:
-                out.append((key, decode(reply.ok.payload.to_bytes(), key, str(reply.ok.encoding), schema)))
-            except DecodeError as exc:
-                self.stats.fault("query.malformed", f"reply from {exc.key}: {exc.reason}")
-                log.warning("bad reply from %s: %s", exc.key, exc.reason)
+            got = self._reply(selector, schema, reply)
+            if got is not None:
+                out.append(got)
         return out
+
+    def get_each(self, selector: str, schema: type[M], on_reply: Callable[[str, M], Any],
+                 timeout: float = 2.0) -> None:
+        """Query without waiting: ``on_reply(key, msg)`` runs for each reply as it comes, on a Zenoh
+        thread (keep it short). One queryable that does not answer delays none of the others, and
+        the caller can query again before the first query's timeout. Bad replies and a failing
+        ``on_reply`` are counted (``query.malformed`` / ``query.error_replies`` /
+        ``query.callback_errors``), never raised."""
+        import zenoh
+
+        def each(reply) -> None:
+            try:
+                got = self._reply(selector, schema, reply)
+                if got is not None:
+                    on_reply(*got)
+            except Exception as exc:  # on a Zenoh thread: nobody else would see it
+                self.stats.fault("query.callback_errors", f"{selector}: {type(exc).__name__}: {exc}")
+                if self._quiet.allow(f"callback:{selector}", 10.0) is not None:
+                    log.exception("handling a reply to %s failed (logged at most every 10 s; counted in "
+                                  "query.callback_errors)", selector)
+
+        self.session.get(selector, each, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+
+    def _reply(self, selector: str, schema: type[M], reply) -> tuple[str, M] | None:
+        """One reply decoded, or None (counted) for an error reply or a payload that does not decode."""
+        if reply.ok is None:
+            err = reply.err
+            why = err.payload.to_bytes().decode("utf-8", "replace")[:500] if err is not None else ""
+            if why and why != "Timeout":  # Zenoh's own reply at the timeout is not an answer
+                self.stats.fault("query.error_replies", f"{selector}: {why}")
+                if self._quiet.allow(f"error-reply:{selector}", 10.0) is not None:
+                    log.warning("query %s: an error reply: %s (logged at most every 10 s; counted in "
+                                "query.error_replies)", selector, why)
+            return None
+        key = str(reply.ok.key_expr)
+        try:
+            return key, decode(reply.ok.payload.to_bytes(), key, str(reply.ok.encoding), schema)
+        except DecodeError as exc:
+            self.stats.fault("query.malformed", f"reply from {exc.key}: {exc.reason}")
+            log.warning("bad reply from %s: %s", exc.key, exc.reason)
+            return None
 
     def alive(self, selector: str, timeout: float = 2.0) -> list[str]:
         """Keys of the liveliness tokens that match ``selector``."""

@@ -101,6 +101,15 @@ class FakeBus:
                 out.append((key, decode(encode(msg), key, encoding_of(msg), schema)))
         return out
 
+    def get_each(self, selector: str, schema: type[M], on_reply: Callable[[str, M], Any],
+                 timeout: float = 2.0) -> None:
+        """As :meth:`ZenohBus.get_each`, with the replies handed over before it returns."""
+        for key, msg in self.get(selector, schema, timeout):
+            try:
+                on_reply(key, msg)
+            except Exception as exc:  # noqa: BLE001 - as the real bus: counted, never raised
+                self.stats.fault("query.callback_errors", f"{selector}: {type(exc).__name__}: {exc}")
+
     def alive(self, selector: str, timeout: float = 2.0) -> list[str]:
         return sorted(k for k in self._tokens if key_matches(selector, k))
 

@@ -24,10 +24,20 @@ Handover rules, all in frame-stamp time so they do not depend on when a message 
   announces it, keeps detecting its frames up to that stamp, then exits.
 * crash: when a token vanishes without a leave stamp, peers set ``leave_ns`` to the last frame that
   instance was seen to publish (acks come from the detections key, the same for every peer).
+* stall: a peer whose token is still there but that publishes nothing (a hung process, a stuck
+  GPU: its token lasts until the router's lease ends, seconds later) is closed at its last
+  published frame as if it had crashed, once ``stall_frames`` frames have arrived after the oldest
+  frame it owns that nobody published and it has published nothing newer since. Its first new
+  publish makes it a member again with the stamps it announces (``resumed_peers``); meanwhile the
+  frames it comes back to are detected twice, never lost. Counted in arrivals, not stamps, so that
+  one frame stamped far ahead does not make every peer look stalled.
 * takeover: each instance keeps the last few frames it did not own and watches the detections
   key for them. Whenever the table changes, frames that were someone else's, are now its own and
   carry no detections yet are taken over. That covers a peer that learned of a change late and a
-  peer that died with work in hand.
+  peer that died with work in hand. A held frame pushed out of the ring without any detections
+  seen for it is counted (``held_expired``).
+* dead names are forgotten once their leave stamp is ``forget_ns`` behind the newest frame
+  (``instance=auto`` gives every restarted container a new name).
 
 Why not a dispatcher with queryables: a dispatcher is one more process that every frame crosses
 twice (a 300 KB JPEG hop), a single point of failure, and its own scale-out problem; here nothing
@@ -57,6 +67,8 @@ class Member:
     join_ns: int | None = None
     leave_ns: int | None = None
     alive: bool = True
+    stalled: bool = False  # closed for publishing nothing while its token stays
+    announced: tuple[int | None, int | None] = (None, None)  # (join_ns, leave_ns) before the stall
 
     def covers(self, stamp_ns: int) -> bool:
         return (self.join_ns is not None and self.join_ns <= stamp_ns
@@ -71,6 +83,7 @@ class Held:
     stamp_ns: int
     payload: Any
     owner: str | None
+    arrival: int = 0  # how many frames this instance had seen when this one arrived
 
 
 @dataclass
@@ -94,11 +107,15 @@ class Shard:
     join_grace_ns: int = 500_000_000
     leave_grace_ns: int = 500_000_000
     ring: int = 16
+    stall_frames: int = 10
+    forget_ns: int = 60_000_000_000
     members: dict[str, Member] = field(default_factory=dict)
     newest_ns: int | None = None
     alone: bool = False  # no peer at start: join at the first frame, without the grace
     counts: dict[str, int] = field(default_factory=lambda: {"mine": 0, "other": 0, "joining": 0, "takeover": 0,
                                                             "crashed_peers": 0, "rejoined_peers": 0,
+                                                            "stalled_peers": 0, "resumed_peers": 0,
+                                                            "held_expired": 0, "forgotten_peers": 0,
                                                             "bad_peer_info": 0})
 
     def __post_init__(self) -> None:
@@ -107,6 +124,8 @@ class Shard:
         self._acked: OrderedDict[int, None] = OrderedDict()
         self._started: OrderedDict[int, None] = OrderedDict()
         self._last_ack: dict[str, int] = {}  # per instance, the stamp of the newest frame it published
+        self._arrivals = 0
+        self._pending: list[Held] = []  # takeovers found outside a poll, returned by the next one
 
     # --- the table --------------------------------------------------------------------------------
     @property
@@ -128,9 +147,11 @@ class Shard:
         """Merge a poll of the peers: ``alive`` from liveliness, ``infos`` from their status queryables.
 
         Returns the held frames this instance must now take over, oldest first. A peer whose token is
-        gone without a leave stamp (a crash) is closed at its last acknowledged frame; a name whose
-        token comes back is a member again with the stamps it announces (a restart's new join stamp,
-        or the old one of an instance whose link dropped: ``rejoined_peers``).
+        gone without a leave stamp (a crash), or that publishes nothing while its token stays (a
+        stall), is closed at its last acknowledged frame; a name whose token comes back is a member
+        again with the stamps it announces (a restart's new join stamp, or the old one of an
+        instance whose link dropped: ``rejoined_peers``). A peer missing from ``infos`` (its status
+        did not answer this time) keeps what was known of it.
         """
         changed = False
         for name in set(alive) | set(self.members):
@@ -158,32 +179,70 @@ class Shard:
                             self.counts["rejoined_peers"] += 1
                         self.members[name] = Member(join, leave)
                         changed = True
+                elif m.stalled:
+                    if info is not None:
+                        m.announced = (join, leave)  # taken up when it publishes again (on_ack)
                 elif info is not None and (m.join_ns, m.leave_ns) != (join, leave):
                     m.join_ns, m.leave_ns = join, leave
                     changed = True
             elif m is not None and m.alive:
                 m.alive = False
                 changed = True
-                last = self._last_ack.get(name)
-                if m.leave_ns is not None and last is not None and last < m.leave_ns:
-                    # gone before its leave stamp (a leave stamp set far ahead by a frame stamped
-                    # ahead, a leave cut short): nothing after its last published frame is its own
-                    m.leave_ns = last
-                if m.leave_ns is None:
-                    self.counts["crashed_peers"] += 1
-                    # Nothing after its last acknowledged frame is its any more; with no ack at all it
-                    # never detected a frame, so it is closed before its own join stamp.
-                    last = self._last_ack.get(name)
-                    if last is not None:
-                        m.leave_ns = last
-                    else:
-                        m.join_ns, m.leave_ns = None, -1
-        return self._reassign() if changed else []
+                if not m.stalled:
+                    self._close(name, m, crashed=True)
+        for name in self._stalled():
+            m = self.members[name]
+            m.stalled, m.announced = True, (m.join_ns, m.leave_ns)
+            self.counts["stalled_peers"] += 1
+            self._close(name, m, crashed=False)
+            changed = True
+        self._forget()
+        take, self._pending = self._pending + (self._reassign() if changed else []), []
+        return sorted(take, key=lambda h: h.stamp_ns)
+
+    def _close(self, name: str, m: Member, crashed: bool) -> None:
+        """Nothing after ``name``'s last acknowledged frame is its own any more."""
+        last = self._last_ack.get(name)
+        if m.leave_ns is not None and last is not None and last < m.leave_ns:
+            # gone before its leave stamp (a leave stamp set far ahead by a frame stamped ahead, a
+            # leave cut short, a stall during its leave): nothing after its last published frame
+            m.leave_ns = last
+        if m.leave_ns is None:
+            if crashed:
+                self.counts["crashed_peers"] += 1
+            if last is not None:
+                m.leave_ns = last
+            else:  # it never detected a frame: closed before its own join stamp
+                m.join_ns, m.leave_ns = None, -1
+
+    def _stalled(self) -> list[str]:
+        """Peers with a token that own a held frame ``stall_frames`` arrivals old and have published
+        nothing as new since (a peer skipping frames under load still publishes newer ones)."""
+        out = set()
+        for h in self._held.values():
+            if h.owner is None or h.owner == self.me or h.owner in out:
+                continue
+            m = self.members.get(h.owner)
+            if (m is not None and m.alive and not m.stalled and self._arrivals - h.arrival >= self.stall_frames
+                    and h.stamp_ns > self._last_ack.get(h.owner, -1)):
+                out.add(h.owner)
+        return sorted(out)
+
+    def _forget(self) -> None:
+        if self.newest_ns is None:
+            return
+        for name in [n for n, m in self.members.items()
+                     if n != self.me and not m.alive and m.leave_ns is not None
+                     and self.newest_ns - m.leave_ns > self.forget_ns]:
+            del self.members[name]
+            self._last_ack.pop(name, None)
+            self.counts["forgotten_peers"] += 1
 
     # --- frames -----------------------------------------------------------------------------------
     def on_frame(self, fid: int, stamp_ns: int, payload: Any = None) -> Decision:
         """Decide about an arriving frame; frames of others are held for a possible takeover."""
         self.newest_ns = stamp_ns if self.newest_ns is None else max(self.newest_ns, stamp_ns)
+        self._arrivals += 1
         me = self.mine
         if me.join_ns is None and me.leave_ns is None:
             me.join_ns = stamp_ns + (0 if self.alone else self.join_grace_ns)
@@ -194,7 +253,7 @@ class Shard:
             self._mark_started(fid)
             self.counts["mine"] += 1
             return Decision(True, owner, "mine")
-        self._hold(Held(fid, stamp_ns, payload, owner))
+        self._hold(Held(fid, stamp_ns, payload, owner, self._arrivals))
         if me.join_ns is not None and stamp_ns < me.join_ns:
             self.counts["joining"] += 1
             return Decision(False, owner, "joining")
@@ -207,6 +266,14 @@ class Shard:
         while len(self._acked) > 4 * self.ring:
             self._acked.popitem(last=False)
         self._held.pop(fid, None)
+        m = self.members.get(instance)
+        if m is not None and m.stalled and m.alive and stamp_ns > (m.leave_ns if m.leave_ns is not None else -1):
+            # a stalled peer publishes again: a member as it announces itself (its frames since
+            # the stall were taken over, and it detects them too: twice, never lost)
+            m.stalled = False
+            m.join_ns, m.leave_ns = m.announced
+            self.counts["resumed_peers"] += 1
+            self._pending.extend(self._reassign())  # it only gains frames: normally nothing to take
         if stamp_ns > self._last_ack.get(instance, -1):
             self._last_ack[instance] = stamp_ns
             if len(self._last_ack) > _MAX_ACKERS:
@@ -237,7 +304,9 @@ class Shard:
     def _hold(self, h: Held) -> None:
         self._held[h.fid] = h
         while len(self._held) > self.ring:
-            self._held.popitem(last=False)
+            _, old = self._held.popitem(last=False)
+            if old.owner is not None:  # nobody covered it (a cold start): nobody was to detect it
+                self.counts["held_expired"] += 1
 
     def _mark_started(self, fid: int) -> None:
         self._started[fid] = None

@@ -5,12 +5,16 @@ Threads and queues:
 * the frame subscription (FIFO, its own worker) decodes every frame and asks the :class:`Shard`
   whose it is. Frames of this instance go into a latest-only slot; what the slot overwrites is
   counted as ``frames.skipped`` (the model never works through a backlog). Frames of other
-  instances are held briefly in case they have to be taken over (see ``dispatch.py``).
-* the inference worker takes the newest frame from the slot, decodes the JPEG, runs the backend
-  and publishes. A frame whose image does not decode is counted as ``frames.corrupt`` and skipped.
+  instances are held briefly in case they have to be taken over (see ``dispatch.py``); frames
+  taken over wait in a FIFO of their own (``hold_frames`` deep; what it pushes out is counted as
+  ``frames.takeover_dropped``), served whenever no frame of this instance's own waits.
+* the inference worker takes the newest frame from the slot (else the oldest taken over), decodes
+  the JPEG, runs the backend and publishes. A frame whose image does not decode is counted as
+  ``frames.corrupt`` and skipped.
 * the detections subscription sees what every instance published (acknowledgements for the shard).
 * the peer poll asks the other detector instances of the same camera for their shard state every
-  ``poll_ms`` (liveliness + status queryable) and starts takeovers when the table changes.
+  ``poll_ms`` (liveliness, then the status queryables, each reply merged as it comes on a Zenoh
+  thread) and starts takeovers when the table changes: a peer gone, or hung (see ``dispatch.py``).
 
 On stop the instance announces a leave stamp, keeps detecting its frames up to it (peers take
 the rest), then exits. The model is loaded once, before anything is subscribed; a missing or
@@ -25,6 +29,7 @@ import re
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -34,7 +39,6 @@ from pydantic import Field, field_validator, model_validator
 
 from services.detector.dispatch import Held, Shard
 from shared import keys
-from shared.bus import BoundedQueue
 from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame, sync_id_of
 from shared.service import Service, StartError
 from shared.settings import ServiceSettings
@@ -75,6 +79,8 @@ class DetectorSettings(ServiceSettings):
     leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
     poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
     hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
+    stall_frames: int = Field(10, ge=1, description="scale-out: a peer that publishes nothing for this many "
+                                                    "frames after one of its own is closed as hung")
 
     @model_validator(mode="after")
     def _poll_inside_graces(self) -> DetectorSettings:
@@ -83,6 +89,9 @@ class DetectorSettings(ServiceSettings):
             grace = getattr(self, name)
             if grace and self.poll_ms * 2 > grace:
                 raise ValueError(f"poll_ms={self.poll_ms:g} must be at most half of {name}={grace:g}")
+        if self.stall_frames >= self.hold_frames:
+            raise ValueError(f"stall_frames={self.stall_frames} must be below hold_frames={self.hold_frames}: a hung "
+                             f"peer's frames are taken over from the held ones")
         # ONNX Runtime here has its CPU provider only: a GPU asked of it would be ignored in silence
         if self.backend == "onnx" and self.device != "cpu":
             raise ValueError(f"device={self.device!r} needs backend=torch (the onnx backend runs on the CPU)")
@@ -108,6 +117,47 @@ class Job:
     sync_id: int | None
     stamp_ns: int
     takeover: bool = False
+
+
+class Jobs:
+    """The inference worker's input: a latest-only slot for this instance's own frames, and a FIFO
+    (``takeover_depth``) for frames taken over from peers, served when no own frame waits.
+
+    Own frames first keeps the live latency; taken-over frames are older and several arrive at
+    once (a crashed peer's), so through the latest-only slot all but the newest were skipped.
+    ``offer`` returns what it pushed out, if anything.
+    """
+
+    def __init__(self, takeover_depth: int):
+        self._own: Job | None = None
+        self._taken: deque[Job] = deque()
+        self._depth = takeover_depth
+        self._cv = threading.Condition()
+
+    def offer(self, job: Job) -> Job | None:
+        with self._cv:
+            out = None
+            if not job.takeover:
+                out, self._own = self._own, job
+            else:
+                if len(self._taken) >= self._depth:
+                    out = self._taken.popleft()
+                self._taken.append(job)
+            self._cv.notify()
+            return out
+
+    def get(self, timeout: float) -> Job | None:
+        with self._cv:
+            if self._own is None and not self._taken:
+                self._cv.wait(timeout)
+            if self._own is not None:
+                job, self._own = self._own, None
+                return job
+            return self._taken.popleft() if self._taken else None
+
+    def __len__(self) -> int:
+        with self._cv:
+            return (self._own is not None) + len(self._taken)
 
 
 def weights_path(st: DetectorSettings) -> Path:
@@ -205,9 +255,9 @@ def main(svc: Service, backend: Any = None) -> None:
                  len(names), ",".join(names))
 
     shard = Shard(st.instance, join_grace_ns=int(st.join_grace_ms * MS), leave_grace_ns=int(st.leave_grace_ms * MS),
-                  ring=st.hold_frames)
+                  ring=st.hold_frames, stall_frames=st.stall_frames)
     lock = threading.Lock()
-    slot = BoundedQueue(1)  # latest-only: the worker always gets the newest frame of this instance
+    jobs = Jobs(st.hold_frames)
     pub = svc.publisher(keys.detections(st.robot, st.cam), Detections, qos="block", express=True, name="detections")
     mirrored: dict[str, int] = {}
 
@@ -218,8 +268,9 @@ def main(svc: Service, backend: Any = None) -> None:
                 mirrored[k] = v
 
     def offer(job: Job) -> None:
-        if not slot.put(job):
-            svc.stats.inc("frames.skipped")
+        out = jobs.offer(job)
+        if out is not None:
+            svc.stats.inc("frames.takeover_dropped" if out.takeover else "frames.skipped")
 
     def arrive(fid: int, stamp_ns: int, image: Image, sync_id: int | None) -> None:
         ahead = stamp_ns - time.time_ns()
@@ -256,7 +307,12 @@ def main(svc: Service, backend: Any = None) -> None:
         if fid is None:
             return
         with lock:
+            m = shard.members.get(d.instance)
+            was_stalled = m is not None and m.stalled
             shard.on_ack(fid, d.image_stamp_ns, d.instance)
+            back = was_stalled and not m.stalled
+        if back:
+            svc.log.info("detector %s publishes again (frame %d): a member again", d.instance, fid)
 
     def detect(job: Job) -> None:
         img = job.image
@@ -303,7 +359,7 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def worker() -> None:
         while not svc.stopping:
-            job = slot.get(timeout=0.1)
+            job = jobs.get(timeout=0.1)
             if job is not None:
                 detect(job)
         # Graceful leave: announce a leave stamp (peers read it in their next poll) and keep
@@ -315,51 +371,90 @@ def main(svc: Service, backend: Any = None) -> None:
         while time.monotonic() < deadline:
             with lock:
                 done = shard.done_leaving()
-            if done and not len(slot):
+            if done and not len(jobs):
                 break
-            job = slot.get(timeout=0.02)
+            job = jobs.get(timeout=0.02)
             if job is not None and job.stamp_ns <= leave:
                 detect(job)
+        left = len(jobs)
+        if left:
+            svc.stats.inc("frames.dropped_at_stop", left)
+            svc.log.warning("stopped with %d frame(s) of this instance not detected (counted in "
+                            "frames.dropped_at_stop)", left)
 
     from zenoh import ZError
 
-    same_cam: set[str] = set()  # detector instances known to work on this camera and source
+    same_cam: set[str] = set()  # detector instances known to work on this camera and source (under lock)
+    tokens_now: set[str] = set()  # the detectors' tokens at the last poll (under lock)
 
-    def poll_once() -> bool | None:
-        """One poll of the peers; returns whether another detector may share this stream (None: failed)."""
-        t0 = time.perf_counter()
-        try:
-            # only the detectors: a get waits for every queryable it matches
-            tokens = svc.bus.alive(keys.service_alive(st.robot, "detector"), timeout=1.0)
-            replies = svc.bus.get(keys.service_status(st.robot, "detector"), Status, timeout=1.0)
-        except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
-            svc.stats.inc("shard.poll_errors")
-            svc.log.debug("peer poll failed: %s", exc)
-            return None
-        infos, elsewhere = {}, set()
-        for _key, s in replies:
-            if s.service != "detector" or s.instance == st.instance:
-                continue
-            if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
-                    s.info.get("shard"), dict):
-                same_cam.add(s.instance)
-                infos[s.instance] = s.info["shard"]
-            elif "cam" in s.info:
-                elsewhere.add(s.instance)
-        tokens_det = {inst for _, service, inst in map(keys.parse_alive, tokens) if service == "detector"}
-        alive = tokens_det & same_cam
+    def merge(infos: dict[str, dict[str, Any]]) -> None:
+        """The shard table updated with the last tokens and ``infos``: changes logged, takeovers offered."""
         with lock:
-            before = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
-            take = shard.update_peers(alive, infos)
-            after = {n: (m.join_ns, m.leave_ns, m.alive) for n, m in shard.members.items()}
+            before = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
+            take = shard.update_peers(tokens_now & same_cam, infos)
+            after = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
             mirror()
-        svc.stats.observe("peer_poll", (time.perf_counter() - t0) * 1e3)
+            same_cam.intersection_update(tokens_now | set(shard.members))  # forget the long dead
         if after != before:
-            svc.log.info("shard table (join_ns, leave_ns, alive): %s", after)
+            svc.log.info("shard table (join_ns, leave_ns, alive, stalled): %s", after)
+            for n in sorted(set(after) - set(before)):
+                svc.log.info("detector %s is on this stream", n)
+            for n, v in after.items():
+                if v[3] and not before.get(n, (None,) * 4)[3]:
+                    svc.log.warning("detector %s has published nothing for %d frames of its own but its token "
+                                    "is there: closed as hung, its frames taken over", n, st.stall_frames)
         for h in take:
             image, sync_id = h.payload
             svc.log.info("taking over frame %d (its owner left)", h.fid)
             offer(Job(h.fid, image, sync_id, h.stamp_ns, takeover=True))
+
+    def poll_once(wait: bool = False) -> bool | None:
+        """One poll of the peers: their tokens, then their status (None: the poll failed).
+
+        The status query does not wait (``wait=False``): each reply is merged as it comes, so one
+        instance that hangs (its query times out after 1 s) slows nobody's view of the others.
+        With ``wait`` it returns, once every reply is in, whether another detector may share this
+        stream.
+        """
+        t0 = time.perf_counter()
+        try:
+            # only the detectors: a get waits for every queryable it matches
+            tokens = svc.bus.alive(keys.service_alive(st.robot, "detector"), timeout=1.0)
+        except ZError as exc:  # a closing session or a transient Zenoh error: try again next period
+            svc.stats.inc("shard.poll_errors")
+            svc.log.debug("peer poll failed: %s", exc)
+            return None
+        tokens_det = {inst for _, service, inst in map(keys.parse_alive, tokens) if service == "detector"}
+        with lock:
+            tokens_now.clear()
+            tokens_now.update(tokens_det)
+        merge({})  # who is gone, who stalled
+        svc.stats.observe("peer_poll.tokens", (time.perf_counter() - t0) * 1e3)
+        t1 = time.perf_counter()
+        elsewhere: set[str] = set()
+
+        def on_status(_key: str, s: Status) -> None:
+            if s.service != "detector" or s.instance == st.instance:
+                return
+            svc.stats.observe("peer_poll.status", (time.perf_counter() - t1) * 1e3)
+            if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
+                    s.info.get("shard"), dict):
+                with lock:
+                    same_cam.add(s.instance)
+                merge({s.instance: s.info["shard"]})
+            elif "cam" in s.info:
+                elsewhere.add(s.instance)
+
+        try:
+            if wait:
+                for key, s in svc.bus.get(keys.service_status(st.robot, "detector"), Status, timeout=1.0):
+                    on_status(key, s)
+            else:
+                svc.bus.get_each(keys.service_status(st.robot, "detector"), Status, on_status, timeout=1.0)
+        except ZError as exc:
+            svc.stats.inc("shard.poll_errors")
+            svc.log.debug("peer status query failed: %s", exc)
+            return None
         # A token whose status has not said its camera yet (still loading its model) may be a peer.
         return bool(tokens_det - {st.instance} - elsewhere)
 
@@ -369,7 +464,7 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def info() -> dict[str, Any]:
         with lock:
-            members = {n: {"join_ns": m.join_ns, "leave_ns": m.leave_ns, "alive": m.alive}
+            members = {n: {"join_ns": m.join_ns, "leave_ns": m.leave_ns, "alive": m.alive, "stalled": m.stalled}
                        for n, m in shard.members.items()}
             return {"cam": st.cam, "source": st.source, "shard": shard.announce(), "members": members,
                     "held": shard.held(), "model_id": mid, "backend": st.backend, "device": st.device,
@@ -379,7 +474,7 @@ def main(svc: Service, backend: Any = None) -> None:
     # Alone on the stream: start at the first frame instead of after the join grace. Exact, because
     # this poll runs after this instance's token was declared: any instance that started earlier is
     # seen here, and any that starts later sees this one and takes the grace.
-    if poll_once() is False:
+    if poll_once(wait=True) is False:
         shard.alone = True
         svc.log.info("no other detector on %s/%s: detecting from the first frame", st.cam, st.source)
     if st.source == "frame":

@@ -28,6 +28,7 @@ class World:
         self.latency = latency
         self.poll_every = poll_every
         self.late: dict[str, int] = {}  # name -> extra frames before its next poll
+        self.hung: set[str] = set()  # token still there; sees, publishes and answers nothing
         self.rng = np.random.default_rng(seed)
         self.fid = 0
 
@@ -51,13 +52,13 @@ class World:
 
     def poll(self, name):
         s = self.shards[name]
-        infos = {n: o.announce() for n, o in self.shards.items() if n in self.alive}
+        infos = {n: o.announce() for n, o in self.shards.items() if n in self.alive and n not in self.hung}
         for h in s.update_peers(set(self.alive), infos):
             self.work[name].append((self.fid + self.latency, h.fid, h.stamp_ns))
 
     def step(self):
         fid, stamp = self.fid, self.fid * PERIOD
-        order = list(self.shards)
+        order = [n for n in self.shards if n not in self.hung]
         self.rng.shuffle(order)  # arrival order at the instances differs from frame to frame
         for name in order:
             s = self.shards[name]
@@ -72,7 +73,7 @@ class World:
             if s.done_leaving() and not self.work[name]:
                 self.alive.discard(name)  # a graceful exit: its token goes after its last publish
                 del self.shards[name]
-        for name in list(self.shards):
+        for name in [n for n in order if n in self.shards]:  # a hung one polls nothing
             if self.late.get(name, 0) > 0:
                 self.late[name] -= 1
             elif fid % self.poll_every == 0:
@@ -180,6 +181,8 @@ def test_an_instance_alone_at_start_detects_from_the_first_frame_and_a_newcomer_
     for fid in range(1, 30):
         stamp = fid * PERIOD
         da, db = a.on_frame(fid, stamp), b.on_frame(fid, stamp)
+        for s in (a, b):  # each sees what the other published
+            s.on_ack(fid, stamp, "a" if da.mine else "b")
         a.update_peers({"b"}, {"b": b.announce()})
         assert da.mine != db.mine
         assert db.mine is False or stamp >= PERIOD + GRACE
@@ -225,3 +228,73 @@ def test_an_instance_gone_before_its_leave_stamp_leaves_nothing_behind():
     w.run(40)
     after = [w.done[f] for f in range(20, w.fid - 2)]
     assert set(after) == {1}, Counter(after)
+    assert w.shards["a"].counts["stalled_peers"] == 0  # counted in arrivals: the far stamp is one frame
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_hung_peer_whose_token_stays_is_covered_and_taken_back_when_it_publishes_again(seed):
+    """A hung process keeps its token until the router's lease ends. Its frames were detected by
+    nobody all that time; now the others close it once it has published nothing for stall_frames
+    arrivals, take over what they held of it, and take it back at its first publish."""
+    w = World(latency=2, seed=seed)
+    for name in ("a", "b", "c"):
+        w.start(name)
+    w.run(30)
+    w.hung.add("b")
+    in_hand = [fid for _, fid, _ in w.work["b"]]  # published when it comes back: also taken over
+    w.run(40)
+    w.hung.discard("b")
+    back = w.fid
+    w.run(40)
+    missing = [f for f in range(GRACE // PERIOD, w.fid - 3) if w.done[f] == 0]
+    assert missing == []
+    twice = [f for f, n in w.done.items() if n > 1]
+    assert all(f in in_hand or back - 1 <= f <= back + w.latency for f in twice), (back, in_hand, twice)
+    for name in ("a", "c"):
+        counts = w.shards[name].counts
+        assert counts["stalled_peers"] == 1 and counts["resumed_peers"] == 1, counts
+    first = w.fid
+    w.run(40)  # and once it is back, each frame has one detector again
+    assert {w.done[f] for f in range(first, w.fid - 3)} == {1}
+
+
+def test_a_peer_that_skips_frames_under_load_is_not_taken_for_stalled():
+    a, b = Shard("a", join_grace_ns=0), Shard("b", join_grace_ns=0)
+    for s in (a, b):
+        s.on_frame(0, 0)
+    for s, o in ((a, b), (b, a)):
+        s.update_peers({o.me}, {o.me: o.announce()})
+    skipped, newest = 0, None
+    for fid in range(1, 400):
+        stamp = fid * PERIOD
+        da, db = a.on_frame(fid, stamp), b.on_frame(fid, stamp)
+        assert da.mine != db.mine
+        if db.mine:
+            skipped += newest is not None  # the slot had one waiting: overwritten
+            newest = fid
+        if fid % 3 == 0 and newest is not None:  # b takes 3 frame periods per detection, the newest
+            a.on_ack(newest, newest * PERIOD, "b")
+            newest = None
+        a.update_peers({"b"}, {"b": b.announce()})
+    assert a.counts["stalled_peers"] == 0
+    # what b skipped left a's hold ring with no detections seen: counted (bar those still held)
+    assert skipped - a.held() <= a.counts["held_expired"] <= skipped
+
+
+def test_dead_peers_are_forgotten_a_minute_after_they_left():
+    a = Shard("a", join_grace_ns=0, alone=True)
+    b = Shard("b", join_grace_ns=0)
+    a.on_frame(0, 0)
+    b.on_frame(0, 0)
+    a.update_peers({"b"}, {"b": b.announce()})
+    a.on_ack(0, 0, "b")
+    a.update_peers(set(), {})  # b crashed
+    assert "b" in a.members and a.counts["crashed_peers"] == 1
+    a.on_frame(1, 59_000 * MS)
+    a.update_peers(set(), {})
+    assert "b" in a.members  # its close is 59 s back: kept
+    a.on_frame(2, 61_000 * MS)
+    a.update_peers(set(), {})
+    assert set(a.members) == {"a"} and a.counts["forgotten_peers"] == 1
+    a.update_peers({"b"}, {"b": {"join_ns": 62_000 * MS, "leave_ns": None}})  # the name comes back
+    assert a.members["b"].join_ns == 62_000 * MS

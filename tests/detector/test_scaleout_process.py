@@ -2,6 +2,7 @@
 other runs, then the first stops; every frame after the cold start is detected exactly once, and a
 corrupt image in the stream is counted and skipped."""
 
+import os
 import signal
 import threading
 import time
@@ -82,7 +83,7 @@ class Rig:
         self.by = self.got.by
         bus.subscribe(keys.detections(ROBOT, CAM), Detections, self.got.add, mode="fifo", depth=256)
         self.stream = Stream(bus)
-        self.logs = {n: tmp_path / f"det-{n}.log" for n in "ab"}
+        self.logs = {n: tmp_path / f"det-{n}.log" for n in "abhn"}
         self.procs, self.ports = {}, {}
 
     def start(self, name, after=()):
@@ -178,3 +179,48 @@ def test_a_killed_instance_loses_no_frame_of_the_other_and_its_own_are_taken_ove
     # several waited at once, skipped by the newest-frame rule; both are counted.
     assert len(missing) <= st_a.counters.get("frames.skipped", 0), (missing, st_a.counters)
     assert all(counts[f] == 1 for f in range(kill_fid + 3, last))
+
+
+def test_a_hung_instance_is_covered_while_its_token_stays_and_taken_back_when_it_resumes(tiny_ckpt, tmp_path):
+    """SIGSTOP one of three: its token outlives it for the router's lease (seconds), and its share of
+    the frames was detected by nobody all that time. The others close it once it has published
+    nothing for 5 frames and take over what they held of it; at SIGCONT its first publish makes it a
+    member again, and each frame has one detector once more."""
+    with detector_rig(tmp_path, tiny_ckpt, CABBAGE_STALL_FRAMES="5") as rig:
+        bus, stream, procs, logs, by = rig.bus, rig.stream, rig.procs, rig.logs, rig.by
+        rig.start("a")
+        rig.start("h", after=("a",))
+        rig.start("n", after=("a", "h"))
+        for n in "ahn":
+            assert wait_for(lambda n=n: bus.alive(keys.alive(ROBOT, "detector", n), 0.5), 40), logs[n].read_text()
+        stream.thread.start()
+        assert wait_for(lambda: all(len(by(n)) >= 3 for n in "ahn"), 40), {n: by(n) for n in "ahn"}
+        shared_from = stream.fid + 3  # all three detect by now, each with the others in its table
+        time.sleep(0.6)
+        os.kill(procs["h"].pid, signal.SIGSTOP)
+        hang = stream.fid
+        def stalled(n):
+            return [s.counters.get("shard.stalled_peers", 0) for _, s in
+                    bus.get(keys.status(ROBOT, "detector", n), Status, timeout=1.0)] == [1]
+
+        try:  # until both have closed it (its first frame in the hang may come late: the hash's luck)
+            assert wait_for(lambda: stalled("a") and stalled("n"), 20)
+            time.sleep(0.4)
+        finally:
+            os.kill(procs["h"].pid, signal.SIGCONT)
+        resume = stream.fid
+        assert wait_for(lambda: any(f > resume + 2 for f in by("h")), 20), logs["h"].read_text()
+        healed = stream.fid + 3
+        time.sleep(2.0)
+        stream.stop.set()
+        stream.thread.join(2)
+        last = stream.fid - 1
+        assert wait_for(lambda: max(by("a") + by("h") + by("n")) >= last - 1, 5)
+        st = {n: s for n in "an" for _, s in bus.get(keys.status(ROBOT, "detector", n), Status)}
+    counts = Counter(by("a") + by("h") + by("n"))
+    assert [f for f in range(shared_from, last - 1) if counts[f] == 0] == [], (hang, resume, sorted(counts))
+    assert [f for f in range(healed, last - 1) if counts[f] != 1] == [], (healed, counts)
+    for n in "an":
+        c = st[n].counters
+        assert c["shard.stalled_peers"] == 1 and c["shard.resumed_peers"] == 1, (n, c)
+    assert sum(st[n].counters.get("frames.taken_over", 0) for n in "an") >= 1

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -360,3 +361,39 @@ def test_onnx_metadata_that_does_not_parse_or_fit_its_graph_is_named(tmp_path):
         onnx.save(m, str(tmp_path / f"{name}.onnx"))
         with pytest.raises(ModelLoadError, match=reason):
             load_model(DetectorSettings(backend="onnx", weights=str(tmp_path / f"{name}.onnx")))
+
+
+def test_every_frame_a_hung_peer_held_is_taken_over_and_detected(tiny_ckpt):
+    """A peer whose token stays but that publishes nothing: its frames are taken over, several at
+    once. Through the newest-only slot all but the newest of them were skipped; they now wait in a
+    FIFO of their own and every one is detected. Its first publish makes it a member again."""
+    bus = FakeBus()
+    peer = {"cam": "c0", "source": "frame", "shard": {"join_ns": 0, "leave_ns": None}}
+    bus.token(keys.alive("r1", "detector", "p"))
+    bus.queryable(keys.status("r1", "detector", "p"),
+                  lambda: Status(service="detector", instance="p", robot="r1", pid=1, uptime_s=1.0, info=peer))
+    st = DetectorSettings(robot="r1", cam="c0", backend="torch", weights=str(tiny_ckpt), imgsz=64, join_grace_ms=0,
+                          poll_ms=20, stall_frames=8)
+    svc = Service("detector", st, bus)
+    main(svc)
+    key_d = keys.detections("r1", "c0")
+    try:
+        for fid in range(1, 25):
+            bus.put(keys.frame("r1", "c0"), synced(fid))
+            time.sleep(0.05)
+        assert wait_for(lambda: len(bus.published[key_d]) >= 24, 10)
+        time.sleep(0.2)
+        done = Counter(d.header.sync_id for d in bus.published[key_d])
+        assert done == Counter(range(1, 25)), done
+        taken = svc.stats.get("frames.taken_over")
+        assert taken >= 3 and svc.stats.get("shard.takeover") == taken, svc.stats.snapshot()
+        assert svc.stats.get("shard.stalled_peers") == 1 and svc.stats.get("frames.skipped") == 0
+        # the peer publishes again: a member as it announces itself
+        d = bus.published[key_d][-1]
+        bus.put(key_d, d.model_copy(update={"instance": "p", "header": d.header.model_copy(update={"sync_id": 25}),
+                                            "image_stamp_ns": synced(25).header.stamp_ns}))
+        assert wait_for(lambda: svc.stats.get("shard.resumed_peers") == 1, 5)
+        assert svc.status().info["members"]["p"]["stalled"] is False
+    finally:
+        svc.stop()
+        svc._shutdown()

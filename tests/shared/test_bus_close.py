@@ -241,3 +241,34 @@ def test_inputs_still_flow_while_the_workers_stop():
         bus.put(KEY, _cloud(seq))
     t.join(5)
     assert got_after_stop == [0, 1, 2]
+
+
+def test_a_query_that_does_not_wait_hands_over_each_reply_as_it_comes():
+    """A detector polls its peers' status every 100 ms; one peer that hangs held every poll for the
+    whole 1 s timeout. get_each hands over each reply at once and counts a failing handler."""
+    def status(name):
+        return Status(service="probe", instance=name, robot="r1", pid=1, uptime_s=0.0)
+
+    def slow():
+        time.sleep(1.5)
+        return status("slow")
+
+    with _linked() as (rx, tx):
+        tx.queryable(keys.status("r1", "probe", "fast"), lambda: status("fast"))
+        tx.queryable(keys.status("r1", "probe", "slow"), slow)
+        assert wait_for(lambda: len(rx.get(keys.status("r1", "probe", "fast"), Status, timeout=1.0)) == 1, 10)
+        got, when = [], {}
+        t0 = time.monotonic()
+
+        def each(_key, s):
+            when.setdefault(s.instance, time.monotonic() - t0)
+            got.append(s.instance)
+            if s.instance == "slow":
+                raise ValueError("handler broke")
+
+        rx.get_each(keys.all_status("r1"), Status, each, timeout=3.0)
+        returned = time.monotonic() - t0
+        assert wait_for(lambda: "slow" in got, 10)
+    assert returned < 0.5 and when["fast"] < 1.0 < when["slow"], (returned, when)
+    assert rx.stats.get("query.callback_errors") == 1
+    assert "handler broke" in rx.stats.reasons()["query.callback_errors"]
