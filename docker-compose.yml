@@ -6,6 +6,7 @@
 #   docker compose --profile robot up -d                  # real camera + Livox Mid-40
 #   docker compose --profile sim up -d                    # simulated field: camera + virtual Mid-40
 #   docker compose --profile sim --profile gpu up -d --scale detector=0   # detector on the GPU
+#   docker compose --profile sim up -d --scale detector=2  # two CPU detectors share the frames
 #
 # Network: the services talk to the router over plain TCP on the compose network. lidar runs on
 # the host network (the Livox sensor broadcasts on UDP and is answered from the host's address)

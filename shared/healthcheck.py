@@ -8,7 +8,9 @@ service is going down and a restart is due, so the container must not be reporte
 instance and endpoints come from the container's ``CABBAGE_*`` environment (``CABBAGE_ROBOT``,
 ``CABBAGE_INSTANCE``, ``CABBAGE_ZENOH_CONNECT``; a ``CABBAGE_CONFIG`` file too, where one is set),
 like the service's own settings; ``--connect`` overrides the endpoint (the router's container has
-no router to connect to but itself).
+no router to connect to but itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
+``docker compose up --scale detector=3``: each names itself ``<hostname>-<pid>``) it asks every
+instance of the service and takes the answer of the one named after this container's hostname.
 
 It imports Zenoh and msgpack only, not the bus, the schemas or the settings (pydantic, numpy): a
 check is a new Python process every 10 s in each of seven containers, and those imports made it
@@ -105,7 +107,13 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
     ``connect``; :class:`keys.KeyError_` where those make no key."""
     import zenoh
 
-    key = keys.status(robot, service, instance)
+    auto = instance == keys.AUTO_INSTANCE
+    if auto:  # the replica of this container: named after its hostname (keys.auto_instance)
+        key = keys.service_status(robot, service)
+        wanted = f"the instance named {keys.host_prefix()}<pid>"
+    else:
+        key = keys.status(robot, service, instance)
+        wanted = ""
     try:
         session = _open(connect, timeout)
     except ConnectionError as exc:
@@ -120,13 +128,15 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
             except ReplyError as exc:
                 bad.append(str(exc))
                 continue
-            if st["service"] == service and st["instance"] == instance:
-                return verdict(key, st)
+            if st["service"] == service and (keys.is_auto_of_this_host(st["instance"]) if auto
+                                             else st["instance"] == instance):
+                return verdict(str(reply.ok.key_expr), st)
     finally:
         session.close()
+    of = f" from {wanted}" if wanted else ""
     if bad:
-        return False, f"{key}: no valid status answer within {timeout} s (malformed: {'; '.join(bad)})"
-    return False, f"{key}: no status answer within {timeout} s"
+        return False, f"{key}: no valid status answer{of} within {timeout} s (malformed: {'; '.join(bad)})"
+    return False, f"{key}: no status answer{of} within {timeout} s"
 
 
 def _from_environment(connect: list[str] | None = None) -> tuple[str, str, list[str]]:
@@ -160,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m shared.healthcheck", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("service", help="service name, as in its keys (lidar, camera, sync, ...)")
-    p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0)")
+    p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0; auto: the one named after "
+                                      "this host, <hostname>-<pid>)")
     p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONNECT)")
     p.add_argument("--timeout", type=seconds, default=2.0,
                    help="seconds to wait for the router, then as long for the answer (default: %(default)s)")

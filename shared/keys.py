@@ -7,15 +7,38 @@ first so that one router can carry several robots and a farm server can subscrib
 
 from __future__ import annotations
 
+import os
 import re
+import socket
 
 ROOT = "cabbage"
 # What a service is called in its keys unless CABBAGE_ROBOT / CABBAGE_INSTANCE say otherwise
 # (shared.settings.ServiceSettings; the healthcheck reads them without importing the settings).
 DEFAULT_ROBOT = "robot1"
 DEFAULT_INSTANCE = "0"
+# An instance name a process makes for itself, ``<hostname>-<pid>``: replicas started from one
+# definition (``docker compose up --scale detector=3``) share their environment, and a container's
+# hostname is its own. Services that may run several replicas take it (the detector); the
+# healthcheck, run in the same container, finds the one of its host.
+AUTO_INSTANCE = "auto"
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def host_prefix() -> str:
+    """What every name :data:`AUTO_INSTANCE` makes on this host starts with: ``<hostname>-``."""
+    return (re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host") + "-"
+
+
+def auto_instance(pid: int | None = None) -> str:
+    """The instance name :data:`AUTO_INSTANCE` gives process ``pid`` (default: this one) on this host."""
+    return f"{host_prefix()}{os.getpid() if pid is None else pid}"
+
+
+def is_auto_of_this_host(instance: str) -> bool:
+    """Whether ``instance`` is a name :func:`auto_instance` gives on this host."""
+    prefix = host_prefix()
+    return instance.startswith(prefix) and instance[len(prefix):].isdigit()
 
 
 class KeyError_(ValueError):

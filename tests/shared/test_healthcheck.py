@@ -101,6 +101,33 @@ def test_a_running_service_is_healthy_and_another_instance_is_not():
     assert other.returncode == 1 and "cabbage/rh/sync/9/status: no status answer within 0.5 s" in other.stdout
 
 
+@pytest.mark.parametrize("named", ["this host", "another host"])
+def test_instance_auto_finds_the_replica_named_after_this_host(named):
+    """docker compose up --scale detector=3: the replicas share one environment, CABBAGE_INSTANCE=auto,
+    and each names itself <hostname>-<pid>. The check asked for an instance called "auto" and found
+    none, so every replica was unhealthy; it now takes the one named after its container's hostname."""
+    from services.sync.service import SyncSettings, main
+
+    name = keys.auto_instance() if named == "this host" else "elsewhere-" + keys.auto_instance().rsplit("-", 1)[1]
+    with running("sync", SyncSettings(robot="rh", instance=name), main) as h:
+        port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
+        out = _healthcheck("sync", "--timeout", "1", "--connect", f"tcp/127.0.0.1:{port}", CABBAGE_ROBOT="rh",
+                           CABBAGE_INSTANCE="auto")
+    if named == "this host":
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert out.stdout.startswith(f"healthy: cabbage/rh/sync/{name}/status: up "), out.stdout
+    else:
+        assert out.returncode == 1, out.stdout + out.stderr
+        assert (f"cabbage/rh/sync/*/status: no status answer from the instance named {keys.host_prefix()}<pid> "
+                "within 1.0 s") in out.stdout, out.stdout
+
+
+def test_auto_names_are_told_apart_from_other_names():
+    assert keys.is_auto_of_this_host(keys.auto_instance()) and keys.is_auto_of_this_host(keys.auto_instance(7))
+    assert not keys.is_auto_of_this_host(keys.host_prefix() + "gpu")
+    assert not keys.is_auto_of_this_host("0") and not keys.is_auto_of_this_host(keys.host_prefix())
+
+
 def test_a_malformed_status_reply_is_unhealthy_and_says_why():
     port = free_port()
     conf = zenoh.Config()
