@@ -26,11 +26,12 @@ Handover rules, all in frame-stamp time so they do not depend on when a message 
   instance was seen to publish (acks come from the detections key, the same for every peer).
 * stall: a peer whose token is still there but that publishes nothing (a hung process, a stuck
   GPU: its token lasts until the router's lease ends, seconds later) is closed at its last
-  published frame as if it had crashed, once ``stall_frames`` frames have arrived after the oldest
-  frame it owns that nobody published and it has published nothing newer since. Its first new
-  publish makes it a member again with the stamps it announces (``resumed_peers``); meanwhile the
+  published frame as if it had crashed, once it has published nothing at all for ``stall_frames``
+  frame arrivals since a frame of its own came. A busy peer that skips frames still publishes one
+  every inference, so only an inference longer than ``stall_frames`` frame periods looks hung. Its
+  next publish makes it a member again with the stamps it announces (``resumed_peers``); the
   frames it comes back to are detected twice, never lost. Counted in arrivals, not stamps, so that
-  one frame stamped far ahead does not make every peer look stalled.
+  one frame stamped far ahead changes nothing.
 * takeover: each instance keeps the last few frames it did not own and watches the detections
   key for them. Whenever the table changes, frames that were someone else's, are now its own and
   carry no detections yet are taken over. That covers a peer that learned of a change late and a
@@ -123,7 +124,8 @@ class Shard:
         self._held: OrderedDict[int, Held] = OrderedDict()
         self._acked: OrderedDict[int, None] = OrderedDict()
         self._started: OrderedDict[int, None] = OrderedDict()
-        self._last_ack: dict[str, int] = {}  # per instance, the stamp of the newest frame it published
+        # per instance, its latest publish as it reached this one: (frame stamp, arrivals then)
+        self._last_ack: dict[str, tuple[int, int]] = {}
         self._arrivals = 0
         self._pending: list[Held] = []  # takeovers found outside a poll, returned by the next one
 
@@ -201,30 +203,38 @@ class Shard:
         return sorted(take, key=lambda h: h.stamp_ns)
 
     def _close(self, name: str, m: Member, crashed: bool) -> None:
-        """Nothing after ``name``'s last acknowledged frame is its own any more."""
+        """Nothing after the frame ``name`` published last is its own any more.
+
+        "Last" as its detections arrived, not the highest stamp: after one frame stamped far ahead
+        the highest would keep the next half minute its own. Closing early loses nothing: what it
+        did publish is acknowledged and skipped, what it did not is taken over.
+        """
+        if crashed and m.leave_ns is None:
+            self.counts["crashed_peers"] += 1
         last = self._last_ack.get(name)
-        if m.leave_ns is not None and last is not None and last < m.leave_ns:
-            # gone before its leave stamp (a leave stamp set far ahead by a frame stamped ahead, a
-            # leave cut short, a stall during its leave): nothing after its last published frame
-            m.leave_ns = last
-        if m.leave_ns is None:
-            if crashed:
-                self.counts["crashed_peers"] += 1
-            if last is not None:
-                m.leave_ns = last
-            else:  # it never detected a frame: closed before its own join stamp
-                m.join_ns, m.leave_ns = None, -1
+        if last is None:  # it never detected a frame (leaving or not): closed before its own join stamp
+            m.join_ns, m.leave_ns = None, -1
+        elif m.leave_ns is None or last[0] < m.leave_ns:
+            # gone before its leave stamp too (a leave stamp set far ahead by a frame stamped
+            # ahead, a leave cut short, a stall during its leave)
+            m.leave_ns = last[0]
 
     def _stalled(self) -> list[str]:
-        """Peers with a token that own a held frame ``stall_frames`` arrivals old and have published
-        nothing as new since (a peer skipping frames under load still publishes newer ones)."""
+        """Peers with a token that have published nothing for ``stall_frames`` arrivals since a frame
+        of theirs came that they had not published when it came.
+
+        A busy peer (newest frame only, T frame periods per inference) publishes something every T
+        arrivals, whichever frames it skips, so it is taken for hung only when T >= stall_frames.
+        """
         out = set()
         for h in self._held.values():
             if h.owner is None or h.owner == self.me or h.owner in out:
                 continue
             m = self.members.get(h.owner)
-            if (m is not None and m.alive and not m.stalled and self._arrivals - h.arrival >= self.stall_frames
-                    and h.stamp_ns > self._last_ack.get(h.owner, -1)):
+            if m is None or not m.alive or m.stalled:
+                continue
+            since = self._last_ack.get(h.owner, (0, -1))[1]
+            if h.arrival > since and self._arrivals - h.arrival >= self.stall_frames:
                 out.add(h.owner)
         return sorted(out)
 
@@ -267,20 +277,19 @@ class Shard:
             self._acked.popitem(last=False)
         self._held.pop(fid, None)
         m = self.members.get(instance)
-        if m is not None and m.stalled and m.alive and stamp_ns > (m.leave_ns if m.leave_ns is not None else -1):
+        if m is not None and m.stalled and m.alive:
             # a stalled peer publishes again: a member as it announces itself (its frames since
             # the stall were taken over, and it detects them too: twice, never lost)
             m.stalled = False
             m.join_ns, m.leave_ns = m.announced
             self.counts["resumed_peers"] += 1
             self._pending.extend(self._reassign())  # it only gains frames: normally nothing to take
-        if stamp_ns > self._last_ack.get(instance, -1):
-            self._last_ack[instance] = stamp_ns
-            if len(self._last_ack) > _MAX_ACKERS:
-                # names no poll has seen (anything may publish on the detections key, under any
-                # instance name) must not grow this without bound; the members' stamps stay
-                for name in [n for n in self._last_ack if n not in self.members and n != instance]:
-                    del self._last_ack[name]
+        self._last_ack[instance] = (stamp_ns, self._arrivals)
+        if len(self._last_ack) > _MAX_ACKERS:
+            # names no poll has seen (anything may publish on the detections key, under any
+            # instance name) must not grow this without bound; the members' entries stay
+            for name in [n for n in self._last_ack if n not in self.members and n != instance]:
+                del self._last_ack[name]
 
     def begin_leave(self) -> int:
         """Start a graceful leave; returns the stamp after which this instance detects nothing."""

@@ -24,9 +24,7 @@ unusable weights file stops the service at start with its name and the reason (e
 from __future__ import annotations
 
 import hashlib
-import os
-import re
-import socket
+import itertools
 import threading
 import time
 from collections import deque
@@ -102,10 +100,7 @@ class DetectorSettings(ServiceSettings):
     def _auto_instance(cls, v: str) -> str:
         # Replicas started from one definition (docker compose --scale detector=N) share their
         # environment; "auto" gives each its own name, which the scale-out needs.
-        if v != "auto":
-            return v
-        host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
-        return f"{host}-{os.getpid()}"
+        return keys.auto_instance() if v == keys.AUTO_INSTANCE else v
 
 
 @dataclass
@@ -121,10 +116,11 @@ class Job:
 
 class Jobs:
     """The inference worker's input: a latest-only slot for this instance's own frames, and a FIFO
-    (``takeover_depth``) for frames taken over from peers, served when no own frame waits.
+    (``takeover_depth``) for frames taken over from peers.
 
-    Own frames first keeps the live latency; taken-over frames are older and several arrive at
-    once (a crashed peer's), so through the latest-only slot all but the newest were skipped.
+    Taken-over frames arrive several at once (a crashed peer's), so through the latest-only slot
+    all but the newest were skipped. When both kinds wait they take turns: own frames only first
+    starved the FIFO on a busy instance (its slot is full again before each inference ends).
     ``offer`` returns what it pushed out, if anything.
     """
 
@@ -133,6 +129,7 @@ class Jobs:
         self._taken: deque[Job] = deque()
         self._depth = takeover_depth
         self._cv = threading.Condition()
+        self._last_taken = True  # the last job handed out was a taken-over one (so: own first)
 
     def offer(self, job: Job) -> Job | None:
         with self._cv:
@@ -150,10 +147,14 @@ class Jobs:
         with self._cv:
             if self._own is None and not self._taken:
                 self._cv.wait(timeout)
-            if self._own is not None:
+            if self._own is not None and not (self._taken and not self._last_taken):
                 job, self._own = self._own, None
-                return job
-            return self._taken.popleft() if self._taken else None
+            elif self._taken:
+                job = self._taken.popleft()
+            else:
+                return None
+            self._last_taken = job.takeover
+            return job
 
     def __len__(self) -> int:
         with self._cv:
@@ -245,6 +246,16 @@ def main(svc: Service, backend: Any = None) -> None:
         except ModelLoadError as exc:
             raise StartError(f"cannot load the model: {exc}") from exc
         mid = model_id(weights_path(st))
+        # One blank image first, before any frame is subscribed: a first inference can take seconds
+        # (CUDA's start, ONNX Runtime's first run), and peers that saw this instance publish nothing
+        # that long would take it for hung.
+        t0 = time.perf_counter()
+        try:
+            backend.predict([np.zeros((backend.imgsz, backend.imgsz, 3), np.uint8)])
+        except Exception as exc:  # torch / ONNX Runtime errors of any type, re-raised named
+            raise StartError(f"the model {mid} fails on a blank {backend.imgsz}x{backend.imgsz} image: "
+                             f"{type(exc).__name__}: {exc}") from exc
+        svc.log.info("warm-up inference: %.0f ms", (time.perf_counter() - t0) * 1e3)
     else:
         mid = getattr(backend, "model_id", type(backend).__name__)
     names = class_names(backend)
@@ -387,14 +398,31 @@ def main(svc: Service, backend: Any = None) -> None:
     same_cam: set[str] = set()  # detector instances known to work on this camera and source (under lock)
     tokens_now: set[str] = set()  # the detectors' tokens at the last poll (under lock)
 
-    def merge(infos: dict[str, dict[str, Any]]) -> None:
-        """The shard table updated with the last tokens and ``infos``: changes logged, takeovers offered."""
+    applied: dict[str, int] = {}  # per peer, the poll whose status reply was merged last (under lock)
+    polls = itertools.count()
+
+    def merge(infos: dict[str, dict[str, Any]], poll: int | None = None) -> None:
+        """The shard table updated with the last tokens and ``infos``: changes logged, takeovers offered.
+
+        ``poll``: the number of the poll a peer's reply answers. Queries overlap (a peer that does
+        not answer holds its query for the whole timeout), so an older reply may come after a newer
+        one; it is skipped (``shard.stale_replies``) instead of winding the peer's stamps back.
+        """
         with lock:
+            if poll is not None:
+                (name,) = infos
+                if poll < applied.get(name, -1):
+                    svc.stats.inc("shard.stale_replies")
+                    return
+                applied[name] = poll
+                same_cam.add(name)
             before = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
             take = shard.update_peers(tokens_now & same_cam, infos)
             after = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
             mirror()
             same_cam.intersection_update(tokens_now | set(shard.members))  # forget the long dead
+            for name in set(applied) - same_cam:
+                del applied[name]
         if after != before:
             svc.log.info("shard table (join_ns, leave_ns, alive, stalled): %s", after)
             for n in sorted(set(after) - set(before)):
@@ -432,6 +460,7 @@ def main(svc: Service, backend: Any = None) -> None:
         svc.stats.observe("peer_poll.tokens", (time.perf_counter() - t0) * 1e3)
         t1 = time.perf_counter()
         elsewhere: set[str] = set()
+        this_poll = next(polls)
 
         def on_status(_key: str, s: Status) -> None:
             if s.service != "detector" or s.instance == st.instance:
@@ -439,9 +468,7 @@ def main(svc: Service, backend: Any = None) -> None:
             svc.stats.observe("peer_poll.status", (time.perf_counter() - t1) * 1e3)
             if s.info.get("cam") == st.cam and s.info.get("source") == st.source and isinstance(
                     s.info.get("shard"), dict):
-                with lock:
-                    same_cam.add(s.instance)
-                merge({s.instance: s.info["shard"]})
+                merge({s.instance: s.info["shard"]}, this_poll)
             elif "cam" in s.info:
                 elsewhere.add(s.instance)
 

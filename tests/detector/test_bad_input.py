@@ -83,7 +83,7 @@ def test_acks_under_ever_new_instance_names_do_not_grow_the_shard_without_bound(
     s.on_ack(1, 100, "b")
     for k in range(10_000):
         s.on_ack(2 + k, 200 + k, f"stranger{k}")
-    assert len(s._last_ack) <= 257 and s._last_ack["b"] == 100
+    assert len(s._last_ack) <= 257 and s._last_ack["b"][0] == 100
     s.update_peers(set(), {})  # b's token is gone without a leave stamp: closed at its last ack
     assert s.members["b"].leave_ns == 100 and s.counts["crashed_peers"] == 1
 

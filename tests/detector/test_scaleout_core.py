@@ -228,7 +228,6 @@ def test_an_instance_gone_before_its_leave_stamp_leaves_nothing_behind():
     w.run(40)
     after = [w.done[f] for f in range(20, w.fid - 2)]
     assert set(after) == {1}, Counter(after)
-    assert w.shards["a"].counts["stalled_peers"] == 0  # counted in arrivals: the far stamp is one frame
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -258,27 +257,79 @@ def test_a_hung_peer_whose_token_stays_is_covered_and_taken_back_when_it_publish
     assert {w.done[f] for f in range(first, w.fid - 3)} == {1}
 
 
-def test_a_peer_that_skips_frames_under_load_is_not_taken_for_stalled():
+@pytest.mark.parametrize("periods", [3, 6, 9, 12])
+def test_a_peer_that_skips_frames_under_load_is_taken_for_hung_only_past_stall_frames(periods):
+    """A busy peer detects its newest frame every ``periods`` frame periods and skips the rest. The
+    first rule (nothing published as new as a held frame) took it for hung from 6 periods on, at
+    10 Hz an inference of 0.6 s, and the takeovers that followed cost frames; it publishes something
+    every inference, so only an inference of stall_frames (10) periods or more looks hung."""
     a, b = Shard("a", join_grace_ns=0), Shard("b", join_grace_ns=0)
     for s in (a, b):
         s.on_frame(0, 0)
     for s, o in ((a, b), (b, a)):
         s.update_peers({o.me}, {o.me: o.announce()})
-    skipped, newest = 0, None
+    skipped, newest, busy, done_at = 0, None, None, 0  # b's slot, the frame its inference is on, when it ends
     for fid in range(1, 400):
         stamp = fid * PERIOD
         da, db = a.on_frame(fid, stamp), b.on_frame(fid, stamp)
-        assert da.mine != db.mine
         if db.mine:
             skipped += newest is not None  # the slot had one waiting: overwritten
             newest = fid
-        if fid % 3 == 0 and newest is not None:  # b takes 3 frame periods per detection, the newest
-            a.on_ack(newest, newest * PERIOD, "b")
-            newest = None
+        if busy is not None and fid >= done_at:  # an inference ends: b publishes its frame
+            a.on_ack(busy, busy * PERIOD, "b")
+            busy = None
+        if busy is None and newest is not None:  # and starts on the newest in its slot
+            busy, newest, done_at = newest, None, fid + periods
         a.update_peers({"b"}, {"b": b.announce()})
-    assert a.counts["stalled_peers"] == 0
-    # what b skipped left a's hold ring with no detections seen: counted (bar those still held)
-    assert skipped - a.held() <= a.counts["held_expired"] <= skipped
+    if periods < a.stall_frames:
+        assert a.counts["stalled_peers"] == 0
+        # what b skipped left a's hold ring with no detections seen: counted (bar those still held)
+        assert skipped - a.held() <= a.counts["held_expired"] <= skipped
+    else:
+        assert a.counts["stalled_peers"] > 0 and a.counts["resumed_peers"] > 0
+
+
+def test_a_frame_stamped_far_ahead_hides_no_hang_and_no_crash():
+    """Its owner published one frame stamped 30 s ahead. The first stall rule compared held frames'
+    stamps with that one and never saw the owner hang; a crash closed it at the far stamp, which kept
+    the next 30 s of its share its own, detected by nobody."""
+    for end in ("hang", "crash"):
+        w = World(seed=3)
+        for name in ("a", "b", "c"):
+            w.start(name)
+        w.run(20)
+        far = next(f for f in range(10**9, 10**9 + 100) if w.shards["b"].owner(f, w.fid * PERIOD + 30_000 * MS) == "b")
+        for s in w.shards.values():
+            s.on_frame(far, w.fid * PERIOD + 30_000 * MS)
+        w.publish("b", far, w.fid * PERIOD + 30_000 * MS)
+        w.run(5)
+        if end == "hang":
+            w.hung.add("b")
+        else:
+            w.crash("b")
+        first = w.fid
+        w.run(40)
+        assert [f for f in range(first, w.fid - 2) if w.done[f] == 0] == [], end
+        key = "stalled_peers" if end == "hang" else "crashed_peers"
+        assert w.shards["a"].counts[key] == 1 and w.shards["c"].counts[key] == 1, end
+
+
+def test_a_leaver_that_hangs_before_its_first_publish_is_closed_before_its_join():
+    """It joined, was told to stop, and hung in its first inference. Closed at its leave stamp (it
+    had no publish to close it at), its frames up to that stamp were detected by nobody."""
+    w = World(seed=4)
+    w.start("a")
+    w.run(20)
+    w.start("b")
+    w.run(2)  # b's join stamp is known, 3 frames ahead
+    w.stop("b")  # its leave stamp 5 frames ahead: it covers the frames in between
+    w.run(1)  # a learns the leave stamp
+    assert w.shards["a"].members["b"].leave_ns is not None and not w.done.get(w.fid - 1)
+    w.hung.add("b")
+    first = w.fid - 1
+    w.run(30)
+    assert [f for f in range(first, w.fid - 2) if w.done[f] == 0] == []
+    assert (w.shards["a"].members["b"].join_ns, w.shards["a"].members["b"].leave_ns) == (None, -1)
 
 
 def test_dead_peers_are_forgotten_a_minute_after_they_left():

@@ -284,12 +284,13 @@ def test_an_inference_error_of_any_type_is_counted_and_the_worker_goes_on(tiny_c
 
     def fail_once(self, x):
         calls.append(1)
-        if len(calls) == 1:
+        if len(calls) == 2:  # the first frame's (the first call is the warm-up at start)
             raise Fail("[ONNXRuntimeError] : 1 : FAIL : bad allocation")
         return real(self, x)
 
     monkeypatch.setattr(TorchBackend, "_forward", fail_once)
     bus, svc = fake_service(tiny_ckpt, conf=0.0005)
+    assert calls == [1]
     try:
         bus.put(keys.frame("r1", "c0"), synced(1))
         assert wait_for(lambda: svc.stats.get("frames.failed") == 1, 5)
@@ -394,6 +395,90 @@ def test_every_frame_a_hung_peer_held_is_taken_over_and_detected(tiny_ckpt):
                                             "image_stamp_ns": synced(25).header.stamp_ns}))
         assert wait_for(lambda: svc.stats.get("shard.resumed_peers") == 1, 5)
         assert svc.status().info["members"]["p"]["stalled"] is False
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
+def test_a_model_that_fails_at_its_warm_up_stops_the_start_with_the_reason(tiny_ckpt, monkeypatch):
+    """The warm-up inference runs before anything is subscribed (a first inference of seconds made
+    the peers take a newcomer for hung); a model that cannot run at all is named there."""
+    from services.detector.backends import TorchBackend
+    from shared.service import StartError
+
+    def broken(self, x):
+        raise RuntimeError("CUDA error: no kernel image is available")
+
+    monkeypatch.setattr(TorchBackend, "_forward", broken)
+    with pytest.raises(StartError, match=r"the model tiny@\w+ fails on a blank 64x64 image: RuntimeError: CUDA error"):
+        fake_service(tiny_ckpt)
+
+
+def test_jobs_take_turns_when_own_and_taken_over_frames_both_wait():
+    """A busy instance's own slot is full again before each inference ends: with own frames always
+    first, the frames it took over waited for good, counted nowhere (a review's repro: 80 own frames
+    detected in 3 s, none of the 5 taken over)."""
+    from services.detector.service import Job, Jobs
+
+    img = synced(1).image
+    jobs = Jobs(takeover_depth=3)
+
+    def job(fid, takeover=False):
+        return Job(fid, img, fid, fid, takeover=takeover)
+
+    assert [jobs.offer(job(f, True)) for f in (1, 2, 3)] == [None, None, None]
+    assert jobs.offer(job(4, True)).fid == 1  # the FIFO is full: its oldest goes (counted by the caller)
+    served, skipped = [], []
+    for own in range(10, 16):  # the own slot is refilled before every get
+        out = jobs.offer(job(own))
+        if out is not None:
+            skipped.append(out.fid)  # the newest-only slot overwrites its own
+        served.append(jobs.get(0).fid)
+    assert served == [10, 2, 12, 3, 14, 4] and skipped == [11, 13]  # turns while both wait, own first
+    assert [jobs.get(0).fid, jobs.get(0), len(jobs)] == [15, None, 0]
+
+
+class DeferredBus(FakeBus):
+    """Status replies held back until ``deliver`` hands them over, in the order it is told."""
+
+    def __init__(self):
+        super().__init__()
+        self.held: list[tuple[object, str, Status]] = []
+
+    def get_each(self, selector, schema, on_reply, timeout=2.0):
+        self.held += [(on_reply, key, msg) for key, msg in self.get(selector, schema, timeout)]
+
+    def deliver(self, order) -> list[Status]:
+        items, self.held = self.held, []
+        for on_reply, key, msg in order(items):
+            on_reply(key, msg)
+        return [msg for _, _, msg in items]
+
+
+def test_a_peers_older_reply_coming_after_a_newer_one_is_skipped(tiny_ckpt):
+    """Status queries overlap (one peer that does not answer holds each for 1 s), so a peer's older
+    reply can come after its newer one; applied, it wound the peer's leave stamp back."""
+    bus = DeferredBus()
+    shard = {"join_ns": 0, "leave_ns": None}
+    bus.token(keys.alive("r1", "detector", "p"))
+    bus.queryable(keys.status("r1", "detector", "p"), lambda: Status(
+        service="detector", instance="p", robot="r1", pid=1, uptime_s=1.0,
+        info={"cam": "c0", "source": "frame", "shard": dict(shard)}))
+    st = DetectorSettings(robot="r1", cam="c0", backend="torch", weights=str(tiny_ckpt), imgsz=64, join_grace_ms=0,
+                          leave_grace_ms=0, poll_ms=20)
+    svc = Service("detector", st, bus)
+    main(svc)
+    try:
+        assert svc.status().info["members"]["p"]["leave_ns"] is None  # the start's poll waits for its replies
+        bus.deliver(list)
+        assert wait_for(lambda: sum(m.instance == "p" for _, _, m in bus.held) >= 2, 5)
+        shard["leave_ns"] = 5_000
+        n = len(bus.held)
+        assert wait_for(lambda: len(bus.held) >= n + 4, 5)
+        replies = [m for m in bus.deliver(reversed) if m.instance == "p"]  # the newest reply first
+        assert replies[-1].info["shard"]["leave_ns"] == 5_000
+        assert svc.status().info["members"]["p"]["leave_ns"] == 5_000
+        assert svc.stats.get("shard.stale_replies") == len(replies) - 1
     finally:
         svc.stop()
         svc._shutdown()
