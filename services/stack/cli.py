@@ -54,6 +54,10 @@ def _up_args(p: argparse.ArgumentParser, default_profile: str | None = None) -> 
     p.add_argument("--logs", type=Path, help="also write each service's log to DIR/<service>.log")
     p.add_argument("--env", action="append", default=[], metavar="[SERVICE:]KEY=VALUE",
                    help="override a setting for one service (or all, without SERVICE:); repeatable")
+    p.add_argument("--scale", action="append", default=[], metavar="SERVICE=N",
+                   help="run N processes of a service, as docker compose --scale (0: none); only one whose "
+                        "processes name themselves (CABBAGE_INSTANCE=auto: the detector, whose replicas share "
+                        "the frames); repeatable")
 
 
 def _cmd_up(args: argparse.Namespace) -> int:

@@ -175,6 +175,48 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
     return _toposort(nodes, compose)
 
 
+def scale(nodes: list[Node], items: list[str]) -> list[Node]:
+    """``--scale SERVICE=N`` as Compose has it: N processes of one service, 0 for none.
+
+    The replicas share one environment, so a service scales only where each process names itself
+    (``CABBAGE_INSTANCE=auto``, the detector's: its replicas share the frames); any other would answer
+    as one instance twice. Replica k of ``detector`` is the node ``detector-k`` (k from 2).
+    """
+    out = list(nodes)
+    names = {n.name for n in nodes}
+    for item in items:
+        name, sep, count = item.partition("=")
+        try:
+            n_replicas = int(count)
+        except ValueError:
+            n_replicas = -1
+        if not sep or not name or n_replicas < 0:
+            raise GraphError(f"--scale {item!r}: expected SERVICE=N, N a whole number >= 0")
+        node = next((n for n in out if n.name == name), None)
+        if node is None:
+            raise GraphError(f"--scale {item!r}: no service {name!r} in the active profiles "
+                             f"({', '.join(sorted(names))})")
+        if n_replicas == 0:
+            needed = [n.name for n in out if name in n.depends_on]
+            if needed:
+                raise GraphError(f"--scale {item!r}: {', '.join(sorted(needed))} depend(s) on {name}")
+            out.remove(node)
+            continue
+        inst = node.env.get("CABBAGE_INSTANCE")
+        if n_replicas > 1 and inst != "auto":
+            raise GraphError(f"--scale {item!r}: its replicas would all answer as instance {inst or '0'!r}; "
+                             f"only a service with CABBAGE_INSTANCE=auto names each of its processes "
+                             f"(the detector does)")
+        at = out.index(node)
+        for k in range(n_replicas, 1, -1):
+            clone = f"{name}-{k}"
+            if clone in names:
+                raise GraphError(f"--scale {item!r}: a service is already called {clone!r}")
+            out.insert(at + 1, Node(clone, list(node.command), dict(node.env), list(node.depends_on),
+                                    list(node.profiles)))
+    return out
+
+
 def _toposort(nodes: dict[str, Node], compose: Path) -> list[Node]:
     order: list[Node] = []
     state: dict[str, int] = {}

@@ -7,7 +7,7 @@ import signal
 import threading
 import time
 
-from services.stack.graph import GraphError, compose_hosts, compose_ports, load_graph, localise
+from services.stack.graph import GraphError, compose_hosts, compose_ports, load_graph, localise, scale
 from services.stack.launcher import Launcher
 from shared.signals import SignalWatch
 
@@ -52,6 +52,7 @@ def local_graph(args, profiles: list[str]):
             raise GraphError(f"--env {item!r}: no service {target!r} in the active profiles")
         for n in hit:
             n.env[key] = value
+    nodes = scale(nodes, getattr(args, "scale", None) or [])
     port_map = {p: free_port() for p in compose_ports(nodes)} if getattr(args, "free_ports", False) else {}
     return localise(nodes, compose_hosts(args.compose), port_map), port_map
 

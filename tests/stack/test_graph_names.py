@@ -31,3 +31,44 @@ def test_the_command_line_says_it_in_one_line():
     out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--profile", "robt", "--duration", "1"],
                          check=False, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "no profile 'robt'" in out.stderr.strip().splitlines()[-1], out.stderr
+
+
+def _scaled(*items, profiles=("sim",)):
+    from services.stack.graph import scale
+
+    return scale(load_graph(COMPOSE, list(profiles), None, env={}), list(items))
+
+
+def test_scale_runs_replicas_of_the_detector_beside_it():
+    nodes = _scaled("detector=3")
+    names = [n.name for n in nodes]
+    at = names.index("detector")
+    assert names[at:at + 3] == ["detector", "detector-2", "detector-3"] and len(names) == 10
+    a, b = nodes[at], nodes[at + 1]
+    assert a.command == b.command and a.env == b.env and a.env is not b.env and a.depends_on == b.depends_on
+    assert b.env["CABBAGE_INSTANCE"] == "auto"  # each process names itself: they share the frames
+
+
+def test_scale_to_zero_leaves_the_service_out():
+    assert "detector" not in [n.name for n in _scaled("detector=0")]
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("sync-sim=2", "its replicas would all answer as instance '0'; only a service with CABBAGE_INSTANCE=auto"),
+    ("fusion-sim=2", "would all answer as instance 'sim'"),
+    ("detectr=2", "no service 'detectr' in the active profiles (camera-sim, detector, "),
+    ("detector", "expected SERVICE=N, N a whole number >= 0"),
+    ("detector=-1", "expected SERVICE=N"),
+    ("detector=two", "expected SERVICE=N"),
+    ("router=0", "camera-sim, detector, fusion-sim, lidar-sim, sim, sync-sim depend(s) on router"),
+])
+def test_scale_refuses_what_would_not_work_and_says_why(item, needle):
+    with pytest.raises(GraphError) as err:
+        _scaled(item)
+    assert needle in str(err.value) and repr(item) in str(err.value), err.value
+
+
+def test_scale_on_the_command_line_is_one_line_too():
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--profile", "sim", "--scale", "sync-sim=2",
+                          "--duration", "1"], check=False, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--scale 'sync-sim=2'" in out.stderr.strip().splitlines()[-1], out.stderr
