@@ -24,8 +24,8 @@ WEIGHTS = REPO / "services" / "detector" / "weights"
 class Stack:
     """A running sim stack: its launcher, an observing client, and where its logs go."""
 
-    def __init__(self, tmp: Path):
-        args = argparse.Namespace(compose=REPO / "docker-compose.yml", only=None, free_ports=True)
+    def __init__(self, tmp: Path, scale: tuple[str, ...] = ()):
+        args = argparse.Namespace(compose=REPO / "docker-compose.yml", only=None, free_ports=True, scale=list(scale))
         os.environ.setdefault("CABBAGE_ROUTER_LISTEN", "tcp/0.0.0.0:7447")
         self.nodes, self.port_map = local_graph(args, ["sim"])
         self.port = _router_port(self.nodes)
@@ -65,15 +65,20 @@ class Stack:
         gc.unfreeze()
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    """Module-scoped: the stack (its UDP ports and CPU) is gone before the next test module runs."""
+def running_stack(tmp: Path, scale: tuple[str, ...] = ()):
+    """A `Stack` that has delivered objects (the test fails within 90 s otherwise), closed after."""
     if not (WEIGHTS / "scew-yolov8.onnx").exists():
         pytest.fail(f"the shipped detector weights are missing from {WEIGHTS}")
-    s = Stack(tmp_path_factory.mktemp("stack"))
+    s = Stack(tmp, scale)
     try:
         if s.wait_objects(90) is None:
             pytest.fail("the stack delivered no objects within 90 s:\n" + s.logs())
         yield s
     finally:
         s.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """Module-scoped: the stack (its UDP ports and CPU) is gone before the next test module runs."""
+    yield from running_stack(tmp_path_factory.mktemp("stack"))
