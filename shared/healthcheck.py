@@ -10,7 +10,9 @@ instance and endpoints come from the container's ``CABBAGE_*`` environment (``CA
 like the service's own settings; ``--connect`` overrides the endpoint (the router's container has
 no router to connect to but itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
 ``docker compose up --scale detector=3``: each names itself ``<hostname>-<pid>``) it asks every
-instance of the service and takes the answer of the one named after this container's hostname.
+instance of the service and takes the answer of the one named after this container's hostname
+(unhealthy when several are: containers that share a hostname, on the host network, cannot be told
+apart, and need names of their own).
 
 It imports Zenoh and msgpack only, not the bus, the schemas or the settings (pydantic, numpy): a
 check is a new Python process every 10 s in each of seven containers, and those imports made it
@@ -118,7 +120,7 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
         session = _open(connect, timeout)
     except ConnectionError as exc:
         return False, f"{key}: {exc}"
-    bad = []
+    bad, mine = [], {}
     try:
         for reply in session.get(key, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
             if reply.ok is None:
@@ -128,11 +130,19 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
             except ReplyError as exc:
                 bad.append(str(exc))
                 continue
-            if st["service"] == service and (keys.is_auto_of_this_host(st["instance"]) if auto
-                                             else st["instance"] == instance):
+            if st["service"] != service:
+                continue
+            if not auto and st["instance"] == instance:
                 return verdict(str(reply.ok.key_expr), st)
+            if auto and keys.is_auto_of_this_host(st["instance"]):
+                mine[st["instance"]] = (str(reply.ok.key_expr), st)
     finally:
         session.close()
+    if len(mine) == 1:
+        return verdict(*next(iter(mine.values())))
+    if mine:  # containers that share a hostname (network_mode: host, a hostname: key): whose is whose?
+        return False, (f"{key}: {len(mine)} instances are named after this host ({', '.join(sorted(mine))}): "
+                       "which one is this container's cannot be told; give each container its own hostname")
     of = f" from {wanted}" if wanted else ""
     if bad:
         return False, f"{key}: no valid status answer{of} within {timeout} s (malformed: {'; '.join(bad)})"

@@ -37,8 +37,10 @@ Handover rules, all in frame-stamp time so they do not depend on when a message 
   carry no detections yet are taken over. That covers a peer that learned of a change late and a
   peer that died with work in hand. A held frame pushed out of the ring without any detections
   seen for it is counted (``held_expired``).
-* dead names are forgotten once their leave stamp is ``forget_ns`` behind the newest frame
-  (``instance=auto`` gives every restarted container a new name).
+* dead names are forgotten once their leave stamp is ``forget_ns`` behind the newest frame: an
+  ``instance=auto`` name (``<hostname>-<pid>``) is new for every new container and for a process
+  ``cabbage up`` restarts. A container restarted in place mostly keeps its hostname and pid, and
+  comes back under its old name: a rejoin.
 
 Why not a dispatcher with queryables: a dispatcher is one more process that every frame crosses
 twice (a 300 KB JPEG hop), a single point of failure, and its own scale-out problem; here nothing

@@ -8,6 +8,7 @@ import os
 import sys
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -228,11 +229,13 @@ def stage_latencies(statuses) -> str:
     frame end to the objects' publication, where the observer's figure adds the transport to it
     and its own process's scheduling. ``statuses``: `collect`'s rows."""
     parts = []
-    for _robot, service, _inst, st in statuses:
+    several = Counter(service for _robot, service, _inst, _st in statuses)
+    for _robot, service, inst, st in statuses:
+        who = f"{service}/{inst}" if several[service] > 1 else service  # replicas (--scale) told apart
         for name in STAGES.get(service, ()) if st is not None else ():
             v = st.latency_ms.get(name)
             if v:
-                parts.append(f"{service} {name} p50 {v['p50']:.0f} p99 {v['p99']:.0f} ms")
+                parts.append(f"{who} {name} p50 {v['p50']:.0f} p99 {v['p99']:.0f} ms")
     # the services' windows start with them, warm-up included: not the observer's measured window
     return ("stages (each service's own latencies since it started): " + "; ".join(sorted(parts))
             if parts else "no stage latencies")

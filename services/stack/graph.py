@@ -175,45 +175,60 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
     return _toposort(nodes, compose)
 
 
-def scale(nodes: list[Node], items: list[str]) -> list[Node]:
-    """``--scale SERVICE=N`` as Compose has it: N processes of one service, 0 for none.
+# The programs whose processes share one service's work: each names itself (CABBAGE_INSTANCE=auto)
+# and takes its share of the frames (services/detector/dispatch.py). Any other would do the same
+# work twice, answer as one instance twice, or fight over one port.
+SCALABLE = {"services.detector": "the detector"}
 
-    The replicas share one environment, so a service scales only where each process names itself
-    (``CABBAGE_INSTANCE=auto``, the detector's: its replicas share the frames); any other would answer
-    as one instance twice. Replica k of ``detector`` is the node ``detector-k`` (k from 2).
+
+def scale(nodes: list[Node], items: list[str]) -> list[Node]:
+    """``--scale SERVICE=N`` as Compose has it: N processes of one service, 0 for none; given twice
+    for one service, the last one counts.
+
+    Only a service that runs a program of :data:`SCALABLE`, named by ``CABBAGE_INSTANCE=auto`` (each
+    replica shares its environment), scales past 1. Replica k of ``detector`` is the node
+    ``detector-k`` (k from 2).
     """
-    out = list(nodes)
-    names = {n.name for n in nodes}
+    wanted: dict[str, tuple[str, int]] = {}
     for item in items:
         name, sep, count = item.partition("=")
-        try:
-            n_replicas = int(count)
-        except ValueError:
-            n_replicas = -1
-        if not sep or not name or n_replicas < 0:
+        if not sep or not name or not re.fullmatch(r"[0-9]+", count):
             raise GraphError(f"--scale {item!r}: expected SERVICE=N, N a whole number >= 0")
+        wanted[name] = (item, int(count))
+    out = list(nodes)
+    for name, (item, n_replicas) in wanted.items():
         node = next((n for n in out if n.name == name), None)
         if node is None:
-            raise GraphError(f"--scale {item!r}: no service {name!r} in the active profiles "
-                             f"({', '.join(sorted(names))})")
+            raise GraphError(f"--scale {item!r}: no service {name!r} among those to run "
+                             f"({', '.join(sorted(n.name for n in nodes))})")
         if n_replicas == 0:
-            needed = [n.name for n in out if name in n.depends_on]
+            needed = sorted(n.name for n in out if name in n.depends_on)
             if needed:
-                raise GraphError(f"--scale {item!r}: {', '.join(sorted(needed))} depend(s) on {name}")
+                raise GraphError(f"--scale {item!r}: {', '.join(needed)} {'depends' if len(needed) == 1 else 'depend'} "
+                                 f"on {name}")
             out.remove(node)
             continue
+        if n_replicas == 1:
+            continue
+        program = next((SCALABLE[c] for c in node.command if c in SCALABLE), None)
+        if program is None:
+            raise GraphError(f"--scale {item!r}: only the processes of {', '.join(SCALABLE.values())} share a "
+                             f"service's work; {n_replicas} of {name} would each do all of it (and fight over its "
+                             f"ports, if it has any)")
         inst = node.env.get("CABBAGE_INSTANCE")
-        if n_replicas > 1 and inst != "auto":
+        if inst != "auto":
             raise GraphError(f"--scale {item!r}: its replicas would all answer as instance {inst or '0'!r}; "
-                             f"only a service with CABBAGE_INSTANCE=auto names each of its processes "
-                             f"(the detector does)")
+                             f"give them CABBAGE_INSTANCE=auto (each process names itself)")
         at = out.index(node)
         for k in range(n_replicas, 1, -1):
-            clone = f"{name}-{k}"
-            if clone in names:
-                raise GraphError(f"--scale {item!r}: a service is already called {clone!r}")
-            out.insert(at + 1, Node(clone, list(node.command), dict(node.env), list(node.depends_on),
+            out.insert(at + 1, Node(f"{name}-{k}", list(node.command), dict(node.env), list(node.depends_on),
                                     list(node.profiles)))
+    seen: set[str] = set()
+    for n in out:
+        if n.name in seen:
+            raise GraphError(f"--scale: two services would be called {n.name!r} (a replica's name is "
+                             f"<service>-<k>); rename the compose service")
+        seen.add(n.name)
     return out
 
 

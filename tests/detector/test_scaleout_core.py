@@ -272,6 +272,7 @@ def test_a_peer_that_skips_frames_under_load_is_taken_for_hung_only_past_stall_f
     for fid in range(1, 400):
         stamp = fid * PERIOD
         da, db = a.on_frame(fid, stamp), b.on_frame(fid, stamp)
+        assert da.mine != db.mine or (a.counts["stalled_peers"] and periods >= a.stall_frames)
         if db.mine:
             skipped += newest is not None  # the slot had one waiting: overwritten
             newest = fid

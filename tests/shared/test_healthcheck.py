@@ -122,6 +122,26 @@ def test_instance_auto_finds_the_replica_named_after_this_host(named):
                 "within 1.0 s") in out.stdout, out.stdout
 
 
+def test_instance_auto_with_two_replicas_named_after_this_host_is_unhealthy_and_says_why():
+    """Containers sharing a hostname (network_mode: host): a review's repro had every check of the
+    replica whose worker died answer healthy with the other replica's status."""
+    from services.sync.service import SyncSettings, main
+    from shared.bus import ZenohBus
+    from shared.testing import peer_settings
+
+    names = [keys.host_prefix() + "7", keys.host_prefix() + "8"]
+    with running("sync", SyncSettings(robot="rh", instance=names[0]), main) as h:
+        port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
+        with ZenohBus.open(peer_settings(connect_ports=(port,))) as other:
+            other.queryable(keys.status("rh", "sync", names[1]), lambda: Status(
+                service="sync", instance=names[1], robot="rh", pid=8, uptime_s=1.0, counters={"thread_errors": 1}))
+            out = _healthcheck("sync", "--timeout", "1", "--connect", f"tcp/127.0.0.1:{port}", CABBAGE_ROBOT="rh",
+                               CABBAGE_INSTANCE="auto")
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert (f"2 instances are named after this host ({names[0]}, {names[1]}): which one is this container's "
+            "cannot be told; give each container its own hostname") in out.stdout, out.stdout
+
+
 def test_auto_names_are_told_apart_from_other_names():
     assert keys.is_auto_of_this_host(keys.auto_instance()) and keys.is_auto_of_this_host(keys.auto_instance(7))
     assert not keys.is_auto_of_this_host(keys.host_prefix() + "gpu")

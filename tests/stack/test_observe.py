@@ -94,6 +94,11 @@ def test_stage_latencies_name_each_stage_from_the_services_status():
                                      "detector infer p50 30 p99 51 ms; fusion detections_in p50 52 p99 75 ms; "
                                      "fusion end_to_end p50 40 p99 55 ms; fusion frame_in p50 56 p99 64 ms")
     assert stage_latencies(rows[2:]) == "no stage latencies"
+    # replicas (--scale detector=2) are told apart by instance
+    two = [("r", "detector", "vm-11", st("detector", {"infer": (30.2, 51.0)})),
+           ("r", "detector", "vm-12", st("detector", {"infer": (33.0, 60.0)}))]
+    assert stage_latencies(two) == ("stages (each service's own latencies since it started): "
+                                    "detector/vm-11 infer p50 30 p99 51 ms; detector/vm-12 infer p50 33 p99 60 ms")
 
 
 def test_objects_without_range_outside_the_lidars_circle_are_told_apart():
