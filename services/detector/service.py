@@ -121,7 +121,8 @@ class Jobs:
     Taken-over frames arrive several at once (a crashed peer's), so through the latest-only slot
     all but the newest were skipped. When both kinds wait they take turns: own frames only first
     starved the FIFO on a busy instance (its slot is full again before each inference ends).
-    ``offer`` returns what it pushed out, if anything.
+    ``offer`` returns what it pushed out, if anything: the offered job itself once :meth:`close`
+    has run (a takeover found by a peer poll after the worker stopped).
     """
 
     def __init__(self, takeover_depth: int):
@@ -130,9 +131,12 @@ class Jobs:
         self._depth = takeover_depth
         self._cv = threading.Condition()
         self._last_taken = True  # the last job handed out was a taken-over one (so: own first)
+        self._closed = False
 
     def offer(self, job: Job) -> Job | None:
         with self._cv:
+            if self._closed:
+                return job
             out = None
             if not job.takeover:
                 out, self._own = self._own, job
@@ -155,6 +159,14 @@ class Jobs:
                 return None
             self._last_taken = job.takeover
             return job
+
+    def close(self) -> int:
+        """Refuse what comes from now on; returns how many jobs were still waiting (dropped)."""
+        with self._cv:
+            left = (self._own is not None) + len(self._taken)
+            self._own, self._closed = None, True
+            self._taken.clear()
+            return left
 
     def __len__(self) -> int:
         with self._cv:
@@ -280,7 +292,9 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def offer(job: Job) -> None:
         out = jobs.offer(job)
-        if out is not None:
+        if out is job:  # the worker has stopped
+            svc.stats.inc("frames.dropped_at_stop")
+        elif out is not None:
             svc.stats.inc("frames.takeover_dropped" if out.takeover else "frames.skipped")
 
     def arrive(fid: int, stamp_ns: int, image: Image, sync_id: int | None) -> None:
@@ -387,7 +401,7 @@ def main(svc: Service, backend: Any = None) -> None:
             job = jobs.get(timeout=0.02)
             if job is not None and job.stamp_ns <= leave:
                 detect(job)
-        left = len(jobs)
+        left = jobs.close()  # and what a peer poll hands over from now on is counted as it comes
         if left:
             svc.stats.inc("frames.dropped_at_stop", left)
             svc.log.warning("stopped with %d frame(s) of this instance not detected (counted in "

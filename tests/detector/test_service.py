@@ -436,6 +436,12 @@ def test_jobs_take_turns_when_own_and_taken_over_frames_both_wait():
         served.append(jobs.get(0).fid)
     assert served == [10, 2, 12, 3, 14, 4] and skipped == [11, 13]  # turns while both wait, own first
     assert [jobs.get(0).fid, jobs.get(0), len(jobs)] == [15, None, 0]
+    # closed when the worker stops: what waits is dropped (counted), what comes later is handed back
+    jobs.offer(job(20))
+    jobs.offer(job(21, True))
+    assert jobs.close() == 2 and len(jobs) == 0
+    late = job(22, True)
+    assert jobs.offer(late) is late and jobs.get(0) is None
 
 
 class DeferredBus(FakeBus):
