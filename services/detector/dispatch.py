@@ -4,7 +4,12 @@ Mechanism: every instance receives every frame and decides on its own, determini
 the frame is its to detect. The owner of frame ``fid`` with stamp ``s`` is
 
     members(s) = instances with join_ns <= s and (leave_ns is None or s <= leave_ns)
-    owner      = the member m of members(s) with the highest weight(fid, m)   (rendezvous hashing)
+    owner      = the member m of members(s) with the highest score(fid, m)   (rendezvous hashing)
+    score      = share(m) / -ln(u(fid, m)),  u a uniform (0, 1) hash of the pair
+
+Each instance announces its ``share`` (1 unless set: a GPU detector beside CPU ones may take 4),
+and owns that share of the frames relative to the others; with equal shares the score orders the
+members as the hash alone does.
 
 Rendezvous hashing rather than ``fid % n`` because a change of the member set then moves only the
 frames of the member that came or went: an instance that learns of a departure late still agrees
@@ -49,6 +54,7 @@ is added to the data path and any instance may stop or start.
 
 from __future__ import annotations
 
+import math
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -69,6 +75,7 @@ class Member:
 
     join_ns: int | None = None
     leave_ns: int | None = None
+    share: float = 1.0  # of the frames, relative to the other members'
     alive: bool = True
     stalled: bool = False  # closed for publishing nothing while its token stays
     announced: tuple[int | None, int | None] = (None, None)  # (join_ns, leave_ns) before the stall
@@ -107,6 +114,7 @@ class Shard:
     """
 
     me: str
+    share: float = 1.0  # this instance's share of the frames, relative to the others' (announced)
     join_grace_ns: int = 500_000_000
     leave_grace_ns: int = 500_000_000
     ring: int = 16
@@ -122,7 +130,9 @@ class Shard:
                                                             "bad_peer_info": 0})
 
     def __post_init__(self) -> None:
-        self.members.setdefault(self.me, Member())
+        if isinstance(self.share, bool) or not (isinstance(self.share, (int, float)) and 0 < self.share < math.inf):
+            raise ValueError(f"share={self.share!r}: a positive, finite number")
+        self.members.setdefault(self.me, Member(share=float(self.share)))
         self._held: OrderedDict[int, Held] = OrderedDict()
         self._acked: OrderedDict[int, None] = OrderedDict()
         self._started: OrderedDict[int, None] = OrderedDict()
@@ -141,11 +151,14 @@ class Shard:
         names = [n for n, m in self.members.items() if m.covers(stamp_ns)]
         if not names:
             return None
-        return max(names, key=lambda n: (_weight(fid, n), n))
+        if len(names) == 1:
+            return names[0]
+        hashes = {n: _weight(fid, n) for n in names}
+        return max(names, key=lambda n: (_score(hashes[n], self.members[n].share), hashes[n], n))
 
-    def announce(self) -> dict[str, int | None]:
+    def announce(self) -> dict[str, int | float | None]:
         """This instance's own part of the table, as the status queryable publishes it."""
-        return {"join_ns": self.mine.join_ns, "leave_ns": self.mine.leave_ns}
+        return {"join_ns": self.mine.join_ns, "leave_ns": self.mine.leave_ns, "share": self.mine.share}
 
     def update_peers(self, alive: set[str], infos: dict[str, dict[str, Any]]) -> list[Held]:
         """Merge a poll of the peers: ``alive`` from liveliness, ``infos`` from their status queryables.
@@ -166,11 +179,12 @@ class Shard:
             if name in alive:
                 try:
                     join, leave = (_stamp(name, info, "join_ns"), _stamp(name, info, "leave_ns")) if info else (None, None)
+                    share = _share(name, info) if info else (m.share if m is not None else 1.0)
                 except ShardInfoError:
                     self.counts["bad_peer_info"] += 1
                     continue
                 if m is None:
-                    self.members[name] = Member(join, leave)
+                    self.members[name] = Member(join, leave, share)
                     changed = changed or join is not None
                 elif not m.alive:
                     # Back after a gap: a restart announces a join stamp after its close; the same
@@ -181,13 +195,13 @@ class Shard:
                     if join is not None:
                         if m.leave_ns is None or join <= m.leave_ns:
                             self.counts["rejoined_peers"] += 1
-                        self.members[name] = Member(join, leave)
+                        self.members[name] = Member(join, leave, share)
                         changed = True
                 elif m.stalled:
                     if info is not None:
                         m.announced = (join, leave)  # taken up when it publishes again (on_ack)
-                elif info is not None and (m.join_ns, m.leave_ns) != (join, leave):
-                    m.join_ns, m.leave_ns = join, leave
+                elif info is not None and (m.join_ns, m.leave_ns, m.share) != (join, leave, share):
+                    m.join_ns, m.leave_ns, m.share = join, leave, share
                     changed = True
             elif m is not None and m.alive:
                 m.alive = False
@@ -337,6 +351,21 @@ class Shard:
         take.sort(key=lambda h: h.stamp_ns)
         self.counts["takeover"] += len(take)
         return take
+
+
+def _share(peer: str, info: dict[str, Any]) -> float:
+    v = info.get("share", 1.0)  # an instance that does not say takes the default share
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < math.inf:
+        return float(v)
+    raise ShardInfoError(peer, f"share is {v!r}, not a positive, finite number")
+
+
+def _score(h: int, share: float) -> float:
+    """Weighted rendezvous score of a 64-bit hash: ``share / -ln(u)``, u uniform in (0, 1) (its top
+    53 bits, so that u < 1 exactly). Increasing in ``h`` for one share: equal shares rank as the
+    hash does."""
+    u = ((h >> 11) + 0.5) / (1 << 53)
+    return share / -math.log(u)
 
 
 def _stamp(peer: str, info: dict[str, Any], name: str) -> int | None:

@@ -79,6 +79,9 @@ class DetectorSettings(ServiceSettings):
     hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
     stall_frames: int = Field(10, ge=1, description="scale-out: a peer that publishes nothing for this many "
                                                     "frames after one of its own is closed as hung")
+    share: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False,
+                         description="scale-out: this instance's share of the frames relative to the others' "
+                                     "(e.g. 4 for a GPU detector beside CPU ones at 1)")
 
     @model_validator(mode="after")
     def _poll_inside_graces(self) -> DetectorSettings:
@@ -278,7 +281,7 @@ def main(svc: Service, backend: Any = None) -> None:
                  len(names), ",".join(names))
 
     shard = Shard(st.instance, join_grace_ns=int(st.join_grace_ms * MS), leave_grace_ns=int(st.leave_grace_ms * MS),
-                  ring=st.hold_frames, stall_frames=st.stall_frames)
+                  ring=st.hold_frames, stall_frames=st.stall_frames, share=st.share)
     lock = threading.Lock()
     jobs = Jobs(st.hold_frames)
     pub = svc.publisher(keys.detections(st.robot, st.cam), Detections, qos="block", express=True, name="detections")
@@ -505,8 +508,8 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def info() -> dict[str, Any]:
         with lock:
-            members = {n: {"join_ns": m.join_ns, "leave_ns": m.leave_ns, "alive": m.alive, "stalled": m.stalled}
-                       for n, m in shard.members.items()}
+            members = {n: {"join_ns": m.join_ns, "leave_ns": m.leave_ns, "share": m.share, "alive": m.alive,
+                           "stalled": m.stalled} for n, m in shard.members.items()}
             return {"cam": st.cam, "source": st.source, "shard": shard.announce(), "members": members,
                     "held": shard.held(), "model_id": mid, "backend": st.backend, "device": st.device,
                     "imgsz": backend.imgsz, "conf": st.conf, "iou": st.iou, "threads": st.threads}

@@ -32,8 +32,8 @@ class World:
         self.rng = np.random.default_rng(seed)
         self.fid = 0
 
-    def start(self, name):
-        self.shards[name] = Shard(name, join_grace_ns=GRACE, leave_grace_ns=GRACE, ring=16)
+    def start(self, name, share=1.0):
+        self.shards[name] = Shard(name, share=share, join_grace_ns=GRACE, leave_grace_ns=GRACE, ring=16)
         self.alive.add(name)
         self.work[name] = []
 
@@ -350,3 +350,71 @@ def test_dead_peers_are_forgotten_a_minute_after_they_left():
     assert set(a.members) == {"a"} and a.counts["forgotten_peers"] == 1
     a.update_peers({"b"}, {"b": {"join_ns": 62_000 * MS, "leave_ns": None}})  # the name comes back
     assert a.members["b"].join_ns == 62_000 * MS
+
+
+def _owners(shares: dict[str, float], frames: int = 6000) -> Counter:
+    shards = [Shard(n, share=w, join_grace_ns=0) for n, w in shares.items()]
+    for s in shards:
+        s.on_frame(0, 0)
+    infos = {s.me: s.announce() for s in shards}
+    for s in shards:
+        s.update_peers(set(shares), infos)
+    owners = Counter()
+    for fid in range(1, frames + 1):
+        mine = [s.me for s in shards if s.on_frame(fid, fid * PERIOD).mine]
+        assert len(mine) == 1
+        owners[mine[0]] += 1
+    return owners
+
+
+def test_announced_shares_split_the_frames_in_proportion():
+    """A GPU detector beside CPU ones takes more of the frames: each instance owns its share,
+    relative to the others', and every frame still has one owner."""
+    owners = _owners({"gpu": 4.0, "cpu1": 1.0, "cpu2": 1.0})
+    assert abs(owners["gpu"] / 6000 - 4 / 6) < 0.03 and all(abs(owners[c] / 6000 - 1 / 6) < 0.02
+                                                           for c in ("cpu1", "cpu2")), owners
+
+
+def test_equal_shares_give_the_owners_the_hash_alone_gave():
+    """Instances that do not set a share keep the ownership they had before shares existed (an
+    instance of the older code, which announces none, agrees with them frame for frame)."""
+    from services.detector.dispatch import _weight
+
+    a, b, c = (Shard(n, join_grace_ns=0) for n in "abc")
+    for s in (a, b, c):
+        s.on_frame(0, 0)
+    old = {"join_ns": 0, "leave_ns": None}  # no share in it
+    a.update_peers({"b", "c"}, {"b": b.announce(), "c": old})
+    for fid in range(1, 2000):
+        assert a.owner(fid, fid * PERIOD) == max("abc", key=lambda n: (_weight(fid, n), n))
+
+
+@pytest.mark.parametrize("share", ["4", -1, 0, float("inf"), float("nan"), True, None])
+def test_a_share_that_is_no_positive_number_is_counted_and_ignored(share):
+    s = Shard("a", join_grace_ns=0)
+    s.on_frame(0, 0)
+    s.update_peers({"b"}, {"b": {"join_ns": 0, "leave_ns": None, "share": share}})
+    assert s.counts["bad_peer_info"] == 1 and "b" not in s.members
+    with pytest.raises(ValueError, match="a positive, finite number"):
+        Shard("x", share=share if not isinstance(share, str) else 0)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_join_leave_crash_with_unequal_shares_every_frame_once(seed):
+    w = World(latency=2, seed=seed)
+    w.start("a", 3.0)
+    w.run(20)
+    w.start("b", 1.0)
+    w.run(40)
+    w.start("c", 0.5)
+    w.run(30)
+    w.stop("a")
+    w.run(30)
+    w.crash("b")
+    w.run(30)
+    w.start("b", 2.0)  # restarted with another share
+    w.run(40)
+    first = GRACE // PERIOD
+    last = w.fid - 1 - w.latency
+    assert [f for f in range(first, last) if w.done[f] == 0] == []
+    assert [f for f, n in w.done.items() if n > 1] == []

@@ -488,3 +488,18 @@ def test_a_peers_older_reply_coming_after_a_newer_one_is_skipped(tiny_ckpt):
     finally:
         svc.stop()
         svc._shutdown()
+
+
+def test_the_share_setting_is_announced_and_a_bad_one_refused(tiny_ckpt):
+    from pydantic import ValidationError
+
+    _bus, svc = fake_service(tiny_ckpt, share=4)
+    try:
+        info = svc.status().info
+        assert info["shard"]["share"] == 4.0 and info["members"]["0"]["share"] == 4.0
+    finally:
+        svc.stop()
+        svc._shutdown()
+    for bad in (0, -1, float("nan"), float("inf"), 1001):
+        with pytest.raises(ValidationError, match="share"):
+            DetectorSettings(share=bad)
