@@ -8,8 +8,9 @@ the frame is its to detect. The owner of frame ``fid`` with stamp ``s`` is
     score      = share(m) / -ln(u(fid, m)),  u a uniform (0, 1) hash of the pair
 
 Each instance announces its ``share`` (1 unless set: a GPU detector beside CPU ones may take 4),
-and owns that share of the frames relative to the others; with equal shares the score orders the
-members as the hash alone does.
+and owns that share of the frames relative to the others. Where the covering members' shares are
+all equal, or one of them announced none (an instance of older code, which ranks by the hash
+alone), the owner is the member with the highest hash: exact integers, the same everywhere.
 
 Rendezvous hashing rather than ``fid % n`` because a change of the member set then moves only the
 frames of the member that came or went: an instance that learns of a departure late still agrees
@@ -75,7 +76,7 @@ class Member:
 
     join_ns: int | None = None
     leave_ns: int | None = None
-    share: float = 1.0  # of the frames, relative to the other members'
+    share: float | None = 1.0  # of the frames, relative to the other members' (None: not announced)
     alive: bool = True
     stalled: bool = False  # closed for publishing nothing while its token stays
     announced: tuple[int | None, int | None] = (None, None)  # (join_ns, leave_ns) before the stall
@@ -130,8 +131,8 @@ class Shard:
                                                             "bad_peer_info": 0})
 
     def __post_init__(self) -> None:
-        if isinstance(self.share, bool) or not (isinstance(self.share, (int, float)) and 0 < self.share < math.inf):
-            raise ValueError(f"share={self.share!r}: a positive, finite number")
+        if isinstance(self.share, bool) or not (isinstance(self.share, (int, float)) and 0 < self.share <= MAX_SHARE):
+            raise ValueError(f"share={self.share!r}: a positive, finite number up to {MAX_SHARE:g}")
         self.members.setdefault(self.me, Member(share=float(self.share)))
         self._held: OrderedDict[int, Held] = OrderedDict()
         self._acked: OrderedDict[int, None] = OrderedDict()
@@ -154,6 +155,9 @@ class Shard:
         if len(names) == 1:
             return names[0]
         hashes = {n: _weight(fid, n) for n in names}
+        shares = {self.members[n].share for n in names}
+        if len(shares) == 1 or None in shares:  # as the hash alone: what older code does, too
+            return max(names, key=lambda n: (hashes[n], n))
         return max(names, key=lambda n: (_score(hashes[n], self.members[n].share), hashes[n], n))
 
     def announce(self) -> dict[str, int | float | None]:
@@ -179,7 +183,7 @@ class Shard:
             if name in alive:
                 try:
                     join, leave = (_stamp(name, info, "join_ns"), _stamp(name, info, "leave_ns")) if info else (None, None)
-                    share = _share(name, info) if info else (m.share if m is not None else 1.0)
+                    share = _share(name, info) if info else (m.share if m is not None else None)
                 except ShardInfoError:
                     self.counts["bad_peer_info"] += 1
                     continue
@@ -200,6 +204,7 @@ class Shard:
                 elif m.stalled:
                     if info is not None:
                         m.announced = (join, leave)  # taken up when it publishes again (on_ack)
+                        m.share = share
                 elif info is not None and (m.join_ns, m.leave_ns, m.share) != (join, leave, share):
                     m.join_ns, m.leave_ns, m.share = join, leave, share
                     changed = True
@@ -353,18 +358,22 @@ class Shard:
         return take
 
 
-def _share(peer: str, info: dict[str, Any]) -> float:
-    v = info.get("share", 1.0)  # an instance that does not say takes the default share
-    if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < math.inf:
+MAX_SHARE = 1000.0
+
+
+def _share(peer: str, info: dict[str, Any]) -> float | None:
+    if "share" not in info:  # older code: it ranks by the hash alone, and so must everyone with it
+        return None
+    v = info["share"]
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= MAX_SHARE:
         return float(v)
-    raise ShardInfoError(peer, f"share is {v!r}, not a positive, finite number")
+    raise ShardInfoError(peer, f"share is {v!r}, not a number above 0 and up to {MAX_SHARE:g}")
 
 
 def _score(h: int, share: float) -> float:
-    """Weighted rendezvous score of a 64-bit hash: ``share / -ln(u)``, u uniform in (0, 1) (its top
-    53 bits, so that u < 1 exactly). Increasing in ``h`` for one share: equal shares rank as the
-    hash does."""
-    u = ((h >> 11) + 0.5) / (1 << 53)
+    """Weighted rendezvous score of a 64-bit hash: ``share / -ln(u)``, u uniform in (0, 1) from its
+    top 52 bits (exact in a float: u < 1 always; with 53, the top value rounded to 1.0)."""
+    u = ((h >> 12) + 0.5) / (1 << 52)
     return share / -math.log(u)
 
 

@@ -35,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from services.detector.dispatch import Held, Shard
+from services.detector.dispatch import MAX_SHARE, Held, Shard
 from shared import keys
 from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame, sync_id_of
 from shared.service import Service, StartError
@@ -79,7 +79,7 @@ class DetectorSettings(ServiceSettings):
     hold_frames: int = Field(16, ge=1, description="scale-out: frames of other instances held for takeover")
     stall_frames: int = Field(10, ge=1, description="scale-out: a peer that publishes nothing for this many "
                                                     "frames after one of its own is closed as hung")
-    share: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False,
+    share: float = Field(1.0, gt=0, le=MAX_SHARE, allow_inf_nan=False,
                          description="scale-out: this instance's share of the frames relative to the others' "
                                      "(e.g. 4 for a GPU detector beside CPU ones at 1)")
 
@@ -433,19 +433,19 @@ def main(svc: Service, backend: Any = None) -> None:
                     return
                 applied[name] = poll
                 same_cam.add(name)
-            before = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
+            before = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled, m.share) for n, m in shard.members.items()}
             take = shard.update_peers(tokens_now & same_cam, infos)
-            after = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled) for n, m in shard.members.items()}
+            after = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled, m.share) for n, m in shard.members.items()}
             mirror()
             same_cam.intersection_update(tokens_now | set(shard.members))  # forget the long dead
             for name in set(applied) - same_cam:
                 del applied[name]
         if after != before:
-            svc.log.info("shard table (join_ns, leave_ns, alive, stalled): %s", after)
+            svc.log.info("shard table (join_ns, leave_ns, alive, stalled, share): %s", after)
             for n in sorted(set(after) - set(before)):
                 svc.log.info("detector %s is on this stream", n)
             for n, v in after.items():
-                if v[3] and not before.get(n, (None,) * 4)[3]:
+                if v[3] and not before.get(n, (None,) * 5)[3]:
                     svc.log.warning("detector %s has published nothing for %d frames of its own but its token "
                                     "is there: closed as hung, its frames taken over", n, st.stall_frames)
         for h in take:

@@ -389,7 +389,30 @@ def test_equal_shares_give_the_owners_the_hash_alone_gave():
         assert a.owner(fid, fid * PERIOD) == max("abc", key=lambda n: (_weight(fid, n), n))
 
 
-@pytest.mark.parametrize("share", ["4", -1, 0, float("inf"), float("nan"), True, None])
+def test_beside_an_instance_of_older_code_everyone_ranks_by_the_hash():
+    """Older code announces no share and ranks by the hash alone: a new instance at share 4 beside
+    it detected 30 % of the frames twice, one at 0.25 lost 30 % for good (a review's repro). While
+    a covering member announced none, every new instance ranks as the old one does."""
+    from services.detector.dispatch import _weight
+
+    for mine in (4.0, 0.25):
+        a = Shard("a", share=mine, join_grace_ns=0)
+        a.on_frame(0, 0)
+        a.update_peers({"old"}, {"old": {"join_ns": 0, "leave_ns": None}})
+        assert a.members["old"].share is None
+        assert all(a.owner(f, f * PERIOD) == max(("a", "old"), key=lambda n: (_weight(f, n), n))
+                   for f in range(1, 3000))
+
+
+def test_the_score_of_the_top_hash_is_finite():
+    """With the top 53 bits, u rounded to 1.0 for the highest hashes and the score divided by zero
+    (every instance on that frame at once)."""
+    from services.detector.dispatch import _score
+
+    assert 0 < _score((1 << 64) - 1, 1.0) < float("inf") and 0 < _score(0, 1000.0) < float("inf")
+
+
+@pytest.mark.parametrize("share", ["4", -1, 0, float("inf"), float("nan"), True, None, 1001, 1e308])
 def test_a_share_that_is_no_positive_number_is_counted_and_ignored(share):
     s = Shard("a", join_grace_ns=0)
     s.on_frame(0, 0)
@@ -413,8 +436,14 @@ def test_join_leave_crash_with_unequal_shares_every_frame_once(seed):
     w.crash("b")
     w.run(30)
     w.start("b", 2.0)  # restarted with another share
-    w.run(40)
+    w.run(10)
+    assert w.shards["c"].members["b"].share == 2.0
+    back = w.fid
+    w.run(200)
     first = GRACE // PERIOD
     last = w.fid - 1 - w.latency
     assert [f for f in range(first, last) if w.done[f] == 0] == []
     assert [f for f, n in w.done.items() if n > 1] == []
+    # and the shares take effect: b (2) and c (0.5) split what came after b was back 4 : 1
+    mine_b = sum(w.shards["b"].owner(f, f * PERIOD) == "b" for f in range(back, last))
+    assert abs(mine_b / (last - back) - 0.8) < 0.08, mine_b / (last - back)
