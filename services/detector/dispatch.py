@@ -22,8 +22,9 @@ queryable carries each instance's own ``join_ns`` / ``leave_ns`` (``Shard.announ
 
 Handover rules, all in frame-stamp time so they do not depend on when a message happens to arrive:
 
-* join: a new instance picks ``join_ns = stamp of the first frame it sees + join_grace_ns``. Until
-  then it only watches. The grace is much longer than the status poll period, so every peer knows
+* join: a new instance picks ``join_ns = stamp of the first frame it sees + join_grace_ns`` (brought
+  forward by a later frame stamped earlier: a first frame stamped far ahead). Until then it only
+  watches. The grace is much longer than the status poll period, so every peer knows
   the newcomer's join stamp before any frame it would own arrives. An instance that finds no other
   detector at start (``alone``) joins at its first frame: whoever starts after it sees it.
 * graceful leave: on stop an instance picks ``leave_ns = newest stamp seen + leave_grace_ns``,
@@ -275,8 +276,15 @@ class Shard:
         self.newest_ns = stamp_ns if self.newest_ns is None else max(self.newest_ns, stamp_ns)
         self._arrivals += 1
         me = self.mine
+        pick = stamp_ns + (0 if self.alone else self.join_grace_ns)
         if me.join_ns is None and me.leave_ns is None:
-            me.join_ns = stamp_ns + (0 if self.alone else self.join_grace_ns)
+            me.join_ns = pick
+        elif me.leave_ns is None and me.join_ns is not None and pick < me.join_ns:
+            # Not joined yet, and a frame stamped before the join stamp came: the first frame was
+            # stamped ahead (up to a minute is accepted), and would have kept this instance
+            # watching that long. Brought forward, still a grace ahead of this frame, as a
+            # first pick is: the peers learn it before any frame it covers.
+            me.join_ns = pick
         if fid in self._acked:
             return Decision(False, None, "done")
         owner = self.owner(fid, stamp_ns)

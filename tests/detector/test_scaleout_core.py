@@ -447,3 +447,25 @@ def test_join_leave_crash_with_unequal_shares_every_frame_once(seed):
     # and the shares take effect: b (2) and c (0.5) split what came after b was back 4 : 1
     mine_b = sum(w.shards["b"].owner(f, f * PERIOD) == "b" for f in range(back, last))
     assert abs(mine_b / (last - back) - 0.8) < 0.08, mine_b / (last - back)
+
+
+@pytest.mark.parametrize("alone", [True, False])
+def test_a_first_frame_stamped_far_ahead_does_not_keep_a_newcomer_watching(alone):
+    """Its join stamp was that frame's stamp + the grace: 30 s of watching, its share of the frames
+    left to peers that knew its join stamp as 30 s ahead too (or, alone, nobody's at all)."""
+    w = World()
+    if not alone:
+        w.start("a")
+        w.run(20)
+    w.start("b")
+    w.shards["b"].alone = alone
+    far = w.fid * PERIOD + 30_000 * MS
+    for s in w.shards.values():
+        s.on_frame(10**9, far)
+    assert w.shards["b"].mine.join_ns == far + (0 if alone else GRACE)
+    w.run(1)
+    assert w.shards["b"].mine.join_ns == (w.fid - 1) * PERIOD + (0 if alone else GRACE)
+    first = w.fid + (0 if alone else GRACE // PERIOD)
+    w.run(60)
+    assert [f for f in range(first, w.fid - 2) if w.done[f] != 1] == []
+    assert sum(w.shards["b"].owner(f, f * PERIOD) == "b" for f in range(first, w.fid)) > (20 if not alone else 50)
