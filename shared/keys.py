@@ -23,11 +23,12 @@ DEFAULT_INSTANCE = "0"
 AUTO_INSTANCE = "auto"
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_NOT_SEGMENT = re.compile(r"[^A-Za-z0-9_.\-]")  # what a key segment cannot hold
 
 
 def host_prefix() -> str:
     """What every name :data:`AUTO_INSTANCE` makes on this host starts with: ``<hostname>-``."""
-    return (re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host") + "-"
+    return (_NOT_SEGMENT.sub("-", socket.gethostname()) or "host") + "-"
 
 
 def auto_instance(pid: int | None = None) -> str:

@@ -132,7 +132,7 @@ class Shard:
                                                             "bad_peer_info": 0})
 
     def __post_init__(self) -> None:
-        if isinstance(self.share, bool) or not (isinstance(self.share, (int, float)) and 0 < self.share <= MAX_SHARE):
+        if not _is_share(self.share):
             raise ValueError(f"share={self.share!r}: a positive, finite number up to {MAX_SHARE:g}")
         self.members.setdefault(self.me, Member(share=float(self.share)))
         self._held: OrderedDict[int, Held] = OrderedDict()
@@ -280,10 +280,11 @@ class Shard:
         if me.join_ns is None and me.leave_ns is None:
             me.join_ns = pick
         elif me.leave_ns is None and me.join_ns is not None and pick < me.join_ns:
-            # Not joined yet, and a frame stamped before the join stamp came: the first frame was
-            # stamped ahead (up to a minute is accepted), and would have kept this instance
-            # watching that long. Brought forward, still a grace ahead of this frame, as a
-            # first pick is: the peers learn it before any frame it covers.
+            # A frame stamped before the join stamp came: the first frame was stamped ahead (up to
+            # a minute is accepted), and would have kept this instance watching that long. Brought
+            # forward, still a grace ahead of this frame, as a first pick is: the peers learn it
+            # before any frame it covers. (Once joined, only a frame more than a grace late
+            # brings it forward, over frames long past.)
             me.join_ns = pick
         if fid in self._acked:
             return Decision(False, None, "done")
@@ -299,14 +300,16 @@ class Shard:
         self.counts["other"] += 1
         return Decision(False, owner, "leaving" if me.leave_ns is not None and stamp_ns > me.leave_ns else "other")
 
-    def on_ack(self, fid: int, stamp_ns: int, instance: str) -> None:
-        """Detections for ``fid`` were published by ``instance`` (seen on the detections key)."""
+    def on_ack(self, fid: int, stamp_ns: int, instance: str) -> bool:
+        """Detections for ``fid`` were published by ``instance`` (seen on the detections key).
+        Returns whether that made a stalled peer a member again."""
         self._acked[fid] = None
         while len(self._acked) > 4 * self.ring:
             self._acked.popitem(last=False)
         self._held.pop(fid, None)
         m = self.members.get(instance)
-        if m is not None and m.stalled and m.alive:
+        resumed = m is not None and m.stalled and m.alive
+        if resumed:
             # a stalled peer publishes again: a member as it announces itself (its frames since
             # the stall were taken over, and it detects them too: twice, never lost)
             m.stalled = False
@@ -319,6 +322,7 @@ class Shard:
             # instance name) must not grow this without bound; the members' entries stay
             for name in [n for n in self._last_ack if n not in self.members and n != instance]:
                 del self._last_ack[name]
+        return resumed
 
     def begin_leave(self) -> int:
         """Start a graceful leave; returns the stamp after which this instance detects nothing."""
@@ -369,11 +373,15 @@ class Shard:
 MAX_SHARE = 1000.0
 
 
+def _is_share(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= MAX_SHARE
+
+
 def _share(peer: str, info: dict[str, Any]) -> float | None:
     if "share" not in info:  # older code: it ranks by the hash alone, and so must everyone with it
         return None
     v = info["share"]
-    if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= MAX_SHARE:
+    if _is_share(v):
         return float(v)
     raise ShardInfoError(peer, f"share is {v!r}, not a number above 0 and up to {MAX_SHARE:g}")
 

@@ -7,9 +7,9 @@ Threads and queues:
   counted as ``frames.skipped`` (the model never works through a backlog). Frames of other
   instances are held briefly in case they have to be taken over (see ``dispatch.py``); frames
   taken over wait in a FIFO of their own (``hold_frames`` deep; what it pushes out is counted as
-  ``frames.takeover_dropped``), served whenever no frame of this instance's own waits.
-* the inference worker takes the newest frame from the slot (else the oldest taken over), decodes
-  the JPEG, runs the backend and publishes. A frame whose image does not decode is counted as
+  ``frames.takeover_dropped``).
+* the inference worker takes the newest frame from the slot or the oldest taken over, in turns
+  while both wait (:class:`Jobs`), decodes the JPEG, runs the backend and publishes. A frame whose image does not decode is counted as
   ``frames.corrupt`` and skipped.
 * the detections subscription sees what every instance published (acknowledgements for the shard).
 * the peer poll asks the other detector instances of the same camera for their shard state every
@@ -335,10 +335,7 @@ def main(svc: Service, backend: Any = None) -> None:
         if fid is None:
             return
         with lock:
-            m = shard.members.get(d.instance)
-            was_stalled = m is not None and m.stalled
-            shard.on_ack(fid, d.image_stamp_ns, d.instance)
-            back = was_stalled and not m.stalled
+            back = shard.on_ack(fid, d.image_stamp_ns, d.instance)
         if back:
             svc.log.info("detector %s publishes again (frame %d): a member again", d.instance, fid)
 
@@ -418,6 +415,9 @@ def main(svc: Service, backend: Any = None) -> None:
     applied: dict[str, int] = {}  # per peer, the poll whose status reply was merged last (under lock)
     polls = itertools.count()
 
+    def table() -> dict[str, tuple]:  # call under lock: what the log shows of the shard table
+        return {n: (m.join_ns, m.leave_ns, m.alive, m.stalled, m.share) for n, m in shard.members.items()}
+
     def merge(infos: dict[str, dict[str, Any]], poll: int | None = None) -> None:
         """The shard table updated with the last tokens and ``infos``: changes logged, takeovers offered.
 
@@ -433,9 +433,9 @@ def main(svc: Service, backend: Any = None) -> None:
                     return
                 applied[name] = poll
                 same_cam.add(name)
-            before = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled, m.share) for n, m in shard.members.items()}
+            before = table()
             take = shard.update_peers(tokens_now & same_cam, infos)
-            after = {n: (m.join_ns, m.leave_ns, m.alive, m.stalled, m.share) for n, m in shard.members.items()}
+            after = table()
             mirror()
             same_cam.intersection_update(tokens_now | set(shard.members))  # forget the long dead
             for name in set(applied) - same_cam:

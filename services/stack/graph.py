@@ -22,6 +22,8 @@ from typing import Any
 
 import yaml
 
+from shared import keys
+
 
 class GraphError(ValueError):
     """The compose file cannot be turned into a runnable graph; names the file and the reason."""
@@ -216,7 +218,7 @@ def scale(nodes: list[Node], items: list[str]) -> list[Node]:
                              f"service's work; {n_replicas} of {name} would each do all of it (and fight over its "
                              f"ports, if it has any)")
         inst = node.env.get("CABBAGE_INSTANCE")
-        if inst != "auto":
+        if inst != keys.AUTO_INSTANCE:
             raise GraphError(f"--scale {item!r}: its replicas would all answer as instance {inst or '0'!r}; "
                              f"give them CABBAGE_INSTANCE=auto (each process names itself)")
         at = out.index(node)
