@@ -104,6 +104,7 @@ services:
     command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}",
               "--ip", "127.0.0.1", "--cmd-port", "${CABBAGE_MID40_PORT:-65000}", "--discovery", "127.0.0.1:55000"]
     network_mode: host
+    env_file: [deploy/env/robot.env, deploy/env/sim.env]
     depends_on: []
 
   lidar-sim:

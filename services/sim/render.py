@@ -222,27 +222,29 @@ class CameraRenderer:
         side = vuv[:, [5, 5, 6, 6, 7, 7]]
         ends = vuv[:, [8, 11, 9, 12, 10, 13]]
         segs_all = np.stack([side, ends], axis=2)  # (m, 6, 2, 2): six side veins as 2-point lines
-        for j in range(len(sel)):
-            cj = col[j]
-            colour = (float(cj[0]), float(cj[1]), float(cj[2]))
-            cv2.fillPoly(img, [pts[j]], colour, cv2.LINE_AA, 2)
-            cv2.fillPoly(ids, [pts[j] >> 2], int(owner[j]))
-            if extent[j] < 16:
+        # Everything the loop reads per ellipsoid as Python objects, made in a few vectorised steps:
+        # indexing numpy arrays element by element cost more than the drawing (cabbage bench sim).
+        # The colours are the same float64 products the drawing took before, so the pixels are too.
+        bgr = col.astype(np.float64)
+        tones = [list(map(tuple, t.tolist())) for t in (
+            bgr, np.minimum(255.0, bgr * 1.045), np.minimum(255.0, bgr * 1.09), bgr * 0.86,
+            np.minimum(255.0, bgr * 1.14 + 10), bgr * 0.78)]
+        draw = zip(range(len(sel)), pts, pts >> 2, mid, inner, vuv, segs_all, owner.tolist(), extent.tolist(),
+                   part.tolist(), *tones)
+        for j, pj, pid, mj, ij, vj, sj, oj, ej, kj, flat, lighter, lightest, arc_c, vein_c, edge_c in draw:
+            cv2.fillPoly(img, [pj], flat, cv2.LINE_AA, 2)
+            cv2.fillPoly(ids, [pid], oj)
+            if ej < 16:
                 continue
             # Three tones towards the middle: a leaf blade is lighter and flatter at its centre.
-            cv2.fillPoly(img, [mid[j]], tuple(min(255.0, v * 1.045) for v in colour), cv2.LINE_AA, 2)
-            cv2.fillPoly(img, [inner[j]], tuple(min(255.0, v * 1.09) for v in colour), cv2.LINE_AA, 2)
-            if part[j] == PART_HEAD:
-                arc = inner[j][j % 7: j % 7 + 14]
-                cv2.polylines(img, [arc], False, tuple(v * 0.86 for v in colour), 1, cv2.LINE_AA, 2)
+            cv2.fillPoly(img, [mj], lighter, cv2.LINE_AA, 2)
+            cv2.fillPoly(img, [ij], lightest, cv2.LINE_AA, 2)
+            if kj == PART_HEAD:
+                cv2.polylines(img, [ij[j % 7: j % 7 + 14]], False, arc_c, 1, cv2.LINE_AA, 2)
                 continue
-            if part[j] in (PART_LEAF, PART_WEED) and extent[j] > 40:
-                v = vuv[j]
-                thick = 2 if extent[j] > 260 else 1
-                vein = tuple(min(255.0, x * 1.14 + 10) for x in colour)
-                segs = [v[0:5], *segs_all[j]]
-                cv2.polylines(img, segs, False, vein, thick, cv2.LINE_AA, 2)
-            cv2.polylines(img, [pts[j]], True, tuple(x * 0.78 for x in colour), 1, cv2.LINE_AA, 2)
+            if kj in (PART_LEAF, PART_WEED) and ej > 40:
+                cv2.polylines(img, [vj[0:5], *sj], False, vein_c, 2 if ej > 260 else 1, cv2.LINE_AA, 2)
+            cv2.polylines(img, [pj], True, edge_c, 1, cv2.LINE_AA, 2)
 
     def _boxes(self, ids: np.ndarray, sel: np.ndarray, uv: np.ndarray) -> list[BoxTruth]:
         sc, K = self.scene, self.K
