@@ -93,7 +93,11 @@ services:
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
 
   # The simulated field: one scene URL for the camera, the virtual Mid-40 and the truth publisher,
-  # which build the same scene on the same host-time base and so agree without talking.
+  # which build the same scene on the same host-time base and so agree without talking. The camera
+  # draws at a quarter of the rig's 1624 x 1240 (406 x 310): the size the shipped detector was trained
+  # at (it sees 320 px either way), for a third less of the camera's CPU than at half size with the
+  # same positions (`cabbage demo --duration 60`, 2 alternating pairs: camera 37-41 -> 23-27 % of a
+  # core; |err| p50 7.2 -> 6.9-7.1 mm, p95 30.6 -> 30.8-32.4 mm, 64-66 % within 10 mm at both).
   # mid40-sim is the sensor, not a bus service: a virtual Livox Mid-40 speaking the SDK 1 protocol
   # over real UDP on the host's loopback, its rays cast into the scene. lidar-sim is the real lidar
   # service connected to it (sensor address given, so no discovery broadcast is needed). The one fixed
@@ -101,7 +105,7 @@ services:
   mid40-sim:
     <<: *service
     profiles: [sim]
-    command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}",
+    command: ["python", "-m", "shared.cli", "lidar", "virtual", "--scene", "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}",
               "--ip", "127.0.0.1", "--cmd-port", "${CABBAGE_MID40_PORT:-65000}", "--discovery", "127.0.0.1:55000"]
     network_mode: host
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
@@ -132,10 +136,10 @@ services:
     command: ["python", "-m", "services.camera"]
     env_file: [deploy/env/robot.env, deploy/env/camera.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"
-      # Raw frames through Zenoh's shared memory (1.5 MB at half scale): no JPEG encode here and
+      CABBAGE_SOURCE: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}"
+      # Raw frames through Zenoh's shared memory (0.4 MB at quarter scale): no JPEG encode here and
       # no decode in the detector, about 9 % of a core on this machine (camera 41 -> 36 %,
-      # detector 43 -> 39 % in `cabbage demo`); the robot's camera.env keeps JPEG.
+      # detector 43 -> 39 % in `cabbage demo`, at half scale); the robot's camera.env keeps JPEG.
       CABBAGE_ENCODING: bgr8
     healthcheck:
       <<: *health
@@ -151,7 +155,7 @@ services:
     command: ["nice", "-n", "10", "python", "-m", "services.sim"]
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.5}"
+      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}"
       CABBAGE_TRUTH_FPS: "10"
     healthcheck:
       <<: *health

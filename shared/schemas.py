@@ -365,7 +365,8 @@ class PlantTruth(BaseModel):
     ray_hit_lidar: Vec3 | None = None
     ray_hit_cam: Vec3 | None = None
     # How far the ray hit moves (mm) when the box centre moves one pixel (the worst of four; inf where a
-    # shifted ray meets something else): small on a surface facing the camera, large along a leaf.
+    # shifted ray meets something else): small on a surface facing the camera, large along a leaf. The
+    # pixel is one of the rig's camera at half its size, whatever size the frames are drawn at.
     ray_hit_mm_per_px: float | None = None
 
 

@@ -69,6 +69,10 @@ def cast_world(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> RayHits:
 # A ray-hit truth that moves at most this far (mm) per pixel of box centre lies on a surface facing the
 # camera; the accuracy reports split their errors by it (`FieldSim.ray_hit_slopes`).
 STEADY_MM_PER_PX = 3.0
+# The pixel of those slopes: one of the rig's camera at this fraction of its size (at half size, 0.064
+# degree on the default rig), whatever size the frames are drawn at, so that a slope and the split
+# mean the same at every sim:// scale (they were measured at half size before the scale could differ).
+SLOPE_PIXEL_SCALE = 0.5
 
 
 class FieldSim:
@@ -131,7 +135,8 @@ class FieldSim:
 
     def ray_hit_slopes(self, t_s: float, boxes: list[BoxTruth], K=None) -> np.ndarray:
         """How far (mm) each box's ray hit moves when its centre moves one pixel left, right, up or
-        down: the largest of the four; inf where a shifted ray meets something else first.
+        down: the largest of the four; inf where a shifted ray meets something else first. The pixel
+        is one of the camera at `SLOPE_PIXEL_SCALE` of its size, in ``K``'s pixels however large.
 
         Small on a surface that faces the camera; large along a leaf seen edge-on, inf at its edge:
         there the point a box stands for is not defined to the pixel a detector's box is good for.
@@ -146,7 +151,10 @@ class FieldSim:
             return {}, np.zeros(0)
         xyxy = np.array([b.xyxy for b in boxes], dtype=float)
         centre = np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, (xyxy[:, 1] + xyxy[:, 3]) / 2], 1)
-        steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        rig = self.config.rig.intrinsics
+        K_px = K or rig
+        sx, sy = K_px.fx / (SLOPE_PIXEL_SCALE * rig.fx), K_px.fy / (SLOPE_PIXEL_SCALE * rig.fy)
+        steps = np.array([[0.0, 0.0], [sx, 0.0], [-sx, 0.0], [0.0, sy], [0.0, -sy]])
         p, of = self.pixel_hits(t_s, (centre[None] + steps[:, None]).reshape(-1, 2), K)
         p, of = p.reshape(5, len(boxes), 3), of.reshape(5, len(boxes))
         hits = {b.plant: p[0, k] for k, b in enumerate(boxes) if of[0, k] == b.plant}

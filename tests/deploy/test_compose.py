@@ -250,14 +250,14 @@ def test_sim_calibration_is_the_simulators_rig(tmp_path):
     import subprocess
     import sys
 
-    # the sim profile's camera renders at half size (&scale=0.5 in its scene URL)
-    out = subprocess.run([sys.executable, "-m", "shared.cli", "fusion", "sim-calib", "--out", str(tmp_path), "--scale", "0.5"],
+    # the sim profile's camera renders at quarter size (&scale=0.25 in its scene URL)
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "fusion", "sim-calib", "--out", str(tmp_path), "--scale", "0.25"],
                          cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
     for name in ("camera_info.yaml", "extrinsic.yaml"):
         committed = yaml.safe_load((REPO / "deploy" / "calib" / "sim" / name).read_text())
         assert yaml.safe_load((tmp_path / name).read_text()) == committed, \
-            f"deploy/calib/sim/{name} is stale: run `cabbage fusion sim-calib --out deploy/calib/sim --scale 0.5`"
+            f"deploy/calib/sim/{name} is stale: run `cabbage fusion sim-calib --out deploy/calib/sim --scale 0.25`"
     env = _env_of(_services()["fusion-sim"])
     assert env["CABBAGE_CAMERA_INFO"] == "deploy/calib/sim/camera_info.yaml"
 

@@ -60,3 +60,24 @@ def test_ray_hit_slope_is_how_far_the_truth_moves_for_a_pixel():
             cos = pc[2] / np.linalg.norm(pc)
             lateral = np.linalg.norm(pc) * cos * cos / max(r.K.fx, r.K.fy) * 1e3
             assert slopes[k] >= 0.99 * lateral, (slopes[k], lateral)
+
+
+def test_ray_hit_slope_means_the_same_at_every_render_scale():
+    """The slope's pixel is one of the camera at half size, whatever size the frames are drawn at:
+    boxes of the same plants at quarter and half size give the same slopes (one pixel of the quarter-
+    size image would turn the ray twice as far and double them)."""
+    sim = FieldSim()
+    by_scale: dict[float, dict] = {0.25: {}, 0.5: {}}
+    for scale, found in by_scale.items():
+        r = CameraRenderer(sim.scene, sim.config.rig.intrinsics.scaled(scale))
+        for t in (2.0, 3.0, 4.0, 5.0):
+            # boxes clipped at the image border differ between sizes (their edge is the last pixel)
+            boxes = [b for b in r.truth_boxes(t) if b.truncated == 0.0]
+            found.update(zip(((t, b.plant) for b in boxes), sim.ray_hit_slopes(t, boxes, r.K)))
+    common = sorted(set(by_scale[0.25]) & set(by_scale[0.5]))
+    assert len(common) >= 20
+    q = np.array([by_scale[0.25][k] for k in common])
+    h = np.array([by_scale[0.5][k] for k in common])
+    both = np.isfinite(q) & np.isfinite(h)
+    assert both.mean() >= 0.8 and (np.isfinite(q) == np.isfinite(h)).mean() >= 0.9
+    np.testing.assert_allclose(q[both], h[both], rtol=0.05, atol=0.5)

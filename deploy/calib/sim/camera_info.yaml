@@ -1,10 +1,10 @@
-image_width: 812
-image_height: 620
+image_width: 406
+image_height: 310
 camera_name: sim
 camera_matrix:
   rows: 3
   cols: 3
-  data: [889, 0, 405.5, 0, 889, 309.5, 0, 0, 1]
+  data: [444.5, 0, 202.5, 0, 444.5, 154.5, 0, 0, 1]
 distortion_model: plumb_bob
 distortion_coefficients:
   rows: 1
@@ -17,4 +17,4 @@ rectification_matrix:
 projection_matrix:
   rows: 3
   cols: 4
-  data: [889, 0, 405.5, 0, 0, 889, 309.5, 0, 0, 0, 1, 0]
+  data: [444.5, 0, 202.5, 0, 0, 444.5, 154.5, 0, 0, 0, 1, 0]
