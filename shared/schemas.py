@@ -113,28 +113,41 @@ class Image(Message):
             data = np.ascontiguousarray(bgr).tobytes()
         return cls(header=header, encoding=encoding, width=w, height=h, data=data)
 
-    def to_bgr(self) -> np.ndarray:
-        """Decode to an HxWx3 (or HxW for mono8) uint8 array. Raises ImageDecodeError."""
+    def to_bgr(self, reduce: int = 1) -> np.ndarray:
+        """Decode to an HxWx3 (or HxW for mono8) uint8 array. Raises ImageDecodeError.
+
+        ``reduce`` 2, 4 or 8 decodes a JPEG at that fraction of its size, ceil(width / reduce) x
+        ceil(height / reduce): libjpeg scales each 8x8 block as it decodes it, an average over
+        ``reduce`` x ``reduce`` pixels at a fraction of the full decode's cost. Pixel (i, j) of it
+        covers pixels [reduce * i, reduce * (i + 1)) of the frame. Raw frames come at full size
+        whatever ``reduce`` says (the caller compares the array's shape with width and height).
+        """
         import cv2
 
+        if reduce not in _JPEG_REDUCED:
+            raise ValueError(f"reduce={reduce!r}: 1, 2, 4 or 8")
         if self.encoding == "jpeg":
             if not self.data:
                 raise ImageDecodeError(f"frame seq={self.header.seq}: no JPEG data")
             try:
-                arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+                arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), getattr(cv2, _JPEG_REDUCED[reduce]))
             except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV decodes
                 raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG data does not decode "
                                        f"({str(exc).strip().splitlines()[-1]})") from None
             if arr is None:
                 raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG data does not decode")
-            if arr.shape[:2] != (self.height, self.width):
-                raise ImageDecodeError(
-                    f"frame seq={self.header.seq}: JPEG is {arr.shape[1]}x{arr.shape[0]}, "
-                    f"header says {self.width}x{self.height}"
-                )
+            want = (-(-self.height // reduce), -(-self.width // reduce))
+            if arr.shape[:2] != want:
+                got = f"{arr.shape[1]}x{arr.shape[0]}" + (f" decoded at 1/{reduce}" if reduce > 1 else "")
+                raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG is {got}, header says "
+                                       f"{self.width}x{self.height}")
             return arr
         shape = (self.height, self.width, 3) if self.encoding == "bgr8" else (self.height, self.width)
         return np.frombuffer(self.data, np.uint8).reshape(shape)
+
+
+# OpenCV's decode flag for each JPEG reduction (libjpeg's scaled IDCT)
+_JPEG_REDUCED = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
 
 
 class ImageDecodeError(ValueError):

@@ -43,6 +43,22 @@ class Prediction:
     classes: np.ndarray  # (N,) int64
 
 
+def letterbox_size(width: int, height: int, imgsz: int) -> tuple[int, int]:
+    """(width, height) a ``width`` x ``height`` image is resized to inside the ``imgsz`` letterbox."""
+    r = min(imgsz / height, imgsz / width)
+    # at least one pixel: a 20000x1 frame would round to a height of 0, which cv2.resize refuses
+    # with a cv2.error that no caller expects (it ended the detector's worker)
+    return max(1, round(width * r)), max(1, round(height * r))
+
+
+def jpeg_reduction(width: int, height: int, imgsz: int) -> int:
+    """The largest JPEG decode reduction (8, 4 or 2; else 1) that leaves a ``width`` x ``height``
+    frame at least as large as the letterbox draws it: the model sees the same pixel count, each
+    an average over the reduced block instead of a bilinear pick among the frame's."""
+    nw, nh = letterbox_size(width, height, imgsz)
+    return next((r for r in (8, 4, 2) if -(-width // r) >= nw and -(-height // r) >= nh), 1)
+
+
 def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.ndarray]:
     """BGR uint8 images -> (B, 3, imgsz, imgsz) float32 RGB in [0, 1], and per image (x ratio, y ratio,
     pad_w, pad_h).
@@ -60,10 +76,7 @@ def preprocess(images: list[np.ndarray], imgsz: int) -> tuple[np.ndarray, np.nda
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w = img.shape[:2]
-        r = min(imgsz / h, imgsz / w)
-        # at least one pixel: a 20000x1 frame would round to a height of 0, which cv2.resize refuses
-        # with a cv2.error that no caller expects (it ended the detector's worker)
-        nh, nw = max(1, round(h * r)), max(1, round(w * r))
+        nw, nh = letterbox_size(w, h, imgsz)
         top, left = (imgsz - nh) // 2, (imgsz - nw) // 2
         batch[i, top:top + nh, left:left + nw] = cv2.resize(img[..., :3], (nw, nh), interpolation=cv2.INTER_LINEAR)
         meta[i] = (nw / w, nh / h, left, top)  # each axis by its own resize (as training scales labels)

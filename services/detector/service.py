@@ -9,8 +9,9 @@ Threads and queues:
   taken over wait in a FIFO of their own (``hold_frames`` deep; what it pushes out is counted as
   ``frames.takeover_dropped``).
 * the inference worker takes the newest frame from the slot or the oldest taken over, in turns
-  while both wait (:class:`Jobs`), decodes the JPEG, runs the backend and publishes. A frame whose image does not decode is counted as
-  ``frames.corrupt`` and skipped.
+  while both wait (:class:`Jobs`), decodes the JPEG (at 1/2, 1/4 or 1/8 of its size where the
+  model's input is no larger: ``jpeg_reduce``), runs the backend and publishes. A frame whose
+  image does not decode is counted as ``frames.corrupt`` and skipped.
 * the detections subscription sees what every instance published (acknowledgements for the shard).
 * the peer poll asks the other detector instances of the same camera for their shard state every
   ``poll_ms`` (liveliness, then the status queryables, each reply merged as it comes on a Zenoh
@@ -73,6 +74,10 @@ class DetectorSettings(ServiceSettings):
     conf: float = Field(0.25, ge=0, le=1, description="score threshold")
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
     max_det: int = Field(300, ge=1, description="most detections per frame")
+    jpeg_reduce: bool = Field(True, description="decode a JPEG frame at 1/2, 1/4 or 1/8 of its size where the model's "
+                                                "input is no larger (libjpeg's scaled decode: a block average, several "
+                                                "times cheaper; boxes in the frame's pixels all the same); false: full "
+                                                "size, then resized")
     join_grace_ms: float = Field(500.0, ge=0, description="scale-out: wait after the first frame before detecting")
     leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
     poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
@@ -274,7 +279,7 @@ def main(svc: Service, backend: Any = None) -> None:
     else:
         mid = getattr(backend, "model_id", type(backend).__name__)
     names = class_names(backend)
-    from services.detector.backends import BackendError
+    from services.detector.backends import BackendError, jpeg_reduction
 
     backend_errors = (BackendError,)
     svc.log.info("model %s (%s, %s, imgsz %d, %d classes: %s)", mid, st.backend, st.device, backend.imgsz,
@@ -341,8 +346,9 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def detect(job: Job) -> None:
         img = job.image
+        reduce = jpeg_reduction(img.width, img.height, backend.imgsz) if st.jpeg_reduce and img.encoding == "jpeg" else 1
         try:
-            bgr = img.to_bgr()
+            bgr = img.to_bgr(reduce)
         except ImageDecodeError as exc:
             svc.stats.fault("frames.corrupt", f"{in_key}: frame {job.fid}: {exc}")
             svc.log.warning("frame %d on %s: %s; skipped", job.fid, in_key, exc)
@@ -363,12 +369,15 @@ def main(svc: Service, backend: Any = None) -> None:
                           type(exc).__name__, exc)
             return
         infer_ms = (time.perf_counter() - t0) * 1e3
-        n = len(pred.boxes)
+        boxes = pred.boxes
+        if reduce > 1:  # pixel i of the reduced decode is pixels [reduce * i, reduce * (i + 1)) of the frame
+            boxes = np.minimum(boxes * reduce, np.array([img.width, img.height] * 2, np.float32))
+        n = len(boxes)
         msg = Detections(
             header=Header(stamp_ns=time.time_ns(), frame_id=img.header.frame_id, seq=img.header.seq,
                           sync_id=job.sync_id),
             image_stamp_ns=img.header.stamp_ns, width=img.width, height=img.height,
-            boxes=np.ascontiguousarray(pred.boxes, np.float32).reshape(n, 4),
+            boxes=np.ascontiguousarray(boxes, np.float32).reshape(n, 4),
             scores=np.ascontiguousarray(pred.scores, np.float32).reshape(n),
             class_ids=np.ascontiguousarray(pred.classes, np.int32).reshape(n),
             class_names=names, model_id=mid, inference_ms=infer_ms, instance=st.instance)
@@ -512,7 +521,8 @@ def main(svc: Service, backend: Any = None) -> None:
                            "stalled": m.stalled} for n, m in shard.members.items()}
             return {"cam": st.cam, "source": st.source, "shard": shard.announce(), "members": members,
                     "held": shard.held(), "model_id": mid, "backend": st.backend, "device": st.device,
-                    "imgsz": backend.imgsz, "conf": st.conf, "iou": st.iou, "threads": st.threads}
+                    "imgsz": backend.imgsz, "conf": st.conf, "iou": st.iou, "threads": st.threads,
+                    "jpeg_reduce": st.jpeg_reduce}
 
     svc.add_info(info)
     # Alone on the stream: start at the first frame instead of after the join grace. Exact, because

@@ -8,7 +8,9 @@ warm-up, per configuration, in one run so the figures compare side by side:
 * fps: Detections received per second (the service's throughput; the rest is skipped by the
   newest-frame rule, and counted);
 * latency: frame stamp -> Detections received, p50 / p99 (includes waiting in the latest slot,
-  JPEG decode, letterbox, inference, NMS, encode and transport);
+  JPEG decode, letterbox, inference, NMS, encode and transport); a configuration ``:full``
+  decodes the JPEG at full size (``CABBAGE_JPEG_REDUCE=false``), the others as the service
+  does by default (at 1/2, 1/4 or 1/8 of its size where the model's input is no larger);
 * inference: the ``inference_ms`` the service reports, p50;
 * doubled: frames detected more than once (must be 0; with two instances it checks the split).
 """
@@ -97,7 +99,8 @@ def prepare_weights(work: Path, imgsz: int, weights: str | None) -> tuple[Path, 
 
 
 def run_config(name: str, backend: str, weights: Path, instances: int, imgsz: int, threads: int,
-               image: Image, rate: float, seconds: float, warmup: float, log_dir: Path) -> Result:
+               image: Image, rate: float, seconds: float, warmup: float, log_dir: Path,
+               jpeg_reduce: bool = True) -> Result:
     """Start ``instances`` detector processes and stream frames at them; returns the figures."""
     ports = [free_port() for _ in range(instances + 1)]
     got: list[tuple[int, Detections]] = []
@@ -105,7 +108,8 @@ def run_config(name: str, backend: str, weights: Path, instances: int, imgsz: in
     procs = []
     env_common = {"CABBAGE_ROBOT": ROBOT, "CABBAGE_CAM": CAM, "CABBAGE_BACKEND": backend,
                   "CABBAGE_WEIGHTS": str(weights), "CABBAGE_IMGSZ": str(imgsz), "CABBAGE_THREADS": str(threads),
-                  "CABBAGE_STATUS_PERIOD_S": "5", "CABBAGE_JOIN_GRACE_MS": "300"}
+                  "CABBAGE_STATUS_PERIOD_S": "5", "CABBAGE_JOIN_GRACE_MS": "300",
+                  "CABBAGE_JPEG_REDUCE": str(jpeg_reduce).lower()}
     with ZenohBus.open(peer_settings(listen_port=ports[0])) as bus:
 
         def on_det(d: Detections) -> None:
@@ -166,10 +170,12 @@ def run_bench(args) -> int:
     console = Console(width=150)
     configs = []
     for item in args.configs.split(","):
-        backend, _, n = item.partition(":")
-        if backend not in ("onnx", "torch") or not n.isdigit() or int(n) < 1:
-            raise SystemExit(f"--configs {item!r}: expected BACKEND:INSTANCES, BACKEND onnx or torch")
-        configs.append((backend, int(n)))
+        backend, _, rest = item.partition(":")
+        n, _, decode = rest.partition(":")
+        if backend not in ("onnx", "torch") or not n.isdigit() or int(n) < 1 or decode not in ("", "full"):
+            raise SystemExit(f"--configs {item!r}: expected BACKEND:INSTANCES[:full], BACKEND onnx or torch "
+                             f"(full: decode the JPEG at full size, CABBAGE_JPEG_REDUCE=false)")
+        configs.append((backend, int(n), decode != "full"))
     image = sim_image()
     with tempfile.TemporaryDirectory(prefix="bench-detsvc-") as tmp:
         work = Path(tmp)
@@ -183,12 +189,13 @@ def run_bench(args) -> int:
                       f"{len(image.data) // 1024} KB; {args.rate:.0f} frames/s offered for {args.seconds:.0f} s "
                       f"after {args.warmup:.0f} s warm-up; {args.threads} thread(s) per instance")
         results = []
-        for backend, n in configs:
-            name = f"{backend}x{n}"
+        for backend, n, reduce in configs:
+            name = f"{backend}x{n}" + ("" if reduce else " full decode")
             console.print(f"running {name} ...")
             try:
                 results.append(run_config(name, backend, onnx if backend == "onnx" else pt, n, args.imgsz,
-                                          args.threads, image, args.rate, args.seconds, args.warmup, log_dir))
+                                          args.threads, image, args.rate, args.seconds, args.warmup, log_dir,
+                                          jpeg_reduce=reduce))
             except BenchSetupError as exc:
                 raise SystemExit(f"bench detector-service: {exc}") from exc
     table = Table(title=f"detector service at {args.imgsz} (medians and percentiles over the run)")

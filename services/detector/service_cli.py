@@ -17,7 +17,8 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
                              help="fps and latency of python -m services.detector per backend and with two instances")
     p.add_argument("--imgsz", type=int, default=640, help="model input size (default 640)")
     p.add_argument("--configs", default="onnx:1,torch:1,onnx:2",
-                   help="BACKEND:INSTANCES list, run one after the other (default onnx:1,torch:1,onnx:2)")
+                   help="BACKEND:INSTANCES[:full] list, run one after the other; :full decodes the JPEG at "
+                        "full size instead of reduced (default onnx:1,torch:1,onnx:2)")
     p.add_argument("--threads", type=int, default=1, help="inference threads per instance (default 1)")
     p.add_argument("--rate", type=float, default=30.0, help="frames per second offered (default 30)")
     p.add_argument("--seconds", type=float, default=15.0, help="measured seconds per configuration (default 15)")

@@ -213,6 +213,56 @@ def test_process_detects_the_simulators_cabbages_with_the_shipped_weights(tmp_pa
     assert proc.returncode == 0, log.read_text()
 
 
+@pytest.mark.parametrize("size, imgsz, want", [
+    ((1624, 1240), 320, 4), ((1624, 1240), 640, 2), ((812, 620), 320, 2), ((406, 310), 320, 1),
+    ((640, 480), 640, 1), ((1623, 1237), 320, 4), ((20000, 1), 320, 8), ((1, 1), 32, 1),
+])
+def test_jpeg_reduction_leaves_the_frame_no_smaller_than_the_letterbox_draws_it(size, imgsz, want):
+    from services.detector.backends import jpeg_reduction, letterbox_size
+
+    r = jpeg_reduction(*size, imgsz)
+    assert r == want
+    nw, nh = letterbox_size(*size, imgsz)
+    if r > 1:  # (a frame the letterbox enlarges is decoded whole)
+        assert -(-size[0] // r) >= nw and -(-size[1] // r) >= nh
+    if r < 8:  # the next reduction would be smaller than the letterbox
+        assert -(-size[0] // (2 * r)) < nw or -(-size[1] // (2 * r)) < nh
+
+
+def test_a_full_size_jpeg_decoded_reduced_gives_the_same_boxes_in_the_frames_pixels():
+    """The shipped model on a full-resolution simulator frame: decoded at 1/4 (the default) or in full,
+    the boxes land on the same plants in the frame's own pixels (boxes scaled 3 % off fail it)."""
+    from services.sim.sim import FieldSim, labelled_boxes
+
+    frame = FieldSim().render(0.0)
+    h, w = frame.bgr.shape[:2]
+    clear = np.asarray([b.xyxy for b in labelled_boxes(frame, min_visible_px=2000, max_occluded=0.3)], np.float32)
+    out = {}
+    for reduce in (True, False):
+        st = DetectorSettings(robot="r1", cam="c0", jpeg_reduce=reduce, join_grace_ms=0, poll_ms=20)
+        bus = FakeBus()
+        svc = Service("detector", st, bus)
+        main(svc)
+        try:
+            bus.put(keys.frame("r1", "c0"), synced(3, bgr=frame.bgr))
+            assert wait_for(lambda svc=svc: svc.stats.get("frames.detected") == 1, 20)
+            (d,) = bus.published[keys.detections("r1", "c0")]
+            assert (d.width, d.height) == (w, h) and svc.status().info["jpeg_reduce"] is reduce
+            out[reduce] = d.boxes
+        finally:
+            svc.stop()
+            svc._shutdown()
+    reduced, full = out[True], out[False]
+    assert len(clear) >= 3 and abs(len(reduced) - len(full)) <= max(2, len(full) // 5)
+    # the plants in full view: found by both, and the two boxes of each nearly the same
+    for b in clear:
+        ir, jf = box_iou(b[None], reduced)[0], box_iou(b[None], full)[0]
+        assert ir.max() > 0.6 and jf.max() > 0.6, (b, ir.max(), jf.max())
+        pair = box_iou(reduced[ir.argmax()][None], full[jf.argmax()][None])[0, 0]
+        assert pair > 0.85, (b, reduced[ir.argmax()], full[jf.argmax()])
+    assert np.all(reduced[:, [0, 2]] <= w) and np.all(reduced[:, [1, 3]] <= h) and np.all(reduced >= 0)
+
+
 def test_instance_auto_gives_each_replica_its_own_valid_name():
     import os
 

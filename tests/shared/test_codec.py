@@ -183,6 +183,28 @@ def test_image_helpers_and_corrupt_jpeg():
         Image(header=Header(stamp_ns=1, frame_id="c"), encoding="bgr8", width=4, height=4, data=b"123")
 
 
+def test_a_jpeg_decodes_at_a_fraction_of_its_size_and_a_raw_frame_at_its_own():
+    """Each reduced pixel is the block of the frame it covers: its mean, within JPEG's rounding."""
+    from shared.schemas import ImageDecodeError
+
+    yy, xx = np.mgrid[0:101, 0:203]
+    bgr = np.stack([xx % 256, yy * 2, (xx + yy) % 256], -1).astype(np.uint8)  # smooth ramps, odd sizes
+    im = Image.from_bgr(bgr, Header(stamp_ns=1, frame_id="cam"), "jpeg", 98)
+    for r in (1, 2, 4, 8):
+        got = im.to_bgr(r)
+        assert got.shape == (-(-101 // r), -(-203 // r), 3)
+        whole = (101 // r, 203 // r)  # blocks wholly inside the frame
+        block = bgr[:whole[0] * r, :whole[1] * r].reshape(whole[0], r, whole[1], r, 3).mean((1, 3))
+        assert np.abs(got[:whole[0], :whole[1]].astype(float) - block).mean() < 2.0, r
+    raw = Image.from_bgr(bgr, Header(stamp_ns=1, frame_id="cam"), "bgr8")
+    assert raw.to_bgr(4).shape == (101, 203, 3)
+    with pytest.raises(ValueError, match="1, 2, 4 or 8"):
+        im.to_bgr(3)
+    lie = im.model_copy(update={"width": 400})
+    with pytest.raises(ImageDecodeError, match="JPEG is 26x13 decoded at 1/8, header says 400x101"):
+        lie.to_bgr(8)
+
+
 def test_detections_validate_class_ids():
     d = detections()
     with pytest.raises(ValueError, match="class id out of range"):
