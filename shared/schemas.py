@@ -129,6 +129,12 @@ class Image(Message):
         if self.encoding == "jpeg":
             if not self.data:
                 raise ImageDecodeError(f"frame seq={self.header.seq}: no JPEG data")
+            # The size the JPEG says before anything is decoded: a reduced decode's size cannot tell a
+            # frame a few pixels off its header, and a header bigger than the message's costs seconds
+            size = jpeg_size(self.data)
+            if size is not None and size != (self.width, self.height):
+                raise ImageDecodeError(f"frame seq={self.header.seq}: JPEG is {size[0]}x{size[1]}, header says "
+                                       f"{self.width}x{self.height}")
             try:
                 arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), getattr(cv2, _JPEG_REDUCED[reduce]))
             except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV decodes
@@ -144,6 +150,35 @@ class Image(Message):
             return arr
         shape = (self.height, self.width, 3) if self.encoding == "bgr8" else (self.height, self.width)
         return np.frombuffer(self.data, np.uint8).reshape(shape)
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header (SOF), read without decoding; None where the data
+    has none before its scan or is not a JPEG (the decoder then says what is wrong with it)."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        # SOF0-15 but DHT (C4), JPG (C8) and DAC (CC); height 0 means a DNL marker gives it later
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                return None
+            h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+            return (w, h) if h else None
+        if marker == 0xDA or length < 2:  # the scan starts (no frame header before it) or junk
+            return None
+        i += 2 + length
+    return None
 
 
 # OpenCV's decode flag for each JPEG reduction (libjpeg's scaled IDCT)

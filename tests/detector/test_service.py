@@ -263,6 +263,57 @@ def test_a_full_size_jpeg_decoded_reduced_gives_the_same_boxes_in_the_frames_pix
     assert np.all(reduced[:, [0, 2]] <= w) and np.all(reduced[:, [1, 3]] <= h) and np.all(reduced >= 0)
 
 
+class SquareFinder:
+    """A stand-in model: the box of the bright area of whatever image it is given, from the area's
+    coverage (centroid and size), so a reduced decode's block averages give the same box."""
+
+    imgsz, names, model_id = 320, ["cabbage"], "squares"
+
+    def __init__(self):
+        self.shapes = []
+
+    def predict(self, images):
+        from services.detector.backends import Prediction
+
+        out = []
+        for im in images:
+            self.shapes.append(im.shape[:2])
+            g = im[..., 1].astype(float) / 255.0
+            col, row = g.sum(0), g.sum(1)
+            w, h = col.sum() / col.max(), row.sum() / row.max()
+            xc = (np.arange(len(col)) + 0.5) @ col / col.sum()
+            yc = (np.arange(len(row)) + 0.5) @ row / row.sum()
+            out.append(Prediction(np.array([[xc - w / 2, yc - h / 2, xc + w / 2, yc + h / 2]], np.float32),
+                                  np.ones(1, np.float32), np.zeros(1, np.int64)))
+        return out
+
+
+@pytest.mark.parametrize("box", [(401, 303, 713, 517), (1401, 1003, 1623, 1237)])
+def test_a_reduced_decodes_boxes_map_back_to_the_frames_pixels_exactly(box):
+    """A 1623 x 1237 JPEG (no multiple of 4) with one bright rectangle, inside or at the corner: the
+    model gets the 406 x 310 decode (or the whole frame with jpeg_reduce off) and the published box
+    is the rectangle's in the frame's pixels, clipped to the frame (the corner's last decoded block
+    reaches past it), within half a pixel either way."""
+    W, H = 1623, 1237
+    bgr = np.zeros((H, W, 3), np.uint8)
+    x0, y0, x1, y1 = box
+    bgr[y0:y1, x0:x1] = 255
+    for reduce, shape in ((True, (310, 406)), (False, (H, W))):
+        st = DetectorSettings(robot="r1", cam="c0", jpeg_reduce=reduce, join_grace_ms=0, poll_ms=20)
+        bus, model = FakeBus(), SquareFinder()
+        svc = Service("detector", st, bus)
+        main(svc, backend=model)
+        try:
+            bus.put(keys.frame("r1", "c0"), synced(1, bgr=bgr))
+            assert wait_for(lambda svc=svc: svc.stats.get("frames.detected") == 1, 10)
+            (d,) = bus.published[keys.detections("r1", "c0")]
+        finally:
+            svc.stop()
+            svc._shutdown()
+        assert model.shapes == [shape] and (d.width, d.height) == (W, H)
+        np.testing.assert_allclose(d.boxes[0], box, atol=0.5, err_msg=f"jpeg_reduce={reduce}")
+
+
 def test_instance_auto_gives_each_replica_its_own_valid_name():
     import os
 

@@ -195,14 +195,40 @@ def test_a_jpeg_decodes_at_a_fraction_of_its_size_and_a_raw_frame_at_its_own():
         assert got.shape == (-(-101 // r), -(-203 // r), 3)
         whole = (101 // r, 203 // r)  # blocks wholly inside the frame
         block = bgr[:whole[0] * r, :whole[1] * r].reshape(whole[0], r, whole[1], r, 3).mean((1, 3))
-        assert np.abs(got[:whole[0], :whole[1]].astype(float) - block).mean() < 2.0, r
+        # (libjpeg: 0.4-0.5; a top-left pick instead of the mean, or a block one pixel off: over 1)
+        assert np.abs(got[:whole[0], :whole[1]].astype(float) - block).mean() < 1.0, r
     raw = Image.from_bgr(bgr, Header(stamp_ns=1, frame_id="cam"), "bgr8")
     assert raw.to_bgr(4).shape == (101, 203, 3)
     with pytest.raises(ValueError, match="1, 2, 4 or 8"):
         im.to_bgr(3)
-    lie = im.model_copy(update={"width": 400})
-    with pytest.raises(ImageDecodeError, match="JPEG is 26x13 decoded at 1/8, header says 400x101"):
-        lie.to_bgr(8)
+    # a header a few pixels off, which the reduced decode's size alone would not show, is named
+    # from the JPEG's own frame header before anything is decoded, at every reduction
+    for r in (1, 4, 8):
+        with pytest.raises(ImageDecodeError, match="JPEG is 203x101, header says 204x101"):
+            im.model_copy(update={"width": 204}).to_bgr(r)
+
+
+def test_a_jpegs_size_is_read_from_its_frame_header_without_decoding_it():
+    import cv2
+
+    from shared.schemas import ImageDecodeError, jpeg_size
+
+    for (w, h), extra in [((1624, 1240), []), ((203, 101), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]), ((1, 1), [])]:
+        for shape in ((h, w, 3), (h, w)):  # colour and grey
+            data = cv2.imencode(".jpg", np.zeros(shape, np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90, *extra])[1].tobytes()
+            assert jpeg_size(data) == (w, h)
+            # an APP segment and fill bytes before the frame header are stepped over
+            app = b"\xff\xe1" + (2 + 300).to_bytes(2, "big") + bytes(300)
+            assert jpeg_size(data[:2] + app + b"\xff" + data[2:]) == (w, h)
+    for junk in (b"", b"\xff\xd8", b"\xff\xd8garbage", b"\x89PNG\r\n", b"\xff\xd8\xff\xda\x00\x02"):
+        assert jpeg_size(junk) is None
+    # a frame header claiming far more than its message says is refused before the decode
+    data = bytearray(cv2.imencode(".jpg", np.full((124, 162, 3), 90, np.uint8))[1].tobytes())
+    sof = data.find(b"\xff\xc0")
+    data[sof + 5:sof + 9] = (65500).to_bytes(2, "big") * 2
+    bomb = Image(header=Header(stamp_ns=1, frame_id="cam"), encoding="jpeg", width=162, height=124, data=bytes(data))
+    with pytest.raises(ImageDecodeError, match="JPEG is 65500x65500, header says 162x124"):
+        bomb.to_bgr(4)
 
 
 def test_detections_validate_class_ids():
