@@ -75,9 +75,9 @@ class DetectorSettings(ServiceSettings):
     iou: float = Field(0.7, gt=0, le=1, description="NMS IoU threshold")
     max_det: int = Field(300, ge=1, description="most detections per frame")
     jpeg_reduce: bool = Field(True, description="decode a JPEG frame at 1/2, 1/4 or 1/8 of its size where the model's "
-                                                "input is no larger (libjpeg's scaled decode: a block average, several "
-                                                "times cheaper; boxes in the frame's pixels all the same); false: full "
-                                                "size, then resized")
+                                                "input is no larger (libjpeg's scaled decode: a block average; 1624 x "
+                                                "1240 at 1/4: a third less CPU than a full decode; boxes in the frame's "
+                                                "pixels all the same); false: full size, then resized")
     join_grace_ms: float = Field(500.0, ge=0, description="scale-out: wait after the first frame before detecting")
     leave_grace_ms: float = Field(500.0, ge=0, description="scale-out: keep detecting this long (frame time) after stop")
     poll_ms: float = Field(100.0, gt=0, description="scale-out: period of the peer poll (keep well below the graces)")
