@@ -200,7 +200,6 @@ class CameraRenderer:
         mid = np.round((ctr + 0.78 * (uv - ctr)) * 4).astype(np.int32)
         inner = np.round((ctr + 0.5 * (uv - ctr)) * 4).astype(np.int32)
         extent = (uv.max(axis=1) - uv.min(axis=1)).max(axis=1)
-        col = sc.lit[sel]
         part = sc.part[sel]
         owner = es.owner[sel] + 1
         # Veins: midrib base -> tip and three pairs of side veins, projected in one go.
@@ -225,7 +224,7 @@ class CameraRenderer:
         # Everything the loop reads per ellipsoid as Python objects, made in a few vectorised steps:
         # indexing numpy arrays element by element cost more than the drawing (cabbage bench sim).
         # The colours are the same float64 products the drawing took before, so the pixels are too.
-        bgr = col.astype(np.float64)
+        bgr = sc.lit[sel].astype(np.float64)
         tones = [list(map(tuple, t.tolist())) for t in (
             bgr, np.minimum(255.0, bgr * 1.045), np.minimum(255.0, bgr * 1.09), bgr * 0.86,
             np.minimum(255.0, bgr * 1.14 + 10), bgr * 0.78)]

@@ -229,6 +229,22 @@ def test_jpeg_reduction_leaves_the_frame_no_smaller_than_the_letterbox_draws_it(
         assert -(-size[0] // (2 * r)) < nw or -(-size[1] // (2 * r)) < nh
 
 
+def detect_one(bgr, backend=None, **settings):
+    """One JPEG frame through the service on a FakeBus: its Detections and the status info."""
+    st = DetectorSettings(robot="r1", cam="c0", join_grace_ms=0, poll_ms=20, **settings)
+    bus = FakeBus()
+    svc = Service("detector", st, bus)
+    main(svc, backend=backend)
+    try:
+        bus.put(keys.frame("r1", "c0"), synced(1, bgr=bgr))
+        assert wait_for(lambda: svc.stats.get("frames.detected") == 1, 20)
+        (d,) = bus.published[keys.detections("r1", "c0")]
+        return d, svc.status().info
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
 def test_a_full_size_jpeg_decoded_reduced_gives_the_same_boxes_in_the_frames_pixels():
     """The shipped model on a full-resolution simulator frame: decoded at 1/4 (the default) or in full,
     the boxes land on the same plants in the frame's own pixels (boxes scaled 3 % off fail it)."""
@@ -239,19 +255,9 @@ def test_a_full_size_jpeg_decoded_reduced_gives_the_same_boxes_in_the_frames_pix
     clear = np.asarray([b.xyxy for b in labelled_boxes(frame, min_visible_px=2000, max_occluded=0.3)], np.float32)
     out = {}
     for reduce in (True, False):
-        st = DetectorSettings(robot="r1", cam="c0", jpeg_reduce=reduce, join_grace_ms=0, poll_ms=20)
-        bus = FakeBus()
-        svc = Service("detector", st, bus)
-        main(svc)
-        try:
-            bus.put(keys.frame("r1", "c0"), synced(3, bgr=frame.bgr))
-            assert wait_for(lambda svc=svc: svc.stats.get("frames.detected") == 1, 20)
-            (d,) = bus.published[keys.detections("r1", "c0")]
-            assert (d.width, d.height) == (w, h) and svc.status().info["jpeg_reduce"] is reduce
-            out[reduce] = d.boxes
-        finally:
-            svc.stop()
-            svc._shutdown()
+        d, info = detect_one(frame.bgr, jpeg_reduce=reduce)
+        assert (d.width, d.height) == (w, h) and info["jpeg_reduce"] is reduce
+        out[reduce] = d.boxes
     reduced, full = out[True], out[False]
     assert len(clear) >= 3 and abs(len(reduced) - len(full)) <= max(2, len(full) // 5)
     # the plants in full view: found by both, and the two boxes of each nearly the same
@@ -299,17 +305,8 @@ def test_a_reduced_decodes_boxes_map_back_to_the_frames_pixels_exactly(box):
     x0, y0, x1, y1 = box
     bgr[y0:y1, x0:x1] = 255
     for reduce, shape in ((True, (310, 406)), (False, (H, W))):
-        st = DetectorSettings(robot="r1", cam="c0", jpeg_reduce=reduce, join_grace_ms=0, poll_ms=20)
-        bus, model = FakeBus(), SquareFinder()
-        svc = Service("detector", st, bus)
-        main(svc, backend=model)
-        try:
-            bus.put(keys.frame("r1", "c0"), synced(1, bgr=bgr))
-            assert wait_for(lambda svc=svc: svc.stats.get("frames.detected") == 1, 10)
-            (d,) = bus.published[keys.detections("r1", "c0")]
-        finally:
-            svc.stop()
-            svc._shutdown()
+        model = SquareFinder()
+        d, _ = detect_one(bgr, backend=model, jpeg_reduce=reduce)
         assert model.shapes == [shape] and (d.width, d.height) == (W, H)
         np.testing.assert_allclose(d.boxes[0], box, atol=0.5, err_msg=f"jpeg_reduce={reduce}")
 
