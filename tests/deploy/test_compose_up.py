@@ -13,6 +13,10 @@ TLS; the detector's process killed, Compose's restart policy starts it again, ob
 5 s and nothing else restarts; ``restart router``: objects flow again through the new router, every
 service reconnected (the lidar on the host network among them); ``down`` removes it all.
 
+``up --scale detector=2``: two detector replicas share the frames, each frame detected once; ``up
+--scale detector=1``: Compose stops one (SIGTERM), it announces its leave, the other detects every
+frame from then on, and no frame goes undetected that a detector did not count.
+
 And the ``robot`` profile's LiDAR path: ``router`` and ``lidar`` (host network) as containers, a
 virtual Mid-40 on the host speaking the Livox protocol over real UDP; the lidar service finds it by
 its discovery broadcast, as on a robot, and its clouds reach the host through the router.
@@ -25,14 +29,16 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
+from collections import Counter
 
 import pytest
 
 from shared import keys
 from shared.bus import ZenohBus
-from shared.schemas import PointCloud
+from shared.schemas import Detections, PointCloud, Status
 from shared.service import wait_for
 from shared.settings import ServiceSettings
 from shared.testing import REPO
@@ -90,15 +96,21 @@ class Project:
         return subprocess.run([*self.cli, *args], cwd=self.root, env=self.env, check=False, capture_output=True,
                               text=True, timeout=timeout)
 
+    def all_containers(self) -> list:
+        return self.engine.containers.list(all=True, filters={"label": f"com.docker.compose.project={self.name}"})
+
     def containers(self) -> dict:
-        return {c.labels["com.docker.compose.service"]: c for c in
-                self.engine.containers.list(all=True, filters={"label": f"com.docker.compose.project={self.name}"})}
+        """By service: one container each (a scaled service's replicas: see `replicas`)."""
+        return {c.labels["com.docker.compose.service"]: c for c in self.all_containers()}
+
+    def replicas(self, service: str) -> list:
+        return [c for c in self.all_containers() if c.labels["com.docker.compose.service"] == service]
 
     def healthy(self, want: int) -> bool:
         """``want`` containers healthy; fails at once if one has exited."""
-        cs = self.containers()
-        states = {n: c.attrs["State"].get("Health", {}).get("Status", c.status) for n, c in cs.items()}
-        assert all(c.status in ("running", "restarting", "created") for c in cs.values()), states
+        cs = self.all_containers()
+        states = {c.name: c.attrs["State"].get("Health", {}).get("Status", c.status) for c in cs}
+        assert all(c.status in ("running", "restarting", "created") for c in cs), states
         return sum(s == "healthy" for s in states.values()) == want
 
     def down(self, *profiles: str) -> None:
@@ -106,7 +118,7 @@ class Project:
         r = self(*[a for p in profiles for a in ("--profile", p)], "down", "--timeout", "10", timeout=120)
         print(f"down in {time.monotonic() - t0:.1f} s")
         assert r.returncode == 0, r.stderr
-        assert not self.containers(), f"left after down: {sorted(self.containers())}"
+        assert not self.all_containers(), f"left after down: {sorted(c.name for c in self.all_containers())}"
 
 
 def test_compose_runs_the_sim_profile_through_a_detector_kill_and_a_router_restart(compose_cli, engine, image,
@@ -143,6 +155,107 @@ def test_compose_runs_the_sim_profile_through_a_detector_kill_and_a_router_resta
         assert wait_for(lambda: project.healthy(HEALTHCHECKED), 60, 1), compose("ps").stdout
         assert {n: c.attrs["RestartCount"] for n, c in project.containers().items()} == restarts
     finally:
+        project.down("sim")
+
+
+class DetectionsWatch:
+    """Every Detections message the host sees through the router's published port, as (arrival,
+    instance, frame id), and the detectors' status on demand."""
+
+    def __init__(self, robot: str = "robot1", cam: str = "cam0"):
+        self.robot, self._lock, self.seen = robot, threading.Lock(), []
+        self.bus = ZenohBus.open(ServiceSettings(zenoh_mode="client", zenoh_connect=["tcp/127.0.0.1:7447"],
+                                                 zenoh_listen=[]))
+        self.bus.subscribe(keys.detections(robot, cam), Detections, self._add, mode="fifo", depth=256)
+
+    def _add(self, d: Detections) -> None:
+        with self._lock:
+            self.seen.append((time.monotonic(), d.instance, d.header.sync_id))
+
+    def since(self, t0: float) -> list[tuple[float, str, int]]:
+        with self._lock:
+            return [x for x in self.seen if x[0] >= t0]
+
+    def status(self, service: str = "detector") -> dict[str, Status]:
+        return {s.instance: s for _, s in self.bus.get(keys.service_status(self.robot, service), Status,
+                                                        timeout=3.0)}
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def _frames(got: list[tuple[float, str, int]]) -> tuple[Counter, Counter]:
+    """Detections per instance and per frame id."""
+    return Counter(i for _, i, _ in got), Counter(f for _, _, f in got)
+
+
+def test_compose_scales_the_detector_out_to_two_and_back_to_one(compose_cli, engine, image, tmp_path):
+    """`up --scale detector=2`: two replicas (CABBAGE_INSTANCE=auto names each by its container)
+    share the frames, each frame detected once; `up --scale detector=1`: Compose stops one replica
+    (SIGTERM), which leaves gracefully, and the other takes every frame from then on."""
+    project = Project(compose_cli, engine, image, tmp_path)
+
+    def compose(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+        return project("--profile", "sim", *args, timeout=timeout)
+
+    watch = None
+    try:
+        up = compose("up", "-d", "--no-build", "--scale", "detector=2")
+        assert up.returncode == 0, up.stderr
+        assert wait_for(lambda: project.healthy(HEALTHCHECKED + 1), 300, 1), compose("ps").stdout
+        assert len(project.replicas("detector")) == 2
+        watch = DetectionsWatch()
+        assert wait_for(lambda: len({i for _, i, _ in watch.since(0)}) == 2, 60), watch.since(0)[-5:]
+        time.sleep(2)  # past the newcomer's join
+        t0 = time.monotonic()
+        time.sleep(15)
+        t1 = time.monotonic()
+        by_instance, per_frame = _frames(watch.since(t0))
+        twice = sorted(f for f, n in per_frame.items() if n > 1)
+        report = (f"two replicas: {len(per_frame)} frames in {t1 - t0:.1f} s, by {dict(by_instance)}, "
+                  f"{len(twice)} detected twice")
+        print(report)
+        assert len(by_instance) == 2 and min(by_instance.values()) >= 0.25 * len(per_frame), report
+        assert len(twice) <= 0.02 * len(per_frame), report
+        assert len(per_frame) >= 8 * (t1 - t0), report
+
+        # Back to one: Compose stops a replica with SIGTERM; it announces its leave and the other takes over.
+        before, fusion_before = watch.status(), watch.status("fusion")
+        t_in = time.monotonic()
+        r = compose("up", "-d", "--no-build", "--no-recreate", "--scale", "detector=1", timeout=120)
+        assert r.returncode == 0, r.stderr
+        t_done = time.monotonic()
+        left = project.replicas("detector")
+        assert len(left) == 1, [c.name for c in left]
+        time.sleep(10)
+        t_end = time.monotonic()
+        after, fusion_after = watch.status(), watch.status("fusion")
+        (stayed,) = after
+        (gone,) = set(before) - {stayed}
+        alone_by, alone = _frames(watch.since(t_done + 1))
+        _, across = _frames(watch.since(t_in))
+        # fusion counts each frame sync gave it that no detections came for
+        unused = sum(st.counters.get("join.frames_unused", 0) - fusion_before[i].counters.get("join.frames_unused", 0)
+                     for i, st in fusion_after.items())
+        drops = sum(after[stayed].counters.get(k, 0) - before[stayed].counters.get(k, 0)
+                    for k in ("frames.skipped", "frames.takeover_dropped"))
+        grew = {k: v - before[stayed].counters.get(k, 0) for k, v in after[stayed].counters.items()
+                if v != before[stayed].counters.get(k, 0) and not k.endswith(("published", "received"))}
+        report = (f"scale-in took {t_done - t_in:.1f} s; the staying replica's counters grew {grew}; alone after it: {len(alone)} frames in "
+                  f"{t_end - t_done - 1:.1f} s by {dict(alone_by)}; across it: {len(across)} frames detected, "
+                  f"{sum(n > 1 for n in across.values())} twice, fusion's frames with no detections {unused}, "
+                  f"the staying replica's drops {drops}")
+        print(report)
+        assert after[stayed].info["members"][gone]["leave_ns"] is not None, after[stayed].info["members"]
+        assert set(alone_by) == {stayed} and len(alone) >= 8 * (t_end - t_done - 1), report
+        # A frame nobody detected is one the staying replica skipped while busy (counted), or one of
+        # the leaving replica's last moments, whose counters leave with it.
+        assert unused <= drops + 3, report
+        restarts = {c.name: c.attrs["RestartCount"] for c in project.all_containers()}
+        assert set(restarts.values()) == {0}, restarts
+    finally:
+        if watch is not None:
+            watch.close()
         project.down("sim")
 
 
