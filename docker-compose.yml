@@ -36,18 +36,22 @@ x-service: &service
     driver: json-file
     options: { max-size: "10m", max-file: "3" }
 
-# A check is a Python process with one Zenoh session: 0.05 s of CPU (shared/healthcheck.py imports
-# Zenoh and msgpack only; with the bus's imports it was 0.4 s, and on the 2-core dev machine the
-# frames of the half second after each had p90 102 against 62 ms). Every 10 s from a container's
-# start: seven services cost ~4 % of one core, and a service is found healthy (and what waits for
-# it started) at the first check after it is up, 10 s after its start at the earliest.
-# No start_interval: Compose refuses a file with one on an engine older than Docker 25 (API 1.44),
-# and a robot's engine may well be older.
+# A check is a Python process with one Zenoh session, 0.05 s of CPU (shared/healthcheck.py imports
+# Zenoh and msgpack only; with the bus's imports it was 0.4 s), started by the engine's exec: 0.18 s
+# of CPU in all on the 2-core dev machine (20 `docker exec ... shared.healthcheck` in a row, Docker
+# 20.10). The first check runs one interval after the start (no start_interval: Compose refuses it
+# on engines older than Docker 25, API 1.44, and a robot's may well be older), and every service
+# waits for the router's: the router is checked every 10 s, the others, which nothing waits for,
+# every 30 s. Seven checks every 10 s took 9-12 % of a core there (the sim profile in containers:
+# 519-583 Objects messages a minute against 572-577 with no checks, 3 alternating pairs); this way
+# the engine's shims, whose children the checks are, take 3.9-5.0 % against 9.8-10.9 (3 alternating
+# pairs, 2026-12-24), and all seven are healthy 31 s after `up -d` instead of 11-12 s (each service
+# starts as soon as the router is healthy, as before).
 x-health: &health
-  interval: 10s
+  interval: 30s
   timeout: 5s
   retries: 3
-  start_period: 20s
+  start_period: 30s
 
 services:
   router:
@@ -66,6 +70,7 @@ services:
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "router", "--connect", "tcp/127.0.0.1:7447"]
+      interval: 10s               # what every other service waits for at the start
       start_period: 10s
 
   lidar:

@@ -141,12 +141,19 @@ def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_pol
 def test_healthchecks_run_on_engines_before_docker_25():
     """Compose refuses ``start_interval`` on an engine older than Docker 25 (API 1.44): "can't set
     healthcheck.start_interval as feature require Docker Engine v25 or later" (docker/compose #11360).
-    Without it a check runs every ``interval`` from the start, so that is short enough to start by."""
-    for name, spec in _services().items():
+    Without it the first check runs one ``interval`` after the start: a service that others wait for
+    (``condition: service_healthy``) is checked often enough to start by, the rest less often (each
+    check is an exec, 0.18 s of CPU)."""
+    services = _services()
+    waited_for = {dep for spec in services.values() for dep, cond in (spec.get("depends_on") or {}).items()
+                  if isinstance(cond, dict) and cond.get("condition") == "service_healthy"}
+    assert waited_for == {"router"}, waited_for
+    for name, spec in services.items():
         check = spec.get("healthcheck") or {}
         assert "start_interval" not in check, name
         if check:
-            assert float(check["interval"].rstrip("s")) <= 10, (name, check["interval"])
+            limit = 10 if name in waited_for else 30
+            assert float(check["interval"].rstrip("s")) <= limit, (name, check["interval"])
 
 
 def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
