@@ -158,6 +158,12 @@ services:
     # deskews by, which is pipeline: fusion extrapolates 60 ms past the newest pose, a frame later
     # than that is fused alone (fusion's `odometry.missing` counter shows whether nice 10 costs it).
     command: ["nice", "-n", "10", "python", "-m", "services.sim"]
+    # nice ranks threads within a container only; between containers the engine shares the CPU by
+    # cgroup weight, so the same yield takes nice 10's weight for the container (110 of 1024). The
+    # sim profile in containers, 3 alternating pairs without -> with (2026-12-24, observer on the
+    # host, 60 s each): Objects a minute 572 / 537 / 525 -> 589 / 583 / 570, latency p50 87 / 123 /
+    # 156 -> 102 / 92 / 106 ms, p99 350 / 490 / 395 -> 288 / 312 / 400 ms, max 621-1092 -> 354-635 ms.
+    cpu_shares: 110
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
       CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}"

@@ -156,6 +156,17 @@ def test_healthchecks_run_on_engines_before_docker_25():
             assert float(check["interval"].rstrip("s")) <= limit, (name, check["interval"])
 
 
+def test_a_niced_service_yields_in_a_container_too():
+    """``nice`` ranks threads within one container; between containers the engine shares the CPU by
+    cgroup weight. A service the file nices (the simulator's truth) must carry a weight as low."""
+    niced = {name: spec for name, spec in _services().items() if spec["command"][0] == "nice"}
+    assert niced, "no niced service: the simulator's truth publisher was niced"
+    for name, spec in niced.items():
+        level = int(spec["command"][spec["command"].index("-n") + 1])
+        weight = round(1024 / 1.25 ** level)  # the kernel's nice-to-weight table: about 1.25x a level
+        assert spec.get("cpu_shares") is not None and spec["cpu_shares"] <= 1.1 * weight, (name, spec.get("cpu_shares"))
+
+
 def test_the_build_context_leaves_out_keys_and_the_working_tree(tmp_path):
     """The context filter sits at the root as ``.dockerignore``, the one file every builder reads:
     the legacy builder (Docker 20.10's default), the docker SDK and Compose v1 ignore a

@@ -2,8 +2,8 @@
 
 Skipped, saying why, where the docker SDK is not installed, no engine answers, or the base image or
 torch's index is out of reach. The graph (commands, settings, order) is read with the same loader as
-`cabbage up` from docker-compose.yml; containers get the compose file's healthchecks, IPC namespace
-and networking: mid40-sim and lidar-sim on the host's network, the virtual sensor on its loopback,
+`cabbage up` from docker-compose.yml; containers get the compose file's healthchecks, IPC namespace,
+CPU weights and networking: mid40-sim and lidar-sim on the host's network, the virtual sensor on its loopback,
 lidar-sim reaching the router through the port the router publishes on 127.0.0.1. Two ports differ
 from the file's, so the test does not collide with a stack already running on the host: the
 router's published ports (free, 7447 and 7448 in the file) and the sensor's command port
@@ -83,7 +83,7 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 image, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
                 healthcheck=_health(spec), init=True,
                 ipc_mode="shareable" if router is None else f"container:{router.id}",
-                shm_size=spec.get("shm_size"),
+                shm_size=spec.get("shm_size"), cpu_shares=spec.get("cpu_shares"),
                 ports={"7447/tcp": ("127.0.0.1", router_port), "7448/tcp": tls_port} if node.name == "router" else None,
                 volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
                 network_mode="host" if host_net else None,
