@@ -53,6 +53,7 @@ from tests.router.helpers import make_certs
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 HEALTHCHECKED = 7  # of the sim profile's 8 services: all but mid40-sim, a simulated sensor
+FUSION_LAG_S = 2.0  # fusion's hold of 16 frames at 10 Hz, and a margin
 
 
 def _busy(port: int, kind: int) -> bool:
@@ -172,9 +173,9 @@ class DetectionsWatch:
         with self._lock:
             self.seen.append((time.monotonic(), d.instance, d.header.sync_id))
 
-    def since(self, t0: float) -> list[tuple[float, str, int]]:
+    def since(self, t0: float, t1: float = float("inf")) -> list[tuple[float, str, int]]:
         with self._lock:
-            return [x for x in self.seen if x[0] >= t0]
+            return [x for x in self.seen if t0 <= x[0] <= t1]
 
     def status(self, service: str = "detector") -> dict[str, Status]:
         return {s.instance: s for _, s in self.bus.get(keys.service_status(self.robot, service), Status,
@@ -220,7 +221,11 @@ def test_compose_scales_the_detector_out_to_two_and_back_to_one(compose_cli, eng
         assert len(per_frame) >= 8 * (t1 - t0), report
 
         # Back to one: Compose stops a replica with SIGTERM; it announces its leave and the other takes over.
-        before, fusion_before = watch.status(), watch.status("fusion")
+        # fusion counts a frame unused as it leaves its hold, 16 frames (1.6 s) after a detector
+        # counts its drop: its counters are read that much after the detectors' at both ends
+        before = watch.status()
+        time.sleep(FUSION_LAG_S)
+        fusion_before = watch.status("fusion")
         t_in = time.monotonic()
         r = compose("up", "-d", "--no-build", "--no-recreate", "--scale", "detector=1", timeout=120)
         assert r.returncode == 0, r.stderr
@@ -229,11 +234,13 @@ def test_compose_scales_the_detector_out_to_two_and_back_to_one(compose_cli, eng
         assert len(left) == 1, [c.name for c in left]
         time.sleep(10)
         t_end = time.monotonic()
-        after, fusion_after = watch.status(), watch.status("fusion")
+        after = watch.status()
+        time.sleep(FUSION_LAG_S)
+        fusion_after = watch.status("fusion")
         (stayed,) = after
         (gone,) = set(before) - {stayed}
-        alone_by, alone = _frames(watch.since(t_done + 1))
-        _, across = _frames(watch.since(t_in))
+        alone_by, alone = _frames(watch.since(t_done + 1, t_end))
+        _, across = _frames(watch.since(t_in, t_end))
         # fusion counts each frame sync gave it that no detections came for
         unused = sum(st.counters.get("join.frames_unused", 0) - fusion_before[i].counters.get("join.frames_unused", 0)
                      for i, st in fusion_after.items())

@@ -18,6 +18,10 @@ pytestmark = pytest.mark.e2e
 
 # where a frame nobody detected is counted, by its owner (its peers count it too, as held_expired)
 DROPS = ("frames.skipped", "frames.takeover_dropped")
+# A detector counts a drop as the frame arrives; fusion counts the frame unused when it leaves its
+# hold, max_frames (16) frames later: 1.6 s at 10 Hz. Fusion's counters are read that much after the
+# detectors' at each end of the window, so both count the same frames.
+FUSION_LAG_S = 2.0
 
 
 @pytest.fixture(scope="module")
@@ -41,17 +45,21 @@ def test_two_detectors_share_the_frames_each_frame_detected_once(scaled):
     scaled.bus.subscribe(keys.detections(scaled.robot, cam), Detections, add, mode="fifo", depth=256)
     assert wait_for(lambda: len({i for i, _ in list(seen)}) == 2, 30), (seen[-5:], scaled.logs())
     time.sleep(2)  # past the newcomer's join, with its peer's polls settled
-    det0, fus0 = _counters(scaled, "detector"), _counters(scaled, "fusion")
+    det0 = _counters(scaled, "detector")
     with lock:
         seen.clear()
     t0 = time.monotonic()
     n0 = len(scaled.observer.frame_times)
-    time.sleep(15)
+    time.sleep(FUSION_LAG_S)
+    fus0 = _counters(scaled, "fusion")
+    time.sleep(15 - FUSION_LAG_S)
     window = time.monotonic() - t0
+    fused = (len(scaled.observer.frame_times) - n0) / window
     with lock:
         got = list(seen)
-    det1, fus1 = _counters(scaled, "detector"), _counters(scaled, "fusion")
-    fused = (len(scaled.observer.frame_times) - n0) / window
+    det1 = _counters(scaled, "detector")
+    time.sleep(FUSION_LAG_S)
+    fus1 = _counters(scaled, "fusion")
     by_instance = Counter(inst for inst, _ in got)
     per_frame = Counter(fid for _, fid in got)
     twice = sorted(f for f, n in per_frame.items() if n > 1)
