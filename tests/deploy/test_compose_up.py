@@ -33,15 +33,17 @@ import threading
 import time
 import uuid
 from collections import Counter
+from typing import Self
 
 import pytest
 
+from services.fusion.service import FusionSettings
 from shared import keys
 from shared.bus import ZenohBus
 from shared.schemas import Detections, PointCloud, Status
 from shared.service import wait_for
 from shared.settings import ServiceSettings
-from shared.testing import REPO
+from shared.testing import REPO, client_settings
 from tests.deploy.dockerkit import (
     ObjectsWatch,
     compose_clis,
@@ -53,7 +55,7 @@ from tests.router.helpers import make_certs
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 HEALTHCHECKED = 7  # of the sim profile's 8 services: all but mid40-sim, a simulated sensor
-FUSION_LAG_S = 2.0  # fusion's hold of 16 frames at 10 Hz, and a margin
+FUSION_LAG_S = FusionSettings.model_fields["max_frames"].default / 10 + 0.4  # fusion's hold at 10 Hz, and a margin
 
 
 def _busy(port: int, kind: int) -> bool:
@@ -165,8 +167,7 @@ class DetectionsWatch:
 
     def __init__(self, robot: str = "robot1", cam: str = "cam0"):
         self.robot, self._lock, self.seen = robot, threading.Lock(), []
-        self.bus = ZenohBus.open(ServiceSettings(zenoh_mode="client", zenoh_connect=["tcp/127.0.0.1:7447"],
-                                                 zenoh_listen=[]))
+        self.bus = ZenohBus.open(client_settings(7447))
         self.bus.subscribe(keys.detections(robot, cam), Detections, self._add, mode="fifo", depth=256)
 
     def _add(self, d: Detections) -> None:
@@ -181,7 +182,10 @@ class DetectionsWatch:
         return {s.instance: s for _, s in self.bus.get(keys.service_status(self.robot, service), Status,
                                                         timeout=3.0)}
 
-    def close(self) -> None:
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
         self.bus.close()
 
 
@@ -199,70 +203,66 @@ def test_compose_scales_the_detector_out_to_two_and_back_to_one(compose_cli, eng
     def compose(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
         return project("--profile", "sim", *args, timeout=timeout)
 
-    watch = None
     try:
         up = compose("up", "-d", "--no-build", "--scale", "detector=2")
         assert up.returncode == 0, up.stderr
         assert wait_for(lambda: project.healthy(HEALTHCHECKED + 1), 300, 1), compose("ps").stdout
         assert len(project.replicas("detector")) == 2
-        watch = DetectionsWatch()
-        assert wait_for(lambda: len({i for _, i, _ in watch.since(0)}) == 2, 60), watch.since(0)[-5:]
-        time.sleep(2)  # past the newcomer's join
-        t0 = time.monotonic()
-        time.sleep(15)
-        t1 = time.monotonic()
-        by_instance, per_frame = _frames(watch.since(t0))
-        twice = sorted(f for f, n in per_frame.items() if n > 1)
-        report = (f"two replicas: {len(per_frame)} frames in {t1 - t0:.1f} s, by {dict(by_instance)}, "
-                  f"{len(twice)} detected twice")
-        print(report)
-        assert len(by_instance) == 2 and min(by_instance.values()) >= 0.25 * len(per_frame), report
-        assert len(twice) <= 0.02 * len(per_frame), report
-        assert len(per_frame) >= 8 * (t1 - t0), report
+        with DetectionsWatch() as watch:
+            assert wait_for(lambda: len({i for _, i, _ in watch.since(0)}) == 2, 60), watch.since(0)[-5:]
+            time.sleep(2)  # past the newcomer's join
+            t0 = time.monotonic()
+            time.sleep(15)
+            t1 = time.monotonic()
+            by_instance, per_frame = _frames(watch.since(t0))
+            twice = sorted(f for f, n in per_frame.items() if n > 1)
+            report = (f"two replicas: {len(per_frame)} frames in {t1 - t0:.1f} s, by {dict(by_instance)}, "
+                      f"{len(twice)} detected twice")
+            print(report)
+            assert len(by_instance) == 2 and min(by_instance.values()) >= 0.25 * len(per_frame), report
+            assert len(twice) <= 0.02 * len(per_frame), report
+            assert len(per_frame) >= 8 * (t1 - t0), report
 
-        # Back to one: Compose stops a replica with SIGTERM; it announces its leave and the other takes over.
-        # fusion counts a frame unused as it leaves its hold, 16 frames (1.6 s) after a detector
-        # counts its drop: its counters are read that much after the detectors' at both ends
-        before = watch.status()
-        time.sleep(FUSION_LAG_S)
-        fusion_before = watch.status("fusion")
-        t_in = time.monotonic()
-        r = compose("up", "-d", "--no-build", "--no-recreate", "--scale", "detector=1", timeout=120)
-        assert r.returncode == 0, r.stderr
-        t_done = time.monotonic()
-        left = project.replicas("detector")
-        assert len(left) == 1, [c.name for c in left]
-        time.sleep(10)
-        t_end = time.monotonic()
-        after = watch.status()
-        time.sleep(FUSION_LAG_S)
-        fusion_after = watch.status("fusion")
-        (stayed,) = after
-        (gone,) = set(before) - {stayed}
-        alone_by, alone = _frames(watch.since(t_done + 1, t_end))
-        _, across = _frames(watch.since(t_in, t_end))
-        # fusion counts each frame sync gave it that no detections came for
-        unused = sum(st.counters.get("join.frames_unused", 0) - fusion_before[i].counters.get("join.frames_unused", 0)
-                     for i, st in fusion_after.items())
-        drops = sum(after[stayed].counters.get(k, 0) - before[stayed].counters.get(k, 0)
-                    for k in ("frames.skipped", "frames.takeover_dropped"))
-        grew = {k: v - before[stayed].counters.get(k, 0) for k, v in after[stayed].counters.items()
-                if v != before[stayed].counters.get(k, 0) and not k.endswith(("published", "received"))}
-        report = (f"scale-in took {t_done - t_in:.1f} s; the staying replica's counters grew {grew}; alone after it: {len(alone)} frames in "
-                  f"{t_end - t_done - 1:.1f} s by {dict(alone_by)}; across it: {len(across)} frames detected, "
-                  f"{sum(n > 1 for n in across.values())} twice, fusion's frames with no detections {unused}, "
-                  f"the staying replica's drops {drops}")
-        print(report)
-        assert after[stayed].info["members"][gone]["leave_ns"] is not None, after[stayed].info["members"]
-        assert set(alone_by) == {stayed} and len(alone) >= 8 * (t_end - t_done - 1), report
-        # A frame nobody detected is one the staying replica skipped while busy (counted), or one of
-        # the leaving replica's last moments, whose counters leave with it.
-        assert unused <= drops + 3, report
-        restarts = {c.name: c.attrs["RestartCount"] for c in project.all_containers()}
-        assert set(restarts.values()) == {0}, restarts
+            # Back to one: Compose stops a replica with SIGTERM; it announces its leave and the other takes over.
+            # fusion counts a frame unused as it leaves its hold, 16 frames (1.6 s) after a detector
+            # counts its drop: its counters are read that much after the detectors' at both ends
+            before = watch.status()
+            time.sleep(FUSION_LAG_S)
+            fusion_before = watch.status("fusion")
+            t_in = time.monotonic()
+            r = compose("up", "-d", "--no-build", "--no-recreate", "--scale", "detector=1", timeout=120)
+            assert r.returncode == 0, r.stderr
+            t_done = time.monotonic()
+            left = project.replicas("detector")
+            assert len(left) == 1, [c.name for c in left]
+            time.sleep(10)
+            t_end = time.monotonic()
+            after = watch.status()
+            time.sleep(FUSION_LAG_S)
+            fusion_after = watch.status("fusion")
+            (stayed,) = after
+            (gone,) = set(before) - {stayed}
+            alone_by, alone = _frames(watch.since(t_done + 1, t_end))
+            _, across = _frames(watch.since(t_in, t_end))
+            # fusion counts each frame sync gave it that no detections came for
+            unused = sum(st.counters.get("join.frames_unused", 0) - fusion_before[i].counters.get("join.frames_unused", 0)
+                         for i, st in fusion_after.items())
+            grew = {k: v - before[stayed].counters.get(k, 0) for k, v in after[stayed].counters.items()
+                    if v != before[stayed].counters.get(k, 0) and not k.endswith(("published", "received"))}
+            drops = grew.get("frames.skipped", 0) + grew.get("frames.takeover_dropped", 0)
+            report = (f"scale-in took {t_done - t_in:.1f} s; the staying replica's counters grew {grew}; alone after it: {len(alone)} frames in "
+                      f"{t_end - t_done - 1:.1f} s by {dict(alone_by)}; across it: {len(across)} frames detected, "
+                      f"{sum(n > 1 for n in across.values())} twice, fusion's frames with no detections {unused}, "
+                      f"the staying replica's drops {drops}")
+            print(report)
+            assert after[stayed].info["members"][gone]["leave_ns"] is not None, after[stayed].info["members"]
+            assert set(alone_by) == {stayed} and len(alone) >= 8 * (t_end - t_done - 1), report
+            # A frame nobody detected is one the staying replica skipped while busy (counted), or one of
+            # the leaving replica's last moments, whose counters leave with it.
+            assert unused <= drops + 3, report
+            restarts = {c.name: c.attrs["RestartCount"] for c in project.all_containers()}
+            assert set(restarts.values()) == {0}, restarts
     finally:
-        if watch is not None:
-            watch.close()
         project.down("sim")
 
 

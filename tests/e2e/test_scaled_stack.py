@@ -9,6 +9,7 @@ from collections import Counter
 
 import pytest
 
+from services.fusion.service import FusionSettings
 from shared import keys
 from shared.schemas import Detections, Status
 from shared.service import wait_for
@@ -21,7 +22,7 @@ DROPS = ("frames.skipped", "frames.takeover_dropped")
 # A detector counts a drop as the frame arrives; fusion counts the frame unused when it leaves its
 # hold, max_frames (16) frames later: 1.6 s at 10 Hz. Fusion's counters are read that much after the
 # detectors' at each end of the window, so both count the same frames.
-FUSION_LAG_S = 2.0
+FUSION_LAG_S = FusionSettings.model_fields["max_frames"].default / 10 + 0.4
 
 
 @pytest.fixture(scope="module")
