@@ -12,6 +12,8 @@ from pathlib import Path
 
 from shared.cli import CommandError
 
+from .devices import device_arg
+
 log = logging.getLogger(__name__)
 
 # What ``train --model`` builds (services.detector.train.model_config_for); the 16 ablation groups
@@ -47,8 +49,9 @@ def _add_train_args(p: argparse.ArgumentParser, fine_tune: bool = True) -> None:
             continue
         flag = "--" + name.replace("_", "-")
         ann = field.annotation
-        typ = ann if ann in (int, float, str) else str
-        p.add_argument(flag, type=typ, default=field.default, help=f"(default {field.default})")
+        typ = device_arg if name == "device" else ann if ann in (int, float, str) else str
+        about = f"{field.description}; " if field.description else ""
+        p.add_argument(flag, type=typ, default=field.default, help=f"{about}default {field.default}")
 
 
 def _train_config(args: argparse.Namespace, model: str, out: Path):
@@ -261,7 +264,8 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="data YAML")
     p.add_argument("--imgsz", type=int, default=None, help="default: the checkpoint's training size")
     p.add_argument("--batch", type=int, default=8, help="images per forward pass (default: %(default)s)")
-    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default: %(default)s)")
+    p.add_argument("--device", default="cpu", type=device_arg,
+                   help="torch device, e.g. cpu or cuda:0 (default: %(default)s)")
     p.set_defaults(func=_cmd_val)
 
     p = sub.add_parser("compare", help="train or load models and write the paper's comparison table (Markdown)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class TrainConfig(BaseModel):
@@ -15,33 +15,33 @@ class TrainConfig(BaseModel):
     data: str
     model: str = "yolov8n"  # yolov8n | scew | ablation-<1..16>
     out: str = "runs/train"
-    epochs: int = 100
-    imgsz: int = 640
-    batch: int = 16
-    nbs: int = 64  # nominal batch: gradients accumulate to it, weight decay scales with it
-    optimizer: Literal["sgd", "adamw"] = "sgd"
-    lr0: float = 0.01
-    lrf: float = 0.01
-    momentum: float = 0.937
-    weight_decay: float = 5e-4
-    warmup_epochs: float = 3.0
-    warmup_min_iters: int = 100
-    warmup_momentum: float = 0.8
-    warmup_bias_lr: float = 0.1
-    close_mosaic: int = 10
-    mosaic: float = 1.0
-    translate: float = 0.1
-    scale: float = 0.5
-    fliplr: float = 0.5
-    hsv_h: float = 0.015
-    hsv_s: float = 0.7
-    hsv_v: float = 0.4
-    ema_decay: float = 0.9999
-    ema_tau: float = 2000.0
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 0  # torch threads on CPU, 0 = leave as is
-    val_conf: float = 0.001
-    val_iou: float = 0.7
-    max_batches: int = 0  # >0: stop each epoch after this many batches (smoke runs)
+    epochs: int = Field(100, description="training epochs")
+    imgsz: int = Field(640, description="square input size in pixels, a multiple of 32")
+    batch: int = Field(16, description="images per batch")
+    nbs: int = Field(64, description="nominal batch: gradients accumulate to it, weight decay scales with it")
+    optimizer: Literal["sgd", "adamw"] = Field("sgd", description="sgd or adamw")
+    lr0: float = Field(0.01, description="initial learning rate")
+    lrf: float = Field(0.01, description="final learning rate as a fraction of lr0 (linear decay over the epochs)")
+    momentum: float = Field(0.937, description="SGD momentum (AdamW beta1)")
+    weight_decay: float = Field(5e-4, description="weight decay at the nominal batch")
+    warmup_epochs: float = Field(3.0, description="epochs of learning-rate and momentum warm-up (0: none)")
+    warmup_min_iters: int = Field(100, description="at least this many warm-up iterations")
+    warmup_momentum: float = Field(0.8, description="momentum at the start of the warm-up")
+    warmup_bias_lr: float = Field(0.1, description="bias learning rate at the start of the warm-up")
+    close_mosaic: int = Field(10, description="last epochs trained without mosaic")
+    mosaic: float = Field(1.0, description="probability of a 4-image mosaic per sample")
+    translate: float = Field(0.1, description="random shift, a fraction of the image size")
+    scale: float = Field(0.5, description="random zoom gain (augmentation: 0.5 zooms by 0.5 to 1.5)")
+    fliplr: float = Field(0.5, description="probability of a left-right flip")
+    hsv_h: float = Field(0.015, description="hue jitter, a fraction of the hue circle")
+    hsv_s: float = Field(0.7, description="saturation jitter gain")
+    hsv_v: float = Field(0.4, description="value (brightness) jitter gain")
+    ema_decay: float = Field(0.9999, description="decay of the weights' moving average")
+    ema_tau: float = Field(2000.0, description="updates over which the moving average's decay ramps up")
+    seed: int = Field(0, description="seed of the data order, augmentation and initial weights")
+    device: str = Field("cpu", description="torch device, e.g. cpu or cuda:0")
+    threads: int = Field(0, description="torch threads on the CPU (0: torch's own choice)")
+    val_conf: float = Field(0.001, description="score threshold of the validation after each epoch")
+    val_iou: float = Field(0.7, description="NMS IoU threshold of the validation")
+    max_batches: int = Field(0, description="stop each epoch after this many batches (smoke runs; 0: all)")
     weights: str | None = None  # start from this checkpoint's weights (fine-tuning), not from scratch

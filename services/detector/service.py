@@ -36,6 +36,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from services.detector.devices import check_device_name, cuda_unusable
 from services.detector.dispatch import MAX_SHARE, Held, Shard
 from shared import keys
 from shared.schemas import Detections, Header, Image, ImageDecodeError, Status, SyncedFrame, sync_id_of
@@ -109,6 +110,11 @@ class DetectorSettings(ServiceSettings):
         # Replicas started from one definition (docker compose --scale detector=N) share their
         # environment; "auto" gives each its own name, which the scale-out needs.
         return keys.auto_instance() if v == keys.AUTO_INSTANCE else v
+
+    @field_validator("device")
+    @classmethod
+    def _torch_device(cls, v: str) -> str:
+        return check_device_name(v)
 
 
 @dataclass
@@ -228,9 +234,8 @@ def load_model(st: DetectorSettings):
     if st.backend == "torch":
         if st.threads:
             torch.set_num_threads(st.threads)
-        if st.device.startswith("cuda") and not torch.cuda.is_available():
-            why = ("this torch is a CPU-only build: the image needs a CUDA torch (deploy/Dockerfile, TORCH_INDEX)"
-                   if torch.version.cuda is None else "no CUDA device is visible to this process")
+        why = cuda_unusable(torch, st.device)
+        if why:
             raise ModelLoadError(path, f"CABBAGE_DEVICE={st.device}, but {why}; or set CABBAGE_DEVICE=cpu")
     try:
         kw: dict[str, Any] = {"conf": st.conf, "iou": st.iou, "max_det": st.max_det}
