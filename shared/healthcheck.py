@@ -7,8 +7,9 @@ back within ``--timeout``, and that none of its worker threads has died (``threa
 service is going down and a restart is due, so the container must not be reported healthy). Robot,
 instance and endpoints come from the container's ``CABBAGE_*`` environment (``CABBAGE_ROBOT``,
 ``CABBAGE_INSTANCE``, ``CABBAGE_ZENOH_CONNECT``; a ``CABBAGE_CONFIG`` file too, where one is set),
-like the service's own settings; ``--connect`` overrides the endpoint (the router's container has
-no router to connect to but itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
+like the service's own settings; a Zenoh config file (``CABBAGE_ZENOH_CONFIG``) wins over the
+endpoints there, as it does for the service (its endpoints and TLS, in client mode without listening);
+``--connect`` overrides both (the router's container has no router to connect to but itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
 ``docker compose up --scale detector=3``: each names itself ``<hostname>-<pid>``) it asks every
 instance of the service and takes the answer of the one named after this container's hostname
 (unhealthy when several are: containers that share a hostname, on the host network, cannot be told
@@ -85,28 +86,49 @@ def verdict(key: str, st: Mapping[str, Any] | Any) -> tuple[bool, str]:
     return False, line + "".join(f"; worker {n} died: {why}" for n, why in died.items())
 
 
-def _open(connect: list[str], timeout: float):
-    """A client session to ``connect``, retried with back-off for ``timeout`` s (a router that is
-    starting), or the error of the last try."""
+def _config(connect: list[str], zenoh_file: str | None = None):
+    """A client's ``zenoh.Config``: to ``connect``, or from ``zenoh_file`` (its endpoints, TLS and the
+    rest) made a client that neither listens nor scouts. ValueError names a file Zenoh cannot read."""
+    import zenoh
+
+    if not zenoh_file:
+        fields = session_fields("client", connect, [], multicast=False, shm=False)
+        conf = zenoh.Config()
+    else:
+        fields = [f for f in session_fields("client", [], [], multicast=False, shm=False)
+                  if f[0] != "connect/endpoints"]
+        try:
+            conf = zenoh.Config.from_file(zenoh_file)
+        except Exception as exc:  # zenoh.ZError: a missing file, bad JSON5, an unknown field
+            raise ValueError(f"CABBAGE_ZENOH_CONFIG {zenoh_file}: not a usable Zenoh config ({exc})") from exc
+    for path, value in fields:
+        conf.insert_json5(path, value)
+    return conf
+
+
+def _open(connect: list[str], timeout: float, zenoh_file: str | None = None):
+    """A client session to ``connect`` (or as ``zenoh_file`` says), retried with back-off for
+    ``timeout`` s (a router that is starting), or the error of the last try."""
     import zenoh
 
     deadline, delay = time.monotonic() + timeout, 0.1
+    where = f"the endpoints of {zenoh_file}" if zenoh_file else ", ".join(connect)
     while True:
-        conf = zenoh.Config()
-        for path, value in session_fields("client", connect, [], multicast=False, shm=False):
-            conf.insert_json5(path, value)
+        conf = _config(connect, zenoh_file)
         try:
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError; a bad endpoint string too
             if "Unable to connect" not in str(exc) or time.monotonic() + delay >= deadline:
-                raise ConnectionError(f"cannot open a Zenoh session to {', '.join(connect)}: {exc}") from exc
+                raise ConnectionError(f"cannot open a Zenoh session to {where}: {exc}") from exc
             time.sleep(delay)
             delay = min(delay * 2, 1.0)
 
 
-def check(service: str, robot: str, instance: str, connect: list[str], timeout: float = 2.0) -> tuple[bool, str]:
+def check(service: str, robot: str, instance: str, connect: list[str], timeout: float = 2.0,
+          zenoh_file: str | None = None) -> tuple[bool, str]:
     """(healthy, one line saying why) for ``service`` of ``robot``/``instance``, asked through
-    ``connect``; :class:`keys.KeyError_` where those make no key."""
+    ``connect`` (or the endpoints of Zenoh config file ``zenoh_file``); :class:`keys.KeyError_`
+    where those make no key, ValueError for a config file Zenoh cannot read."""
     import zenoh
 
     auto = instance == keys.AUTO_INSTANCE
@@ -117,7 +139,7 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
         key = keys.status(robot, service, instance)
         wanted = ""
     try:
-        session = _open(connect, timeout)
+        session = _open(connect, timeout, zenoh_file)
     except ConnectionError as exc:
         return False, f"{key}: {exc}"
     bad, mine = [], {}
@@ -149,24 +171,24 @@ def check(service: str, robot: str, instance: str, connect: list[str], timeout: 
     return False, f"{key}: no status answer{of} within {timeout} s"
 
 
-def _from_environment(connect: list[str] | None = None) -> tuple[str, str, list[str]]:
-    """Robot, instance and connect endpoints as a service's settings would read them (``connect``:
-    given on the command line, wins)."""
+def _from_environment(connect: list[str] | None = None) -> tuple[str, str, list[str], str | None]:
+    """Robot, instance, connect endpoints and Zenoh config file as a service's settings would read
+    them (``connect``: given on the command line, wins, and no file is used)."""
     if os.environ.get("CABBAGE_CONFIG"):  # a settings file as well: read as the service reads it
         from shared.settings import ServiceSettings, load
 
-        over: dict[str, Any] = {"zenoh_mode": "client", "zenoh_listen": [], "zenoh_config": None}
+        over: dict[str, Any] = {"zenoh_mode": "client", "zenoh_listen": []}
         if connect:
-            over["zenoh_connect"] = connect
+            over.update(zenoh_connect=connect, zenoh_config=None)
         st = load(ServiceSettings, file_may_hold_others=True, **over)
-        return st.robot, st.instance, list(st.zenoh_connect)
+        return st.robot, st.instance, list(st.zenoh_connect), st.zenoh_config
     # as pydantic-settings reads them: names in any case, an empty value is a value
     env = {k.upper(): v for k, v in os.environ.items() if k.upper().startswith("CABBAGE_")}
     robot = env.get("CABBAGE_ROBOT", keys.DEFAULT_ROBOT)
     instance = env.get("CABBAGE_INSTANCE", keys.DEFAULT_INSTANCE)
-    if not connect:
-        connect = split_list(env.get("CABBAGE_ZENOH_CONNECT", ""))
-    return robot, instance, connect
+    if connect:
+        return robot, instance, connect, None
+    return robot, instance, split_list(env.get("CABBAGE_ZENOH_CONNECT", "")), env.get("CABBAGE_ZENOH_CONFIG") or None
 
 
 def seconds(text: str) -> float:
@@ -182,20 +204,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("service", help="service name, as in its keys (lidar, camera, sync, ...)")
     p.add_argument("--instance", help="instance (default: CABBAGE_INSTANCE, else 0; auto: the one named after "
                                       "this host, <hostname>-<pid>)")
-    p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONNECT)")
+    p.add_argument("--connect", action="append", help="endpoint to ask through (default: CABBAGE_ZENOH_CONFIG's "
+                                                     "endpoints, else CABBAGE_ZENOH_CONNECT)")
     p.add_argument("--timeout", type=seconds, default=2.0,
                    help="seconds to wait for the router, then as long for the answer (default: %(default)s)")
     args = p.parse_args(argv)
     try:
-        robot, instance, connect = _from_environment(args.connect)
+        robot, instance, connect, zenoh_file = _from_environment(args.connect)
     except ValueError as exc:  # a settings file or value that does not load (SettingsError): it names itself
         print(f"healthcheck: {exc}", file=sys.stderr)
         return 2
     instance = args.instance or instance
-    if not connect:
-        print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect", file=sys.stderr)
+    if not connect and not zenoh_file:
+        print("healthcheck: no endpoint: set CABBAGE_ZENOH_CONNECT (or CABBAGE_ZENOH_CONFIG) or give --connect",
+              file=sys.stderr)
         return 2
-    bad = [e for e in connect if not is_endpoint(e)]
+    bad = [] if zenoh_file else [e for e in connect if not is_endpoint(e)]
     if bad:
         origin = "--connect" if args.connect else "CABBAGE_ZENOH_CONNECT"
         print(f"healthcheck: {origin} {', '.join(map(repr, bad))}: not a Zenoh endpoint (<protocol>/<address>, "
@@ -204,8 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     # the router not up is an answer too: said within the check's time, before compose's own
     # timeout kills the check (a service waits a minute for its router; a check must not)
     try:
-        ok, line = check(args.service, robot, instance, connect, args.timeout)
-    except keys.KeyError_ as exc:  # a robot, service or instance name no key can hold
+        ok, line = check(args.service, robot, instance, connect, args.timeout, zenoh_file)
+    except ValueError as exc:  # a name no key can hold (keys.KeyError_); a Zenoh config file that does not load
         print(f"healthcheck: {exc}", file=sys.stderr)
         return 2
     print(("healthy: " if ok else "unhealthy: ") + line)

@@ -101,6 +101,28 @@ def test_a_running_service_is_healthy_and_another_instance_is_not():
     assert other.returncode == 1 and "cabbage/rh/sync/9/status: no status answer within 0.5 s" in other.stdout
 
 
+def test_a_service_configured_by_a_zenoh_file_is_checked_through_that_files_endpoints(tmp_path):
+    """A service whose session comes from CABBAGE_ZENOH_CONFIG (no CABBAGE_ZENOH_CONNECT): the check
+    reads the same file, in client mode; it said "no endpoint" and exited 2, so the container never
+    became healthy. A file Zenoh cannot read is named."""
+    from services.sync.service import SyncSettings, main
+
+    with running("sync", SyncSettings(robot="rh"), main) as h:
+        port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
+        conf = tmp_path / "client.json5"
+        conf.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:%d"] }, '
+                        'listen: { endpoints: ["tcp/127.0.0.1:%d"] } }' % (port, port))  # the service's own listen
+        ok = _healthcheck("sync", CABBAGE_ROBOT="rh", CABBAGE_ZENOH_CONFIG=str(conf), CABBAGE_ZENOH_CONNECT="")
+        wins = _healthcheck("sync", "--timeout", "0.5", "--connect", "tcp/127.0.0.1:1", CABBAGE_ROBOT="rh",
+                            CABBAGE_ZENOH_CONFIG=str(conf))
+    assert ok.returncode == 0 and ok.stdout.startswith("healthy: cabbage/rh/sync/0/status: up "), ok.stdout + ok.stderr
+    assert wins.returncode == 1 and "tcp/127.0.0.1:1" in wins.stdout, wins.stdout + wins.stderr  # --connect wins
+    (tmp_path / "bad.json5").write_text("{ mode: ")
+    bad = _healthcheck("sync", CABBAGE_ZENOH_CONFIG=str(tmp_path / "bad.json5"))
+    assert bad.returncode == 2 and f"CABBAGE_ZENOH_CONFIG {tmp_path / 'bad.json5'}: not a usable Zenoh config" in \
+        bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
 @pytest.mark.parametrize("named", ["this host", "another host"])
 def test_instance_auto_finds_the_replica_named_after_this_host(named):
     """docker compose up --scale detector=3: the replicas share one environment, CABBAGE_INSTANCE=auto,
@@ -168,17 +190,17 @@ def test_robot_instance_and_endpoints_come_from_the_environment_or_its_settings_
     for name in ("CABBAGE_CONFIG", "CABBAGE_ROBOT", "CABBAGE_INSTANCE"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("CABBAGE_ZENOH_CONNECT", "tcp/a:1, tcp/b:2")
-    assert _from_environment() == (ServiceSettings().robot, ServiceSettings().instance, ["tcp/a:1", "tcp/b:2"])
+    assert _from_environment() == (ServiceSettings().robot, ServiceSettings().instance, ["tcp/a:1", "tcp/b:2"], None)
     monkeypatch.setenv("CABBAGE_ROBOT", "r7")
     monkeypatch.setenv("CABBAGE_INSTANCE", "left")
-    assert _from_environment() == ("r7", "left", ["tcp/a:1", "tcp/b:2"])
+    assert _from_environment() == ("r7", "left", ["tcp/a:1", "tcp/b:2"], None)
     conf = tmp_path / "svc.yaml"
     conf.write_text("instance: right\nzenoh_connect: [tcp/c:3]\n")
     monkeypatch.setenv("CABBAGE_CONFIG", str(conf))
     monkeypatch.delenv("CABBAGE_ZENOH_CONNECT")
-    assert _from_environment() == ("r7", "left", ["tcp/c:3"])  # the environment over the file, as for the service
+    assert _from_environment() == ("r7", "left", ["tcp/c:3"], None)  # the environment over the file, as for the service
     monkeypatch.delenv("CABBAGE_INSTANCE")
-    assert _from_environment() == ("r7", "right", ["tcp/c:3"])
+    assert _from_environment() == ("r7", "right", ["tcp/c:3"], None)
 
 
 @pytest.mark.parametrize(("args", "env", "origin"), [
@@ -209,7 +231,7 @@ def test_with_a_settings_file_a_given_endpoint_wins_and_a_bad_variable_is_named(
     conf.write_text("robot: ry\n")
     monkeypatch.setenv("CABBAGE_CONFIG", str(conf))
     monkeypatch.setenv("CABBAGE_ZENOH_CONNECT", "127.0.0.1:7447")
-    assert _from_environment(["tcp/127.0.0.1:9"]) == ("ry", "0", ["tcp/127.0.0.1:9"])
+    assert _from_environment(["tcp/127.0.0.1:9"]) == ("ry", "0", ["tcp/127.0.0.1:9"], None)
     with pytest.raises(SettingsError, match="CABBAGE_ZENOH_CONNECT"):
         _from_environment()
 
@@ -219,5 +241,5 @@ def test_variables_are_read_in_any_case_as_the_services_read_them(monkeypatch):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("cabbage_robot", "r2")
     monkeypatch.setenv("Cabbage_Zenoh_Connect", "tcp/a:1")
-    assert _from_environment() == ("r2", "0", ["tcp/a:1"]) == (
-        ServiceSettings().robot, ServiceSettings().instance, ServiceSettings().zenoh_connect)
+    assert _from_environment() == ("r2", "0", ["tcp/a:1"], None) == (
+        ServiceSettings().robot, ServiceSettings().instance, ServiceSettings().zenoh_connect, None)
