@@ -46,9 +46,14 @@ class KeyError_(ValueError):
     """A key segment would make an invalid or ambiguous key expression."""
 
 
+def is_segment(value: str) -> bool:
+    """Whether ``value`` can stand as one segment of a key (a robot, service, instance or sensor name)."""
+    return bool(_SEGMENT.fullmatch(str(value)))
+
+
 def _seg(name: str, value: str) -> str:
     value = str(value)
-    if not _SEGMENT.match(value):
+    if not _SEGMENT.fullmatch(value):
         raise KeyError_(f"{name}={value!r}: key segments may hold only letters, digits, '_', '-' and '.'")
     return value
 

@@ -125,6 +125,15 @@ class ServiceSettings(BusSettings):
             raise ValueError(f"{v!r} is not a log level (one of {', '.join(LOG_LEVELS)})")
         return name
 
+    # names that become segments of the keys (cabbage/<robot>/<service>/<instance>/..., the camera's
+    # and the LiDAR's in theirs): refused here, at start, rather than as a traceback at the first key
+    @field_validator("robot", "instance", "cam", "lidar", check_fields=False)
+    @classmethod
+    def _key_segment(cls, v: str) -> str:
+        if not keys.is_segment(v):
+            raise ValueError(f"{v!r} cannot be part of a key: letters, digits, '_', '-' and '.' only")
+        return v
+
 
 def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_others: bool = False,
          **overrides: Any) -> BaseSettings:
@@ -158,7 +167,7 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
 # CABBAGE_* variables that are not settings of a service: the file of settings, and what compose
 # (docker-compose.yml) and deploy/ read for themselves
 _NOT_SETTINGS = {"CABBAGE_CONFIG", "CABBAGE_CALIB", "CABBAGE_IMAGE", "CABBAGE_SIM_SCENE", "CABBAGE_MID40_PORT",
-                 "CABBAGE_ROUTER_LISTEN", "CABBAGE_CAMERA_DEVICE"}
+                 "CABBAGE_ROUTER_LISTEN", "CABBAGE_CAMERA_DEVICE", "CABBAGE_GPU_IMAGE", "CABBAGE_GPU_TORCH_INDEX"}
 
 
 def near_miss_env(cls: type[BaseSettings], environ: dict[str, str] | None = None) -> list[str]:
