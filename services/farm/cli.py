@@ -7,7 +7,7 @@ def _farm(args) -> int:
     from services.farm.service import FarmOptions, run
 
     opts = FarmOptions(connect=args.connect or [], config=args.config, ca=args.ca, cert=args.cert, key=args.key,
-                       db=args.db, retry_max_s=args.retry_max)
+                       db=args.db, retry_max_s=args.retry_max, wait=args.wait)
     return run(opts, duration=args.duration, live=not args.no_live, refresh_s=args.refresh)
 
 
@@ -34,4 +34,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--retry-max", type=float, default=30.0, metavar="SECONDS",
                    help="a robot router not reached is tried again in the background, the wait doubling from "
                         "1 s up to this (default: %(default)s)")
+    p.add_argument("--wait", action="store_true",
+                   help="when no robot router answers at start, keep trying them all (a farm server started "
+                        "before its robots); without it the farm exits with status 3, naming each endpoint's error")
     p.set_defaults(func=_farm)

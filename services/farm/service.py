@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import sqlite3
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -52,6 +54,7 @@ class FarmOptions:
     db: str = "farm.sqlite"
     queue: int = 1024  # received messages waiting for the database
     retry_max_s: float = 30.0  # back-off cap between tries to reach a robot that is offline
+    wait: bool = False  # no robot reached at start: keep trying (else exit 3)
 
 
 def zenoh_configs(opts: FarmOptions) -> list:
@@ -72,6 +75,26 @@ def zenoh_configs(opts: FarmOptions) -> list:
         conf.insert_json5("connect/endpoints", json.dumps([ep]))
         out.append(conf)
     return out
+
+
+_PEM_WANTED = {"root_ca_certificate": ("CERTIFICATE", "certificate"),
+               "connect_certificate": ("CERTIFICATE", "certificate"),
+               "connect_private_key": ("PRIVATE KEY", "private key")}
+
+
+def _pem_problem(path: str, need: str) -> str | None:
+    """Why the PEM file at ``path`` cannot serve as ``need`` (a transport/link/tls field), or None:
+    a certificate and a key given the other way round failed the TLS handshake with no word of why
+    (the farm said no robot router answered)."""
+    tag, what = _PEM_WANTED[need]
+    try:
+        text = Path(path).read_text(errors="replace")
+    except OSError as exc:
+        return f"cannot read it ({exc.strerror or exc})"
+    blocks = re.findall(r"-----BEGIN ([A-Z0-9 ]+)-----", text)
+    if not blocks or any(b == tag or b.endswith(" " + tag) for b in blocks):  # no PEM at all: Zenoh's to judge
+        return None
+    return f"holds no {what} but {', '.join(sorted(set(blocks)))} (were --cert and --key swapped?)"
 
 
 def zenoh_config(opts: FarmOptions):
@@ -106,6 +129,9 @@ def zenoh_config(opts: FarmOptions):
         if value:
             if not Path(value).is_file():
                 raise FarmConfigError(f"{flag} {value}: no such file")
+            why = _pem_problem(value, name)
+            if why:
+                raise FarmConfigError(f"{flag} {value}: {why}")
             tls[name] = str(Path(value).resolve())
     if tls:
         tls["enable_mtls"] = True
@@ -124,6 +150,9 @@ def zenoh_config(opts: FarmOptions):
                 raise FarmConfigError(f"--config {opts.config}: transport/link/tls/{need} {have[need]}: no such "
                                       f"file (seen from {Path.cwd()}; the robot's certificates go there: deploy/README.md, "
                                       f"Certificates; or give {flag})")
+            why = _pem_problem(have[need], need)
+            if why:
+                raise FarmConfigError(f"transport/link/tls/{need} {have[need]}: {why}")
     return conf
 
 
@@ -274,16 +303,17 @@ class RobotLinks:
             sess.close()
         return None
 
-    def start(self) -> list[str]:
+    def start(self, wait: bool = False) -> list[str]:
         """Try every robot once; returns the endpoints reached. When some were, the rest are retried
-        in the background and logged; when none was, nothing is retried (the farm gives up)."""
+        in the background and logged; when none was, nothing is retried (the farm gives up) unless
+        ``wait``: then all are."""
         for i in range(len(self.endpoints)):
             self._try(i)
         reached = [ep for ep in self.endpoints if ep in self.sessions]
-        if reached and len(reached) < len(self.endpoints):
+        if (reached or wait) and len(reached) < len(self.endpoints):
             for ep, why in self.errors.items():
-                log.warning("farm: cannot reach %s (%s); filing from %s meanwhile, trying again in the background",
-                            ep, why, ", ".join(reached))
+                log.warning("farm: cannot reach %s (%s); %s, trying again in the background", ep, why,
+                            f"filing from {', '.join(reached)} meanwhile" if reached else "waiting for it (--wait)")
             self._thread = threading.Thread(target=self._retry, name="farm-retry", daemon=True)
             self._thread.start()
         return reached
@@ -366,13 +396,13 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
     try:
         confs = zenoh_configs(opts)
     except FarmConfigError as exc:
-        print(f"farm: {exc}")
+        print(f"farm: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     try:
         store = ObjectStore(opts.db)
     except (sqlite3.Error, StoreError) as exc:
-        print(f"farm: --db {opts.db}: cannot use it ({exc})")
+        print(f"farm: --db {opts.db}: cannot use it ({exc})", file=sys.stderr)
         return 2
     console = Console()
     stats = Stats()
@@ -386,9 +416,11 @@ def run(opts: FarmOptions, duration: float | None = None, live: bool = True, ref
         stack.callback(links.close)
         stack.callback(farm.close)
         stack.callback(links.stop_retrying)
-        if not links.start():
+        if not links.start(wait=opts.wait) and not opts.wait:
             why = "; ".join(f"{ep}: {e}" for ep, e in links.errors.items())
-            print(f"farm: {BusError(f'cannot reach {links.endpoints}, no robot router answered ({why})')}")
+            print(f"farm: {BusError(f'cannot reach {links.endpoints}, no robot router answered ({why})')} "
+                  "(a robot that is off, a wrong address or port, or a TLS handshake the router refused: "
+                  "--ca, --cert, --key; --wait keeps trying)", file=sys.stderr)
             return 3
         end = None if duration is None else time.monotonic() + duration
         if live and console.is_terminal:

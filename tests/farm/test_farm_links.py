@@ -126,4 +126,43 @@ def test_farm_exits_3_when_no_robot_answers_at_start(tmp_path, certs):
                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
                          timeout=60, check=False)
     assert out.returncode == 3, out.stdout + out.stderr
-    assert f"cannot reach {dead}, no robot router answered" in out.stdout
+    assert f"cannot reach {dead}, no robot router answered" in out.stderr and "--wait keeps trying" in out.stderr
+
+
+def test_with_wait_a_farm_started_before_its_robot_files_it_once_it_is_up(tmp_path, certs):
+    robot = RouterProc(tmp_path, certs, robot="r3")
+    farm = None
+    try:
+        assert robot.wait_listening(), robot.text()
+        robot.stop()  # off when the farm starts
+        db, log = tmp_path / "farm.sqlite", tmp_path / "farm.log"
+        with open(log, "wb") as out:
+            farm = subprocess.Popen(
+                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{robot.tls_port}",
+                 *_identity(certs), "--db", str(db), "--no-live", "--refresh", "0.2", "--retry-max", "1", "--wait"],
+                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+        assert wait_for(lambda: "waiting for it (--wait)" in log.read_text(), 20), log.read_text()
+        assert farm.poll() is None, log.read_text()
+        robot.proc = robot._spawn()
+        assert robot.wait_listening(), robot.text()
+        with robot_client(robot) as bus:
+            pub = bus.publisher(keys.objects("r3", "cam0"), Objects, qos="block")
+            assert wait_for(lambda: pub.put(objects_msg(3)) and any(r[0] == "r3" for r in _rows(db)), 20, 0.1), \
+                log.read_text()
+        farm.send_signal(signal.SIGTERM)
+        assert farm.wait(10) == 0, log.read_text()
+    finally:
+        if farm is not None and farm.poll() is None:
+            farm.kill()
+        robot.stop()
+
+
+def test_a_certificate_and_key_given_the_other_way_round_are_named(tmp_path, certs):
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "farm", "--connect", "tls/127.0.0.1:9",
+                          "--ca", str(certs / "ca.pem"), "--cert", str(certs / "farm.key"),
+                          "--key", str(certs / "farm.pem"), "--db", str(tmp_path / "x.sqlite"), "--no-live"],
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"farm: --cert {certs / 'farm.key'}: holds no certificate but PRIVATE KEY (were --cert and --key " \
+           "swapped?)" in out.stderr, out.stderr
