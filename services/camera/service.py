@@ -114,6 +114,13 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     if isinstance(src, ReopeningSource) and src.notify is None:
         src.notify = lambda name: stats.inc(f"source.{name}")
     svc.on_stop(src.close)
+    if source is None:
+        kind = check_source_url(st.source)
+        svc.log.info("source %s (%s), frames as %s on %s%s", st.source, kind, st.encoding, pub.key,
+                     f", at most {st.max_fps:g} a second" if st.max_fps else "")
+        if kind == "sim" and "source" not in st.model_fields_set:
+            svc.log.warning("CABBAGE_SOURCE is not set: publishing the simulated field (its default, %s); on a "
+                            "robot, name the camera (0, device:0?width=1624&height=1240, rtsp://...)", st.source)
     slot = BoundedQueue(1)
     limiter = RateLimiter(st.max_fps)
     late_ns = int(st.late_ms * 1e6)

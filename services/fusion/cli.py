@@ -85,7 +85,8 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("fusion", help="fusion helpers (calibration files for the simulated rig)")
     sub = p.add_subparsers(dest="fusion_command", metavar="WHAT")
     s = sub.add_parser("sim-calib", help="write camera_info.yaml + extrinsic.yaml of the simulator's rig")
-    s.add_argument("--out", required=True, help="folder to write into (e.g. deploy/calib)")
+    s.add_argument("--out", required=True,
+                   help="folder to write into (e.g. deploy/calib/sim; not deploy/calib, the robot's own calibration)")
     s.add_argument("--config", help="simulator config YAML (default: the simulator's defaults)")
     s.add_argument("--scale", type=float, default=1.0,
                    help="image scale of the sim:// camera (its &scale=), so intrinsics match its frames")
