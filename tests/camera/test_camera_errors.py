@@ -74,3 +74,26 @@ def test_replay_parameters_are_checked(tmp_path, query, needle):
         open_source(f"file:{path}{query}")
     with pytest.raises(SourceURLError, match=needle.replace("a file", "a folder")):
         open_source(f"folder:{tmp_path}{query}")
+
+
+@pytest.mark.parametrize("source", [None, "sim://field?scale=0.1"])
+def test_the_log_says_which_source_it_opened_and_warns_of_the_simulator_by_default(source):
+    """On a robot with no CABBAGE_SOURCE the camera published the simulated field without a word."""
+    env = {k: v for k, v in peer_env(CABBAGE_ROBOT="camsrc").items() if k.upper() != "CABBAGE_SOURCE"}
+    if source:
+        env["CABBAGE_SOURCE"] = source
+    proc = subprocess.Popen([sys.executable, "-m", "services.camera"], cwd=REPO, env=env, stderr=subprocess.PIPE,
+                            text=True)
+    lines = []
+    try:
+        for line in proc.stderr:  # up to the line after the source's
+            lines.append(line)
+            if len(lines) > 1 and "source " in lines[-2]:
+                break
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    text = "".join(lines)
+    want = source or "sim://field"
+    assert f"source {want} (sim), frames as jpeg on cabbage/camsrc/camera/cam0/image" in text, text
+    assert ("CABBAGE_SOURCE is not set: publishing the simulated field" in text) == (source is None), text

@@ -143,3 +143,20 @@ def test_help_lists_the_choices_of_a_fixed_set_and_says_what_is_required():
     assert "(one of: start, middle) [default: None]" in lines["CABBAGE_STAMP"]
     assert lines["CABBAGE_CALIB"].endswith("calibration file [required]")
     assert "one of" not in lines["CABBAGE_LOG_LEVEL"] and "Undefined" not in describe(S)
+
+
+@pytest.mark.parametrize("env", [{"CABBAGE_ROBOT": "robot 1"}, {"CABBAGE_INSTANCE": "a/b"},
+                                 {"CABBAGE_CAM": "cam/0"}, {"CABBAGE_LIDAR": "lidar*"}, {"CABBAGE_ROBOT": "r1\n"}])
+def test_a_name_that_cannot_be_part_of_a_key_is_a_bad_setting_not_a_traceback(env):
+    """It ended every service in keys.KeyError_ at its first key, after 'started' was logged."""
+    import subprocess
+    import sys
+
+    from shared.testing import REPO, peer_env
+
+    (name, value), = env.items()
+    out = subprocess.run([sys.executable, "-m", "services.sync"], cwd=REPO, env=peer_env(**env),
+                         capture_output=True, text=True, timeout=30, check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert f"sync: bad settings: {name} ({value!r}): {value!r} cannot be part of a key: letters, digits, '_', " \
+           "'-' and '.' only" in out.stderr, out.stderr
