@@ -146,6 +146,7 @@ services:
       # no decode in the detector, about 9 % of a core on this machine (camera 41 -> 36 %,
       # detector 43 -> 39 % in `cabbage demo`, at half scale); the robot's camera.env keeps JPEG.
       CABBAGE_ENCODING: bgr8
+      CABBAGE_MAX_FPS: "0"   # the scene's fps paces the simulated camera (camera.env's 10 is for a device)
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]
@@ -166,8 +167,7 @@ services:
     cpu_shares: 110
     env_file: [deploy/env/robot.env, deploy/env/sim.env]
     environment:
-      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}"
-      CABBAGE_TRUTH_FPS: "10"
+      CABBAGE_SIM_URL: "${CABBAGE_SIM_SCENE:-sim://field?fps=10&scale=0.25}"   # truth at the scene's fps
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "sim"]

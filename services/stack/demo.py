@@ -61,9 +61,6 @@ def _router_port(nodes) -> int:
             for v in n.env.values():
                 if v.startswith("tcp/127.0.0.1:"):
                     return int(v.rsplit(":", 1)[1].split(",")[0])
-            cfg = n.env.get("CABBAGE_ROUTER_PORT")
-            if cfg:
-                return int(cfg)
     raise GraphError("the graph has no router node with a tcp/127.0.0.1:PORT listen endpoint")
 
 
