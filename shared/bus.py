@@ -263,12 +263,14 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
         try:
             return zenoh.open(conf)
         except Exception as exc:
+            remaining = deadline - time.monotonic()
             retry = (settings.zenoh_mode == "client" and "Unable to connect" in str(exc)
-                     and time.monotonic() + delay < deadline and not (stop is not None and stop.is_set()))
+                     and remaining > 0 and not (stop is not None and stop.is_set()))
             where = (f"config file {settings.zenoh_config}" if settings.zenoh_config else
                      f"mode {settings.zenoh_mode}, connect {settings.zenoh_connect}, listen {settings.zenoh_listen}")
             if not retry:
                 raise BusError(f"cannot open Zenoh session ({where}): {exc}") from exc
+            delay = min(delay, remaining)  # the last try at the deadline, not a back-off step before it
             log.info("no router at %s yet; retrying in %.1f s",
                      settings.zenoh_config or settings.zenoh_connect, delay)
             if stop is not None:

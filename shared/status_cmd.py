@@ -6,7 +6,7 @@ import json
 import os
 
 from shared import keys
-from shared.bus import ZenohBus
+from shared.bus import BusError, ZenohBus, connect_endpoints
 from shared.schemas import Status
 from shared.settings import BusSettings, load
 
@@ -37,7 +37,18 @@ def run_status(args) -> int:
     if "CABBAGE_ZENOH_OPEN_TIMEOUT_S" not in os.environ:
         # a service waits a minute for its router to come up; a question asked by hand should not
         settings = settings.model_copy(update={"zenoh_open_timeout_s": max(args.timeout, 5.0)})
-    with ZenohBus.open(settings) as bus:
+    try:
+        bus = ZenohBus.open(settings)
+    except BusError as exc:
+        if "Unable to connect" not in str(exc):
+            raise
+        # a client whose router does not answer: the same news as a peer that links to nothing
+        print(f"no live service found (robot {args.robot!r}): nothing answers at "
+              f"{', '.join(connect_endpoints(settings)) or settings.zenoh_config} (a client gave up after "
+              f"{settings.zenoh_open_timeout_s:g} s); point CABBAGE_ZENOH_CONNECT at the robot's router "
+              "(tcp/127.0.0.1:7447 on the robot), or is the router down?")
+        return 1
+    with bus:
         rows = collect(bus, args.robot, args.timeout)
         linked = bus.links() > 0
     endpoints = ", ".join(bus.connect_endpoints) or "none"

@@ -37,10 +37,14 @@ def test_a_peer_answers_but_no_service_is_behind_it():
 
 
 def test_a_client_without_its_router_gives_up_in_seconds():
-    env = peer_env(connect_ports=(free_port(),), CABBAGE_ZENOH_MODE="client", CABBAGE_ZENOH_LISTEN="")
+    port = free_port()
+    env = peer_env(connect_ports=(port,), CABBAGE_ZENOH_MODE="client", CABBAGE_ZENOH_LISTEN="")
     out, took = _status(env)
-    assert out.returncode == 2 and "cannot open Zenoh session" in out.stderr, out.stderr
-    assert took < 30, took  # the services' default wait is 60 s
+    # exit 1, nothing answers, as in peer mode; it was 2 with Zenoh's Rust error
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stdout + out.stderr
+    assert (f"nothing answers at tcp/127.0.0.1:{port} (a client gave up after 5 s); point CABBAGE_ZENOH_CONNECT "
+            "at the robot's router") in out.stdout, out.stdout
+    assert 4.5 < took < 30, took  # at least 5 s, as --help says; the services' default wait is 60 s
 
 
 def test_a_healthcheck_without_its_router_answers_within_its_own_time():
