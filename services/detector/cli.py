@@ -76,7 +76,9 @@ def _eval_checkpoint(path: str, data: str, imgsz: int | None, batch: int, device
     from .train import load_checkpoint, validate
 
     model, ck = load_checkpoint(path)
-    spec = load_data_yaml(data)
+    spec = load_data_yaml(data, splits=("val",))
+    if not spec.val:  # a YAML without a val split: its train split, as before
+        spec = load_data_yaml(data)
     if len(spec.names) != model.cfg.nc:
         raise CommandError(f"{path}: model has {model.cfg.nc} classes, {data} has {len(spec.names)}")
     size = imgsz or ck.get("train_config", {}).get("imgsz", 640)

@@ -57,14 +57,17 @@ class DataSpec:
 def _list_images(p: Path) -> list[Path]:
     if p.is_dir():
         return sorted(x for x in p.rglob("*") if x.suffix.lower() in IMG_SUFFIXES)
+    if not p.exists():
+        raise DatasetError(p, "split does not exist (a relative split is from the YAML's 'path', else its folder)")
     if p.suffix == ".txt":  # a list file, one image path a line
         return [Path(line.strip()) if Path(line.strip()).is_absolute() else p.parent / line.strip()
                 for line in p.read_text().splitlines() if line.strip()]
     raise DatasetError(p, "split is neither an image folder nor a .txt list")
 
 
-def load_data_yaml(path: str | Path) -> DataSpec:
-    """Read an Ultralytics-style data YAML (``path``, ``train``, ``val``, ``names``)."""
+def load_data_yaml(path: str | Path, splits: tuple[str, ...] = ("train", "val")) -> DataSpec:
+    """Read an Ultralytics-style data YAML (``path``, ``train``, ``val``, ``names``), listing the
+    images of ``splits`` only (``("val",)``: an evaluation, which needs no training images)."""
     path = Path(path)
     try:
         d = yaml.safe_load(path.read_text())
@@ -85,7 +88,8 @@ def load_data_yaml(path: str | Path) -> DataSpec:
             raise DatasetError(path, f"'{key}' must be a path or a list of paths, got {d[key]!r}")
         return [img for e in entries for img in _list_images(root / e)]
 
-    train, val = split("train"), split("val")
+    train = split("train") if "train" in splits else []
+    val = split("val") if "val" in splits else []
     return DataSpec(names=names, train=train, val=val, root=root)
 
 

@@ -74,9 +74,14 @@ def load_checkpoint(path: str | Path, expect: ModelConfig | None = None, map_loc
     """Rebuild the model a checkpoint describes. Raises ``CheckpointError`` naming the file when it
     is unreadable, lacks our fields, or describes another architecture than ``expect``."""
     path = Path(path)
+    if path.suffix.lower() == ".onnx":  # torch.load would say "invalid load key, '\x08'"
+        raise CheckpointError(path, "an exported ONNX graph, not a checkpoint: this needs the .pt it was exported "
+                                    "from (cabbage predict and the detector's onnx backend take .onnx)")
     try:
         ck = torch.load(path, map_location=map_location, weights_only=False)
     except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
+        if path.is_file() and not isinstance(e, OSError):  # pickle's own words ("Memo value not found") say little
+            raise CheckpointError(path, f"not a torch checkpoint: it does not load ({type(e).__name__}: {e})") from e
         raise CheckpointError(path, f"cannot read ({e})") from e
     except (ImportError, AttributeError) as e:  # it pickles classes of another program (Ultralytics' own .pt)
         raise CheckpointError(path, f"not a cabbage detector checkpoint: it needs {e}") from e

@@ -68,3 +68,19 @@ def test_compare_trains_named_models_the_same_way(tiny_data, tmp_path):
     # group 5 is YOLOv8n + WIoU v3 only: same architecture, its own training run
     assert "| yolov8n | 3.01 |" in table and "| yolov8n-W | 3.01 |" in table
     assert (out / "ablation-5" / "weights" / "best.pt").exists()
+
+
+def test_val_reads_the_val_split_only_and_a_missing_split_says_so(tiny_data, ckpts, capsys):
+    """A data YAML for evaluation, its training images elsewhere (not copied to the robot): val
+    refused it, 'images/train: split is neither an image folder nor a .txt list'."""
+    import shutil
+
+    import yaml
+
+    shutil.rmtree(tiny_data.parent / "images" / "train")
+    assert main(["val", "--weights", str(ckpts[0]), "--data", str(tiny_data)]) == 0
+    assert "mAP50-95" in capsys.readouterr().out
+    d = yaml.safe_load(tiny_data.read_text())
+    tiny_data.write_text(yaml.safe_dump({**d, "val": "images/tset"}))
+    assert main(["val", "--weights", str(ckpts[0]), "--data", str(tiny_data)]) == 2
+    assert "images/tset: split does not exist (a relative split is from the YAML's 'path'" in capsys.readouterr().err

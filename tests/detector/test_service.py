@@ -144,7 +144,7 @@ def test_settings_refusals_name_the_file(tiny_ckpt, tmp_path):
     bad.write_bytes(b"not a checkpoint at all")
     cases = [
         ({"backend": "torch", "weights": str(tmp_path / "missing.pt")}, "missing.pt: no such file"),
-        ({"backend": "torch", "weights": str(bad)}, "garbage.pt: cannot read"),
+        ({"backend": "torch", "weights": str(bad)}, "garbage.pt: not a torch checkpoint: it does not load"),
         ({"backend": "onnx", "weights": str(tiny_ckpt)}, "backend onnx needs a .onnx file"),
         ({"backend": "torch", "weights": str(tiny_ckpt), "imgsz": 100}, "not a multiple of 32"),
     ]

@@ -75,8 +75,12 @@ def test_checkpoint_of_another_architecture_is_refused_by_name(tmp_path):
         load_checkpoint(p, expect=scew_config(2))
     q = tmp_path / "junk.pt"
     q.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="junk.pt: cannot read"):
+    with pytest.raises(CheckpointError, match="junk.pt: not a torch checkpoint: it does not load"):
         load_checkpoint(q)
+    with pytest.raises(CheckpointError, match="missing.pt: cannot read"):
+        load_checkpoint(tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="m.onnx: an exported ONNX graph, not a checkpoint: this needs the .pt"):
+        load_checkpoint(tmp_path / "m.onnx")
     torch.save({"model": 1}, tmp_path / "foreign.pt")
     with pytest.raises(CheckpointError, match="not a cabbage detector checkpoint"):
         load_checkpoint(tmp_path / "foreign.pt")

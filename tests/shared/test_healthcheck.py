@@ -110,8 +110,8 @@ def test_a_service_configured_by_a_zenoh_file_is_checked_through_that_files_endp
     with running("sync", SyncSettings(robot="rh"), main) as h:
         port = int(h.svc.settings.zenoh_listen[0].rsplit(":", 1)[1])
         conf = tmp_path / "client.json5"
-        conf.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:%d"] }, '
-                        'listen: { endpoints: ["tcp/127.0.0.1:%d"] } }' % (port, port))  # the service's own listen
+        ep = json.dumps([f"tcp/127.0.0.1:{port}"])  # connect to the service, and listen on its own port too
+        conf.write_text(f"{{ mode: 'peer', connect: {{ endpoints: {ep} }}, listen: {{ endpoints: {ep} }} }}")
         ok = _healthcheck("sync", CABBAGE_ROBOT="rh", CABBAGE_ZENOH_CONFIG=str(conf), CABBAGE_ZENOH_CONNECT="")
         wins = _healthcheck("sync", "--timeout", "0.5", "--connect", "tcp/127.0.0.1:1", CABBAGE_ROBOT="rh",
                             CABBAGE_ZENOH_CONFIG=str(conf))
