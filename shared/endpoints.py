@@ -7,13 +7,21 @@ import json
 import re
 
 _ENDPOINT = re.compile(r"^[A-Za-z][A-Za-z0-9+_-]*/\S+$")  # <protocol>/<address>[?metadata][#config]
+_IP_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}  # <protocol>/<host>:<port>
+_PORT = re.compile(r":(\d+)(?:[?#].*)?$")  # the port of a tcp/udp/tls/quic address, before metadata or config
 
 
 def is_endpoint(text: str) -> bool:
     """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447).
     Checked before Zenoh sees it: Zenoh's own refusal is a Rust error dump that names neither the
     setting nor the fix."""
-    return bool(_ENDPOINT.match(str(text)))
+    text = str(text)
+    if not _ENDPOINT.match(text):
+        return False
+    port = _PORT.search(text)  # tcp/127.0.0.1:99999 or :7447x would only ever link to nothing
+    if text.split("/", 1)[0].lower() in _IP_PROTOCOLS:
+        return port is not None and int(port.group(1)) <= 65535
+    return True
 
 
 def split_list(text: str) -> list[str]:

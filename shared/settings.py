@@ -95,7 +95,8 @@ class BusSettings(BaseSettings):
         bad = [e for e in v if not is_endpoint(e)]
         if bad:
             raise ValueError(f"{', '.join(map(repr, bad))}: not a Zenoh endpoint "
-                             "(<protocol>/<address>, e.g. tcp/127.0.0.1:7447 or tls/robot1.local:7448)")
+                             "(<protocol>/<address>, a port up to 65535, e.g. tcp/127.0.0.1:7447 or "
+                             "tls/robot1.local:7448)")
         return v
 
     @classmethod

@@ -5,6 +5,8 @@ Nothing heavy is imported here: the bench module (numpy, OpenCV) loads when the 
 
 from __future__ import annotations
 
+import sys
+
 
 def _bench(args) -> int:
     from services.fusion.bench import run_bench
@@ -65,10 +67,10 @@ def _sim_calib(args) -> int:
         doc = yaml.safe_load(Path(args.config).read_text()) if args.config else {}
         cfg = SimConfig.model_validate(doc or {})
     except (OSError, yaml.YAMLError, ValueError) as exc:
-        print(f"cabbage fusion sim-calib: {args.config}: {exc}")
+        print(f"cabbage fusion sim-calib: error: --config {args.config}: {exc}", file=sys.stderr)
         return 2
     if not 0 < args.scale <= 1:
-        print(f"cabbage fusion sim-calib: --scale {args.scale} must be in (0, 1]")
+        print(f"cabbage fusion sim-calib: error: --scale {args.scale} must be in (0, 1]", file=sys.stderr)
         return 2
     k = cfg.rig.intrinsics if args.scale == 1 else cfg.rig.intrinsics.scaled(args.scale)
     K = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]

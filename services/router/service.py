@@ -68,7 +68,8 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
 
     p = Path(path)
     if not p.is_file():
-        raise RouterConfigError(p, "no such file")
+        where = "" if p.is_absolute() else f" in {Path.cwd()} (a relative --config is from the working directory)"
+        raise RouterConfigError(p, f"no such file{where}")
     try:
         conf = zenoh.Config.from_file(str(p))
         if listen:

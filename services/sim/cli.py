@@ -104,6 +104,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from services.sim.render import CameraRenderer
     from services.sim.sim import FieldSim, labelled_boxes
 
+    if not cv2.haveImageWriter(args.out):  # before the render, not as cv2.error after it
+        raise CommandError(f"--out {args.out}: OpenCV has no writer for that extension (use .jpg or .png)")
     sim = FieldSim(SimConfig.model_validate({"seed": args.seed, "field": {"stage": args.stage, "length_m": args.length}}))
     K = sim.config.rig.intrinsics
     renderer = CameraRenderer(sim.scene, K.scaled(args.scale) if args.scale != 1 else K)

@@ -252,4 +252,5 @@ def test_healthcheck_without_an_endpoint_says_so():
     env = {k: v for k, v in os.environ.items() if not k.startswith("CABBAGE_ZENOH")}
     out = subprocess.run([sys.executable, "-m", "shared.healthcheck", "fusion"], cwd=REPO, env=env,
                          capture_output=True, text=True, timeout=60, check=False)
-    assert out.returncode == 2 and "no endpoint: set CABBAGE_ZENOH_CONNECT or give --connect" in out.stderr
+    assert out.returncode == 2 and \
+        "no endpoint: set CABBAGE_ZENOH_CONNECT (or CABBAGE_ZENOH_CONFIG) or give --connect" in out.stderr, out.stderr

@@ -92,7 +92,8 @@ def test_farm_cli_exits_with_a_clear_error_when_refused(router, tmp_path):
          "--db", str(tmp_path / "x.sqlite"), "--duration", "1", "--no-live"],
         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 3, out.stdout + out.stderr
-    assert f"cannot reach ['tls/127.0.0.1:{router.tls_port}']" in out.stdout
+    assert f"cannot reach ['tls/127.0.0.1:{router.tls_port}']" in out.stderr and "a TLS handshake the router refused" in \
+        out.stderr, out.stderr
 
 
 def test_the_farm_identity_cannot_publish_on_robot_keys(router, robot, certs):

@@ -10,6 +10,7 @@ from shared.settings import ServiceSettings, SettingsError, describe, load
     ("CABBAGE_ZENOH_CONNECT", "127.0.0.1:7447", "'127.0.0.1:7447'"),  # the protocol left out
     ("CABBAGE_ZENOH_LISTEN", "tcp/127.0.0.1:0,7447", "'7447'"),
     ("CABBAGE_ZENOH_CONNECT", "tcp/", "'tcp/'"),
+    ("CABBAGE_ZENOH_CONNECT", "tcp/127.0.0.1:74470", "'tcp/127.0.0.1:74470'"),  # a digit too many: links to nothing
 ])
 def test_an_endpoint_without_its_protocol_is_named_with_its_variable(monkeypatch, var, value, bad):
     monkeypatch.setenv(var, value)
