@@ -307,7 +307,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p = bench_sub.add_parser("detector", help="YOLOv8n vs SCEW-YOLOv8 latency at 640, torch and ONNX Runtime")
     p.add_argument("--imgsz", type=int, default=640, help="input size (default: %(default)s)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads of torch and ONNX Runtime (default: %(default)s)")
-    p.add_argument("--repeats", type=int, default=30, help="timed runs per model and runtime (median)")
+    p.add_argument("--repeats", "--repeat", type=int, default=30, help="timed runs per model and runtime (median)")
     p.add_argument("--warmup", type=int, default=3, help="untimed runs first (default: %(default)s)")
     p.add_argument("--nc", type=int, default=1, help="classes of the benchmarked models (default: %(default)s)")
     p.add_argument("--no-onnx", action="store_true", help="torch only, no ONNX export and ONNX Runtime")

@@ -47,7 +47,7 @@ def register_bench(bench_subparsers) -> None:
                    help="noise seeds, errors pooled (default: %(default)s)")
     p.add_argument("--points", type=int, default=10_000, help="points per frame in the speed run (default: %(default)s)")
     p.add_argument("--boxes", type=int, default=20, help="boxes per frame in the speed run (default: %(default)s)")
-    p.add_argument("--repeats", type=int, default=300, help="timed frames in the speed run (default: %(default)s)")
+    p.add_argument("--repeats", "--repeat", type=int, default=300, help="timed frames in the speed run (default: %(default)s)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--accuracy-only", action="store_true", help="skip the speed run")
     g.add_argument("--speed-only", action="store_true", help="skip the accuracy run")

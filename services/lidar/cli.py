@@ -97,8 +97,9 @@ def _cmd_record(args: argparse.Namespace) -> int:
                                                     "host_ip": ""})
     with LivoxDriver(cfg) as drv:
         if not drv.connected_event.wait(args.connect_timeout):
-            print(f"cabbage lidar record: no Livox sensor connected within {args.connect_timeout} s ({drv.state})",
-                  file=sys.stderr)
+            print(f"cabbage lidar record: no Livox sensor connected within {args.connect_timeout} s ({drv.state}); "
+                  "a Mid-40 already connected to a host (the lidar service, Livox Viewer) stops broadcasting and "
+                  "takes no other: stop that first", file=sys.stderr)
             return 1
         done = threading.Event()
         interrupted = threading.Event()
@@ -177,7 +178,7 @@ def register_bench(bench_sub) -> None:
     """``cabbage bench lidar``."""
     b = bench_sub.add_parser("lidar", help="decode+assembly points/s, clock accuracy, a sustained live stream")
     b.add_argument("--packets", type=int, default=10_000, help="packets in the throughput run")
-    b.add_argument("--repeats", type=int, default=5, help="repeats (the median is reported)")
+    b.add_argument("--repeats", "--repeat", type=int, default=5, help="repeats (the median is reported)")
     b.add_argument("--seconds", type=float, default=15.0, help="length of the sustained stream")
     b.add_argument("--no-stream", action="store_true", help="skip the sustained-stream part")
     b.set_defaults(func=_cmd_bench)

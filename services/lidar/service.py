@@ -63,9 +63,11 @@ class LidarSettings(ServiceSettings):
         # pasted from the sensor's label: surrounding blanks would make it match no sensor
         if isinstance(v, str):
             v = v.strip() or None
-            if v is not None and len(v) > BROADCAST_CODE_LEN - 1:
-                raise ValueError(f"{len(v)} characters: a Livox broadcast code has at most "
-                                 f"{BROADCAST_CODE_LEN - 1}, so it would match no sensor")
+            if v is not None and len(v) != BROADCAST_CODE_LEN - 1:
+                hint = (", the 14 of the serial number on its label and then 1 for a Mid-40" if len(v) == 14
+                        else "")
+                raise ValueError(f"{len(v)} characters: a Livox broadcast code has {BROADCAST_CODE_LEN - 1}{hint}, "
+                                 "so it would match no sensor")
         return v
 
     @field_validator("device_ip", "bind_ip", "host_ip")
@@ -135,7 +137,7 @@ def _make_source(s: LidarSettings, stop_event: threading.Event | None,
                  on_lvx_error: Callable[[LvxFormatError], object] | None):
     if s.source == "lvx":
         if not s.lvx_path:
-            raise LidarSourceError("source=lvx needs lvx_path")
+            raise LidarSourceError("CABBAGE_SOURCE=lvx needs a recording: set CABBAGE_LVX_PATH to an .lvx file")
         return LvxSource(s.lvx_path, realtime=s.lvx_realtime, loop=s.lvx_loop, stop_event=stop_event,
                          on_error=on_lvx_error)
     return LiveSource(DriverConfig(

@@ -54,7 +54,7 @@ def register_bench(bench_sub) -> None:
     b.add_argument("--frames", type=int, default=15,
                    help="timed renders per image size, full and 640 px (the median is reported; default: %(default)s)")
     b.add_argument("--rays", type=int, default=10_000, help="rays per timed LiDAR cast (default: %(default)s)")
-    b.add_argument("--repeat", type=int, default=15, help="timed casts (the median is reported; default: %(default)s)")
+    b.add_argument("--repeat", "--repeats", type=int, default=15, help="timed casts (the median is reported; default: %(default)s)")
     b.add_argument("--json", action="store_true", help="print the figures as JSON instead of a table")
     b.set_defaults(func=_cmd_bench)
 

@@ -13,7 +13,10 @@ from shared.settings import SettingsError, load
     ("CABBAGE_HOST_IP", "192.168.1.500", "not an IPv4 address"),
     ("CABBAGE_DISCOVERY_PORT", "70000", "less than or equal to 65535"),
     ("CABBAGE_DEVICE_CMD_PORT", "0", "greater than or equal to 1"),
-    ("CABBAGE_BROADCAST_CODE", "0TFDG3U991014311", "16 characters: a Livox broadcast code has at most 15"),
+    ("CABBAGE_BROADCAST_CODE", "0TFDG3U991014311", "16 characters: a Livox broadcast code has 15, so"),
+    ("CABBAGE_BROADCAST_CODE", "0TFDG3U9910143", ("14 characters: a Livox broadcast code has 15, the 14 of the "
+                                                 "serial number on its label and then 1 for a Mid-40")),
+    ("CABBAGE_BROADCAST_CODE", "123", "3 characters: a Livox broadcast code has 15"),
 ])
 def test_unreachable_sensor_settings_are_refused_by_name(monkeypatch, var, value, reason):
     monkeypatch.setenv(var, value)
