@@ -66,6 +66,13 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
             result = calibrate(detect_folder(args.images, board, pattern=args.glob, **kw), board,
                                source=str(args.images))
         print(result.summary())
+        for line in _intrinsics_doubts(result):
+            print(f"cabbage calib intrinsics: warning: {line}", file=sys.stderr)
+        if result.rms_px > args.max_rms:
+            print(f"cabbage calib intrinsics: error: RMS {result.rms_px:.3f} px is above --max-rms {args.max_rms:g}; "
+                  f"{args.out} not written (the views disagree: blurred or moving boards, a board that is not flat, "
+                  "or frames of another size or zoom; the views' own RMS above show which)", file=sys.stderr)
+            return 3
         write_camera_info(args.out, result.camera_info(args.camera_name))
         print(f"wrote {args.out}")
     except NoUsableViews as exc:
@@ -75,6 +82,25 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     except _errors() as exc:
         return _fail(exc)
     return 0
+
+
+# Fewer views than this pin the distortion terms poorly; square pixels give fx / fy within this of 1.
+FEW_VIEWS = 10
+FX_FY_SPREAD = 0.05
+
+
+def _intrinsics_doubts(result) -> list[str]:
+    """What makes a calibration that passed suspect, in words a user can act on."""
+    out = []
+    n = len(result.accepted)
+    if n < FEW_VIEWS:
+        out.append(f"only {n} views used: {FEW_VIEWS} or more (15-25, tilted, over the whole image, the corners "
+                   "too) pin the lens distortion; fewer fit the views and little else")
+    fx, fy = result.K[0, 0], result.K[1, 1]
+    if abs(fx / fy - 1) > FX_FY_SPREAD:
+        out.append(f"fx {fx:.1f} and fy {fy:.1f} differ by {abs(fx / fy - 1):.0%}: a camera with square pixels "
+                   "has them within a few per cent; more and more varied views, or a flatter board")
+    return out
 
 
 # ------------------------------------------------------------------------------------- extrinsics
@@ -314,6 +340,9 @@ def register_cli(subparsers) -> None:
                    help="reject views whose board edges are wider than this many px (blur)")
     p.add_argument("--border", type=float, default=None, help="reject views with corners nearer the border (px; default: the "
                    "corner refinement window's half-size + 2)")
+    p.add_argument("--max-rms", type=float, default=1.0,
+                   help="refuse (exit 3, nothing written) a calibration whose reprojection RMS is above this many "
+                        "px (default: %(default)s; a good one is well under 0.5)")
     p.add_argument("--views", type=int, default=25, help="--from-key: views to collect")
     p.add_argument("--timeout", type=float, default=120.0, help="--from-key: seconds to collect for")
     _bus_args(p)

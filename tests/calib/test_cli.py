@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import cv2
@@ -211,3 +212,28 @@ def test_extrinsics_cli_writes_check_and_report_into_new_folders(tmp_path, capsy
 def test_intrinsics_cli_out_a_folder_is_refused_before_reading_views(tmp_path, capsys):
     assert main(["calib", "intrinsics", "--images", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
     assert f"--out: {tmp_path} is a folder" in capsys.readouterr().err
+
+
+def test_intrinsics_views_that_disagree_are_refused_and_few_views_are_warned_of(tmp_path, capsys):
+    """Views no one camera could have taken (a board that is not flat, a wobbling rolling shutter:
+    here a wave of 4 px laid over half of them) gave a camera_info all the same, exit 0."""
+    from services.calib.intrinsics import Board
+    from tests.calib.boards import view_set
+
+    board = Board(8, 6, 0.03)
+    views = view_set(board)
+    h, w = views[0].shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    wave_x, wave_y = xx + 4 * np.sin(yy / 23), yy + 4 * np.sin(xx / 31)
+    views[1::2] = [cv2.remap(im, wave_x, wave_y, cv2.INTER_LINEAR, borderValue=235) for im in views[1::2]]
+    for i, im in enumerate(views):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), im)
+    out = tmp_path / "c.yaml"
+    rc = main(["calib", "intrinsics", "--images", str(tmp_path), "--out", str(out)])
+    text = capsys.readouterr()
+    assert rc == 3, text.out + text.err
+    assert "is above --max-rms 1; " in text.err and f"{out} not written" in text.err and not out.exists(), text.err
+    # the same views at a higher bar pass, with the warning of few views
+    assert main(["calib", "intrinsics", "--images", str(tmp_path), "--out", str(out), "--max-rms", "50"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"warning: only [5-8] views used: 10 or more", err) and out.exists(), err  # the waves lose some
