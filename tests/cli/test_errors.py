@@ -82,9 +82,10 @@ def test_bus_error_from_a_zenoh_config(capsys, monkeypatch):
     # The farm's config connects to a robot that is not there (TLS to robot1.local).
     monkeypatch.chdir(REPO)
     monkeypatch.setenv("CABBAGE_ZENOH_CONFIG", "deploy/zenoh/farm.json5")
-    rc, _, err = _run(capsys, ["status", "--timeout", "0.1"])
-    assert rc == 2
-    _assert_one_line(err, "cabbage status", "Zenoh session")
+    rc, out, err = _run(capsys, ["status", "--timeout", "0.1"])
+    # nothing answers, as for every other way of asking (it was exit 2 and Zenoh's Rust error)
+    assert rc == 1 and "Traceback" not in err, out + err
+    assert "no live service found (robot '*'): nothing answers at tls/robot1.local:7448" in out, out
 
 
 def test_a_bad_setting_names_the_variable(capsys, monkeypatch):
