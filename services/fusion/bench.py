@@ -63,7 +63,8 @@ def paper_targets(path: Path = REFERENCE_CSV) -> tuple[np.ndarray, np.ndarray]:
     try:
         rows = list(csv.DictReader(path.open()))
     except OSError as exc:
-        raise BenchError(f"{path}: cannot read the paper's target table ({exc.strerror})") from exc
+        raise BenchError(f"{path}: cannot read the paper's target table ({exc.strerror}; it is not shipped in the "
+                         "repository, but read from shared/reference/ beside the checkout)") from exc
     true = np.array([[float(r[f"true_{a}_mm"]) for a in "xyz"] for r in rows]) / 1000
     meas = np.array([[float(r[f"meas_{a}_mm"]) for a in "xyz"] for r in rows]) / 1000
     return true, meas

@@ -63,7 +63,9 @@ def load_targets(path: str | Path = DEFAULT_CSV) -> list[RangingTarget]:
     try:
         rows = list(csv.DictReader(p.read_text().splitlines()))
     except OSError as exc:
-        raise TargetFileError(str(p), f"cannot read ({exc.strerror})") from exc
+        where = ("; the paper's table is not shipped in the repository: it is read from shared/reference/ "
+                 "beside the checkout, or give --csv" if p == DEFAULT_CSV else "")
+        raise TargetFileError(str(p), f"cannot read ({exc.strerror}){where}") from exc
     need = {"id", "true_x_mm", "true_y_mm", "true_z_mm"}
     if not rows or not need <= set(rows[0]):
         raise TargetFileError(str(p), f"want columns {sorted(need)}, found {sorted(rows[0]) if rows else 'no rows'}")
