@@ -15,7 +15,9 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     """Add ``cabbage bench detector-service``."""
     p = bench_sub.add_parser("detector-service",
                              help="fps and latency of python -m services.detector per backend and with two instances")
-    p.add_argument("--imgsz", type=int, default=640, help="model input size (default 640)")
+    p.add_argument("--imgsz", type=int, default=640,
+                   help="model input size the weights are exported at (default 640, the paper's; the stack runs "
+                        "the shipped model at its own 320: --imgsz 320 for those figures)")
     p.add_argument("--configs", default="onnx:1,torch:1,onnx:2",
                    help="BACKEND:INSTANCES[:full] list, run one after the other; :full decodes the JPEG at "
                         "full size instead of reduced (default onnx:1,torch:1,onnx:2)")
