@@ -12,8 +12,12 @@
 # the host network (the Livox sensor broadcasts on UDP and is answered from the host's address)
 # and reaches the router through 127.0.0.1:7447, which is published on the loopback only. The farm
 # reaches the router on 7448, TLS with mutual authentication (deploy/zenoh/router.json5).
-# Shared memory: every container shares the router's IPC namespace, so Zenoh's shared-memory
-# transport works between them (payloads of >= 3 KB: images, clouds, frames).
+# Shared memory: every container shares the router's IPC namespace and may lock memory (IPC_LOCK),
+# so Zenoh's shared-memory transport works between them (payloads of >= 3 KB: images, clouds,
+# frames). Zenoh locks its segments in RAM: without the capability a container may lock 8 MiB, its
+# segments fail with ENOMEM (the router's log says so once) and every payload is copied through the
+# router instead; a container without it also receives nothing that a process on the host sent
+# through shared memory. Measured in deploy/README.md ("Shared memory").
 # Compose v2 (`docker compose`) and v1.29 (`docker-compose`, the package of Debian 12 and Ubuntu
 # 22.04) both run this file: no top-level `name:`, which v1 refuses; the project name, cabbage,
 # comes from .env beside this file, which both read (and `cabbage up` too, for ${...} defaults).
@@ -25,6 +29,7 @@ x-service: &service
     dockerfile: deploy/Dockerfile
   restart: unless-stopped
   init: true
+  cap_add: [IPC_LOCK]
   stop_signal: SIGTERM
   stop_grace_period: 5s
   ipc: "service:router"

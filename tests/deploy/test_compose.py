@@ -136,6 +136,10 @@ def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_pol
     if name != "router":
         assert spec["depends_on"]["router"]["condition"] == "service_healthy"
         assert spec["ipc"] == "service:router"  # one /dev/shm for Zenoh's shared memory
+    # Zenoh locks its shared-memory segments: without IPC_LOCK a container's lock limit (8 MiB)
+    # fails them with ENOMEM and every payload is copied (0 of 30 images arrived as shared memory
+    # in the detector's container, 30 of 30 with it; deploy/README.md, "Shared memory")
+    assert "IPC_LOCK" in spec.get("cap_add", []), name
 
 
 def test_healthchecks_run_on_engines_before_docker_25():

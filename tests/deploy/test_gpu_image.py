@@ -100,14 +100,13 @@ def test_the_gpu_images_detector_serves_the_sim_stack(engine, gpu_image, nvidia,
     c = None
     try:
         assert stack.wait_objects(1) is None, "objects without a detector"
-        # Zenoh's shared memory does not reach from processes on the host into a container (with the
-        # host's IPC, PID and network namespaces and /tmp alike: the detector received no image,
-        # 2026-12-24), so this one copies; compose shares it among containers
-        env.update(CABBAGE_DEVICE=device, CABBAGE_ZENOH_CONNECT=f"tcp/127.0.0.1:{stack.port}", CABBAGE_ZENOH_SHM="false")
+        env.update(CABBAGE_DEVICE=device, CABBAGE_ZENOH_CONNECT=f"tcp/127.0.0.1:{stack.port}")
         gpu = [docker.types.DeviceRequest(driver="nvidia", count=1, capabilities=[["gpu"]])] if nvidia else None
-        # the host's network: the router's port on the loopback
+        # the host's network (the router's port on the loopback) and IPC namespace, and IPC_LOCK as
+        # compose gives it: Zenoh's shared memory from the camera process (without the capability the
+        # detector received no image at all; deploy/README.md, "Shared memory")
         c = engine.containers.run(gpu_image, command, environment=env, detach=True, network_mode="host",
-                                  init=True, device_requests=gpu)
+                                  ipc_mode="host", cap_add=["IPC_LOCK"], init=True, device_requests=gpu)
         t0 = time.monotonic()
         waited = stack.wait_objects(120)
         assert waited is not None, c.logs(tail=30).decode(errors="replace") + stack.logs()
