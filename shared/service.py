@@ -233,8 +233,9 @@ def serve(name: str, settings: ServiceSettings, main: Callable[[Service], Any], 
                 svc.warn_silent_inputs()
 
         svc.thread(rate_log, "rate-log")
-        svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())
         main(svc)
+        # after main's set-up: a start-up error (a model, a calibration, a source) is not preceded by "started"
+        svc.log.info("%s/%s started (robot %s, pid %d)", name, settings.instance, settings.robot, os.getpid())
         freeze_startup_heap()
         if ready is not None:
             ready(svc)
