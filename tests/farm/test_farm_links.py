@@ -82,6 +82,21 @@ def test_robot_links_retry_the_unreachable_with_back_off(tmp_path, certs):
     assert all(s.closed for s in sessions)
 
 
+def _farm(log, *args: str) -> subprocess.Popen:
+    """`cabbage farm ARGS` in its own process, its output to ``log``."""
+    with open(log, "wb") as out:
+        return subprocess.Popen([sys.executable, "-m", "shared.cli", "farm", *args], cwd=REPO,
+                                env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+
+
+def _files_from(router, robot: str, seq: int, db, log) -> None:
+    """A robot client of ``router`` publishes objects until the farm has filed a row of ``robot``."""
+    with robot_client(router) as bus:
+        pub = bus.publisher(keys.objects(robot, "cam0"), Objects, qos="block")
+        assert wait_for(lambda: pub.put(objects_msg(seq)) and any(r[0] == robot for r in _rows(db)), 20, 0.1), \
+            log.read_text()
+
+
 def test_farm_keeps_filing_from_the_robot_that_is_up_and_picks_up_the_one_that_comes_back(tmp_path, certs):
     up = RouterProc(tmp_path, certs, robot="r1")
     later = RouterProc(tmp_path, certs, robot="r2")
@@ -91,24 +106,14 @@ def test_farm_keeps_filing_from_the_robot_that_is_up_and_picks_up_the_one_that_c
         later.stop()  # robot 2 is offline when the farm starts
         db = tmp_path / "farm.sqlite"
         log = tmp_path / "farm.log"
-        with open(log, "wb") as out:
-            farm = subprocess.Popen(
-                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{up.tls_port}",
-                 "--connect", f"tls/127.0.0.1:{later.tls_port}", *_identity(certs), "--db", str(db), "--no-live",
-                 "--refresh", "0.2", "--retry-max", "1"],
-                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
-        with robot_client(up) as bus:
-            pub = bus.publisher(keys.objects("r1", "cam0"), Objects, qos="block")
-            assert wait_for(lambda: pub.put(objects_msg(1)) and any(r[0] == "r1" for r in _rows(db)), 20, 0.1), \
-                log.read_text()
+        farm = _farm(log, "--connect", f"tls/127.0.0.1:{up.tls_port}", "--connect", f"tls/127.0.0.1:{later.tls_port}",
+                     *_identity(certs), "--db", str(db), "--no-live", "--refresh", "0.2", "--retry-max", "1")
+        _files_from(up, "r1", 1, db, log)
         assert farm.poll() is None, log.read_text()
         assert f"cannot reach tls/127.0.0.1:{later.tls_port}" in log.read_text()
         later.proc = later._spawn()  # robot 2 comes online on the same ports
         assert later.wait_listening(), later.text()
-        with robot_client(later) as bus:
-            pub = bus.publisher(keys.objects("r2", "cam0"), Objects, qos="block")
-            assert wait_for(lambda: pub.put(objects_msg(2)) and any(r[0] == "r2" for r in _rows(db)), 20, 0.1), \
-                log.read_text()
+        _files_from(later, "r2", 2, db, log)
         assert f"reached tls/127.0.0.1:{later.tls_port}" in log.read_text()
         farm.send_signal(signal.SIGTERM)
         assert farm.wait(10) == 0, log.read_text()
@@ -136,19 +141,13 @@ def test_with_wait_a_farm_started_before_its_robot_files_it_once_it_is_up(tmp_pa
         assert robot.wait_listening(), robot.text()
         robot.stop()  # off when the farm starts
         db, log = tmp_path / "farm.sqlite", tmp_path / "farm.log"
-        with open(log, "wb") as out:
-            farm = subprocess.Popen(
-                [sys.executable, "-m", "shared.cli", "farm", "--connect", f"tls/127.0.0.1:{robot.tls_port}",
-                 *_identity(certs), "--db", str(db), "--no-live", "--refresh", "0.2", "--retry-max", "1", "--wait"],
-                cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+        farm = _farm(log, "--connect", f"tls/127.0.0.1:{robot.tls_port}", *_identity(certs), "--db", str(db),
+                     "--no-live", "--refresh", "0.2", "--retry-max", "1", "--wait")
         assert wait_for(lambda: "waiting for it (--wait)" in log.read_text(), 20), log.read_text()
         assert farm.poll() is None, log.read_text()
         robot.proc = robot._spawn()
         assert robot.wait_listening(), robot.text()
-        with robot_client(robot) as bus:
-            pub = bus.publisher(keys.objects("r3", "cam0"), Objects, qos="block")
-            assert wait_for(lambda: pub.put(objects_msg(3)) and any(r[0] == "r3" for r in _rows(db)), 20, 0.1), \
-                log.read_text()
+        _files_from(robot, "r3", 3, db, log)
         farm.send_signal(signal.SIGTERM)
         assert farm.wait(10) == 0, log.read_text()
     finally:
