@@ -7,6 +7,8 @@ import sqlite3
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 import zenoh
@@ -82,11 +84,24 @@ def test_robot_links_retry_the_unreachable_with_back_off(tmp_path, certs):
     assert all(s.closed for s in sessions)
 
 
-def _farm(log, *args: str) -> subprocess.Popen:
-    """`cabbage farm ARGS` in its own process, its output to ``log``."""
+@contextmanager
+def _farm(log, *args: str) -> Iterator[subprocess.Popen]:
+    """`cabbage farm ARGS` in its own process, its output to ``log``; killed at the end if it is
+    still running (a test that passes has stopped it with `_stop_cleanly`)."""
     with open(log, "wb") as out:
-        return subprocess.Popen([sys.executable, "-m", "shared.cli", "farm", *args], cwd=REPO,
+        proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "farm", *args], cwd=REPO,
                                 env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _stop_cleanly(farm: subprocess.Popen, log) -> None:
+    farm.send_signal(signal.SIGTERM)
+    assert farm.wait(10) == 0, log.read_text()
 
 
 def _files_from(router, robot: str, seq: int, db, log) -> None:
@@ -100,26 +115,22 @@ def _files_from(router, robot: str, seq: int, db, log) -> None:
 def test_farm_keeps_filing_from_the_robot_that_is_up_and_picks_up_the_one_that_comes_back(tmp_path, certs):
     up = RouterProc(tmp_path, certs, robot="r1")
     later = RouterProc(tmp_path, certs, robot="r2")
-    farm = None
     try:
         assert up.wait_listening() and later.wait_listening(), up.text() + later.text()
         later.stop()  # robot 2 is offline when the farm starts
         db = tmp_path / "farm.sqlite"
         log = tmp_path / "farm.log"
-        farm = _farm(log, "--connect", f"tls/127.0.0.1:{up.tls_port}", "--connect", f"tls/127.0.0.1:{later.tls_port}",
-                     *_identity(certs), "--db", str(db), "--no-live", "--refresh", "0.2", "--retry-max", "1")
-        _files_from(up, "r1", 1, db, log)
-        assert farm.poll() is None, log.read_text()
-        assert f"cannot reach tls/127.0.0.1:{later.tls_port}" in log.read_text()
-        later.proc = later._spawn()  # robot 2 comes online on the same ports
-        assert later.wait_listening(), later.text()
-        _files_from(later, "r2", 2, db, log)
-        assert f"reached tls/127.0.0.1:{later.tls_port}" in log.read_text()
-        farm.send_signal(signal.SIGTERM)
-        assert farm.wait(10) == 0, log.read_text()
+        with _farm(log, "--connect", f"tls/127.0.0.1:{up.tls_port}", "--connect", f"tls/127.0.0.1:{later.tls_port}",
+                   *_identity(certs), "--db", str(db), "--no-live", "--refresh", "0.2", "--retry-max", "1") as farm:
+            _files_from(up, "r1", 1, db, log)
+            assert farm.poll() is None, log.read_text()
+            assert f"cannot reach tls/127.0.0.1:{later.tls_port}" in log.read_text()
+            later.proc = later._spawn()  # robot 2 comes online on the same ports
+            assert later.wait_listening(), later.text()
+            _files_from(later, "r2", 2, db, log)
+            assert f"reached tls/127.0.0.1:{later.tls_port}" in log.read_text()
+            _stop_cleanly(farm, log)
     finally:
-        if farm is not None and farm.poll() is None:
-            farm.kill()
         up.stop()
         later.stop()
 
@@ -136,23 +147,19 @@ def test_farm_exits_3_when_no_robot_answers_at_start(tmp_path, certs):
 
 def test_with_wait_a_farm_started_before_its_robot_files_it_once_it_is_up(tmp_path, certs):
     robot = RouterProc(tmp_path, certs, robot="r3")
-    farm = None
     try:
         assert robot.wait_listening(), robot.text()
         robot.stop()  # off when the farm starts
         db, log = tmp_path / "farm.sqlite", tmp_path / "farm.log"
-        farm = _farm(log, "--connect", f"tls/127.0.0.1:{robot.tls_port}", *_identity(certs), "--db", str(db),
-                     "--no-live", "--refresh", "0.2", "--retry-max", "1", "--wait")
-        assert wait_for(lambda: "waiting for it (--wait)" in log.read_text(), 20), log.read_text()
-        assert farm.poll() is None, log.read_text()
-        robot.proc = robot._spawn()
-        assert robot.wait_listening(), robot.text()
-        _files_from(robot, "r3", 3, db, log)
-        farm.send_signal(signal.SIGTERM)
-        assert farm.wait(10) == 0, log.read_text()
+        with _farm(log, "--connect", f"tls/127.0.0.1:{robot.tls_port}", *_identity(certs), "--db", str(db),
+                   "--no-live", "--refresh", "0.2", "--retry-max", "1", "--wait") as farm:
+            assert wait_for(lambda: "waiting for it (--wait)" in log.read_text(), 20), log.read_text()
+            assert farm.poll() is None, log.read_text()
+            robot.proc = robot._spawn()
+            assert robot.wait_listening(), robot.text()
+            _files_from(robot, "r3", 3, db, log)
+            _stop_cleanly(farm, log)
     finally:
-        if farm is not None and farm.poll() is None:
-            farm.kill()
         robot.stop()
 
 
