@@ -11,6 +11,10 @@ _IP_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}  # <protocol>/<host>:<port>
 _PORT = re.compile(r":(\d+)(?:[?#].*)?$")  # the port of a tcp/udp/tls/quic address, before metadata or config
 
 
+# what an endpoint looks like, for the messages that refuse one
+ENDPOINT_FORM = "<protocol>/<address>, tcp/udp/tls/quic/ws with host:port, the port up to 65535"
+
+
 def is_endpoint(text: str) -> bool:
     """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447).
     Checked before Zenoh sees it: Zenoh's own refusal is a Rust error dump that names neither the

@@ -34,7 +34,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from shared import keys
-from shared.endpoints import is_endpoint, session_fields, split_list
+from shared.endpoints import ENDPOINT_FORM, is_endpoint, session_fields, split_list
 
 # shared.codec.encoding_of(shared.schemas.Status), kept here so a check needs neither import
 STATUS_ENCODING = "application/msgpack;cabbage.Status.v1"
@@ -88,7 +88,9 @@ def verdict(key: str, st: Mapping[str, Any] | Any) -> tuple[bool, str]:
 
 def _config(connect: list[str], zenoh_file: str | None = None):
     """A client's ``zenoh.Config``: to ``connect``, or from ``zenoh_file`` (its endpoints, TLS and the
-    rest) made a client that neither listens nor scouts. ValueError names a file Zenoh cannot read."""
+    rest) made a client that neither listens nor scouts. ValueError names a file Zenoh cannot read.
+    A file whose ``connect/endpoints`` is per mode (``{peer: [...], router: [...]}``) gives the
+    check its ``client`` list, which may be empty: such a service needs ``--connect`` in its check."""
     import zenoh
 
     if not zenoh_file:
@@ -222,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = [] if zenoh_file else [e for e in connect if not is_endpoint(e)]
     if bad:
         origin = "--connect" if args.connect else "CABBAGE_ZENOH_CONNECT"
-        print(f"healthcheck: {origin} {', '.join(map(repr, bad))}: not a Zenoh endpoint (<protocol>/<address>, "
+        print(f"healthcheck: {origin} {', '.join(map(repr, bad))}: not a Zenoh endpoint ({ENDPOINT_FORM}: "
               "e.g. tcp/127.0.0.1:7447)", file=sys.stderr)
         return 2
     # the router not up is an answer too: said within the check's time, before compose's own

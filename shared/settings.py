@@ -22,7 +22,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
 from shared import keys
-from shared.endpoints import is_endpoint, split_list
+from shared.endpoints import ENDPOINT_FORM, is_endpoint, split_list
 
 
 class SettingsError(ValueError):
@@ -95,8 +95,7 @@ class BusSettings(BaseSettings):
         bad = [e for e in v if not is_endpoint(e)]
         if bad:
             raise ValueError(f"{', '.join(map(repr, bad))}: not a Zenoh endpoint "
-                             "(<protocol>/<address>, a port up to 65535, e.g. tcp/127.0.0.1:7447 or "
-                             "tls/robot1.local:7448)")
+                             f"({ENDPOINT_FORM}: e.g. tcp/127.0.0.1:7447 or tls/robot1.local:7448)")
         return v
 
     @classmethod

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 from shared import keys
 from shared.bus import BusError, ZenohBus, connect_endpoints
@@ -37,16 +38,21 @@ def run_status(args) -> int:
     if "CABBAGE_ZENOH_OPEN_TIMEOUT_S" not in os.environ:
         # a service waits a minute for its router to come up; a question asked by hand should not
         settings = settings.model_copy(update={"zenoh_open_timeout_s": max(args.timeout, 5.0)})
+    t0 = time.monotonic()
     try:
         bus = ZenohBus.open(settings)
     except BusError as exc:
         if "Unable to connect" not in str(exc):
             raise
         # a client whose router does not answer: the same news as a peer that links to nothing
+        if args.json:
+            print("[]")
+            return 1
+        where = ("the endpoints of CABBAGE_ZENOH_CONFIG" if settings.zenoh_config else "CABBAGE_ZENOH_CONNECT")
         print(f"no live service found (robot {args.robot!r}): nothing answers at "
-              f"{', '.join(connect_endpoints(settings)) or settings.zenoh_config} (a client gave up after "
-              f"{settings.zenoh_open_timeout_s:g} s); point CABBAGE_ZENOH_CONNECT at the robot's router "
-              "(tcp/127.0.0.1:7447 on the robot), or is the router down?")
+              f"{', '.join(connect_endpoints(settings)) or settings.zenoh_config} ({where}; a client gave up after "
+              f"{time.monotonic() - t0:.1f} s); is the robot's router up, and are they its (tcp/127.0.0.1:7447 on "
+              "the robot)?")
         return 1
     with bus:
         rows = collect(bus, args.robot, args.timeout)

@@ -26,6 +26,7 @@ from services.camera.sources import (
     SourceError,
     check_source_url,
     open_source,
+    redacted,
 )
 from shared import keys
 from shared.bus import BoundedQueue
@@ -116,7 +117,7 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     svc.on_stop(src.close)
     if source is None:
         kind = check_source_url(st.source)
-        svc.log.info("source %s (%s), frames as %s on %s%s", st.source, kind, st.encoding, pub.key,
+        svc.log.info("source %s (%s), frames as %s on %s%s", redacted(st.source), kind, st.encoding, pub.key,
                      f", at most {st.max_fps:g} a second" if st.max_fps else "")
         if kind == "sim" and "source" not in st.model_fields_set:
             svc.log.warning("CABBAGE_SOURCE is not set: publishing the simulated field (its default, %s); on a "
@@ -127,7 +128,7 @@ def main(svc: Service, source: FrameSource | None = None) -> None:
     seen = {"n": 0, "unreadable": 0}
 
     def info() -> dict:
-        d = {"source": st.source, "encoding": st.encoding, "cam": st.cam}
+        d = {"source": redacted(st.source), "encoding": st.encoding, "cam": st.cam}
         if isinstance(src, ReopeningSource):
             d.update(reopens=max(src.opens - 1, 0), failures=src.failures, last_error=src.last_error)
         return d

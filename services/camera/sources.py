@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -379,6 +380,12 @@ def _has_gstreamer() -> bool:
 def _split_query(url: str) -> tuple[str, dict[str, list[str]]]:
     base, sep, query = url.partition("?")
     return base, (parse_qs(query) if sep else {})
+
+
+def redacted(url: str) -> str:
+    """``url`` with the password of its user part starred (rtsp://user:***@cam/stream), for logs
+    and the status: a camera's stream URL often carries its login."""
+    return re.sub(r"^([a-zA-Z][a-zA-Z0-9+.-]*://[^/:@]*):[^/@]*@", r"\1:***@", url)
 
 
 LIVE_KINDS = frozenset({"device", "stream", "gst"})

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import re
 
-_NAME = re.compile(r"cpu|cuda(:\d+)?|mps")
+_NAME = re.compile(r"(cpu|cuda|xpu|mps)(:\d+)?")
 # The oldest Linux driver each CUDA major runs on (NVIDIA's minor version compatibility).
 _DRIVER_FOR_CUDA = {12: "525.60", 13: "580.65"}
 
@@ -17,7 +17,7 @@ _DRIVER_FOR_CUDA = {12: "525.60", 13: "580.65"}
 def check_device_name(device: str) -> str:
     """``device`` if torch knows its form, else ValueError saying which forms there are."""
     if not _NAME.fullmatch(device):
-        raise ValueError(f"{device!r} is not a torch device: cpu, cuda, cuda:N (the GPU's index) or mps")
+        raise ValueError(f"{device!r} is not a torch device: cpu, cuda, cuda:N (the GPU's index), xpu[:N] or mps")
     return device
 
 
@@ -26,7 +26,7 @@ def cuda_unusable(torch, device: str) -> str | None:
     the fix; None if it can, or if ``device`` is not a CUDA one."""
     if not device.startswith("cuda"):
         return None
-    if torch.version.cuda is None:
+    if torch.version.cuda is None and getattr(torch.version, "hip", None) is None:  # ROCm serves "cuda" too
         return ("this torch is a CPU-only build: install a CUDA one (for the image: the gpu profile's "
                 "cabbage-perception:gpu, deploy/Dockerfile with TORCH_VARIANT=cuda)")
     if not torch.cuda.is_available():
@@ -35,6 +35,8 @@ def cuda_unusable(torch, device: str) -> str | None:
             reason = "no CUDA device is visible to this process"
         except (RuntimeError, AssertionError) as exc:  # AssertionError: "Torch not compiled with CUDA", on some
             reason = str(exc).split(". ")[0].rstrip(".") or type(exc).__name__
+        if torch.version.cuda is None:  # a ROCm build
+            return f"{reason} (this torch is built for ROCm {torch.version.hip}; `rocm-smi` on the host shows the GPU)"
         major = int(torch.version.cuda.split(".")[0])
         need = f", which needs NVIDIA driver {_DRIVER_FOR_CUDA[major]} or newer" if major in _DRIVER_FOR_CUDA else ""
         return (f"{reason} (this torch is built for CUDA {torch.version.cuda}{need}; in a container, the "

@@ -100,7 +100,7 @@ class DetectorSettings(ServiceSettings):
             raise ValueError(f"stall_frames={self.stall_frames} must be below hold_frames={self.hold_frames}: a hung "
                              f"peer's frames are taken over from the held ones")
         # ONNX Runtime here has its CPU provider only: a GPU asked of it would be ignored in silence
-        if self.backend == "onnx" and self.device != "cpu":
+        if self.backend == "onnx" and self.device.split(":")[0] != "cpu":
             raise ValueError(f"device={self.device!r} needs backend=torch (the onnx backend runs on the CPU)")
         return self
 

@@ -30,6 +30,7 @@ from services.farm.store import ObjectStore, StoreError, StoreValueError
 from shared import keys
 from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
+from shared.endpoints import ENDPOINT_FORM
 from shared.schemas import Objects
 from shared.settings import is_endpoint
 from shared.signals import SignalWatch
@@ -92,9 +93,13 @@ def _pem_problem(path: str, need: str) -> str | None:
     except OSError as exc:
         return f"cannot read it ({exc.strerror or exc})"
     blocks = re.findall(r"-----BEGIN ([A-Z0-9 ]+)-----", text)
+    if need == "connect_private_key" and ("ENCRYPTED PRIVATE KEY" in blocks or "Proc-Type: 4,ENCRYPTED" in text):
+        return ("is encrypted with a passphrase, which the farm cannot give: write it out unencrypted "
+                "(openssl pkey -in KEY -out farm.key) and keep it readable by the farm's user alone")
     if not blocks or any(b == tag or b.endswith(" " + tag) for b in blocks):  # no PEM at all: Zenoh's to judge
         return None
-    return f"holds no {what} but {', '.join(sorted(set(blocks)))} (were --cert and --key swapped?)"
+    swapped = " (were --cert and --key swapped?)" if need != "root_ca_certificate" else ""
+    return f"holds no {what} but {', '.join(sorted(set(blocks)))}{swapped}"
 
 
 def zenoh_config(opts: FarmOptions):
@@ -115,7 +120,7 @@ def zenoh_config(opts: FarmOptions):
         conf.insert_json5("listen/endpoints", "[]")
     bad = [e for e in opts.connect if not is_endpoint(e)]
     if bad:
-        raise FarmConfigError(f"--connect {', '.join(bad)}: not a Zenoh endpoint (<protocol>/<address>, "
+        raise FarmConfigError(f"--connect {', '.join(bad)}: not a Zenoh endpoint ({ENDPOINT_FORM}: "
                               "e.g. tls/robot1.local:7448)")
     try:
         conf.insert_json5("mode", '"client"')

@@ -76,6 +76,7 @@ def test_replay_parameters_are_checked(tmp_path, query, needle):
         open_source(f"folder:{tmp_path}{query}")
 
 
+@pytest.mark.timeout(60)  # the read below waits for lines; a service that goes quiet ends here
 @pytest.mark.parametrize("source", [None, "sim://field?scale=0.1"])
 def test_the_log_says_which_source_it_opened_and_warns_of_the_simulator_by_default(source):
     """On a robot with no CABBAGE_SOURCE the camera published the simulated field without a word."""

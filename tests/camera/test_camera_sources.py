@@ -249,3 +249,16 @@ def test_gstreamer_pipeline_needs_gstreamer_support():
         pytest.skip("this OpenCV has GStreamer; the failure path is not reachable")
     with pytest.raises(SourceOpenError, match="no GStreamer support"):
         open_source("gst:videotestsrc ! videoconvert ! appsink")
+
+
+@pytest.mark.parametrize("url, shown", [
+    ("rtsp://admin:s3cr:et@10.0.0.5:554/stream1", "rtsp://admin:***@10.0.0.5:554/stream1"),
+    ("http://a:b@cam/d?x=1@2", "http://a:***@cam/d?x=1@2"),
+    ("rtsp://user@cam/s", "rtsp://user@cam/s"),  # no password to hide
+    ("rtsp://10.0.0.5/s", "rtsp://10.0.0.5/s"),
+    ("device:0?width=1624", "device:0?width=1624"),
+])
+def test_a_stream_login_is_not_logged(url, shown):
+    from services.camera.sources import redacted
+
+    assert redacted(url) == shown

@@ -85,7 +85,8 @@ def test_bus_error_from_a_zenoh_config(capsys, monkeypatch):
     rc, out, err = _run(capsys, ["status", "--timeout", "0.1"])
     # nothing answers, as for every other way of asking (it was exit 2 and Zenoh's Rust error)
     assert rc == 1 and "Traceback" not in err, out + err
-    assert "no live service found (robot '*'): nothing answers at tls/robot1.local:7448" in out, out
+    assert ("no live service found (robot '*'): nothing answers at tls/robot1.local:7448 (the endpoints of "
+            "CABBAGE_ZENOH_CONFIG; a client gave up after ") in out, out
 
 
 def test_a_bad_setting_names_the_variable(capsys, monkeypatch):

@@ -41,8 +41,8 @@ class _CudaBuild:
     """The parts of the torch module `cuda_unusable` reads, as a CUDA build of torch shows them on a
     machine whose driver says ``init_error`` (None: ``devices`` GPUs answer)."""
 
-    def __init__(self, cuda: str | None, init_error: str | None = None, devices: int = 0):
-        self.version = SimpleNamespace(cuda=cuda)
+    def __init__(self, cuda: str | None, init_error: str | None = None, devices: int = 0, hip: str | None = None):
+        self.version = SimpleNamespace(cuda=cuda, hip=hip)
 
         def init():
             if init_error:
@@ -74,9 +74,17 @@ def test_a_usable_or_cpu_device_has_no_complaint():
     assert cuda_unusable(_CudaBuild("13.0", devices=2), "cuda:1") is None
     assert cuda_unusable(_CudaBuild("13.0", devices=1), "cuda") is None
     assert cuda_unusable(_CudaBuild(None), "cpu") is None
+    # a ROCm build: torch.version.cuda is None, and its GPUs are "cuda" devices all the same
+    assert cuda_unusable(_CudaBuild(None, devices=1, hip="6.4"), "cuda:0") is None
+    assert "built for ROCm 6.4" in cuda_unusable(_CudaBuild(None, "No HIP GPUs are available", hip="6.4"), "cuda")
 
 
-@pytest.mark.parametrize("device", ["gpu", "cuda0", "cuda:", "cuda:-1", "CPU"])
+@pytest.mark.parametrize("device", ["gpu", "cuda0", "cuda:", "cuda:-1", "CPU", "xpu0"])
 def test_a_device_torch_does_not_know_is_refused_at_settings(device):
     with pytest.raises(ValueError, match=rf"'{device}' is not a torch device: cpu, cuda, cuda:N"):
         DetectorSettings(backend="torch", device=device)
+
+
+@pytest.mark.parametrize("device", ["cpu", "cpu:0", "cuda", "cuda:1", "xpu", "xpu:0", "mps"])
+def test_the_device_names_torch_knows_pass_settings(device):
+    assert DetectorSettings(backend="torch", device=device).device == device

@@ -4,13 +4,17 @@ where its relative certificate paths find nothing."""
 import pytest
 
 from services.farm.service import FarmConfigError, FarmOptions, zenoh_config
+from shared.endpoints import ENDPOINT_FORM
 from tests.router.helpers import DEPLOY
 
 
 def test_an_endpoint_without_its_protocol_is_named():
-    with pytest.raises(FarmConfigError, match=r"^--connect robot1.local:7448: not a Zenoh endpoint "
-                                              r"\(<protocol>/<address>, e.g. tls/robot1.local:7448\)$"):
+    with pytest.raises(FarmConfigError) as err:
         zenoh_config(FarmOptions(connect=["tls/ok:7448", "robot1.local:7448"]))
+    assert str(err.value) == f"--connect robot1.local:7448: not a Zenoh endpoint ({ENDPOINT_FORM}: e.g. " \
+                             "tls/robot1.local:7448)"
+    with pytest.raises(FarmConfigError, match=r"^--connect tls/robot1.local: not a Zenoh endpoint"):
+        zenoh_config(FarmOptions(connect=["tls/robot1.local"]))  # the port left out
 
 
 def test_the_farm_file_names_the_certificate_it_cannot_find_and_where_it_looked(tmp_path, monkeypatch):

@@ -172,3 +172,18 @@ def test_a_certificate_and_key_given_the_other_way_round_are_named(tmp_path, cer
     assert out.returncode == 2, out.stdout + out.stderr
     assert f"farm: --cert {certs / 'farm.key'}: holds no certificate but PRIVATE KEY (were --cert and --key " \
            "swapped?)" in out.stderr, out.stderr
+
+
+def test_an_encrypted_key_and_a_key_given_as_the_ca_are_named(tmp_path, certs):
+    from services.farm.service import FarmConfigError
+
+    enc = tmp_path / "enc.key"
+    subprocess.run(["openssl", "pkey", "-in", str(certs / "farm.key"), "-aes256", "-passout", "pass:x",
+                    "-out", str(enc)], check=True, capture_output=True)
+    with pytest.raises(FarmConfigError, match="enc.key: is encrypted with a passphrase, which the farm cannot give"):
+        zenoh_configs(FarmOptions(connect=["tls/r:7448"], ca=str(certs / "ca.pem"), cert=str(certs / "farm.pem"),
+                                  key=str(enc)))
+    with pytest.raises(FarmConfigError) as err:
+        zenoh_configs(FarmOptions(connect=["tls/r:7448"], ca=str(certs / "farm.key"), cert=str(certs / "farm.pem"),
+                                  key=str(certs / "farm.key")))
+    assert str(err.value).endswith("farm.key: holds no certificate but PRIVATE KEY"), err.value  # no swap hint

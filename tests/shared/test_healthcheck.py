@@ -11,6 +11,7 @@ import zenoh
 
 from shared import keys
 from shared.codec import encode, encoding_of
+from shared.endpoints import ENDPOINT_FORM
 from shared.healthcheck import _FIELDS, STATUS_ENCODING, ReplyError, _from_environment, parse_status, verdict
 from shared.schemas import Status
 from shared.settings import ServiceSettings
@@ -210,7 +211,7 @@ def test_robot_instance_and_endpoints_come_from_the_environment_or_its_settings_
 def test_an_endpoint_without_its_protocol_is_named_not_a_traceback(args, env, origin):
     out = _healthcheck("lidar", *args, **env)
     assert out.returncode == 2 and out.stderr.strip() == (
-        f"healthcheck: {origin}: not a Zenoh endpoint (<protocol>/<address>, e.g. tcp/127.0.0.1:7447)"), out.stderr
+        f"healthcheck: {origin}: not a Zenoh endpoint ({ENDPOINT_FORM}: e.g. tcp/127.0.0.1:7447)"), out.stderr
 
 
 @pytest.mark.parametrize(("args", "env", "stderr"), [

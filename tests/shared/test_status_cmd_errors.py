@@ -1,6 +1,8 @@
 """``cabbage status`` says why it found nothing: no endpoint, nothing answering, or nobody behind the
 router; and a router that is not there is given up on in seconds, not a service's minute."""
 
+import json
+import re
 import subprocess
 import sys
 import time
@@ -42,9 +44,11 @@ def test_a_client_without_its_router_gives_up_in_seconds():
     out, took = _status(env)
     # exit 1, nothing answers, as in peer mode; it was 2 with Zenoh's Rust error
     assert out.returncode == 1 and "Traceback" not in out.stderr, out.stdout + out.stderr
-    assert (f"nothing answers at tcp/127.0.0.1:{port} (a client gave up after 5 s); point CABBAGE_ZENOH_CONNECT "
-            "at the robot's router") in out.stdout, out.stdout
+    assert re.search(rf"nothing answers at tcp/127.0.0.1:{port} \(CABBAGE_ZENOH_CONNECT; a client gave up after "
+                     r"(4\.9|5\.\d) s\); is the robot's router up", out.stdout), out.stdout
     assert 4.5 < took < 30, took  # at least 5 s, as --help says; the services' default wait is 60 s
+    js, _ = _status(env, "--json")
+    assert js.returncode == 1 and json.loads(js.stdout) == [], js.stdout  # --json stays JSON
 
 
 def test_a_healthcheck_without_its_router_answers_within_its_own_time():
