@@ -24,6 +24,16 @@ def _ipv4(text: str) -> str:
                                          "no host names or IPv6)") from None
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a UDP port is 0 (a free one) to 65535")
+    return port
+
+
 def _cmd_virtual(args: argparse.Namespace) -> int:
     import threading
     import time
@@ -93,8 +103,10 @@ def _cmd_record(args: argparse.Namespace) -> int:
     if os.path.isdir(args.out):
         raise CommandError(f"{args.out}: is a folder; give a file name (e.g. {os.path.join(args.out, 'rec.lvx')})")
     cfg = DriverConfig(broadcast_code=args.code, device_ip=args.device_ip, discovery_port=args.discovery_port,
-                       bind_ip=args.bind_ip, names={"broadcast_code": "--code", "device_ip": "--device-ip",
-                                                    "host_ip": ""})
+                       bind_ip=args.bind_ip, host_ip=args.host_ip, host_cmd_port=args.host_cmd_port,
+                       host_data_port=args.host_data_port,
+                       names={"broadcast_code": "--code", "device_ip": "--device-ip", "host_ip": "--host-ip",
+                              "host_cmd_port": "--host-cmd-port", "host_data_port": "--host-data-port"})
     with LivoxDriver(cfg) as drv:
         if not drv.connected_event.wait(args.connect_timeout):
             print(f"cabbage lidar record: no Livox sensor connected within {args.connect_timeout} s ({drv.state}); "
@@ -168,6 +180,12 @@ def register_cli(sub) -> None:
     r.add_argument("--discovery-port", type=int, default=55000,
                    help="UDP port the sensor broadcasts to (default: %(default)s)")
     r.add_argument("--bind-ip", type=_ipv4, default="0.0.0.0", help="local address to listen on (default: %(default)s)")
+    r.add_argument("--host-ip", type=_ipv4, default=None,
+                   help="the host address the sensor is told to send to (default: the one that routes to it)")
+    r.add_argument("--host-cmd-port", type=_port, default=0,
+                   help="the host's command port the sensor answers (default 0: a free one; fix it behind a firewall)")
+    r.add_argument("--host-data-port", type=_port, default=0,
+                   help="the host's data port the points come to (default 0: a free one; fix it behind a firewall)")
     r.add_argument("--connect-timeout", type=float, default=10.0,
                    help="seconds to wait for the sensor to connect (default: %(default)s)")
     r.set_defaults(func=_cmd_record)

@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from services.lidar import protocol as p
 from services.lidar.driver import DriverConfig, LivoxDriver
@@ -258,18 +259,29 @@ def test_configured_ip_skips_discovery():
         assert rx.driver.info()["device"] == f"127.0.0.1:{dev.cmd_port}"
 
 
-def test_record_command_writes_a_replayable_lvx(tmp_path):
-    import argparse
-
+@pytest.mark.parametrize("fixed_ports", [False, True])
+def test_record_command_writes_a_replayable_lvx(tmp_path, fixed_ports):
+    """Behind a host firewall the sensor's answers need fixed host ports, as the service's
+    CABBAGE_HOST_CMD_PORT / CABBAGE_HOST_DATA_PORT; record takes them too."""
     from services.lidar.cli import _cmd_record
     from services.lidar.lvx import LvxReader
+    from shared import cli
 
     vcfg, _ = pair()
     out = tmp_path / "rec.lvx"
-    with VirtualMid40(vcfg):
-        args = argparse.Namespace(out=str(out), seconds=1.0, code=None, device_ip=None,
-                                  discovery_port=vcfg.discovery_addr[1], bind_ip="127.0.0.1", connect_timeout=3.0)
+    ports = [str(free_port(socket.SOCK_DGRAM)), str(free_port(socket.SOCK_DGRAM))] if fixed_ports else []
+    argv = ["lidar", "record", str(out), "--seconds", "1", "--discovery-port", str(vcfg.discovery_addr[1]),
+            "--bind-ip", "127.0.0.1", "--connect-timeout", "3"]
+    if fixed_ports:
+        argv += ["--host-cmd-port", ports[0], "--host-data-port", ports[1], "--host-ip", "127.0.0.1"]
+    with VirtualMid40(vcfg) as dev:
+        args = cli.build_parser().parse_args(argv)
+        told = []
+        threading.Thread(target=lambda: wait_for(lambda: dev.host is not None and not told.append(dev.host), 3.0),
+                         daemon=True).start()
         assert _cmd_record(args) == 0
+    if fixed_ports:  # the handshake asked the sensor for exactly those
+        assert told and told[0] == ("127.0.0.1", int(ports[1]), int(ports[0])), told
     r = LvxReader(out)
     assert r.devices[0].lidar_code == vcfg.broadcast_code
     stamps = [p.decode_packet(raw).timestamp_ns for _, raw in r.packets()]
