@@ -7,8 +7,9 @@ occluded fractions come from the camera's view at that instant (the id buffer on
 image). Counters: ``truth.published``, ``truth.skipped`` (instants the worker was too slow for).
 
 It also plays the robot's wheel odometry: the LiDAR's exact pose in the field on ``keys.odometry``
-at ``odom_hz`` (frame ``odom`` = the field, child ``odom_child_frame``), which fusion uses to
-deskew and accumulate clouds while the robot drives. Counter: ``odometry.published``.
+at ``odom_hz`` (frame ``odom`` = the field, child ``odometry_child_frame``, the setting fusion reads
+it by), which fusion uses to deskew and accumulate clouds while the robot drives. Counter:
+``odometry.published``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ class SimSettings(ServiceSettings):
                                     description="truth messages per second (default: the sim URL's fps, as the camera)")
     with_boxes: bool = Field(True, description="add image boxes and occlusion (costs an id-buffer render)")
     odom_hz: float = Field(50.0, ge=0, le=1000, description="odometry messages per second (0: none)")
-    odom_child_frame: str = Field("livox_frame", description="frame id of the LiDAR, whose pose the odometry gives")
+    odometry_child_frame: str = Field("livox_frame", description="frame id of the LiDAR, whose pose the odometry "
+                                      "gives (fusion's CABBAGE_ODOMETRY_CHILD_FRAME, so one line sets both)")
 
 
 def odometry_message(sim: FieldSim, stamp_ns: int, seq: int, child_frame: str = "livox_frame") -> Odometry:
@@ -85,7 +87,7 @@ def main(svc: Service) -> None:
                 svc.log.info("the simulated robot reached the end of its %.1f m drive and starts over: the odometry "
                              "jumps back and fusion fuses the frames across the jump without deskew", sim.kin.travel_m)
             lap = n
-            return odometry_message(sim, due, seq, st.odom_child_frame)
+            return odometry_message(sim, due, seq, st.odometry_child_frame)
 
         svc.thread(lambda: _publish_on_grid(svc, sim, round(1e9 / st.odom_hz), odometry, odom_pub, "odometry"),
                    "odometry")
