@@ -108,7 +108,8 @@ class ServiceSettings(BusSettings):
     """Settings every service has."""
 
     robot: str = Field(keys.DEFAULT_ROBOT, description="robot name, the second segment of every key")
-    instance: str = Field(keys.DEFAULT_INSTANCE, description="instance name of this process (several may run)")
+    instance: str = Field(keys.DEFAULT_INSTANCE, description="instance name of this process (several may run; "
+                          "auto: <hostname>-<pid>, for replicas of one definition, docker compose --scale)")
     log_level: str = Field("INFO", description="logging level: " + ", ".join(LOG_LEVELS))
     status_period_s: float = Field(5.0, gt=0, description="seconds between one-line rate logs")
     silent_input_s: float = Field(10.0, ge=0, description="an input with nothing received this many seconds "
@@ -124,6 +125,13 @@ class ServiceSettings(BusSettings):
         if name not in LOG_LEVELS:
             raise ValueError(f"{v!r} is not a log level (one of {', '.join(LOG_LEVELS)})")
         return name
+
+    @field_validator("instance")
+    @classmethod
+    def _auto_instance(cls, v: str) -> str:
+        # Replicas started from one definition (docker compose --scale NAME=N) share their
+        # environment; "auto" gives each its own name, which the detector's scale-out needs.
+        return keys.auto_instance() if v == keys.AUTO_INSTANCE else v
 
     # names that become segments of the keys (cabbage/<robot>/<service>/<instance>/..., the camera's
     # and the LiDAR's in theirs): refused here, at start, rather than as a traceback at the first key

@@ -104,13 +104,6 @@ class DetectorSettings(ServiceSettings):
             raise ValueError(f"device={self.device!r} needs backend=torch (the onnx backend runs on the CPU)")
         return self
 
-    @field_validator("instance")
-    @classmethod
-    def _auto_instance(cls, v: str) -> str:
-        # Replicas started from one definition (docker compose --scale detector=N) share their
-        # environment; "auto" gives each its own name, which the scale-out needs.
-        return keys.auto_instance() if v == keys.AUTO_INSTANCE else v
-
     @field_validator("device")
     @classmethod
     def _torch_device(cls, v: str) -> str:

@@ -160,3 +160,13 @@ def test_a_name_that_cannot_be_part_of_a_key_is_a_bad_setting_not_a_traceback(en
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
     assert f"sync: bad settings: {name} ({value!r}): {value!r} cannot be part of a key: letters, digits, '_', " \
            "'-' and '.' only" in out.stderr, out.stderr
+
+
+def test_instance_auto_names_the_process_in_every_service(monkeypatch):
+    """It did in the detector only; a sync or fusion given CABBAGE_INSTANCE=auto answered as 'auto'."""
+    from services.fusion.service import FusionSettings
+    from services.sync.service import SyncSettings
+
+    monkeypatch.setenv("CABBAGE_INSTANCE", "auto")
+    assert load(SyncSettings).instance == keys.auto_instance()
+    assert load(FusionSettings, camera_info="c.yaml", extrinsic="e.yaml").instance == keys.auto_instance()
