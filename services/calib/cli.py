@@ -13,8 +13,8 @@ import sys
 import time
 
 
-def _fail(exc: Exception) -> int:
-    print(f"cabbage calib: error: {exc}", file=sys.stderr)
+def _fail(exc: Exception, cmd: str) -> int:
+    print(f"cabbage calib {cmd}: error: {exc}", file=sys.stderr)
     return 2
 
 
@@ -78,9 +78,9 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     except NoUsableViews as exc:
         for name, why in exc.rejected.items():
             print(f"  {name}: {why}", file=sys.stderr)
-        return _fail(exc)
+        return _fail(exc, "intrinsics")
     except _errors() as exc:
-        return _fail(exc)
+        return _fail(exc, "intrinsics")
     return 0
 
 
@@ -190,12 +190,12 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
               f"{int(ie.mask.sum())} image edge pixels; {elapsed:.1f} s")
         print(result.summary())
         if result.confidence < args.min_confidence:
-            print(f"cabbage calib: error: confidence {result.confidence:.3f} is below --min-confidence "
+            print(f"cabbage calib extrinsics: error: confidence {result.confidence:.3f} is below --min-confidence "
                   f"{args.min_confidence:g}; {args.out} not written (check the initial guess, and that the "
                   "scene shows outlines at several depths)", file=sys.stderr)
             return 3
         if result.spread_rot_deg > args.max_spread_deg or 100 * result.spread_t_m > args.max_spread_cm:
-            print(f"cabbage calib: error: restarts that fit almost as well lie {result.spread_rot_deg:.3f} deg and "
+            print(f"cabbage calib extrinsics: error: restarts that fit almost as well lie {result.spread_rot_deg:.3f} deg and "
                   f"{100 * result.spread_t_m:.2f} cm from the result, over --max-spread-deg {args.max_spread_deg:g} / "
                   f"--max-spread-cm {args.max_spread_cm:g}: the scene does not pin the extrinsic down (translation "
                   f"shows only through outlines at several depths); {args.out} not written", file=sys.stderr)
@@ -223,7 +223,7 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
                  "seconds": elapsed, "stages": result.stages}, indent=1))
             print(f"wrote {args.report}")
     except _errors() as exc:
-        return _fail(exc)
+        return _fail(exc, "extrinsics")
     return 0
 
 
@@ -262,7 +262,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         _write_image(args.out, out, quality=args.quality)
         print(f"wrote {args.out} ({len(xyz)} points)")
     except _errors() as exc:
-        return _fail(exc)
+        return _fail(exc, "check")
     return 0
 
 
@@ -293,7 +293,7 @@ def cmd_init(args: argparse.Namespace) -> int:
         ext = Extrinsic(R, -R @ c)
         write_extrinsic(args.out, ext)
     except _errors() as exc:
-        return _fail(exc)
+        return _fail(exc, "init")
     print(f"wrote {args.out}: camera at {c.tolist()} m in the LiDAR frame, turned {list(args.rpy)} deg")
     return 0
 
