@@ -72,6 +72,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def _cmd_doctor(args: argparse.Namespace) -> int:
+    from services.stack.doctor import run_doctor
+
+    return run_doctor(args)
+
+
 def _cmd_bench_stack(args: argparse.Namespace) -> int:
     from services.stack.demo import run_bench_stack
 
@@ -101,6 +107,20 @@ def register_cli(sub) -> None:
     d.add_argument("--warmup", type=seconds_or_zero, default=5.0, help="seconds ignored at the start (default 5)")
     d.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
     d.set_defaults(func=_cmd_demo, demo=True)
+
+    k = sub.add_parser("doctor", help="check this machine before `docker compose up` or `cabbage up`",
+                       description="Checks, in seconds and without starting anything, what the stack of the "
+                                   "given profiles needs here: the packages, the detector's weights, fusion's "
+                                   "calibration files, the certificates and their dates, the UDP receive "
+                                   "buffer for the Livox, the camera's device node, the router's ports, the "
+                                   "Docker engine and Compose (and the NVIDIA runtime for the gpu profile). "
+                                   "Each check says what it found and the fix. Exit status 1 when one fails.")
+    k.add_argument("--compose", type=Path, default=DEFAULT_COMPOSE, help="compose file (default: the repo's)")
+    k.add_argument("--profile", action="append", default=[],
+                   help="compose profile, repeatable: robot, sim, gpu (default: robot)")
+    k.add_argument("--no-docker", action="store_true",
+                   help="for `cabbage up` without Docker: skip the engine's checks (the certificates then only warn)")
+    k.set_defaults(func=_cmd_doctor)
 
 
 def register_bench(bench_sub) -> None:

@@ -1,0 +1,232 @@
+"""``cabbage doctor``: what a robot (or a dev machine) needs before ``docker compose up`` or
+``cabbage up``, checked in seconds without starting anything.
+
+Each check gives ok, warn or fail, what it found and, where it is not ok, the fix. The graph comes
+from the compose file with the profiles asked for (the same loader as ``cabbage up``), so the
+calibration files, weights and endpoints checked are the ones the services would read. Exit
+status 1 when a check fails, else 0.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.stack.graph import GraphError, Node, load_graph
+from services.stack.launcher import REPO
+
+CERT_FILES = ("ca.pem", "router.pem", "router.key", "farm.pem", "farm.key")
+RMEM_WANTED = 4 * 1024 * 1024  # the lidar service's receive buffer (services/lidar, rcvbuf): 3 s of data
+RMEM_SECONDS_PER_BYTE = RMEM_WANTED / 3.0
+CERT_WARN_DAYS = 30
+
+
+@dataclass
+class Check:
+    name: str
+    status: str  # "ok" | "warn" | "fail"
+    found: str
+    fix: str = ""
+
+
+def _node(nodes: list[Node], *names: str) -> Node | None:
+    return next((n for n in nodes if n.name in names), None)
+
+
+def _path(text: str) -> Path:
+    p = Path(text)
+    return p if p.is_absolute() else REPO / p
+
+
+def check_packages() -> Check:
+    found, missing = [], []
+    for dist in ("eclipse-zenoh", "torch", "onnxruntime", "opencv-python-headless", "numpy", "pydantic", "msgpack"):
+        try:
+            found.append(f"{dist} {importlib.metadata.version(dist)}")
+        except importlib.metadata.PackageNotFoundError:
+            missing.append(dist)
+    py = f"Python {sys.version_info.major}.{sys.version_info.minor}"
+    if missing:
+        return Check("packages", "fail", f"{py}; missing {', '.join(missing)}", "make venv (or pip install -e .)")
+    return Check("packages", "ok", f"{py}; " + ", ".join(found))
+
+
+def check_weights(nodes: list[Node]) -> Check:
+    det = _node(nodes, "detector", "detector-gpu")
+    if det is None:
+        return Check("detector weights", "ok", "no detector in these profiles")
+    weights = det.env.get("CABBAGE_WEIGHTS") or ""
+    backend = det.env.get("CABBAGE_BACKEND", "onnx")
+    path = _path(weights) if weights else (REPO / "services/detector/weights" /
+                                           ("scew-yolov8.onnx" if backend == "onnx" else "scew-yolov8.pt"))
+    if not path.is_file():
+        return Check("detector weights", "fail", f"{path}: no such file",
+                     "CABBAGE_WEIGHTS (deploy/env/detector.env), or the shipped ones: services/detector/weights")
+    return Check("detector weights", "ok", f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path} "
+                                           f"({path.stat().st_size / 1e6:.1f} MB, backend {backend})")
+
+
+def check_calibration(nodes: list[Node]) -> list[Check]:
+    from services.fusion.calib_io import read_camera_info, read_extrinsic
+
+    out = []
+    for node in (n for n in nodes if n.name.startswith("fusion")):
+        for var, read, tool in (("CABBAGE_CAMERA_INFO", read_camera_info, "intrinsics"),
+                                ("CABBAGE_EXTRINSIC", read_extrinsic, "extrinsics")):
+            name = f"{node.name} {var.removeprefix('CABBAGE_').lower()}"
+            text = node.env.get(var)
+            if not text:
+                out.append(Check(name, "fail", "not set", "set it in deploy/env/fusion.env"))
+                continue
+            try:
+                got = read(_path(text))
+            except Exception as exc:  # noqa: BLE001 - each reader raises its own error, naming the file
+                out.append(Check(name, "fail", str(exc), f"cabbage calib {tool} (docs/calib/README.md)"))
+                continue
+            what = (f"{got.width} x {got.height}, fx {got.fx:.1f}" if tool == "intrinsics" else
+                    f"t = ({', '.join(f'{v:.3f}' for v in got.t)}) m")
+            out.append(Check(name, "ok", f"{text}: {what}"))
+    return out
+
+
+def _openssl_days_left(pem: Path) -> int | None:
+    """Whole days until the certificate in ``pem`` expires (negative: expired), None without openssl."""
+    if shutil.which("openssl") is None:
+        return None
+    for days in (0, CERT_WARN_DAYS):
+        r = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-checkend", str(days * 86400)],
+                           capture_output=True, text=True, check=False)
+        if r.returncode != 0:
+            return -1 if days == 0 else CERT_WARN_DAYS - 1
+    return CERT_WARN_DAYS
+
+
+def check_certs(certs: Path, compose: bool) -> Check:
+    missing = [f for f in CERT_FILES if not (certs / f).is_file()]
+    if missing:
+        # compose's router refuses to start without them; cabbage up listens on plain TCP alone then
+        return Check("certificates", "fail" if compose else "warn", f"{certs}: no {', '.join(missing)}",
+                     f"deploy/make-certs.sh {certs} <robot host name>")
+    soon = []
+    for f in ("ca.pem", "router.pem", "farm.pem"):
+        left = _openssl_days_left(certs / f)
+        if left is not None and left < 0:
+            return Check("certificates", "fail", f"{certs / f} has expired", "deploy/make-certs.sh (deploy/README.md, "
+                                                                           "Certificates)")
+        if left is not None and left < CERT_WARN_DAYS:
+            soon.append(f)
+    if soon:
+        return Check("certificates", "warn", f"{', '.join(soon)} expire within {CERT_WARN_DAYS} days",
+                     "make new ones before they do (deploy/README.md, Certificates)")
+    return Check("certificates", "ok", f"{certs}: all five, none expiring within {CERT_WARN_DAYS} days"
+                 if shutil.which("openssl") else f"{certs}: all five (no openssl here to read their dates)")
+
+
+def check_rmem(path: Path = Path("/proc/sys/net/core/rmem_max")) -> Check:
+    try:
+        value = int(path.read_text())
+    except (OSError, ValueError):
+        return Check("UDP receive buffer", "warn", f"{path}: cannot read", "")
+    if value >= RMEM_WANTED:
+        return Check("UDP receive buffer", "ok", f"net.core.rmem_max {value}")
+    return Check("UDP receive buffer", "warn",
+                 f"net.core.rmem_max {value}: {value / RMEM_SECONDS_PER_BYTE:.2f} s of a Mid-40's data for a lidar "
+                 "service held up (it asks for 4 MiB, 3 s; packets_lost in cabbage status)",
+                 "echo 'net.core.rmem_max=4194304' | sudo tee /etc/sysctl.d/60-cabbage-lidar.conf && sudo sysctl "
+                 "--system")
+
+
+def check_camera_device() -> Check:
+    dev = os.environ.get("CABBAGE_CAMERA_DEVICE", "/dev/video0")
+    if Path(dev).exists():
+        return Check("camera device", "ok", dev)
+    nodes = sorted(str(p) for p in Path("/dev").glob("video*"))
+    return Check("camera device", "fail", f"{dev}: no such device" + (f" (there are {', '.join(nodes)})" if nodes
+                                                                       else " (no /dev/video* at all)"),
+                 "plug the camera in, or CABBAGE_CAMERA_DEVICE=/dev/videoN")
+
+
+def check_port(port: int, kind: int, what: str) -> Check:
+    proto = "TCP" if kind == socket.SOCK_STREAM else "UDP"
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError as exc:
+            return Check(f"{proto} {port}", "warn", f"in use ({exc.strerror}): {what}",
+                         "a stack already running holds it (cabbage status), or another program: stop it")
+    return Check(f"{proto} {port}", "ok", f"free: {what}")
+
+
+def check_docker(gpu: bool) -> list[Check]:
+    try:
+        import docker
+    except ImportError:
+        return [Check("docker engine", "warn", "the docker SDK is not installed", "pip install docker")]
+    try:
+        client = docker.from_env(timeout=5)
+        info = client.info()
+    except docker.errors.DockerException as exc:
+        return [Check("docker engine", "warn", f"none answers ({exc.__class__.__name__})",
+                      "cabbage up runs the same graph without one; docker compose needs one")]
+    out = [Check("docker engine", "ok", f"Docker {info.get('ServerVersion', '?')}")]
+    compose = [c for c in (["docker", "compose"], ["docker-compose"]) if shutil.which(c[0])]
+    versions = []
+    for cli in compose:
+        r = subprocess.run([*cli, "version", "--short"], capture_output=True, text=True, check=False, timeout=20)
+        if r.returncode == 0:
+            versions.append(f"{' '.join(cli)} {r.stdout.strip()}")
+    out.append(Check("compose", "ok" if versions else "warn", ", ".join(versions) or "no docker compose or "
+                     "docker-compose", "" if versions else "the compose plugin or Debian's docker-compose"))
+    if gpu:
+        runtimes = info.get("Runtimes") or {}
+        out.append(Check("NVIDIA runtime", "ok" if "nvidia" in runtimes else "fail",
+                         ", ".join(sorted(runtimes)) or "no runtimes listed",
+                         "" if "nvidia" in runtimes else "the NVIDIA Container Toolkit (deploy/README.md, "
+                                                         "The detector on a GPU)"))
+    return out
+
+
+def run_checks(compose: Path, profiles: list[str], docker_checks: bool = True) -> list[Check]:
+    nodes = load_graph(compose, profiles)
+    names = {n.name for n in nodes}
+    checks = [check_packages(), check_weights(nodes), *check_calibration(nodes),
+              check_certs(REPO / "deploy" / "certs", compose=docker_checks)]
+    if "lidar" in names or "lidar-sim" in names:
+        checks.append(check_rmem())
+    if "camera" in names:
+        checks.append(check_camera_device())
+    checks += [check_port(7447, socket.SOCK_STREAM, "the router's port for the robot's services"),
+               check_port(7448, socket.SOCK_STREAM, "the farm's TLS door")]
+    if "lidar" in names:
+        checks.append(check_port(55000, socket.SOCK_DGRAM, "the Livox discovery broadcast"))
+    if docker_checks:
+        checks += check_docker(gpu="gpu" in profiles)
+    return checks
+
+
+def run_doctor(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    try:
+        checks = run_checks(args.compose, args.profile or ["robot"], docker_checks=not args.no_docker)
+    except GraphError as exc:
+        print(f"cabbage doctor: error: {exc}", file=sys.stderr)
+        return 2
+    table = Table(title=f"cabbage doctor: profiles {', '.join(args.profile or ['robot'])}")
+    for col in ("check", "", "found", "fix"):
+        table.add_column(col, overflow="fold")
+    mark = {"ok": "[green]ok[/]", "warn": "[yellow]warn[/]", "fail": "[red]FAIL[/]"}
+    for c in checks:
+        table.add_row(c.name, mark[c.status], c.found, c.fix)
+    Console().print(table)
+    failed = [c.name for c in checks if c.status == "fail"]
+    if failed:
+        print(f"cabbage doctor: {len(failed)} check(s) failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0

@@ -1,0 +1,81 @@
+"""`cabbage doctor`: each check finds what is there and names the fix for what is not."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import numpy as np
+
+from services.fusion.calib_io import CameraInfo, Extrinsic, write_camera_info, write_extrinsic
+from services.stack.doctor import check_certs, check_port, check_rmem, run_checks
+from shared.testing import REPO
+from tests.router.helpers import make_certs
+
+COMPOSE = REPO / "docker-compose.yml"
+
+
+def _by_name(checks):
+    return {c.name: c for c in checks}
+
+
+def test_the_sim_profile_finds_its_weights_and_calibration_and_asks_for_no_camera():
+    got = _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))
+    assert got["detector weights"].status == "ok" and "scew-yolov8.onnx" in got["detector weights"].found
+    assert got["fusion-sim camera_info"].status == "ok" and "406 x 310" in got["fusion-sim camera_info"].found
+    assert got["fusion-sim extrinsic"].status == "ok"
+    assert "camera device" not in got and "UDP 55000" not in got  # the simulator needs neither
+
+
+def test_the_robot_profile_names_a_missing_or_broken_calibration_and_passes_a_good_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("CABBAGE_CALIB", str(tmp_path))  # the compose file's per-robot calibration folder
+    got = _by_name(run_checks(COMPOSE, ["robot"], docker_checks=False))
+    ci = got["fusion camera_info"]
+    assert ci.status == "fail" and str(tmp_path / "camera_info.yaml") in ci.found and "intrinsics" in ci.fix, ci
+    assert got["fusion extrinsic"].status == "fail" and "cabbage calib extrinsics" in got["fusion extrinsic"].fix
+    assert "camera device" in got and "UDP 55000" in got
+    K = np.array([[1400.0, 0, 812], [0, 1400.0, 620], [0, 0, 1]])
+    write_camera_info(tmp_path / "camera_info.yaml", CameraInfo(1624, 1240, K, np.zeros(5)))
+    write_extrinsic(tmp_path / "extrinsic.yaml", Extrinsic(np.eye(3), np.array([0.05, 0.0, -0.08]), "camera", "lidar"))
+    got = _by_name(run_checks(COMPOSE, ["robot"], docker_checks=False))
+    assert got["fusion camera_info"].status == "ok" and "1624 x 1240, fx 1400.0" in got["fusion camera_info"].found
+    assert got["fusion extrinsic"].status == "ok" and "t = (0.050, 0.000, -0.080) m" in got["fusion extrinsic"].found
+
+
+def test_certificates_missing_fail_for_compose_and_warn_for_cabbage_up(tmp_path):
+    empty = tmp_path / "none"
+    empty.mkdir()
+    assert check_certs(empty, compose=True).status == "fail"
+    c = check_certs(empty, compose=False)
+    assert c.status == "warn" and "no ca.pem, router.pem" in c.found and f"deploy/make-certs.sh {empty}" in c.fix
+    assert check_certs(make_certs(tmp_path / "certs"), compose=True).status == "ok"
+
+
+def test_a_small_receive_buffer_is_warned_of_with_the_sysctl(tmp_path):
+    f = tmp_path / "rmem_max"
+    f.write_text("212992\n")
+    c = check_rmem(f)
+    assert c.status == "warn" and "0.15 s of a Mid-40's data" in c.found and "net.core.rmem_max=4194304" in c.fix, c
+    f.write_text(str(8 * 1024 * 1024))
+    assert check_rmem(f).status == "ok"
+
+
+def test_a_port_in_use_is_warned_of():
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        c = check_port(port, socket.SOCK_STREAM, "test")
+    assert c.status == "warn" and "in use" in c.found and "cabbage status" in c.fix, c
+
+
+def test_the_command_exits_1_on_a_failure_and_names_it(tmp_path):
+    env = {"PATH": "/usr/bin:/bin", "CABBAGE_CALIB": str(tmp_path), "COLUMNS": "200"}
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "doctor", "--profile", "robot", "--no-docker"],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "fusion camera_info" in out.stdout and "cabbage doctor: " in out.stderr and "failed" in out.stderr
+    ok = subprocess.run([sys.executable, "-m", "shared.cli", "doctor", "--profile", "sim", "--no-docker"],
+                        cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
