@@ -35,10 +35,6 @@ class Check:
     fix: str = ""
 
 
-def _node(nodes: list[Node], *names: str) -> Node | None:
-    return next((n for n in nodes if n.name in names), None)
-
-
 def _path(text: str) -> Path:
     p = Path(text)
     return p if p.is_absolute() else REPO / p
@@ -57,19 +53,24 @@ def check_packages() -> Check:
     return Check("packages", "ok", f"{py}; " + ", ".join(found))
 
 
-def check_weights(nodes: list[Node]) -> Check:
-    det = _node(nodes, "detector", "detector-gpu")
-    if det is None:
-        return Check("detector weights", "ok", "no detector in these profiles")
-    weights = det.env.get("CABBAGE_WEIGHTS") or ""
-    backend = det.env.get("CABBAGE_BACKEND", "onnx")
-    path = _path(weights) if weights else (REPO / "services/detector/weights" /
-                                           ("scew-yolov8.onnx" if backend == "onnx" else "scew-yolov8.pt"))
-    if not path.is_file():
-        return Check("detector weights", "fail", f"{path}: no such file",
-                     "CABBAGE_WEIGHTS (deploy/env/detector.env), or the shipped ones: services/detector/weights")
-    return Check("detector weights", "ok", f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path} "
-                                           f"({path.stat().st_size / 1e6:.1f} MB, backend {backend})")
+def check_weights(nodes: list[Node]) -> list[Check]:
+    dets = [n for n in nodes if "services.detector" in n.command]
+    if not dets:
+        return [Check("detector weights", "ok", "no detector in these profiles")]
+    out = []
+    for det in dets:
+        weights = det.env.get("CABBAGE_WEIGHTS") or ""
+        backend = det.env.get("CABBAGE_BACKEND", "onnx")
+        path = _path(weights) if weights else (REPO / "services/detector/weights" /
+                                               ("scew-yolov8.onnx" if backend == "onnx" else "scew-yolov8.pt"))
+        name = f"{det.name} weights"
+        if not path.is_file():
+            out.append(Check(name, "fail", f"{path}: no such file",
+                             "CABBAGE_WEIGHTS (deploy/env/detector.env), or the shipped ones: services/detector/weights"))
+            continue
+        shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+        out.append(Check(name, "ok", f"{shown} ({path.stat().st_size / 1e6:.1f} MB, backend {backend})"))
+    return out
 
 
 def check_calibration(nodes: list[Node]) -> list[Check]:
@@ -195,7 +196,7 @@ def check_docker(gpu: bool) -> list[Check]:
 def run_checks(compose: Path, profiles: list[str], docker_checks: bool = True) -> list[Check]:
     nodes = load_graph(compose, profiles)
     names = {n.name for n in nodes}
-    checks = [check_packages(), check_weights(nodes), *check_calibration(nodes),
+    checks = [check_packages(), *check_weights(nodes), *check_calibration(nodes),
               check_certs(REPO / "deploy" / "certs", compose=docker_checks)]
     if "lidar" in names or "lidar-sim" in names:
         checks.append(check_rmem())

@@ -23,6 +23,8 @@ def _by_name(checks):
 def test_the_sim_profile_finds_its_weights_and_calibration_and_asks_for_no_camera():
     got = _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))
     assert got["detector weights"].status == "ok" and "scew-yolov8.onnx" in got["detector weights"].found
+    gpu = _by_name(run_checks(COMPOSE, ["sim", "gpu"], docker_checks=False))["detector-gpu weights"]
+    assert gpu.status == "ok" and "scew-yolov8.pt" in gpu.found and "backend torch" in gpu.found, gpu
     assert got["fusion-sim camera_info"].status == "ok" and "406 x 310" in got["fusion-sim camera_info"].found
     assert got["fusion-sim extrinsic"].status == "ok"
     assert "camera device" not in got and "UDP 55000" not in got  # the simulator needs neither
