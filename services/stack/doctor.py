@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
 from services.stack.graph import GraphError, Node, load_graph
@@ -96,16 +97,17 @@ def check_calibration(nodes: list[Node]) -> list[Check]:
     return out
 
 
-def _openssl_days_left(pem: Path) -> int | None:
-    """Whole days until the certificate in ``pem`` expires (negative: expired), None without openssl."""
+def _days_left(pem: Path) -> float | str | None:
+    """Days until the certificate in ``pem`` expires (negative: expired); a string saying why it
+    cannot be read; None where there is no openssl to ask."""
     if shutil.which("openssl") is None:
         return None
-    for days in (0, CERT_WARN_DAYS):
-        r = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-checkend", str(days * 86400)],
-                           capture_output=True, text=True, check=False)
-        if r.returncode != 0:
-            return -1 if days == 0 else CERT_WARN_DAYS - 1
-    return CERT_WARN_DAYS
+    r = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-enddate"], capture_output=True, text=True,
+                       check=False)
+    if r.returncode != 0 or not r.stdout.startswith("notAfter="):
+        return "not a certificate openssl can read"
+    end = datetime.strptime(r.stdout.strip().split("=", 1)[1], "%b %d %H:%M:%S %Y %Z").replace(tzinfo=UTC)
+    return (end - datetime.now(UTC)).total_seconds() / 86400
 
 
 def check_certs(certs: Path, compose: bool) -> Check:
@@ -114,19 +116,21 @@ def check_certs(certs: Path, compose: bool) -> Check:
         # compose's router refuses to start without them; cabbage up listens on plain TCP alone then
         return Check("certificates", "fail" if compose else "warn", f"{certs}: no {', '.join(missing)}",
                      f"deploy/make-certs.sh {certs} <robot host name>")
-    soon = []
-    for f in ("ca.pem", "router.pem", "farm.pem"):
-        left = _openssl_days_left(certs / f)
-        if left is not None and left < 0:
-            return Check("certificates", "fail", f"{certs / f} has expired", "deploy/make-certs.sh (deploy/README.md, "
-                                                                           "Certificates)")
-        if left is not None and left < CERT_WARN_DAYS:
-            soon.append(f)
+    left = {f: _days_left(certs / f) for f in ("ca.pem", "router.pem", "farm.pem")}
+    remake = "deploy/make-certs.sh into an empty folder (deploy/README.md, Certificates)"
+    bad = {f: v for f, v in left.items() if isinstance(v, str)}
+    if bad:
+        return Check("certificates", "fail", "; ".join(f"{certs / f}: {why}" for f, why in bad.items()), remake)
+    expired = [f for f, v in left.items() if v is not None and v < 0]
+    if expired:
+        return Check("certificates", "fail", f"{', '.join(expired)} in {certs} expired", remake)
+    soon = {f: v for f, v in left.items() if v is not None and v < CERT_WARN_DAYS}
     if soon:
-        return Check("certificates", "warn", f"{', '.join(soon)} expire within {CERT_WARN_DAYS} days",
-                     "make new ones before they do (deploy/README.md, Certificates)")
-    return Check("certificates", "ok", f"{certs}: all five, none expiring within {CERT_WARN_DAYS} days"
-                 if shutil.which("openssl") else f"{certs}: all five (no openssl here to read their dates)")
+        return Check("certificates", "warn", ", ".join(f"{f} expires in {v:.0f} days" for f, v in soon.items()),
+                     "make new ones before then: " + remake)
+    if all(v is None for v in left.values()):
+        return Check("certificates", "ok", f"{certs}: all five (no openssl here to read their dates)")
+    return Check("certificates", "ok", f"{certs}: all five; the first to expire in {min(left.values()):.0f} days")
 
 
 def check_rmem(path: Path = Path("/proc/sys/net/core/rmem_max")) -> Check:

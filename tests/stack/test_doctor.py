@@ -51,7 +51,18 @@ def test_certificates_missing_fail_for_compose_and_warn_for_cabbage_up(tmp_path)
     assert check_certs(empty, compose=True).status == "fail"
     c = check_certs(empty, compose=False)
     assert c.status == "warn" and "no ca.pem, router.pem" in c.found and f"deploy/make-certs.sh {empty}" in c.fix
-    assert check_certs(make_certs(tmp_path / "certs"), compose=True).status == "ok"
+    certs = make_certs(tmp_path / "certs")
+    good = check_certs(certs, compose=True)
+    assert good.status == "ok" and "the first to expire in" in good.found, good
+    # a certificate 5 days from its end warns; one that is no certificate fails
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(tmp_path / "k.pem"),
+                    "-out", str(certs / "farm.pem"), "-days", "5", "-subj", "/CN=cabbage-farm"],
+                   check=True, capture_output=True)
+    soon = check_certs(certs, compose=True)
+    assert soon.status == "warn" and "farm.pem expires in 5 days" in soon.found, soon
+    (certs / "router.pem").write_text("not a certificate\n")
+    bad = check_certs(certs, compose=True)
+    assert bad.status == "fail" and "router.pem: not a certificate openssl can read" in bad.found, bad
 
 
 def test_a_small_receive_buffer_is_warned_of_with_the_sysctl(tmp_path):
