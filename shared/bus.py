@@ -34,6 +34,10 @@ class BusError(RuntimeError):
     """The Zenoh session could not be opened or configured."""
 
 
+class NoRouterError(BusError):
+    """Nothing answered at the endpoints to connect to (a router that is down, a wrong address)."""
+
+
 # --------------------------------------------------------------------------------------------- queue
 @dataclass(slots=True)
 class Raw:
@@ -264,12 +268,13 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
             return zenoh.open(conf)
         except Exception as exc:
             remaining = deadline - time.monotonic()
-            retry = (settings.zenoh_mode == "client" and "Unable to connect" in str(exc)
+            unreached = "Unable to connect" in str(exc)
+            retry = (settings.zenoh_mode == "client" and unreached
                      and remaining > 0 and not (stop is not None and stop.is_set()))
             where = (f"config file {settings.zenoh_config}" if settings.zenoh_config else
                      f"mode {settings.zenoh_mode}, connect {settings.zenoh_connect}, listen {settings.zenoh_listen}")
             if not retry:
-                raise BusError(f"cannot open Zenoh session ({where}): {exc}") from exc
+                raise (NoRouterError if unreached else BusError)(f"cannot open Zenoh session ({where}): {exc}") from exc
             delay = min(delay, remaining)  # the last try at the deadline, not a back-off step before it
             log.info("no router at %s yet; retrying in %.1f s",
                      settings.zenoh_config or settings.zenoh_connect, delay)

@@ -15,6 +15,13 @@ _PORT = re.compile(r":(\d+)(?:[?#].*)?$")  # the port of a tcp/udp/tls/quic addr
 ENDPOINT_FORM = "<protocol>/<address>, tcp/udp/tls/quic/ws with host:port, the port up to 65535"
 
 
+def endpoint_port(text: str) -> int | None:
+    """The port at the end of an endpoint's address (tcp/0.0.0.0:7447 -> 7447), before any
+    ``?metadata`` or ``#config``; None where it has none."""
+    m = _PORT.search(str(text))
+    return int(m.group(1)) if m else None
+
+
 def is_endpoint(text: str) -> bool:
     """Whether ``text`` has a Zenoh endpoint's form, ``<protocol>/<address>`` (tcp/10.0.0.2:7447).
     Checked before Zenoh sees it: Zenoh's own refusal is a Rust error dump that names neither the
@@ -22,9 +29,9 @@ def is_endpoint(text: str) -> bool:
     text = str(text)
     if not _ENDPOINT.match(text):
         return False
-    port = _PORT.search(text)  # tcp/127.0.0.1:99999 or :7447x would only ever link to nothing
+    port = endpoint_port(text)  # tcp/127.0.0.1:99999 or :7447x would only ever link to nothing
     if text.split("/", 1)[0].lower() in _IP_PROTOCOLS:
-        return port is not None and int(port.group(1)) <= 65535
+        return port is not None and port <= 65535
     return True
 
 

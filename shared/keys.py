@@ -53,7 +53,7 @@ def is_segment(value: str) -> bool:
 
 def _seg(name: str, value: str) -> str:
     value = str(value)
-    if not _SEGMENT.fullmatch(value):
+    if not is_segment(value):
         raise KeyError_(f"{name}={value!r}: key segments may hold only letters, digits, '_', '-' and '.'")
     return value
 

@@ -7,7 +7,7 @@ import os
 import time
 
 from shared import keys
-from shared.bus import BusError, ZenohBus, connect_endpoints
+from shared.bus import NoRouterError, ZenohBus, connect_endpoints
 from shared.schemas import Status
 from shared.settings import BusSettings, load
 
@@ -41,9 +41,7 @@ def run_status(args) -> int:
     t0 = time.monotonic()
     try:
         bus = ZenohBus.open(settings)
-    except BusError as exc:
-        if "Unable to connect" not in str(exc):
-            raise
+    except NoRouterError:
         # a client whose router does not answer: the same news as a peer that links to nothing
         if args.json:
             print("[]")

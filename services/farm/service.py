@@ -155,7 +155,7 @@ def zenoh_config(opts: FarmOptions):
                 raise FarmConfigError(f"--config {opts.config}: transport/link/tls/{need} {have[need]}: no such "
                                       f"file (seen from {Path.cwd()}; the robot's certificates go there: deploy/README.md, "
                                       f"Certificates; or give {flag})")
-            why = _pem_problem(have[need], need)
+            why = None if need in tls else _pem_problem(have[need], need)  # a flag's file: checked above
             if why:
                 raise FarmConfigError(f"transport/link/tls/{need} {have[need]}: {why}")
     return conf

@@ -177,7 +177,7 @@ def register_cli(sub) -> None:
                    help="how long to record; Ctrl-C ends it early and keeps what was recorded (default: %(default)s)")
     r.add_argument("--code", default=None, help="broadcast code of the sensor")
     r.add_argument("--device-ip", type=_ipv4, default=None, help="sensor address (skips discovery)")
-    r.add_argument("--discovery-port", type=int, default=55000,
+    r.add_argument("--discovery-port", type=_port, default=55000,
                    help="UDP port the sensor broadcasts to (default: %(default)s)")
     r.add_argument("--bind-ip", type=_ipv4, default="0.0.0.0", help="local address to listen on (default: %(default)s)")
     r.add_argument("--host-ip", type=_ipv4, default=None,

@@ -19,12 +19,14 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
+from services.lidar.driver import RCVBUF_BYTES
+from services.lidar.protocol import DISCOVERY_PORT
 from services.stack.graph import GraphError, Node, load_graph
 from services.stack.launcher import REPO
+from shared.endpoints import endpoint_port, split_list
 
 CERT_FILES = ("ca.pem", "router.pem", "router.key", "farm.pem", "farm.key")
-RMEM_WANTED = 4 * 1024 * 1024  # the lidar service's receive buffer (services/lidar, rcvbuf): 3 s of data
-RMEM_SECONDS_PER_BYTE = RMEM_WANTED / 3.0
+RMEM_BYTES_PER_S = RCVBUF_BYTES / 3.0  # the lidar's buffer holds 3 s of a Mid-40's data
 CERT_WARN_DAYS = 30
 
 
@@ -58,12 +60,13 @@ def check_weights(nodes: list[Node]) -> list[Check]:
     dets = [n for n in nodes if "services.detector" in n.command]
     if not dets:
         return [Check("detector weights", "ok", "no detector in these profiles")]
+    from services.detector.service import DEFAULT_WEIGHTS
+
     out = []
     for det in dets:
         weights = det.env.get("CABBAGE_WEIGHTS") or ""
         backend = det.env.get("CABBAGE_BACKEND", "onnx")
-        path = _path(weights) if weights else (REPO / "services/detector/weights" /
-                                               ("scew-yolov8.onnx" if backend == "onnx" else "scew-yolov8.pt"))
+        path = _path(weights) if weights else DEFAULT_WEIGHTS[backend]
         name = f"{det.name} weights"
         if not path.is_file():
             out.append(Check(name, "fail", f"{path}: no such file",
@@ -138,13 +141,13 @@ def check_rmem(path: Path = Path("/proc/sys/net/core/rmem_max")) -> Check:
         value = int(path.read_text())
     except (OSError, ValueError):
         return Check("UDP receive buffer", "warn", f"{path}: cannot read", "")
-    if value >= RMEM_WANTED:
+    if value >= RCVBUF_BYTES:
         return Check("UDP receive buffer", "ok", f"net.core.rmem_max {value}")
     return Check("UDP receive buffer", "warn",
-                 f"net.core.rmem_max {value}: {value / RMEM_SECONDS_PER_BYTE:.2f} s of a Mid-40's data for a lidar "
-                 "service held up (it asks for 4 MiB, 3 s; packets_lost in cabbage status)",
-                 "echo 'net.core.rmem_max=4194304' | sudo tee /etc/sysctl.d/60-cabbage-lidar.conf && sudo sysctl "
-                 "--system")
+                 f"net.core.rmem_max {value}: {value / RMEM_BYTES_PER_S:.2f} s of a Mid-40's data for a lidar "
+                 f"service held up (it asks for {RCVBUF_BYTES}, 3 s; packets_lost in cabbage status)",
+                 f"echo 'net.core.rmem_max={RCVBUF_BYTES}' | sudo tee /etc/sysctl.d/60-cabbage-lidar.conf && "
+                 "sudo sysctl --system")
 
 
 def check_camera_device() -> Check:
@@ -206,10 +209,16 @@ def run_checks(compose: Path, profiles: list[str], docker_checks: bool = True) -
         checks.append(check_rmem())
     if "camera" in names:
         checks.append(check_camera_device())
-    checks += [check_port(7447, socket.SOCK_STREAM, "the router's port for the robot's services"),
-               check_port(7448, socket.SOCK_STREAM, "the farm's TLS door")]
-    if "lidar" in names:
-        checks.append(check_port(55000, socket.SOCK_DGRAM, "the Livox discovery broadcast"))
+    router = next((n for n in nodes if "services.router" in n.command), None)
+    for ep in split_list(router.env.get("CABBAGE_ZENOH_LISTEN", "")) if router else []:
+        port = endpoint_port(ep)
+        if port:  # the ports the router will listen on, as the compose file gives them
+            what = "the farm's TLS door" if ep.startswith("tls/") else "the router's port for the robot's services"
+            checks.append(check_port(port, socket.SOCK_STREAM, what))
+    lidar = next((n for n in nodes if n.name == "lidar"), None)
+    if lidar is not None:
+        port = int(lidar.env.get("CABBAGE_DISCOVERY_PORT") or DISCOVERY_PORT)
+        checks.append(check_port(port, socket.SOCK_DGRAM, "the Livox discovery broadcast"))
     if docker_checks:
         checks += check_docker(gpu="gpu" in profiles)
     return checks

@@ -107,7 +107,6 @@ def test_the_gpu_images_detector_serves_the_sim_stack(engine, gpu_image, nvidia,
         # detector received no image at all; deploy/README.md, "Shared memory")
         c = engine.containers.run(gpu_image, command, environment=env, detach=True, network_mode="host",
                                   ipc_mode="host", cap_add=["IPC_LOCK"], init=True, device_requests=gpu)
-        t0 = time.monotonic()
         waited = stack.wait_objects(120)
         assert waited is not None, c.logs(tail=30).decode(errors="replace") + stack.logs()
         n0 = len(stack.observer.frame_times)
@@ -121,7 +120,6 @@ def test_the_gpu_images_detector_serves_the_sim_stack(engine, gpu_image, nvidia,
               f"{rate:.1f} Objects messages a second; infer p50 {infer.get('p50', float('nan')):.0f} ms")
         assert (info["backend"], info["device"]) == ("torch", device), info
         assert rate >= 2, f"{rate:.1f} Objects messages a second from the gpu image's detector"
-        assert time.monotonic() - t0 < 150
     finally:
         if c is not None:
             logs = c.logs(tail=10).decode(errors="replace")

@@ -92,3 +92,9 @@ def test_the_command_exits_1_on_a_failure_and_names_it(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "shared.cli", "doctor", "--profile", "sim", "--no-docker"],
                         cwd=REPO, env=env, capture_output=True, text=True, timeout=60, check=False)
     assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+def test_the_ports_checked_are_those_the_compose_file_gives_the_router(monkeypatch):
+    monkeypatch.setenv("CABBAGE_ROUTER_LISTEN", "tcp/0.0.0.0:7557")  # no TLS door: no 7448 to check
+    got = _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))
+    assert "TCP 7557" in got and "TCP 7447" not in got and "TCP 7448" not in got, sorted(got)
