@@ -8,8 +8,9 @@ service is going down and a restart is due, so the container must not be reporte
 instance and endpoints come from the container's ``CABBAGE_*`` environment (``CABBAGE_ROBOT``,
 ``CABBAGE_INSTANCE``, ``CABBAGE_ZENOH_CONNECT``; a ``CABBAGE_CONFIG`` file too, where one is set),
 like the service's own settings; a Zenoh config file (``CABBAGE_ZENOH_CONFIG``) wins over the
-endpoints there, as it does for the service (its endpoints and TLS, in client mode without listening);
-``--connect`` overrides both (the router's container has no router to connect to but itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
+endpoints there, as it does for the service (its endpoints and TLS, in client mode without
+listening); ``--connect`` overrides both (the router's container has no router to connect to but
+itself). With ``CABBAGE_INSTANCE=auto`` (replicas of one definition,
 ``docker compose up --scale detector=3``: each names itself ``<hostname>-<pid>``) it asks every
 instance of the service and takes the answer of the one named after this container's hostname
 (unhealthy when several are: containers that share a hostname, on the host network, cannot be told
