@@ -16,8 +16,9 @@
 # so Zenoh's shared-memory transport works between them (payloads of >= 3 KB: images, clouds,
 # frames). Zenoh locks its segments in RAM: without the capability a container may lock 8 MiB, its
 # segments fail with ENOMEM (the router's log says so once) and every payload is copied through the
-# router instead; a container without it also receives nothing that a process on the host sent
-# through shared memory. Measured in deploy/README.md ("Shared memory").
+# router instead. A process that cannot lock them (a container without it, a tool an ordinary user
+# runs on the host) turns shared memory off for itself and is sent copies: otherwise it would lose
+# every message in a segment it cannot map. Measured in deploy/README.md ("Shared memory").
 # Compose v2 (`docker compose`) and v1.29 (`docker-compose`, the package of Debian 12 and Ubuntu
 # 22.04) both run this file: no top-level `name:`, which v1 refuses; the project name, cabbage,
 # comes from .env beside this file, which both read (and `cabbage up` too, for ${...} defaults).

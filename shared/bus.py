@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, Self, TypeVar
 
+from shared import shm
 from shared.codec import DecodeError, decode, encode, encoding_of
 from shared.endpoints import session_fields
 from shared.schemas import Message
@@ -236,9 +237,11 @@ def zenoh_config(settings: BusSettings):
 
     if settings.zenoh_config:
         try:
-            return zenoh.Config.from_file(settings.zenoh_config)
+            conf = zenoh.Config.from_file(settings.zenoh_config)
         except Exception as exc:
             raise BusError(f"{settings.zenoh_config}: not a usable Zenoh config ({exc})") from exc
+        shm.guard(conf, settings.zenoh_config)
+        return conf
     conf = zenoh.Config()
     listen = list(settings.zenoh_listen)
     if not listen and settings.zenoh_mode == "peer":
@@ -249,6 +252,8 @@ def zenoh_config(settings: BusSettings):
             conf.insert_json5(path, value)
     except Exception as exc:
         raise BusError(f"invalid Zenoh settings: {exc}") from exc
+    if settings.zenoh_shm:
+        shm.guard(conf, "CABBAGE_ZENOH_SHM=true")
     return conf
 
 

@@ -23,6 +23,7 @@ from services.lidar.driver import RCVBUF_BYTES
 from services.lidar.protocol import DISCOVERY_PORT
 from services.stack.graph import GraphError, Node, load_graph
 from services.stack.launcher import REPO
+from shared import shm
 from shared.endpoints import endpoint_port, split_list
 
 CERT_FILES = ("ca.pem", "router.pem", "router.key", "farm.pem", "farm.key")
@@ -150,6 +151,18 @@ def check_rmem(path: Path = Path("/proc/sys/net/core/rmem_max")) -> Check:
                  "sudo sysctl --system")
 
 
+def check_shared_memory(cap: shm.LockCapacity | None = None) -> Check:
+    """What ``cabbage up`` started by this user gets; a container gets IPC_LOCK from the compose file."""
+    cap = cap or shm.lock_capacity()
+    if cap.ok:
+        return Check("shared memory", "ok", "this user's processes may lock Zenoh's segments (CAP_IPC_LOCK or "
+                                            "a high RLIMIT_MEMLOCK): cabbage up shares images and clouds in memory")
+    return Check("shared memory", "warn", f"{cap.reason}: services cabbage up starts here copy their payloads "
+                                          "(the containers of docker compose get IPC_LOCK)",
+                 "ulimit -l unlimited before cabbage up (or LimitMEMLOCK=infinity in a systemd unit), "
+                 "or leave it: copying costs CPU, not messages")
+
+
 def check_camera_device() -> Check:
     dev = os.environ.get("CABBAGE_CAMERA_DEVICE", "/dev/video0")
     if Path(dev).exists():
@@ -204,7 +217,7 @@ def run_checks(compose: Path, profiles: list[str], docker_checks: bool = True) -
     nodes = load_graph(compose, profiles)
     names = {n.name for n in nodes}
     checks = [check_packages(), *check_weights(nodes), *check_calibration(nodes),
-              check_certs(REPO / "deploy" / "certs", compose=docker_checks)]
+              check_certs(REPO / "deploy" / "certs", compose=docker_checks), check_shared_memory()]
     if "lidar" in names or "lidar-sim" in names:
         checks.append(check_rmem())
     if "camera" in names:

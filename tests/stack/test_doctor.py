@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from services.fusion.calib_io import CameraInfo, Extrinsic, write_camera_info, write_extrinsic
-from services.stack.doctor import check_certs, check_port, check_rmem, run_checks
+from services.stack.doctor import check_certs, check_port, check_rmem, check_shared_memory, run_checks
 from shared.testing import REPO
 from tests.router.helpers import make_certs
 
@@ -98,3 +98,15 @@ def test_the_ports_checked_are_those_the_compose_file_gives_the_router(monkeypat
     monkeypatch.setenv("CABBAGE_ROUTER_LISTEN", "tcp/0.0.0.0:7557")  # no TLS door: no 7448 to check
     got = _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))
     assert "TCP 7557" in got and "TCP 7447" not in got and "TCP 7448" not in got, sorted(got)
+
+
+def test_shared_memory_is_warned_of_where_this_user_cannot_lock_zenohs_segments():
+    from shared import shm
+
+    cannot = shm.lock_capacity("CapEff:\t00000000a80425fb\n", 8 * 1024 * 1024)
+    c = check_shared_memory(cannot)
+    assert c.status == "warn" and "may lock 8 MiB" in c.found and "copy their payloads" in c.found, c
+    assert "ulimit -l unlimited" in c.fix, c
+    assert check_shared_memory(shm.lock_capacity("CapEff:\t00000000a80465fb\n", 8 * 1024 * 1024)).status == "ok"
+    # The real one runs among the rest, ok or warn, never a failure: copying costs CPU, not messages.
+    assert _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))["shared memory"].status in ("ok", "warn")

@@ -1,0 +1,108 @@
+"""Whether this process can take part in Zenoh's shared memory without losing messages.
+
+Zenoh (eclipse-zenoh 1.10) locks in RAM every shared-memory segment a session makes (its own pool,
+16 MiB by default) or maps (each publisher's pool that sends to it). A process may lock memory
+past its RLIMIT_MEMLOCK only with CAP_IPC_LOCK; Linux's usual limit is 8 MiB. Without either, the
+session still negotiates shared memory with its neighbours: a segment it cannot map fails with
+ENOMEM and each message carried in it is lost (1 of 30 images arrived, 2026-12-24,
+tests/shared/test_shm_lock.py). The bus asks :func:`lock_capacity` before it opens a session and
+turns shared memory off where the answer is no; the payloads are then copied to and from it.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+CAP_IPC_LOCK = 14  # linux/capability.h
+DEFAULT_POOL_BYTES = 16 * 1024 * 1024  # transport/shared_memory/transport_optimization/pool_size
+# A session's own pool and the pools of 15 publishers it receives from (the stack has 6 or 7).
+SEGMENTS = 16
+LOCK_NEEDED_BYTES = SEGMENTS * DEFAULT_POOL_BYTES
+try:
+    import resource
+
+    RLIM_INFINITY = resource.RLIM_INFINITY
+except ImportError:  # pragma: no cover - not on Linux
+    resource = None
+    RLIM_INFINITY = -1
+
+log = logging.getLogger("cabbage.bus")
+_warned = False
+
+
+class LockCapacity(NamedTuple):
+    ok: bool
+    reason: str  # why not, where it cannot; empty where it can
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1024 * 1024):g} MiB"
+
+
+def has_ipc_lock(status_text: str) -> bool:
+    """Whether /proc/<pid>/status text shows CAP_IPC_LOCK in the effective set."""
+    for line in status_text.splitlines():
+        if line.startswith("CapEff:"):
+            return bool(int(line.split()[1], 16) >> CAP_IPC_LOCK & 1)
+    return False
+
+
+def lock_capacity(status_text: str | None = None, limit: int | None = None,
+                  pool_bytes: int = DEFAULT_POOL_BYTES) -> LockCapacity:
+    """Can this process lock the segments of a session with pools of ``pool_bytes``?
+
+    ``status_text`` (/proc/self/status) and ``limit`` (the soft RLIMIT_MEMLOCK) are read from the
+    process where not given. Off Linux the answer is yes: neither is there to ask.
+    """
+    if status_text is None or limit is None:
+        if not sys.platform.startswith("linux") or resource is None:
+            return LockCapacity(True, "")
+        if status_text is None:
+            try:
+                status_text = Path("/proc/self/status").read_text()
+            except OSError:
+                return LockCapacity(True, "")
+        if limit is None:
+            limit = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
+    if has_ipc_lock(status_text) or limit == RLIM_INFINITY or limit >= SEGMENTS * pool_bytes:
+        return LockCapacity(True, "")
+    return LockCapacity(False, f"this process may lock {_mib(limit)} (RLIMIT_MEMLOCK) without CAP_IPC_LOCK, and Zenoh "
+                               f"locks each {_mib(pool_bytes)} shared-memory segment it makes or maps, losing every "
+                               f"message in one it cannot lock (up to {SEGMENTS} segments: {_mib(SEGMENTS * pool_bytes)})")
+
+
+HOW_TO_ENABLE = ("To use it, give it CAP_IPC_LOCK (compose: cap_add: [IPC_LOCK]) or a higher lock limit "
+                 "(`ulimit -l unlimited`; systemd: LimitMEMLOCK=infinity; compose: ulimits: memlock: -1)")
+
+
+def guard(conf, where: str) -> bool:
+    """Turn shared memory off in the ``zenoh.Config`` ``conf`` where this process cannot lock its
+    segments (warned once per process, naming ``where`` the setting came from). Returns whether it
+    stays on."""
+    import json
+
+    import zenoh
+
+    global _warned
+    try:
+        on = json.loads(conf.get_json("transport/shared_memory/enabled"))
+    except (zenoh.ZError, ValueError):  # an unset key: Zenoh's default, on
+        on = True
+    if not on:
+        return False
+    try:
+        pool = int(json.loads(conf.get_json("transport/shared_memory/transport_optimization/pool_size")))
+    except (zenoh.ZError, ValueError, TypeError):
+        pool = DEFAULT_POOL_BYTES
+    cap = lock_capacity(pool_bytes=pool)
+    if cap.ok:
+        return True
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    if not _warned:
+        _warned = True
+        log.warning("shared memory off (%s): %s; payloads are copied to and from this process instead. %s",
+                    where, cap.reason, HOW_TO_ENABLE)
+    return False
