@@ -30,7 +30,12 @@ x-service: &service
     dockerfile: deploy/Dockerfile
   restart: unless-stopped
   init: true
+  # Root in the container with one capability of Docker's fourteen: IPC_LOCK, for Zenoh's shared
+  # memory (below). No setuid, no raw sockets, no reading other users' files, no chown; and
+  # no-new-privileges, so nothing the process runs may gain any.
+  cap_drop: [ALL]
   cap_add: [IPC_LOCK]
+  security_opt: ["no-new-privileges:true"]
   stop_signal: SIGTERM
   stop_grace_period: 5s
   ipc: "service:router"
@@ -65,6 +70,9 @@ services:
     command: ["python", "-m", "services.router", "--config", "deploy/zenoh/router.json5"]
     ipc: shareable
     shm_size: "512m"
+    # DAC_READ_SEARCH reads deploy/certs/router.key, which make-certs.sh leaves readable by the user
+    # who ran it alone (mode 600): root without it is refused another user's file.
+    cap_add: [IPC_LOCK, DAC_READ_SEARCH]
     depends_on: []
     environment:
       CABBAGE_ZENOH_LISTEN: ${CABBAGE_ROUTER_LISTEN:-tcp/0.0.0.0:7447,tls/0.0.0.0:7448}

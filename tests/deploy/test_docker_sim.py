@@ -84,6 +84,7 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 healthcheck=_health(spec), init=True,
                 ipc_mode="shareable" if router is None else f"container:{router.id}",
                 shm_size=spec.get("shm_size"), cpu_shares=spec.get("cpu_shares"), cap_add=spec.get("cap_add"),
+                cap_drop=spec.get("cap_drop"), security_opt=spec.get("security_opt"),
                 ports={"7447/tcp": ("127.0.0.1", router_port), "7448/tcp": tls_port} if node.name == "router" else None,
                 volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
                 network_mode="host" if host_net else None,
