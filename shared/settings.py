@@ -23,6 +23,7 @@ from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource
 
 from shared import keys
 from shared.endpoints import ENDPOINT_FORM, is_endpoint, split_list
+from shared.filekinds import wrong_kind
 
 
 class SettingsError(ValueError):
@@ -43,7 +44,7 @@ def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigFileError(f"{p}: cannot read settings file ({exc.strerror})") from exc
     except yaml.YAMLError as exc:
-        raise ConfigFileError(f"{p}: not valid YAML ({exc})") from exc
+        raise ConfigFileError(f"{p}: not valid YAML ({exc}){wrong_kind(p, 'settings')}") from exc
     if not isinstance(doc, dict):
         raise ConfigFileError(f"{p}: settings file must hold a mapping, not {type(doc).__name__}")
     return doc
@@ -156,7 +157,7 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
         f"unknown setting {k!r} in {path}{_hint(cls, k)}" for k in doc if k not in cls.model_fields]
     unknown += [f"unknown setting {k!r} given by --set{_hint(cls, k)}" for k in overrides if k not in cls.model_fields]
     if unknown:
-        raise SettingsError("; ".join(unknown))
+        raise SettingsError("; ".join(unknown) + (wrong_kind(path, "settings") if path else ""))
     old = os.environ.get("CABBAGE_CONFIG")
     if config is not None:
         os.environ["CABBAGE_CONFIG"] = str(config)

@@ -31,6 +31,7 @@ from shared import keys
 from shared.bus import BoundedQueue, BusError, Raw
 from shared.codec import DecodeError, decode
 from shared.endpoints import ENDPOINT_FORM
+from shared.filekinds import wrong_kind
 from shared.schemas import Objects
 from shared.settings import is_endpoint
 from shared.signals import SignalWatch
@@ -112,7 +113,8 @@ def zenoh_config(opts: FarmOptions):
         try:
             conf = zenoh.Config.from_file(opts.config)
         except zenoh.ZError as exc:  # JSON5 syntax and schema errors
-            raise FarmConfigError(f"--config {opts.config}: not a valid Zenoh config ({exc})") from exc
+            raise FarmConfigError(f"--config {opts.config}: not a valid Zenoh config ({exc})"
+                                  f"{wrong_kind(opts.config, 'zenoh')}") from exc
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")

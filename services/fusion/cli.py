@@ -62,12 +62,14 @@ def _sim_calib(args) -> int:
     from services.fusion.calib_io import CameraInfo, Extrinsic, write_camera_info, write_extrinsic
     from services.sim.config import SimConfig
     from services.sim.geometry import extrinsic_from_rig
+    from shared.filekinds import wrong_kind
 
     try:
         doc = yaml.safe_load(Path(args.config).read_text()) if args.config else {}
         cfg = SimConfig.model_validate(doc or {})
     except (OSError, yaml.YAMLError, ValueError) as exc:
-        print(f"cabbage fusion sim-calib: error: --config {args.config}: {exc}", file=sys.stderr)
+        hint = wrong_kind(args.config, "sim") if args.config else ""
+        print(f"cabbage fusion sim-calib: error: --config {args.config}: {exc}{hint}", file=sys.stderr)
         return 2
     if not 0 < args.scale <= 1:
         print(f"cabbage fusion sim-calib: error: --scale {args.scale} must be in (0, 1]", file=sys.stderr)

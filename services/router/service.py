@@ -18,6 +18,7 @@ from typing import Any
 
 from pydantic import Field
 
+from shared.filekinds import wrong_kind
 from shared.service import Service
 from shared.settings import ServiceSettings
 
@@ -80,7 +81,7 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
                                 ("listen_private_key", "router.key")):
                 conf.insert_json5(f"transport/link/tls/{field}", json.dumps(str(d / name)))
     except (zenoh.ZError, OSError) as exc:  # JSON5 syntax and schema errors are ZError
-        raise RouterConfigError(p, f"not a valid Zenoh config ({exc})") from exc
+        raise RouterConfigError(p, f"not a valid Zenoh config ({exc}){wrong_kind(p, 'zenoh')}") from exc
     mode = _get(conf, "mode")
     if mode != "router":
         raise RouterConfigError(p, f"mode is {mode!r}, a router config needs mode: \"router\"")

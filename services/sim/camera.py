@@ -36,6 +36,7 @@ from services.sim.config import CameraEffects, SimConfig
 from services.sim.errors import SimConfigError
 from services.sim.render import CameraRenderer
 from services.sim.sim import FieldSim, ScenePointSource
+from shared.filekinds import wrong_kind
 
 _QUERY = {"seed", "stage", "speed", "weeds", "fps", "scale", "start_ns", "config", "rows", "length", "readout_ms"}
 
@@ -65,7 +66,7 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
         try:
             doc = yaml.safe_load(Path(path).read_text()) or {}
         except (OSError, yaml.YAMLError) as exc:
-            raise SimConfigError("config", f"{path}: {exc}") from exc
+            raise SimConfigError("config", f"{path}: {exc}{wrong_kind(path, 'sim')}") from exc
         if not isinstance(doc, dict):
             raise SimConfigError("config", f"{path}: want a mapping of SimConfig fields")
     try:
@@ -84,7 +85,7 @@ def parse_sim_url(url: str) -> tuple[SimConfig, dict]:
         cfg = SimConfig.model_validate(doc)
     except ValidationError as exc:  # one line: each field with pydantic's reason
         why = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise SimConfigError("url", f"{url!r}: {why}") from exc
+        raise SimConfigError("url", f"{url!r}: {why}{wrong_kind(path, 'sim') if path else ''}") from exc
     except ValueError as exc:
         raise SimConfigError("url", f"{url!r}: {exc}") from exc
     if not (0 < opts["fps"] <= 200) or not (0.05 <= opts["scale"] <= 2) or not (0 <= opts["readout_ms"] <= 1000):
