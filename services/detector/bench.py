@@ -67,7 +67,7 @@ def run_bench(args: argparse.Namespace) -> int:
     torch.manual_seed(0)
     models = {"YOLOv8n": build_model(yolov8n_config(args.nc)).eval(),
               "SCEW-YOLOv8": build_model(scew_config(args.nc)).eval()}
-    console = Console()
+    console = Console(stderr=args.json == "-")  # stdout is the JSON's alone then
     info = {n: (count_params(m), count_flops(m, args.imgsz)) for n, m in models.items()}
     result: dict = {"imgsz": args.imgsz, "threads": args.threads, "nc": args.nc,
                     "models": {n: {"params": p, "gflops": f / 1e9} for n, (p, f) in info.items()}}
@@ -143,5 +143,7 @@ def run_bench(args: argparse.Namespace) -> int:
 
 
 def _dump(args: argparse.Namespace, result: dict) -> None:
-    if args.json:
+    if args.json == "-":
+        print(json.dumps(result, indent=2))
+    elif args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))

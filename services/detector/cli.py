@@ -314,5 +314,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unfused", action="store_true", help="also time the unfused (training-form) models, torch and ONNX")
     p.add_argument("--flops-only", action="store_true", help="only parameters and GFLOPs")
     p.add_argument("--sites", action="store_true", help="with --flops-only: cost of each module at each site")
-    p.add_argument("--json", default=None, help="also write results as JSON here")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
+                   help="also write the results as JSON to PATH; --json alone (or -) prints them on stdout "
+                        "and the tables on stderr, as other commands' --json")
     p.set_defaults(func=_cmd_bench)
