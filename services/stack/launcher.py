@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import IO, Self
 
 from services.stack.graph import Node
+from shared import shm
 
 log = logging.getLogger("cabbage.up")
 
@@ -93,6 +94,7 @@ class Launcher:
         self._state = threading.Lock()  # finished() never sees an exit handled but its restart not yet due
         self._out_broken = False  # the terminal went away (a closed pipe): output goes to the logs only
         self._said: set[str] = set()  # problems already logged once
+        self._shm = shm.LockCapacity(True, "")  # whether this user's processes can lock (start asks)
 
     def _once(self, what: str, msg: str, *args, exception: bool = False) -> None:
         """Log a problem of the launcher's own the first time it happens (with its traceback if
@@ -155,6 +157,8 @@ class Launcher:
         env.update(p.node.env)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         env.setdefault("PYTHONUNBUFFERED", "1")
+        if not self._shm.ok:  # said once for all of them (start), not once by each
+            env["CABBAGE_ZENOH_SHM"] = "false"
         with self._spawn:
             if self._stop.is_set():
                 return False
@@ -172,6 +176,11 @@ class Launcher:
         return True
 
     def start(self) -> None:
+        # Processes of one user share its lock limit: where it is too small for Zenoh's segments,
+        # every service would turn shared memory off and each say why (shared/shm.py).
+        self._shm = shm.lock_capacity()
+        if not self._shm.ok:
+            log.warning("shared memory off for every service: %s. %s", self._shm.reason, shm.HOW_TO_ENABLE)
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for n in self.nodes:

@@ -507,3 +507,29 @@ def test_interpolation_is_composes(tmp_path):
     compose.write_text("services:\n  a:\n    command: ['${NEED:?set NEED to the robot name}']\n")
     with pytest.raises(GraphError, match=r"docker-compose.yml: \$\{NEED\} is required: set NEED to the robot name"):
         load_graph(compose, env={})
+
+
+def test_where_this_user_cannot_lock_zenohs_segments_every_service_starts_with_shared_memory_off(monkeypatch, caplog):
+    """Said once by the launcher rather than by each service (shared/shm.py), over the graph's own
+    CABBAGE_ZENOH_SHM=true (robot.env); where it can lock, the graph's setting stands."""
+    from services.stack.graph import Node
+    from shared import shm
+
+    show = _py("import os; print('shm', os.environ.get('CABBAGE_ZENOH_SHM'), flush=True)")
+    for cap, want in ((shm.LockCapacity(False, "this process may lock 8 MiB"), "false"), (shm.LockCapacity(True, ""), "true")):
+        monkeypatch.setattr(shm, "lock_capacity", lambda *a, cap=cap, **k: cap)
+        out = io.StringIO()
+        launcher = Launcher([Node("a", show, {"CABBAGE_ZENOH_SHM": "true"}), Node("b", show, {})], out=out, restart=False)
+        caplog.clear()
+        launcher.start()
+        try:
+            assert wait_for(lambda la=launcher: all(p.exits for p in la.procs.values()), 10)
+        finally:
+            launcher.stop()
+        lines = out.getvalue()
+        if want == "false":
+            assert "a | shm false" in lines and "b | shm false" in lines, lines
+            said = [r.getMessage() for r in caplog.records if "shared memory off for every service" in r.getMessage()]
+            assert len(said) == 1 and "8 MiB" in said[0] and "ulimit -l unlimited" in said[0], said
+        else:
+            assert "a | shm true" in lines and "b | shm None" in lines, lines
