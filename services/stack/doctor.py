@@ -160,7 +160,7 @@ def check_shared_memory(cap: shm.LockCapacity | None = None) -> Check:
     return Check("shared memory", "warn", f"{cap.reason}: services cabbage up starts here copy their payloads "
                                           "(the containers of docker compose get IPC_LOCK)",
                  "ulimit -l unlimited before cabbage up (or LimitMEMLOCK=infinity in a systemd unit), "
-                 "or leave it: copying costs CPU, not messages")
+                 "or leave it: copies lose nothing (no slower in the sim profile, deploy/README.md)")
 
 
 def check_camera_device() -> Check:
