@@ -15,10 +15,10 @@
 # Shared memory: every container shares the router's IPC namespace and may lock memory (IPC_LOCK),
 # so Zenoh's shared-memory transport works between them (payloads of >= 3 KB: images, clouds,
 # frames). Zenoh locks its segments in RAM: without the capability a container may lock 8 MiB, its
-# segments fail with ENOMEM (the router's log says so once) and every payload is copied through the
-# router instead. A process that cannot lock them (a container without it, a tool an ordinary user
-# runs on the host) turns shared memory off for itself and is sent copies: otherwise it would lose
-# every message in a segment it cannot map. Measured in deploy/README.md ("Shared memory").
+# segments fail with ENOMEM and, where its neighbours can lock theirs, it cannot map them either and
+# loses every message in them (1 of 30 images). So a process that cannot lock (a container without
+# the capability, a tool an ordinary user runs on the host) turns shared memory off for itself and is
+# sent copies (shared/shm.py). Measured in deploy/README.md ("Shared memory").
 # Compose v2 (`docker compose`) and v1.29 (`docker-compose`, the package of Debian 12 and Ubuntu
 # 22.04) both run this file: no top-level `name:`, which v1 refuses; the project name, cabbage,
 # comes from .env beside this file, which both read (and `cabbage up` too, for ${...} defaults).
@@ -30,9 +30,10 @@ x-service: &service
     dockerfile: deploy/Dockerfile
   restart: unless-stopped
   init: true
-  # Root in the container with one capability of Docker's fourteen: IPC_LOCK, for Zenoh's shared
-  # memory (below). No setuid, no raw sockets, no reading other users' files, no chown; and
-  # no-new-privileges, so nothing the process runs may gain any.
+  # Root in the container without any of the fourteen capabilities Docker grants by default (no
+  # setuid, no raw sockets, no chown, no bypassing file permissions: the router alone keeps that,
+  # below), with IPC_LOCK for Zenoh's shared memory (above), and no-new-privileges, so nothing the
+  # process runs may gain any.
   cap_drop: [ALL]
   cap_add: [IPC_LOCK]
   security_opt: ["no-new-privileges:true"]
@@ -70,9 +71,11 @@ services:
     command: ["python", "-m", "services.router", "--config", "deploy/zenoh/router.json5"]
     ipc: shareable
     shm_size: "512m"
-    # DAC_READ_SEARCH reads deploy/certs/router.key, which make-certs.sh leaves readable by the user
-    # who ran it alone (mode 600): root without it is refused another user's file.
-    cap_add: [IPC_LOCK, DAC_READ_SEARCH]
+    # DAC_OVERRIDE reads deploy/certs/router.key, which make-certs.sh leaves readable by the user who
+    # ran it alone (mode 600): root without it is refused another user's file. Not DAC_READ_SEARCH,
+    # which would also open Docker's seccomp profile to open_by_handle_at (a way out to the host's
+    # files through the bind mount).
+    cap_add: [IPC_LOCK, DAC_OVERRIDE]
     depends_on: []
     environment:
       CABBAGE_ZENOH_LISTEN: ${CABBAGE_ROUTER_LISTEN:-tcp/0.0.0.0:7447,tls/0.0.0.0:7448}

@@ -253,7 +253,7 @@ def zenoh_config(settings: BusSettings):
     except Exception as exc:
         raise BusError(f"invalid Zenoh settings: {exc}") from exc
     if settings.zenoh_shm:
-        shm.guard(conf, "CABBAGE_ZENOH_SHM=true")
+        shm.guard(conf, "CABBAGE_ZENOH_SHM on")
     return conf
 
 

@@ -46,3 +46,13 @@ def session_fields(mode: str, connect: list[str], listen: list[str], multicast: 
     return [("mode", json.dumps(mode)), ("connect/endpoints", json.dumps(list(connect))),
             ("listen/endpoints", json.dumps(list(listen))), ("scouting/multicast/enabled", json.dumps(multicast)),
             ("scouting/gossip/enabled", json.dumps(multicast)), ("transport/shared_memory/enabled", json.dumps(shm))]
+
+
+def config_get(conf, key: str, default=None):
+    """A value of a ``zenoh.Config`` as Python data; ``default`` where the key is unset or unknown."""
+    import zenoh
+
+    try:
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return default

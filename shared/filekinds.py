@@ -14,12 +14,13 @@ from typing import Literal
 
 Kind = Literal["settings", "zenoh", "sim"]
 
-# Top-level keys of a Zenoh config (eclipse-zenoh 1.x) that neither YAML kind has.
-_ZENOH_KEYS = {"mode", "connect", "listen", "scouting", "transport", "access_control", "adminspace", "routing",
-               "plugins", "plugins_loading", "timestamping", "metadata", "qos", "open", "aggregation", "downsampling",
-               "queries_default_timeout", "gateway", "namespace", "low_pass_filter", "id"}
-_SIM_KEYS = {"seed", "field", "rig", "sun", "camera"}  # services.sim.config.SimConfig, with robot (a mapping)
-_SETTINGS_KEYS = {"instance", "log_level", "status_period_s", "silent_input_s", "blas_threads"}  # and zenoh_*, robot
+# Top-level sections of a Zenoh config (eclipse-zenoh 1.x): mappings there, never a setting's value.
+_ZENOH_SECTIONS = {"connect", "listen", "scouting", "transport", "access_control", "adminspace", "routing",
+                   "plugins", "plugins_loading", "timestamping", "metadata", "qos", "open", "aggregation",
+                   "downsampling", "low_pass_filter"}
+_ZENOH_MODES = {"router", "peer", "client"}  # `mode` is also a setting (sync's window / nearest)
+_SIM_SECTIONS = {"field", "rig", "sun", "camera", "robot"}  # services.sim.config.SimConfig: mappings there
+
 
 NAME = {"settings": "a service's settings YAML", "zenoh": "a Zenoh JSON5 config", "sim": "a simulator config YAML"}
 WHERE = {
@@ -50,13 +51,15 @@ def guess(path: str | Path) -> Kind | None:
         return "zenoh" if head.startswith("{") else None
     if not isinstance(doc, dict):
         return None
+    from shared.settings import ServiceSettings  # shared.settings imports this module
+
     top = {str(k) for k in doc}
-    robot = doc.get("robot")
-    if top & _SETTINGS_KEYS or any(k.startswith("zenoh_") for k in top) or isinstance(robot, str):
+    mappings = {str(k) for k, v in doc.items() if isinstance(v, dict)}
+    if top & (set(ServiceSettings.model_fields) - {"robot"}) or isinstance(doc.get("robot"), str):
         return "settings"
-    if top & _SIM_KEYS or isinstance(robot, dict):
+    if mappings & _SIM_SECTIONS:
         return "sim"
-    if top & _ZENOH_KEYS:
+    if mappings & _ZENOH_SECTIONS or doc.get("mode") in _ZENOH_MODES:
         return "zenoh"
     return None
 

@@ -155,9 +155,10 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
     doc = _read_yaml(path) if path else {}
     unknown = [] if file_may_hold_others else [
         f"unknown setting {k!r} in {path}{_hint(cls, k)}" for k in doc if k not in cls.model_fields]
+    kind = wrong_kind(path, "settings") if unknown else ""  # the file's keys, not --set's, may tell its kind
     unknown += [f"unknown setting {k!r} given by --set{_hint(cls, k)}" for k in overrides if k not in cls.model_fields]
     if unknown:
-        raise SettingsError("; ".join(unknown) + (wrong_kind(path, "settings") if path else ""))
+        raise SettingsError("; ".join(unknown) + kind)
     old = os.environ.get("CABBAGE_CONFIG")
     if config is not None:
         os.environ["CABBAGE_CONFIG"] = str(config)

@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
+from shared.endpoints import config_get
+
 CAP_IPC_LOCK = 14  # linux/capability.h
 DEFAULT_POOL_BYTES = 16 * 1024 * 1024  # transport/shared_memory/transport_optimization/pool_size
 # A session's own pool and the pools of 15 publishers it receives from (the stack has 6 or 7).
@@ -50,54 +52,65 @@ def has_ipc_lock(status_text: str) -> bool:
     return False
 
 
+def initial_user_namespace(uid_map: str) -> bool:
+    """Whether /proc/<pid>/uid_map text is the initial user namespace's (every uid maps to itself).
+
+    mlock asks for CAP_IPC_LOCK in the initial namespace: in another (rootless Docker or Podman,
+    an unprivileged LXC) CapEff shows the bit, but the lock limit still holds."""
+    return uid_map.split() == ["0", "0", "4294967295"]
+
+
+def _read(*paths: str) -> str | None:
+    for path in paths:
+        try:
+            return Path(path).read_text()
+        except OSError:
+            continue
+    return None
+
+
 def lock_capacity(status_text: str | None = None, limit: int | None = None,
-                  pool_bytes: int = DEFAULT_POOL_BYTES) -> LockCapacity:
+                  pool_bytes: int = DEFAULT_POOL_BYTES, uid_map: str = "0 0 4294967295") -> LockCapacity:
     """Can this process lock the segments of a session with pools of ``pool_bytes``?
 
-    ``status_text`` (/proc/self/status) and ``limit`` (the soft RLIMIT_MEMLOCK) are read from the
-    process where not given. Off Linux the answer is yes: neither is there to ask.
+    ``status_text`` (/proc/thread-self/status: capabilities are per thread), ``limit`` (the soft
+    RLIMIT_MEMLOCK) and, with them read here, ``uid_map`` are the process's where not given. Off
+    Linux the answer is yes: none of them is there to ask.
     """
     if status_text is None or limit is None:
         if not sys.platform.startswith("linux") or resource is None:
             return LockCapacity(True, "")
         if status_text is None:
-            try:
-                status_text = Path("/proc/self/status").read_text()
-            except OSError:
+            status_text = _read("/proc/thread-self/status", "/proc/self/status")
+            if status_text is None:
                 return LockCapacity(True, "")
+            uid_map = _read("/proc/self/uid_map") or uid_map
         if limit is None:
             limit = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
-    if has_ipc_lock(status_text) or limit == RLIM_INFINITY or limit >= SEGMENTS * pool_bytes:
+    cap = has_ipc_lock(status_text) and initial_user_namespace(uid_map)
+    if cap or limit == RLIM_INFINITY or limit >= SEGMENTS * pool_bytes:
         return LockCapacity(True, "")
-    return LockCapacity(False, f"this process may lock {_mib(limit)} (RLIMIT_MEMLOCK) without CAP_IPC_LOCK, and Zenoh "
+    without = ("CAP_IPC_LOCK outside a user namespace of its own" if has_ipc_lock(status_text)
+               else "CAP_IPC_LOCK")
+    return LockCapacity(False, f"this process may lock {_mib(limit)} (RLIMIT_MEMLOCK) without {without}, and Zenoh "
                                f"locks each {_mib(pool_bytes)} shared-memory segment it makes or maps, losing every "
                                f"message in one it cannot lock (up to {SEGMENTS} segments: {_mib(SEGMENTS * pool_bytes)})")
 
 
-HOW_TO_ENABLE = ("To use it, give it CAP_IPC_LOCK (compose: cap_add: [IPC_LOCK]) or a higher lock limit "
-                 "(`ulimit -l unlimited`; systemd: LimitMEMLOCK=infinity; compose: ulimits: memlock: -1)")
+HOW_TO_ENABLE = ("To use it, give the process CAP_IPC_LOCK (compose: cap_add: [IPC_LOCK]) or a higher lock limit: "
+                 "an ordinary user's hard limit is raised in /etc/security/limits.d (`USER - memlock unlimited`, "
+                 "then log in again), a systemd unit's by LimitMEMLOCK=infinity, a container's by ulimits: memlock: -1")
 
 
 def guard(conf, where: str) -> bool:
     """Turn shared memory off in the ``zenoh.Config`` ``conf`` where this process cannot lock its
     segments (warned once per process, naming ``where`` the setting came from). Returns whether it
     stays on."""
-    import json
-
-    import zenoh
-
     global _warned
-    try:
-        on = json.loads(conf.get_json("transport/shared_memory/enabled"))
-    except (zenoh.ZError, ValueError):  # an unset key: Zenoh's default, on
-        on = True
-    if not on:
+    if not config_get(conf, "transport/shared_memory/enabled", True):  # a file without the key: Zenoh's default
         return False
-    try:
-        pool = int(json.loads(conf.get_json("transport/shared_memory/transport_optimization/pool_size")))
-    except (zenoh.ZError, ValueError, TypeError):
-        pool = DEFAULT_POOL_BYTES
-    cap = lock_capacity(pool_bytes=pool)
+    pool = config_get(conf, "transport/shared_memory/transport_optimization/pool_size")
+    cap = lock_capacity(pool_bytes=pool if isinstance(pool, int) and pool > 0 else DEFAULT_POOL_BYTES)
     if cap.ok:
         return True
     conf.insert_json5("transport/shared_memory/enabled", "false")

@@ -119,6 +119,8 @@ def zenoh_config(opts: FarmOptions):
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
+        # as deploy/zenoh/farm.json5: off the robot by design, nothing to share memory with
+        conf.insert_json5("transport/shared_memory/enabled", "false")
         conf.insert_json5("listen/endpoints", "[]")
     bad = [e for e in opts.connect if not is_endpoint(e)]
     if bad:

@@ -18,6 +18,7 @@ from typing import Any
 
 from pydantic import Field
 
+from shared.endpoints import config_get
 from shared.filekinds import wrong_kind
 from shared.service import Service
 from shared.settings import ServiceSettings
@@ -45,14 +46,7 @@ class RouterSettings(ServiceSettings):
     # zenoh_listen (CABBAGE_ZENOH_LISTEN), when set, replaces the file's listen endpoints.
 
 
-def _get(conf, key: str) -> Any:
-    """A config value as Python data, or None when the key is unset."""
-    import zenoh
-
-    try:
-        return json.loads(conf.get_json(key))
-    except zenoh.ZError:  # an unset key
-        return None
+_get = config_get  # a config value as Python data, None where unset
 
 
 def load_router_config(path: str | os.PathLike, listen: list[str] | None = None, tls_dir: str | None = None):

@@ -159,8 +159,8 @@ def check_shared_memory(cap: shm.LockCapacity | None = None) -> Check:
                                             "a high RLIMIT_MEMLOCK): cabbage up shares images and clouds in memory")
     return Check("shared memory", "warn", f"{cap.reason}: services cabbage up starts here copy their payloads "
                                           "(the containers of docker compose get IPC_LOCK)",
-                 "ulimit -l unlimited before cabbage up (or LimitMEMLOCK=infinity in a systemd unit), "
-                 "or leave it: copies lose nothing (no slower in the sim profile, deploy/README.md)")
+                 "'USER - memlock unlimited' in /etc/security/limits.d/ and log in again (a systemd unit: "
+                 "LimitMEMLOCK=infinity), or leave it: copies lose nothing (deploy/README.md, Shared memory)")
 
 
 def check_camera_device() -> Check:

@@ -157,7 +157,7 @@ class Launcher:
         env.update(p.node.env)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         env.setdefault("PYTHONUNBUFFERED", "1")
-        if not self._shm.ok:  # said once for all of them (start), not once by each
+        if not self._shm.ok:  # said at start for all of them (the router, from its Zenoh file, says it again)
             env["CABBAGE_ZENOH_SHM"] = "false"
         with self._spawn:
             if self._stop.is_set():
@@ -176,8 +176,8 @@ class Launcher:
         return True
 
     def start(self) -> None:
-        # Processes of one user share its lock limit: where it is too small for Zenoh's segments,
-        # every service would turn shared memory off and each say why (shared/shm.py).
+        # The services inherit this process's lock limit and capabilities: where they are too small
+        # for Zenoh's segments, each would turn shared memory off and say why (shared/shm.py).
         self._shm = shm.lock_capacity()
         if not self._shm.ok:
             log.warning("shared memory off for every service: %s. %s", self._shm.reason, shm.HOW_TO_ENABLE)

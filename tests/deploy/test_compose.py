@@ -142,7 +142,7 @@ def test_every_service_has_a_healthcheck_asking_its_own_status_and_a_restart_pol
     assert "IPC_LOCK" in spec.get("cap_add", []), name
     # And no other of root's powers: the router's own is reading its key, another user's file.
     assert spec["cap_drop"] == ["ALL"] and "no-new-privileges:true" in spec["security_opt"], name
-    assert set(spec["cap_add"]) == ({"IPC_LOCK", "DAC_READ_SEARCH"} if name == "router" else {"IPC_LOCK"}), name
+    assert set(spec["cap_add"]) == ({"IPC_LOCK", "DAC_OVERRIDE"} if name == "router" else {"IPC_LOCK"}), name
 
 
 def test_healthchecks_run_on_engines_before_docker_25():

@@ -92,8 +92,10 @@ class Project:
         shutil.copytree(REPO / "deploy" / "env", root / "deploy" / "env")
         self.certs = make_certs(root / "deploy" / "certs")
         # As on a robot, where the robot's user (uid 1000) made them: the router's key is that user's
-        # alone (mode 600), which the router, root without DAC_OVERRIDE, reads by DAC_READ_SEARCH.
-        os.chown(self.certs / "router.key", 1000, 1000)
+        # alone (mode 600), which the router, root with no other capability, reads by DAC_OVERRIDE.
+        # (Run by another user than root, the key is that user's already.)
+        if os.geteuid() == 0:
+            os.chown(self.certs / "router.key", 1000, 1000)
         os.chmod(self.certs / "router.key", 0o600)
         (root / "runs").mkdir()
         self.env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "CABBAGE_"))}
@@ -130,7 +132,7 @@ class Project:
 
 def _caps(container) -> tuple[str, str]:
     """The effective capabilities and NoNewPrivs of a process in ``container`` (an exec gets the
-    container's own): IPC_LOCK is bit 14 (0x4000), DAC_READ_SEARCH bit 2 (0x4)."""
+    container's own): IPC_LOCK is bit 14 (0x4000), DAC_OVERRIDE bit 1 (0x2)."""
     rc, out = container.exec_run(["grep", "-E", "^(CapEff|NoNewPrivs):", "/proc/self/status"])
     assert rc == 0, out
     fields = dict(line.split(":\t") for line in out.decode().splitlines())
@@ -152,7 +154,7 @@ def test_compose_runs_the_sim_profile_through_a_detector_kill_and_a_router_resta
         print(f"{' '.join(compose_cli)}: {HEALTHCHECKED} services healthy {time.monotonic() - t0:.0f} s after up -d")
         caps = {n: _caps(c) for n, c in project.containers().items()}
         print("capabilities in the containers:", caps)
-        assert caps == {n: ("0000000000004004" if n == "router" else "0000000000004000", "1") for n in caps}, caps
+        assert caps == {n: ("0000000000004002" if n == "router" else "0000000000004000", "1") for n in caps}, caps
 
         print(f"the farm over TLS filed {farm_files_objects(7448, project.certs, tmp_path)} objects of robot1")
 

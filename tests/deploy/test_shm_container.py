@@ -1,7 +1,8 @@
 """Where a Docker engine answers: a container without IPC_LOCK beside a host process that has it.
 
 The image's subscriber shares the host's IPC and network namespaces but may lock only the engine's
-default (8 MiB here), so it cannot map the host publisher's 16 MiB segment. Before the bus checked
+default (8 MiB here; skipped where that is enough), so it cannot map the host publisher's 16 MiB
+segment. Before the bus checked
 for that (shared/shm.py) it received 1 of 30 images (2026-12-24); now it turns shared memory off
 for itself and is sent copies. Skipped where the test process itself cannot lock the segments (then
 nothing it sends goes through shared memory).
@@ -28,6 +29,10 @@ def test_a_container_without_ipc_lock_receives_every_image_from_a_host_process_w
     port = free_port()
     env = {"CABBAGE_ZENOH_MODE": "peer", "CABBAGE_ZENOH_MULTICAST": "false", "CABBAGE_ZENOH_LISTEN": "tcp/127.0.0.1:0",
            "CABBAGE_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}"}
+    probe = engine.containers.run(image, ["python", "-c", "from shared import shm; print(int(shm.lock_capacity().ok))"],
+                                  remove=True, network_mode="host", ipc_mode="host").decode().strip()
+    if probe != "0":
+        pytest.skip("a container may lock enough here without IPC_LOCK (the engine's default memlock limit is high)")
     c = None
     with ZenohBus.open(peer_settings(port)) as bus:
         try:

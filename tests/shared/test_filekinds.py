@@ -33,6 +33,9 @@ def test_each_kind_is_told_apart(files):
     assert guess(files / "zenoh.json") == "zenoh"
     assert guess(files / "zenoh.yaml") == "zenoh"  # Zenoh reads YAML too
     assert guess(files / "other.yaml") is None and guess(files / "missing.yaml") is None
+    # sync's own `mode` is no Zenoh mode: a sync settings file with a typo gets no hint of another kind
+    (files / "sync.yaml").write_text("mode: window\nwindw_ms: 75\n")
+    assert guess(files / "sync.yaml") is None
     assert wrong_kind(files / "settings.yaml", "settings") == "" and wrong_kind(files / "other.yaml", "sim") == ""
 
 
@@ -44,6 +47,10 @@ def test_a_service_given_a_zenoh_or_a_simulator_file_says_so(files):
         load(ServiceSettings, str(files / "zenoh.json"))  # plain JSON is YAML: its keys are no settings
     with pytest.raises(SettingsError, match=r"unknown setting 'seed'.*looks like a simulator config YAML"):
         load(ServiceSettings, str(files / "sim.yaml"))
+    # an unknown --set is no sign of the file's kind
+    with pytest.raises(SettingsError) as err:
+        load(ServiceSettings, str(files / "settings.yaml"), no_such_setting=1)
+    assert "given by --set" in str(err.value) and "looks like" not in str(err.value), err.value
     out = subprocess.run([sys.executable, "-m", "services.sync", "--config", str(REPO / "deploy/zenoh/router.json5")],
                          cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2 and "looks like a Zenoh JSON5 config" in out.stderr, out.stderr

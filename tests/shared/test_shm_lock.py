@@ -111,6 +111,12 @@ def test_lock_capacity_reads_the_capability_and_the_limit():
     assert shm.lock_capacity(no_cap, shm.LOCK_NEEDED_BYTES).ok
     assert not shm.lock_capacity(no_cap, shm.LOCK_NEEDED_BYTES - 1).ok
     assert not shm.lock_capacity("Name:\tpython\n", 64 * 1024).ok  # no CapEff line: no capability assumed
+    # In a user namespace of its own (rootless Docker or Podman) the bit is there, but mlock asks the
+    # initial namespace: the limit decides.
+    rootless = shm.lock_capacity(with_cap, 8 * mib, uid_map="         0       1000          1\n  1 100000 65536\n")
+    assert not rootless.ok and "outside a user namespace of its own" in rootless.reason, rootless
+    assert shm.initial_user_namespace("         0          0 4294967295\n")
+    assert shm.lock_capacity(with_cap, shm.RLIM_INFINITY, uid_map="0 1000 1").ok
 
 
 def test_the_session_config_turns_shared_memory_off_where_it_cannot_lock(monkeypatch, caplog, tmp_path):

@@ -106,7 +106,7 @@ def test_shared_memory_is_warned_of_where_this_user_cannot_lock_zenohs_segments(
     cannot = shm.lock_capacity("CapEff:\t00000000a80425fb\n", 8 * 1024 * 1024)
     c = check_shared_memory(cannot)
     assert c.status == "warn" and "may lock 8 MiB" in c.found and "copy their payloads" in c.found, c
-    assert "ulimit -l unlimited" in c.fix, c
+    assert "memlock unlimited" in c.fix and "/etc/security/limits.d/" in c.fix, c
     assert check_shared_memory(shm.lock_capacity("CapEff:\t00000000a80465fb\n", 8 * 1024 * 1024)).status == "ok"
     # The real one runs among the rest, ok or warn, never a failure: copies lose nothing.
     assert _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))["shared memory"].status in ("ok", "warn")

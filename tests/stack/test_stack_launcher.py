@@ -530,6 +530,6 @@ def test_where_this_user_cannot_lock_zenohs_segments_every_service_starts_with_s
         if want == "false":
             assert "a | shm false" in lines and "b | shm false" in lines, lines
             said = [r.getMessage() for r in caplog.records if "shared memory off for every service" in r.getMessage()]
-            assert len(said) == 1 and "8 MiB" in said[0] and "ulimit -l unlimited" in said[0], said
+            assert len(said) == 1 and "8 MiB" in said[0] and "memlock unlimited" in said[0], said
         else:
             assert "a | shm true" in lines and "b | shm None" in lines, lines
