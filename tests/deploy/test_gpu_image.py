@@ -18,6 +18,7 @@ import os
 import time
 
 import pytest
+import yaml
 
 from services.stack.graph import load_graph
 from shared import keys
@@ -102,11 +103,14 @@ def test_the_gpu_images_detector_serves_the_sim_stack(engine, gpu_image, nvidia,
         assert stack.wait_objects(1) is None, "objects without a detector"
         env.update(CABBAGE_DEVICE=device, CABBAGE_ZENOH_CONNECT=f"tcp/127.0.0.1:{stack.port}")
         gpu = [docker.types.DeviceRequest(driver="nvidia", count=1, capabilities=[["gpu"]])] if nvidia else None
-        # the host's network (the router's port on the loopback) and IPC namespace, and IPC_LOCK as
-        # compose gives it: Zenoh's shared memory from the camera process (without the capability the
-        # detector received no image at all; deploy/README.md, "Shared memory")
+        # the host's network (the router's port on the loopback) and IPC namespace, and the compose
+        # file's capabilities (IPC_LOCK alone: Zenoh's shared memory from the camera process;
+        # deploy/README.md, "Shared memory" and "Privileges")
+        spec = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]["detector-gpu"]
+        assert spec["cap_add"] == ["IPC_LOCK"] and spec["cap_drop"] == ["ALL"], spec
         c = engine.containers.run(gpu_image, command, environment=env, detach=True, network_mode="host",
-                                  ipc_mode="host", cap_add=["IPC_LOCK"], init=True, device_requests=gpu)
+                                  ipc_mode="host", cap_add=spec["cap_add"], cap_drop=spec["cap_drop"],
+                                  security_opt=spec["security_opt"], init=True, device_requests=gpu)
         waited = stack.wait_objects(120)
         assert waited is not None, c.logs(tail=30).decode(errors="replace") + stack.logs()
         n0 = len(stack.observer.frame_times)
