@@ -166,6 +166,10 @@ def check_shared_memory(cap: shm.LockCapacity | None = None) -> Check:
 def check_camera_device() -> Check:
     dev = os.environ.get("CABBAGE_CAMERA_DEVICE", "/dev/video0")
     if Path(dev).exists():
+        if not os.access(dev, os.R_OK | os.W_OK):  # cabbage up's camera runs as this user
+            return Check("camera device", "warn", f"{dev}: this user may not open it (cabbage up's camera would "
+                                                  "fail; the compose file's container may)",
+                         "sudo usermod -aG video $USER, then log in again")
         return Check("camera device", "ok", dev)
     nodes = sorted(str(p) for p in Path("/dev").glob("video*"))
     return Check("camera device", "fail", f"{dev}: no such device" + (f" (there are {', '.join(nodes)})" if nodes

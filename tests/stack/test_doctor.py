@@ -110,3 +110,16 @@ def test_shared_memory_is_warned_of_where_this_user_cannot_lock_zenohs_segments(
     assert check_shared_memory(shm.lock_capacity("CapEff:\t00000000a80465fb\n", 8 * 1024 * 1024)).status == "ok"
     # The real one runs among the rest, ok or warn, never a failure: copies lose nothing.
     assert _by_name(run_checks(COMPOSE, ["sim"], docker_checks=False))["shared memory"].status in ("ok", "warn")
+
+
+def test_a_camera_node_this_user_may_not_open_is_warned_of(tmp_path, monkeypatch):
+    from services.stack.doctor import check_camera_device
+
+    node = tmp_path / "video0"
+    node.write_text("")
+    monkeypatch.setenv("CABBAGE_CAMERA_DEVICE", str(node))
+    assert check_camera_device().status == "ok"
+    # root may open any file, so the answer of access(2) for an ordinary user stands in here
+    monkeypatch.setattr("services.stack.doctor.os.access", lambda path, mode: False)
+    c = check_camera_device()
+    assert c.status == "warn" and "may not open it" in c.found and "usermod -aG video" in c.fix, c
