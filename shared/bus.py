@@ -252,8 +252,7 @@ def zenoh_config(settings: BusSettings):
             conf.insert_json5(path, value)
     except Exception as exc:
         raise BusError(f"invalid Zenoh settings: {exc}") from exc
-    if settings.zenoh_shm:
-        shm.guard(conf, "CABBAGE_ZENOH_SHM on")
+    shm.guard(conf, "CABBAGE_ZENOH_SHM")
     return conf
 
 

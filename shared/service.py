@@ -34,7 +34,7 @@ from typing import Any, TypeVar
 
 from pydantic import ValidationError
 
-from shared import blas, keys
+from shared import blas, keys, shm
 from shared.bus import BusError, ZenohBus, close_subscriptions
 from shared.codec import check_wire
 from shared.schemas import Message, Status
@@ -162,6 +162,8 @@ class Service:
         reasons = self.stats.reasons()
         if reasons:  # what the latest bad input of each kind was and why it was refused
             info["last_errors"] = reasons
+        if shm.state is not None:  # whether the bus shares memory; where not, why (shared/shm.py)
+            info["shared_memory"] = shm.state
         for fn in self._info:
             try:
                 part = fn()

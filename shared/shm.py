@@ -33,6 +33,8 @@ except ImportError:  # pragma: no cover - not on Linux
 
 log = logging.getLogger("cabbage.bus")
 _warned = False
+# What the latest session of this process got, for its status: "on", or "off" and why; None before one.
+state: str | None = None
 
 
 class LockCapacity(NamedTuple):
@@ -90,8 +92,8 @@ def lock_capacity(status_text: str | None = None, limit: int | None = None,
     cap = has_ipc_lock(status_text) and initial_user_namespace(uid_map)
     if cap or limit == RLIM_INFINITY or limit >= SEGMENTS * pool_bytes:
         return LockCapacity(True, "")
-    without = ("CAP_IPC_LOCK outside a user namespace of its own" if has_ipc_lock(status_text)
-               else "CAP_IPC_LOCK")
+    without = ("CAP_IPC_LOCK (it holds it only in a user namespace of its own, which mlock does not count)"
+               if has_ipc_lock(status_text) else "CAP_IPC_LOCK")
     return LockCapacity(False, f"this process may lock {_mib(limit)} (RLIMIT_MEMLOCK) without {without}, and Zenoh "
                                f"locks each {_mib(pool_bytes)} shared-memory segment it makes or maps, losing every "
                                f"message in one it cannot lock (up to {SEGMENTS} segments: {_mib(SEGMENTS * pool_bytes)})")
@@ -104,18 +106,21 @@ HOW_TO_ENABLE = ("To use it, give the process CAP_IPC_LOCK (compose: cap_add: [I
 
 def guard(conf, where: str) -> bool:
     """Turn shared memory off in the ``zenoh.Config`` ``conf`` where this process cannot lock its
-    segments (warned once per process, naming ``where`` the setting came from). Returns whether it
-    stays on."""
-    global _warned
+    segments (warned once per process, naming ``where`` the config came from: a setting or a file).
+    Returns whether it stays on; :data:`state` says the same for the status."""
+    global _warned, state
     if not config_get(conf, "transport/shared_memory/enabled", True):  # a file without the key: Zenoh's default
+        state = f"off ({where} turns it off)"
         return False
     pool = config_get(conf, "transport/shared_memory/transport_optimization/pool_size")
     cap = lock_capacity(pool_bytes=pool if isinstance(pool, int) and pool > 0 else DEFAULT_POOL_BYTES)
     if cap.ok:
+        state = "on"
         return True
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    state = f"off: {cap.reason}"
     if not _warned:
         _warned = True
-        log.warning("shared memory off (%s): %s; payloads are copied to and from this process instead. %s",
+        log.warning("shared memory off (%s asks for it): %s; payloads are copied to and from this process instead. %s",
                     where, cap.reason, HOW_TO_ENABLE)
     return False

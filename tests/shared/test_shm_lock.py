@@ -114,7 +114,7 @@ def test_lock_capacity_reads_the_capability_and_the_limit():
     # In a user namespace of its own (rootless Docker or Podman) the bit is there, but mlock asks the
     # initial namespace: the limit decides.
     rootless = shm.lock_capacity(with_cap, 8 * mib, uid_map="         0       1000          1\n  1 100000 65536\n")
-    assert not rootless.ok and "outside a user namespace of its own" in rootless.reason, rootless
+    assert not rootless.ok and "only in a user namespace of its own" in rootless.reason, rootless
     assert shm.initial_user_namespace("         0          0 4294967295\n")
     assert shm.lock_capacity(with_cap, shm.RLIM_INFINITY, uid_map="0 1000 1").ok
 
@@ -126,6 +126,7 @@ def test_the_session_config_turns_shared_memory_off_where_it_cannot_lock(monkeyp
     conf = zenoh_config(ServiceSettings(zenoh_shm=True))
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
     assert any("shared memory off" in r.getMessage() and "8 MiB" in r.getMessage() for r in caplog.records)
+    assert shm.state == "off: this process may lock 8 MiB (RLIMIT_MEMLOCK) and has no CAP_IPC_LOCK", shm.state
     # A Zenoh config file that turns it on gets the same.
     f = tmp_path / "client.json5"
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] }, '
@@ -135,7 +136,20 @@ def test_the_session_config_turns_shared_memory_off_where_it_cannot_lock(monkeyp
     # Where it can lock, the setting stands either way.
     monkeypatch.setattr(shm, "lock_capacity", lambda *a, **k: shm.LockCapacity(True, ""))
     assert json.loads(zenoh_config(ServiceSettings(zenoh_shm=True)).get_json("transport/shared_memory/enabled")) is True
+    assert shm.state == "on"
     assert json.loads(zenoh_config(ServiceSettings(zenoh_shm=False)).get_json("transport/shared_memory/enabled")) is False
+    assert shm.state == "off (CABBAGE_ZENOH_SHM turns it off)"
+
+
+def test_a_service_says_in_its_status_whether_it_shares_memory(monkeypatch):
+    from shared.fakebus import FakeBus
+    from shared.service import Service
+
+    svc = Service("probe", ServiceSettings(), FakeBus())
+    monkeypatch.setattr(shm, "state", None)  # no Zenoh session: nothing to say
+    assert "shared_memory" not in svc.status().info
+    monkeypatch.setattr(shm, "state", "off: this process may lock 8 MiB")
+    assert svc.status().info["shared_memory"] == "off: this process may lock 8 MiB"
 
 
 def test_the_router_config_gets_the_same(monkeypatch):
@@ -145,3 +159,33 @@ def test_the_router_config_gets_the_same(monkeypatch):
     conf = zenoh_config(ServiceSettings(zenoh_config=str(REPO / "deploy/zenoh/router.json5")))
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux capabilities and rlimits")
+def test_cabbage_status_names_a_service_that_copies_because_it_cannot_lock(tmp_path):
+    if shutil.which("setpriv") is None:
+        pytest.skip("setpriv (util-linux) is not installed")
+    port = free_port()
+    env = peer_env(listen_port=port, CABBAGE_ROBOT="probebot", CABBAGE_STATUS_PERIOD_S="0.2")
+    with open(tmp_path / "probe.log", "wb") as log:
+        proc = subprocess.Popen([*NO_LOCK, sys.executable, "-m", "tests.shared.probe_service"], cwd=REPO, env=env,
+                                stdout=log, stderr=subprocess.STDOUT)
+    try:
+        cli = peer_env(connect_ports=(port,), COLUMNS="200")
+        deadline = time.monotonic() + 20
+        while True:
+            out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot", "--json"],
+                                 cwd=REPO, env=cli, capture_output=True, text=True, check=False)
+            if (out.returncode == 0 and "shared_memory" in out.stdout) or time.monotonic() > deadline:
+                break
+        rows = json.loads(out.stdout)
+        state = rows[0]["status"]["info"]["shared_memory"]
+        if state == "on":
+            pytest.skip("a process without CAP_IPC_LOCK may lock enough here (RLIMIT_MEMLOCK is high)")
+        assert state.startswith("off: this process may lock"), state
+        table = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot"], cwd=REPO,
+                               env=cli, capture_output=True, text=True, check=False)
+        assert "probebot/probe/0 shared memory off: this process may lock" in table.stdout, table.stdout
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
