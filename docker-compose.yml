@@ -172,7 +172,9 @@ services:
     <<: *service
     profiles: [sim]
     # Ground truth for scoring: it yields the CPU to the services it scores (its messages carry
-    # their instant's stamp, so a late one is still right). It also plays the odometry fusion-sim
+    # their instant's stamp, so a late one is still right), and makes it only while something
+    # subscribes (cabbage demo's observer, the e2e tests): 3-4 % of a core with no subscriber
+    # against 23-29 % with one (3 alternating pairs, 15 s each, 2026-12-24). It also plays the odometry fusion-sim
     # deskews by, which is pipeline: fusion extrapolates 60 ms past the newest pose, a frame later
     # than that is fused alone (fusion's `odometry.missing` counter shows whether nice 10 costs it).
     command: ["nice", "-n", "10", "python", "-m", "services.sim"]

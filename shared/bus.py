@@ -307,13 +307,25 @@ class Publisher(Generic[M]):
     """Encodes messages of one schema and puts them on one key."""
 
     def __init__(self, put: Callable[[bytes], None], key: str, schema: type[M], stats: Stats, name: str,
-                 undeclare: Callable[[], None] = lambda: None):
+                 undeclare: Callable[[], None] = lambda: None, matching: Callable[[], bool] | None = None):
         self.key = key
         self.schema = schema
         self._put = put
         self._undeclare = undeclare
+        self._matching = matching
         self.stats = stats
         self.name = name
+
+    def has_subscribers(self) -> bool:
+        """Whether a subscriber anywhere on the network matches this key (Zenoh's matching status,
+        through routers too; about 2 us); True where the bus cannot tell. For a message that is
+        costly to make and that nothing needs unless someone listens."""
+        if self._matching is None:
+            return True
+        try:
+            return bool(self._matching())
+        except Exception:  # noqa: BLE001 (a closed session, a binding without it: assume someone listens)
+            return True
 
     def put(self, msg: M) -> int:
         """Publish; returns the payload size in bytes."""
@@ -373,7 +385,8 @@ class ZenohBus:
         cc = zenoh.CongestionControl.BLOCK if qos == "block" else zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding_of(schema)),
                                              congestion_control=cc, express=express)
-        p = Publisher(pub.put, key, schema, self.stats, name or schema.SCHEMA.lower(), pub.undeclare)
+        p = Publisher(pub.put, key, schema, self.stats, name or schema.SCHEMA.lower(), pub.undeclare,
+                      matching=lambda: pub.matching_status.matching)
         return self._keep(p)
 
     def subscribe(self, key: str, schema: type[M], handler: Callable[[M], Any], *, mode: Mode = "latest",

@@ -4,7 +4,9 @@ The truth follows the same grid of host-time instants as the simulated camera (`
 fps``), so each ``SimTruth`` carries the stamp of the image it describes; with the same ``sim_url``
 as the camera service and the virtual Mid-40, all three describe one field at one time. Boxes and
 occluded fractions come from the camera's view at that instant (the id buffer only, no colour
-image). Counters: ``truth.published``, ``truth.skipped`` (instants the worker was too slow for).
+image). Counters: ``truth.published``, ``truth.skipped`` (instants the worker was too slow for),
+``truth.unwatched`` (instants with no subscriber to the truth: it serves scoring alone, so it is
+not made then).
 
 It also plays the robot's wheel odometry: the LiDAR's exact pose in the field on ``keys.odometry``
 at ``odom_hz`` (frame ``odom`` = the field, child ``odometry_child_frame``, the setting fusion reads
@@ -72,8 +74,21 @@ def main(svc: Service) -> None:
     period = round(1e9 / (st.truth_fps or opts["fps"]))
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
 
-    svc.thread(lambda: _publish_on_grid(svc, sim, period, lambda due, seq: truth_message(sim, renderer, due, seq),
-                                        pub, "truth"), "truth")
+    watched = True  # the truth only serves scoring (cabbage demo, the e2e tests): made while someone listens
+
+    def truth(due: int, seq: int) -> SimTruth | None:
+        nonlocal watched
+        now = pub.has_subscribers()
+        if now != watched:
+            watched = now
+            svc.log.info("truth: %s", "a subscriber listens: publishing it" if now else
+                         "no subscriber: not making it (its id-buffer render) until one listens")
+        if not now:
+            svc.stats.inc("truth.unwatched")
+            return None
+        return truth_message(sim, renderer, due, seq)
+
+    svc.thread(lambda: _publish_on_grid(svc, sim, period, truth, pub, "truth"), "truth")
     if st.odom_hz > 0:
         odom_pub = svc.publisher(keys.odometry(st.robot), Odometry, qos="block", express=True, name="odometry")
         lap: int | None = None
@@ -98,6 +113,7 @@ def _publish_on_grid(svc: Service, sim: FieldSim, period: int, make, pub, name: 
 
     The publisher counts ``<name>.published``; instants the worker was too slow for are counted
     as ``<name>.skipped``, a message that cannot be made as ``<name>.errors`` (logged, loop goes on).
+    ``make`` returning None publishes nothing at that instant.
     """
     seq = 0
     nxt = (time.time_ns() - sim.start_ns) // period + 1
@@ -112,8 +128,9 @@ def _publish_on_grid(svc: Service, sim: FieldSim, period: int, make, pub, name: 
             svc.stats.inc(f"{name}.errors")
             svc.log.error("%s at %d: %s", name, due, exc)
         else:
-            pub.put(msg)
-            seq += 1
+            if msg is not None:
+                pub.put(msg)
+                seq += 1
         now_slot = (time.time_ns() - sim.start_ns) // period
         if now_slot > nxt:
             svc.stats.inc(f"{name}.skipped", int(now_slot - nxt))

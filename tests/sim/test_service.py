@@ -76,3 +76,39 @@ def test_truth_service_publishes_on_the_sim_truth_key_on_the_frame_grid(tmp_path
             # the head sits exactly above its base: 1 mm (an 80 ms stale pose is 40 mm off at 0.5 m/s,
             # which the 5 cm this once allowed let through)
             assert np.linalg.norm(field[:2] - head_field[:2]) < 1e-3
+
+
+def test_no_truth_is_made_while_nobody_subscribes_to_it(tmp_path):
+    """The truth serves scoring alone; with no subscriber its id-buffer render is skipped (counted
+    as truth.unwatched), and it is published again from the instant one listens."""
+    from shared.schemas import Status
+
+    port = free_port()
+    env = peer_env(listen_port=port, CABBAGE_SIM_URL=URL, CABBAGE_TRUTH_FPS="5", CABBAGE_ROBOT="r8",
+                   CABBAGE_STATUS_PERIOD_S="1")
+    proc = spawn(["-m", "services.sim"], env, tmp_path / "sim.log")
+    got: list[SimTruth] = []
+
+    def counters(bus) -> dict:
+        replies = bus.get(keys.service_status("r8", "sim"), Status, timeout=2.0)
+        return replies[0][1].counters if replies else {}
+
+    try:
+        with ZenohBus.open(peer_settings(connect_ports=(port,))) as bus:
+            end = time.monotonic() + 30
+            while counters(bus).get("truth.unwatched", 0) < 3 and time.monotonic() < end and proc.poll() is None:
+                time.sleep(0.2)
+            before = counters(bus)
+            assert before.get("truth.unwatched", 0) >= 3 and before.get("truth.published", 0) == 0, before
+            t0 = time.monotonic()
+            bus.subscribe(keys.sim_truth("r8"), SimTruth, got.append, mode="fifo")
+            while len(got) < 2 and time.monotonic() < t0 + 10:
+                time.sleep(0.05)
+            first = time.monotonic() - t0
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    log = (tmp_path / "sim.log").read_text()
+    assert len(got) >= 2, log
+    assert first < 2.0, f"the truth came {first:.1f} s after a subscriber listened (5 fps)"
+    assert "truth: no subscriber: not making it" in log and "truth: a subscriber listens: publishing it" in log, log
