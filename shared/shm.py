@@ -106,8 +106,8 @@ HOW_TO_ENABLE = ("To use it, give the process CAP_IPC_LOCK (compose: cap_add: [I
 
 def guard(conf, where: str) -> bool:
     """Turn shared memory off in the ``zenoh.Config`` ``conf`` where this process cannot lock its
-    segments (warned once per process, naming ``where`` the config came from: a setting or a file).
-    Returns whether it stays on; :data:`state` says the same for the status."""
+    segments (warned once per process). Returns whether it stays on; :data:`state` says the same for
+    the status, naming ``where`` the config came from (a setting or a file) where that turns it off."""
     global _warned, state
     if not config_get(conf, "transport/shared_memory/enabled", True):  # a file without the key: Zenoh's default
         state = f"off ({where} turns it off)"
@@ -121,6 +121,6 @@ def guard(conf, where: str) -> bool:
     state = f"off: {cap.reason}"
     if not _warned:
         _warned = True
-        log.warning("shared memory off (%s asks for it): %s; payloads are copied to and from this process instead. %s",
-                    where, cap.reason, HOW_TO_ENABLE)
+        log.warning("shared memory off for this process: %s; payloads are copied to and from it instead. %s",
+                    cap.reason, HOW_TO_ENABLE)
     return False

@@ -90,11 +90,11 @@ def run_status(args) -> int:
     con = Console()
     con.print(table)
     # what each service refused last, and why (the counters above say how often); a service that
-    # copies its payloads because it cannot share memory
+    # copies its payloads rather than share memory, and why
     for r, s, i, st in rows:
         for counter, reason in sorted(((st.info or {}).get("last_errors") or {}).items()) if st else ():
             con.print(f"{r}/{s}/{i} {counter}: {reason}", markup=False, highlight=False)
         shared = (st.info or {}).get("shared_memory", "on") if st else "on"
-        if str(shared).startswith("off:"):
+        if shared != "on":
             con.print(f"{r}/{s}/{i} shared memory {shared}", markup=False, highlight=False)
     return 0

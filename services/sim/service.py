@@ -74,15 +74,17 @@ def main(svc: Service) -> None:
     period = round(1e9 / (st.truth_fps or opts["fps"]))
     svc.add_info(lambda: {"sim_url": st.sim_url, "seed": cfg.seed, "plants": len(sim.scene.plants)})
 
-    watched = True  # the truth only serves scoring (cabbage demo, the e2e tests): made while someone listens
+    watched: bool | None = None  # the truth only serves scoring (cabbage demo, the e2e tests): made while one listens
 
     def truth(due: int, seq: int) -> SimTruth | None:
         nonlocal watched
         now = pub.has_subscribers()
         if now != watched:
+            if not (watched is None and now):  # the first instant says something only when nobody listens
+                svc.log.info("truth: %s", "a subscriber listens: publishing it" if now else
+                             "no subscriber" + (" yet" if watched is None else "") +
+                             ": not making it (its id-buffer render) until one listens")
             watched = now
-            svc.log.info("truth: %s", "a subscriber listens: publishing it" if now else
-                         "no subscriber: not making it (its id-buffer render) until one listens")
         if not now:
             svc.stats.inc("truth.unwatched")
             return None

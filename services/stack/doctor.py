@@ -9,6 +9,7 @@ status 1 when a check fails, else 0.
 
 from __future__ import annotations
 
+import grp
 import importlib.metadata
 import os
 import shutil
@@ -167,9 +168,14 @@ def check_camera_device() -> Check:
     dev = os.environ.get("CABBAGE_CAMERA_DEVICE", "/dev/video0")
     if Path(dev).exists():
         if not os.access(dev, os.R_OK | os.W_OK):  # cabbage up's camera runs as this user
-            return Check("camera device", "warn", f"{dev}: this user may not open it (cabbage up's camera would "
-                                                  "fail; the compose file's container may)",
-                         "sudo usermod -aG video $USER, then log in again")
+            gid = os.stat(dev).st_gid
+            try:
+                group = grp.getgrgid(gid).gr_name
+            except KeyError:
+                group = str(gid)
+            return Check("camera device", "warn", f"{dev}: this user may not open it (group {group}): cabbage up's "
+                                                  "camera would fail to",
+                         f"sudo usermod -aG {group} $USER, then log in again")
         return Check("camera device", "ok", dev)
     nodes = sorted(str(p) for p in Path("/dev").glob("video*"))
     return Check("camera device", "fail", f"{dev}: no such device" + (f" (there are {', '.join(nodes)})" if nodes

@@ -123,6 +123,7 @@ def test_the_session_config_turns_shared_memory_off_where_it_cannot_lock(monkeyp
     cannot = shm.LockCapacity(False, "this process may lock 8 MiB (RLIMIT_MEMLOCK) and has no CAP_IPC_LOCK")
     monkeypatch.setattr(shm, "lock_capacity", lambda *a, **k: cannot)
     monkeypatch.setattr(shm, "_warned", False)
+    monkeypatch.setattr(shm, "state", None)  # put back after: other tests' services say nothing of it
     conf = zenoh_config(ServiceSettings(zenoh_shm=True))
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
     assert any("shared memory off" in r.getMessage() and "8 MiB" in r.getMessage() for r in caplog.records)
@@ -156,6 +157,7 @@ def test_the_router_config_gets_the_same(monkeypatch):
     """The router opens its session from the file its CLI writes, through the same function."""
     monkeypatch.setattr(shm, "lock_capacity", lambda *a, **k: shm.LockCapacity(False, "no lock"))
     monkeypatch.setattr(shm, "_warned", False)
+    monkeypatch.setattr(shm, "state", None)
     conf = zenoh_config(ServiceSettings(zenoh_config=str(REPO / "deploy/zenoh/router.json5")))
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
@@ -176,9 +178,12 @@ def test_cabbage_status_names_a_service_that_copies_because_it_cannot_lock(tmp_p
         while True:
             out = subprocess.run([sys.executable, "-m", "shared.cli", "status", "--robot", "probebot", "--json"],
                                  cwd=REPO, env=cli, capture_output=True, text=True, check=False)
-            if (out.returncode == 0 and "shared_memory" in out.stdout) or time.monotonic() > deadline:
+            if (out.returncode == 0 and "shared_memory" in out.stdout) or time.monotonic() > deadline \
+                    or proc.poll() is not None:
                 break
-        rows = json.loads(out.stdout)
+            time.sleep(0.5)
+        rows = json.loads(out.stdout) if out.returncode == 0 else []
+        assert rows, out.stdout + out.stderr + (tmp_path / "probe.log").read_text()
         state = rows[0]["status"]["info"]["shared_memory"]
         if state == "on":
             pytest.skip("a process without CAP_IPC_LOCK may lock enough here (RLIMIT_MEMLOCK is high)")

@@ -113,6 +113,8 @@ def test_shared_memory_is_warned_of_where_this_user_cannot_lock_zenohs_segments(
 
 
 def test_a_camera_node_this_user_may_not_open_is_warned_of(tmp_path, monkeypatch):
+    import grp
+
     from services.stack.doctor import check_camera_device
 
     node = tmp_path / "video0"
@@ -122,4 +124,5 @@ def test_a_camera_node_this_user_may_not_open_is_warned_of(tmp_path, monkeypatch
     # root may open any file, so the answer of access(2) for an ordinary user stands in here
     monkeypatch.setattr("services.stack.doctor.os.access", lambda path, mode: False)
     c = check_camera_device()
-    assert c.status == "warn" and "may not open it" in c.found and "usermod -aG video" in c.fix, c
+    group = grp.getgrgid(node.stat().st_gid).gr_name  # the node's own group, whatever it is
+    assert c.status == "warn" and "may not open it" in c.found and f"usermod -aG {group} " in c.fix, c
