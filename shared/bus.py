@@ -8,7 +8,6 @@ the service. :class:`ZenohBus` and :class:`shared.fakebus.FakeBus` have the same
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -19,7 +18,7 @@ from typing import Any, Generic, Literal, Self, TypeVar
 
 from shared import shm
 from shared.codec import DecodeError, decode, encode, encoding_of
-from shared.endpoints import session_fields
+from shared.endpoints import config_get, session_fields
 from shared.schemas import Message
 from shared.settings import BusSettings
 from shared.stats import Stats, Throttle
@@ -298,9 +297,10 @@ def connect_endpoints(settings: BusSettings) -> list[str]:
     import zenoh
 
     try:
-        return list(json.loads(zenoh.Config.from_file(settings.zenoh_config).get_json("connect/endpoints")) or [])
-    except (zenoh.ZError, ValueError):  # the session opened from this file; a key it lacks means none
+        conf = zenoh.Config.from_file(settings.zenoh_config)
+    except zenoh.ZError:  # the session opened from this file, so it read then; gone since: none known
         return []
+    return list(config_get(conf, "connect/endpoints") or [])  # a key the file lacks means none
 
 
 class Publisher(Generic[M]):

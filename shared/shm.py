@@ -104,23 +104,22 @@ HOW_TO_ENABLE = ("To use it, give the process CAP_IPC_LOCK (compose: cap_add: [I
                  "then log in again), a systemd unit's by LimitMEMLOCK=infinity, a container's by ulimits: memlock: -1")
 
 
-def guard(conf, where: str) -> bool:
+def guard(conf, where: str) -> None:
     """Turn shared memory off in the ``zenoh.Config`` ``conf`` where this process cannot lock its
-    segments (warned once per process). Returns whether it stays on; :data:`state` says the same for
-    the status, naming ``where`` the config came from (a setting or a file) where that turns it off."""
+    segments (warned once per process); :data:`state` says what the session gets, naming ``where``
+    the config came from (a setting or a file) where that turns it off."""
     global _warned, state
     if not config_get(conf, "transport/shared_memory/enabled", True):  # a file without the key: Zenoh's default
         state = f"off ({where} turns it off)"
-        return False
+        return
     pool = config_get(conf, "transport/shared_memory/transport_optimization/pool_size")
     cap = lock_capacity(pool_bytes=pool if isinstance(pool, int) and pool > 0 else DEFAULT_POOL_BYTES)
     if cap.ok:
         state = "on"
-        return True
+        return
     conf.insert_json5("transport/shared_memory/enabled", "false")
     state = f"off: {cap.reason}"
     if not _warned:
         _warned = True
         log.warning("shared memory off for this process: %s; payloads are copied to and from it instead. %s",
                     cap.reason, HOW_TO_ENABLE)
-    return False

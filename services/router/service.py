@@ -46,9 +46,6 @@ class RouterSettings(ServiceSettings):
     # zenoh_listen (CABBAGE_ZENOH_LISTEN), when set, replaces the file's listen endpoints.
 
 
-_get = config_get  # a config value as Python data, None where unset
-
-
 def load_router_config(path: str | os.PathLike, listen: list[str] | None = None, tls_dir: str | None = None):
     """Load a router config, apply the deployment's overrides, check it; returns the ``zenoh.Config``.
 
@@ -76,10 +73,10 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
                 conf.insert_json5(f"transport/link/tls/{field}", json.dumps(str(d / name)))
     except (zenoh.ZError, OSError) as exc:  # JSON5 syntax and schema errors are ZError
         raise RouterConfigError(p, f"not a valid Zenoh config ({exc}){wrong_kind(p, 'zenoh')}") from exc
-    mode = _get(conf, "mode")
+    mode = config_get(conf, "mode")
     if mode != "router":
         raise RouterConfigError(p, f"mode is {mode!r}, a router config needs mode: \"router\"")
-    eps = _get(conf, "listen/endpoints") or []
+    eps = config_get(conf, "listen/endpoints") or []
     if isinstance(eps, dict):  # per-mode form {router: [...], peer: [...]}
         eps = eps.get("router") or []
     if not eps:
@@ -88,7 +85,7 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
     if tls_eps:
         # A TLS endpoint is the door for machines off the robot: it must authenticate them, and
         # access control must decide what an authenticated identity may do.
-        tls = _get(conf, "transport/link/tls") or {}
+        tls = config_get(conf, "transport/link/tls") or {}
         for field in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
             f = tls.get(field)
             if not f:
@@ -99,7 +96,7 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
         if not tls.get("enable_mtls"):
             raise RouterConfigError(p, "listens on TLS without transport/link/tls/enable_mtls: "
                                        "any client could connect")
-        acl = _get(conf, "access_control") or {}
+        acl = config_get(conf, "access_control") or {}
         if not acl.get("enabled"):
             raise RouterConfigError(p, "TLS endpoint for the farm but access_control is not enabled")
         if acl.get("default_permission") != "deny":
@@ -144,7 +141,7 @@ def main(svc: Service) -> None:
 
     session = svc.bus.session
     conf_path = svc.settings.router_config
-    listen = _get(zenoh.Config.from_file(svc.settings.zenoh_config), "listen/endpoints") or []
+    listen = config_get(zenoh.Config.from_file(svc.settings.zenoh_config), "listen/endpoints") or []
     links: list[dict[str, Any]] = []
     selector = f"@/{session.zid()}/session/transport/unicast/**"
 
