@@ -42,7 +42,7 @@ class Frame:
     """One rendered image and what was in it."""
 
     bgr: np.ndarray
-    ids: np.ndarray  # uint16 owner id + 1 per pixel, 0 = soil
+    ids: np.ndarray | None  # uint16 owner id + 1 per pixel, 0 = soil; None when drawn without truth
     t_s: float
     pose: Pose
     boxes: list[BoxTruth]
@@ -64,7 +64,28 @@ def silhouettes(centre: np.ndarray, A: np.ndarray, A_inv: np.ndarray, eye: np.nd
     e1, e2 = _orthonormal_pair(op)
     th = np.linspace(0, 2 * np.pi, k, endpoint=False)
     u = cc[:, None] + rho[:, None, None] * (np.cos(th)[None, :, None] * e1[:, None] + np.sin(th)[None, :, None] * e2[:, None])
-    return centre[:, None] + np.einsum("mij,mkj->mki", A, u), ok
+    # A u for every outline point: a stacked matrix product (an einsum takes 8x as long, 1.9 ms for
+    # 650 ellipsoids; the sums differ in the last bit)
+    return centre[:, None] + np.matmul(u, np.swapaxes(A, 1, 2)), ok
+
+
+def _span(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row minimum and maximum over the points of (m, k, 2) outlines: (m, 2) each.
+
+    Through a transposed copy: numpy reduces a middle axis of length k over an innermost axis of
+    length 2 seven times slower (0.8 ms for 650 outlines, three of them a frame).
+    """
+    t = np.ascontiguousarray(np.moveaxis(pts, 1, 2))
+    return t.min(axis=2), t.max(axis=2)
+
+
+def _mean_points(pts: np.ndarray) -> np.ndarray:
+    """``pts.mean(axis=1)`` of (m, k, 2) outlines, bit for bit (the same sums in the same order,
+    slice after slice), in a quarter of its time (see `_span`)."""
+    acc = pts[:, 0].copy()
+    for k in range(1, pts.shape[1]):
+        acc += pts[:, k]
+    return acc / pts.shape[1]
 
 
 def ground_points(scene: Scene, origin: np.ndarray, d: np.ndarray, iterations: int = 3) -> np.ndarray:
@@ -88,6 +109,10 @@ def ground_points(scene: Scene, origin: np.ndarray, d: np.ndarray, iterations: i
 
 class CameraRenderer:
     """Renders frames of one scene for one camera; keeps the per-camera precomputation."""
+
+    # A part is drawn only when what it draws comes this close to the image: anti-aliased edges and
+    # 2 px veins reach under 2 px past their points.
+    EDGE_MARGIN_PX = 3
 
     def __init__(self, scene: Scene, intrinsics: CameraIntrinsics | None = None,
                  effects: CameraEffects | None = None) -> None:
@@ -169,7 +194,8 @@ class CameraRenderer:
         fx = effects or self.effects
         pose = self.scene.kin.camera_pose(t_s)
         img, ground_centre = self._soil(pose)
-        ids = np.zeros((K.height, K.width), np.uint16)
+        # The id buffer serves the truth alone (each box's visible pixels): without it, not drawn.
+        ids = np.zeros((K.height, K.width), np.uint16) if with_truth else None
         sel, uv = self._outlines(pose)
         boxes: list[BoxTruth] = []
         if len(sel):
@@ -186,20 +212,29 @@ class CameraRenderer:
         sel, uv = self._outlines(pose)
         if not len(sel):
             return []
-        owner = self.scene.ell.owner[sel] + 1
         pts = np.round(uv * 4).astype(np.int32) >> 2
-        for j in range(len(sel)):
-            cv2.fillPoly(ids, [pts[j]], int(owner[j]))
+        on = self._on_image(*_span(pts))  # the rest fill nothing
+        for pj, oj in zip(pts[on], (self.scene.ell.owner[sel[on]] + 1).tolist()):
+            cv2.fillPoly(ids, [pj], oj)
         return self._boxes(ids, sel, uv)
 
-    def _paint(self, img: np.ndarray, ids: np.ndarray, sel: np.ndarray, uv: np.ndarray, pose: Pose) -> None:
+    def _on_image(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Which parts, by the pixel bounds (m, 2) of what they draw, can touch the image."""
+        m, W, H = self.EDGE_MARGIN_PX, self.K.width, self.K.height
+        return (hi[:, 0] >= -m) & (hi[:, 1] >= -m) & (lo[:, 0] < W + m) & (lo[:, 1] < H + m)
+
+    def _paint(self, img: np.ndarray, ids: np.ndarray | None, sel: np.ndarray, uv: np.ndarray, pose: Pose) -> None:
         sc, K = self.scene, self.K
         es = sc.ell
+        # Every point drawn (outline, veins) projected first, so a part that draws nothing inside the
+        # image is left out of the loop below (about 45 % of those of the plants in view, which reach
+        # past the image's edges): the same pixels, each part keeping its index j.
         pts = np.round(uv * 4).astype(np.int32)  # 2 fractional bits for anti-aliased edges
-        ctr = uv.mean(axis=1, keepdims=True)
+        ctr = _mean_points(uv)[:, None]
         mid = np.round((ctr + 0.78 * (uv - ctr)) * 4).astype(np.int32)
         inner = np.round((ctr + 0.5 * (uv - ctr)) * 4).astype(np.int32)
-        extent = (uv.max(axis=1) - uv.min(axis=1)).max(axis=1)
+        uv_lo, uv_hi = _span(uv)
+        extent = (uv_hi - uv_lo).max(axis=1)
         part = sc.part[sel]
         owner = es.owner[sel] + 1
         # Veins: midrib base -> tip and three pairs of side veins, projected in one go.
@@ -218,6 +253,13 @@ class CameraRenderer:
         vq = unrotate(vp - pose.origin, pose.R)
         vuv = np.stack([K.fx * vq[..., 0] / vq[..., 2] + K.cx, K.fy * vq[..., 1] / vq[..., 2] + K.cy], -1)
         vuv = np.round(vuv * 4).astype(np.int32)
+        v_lo, v_hi = _span(vuv)
+        # (the rounding is monotonic: the outline's extreme points are those of its rounded points)
+        lo = np.minimum(np.round(uv_lo * 4).astype(np.int32), v_lo) >> 2
+        hi = np.maximum(np.round(uv_hi * 4).astype(np.int32), v_hi) >> 2
+        on = np.nonzero(self._on_image(lo, hi))[0]
+        pts, mid, inner, vuv, extent, part, owner = pts[on], mid[on], inner[on], vuv[on], extent[on], part[on], owner[on]
+        sel = sel[on]
         side = vuv[:, [5, 5, 6, 6, 7, 7]]
         ends = vuv[:, [8, 11, 9, 12, 10, 13]]
         segs_all = np.stack([side, ends], axis=2)  # (m, 6, 2, 2): six side veins as 2-point lines
@@ -228,11 +270,12 @@ class CameraRenderer:
         tones = [list(map(tuple, t.tolist())) for t in (
             bgr, np.minimum(255.0, bgr * 1.045), np.minimum(255.0, bgr * 1.09), bgr * 0.86,
             np.minimum(255.0, bgr * 1.14 + 10), bgr * 0.78)]
-        draw = zip(range(len(sel)), pts, pts >> 2, mid, inner, vuv, segs_all, owner.tolist(), extent.tolist(),
+        draw = zip(on.tolist(), pts, pts >> 2, mid, inner, vuv, segs_all, owner.tolist(), extent.tolist(),
                    part.tolist(), *tones)
         for j, pj, pid, mj, ij, vj, sj, oj, ej, kj, flat, lighter, lightest, arc_c, vein_c, edge_c in draw:
             cv2.fillPoly(img, [pj], flat, cv2.LINE_AA, 2)
-            cv2.fillPoly(ids, [pid], oj)
+            if ids is not None:
+                cv2.fillPoly(ids, [pid], oj)
             if ej < 16:
                 continue
             # Three tones towards the middle: a leaf blade is lighter and flatter at its centre.
@@ -253,8 +296,7 @@ class CameraRenderer:
         if not cab.any():
             return []
         own_c, uv_c = own[cab], uv[cab]
-        lo = uv_c.min(axis=1)
-        hi = uv_c.max(axis=1)
+        lo, hi = _span(uv_c)
         out = []
         for o in np.unique(own_c):
             m = own_c == o

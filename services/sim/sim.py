@@ -180,15 +180,17 @@ class FieldSim:
         by_plant = {b.plant: b for b in boxes or []}
         ray_hit, slopes = self._box_rays(t_s, boxes or [], K)
         slope = dict(zip((b.plant for b in boxes or []), slopes.tolist()))
+        # every plant of the field, ten times a second: rows as Python floats in one step each
+        base_, top_l_, head_l_, top_c_, head_c_ = (a.tolist() for a in (base, top_l, head_l, top_c, head_c))
         out = []
         for i, p in enumerate(sc.plants):
             b = by_plant.get(i)
             hit_l = lp.to_sensor(ray_hit[i]) if i in ray_hit else None
             out.append({
                 "id": p.id, "kind": "cabbage", "stage": round(p.stage, 4),
-                "position_field": tuple(float(v) for v in base[i]),
-                "top_lidar": tuple(float(v) for v in top_l[i]), "head_lidar": tuple(float(v) for v in head_l[i]),
-                "top_cam": tuple(float(v) for v in top_c[i]), "head_cam": tuple(float(v) for v in head_c[i]),
+                "position_field": tuple(base_[i]),
+                "top_lidar": tuple(top_l_[i]), "head_lidar": tuple(head_l_[i]),
+                "top_cam": tuple(top_c_[i]), "head_cam": tuple(head_c_[i]),
                 "box": None if b is None else tuple(round(v, 2) for v in b.xyxy),
                 "occluded": 0.0 if b is None else round(b.occluded, 4),
                 "ray_hit_lidar": None if hit_l is None else tuple(float(v) for v in hit_l),

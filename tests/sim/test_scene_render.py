@@ -192,3 +192,24 @@ def test_scene_time_follows_host_time_and_wraps_at_the_field_end():
     x = sim.kin.robot_xy(np.array([0.0, 1.0, 1.0 + sim.kin.travel_m / 0.5]))[:, 0]
     assert x[1] - x[0] == pytest.approx(0.5)
     assert x[2] == pytest.approx(x[1])
+
+
+def test_parts_outside_the_image_are_left_out_without_changing_a_pixel(small_sim):
+    """The renderer skips the parts whose drawing cannot reach the image (about half of those of the
+    plants in view): drawing every part instead gives the same image, id buffer and boxes."""
+    K = small_sim.config.rig.intrinsics.scaled(0.25)
+    culled, every = CameraRenderer(small_sim.scene, K), CameraRenderer(small_sim.scene, K)
+    every.EDGE_MARGIN_PX = 10**6
+    for t in (0.3, 1.1, 2.4):
+        _, uv = culled._outlines(small_sim.kin.camera_pose(t))
+        outside = (uv[..., 0].max(1) < 0) | (uv[..., 0].min(1) > K.width) | (uv[..., 1].max(1) < 0) | (uv[..., 1].min(1) > K.height)
+        assert outside.sum() > 10, "the test needs parts outside the image"
+        a, b = culled.render(t), every.render(t)
+        np.testing.assert_array_equal(a.bgr, b.bgr)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        assert [vars(x) for x in a.boxes] == [vars(x) for x in b.boxes]
+        assert [vars(x) for x in culled.truth_boxes(t)] == [vars(x) for x in every.truth_boxes(t)]
+        # without the truth, no id buffer is drawn and the colours are the same
+        c = culled.render(t, with_truth=False)
+        assert c.ids is None and c.boxes == []
+        np.testing.assert_array_equal(c.bgr, a.bgr)
