@@ -264,6 +264,10 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
     import zenoh
 
     conf = zenoh_config(settings)
+    # the session's own mode: a config file's, where one is named (deploy/zenoh/client.json5 is a
+    # client whatever CABBAGE_ZENOH_MODE says)
+    mode = config_get(conf, "mode", settings.zenoh_mode) if settings.zenoh_config else settings.zenoh_mode
+    routers = (config_get(conf, "connect/endpoints") or []) if settings.zenoh_config else list(settings.zenoh_connect)
     deadline = time.monotonic() + settings.zenoh_open_timeout_s
     delay = 0.1
     while True:
@@ -272,15 +276,15 @@ def open_session(settings: BusSettings, stop: threading.Event | None = None):
         except Exception as exc:
             remaining = deadline - time.monotonic()
             unreached = "Unable to connect" in str(exc)
-            retry = (settings.zenoh_mode == "client" and unreached
+            retry = (mode == "client" and unreached
                      and remaining > 0 and not (stop is not None and stop.is_set()))
             where = (f"config file {settings.zenoh_config}" if settings.zenoh_config else
                      f"mode {settings.zenoh_mode}, connect {settings.zenoh_connect}, listen {settings.zenoh_listen}")
             if not retry:
                 raise (NoRouterError if unreached else BusError)(f"cannot open Zenoh session ({where}): {exc}") from exc
             delay = min(delay, remaining)  # the last try at the deadline, not a back-off step before it
-            log.info("no router at %s yet; retrying in %.1f s",
-                     settings.zenoh_config or settings.zenoh_connect, delay)
+            log.info("no router at %s yet; retrying in %.1f s%s", routers, delay,
+                     f" ({settings.zenoh_config})" if settings.zenoh_config else "")
             if stop is not None:
                 stop.wait(delay)
             else:
