@@ -20,6 +20,7 @@ import logging
 import sys
 import traceback
 
+from shared.argtypes import robot_or_all, seconds
 from shared.signals import dump_stacks_on_sigusr1
 
 SERVICE_CLI_MODULES = (
@@ -159,8 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "status on the robot itself), or CABBAGE_ZENOH_CONFIG at a Zenoh config file (the farm's, "
                     "over TLS); CABBAGE_CONFIG may name a service's settings file, of which only the bus "
                     "endpoints are read. Exit status 1 when nothing answers.")
-    p.add_argument("--robot", default="*", help="robot name (default: every robot)")
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers (default: %(default)s); a client waits "
+    p.add_argument("--robot", type=robot_or_all, default="*", help="robot name (default: every robot)")
+    p.add_argument("--timeout", type=seconds, default=2.0, help="seconds to wait for answers (default: %(default)s); a client waits "
                                                         "as long, at least 5 s, for its router")
     p.add_argument("--json", action="store_true", help="print raw JSON instead of a table")
     p.set_defaults(func=_cmd_status)

@@ -348,6 +348,8 @@ def _device_params(url: str, scheme: str) -> tuple[Any, int | None, int | None]:
     for name, x in (("width", w), ("height", h)):
         if x is not None and x != int(x):
             raise SourceURLError(url, f"parameter {name}={x:g} is not a whole number of pixels")
+    if not base.isdigit() and not base.startswith("/"):  # OpenCV would be asked for it, and fail, for ever
+        raise SourceURLError(url, f"device {base!r}: give an index (device:0) or a node path (/dev/video0)")
     return (int(base) if base.isdigit() else base), (int(w) if w else None), (int(h) if h else None)
 
 

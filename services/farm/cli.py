@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from shared.argtypes import seconds
+
 
 def _farm(args) -> int:
     from services.farm.service import FarmOptions, run
@@ -27,11 +29,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--key", help="the farm's private key (PEM)")
     p.add_argument("--db", default="farm.sqlite",
                    help="SQLite file (created if missing, appended to; default: %(default)s)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
     p.add_argument("--no-live", action="store_true", help="log a line per refresh instead of the live table")
-    p.add_argument("--refresh", type=float, default=1.0,
+    p.add_argument("--refresh", type=seconds, default=1.0,
                    help="seconds between summary refreshes (default: %(default)s)")
-    p.add_argument("--retry-max", type=float, default=30.0, metavar="SECONDS",
+    p.add_argument("--retry-max", type=seconds, default=30.0, metavar="SECONDS",
                    help="a robot router not reached is tried again in the background, the wait doubling from "
                         "1 s up to this (default: %(default)s)")
     p.add_argument("--wait", action="store_true",

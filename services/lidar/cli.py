@@ -4,37 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from shared.argtypes import host_port, ipv4, port, seconds, seconds_or_zero
 from shared.cli import CommandError
 
 
-def _addr(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT")
-    return host, int(port)
-
-
-def _ipv4(text: str) -> str:
-    import ipaddress
-
-    try:
-        return str(ipaddress.IPv4Address(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not an IPv4 address (the Livox SDK 1 protocol knows "
-                                         "no host names or IPv6)") from None
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        port = -1
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r}: a UDP port is 0 (a free one) to 65535")
-    return port
-
-
 def _cmd_virtual(args: argparse.Namespace) -> int:
+    import errno
     import threading
     import time
 
@@ -62,8 +37,15 @@ def _cmd_virtual(args: argparse.Namespace) -> int:
         from services.sim.camera import open_point_source
 
         source = open_point_source(args.scene)
+    try:
+        dev = VirtualMid40(cfg, source)
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        hint = ("another sensor or virtual sensor holds it (compose's mid40-sim listens on 65000); --cmd-port 0 "
+                "takes a free one" if exc.errno == errno.EADDRINUSE else "give an address of this host (--ip)")
+        raise CommandError(f"cannot bind the virtual sensor to {cfg.ip}:{cfg.cmd_port}: {why}; {hint}") from exc
     stop = threading.Event()
-    with SignalWatch.stopping(stop, restore=False), VirtualMid40(cfg, source) as dev:
+    with SignalWatch.stopping(stop, restore=False), dev:
         from shared.service import freeze_startup_heap
 
         freeze_startup_heap()  # the scene: a full collection over it would hold the packet stream up
@@ -157,9 +139,9 @@ def register_cli(sub) -> None:
     lsub = lidar.add_subparsers(dest="lidar_cmd", metavar="WHAT")
     v = lsub.add_parser("virtual", help="run a virtual Livox Mid-40 over real UDP")
     v.add_argument("--code", default="0TFDFCE00502151", help="broadcast code")
-    v.add_argument("--ip", default="127.0.0.1", help="address to bind the sensor to")
-    v.add_argument("--cmd-port", type=int, default=65000, help="sensor command port (0: any)")
-    v.add_argument("--discovery", type=_addr, default=("127.0.0.1", 55000),
+    v.add_argument("--ip", type=ipv4, default="127.0.0.1", help="address to bind the sensor to (default: %(default)s)")
+    v.add_argument("--cmd-port", type=port, default=65000, help="sensor command port (0: any; default: %(default)s)")
+    v.add_argument("--discovery", type=host_port, default=("127.0.0.1", 55000),
                    help="where to send broadcasts, HOST:PORT (default: 127.0.0.1:55000; 255.255.255.255:55000 on a "
                         "real network)")
     v.add_argument("--offset-s", type=float, default=12.345, help="device clock at start, seconds")
@@ -168,25 +150,25 @@ def register_cli(sub) -> None:
     v.add_argument("--status", default="", help="status bits, e.g. dirty_warn=1,system_status=1")
     v.add_argument("--scene", default=None,
                    help="what the rays hit: a sim:// URL of the field simulator (default: ground + boxes)")
-    v.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until stopped)")
+    v.add_argument("--duration", type=seconds_or_zero, default=0.0, help="seconds to run (0: until stopped)")
     v.add_argument("--verbose-counts", action="store_true", help="print counters every 5 s")
     v.set_defaults(func=_cmd_virtual)
     r = lsub.add_parser("record", help="record a live sensor into an .lvx file")
     r.add_argument("out", help="output .lvx path")
-    r.add_argument("--seconds", type=float, default=10.0,
+    r.add_argument("--seconds", type=seconds, default=10.0,
                    help="how long to record; Ctrl-C ends it early and keeps what was recorded (default: %(default)s)")
     r.add_argument("--code", default=None, help="broadcast code of the sensor")
-    r.add_argument("--device-ip", type=_ipv4, default=None, help="sensor address (skips discovery)")
-    r.add_argument("--discovery-port", type=_port, default=55000,
+    r.add_argument("--device-ip", type=ipv4, default=None, help="sensor address (skips discovery)")
+    r.add_argument("--discovery-port", type=port, default=55000,
                    help="UDP port the sensor broadcasts to (default: %(default)s)")
-    r.add_argument("--bind-ip", type=_ipv4, default="0.0.0.0", help="local address to listen on (default: %(default)s)")
-    r.add_argument("--host-ip", type=_ipv4, default=None,
+    r.add_argument("--bind-ip", type=ipv4, default="0.0.0.0", help="local address to listen on (default: %(default)s)")
+    r.add_argument("--host-ip", type=ipv4, default=None,
                    help="the host address the sensor is told to send to (default: the one that routes to it)")
-    r.add_argument("--host-cmd-port", type=_port, default=0,
+    r.add_argument("--host-cmd-port", type=port, default=0,
                    help="the host's command port the sensor answers (default 0: a free one; fix it behind a firewall)")
-    r.add_argument("--host-data-port", type=_port, default=0,
+    r.add_argument("--host-data-port", type=port, default=0,
                    help="the host's data port the points come to (default 0: a free one; fix it behind a firewall)")
-    r.add_argument("--connect-timeout", type=float, default=10.0,
+    r.add_argument("--connect-timeout", type=seconds, default=10.0,
                    help="seconds to wait for the sensor to connect (default: %(default)s)")
     r.set_defaults(func=_cmd_record)
     lidar.set_defaults(func=lambda a: (lidar.print_help(), 2)[1])

@@ -143,11 +143,16 @@ class VirtualMid40:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._cmd.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-        self._cmd.bind((self.cfg.ip, self.cfg.cmd_port))
-        self._cmd.settimeout(0.05)
         self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._data.bind((self.cfg.ip, 0))
+        try:
+            self._cmd.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            self._cmd.bind((self.cfg.ip, self.cfg.cmd_port))
+            self._cmd.settimeout(0.05)
+            self._data.bind((self.cfg.ip, 0))
+        except OSError:  # an address not on this host, a port in use: the caller names it
+            self._cmd.close()
+            self._data.close()
+            raise
         self.cmd_port = self._cmd.getsockname()[1]
         self._seq = 0
         # connection state

@@ -4,9 +4,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
+from shared.argtypes import seconds_or_zero
 from shared.cli import CommandError
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.05 <= value <= 2:  # the range a sim:// URL's scale takes
+        raise argparse.ArgumentTypeError(f"{text!r}: give a factor from 0.05 to 2")
+    return value
+
+
+def _quality(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 100:
+        raise argparse.ArgumentTypeError(f"{text!r}: a JPEG quality is 0 to 100")
+    return int(text)
+
+
+# the render's options by the config field each sets, for an error that names the option
+_RENDER_FLAGS = {("seed",): "--seed", ("field", "stage"): "--stage", ("field", "length_m"): "--length"}
 
 
 def register_cli(sub) -> None:
@@ -36,10 +58,10 @@ def register_cli(sub) -> None:
                    help="growth stage, 0 seedling to 1 harvest-ready (default: %(default)s)")
     r.add_argument("--t", type=float, default=2.0, help="scene time (s)")
     r.add_argument("--length", type=float, default=12.0, help="field length (m)")
-    r.add_argument("--scale", type=float, default=1.0, help="resolution factor")
+    r.add_argument("--scale", type=_scale, default=1.0, help="resolution factor, 0.05 to 2 (default: %(default)s)")
     r.add_argument("--no-boxes", action="store_true", help="do not draw the ground-truth boxes")
-    r.add_argument("--quality", type=int, default=90, help="JPEG quality")
-    r.add_argument("--cloud", type=float, default=0.0, help="project this many seconds of Mid-40 points")
+    r.add_argument("--quality", type=_quality, default=90, help="JPEG quality, 0 to 100 (default: %(default)s)")
+    r.add_argument("--cloud", type=seconds_or_zero, default=0.0, help="project this many seconds of Mid-40 points")
     r.set_defaults(func=_cmd_render)
 
     g = s.add_parser("ranging", help="truth of the ranging-bench targets as JSON")
@@ -98,15 +120,25 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 def _cmd_render(args: argparse.Namespace) -> int:
     import cv2
+    from pydantic import ValidationError
 
     from services.sim.config import SimConfig
+    from services.sim.errors import SimConfigError
     from services.sim.preview import draw_boxes, draw_cloud
     from services.sim.render import CameraRenderer
     from services.sim.sim import FieldSim, labelled_boxes
 
     if not cv2.haveImageWriter(args.out):  # before the render, not as cv2.error after it
         raise CommandError(f"--out {args.out}: OpenCV has no writer for that extension (use .jpg or .png)")
-    sim = FieldSim(SimConfig.model_validate({"seed": args.seed, "field": {"stage": args.stage, "length_m": args.length}}))
+    try:
+        cfg = SimConfig.model_validate({"seed": args.seed, "field": {"stage": args.stage, "length_m": args.length}})
+    except ValidationError as exc:
+        raise CommandError("; ".join(f"{_RENDER_FLAGS.get(tuple(e['loc']), '.'.join(map(str, e['loc'])))} "
+                                     f"{e['input']!r}: {e['msg']}" for e in exc.errors())) from None
+    try:
+        sim = FieldSim(cfg)
+    except SimConfigError as exc:  # a field the scene cannot be laid out in (named in the message)
+        raise CommandError(str(exc)) from None
     K = sim.config.rig.intrinsics
     renderer = CameraRenderer(sim.scene, K.scaled(args.scale) if args.scale != 1 else K)
     fr = renderer.render(args.t)
@@ -115,7 +147,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         draw_boxes(img, sim, labelled_boxes(fr, min_visible_px=int(150 * args.scale**2)))
     if args.cloud > 0:
         draw_cloud(img, sim, renderer.K, args.t, args.cloud)
-    if not cv2.imwrite(args.out, img, [cv2.IMWRITE_JPEG_QUALITY, args.quality]):
+    jpeg = args.out.lower().endswith((".jpg", ".jpeg"))
+    if not cv2.imwrite(args.out, img, [cv2.IMWRITE_JPEG_QUALITY, args.quality] if jpeg else []):
         raise CommandError(f"--out {args.out}: cannot write (a missing folder, or not .jpg/.png?)")
     print(f"{args.out}: {len(fr.boxes)} plants in view")
     return 0
@@ -124,6 +157,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_ranging(args: argparse.Namespace) -> int:
     from services.sim.ranging import DEFAULT_CSV, RangingBench
 
+    if args.out != "-":  # a path that cannot be written fails now, not after the work
+        folder = os.path.dirname(os.path.abspath(args.out))
+        if not os.path.isdir(folder):
+            raise CommandError(f"--out {args.out}: no folder {folder}")
+        if os.path.isdir(args.out) or not os.access(folder, os.W_OK):
+            raise CommandError(f"--out {args.out}: cannot write there")
     bench = RangingBench.from_csv(args.csv or DEFAULT_CSV)
     rows = []
     for i, tgt in enumerate(bench.targets):
@@ -135,9 +174,12 @@ def _cmd_ranging(args: argparse.Namespace) -> int:
     text = json.dumps(rows, indent=1)
     if args.out == "-":
         print(text)
-    else:
+        return 0
+    try:
         with open(args.out, "w") as fh:
             fh.write(text)
+    except OSError as exc:
+        raise CommandError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
     return 0
 
 

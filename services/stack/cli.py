@@ -6,29 +6,9 @@ import argparse
 from pathlib import Path
 
 from services.stack.launcher import REPO
+from shared.argtypes import seconds, seconds_or_zero
 
 DEFAULT_COMPOSE = REPO / "docker-compose.yml"
-
-
-def seconds(text: str) -> float:
-    """A duration above 0 s, finite (argparse type)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not 0 < value < float("inf"):  # nan fails too
-        raise argparse.ArgumentTypeError(f"{text!r}: give seconds above 0")
-    return value
-
-
-def seconds_or_zero(text: str) -> float:
-    """A duration of 0 s or more, finite (argparse type)."""
-    try:
-        if float(text) == 0:
-            return 0.0
-    except ValueError:
-        pass
-    return seconds(text)
 
 
 def restarts(text: str) -> int:
@@ -111,10 +91,14 @@ def register_cli(sub) -> None:
     k = sub.add_parser("doctor", help="check this machine before `docker compose up` or `cabbage up`",
                        description="Checks, in seconds and without starting anything, what the stack of the "
                                    "given profiles needs here: the packages, the detector's weights, fusion's "
-                                   "calibration files, the certificates and their dates, the UDP receive "
-                                   "buffer for the Livox, the camera's device node, the router's ports, the "
-                                   "Docker engine and Compose (and the NVIDIA runtime for the gpu profile). "
-                                   "Each check says what it found and the fix. Exit status 1 when one fails.")
+                                   "calibration files, the certificates and their dates, whether this user's "
+                                   "processes may lock shared memory (for cabbage up), the UDP receive "
+                                   "buffer for the Livox, the camera's device node (CABBAGE_CAMERA_DEVICE, from "
+                                   "the shell or the .env beside the compose file), the router's ports and the "
+                                   "Livox discovery port, the Docker engine and Compose (and the NVIDIA runtime "
+                                   "for the gpu profile: give it beside the robot's, --profile robot --profile "
+                                   "gpu, as to docker compose). Each check says what it found and the fix. Exit "
+                                   "status 1 when one fails.")
     k.add_argument("--compose", type=Path, default=DEFAULT_COMPOSE, help="compose file (default: the repo's)")
     k.add_argument("--profile", action="append", default=[],
                    help="compose profile, repeatable: robot, sim, gpu (default: robot)")

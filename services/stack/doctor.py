@@ -22,7 +22,7 @@ from pathlib import Path
 
 from services.lidar.driver import RCVBUF_BYTES
 from services.lidar.protocol import DISCOVERY_PORT
-from services.stack.graph import GraphError, Node, load_graph
+from services.stack.graph import GraphError, Node, load_graph, project_env
 from services.stack.launcher import REPO
 from shared import shm
 from shared.endpoints import endpoint_port, split_list
@@ -164,8 +164,10 @@ def check_shared_memory(cap: shm.LockCapacity | None = None) -> Check:
                  "LimitMEMLOCK=infinity), or leave it: copies lose nothing (deploy/README.md, Shared memory)")
 
 
-def check_camera_device() -> Check:
-    dev = os.environ.get("CABBAGE_CAMERA_DEVICE", "/dev/video0")
+def check_camera_device(env: dict[str, str] | None = None) -> Check:
+    """The node compose passes to the camera: CABBAGE_CAMERA_DEVICE from ``env`` (the project's
+    environment: the shell's over .env), else /dev/video0."""
+    dev = (os.environ if env is None else env).get("CABBAGE_CAMERA_DEVICE") or "/dev/video0"
     if Path(dev).exists():
         if not os.access(dev, os.R_OK | os.W_OK):  # cabbage up's camera runs as this user
             gid = os.stat(dev).st_gid
@@ -231,7 +233,7 @@ def run_checks(compose: Path, profiles: list[str], docker_checks: bool = True) -
     if "lidar" in names or "lidar-sim" in names:
         checks.append(check_rmem())
     if "camera" in names:
-        checks.append(check_camera_device())
+        checks.append(check_camera_device(project_env(compose)))
     router = next((n for n in nodes if "services.router" in n.command), None)
     for ep in split_list(router.env.get("CABBAGE_ZENOH_LISTEN", "")) if router else []:
         port = endpoint_port(ep)

@@ -129,12 +129,18 @@ def _check_names(compose: Path, services: dict[str, Any], profiles, only) -> Non
         raise GraphError(f"--only names services outside the active profiles: {', '.join(off)}; add --profile")
 
 
+def project_env(compose: str | Path, env: dict[str, str] | None = None) -> dict[str, str]:
+    """What ``${VAR}`` in the compose file reads: the environment (``env``, default os.environ) over
+    the ``.env`` file beside the compose file, as Compose's project environment."""
+    dotenv = Path(compose).parent / ".env"
+    return {**(_read_env_file(dotenv) if dotenv.is_file() else {}), **(os.environ if env is None else env)}
+
+
 def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), only: list[str] | None = None,
                env: dict[str, str] | None = None) -> list[Node]:
     """The services that ``docker compose --profile ... up`` would start, in dependency order."""
     compose = Path(compose)
-    dotenv = compose.parent / ".env"
-    env = {**(_read_env_file(dotenv) if dotenv.is_file() else {}), **(os.environ if env is None else env)}
+    env = project_env(compose, env)
     try:
         doc = _interpolate_tree(yaml.safe_load(compose.read_text()), env)
     except OSError as exc:

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from services.stack.cli import seconds, seconds_or_zero
 from services.stack.demo import _cpu_seconds, observed_stack
 from services.stack.launcher import Launcher
 from services.stack.observe import Observer
+from shared.argtypes import seconds, seconds_or_zero
 
 log = logging.getLogger("cabbage.soak")
 

@@ -21,6 +21,7 @@ from shared.testing import REPO, peer_env
     ("device:0?width=1e400", "must be a number > 0"),
     ("device:0?widht=1624", "unknown parameter widht for a device (it takes width, height)"),
     ("device:0?width=1624.5", "width=1624.5 is not a whole number"),
+    ("device:abc", "device 'abc': give an index (device:0) or a node path (/dev/video0)"),
     ("folder:{tmp}?fps=-1", "parameter fps='-1' must be a number > 0"),
 ])
 def test_unusable_source_is_one_line_exit_2(tmp_path, source, needle):

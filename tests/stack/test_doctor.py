@@ -126,3 +126,23 @@ def test_a_camera_node_this_user_may_not_open_is_warned_of(tmp_path, monkeypatch
     c = check_camera_device()
     group = grp.getgrgid(node.stat().st_gid).gr_name  # the node's own group, whatever it is
     assert c.status == "warn" and "may not open it" in c.found and f"usermod -aG {group} " in c.fix, c
+
+
+def test_the_camera_node_is_read_from_the_env_file_beside_the_compose_file(tmp_path, monkeypatch):
+    """Compose takes ${CABBAGE_CAMERA_DEVICE} from .env too: so does doctor, the shell winning."""
+    import shutil
+
+    compose = tmp_path / "docker-compose.yml"
+    shutil.copy(COMPOSE, compose)
+    node = tmp_path / "video7"
+    node.write_text("")
+    (tmp_path / ".env").write_text(f"CABBAGE_CAMERA_DEVICE={node}\n")
+    monkeypatch.delenv("CABBAGE_CAMERA_DEVICE", raising=False)
+    from services.stack.doctor import check_camera_device
+    from services.stack.graph import project_env
+
+    c = check_camera_device(project_env(compose))
+    assert c.status == "ok" and c.found == str(node), c
+    monkeypatch.setenv("CABBAGE_CAMERA_DEVICE", str(tmp_path / "video9"))
+    c = check_camera_device(project_env(compose))
+    assert c.status == "fail" and "video9" in c.found, c
