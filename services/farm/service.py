@@ -170,9 +170,12 @@ class Farm:
     bounded FIFO, and one worker files what arrives. ``attach()`` subscribes; ``close()`` stops and
     files what is still queued."""
 
-    def __init__(self, store: ObjectStore, queue: int = 1024, stats: Stats | None = None, busy_retry_s: float = 60.0):
+    def __init__(self, store: ObjectStore, queue: int = 1024, stats: Stats | None = None, busy_retry_s: float = 60.0,
+                 drain_s: float = 10.0):
         self.store = store
         self.busy_retry_s = busy_retry_s  # how long one message is retried while the file is locked
+        self.drain_s = drain_s  # at close, how long what is queued may wait for a locked file
+        self._drain_until: float | None = None
         self.stats = stats or Stats()
         self.queue = BoundedQueue(queue)
         self._stop = threading.Event()
@@ -211,6 +214,8 @@ class Farm:
         delay = 0.1
         deadline = time.monotonic() + self.busy_retry_s
         while True:
+            if self._drain_until is not None:  # stopping: the wait for a locked file is cut to the drain's
+                deadline = min(deadline, self._drain_until)
             try:
                 n = self.store.add(raw.key, msg, raw.recv_ns)
                 break
@@ -223,7 +228,8 @@ class Farm:
                 # another program holds the file (a backup, the sqlite3 shell): the same message is
                 # tried again while the queue takes what arrives meanwhile
                 busy = isinstance(exc, sqlite3.OperationalError) and ("locked" in str(exc) or "busy" in str(exc))
-                if busy and time.monotonic() < deadline and not self._stop.wait(delay):
+                if busy and time.monotonic() + delay < deadline:
+                    time.sleep(delay)  # not cut short by the stop: what was received is still filed
                     self.stats.inc("db_retries")
                     if delay == 0.1:
                         log.warning("%s is locked by another program: trying again for up to %.0f s",
@@ -244,20 +250,41 @@ class Farm:
 
     def _run(self) -> None:
         while not self._stop.is_set() or len(self.queue):
+            if self._drain_until is not None and time.monotonic() >= self._drain_until:
+                left = len(self.queue)  # the file stayed locked through the drain: counted, not lost unseen
+                self.stats.inc("dropped_at_stop", left)
+                log.error("farm: %d received messages not filed in %s at stop (dropped_at_stop): the file "
+                          "stayed locked for %.0f s", left, self.store.path, self.drain_s)
+                return
             raw = self.queue.get(timeout=0.1)
             if raw is not None:
                 self.handle(raw)
 
     def close(self) -> None:
+        """Undeclare, then file what was received (for up to ``drain_s`` while the file is locked;
+        the rest is counted as ``dropped_at_stop``) before the store may close."""
         with self._lock:
             self._closed = True
             subs, self._subs = self._subs, []
         for sub in subs:
             sub.undeclare()
+        self._drain_until = time.monotonic() + self.drain_s
         self._stop.set()
         self.queue.close()
         if self._worker.is_alive():
-            self._worker.join(timeout=5.0)
+            self._worker.join(timeout=self.drain_s + 5.0)
+
+
+def _router_id(session) -> str | None:
+    """The id of the router a client session reached (None where the session cannot say)."""
+    import zenoh
+
+    try:
+        zids = session.info.routers_zid()
+    except (AttributeError, zenoh.ZError) as exc:  # the tests' stand-in session; a closed one
+        log.debug("farm: a session that cannot name its router: %s", exc)
+        return None
+    return str(zids[0]) if zids else None
 
 
 class RobotLinks:
@@ -278,6 +305,8 @@ class RobotLinks:
         self._open = open_session or zenoh.open
         self._config = zenoh.Config.from_json5
         self.sessions: dict[str, Any] = {}  # endpoint -> open session
+        self.routers: dict[str, str] = {}  # endpoint -> the id of the router its session reached
+        self.aliases: dict[str, str] = {}  # endpoint -> the endpoint already filing from the same router
         self.errors: dict[str, str] = {}  # endpoint -> why the latest try failed
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -286,7 +315,7 @@ class RobotLinks:
     @property
     def unreachable(self) -> list[str]:
         with self._lock:
-            return [ep for ep in self.endpoints if ep not in self.sessions]
+            return [ep for ep in self.endpoints if ep not in self.sessions and ep not in self.aliases]
 
     def _try(self, i: int) -> str | None:
         """Open and attach robot ``i``; None on success, else why not."""
@@ -298,11 +327,26 @@ class RobotLinks:
         except zenoh.ZError as exc:  # refused, unreachable and failed TLS handshakes alike
             self.errors[ep] = str(exc)
             return str(exc)
+        router = _router_id(sess)
+        with self._lock:
+            twin = next((e for e, z in self.routers.items() if router is not None and z == router), None)
+        if twin is not None:
+            # two names of one router (robot1.local and its address): a second subscriber there
+            # would file every message twice
+            sess.close()
+            self.aliases[ep] = twin
+            self.errors.pop(ep, None)
+            self.farm.stats.inc("same_router")
+            log.warning("farm: %s reaches the same router as %s (id %s): its objects are filed once, from %s",
+                        ep, twin, router, twin)
+            return None
         try:
             with self._lock:
                 keep = not self._stop.is_set() and self.farm.attach(sess)
                 if keep:
                     self.sessions[ep] = sess
+                    if router is not None:
+                        self.routers[ep] = router
         except zenoh.ZError as exc:  # the link went while subscribing: closed, tried again later
             sess.close()
             self.errors[ep] = str(exc)
@@ -318,7 +362,7 @@ class RobotLinks:
         ``wait``: then all are."""
         for i in range(len(self.endpoints)):
             self._try(i)
-        reached = [ep for ep in self.endpoints if ep in self.sessions]
+        reached = [ep for ep in self.endpoints if ep in self.sessions or ep in self.aliases]
         if (reached or wait) and len(reached) < len(self.endpoints):
             for ep, why in self.errors.items():
                 log.warning("farm: cannot reach %s (%s); %s, trying again in the background", ep, why,
@@ -329,7 +373,8 @@ class RobotLinks:
 
     def _retry(self) -> None:
         delay = {i: self.retry_s for i in range(len(self.endpoints))}
-        due = {i: time.monotonic() + self.retry_s for i, ep in enumerate(self.endpoints) if ep not in self.sessions}
+        due = {i: time.monotonic() + self.retry_s for i, ep in enumerate(self.endpoints)
+               if ep not in self.sessions and ep not in self.aliases}
         while due and not self._stop.wait(max(0.0, min(due.values()) - time.monotonic())):
             now = time.monotonic()
             for i in [i for i, t in due.items() if t <= now]:
@@ -380,8 +425,9 @@ def summary_table(store: ObjectStore, stats: Stats, title: str = "cabbage farm",
     c = stats.counters()
     lat = stats.latencies().get("robot_to_farm")
     parts = ["score, σ: means"] if streams else []
-    parts += [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "db_errors", "dropped")
-             if k in c]
+    parts += [f"{k}={c[k]}" for k in ("received", "frames", "objects", "malformed", "bad_key", "bad_value",
+                                      "store_errors", "db_errors", "db_retries", "dropped", "dropped_at_stop",
+                                      "same_router") if k in c]
     if lat:
         # robot stamp to farm receive: meaningful only where both clocks are synchronised (NTP/PTP)
         parts.append(f"robot→farm p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms (clock-dependent)")

@@ -11,7 +11,8 @@ import math
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Self
 
@@ -96,12 +97,19 @@ class StreamSummary:
     last_ns: int
     mean_score: float
     mean_sigma_mm: float | None
+    rate_hz: float = 0.0  # frames per second over the last RATE_FRAMES frames filed (robot clock)
 
-    @property
-    def rate_hz(self) -> float:
-        """Frames per second over the stored span (robot clock)."""
-        span = (self.last_ns - self.first_ns) / 1e9
-        return (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
+
+RATE_FRAMES = 50  # the frame rate is the recent one: idle gaps, restarts and a stamp from before the
+# robot's clock was set stay out of it once 50 frames have come since
+
+
+def _rate(stamps) -> float:
+    """Frames per second of the stamps (ns) of consecutive frames, in any order."""
+    if len(stamps) < 2:
+        return 0.0
+    span = (max(stamps) - min(stamps)) / 1e9
+    return (len(stamps) - 1) / span if span > 0 else 0.0
 
 
 @dataclass
@@ -116,12 +124,14 @@ class _Totals:
     score_sum: float = 0.0
     sigma_sum: float = 0.0
     sigma_n: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=RATE_FRAMES))  # stamps of the last frames filed
 
     def summary(self, robot: str, cam: str) -> StreamSummary:
         return StreamSummary(robot=robot, cam=cam, frames=self.frames, objects=self.objects, located=self.located,
                              first_ns=self.first_ns, last_ns=self.last_ns,
                              mean_score=self.score_sum / self.objects if self.objects else 0.0,
-                             mean_sigma_mm=1000.0 * self.sigma_sum / self.sigma_n if self.sigma_n else None)
+                             mean_sigma_mm=1000.0 * self.sigma_sum / self.sigma_n if self.sigma_n else None,
+                             rate_hz=_rate(self.recent))
 
 
 class ObjectStore:
@@ -137,21 +147,38 @@ class ObjectStore:
         if synchronous.upper() not in ("OFF", "NORMAL", "FULL", "EXTRA"):
             raise StoreError(self.path, f"synchronous={synchronous!r}: not an SQLite synchronous mode")
         self._lock = threading.Lock()
-        # The farm writes from its subscription worker and reads from the display thread.
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        # The farm writes from its subscription worker and reads from the display thread. A file
+        # another program holds is waited for 0.2 s a try (the farm tries again, a minute long,
+        # without holding the lock the live view needs).
+        self._db = sqlite3.connect(self.path, timeout=0.2, check_same_thread=False, isolation_level=None)
+        try:
+            self._open(synchronous.upper())
+        except BaseException:
+            self._db.close()
+            raise
+
+    def _open(self, synchronous: str) -> None:
+        # A file of another program, or of another version of this one, is refused before any
+        # table is added to it.
+        tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if tables and "meta" not in tables:
+            raise StoreError(self.path, f"not a farm database (it holds tables {', '.join(sorted(tables))})")
+        if "meta" in tables:
+            row = self._db.execute("SELECT value FROM meta WHERE name='schema_version'").fetchone()
+            if row is None or row[0] != str(SCHEMA_VERSION):
+                raise StoreError(self.path, f"database schema v{row[0] if row else '?'}, this farm writes "
+                                            f"v{SCHEMA_VERSION}")
         if self.path != ":memory:":
             self._db.execute("PRAGMA journal_mode=WAL")  # readers (sqlite3 CLI, dashboards) never block it
             # WAL + NORMAL: a crash of the farm loses nothing committed; a power cut may lose the last
             # few messages, never the file. `cabbage bench router` times both side by side (FULL syncs
             # the disk on every message: ~30x slower on our 2-core machine).
-            self._db.execute(f"PRAGMA synchronous={synchronous.upper()}")
+            self._db.execute(f"PRAGMA synchronous={synchronous}")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)
-        row = self._db.execute("SELECT value FROM meta WHERE name='schema_version'").fetchone()
-        if row is None:
-            self._db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-        elif int(row[0]) != SCHEMA_VERSION:
-            raise StoreError(self.path, f"database schema v{row[0]}, this farm writes v{SCHEMA_VERSION}")
+        self._db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        # a write at every open: a file this user may not write is refused here, not message by message
+        self._db.execute("INSERT OR REPLACE INTO meta VALUES ('opened_ns', ?)", (str(time.time_ns()),))
         self._totals: dict[tuple[str, str], _Totals] = {}
         self._classes: dict[str, int] = {}
         for st in self.summary_from_db():
@@ -160,7 +187,12 @@ class ObjectStore:
             t.sigma_n = self._db.execute("SELECT COUNT(sigma_m) FROM objects WHERE robot=? AND cam=?",
                                          (st.robot, st.cam)).fetchone()[0]
             t.sigma_sum = (st.mean_sigma_mm or 0.0) / 1000.0 * t.sigma_n
+            t.recent.extend(self._recent_stamps(st.robot, st.cam))
         self._classes = self._class_counts_from_db()
+
+    def _recent_stamps(self, robot: str, cam: str) -> list[int]:
+        return [r[0] for r in self._db.execute("SELECT stamp_ns FROM frames WHERE robot=? AND cam=? ORDER BY id DESC "
+                                               "LIMIT ?", (robot, cam, RATE_FRAMES))][::-1]
 
     def add(self, key: str, msg: Objects, recv_ns: int | None = None) -> int:
         """File one Objects message received on ``key``; returns the number of object rows written."""
@@ -171,9 +203,11 @@ class ObjectStore:
         for o in msg.objects:
             p = o.position_lidar or (None, None, None)
             c = o.position_cam or (None, None, None)
-            rows.append((robot, cam, h.stamp_ns, h.frame_id, h.sync_id, o.detection, o.class_id, o.class_name,
-                         o.score, o.status, *p, *c, o.range_m, o.sigma_m, o.n_points, o.head_size_m, o.method,
-                         *o.box))
+            # NaN and inf are NULL in the file (SQLite keeps NaN as NULL, inf as inf, which AVG then
+            # returns): every number a query sees is finite
+            rows.append(tuple(None if type(v) is float and not math.isfinite(v) else v for v in (
+                robot, cam, h.stamp_ns, h.frame_id, h.sync_id, o.detection, o.class_id, o.class_name,
+                o.score, o.status, *p, *c, o.range_m, o.sigma_m, o.n_points, o.head_size_m, o.method, *o.box)))
         for v in (h.stamp_ns, h.seq, h.sync_id, msg.n_detections, msg.unlocated, *(x for r in rows for x in r)):
             if type(v) is int and not _INT64_MIN <= v <= _INT64_MAX:
                 raise StoreValueError(key, f"the number {v} does not fit SQLite's 64-bit integers")
@@ -198,6 +232,7 @@ class ObjectStore:
         if t is None:
             t = self._totals[(robot, cam)] = _Totals(first_ns=msg.header.stamp_ns, last_ns=msg.header.stamp_ns)
         t.frames += 1
+        t.recent.append(msg.header.stamp_ns)
         t.first_ns = min(t.first_ns, msg.header.stamp_ns)
         t.last_ns = max(t.last_ns, msg.header.stamp_ns)
         for o in msg.objects:
@@ -228,8 +263,9 @@ class ObjectStore:
             GROUP BY f.robot, f.cam ORDER BY f.robot, f.cam
         """
         return [StreamSummary(robot=r, cam=c, frames=n, first_ns=t0, last_ns=t1, objects=no, located=nl,
-                              mean_score=float(ms or 0.0), mean_sigma_mm=None if sg is None else sg * 1000.0)
-                for r, c, n, t0, t1, no, nl, ms, sg in self._db.execute(q)]
+                              mean_score=float(ms or 0.0), mean_sigma_mm=None if sg is None else sg * 1000.0,
+                              rate_hz=_rate(self._recent_stamps(r, c)))
+                for r, c, n, t0, t1, no, nl, ms, sg in self._db.execute(q).fetchall()]
 
     def class_counts(self) -> dict[str, int]:
         """Objects per class name over everything stored."""

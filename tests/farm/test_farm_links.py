@@ -1,6 +1,7 @@
 """The farm and offline robots: it files from the robots it reaches, retries the others in the
 background, and gives up only when it reaches none at start."""
 
+import itertools
 import os
 import signal
 import sqlite3
@@ -187,3 +188,38 @@ def test_an_encrypted_key_and_a_key_given_as_the_ca_are_named(tmp_path, certs):
         zenoh_configs(FarmOptions(connect=["tls/r:7448"], ca=str(certs / "farm.key"), cert=str(certs / "farm.pem"),
                                   key=str(certs / "farm.key")))
     assert str(err.value).endswith("farm.key: holds no certificate but PRIVATE KEY"), err.value  # no swap hint
+
+
+def test_one_router_reached_by_two_names_is_filed_from_once(tmp_path, certs):
+    """robot1.local and its address given both: one subscriber, not two (each message filed once)."""
+    router = RouterProc(tmp_path, certs, robot="r5")
+    try:
+        assert router.wait_listening(), router.text()
+        confs = zenoh_configs(FarmOptions(connect=[f"tls/127.0.0.1:{router.tls_port}",
+                                                   f"tls/localhost:{router.tls_port}"],
+                                          ca=str(certs / "ca.pem"), cert=str(certs / "farm.pem"),
+                                          key=str(certs / "farm.key")))
+        with ObjectStore(str(tmp_path / "f.sqlite")) as store:
+            farm = Farm(store)
+            links = RobotLinks(confs, farm)
+            try:
+                assert len(links.start()) == 2 and links.unreachable == []
+                assert len(links.sessions) == 1 and len(farm._subs) == 1
+                assert links.aliases == {f"tls/localhost:{router.tls_port}": f"tls/127.0.0.1:{router.tls_port}"}
+                assert farm.stats.get("same_router") == 1
+                with robot_client(router) as bus:
+                    pub = bus.publisher(keys.objects("r5", "cam0"), Objects, qos="block")
+                    seq = itertools.count()  # every message its own: one filed twice shows
+                    assert wait_for(lambda: pub.put(objects_msg(next(seq))) and store.counts()[0] >= 1, 20, 0.2)
+                    for _ in range(5):
+                        pub.put(objects_msg(next(seq)))
+                    assert wait_for(lambda: farm.stats.get("received") >= store.counts()[0] > 5, 10)
+                    sent = farm.stats.get("received")
+                    assert wait_for(lambda: store.counts()[0] == sent, 5)
+                seqs = [r["sync_id"] for r in store.objects() if r["detection"] == 0]
+                assert len(seqs) == len(set(seqs)), seqs  # no message twice
+            finally:
+                farm.close()
+                links.close()
+    finally:
+        router.stop()

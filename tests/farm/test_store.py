@@ -245,3 +245,123 @@ def test_a_score_that_is_not_a_number_is_refused_by_the_schema():
 
     with pytest.raises(ValidationError, match="finite number"):
         Object3D(detection=0, class_id=0, class_name="cabbage", score=float("nan"), box=(0, 0, 1, 1))
+
+
+def _make_read_only(path):
+    """The file, unwritable for this process; None where that cannot be done here (root without chattr)."""
+    import os
+    import shutil
+    import subprocess
+
+    if os.geteuid() != 0:
+        path.chmod(0o444)
+        return lambda: path.chmod(0o644)
+    made = shutil.which("chattr") and subprocess.run(["chattr", "+i", str(path)], check=False, capture_output=True)
+    if made and made.returncode == 0:
+        return lambda: subprocess.run(["chattr", "-i", str(path)], check=True)
+    return None
+
+
+def test_a_file_this_user_may_not_write_is_refused_at_open(tmp_path):
+    import sqlite3
+
+    db = tmp_path / "farm.sqlite"
+    with ObjectStore(db) as st:
+        st.add(keys.objects("r1", "cam0"), random_objects(np.random.default_rng(5), 0, 2, 1))
+    for extra in ("-wal", "-shm"):
+        (tmp_path / f"farm.sqlite{extra}").unlink(missing_ok=True)
+    undo = _make_read_only(db)
+    if undo is None:
+        pytest.skip("cannot make a file read-only for root here (no chattr +i on this filesystem)")
+    try:
+        with pytest.raises(sqlite3.OperationalError, match="readonly|read-only|unable to open"):
+            ObjectStore(db)
+    finally:
+        undo()
+
+
+def test_a_file_of_another_program_or_version_is_refused_before_anything_is_added(tmp_path):
+    import sqlite3
+
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as con:
+        con.execute("CREATE TABLE readings (t REAL)")
+    with pytest.raises(StoreError, match="not a farm database .it holds tables readings"):
+        ObjectStore(other)
+    newer = tmp_path / "newer.sqlite"
+    with sqlite3.connect(newer) as con:
+        con.execute("CREATE TABLE meta (name TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        con.execute("INSERT INTO meta VALUES ('schema_version', '2')")
+        con.execute("CREATE TABLE objects (id INTEGER PRIMARY KEY, when_ns INTEGER)")
+    with pytest.raises(StoreError, match="database schema v2, this farm writes v1"):
+        ObjectStore(newer)
+    for path, want in ((other, {"readings"}), (newer, {"meta", "objects"})):
+        with sqlite3.connect(path) as con:
+            assert {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")} == want
+
+
+def test_an_infinite_sigma_is_null_in_the_file_and_the_summary_agrees_after_a_reopen(tmp_path):
+    db = tmp_path / "farm.sqlite"
+    rng = np.random.default_rng(12)
+    msg = random_objects(rng, 0, 3, 1)
+    for o, sigma in zip(msg.objects, (0.004, float("inf"), float("nan"))):
+        o.status, o.sigma_m = "ok", sigma
+    o = msg.objects[1]
+    o.position_lidar = (float("inf"), 1.0, 2.0)
+    with ObjectStore(db) as st:
+        st.add(keys.objects("r1", "cam0"), msg)
+        rows = st.objects()
+        assert [r["sigma_m"] for r in rows] == [0.004, None, None] and rows[1]["x"] is None
+        live = st.summary()[0].mean_sigma_mm
+        assert live == pytest.approx(4.0) and st.summary_from_db()[0].mean_sigma_mm == pytest.approx(4.0)
+    with ObjectStore(db) as st:
+        assert st.summary()[0].mean_sigma_mm == pytest.approx(4.0)
+
+
+def test_the_rate_is_the_recent_frames_whatever_came_before(tmp_path):
+    """Two 10 Hz runs a day apart, and a stamp from before the robot's clock was set: 10 Hz."""
+    db = tmp_path / "farm.sqlite"
+    rng = np.random.default_rng(13)
+    k = keys.objects("r1", "cam0")
+    with ObjectStore(db) as st:
+        st.add(k, random_objects(rng, 0, 1, 5))  # a robot clock not yet set: 1970
+        day = 86_400 * 10**9
+        for run in (1, 2):
+            for i in range(60):
+                st.add(k, random_objects(rng, i, 1, run * day + i * 100_000_000))
+        assert st.summary()[0].rate_hz == pytest.approx(10.0)
+        assert st.summary_from_db()[0].rate_hz == pytest.approx(10.0)
+    with ObjectStore(db) as st:
+        assert st.summary()[0].rate_hz == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("locked_s, filed", [(1.0, 4), (30.0, 0)])
+def test_at_stop_what_was_received_is_filed_or_counted_while_the_file_is_locked(tmp_path, locked_s, filed):
+    import sqlite3
+    import threading
+    import time
+
+    from services.farm.service import Farm
+
+    db = tmp_path / "farm.sqlite"
+    st = ObjectStore(db)
+    farm = Farm(st, busy_retry_s=60, drain_s=2.0)
+    farm._worker.start()
+    other = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
+    other.execute("BEGIN IMMEDIATE")  # a backup holding the write lock
+    release = threading.Timer(locked_s, other.rollback)
+    release.start()
+    rng = np.random.default_rng(4)
+    for seq in range(4):
+        msg = random_objects(rng, seq, 2, seq + 1)
+        farm.queue.put(Raw(keys.objects("r1", "cam0"), encode(msg), encoding_of(msg), seq))
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    farm.close()
+    assert time.monotonic() - t0 < 2.0 + 5.0 and not farm._worker.is_alive()
+    release.cancel()
+    other.close()
+    assert st.counts()[0] == filed
+    lost = farm.stats.get("dropped_at_stop") + farm.stats.get("db_errors")
+    assert filed + lost == 4, farm.stats.counters()
+    st.close()
