@@ -313,7 +313,9 @@ class Object3D(BaseModel):
     class_name: str
     score: Annotated[float, Field(allow_inf_nan=False)]  # a store's NOT NULL column: NaN would be NULL
     box: tuple[float, float, float, float]
-    status: Literal["ok", "no-range"] = "ok"  # no-range: too few LiDAR points to place it
+    # no-range: too few LiDAR points to place it; outside-image: a box wholly outside the image;
+    # bad-box: NaN/inf corners or no area (the detector's, not the LiDAR's, doing)
+    status: Literal["ok", "no-range", "outside-image", "bad-box"] = "ok"
     position_lidar: Vec3 | None = None
     position_cam: Vec3 | None = None
     range_m: float | None = None

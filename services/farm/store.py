@@ -38,7 +38,7 @@ CREATE TABLE IF NOT EXISTS objects (
     stamp_ns INTEGER NOT NULL, frame_id TEXT NOT NULL, sync_id INTEGER,
     detection INTEGER NOT NULL,
     class_id INTEGER NOT NULL, class_name TEXT NOT NULL, score REAL NOT NULL,
-    status TEXT NOT NULL,               -- ok | no-range
+    status TEXT NOT NULL,               -- ok | no-range | outside-image | bad-box
     x REAL, y REAL, z REAL,             -- position in the LiDAR frame, metres (NULL: no-range)
     cam_x REAL, cam_y REAL, cam_z REAL, -- position in the camera frame, metres
     range_m REAL,

@@ -698,7 +698,9 @@ class CloudAccumulator:
     odometry for this frame. With poses, older clouds are moved into the current frame by
     ``inv(T_now) @ T_then``. Without a pose the platform must be still to accumulate; a frame
     with ``still=False`` and no pose clears the history (points from before the motion would be
-    in the wrong place). Frames older than ``max_age_ns`` are dropped.
+    in the wrong place). Frames older than ``max_age_ns`` are dropped. A frame older than the
+    newest held one (a late one) is fused alone and leaves the history as it was; one older by more
+    than ``max_age_ns`` means the clock went back: the history starts over from it.
     """
 
     def __init__(self, max_frames: int = 10, max_age_ns: int = 1_100_000_000):
@@ -707,7 +709,8 @@ class CloudAccumulator:
         self.max_frames = max_frames
         self.max_age_ns = max_age_ns
         self._frames: deque[tuple[np.ndarray, int, np.ndarray | None]] = deque(maxlen=max_frames)
-        self.resets = 0
+        self.resets = 0  # histories dropped: motion without a pose, poses coming or going, a clock step back
+        self.late = 0  # frames older than the newest held, fused alone
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -728,10 +731,18 @@ class CloudAccumulator:
                 validate_rotation(pose[:3, :3], "pose")
             except CalibrationError as exc:
                 raise FusionInputError("pose", exc.reason) from exc
+        if self._frames and stamp_ns < self._frames[-1][1]:
+            if self._frames[-1][1] - stamp_ns <= self.max_age_ns:
+                # a late frame (older than the newest held): fused alone, the history kept for the
+                # frames after it (counted in ``late``)
+                self.late += 1
+                return pts
+            self._frames.clear()  # the clock went back (a restarted sensor): start over
+            self.resets += 1
         if self._frames:
             last_pose = self._frames[-1][2]
             mixed = (pose is None) != (last_pose is None)
-            if mixed or (pose is None and not still) or stamp_ns < self._frames[-1][1]:
+            if mixed or (pose is None and not still):
                 self._frames.clear()
                 self.resets += 1
         self._frames.append((pts, int(stamp_ns), pose))

@@ -183,14 +183,21 @@ class PoseBuffer:
         """Whether the odometry runs without a jump or a gap from ``t0_ns`` to ``t1_ns`` (either
         order): clouds of those two instants can be merged by their poses. Instants outside the
         samples count as continuous here; `poses_at` refuses them on its own."""
+        return self.first_jump(t0_ns, t1_ns) is None
+
+    def first_jump(self, t0_ns: int, t1_ns: int) -> int | None:
+        """The index a of the first jump or gap (between samples a and a + 1) from ``t0_ns`` to
+        ``t1_ns`` (either order), or None (see `continuous`)."""
         if len(self._t) < 2:
-            return True
+            return None
         a, b = sorted((int(t0_ns), int(t1_ns)))
-        t, jumps_before = self._stacked()[0], self._stacked()[7]
+        t, jump, jumps_before = self._stacked()[0], self._stacked()[6], self._stacked()[7]
         # intervals (t[k], t[k + 1]) that overlap (a, b): k from lo to hi - 1
         lo = max(int(np.searchsorted(t, a, side="right")) - 1, 0)
         hi = min(int(np.searchsorted(t, b, side="left")), len(t) - 1)
-        return hi <= lo or jumps_before[hi] == jumps_before[lo]
+        if hi <= lo or jumps_before[hi] == jumps_before[lo]:
+            return None
+        return lo + int(np.argmax(jump[lo:hi]))
 
     def _jump_reason(self, a: int) -> str:
         t, p = self._stacked()[:2]
@@ -224,6 +231,12 @@ def deskew(points: np.ndarray, t_ns: np.ndarray, buffer: PoseBuffer, t_ref_ns: i
         return pts.reshape(0, 3)
     T_ref = buffer.pose_at(t_ref_ns)
     buffer.poses_at(ts[[int(np.argmin(ts)), int(np.argmax(ts))]])  # raises if any instant is uncovered
+    # A jump between the points and the reference instant (a frame whose image comes after its last
+    # return, or before its first) would move every point across it: as one inside them, refused.
+    jumped = buffer.first_jump(min(int(ts.min()), int(t_ref_ns)), max(int(ts.max()), int(t_ref_ns)))
+    if jumped is not None:
+        t_s = buffer._stacked()[0]
+        raise PoseUnavailable(int(t_ref_ns), int(t_s[0]), int(t_s[-1]), reason=buffer._jump_reason(jumped))
     t, pos, _, R, K, K2, jump, _ = buffer._stacked()
     if len(t) == 1:
         return pts.copy()  # one sample: no motion known, the pose holds

@@ -129,7 +129,7 @@ def objects_message(frame: SyncedFrame, dets: Detections, res: FusionResult, seq
         cid = int(dets.class_ids[i])
         objs.append(Object3D(
             detection=i, class_id=cid, class_name=dets.class_names[cid], score=float(dets.scores[i]),
-            box=tuple(float(x) for x in dets.boxes[i]), status="ok" if ok else "no-range",
+            box=tuple(float(x) for x in dets.boxes[i]), status=res.status[i],
             position_lidar=_vec(res.position_lidar[i]) if ok else None,
             position_cam=_vec(res.position_cam[i]) if ok else None,
             range_m=_num(res.range_m[i]) if ok else None, sigma_m=_num(res.sigma_m[i]) if ok else None,
@@ -215,7 +215,7 @@ def main(svc: Service) -> None:
             s = res.stats
             for name, n in (("points_nonfinite", s.points_nonfinite), ("boxes_outside", s.boxes_outside),
                             ("boxes_bad", s.boxes_bad), ("located", s.boxes_ok),
-                            ("no_range", s.boxes_in - s.boxes_ok)):
+                            ("no_range", s.boxes_no_range)):
                 if n:
                     svc.stats.inc(name, n)
             seq[0] += 1
@@ -261,8 +261,14 @@ def main(svc: Service) -> None:
                 svc.warn_every("odometry.missing", 5.0, "frame %s: %s; fused alone", fid, exc)
                 still = False
             last_ref = t_ref
+        acc = fuser.accumulator
+        late, resets = acc.late, acc.resets
         try:
             cloud = fuser.add_cloud(xyz, t_ref, pose=pose, still=still)
+            if acc.late > late:
+                svc.stats.inc("accumulate.late")  # fused alone; the history stays for the next frames
+            if acc.resets > resets:
+                svc.stats.inc("accumulate.resets")
         except FusionInputError as exc:
             svc.stats.fault("rejected.frames", f"{k_frame}: frame {fid}: {exc}")
             svc.log.warning("frame %s on %s: %s", fid, k_frame, exc)

@@ -18,6 +18,7 @@ point + ``period/2``: then the centre is late by however long the frame's head h
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -65,6 +66,10 @@ class FrameSync:
         self.window = WindowSync(params.window_ns, ahead_ns=params.window_ahead_ns, max_clouds=params.max_clouds,
                                  max_pending=max(params.queue_size, 1), frames_on_grid=params.frames_on_grid)
         self.seq = 0
+        # (stamp, seq) of the latest clouds offered in nearest mode: one offered again would be
+        # paired with a second image (its points fused twice, their uncertainty shrunk by sqrt 2)
+        self._recent_clouds: deque[tuple[int, int]] = deque(maxlen=max(2 * params.queue_size, 8))
+        self.clouds_duplicate = 0
 
     def image_stamp(self, img: Image) -> int:
         return img.header.stamp_ns + self.p.camera_offset_ns
@@ -97,8 +102,13 @@ class FrameSync:
         try:
             if self.p.mode == "window":
                 return [self._window_frame(m.image, m.cloud, m.complete) for m in self.window.add_cloud(cloud)]
-            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in
-                    self.policy.add(CLOUD, self.cloud_stamp(cloud), cloud)]
+            ident = (cloud.header.stamp_ns, cloud.header.seq)
+            if ident in self._recent_clouds:
+                self.clouds_duplicate += 1
+                return []
+            pairs = self.policy.add(CLOUD, self.cloud_stamp(cloud), cloud)
+            self._recent_clouds.append(ident)  # after the policy took it: a refused one may come again
+            return [self._pair(s[IMAGE].message, s[CLOUD].message) for s in pairs]
         except (SyncInputError, WindowInputError) as exc:
             raise SyncFrameError(f"cloud seq={cloud.header.seq}: {exc}") from exc
 
@@ -110,7 +120,8 @@ class FrameSync:
         return {"frames": self.seq, "unmatched.image": c.unmatched[IMAGE], "unmatched.cloud": c.unmatched[CLOUD],
                 "overflow.image": c.overflow[IMAGE], "overflow.cloud": c.overflow[CLOUD],
                 "too_far.image": c.too_far[IMAGE], "too_far.cloud": c.too_far[CLOUD],
-                "out_of_order.image": c.out_of_order[IMAGE], "out_of_order.cloud": c.out_of_order[CLOUD]}
+                "out_of_order.image": c.out_of_order[IMAGE], "out_of_order.cloud": c.out_of_order[CLOUD],
+                "duplicate.cloud": self.clouds_duplicate}
 
     def _header(self, img: Image) -> Header:
         self.seq += 1

@@ -189,8 +189,9 @@ class WindowSync:
         stamp = cloud.header.stamp_ns
         if isinstance(stamp, bool) or not isinstance(stamp, int):
             raise WindowInputError("cloud", stamp, "stamp_ns must be an int (nanoseconds)")
-        if self._clouds and stamp == self._clouds[-1].stamp_ns and cloud.header.seq == self._clouds[-1].cloud.header.seq:
-            # the same frame again (a re-publish): its points would appear twice in a window
+        if any(h.stamp_ns == stamp and h.cloud.header.seq == cloud.header.seq for h in self._clouds):
+            # the same frame again (a re-publish, a replay of the last few): its points would appear
+            # twice in a window, and one older than the newest would count towards a restart
             self.counters["clouds_duplicate"] += 1
             return []
         if self._clouds and stamp < self._clouds[-1].stamp_ns:

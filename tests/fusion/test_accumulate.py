@@ -81,3 +81,14 @@ def test_accumulating_ten_frames_tightens_the_estimate():
                 errs[n].append(res.position_lidar[0] - tg.truth_lidar)
     rms = {n: np.sqrt(np.mean(np.square(e), axis=0)) for n, e in errs.items()}
     assert rms[10][0] < rms[1][0] / 2  # sqrt(10) in theory; the window overlaps between frames
+
+
+def test_a_late_frame_is_fused_alone_and_the_history_stays_for_the_next():
+    acc = CloudAccumulator(max_frames=5, max_age_ns=1_100 * MS)
+    one = np.ones((10, 3))
+    for t in (1000, 1100, 1200, 1300):
+        merged = acc.add(one, t * MS)
+    assert len(merged) == 40
+    late = acc.add(2 * one, 900 * MS)  # a frame that came after newer ones
+    assert len(late) == 10 and np.all(late == 2) and acc.late == 1 and acc.resets == 0
+    assert len(acc.add(one, 1400 * MS)) == 50  # the four before it and this one, the late one left out

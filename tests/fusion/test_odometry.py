@@ -103,6 +103,13 @@ def test_a_jump_between_two_samples_has_no_pose_inside_it():
     deskew(pts, np.array([180, 200, 200]) * MS, b, 190 * MS)  # up to the jump's first sample: fine
     with pytest.raises(PoseUnavailable, match="jumps"):
         deskew(pts, np.array([180, 205, 225]) * MS, b, 190 * MS)
+    # the jump between the points and the reference instant (the image came after the frame's last
+    # return): every point would be moved 8 m
+    with pytest.raises(PoseUnavailable, match=r"no odometry at 230000000 ns \(the odometry jumps 7.99 m"):
+        deskew(pts, np.array([160, 180, 190]) * MS, b, 230 * MS)
+    with pytest.raises(PoseUnavailable, match="jumps 7.99 m"):  # and before them
+        deskew(pts, np.array([225, 230, 240]) * MS, b, 190 * MS)
+    assert b.first_jump(150 * MS, 190 * MS) is None and b.first_jump(230 * MS, 150 * MS) == 10
     # a turn of 0.5 rad in 20 ms (25 rad/s) is a jump too; 0.04 rad (2 rad/s) is not
     r = PoseBuffer()
     for t, a in ((0, 0.0), (20 * MS, 0.04), (40 * MS, 0.54)):

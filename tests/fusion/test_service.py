@@ -212,11 +212,13 @@ def test_service_counts_bad_input_and_keeps_going(calib):
     bus.put(key_f, frame_msg(4, pts))  # evicts frames 1 and 2
     bus.put(key_d, dets_msg(1, [targets[0].box], instance="late"))  # its frame is gone
     out = {o.header.sync_id: o for o in bus.published[keys.objects("r1", "c0")]}
-    assert out[1].objects[0].status == "ok" and out[1].objects[1].status == "no-range"
+    assert out[1].objects[0].status == "ok" and out[1].objects[1].status == "outside-image"
     assert out[2].objects[0].status == "no-range" and out[2].objects[0].n_points == 0
     c = svc.stats.counters()
     assert c["points_nonfinite"] == len(dirty[::100]) and c["frames_empty"] == 1
-    assert c["boxes_outside"] == 1 and c["detections.malformed"] == 1
+    # each box once: located, without a range (frame 2 has no points), or outside the image
+    assert c["boxes_outside"] == 1 and c["no_range"] == 1 and c["located"] == 1
+    assert c["detections.malformed"] == 1
     assert c["rejected.detections"] == 1 and c["join.late"] == 1
 
 

@@ -209,3 +209,18 @@ def test_window_counters_show_a_lost_frame():
     assert frames[0].complete is False  # and fusion is told so
     c = svc.stats.counters()
     assert c["window.gap"] == c["window.incomplete"] == c["window.cloud_gaps"] == 1
+
+
+def test_nearest_mode_pairs_a_cloud_offered_twice_once():
+    """Each cloud delivered twice (two paths, a re-publish): paired with one image, not two."""
+    from collections import Counter
+
+    fs = FrameSync(SyncParams())
+    out = []
+    for k in range(10):
+        for j in range(3):  # a 30 Hz camera
+            out += fs.add_image(image(k * 100 + j * 33 + 10, seq=3 * k + j))
+        out += fs.add_cloud(cloud(k * 100, seq=k)) + fs.add_cloud(cloud(k * 100, seq=k))
+    used = Counter(f.cloud.header.seq for f in out)
+    assert len(used) >= 8 and max(used.values()) == 1, used
+    assert fs.counters()["duplicate.cloud"] == 10

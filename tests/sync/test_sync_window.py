@@ -320,3 +320,17 @@ def test_an_image_published_twice_is_answered_once():
     assert len(w.add_cloud(make_cloud(1))) == 1
     assert w.add_image(T0 + 150 * MS) == []  # ... and after it was answered
     assert w.counters["images_duplicate"] == 2 and w.counters["images"] == 1 and w.counters["matched"] == 1
+
+
+def test_a_replay_of_held_clouds_is_a_duplicate_not_a_clock_step():
+    """A path that re-sends the last three frames: each is known, counted, and nothing held is lost."""
+    ws = WindowSync(half_width_ns=75 * MS, ahead_ns=25 * MS, max_clouds=8)
+    for k in range(6):
+        ws.add_cloud(make_cloud(k))
+    for k in (2, 3, 4):
+        assert ws.add_cloud(make_cloud(k)) == []
+    assert ws.counters["clouds_duplicate"] == 3 and ws.counters["restarts"] == 0
+    assert ws.counters["clouds_out_of_order"] == 0
+    assert [(h.stamp_ns - T0) // MS for h in ws._clouds] == [0, 100, 200, 300, 400, 500]
+    out = ws.add_image(T0 + 560 * MS, "img") + ws.add_cloud(make_cloud(6))  # window [485, 585) ms
+    assert [(m.complete, len(m.cloud)) for m in out] == [(True, 1000)]
