@@ -276,13 +276,14 @@ def _undistorted_rays(centres: np.ndarray, camera: CameraInfo) -> np.ndarray:
     if len(centres) == 0:
         return np.zeros((0, 3))
     d = camera.plumb_bob()
+    K = camera.K
+    # the pixel to distorted normalised coordinates by hand, skew included (cv2.undistortPoints
+    # ignores K[0, 1], which the projection applies), then the lens undone there
+    ny = (centres[:, 1] - K[1, 2]) / K[1, 1]
+    nx = (centres[:, 0] - K[0, 2] - K[0, 1] * ny) / K[0, 0]
+    norm = np.stack([nx, ny], axis=1)
     if np.any(d):
-        norm = cv2.undistortPoints(centres.reshape(-1, 1, 2).astype(np.float64), camera.K, d).reshape(-1, 2)
-    else:
-        K = camera.K
-        ny = (centres[:, 1] - K[1, 2]) / K[1, 1]
-        nx = (centres[:, 0] - K[0, 2] - K[0, 1] * ny) / K[0, 0]
-        norm = np.stack([nx, ny], axis=1)
+        norm = cv2.undistortPoints(norm.reshape(-1, 1, 2), np.eye(3), d).reshape(-1, 2)
     rays = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 

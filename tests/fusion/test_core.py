@@ -158,6 +158,24 @@ def test_projection_matches_opencv_with_distortion():
     np.testing.assert_allclose(np.stack([u, v], 1), ref.reshape(-1, 2), atol=1e-6)
 
 
+@pytest.mark.parametrize("skew", [0.0, 30.0])
+def test_the_ray_through_a_projected_point_points_at_it_with_skew_and_distortion(skew):
+    """Projection and the rays back agree: skew is undone as the projection applies it (OpenCV's
+    undistortPoints alone leaves K[0, 1] out: 0.095 degree off at 30 px with k1 = -0.2)."""
+    from services.fusion.core import _undistorted_rays
+
+    rng = np.random.default_rng(8)
+    K = CAM.K.copy()
+    K[0, 1] = skew
+    for d in ([0.0] * 5, [-0.2, 0.05, 0.001, -0.0005, 0.0]):
+        cam = CameraInfo(1624, 1240, K, d)
+        p = rng.uniform([-0.5, -0.4, 1.0], [0.5, 0.4, 2.5], (100, 3))
+        u, v = project_points(p, cam)
+        rays = _undistorted_rays(np.stack([u, v], 1), cam)
+        cos = np.einsum("nk,nk->n", rays, p / np.linalg.norm(p, axis=1, keepdims=True))
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1e-4
+
+
 def test_plane_depth_with_distortion_and_tilt():
     """A tilted plane seen through a distorted lens: the depth on the true ray is recovered."""
     rng = np.random.default_rng(7)
