@@ -122,6 +122,7 @@ class MinDelayClock:
         step_ns: int = 100_000_000,
         jump_count: int = 3,
         stale_s: float = 1.0,
+        long_late_s: float = 5.0,
         backstep_ns: int = 100_000_000,
         warmup_s: float = 2.0,
         verify_tolerance_ns: int = 5_000_000,
@@ -141,6 +142,7 @@ class MinDelayClock:
         self.step_ns = min(int(step_ns), int(jump_ns))
         self.jump_count = jump_count
         self.stale_ns = int(stale_s * 1e9)
+        self.long_late_ns = int(long_late_s * 1e9)
         self.backstep_ns = backstep_ns
         self.verify_tolerance_ns = verify_tolerance_ns
         self._n_buckets = max(2, round(window_s / bucket_s))
@@ -150,6 +152,7 @@ class MinDelayClock:
         # packets after a reboot or a device clock step, until jump_count of them confirm it)
         self.suspect = False
         self.samples = 0
+        self.device_ns = 0  # the last device stamp convert() took, unwrapped
         self.mode = TimestampType.NO_SYNC
         self._absolute = False
         self._pps = PpsUnwrapper()
@@ -211,6 +214,7 @@ class MinDelayClock:
             self._absolute = timestamp_type in ABSOLUTE_TIMESTAMP_TYPES
         if timestamp_type == 4:  # PPS
             device_ns = self._pps.unwrap(device_ns)
+        self.device_ns = device_ns  # as learnt from: a PPS stamp unwrapped (what to_host takes)
         self.samples += 1
         y_int = host_ns - self.min_latency_ns - device_ns
         ref_d = self._ref_d
@@ -248,9 +252,13 @@ class MinDelayClock:
                 relearn = confirmed and self.mode == TimestampType.NO_SYNC and self._host_unmoved()
             elif self._host_unmoved():
                 # late, but the host clock has not moved against its monotonic clock: delay (the
-                # reader or the sender behind), converted by the line as it stands
-                self._late_since = None
-                confirmed = False
+                # reader or the sender behind), converted by the line as it stands; unless it
+                # lasts longer than a backlog does (long_late_s of host time): then the line no
+                # longer holds (a sensor back from a short reboot ahead of its old clock, a PPS
+                # second miscounted across a loss) and starts over
+                if self._late_since is None:
+                    self._late_since = host_ns
+                confirmed = host_ns - self._late_since > self.long_late_ns
             else:
                 # late for stale_s of HOST time: the host clock went forward. Host, not device,
                 # time: a stalled sender's backlog spans seconds of device time but arrives at once.

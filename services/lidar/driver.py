@@ -96,6 +96,7 @@ class LivoxDriver:
     def __init__(self, config: DriverConfig | None = None):
         self.cfg = config or DriverConfig()
         self.counters: Counter[str] = Counter()
+        self.sessions = 0  # handshakes the sensor answered (each begins a session of its clock)
         self.last_errors: dict[str, str] = {}  # counter of a refused frame -> its latest reason
         self.state = "discovering"
         self.device: tuple[str, int] | None = None  # device command address
@@ -396,6 +397,8 @@ class LivoxDriver:
                 self._lose(time.monotonic(), "handshake refused")
                 return
             self._set_state("starting")
+            # counted before sampling is asked for: no datagram of this session arrives before it
+            self.sessions += 1
             if self.cfg.spherical:
                 self._send(p.CmdSet.GENERAL, p.GeneralCmd.COORDINATE_SYSTEM, p.CoordinateRequest(True))
             self._send(p.CmdSet.GENERAL, p.GeneralCmd.SAMPLING, p.SamplingRequest(True))
@@ -451,6 +454,12 @@ class LiveSource:
             yield from self.driver.packets(self._stop)
         finally:
             self.driver.stop()
+
+    @property
+    def connections(self) -> int:
+        """Sessions with the sensor so far (handshakes it answered): the pipeline starts its clock
+        over on a datagram of a later one."""
+        return self.driver.sessions
 
     def stop(self) -> None:
         self._stop.set()

@@ -39,7 +39,8 @@ from .protocol import (
 )
 
 _PPS = int(TimestampType.PPS)  # a plain int: compared once per packet
-_RECENT = 16  # device stamps remembered to recognise duplicate datagrams
+_RECENT = 64  # device stamps remembered to recognise duplicate datagrams (no fewer than _MISSING:
+# a packet as late as one whose loss is taken back is recognised when it comes twice)
 _MISSING = 32  # missing packets remembered, so that a late arrival takes its loss back
 _RESTART_RUN = 3  # packets in a row over a period late: a step back, not reordering
 _BACK_RUN = 3  # packets in a row over backstep_ns behind the newest: the device clock stepped back

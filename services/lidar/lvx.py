@@ -18,6 +18,8 @@ A source yields ``(datagram, host_receive_ns)`` pairs: :class:`MemorySource` (te
 
 from __future__ import annotations
 
+import mmap
+import os
 import struct
 import threading
 import time
@@ -157,7 +159,10 @@ class LvxReader:
 
     def __init__(self, path: str | Path):
         self.path = str(path)
-        self._data = Path(path).read_bytes()
+        # mapped, not read: an hour of Mid-40 data is about 4.7 GB (the pages are read as replayed)
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            self._data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
         d = self._data
         if len(d) < PUBLIC_HEADER.size + PRIVATE_HEADER.size:
             raise LvxFormatError(self.path, len(d), "file shorter than its headers")
@@ -299,6 +304,7 @@ class LvxSource:
         shift = 0
         while not self._stop.is_set():
             first = last = None
+            rel_first: int | None = None  # the replay time of the pass's first packet
             for idx, raw in self._readable():
                 if self._stop.is_set():
                     return
@@ -308,7 +314,8 @@ class LvxSource:
                     stamp = decode_timestamp(raw[8], raw[10:18])
                 except ValueError:
                     continue  # the pipeline's decoder counts it; pacing just skips it
-                if shift and raw[8] != TimestampType.GPS:
+                # GPS stamps are dates and PPS ones restart every second: neither is shifted
+                if shift and raw[8] not in (TimestampType.GPS, TimestampType.PPS):
                     raw = raw[:10] + struct.pack("<Q", stamp + shift) + raw[18:]
                 first = stamp if first is None else first
                 last = stamp
@@ -319,6 +326,7 @@ class LvxSource:
                     # over, the replay goes on a packet later (everything after it came at once)
                     rel += step if -_REPLAY_BACK_NS <= step <= _REPLAY_JUMP_NS else 1_000_000
                 prev = stamp
+                rel_first = rel if rel_first is None else rel_first
                 # a packet leaves when its last point is measured: (n - 1) intervals after its stamp
                 dur = (POINTS_PER_PACKET.get(raw[9], 100) - 1) * MID40_POINT_INTERVAL_NS
                 if self.realtime:
@@ -328,7 +336,8 @@ class LvxSource:
                     yield raw, time.time_ns()
                 else:
                     yield raw, host0 + rel + dur
-            if not self.loop or last is None:
+            if not self.loop or last is None or rel_first is None:
                 return
-            # the next pass continues the device clock one packet after this pass ended
-            shift += last - first + 1_000_000
+            # the next pass continues the device clock one packet after this pass ended: by the
+            # pass's replay time, which only grows (its stamps may not: a reboot, PPS seconds)
+            shift += rel - rel_first + 1_000_000

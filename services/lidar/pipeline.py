@@ -44,12 +44,23 @@ class LidarPipeline:
         self.status_changes = 0
         self.sources: Counter[str] = Counter()
         self.stamps_out_of_range = 0
-        self._held: list = []  # (packet, stamp) converted while the clock was suspect
+        self._held: list = []  # (packet, stamp, unwrapped device stamp) converted while the clock was suspect
         self._held_resets = 0
         self.restamped = 0  # packets held across a clock reset and stamped on its new line
+        self._connection: int | None = None  # the source's connection count at the last packet
+        self.reconnects = 0
 
-    def process(self, datagram: bytes, host_ns: int) -> list[Frame]:
-        """One datagram from the data port and its receive time; returns completed frames."""
+    def process(self, datagram: bytes, host_ns: int, connection: int | None = None) -> list[Frame]:
+        """One datagram from the data port and its receive time; returns completed frames.
+
+        ``connection``: how many times a live source has connected to its sensor so far (None for
+        a replay); a datagram of a later connection than the last one's first calls `reconnected`.
+        """
+        if connection is not None and connection != self._connection:
+            again = self._connection is not None
+            self._connection = connection
+            if again:
+                return self.reconnected() + self.process(datagram, host_ns, connection)
         pkt = self.decoder.decode(datagram)
         if pkt is None:
             return []
@@ -67,17 +78,17 @@ class LidarPipeline:
             # packets tell: re-stamped on the new line, or pushed as stamped (a late packet).
             if not self._held:
                 self._held_resets = resets
-            self._held.append((pkt, stamp))
+            self._held.append((pkt, stamp, clock.device_ns))  # restamped from the unwrapped stamp
             return []
         if not self._held:
             return self._push(pkt, stamp)
         held, self._held = self._held, []
         if clock.restarts != self._held_resets:  # confirmed: a new line, and a new device cadence
             self.assembler.new_cadence()
-            held = [(hp, clock.to_host(hp.timestamp_ns)) for hp, _ in held]
+            held = [(hp, clock.to_host(hd), hd) for hp, _, hd in held]
             self.restamped += len(held)
         out: list[Frame] = []
-        for hp, hs in [*held, (pkt, stamp)]:
+        for hp, hs, _ in [*held, (pkt, stamp, None)]:
             out += self._push(hp, hs)
         return out
 
@@ -89,9 +100,20 @@ class LidarPipeline:
             return []
         return self.assembler.push(pkt, stamp)
 
+    def reconnected(self) -> list[Frame]:
+        """The sensor connected again after a loss: the frame in progress is closed as it stands,
+        and the clock line and the device cadence start over (a sensor that rebooted may run ahead
+        of its old clock, and the time it was away is no packets lost)."""
+        out = self.flush()
+        if self.clock.samples:
+            self.clock.reset()
+        self.assembler.new_cadence()
+        self.reconnects += 1
+        return out
+
     def flush(self) -> list[Frame]:
         held, self._held = self._held, []
-        out = [f for hp, hs in held for f in self._push(hp, hs)]
+        out = [f for hp, hs, _ in held for f in self._push(hp, hs)]
         return out + self.assembler.flush()
 
     def counters(self) -> dict[str, int]:
@@ -112,6 +134,7 @@ class LidarPipeline:
             "clock_relearns": self.clock.relearns,
             "stamps_out_of_range": self.stamps_out_of_range,
             "restamped": self.restamped,
+            "reconnects": self.reconnects,
         }
         out.update({f"bad_packet.{k}": v for k, v in self.decoder.errors.items()})
         return out

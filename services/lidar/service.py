@@ -173,10 +173,12 @@ def main(svc: Service) -> None:
 
     def receive() -> None:
         stats = svc.stats
+        # a live sensor back from a loss (maybe a reboot): its clock and cadence are learnt again
+        sensor = source if isinstance(source, LiveSource) else None
         for raw, host_ns in source.packets():
             stats.inc("datagrams")
             with lock:
-                frames = pipe.process(raw, host_ns)
+                frames = pipe.process(raw, host_ns, sensor.connections if sensor is not None else None)
             for f in frames:
                 if not queue.put(f):
                     stats.inc("frames_dropped")

@@ -252,3 +252,31 @@ def test_pairs_early_by_a_host_clock_step_back_still_reset():
         offset["now"] = -300_000_000 if stepped else 0  # the wall clock went back 300 ms
         clock.convert(int(a), int(b))
     assert clock.resets == 1 and clock.relearns == 0
+
+
+def test_a_sensor_back_from_a_short_reboot_ahead_of_its_old_clock_is_learnt_again():
+    """Up 2 s, then 10 s away and back with a boot clock of 8 s: no step back to see, every pair
+    late by 4.5 s with the host clock unmoved. Delay would not last that long: after long_late_s
+    the line starts over (before, it stayed 4.5 s off for good)."""
+    clock = MinDelayClock(host_offset=lambda: 0)
+    h0 = 1_700_000_000_000_000_000
+    for k in range(2000):
+        clock.convert(500_000_000 + k * 1_000_000, h0 + k * 1_000_000 + 200_000)
+    back = h0 + 12_000_000_000
+    err = [clock.convert(8_000_000_000 + k * 1_000_000, back + k * 1_000_000 + 200_000) - (back + k * 1_000_000)
+           for k in range(12_000)]
+    assert clock.resets == 1
+    assert abs(err[-1]) < 1_000_000 and max(map(abs, err[7_000:])) < 1_000_000
+
+
+def test_a_pps_second_miscounted_across_a_loss_is_learnt_again():
+    """0.9 s of PPS packets lost inside one second: the next stamp looks like the same second."""
+    clock = MinDelayClock(host_offset=lambda: 0)
+    h0 = 1_700_000_000_000_000_000
+    err = {}
+    for i in range(20_000):
+        if 5_060 <= i < 5_960:
+            continue
+        t = 300_000_000 + i * 1_000_000
+        err[i] = clock.convert(t % 1_000_000_000, h0 + t + 200_000, TimestampType.PPS) - (h0 + t)
+    assert abs(err[5_000]) < 1_000_000 and abs(err[19_999]) < 1_000_000 and clock.resets == 1

@@ -298,3 +298,33 @@ def test_a_device_clock_step_forward_does_not_split_a_frame():
     c = pipe.counters()
     assert c["packets_lost"] == 0 and c["restamped"] == 2
     assert max(f.end_ns for f in frames) <= HOST0 + 4_001 * MS + 100 * MS  # nothing 3 s ahead
+
+
+def test_packets_held_over_a_pps_reset_are_restamped_from_their_unwrapped_stamps():
+    """An outage across the PPS pulse at 4 s: the packets held while the clock was suspect are
+    stamped on the new line from their unwrapped stamps (from the raw ones they landed a few seconds
+    back: a frame in the past, an interval published twice)."""
+    pipe = LidarPipeline(period_ns=100_000_000)
+    frames = []
+    for i in range(6000):
+        if 3500 <= i < 4200:
+            continue
+        t = 300 * MS + i * MS
+        frames += pipe.process(datagram(t % 1_000_000_000, i, timestamp_type=p.TimestampType.PPS),
+                               HOST0 + t + 1_010_000)
+    frames += pipe.flush()
+    starts = [f.start_ns for f in frames]
+    assert starts == sorted(starts) and len(starts) == len(set(starts))
+    assert min(f.stamp_ns for f in frames) >= HOST0 + 300 * MS
+    assert pipe.counters()["frame_restarts"] == 0
+
+
+def test_a_duplicate_as_late_as_a_loss_taken_back_is_still_a_duplicate():
+    asm = FrameAssembler(period_ns=100_000_000)
+    b = 10_000_000_000
+    frames = []
+    for i in [*range(30), 5, *range(30, 250)]:  # packet 5 again, 25 packets later
+        frames += asm.push(p.decode_packet(datagram(b + i * MS, i)), b + i * MS)
+    frames += asm.flush()
+    assert asm.stats.packets_duplicate == 1 and asm.stats.reordered == 0
+    assert sum(len(f) for f in frames) == 250 * 100

@@ -196,3 +196,36 @@ def test_a_recording_across_a_sensor_reboot_replays_at_its_pace(tmp_path):
             w.write(p.encode_packet(pts, 1_000_000_000 + i * 1_000_000))
     fast = np.array([h for _, h in LvxSource(tmp_path / "reboot.lvx", realtime=False).packets()])
     assert np.all(np.diff(fast) == 1_000_000)
+
+
+MS = 1_000_000
+
+
+def _packet(device_ns: int, seq: int, timestamp_type: int = 0) -> bytes:
+    pts = p.cartesian_points(np.full((100, 3), seq % 9000), np.full(100, 7))
+    return p.encode_packet(pts, device_ns, timestamp_type=timestamp_type)
+
+
+@pytest.mark.parametrize("kind", ["pps", "reboot"])
+def test_looping_a_pps_or_rebooting_recording_goes_on(tmp_path, kind):
+    """The next pass's shift grows by the pass's replay time: a PPS recording (stamps modulo 1 s)
+    or one across a reboot (stamps start over) made it negative, and struct.pack ended the service."""
+    path = tmp_path / f"{kind}.lvx"
+    with LvxWriter(path, [LvxDevice("0TFDFCE00502151")]) as w:
+        if kind == "pps":
+            for i in range(1500):  # 0.6 s .. 2.1 s of device time
+                w.write(_packet((600 * MS + i * MS) % 1_000_000_000, i, p.TimestampType.PPS))
+        else:
+            for i in range(500):
+                w.write(_packet(20_000_000_000 + i * MS, i))
+            for i in range(500):
+                w.write(_packet(1_000_000_000 + i * MS, i))
+    src = LvxSource(path, realtime=False, loop=True)
+    stamps = []
+    for raw, _ in src.packets():
+        stamps.append(p.decode_packet(raw).timestamp_ns)
+        if len(stamps) == 4000:
+            src.stop()
+    assert len(stamps) == 4000
+    if kind == "pps":  # passed through as recorded: each pass the same sawtooth
+        assert stamps[1500:3000] == stamps[:1500]

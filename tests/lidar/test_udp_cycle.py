@@ -30,7 +30,7 @@ class Receiver:
     def _run(self):
         for raw, host_ns in self.driver.packets(self._stop):
             self.datagrams += 1
-            self.frames += self.pipe.process(raw, host_ns)
+            self.frames += self.pipe.process(raw, host_ns, self.driver.sessions)  # as the service
 
     def __enter__(self):
         self.driver.start()
@@ -167,6 +167,26 @@ def test_reboot_resets_clock_and_reconnects():
         # can set the new line late, and the faster ones after it reset once more (the clean-clone
         # run of 2026-12-13 00:02): what matters is that the stamps are right again
         assert 1 <= rx.pipe.clock.resets <= 2
+        fr = rx.frames[-1]
+        assert abs(fr.stamp_ns - dev.true_host_ns(fr.device_stamp_ns)) < 3_000_000
+
+
+def test_a_sensor_that_reboots_ahead_of_its_old_clock_is_learnt_anew_at_its_reconnect():
+    """Rebooted, its clock reads only 0.6 s less than before (no reboot to see in the stamps: the
+    clock stayed 0.7 s off before the session count told the pipeline); the time it was away
+    is not packets lost."""
+    from services.lidar.clock import MinDelayClock
+
+    vcfg, dcfg = pair(clock_offset_ns=500_000_000)
+    with VirtualMid40(vcfg) as dev, Receiver(LivoxDriver(dcfg)) as rx:
+        rx.pipe = LidarPipeline(clock=MinDelayClock(min_latency_ns=0, host_offset=MinDelayClock.live_host_offset))
+        assert wait_for(lambda: len(rx.frames) >= 10, 5.0)
+        dev.reboot(device_ns_after=rx.frames[-1].device_stamp_ns - 600_000_000)
+        assert wait_for(lambda: rx.driver.sessions >= 2, 8.0), rx.driver.counters
+        n = len(rx.frames)
+        assert wait_for(lambda: len(rx.frames) >= n + 25, 6.0)
+        c = rx.pipe.counters()
+        assert c["reconnects"] == 1 and c["clock_resets"] >= 1 and c["packets_lost"] < 50, c
         fr = rx.frames[-1]
         assert abs(fr.stamp_ns - dev.true_host_ns(fr.device_stamp_ns)) < 3_000_000
 
