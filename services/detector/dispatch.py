@@ -148,9 +148,10 @@ class Shard:
     def mine(self) -> Member:
         return self.members[self.me]
 
-    def owner(self, fid: int, stamp_ns: int) -> str | None:
-        """The instance that owns frame ``fid`` stamped ``stamp_ns`` under the current table."""
-        names = [n for n, m in self.members.items() if m.covers(stamp_ns)]
+    def owner(self, fid: int, stamp_ns: int, exclude: frozenset[str] = frozenset()) -> str | None:
+        """The instance that owns frame ``fid`` stamped ``stamp_ns`` under the current table (the
+        best of the others where the owner is in ``exclude``)."""
+        names = [n for n, m in self.members.items() if m.covers(stamp_ns) and n not in exclude]
         if not names:
             return None
         if len(names) == 1:
@@ -356,9 +357,16 @@ class Shard:
             self._started.popitem(last=False)
 
     def _reassign(self) -> list[Held]:
+        # A held frame is one nobody has published: where the table gives it to a peer that is gone
+        # or hung (one closed at a later frame it published, before it got to this one: a frame it
+        # had taken over, an older one of its own), it goes to the next in line. The same for every
+        # instance that holds the same table; at worst a frame is detected twice, never lost.
+        gone = frozenset(n for n, m in self.members.items() if n != self.me and (not m.alive or m.stalled))
         take = []
         for fid, h in list(self._held.items()):
             new = self.owner(fid, h.stamp_ns)
+            if new in gone:
+                new = self.owner(fid, h.stamp_ns, exclude=gone)
             if new == self.me and h.owner != self.me and fid not in self._acked and fid not in self._started:
                 take.append(h)
                 del self._held[fid]

@@ -469,3 +469,51 @@ def test_a_first_frame_stamped_far_ahead_does_not_keep_a_newcomer_watching(alone
     w.run(60)
     assert [f for f in range(first, w.fid - 2) if w.done[f] != 1] == []
     assert sum(w.shards["b"].owner(f, f * PERIOD) == "b" for f in range(first, w.fid)) > (20 if not alone else 50)
+
+
+def test_frames_a_peer_took_over_are_taken_over_again_when_it_dies_after_a_later_publish():
+    """A dies with frames in hand; C takes two of them over, publishes a later frame of its own
+    first (its own newest come first), then dies too: it is closed at that later stamp, and its two
+    takeovers, older, were still its own under the table. They go to the next in line."""
+    names = ["A", "B", "C"]
+    sh = {n: Shard(n, join_grace_ns=0, leave_grace_ns=GRACE, ring=16, alone=True) for n in names}
+    done = Counter()
+
+    def poll(alive):
+        infos = {n: sh[n].announce() for n in alive}
+        return {n: sh[n].update_peers(set(alive), infos) for n in alive}
+
+    def ack(fid, stamp, who):
+        done[fid] += 1
+        for s in sh.values():
+            s.on_ack(fid, stamp, who)
+
+    for n in names:
+        sh[n].on_frame(0, 0)
+    poll(names)
+    owners = {}
+    for fid in range(1, 12):
+        for n in names:
+            if sh[n].on_frame(fid, fid * PERIOD).mine:
+                owners[fid] = n
+        if owners[fid] != "A":  # A is stuck on its first frame and dies without publishing
+            ack(fid, fid * PERIOD, owners[fid])
+    take = poll(["B", "C"])
+    assert sorted(h.fid for t in take.values() for h in t) == sorted(f for f, n in owners.items() if n == "A")
+    assert take["C"], "the seed must give C some of A's frames"
+    fid = 12
+    while True:  # C publishes a frame of its own, newer than its takeovers, then dies
+        ds = {n: sh[n].on_frame(fid, fid * PERIOD) for n in ("B", "C")}
+        own = next(n for n, d in ds.items() if d.mine)
+        ack(fid, fid * PERIOD, own)
+        if own == "C":
+            break
+        fid += 1
+    for h in take["B"]:
+        ack(h.fid, h.stamp_ns, "B")
+    del sh["C"]
+    again = sh["B"].update_peers({"B"}, {"B": sh["B"].announce()})
+    assert sorted(h.fid for h in again) == sorted(h.fid for h in take["C"])
+    for h in again:
+        ack(h.fid, h.stamp_ns, "B")
+    assert all(done[f] == 1 for f in range(1, fid + 1)), done
