@@ -80,7 +80,9 @@ def postprocess(pred, conf_thres: float = 0.25, iou_thres: float = 0.7, max_det:
     for p in pred.transpose(0, 2, 1):  # (A, 4 + nc); a loop over images, not boxes
         cls = p[:, 4:4 + nc].argmax(1)
         score = p[np.arange(len(p)), 4 + cls]
-        sel = score > conf_thres
+        # a box with a NaN or inf coordinate (a model gone wrong) is no box: one would make the
+        # class offset of batched_nms NaN, every IoU NaN, and nothing suppressed in the image
+        sel = (score > conf_thres) & np.isfinite(p[:, :4]).all(1)
         p, score, cls = p[sel], score[sel], cls[sel]
         if len(score) > max_candidates:
             top = np.argsort(-score, kind="stable")[:max_candidates]

@@ -344,7 +344,9 @@ def main(svc: Service, backend: Any = None) -> None:
 
     def detect(job: Job) -> None:
         img = job.image
-        reduce = jpeg_reduction(img.width, img.height, backend.imgsz) if st.jpeg_reduce and img.encoding == "jpeg" else 1
+        # a reduced decode of what is no JPEG (a PNG a camera labels jpeg) would come out floor-sized
+        is_jpeg = img.encoding == "jpeg" and img.data[:2] == b"\xff\xd8"
+        reduce = jpeg_reduction(img.width, img.height, backend.imgsz) if st.jpeg_reduce and is_jpeg else 1
         try:
             bgr = img.to_bgr(reduce)
         except ImageDecodeError as exc:

@@ -108,6 +108,15 @@ def test_postprocess_converts_xywh_and_filters():
     assert postprocess(pred.numpy(), conf_thres=0.25)[0].tolist() == out.tolist()  # an array, as ONNX Runtime
 
 
+def test_a_box_with_a_nan_coordinate_is_dropped_and_the_others_still_suppressed():
+    pred = np.zeros((1, 5, 3), np.float32)  # one class, 3 anchors: (cx, cy, w, h, score)
+    pred[0, :, 0] = [50.0, 50, 20, 20, 0.9]
+    pred[0, :, 1] = [51.0, 50, 20, 20, 0.8]  # overlaps the first: suppressed
+    pred[0, :, 2] = [np.nan, 10, 5, 5, 0.95]
+    out = postprocess(pred, conf_thres=0.25, iou_thres=0.5)[0]
+    assert out.tolist() == [pytest.approx([40.0, 40.0, 60.0, 60.0, 0.9, 0.0])]
+
+
 def test_coco_ap_by_hand():
     # TP, FP, TP over 3 gts: recall 1/3, 1/3, 2/3; precision 1, 1/2, 2/3.
     rec = np.array([1 / 3, 1 / 3, 2 / 3])

@@ -311,6 +311,32 @@ def test_a_reduced_decodes_boxes_map_back_to_the_frames_pixels_exactly(box):
         np.testing.assert_allclose(d.boxes[0], box, atol=0.5, err_msg=f"jpeg_reduce={reduce}")
 
 
+def test_a_png_labelled_jpeg_is_decoded_whole_not_counted_corrupt():
+    """OpenCV shrinks a PNG with floor sizes: a 1623 x 1237 one at 1/4 came out 405 x 309, which the
+    size check called corrupt. What is no JPEG is decoded at full size."""
+    import cv2
+
+    W, H = 1623, 1237
+    bgr = np.zeros((H, W, 3), np.uint8)
+    bgr[303:517, 401:713] = 255
+    ok, png = cv2.imencode(".png", bgr)
+    assert ok
+    st = DetectorSettings(robot="r1", cam="c0", join_grace_ms=0, poll_ms=20)
+    bus = FakeBus()
+    svc = Service("detector", st, bus)
+    model = SquareFinder()
+    main(svc, backend=model)
+    try:
+        bus.put(keys.frame("r1", "c0"), synced(1, bgr=bgr, data=png.tobytes()))
+        assert wait_for(lambda: svc.stats.get("frames.detected") == 1, 20), svc.stats.counters()
+        assert model.shapes == [(H, W)] and svc.stats.get("frames.corrupt") == 0
+        (d,) = bus.published[keys.detections("r1", "c0")]
+        np.testing.assert_allclose(d.boxes[0], (401, 303, 713, 517), atol=0.5)
+    finally:
+        svc.stop()
+        svc._shutdown()
+
+
 def test_instance_auto_gives_each_replica_its_own_valid_name():
     import os
 
