@@ -12,6 +12,8 @@ import math
 import sys
 import time
 
+MAX_OUT_PX = 20_000  # calib check --scale: the largest side of the image it writes
+
 
 def _fail(exc: Exception, cmd: str) -> int:
     print(f"cabbage calib {cmd}: error: {exc}", file=sys.stderr)
@@ -154,14 +156,20 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
     from services.calib.errors import CalibInputError
     from services.calib.extrinsics import calibrate_extrinsic, cloud_edges, image_edges, rotation_angle_deg
     from services.calib.overlay import render_overlay
-    from services.fusion.calib_io import read_camera_info, read_extrinsic, write_extrinsic, write_text
+    from services.fusion.calib_io import (
+        check_camera_lidar,
+        read_camera_info,
+        read_extrinsic,
+        write_extrinsic,
+        write_text,
+    )
 
     try:
         for opt, path in (("--out", args.out), ("--check", args.check), ("--report", args.report)):
             if path:  # found out now, not after a minute's calibration
                 _check_writable(opt, path, image=opt == "--check")
         camera = read_camera_info(args.camera)
-        init = read_extrinsic(args.init)
+        init = check_camera_lidar(read_extrinsic(args.init), args.init)
         if args.from_key:
             from services.calib.live import accumulate_cloud, latest_message
             from shared import keys
@@ -233,8 +241,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     from services.calib.cloud import load_cloud
     from services.calib.errors import CalibInputError
-    from services.calib.overlay import render_overlay
-    from services.fusion.calib_io import read_camera_info, read_extrinsic
+    from services.calib.overlay import in_view, render_overlay
+    from services.fusion.calib_io import check_camera_lidar, read_camera_info, read_extrinsic
 
     try:
         if not (args.scale > 0 and math.isfinite(args.scale)):
@@ -243,7 +251,11 @@ def cmd_check(args: argparse.Namespace) -> int:
             raise CalibInputError("--quality", f"{args.quality}: JPEG quality goes from 0 to 100")
         _check_writable("--out", args.out, image=True)
         camera = read_camera_info(args.camera)
-        ext = read_extrinsic(args.extrinsic)
+        size = (round(camera.width * args.scale), round(camera.height * args.scale))
+        if min(size) < 1 or max(size) > MAX_OUT_PX:
+            raise CalibInputError("--scale", f"{args.scale:g}: the {camera.width}x{camera.height} image would be "
+                                             f"{size[0]}x{size[1]}; give a factor for 1 to {MAX_OUT_PX} pixels a side")
+        ext = check_camera_lidar(read_extrinsic(args.extrinsic), args.extrinsic)
         if args.from_key:
             from services.calib.live import latest_frame
             from shared import keys
@@ -260,7 +272,12 @@ def cmd_check(args: argparse.Namespace) -> int:
         if args.scale != 1.0:
             out = cv2.resize(out, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
         _write_image(args.out, out, quality=args.quality)
-        print(f"wrote {args.out} ({len(xyz)} points)")
+        drawn = len(in_view(xyz, camera, ext)[2])
+        print(f"wrote {args.out} ({drawn} of {len(xyz)} points in view)")
+        if not drawn:
+            print("cabbage calib check: error: no point lands in the image: the extrinsic puts the cloud "
+                  "behind or beside the camera (an inverted one? a guess of another mount?)", file=sys.stderr)
+            return 3
     except _errors() as exc:
         return _fail(exc, "check")
     return 0

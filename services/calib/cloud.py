@@ -109,6 +109,8 @@ def load_cloud(path: str | Path, max_points: int = DEFAULT_MAX_POINTS) -> np.nda
             raise CalibInputError(str(p), f"not a numpy array file: {exc}") from exc
         if arr.ndim != 2 or arr.shape[1] < 3:
             raise CalibInputError(str(p), f"array of shape {arr.shape}, expected (N, 3)")
+        if not np.issubdtype(arr.dtype, np.integer) and not np.issubdtype(arr.dtype, np.floating):
+            raise CalibInputError(str(p), f"array of {arr.dtype}, expected real numbers (x, y, z in metres)")
         xyz = arr[:, :3].astype(np.float32)
     else:
         raise CalibInputError(str(p), f"unknown cloud format {suffix!r} (use .pcd, .lvx or .npy)")

@@ -466,6 +466,7 @@ class ExtrinsicResult:
     spread_rot_deg: float = 0.0  # largest rotation between the result and any restart within
     spread_t_m: float = 0.0  # spread_share of its inlier share (and the same for translation)
     stages: list[dict] = field(default_factory=list)
+    outside_search: str = ""  # why the result lies beyond the searched range (confidence then 0)
 
     def summary(self) -> str:
         """A readable account of the result."""
@@ -480,6 +481,7 @@ class ExtrinsicResult:
             + " ".join(f"{100 * s:.3f}" for s in self.sigma_t_m) + " cm (camera x y z)",
             (f"restarts fitting almost as well lie within {self.spread_rot_deg:.3f} deg and "
              f"{100 * self.spread_t_m:.2f} cm of the result"),
+            *([f"not trusted: {self.outside_search}"] if self.outside_search else []),
         ])
 
 
@@ -757,6 +759,17 @@ def calibrate_extrinsic(edges: EdgeCloud, img: ImageEdges, camera: CameraInfo, i
     u, _, vt = np.linalg.svd(R)
     R = u @ vt
     est = Extrinsic(R, t, init.parent_frame, init.child_frame)
-    return ExtrinsicResult(est, init, residual, rms, inlier_fraction, contrast, inlier_fraction * contrast,
+    # A fit that wandered far beyond the searched range is no answer, however well it scores: there
+    # every edge point may shrink onto a few pixels of one image edge (100 % inliers, high contrast).
+    moved_deg = rotation_angle_deg(R @ R0.T)
+    moved_m = float(np.linalg.norm(x[3:] * t_unit))
+    outside = ""
+    if moved_deg > coarse_range_deg + 2.0 or moved_m > trans_range_m + 0.05:
+        outside = (f"it moved {moved_deg:.1f} deg and {100 * moved_m:.1f} cm from the initial guess, beyond the "
+                   f"{coarse_range_deg:g} deg and {100 * trans_range_m:g} cm searched")
+        stages.append({"stage": "bounds", "moved_deg": moved_deg, "moved_m": moved_m})
+    confidence = 0.0 if outside else inlier_fraction * contrast
+    return ExtrinsicResult(est, init, residual, rms, inlier_fraction, contrast, confidence,
                            np.asarray(sig_r), np.asarray(sig_t), n_vis,
-                           float(np.degrees(np.linalg.norm(np.radians(grid[best])))), spread_rot, spread_t, stages)
+                           float(np.degrees(np.linalg.norm(np.radians(grid[best])))), spread_rot, spread_t, stages,
+                           outside)

@@ -13,6 +13,18 @@ from services.calib.extrinsics import project_points
 from services.fusion.calib_io import CameraInfo, Extrinsic
 
 
+def in_view(xyz: np.ndarray, camera: CameraInfo, extrinsic: Extrinsic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels (u, v, rounded) and camera depths of the LiDAR points (N, 3) that land in the image."""
+    pc = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) @ extrinsic.R.T + extrinsic.t
+    uv = project_points(pc, camera)
+    ok = np.isfinite(uv).all(axis=1)
+    u = np.rint(uv[ok, 0]).astype(np.int64)
+    v = np.rint(uv[ok, 1]).astype(np.int64)
+    z = pc[ok, 2]
+    inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    return u[inside], v[inside], z[inside]
+
+
 def depth_colours(depth: np.ndarray, near: float, far: float) -> np.ndarray:
     """BGR uint8 colours (N, 3) for depths: red near, through yellow and green, to blue far."""
     import cv2
@@ -47,14 +59,7 @@ def render_overlay(image: np.ndarray, xyz: np.ndarray, camera: CameraInfo, extri
     pts = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     if len(pts) > max_points:
         pts = pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
-    pc = pts @ extrinsic.R.T + extrinsic.t
-    uv = project_points(pc, camera)
-    ok = np.isfinite(uv).all(axis=1)
-    u = np.rint(uv[ok, 0]).astype(np.int64)
-    v = np.rint(uv[ok, 1]).astype(np.int64)
-    z = pc[ok, 2]
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    u, v, z = u[inside], v[inside], z[inside]
+    u, v, z = in_view(pts, camera, extrinsic)
     if len(z):
         lo = float(np.percentile(z, 2)) if near is None else near
         hi = float(np.percentile(z, 98)) if far is None else far

@@ -266,10 +266,15 @@ def camera_info_from_yaml(text: str, source: str = "<camera_info>") -> CameraInf
     for key in ("image_width", "image_height"):
         if key not in doc:
             raise CalibrationError(source, f"missing key {key!r}")
-    try:
-        width, height = int(doc["image_width"]), int(doc["image_height"])
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise CalibrationError(source, f"image size: {exc}") from exc
+    size = []
+    for key in ("image_width", "image_height"):
+        v = doc[key]
+        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v != int(v)
+                or v < 1):
+            # 160.9 was taken as 160: a size is a whole number of pixels, as ROS's parser has it
+            raise CalibrationError(source, f"{key}: {v!r} is not a whole number of pixels above 0")
+        size.append(int(v))
+    width, height = size
     K = _read_matrix(doc, "camera_matrix", (3, 3), source)
     R = _read_matrix(doc, "rectification_matrix", (3, 3), source)
     P = _read_matrix(doc, "projection_matrix", (3, 4), source)
@@ -384,3 +389,20 @@ def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 # The fixed rotation between the Livox frame (x forward, y left, z up) and the optical camera
 # frame (x right, y down, z forward): p_cam = LIDAR_TO_OPTICAL @ p_lidar for co-located sensors.
 LIDAR_TO_OPTICAL = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+MAX_MOUNT_OFFSET_M = 5.0  # an extrinsic translation longer than this is in the wrong unit
+
+
+def check_camera_lidar(extrinsic: Extrinsic, path: str | Path) -> Extrinsic:
+    """``extrinsic`` (read from ``path``) as fusion uses it, T_camera_lidar in metres; else
+    CalibrationError naming the file: an inverted one (what ``Extrinsic.inverse()`` writes puts every
+    point behind the camera) or one in millimetres (a translation longer than any mount)."""
+    if extrinsic.parent_given and (extrinsic.parent_frame, extrinsic.child_frame) == ("lidar", "camera"):
+        raise CalibrationError(str(path), "it says T_lidar_camera (parent_frame lidar, child_frame camera); "
+                                          "fusion wants T_camera_lidar: invert it")
+    if float(np.linalg.norm(extrinsic.t)) > MAX_MOUNT_OFFSET_M:
+        raise CalibrationError(str(path), f"translation {extrinsic.t.tolist()} is {np.linalg.norm(extrinsic.t):.1f} "
+                               f"m long: it is in metres (a camera and LiDAR on one robot are under "
+                               f"{MAX_MOUNT_OFFSET_M:g} m apart)")
+    return extrinsic

@@ -33,7 +33,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from services.fusion.calib_io import CalibrationError, read_camera_info, read_extrinsic
+from services.fusion.calib_io import CalibrationError, check_camera_lidar, read_camera_info, read_extrinsic
 from services.fusion.core import STATUS_OK, Fuser, FusionConfig, FusionInputError, FusionResult
 from services.fusion.join import FrameJoiner
 from services.fusion.odometry import PoseBuffer, PoseUnavailable, deskew
@@ -84,7 +84,6 @@ class FusionSettings(ServiceSettings):
     max_wait_ms: float = Field(500.0, ge=0, description="how long detections wait for their frame")
 
 
-MAX_MOUNT_OFFSET_M = 5.0  # an extrinsic translation longer than this is in the wrong unit
 
 
 def fuser_from(st: FusionSettings) -> Fuser:
@@ -96,15 +95,7 @@ def fuser_from(st: FusionSettings) -> Fuser:
         except CalibrationError as exc:
             raise CalibrationError(str(st.camera_info), f"{exc.reason}: the robust method undistorts with "
                                                         "plumb_bob (method=paper does not undistort)") from exc
-    extrinsic = read_extrinsic(st.extrinsic)
-    if extrinsic.parent_given and (extrinsic.parent_frame, extrinsic.child_frame) == ("lidar", "camera"):
-        # what Extrinsic.inverse() writes: used as it is, every point lands behind the camera
-        raise CalibrationError(str(st.extrinsic), "it says T_lidar_camera (parent_frame lidar, child_frame "
-                                                  "camera); fusion wants T_camera_lidar: invert it")
-    if float(np.linalg.norm(extrinsic.t)) > MAX_MOUNT_OFFSET_M:
-        raise CalibrationError(str(st.extrinsic), f"translation {extrinsic.t.tolist()} is "
-                                                  f"{np.linalg.norm(extrinsic.t):.1f} m long: it is in metres "
-                                                  f"(a camera and LiDAR on one robot are under {MAX_MOUNT_OFFSET_M:g} m apart)")
+    extrinsic = check_camera_lidar(read_extrinsic(st.extrinsic), st.extrinsic)
     cfg = FusionConfig(method=st.method, estimator=st.estimator, box_shrink=st.box_shrink,
                        ray_radius_deg=st.ray_radius_deg, cluster_gap_m=st.cluster_gap_m, min_points=st.min_points,
                        cone_deg=st.cone_deg, central_votes=st.central_votes, min_votes=st.min_votes,

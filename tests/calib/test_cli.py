@@ -161,6 +161,8 @@ def _check_files(tmp_path, image_shape=(100, 200, 3)):
     (["--scale", "nan"], "--scale: nan"),
     (["--radius", "-1"], "radius: the dot radius is -1 px"),
     (["--quality", "101"], "--quality: 101"),
+    (["--scale", "1e-6"], "--scale: 1e-06: the 200x100 image would be 0x0"),
+    (["--scale", "1e6"], "--scale: 1e+06: the 200x100 image would be 200000000x100000000"),
 ])
 def test_check_cli_bad_options_are_named(tmp_path, capsys, extra, reason):
     args = _check_files(tmp_path) + [a.format(tmp=tmp_path) for a in extra]
@@ -169,6 +171,38 @@ def test_check_cli_bad_options_are_named(tmp_path, capsys, extra, reason):
     assert main(args) == 2
     assert reason.format(tmp=tmp_path) in capsys.readouterr().err
     assert not (tmp_path / "check.png").exists()
+
+
+def test_check_cli_refuses_an_inverted_or_millimetre_extrinsic_and_one_that_shows_no_point(tmp_path, capsys):
+    """Fusion refuses both files at start; the overlay meant to check them drew nothing and said
+    'wrote (2 points)', exit 0. And an extrinsic that puts every point out of view is exit 3."""
+    args = _check_files(tmp_path) + ["--out", str(tmp_path / "check.png")]
+    good = Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3))
+    write_extrinsic(tmp_path / "ext.yaml", good.inverse())
+    assert main(args) == 2
+    assert "it says T_lidar_camera" in capsys.readouterr().err
+    write_extrinsic(tmp_path / "ext.yaml", Extrinsic(LIDAR_TO_OPTICAL, np.array([0.0, 70.0, 20.0])))
+    assert main(args) == 2
+    assert "m long: it is in metres" in capsys.readouterr().err
+    write_extrinsic(tmp_path / "ext.yaml", Extrinsic(LIDAR_TO_OPTICAL @ _rot_z_deg(180), np.zeros(3)))  # looks back
+    assert main(args) == 3
+    out = capsys.readouterr()
+    assert "(0 of 2 points in view)" in out.out and "no point lands in the image" in out.err
+    write_extrinsic(tmp_path / "ext.yaml", good)
+    assert main(args) == 0 and "(2 of 2 points in view)" in capsys.readouterr().out
+
+
+def _rot_z_deg(a):
+    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_a_npy_cloud_of_strings_is_named(tmp_path, capsys):
+    np.save(tmp_path / "c.npy", np.array([["a", "b", "c"]] * 5))
+    args = _check_files(tmp_path) + ["--out", str(tmp_path / "check.png")]
+    args[args.index("--cloud") + 1] = str(tmp_path / "c.npy")
+    assert main(args) == 2
+    assert "c.npy: array of <U1, expected real numbers" in capsys.readouterr().err
 
 
 def test_check_cli_refuses_an_image_of_another_size_than_the_camera(tmp_path, capsys):

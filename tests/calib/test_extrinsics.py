@@ -184,3 +184,18 @@ def test_grid_costs_agree_with_the_reference_projection(D):
     got = _grid_costs(Rs, ts, pts, cam, ie, 15.0)
     want = [ie.sample(project_points(pts @ R.T + t, cam), 15.0).mean() for R, t in zip(Rs, ts)]
     np.testing.assert_allclose(got, want, atol=2e-3)
+
+
+def test_a_fit_far_beyond_the_searched_range_has_no_confidence():
+    """A cloud and an image that have nothing to do with each other: the fit wanders off (tens of
+    degrees, hundreds of metres) where every edge point shrinks onto a few pixels, and scored a
+    confidence of up to 0.98 there. Beyond the range searched it is 0, and the summary says why."""
+    import cv2
+
+    cam = CameraInfo(160, 120, np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]]), np.zeros(5))
+    init = Extrinsic(LIDAR_TO_OPTICAL, np.zeros(3))
+    edges = cloud_edges(np.random.default_rng(0).normal([5, 0, 0], [1, 1, 1], (2000, 3)))
+    img = cv2.GaussianBlur(np.random.default_rng(8).integers(0, 255, (120, 160, 3), dtype=np.uint8), (0, 0), 3)
+    r = calibrate_extrinsic(edges, image_edges(img), cam, init)
+    assert rotation_angle_deg(r.extrinsic.R @ init.R.T) > 7 or np.linalg.norm(r.extrinsic.t) > 0.13
+    assert r.confidence == 0.0 and "beyond the 5 deg and 8 cm searched" in r.summary()

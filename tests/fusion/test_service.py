@@ -241,7 +241,8 @@ def test_service_refuses_bad_calibration_with_the_file_name(tmp_path):
      + "distortion_coefficients: {rows: 1, cols: 8, data: [0, 0, 0, 0, 0, 0.1, 0, 0]}",
      "camera.yaml.*k4..k6 is not supported"),
     # numbers that raised OverflowError / ValueError past the reader: a traceback and exit 1
-    ("image_width: .inf", "camera.yaml: image size"),
+    ("image_width: .inf", "camera.yaml: image_width: inf is not a whole number of pixels"),
+    ("image_width: 160.9", "camera.yaml: image_width: 160.9 is not a whole number of pixels"),
     ("distortion_coefficients: {rows: -1, cols: -5, data: [0, 0, 0, 0, 0]}", "camera.yaml.*must be >= 0"),
 ])
 def test_service_refuses_a_camera_info_it_cannot_use_at_start(calib, camera_yaml, reason):
