@@ -164,6 +164,7 @@ services:
       # detector 43 -> 39 % in `cabbage demo`, at half scale); the robot's camera.env keeps JPEG.
       CABBAGE_ENCODING: bgr8
       CABBAGE_MAX_FPS: "0"   # the scene's fps paces the simulated camera (camera.env's 10 is for a device)
+      CABBAGE_STAMP_OFFSET_MS: "0"   # its frames are stamped at mid-exposure already (camera.env's is for a device)
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "camera"]

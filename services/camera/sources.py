@@ -86,8 +86,10 @@ class FrameSource(Protocol):
 class Pacer:
     """Releases frames on a fixed schedule (replay sources); counts frames it could not keep up with.
 
-    ``wait()`` sleeps until the next slot and returns the host time of that slot. A slot missed by
-    more than one period is counted in ``late`` and the schedule restarts from now (no burst).
+    ``wait()`` sleeps until the next slot and returns the host time the frame is released at: its
+    slot, or now when the reader comes after it (a frame is never stamped before it was handed over;
+    the slots stay on their grid). A slot missed by more than one period is counted in ``late`` and
+    the schedule restarts from now (no burst).
     """
 
     fps: float
@@ -110,7 +112,7 @@ class Pacer:
             self._next = now
         elif now < self._next:
             self.sleep((self._next - now) / 1e9)
-        slot = self._next
+        slot = max(self._next, now)
         self._next += self.period_ns
         return slot
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,31 +30,85 @@ class GraphError(ValueError):
     """The compose file cannot be turned into a runnable graph; names the file and the reason."""
 
 
-# $$ | ${NAME...} | $NAME, as Compose reads them (the braced form may carry a modifier)
-_INTERP = re.compile(r"\$(?:(\$)|\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?[-?])([^}]*))?\}|([A-Za-z_][A-Za-z0-9_]*))")
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic)/([A-Za-z0-9_.\-]+):(\d+)")
 
 
 def interpolate(text: str, env: dict[str, str]) -> str:
     """Compose's interpolation of one value: ``$$`` is a ``$``; ``${VAR}`` and ``$VAR`` the value
     (empty when unset); ``${VAR:-default}`` the default when VAR is unset or empty, ``${VAR-default}``
-    only when it is unset; ``${VAR:?message}`` / ``${VAR?message}`` a GraphError naming VAR when it is
-    unset or empty / unset."""
-    def sub(m: re.Match) -> str:
-        if m.group(1):
-            return "$"
-        name = m.group(2) or m.group(5)
-        op, arg = m.group(3), m.group(4) or ""
-        value = env.get(name)
-        missing = value is None or (op is not None and op.startswith(":") and value == "")
-        if op in ("-", ":-"):
-            return arg if missing else value
-        if op in ("?", ":?"):
-            if missing:
-                raise GraphError(f"${{{name}}} is required: {arg or 'it is not set'}")
-            return value
+    only when it is unset; ``${VAR:+alt}`` / ``${VAR+alt}`` the alternative when VAR is set and not
+    empty / set, else empty; ``${VAR:?message}`` / ``${VAR?message}`` a GraphError naming VAR when it
+    is unset or empty / unset. A default, alternative or message is interpolated in turn, so they
+    nest (``${VAR:-${OTHER}}``) as the Compose Specification allows."""
+    out, i, n = [], 0, len(text)
+    while i < n:
+        c = text[i]
+        if c != "$" or i + 1 >= n:
+            out.append(c)
+            i += 1
+            continue
+        nxt = text[i + 1]
+        if nxt == "$":
+            out.append("$")
+            i += 2
+        elif nxt == "{":
+            end = _closing_brace(text, i + 2)
+            if end < 0:
+                raise GraphError(f"{text!r}: a ${{ without its closing }}")
+            out.append(_braced(text[i + 2:end], env, text))
+            i = end + 1
+        else:
+            m = _NAME.match(text, i + 1)
+            if m is None:  # a lone $ (before a digit, a space): kept as it is
+                out.append("$")
+                i += 1
+            else:
+                out.append(env.get(m.group(0)) or "")
+                i = m.end()
+    return "".join(out)
+
+
+def _closing_brace(text: str, start: int) -> int:
+    """Index of the ``}`` that closes a ``${`` whose inside begins at ``start`` (-1 if none)."""
+    depth, i = 1, start
+    while i < len(text):
+        if text.startswith("$$", i):
+            i += 2
+            continue
+        if text.startswith("${", i):
+            depth += 1
+            i += 2
+            continue
+        if text[i] == "}":
+            depth -= 1
+            if depth == 0:
+                return i
+        i += 1
+    return -1
+
+
+def _braced(inner: str, env: dict[str, str], text: str) -> str:
+    m = _NAME.match(inner)
+    if m is None:
+        raise GraphError(f"{text!r}: ${{{inner}}} does not start with a variable name")
+    name, rest = m.group(0), inner[m.end():]
+    value = env.get(name)
+    if not rest:
         return value or ""
-    return _INTERP.sub(sub, text)
+    colon = rest.startswith(":")
+    op = rest[1:2] if colon else rest[:1]
+    arg = rest[2:] if colon else rest[1:]
+    if op not in "-+?" or not op:
+        raise GraphError(f"{text!r}: ${{{inner}}}: unknown modifier {rest[:2]!r} (have -, :-, +, :+, ?, :?)")
+    missing = value is None or (colon and value == "")
+    if op == "-":
+        return interpolate(arg, env) if missing else value
+    if op == "+":
+        return "" if missing else interpolate(arg, env)
+    if missing:
+        raise GraphError(f"${{{name}}} is required: {interpolate(arg, env) or 'it is not set'}")
+    return value
 
 
 def _interpolate_tree(doc: Any, env: dict[str, str]) -> Any:
@@ -162,8 +217,11 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
         if only is not None and name not in only:
             continue
         cmd = spec.get("command")
-        if isinstance(cmd, str):
-            cmd = cmd.split()
+        if isinstance(cmd, str):  # as compose splits it: shell words, quotes kept together
+            try:
+                cmd = shlex.split(cmd)
+            except ValueError as exc:
+                raise GraphError(f"service {name}: command {cmd!r}: {exc}") from None
         if not cmd:
             raise GraphError(f"{compose}: service {name!r} has no command (cabbage up needs one)")
         merged: dict[str, str] = {}

@@ -49,6 +49,12 @@ _EXEC_WITH_PDEATHSIG = (
 )
 
 
+def _signal_group(popen: subprocess.Popen, sig: int) -> None:
+    """``sig`` to the process group of a node (its own session: the node and what it started)."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(popen.pid, sig)
+
+
 def _wrapped(command: list[str]) -> list[str]:
     if not sys.platform.startswith("linux"):
         return list(command)
@@ -211,6 +217,7 @@ class Launcher:
         rc = p.popen.returncode
         p.exits.append(rc)
         self._emit(name, f"exited with code {rc}")
+        _signal_group(p.popen, signal.SIGTERM)  # what it started does not outlive it (nor pile up over restarts)
         if self._stop.is_set():
             return  # stop() judges the exit codes
         if time.monotonic() - p.started_at >= self.stable_s:
@@ -249,16 +256,27 @@ class Launcher:
         return p.pid
 
     def stop(self, grace: float = 5.0) -> dict[str, int | None]:
-        """Stop every process (reverse start order); returns their exit codes."""
+        """Stop every process, as compose does: a service once those that depend on it have
+        exited (within ``grace`` in all; then the rest), each with its own process group (what
+        it started goes with it); returns their exit codes."""
         with self._spawn:  # a restart under way finishes first, and none starts after
             self._stop.set()
         order = [self.procs[n.name] for n in reversed(self.nodes)]
-        running = set()
-        for p in order:
-            if p.popen is not None and p.popen.poll() is None:
-                running.add(p.node.name)
-                p.popen.send_signal(signal.SIGTERM)
+        running = {p.node.name for p in order if p.popen is not None and p.popen.poll() is None}
+        dependents = {n.name: [m.name for m in self.nodes if n.name in m.depends_on] for n in self.nodes}
         deadline = time.monotonic() + grace
+        waiting = [p for p in order if p.node.name in running]
+        while waiting:
+            up = {p.node.name for p in waiting if p.popen.poll() is None} | {
+                n for n, q in self.procs.items() if n in running and q.popen.poll() is None}
+            late = time.monotonic() >= deadline
+            for p in list(waiting):
+                if late or not any(d in up for d in dependents[p.node.name]):
+                    _signal_group(p.popen, signal.SIGTERM)
+                    waiting.remove(p)
+            if waiting:
+                time.sleep(0.05)
+        deadline = max(deadline, time.monotonic() + 1.0)  # the last signalled get a second at least
         codes: dict[str, int | None] = {}
         for p in order:
             if p.popen is None:
@@ -274,7 +292,7 @@ class Launcher:
                     p.popen.wait(0.5)
                 except subprocess.TimeoutExpired:
                     pass
-                p.popen.kill()
+                _signal_group(p.popen, signal.SIGKILL)
                 codes[name] = p.popen.wait()
                 p.failure = p.failure or f"did not stop within {grace:g} s: killed"
             rc = codes[name]
@@ -282,6 +300,9 @@ class Launcher:
             if p.failure is None and rc not in (0, -signal.SIGTERM):
                 p.failure = (f"exited with code {rc} at stop" if name in running
                              else f"exited with code {rc} and was down at stop")
+        for p in order:  # what a service started and left behind (its leader gone): not orphaned
+            if p.popen is not None:
+                _signal_group(p.popen, signal.SIGKILL)
         if self._watcher is not None:
             self._watcher.join(1.0)
         # the last lines of each service (a stack dump of one that was killed) reach the terminal

@@ -174,6 +174,19 @@ def test_pacer_counts_late_and_does_not_burst():
     assert p.wait() == s + 100_000_000
 
 
+def test_a_pacer_read_after_its_slot_stamps_the_release_not_the_slot():
+    """A reader taking 120 ms a frame at 10 fps: the frames came out at 0, 120, 240 ... ms stamped
+    0, 100, 200 ... (up to a period before they were handed over, and 10 Hz claimed at 8.3)."""
+    now = [0]
+    p = Pacer(10.0, clock=lambda: now[0], sleep=lambda s: now.__setitem__(0, now[0] + int(s * 1e9)))
+    stamps, released = [], []
+    for _ in range(6):
+        stamps.append(p.wait())
+        released.append(now[0])
+        now[0] += 120_000_000  # the read
+    assert all(s >= r for s, r in zip(stamps, released)) and stamps == released
+
+
 SMALL_FIELD = {"field": {"rows": 1, "length_m": 4.0, "weeds_per_m2": 1.0, "clods_per_m2": 2.0}}
 
 

@@ -55,6 +55,16 @@ def compose(tmp_path):
     return path
 
 
+def test_a_string_command_is_split_into_shell_words_and_camera_sim_stamps_no_offset(tmp_path):
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text('services:\n  a:\n    command: python -c "print(1)"\n')
+    assert load_graph(compose, env={})[0].command == ["python", "-c", "print(1)"]  # was ['-c', '"print(1)"']
+    nodes = {n.name: n for n in load_graph(Path(__file__).resolve().parents[2] / "docker-compose.yml", ["sim"],
+                                           env={})}
+    # camera.env's offset is a device's; the simulator stamps its frames at mid-exposure
+    assert nodes["camera-sim"].env["CABBAGE_STAMP_OFFSET_MS"] == "0"
+
+
 def test_graph_follows_compose_semantics(compose):
     nodes = load_graph(compose, env={})
     assert [n.name for n in nodes] == ["hub", "leaf"]  # profile service left out, dependency order
@@ -491,6 +501,13 @@ def test_interpolation_is_composes(tmp_path):
         == ["d", "", "d", "v/$SET", "${SET}"]
     with pytest.raises(GraphError, match=r"\$\{UNSET\} is required: give it"):
         interpolate("${UNSET:?give it}", env)
+    # nested defaults and the alternative forms of the Compose Specification
+    assert [interpolate(t, env) for t in ("${SET:-${UNSET}}", "${UNSET:-${EMPTY:-deep}}", "${UNSET-$SET}",
+                                          "${SET:+on}", "${EMPTY:+on}", "${EMPTY+on}", "${UNSET+on}")] \
+        == ["v", "deep", "v", "on", "", "on", ""]
+    for bad, why in (("${SET", "without its closing"), ("${SET#x}", "unknown modifier")):
+        with pytest.raises(GraphError, match=why):
+            interpolate(bad, env)
     compose = tmp_path / "docker-compose.yml"
     compose.write_text(textwrap.dedent("""
         services:
@@ -533,3 +550,63 @@ def test_where_this_user_cannot_lock_zenohs_segments_every_service_starts_with_s
             assert len(said) == 1 and "8 MiB" in said[0] and "memlock unlimited" in said[0], said
         else:
             assert "a | shm true" in lines and "b | shm None" in lines, lines
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_what_a_service_started_goes_with_it_at_stop_and_when_it_exits():
+    """Each service runs in its own session: a child it left (a shell's background job) outlived the
+    stack, SIGTERM having gone to the leader alone; and a crashed service's children piled up over
+    its restarts."""
+    from services.stack.graph import Node
+
+    nodes = [Node("keeps", ["sh", "-c", "sleep 37 & exec sleep 38"], {}),
+             Node("dies", ["sh", "-c", "sleep 39 & exit 3"], {})]
+    launcher = Launcher(nodes, out=io.StringIO(), restart=False)
+    launcher.start()
+    try:
+        pg_keeps = launcher.pid("keeps")
+        pg_dies = launcher.procs["dies"].popen.pid
+        assert wait_for(lambda: launcher.procs["dies"].exits, 10)
+        assert wait_for(lambda: not _group_alive(pg_dies), 5)  # its sleep 39 went with it
+        assert _group_alive(pg_keeps)
+    finally:
+        launcher.stop(grace=2)
+    assert wait_for(lambda: not _group_alive(pg_keeps), 5)  # the background sleep 37 too
+
+
+def test_a_service_is_stopped_after_those_that_depend_on_it():
+    """As compose: the router is signalled once its clients have exited (a detector's leave goes
+    out through it), not at the same instant."""
+    from services.stack.graph import Node
+
+    slow = ("import signal, sys, time\n"
+            "signal.signal(signal.SIGTERM, lambda *a: (time.sleep(1.0), print('client out', time.monotonic(), "
+            "flush=True), sys.exit(0)))\n"
+            "print('up', flush=True)\n"
+            "time.sleep(60)\n")
+    base = ("import signal, sys, time\n"
+            "signal.signal(signal.SIGTERM, lambda *a: (print('router term', time.monotonic(), flush=True), "
+            "sys.exit(0)))\n"
+            "print('up', flush=True)\n"
+            "time.sleep(60)\n")
+    out = io.StringIO()
+    launcher = Launcher([Node("router", _py(base), {}), Node("client", _py(slow), {}, depends_on=["router"])],
+                        out=out, restart=False)
+    launcher.start()
+    try:
+        assert wait_for(lambda: out.getvalue().count("| up") == 2, 10), out.getvalue()
+    finally:
+        codes = launcher.stop(grace=5)
+    assert codes == {"router": 0, "client": 0}, out.getvalue()
+    lines = out.getvalue()
+    assert wait_for(lambda: "router term" in out.getvalue(), 3), lines
+    t_client = float(out.getvalue().split("client out ")[1].split()[0])
+    t_router = float(out.getvalue().split("router term ")[1].split()[0])
+    assert t_router >= t_client, out.getvalue()
