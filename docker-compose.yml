@@ -82,8 +82,12 @@ services:
     ports:
       - "127.0.0.1:7447:7447"   # robot services on the host network (lidar); never off the robot
       - "7448:7448"             # the farm: mTLS, access control by certificate common name
+    # The router's three files, not the folder: make-certs.sh leaves the CA's key and the farm's
+    # there too, and with them a router could sign a farm certificate for every robot.
     volumes:
-      - ./deploy/certs:/app/deploy/certs:ro
+      - ./deploy/certs/ca.pem:/app/deploy/certs/ca.pem:ro
+      - ./deploy/certs/router.pem:/app/deploy/certs/router.pem:ro
+      - ./deploy/certs/router.key:/app/deploy/certs/router.key:ro
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "shared.healthcheck", "router", "--connect", "tcp/127.0.0.1:7447"]

@@ -125,3 +125,5 @@ for f in ca.key ca.pem router.key router.pem farm.key farm.pem; do
   [[ -f $tmp/$f ]] && mv -f "$tmp/$f" "$out/$f"
 done
 echo "certificates in $out: ca.pem router.pem farm.pem (+ private keys *.key, keep them private)"
+echo "next: copy ca.pem, farm.pem and farm.key to the farm and delete farm.key here; keep ca.key offline" \
+     "(the robot's router mounts only ca.pem, router.pem and router.key)"

@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import json
 import os
+import ssl
 from pathlib import Path
 from typing import Any
 
 from pydantic import Field
 
+from shared.certs import days_left
 from shared.endpoints import config_get
 from shared.filekinds import wrong_kind
 from shared.service import Service
@@ -81,6 +83,14 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
         eps = eps.get("router") or []
     if not eps:
         raise RouterConfigError(p, "listen/endpoints is empty: nothing could reach the router")
+    for e in eps:
+        if "#" in str(e):
+            # what follows # overrides transport/link/tls for that endpoint (enable_mtls=false, another
+            # CA), past every check below
+            raise RouterConfigError(p, f"listen endpoint {e}: no #options here; TLS settings go in "
+                                       "transport/link/tls, where they are checked")
+        if str(e).startswith("quic/"):  # QUIC takes the same TLS section, but the checks are for tls/
+            raise RouterConfigError(p, f"listen endpoint {e}: QUIC is not supported (use tls/ for the farm)")
     tls_eps = [e for e in eps if str(e).startswith("tls/")]
     if tls_eps:
         # A TLS endpoint is the door for machines off the robot: it must authenticate them, and
@@ -93,6 +103,19 @@ def load_router_config(path: str | os.PathLike, listen: list[str] | None = None,
             if not Path(f).is_file():
                 raise RouterConfigError(p, f"transport/link/tls/{field}: {f} does not exist "
                                            "(make the certificates with deploy/make-certs.sh)")
+            left = days_left(f) if field != "listen_private_key" else None
+            if isinstance(left, str):
+                raise RouterConfigError(p, f"transport/link/tls/{field}: {f}: {left}")
+            if left is not None and left < 0:
+                # the router would start, and every farm refuse its certificate with a word of why
+                # only in the farm's own log
+                raise RouterConfigError(p, f"transport/link/tls/{field}: {f} expired {-left:.0f} days ago "
+                                           "(make new ones with deploy/make-certs.sh: deploy/README.md, Certificates)")
+        try:  # a key of another certificate (or none) stopped the session with a temporary file's name
+            ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(tls["listen_certificate"], tls["listen_private_key"])
+        except (ssl.SSLError, OSError) as exc:
+            raise RouterConfigError(p, f"transport/link/tls: {tls['listen_private_key']} is not the key of "
+                                       f"{tls['listen_certificate']} ({getattr(exc, 'reason', None) or exc})") from None
         if not tls.get("enable_mtls"):
             raise RouterConfigError(p, "listens on TLS without transport/link/tls/enable_mtls: "
                                        "any client could connect")

@@ -17,7 +17,6 @@ import socket
 import subprocess
 import sys
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 
 from services.lidar.driver import RCVBUF_BYTES
@@ -25,6 +24,7 @@ from services.lidar.protocol import DISCOVERY_PORT
 from services.stack.graph import GraphError, Node, load_graph, project_env
 from services.stack.launcher import REPO
 from shared import shm
+from shared.certs import days_left
 from shared.endpoints import endpoint_port, split_list
 
 CERT_FILES = ("ca.pem", "router.pem", "router.key", "farm.pem", "farm.key")
@@ -102,26 +102,13 @@ def check_calibration(nodes: list[Node]) -> list[Check]:
     return out
 
 
-def _days_left(pem: Path) -> float | str | None:
-    """Days until the certificate in ``pem`` expires (negative: expired); a string saying why it
-    cannot be read; None where there is no openssl to ask."""
-    if shutil.which("openssl") is None:
-        return None
-    r = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-enddate"], capture_output=True, text=True,
-                       check=False)
-    if r.returncode != 0 or not r.stdout.startswith("notAfter="):
-        return "not a certificate openssl can read"
-    end = datetime.strptime(r.stdout.strip().split("=", 1)[1], "%b %d %H:%M:%S %Y %Z").replace(tzinfo=UTC)
-    return (end - datetime.now(UTC)).total_seconds() / 86400
-
-
 def check_certs(certs: Path, compose: bool) -> Check:
     missing = [f for f in CERT_FILES if not (certs / f).is_file()]
     if missing:
         # compose's router refuses to start without them; cabbage up listens on plain TCP alone then
         return Check("certificates", "fail" if compose else "warn", f"{certs}: no {', '.join(missing)}",
                      f"deploy/make-certs.sh {certs} <robot host name>")
-    left = {f: _days_left(certs / f) for f in ("ca.pem", "router.pem", "farm.pem")}
+    left = {f: days_left(certs / f) for f in ("ca.pem", "router.pem", "farm.pem")}
     remake = "deploy/make-certs.sh into an empty folder (deploy/README.md, Certificates)"
     bad = {f: v for f, v in left.items() if isinstance(v, str)}
     if bad:

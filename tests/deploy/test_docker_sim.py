@@ -78,7 +78,9 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 env["CABBAGE_ZENOH_CONNECT"] = f"tcp/127.0.0.1:{router_port}"
             if node.name == "router":
                 assert "127.0.0.1:7447:7447" in spec["ports"] and "7448:7448" in spec["ports"], spec["ports"]
-                assert "./deploy/certs:/app/deploy/certs:ro" in spec["volumes"], spec["volumes"]
+                # the router's three files, never the CA's or the farm's key
+                mounts = {f"./deploy/certs/{f}:/app/deploy/certs/{f}:ro" for f in ("ca.pem", "router.pem", "router.key")}
+                assert set(spec["volumes"]) == mounts, spec["volumes"]
             c = engine.containers.create(
                 image, node.command, name=f"{net.name}-{node.name}", environment=env, detach=True,
                 healthcheck=_health(spec), init=True,
@@ -86,7 +88,8 @@ def test_image_builds_and_the_sim_profile_delivers_objects_to_the_farm_over_tls(
                 shm_size=spec.get("shm_size"), cpu_shares=spec.get("cpu_shares"), cap_add=spec.get("cap_add"),
                 cap_drop=spec.get("cap_drop"), security_opt=spec.get("security_opt"),
                 ports={"7447/tcp": ("127.0.0.1", router_port), "7448/tcp": tls_port} if node.name == "router" else None,
-                volumes={str(certs): {"bind": "/app/deploy/certs", "mode": "ro"}} if node.name == "router" else None,
+                volumes={str(certs / f): {"bind": f"/app/deploy/certs/{f}", "mode": "ro"}
+                         for f in ("ca.pem", "router.pem", "router.key")} if node.name == "router" else None,
                 network_mode="host" if host_net else None,
                 restart_policy={"Name": spec["restart"]} if spec.get("restart") else None)
             containers.append(c)  # removed at the end even if what follows fails

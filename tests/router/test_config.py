@@ -63,7 +63,7 @@ def test_missing_certificates_are_named(tmp_path):
     (("enable_mtls: true", "enable_mtls: false"), "without transport/link/tls/enable_mtls"),
     (('default_permission: "deny"', 'default_permission: "allow"'), 'default_permission must be "deny"'),
     (("enabled: true,\n    default_permission", "enabled: false,\n    default_permission"), "access_control is not enabled"),
-    (('endpoints: ["tcp/0.0.0.0:7447", "tls/0.0.0.0:7448"]', "endpoints: []"), "listen/endpoints is empty"),
+    (('endpoints: ["tcp/127.0.0.1:7447", "tls/0.0.0.0:7448"]', "endpoints: []"), "listen/endpoints is empty"),
     (("mode:", "mode: : :"), "not a valid Zenoh config"),
 ])
 def test_a_bad_router_config_is_refused_with_the_reason(certs, tmp_path, change, reason):
@@ -254,3 +254,48 @@ def test_healthcheck_without_an_endpoint_says_so():
                          capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2 and \
         "no endpoint: set CABBAGE_ZENOH_CONNECT (or CABBAGE_ZENOH_CONFIG) or give --connect" in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize("endpoint, reason", [
+    ("tls/127.0.0.1:0#enable_mtls=false", "no #options here"),
+    ("tls/127.0.0.1:0#root_ca_certificate_file=/elsewhere/ca.pem", "no #options here"),
+    ("quic/127.0.0.1:0", "QUIC is not supported"),
+])
+def test_a_listen_endpoint_that_would_pass_the_tls_checks_by_is_refused(certs, endpoint, reason):
+    """What follows # in an endpoint overrides transport/link/tls for it: mTLS off, or another CA
+    (a cabbage-farm certificate of that CA got the farm's rights); QUIC takes the TLS section
+    without the checks, which look at tls/ endpoints."""
+    with pytest.raises(RouterConfigError, match=reason):
+        load_router_config(DEPLOY / "zenoh" / "router.json5", [endpoint], str(certs))
+
+
+def test_an_expired_router_certificate_is_refused_at_start(certs, tmp_path):
+    """It started, and every farm refused it, saying so in the farm's log alone."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to sign a certificate with")
+    d = tmp_path / "old"
+    shutil.copytree(certs, d)
+    (d / "index.txt").write_text("")
+    (d / "ca.cnf").write_text("[ca]\ndefault_ca = c\n[c]\ndatabase = index.txt\nnew_certs_dir = .\nserial = serial\n"
+                              "default_md = sha256\npolicy = p\n[p]\ncommonName = supplied\n")
+    (d / "serial").write_text("1000\n")
+    subprocess.run(["openssl", "req", "-new", "-key", "router.key", "-subj", "/CN=robot1.local", "-out", "r.csr"],
+                   cwd=d, check=True, capture_output=True)
+    subprocess.run(["openssl", "ca", "-config", "ca.cnf", "-batch", "-notext", "-in", "r.csr", "-cert", "ca.pem",
+                    "-keyfile", "ca.key", "-startdate", "20200101000000Z", "-enddate", "20200102000000Z",
+                    "-out", "router.pem"], cwd=d, check=True, capture_output=True)
+    with pytest.raises(RouterConfigError, match=r"router.pem expired \d+ days ago .*make-certs.sh"):
+        load_router_config(DEPLOY / "zenoh" / "router.json5", ["tls/127.0.0.1:0"], str(d))
+
+
+def test_a_key_of_another_certificate_is_named(certs, tmp_path):
+    import shutil
+
+    d = tmp_path / "mixed"
+    shutil.copytree(certs, d)
+    shutil.copy(d / "farm.key", d / "router.key")
+    with pytest.raises(RouterConfigError, match=r"router.key is not the key of .*router.pem"):
+        load_router_config(DEPLOY / "zenoh" / "router.json5", ["tls/127.0.0.1:0"], str(d))
