@@ -134,34 +134,66 @@ class Node:
     profiles: list[str] = field(default_factory=list)
 
 
-def _env_list(value: Any, where: str, env: dict[str, str]) -> dict[str, str]:
+def _env_list(value: Any, where: str, env: dict[str, str]) -> dict[str, str | None]:
+    """A service's ``environment:``; a key without a value (``KEY:`` or ``- KEY``) takes the
+    environment the graph is read in, and is None (unset in the service) where that lacks it."""
     if value is None:
         return {}
     if isinstance(value, dict):
-        return {str(k): "" if v is None else str(v) for k, v in value.items()}
+        return {str(k): env.get(str(k)) if v is None else str(v) for k, v in value.items()}
     if isinstance(value, list):
-        out = {}
+        out: dict[str, str | None] = {}
         for item in value:
             k, sep, v = str(item).partition("=")
-            out[k] = v if sep else env.get(k, "")  # `- KEY`: from the environment the graph is read in
+            out[k] = v if sep else env.get(k)
         return out
     raise GraphError(f"{where}: environment must be a map or a list")
 
 
-def _read_env_file(path: Path) -> dict[str, str]:
-    out = {}
+_ESCAPES = {"n": "\n", "r": "\r", "t": "\t", "\\": "\\", '"': '"', "$": "$$"}
+
+
+def _read_env_file(path: Path, env: dict[str, str] | None = None) -> dict[str, str]:
+    """An env file as Compose reads it: ``KEY=VALUE`` lines (an ``export`` before the key is
+    allowed), ``#`` comments; a single-quoted value literally, a double-quoted one with ``\\n``-style
+    escapes and interpolated, an unquoted one interpolated and cut at `` #``. Interpolation takes
+    ``env`` and the file's own earlier keys."""
+    out: dict[str, str] = {}
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
         raise GraphError(f"{path}: cannot read env file ({exc.strerror})") from exc
-    for line in lines:
+    for n, line in enumerate(lines, 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
+        if line.startswith("export "):
+            line = line[len("export "):].lstrip()
         k, sep, v = line.partition("=")
-        if not sep:
-            raise GraphError(f"{path}: line {line!r} is not KEY=VALUE")
-        out[k.strip()] = v.strip().strip('"').strip("'")
+        k, v = k.strip(), v.strip()
+        if not sep or not _NAME.fullmatch(k):
+            raise GraphError(f"{path}: line {n} {line!r} is not KEY=VALUE")
+        scope = {**(env or {}), **out}
+        if v.startswith("'"):  # literal, but for an escaped quote (VAR='Let\\'s go!')
+            m = re.match(r"'((?:[^'\\]|\\.)*)'", v)
+            if m is None:
+                raise GraphError(f"{path}: line {n}: the value's ' is not closed")
+            out[k] = m.group(1).replace("\\'", "'")
+        elif v.startswith('"'):
+            buf, i = [], 1
+            while i < len(v) and v[i] != '"':
+                if v[i] == "\\" and i + 1 < len(v):
+                    buf.append(_ESCAPES.get(v[i + 1], "\\" + v[i + 1]))
+                    i += 2
+                    continue
+                buf.append(v[i])
+                i += 1
+            if i >= len(v):
+                raise GraphError(f"{path}: line {n}: the value's \" is not closed")
+            out[k] = interpolate("".join(buf), scope)
+        else:
+            cut = re.search(r"\s#", v)
+            out[k] = interpolate((v[:cut.start()] if cut else v).rstrip(), scope)
     return out
 
 
@@ -188,7 +220,8 @@ def project_env(compose: str | Path, env: dict[str, str] | None = None) -> dict[
     """What ``${VAR}`` in the compose file reads: the environment (``env``, default os.environ) over
     the ``.env`` file beside the compose file, as Compose's project environment."""
     dotenv = Path(compose).parent / ".env"
-    return {**(_read_env_file(dotenv) if dotenv.is_file() else {}), **(os.environ if env is None else env)}
+    shell = dict(os.environ if env is None else env)
+    return {**(_read_env_file(dotenv, shell) if dotenv.is_file() else {}), **shell}
 
 
 def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), only: list[str] | None = None,
@@ -231,8 +264,12 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
             required = f.get("required", True) if isinstance(f, dict) else True
             path = (compose.parent / p)
             if path.exists() or required:
-                merged.update(_read_env_file(path))
-        merged.update(_env_list(spec.get("environment"), f"{compose}: service {name!r}", env))
+                merged.update(_read_env_file(path, env))
+        for k, v in _env_list(spec.get("environment"), f"{compose}: service {name!r}", env).items():
+            if v is None:
+                merged.pop(k, None)  # unset here and in the environment: unset in the service
+            else:
+                merged[k] = v
         deps = spec.get("depends_on") or []
         deps = list(deps) if isinstance(deps, (list, dict)) else []
         nodes[name] = Node(name, [str(c) for c in cmd], merged, deps, prof)

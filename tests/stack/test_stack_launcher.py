@@ -88,7 +88,7 @@ def test_the_project_env_file_gives_defaults_that_the_environment_overrides(comp
     assert load_graph(compose, env={})[1].env["CABBAGE_STATUS_PERIOD_S"] == "3"
     assert load_graph(compose, env={"PROBE_PERIOD": "4"})[1].env["CABBAGE_STATUS_PERIOD_S"] == "4"
     (compose.parent / ".env").write_text("PROBE_PERIOD\n")
-    with pytest.raises(GraphError, match=r"\.env: line 'PROBE_PERIOD' is not KEY=VALUE"):
+    with pytest.raises(GraphError, match=r"\.env: line 1 'PROBE_PERIOD' is not KEY=VALUE"):
         load_graph(compose, env={})
 
 
@@ -610,3 +610,43 @@ def test_a_service_is_stopped_after_those_that_depend_on_it():
     t_client = float(out.getvalue().split("client out ")[1].split()[0])
     t_router = float(out.getvalue().split("router term ")[1].split()[0])
     assert t_router >= t_client, out.getvalue()
+
+
+def test_env_files_read_as_composes_and_a_key_without_a_value_comes_from_the_environment(tmp_path):
+    """The rules of docs.docker.com/compose/env-file (their examples), which the graph took loosely:
+    an inline comment was part of the value, quotes stayed, `export` was part of the key; and a
+    key listed without a value was "" where Compose takes the shell's, or unsets it."""
+    (tmp_path / "a.env").write_text(textwrap.dedent("""\
+        # a comment
+        PLAIN=VAL # comment
+        NOT=VAL# not a comment
+        DQ="VAL # not a comment"
+        DQC="VAL" # comment
+        SQ='${OTHER}'
+        ESC='Let\\'s go!'
+        JSON="{\\"hello\\": \\"json\\"}"
+        TAB="some\\tvalue"
+        export EXP=1
+        REF=${OTHER}/x
+        FROMSHELL=file
+        GONE=file
+        """))
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(textwrap.dedent("""\
+        services:
+          a:
+            command: ["true"]
+            env_file: [a.env]
+            environment:
+              FROMSHELL:
+              GONE:
+        """))
+    (node,) = load_graph(compose, env={"OTHER": "o", "FROMSHELL": "shell"})
+    e = node.env
+    assert (e["PLAIN"], e["NOT"], e["DQ"], e["DQC"]) == ("VAL", "VAL# not a comment", "VAL # not a comment", "VAL")
+    assert (e["SQ"], e["ESC"], e["JSON"], e["TAB"]) == ("${OTHER}", "Let's go!", '{"hello": "json"}', "some\tvalue")
+    assert (e["EXP"], e["REF"], e["FROMSHELL"]) == ("1", "o/x", "shell")
+    assert "GONE" not in e  # listed without a value, and not in the environment: unset
+    (tmp_path / "a.env").write_text("BROKEN='no end\n")
+    with pytest.raises(GraphError, match="is not closed"):
+        load_graph(compose, env={})
