@@ -132,6 +132,8 @@ class Node:
     env: dict[str, str]
     depends_on: list[str] = field(default_factory=list)
     profiles: list[str] = field(default_factory=list)
+    # Compose's restart policy: no, on-failure[:N], always, unless-stopped (a file's default is "no")
+    restart: str = "unless-stopped"
 
 
 def _env_list(value: Any, where: str, env: dict[str, str]) -> dict[str, str | None]:
@@ -272,7 +274,11 @@ def load_graph(compose: str | Path, profiles: list[str] | tuple[str, ...] = (), 
                 merged[k] = v
         deps = spec.get("depends_on") or []
         deps = list(deps) if isinstance(deps, (list, dict)) else []
-        nodes[name] = Node(name, [str(c) for c in cmd], merged, deps, prof)
+        restart = str(spec.get("restart", "no"))
+        if not re.fullmatch(r"no|always|unless-stopped|on-failure(:[0-9]+)?", restart):
+            raise GraphError(f"{compose}: service {name!r}: restart {restart!r} (have no, on-failure[:N], always, "
+                             "unless-stopped)")
+        nodes[name] = Node(name, [str(c) for c in cmd], merged, deps, prof, restart)
     for n in nodes.values():
         n.depends_on = [d for d in n.depends_on if d in nodes]
     return _toposort(nodes, compose)
@@ -325,7 +331,7 @@ def scale(nodes: list[Node], items: list[str]) -> list[Node]:
         at = out.index(node)
         for k in range(n_replicas, 1, -1):
             out.insert(at + 1, Node(f"{name}-{k}", list(node.command), dict(node.env), list(node.depends_on),
-                                    list(node.profiles)))
+                                    list(node.profiles), node.restart))
     seen: set[str] = set()
     for n in out:
         if n.name in seen:
@@ -382,7 +388,7 @@ def localise(nodes: list[Node], hosts: set[str], port_map: dict[int, int] | None
             cmd[k] = sys.executable
         elif len(cmd) > k and cmd[k] == "cabbage":
             cmd[k:k + 1] = [sys.executable, "-m", "shared.cli"]
-        out.append(Node(n.name, cmd, {k: fix(v) for k, v in n.env.items()}, n.depends_on, n.profiles))
+        out.append(Node(n.name, cmd, {k: fix(v) for k, v in n.env.items()}, n.depends_on, n.profiles, n.restart))
     return out
 
 

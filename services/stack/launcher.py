@@ -224,9 +224,19 @@ class Launcher:
             p.failed_runs = 0  # it ran a good while: a fresh fault, not a crash loop
             p.backoff_s = 0.1
         p.failed_runs = p.failed_runs + 1 if rc != 0 else 0
-        if not self.restart:
+        policy = p.node.restart
+        if policy.startswith("on-failure") and rc == 0:
+            return  # its work is done: on-failure restarts only a failure
+        if not self.restart or policy == "no":
             if rc != 0:
-                p.failure = f"exited with code {rc} (not restarted)"
+                why = "not restarted" if not self.restart else f"not restarted: restart {policy}"
+                p.failure = f"exited with code {rc} ({why})"
+            return
+        limit = int(policy.split(":")[1]) if policy.startswith("on-failure:") else None
+        if limit is not None and p.failed_runs > limit:
+            p.failure = f"gave up after {limit} restarts (restart {policy}; last exit code {rc})"
+            self._emit(name, p.failure)
+            log.error("%s: %s", name, p.failure)
             return
         if self.max_restarts is not None and p.failed_runs > self.max_restarts:
             p.failure = f"gave up after {self.max_restarts} restarts (last exit code {rc})"

@@ -18,6 +18,7 @@ COMPOSE = textwrap.dedent("""
     services:
       hub:
         image: cabbage
+        restart: unless-stopped
         command: ["python", "-m", "tests.shared.probe_service"]
         environment:
           CABBAGE_ROBOT: stackbot
@@ -27,6 +28,7 @@ COMPOSE = textwrap.dedent("""
         env_file: [probe.env]
       leaf:
         image: cabbage
+        restart: unless-stopped
         command: ["python", "-m", "tests.shared.probe_service"]
         depends_on: [hub]
         environment:
@@ -219,7 +221,7 @@ def _cabbage(*args, timeout=60, **kw):
 
 
 _SLEEPER = 'ok: {command: ["python", "-c", "import time; time.sleep(60)"]}'
-_BROKEN = 'broken: {command: ["python", "-c", "import sys; sys.exit(7)"]}'
+_BROKEN = 'broken: {restart: unless-stopped, command: ["python", "-c", "import sys; sys.exit(7)"]}'
 
 
 def _compose_file(tmp_path: Path, *services: str) -> Path:
@@ -649,4 +651,39 @@ def test_env_files_read_as_composes_and_a_key_without_a_value_comes_from_the_env
     assert "GONE" not in e  # listed without a value, and not in the environment: unset
     (tmp_path / "a.env").write_text("BROKEN='no end\n")
     with pytest.raises(GraphError, match="is not closed"):
+        load_graph(compose, env={})
+
+
+def test_each_service_is_restarted_by_its_own_restart_policy(tmp_path):
+    """Every node was treated as unless-stopped: a service marked "no" or on-failure came back after
+    exiting 0. Compose's file default is "no"."""
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(textwrap.dedent(f"""\
+        services:
+          once:
+            command: ["{sys.executable}", "-c", "pass"]
+          done:
+            restart: on-failure
+            command: ["{sys.executable}", "-c", "pass"]
+          flaky:
+            restart: "on-failure:2"
+            command: ["{sys.executable}", "-c", "import sys; sys.exit(5)"]
+          again:
+            restart: always
+            command: ["{sys.executable}", "-c", "pass"]
+        """))
+    nodes = load_graph(compose, env={})
+    assert [n.restart for n in nodes] == ["no", "on-failure", "on-failure:2", "always"]
+    launcher = Launcher(nodes, out=io.StringIO(), restart=True, max_restarts=None)
+    launcher.start()
+    try:
+        assert wait_for(lambda: launcher.procs["again"].starts >= 3 and len(launcher.procs["flaky"].exits) >= 3, 20)
+    finally:
+        launcher.stop()
+    p = launcher.procs
+    assert p["once"].starts == 1 and p["done"].starts == 1  # exited 0: not restarted
+    assert p["flaky"].starts == 3 and "gave up after 2 restarts (restart on-failure:2" in p["flaky"].failure
+    assert launcher.failures().keys() == {"flaky"}
+    compose.write_text("services:\n  a:\n    restart: sometimes\n    command: [\"true\"]\n")
+    with pytest.raises(GraphError, match="restart 'sometimes'"):
         load_graph(compose, env={})
