@@ -28,6 +28,10 @@ MAX_STAMP_NS = 2**63 - 10**12
 """Stamps are int64 nanoseconds with room for a frame's point offsets (year 2262, less 1000 s)."""
 
 StampNs = Annotated[int, Field(ge=0, lt=MAX_STAMP_NS)]
+Count = Annotated[int, Field(ge=0, lt=2**63)]
+"""A count or sequence number: never negative, and an int64 (SQLite's integers, numpy's)."""
+Int64 = Annotated[int, Field(ge=-(2**63), lt=2**63)]
+"""A signed int64 (a device clock's stamp, a difference of stamps)."""
 """A host-clock stamp: a negative one or one past int64 is refused when a message is decoded, so it
 never reaches numpy arithmetic (an OverflowError in a worker) or a time-ordered buffer."""
 
@@ -62,7 +66,7 @@ class Header(BaseModel):
     model_config = ConfigDict(extra="forbid")
     stamp_ns: StampNs
     frame_id: str
-    seq: int = 0
+    seq: Count = 0
     sync_id: StampNs | None = None
 
 
@@ -199,15 +203,15 @@ class PointCloud(Message):
     SCHEMA: ClassVar[str] = "PointCloud"
     VERSION: ClassVar[int] = 2  # v2: frame_start_ns, frame_end_ns (a v1 receiver refuses them by version)
     header: Header
-    device_stamp_ns: int
+    device_stamp_ns: Int64
     time_mode: Literal["boot", "ptp", "gps", "pps", "host", "sim"] = "boot"
-    period_ns: int = 100_000_000
+    period_ns: Annotated[int, Field(gt=0, lt=2**63)] = 100_000_000
     xyz: NDArray  # (N, 3) float32 metres, LiDAR frame
     reflectivity: NDArray  # (N,) uint8
     tag: NDArray  # (N,) uint8
     t_offset_ns: NDArray  # (N,) uint32, from header.stamp_ns
-    packets: int = 0
-    packets_lost: int = 0
+    packets: Count = 0
+    packets_lost: Count = 0
     # The host-time interval [start, end) the frame collected points for (a first stretch without
     # returns leaves header.stamp_ns later than start): what sync's window mode knows is covered.
     # None from sources that do not say.
@@ -252,7 +256,7 @@ class SyncedFrame(Message):
     header: Header
     image: Image
     cloud: PointCloud
-    interval_ns: int  # image stamp - cloud stamp
+    interval_ns: Int64  # image stamp - cloud stamp
     mode: Literal["nearest", "window"] = "nearest"
     # The image's instant on the cloud's time base: its stamp plus sync's camera offset (the
     # instant fusion deskews the cloud to). None from senders older than this field: the stamp.
@@ -272,8 +276,8 @@ class Detections(Message):
     SCHEMA: ClassVar[str] = "Detections"
     header: Header
     image_stamp_ns: StampNs
-    width: int
-    height: int
+    width: Annotated[int, Field(gt=0, lt=2**31)]
+    height: Annotated[int, Field(gt=0, lt=2**31)]
     boxes: NDArray  # (N, 4) float32 xyxy
     scores: NDArray  # (N,) float32
     class_ids: NDArray  # (N,) int32
@@ -330,11 +334,11 @@ class Objects(Message):
 
     SCHEMA: ClassVar[str] = "Objects"
     header: Header  # stamp_ns: the synced frame's stamp; sync_id: its frame id
-    detections_stamp_ns: int
-    n_detections: int
+    detections_stamp_ns: StampNs
+    n_detections: Count
     objects: Annotated[list[Object3D], Field(max_length=MAX_LIST)]
-    unlocated: int = 0  # detections without enough points
-    cloud_end_ns: int = 0  # host time of the last point of the frame's cloud: end-to-end latency starts here
+    unlocated: Count = 0  # detections without enough points
+    cloud_end_ns: StampNs = 0  # host time of the last point of the frame's cloud: end-to-end latency starts here
 
 
 class ClockState(Message):

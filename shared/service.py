@@ -125,7 +125,7 @@ class Service:
                 target()
             except Exception as exc:
                 # recorded before the stop, so serve() sees the failure when its wait returns
-                self.failed_workers[name] = f"{type(exc).__name__}: {exc}"
+                self.failed_workers[name] = f"{type(exc).__name__}: {exc}".encode("utf-8", "backslashreplace").decode()
                 self.stats.inc("thread_errors")
                 self.log.exception("worker %s died (%s): stopping the service", name, type(exc).__name__)
                 self.stop_event.set()

@@ -17,6 +17,7 @@ import os
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
 
+import pydantic_settings
 import yaml
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
@@ -166,6 +167,8 @@ def load(cls: type[BaseSettings], config: str | None = None, *, file_may_hold_ot
         return cls(**overrides)
     except ValidationError as exc:
         raise SettingsError(_explain(cls, exc, overrides, path, doc)) from None
+    except pydantic_settings.SettingsError as exc:  # a list or map setting whose value is not JSON
+        raise SettingsError(f"{exc} (a list or map setting takes JSON, e.g. [1, 2])") from None
     finally:
         if config is not None:
             if old is None:

@@ -61,6 +61,9 @@ class Stats:
         """Count bad input under ``name`` and keep ``reason`` (naming the input) as its latest."""
         if len(reason) > MAX_REASON:  # it goes out in every status reply: a sender must not inflate it
             reason = reason[: MAX_REASON - 3] + "..."
+        # a file name decoded with surrogateescape (b'\xff' -> '\udcff') made every status reply fail
+        # to encode: the service answered no status at all
+        reason = reason.encode("utf-8", "backslashreplace").decode("utf-8")
         with self._lock:
             self._counters[name] += n
             self._reasons[name] = reason

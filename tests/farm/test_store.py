@@ -168,8 +168,9 @@ def test_the_summary_table_is_whole_at_80_columns():
 
 
 def test_a_number_sqlite_cannot_hold_is_counted_and_the_worker_files_what_follows():
-    # msgpack carries uint64: a seq of 2**64 - 1 decodes, and SQLite's OverflowError killed the
-    # worker for good (the farm kept receiving and filed nothing more)
+    # msgpack carries uint64: a seq of 2**64 - 1 decoded, and SQLite's OverflowError killed the
+    # worker for good (the farm kept receiving and filed nothing more). The schema refuses such a
+    # seq at decoding now (malformed); a count the schema leaves open is the store's to refuse.
     from services.farm.service import Farm
 
     rng = np.random.default_rng(9)
@@ -184,7 +185,8 @@ def test_a_number_sqlite_cannot_hold_is_counted_and_the_worker_files_what_follow
         farm.handle(Raw(k, encode(huge_points), encoding_of(huge_points), 3))
         good = random_objects(rng, 4, 3, 4)
         farm.handle(Raw(k, encode(good), encoding_of(good), 4))
-        assert farm.stats.get("bad_value") == 2 and farm.stats.get("frames") == 1
+        assert farm.stats.get("malformed") == 1 and farm.stats.get("bad_value") == 1
+        assert farm.stats.get("frames") == 1
         assert "does not fit SQLite's 64-bit integers" in farm.stats.reasons()["bad_value"]
         assert st.counts() == (1, 3)
 

@@ -121,7 +121,7 @@ def test_latest_only_subscription_keeps_memory_bounded_under_a_slow_consumer():
         rx.subscribe(keys.image("r1", "cam0"), Image, slow, mode="latest")
         pub = tx.publisher(keys.image("r1", "cam0"), Image)
         frame = np.zeros((120, 160, 3), np.uint8)
-        assert wait_for(lambda: (pub.put(Image.from_bgr(frame, Header(stamp_ns=0, frame_id="c", seq=-1), "bgr8"))
+        assert wait_for(lambda: (pub.put(Image.from_bgr(frame, Header(stamp_ns=0, frame_id="c", seq=0), "bgr8"))
                                  and rx.stats.get("image.received") > 0), 10)
         for seq in range(400):
             pub.put(Image.from_bgr(frame, Header(stamp_ns=time.time_ns(), frame_id="c", seq=seq), "bgr8"))

@@ -44,7 +44,7 @@ def test_a_closed_subscription_stops_its_zenoh_subscriber():
         seen = []
         sub = rx.subscribe(KEY, PointCloud, lambda m: seen.append(m.header.seq), mode="fifo")
         pub = tx.publisher(KEY, PointCloud)
-        assert wait_for(lambda: (pub.put(_cloud(-1)) and bool(seen)), 10)
+        assert wait_for(lambda: (pub.put(_cloud(10**6)) and bool(seen)), 10)
         sub.close()
         n = rx.stats.get("pointcloud.received")
         for seq in range(50):
@@ -70,7 +70,7 @@ def test_closing_the_bus_handles_what_is_queued_within_one_deadline():
             rx.subscribe(keys.cloud("r1", f"l{k}"), PointCloud, slow, mode="fifo", name=f"in{k}")
         pubs = [tx.publisher(keys.cloud("r1", f"l{k}"), PointCloud) for k in range(3)]
         assert wait_for(lambda: all(rx.stats.get(f"in{k}.received") for k in range(3))
-                        or not [p.put(_cloud(-1)) for p in pubs], 10)
+                        or not [p.put(_cloud(10**6)) for p in pubs], 10)
         for seq in range(4):
             for p in pubs:
                 p.put(_cloud(seq))

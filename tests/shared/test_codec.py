@@ -278,3 +278,44 @@ def test_a_list_past_its_bound_is_refused_and_a_fault_reason_is_bounded():
     s = Stats()
     s.fault("f", "y" * 1_000_000)
     assert len(s.reasons()["f"]) == MAX_REASON
+
+
+@pytest.mark.parametrize("field, value", [
+    ("seq", 2**64 - 1), ("seq", -1), ("detections_stamp_ns", -5), ("n_detections", -1),
+    ("cloud_end_ns", 2**64 - 1), ("unlocated", -2),
+])
+def test_counts_and_stamps_beyond_int64_or_below_zero_are_refused_at_decoding(field, value):
+    """Only the header stamps were bounded: a seq of 2**64 - 1 reached SQLite, a cloud_end_ns past
+    int64 the latency arithmetic."""
+    from shared.codec import DecodeError, decode, encode, encoding_of
+    from shared.schemas import Header, Objects
+
+    msg = Objects(header=Header(stamp_ns=10, frame_id="c"), detections_stamp_ns=10, n_detections=0, objects=[])
+    raw = msg.model_dump()
+    if field == "seq":
+        raw["header"]["seq"] = value
+    else:
+        raw[field] = value
+    import msgpack
+
+    payload = encode(msg)
+    bad = msgpack.packb({**msgpack.unpackb(payload, raw=False), **({"header": raw["header"]} if field == "seq"
+                                                                    else {field: value})}, use_bin_type=True)
+    with pytest.raises(DecodeError):
+        decode(bad, "cabbage/r/fusion/c/objects", encoding_of(msg), Objects)
+
+
+def test_a_fault_reason_with_a_surrogate_still_lets_the_status_encode():
+    """A file name decoded with surrogateescape as a fault's reason: every status reply failed to
+    encode, and the service answered no status at all (unhealthy)."""
+    from shared.codec import encode
+    from shared.stats import Stats
+
+    stats = Stats()
+    stats.fault("reader.errors", "open '/data/\udcff.bin': no such file")
+    assert "\\udcff" in stats.reasons()["reader.errors"]
+    from shared.schemas import Status
+
+    st = Status(service="x", instance="0", robot="r", pid=1, uptime_s=1.0, counters=stats.counters(),
+                info={"last_errors": stats.reasons()})
+    assert encode(st)

@@ -170,3 +170,20 @@ def test_instance_auto_names_the_process_in_every_service(monkeypatch):
     monkeypatch.setenv("CABBAGE_INSTANCE", "auto")
     assert load(SyncSettings).instance == keys.auto_instance()
     assert load(FusionSettings, camera_info="c.yaml", extrinsic="e.yaml").instance == keys.auto_instance()
+
+
+def test_a_list_setting_that_is_not_json_is_a_named_settings_error(monkeypatch):
+    """pydantic-settings' own error for it escaped load(): a traceback and exit 1, not one line."""
+    from pydantic import Field
+
+    from shared.settings import ServiceSettings, SettingsError, load
+
+    class WithList(ServiceSettings):
+        ports: list[int] = Field(default_factory=list)
+
+    monkeypatch.setenv("CABBAGE_PORTS", "1,2")
+    with pytest.raises(SettingsError, match="CABBAGE_PORTS|ports") as err:
+        load(WithList)
+    assert "takes JSON" in str(err.value)
+    monkeypatch.setenv("CABBAGE_PORTS", "[1, 2]")
+    assert load(WithList).ports == [1, 2]
