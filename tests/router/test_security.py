@@ -111,7 +111,7 @@ def test_the_farm_identity_cannot_publish_on_robot_keys(router, robot, certs):
                            lambda: Status(service="detector", instance="evil", robot=ROBOT, pid=0, uptime_s=0))
             # The link works: what the robot publishes on a result key reaches the farm ...
             robot_pub = robot.publisher(keys.objects(ROBOT, "cam0"), Objects, qos="block")
-            assert wait_for(lambda: robot_pub.put(objects_msg(-1)) and got, 10)
+            assert wait_for(lambda: robot_pub.put(objects_msg(7)) and got, 10)
             # ... but nothing the farm sends reaches the robot: no put on any key,
             fake = objects_msg(666)
             for _ in range(20):
@@ -128,7 +128,7 @@ def test_the_farm_identity_cannot_publish_on_robot_keys(router, robot, certs):
     assert heard, "the robot-side subscriber heard nothing at all: the test proves nothing"
     assert [k for k, _ in heard if k != keys.objects(ROBOT, "cam0")] == [], "farm images reached the robot"
     seqs = {decode(p, k, None, Objects).header.seq for k, p in heard}
-    assert seqs == {-1}, f"farm puts reached the robot (seqs {sorted(seqs)})"
+    assert seqs == {7}, f"farm puts reached the robot (seqs {sorted(seqs)})"
 
 
 def test_another_identity_signed_by_our_ca_gets_nothing(router, robot, certs, tmp_path):
