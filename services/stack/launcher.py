@@ -232,14 +232,11 @@ class Launcher:
                 why = "not restarted" if not self.restart else f"not restarted: restart {policy}"
                 p.failure = f"exited with code {rc} ({why})"
             return
-        limit = int(policy.split(":")[1]) if policy.startswith("on-failure:") else None
+        limit, why = self.max_restarts, ""
+        if policy.startswith("on-failure:") and (limit is None or int(policy.split(":")[1]) < limit):
+            limit, why = int(policy.split(":")[1]), f"restart {policy}; "
         if limit is not None and p.failed_runs > limit:
-            p.failure = f"gave up after {limit} restarts (restart {policy}; last exit code {rc})"
-            self._emit(name, p.failure)
-            log.error("%s: %s", name, p.failure)
-            return
-        if self.max_restarts is not None and p.failed_runs > self.max_restarts:
-            p.failure = f"gave up after {self.max_restarts} restarts (last exit code {rc})"
+            p.failure = f"gave up after {limit} restarts ({why}last exit code {rc})"
             self._emit(name, p.failure)
             log.error("%s: %s", name, p.failure)
             return
@@ -277,8 +274,7 @@ class Launcher:
         deadline = time.monotonic() + grace
         waiting = [p for p in order if p.node.name in running]
         while waiting:
-            up = {p.node.name for p in waiting if p.popen.poll() is None} | {
-                n for n, q in self.procs.items() if n in running and q.popen.poll() is None}
+            up = {n for n in running if self.procs[n].popen.poll() is None}
             late = time.monotonic() >= deadline
             for p in list(waiting):
                 if late or not any(d in up for d in dependents[p.node.name]):

@@ -147,15 +147,20 @@ def test_realtime_replay_is_paced(tmp_path):
     assert n == 200 and 0.18 <= elapsed < 0.6  # 200 packets of 1 ms
 
 
-def test_loop_keeps_device_time_increasing(tmp_path):
-    path, _ = recording(tmp_path / "l.lvx", 60)
+def _looped_stamps(path, n: int) -> list[int]:
+    """The device stamps of the first ``n`` packets a looping replay of ``path`` sends."""
     src = LvxSource(path, realtime=False, loop=True)
     stamps = []
     for raw, _ in src.packets():
         stamps.append(p.decode_packet(raw).timestamp_ns)
-        if len(stamps) == 150:
+        if len(stamps) == n:
             src.stop()
-    assert np.all(np.diff(stamps) == 1_000_000)
+    return stamps
+
+
+def test_loop_keeps_device_time_increasing(tmp_path):
+    path, _ = recording(tmp_path / "l.lvx", 60)
+    assert np.all(np.diff(_looped_stamps(path, 150)) == 1_000_000)
 
 
 def test_memory_source():
@@ -220,12 +225,7 @@ def test_looping_a_pps_or_rebooting_recording_goes_on(tmp_path, kind):
                 w.write(_packet(20_000_000_000 + i * MS, i))
             for i in range(500):
                 w.write(_packet(1_000_000_000 + i * MS, i))
-    src = LvxSource(path, realtime=False, loop=True)
-    stamps = []
-    for raw, _ in src.packets():
-        stamps.append(p.decode_packet(raw).timestamp_ns)
-        if len(stamps) == 4000:
-            src.stop()
+    stamps = _looped_stamps(path, 4000)
     assert len(stamps) == 4000
     if kind == "pps":  # passed through as recorded: each pass the same sawtooth
         assert stamps[1500:3000] == stamps[:1500]
